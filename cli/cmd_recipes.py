@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import click
-
 from tasknet_edge.cli.main import top
 
 

@@ -1,0 +1,127 @@
+"""``tasknet pretrain``, ``tasknet train`` and ``tasknet demo``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from tasknet_edge.cli.main import top
+
+
+def _echo(msg: str) -> None:
+    click.echo(msg, err=False)
+
+
+@top
+@click.command("pretrain")
+@click.argument("recipe")
+@click.option("--epochs", type=int, default=None, help="Override the recipe's pre-training epochs.")
+@click.option("--data-dir", type=click.Path(), default=None, help="Use this data directory instead of the "
+              "embedded default.")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Train on the first N samples only "
+              "(quick looks; skips the accuracy target).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--force", is_flag=True, help="Retrain even if a task model is stored.")
+def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: int | None, seed: int,
+                 force: bool) -> None:
+    """Train RECIPE's task network once and store it (with its hash) for every later command."""
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.recipes import get_recipe
+
+    r = get_recipe(recipe)
+    if getattr(r, "train_point", None) is not None:
+        raise UserError(f"recipe {recipe!r} has no task network to pre-train (its task is analytic)")
+    if epochs is not None and epochs < 1:
+        raise UserError(f"epochs must be >= 1, got {epochs}")
+    from tasknet_edge.task_models import pretrain
+
+    pretrain(r, data_dir=data_dir, epochs=epochs, limit=limit, seed=seed, force=force, log=_echo)
+
+
+def _split_names(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+@top
+@click.command("train")
+@click.argument("recipe")
+@click.option("--scheme", "schemes", default="tasknet", show_default=True,
+              help="Comma-separated schemes: tasknet, task-aware, task-agnostic, end-to-end, uncompressed.")
+@click.option("--z", "zs", default=None, help="Comma-separated bottleneck sizes (default: the recipe's sweep).")
+@click.option("--lam", "lams", default=None, help="Comma-separated reconstruction weights lambda >= 0 "
+              "(default: the recipe's).")
+@click.option("--cut", default=None, help="Split the task network after this block (see 'tasknet bench split').")
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="Sweep directory "
+              "(default runs/<recipe>).")
+@click.option("--epochs", type=int, default=2, show_default=True)
+@click.option("--batch-size", type=int, default=128, show_default=True)
+@click.option("--lr", type=float, default=2e-3, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--limit", type=int, default=None, help="Use only the first N training samples.")
+@click.option("--test-limit", type=int, default=None, help="Evaluate on the first N test samples.")
+@click.option("--targets", type=click.Choice(["task", "labels"]), default="task", show_default=True,
+              help="Task-loss targets: f(x) (Algorithm 1) or the data's labels.")
+@click.option("--data-dir", type=click.Path(), default=None)
+@click.option("--force", is_flag=True, help="Retrain finished points.")
+@click.option("--no-progress", is_flag=True, help="No progress bars.")
+def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
+              epochs: int, batch_size: int, lr: float, seed: int, limit: int | None, test_limit: int | None,
+              targets: str, data_dir: str | None, force: bool, no_progress: bool) -> None:
+    """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
+
+    Finished points are skipped, so an interrupted sweep resumes.  Writes a run directory per point
+    (manifest.json, codec.pt, metrics.json) and results.csv/.json/.png, and prints a table."""
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.schemes import get_scheme
+    from tasknet_edge.training import TrainOptions, parse_float_list, parse_int_list
+
+    r = get_recipe(recipe)
+    scheme_list = [get_scheme(s).name for s in _split_names(schemes)]
+    z_list = parse_int_list(zs, "Z") if zs else list(getattr(r, "default_zs", (1, 2, 4, 8, 16, 32)))
+    lam_list = parse_float_list(lams, "lambda") if lams else [float(getattr(r, "default_lam", 0.01))]
+    if cut is not None and cut not in r.cuts():
+        from tasknet_edge.errors import UserError
+
+        raise UserError(f"unknown cut {cut!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
+    opts = TrainOptions(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, limit=limit, test_limit=test_limit,
+                        targets=targets, data_dir=data_dir, progress=not no_progress)
+    opts.validate()
+    run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cut, opts=opts, force=force)
+
+
+def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False) -> list[dict]:
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.report import table
+    from tasknet_edge.training import sweep
+
+    results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, log=_echo)
+    click.echo("")
+    click.echo(table(results))
+    click.echo(f"\nresults: {Path(out) / 'results.csv'}, {Path(out) / 'results.json'}, plot: "
+               f"{Path(out) / 'results.png'}")
+    del get_recipe
+    return results
+
+
+@top
+@click.command("demo")
+@click.option("--out", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
+@click.option("--no-export", is_flag=True, help="Stop after training (skip the Edge TPU export).")
+def demo_cmd(out: str, no_export: bool) -> None:
+    """The main job on the embedded default: pre-train the MNIST task net (once), train tasknet and
+    task-agnostic codecs at a few Z, print the table and write the plot, then export the Z = 3 codec
+    for the Edge TPU and check it with the emulated compiler."""
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.task_models import pretrain
+    from tasknet_edge.training import TrainOptions
+
+    pretrain(get_recipe("mnist"), log=_echo)
+    run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8, 32], [0.01], out, opts=TrainOptions())
+    if no_export:
+        return
+    try:
+        from tasknet_edge.export.runs_export import export_run
+    except ImportError:
+        click.echo("export is not available in this build; skipped")
+        return
+    export_run(Path(out) / "tasknet_z3_lam0.01", target="edgetpu", log=_echo)

@@ -1,0 +1,85 @@
+"""The training schemes of the paper, and the weighted loss they minimise (Eq. 1).
+
+    L = L_task(f(x), f(x_hat)) + lambda * L_recon(x, x_hat)
+
+``y = f(x)`` is the frozen task network's own output (Algorithm 1, line 5), so no labels are needed;
+``--targets labels`` trains against the data's labels instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch.nn import functional as F
+
+from .errors import UserError, choices
+
+
+@dataclass(frozen=True)
+class Scheme:
+    name: str
+    summary: str
+    uses_task: bool  # the task loss is part of the objective
+    trains_task: bool  # f's parameters are updated too (end-to-end)
+    variational: bool  # the codec is a VAE (reconstruction = MSE + KL)
+    fixed_lam: float | None = None  # a scheme that defines lambda itself
+    trains_codec: bool = True
+
+
+SCHEMES: dict[str, Scheme] = {
+    s.name: s
+    for s in [
+        Scheme("tasknet", "task-aware weighted: L_task + lambda * L_recon, lambda > 0, f frozen", True, False, False),
+        Scheme("task-aware", "fully task-aware: lambda = 0, f frozen", True, False, False, fixed_lam=0.0),
+        Scheme("task-agnostic", "a VAE trained on reconstruction alone (MSE + KL), then f on its output", False,
+               False, True),
+        Scheme("end-to-end", "same codec, f trainable (initialised from the pre-trained weights)", True, True, False),
+        Scheme("uncompressed", "reference: f on the original input, nothing compressed", False, False, False,
+               trains_codec=False),
+    ]
+}
+
+
+def get_scheme(name: str) -> Scheme:
+    if name not in SCHEMES:
+        raise choices("scheme", name, list(SCHEMES))
+    return SCHEMES[name]
+
+
+def effective_lam(scheme: Scheme, lam: float) -> float:
+    if lam < 0:
+        raise UserError(f"lambda must be >= 0, got {lam}")
+    if scheme.fixed_lam is not None:
+        return scheme.fixed_lam
+    if scheme.name == "tasknet" and lam == 0:
+        raise UserError("scheme 'tasknet' needs lambda > 0 (lambda = 0 is the 'task-aware' scheme)")
+    return lam
+
+
+def task_loss(task: str, y: torch.Tensor, y_hat: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
+    """Compare f(x) with f(x_hat): KL divergence between the classifier's output distributions (equal, up to
+    a constant, to cross-entropy against f's soft predictions), or MSE for a regressor.  With ``labels``,
+    cross-entropy against the data's labels."""
+    if task == "classification":
+        if labels is not None:
+            return F.cross_entropy(y_hat, labels)
+        return F.kl_div(F.log_softmax(y_hat, 1), F.log_softmax(y, 1), log_target=True, reduction="batchmean")
+    if task == "regression":
+        return F.mse_loss(y_hat, labels if labels is not None else y)
+    raise UserError(f"unknown task type {task!r}; valid: classification, regression")
+
+
+def recon_loss_sum(x: torch.Tensor, x_hat: torch.Tensor) -> torch.Tensor:
+    """Squared error summed over an input's elements, averaged over the batch: the VAE convention, which
+    keeps lambda meaningful whatever the input size."""
+    return (x_hat - x).pow(2).flatten(1).sum(1).mean()
+
+
+def objective(scheme: Scheme, task: str, lam: float, *, x, x_hat, y, y_hat, kl, labels=None) -> torch.Tensor:
+    recon = recon_loss_sum(x, x_hat)
+    if scheme.variational:
+        recon = recon + kl
+    if not scheme.uses_task:
+        return recon
+    return task_loss(task, y, y_hat, labels) + lam * recon

@@ -1,0 +1,220 @@
+"""Task models: the frozen networks a codec is trained around, how they are pre-trained once, and where
+they are stored.
+
+No pre-trained weights can be downloaded here, so ``tasknet pretrain RECIPE`` trains the task network
+once and stores it under ``$TASKNET_HOME/models/<recipe>/`` with its hash; every later command finds it
+there and checks the hash before using it.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from .artifacts import (
+    load_checkpoint,
+    manifest,
+    read_json,
+    save_checkpoint,
+    sha256_file,
+    state_dict_sha256,
+    write_json,
+)
+from .errors import UserError
+
+
+def tasknet_home() -> Path:
+    """Where task models and caches live: ``$TASKNET_HOME``, else ``~/.cache/tasknet-edge``."""
+    return Path(os.environ.get("TASKNET_HOME") or Path.home() / ".cache" / "tasknet-edge")
+
+
+class ResBlock(nn.Module):
+    """A basic residual block (two 3x3 convs), as in the paper's ResNet task net, with a 1x1 projection."""
+
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.relu = nn.ReLU()
+        self.shortcut: nn.Module = nn.Identity()
+        if stride != 1 or cin != cout:
+            self.shortcut = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.relu(self.bn1(self.conv1(x)))
+        return self.relu(self.bn2(self.conv2(out)) + self.shortcut(x))
+
+
+def residual_cnn(in_channels: int = 1, num_classes: int = 10, widths: tuple[int, ...] = (16, 32, 64)) -> nn.Sequential:
+    """A small ResNet as an ``nn.Sequential`` of named stages, so it can be cut at any stage by name."""
+    layers: dict[str, nn.Module] = {
+        "stem": nn.Sequential(nn.Conv2d(in_channels, widths[0], 3, 1, 1, bias=False), nn.BatchNorm2d(widths[0]),
+                              nn.ReLU()),
+    }
+    for i in range(1, len(widths)):
+        layers[f"stage{i}"] = ResBlock(widths[i - 1], widths[i], stride=2)
+    layers["head"] = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(widths[-1], num_classes))
+    return nn.Sequential(__import__("collections").OrderedDict(layers))
+
+
+def freeze(model: nn.Module) -> nn.Module:
+    """Clamp a task model (Algorithm 1, line 3): eval mode, no gradients for its parameters."""
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model
+
+
+def _shift_augment(x: torch.Tensor, max_shift: int, gen: torch.Generator) -> torch.Tensor:
+    """Random translations by up to ``max_shift`` pixels (zero fill): the cheap augmentation digits need."""
+    if max_shift <= 0:
+        return x
+    n, _, h, w = x.shape
+    pad = nn.functional.pad(x, (max_shift,) * 4)
+    dx, dy = (torch.randint(0, 2 * max_shift + 1, (2,), generator=gen)).tolist()
+    return pad[:, :, dy : dy + h, dx : dx + w]
+
+
+def _flip_rot_augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Flips and 90-degree rotations: physically valid for orbital terrain images."""
+    k = int(torch.randint(0, 4, (1,), generator=gen))
+    x = torch.rot90(x, k, dims=(2, 3))
+    if int(torch.randint(0, 2, (1,), generator=gen)):
+        x = torch.flip(x, dims=(3,))
+    return x
+
+
+@torch.no_grad()
+def predict_logits(model: nn.Module, x: np.ndarray | torch.Tensor, batch_size: int = 512) -> torch.Tensor:
+    model.eval()
+    xs = torch.as_tensor(x)
+    return torch.cat([model(xs[i : i + batch_size]) for i in range(0, len(xs), batch_size)]) if len(xs) else \
+        torch.empty(0)
+
+
+def accuracy(logits: torch.Tensor, y: np.ndarray | torch.Tensor) -> float:
+    return float((logits.argmax(1) == torch.as_tensor(y)).float().mean()) if len(logits) else float("nan")
+
+
+def fit_classifier(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, batch_size: int = 128,
+                   weight_decay: float = 1e-4, label_smoothing: float = 0.0, augment: str = "shift",
+                   max_shift: int = 2, seed: int = 0, progress: bool = True, log=print) -> dict[str, Any]:
+    """Supervised pre-training of a task network (AdamW, one-cycle schedule); returns its history."""
+    from tqdm import tqdm
+
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.as_tensor(data.train.x)
+    y = torch.as_tensor(data.train.y)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    steps = epochs * ((len(x) + batch_size - 1) // batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.2)
+    loss_fn = nn.CrossEntropyLoss(label_smoothing=label_smoothing)
+    history = []
+    for epoch in range(epochs):
+        model.train()
+        perm = torch.randperm(len(x), generator=gen)
+        bar = tqdm(range(0, len(x), batch_size), desc=f"pretrain epoch {epoch + 1}/{epochs}", disable=not progress,
+                   leave=False)
+        total = 0.0
+        for i in bar:
+            idx = perm[i : i + batch_size]
+            xb = x[idx]
+            xb = _shift_augment(xb, max_shift, gen) if augment == "shift" else _flip_rot_augment(xb, gen) \
+                if augment == "fliprot" else xb
+            loss = loss_fn(model(xb), y[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach()) * len(idx)
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+        va = accuracy(predict_logits(model, data.valid.x), data.valid.y)
+        history.append({"epoch": epoch + 1, "train_loss": total / len(x), "valid_accuracy": va})
+        log(f"pretrain epoch {epoch + 1}/{epochs}: train loss {total / len(x):.4f}, valid accuracy {va:.4f}")
+    return {"history": history}
+
+
+def model_dir(recipe_name: str, home: Path | None = None) -> Path:
+    return (home or tasknet_home()) / "models" / recipe_name
+
+
+def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, epochs: int | None = None,
+             limit: int | None = None, seed: int = 0, progress: bool = True, force: bool = False,
+             log=print) -> dict[str, Any]:
+    """Train the recipe's task network once and store it with its hash.  Reuses a stored one unless ``force``.
+
+    ``limit`` trains on a slice (for tests); such a model is marked so and skips the accuracy target.
+    """
+    out = model_dir(recipe.name, home)
+    info_path = out / "task_model.json"
+    if info_path.exists() and not force:
+        info = read_json(info_path, "task model record")
+        log(f"task model for {recipe.name!r} already trained: test accuracy {info['test_accuracy']:.4f} ({out})")
+        return info
+    data = recipe.load_data(data_dir)
+    if limit:
+        data.train = data.train.head(limit)
+    kwargs = dict(recipe.pretrain_kwargs)
+    if epochs is not None:
+        kwargs["epochs"] = epochs
+    model = recipe.build_task_model()
+    t0 = time.time()
+    hist = fit_classifier(model, data, seed=seed, progress=progress, log=log, **kwargs)
+    seconds = time.time() - t0
+    model.eval()
+    test_acc = accuracy(predict_logits(model, data.test.x), data.test.y)
+    if not limit and test_acc < recipe.min_task_accuracy:
+        raise UserError(f"pretraining reached {test_acc:.4f} test accuracy, below the recipe's target "
+                        f"{recipe.min_task_accuracy:.2f}; try more --epochs")
+    out.mkdir(parents=True, exist_ok=True)
+    weights = out / "task_model.pt"
+    save_checkpoint(weights, {"state_dict": model.state_dict()})
+    info = {
+        "recipe": recipe.name,
+        "test_accuracy": test_acc,
+        "valid_accuracy": hist["history"][-1]["valid_accuracy"] if hist["history"] else None,
+        "train_seconds": seconds,
+        "limit": limit,
+        "weights": weights.name,
+        "file_sha256": sha256_file(weights),
+        "state_sha256": state_dict_sha256(model),
+        "history": hist["history"],
+        "manifest": manifest({"recipe": recipe.name, "seed": seed, "data_dir": data_dir, "limit": limit, **kwargs},
+                             {"data": data.sha256}),
+    }
+    write_json(info_path, info)
+    log(f"task model for {recipe.name!r}: test accuracy {test_acc:.4f} in {seconds:.0f} s -> {weights}")
+    return info
+
+
+def load_task_model(recipe, home: Path | None = None) -> tuple[nn.Module, dict[str, Any]]:
+    """The stored, frozen task network of a recipe, after checking its file hash."""
+    out = model_dir(recipe.name, home)
+    info_path = out / "task_model.json"
+    if not info_path.exists():
+        raise UserError(f"no task model for recipe {recipe.name!r} in {out}; run 'tasknet pretrain {recipe.name}' "
+                        f"first")
+    info = read_json(info_path, "task model record")
+    weights = out / info.get("weights", "task_model.pt")
+    if not weights.is_file():
+        raise UserError(f"task model checkpoint {weights} is missing; run 'tasknet pretrain {recipe.name} --force'")
+    if sha256_file(weights) != info.get("file_sha256"):
+        raise UserError(f"task model checkpoint {weights} does not match its recorded hash (corrupt or replaced); "
+                        f"run 'tasknet pretrain {recipe.name} --force'")
+    state = load_checkpoint(weights, "task model checkpoint")
+    model = recipe.build_task_model()
+    try:
+        model.load_state_dict(state["state_dict"])
+    except (KeyError, RuntimeError) as e:
+        raise UserError(f"task model checkpoint {weights} does not fit the {recipe.name!r} architecture: "
+                        f"{str(e).splitlines()[0][:200]}") from None
+    return freeze(model), info

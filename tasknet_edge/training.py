@@ -1,0 +1,479 @@
+"""The co-design training core: Algorithm 1 of the paper, and sweeps over Z, lambda and schemes.
+
+A :class:`TrainingContext` holds what is frozen for a whole sweep and is computed once: the data, the
+task network f, the cut (prefix on the robot, suffix on the server), the prefix's features and the
+targets ``y = f(x)`` on the training set.  Each point of a sweep then trains only an encoder/decoder
+(and, for ``end-to-end``, a copy of f) and writes a run directory::
+
+    <out>/<scheme>_z<Z>_lam<lambda>[_cut<b>]/
+        manifest.json   config, package versions, data and task-model hashes
+        codec.pt        trained weights (weights_only loadable)
+        metrics.json    written last: its presence means the point is finished
+
+A finished point with the same config is never retrained, so an interrupted sweep resumes where it
+stopped (an unfinished point resumes from its last epoch checkpoint).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import resource
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from .artifacts import (
+    atomic_path,
+    ensure_writable_dir,
+    load_checkpoint,
+    manifest,
+    read_json,
+    save_checkpoint,
+    write_json,
+)
+from .codec import Codec
+from .errors import UserError
+from .recipes import get_recipe
+from .schemes import Scheme, effective_lam, get_scheme, objective, task_loss
+from .task_models import load_task_model, tasknet_home
+
+
+@dataclass
+class TrainOptions:
+    """How each point is trained.  Defaults fit a full MNIST sweep in minutes on two CPU cores."""
+
+    epochs: int = 2
+    batch_size: int = 128
+    lr: float = 2e-3
+    seed: int = 0
+    limit: int | None = None  # use only the first N training samples (tests, quick looks)
+    test_limit: int | None = None  # evaluate on the first N test samples
+    targets: str = "task"  # "task": y = f(x) (Algorithm 1); "labels": the data's own labels
+    max_restarts: int = 2  # retries of a stuck or non-monotone point
+    data_dir: str | None = None
+    progress: bool = True
+
+    def validate(self) -> None:
+        if self.epochs < 1:
+            raise UserError(f"epochs must be >= 1, got {self.epochs}")
+        if self.batch_size < 1:
+            raise UserError(f"batch size must be >= 1, got {self.batch_size}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise UserError(f"learning rate must be > 0, got {self.lr}")
+        if self.targets not in ("task", "labels"):
+            raise UserError(f"unknown targets {self.targets!r}; valid: labels, task")
+        if self.limit is not None and self.limit < 1:
+            raise UserError(f"limit must be >= 1, got {self.limit}")
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def point_name(scheme: str, z: int | None, lam: float, cut: str | None) -> str:
+    name = f"{scheme}_z{z}_lam{lam:g}" if z is not None else scheme
+    return f"{name}_cut{cut}" if cut else name
+
+
+@dataclass
+class TrainingContext:
+    """What stays frozen across a sweep: data, f, the cut, codec inputs and targets (computed once)."""
+
+    recipe: Any
+    data: Any
+    task_model: nn.Module
+    task_info: dict[str, Any]
+    cut: str | None
+    prefix: nn.Module | None
+    suffix: nn.Module
+    codec_in_shape: tuple[int, ...]
+    inputs: dict[str, np.ndarray]  # codec inputs per split: x itself, or the prefix's features
+    targets: dict[str, torch.Tensor]  # f(x) per split (logits or regression outputs)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def task_sha256(self) -> str:
+        return self.task_info["state_sha256"]
+
+
+def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOptions | None = None,
+                  home: Path | None = None, log: Callable[[str], None] = print) -> TrainingContext:
+    """Load data and the frozen task model, split it at ``cut``, and cache f(x) and the prefix's features."""
+    opts = opts or TrainOptions()
+    recipe = get_recipe(recipe_name)
+    if cut is not None:
+        valid = recipe.cuts()
+        if cut not in valid:
+            raise UserError(f"unknown cut {cut!r} for recipe {recipe.name!r}; valid: {', '.join(valid) or 'none'}")
+    data = recipe.load_data(opts.data_dir)
+    if opts.limit:
+        data.train = data.train.head(opts.limit)
+        data.valid = data.valid.head(max(opts.limit // 5, 200))
+    if opts.test_limit:
+        data.test = data.test.head(opts.test_limit)
+    task_model, info = load_task_model(recipe, home)
+    t0 = time.time()
+    cache_dir = (home or tasknet_home()) / "cache" / recipe.name
+    if cut is None:
+        prefix, suffix = None, task_model
+        inputs = {s: getattr(data, s).x for s in ("train", "valid", "test")}
+        codec_in_shape = tuple(recipe.input_shape)
+    else:
+        from .feature_cache import cached_features
+        from .split import split_model
+
+        sp = split_model(task_model, cut, tuple(recipe.input_shape))
+        prefix, suffix = sp.prefix, sp.suffix
+        codec_in_shape = tuple(sp.feature_shape)
+        inputs = {}
+        for s in ("train", "valid", "test"):
+            split = getattr(data, s)
+            key = f"{info['state_sha256'][:16]}-{data.sha256[:16]}-cut{cut}-{s}-n{len(split)}"
+            inputs[s] = cached_features(prefix, split.x, cache_dir, key)
+    targets = {}
+    for s in ("train", "valid", "test"):
+        targets[s] = _cached_targets(task_model, getattr(data, s).x, cache_dir,
+                                     f"{info['state_sha256'][:16]}-{data.sha256[:16]}-{s}-n{len(getattr(data, s))}")
+    ctx = TrainingContext(recipe, data, task_model, info, cut, prefix, suffix, codec_in_shape, inputs, targets)
+    ctx.timings["context_seconds"] = time.time() - t0
+    log(f"context: {recipe.name} {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
+        f"cut {cut or 'none'}, codec input {codec_in_shape}, task model test accuracy "
+        f"{info['test_accuracy']:.4f} ({ctx.timings['context_seconds']:.1f} s)")
+    return ctx
+
+
+@torch.no_grad()
+def _batched(fn: Callable[[torch.Tensor], torch.Tensor], x: np.ndarray, batch_size: int = 1000) -> torch.Tensor:
+    outs = [fn(torch.as_tensor(np.asarray(x[i : i + batch_size]))) for i in range(0, len(x), batch_size)]
+    return torch.cat(outs) if outs else torch.empty(0)
+
+
+def _cached_targets(model: nn.Module, x: np.ndarray, cache_dir: Path, key: str) -> torch.Tensor:
+    """f(x) for a whole split, computed once and kept on disk (f is frozen, so it never changes)."""
+    path = cache_dir / f"targets-{key}.npy"
+    if path.is_file():
+        try:
+            return torch.from_numpy(np.load(path, allow_pickle=False))
+        except (ValueError, OSError):
+            path.unlink(missing_ok=True)  # a damaged cache is recomputed, never trusted
+    out = _batched(model, x)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.save(f, out.numpy(), allow_pickle=False)
+    return out
+
+
+def make_codec(ctx: TrainingContext, scheme: Scheme, z: int) -> Codec:
+    n_in = int(np.prod(ctx.codec_in_shape))
+    if z > n_in:
+        raise UserError(f"Z = {z} is larger than the codec's input ({n_in} values, shape {ctx.codec_in_shape})")
+    if ctx.cut is None:
+        kwargs = dict(ctx.recipe.codec_kwargs)
+    else:
+        from .split import feature_codec_kwargs
+
+        kwargs = dict(feature_codec_kwargs(ctx.codec_in_shape, z))
+        kwargs.setdefault("out_activation", "none")
+    return Codec(ctx.codec_in_shape, z, variational=scheme.variational, **kwargs)
+
+
+@torch.no_grad()
+def evaluate(ctx: TrainingContext, codec: Codec | None, task_net: nn.Module, split: str = "test",
+             batch_size: int = 1000) -> dict[str, float]:
+    """Task metric of the int8-message pipeline on a split, task loss against f(x), reconstruction MSE."""
+    x_all = ctx.inputs[split]
+    y_all = ctx.targets[split]
+    labels = torch.as_tensor(getattr(ctx.data, split).y)
+    task_net.eval()
+    if codec is not None:
+        codec.eval()
+    outs, se, n_el = [], 0.0, 0
+    for i in range(0, len(x_all), batch_size):
+        x = torch.as_tensor(np.asarray(x_all[i : i + batch_size]))
+        if codec is None:
+            x_hat = x
+        else:
+            x_hat, _, _ = codec(x)
+            se += float((x_hat - x).pow(2).sum())
+            n_el += x.numel()
+        outs.append(task_net(x_hat))
+    y_hat = torch.cat(outs)
+    res = {"task_loss": float(task_loss(ctx.recipe.task, y_all, y_hat)),
+           "recon_loss": se / n_el if n_el else 0.0}
+    if ctx.recipe.task == "classification":
+        res["accuracy"] = float((y_hat.argmax(1) == labels).float().mean())
+        res["agreement_with_f"] = float((y_hat.argmax(1) == y_all.argmax(1)).float().mean())
+    return res
+
+
+def _stuck(ctx: TrainingContext, scheme: Scheme, valid_acc: float | None) -> bool:
+    """A classifier's codec is stuck when its accuracy is near chance: the failure mode of small Z."""
+    if not scheme.uses_task or valid_acc is None or ctx.recipe.task != "classification":
+        return False
+    return valid_acc < min(0.5, 3.0 / max(ctx.recipe.num_classes, 2))
+
+
+def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
+                lr: float, run_dir: Path, log: Callable[[str], None]) -> tuple[Codec, nn.Module, dict[str, Any]]:
+    """One training attempt of Algorithm 1.  Resumes from ``last.pt`` when it belongs to this attempt."""
+    from tqdm import tqdm
+
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    codec = make_codec(ctx, scheme, z)
+    task_net = ctx.suffix
+    if scheme.trains_task:  # end-to-end: f is trainable, initialised from the pre-trained weights
+        task_net = copy.deepcopy(ctx.suffix)
+        for p in task_net.parameters():
+            p.requires_grad_(True)
+    params = list(codec.parameters()) + (list(task_net.parameters()) if scheme.trains_task else [])
+    opt = torch.optim.Adam(params, lr=lr)
+    x_all = ctx.inputs["train"]
+    y_all = ctx.targets["train"]
+    labels_all = torch.as_tensor(ctx.data.train.y)
+    n = len(x_all)
+    steps_per_epoch = (n + opts.batch_size - 1) // opts.batch_size
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=opts.epochs * steps_per_epoch,
+                                                pct_start=0.15)
+    start_epoch, history = 0, []
+    last = run_dir / "last.pt"
+    if last.is_file():
+        state = load_checkpoint(last, "epoch checkpoint")
+        if state.get("seed") == seed and state.get("z") == z:
+            codec.load_state_dict(state["codec"])
+            opt.load_state_dict(state["opt"])
+            sched.load_state_dict(state["sched"])
+            if scheme.trains_task:
+                task_net.load_state_dict(state["task"])
+            gen.set_state(state["gen"])
+            start_epoch, history = int(state["epoch"]), list(state["history"])
+            log(f"  resuming from epoch {start_epoch}")
+    stuck = False
+    for epoch in range(start_epoch, opts.epochs):
+        codec.train()
+        task_net.train() if scheme.trains_task else task_net.eval()
+        perm = torch.randperm(n, generator=gen)
+        bar = tqdm(range(0, n, opts.batch_size), desc=f"  epoch {epoch + 1}/{opts.epochs}", leave=False,
+                   disable=not opts.progress, unit="batch")
+        total = 0.0
+        for i in bar:
+            bidx = perm[i : i + opts.batch_size].numpy()
+            if isinstance(x_all, np.memmap):  # sorted reads are sequential on disk
+                bidx = np.sort(bidx)
+            x, idx = torch.as_tensor(np.asarray(x_all[bidx])), torch.as_tensor(bidx)
+            x_hat, _, kl = codec(x)
+            y_hat = task_net(x_hat) if scheme.uses_task else None
+            loss = objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat, kl=kl,
+                             labels=labels_all[idx] if opts.targets == "labels" else None)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach()) * len(idx)
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+        val = evaluate(ctx, codec, task_net, "valid")
+        history.append({"epoch": epoch + 1, "train_objective": total / n, **{f"valid_{k}": v for k, v in val.items()}})
+        log(f"  epoch {epoch + 1}/{opts.epochs}: objective {total / n:.4f}, valid "
+            + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))
+        save_checkpoint(last, {"codec": codec.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                               "task": task_net.state_dict() if scheme.trains_task else {},
+                               "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "seed": seed, "z": z})
+        if _stuck(ctx, scheme, val.get("accuracy")):
+            stuck = True
+            break
+    return codec, task_net, {"history": history, "stuck": stuck}
+
+
+def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,
+                opts: TrainOptions, *, floor_accuracy: float | None = None,
+                log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Train one (scheme, Z, lambda) point and return its metrics.
+
+    Recovery: a run stuck near chance accuracy, or one that falls more than 0.5 points below a smaller
+    Z of the same sweep (``floor_accuracy``), is restarted with a new seed and a lower learning rate, up to
+    ``opts.max_restarts`` times; the best attempt by validation accuracy is kept and the metrics say so.
+    """
+    scheme = get_scheme(scheme_name)
+    lam = effective_lam(scheme, lam)
+    recipe = ctx.recipe
+    in_bytes = int(np.prod(recipe.input_shape))
+    base = {"recipe": recipe.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
+            "task_metric": "accuracy" if recipe.task == "classification" else "task_loss",
+            "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
+    t0 = time.time()
+    if not scheme.trains_codec:
+        res = evaluate(ctx, None, ctx.task_model, "test")
+        return {**base, "z": None, "test_accuracy": res.get("accuracy"), "task_loss": res["task_loss"],
+                "recon_loss": 0.0, "payload_bytes": in_bytes, "payload_bytes_float32": 4 * in_bytes,
+                "train_seconds": 0.0, "restarts": 0, "recovered": False, "peak_rss_mib": peak_rss_mib()}
+    if z is None or z < 1:
+        raise UserError(f"Z must be >= 1, got {z}")
+    attempts: list[dict[str, Any]] = []
+    best = None
+    for attempt in range(opts.max_restarts + 1):
+        seed = opts.seed + 1000 * attempt
+        lr = opts.lr / (2 ** attempt)
+        if attempt:
+            log(f"  restart {attempt}/{opts.max_restarts} (seed {seed}, lr {lr:g}): {attempts[-1]['reason']}")
+            (run_dir / "last.pt").unlink(missing_ok=True)
+        codec, task_net, info = _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log)
+        val = evaluate(ctx, codec, task_net, "valid")
+        acc = val.get("accuracy")
+        reason = None
+        if info["stuck"]:
+            reason = f"stuck near chance (valid accuracy {acc:.3f})"
+        elif floor_accuracy is not None and acc is not None and acc < floor_accuracy - 0.005:
+            reason = f"valid accuracy {acc:.4f} below a smaller Z's {floor_accuracy:.4f} by more than 0.5 points"
+        attempts.append({"seed": seed, "lr": lr, "valid": val, "reason": reason, "epochs": len(info["history"])})
+        score = acc if acc is not None else -val["task_loss"]
+        if best is None or score > best[0]:
+            best = (score, codec, task_net, info, attempt)
+        if reason is None:
+            break
+    assert best is not None
+    _, codec, task_net, info, chosen = best
+    test = evaluate(ctx, codec, task_net, "test")
+    ckpt = {"codec": codec.state_dict(), "z": z, "in_shape": list(ctx.codec_in_shape),
+            "variational": scheme.variational}
+    if scheme.trains_task:
+        ckpt["task"] = task_net.state_dict()
+    save_checkpoint(run_dir / "codec.pt", ckpt)
+    (run_dir / "last.pt").unlink(missing_ok=True)
+    return {
+        **base,
+        "test_accuracy": test.get("accuracy"),
+        "task_loss": test["task_loss"],
+        "recon_loss": test["recon_loss"],
+        "agreement_with_f": test.get("agreement_with_f"),
+        "payload_bytes": z,  # one int8 per value: exactly the message the robot sends
+        "payload_bytes_float32": 4 * z,  # the paper's figure (Z float32 values)
+        "train_seconds": time.time() - t0,
+        "epochs": opts.epochs,
+        "restarts": len(attempts) - 1,
+        "recovered": len(attempts) > 1 and attempts[chosen]["reason"] is None,
+        "restart_reasons": [a["reason"] for a in attempts if a["reason"]],
+        "attempts": attempts,
+        "chosen_attempt": chosen,
+        "history": info["history"],
+        "codec_params": sum(p.numel() for p in codec.parameters()),
+        "encoder_params": sum(p.numel() for p in codec.encoder.parameters()),
+        "peak_rss_mib": peak_rss_mib(),
+    }
+
+
+def parse_int_list(text: str, what: str = "Z") -> list[int]:
+    try:
+        vals = [int(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"{what} must be a comma-separated list of integers, got {text!r}") from None
+    if not vals:
+        raise UserError(f"{what} list is empty")
+    bad = [v for v in vals if v < 1]
+    if bad:
+        raise UserError(f"{what} must be >= 1, got {bad[0]}")
+    return vals
+
+
+def parse_float_list(text: str, what: str = "lambda") -> list[float]:
+    try:
+        vals = [float(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"{what} must be a comma-separated list of numbers, got {text!r}") from None
+    if not vals:
+        raise UserError(f"{what} list is empty")
+    for v in vals:
+        if not math.isfinite(v) or v < 0:
+            raise UserError(f"{what} must be >= 0, got {v}")
+    return vals
+
+
+def _point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: str | None,
+                  opts: TrainOptions) -> dict[str, Any]:
+    o = asdict(opts)
+    o.pop("progress")
+    return {"recipe": recipe_name, "scheme": scheme, "z": z, "lam": lam, "cut": cut, **o}
+
+
+def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Sequence[float], out: str | Path,
+          *, cut: str | None = None, opts: TrainOptions | None = None, home: Path | None = None,
+          force: bool = False, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Train every (scheme, lambda, Z) point, skipping finished ones; write results.csv/.json/.png."""
+    from .report import write_results
+
+    opts = opts or TrainOptions()
+    opts.validate()
+    recipe = get_recipe(recipe_name)
+    scheme_objs = [get_scheme(s) for s in schemes]
+    zs = sorted(set(int(z) for z in zs))
+    if any(z < 1 for z in zs):
+        raise UserError(f"Z must be >= 1, got {min(zs)}")
+    for lam in lams:
+        if lam < 0:
+            raise UserError(f"lambda must be >= 0, got {lam}")
+    for s in scheme_objs:  # validate every lambda/scheme pair before anything is written
+        for lam in lams:
+            effective_lam(s, lam)
+    out = ensure_writable_dir(out)
+    plan: list[tuple[Scheme, float, int | None]] = []
+    for s in scheme_objs:
+        lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
+        for lam in lam_set:
+            for z in ([None] if not s.trains_codec else zs):
+                plan.append((s, lam, z))
+    results: list[dict[str, Any]] = []
+    ctx: TrainingContext | None = None
+    native = getattr(recipe, "train_point", None)
+    t_sweep = time.time()
+    for i, (s, lam, z) in enumerate(plan, 1):
+        name = point_name(s.name, z, lam, cut)
+        run_dir = out / name
+        cfg = _point_config(recipe.name, s.name, z, lam, cut, opts)
+        metrics_path = run_dir / "metrics.json"
+        if metrics_path.exists() and not force:
+            old = read_json(run_dir / "manifest.json", "run manifest") if (run_dir / "manifest.json").exists() \
+                else {}
+            if old.get("config") == cfg:
+                m = read_json(metrics_path, "run metrics")
+                log(f"[{i}/{len(plan)}] {name}: done already, skipped")
+                results.append(m)
+                continue
+            raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
+                            f"another --out")
+        log(f"[{i}/{len(plan)}] {name}")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if native is not None:  # recipes solved without a task network (the linear case)
+            t0 = time.time()
+            m = native(s.name, z, lam, cut, run_dir, seed=opts.seed)
+            m.setdefault("train_seconds", time.time() - t0)
+            write_json(run_dir / "manifest.json", manifest(cfg))
+        else:
+            if ctx is None:
+                ctx = build_context(recipe.name, cut=cut, opts=opts, home=home, log=log)
+            floor = None
+            if s.uses_task and z is not None and recipe.task == "classification":
+                prev = [r["test_accuracy"] for r in results
+                        if r["scheme"] == s.name and r["lam"] == lam and r.get("z") is not None and r["z"] < z
+                        and r.get("test_accuracy") is not None]
+                prev_valid = [r["attempts"][r.get("chosen_attempt", 0)]["valid"].get("accuracy") for r in results
+                              if r["scheme"] == s.name and r["lam"] == lam and r.get("z") is not None
+                              and r["z"] < z and r.get("attempts")]
+                floor = max(prev_valid) if prev_valid else (max(prev) if prev else None)
+            write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
+                                                                  ctx.data.source, "task_model": ctx.task_sha256}))
+            m = train_point(ctx, s.name, z, lam, run_dir, opts, floor_accuracy=floor, log=log)
+        write_json(metrics_path, m)
+        results.append(m)
+        acc = m.get("test_accuracy")
+        metric = f"accuracy {acc:.4f}" if acc is not None else f"task loss {m['task_loss']:.3g}"
+        restarts = f", {m['restarts']} restart(s)" if m.get("restarts") else ""
+        log(f"  -> {metric}, recon {m['recon_loss']:.4g}, {m['train_seconds']:.0f} s{restarts}")
+    summary = {"sweep_seconds": time.time() - t_sweep, "peak_rss_mib": peak_rss_mib()}
+    write_results(out, results, recipe, summary=summary)
+    return results
