@@ -170,18 +170,23 @@ def _cached_targets(model: nn.Module, x: np.ndarray, cache_dir: Path, key: str) 
     return out
 
 
-def make_codec(ctx: TrainingContext, scheme: Scheme, z: int) -> Codec:
-    n_in = int(np.prod(ctx.codec_in_shape))
+def build_codec(recipe, in_shape: tuple[int, ...], z: int, *, variational: bool, cut: str | None) -> Codec:
+    """The codec for a recipe's input, or for the feature map at a cut."""
+    n_in = int(np.prod(in_shape))
     if z > n_in:
-        raise UserError(f"Z = {z} is larger than the codec's input ({n_in} values, shape {ctx.codec_in_shape})")
-    if ctx.cut is None:
-        kwargs = dict(ctx.recipe.codec_kwargs)
+        raise UserError(f"Z = {z} is larger than the codec's input ({n_in} values, shape {tuple(in_shape)})")
+    if cut is None:
+        kwargs = dict(recipe.codec_kwargs)
     else:
         from .split import feature_codec_kwargs
 
-        kwargs = dict(feature_codec_kwargs(ctx.codec_in_shape, z))
+        kwargs = dict(feature_codec_kwargs(tuple(in_shape), z))
         kwargs.setdefault("out_activation", "none")
-    return Codec(ctx.codec_in_shape, z, variational=scheme.variational, **kwargs)
+    return Codec(tuple(in_shape), z, variational=variational, **kwargs)
+
+
+def make_codec(ctx: TrainingContext, scheme: Scheme, z: int) -> Codec:
+    return build_codec(ctx.recipe, ctx.codec_in_shape, z, variational=scheme.variational, cut=ctx.cut)
 
 
 @torch.no_grad()

@@ -1,0 +1,73 @@
+"""A trained run directory, loaded back as the two deployable halves: the robot side (prefix + encoder)
+and the server side (decoder + the rest of the task network)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from torch import nn
+
+from .artifacts import load_checkpoint, read_json
+from .codec import Codec, RobotSide, ServerSide
+from .errors import UserError
+from .recipes import get_recipe
+from .task_models import freeze, load_task_model
+
+
+@dataclass
+class LoadedRun:
+    run_dir: Path
+    config: dict[str, Any]
+    metrics: dict[str, Any]
+    manifest: dict[str, Any]
+    recipe: Any
+    data: Any
+    codec: Codec
+    robot: RobotSide
+    server: ServerSide
+    task_model: nn.Module
+
+
+def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None = None) -> LoadedRun:
+    """Load a finished point of ``tasknet train``; a directory without a trained codec is a UserError."""
+    from .training import build_codec
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise UserError(f"run directory {str(d)!r} does not exist")
+    if not (d / "metrics.json").is_file() or not (d / "codec.pt").is_file():
+        raise UserError(f"{str(d)!r} is not a trained run (no metrics.json and codec.pt); train one with "
+                        f"'tasknet train'")
+    metrics = read_json(d / "metrics.json", "run metrics")
+    man = read_json(d / "manifest.json", "run manifest") if (d / "manifest.json").is_file() else {}
+    cfg = man.get("config") or {k: metrics.get(k) for k in ("recipe", "scheme", "z", "lam", "cut")}
+    recipe = get_recipe(cfg["recipe"])
+    task_model, info = load_task_model(recipe, home)
+    want = (man.get("inputs") or {}).get("task_model")
+    if want and want != info["state_sha256"]:
+        raise UserError(f"run {str(d)!r} was trained around another task model (hash {want[:12]}), not the stored "
+                        f"one ({info['state_sha256'][:12]})")
+    ckpt = load_checkpoint(d / "codec.pt", "codec checkpoint")
+    try:
+        codec = build_codec(recipe, tuple(ckpt["in_shape"]), int(ckpt["z"]), variational=bool(ckpt["variational"]),
+                            cut=cfg.get("cut"))
+        codec.load_state_dict(ckpt["codec"])
+    except (KeyError, RuntimeError, TypeError) as e:
+        raise UserError(f"codec checkpoint in {str(d)!r} is corrupt or does not match its config: "
+                        f"{str(e).splitlines()[0][:200]}") from None
+    codec.eval()
+    prefix, suffix = None, task_model
+    if cfg.get("cut"):
+        from .split import split_model
+
+        sp = split_model(task_model, cfg["cut"], tuple(recipe.input_shape))
+        prefix, suffix = sp.prefix, sp.suffix
+    if "task" in ckpt and ckpt["task"]:  # end-to-end also trained the task network
+        suffix.load_state_dict(ckpt["task"])
+        freeze(suffix)
+    data = recipe.load_data(cfg.get("data_dir")) if load_data else None
+    robot = RobotSide(codec.encoder, prefix).eval()
+    server = ServerSide(codec.decoder, suffix).eval()
+    return LoadedRun(d, cfg, metrics, man, recipe, data, codec, robot, server, task_model)
