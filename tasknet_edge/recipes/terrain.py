@@ -1,0 +1,127 @@
+"""Terrain: the paper's HiRISE experiment (Section IV-B) on SYNTHETIC Mars-like terrain.
+
+No HiRISE images ship here, so by default the data come from :mod:`tasknet_edge.terrain`, a
+physics-inspired generator of the 8 HiRISE v3 landmark classes (clearly synthetic, see its
+docstring).  A user who has the real set (Zenodo 2538136) passes ``--data-dir`` and gets it
+through :mod:`tasknet_edge.hirise` instead, resized to the same 64 x 64.
+
+Task net: EfficientNet-B0 (``efficientnet_pytorch``), trained from scratch (no weights can be
+downloaded).  ``build_task_model`` returns the bare ``EfficientNet`` object, *not* a wrapper, so
+:mod:`tasknet_edge.split` can cut it by the paper's block names.  It takes inputs in [0, 1]
+(grayscale replicated to 3 channels) with no mean/std normalisation: it is trained on exactly
+that, so the robot's input stays [0, 1] and there is no extra layer to cut around.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from tasknet_edge.recipes.base import ArraySplit, Recipe, Splits
+from tasknet_edge.terrain import CLASSES
+
+# The paper's EfficientNet-B0 block names (Keras block1a ... block7a), one per entry of model._blocks.
+EFFNET_B0_BLOCKS: tuple[str, ...] = ("1a", "2a", "2b", "3a", "3b", "4a", "4b", "4c", "5a", "5b", "5c", "6a", "6b",
+                                     "6c", "6d", "7a")
+
+# Synthetic split sizes (multiples of 8: exactly balanced), chosen so pretraining fits 2 CPU cores.
+SPLIT_SIZES = {"train": 6400, "valid": 800, "test": 1600}
+
+
+def cache_dir() -> Path:
+    """``$TASKNET_HOME/cache``, else ``~/.cache/tasknet-edge/cache`` (where generated data sets are kept)."""
+    home = os.environ.get("TASKNET_HOME") or str(Path.home() / ".cache" / "tasknet-edge")
+    return Path(home) / "cache"
+
+
+def to_input(images: np.ndarray) -> np.ndarray:
+    """uint8 (N, H, W) grayscale -> float32 (N, 3, H, W) in [0, 1], the task net's input."""
+    x = images.astype(np.float32) / np.float32(255.0)
+    return np.ascontiguousarray(np.repeat(x[:, None], 3, axis=1))
+
+
+def synthetic_arrays(size: int = 64, sizes: dict[str, int] | None = None,
+                     cache: Path | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Generated (uint8 images, labels) per split, cached as one .npz keyed by the generator config.
+
+    Generation takes ~30 s, so it happens once; the file is written atomically and regenerated
+    if it is unreadable or does not match the expected shapes.
+    """
+    from tasknet_edge import terrain
+    from tasknet_edge.artifacts import atomic_path
+
+    sizes = dict(sizes or SPLIT_SIZES)
+    key = terrain.config_hash(size)[:16]
+    tag = "-".join(f"{k}{v}" for k, v in sorted(sizes.items()))
+    path = (cache or cache_dir()) / f"terrain-v{terrain.GENERATOR_VERSION}-{size}px-{tag}-{key}.npz"
+    if path.exists():
+        try:
+            with np.load(path) as f:
+                out = {s: (f[f"{s}_x"], f[f"{s}_y"]) for s in sizes}
+            if all(out[s][0].shape == (n, size, size) and out[s][0].dtype == np.uint8 and len(out[s][1]) == n
+                   for s, n in sizes.items()):
+                return out
+        except (OSError, KeyError, ValueError):
+            pass  # a damaged cache file: generate again
+    out = {s: terrain.generate(n, seed=terrain.SPLIT_SEEDS[s], size=size) for s, n in sizes.items()}
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **{f"{s}_{k}": a for s, (x, y) in out.items() for k, a in (("x", x), ("y", y))})
+    return out
+
+
+class TerrainRecipe(Recipe):
+    name = "terrain"
+    summary = ("SYNTHETIC Mars-like terrain (physics-inspired generator), HiRISE v3 classes, EfficientNet-B0; "
+               "--data-dir for the real HiRISE v3 set")
+    task = "classification"
+    num_classes = 8
+    image_size = 64
+    input_shape = (3, 64, 64)
+    codec_kwargs = {"channels": (32, 64, 64), "hidden": 256, "out_activation": "sigmoid"}
+    # Keys of tasknet_edge.task_models.fit_classifier (AdamW, one-cycle cosine schedule).
+    pretrain_kwargs = {"epochs": 10, "lr": 3e-3, "batch_size": 64, "weight_decay": 0.05, "label_smoothing": 0.1,
+                       "augment": "fliprot"}
+    min_task_accuracy = 0.90
+    classes = CLASSES
+
+    def load_data(self, data_dir: str | Path | None = None) -> Splits:
+        """Synthetic splits (disjoint seed ranges), or the real HiRISE v3 set from ``data_dir``."""
+        if data_dir:
+            from tasknet_edge.hirise import load_hirise
+
+            return load_hirise(data_dir, size=self.image_size)
+        from tasknet_edge import terrain
+
+        arrays = synthetic_arrays(self.image_size)
+        splits = {s: ArraySplit(to_input(x), y) for s, (x, y) in arrays.items()}
+        return Splits(
+            train=splits["train"], valid=splits["valid"], test=splits["test"],
+            source=f"synthetic Mars-like terrain (tasknet_edge.terrain v{terrain.GENERATOR_VERSION}), "
+                   f"HiRISE v3 classes",
+            sha256=terrain.config_hash(self.image_size),
+            info={"synthetic": True, "classes": list(terrain.CLASSES), "generator": terrain.config(self.image_size),
+                  "seeds": {s: [terrain.SPLIT_SEEDS[s], terrain.SPLIT_SEEDS[s] + n] for s, n in SPLIT_SIZES.items()}},
+        )
+
+    def build_task_model(self, image_size: int | None = None):
+        """EfficientNet-B0 from scratch: 8 classes, static 'same' padding for ``image_size``, plain Swish.
+
+        Returns the ``EfficientNet`` object itself (blocks in ``._blocks``, named by :meth:`cuts`);
+        inputs are float [0, 1], 3 channels, no normalisation layer.  Batch-norm momentum is 0.1
+        (the library's 0.01 suits ImageNet-length runs, not a few thousand steps from scratch).
+        """
+        from efficientnet_pytorch import EfficientNet
+
+        model = EfficientNet.from_name("efficientnet-b0", num_classes=self.num_classes,
+                                       image_size=int(image_size or self.image_size), batch_norm_momentum=0.9)
+        model.set_swish(memory_efficient=False)  # the memory-efficient Swish is a custom autograd op: no export
+        return model
+
+    def cuts(self, model=None) -> list[str]:
+        """The 16 block names 1a ... 7a: cut after that block (Keras ``block<name>_add``)."""
+        return list(EFFNET_B0_BLOCKS)
+
+
+RECIPE = TerrainRecipe()
