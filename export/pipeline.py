@@ -1,0 +1,330 @@
+"""Export a trained robot/server pair and prove the deployed pair does what the PyTorch one did.
+
+One call writes, atomically, into ``out_dir``:
+
+- ``robot.tflite``: the robot side (``--target edgetpu``: full-integer int8, the candidate one feeds
+  to ``edgetpu_compiler``, which would write ``robot_edgetpu.tflite`` beside it; ``--target cpu``:
+  float32 for a robot CPU).  Its output tensor is the message: int8, scale 1/128, zero point 0.
+- ``server.onnx``: the server side, int8 message [N, Z] -> task output.
+- ``robot_edgetpu_check.log`` (edgetpu target): the emulated Edge TPU compiler report.
+- ``export.json``: what was measured; ``manifest.json``: config, versions and hashes.
+
+Everything is built in a temporary directory beside ``out_dir`` and renamed into place only when
+every step succeeded, so a failed export leaves nothing behind.  An op the Edge TPU cannot map is
+not a failure: the export finishes and the report names the op.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from tasknet_edge.artifacts import (
+    atomic_dir,
+    manifest,
+    sha256_bytes,
+    sha256_file,
+    state_dict_sha256,
+    write_json,
+    write_text,
+)
+from tasknet_edge.errors import UserError, choices
+
+if TYPE_CHECKING:
+    from torch import nn
+
+TARGETS = ("edgetpu", "cpu")
+EDGETPU_INPUT_TYPES = ("int8", "uint8")
+DEFAULT_BUDGET_MIB = 6.0  # conservative on-chip parameter room (real compiler logs: 1.1-7.9 MiB)
+ROBOT_FILE = "robot.tflite"
+SERVER_FILE = "server.onnx"
+CHECK_LOG = "robot_edgetpu_check.log"
+MESSAGE_QUANT = (1.0 / 128.0, 0)
+EXPORT_KEYS = ("target", "input_type", "robot_tflite", "robot_tflite_bytes", "server_onnx", "server_onnx_bytes",
+               "message_bytes", "int8_test_accuracy", "float_test_accuracy", "message_agreement", "ops_total",
+               "ops_on_edgetpu", "param_bytes", "on_chip_param_bytes", "off_chip_param_bytes", "edgetpu_check",
+               "export_seconds")
+
+
+# tanh(clamp(u, -C, C)) sends the same bytes as tanh(u) for any C >= atanh(127.5/128) = 3.118 (both round
+# to +-127/-128), and confines the int8 TANH input to [-C, C]: about 4x finer steps than an unclamped
+# pre-tanh range of +-13, which is what makes the exported bytes match PyTorch's.
+PRE_TANH_CLAMP = 3.25
+
+
+def robot_for_export(robot: nn.Module, check_x: np.ndarray) -> tuple[nn.Module, list[str]]:
+    """An export-friendly equivalent of a :class:`RobotSide`: same message bytes, better int8 graph.
+
+    Two rewrites, each kept only if the messages on ``check_x`` stay byte-identical:
+    the flatten before the encoder's MLP happens in NHWC order with permuted weights, so onnx2tf
+    emits no TRANSPOSE (which the Edge TPU restricts); and the pre-tanh value is clamped (see
+    ``PRE_TANH_CLAMP``).  Any other module is exported as it is.
+    """
+    import torch
+    from torch import nn
+
+    from tasknet_edge.codec import Encoder, RobotSide
+
+    if not (isinstance(robot, RobotSide) and isinstance(robot.encoder, Encoder)):
+        return robot, []
+    enc = robot.encoder
+    fc = list(enc.fc)
+    c, h, w = enc.conv_shape
+    nhwc = (len(fc) >= 2 and isinstance(fc[0], nn.Flatten) and isinstance(fc[1], nn.Linear)
+            and fc[1].in_features == c * h * w)
+
+    class _ExportRobot(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.prefix, self.convs, self.mean = robot.prefix, enc.convs, enc.mean
+            if nhwc:
+                lin = fc[1]
+                self.lin = nn.Linear(lin.in_features, lin.out_features, bias=lin.bias is not None)
+                with torch.no_grad():
+                    self.lin.weight.copy_(lin.weight.view(-1, c, h, w).permute(0, 2, 3, 1).reshape(lin.weight.shape))
+                    if lin.bias is not None:
+                        self.lin.bias.copy_(lin.bias)
+                self.rest = nn.Sequential(*fc[2:])
+            else:
+                self.fc = enc.fc
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            f = self.convs(self.prefix(x))
+            if nhwc:
+                hid = self.rest(self.lin(f.permute(0, 2, 3, 1).reshape(f.shape[0], -1)))
+            else:
+                hid = self.fc(f)
+            return torch.tanh(torch.clamp(self.mean(hid), -PRE_TANH_CLAMP, PRE_TANH_CLAMP))
+
+    wrapped = _ExportRobot().eval()
+    if not np.array_equal(_torch_messages(wrapped, check_x), _torch_messages(robot, check_x)):
+        return robot, []  # a custom encoder this rewrite does not understand: export it unchanged
+    notes = [f"pre-tanh clamp to +-{PRE_TANH_CLAMP} (same message bytes, finer int8 TANH input)"]
+    if nhwc:
+        notes.insert(0, "encoder flatten in NHWC order with permuted weights (no TRANSPOSE op)")
+    return wrapped, notes
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    """Refuse to replace a directory that is not a previous export (atomic_dir replaces ``out_dir`` whole)."""
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise UserError(f"output {str(out_dir)!r} exists and is not a directory")
+        entries = [p.name for p in out_dir.iterdir()]
+        if entries and "export.json" not in entries:
+            raise UserError(f"output directory {str(out_dir)!r} is not empty and holds no previous export; "
+                            f"choose a new --out")
+
+
+def _as_batch(name: str, x: Any) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float32)
+    if a.ndim < 2 or len(a) == 0:
+        raise UserError(f"{name} must be a non-empty batch (N, C, H, W) or (N, D), got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise UserError(f"{name} holds NaN or infinite values")
+    return a
+
+
+def _torch_messages(robot: nn.Module, x: np.ndarray, batch: int = 256) -> np.ndarray:
+    """What training sends: ``codec.to_message(robot(x))`` as int8 [N, Z]."""
+    import torch
+
+    from tasknet_edge.codec import to_message
+
+    with torch.no_grad():
+        out = [to_message(robot(torch.from_numpy(x[i:i + batch]))).numpy() for i in range(0, len(x), batch)]
+    return np.concatenate(out).reshape(len(x), -1)
+
+
+def _torch_server(server: nn.Module, q: np.ndarray, batch: int = 256) -> np.ndarray:
+    import torch
+
+    with torch.no_grad():
+        return np.concatenate([server(torch.from_numpy(q[i:i + batch])).numpy() for i in range(0, len(q), batch)])
+
+
+def message_agreement(got: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
+    """How exported message bytes compare with PyTorch's: exact fraction and distance in int8 steps."""
+    d = np.abs(got.astype(np.int16) - ref.astype(np.int16))
+    return {"samples": int(d.shape[0]), "values": int(d.size), "exact_fraction": float(np.mean(d == 0)),
+            "samples_all_exact_fraction": float(np.mean(np.all(d == 0, axis=1))),
+            "within_1_step_fraction": float(np.mean(d <= 1)), "max_abs_steps": int(d.max()),
+            "mean_abs_steps": float(d.mean())}
+
+
+def _task_metrics(out_int8: np.ndarray, out_float: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+    """Accuracy for class labels (int y), mean squared error for float targets."""
+    if np.issubdtype(y.dtype, np.integer):
+        p8, pf = out_int8.argmax(axis=1), out_float.argmax(axis=1)
+        return {"task": "classification", "int8_test_accuracy": float(np.mean(p8 == y)),
+                "float_test_accuracy": float(np.mean(pf == y)), "prediction_agreement": float(np.mean(p8 == pf))}
+    yy = y.reshape(out_int8.shape).astype(np.float32)
+    return {"task": "regression", "int8_test_accuracy": None, "float_test_accuracy": None,
+            "int8_test_mse": float(np.mean((out_int8 - yy) ** 2)), "float_test_mse": float(np.mean((out_float - yy) ** 2)),
+            "prediction_agreement": None}
+
+
+def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any] | None, str | None, str | None]:
+    """Run the emulated Edge TPU compiler check; (dict, log, None) or (None, None, why it is missing)."""
+    try:
+        from tasknet_edge.export.edgetpu_check import check_model
+    except ImportError as e:
+        return None, None, f"emulated Edge TPU check unavailable ({e})"
+    rep = check_model(model_path, on_chip_budget_bytes=budget_bytes)
+    d = dict(rep.to_dict())
+    d.setdefault("exit_code", int(rep.exit_code))
+    return d, rep.to_log(), None
+
+
+def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, test_x: np.ndarray,
+                test_y: np.ndarray, out_dir: str | os.PathLike, target: str = "edgetpu", input_type: str = "int8",
+                extra_manifest: dict[str, Any] | None = None, on_chip_budget_bytes: int | None = None,
+                log: Callable[[str], None] | None = print,
+                progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Export (robot, server), verify the deployed pair on the test set, and write ``out_dir``; returns export.json.
+
+    ``calib_x``: real training inputs (N, C, H, W) in [0, 1] for int8 calibration (a few hundred).
+    ``input_type`` is the robot model's input tensor type for ``target="edgetpu"`` (int8 or uint8);
+    ``target="cpu"`` always writes a float32 model.  ``log`` receives the Edge TPU check log;
+    ``progress`` one line per slow step.
+    """
+    import torch
+
+    from tasknet_edge.runtime import RobotEncoder, interpreter_name
+
+    from .server_export import export_server_onnx, run_server_onnx
+    from .tflite_export import _tf_quiet, tflite_summary, torch_to_float_tflite, torch_to_int8_tflite
+
+    t_start = time.perf_counter()
+    if target not in TARGETS:
+        raise choices("target", target, TARGETS)
+    if target == "edgetpu" and input_type not in EDGETPU_INPUT_TYPES:
+        raise choices("input type", input_type, EDGETPU_INPUT_TYPES)
+    out_dir = Path(out_dir)
+    _check_out_dir(out_dir)
+    calib, tx = _as_batch("calibration data", calib_x), _as_batch("test inputs", test_x)
+    ty = np.asarray(test_y)
+    if len(ty) != len(tx):
+        raise UserError(f"test labels ({len(ty)}) and test inputs ({len(tx)}) differ in length")
+    if calib.shape[1:] != tx.shape[1:]:
+        raise UserError(f"calibration inputs {calib.shape[1:]} and test inputs {tx.shape[1:]} differ in shape")
+    robot, server = robot.eval(), server.eval()
+    with torch.no_grad():
+        z = int(robot(torch.from_numpy(tx[:1])).reshape(1, -1).shape[1])
+    budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_BUDGET_MIB * 2**20)
+    say = progress or (lambda s: None)
+    steps: dict[str, float] = {}
+
+    def step(name: str, t0: float) -> None:
+        steps[name] = round(time.perf_counter() - t0, 3)
+
+    export_robot, rewrites = robot_for_export(robot, calib[:64])
+    with atomic_dir(out_dir) as stage, tempfile.TemporaryDirectory(prefix="tasknet-export-") as work:
+        robot_path = stage / ROBOT_FILE
+        t0 = time.perf_counter()
+        if target == "edgetpu":
+            say(f"robot: PyTorch -> ONNX -> onnx2tf -> int8 TFLite ({len(calib)} calibration samples; ~20-60 s)")
+            torch_to_int8_tflite(export_robot, calib, robot_path, input_type=input_type, work_dir=Path(work) / "robot")
+        else:
+            say("robot: PyTorch -> ONNX -> onnx2tf -> float32 TFLite (~20-60 s)")
+            torch_to_float_tflite(export_robot, calib[:8], robot_path, work_dir=Path(work) / "robot")
+        step("robot_tflite", t0)
+        summary = tflite_summary(robot_path)
+        out_q = (summary["output"]["scale"], summary["output"]["zero_point"])
+        if target == "edgetpu" and (summary["output"]["type"] != "INT8" or out_q != MESSAGE_QUANT):
+            raise UserError(f"robot output tensor is {summary['output']['type']} with quantization {out_q}, "
+                            f"not the int8 message (1/128, 0): the robot side must end in tanh")
+
+        t0 = time.perf_counter()
+        say("server: PyTorch -> ONNX (int8 message [N, Z], dynamic batch), checked with onnxruntime")
+        ref_msgs = _torch_messages(robot, tx)
+        server_check = export_server_onnx(server, z, stage / SERVER_FILE, messages=ref_msgs[:64])
+        step("server_onnx", t0)
+
+        check, check_log, check_missing = None, None, None
+        if target == "edgetpu":
+            t0 = time.perf_counter()
+            say("robot: emulated Edge TPU compiler check")
+            check, check_log, check_missing = _edgetpu_check(robot_path, budget)
+            if check_log is not None:
+                write_text(stage / CHECK_LOG, check_log if check_log.endswith("\n") else check_log + "\n")
+                if log is not None:
+                    log(check_log)
+            elif log is not None:
+                log(f"note: {check_missing}")
+            step("edgetpu_check", t0)
+
+        t0 = time.perf_counter()
+        say(f"parity: {len(tx)} test samples through robot.tflite -> bytes -> server.onnx, and through PyTorch")
+        with _tf_quiet():  # the interpreter announces its XNNPACK delegate on stderr
+            enc = RobotEncoder(robot_path)
+        got_msgs = enc.encode_many(tx)
+        agreement = message_agreement(got_msgs, ref_msgs)
+        out_int8 = run_server_onnx(stage / SERVER_FILE, got_msgs)
+        out_float = _torch_server(server, ref_msgs)
+        out_ort_ref = run_server_onnx(stage / SERVER_FILE, ref_msgs)
+        metrics = _task_metrics(out_int8, out_float, ty)
+        step("parity", t0)
+
+        def chk(key: str) -> Any:
+            return check.get(key) if check is not None else None
+
+        report: dict[str, Any] = {
+            "target": target,
+            "input_type": input_type if target == "edgetpu" else "float",
+            "robot_tflite": ROBOT_FILE,
+            "robot_tflite_bytes": robot_path.stat().st_size,
+            "robot_input": summary["input"],
+            "robot_output": summary["output"],
+            "robot_graph_rewrites": rewrites,
+            "robot_full_integer": summary["full_integer"],
+            "robot_tensor_types": summary["tensor_types"],
+            "server_onnx": SERVER_FILE,
+            "server_onnx_bytes": (stage / SERVER_FILE).stat().st_size,
+            "server_check": server_check,
+            "server_ort_vs_torch_max_abs_diff": float(np.max(np.abs(out_ort_ref - out_float))),
+            "message_bytes": z,
+            **metrics,
+            "message_agreement": agreement,
+            "ops_total": chk("ops_total") if check is not None else summary["ops_total"],
+            "ops_on_edgetpu": chk("ops_on_edgetpu"),
+            "ops_on_cpu": chk("ops_on_cpu") if check is not None else (summary["ops_total"] if target == "cpu" else None),
+            "param_bytes": chk("param_bytes") if check is not None else summary["param_bytes"],
+            "on_chip_param_bytes": chk("on_chip_param_bytes"),
+            "off_chip_param_bytes": chk("off_chip_param_bytes"),
+            "on_chip_budget_bytes": budget if target == "edgetpu" else None,
+            "edgetpu_verdict": chk("verdict"),
+            "edgetpu_check": check,
+            "edgetpu_check_log": CHECK_LOG if check_log is not None else None,
+            "edgetpu_check_missing": check_missing,
+            "robot_operators": summary["operators"],
+            "interpreter": interpreter_name(),
+            "calib_samples": len(calib),
+            "test_samples": len(tx),
+            "step_seconds": steps,
+        }
+        report["export_seconds"] = round(time.perf_counter() - t_start, 3)
+        write_json(stage / "export.json", report)
+        outputs = {p.name: sha256_file(p) for p in sorted(stage.iterdir()) if p.is_file()}
+        config = {"target": target, "input_type": report["input_type"], "on_chip_budget_bytes": budget,
+                  **(extra_manifest or {})}
+        inputs = {"robot_state_sha256": state_dict_sha256(robot), "server_state_sha256": state_dict_sha256(server),
+                  "calib_x_sha256": sha256_bytes(calib.tobytes()), "test_x_sha256": sha256_bytes(tx.tobytes())}
+        write_json(stage / "manifest.json", {**manifest(config, inputs), "outputs": outputs})
+        _readable(stage)
+    return report
+
+
+def _readable(stage: Path) -> None:
+    """mkdtemp/mkstemp create 0700/0600; deployable artifacts get the usual modes (umask applied)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    stage.chmod(0o777 & ~mask)
+    for p in stage.iterdir():
+        p.chmod(0o666 & ~mask)

@@ -1,0 +1,269 @@
+"""PyTorch module -> TFLite: the path that works on this stack, without any network access.
+
+PyTorch -> ONNX (TorchScript exporter, opset 17, batch 1) -> onnx2tf (NCHW becomes NHWC) ->
+``tf.lite.TFLiteConverter`` with post-training full-integer quantization calibrated on real
+training samples.  onnx2tf's own ``-oiqt`` quantization is never used: for 3-channel images it
+downloads calibration samples from the internet.  Batch is fixed at 1 because the Edge TPU needs
+static shapes and a robot encodes one frame at a time.
+
+Images enter in [0, 1].  The calibration set is made to span exactly [0, 1] so that the input
+quantization is the natural one (scale 1/255; zero point -128 for int8, 0 for uint8, so raw
+camera bytes are the uint8 input).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from tasknet_edge.artifacts import atomic_path
+from tasknet_edge.errors import UserError
+
+if TYPE_CHECKING:
+    from torch import nn
+
+INPUT_TYPES = ("int8", "uint8", "float")
+ONNX_OPSET = 17
+
+
+def to_tf_layout(x: np.ndarray) -> np.ndarray:
+    """Channels-first batch (N, C, H, W) / (N, C, L) -> the channels-last layout onnx2tf gives the model."""
+    if x.ndim == 4:
+        return np.ascontiguousarray(np.transpose(x, (0, 2, 3, 1)))
+    if x.ndim == 3:
+        return np.ascontiguousarray(np.transpose(x, (0, 2, 1)))
+    return np.ascontiguousarray(x)
+
+
+def pin_unit_range(calib: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Append one calibration sample that touches 0 and 1, so the input range is exactly [0, 1].
+
+    The converter derives the input quantization from the calibration minimum and maximum; a set
+    whose brightest pixel is 0.998 would give a scale that is not 1/255 and raw uint8 pixels
+    would no longer be the model's input.  The extra sample is a real one with two pixels set.
+    """
+    lo, hi = float(calib.min()), float(calib.max())
+    if lo < 0.0 or hi > 1.0:
+        raise UserError(f"calibration inputs must lie in [0, 1] (images scaled by 1/255), got [{lo:.3g}, {hi:.3g}]")
+    if lo == 0.0 and hi == 1.0:
+        return calib, False
+    extra = calib[:1].copy().reshape(1, -1)
+    extra[0, 0], extra[0, -1] = 0.0, 1.0
+    return np.concatenate([calib, extra.reshape(calib[:1].shape)]), True
+
+
+def torch_to_onnx(module: nn.Module, example: np.ndarray, path: str | os.PathLike, *,
+                  input_name: str = "x", output_name: str = "z", dynamic_batch: bool = False,
+                  input_dtype: Any = None) -> Path:
+    """Export ``module`` to ONNX with the TorchScript exporter (``dynamo=False``, opset 17) that onnx2tf reads."""
+    import torch
+
+    x = torch.from_numpy(np.asarray(example))
+    if input_dtype is not None:
+        x = x.to(input_dtype)
+    axes = {input_name: {0: "batch"}, output_name: {0: "batch"}} if dynamic_batch else None
+    with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()), _quiet_warnings():
+        torch.onnx.export(module.eval(), (x,), os.fspath(path), dynamo=False, opset_version=ONNX_OPSET,
+                          input_names=[input_name], output_names=[output_name], dynamic_axes=axes)
+    return Path(path)
+
+
+@contextlib.contextmanager
+def _quiet_warnings() -> Iterator[None]:
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
+def check_onnx(module: nn.Module, onnx_path: str | os.PathLike, x: np.ndarray, *, atol: float = 1e-4) -> float:
+    """Run the ONNX file with onnxruntime against PyTorch on ``x``; returns the max abs difference."""
+    import onnxruntime as ort
+    import torch
+
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    sess = ort.InferenceSession(os.fspath(onnx_path), opts, providers=["CPUExecutionProvider"])
+    name = sess.get_inputs()[0].name
+    with torch.no_grad():
+        ref = np.concatenate([module(torch.from_numpy(x[i:i + 1])).numpy() for i in range(len(x))])
+    got = np.concatenate([sess.run(None, {name: x[i:i + 1]})[0] for i in range(len(x))])
+    diff = float(np.max(np.abs(got - ref))) if ref.size else 0.0
+    if not diff <= atol:
+        raise RuntimeError(f"ONNX export disagrees with PyTorch: max abs diff {diff:.3g} > {atol}")
+    return diff
+
+
+def onnx_to_keras(onnx_path: str | os.PathLike, work_dir: str | os.PathLike) -> Any:
+    """onnx2tf: ONNX -> a tf_keras model in NHWC (its own float TFLite files land in ``work_dir``)."""
+    with _tf_quiet():
+        import onnx2tf
+
+        return onnx2tf.convert(input_onnx_file_path=os.fspath(onnx_path), output_folder_path=os.fspath(work_dir),
+                               non_verbose=True, verbosity="error")
+
+
+@contextlib.contextmanager
+def _tf_quiet() -> Iterator[None]:
+    """TensorFlow, its C++ converter and onnx2tf talk a lot; keep it out of the CLI's report.
+
+    Python-level stdout is swallowed; file descriptor 2 (where the C++ code writes) goes to a
+    temporary file that is replayed on stderr only if the step fails, so errors stay visible.
+    """
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    with tempfile.TemporaryFile(mode="w+b") as cap:
+        saved = os.dup(2)
+        try:
+            os.dup2(cap.fileno(), 2)
+            with contextlib.redirect_stdout(io.StringIO()), _quiet_warnings():
+                yield
+        except BaseException:
+            os.dup2(saved, 2)
+            cap.seek(0)
+            tail = cap.read()[-4000:].decode(errors="replace")
+            if tail.strip():
+                os.write(2, f"--- converter output (last lines) ---\n{tail}\n".encode())
+            raise
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def _convert(keras_model: Any, *, calib_nhwc: np.ndarray | None, input_type: str, output_int8: bool) -> bytes:
+    import tensorflow as tf
+
+    conv = tf.lite.TFLiteConverter.from_keras_model(keras_model)
+    if calib_nhwc is not None:
+        conv.optimizations = [tf.lite.Optimize.DEFAULT]
+
+        def representative() -> Iterator[list[np.ndarray]]:
+            for i in range(len(calib_nhwc)):
+                yield [calib_nhwc[i:i + 1].astype(np.float32)]
+
+        conv.representative_dataset = representative
+        conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+        conv.inference_input_type = {"int8": tf.int8, "uint8": tf.uint8, "float": tf.float32}[input_type]
+        conv.inference_output_type = tf.int8 if output_int8 else tf.float32
+        conv._experimental_disable_per_channel = False  # per-channel int8 weights (the default; stated)
+    with _tf_quiet():
+        return conv.convert()
+
+
+def _prepare(module: nn.Module, example_nchw: np.ndarray, work: Path) -> tuple[Any, float]:
+    onnx_path = torch_to_onnx(module, example_nchw[:1], work / "model.onnx")
+    diff = check_onnx(module, onnx_path, example_nchw[: min(4, len(example_nchw))])
+    return onnx_to_keras(onnx_path, work / "onnx2tf"), diff
+
+
+@contextlib.contextmanager
+def _work_dir(work_dir: str | os.PathLike | None) -> Iterator[Path]:
+    if work_dir is not None:
+        p = Path(work_dir)
+        p.mkdir(parents=True, exist_ok=True)
+        yield p
+    else:
+        with tempfile.TemporaryDirectory(prefix="tasknet-tflite-") as d:
+            yield Path(d)
+
+
+def torch_to_int8_tflite(module: nn.Module, calib_nchw: np.ndarray, out_path: str | os.PathLike, *,
+                         input_type: str = "int8", full_integer: bool = True,
+                         work_dir: str | os.PathLike | None = None) -> Path:
+    """Quantize ``module`` to an int8 TFLite model calibrated on ``calib_nchw`` (real samples in [0, 1]).
+
+    Per-channel int8 weights, int32 biases, TFLITE_BUILTINS_INT8 only (a float op fails the
+    conversion instead of slipping through).  ``input_type`` is the input tensor type; with
+    ``full_integer`` the output is int8 too (for the robot: the message itself), otherwise it is
+    dequantized to float.  The file appears at ``out_path`` only when everything succeeded.
+    """
+    if input_type not in INPUT_TYPES:
+        raise UserError(f"unknown input type {input_type!r}; valid: {', '.join(INPUT_TYPES)}")
+    calib = np.asarray(calib_nchw, dtype=np.float32)
+    if calib.ndim < 2 or len(calib) == 0:
+        raise UserError(f"calibration data must be a non-empty batch (N, C, H, W), got shape {calib.shape}")
+    calib, _ = pin_unit_range(calib)
+    with _work_dir(work_dir) as work:
+        keras_model, _ = _prepare(module, calib, work)
+        data = _convert(keras_model, calib_nhwc=to_tf_layout(calib), input_type=input_type,
+                        output_int8=full_integer)
+    with atomic_path(out_path) as tmp:
+        tmp.write_bytes(data)
+    return Path(out_path)
+
+
+def torch_to_float_tflite(module: nn.Module, example_nchw: np.ndarray, out_path: str | os.PathLike, *,
+                          work_dir: str | os.PathLike | None = None) -> Path:
+    """A float32 TFLite model for a robot CPU (``--target cpu``): no quantization, no Edge TPU rules.
+
+    Its output is float z; :mod:`tasknet_edge.runtime` rounds it onto the int8 message grid.
+    """
+    example = np.asarray(example_nchw, dtype=np.float32)
+    with _work_dir(work_dir) as work:
+        keras_model, _ = _prepare(module, example, work)
+        data = _convert(keras_model, calib_nhwc=None, input_type="float", output_int8=False)
+    with atomic_path(out_path) as tmp:
+        tmp.write_bytes(data)
+    return Path(out_path)
+
+
+# --- reading a .tflite file back -------------------------------------------------------------------
+
+def _enum_names(enum_cls: Any) -> dict[int, str]:
+    return {v: k for k, v in vars(enum_cls).items() if not k.startswith("_") and isinstance(v, int)}
+
+
+def tflite_summary(model: str | os.PathLike | bytes) -> dict[str, Any]:
+    """What is in a .tflite file, from the flatbuffer alone: operators, tensor types, I/O quantization, sizes.
+
+    Used to prove "int8 everywhere" (every activation and weight int8/uint8, biases int32) and for
+    the op and parameter counts of a model the Edge TPU check does not judge (``--target cpu``).
+    """
+    import tflite
+
+    buf = bytes(model) if isinstance(model, bytes | bytearray) else Path(model).read_bytes()
+    m = tflite.Model.GetRootAsModel(buf, 0)
+    ops_names, type_names = _enum_names(tflite.BuiltinOperator), _enum_names(tflite.TensorType)
+    sg = m.Subgraphs(0)
+    operators: list[dict[str, Any]] = []
+    for i in range(sg.OperatorsLength()):
+        op = sg.Operators(i)
+        oc = m.OperatorCodes(op.OpcodeIndex())
+        code = max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode())
+        operators.append({"op": ops_names.get(code, str(code)), "version": int(oc.Version())})
+    tensors: list[dict[str, Any]] = []
+    param_bytes = 0
+    for i in range(sg.TensorsLength()):
+        t = sg.Tensors(i)
+        nbytes = m.Buffers(t.Buffer()).DataLength() if t.Buffer() < m.BuffersLength() else 0
+        q = t.Quantization()
+        scale = q.ScaleAsNumpy() if q is not None and q.ScaleLength() else None
+        zero = q.ZeroPointAsNumpy() if q is not None and q.ZeroPointLength() else None
+        tensors.append({"name": t.Name().decode(errors="replace"), "type": type_names.get(t.Type(), str(t.Type())),
+                        "shape": [int(d) for d in t.ShapeAsNumpy()] if t.ShapeLength() else [],
+                        "const_bytes": int(nbytes),
+                        "scale": [float(s) for s in scale] if scale is not None else None,
+                        "zero_point": [int(z) for z in zero] if zero is not None else None})
+        param_bytes += int(nbytes)
+
+    def io(idx: int) -> dict[str, Any]:
+        t = tensors[idx]
+        one = t["scale"] is not None and len(t["scale"]) == 1
+        return {"name": t["name"], "type": t["type"], "shape": t["shape"],
+                "scale": t["scale"][0] if one else None, "zero_point": t["zero_point"][0] if one else None}
+
+    counts: dict[str, int] = {}
+    for t in tensors:
+        counts[t["type"]] = counts.get(t["type"], 0) + 1
+    # Integer-only: activations/weights 8-bit, biases (and shape/paddings constants) int32; nothing float.
+    non_int = [t["name"] for t in tensors if t["type"] not in ("INT8", "UINT8", "INT32")]
+    return {"operators": operators, "ops_total": len(operators), "tensor_types": counts,
+            "full_integer": not non_int, "non_integer_tensors": non_int[:20], "param_bytes": param_bytes,
+            "input": io(sg.Inputs(0)), "output": io(sg.Outputs(0)), "bytes": len(buf)}

@@ -1,0 +1,161 @@
+"""The robot runtime: camera frame -> int8 message bytes, and the server's bytes -> task output.
+
+This one file is what a robot needs besides its model, so it imports only numpy and a TFLite
+interpreter (``tflite_runtime`` as on a Coral board, else ``ai_edge_litert``) and nothing else from
+this package: copy it next to ``robot.tflite`` and it runs under Python 3.11 with numpy 1.26.
+The server side (:class:`ServerDecoder`) imports onnxruntime only when it is built.
+
+The message is ``z = tanh(u)`` on the int8 grid with scale 1/128, zero point 0 (TFLite's fixed int8
+TANH output quantization), so for a full-integer model the output tensor's bytes are sent as they
+are; a float model's output is rounded onto the same grid.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+MESSAGE_SCALE = 128.0  # same grid as tasknet_edge.codec: z = q / 128, q in [-128, 127]
+EDGETPU_LIBRARY = {"linux": "libedgetpu.so.1", "darwin": "libedgetpu.1.dylib", "win32": "edgetpu.dll"}
+
+
+def _interpreter_module() -> Any:
+    """``tflite_runtime.interpreter`` where installed (robots), else ``ai_edge_litert.interpreter``."""
+    try:
+        from tflite_runtime import interpreter as mod  # type: ignore[import-not-found]
+    except ImportError:
+        try:
+            from ai_edge_litert import interpreter as mod  # type: ignore[import-not-found]
+        except ImportError as e:
+            raise ImportError("no TFLite interpreter: install tflite-runtime (robot) or ai-edge-litert") from e
+    return mod
+
+
+def interpreter_name() -> str:
+    """Which interpreter package this process uses (for reports)."""
+    return _interpreter_module().__name__.split(".")[0]
+
+
+def _quant(detail: dict) -> tuple[float, int]:
+    scale, zero = detail.get("quantization", (0.0, 0))
+    return float(scale), int(zero)
+
+
+def to_message(z: np.ndarray) -> bytes:
+    """Round float z in [-1, 1] onto the int8 message grid (half to even, like ``torch.round``)."""
+    q = np.clip(np.rint(np.asarray(z, dtype=np.float32) * MESSAGE_SCALE), -128, 127)
+    return q.astype(np.int8).tobytes()
+
+
+class RobotEncoder:
+    """Runs the exported robot model on one frame at a time and returns the message bytes.
+
+    ``frame`` may be channels-first (C, H, W) as in training or channels-last (H, W, C) as cameras
+    give it, with or without a leading batch of 1; float frames are in [0, 1], uint8 frames are raw
+    pixels (0..255).  Quantization to the model's input type happens here, with the model's own
+    input scale and zero point, so callers never see it.
+    """
+
+    def __init__(self, model_path: str | os.PathLike, *, edgetpu: bool = False, num_threads: int | None = 1):
+        mod = _interpreter_module()
+        kwargs: dict[str, Any] = {"model_path": os.fspath(model_path)}
+        if num_threads is not None:
+            kwargs["num_threads"] = num_threads
+        if edgetpu:  # a compiled *_edgetpu.tflite needs the Edge TPU delegate from libedgetpu
+            import sys
+
+            lib = EDGETPU_LIBRARY.get(sys.platform, "libedgetpu.so.1")
+            kwargs["experimental_delegates"] = [mod.load_delegate(lib)]
+        self.interpreter = mod.Interpreter(**kwargs)
+        self.interpreter.allocate_tensors()
+        inputs, outputs = self.interpreter.get_input_details(), self.interpreter.get_output_details()
+        if len(inputs) != 1 or len(outputs) != 1:
+            raise ValueError(f"robot model must have one input and one output, has {len(inputs)} and {len(outputs)}")
+        self._in, self._out = inputs[0], outputs[0]
+        self.input_shape = tuple(int(d) for d in self._in["shape"])  # e.g. (1, H, W, C)
+        self.input_dtype = np.dtype(self._in["dtype"])
+        self.input_quantization = _quant(self._in)
+        self.output_dtype = np.dtype(self._out["dtype"])
+        self.output_quantization = _quant(self._out)
+        self.message_size = int(np.prod(self._out["shape"]))
+        self._direct = self.output_dtype == np.int8 and self.output_quantization == (1.0 / MESSAGE_SCALE, 0)
+
+    def _layout(self, frame: np.ndarray) -> np.ndarray:
+        """Bring ``frame`` to the model's input shape (NHWC for images), accepting NCHW or NHWC."""
+        want = self.input_shape
+        x = np.asarray(frame)
+        if x.ndim == len(want) - 1:
+            x = x[None]
+        if x.shape == want:
+            return x
+        if x.ndim == 4 and (x.shape[0], x.shape[2], x.shape[3], x.shape[1]) == want:
+            return np.transpose(x, (0, 2, 3, 1))
+        if x.ndim == 3 and (x.shape[0], x.shape[2], x.shape[1]) == want:
+            return np.transpose(x, (0, 2, 1))
+        if x.size == int(np.prod(want)) and len(want) == 4 and want[3] == 1 and x.squeeze().ndim == 2:
+            return x.reshape(want)  # a single-channel image given as (H, W)
+        raise ValueError(f"frame shape {np.asarray(frame).shape} does not fit the model input {want} (NHWC) "
+                         f"or its channels-first form")
+
+    def _quantize_input(self, x: np.ndarray) -> np.ndarray:
+        """Float [0, 1] (or raw uint8 pixels) -> the model's input dtype with its scale and zero point."""
+        if x.dtype == np.uint8:
+            scale, zero = self.input_quantization
+            if self.input_dtype == np.uint8 and abs(scale * 255.0 - 1.0) < 1e-6 and zero == 0:
+                return x  # raw pixels are already the model's input (scale 1/255, zero point 0)
+            x = x.astype(np.float32) / 255.0
+        x = x.astype(np.float32, copy=False)
+        if self.input_dtype == np.float32:
+            return x
+        scale, zero = self.input_quantization
+        info = np.iinfo(self.input_dtype)
+        return np.clip(np.rint(x / scale) + zero, info.min, info.max).astype(self.input_dtype)
+
+    def run(self, frame: np.ndarray) -> np.ndarray:
+        """The raw output tensor (int8 message values, or float z for a float model)."""
+        self.interpreter.set_tensor(self._in["index"], self._quantize_input(self._layout(frame)))
+        self.interpreter.invoke()
+        return self.interpreter.get_tensor(self._out["index"]).copy()
+
+    def encode(self, frame: np.ndarray) -> bytes:
+        """One frame -> ``message_size`` bytes (int8 z values) to send to the server."""
+        out = self.run(frame)
+        if self._direct:
+            return out.astype(np.int8, copy=False).tobytes()
+        if self.output_dtype != np.float32:  # some other quantization: back to float, onto the message grid
+            scale, zero = self.output_quantization
+            out = (out.astype(np.float32) - zero) * scale
+        return to_message(out)
+
+    def encode_many(self, frames: np.ndarray) -> np.ndarray:
+        """A batch of frames (N, ...) -> int8 messages (N, message_size), one invoke per frame."""
+        return np.stack([np.frombuffer(self.encode(f), dtype=np.int8) for f in frames]) if len(frames) else \
+            np.zeros((0, self.message_size), np.int8)
+
+
+class ServerDecoder:
+    """Runs the exported server ONNX model on received message bytes (onnxruntime, CPU)."""
+
+    def __init__(self, onnx_path: str | os.PathLike, *, providers: list[str] | None = None):
+        import onnxruntime as ort  # the server side only; robots never import it
+
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3
+        self.session = ort.InferenceSession(os.fspath(onnx_path), opts,
+                                            providers=providers or ["CPUExecutionProvider"])
+        inp = self.session.get_inputs()[0]
+        self.input_name = inp.name
+        self.message_size = int(inp.shape[-1])
+
+    def decode_many(self, messages: np.ndarray) -> np.ndarray:
+        """int8 messages (N, Z) -> task outputs (N, ...)."""
+        q = np.ascontiguousarray(messages, dtype=np.int8).reshape(-1, self.message_size)
+        return self.session.run(None, {self.input_name: q})[0]
+
+    def decode(self, message: bytes) -> np.ndarray:
+        """One message (Z bytes) -> its task output (e.g. class logits), without a batch axis."""
+        if len(message) != self.message_size:
+            raise ValueError(f"message has {len(message)} bytes, the server model expects {self.message_size}")
+        return self.decode_many(np.frombuffer(message, dtype=np.int8)[None])[0]
