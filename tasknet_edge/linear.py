@@ -288,7 +288,7 @@ def _cubic_real_roots(a: float, b: float, c: float, d: float) -> list[float]:
         disc = c * c - 4 * b * d
         if disc < 0:
             return []
-        sq = np.sqrt(disc)
+        sq = float(np.sqrt(disc))
         return [(-c + sq) / (2 * b), (-c - sq) / (2 * b)]
     b, c, d = b / a, c / a, d / a
     p = c - b * b / 3
@@ -373,7 +373,7 @@ METHODS = ("gd", "scaled-gd", "als")
 
 
 def weighted_gd(K: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int = 0, method: str = "gd",
-                max_iter: int = 20_000, atol: float = 1e-14, rtol: float = 1e-12, record_every: int = 50,
+                max_iter: int = 20_000, atol: float = 1e-14, rtol: float = 1e-10, record_every: int = 50,
                 A0: np.ndarray | None = None, B0: np.ndarray | None = None) -> GDResult:
     """Minimise Eq. 2 over (A, B) by descent along the appendix's analytic gradients.
 
@@ -438,14 +438,14 @@ def weighted_gd(K: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int =
         if decrease <= rtol * max(val, atol):
             converged = True
             break
-    converged = converged or val <= atol
+    converged = bool(converged or val <= atol)
     val = f.value(A, B)  # recompute, not the line search's polynomial value
     history.append(val)
     return GDResult(A=A, B=B, objective=val, iterations=it, converged=converged, history=history)
 
 
 def end_to_end(K0: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int = 0, max_iter: int = 20_000,
-               atol: float = 1e-14, rtol: float = 1e-12, record_every: int = 50) -> GDResult:
+               atol: float = 1e-14, rtol: float = 1e-10, record_every: int = 50) -> GDResult:
     """The end-to-end benchmark: train A, B and the server's task matrix K' together (K' from K0).
 
     Loss: mean ||K0 x - K' B A x||^2 + lam ||x - BAx||^2; the target still uses the original K0,
@@ -518,6 +518,7 @@ def end_to_end(K0: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int =
         if decrease <= rtol * max(val, atol):
             converged = True
             break
-    converged = converged or val <= atol
+    converged = bool(converged or val <= atol)
     history.append(val)
-    return GDResult(A=A, B=B, objective=val, iterations=it, converged=converged, history=history, K_server=Ks)
+    return GDResult(A=A, B=B, objective=float(val), iterations=it, converged=converged, history=history,
+                    K_server=Ks)

@@ -25,6 +25,17 @@ PROBLEM_OPTS = ("n", "m", "rank", "problem_seed", "n_samples", "mixing")
 SOLVER_OPTS = ("method", "max_iter", "atol", "rtol")
 
 
+def _plain(v: Any) -> Any:
+    """JSON-ready: numpy scalars to Python numbers (metrics.json is written with the json module)."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
 @lru_cache(maxsize=8)
 def _problem(n: int, m: int, rank: int, problem_seed: int, n_samples: int, mixing: float) -> lin.LinearProblem:
     return lin.make_problem(n=n, m=m, rank=rank, seed=problem_seed, n_samples=n_samples, mixing=mixing)
@@ -150,7 +161,7 @@ class LinearRecipe(Recipe):
             A = B = np.eye(n)
         seconds = time.perf_counter() - t0
         task, recon = lin.losses(K, A, B, Xte, K_server=K_server)
-        return {
+        return _plain({
             "recipe": self.name, "scheme": scheme, "z": z, "lam": lam, "cut": None, "seed": int(seed),
             "test_accuracy": None, "uncompressed_test_accuracy": None,
             "task_metric": "task_loss", "task_loss": task, "recon_loss": recon,
@@ -158,7 +169,7 @@ class LinearRecipe(Recipe):
             "payload_bytes": z, "payload_bytes_float32": 4 * z, "compression_gain": n / z,
             "train_seconds": seconds, "rank_K": r, "n": n, "m": m, "problem": dict(p.config),
             **extra, "ignored_opts": ignored,
-        }
+        })
 
 
 RECIPE = LinearRecipe()
