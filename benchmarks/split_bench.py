@@ -1,0 +1,408 @@
+"""What each cut costs: robot compute, on-chip fit, bytes on the wire, latency, accuracy -- one row per cut.
+
+For every cut of a task network the robot runs the prefix plus a codec encoder sized for that feature
+map (:func:`tasknet_edge.split.feature_codec_kwargs`) and sends Z int8 values; the server decodes and
+runs the suffix.  MAC and parameter counts are exact (:mod:`tasknet_edge.macs`); the robot's CPU
+latency is measured; the Edge TPU latency is an ESTIMATE from the model in :func:`edgetpu_estimate_ms`.
+
+Message framing (``HEADER_BYTES`` = 12): a uint32 sequence number (4 B) and a uint64 capture
+timestamp in microseconds (8 B) before the Z payload bytes.  Lower-layer overhead (radio, IP, UDP)
+is not included.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import statistics
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from tasknet_edge.errors import UserError
+
+HEADER_BYTES = 12  # uint32 sequence number + uint64 timestamp (microseconds)
+HEADER_LAYOUT = "uint32 sequence number (4 B) + uint64 capture timestamp in microseconds (8 B)"
+DEFAULT_BUDGET_BYTES = 6 * 2**20  # conservative Edge TPU parameter cache (shared/notes/edgetpu.md)
+
+# --- Edge TPU latency ESTIMATE -------------------------------------------------------------------------
+# t = MACs / EDGETPU_MACS_PER_S + (max(0, param_bytes - budget) + input_bytes + output_bytes) / USB_BYTES_PER_S
+# EDGETPU_MACS_PER_S: calibrated on Coral's published latencies (coral.ai/docs/edgetpu/benchmarks, USB 3
+#   host): MobileNet v1 (569 M MACs, Howard et al. 2017) 2.4 ms, MobileNet v2 (300 M MACs, Sandler et al.
+#   2018) 2.6 ms; after taking off the 224x224x3 input transfer (0.38 ms) that is 0.28 and 0.135 T MAC/s,
+#   geometric mean ~0.2 T MAC/s (shared/notes/edgetpu.md: "effective about 0.1-0.25 T MAC/s").
+# USB_BYTES_PER_S: ASSUMED practical USB 3 bulk throughput (5 Gbit/s link, ~400 MB/s usable); parameters
+#   that do not fit the on-chip cache are streamed over it on every inference.  USB 2 hosts are ~4x
+#   slower (edgetpu #151, #497): pass usb_bytes_per_s=100e6.
+# Check: ResNet-50 (4.1 G MACs, 25.6 M params, ~19 MB past a 6 MiB cache) -> 20.5 + 48 + 0.4 = ~69 ms
+#   against Coral's 49 ms: this is an order-of-magnitude figure, not a measurement.
+EDGETPU_MACS_PER_S = 0.2e12
+USB_BYTES_PER_S = 400e6
+EDGETPU_MODEL = {
+    "formula": "ms = 1e3 * (robot_macs / macs_per_s + (max(0, robot_param_bytes_int8 - budget_bytes) "
+               "+ input_bytes + payload_bytes) / usb_bytes_per_s)",
+    "macs_per_s": EDGETPU_MACS_PER_S,
+    "usb_bytes_per_s": USB_BYTES_PER_S,
+    "sources": "macs_per_s calibrated to coral.ai/docs/edgetpu/benchmarks (MobileNet v1 2.4 ms / 569 M MACs, "
+               "v2 2.6 ms / 300 M MACs, USB 3); usb_bytes_per_s assumed (USB 3 bulk); budget per "
+               "shared/notes/edgetpu.md; ResNet-50 check gives ~69 ms vs 49 ms measured",
+    "caveats": "ESTIMATE: ignores ops that fall back to the CPU, activation limits, compiler caching decisions",
+}
+NOTE = ("edgetpu_ms_estimate is an ESTIMATE from MACs, parameter bytes beyond the on-chip budget and USB "
+        "transfer (see edgetpu_model), not a measurement; robot_cpu_ms is measured on this machine.")
+
+_LINK = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*([A-Za-z]?)(bit/s|bps)?\s*$")
+_PREFIX = {"": 1.0, "k": 1e3, "m": 1e6, "g": 1e9}
+LINK_UNITS = ("bit/s", "kbit/s", "Mbit/s", "Gbit/s", "bps", "kbps", "Mbps", "Gbps")
+
+
+def parse_link(text: str | float | int) -> float:
+    """``'2Mbit/s'`` -> 2e6 bits per second.  Units: bit/s, kbit/s, Mbit/s, Gbit/s (or bps, kbps, Mbps,
+    Gbps); the k/M/G prefix is case-insensitive, the unit is not (``MBps`` would be bytes: refused).
+    A bare number is bits per second."""
+    if isinstance(text, int | float):
+        value, mult = float(text), 1.0
+    else:
+        m = _LINK.match(str(text))
+        prefix = m.group(2).lower() if m else None
+        if not m or prefix not in _PREFIX or (m.group(2) and not m.group(3)):
+            raise UserError(f"cannot read link rate {text!r}: give a number with a unit, one of "
+                            f"{', '.join(LINK_UNITS)} (e.g. 2Mbit/s)")
+        value, mult = float(m.group(1)), _PREFIX[prefix]
+    bps = value * mult
+    if not math.isfinite(bps) or bps <= 0:
+        raise UserError(f"link rate {text!r} must be a positive number of bits per second")
+    return bps
+
+
+def edgetpu_estimate_ms(macs: int, param_bytes: int, input_bytes: int, output_bytes: int, *,
+                        budget_bytes: int = DEFAULT_BUDGET_BYTES, macs_per_s: float = EDGETPU_MACS_PER_S,
+                        usb_bytes_per_s: float = USB_BYTES_PER_S) -> float:
+    """Edge TPU latency ESTIMATE in ms (formula and sources: ``EDGETPU_MODEL``)."""
+    streamed = max(0, param_bytes - budget_bytes)
+    return 1e3 * (macs / macs_per_s + (streamed + input_bytes + output_bytes) / usb_bytes_per_s)
+
+
+def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[str, Any]]:
+    """The ``metrics.json`` files of a codec sweep (recipe, scheme, z, lam, cut, test_accuracy each)."""
+    from tasknet_edge.artifacts import read_json
+    from tasknet_edge.split import canonical_cut
+
+    d = Path(sweep_dir)
+    if not d.is_dir():
+        raise UserError(f"codec sweep directory {str(d)!r} does not exist")
+    files = sorted(d.rglob("metrics.json"))
+    if not files:
+        raise UserError(f"no metrics.json under {str(d)!r}; give the output directory of a codec sweep")
+    out = []
+    for f in files:
+        m = read_json(f, "metrics file")
+        missing = [k for k in ("recipe", "z", "cut", "test_accuracy") if not isinstance(m, dict) or k not in m]
+        if missing:
+            raise UserError(f"{str(f)!r} lacks {', '.join(missing)}; is it a codec sweep's metrics.json?")
+        out.append({"recipe": m["recipe"], "scheme": m.get("scheme"), "z": m["z"], "lam": m.get("lam"),
+                    "cut": canonical_cut(str(m["cut"])) if m["cut"] is not None else None,
+                    "test_accuracy": m["test_accuracy"], "path": str(f.relative_to(d))})
+    if recipe is not None:
+        others = sorted({str(e["recipe"]) for e in out} - {recipe})
+        if others:
+            raise UserError(f"codec sweep {str(d)!r} holds results of recipe {', '.join(others)}, not {recipe!r}; "
+                            f"give a sweep of {recipe!r}")
+    return out
+
+
+def best_accuracy(entries: list[dict[str, Any]], cut: str, z: int) -> dict[str, Any] | None:
+    """The highest test accuracy among sweep entries at this cut and Z (None when there is none)."""
+    match = [e for e in entries if e["cut"] == cut and e["z"] is not None and int(e["z"]) == int(z)
+             and e["test_accuracy"] is not None]
+    return max(match, key=lambda e: float(e["test_accuracy"])) if match else None
+
+
+def _median_ms(fn, repeats: int, warmup: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(max(1, repeats)):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
+
+
+def _robot_models(robot_tflite: str | Path | dict[str, str | Path] | None, cuts: list[str]) -> dict[str, Path]:
+    from tasknet_edge.split import canonical_cut
+
+    if robot_tflite is None:
+        return {}
+    if isinstance(robot_tflite, dict):
+        models = {canonical_cut(str(k)): Path(v) for k, v in robot_tflite.items()}
+        unknown = sorted(set(models) - set(cuts))
+        if unknown:
+            raise UserError(f"robot model given for cut(s) {', '.join(unknown)} that are not benchmarked; "
+                            f"cuts: {', '.join(cuts)}")
+    else:
+        if len(cuts) != 1:
+            raise UserError(f"one robot model was given for {len(cuts)} cuts; benchmark its own cut only "
+                            f"(--cuts CUT) or give CUT=MODEL.tflite")
+        models = {cuts[0]: Path(robot_tflite)}
+    for p in models.values():
+        if not p.is_file():
+            raise UserError(f"robot model {str(p)!r} does not exist")
+    return models
+
+
+def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[str] | None = None, z: int = 16,
+                link_bps: float = 2e6, header_bytes: int = HEADER_BYTES, codec_sweep_dir: str | Path | None = None,
+                robot_tflite: str | Path | dict[str, str | Path] | None = None, repeats: int = 5, warmup: int = 2,
+                budget_bytes: int = DEFAULT_BUDGET_BYTES, recipe: str | None = None, model_name: str | None = None,
+                measure_latency: bool = True, usb_bytes_per_s: float = USB_BYTES_PER_S,
+                threads: int | None = 1, progress: bool = False) -> dict[str, Any]:
+    """One row per cut of ``model`` (see the module docstring); no training.  ``input_shape`` is (C, H, W).
+
+    ``cuts`` defaults to every named cut (:func:`tasknet_edge.split.list_cuts`).  ``robot_tflite`` is an
+    exported int8 robot model (for a single benchmarked cut) or a ``{cut: path}`` mapping; its latency is
+    measured with the TFLite interpreter instead of PyTorch.  ``codec_sweep_dir`` fills ``accuracy``.
+    ``threads`` (default 1: a robot-class single core, and immune to the many-fold slow-down of
+    oversubscribed intra-op threads on a shared machine) is set for the run and restored after.
+    """
+    old_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(max(1, int(threads)))
+    try:
+        return _bench_split(model, input_shape, cuts=cuts, z=z, link_bps=link_bps, header_bytes=header_bytes,
+                            codec_sweep_dir=codec_sweep_dir, robot_tflite=robot_tflite, repeats=repeats,
+                            warmup=warmup, budget_bytes=budget_bytes, recipe=recipe, model_name=model_name,
+                            measure_latency=measure_latency, usb_bytes_per_s=usb_bytes_per_s, progress=progress)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_bps, header_bytes,
+                 codec_sweep_dir, robot_tflite, repeats, warmup, budget_bytes, recipe, model_name,
+                 measure_latency, usb_bytes_per_s, progress) -> dict[str, Any]:
+    from tasknet_edge.codec import Codec, RobotSide
+    from tasknet_edge.macs import count
+    from tasknet_edge.split import canonical_cut, feature_codec_kwargs, list_cuts, split_model
+
+    t0 = time.perf_counter()
+    input_shape = tuple(int(d) for d in input_shape)
+    z = int(z)
+    if z < 1:
+        raise UserError(f"Z={z} must be a positive number of bytes")
+    if header_bytes < 0:
+        raise UserError(f"header bytes {header_bytes} must be >= 0")
+    if budget_bytes <= 0:
+        raise UserError(f"on-chip budget {budget_bytes} bytes must be positive")
+    link_bps = parse_link(link_bps)
+    cut_list = [canonical_cut(c) for c in (cuts if cuts else list_cuts(model))]
+    if len(set(cut_list)) != len(cut_list):
+        raise UserError(f"cuts repeat: {', '.join(cut_list)}")
+    sweep = load_sweep(codec_sweep_dir, recipe) if codec_sweep_dir is not None else None
+    tflite = _robot_models(robot_tflite, cut_list)
+    encoder_cls = None
+    if tflite:
+        try:
+            from tasknet_edge.runtime import RobotEncoder as encoder_cls
+        except ImportError:
+            encoder_cls = None
+
+    was_training = model.training
+    model.eval()
+    full = count(model, input_shape)
+    input_bytes = math.prod(input_shape)  # raw uint8 frame
+    message_bytes = z + header_bytes
+    example = torch.rand(1, *input_shape, generator=torch.Generator().manual_seed(0))
+    notes: list[str] = []
+    rows: list[dict[str, Any]] = []
+    for cut in cut_list:
+        sp = split_model(model, cut, input_shape)
+        ck = feature_codec_kwargs(sp.feature_shape, z)
+        torch.manual_seed(0)
+        codec = Codec(sp.feature_shape, z, **ck).eval()
+        robot = RobotSide(codec.encoder, sp.prefix).eval()
+        pc, sc = count(sp.prefix, input_shape), count(sp.suffix, sp.feature_shape)
+        ec, dc = count(codec.encoder, sp.feature_shape), count(codec.decoder, (z,))
+        robot_macs, server_macs = pc.macs + ec.macs, dc.macs + sc.macs
+        robot_params = pc.params + ec.params
+        robot_bytes = pc.int8_bytes + ec.int8_bytes
+        runtime = None
+        cpu_ms = None
+        if cut in tflite:
+            if encoder_cls is None:
+                notes.append(f"cut {cut}: no TFLite runtime (tasknet_edge.runtime / interpreter missing); "
+                             f"measured the PyTorch float robot side instead")
+            else:
+                try:
+                    enc = encoder_cls(tflite[cut])
+                except Exception as e:  # an unreadable file from the user
+                    raise UserError(f"cannot load robot model {str(tflite[cut])!r}: {type(e).__name__}: "
+                                    f"{str(e)[:160]}") from None
+                if enc.message_size != z:
+                    raise UserError(f"robot model {str(tflite[cut])!r} sends {enc.message_size} values, "
+                                    f"but Z={z}; give --z {enc.message_size}")
+                frame = example[0].numpy()
+                cpu_ms = _median_ms(lambda enc=enc, frame=frame: enc.encode(frame), repeats, warmup)
+                runtime = "tflite-int8 (" + tflite[cut].name + ")"
+        if cpu_ms is None and measure_latency:
+            with torch.inference_mode():
+                cpu_ms = _median_ms(lambda robot=robot: robot(example), repeats, warmup)
+            runtime = "torch-float32"
+        acc = best_accuracy(sweep, cut, z) if sweep is not None else None
+        total = robot_macs + server_macs
+        rows.append({
+            "cut": cut,
+            "feature_shape": list(sp.feature_shape),
+            "feature_bytes_int8": math.prod(sp.feature_shape),
+            "codec": {"channels": list(ck["channels"]), "hidden": ck["hidden"]},
+            "prefix_macs": pc.macs,
+            "suffix_macs": sc.macs,
+            "encoder_macs": ec.macs,
+            "decoder_macs": dc.macs,
+            "robot_macs": robot_macs,
+            "server_macs": server_macs,
+            "robot_share": robot_macs / total if total else 0.0,
+            "prefix_params": pc.params,
+            "encoder_params": ec.params,
+            "robot_params": robot_params,
+            "robot_param_bytes_int8": robot_bytes,
+            "fits_on_chip": robot_bytes <= budget_bytes,
+            "payload_bytes": z,
+            "message_bytes": message_bytes,
+            "payload_pct_of_input": 100.0 * z / input_bytes,
+            "message_pct_of_input": 100.0 * message_bytes / input_bytes,
+            "messages_per_second": link_bps / (8 * message_bytes),
+            "transfer_ms": 1e3 * 8 * message_bytes / link_bps,
+            "robot_cpu_ms": cpu_ms,
+            "robot_cpu_runtime": runtime,
+            "edgetpu_ms_estimate": edgetpu_estimate_ms(robot_macs, robot_bytes, input_bytes, z,
+                                                       budget_bytes=budget_bytes, usb_bytes_per_s=usb_bytes_per_s),
+            "accuracy": float(acc["test_accuracy"]) if acc else None,
+            "accuracy_source": ({k: acc[k] for k in ("scheme", "lam", "path")} if acc else None),
+        })
+        if progress:
+            print(f"  cut {cut}: {robot_macs / 1e6:.1f} M robot MACs", flush=True)
+    model.train(was_training)
+    return {
+        "model": model_name or type(model).__name__,
+        "recipe": recipe,
+        "input_shape": list(input_shape),
+        "input_bytes": input_bytes,
+        "z": z,
+        "link_bits_per_second": link_bps,
+        "header_bytes": header_bytes,
+        "header_layout": HEADER_LAYOUT if header_bytes == HEADER_BYTES else f"{header_bytes} B (caller-defined)",
+        "budget_bytes": budget_bytes,
+        "full_model_macs": full.macs,
+        "full_model_params": full.params,
+        "edgetpu_model": {**EDGETPU_MODEL, "usb_bytes_per_s": usb_bytes_per_s, "budget_bytes": budget_bytes},
+        "note": NOTE,
+        "latency": {"repeats": repeats, "warmup": warmup, "batch": 1, "torch_threads": torch.get_num_threads(),
+                    "statistic": "median"},
+        "notes": notes,
+        "rows": rows,
+        "elapsed_s": time.perf_counter() - t0,
+    }
+
+
+CSV_COLUMNS = ("cut", "feature_shape", "feature_bytes_int8", "prefix_macs", "suffix_macs", "encoder_macs",
+               "decoder_macs", "robot_macs", "server_macs", "robot_share", "robot_params", "robot_param_bytes_int8",
+               "fits_on_chip", "payload_bytes", "message_bytes", "payload_pct_of_input", "message_pct_of_input",
+               "messages_per_second", "transfer_ms", "robot_cpu_ms", "robot_cpu_runtime", "edgetpu_ms_estimate",
+               "accuracy")
+
+
+def to_csv(result: dict[str, Any]) -> str:
+    """The rows as CSV (feature shape as ``CxHxW``; empty cells for missing values)."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    for r in result["rows"]:
+        vals = []
+        for c in CSV_COLUMNS:
+            v = r.get(c)
+            vals.append("x".join(map(str, v)) if c == "feature_shape" else ("" if v is None else v))
+        w.writerow(vals)
+    return buf.getvalue()
+
+
+def _si(n: float) -> str:
+    for div, suf in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(n) >= div:
+            return f"{n / div:.1f}{suf}"
+    return f"{n:.0f}"
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """A readable fixed-width table of the rows."""
+    head = ("cut", "robot MACs", "share", "robot params", "int8 bytes", "fits", "feature", "payload",
+            "message", "% input", "msgs/s", "xfer ms", "CPU ms", "TPU ms(est)", "accuracy")
+    lines = []
+    for r in result["rows"]:
+        acc = r["accuracy"]
+        lines.append((
+            r["cut"], _si(r["robot_macs"]), f"{100 * r['robot_share']:.1f}%", _si(r["robot_params"]),
+            f"{r['robot_param_bytes_int8'] / 2**20:.2f}MiB", "yes" if r["fits_on_chip"] else "NO",
+            "x".join(map(str, r["feature_shape"])), f"{r['payload_bytes']}B", f"{r['message_bytes']}B",
+            f"{r['message_pct_of_input']:.3f}%", f"{r['messages_per_second']:.0f}", f"{r['transfer_ms']:.3f}",
+            "-" if r["robot_cpu_ms"] is None else f"{r['robot_cpu_ms']:.1f}", f"~{r['edgetpu_ms_estimate']:.2f}",
+            "-" if acc is None else (f"{100 * acc:.2f}%" if acc <= 1 else f"{acc:.2f}")))
+    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
+    fmt = "  ".join(f"{{:<{w}}}" if i in (0, 6) else f"{{:>{w}}}" for i, w in enumerate(widths))
+    out = [fmt.format(*head), fmt.format(*("-" * w for w in widths))] + [fmt.format(*line) for line in lines]
+    return "\n".join(out)
+
+
+def plot(result: dict[str, Any], path: str | Path) -> Path:
+    """``split.png``: robot MAC share, robot parameter bytes vs budget, bytes sent, accuracy -- against the cut."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tasknet_edge.artifacts import atomic_path
+
+    rows = result["rows"]
+    cuts = [r["cut"] for r in rows]
+    x = np.arange(len(cuts))
+    fig, axes = plt.subplots(4, 1, figsize=(max(6.0, 0.55 * len(cuts) + 3), 11), sharex=True)
+    ax = axes[0]
+    ax.plot(x, [100 * r["robot_share"] for r in rows], "o-")
+    ax.set_ylabel("robot share of MACs (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"{result['model']}, input {'x'.join(map(str, result['input_shape']))}, Z={result['z']}")
+    ax = axes[1]
+    ax.bar(x, [r["robot_param_bytes_int8"] / 2**20 for r in rows], color="tab:gray")
+    ax.axhline(result["budget_bytes"] / 2**20, color="tab:red", ls="--", label="on-chip budget")
+    ax.set_ylabel("robot int8 params (MiB)")
+    ax.legend(loc="upper left")
+    ax = axes[2]
+    ax.semilogy(x, [r["feature_bytes_int8"] for r in rows], "s-", label="raw feature map (int8)")
+    ax.semilogy(x, [r["message_bytes"] for r in rows], "o-", label=f"message (Z + {result['header_bytes']} B header)")
+    ax.axhline(result["input_bytes"], color="k", ls=":", label="raw uint8 input")
+    ax.set_ylabel("bytes per frame")
+    ax.legend(loc="upper right", fontsize="small")
+    ax = axes[3]
+    accs = [r["accuracy"] for r in rows]
+    if any(a is not None for a in accs):
+        ax.plot(x, [np.nan if a is None else a for a in accs], "o-", color="tab:green")
+        ax.set_ylabel("test accuracy")
+    else:
+        ax.text(0.5, 0.5, "no codec sweep given (--codecs)", ha="center", va="center", transform=ax.transAxes)
+        ax.set_ylabel("test accuracy")
+    ax.set_xticks(x, cuts)
+    ax.set_xlabel("cut (robot runs up to and including this block)")
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)
