@@ -154,7 +154,7 @@ def _crater(x, y, cx, cy, radius, fresh, rng, floor=0.0):
     inside = rim - depth + depth * rho * rho
     if floor > 0:
         inside = np.maximum(inside, rim - depth * (1.0 - floor))
-    outside = rim * np.minimum(1.0, rho) ** 0 * np.maximum(rho, 1.0) ** -3.0
+    outside = rim * np.maximum(rho, 1.0) ** -3.0
     return np.where(rho < 1.0, inside, outside), rho
 
 
@@ -447,7 +447,8 @@ def contact_sheet(path: str | Path, per_class: int = 6, seed: int = 0, size: int
     import matplotlib.pyplot as plt
 
     images, labels = generate(per_class * len(CLASSES), seed=seed - seed % len(CLASSES), size=size)
-    fig, axes = plt.subplots(len(CLASSES), per_class, figsize=(per_class * 1.3, len(CLASSES) * 1.4))
+    fig, axes = plt.subplots(len(CLASSES), per_class, figsize=(per_class * 1.3 + 0.6, len(CLASSES) * 1.4),
+                             squeeze=False)
     for c, name in enumerate(CLASSES):
         row = images[labels == c]
         for j in range(per_class):
