@@ -69,6 +69,8 @@ def _check_int(name: str, value: object, lo: int, hi: int) -> int:
 
 
 def _check_lam(lam: object) -> float:
+    if isinstance(lam, bool):
+        raise UserError(f"lam must be a number >= 0, got {lam!r}")
     try:
         lam_f = float(lam)  # type: ignore[arg-type]
     except (TypeError, ValueError):

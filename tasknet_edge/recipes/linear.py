@@ -119,11 +119,10 @@ class LinearRecipe(Recipe):
         K_server = None
         t0 = time.perf_counter()
         if scheme == "tasknet":
-            lam = self.default_lam if lam is None else lam
-            if not isinstance(lam, int | float) or isinstance(lam, bool) or not lam > 0 or not np.isfinite(lam):
+            lam = self.default_lam if lam is None else lin._check_lam(lam)
+            if lam <= 0:
                 raise UserError(f"tasknet needs a reconstruction weight lam > 0, got {lam!r} "
                                 "(lam = 0 is the task-aware scheme)")
-            lam = float(lam)
             res = lin.weighted_gd(K, Xtr, z, lam, seed=seed, **solver)
             A, B = res.A, res.B
             _, _, opt = lin.weighted_optimum(K, Xtr, z, lam)
@@ -144,10 +143,7 @@ class LinearRecipe(Recipe):
             A, B = lin.pca_codec(Xtr, z)
             extra = {"solution": "PCA (top-Z principal directions of the training inputs)"}
         elif scheme == "end-to-end":
-            lam = self.default_lam if lam is None else lam
-            if not isinstance(lam, int | float) or isinstance(lam, bool):
-                raise UserError(f"lam must be a number >= 0, got {lam!r}")
-            lam = float(lam)
+            lam = self.default_lam if lam is None else lin._check_lam(lam)
             e2e_solver = {k: v for k, v in solver.items() if k != "method"}
             res = lin.end_to_end(K, Xtr, z, lam, seed=seed, **e2e_solver)
             A, B, K_server = res.A, res.B, res.K_server
