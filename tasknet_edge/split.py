@@ -162,6 +162,11 @@ def _has_module(model: nn.Module, path: str) -> bool:
         return False
 
 
+def _last_child(model: nn.Module) -> str | None:
+    names = [n for n, _ in model.named_children()]
+    return names[-1] if names else None
+
+
 def split_model(model: nn.Module, cut: str, input_shape: Sequence[int]) -> Split:
     """Cut ``model`` after ``cut`` (a named cut from :func:`list_cuts`, or a module path).
 
@@ -183,7 +188,7 @@ def split_model(model: nn.Module, cut: str, input_shape: Sequence[int]) -> Split
             prefix = nn.Sequential(OrderedDict(children[: k + 1]))
             suffix = nn.Sequential(OrderedDict(children[k + 1:]))
             kind = "sequential"
-    elif cut and _has_module(model, cut) and cut != "":
+    elif cut and _has_module(model, cut) and not (isinstance(model, nn.Sequential) and cut == _last_child(model)):
         prefix, suffix = _fx_split(model, cut)
         kind = "fx"
     else:
@@ -243,6 +248,9 @@ def _fx_split(model: nn.Module, path: str) -> tuple[nn.Module, nn.Module]:
             prefix_nodes.add(n)
             stack.extend(n.all_input_nodes)
     output = next(n for n in graph.nodes if n.op == "output")
+    if output.args[0] is cut:
+        raise UserError(f"cannot cut at {path!r}: its output is the model's output, so the server would have "
+                        f"nothing to run; cut at an earlier module")
     suffix_nodes = [n for n in graph.nodes if n not in prefix_nodes and n.op not in ("placeholder", "output")]
     for n in [*suffix_nodes, output]:
         for a in n.all_input_nodes:

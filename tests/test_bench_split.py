@@ -1,0 +1,194 @@
+"""``bench_split`` rows and their arithmetic, link parsing, sweep accuracy, and the ``tasknet bench split`` CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+import torch
+from click.testing import CliRunner
+from tasknet_edge.benchmarks.split_bench import (
+    DEFAULT_BUDGET_BYTES,
+    EDGETPU_MACS_PER_S,
+    HEADER_BYTES,
+    USB_BYTES_PER_S,
+    bench_split,
+    edgetpu_estimate_ms,
+    parse_link,
+)
+
+from tasknet_edge.errors import UserError
+
+ROW_KEYS = {"cut", "prefix_macs", "suffix_macs", "robot_macs", "server_macs", "robot_share", "robot_params",
+            "robot_param_bytes_int8", "fits_on_chip", "feature_shape", "feature_bytes_int8", "payload_bytes",
+            "message_bytes", "payload_pct_of_input", "message_pct_of_input", "messages_per_second", "transfer_ms",
+            "robot_cpu_ms", "edgetpu_ms_estimate", "accuracy", "encoder_macs", "decoder_macs"}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def _b0(image_size: int = 32):
+    from efficientnet_pytorch import EfficientNet
+
+    torch.manual_seed(0)
+    m = EfficientNet.from_name("efficientnet-b0", num_classes=8, image_size=image_size)
+    m.set_swish(memory_efficient=False)
+    return m
+
+
+@pytest.fixture(scope="module")
+def result():
+    return bench_split(_b0(), (3, 32, 32), cuts=["2b", "5c", "7a"], z=8, link_bps=1e6, repeats=1, warmup=0)
+
+
+def test_rows_keys_and_consistency(result):
+    from tasknet_edge.codec import Codec
+    from tasknet_edge.macs import count
+    from tasknet_edge.split import feature_codec_kwargs
+
+    assert {"model", "input_shape", "z", "link_bits_per_second", "rows", "note"} <= set(result)
+    assert "ESTIMATE" in result["note"] and result["z"] == 8 and result["input_shape"] == [3, 32, 32]
+    assert [r["cut"] for r in result["rows"]] == ["2b", "5c", "7a"]
+    prev = -1
+    for r in result["rows"]:
+        assert ROW_KEYS <= set(r)
+        assert r["prefix_macs"] + r["suffix_macs"] == result["full_model_macs"]  # the halves are the whole
+        shape = tuple(r["feature_shape"])
+        enc = Codec(shape, 8, **feature_codec_kwargs(shape, 8))
+        assert r["encoder_macs"] == count(enc.encoder, shape).macs
+        assert r["decoder_macs"] == count(enc.decoder, (8,)).macs
+        assert r["robot_macs"] == r["prefix_macs"] + r["encoder_macs"]
+        assert r["server_macs"] == r["decoder_macs"] + r["suffix_macs"]
+        assert 0 <= r["robot_share"] <= 1
+        assert math.isclose(r["robot_share"], r["robot_macs"] / (r["robot_macs"] + r["server_macs"]))
+        assert r["robot_params"] == r["prefix_params"] + r["encoder_params"]
+        assert r["fits_on_chip"] == (r["robot_param_bytes_int8"] <= DEFAULT_BUDGET_BYTES)
+        assert r["feature_bytes_int8"] == math.prod(shape)
+        assert r["payload_bytes"] == 8 and r["message_bytes"] == 8 + HEADER_BYTES
+        assert math.isclose(r["payload_pct_of_input"], 100 * 8 / (3 * 32 * 32))
+        assert math.isclose(r["message_pct_of_input"], 100 * 20 / (3 * 32 * 32))
+        assert math.isclose(r["messages_per_second"], 1e6 / (8 * 20))
+        assert math.isclose(r["transfer_ms"], 1e3 * 160 / 1e6)
+        assert r["robot_cpu_ms"] > 0 and r["robot_cpu_runtime"] == "torch-float32"
+        assert r["accuracy"] is None
+        assert r["prefix_macs"] > prev
+        prev = r["prefix_macs"]
+    json.dumps(result)  # serialisable as is
+
+
+def test_edgetpu_estimate_formula():
+    ms = edgetpu_estimate_ms(2_000_000_000, DEFAULT_BUDGET_BYTES + 4_000_000, 150_528, 16)
+    assert math.isclose(ms, 1e3 * (2e9 / EDGETPU_MACS_PER_S + (4_000_000 + 150_528 + 16) / USB_BYTES_PER_S))
+    assert edgetpu_estimate_ms(0, 10, 0, 0, budget_bytes=100) == 0.0
+
+
+@pytest.mark.parametrize("text,bps", [("2Mbit/s", 2e6), ("2 mbit/s", 2e6), ("250kbps", 2.5e5), ("1.5 Gbit/s", 1.5e9),
+                                      ("9600bit/s", 9600.0), ("100 Kbit/s", 1e5),
+                                      ("3Mbps", 3e6), ("1e6", 1e6), (64000, 64000.0)])
+def test_parse_link(text, bps):
+    assert parse_link(text) == bps
+
+
+@pytest.mark.parametrize("text", ["2MB/s", "2MBps", "2 furlongs", "2M", "fast", "-1Mbit/s", "0bps", "2Mbit/S"])
+def test_parse_link_refuses_bad_units(text):
+    with pytest.raises(UserError, match=r"bit/s|positive"):
+        parse_link(text)
+
+
+def _write_sweep(d, recipe="toy", rows=(("5c", 8, 0.9), ("5c", 8, 0.93), ("5c", 16, 0.99), ("block2b_add", 8, 0.7))):
+    for i, (cut, z, acc) in enumerate(rows):
+        p = d / f"run{i}"
+        p.mkdir(parents=True)
+        (p / "metrics.json").write_text(json.dumps({"recipe": recipe, "scheme": "tasknet", "z": z, "lam": 0.0,
+                                                    "cut": cut, "test_accuracy": acc}))
+
+
+def test_accuracy_from_a_codec_sweep(tmp_path):
+    _write_sweep(tmp_path)
+    r = bench_split(_b0(), (3, 32, 32), cuts=["2b", "5c", "6a"], z=8, repeats=1, warmup=0, measure_latency=False,
+                    codec_sweep_dir=tmp_path, recipe="toy")
+    acc = {row["cut"]: row["accuracy"] for row in r["rows"]}
+    assert acc == {"2b": 0.7, "5c": 0.93, "6a": None}
+    assert r["rows"][1]["accuracy_source"]["path"] == "run1/metrics.json"
+    with pytest.raises(UserError, match="recipe toy, not 'mnist'"):
+        bench_split(_b0(), (3, 32, 32), cuts=["5c"], codec_sweep_dir=tmp_path, recipe="mnist",
+                    measure_latency=False)
+    empty = tmp_path / "empty-sweep"
+    empty.mkdir()
+    with pytest.raises(UserError, match="no metrics.json"):
+        bench_split(_b0(), (3, 32, 32), cuts=["5c"], codec_sweep_dir=empty, measure_latency=False)
+
+
+def test_bad_inputs_are_user_errors(tmp_path):
+    m = _b0()
+    with pytest.raises(UserError, match="unknown cut 'zz'"):
+        bench_split(m, (3, 32, 32), cuts=["zz"], measure_latency=False)
+    with pytest.raises(UserError, match="Z=0"):
+        bench_split(m, (3, 32, 32), cuts=["5c"], z=0, measure_latency=False)
+    with pytest.raises(UserError, match="one robot model was given for 2 cuts"):
+        bench_split(m, (3, 32, 32), cuts=["2b", "5c"], robot_tflite=tmp_path / "r.tflite", measure_latency=False)
+    with pytest.raises(UserError, match="does not exist"):
+        bench_split(m, (3, 32, 32), cuts=["5c"], robot_tflite=tmp_path / "r.tflite", measure_latency=False)
+    with pytest.raises(UserError, match="does not exist"):
+        bench_split(m, (3, 32, 32), cuts=["5c"], codec_sweep_dir=tmp_path / "nope", measure_latency=False)
+
+
+class _ToyRecipe:
+    name = "toy"
+    input_shape = (3, 32, 32)
+
+    def build_task_model(self, image_size=None):
+        return _b0(image_size or 32)
+
+    def cuts(self, model=None):
+        return ["2b", "5c"]
+
+
+@pytest.fixture
+def cli(monkeypatch):
+    from tasknet_edge.cli.main import main
+
+    import tasknet_edge.recipes as recipes
+
+    real = recipes.get_recipe
+    monkeypatch.setattr(recipes, "get_recipe", lambda name: _ToyRecipe() if name == "toy" else real(name))
+    return lambda *args: CliRunner().invoke(main, ["bench", "split", *args])
+
+
+def test_cli_writes_table_json_csv_png_manifest(cli, tmp_path):
+    out = tmp_path / "out"
+    res = cli("toy", "--z", "8", "--link", "500kbps", "--repeats", "1", "--out", str(out))
+    assert res.exit_code == 0, res.output
+    assert "TPU ms(est)" in res.output and "5c" in res.output
+    data = json.loads((out / "split.json").read_text())
+    assert [r["cut"] for r in data["rows"]] == ["2b", "5c"] and data["link_bits_per_second"] == 5e5
+    with open(out / "split.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[1]["cut"] == "5c" and rows[1]["feature_shape"] == "x".join(map(str, data["rows"][1]["feature_shape"]))
+    assert (out / "split.png").read_bytes()[:4] == b"\x89PNG"
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["config"]["recipe"] == "toy" and "torch" in man["versions"]
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["toy", "--link", "2MB/s"], "valid units|bit/s"),
+    (["toy", "--cuts", "2b,9z"], "unknown cut '9z'"),
+    (["toy", "--z", "0"], "--z 0"),
+    (["nosuchrecipe"], "unknown recipe"),
+    (["toy", "--budget-mib", "0"], "budget"),
+])
+def test_cli_bad_input_exits_2_with_one_line(cli, tmp_path, args, msg):
+    import re
+
+    res = cli(*args, "--out", str(tmp_path / "o"))
+    assert res.exit_code == 2, res.output
+    assert re.search(msg, res.output) and "Traceback" not in res.output
