@@ -374,9 +374,14 @@ def _init(rng: np.random.Generator, n: int, z: int) -> tuple[np.ndarray, np.ndar
 METHODS = ("gd", "scaled-gd", "als")
 
 
+def _damped_inv(M: np.ndarray, damping: float) -> np.ndarray:
+    """(M + damping * ||M|| I)^-1 for a PSD M: a preconditioner that stays bounded when a factor loses rank."""
+    return np.linalg.inv(M + (damping * max(np.linalg.norm(M, 2), 1e-300)) * np.eye(len(M)))
+
+
 def weighted_gd(K: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int = 0, method: str = "gd",
                 max_iter: int = 20_000, atol: float = 1e-14, rtol: float = 1e-10, record_every: int = 50,
-                A0: np.ndarray | None = None, B0: np.ndarray | None = None) -> GDResult:
+                A0: np.ndarray | None = None, B0: np.ndarray | None = None, damping: float = 1e-3) -> GDResult:
     """Minimise Eq. 2 over (A, B) by descent along the appendix's analytic gradients.
 
     Start: random Gaussian A, B (seeded), never the analytic answer, unless A0/B0 are given.
@@ -386,8 +391,10 @@ def weighted_gd(K: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int =
         convergence at a rate set by the conditioning of Q = K^T K + lam I and S = E[x x^T]; that
         is fast for lam = 0 at Z = rank K but slow in the weak lam-weighted directions.
       * "scaled-gd": the same gradients preconditioned by the curvature of each factor,
-        D_A = (B^T Q B)^+ grad_A S^-1 and D_B = Q^+ grad_B (A S A^T)^-1 (both descent directions),
-        with the same exact line search.  It removes that conditioning (Gauss-Newton-like).
+        D_A = (B^T Q B + d)^-1 grad_A S^-1 and D_B = Q^+ grad_B (A S A^T + d)^-1 (descent directions;
+        d = ``damping`` times the matrix's norm keeps them bounded when a factor nears rank loss,
+        where undamped it stalls on saddles), with the same exact line search.  It removes that
+        conditioning (Gauss-Newton-like): tens of iterations instead of thousands.
       * "als": alternating exact minimisation over B then A, a check of the other two.
     Stops (``converged``) when the training objective is below ``atol`` (a zero-loss optimum, e.g.
     lam = 0 at Z >= rank K) or an iteration lowers it by less than ``rtol`` relative, else after
@@ -425,8 +432,8 @@ def weighted_gd(K: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int =
         else:
             gA, gB, _ = f.grads(A, B)
             if method == "scaled-gd":
-                gA = np.linalg.pinv(B.T @ f.Q @ B) @ gA @ S_inv
-                gB = Q_pinv @ gB @ np.linalg.pinv(A @ f.S @ A.T)
+                gA = _damped_inv(B.T @ f.Q @ B, damping) @ gA @ S_inv
+                gB = Q_pinv @ gB @ _damped_inv(A @ f.S @ A.T, damping)
             t, new = f.exact_step(A, B, gA, gB)
             if t <= 0:  # no descent possible along the ray: a stationary point
                 converged = True
