@@ -1,0 +1,690 @@
+"""The emulated Edge TPU compiler check: known verdicts on real converter output, each rule on hand-built
+FlatBuffers, the log layout, the real-compiler path (with a fake compiler), and fuzzing for robustness."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from tasknet_edge.export import edgetpu_check as etc
+from tasknet_edge.export.edgetpu_check import (
+    DATA_TYPE,
+    MAPPED,
+    NOT_SUPPORTED,
+    RANK,
+    SUBGRAPH,
+    UNSPECIFIED,
+    CheckReport,
+    InvalidModelError,
+    check_model,
+    format_size,
+    parse_compiler_output,
+    write_report,
+)
+
+from tasknet_edge.errors import UserError
+
+FLOAT32, FLOAT16, INT32, UINT8, INT8 = 0, 1, 2, 3, 9
+
+# --- hand-built FlatBuffers: one rule per model, no TensorFlow needed ------------------------------------
+
+
+@dataclass
+class T:
+    """A tensor spec for :func:`build`; ``data`` makes it a constant."""
+
+    shape: tuple[int, ...]
+    type: int = INT8
+    data: bytes | None = None
+    name: str = ""
+    signature: tuple[int, ...] | None = None
+    zero_point: int = 0
+
+
+def build(tensors: list[T], ops: list[dict[str, Any]], inputs: list[int], outputs: list[int],
+          schema_version: int = 3) -> bytes:
+    """A minimal TFLite model written with the ``tflite`` package's own builder functions."""
+    import flatbuffers
+    import tflite
+
+    b = flatbuffers.Builder(1024)
+
+    def ivec(values: Any, dtype: Any = np.int32) -> int:
+        return b.CreateNumpyVector(np.asarray(values, dtype=dtype))
+
+    buffers = [None] + [t.data for t in tensors if t.data is not None]
+    buf_offs = []
+    for data in buffers:
+        vec = b.CreateNumpyVector(np.frombuffer(data, np.uint8)) if data else None
+        tflite.BufferStart(b)
+        if vec is not None:
+            tflite.BufferAddData(b, vec)
+        buf_offs.append(tflite.BufferEnd(b))
+    t_offs, next_buf = [], 1
+    for i, t in enumerate(tensors):
+        name = b.CreateString(t.name or f"t{i}")
+        shape = ivec(t.shape)
+        sig = ivec(t.signature) if t.signature is not None else None
+        scale, zp = ivec([0.05], np.float32), ivec([t.zero_point], np.int64)
+        tflite.QuantizationParametersStart(b)
+        tflite.QuantizationParametersAddScale(b, scale)
+        tflite.QuantizationParametersAddZeroPoint(b, zp)
+        quant = tflite.QuantizationParametersEnd(b)
+        tflite.TensorStart(b)
+        tflite.TensorAddShape(b, shape)
+        tflite.TensorAddType(b, t.type)
+        tflite.TensorAddName(b, name)
+        if t.type in (INT8, UINT8):
+            tflite.TensorAddQuantization(b, quant)
+        if sig is not None:
+            tflite.TensorAddShapeSignature(b, sig)
+        if t.data is not None:
+            tflite.TensorAddBuffer(b, next_buf)
+            next_buf += 1
+        t_offs.append(tflite.TensorEnd(b))
+    codes: list[tuple[str, int, str | None]] = []
+    for op in ops:
+        key = (op["op"], op.get("version", 1), op.get("custom"))
+        if key not in codes:
+            codes.append(key)
+    code_offs = []
+    for name, version, custom in codes:
+        cc = b.CreateString(custom) if custom else None
+        num = getattr(tflite.BuiltinOperator, name)
+        tflite.OperatorCodeStart(b)
+        tflite.OperatorCodeAddDeprecatedBuiltinCode(b, min(num, 127))
+        tflite.OperatorCodeAddBuiltinCode(b, num)
+        tflite.OperatorCodeAddVersion(b, version)
+        if cc is not None:
+            tflite.OperatorCodeAddCustomCode(b, cc)
+        code_offs.append(tflite.OperatorCodeEnd(b))
+    op_offs = []
+    for op in ops:
+        opts = None
+        if "options" in op:
+            kind, fields = op["options"]
+            values = {k: ivec(v) if isinstance(v, list) else v for k, v in fields.items()}
+            getattr(tflite, f"{kind}Start")(b)
+            for k, v in values.items():
+                getattr(tflite, f"{kind}Add{k}")(b, v)
+            opts = (getattr(tflite.BuiltinOptions, kind), getattr(tflite, f"{kind}End")(b))
+        ins, outs = ivec(op["inputs"]), ivec(op["outputs"])
+        tflite.OperatorStart(b)
+        tflite.OperatorAddOpcodeIndex(b, codes.index((op["op"], op.get("version", 1), op.get("custom"))))
+        tflite.OperatorAddInputs(b, ins)
+        tflite.OperatorAddOutputs(b, outs)
+        if opts:
+            tflite.OperatorAddBuiltinOptionsType(b, opts[0])
+            tflite.OperatorAddBuiltinOptions(b, opts[1])
+        op_offs.append(tflite.OperatorEnd(b))
+
+    def table_vec(start: Any, offs: list[int]) -> int:
+        start(b, len(offs))
+        for o in reversed(offs):
+            b.PrependUOffsetTRelative(o)
+        return b.EndVector()
+
+    tv, ov = table_vec(tflite.SubGraphStartTensorsVector, t_offs), table_vec(tflite.SubGraphStartOperatorsVector,
+                                                                               op_offs)
+    iv, outv = ivec(inputs), ivec(outputs)
+    tflite.SubGraphStart(b)
+    tflite.SubGraphAddTensors(b, tv)
+    tflite.SubGraphAddOperators(b, ov)
+    tflite.SubGraphAddInputs(b, iv)
+    tflite.SubGraphAddOutputs(b, outv)
+    sg = tflite.SubGraphEnd(b)
+    sgv = table_vec(tflite.ModelStartSubgraphsVector, [sg])
+    cv = table_vec(tflite.ModelStartOperatorCodesVector, code_offs)
+    bv = table_vec(tflite.ModelStartBuffersVector, buf_offs)
+    tflite.ModelStart(b)
+    tflite.ModelAddVersion(b, schema_version)
+    tflite.ModelAddOperatorCodes(b, cv)
+    tflite.ModelAddSubgraphs(b, sgv)
+    tflite.ModelAddBuffers(b, bv)
+    b.Finish(tflite.ModelEnd(b), file_identifier=b"TFL3")
+    return bytes(b.Output())
+
+
+def w8(*shape: int, fill: int = 1) -> T:
+    return T(shape, INT8, np.full(shape, fill, np.int8).tobytes())
+
+
+def b32(n: int) -> T:
+    return T((n,), INT32, np.zeros(n, np.int32).tobytes())
+
+
+def i32(values: list[int]) -> T:
+    return T((len(values),), INT32, np.asarray(values, np.int32).tobytes())
+
+
+def conv_model(*, version: int = 3, dilation: tuple[int, int] = (1, 1), signature: tuple[int, ...] | None = None,
+               in_type: int = INT8, weight_type: int = INT8) -> bytes:
+    w = w8(4, 3, 3, 3) if weight_type == INT8 else T((4, 3, 3, 3), FLOAT32, np.zeros(108, np.float32).tobytes())
+    tensors = [T((1, 8, 8, 3), in_type, signature=signature), w, b32(4), T((1, 6, 6, 4), in_type)]
+    op = {"op": "CONV_2D", "version": version, "inputs": [0, 1, 2], "outputs": [3],
+          "options": ("Conv2DOptions", {"DilationWFactor": dilation[0], "DilationHFactor": dilation[1]})}
+    return build(tensors, [op], [0], [3])
+
+
+def chain(first: dict[str, Any], out_shape: tuple[int, ...], extra: list[T] | None = None) -> bytes:
+    """input [1,8,8,3] -> ``first`` (inputs refer to 0 and to ``extra`` from index 2) -> RELU."""
+    tensors = [T((1, 8, 8, 3)), T(out_shape), *(extra or []), T(out_shape)]
+    relu = {"op": "RELU", "inputs": [1], "outputs": [len(tensors) - 1]}
+    return build(tensors, [first, relu], [0], [len(tensors) - 1])
+
+
+def statuses(report: CheckReport) -> list[str]:
+    return [r.status for r in report.ops]
+
+
+def check(data: bytes, **kw: Any) -> CheckReport:
+    return check_model(data, real_compiler=False, model_name="m.tflite", **kw)
+
+
+def test_reader_agrees_with_tflite_package() -> None:
+    """The bounds-checked reader decodes the same ops, versions, indices and shapes as the tflite package."""
+    import tflite
+
+    data = chain({"op": "MEAN", "version": 2, "inputs": [0, 2], "outputs": [1]}, (1, 1, 1, 3), [i32([1, 2])])
+    parsed = etc._parse(data, "m.tflite")
+    model = tflite.Model.GetRootAs(data, 0)
+    sg = model.Subgraphs(0)
+    assert len(parsed.ops) == sg.OperatorsLength() == 2
+    for i, op in enumerate(parsed.ops):
+        ref = sg.Operators(i)
+        code = model.OperatorCodes(ref.OpcodeIndex())
+        assert op.code == max(code.BuiltinCode(), code.DeprecatedBuiltinCode())
+        assert op.version == code.Version()
+        assert list(op.inputs) == ref.InputsAsNumpy().tolist()
+    for i, t in enumerate(parsed.tensors):
+        assert list(t.shape) == sg.Tensors(i).ShapeAsNumpy().tolist()
+        assert t.type == sg.Tensors(i).Type()
+
+
+def test_mapped_conv_and_report_keys() -> None:
+    r = check(conv_model())
+    assert (r.exit_code, statuses(r), r.fatal) == (0, [MAPPED], None)
+    assert r.param_bytes == 108 + 16 and r.on_chip_param_bytes == r.param_bytes and r.off_chip_param_bytes == 0
+    d = r.to_dict()
+    for key in ("ops_total", "ops_on_edgetpu", "ops_on_cpu", "param_bytes", "on_chip_param_bytes",
+                "off_chip_param_bytes", "verdict", "fatal", "operators", "exit_code", "emulated", "rule_set"):
+        assert key in d
+    assert d["emulated"] is True and d["real_compiler"] is None and d["verdict"] == "mapped"
+    assert d["operators"] == [{"op": "CONV_2D", "count": 1, "status": MAPPED}]
+    json.dumps(d)
+
+
+@pytest.mark.parametrize(("data", "fatal", "log_line"), [
+    (conv_model(version=6), "Model could not be parsed",
+     "ERROR: Didn't find op for builtin opcode 'CONV_2D' version '6'."),
+    (conv_model(in_type=FLOAT32), "Model not quantized", "Model not quantized"),
+    (conv_model(in_type=FLOAT32, weight_type=INT8), "Model not quantized", "Model not quantized"),
+    (conv_model(signature=(1, -1, -1, 3)), "Compilation failed: Model failed in Tflite interpreter",
+     "Compilation failed!"),
+    (build([T((1, 4), FLOAT32), T((4, 4), FLOAT16, np.zeros(16, np.float16).tobytes()),
+            T((4, 4), FLOAT32), T((1, 4), FLOAT32)],
+           [{"op": "DEQUANTIZE", "version": 2, "inputs": [1], "outputs": [2]},
+            {"op": "FULLY_CONNECTED", "inputs": [0, 2, -1], "outputs": [3]}], [0], [3]),
+     "Model not quantized", "Model not quantized"),
+    (build([T((1, 4)), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1], schema_version=2),
+     "Model could not be parsed",
+     "ERROR: Model provided is schema version 2 not equal to supported version 3."),
+], ids=["op-version", "float", "dynamic-range", "dynamic-shape", "float16-weights", "schema"])
+def test_fatal_rejections(data: bytes, fatal: str, log_line: str) -> None:
+    r = check(data)
+    assert r.exit_code == 2 and r.fatal == fatal and r.verdict == "rejected"
+    assert r.ops_on_edgetpu == 0 and r.operators == []
+    log = r.to_log()
+    assert log_line in log and "Invalid model: m.tflite" in log or "Compilation failed!" in log
+
+
+def test_dynamic_batch_only_is_a_warning() -> None:
+    r = check(conv_model(signature=(-1, 8, 8, 3)))
+    assert r.exit_code == 0 and any("dynamic batch" in w for w in r.warnings)
+
+
+@pytest.mark.parametrize(("data", "expected"), [
+    (conv_model(dilation=(2, 1)), UNSPECIFIED),
+    (conv_model(dilation=(2, 2)), MAPPED),
+    (chain({"op": "MAX_POOL_2D", "inputs": [0], "outputs": [1],
+            "options": ("Pool2DOptions", {"FusedActivationFunction": 1, "FilterWidth": 2, "FilterHeight": 2})},
+           (1, 4, 4, 3)), UNSPECIFIED),
+    (chain({"op": "MEAN", "version": 2, "inputs": [0, 2], "outputs": [1]}, (1, 1, 1, 3), [i32([1, 2])]), MAPPED),
+    (chain({"op": "MEAN", "version": 2, "inputs": [0, 2], "outputs": [1]}, (1, 8, 8, 1), [i32([3])]),
+     UNSPECIFIED),  # over z with 3 channels (not a multiple of 4)
+    (chain({"op": "MEAN", "version": 2, "inputs": [0, 2], "outputs": [1]}, (8, 8, 3), [i32([0])]), UNSPECIFIED),
+    (chain({"op": "PAD", "version": 2, "inputs": [0, 2], "outputs": [1]}, (1, 10, 10, 3),
+           [T((4, 2), INT32, np.array([[0, 0], [1, 1], [1, 1], [0, 0]], np.int32).tobytes())]), MAPPED),
+    (chain({"op": "PAD", "version": 2, "inputs": [0, 2], "outputs": [1]}, (3, 8, 8, 3),
+           [T((4, 2), INT32, np.array([[1, 1], [0, 0], [0, 0], [0, 0]], np.int32).tobytes())]), RANK),
+    (chain({"op": "CONCATENATION", "inputs": [0, 2], "outputs": [1], "options": ("ConcatenationOptions",
+                                                                               {"Axis": 3})},
+           (1, 8, 8, 6), [T((1, 8, 8, 3), INT8, bytes(192))]), MAPPED),
+    (chain({"op": "CONCATENATION", "inputs": [0, 2], "outputs": [1], "options": ("ConcatenationOptions",
+                                                                               {"Axis": 3})},
+           (1, 8, 8, 6), [w8(1, 8, 8, 3, fill=5)]), UNSPECIFIED),
+    (chain({"op": "SQUEEZE", "inputs": [0], "outputs": [1], "options": ("SqueezeOptions", {"SqueezeDims": [0]})},
+           (8, 8, 3)), MAPPED),
+    (chain({"op": "STRIDED_SLICE", "version": 2, "inputs": [0, 2, 3, 4], "outputs": [1]}, (1, 4, 8, 3),
+           [i32([0, 0, 0, 0]), i32([1, 8, 8, 3]), i32([1, 2, 1, 1])]), UNSPECIFIED),
+    (chain({"op": "TRANSPOSE", "version": 2, "inputs": [0, 2], "outputs": [1]}, (1, 3, 8, 8),
+           [i32([0, 3, 1, 2])]), UNSPECIFIED),
+    (chain({"op": "SOFTMAX", "version": 2, "inputs": [0], "outputs": [1]}, (1, 8, 8, 3)), UNSPECIFIED),
+    (chain({"op": "HARD_SWISH", "inputs": [0], "outputs": [1]}, (1, 8, 8, 3)), NOT_SUPPORTED),
+    (chain({"op": "CUSTOM", "custom": "MyOp", "inputs": [0], "outputs": [1]}, (1, 8, 8, 3)), NOT_SUPPORTED),
+    (chain({"op": "RESHAPE", "inputs": [0, 2], "outputs": [1]}, (1, 2, 4, 8, 3), [i32([1, 2, 4, 8, 3])]), RANK),
+    (chain({"op": "ADD", "version": 2, "inputs": [0, 2], "outputs": [1]}, (1, 8, 8, 3),
+           [T((1, 8, 8, 3), INT32)]), DATA_TYPE),
+], ids=["dilation-differs", "dilation-same", "pool-fused-relu", "mean-hw", "mean-z-not-4", "mean-batch",
+        "pad-hw", "pad-batch-makes-rank-4", "concat-const-zero", "concat-const-nonzero", "squeeze-leading", "stride-2",
+        "transpose-moves", "softmax-3d", "hard-swish", "custom", "rank-5", "int32-activation"])
+def test_per_op_rules(data: bytes, expected: str) -> None:
+    r = check(data)
+    assert r.ops[0].status == expected, r.ops[0]
+    if expected == MAPPED:
+        assert r.exit_code == 0 and r.cut is None
+    else:
+        assert r.exit_code == 1 and r.cut is not None and r.cut.index == 0
+        assert all(x.status in (SUBGRAPH, expected) for x in r.ops[1:])  # after the cut
+        assert r.ops[0].hint and r.ops[0].reason
+
+
+@pytest.mark.parametrize(("rows", "status"), [(1, MAPPED), (4, UNSPECIFIED)])
+def test_fully_connected_batch_one_maps_more_rows_do_not(rows: int, status: str) -> None:
+    data = build([T((rows, 16)), w8(10, 16), b32(10), T((rows, 10))],
+                 [{"op": "FULLY_CONNECTED", "version": 4, "inputs": [0, 1, 2], "outputs": [3]}], [0], [3])
+    assert check(data).ops[0].status == status
+
+
+def test_float_io_edges_run_on_cpu_without_cutting() -> None:
+    """QUANTIZE of a float input and DEQUANTIZE to a float output are CPU ops at the edges, not a cut."""
+    tensors = [T((1, 8, 8, 3), FLOAT32), T((1, 8, 8, 3)), w8(4, 3, 3, 3), b32(4), T((1, 6, 6, 4)),
+               T((1, 6, 6, 4), FLOAT32)]
+    ops = [{"op": "QUANTIZE", "inputs": [0], "outputs": [1]},
+           {"op": "CONV_2D", "version": 3, "inputs": [1, 2, 3], "outputs": [4]},
+           {"op": "DEQUANTIZE", "version": 2, "inputs": [4], "outputs": [5]}]
+    r = check(build(tensors, ops, [0], [5]))
+    assert statuses(r) == [UNSPECIFIED, MAPPED, DATA_TYPE]
+    assert r.cut is None and r.exit_code == 1 and (r.ops_on_edgetpu, r.ops_on_cpu) == (1, 2)
+
+
+def test_budget_streams_the_rest() -> None:
+    r = check(conv_model(), on_chip_budget_bytes=100)
+    assert r.exit_code == 1 and r.ops_on_cpu == 0
+    assert (r.on_chip_param_bytes, r.off_chip_param_bytes) == (16, 108)  # weights stream, bias cached
+    assert "Off-chip memory used for streaming uncached model parameters: 108.00B" in r.to_log()
+
+
+def test_large_activation_warns() -> None:
+    tensors = [T((1, 1024, 1024, 9)), T((1, 1024, 1024, 9))]
+    r = check(build(tensors, [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1]))
+    assert r.exit_code == 0 and r.largest_activation_bytes == 9 * 2**20
+    assert any("large activation" in w for w in r.warnings)
+
+
+@pytest.mark.parametrize(("budget"), [-1, 9 * 2**20, float("nan"), True])
+def test_bad_budget_is_a_user_error(budget: Any) -> None:
+    with pytest.raises(UserError, match="budget"):
+        check(conv_model(), on_chip_budget_bytes=budget)
+
+
+@pytest.mark.parametrize("what", ["opcode", "tensor", "buffer"])
+def test_out_of_range_indices_are_rejected(what: str) -> None:
+    """Index fields are checked against their tables instead of being trusted."""
+    with pytest.raises(InvalidModelError, match="refers to|uses operator code"):
+        model = chain({"op": "HARD_SWISH", "inputs": [0], "outputs": [1]}, (1, 8, 8, 3)) if what == "opcode" \
+            else conv_model()
+        check(_set_field(model, what))
+
+
+def _set_field(data: bytes, what: str) -> bytes:
+    """Rewrite one index inside a valid model to 99 (beyond its table), via the reader's own offsets."""
+    buf = etc._Buf(data)
+    root = etc._Table(buf, buf.get(etc._U32, 0))
+    sg = root.tables(2)[0]
+    out = bytearray(data)
+    if what == "opcode":
+        pos = sg.tables(3)[-1]._field(0, 4)  # the second op's opcode index (1); a 0 is not stored
+        out[pos:pos + 4] = (99).to_bytes(4, "little")
+    elif what == "tensor":
+        start, _ = sg.tables(3)[0].vector(1, 4)
+        out[start:start + 4] = (99).to_bytes(4, "little")
+    else:
+        pos = sg.tables(0)[1]._field(2, 4)
+        out[pos:pos + 4] = (99).to_bytes(4, "little")
+    return bytes(out)
+
+
+def test_format_size_matches_the_compiler() -> None:
+    assert [format_size(x) for x in (0, 512, 1024, 7.75 * 1024, 6.86 * 2**20)] == \
+        ["0.00B", "512.00B", "1.00KiB", "7.75KiB", "6.86MiB"]
+
+
+# --- real converter output (TensorFlow, built once per session) ----------------------------------------
+
+
+@pytest.fixture(scope="session")
+def tf_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Tiny Keras models converted once: full int8, float, dynamic-range, LEAKY_RELU mid-graph, 5-D tensor."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    tf = pytest.importorskip("tensorflow")
+    L = tf.keras.layers
+    out = tmp_path_factory.mktemp("tflite")
+
+    def convert(model: Any, quant: str) -> bytes:
+        conv = tf.lite.TFLiteConverter.from_keras_model(model)
+        if quant in ("int8", "dynamic"):
+            conv.optimizations = [tf.lite.Optimize.DEFAULT]
+        if quant == "int8":
+            shape = [1, *model.input_shape[1:]]
+
+            def rep() -> Any:
+                rng = np.random.default_rng(0)
+                for _ in range(4):
+                    yield [rng.standard_normal(shape).astype(np.float32)]
+
+            conv.representative_dataset = rep
+            conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+            conv.inference_input_type = conv.inference_output_type = tf.int8
+        return conv.convert()
+
+    def cnn() -> Any:
+        return tf.keras.Sequential([L.Input((16, 16, 3), batch_size=1), L.Conv2D(8, 3, activation="relu"),
+                                    L.DepthwiseConv2D(3, activation="relu6"), L.MaxPooling2D(), L.Conv2D(8, 1),
+                                    L.GlobalAveragePooling2D(), L.Dense(4), L.Softmax()])
+
+    def leaky() -> Any:
+        return tf.keras.Sequential([L.Input((8, 8, 3), batch_size=1), L.Conv2D(4, 3), L.LeakyReLU(0.1),
+                                    L.Conv2D(4, 3, activation="relu"), L.Reshape((64,)), L.Dense(3)])
+
+    def rank5() -> Any:
+        i = L.Input((4, 4, 8), batch_size=1)
+        a = L.Reshape((2, 2, 4, 16))(L.Conv2D(16, 1)(i))
+        b = L.Reshape((2, 2, 4, 16))(L.Conv2D(16, 1)(i))
+        x = L.Reshape((4, 4, 32))(L.Concatenate(axis=1)([a, b]))
+        return tf.keras.Model(i, L.Conv2D(4, 1)(x))
+
+    def dense() -> Any:  # big enough (2,048 weights) for dynamic-range quantization to apply
+        return tf.keras.Sequential([L.Input((64,), batch_size=1), L.Dense(32, activation="relu"), L.Dense(4)])
+
+    paths = {}
+    for name, make, quant in [("cnn_int8", cnn, "int8"), ("cnn_float", cnn, "float"),
+                              ("dense_dynamic", dense, "dynamic"), ("leaky_int8", leaky, "int8"),
+                              ("rank5_int8", rank5, "int8")]:
+        paths[name] = out / f"{name}.tflite"
+        paths[name].write_bytes(convert(make(), quant))
+    return paths
+
+
+def test_tf_int8_cnn_maps_fully(tf_models: dict[str, Path]) -> None:
+    r = check_model(tf_models["cnn_int8"], real_compiler=False)
+    assert r.exit_code == 0, r.to_log()
+    assert r.ops_total == r.ops_on_edgetpu == 7 and r.cut is None
+    assert {row["op"] for row in r.operators} >= {"CONV_2D", "DEPTHWISE_CONV_2D", "FULLY_CONNECTED", "SOFTMAX"}
+
+
+def test_tf_float_model_is_not_quantized(tf_models: dict[str, Path]) -> None:
+    r = check_model(tf_models["cnn_float"], real_compiler=False)
+    assert (r.exit_code, r.fatal) == (2, "Model not quantized")
+
+
+def test_tf_dynamic_range_model_is_rejected(tf_models: dict[str, Path]) -> None:
+    r = check_model(tf_models["dense_dynamic"], real_compiler=False)
+    assert r.exit_code == 2
+    assert any(d.startswith("Model not quantized") and "dynamic-range" in d for d in r.fatal_details)
+
+
+def test_tf_unsupported_op_cuts_the_graph(tf_models: dict[str, Path]) -> None:
+    r = check_model(tf_models["leaky_int8"], real_compiler=False)
+    assert r.exit_code == 1
+    assert [(x.op, x.status) for x in r.ops] == [
+        ("CONV_2D", MAPPED), ("LEAKY_RELU", NOT_SUPPORTED), ("CONV_2D", SUBGRAPH), ("RESHAPE", SUBGRAPH),
+        ("FULLY_CONNECTED", SUBGRAPH)]
+    assert r.cut is not None and r.cut.op == "LEAKY_RELU"
+    log = r.to_log()
+    assert "stops at operation #1 LEAKY_RELU" in log and "LEAKY_RELU: use RELU/RELU6" in log
+
+
+def test_tf_five_d_tensor_breaks_the_rank_rule(tf_models: dict[str, Path]) -> None:
+    r = check_model(tf_models["rank5_int8"], real_compiler=False)
+    assert r.exit_code == 1 and r.cut is not None and r.cut.status == RANK
+    assert r.ops[0].status == MAPPED and r.ops[r.cut.index + 1].status in (SUBGRAPH, RANK)
+
+
+def test_tf_tiny_budget_streams(tf_models: dict[str, Path]) -> None:
+    r = check_model(tf_models["cnn_int8"], on_chip_budget_bytes=64, real_compiler=False)
+    assert r.exit_code == 1 and r.ops_on_cpu == 0 and r.off_chip_param_bytes > 0
+    assert r.on_chip_param_bytes + r.off_chip_param_bytes == r.param_bytes
+
+
+def test_log_layout(tf_models: dict[str, Path]) -> None:
+    """Header, counts and the Operator/Count/Status table follow edgetpu_compiler -s."""
+    r = check_model(tf_models["leaky_int8"], real_compiler=False)
+    lines = r.to_log().splitlines()
+    assert lines[0].startswith("EMULATION") and etc.RULE_SET in lines[0]
+    assert lines[1] == "Edge TPU Compiler version 16.0.384591198 (emulated)"
+    size = r"\d+\.\d\d(MiB|KiB|B)"
+    for pattern in ["Input model: leaky_int8.tflite", f"Input size: {size}",
+                    f"On-chip memory used for caching model parameters: {size}",
+                    f"On-chip memory remaining for caching model parameters: {size}",
+                    f"Off-chip memory used for streaming uncached model parameters: {size}",
+                    "Number of Edge TPU subgraphs: 1", "Total number of operations: 5",
+                    "Operation log: leaky_int8_edgetpu_check.log",
+                    "Number of operations that will run on Edge TPU: 1",
+                    "Number of operations that will run on CPU: 4"]:
+        assert any(re.fullmatch(pattern, ln) for ln in lines), pattern
+    head = lines.index("Operator                       Count      Status")
+    assert lines[head + 1] == ""
+    rows = lines[head + 2:head + 2 + len(r.operators)]
+    for row, expected in zip(rows, r.operators, strict=True):
+        assert row[:31].rstrip() == expected["op"] and len(row[:31]) == 31
+        assert row[31:42].rstrip() == str(expected["count"])
+        assert row[42:] == expected["status"]
+    assert "What this emulation cannot promise:" in lines
+    # our own log reads back through the parser written for the real compiler's output
+    back = parse_compiler_output("\n".join(lines), 0)
+    assert (back["ops_total"], back["ops_on_edgetpu"], back["ops_on_cpu"], back["exit_code"]) == (5, 1, 4, 1)
+
+
+def test_truncated_file_is_rejected(tf_models: dict[str, Path], tmp_path: Path) -> None:
+    data = tf_models["cnn_int8"].read_bytes()
+    bad = tmp_path / "cut.tflite"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InvalidModelError, match="corrupt or truncated"):
+        check_model(bad, real_compiler=False)
+
+
+# --- CLI ------------------------------------------------------------------------------------------------
+
+
+def _cli(args: list[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Any:
+    from tasknet_edge.cli.main import main
+
+    empty = tmp_path / "empty_path"
+    empty.mkdir(exist_ok=True)
+    monkeypatch.setenv("PATH", str(empty))  # no real edgetpu_compiler, whatever the machine has
+    return CliRunner().invoke(main, ["check", *args])
+
+
+def test_cli_writes_log_and_json(tf_models: dict[str, Path], tmp_path: Path,
+                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    res = _cli([str(tf_models["leaky_int8"]), "--out", str(tmp_path / "o")], monkeypatch, tmp_path)
+    assert res.exit_code == 1, res.output
+    log = tmp_path / "o" / "leaky_int8_edgetpu_check.log"
+    js = json.loads((tmp_path / "o" / "leaky_int8_edgetpu_check.json").read_text())
+    assert log.read_text() in res.output and js["exit_code"] == 1 and js["cut"]["op"] == "LEAKY_RELU"
+    res = _cli([str(tf_models["cnn_int8"]), "--out", str(tmp_path / "o"), "--json", "--budget-mib", "0.0001"],
+               monkeypatch, tmp_path)
+    assert res.exit_code == 1 and json.loads(res.stdout)["off_chip_param_bytes"] > 0
+    res = _cli([str(tf_models["cnn_int8"]), "--out", str(tmp_path / "o")], monkeypatch, tmp_path)
+    assert res.exit_code == 0
+
+
+@pytest.mark.parametrize("content", [None, b"", b"not a model at all", b"\x1c\x00\x00\x00TFL3" + bytes(20)])
+def test_cli_bad_files_exit_2_with_one_line(content: bytes | None, tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "x.tflite"
+    if content is not None:
+        path.write_bytes(content)
+    res = _cli([str(path)], monkeypatch, tmp_path)
+    assert res.exit_code == 2
+    assert res.stderr.count("\n") == 1 and res.stderr.startswith("error: ") and "Traceback" not in res.output
+
+
+def test_cli_rejects_bad_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "m.tflite"
+    path.write_bytes(conv_model())
+    assert _cli([str(path), "--budget-mib", "12"], monkeypatch, tmp_path).exit_code == 2
+
+
+# --- a real compiler on PATH (faked) ------------------------------------------------------------------
+
+_FAKE_OK = """Edge TPU Compiler version 16.0.384591198
+Started a compilation timeout timer of 180 seconds.
+
+Model compiled successfully in 12 ms.
+
+Input model: m.tflite
+Input size: 1.20KiB
+Output model: m_edgetpu.tflite
+Output size: 60.00KiB
+On-chip memory used for caching model parameters: 3.25KiB
+On-chip memory remaining for caching model parameters: 7.00MiB
+Off-chip memory used for streaming uncached model parameters: 0.00B
+Number of Edge TPU subgraphs: 1
+Total number of operations: 1
+Operation log: m_edgetpu.log
+
+Operator                       Count      Status
+
+CONV_2D                        1          Mapped to Edge TPU
+Compilation child process completed within timeout period.
+Compilation succeeded!
+"""
+
+_FAKE_BAD = "Edge TPU Compiler version 16.0.384591198\nInvalid model: m.tflite\nModel not quantized\n"
+
+
+def _fake_compiler(tmp_path: Path, stdout: str, rc: int) -> Path:
+    d = tmp_path / "bin"
+    d.mkdir()
+    (d / "out.txt").write_text(stdout)
+    exe = d / "edgetpu_compiler"
+    exe.write_text(f"#!/bin/sh\n# args: -s -o DIR MODEL\n[ \"$1\" = -s ] && [ \"$2\" = -o ] && [ -d \"$3\" ] "
+                   f"&& [ -f \"$4\" ] || exit 9\ncat '{d / 'out.txt'}'\nexit {rc}\n")
+    exe.chmod(exe.stat().st_mode | stat.S_IEXEC)
+    return d
+
+
+def test_real_compiler_on_path_runs_and_agrees(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PATH", f"{_fake_compiler(tmp_path, _FAKE_OK, 0)}{os.pathsep}{os.environ['PATH']}")
+    r = check_model(conv_model(), model_name="m.tflite")
+    real = r.real_compiler
+    assert real is not None and real["version"] == "16.0.384591198"
+    assert (real["ops_total"], real["ops_on_edgetpu"], real["ops_on_cpu"], real["exit_code"]) == (1, 1, 0, 0)
+    assert real["on_chip_param_bytes"] == round(3.25 * 1024) and real["agrees_with_emulation"] is True
+    assert real["operators"] == [{"op": "CONV_2D", "count": 1, "status": MAPPED}]
+    log = r.to_log()
+    assert "Side by side with the real edgetpu_compiler" in log and "The verdicts agree." in log
+    assert r.to_dict()["real_compiler"]["verdict"] == "mapped"
+
+
+def test_real_compiler_verdict_wins_when_they_differ(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PATH", f"{_fake_compiler(tmp_path, _FAKE_BAD, 1)}{os.pathsep}{os.environ['PATH']}")
+    path = tmp_path / "m.tflite"
+    path.write_bytes(conv_model())
+    r = check_model(path)
+    assert r.emulated_exit_code == 0 and r.exit_code == 2 and r.verdict == "rejected"
+    assert r.real_compiler is not None and "Model not quantized" in r.real_compiler["fatal"]
+    assert "The verdicts DIFFER" in r.to_log()
+    log_path, json_path = write_report(r, tmp_path / "out")
+    assert json.loads(json_path.read_text())["real_compiler"]["exit_code"] == 2 and log_path.exists()
+
+
+def test_no_real_compiler_means_null(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PATH", str(tmp_path))
+    assert check_model(conv_model()).to_dict()["real_compiler"] is None
+    with pytest.raises(UserError, match="no edgetpu_compiler"):
+        check_model(conv_model(), real_compiler=True)
+
+
+# --- robustness: truncated, mutated and random files ---------------------------------------------------
+
+_SEED_MODELS: list[bytes] = []
+
+
+def _seeds() -> list[bytes]:
+    """Valid models whose tables cover options, quantization, constants and several ops."""
+    if not _SEED_MODELS:
+        _SEED_MODELS.extend([
+            conv_model(dilation=(2, 1)),
+            chain({"op": "CONCATENATION", "inputs": [0, 2], "outputs": [1],
+                   "options": ("ConcatenationOptions", {"Axis": 3})}, (1, 8, 8, 6), [T((1, 8, 8, 3), INT8,
+                                                                                     bytes(192))]),
+            chain({"op": "SQUEEZE", "inputs": [0], "outputs": [1],
+                   "options": ("SqueezeOptions", {"SqueezeDims": [0]})}, (8, 8, 3)),
+            chain({"op": "STRIDED_SLICE", "version": 2, "inputs": [0, 2, 3, 4], "outputs": [1]}, (1, 4, 8, 3),
+                  [i32([0, 0, 0, 0]), i32([1, 8, 8, 3]), i32([1, 2, 1, 1])]),
+        ])
+    return _SEED_MODELS
+
+
+def _outcome(data: bytes) -> None:
+    """Every input ends in a report with exit code 0/1/2 or a clean InvalidModelError; nothing else."""
+    try:
+        r = check(data)
+    except InvalidModelError as e:
+        assert str(e) and "\n" not in str(e)
+        return
+    assert r.exit_code in (0, 1, 2)
+    json.dumps(r.to_dict())
+    assert r.to_log()
+
+
+@st.composite
+def _mutated(draw: st.DrawFn) -> bytes:
+    data = bytearray(draw(st.sampled_from(_seeds())))
+    kind = draw(st.sampled_from(["truncate", "bytes", "words", "random"]))
+    if kind == "truncate":
+        return bytes(data[: draw(st.integers(0, len(data) - 1))])
+    if kind == "random":
+        return b"\x10\x00\x00\x00TFL3" + draw(st.binary(max_size=400))
+    for _ in range(draw(st.integers(1, 12))):
+        pos = draw(st.integers(0, len(data) - 4))
+        if kind == "bytes":
+            data[pos] = draw(st.integers(0, 255))
+        else:  # plausible-looking offsets and lengths are what break lazy readers
+            value = draw(st.sampled_from([0, 1, 2, 4, 0x7FFFFFFF, 0xFFFFFFFF, 0x80000000, len(data),
+                                          len(data) - 4, 99, 127]))
+            data[pos:pos + 4] = value.to_bytes(4, "little")
+    return bytes(data)
+
+
+@settings(max_examples=1000, deadline=1000, suppress_health_check=[HealthCheck.too_slow])
+@given(_mutated())
+def test_fuzz_never_crashes(data: bytes) -> None:
+    _outcome(data)
+
+
+def test_fuzz_every_truncation_of_a_real_model(tf_models: dict[str, Path]) -> None:
+    data = tf_models["cnn_int8"].read_bytes()
+    for n in range(0, len(data), 7):
+        _outcome(data[:n])
+
+
+def test_oversized_file_is_refused_without_reading(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "big.tflite"
+    path.write_bytes(conv_model())
+    monkeypatch.setattr(etc, "MAX_FILE_BYTES", 100)
+    with pytest.raises(InvalidModelError, match="larger than"):
+        check_model(path, real_compiler=False)
