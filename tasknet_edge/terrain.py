@@ -466,3 +466,9 @@ def contact_sheet(path: str | Path, per_class: int = 6, seed: int = 0, size: int
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+if __name__ == "__main__":  # python -m tasknet_edge.terrain [sheet.png]: look at the classes
+    import sys
+
+    print(contact_sheet(sys.argv[1] if len(sys.argv) > 1 else "terrain_contact_sheet.png"))
