@@ -26,6 +26,7 @@ import math
 import os
 import re
 import shutil
+import stat
 import struct
 import subprocess
 import tempfile
@@ -57,7 +58,7 @@ SUBGRAPH = "More than one subgraph is not supported"
 UNSPECIFIED = "Operation is otherwise supported, but not mapped due to some unspecified limitation"
 DATA_TYPE = "Operation is working on an unsupported data type"
 NOT_SUPPORTED = "Operation not supported"
-VERSION = "Operation version not supported"
+VERSION = "Operation version not supported"  # not emitted: no public per-op limits below the parse limit
 RANK = "Tensor has unsupported rank (up to 3 innermost dimensions mapped)"
 
 LIMITATIONS = (
@@ -959,10 +960,12 @@ class _Judge:
         m, name = self.m, op.name
         if self.is_input_edge(op):
             return (UNSPECIFIED, "it quantizes the float model input, which runs on the CPU",
-                    "give the model int8/uint8 input (inference_input_type) to skip this CPU step")
+                    "QUANTIZE (float input): give the model int8/uint8 input (inference_input_type) to skip "
+                    "this CPU step")
         if self.is_output_edge(op):
             return (DATA_TYPE, "it dequantizes to the float model output, which runs on the CPU",
-                    "give the model int8/uint8 output (inference_output_type) to skip this CPU step")
+                    "DEQUANTIZE (float output): give the model int8/uint8 output (inference_output_type) to "
+                    "skip this CPU step")
         if name == "CUSTOM":
             if op.custom == "edgetpu-custom-op":
                 return (NOT_SUPPORTED, "this model is already compiled for the Edge TPU",
@@ -1126,6 +1129,8 @@ class _Judge:
 
 
 def _analyse(m: _Model, report: CheckReport) -> None:
+    """Fill ``report``: model-level rejections first (as the compiler meets them), else one verdict per op
+    in execution order with a single cut, then the parameter split and the warnings."""
     judge = _Judge(m)
     report.model_param_bytes = sum(b.size for i, b in enumerate(m.buffers) if i > 0)
     findings = judge.fatal_findings(report.model_name)
@@ -1144,8 +1149,7 @@ def _analyse(m: _Model, report: CheckReport) -> None:
         edge = judge.is_input_edge(op) or judge.is_output_edge(op)
         if cut is not None and not edge:
             if status == MAPPED:
-                status, reason, hint = (SUBGRAPH, f"it comes after the cut at operation #{cut}",
-                                        "")
+                status, reason, hint = SUBGRAPH, f"it comes after the cut at operation #{cut}", ""
         elif status != MAPPED and not edge:
             cut = op.index
         if hint:
@@ -1285,21 +1289,29 @@ def run_real_compiler(model_path: str | os.PathLike[str], exe: str | None = None
 
 
 def _read(path: Path) -> bytes:
+    """The file's bytes; refuses directories, devices and FIFOs (which could block or never end) and files
+    larger than a FlatBuffer can address, and never reads more than that limit."""
     try:
         st = path.stat()
     except FileNotFoundError:
         raise UserError(f"model file {str(path)!r} does not exist") from None
     except OSError as e:
         raise UserError(f"model file {str(path)!r} cannot be read: {e.strerror or e}") from None
-    if path.is_dir():
+    if stat.S_ISDIR(st.st_mode):
         raise UserError(f"{str(path)!r} is a directory, not a .tflite model file")
+    if not stat.S_ISREG(st.st_mode):
+        raise UserError(f"{str(path)!r} is not a regular file; give the path of a .tflite model file")
     if st.st_size > MAX_FILE_BYTES:
         raise InvalidModelError(f"{path.name} is {format_size(st.st_size)}, larger than the 2 GiB a TFLite "
                                 "FlatBuffer (and the Edge TPU compiler) can read")
     try:
-        return path.read_bytes()
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
     except OSError as e:
         raise UserError(f"model file {str(path)!r} cannot be read: {e.strerror or e}") from None
+    if len(data) > MAX_FILE_BYTES:  # grew while we read it
+        raise InvalidModelError(f"{path.name} is larger than the 2 GiB a TFLite FlatBuffer can address")
+    return data
 
 
 def check_model(model: str | os.PathLike[str] | bytes | bytearray | memoryview, *,

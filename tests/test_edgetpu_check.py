@@ -682,6 +682,12 @@ def test_fuzz_every_truncation_of_a_real_model(tf_models: dict[str, Path]) -> No
         _outcome(data[:n])
 
 
+def test_devices_and_directories_are_refused(tmp_path: Path) -> None:
+    for path in ("/dev/zero", tmp_path):  # /dev/zero would never end if read
+        with pytest.raises(UserError, match="not a regular file|is a directory"):
+            check_model(path, real_compiler=False)
+
+
 def test_oversized_file_is_refused_without_reading(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = tmp_path / "big.tflite"
     path.write_bytes(conv_model())
