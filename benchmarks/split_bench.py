@@ -233,21 +233,25 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
         runtime = None
         cpu_ms = None
         if cut in tflite:
-            if encoder_cls is None:
-                notes.append(f"cut {cut}: no TFLite runtime (tasknet_edge.runtime / interpreter missing); "
-                             f"measured the PyTorch float robot side instead")
-            else:
+            enc = None
+            if encoder_cls is not None:
                 try:
                     enc = encoder_cls(tflite[cut])
+                except ImportError:  # no tflite_runtime / ai_edge_litert interpreter here
+                    enc = None
                 except Exception as e:  # an unreadable file from the user
                     raise UserError(f"cannot load robot model {str(tflite[cut])!r}: {type(e).__name__}: "
                                     f"{str(e)[:160]}") from None
+            if enc is None:
+                notes.append(f"cut {cut}: no TFLite interpreter (tasknet_edge.runtime, tflite-runtime or "
+                             f"ai-edge-litert missing); measured the PyTorch float robot side instead")
+            else:
                 if enc.message_size != z:
                     raise UserError(f"robot model {str(tflite[cut])!r} sends {enc.message_size} values, "
                                     f"but Z={z}; give --z {enc.message_size}")
                 frame = example[0].numpy()
                 cpu_ms = _median_ms(lambda enc=enc, frame=frame: enc.encode(frame), repeats, warmup)
-                runtime = "tflite-int8 (" + tflite[cut].name + ")"
+                runtime = f"tflite-int8 ({tflite[cut].name})"
         if cpu_ms is None and measure_latency:
             with torch.inference_mode():
                 cpu_ms = _median_ms(lambda robot=robot: robot(example), repeats, warmup)
@@ -388,7 +392,7 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
     ax.semilogy(x, [r["message_bytes"] for r in rows], "o-", label=f"message (Z + {result['header_bytes']} B header)")
     ax.axhline(result["input_bytes"], color="k", ls=":", label="raw uint8 input")
     ax.set_ylabel("bytes per frame")
-    ax.legend(loc="upper right", fontsize="small")
+    ax.legend(loc="center right", fontsize="small")
     ax = axes[3]
     accs = [r["accuracy"] for r in rows]
     if any(a is not None for a in accs):

@@ -192,3 +192,35 @@ def test_cli_bad_input_exits_2_with_one_line(cli, tmp_path, args, msg):
     res = cli(*args, "--out", str(tmp_path / "o"))
     assert res.exit_code == 2, res.output
     assert re.search(msg, res.output) and "Traceback" not in res.output
+
+
+def test_robot_tflite_is_timed_with_the_runtime(tmp_path, monkeypatch):
+    import tasknet_edge.runtime as runtime
+
+    class FakeEncoder:
+        def __init__(self, path):
+            self.message_size = 8
+            self.calls = 0
+
+        def encode(self, frame):
+            assert frame.shape == (3, 32, 32)
+            self.calls += 1
+            return bytes(8)
+
+    model_file = tmp_path / "robot.tflite"
+    model_file.write_bytes(b"not really a model")
+    monkeypatch.setattr(runtime, "RobotEncoder", FakeEncoder)
+    r = bench_split(_b0(), (3, 32, 32), cuts=["2b", "5c"], z=8, repeats=2, warmup=1,
+                    robot_tflite={"block5c": model_file})
+    assert r["rows"][0]["robot_cpu_runtime"] == "torch-float32"
+    assert r["rows"][1]["robot_cpu_runtime"] == "tflite-int8 (robot.tflite)" and r["rows"][1]["robot_cpu_ms"] >= 0
+    with pytest.raises(UserError, match="sends 8 values, but Z=16"):
+        bench_split(_b0(), (3, 32, 32), cuts=["5c"], z=16, robot_tflite=model_file, measure_latency=False)
+
+    class NoInterpreter:
+        def __init__(self, path):
+            raise ImportError("no TFLite interpreter")
+
+    monkeypatch.setattr(runtime, "RobotEncoder", NoInterpreter)
+    r = bench_split(_b0(), (3, 32, 32), cuts=["5c"], z=8, repeats=1, warmup=0, robot_tflite=model_file)
+    assert r["rows"][0]["robot_cpu_runtime"] == "torch-float32" and "no TFLite interpreter" in r["notes"][0]

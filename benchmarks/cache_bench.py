@@ -1,0 +1,138 @@
+"""Why the prefix feature cache exists: codec training steps with cached features vs. the prefix every step.
+
+EfficientNet-B0 (8 classes, 64x64 input) cut after block 5c; a codec sized by ``feature_codec_kwargs``
+(Z = 16) is trained for a few Adam steps two ways, on the same random images:
+
+* ``recompute``: every step runs the frozen prefix on the batch, then the codec step;
+* ``cached``:    the prefix ran once (:func:`tasknet_edge.feature_cache.cached_features`, timed
+  separately as the one-off cost); every step reads its batch from the memory-mapped ``.npy``.
+
+Two losses: ``feature`` (MSE on the feature map: the authors' task-agnostic fit on cached feature maps)
+and ``task`` (KL between the frozen suffix's outputs on decoded and true features: the task-aware loss;
+the targets f(x) are cached with the features, but the suffix still runs forward and backward on the
+decoded features every step, so its speed-up is bounded by the suffix's share of the work).
+
+    python benchmarks/cache_bench.py [--steps 10] [--batch 64] [--n 512] [--loss both] [--threads 1]
+
+Prints the step times and the speed-up; exit status 1 when the feature-loss speed-up is below 3x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def _b0(image_size: int) -> nn.Module:
+    from efficientnet_pytorch import EfficientNet
+
+    torch.manual_seed(0)
+    m = EfficientNet.from_name("efficientnet-b0", num_classes=8, image_size=image_size)
+    m.set_swish(memory_efficient=False)
+    return m.eval()
+
+
+def _step_times(get_feats, get_target, codec, suffix, loss: str, steps: int, batch: int, n: int,
+                warmup: int = 2) -> list[float]:
+    opt = torch.optim.Adam(codec.parameters(), lr=1e-3)
+    times = []
+    rng = np.random.default_rng(0)
+    for i in range(warmup + steps):
+        idx = np.sort(rng.choice(n, size=batch, replace=False))
+        t = time.perf_counter()
+        feats = get_feats(idx)
+        x_hat, _, _ = codec(feats)
+        if loss == "feature":
+            obj = nn.functional.mse_loss(x_hat, feats)
+        else:
+            target = get_target(idx, feats)
+            obj = nn.functional.kl_div(torch.log_softmax(suffix(x_hat), dim=1), target, log_target=True,
+                                       reduction="batchmean")
+        opt.zero_grad(set_to_none=True)
+        obj.backward()
+        opt.step()
+        if i >= warmup:
+            times.append(time.perf_counter() - t)
+    return times
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--n", type=int, default=512, help="training images (random, 3x64x64)")
+    ap.add_argument("--image-size", type=int, default=64)
+    ap.add_argument("--cut", default="5c")
+    ap.add_argument("--z", type=int, default=16)
+    ap.add_argument("--loss", choices=("feature", "task", "both"), default="both")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from tasknet_edge.codec import Codec
+    from tasknet_edge.feature_cache import cached_features, feature_cache_key
+    from tasknet_edge.split import feature_codec_kwargs, split_model
+
+    size = args.image_size
+    model = _b0(size)
+    sp = split_model(model, args.cut, (3, size, size))
+    x = np.random.default_rng(1).random((args.n, 3, size, size), dtype=np.float32)
+    print(f"EfficientNet-B0 {size}x{size}, cut {sp.cut}, features {sp.feature_shape}, Z={args.z}, "
+          f"batch {args.batch}, {args.steps} steps, {torch.get_num_threads()} thread(s)")
+
+    with tempfile.TemporaryDirectory() as d:
+        key = feature_cache_key("bench-random-init", sp.cut, "bench-random-data", (3, size, size))
+        t = time.perf_counter()
+        feats = cached_features(sp.prefix, x, d, key, batch_size=args.batch, progress=False)
+        build_s = time.perf_counter() - t
+        t = time.perf_counter()
+        cached_features(sp.prefix, x, d, key, batch_size=args.batch, progress=False)
+        reopen_s = time.perf_counter() - t
+        print(f"cache: built once in {build_s:.2f} s ({args.n} images), reopened in {1e3 * reopen_s:.1f} ms")
+
+        def recompute(idx):
+            with torch.no_grad():
+                return sp.prefix(torch.from_numpy(x[idx]))
+
+        def cached(idx):
+            return torch.from_numpy(np.ascontiguousarray(feats[idx]))
+
+        def target_now(idx, f):  # y = f(x): the frozen task net's own output, recomputed
+            with torch.no_grad():
+                return torch.log_softmax(sp.suffix(f), dim=1)
+
+        with torch.no_grad():  # ... or computed once with the cache: it is as constant as the features
+            targets = torch.cat([torch.log_softmax(sp.suffix(torch.from_numpy(np.array(feats[i:i + 256]))), 1)
+                                 for i in range(0, args.n, 256)])
+
+        def target_cached(idx, f):
+            return targets[torch.from_numpy(idx)]
+
+        speedups = {}
+        for loss in (("feature", "task") if args.loss == "both" else (args.loss,)):
+            res = {}
+            for name, fn, tg in (("recompute", recompute, target_now), ("cached", cached, target_cached)):
+                torch.manual_seed(0)
+                codec = Codec(sp.feature_shape, args.z, **feature_codec_kwargs(sp.feature_shape, args.z))
+                res[name] = statistics.median(_step_times(fn, tg, codec, sp.suffix, loss, args.steps,
+                                                          args.batch, args.n))
+            speedups[loss] = res["recompute"] / res["cached"]
+            breakeven = build_s / max(1e-9, res["recompute"] - res["cached"])
+            print(f"{loss:>7} loss: recompute {1e3 * res['recompute']:.1f} ms/step, cached "
+                  f"{1e3 * res['cached']:.1f} ms/step -> speed-up {speedups[loss]:.1f}x "
+                  f"(cache pays for itself after {breakeven:.0f} steps)")
+    if "feature" in speedups and speedups["feature"] < 3.0:
+        print("TARGET MISSED: feature-loss speed-up below 3x", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
