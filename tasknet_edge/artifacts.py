@@ -27,6 +27,15 @@ _VERSIONED = ("torch", "numpy", "tensorflow-cpu", "onnx", "onnxruntime", "ai-edg
               "efficientnet-pytorch", "tasknet-edge")
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _umask()
+
+
 def ensure_writable_dir(path: str | os.PathLike) -> Path:
     """Create ``path`` if needed and prove we can write there (a clear error instead of a traceback later)."""
     p = Path(path)
@@ -49,6 +58,7 @@ def atomic_path(final: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; artifacts get the usual permissions
         os.replace(tmp_path, final)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

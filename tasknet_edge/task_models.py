@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -162,7 +163,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
         return info
     data = recipe.load_data(data_dir)
     if limit:
-        data.train = data.train.head(limit)
+        data = replace(data, train=data.train.head(limit))
     kwargs = dict(recipe.pretrain_kwargs)
     if epochs is not None:
         kwargs["epochs"] = epochs

@@ -21,7 +21,7 @@ import math
 import resource
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -114,10 +114,9 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
             raise UserError(f"unknown cut {cut!r} for recipe {recipe.name!r}; valid: {', '.join(valid) or 'none'}")
     data = recipe.load_data(opts.data_dir)
     if opts.limit:
-        data.train = data.train.head(opts.limit)
-        data.valid = data.valid.head(max(opts.limit // 5, 200))
+        data = replace(data, train=data.train.head(opts.limit), valid=data.valid.head(max(opts.limit // 5, 200)))
     if opts.test_limit:
-        data.test = data.test.head(opts.test_limit)
+        data = replace(data, test=data.test.head(opts.test_limit))
     task_model, info = load_task_model(recipe, home)
     t0 = time.time()
     cache_dir = (home or tasknet_home()) / "cache" / recipe.name

@@ -1,0 +1,183 @@
+"""The training core: int8 message, losses, schemes' trainable sets, sweeps, resumability."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tasknet_edge.artifacts import state_dict_sha256
+from tasknet_edge.codec import MESSAGE_SCALE, Codec, from_message, quantize_message, to_message
+from tasknet_edge.schemes import SCHEMES, get_scheme, objective, recon_loss_sum, task_loss
+from tasknet_edge.training import TrainOptions, build_context, evaluate, sweep, train_point
+
+REQUIRED = ["recipe", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
+            "recon_loss", "payload_bytes", "payload_bytes_float32", "train_seconds"]
+
+
+def test_int8_message_round_trip_is_exact_on_the_grid():
+    z = torch.linspace(-1, 1, 1001)
+    q = to_message(z)
+    assert q.dtype == torch.int8
+    assert int(q.min()) == -128 and int(q.max()) == 127
+    # What the decoder sees in training equals what it gets from the bytes.
+    assert torch.allclose(from_message(q), quantize_message(z), atol=0)
+    assert float((from_message(q) - z).abs().max()) <= 0.5 / MESSAGE_SCALE + 1 / MESSAGE_SCALE
+
+
+def test_quantizer_has_a_straight_through_gradient():
+    z = torch.tensor([0.1, -0.3, 0.77], requires_grad=True)
+    quantize_message(z).sum().backward()
+    assert torch.equal(z.grad, torch.ones(3))
+
+
+def test_codec_shapes_and_message_bytes():
+    c = Codec((1, 28, 28), 3, out_activation="sigmoid").eval()
+    x = torch.rand(5, 1, 28, 28)
+    with torch.no_grad():
+        x_hat, z, kl = c(x)
+    assert x_hat.shape == x.shape and z.shape == (5, 3) and float(kl) == 0.0
+    assert torch.equal(to_message(c.encoder(x)), to_message(z))
+    assert float(x_hat.min()) >= 0 and float(x_hat.max()) <= 1
+
+
+def test_task_loss_is_zero_only_when_outputs_agree():
+    y = torch.randn(8, 10)
+    assert float(task_loss("classification", y, y)) == pytest.approx(0.0, abs=1e-6)
+    assert float(task_loss("classification", y, torch.randn(8, 10))) > 0.01
+    assert float(task_loss("regression", y, y + 1)) == pytest.approx(1.0)
+    labels = torch.randint(0, 10, (8,))
+    assert float(task_loss("classification", y, y, labels)) == pytest.approx(
+        float(torch.nn.functional.cross_entropy(y, labels)))
+
+
+def test_weighted_objective_matches_eq_1():
+    x, x_hat = torch.rand(4, 1, 2, 2), torch.rand(4, 1, 2, 2)
+    y, y_hat = torch.randn(4, 10), torch.randn(4, 10)
+    kl = torch.tensor(0.25)
+    lam = 0.3
+    got = objective(get_scheme("tasknet"), "classification", lam, x=x, x_hat=x_hat, y=y, y_hat=y_hat, kl=kl)
+    want = task_loss("classification", y, y_hat) + lam * recon_loss_sum(x, x_hat)
+    assert float(got) == pytest.approx(float(want))
+    agn = objective(get_scheme("task-agnostic"), "classification", lam, x=x, x_hat=x_hat, y=y, y_hat=None, kl=kl)
+    assert float(agn) == pytest.approx(float(recon_loss_sum(x, x_hat) + kl))
+
+
+@pytest.fixture(scope="module")
+def ctx(mnist_home):
+    return build_context("mnist", opts=TrainOptions(limit=1000, test_limit=300), home=mnist_home,
+                         log=lambda *_: None)
+
+
+@pytest.mark.parametrize("scheme", ["tasknet", "task-aware", "end-to-end", "task-agnostic"])
+def test_each_scheme_trains_only_its_parameters(ctx, tmp_path, scheme):
+    before = state_dict_sha256(ctx.suffix)
+    opts = TrainOptions(epochs=1, limit=1000, max_restarts=0, progress=False)
+    m = train_point(ctx, scheme, 4, 0.01, tmp_path, opts, log=lambda *_: None)
+    # The frozen task network's bytes never change, whatever the scheme (end-to-end trains a copy).
+    assert state_dict_sha256(ctx.suffix) == before
+    ckpt = torch.load(tmp_path / "codec.pt", weights_only=True)
+    if SCHEMES[scheme].trains_task:
+        trained = {k: v for k, v in ckpt["task"].items() if v.dtype.is_floating_point}
+        orig = ctx.suffix.state_dict()
+        assert any(not torch.equal(v, orig[k]) for k, v in trained.items()), "end-to-end must update f"
+    else:
+        assert "task" not in ckpt
+    for k in REQUIRED:
+        assert k in m, k
+    assert m["payload_bytes"] == 4 and m["payload_bytes_float32"] == 16
+    assert 0.0 <= m["test_accuracy"] <= 1.0
+
+
+def test_uncompressed_reference_is_f_on_x(ctx, tmp_path):
+    m = train_point(ctx, "uncompressed", None, 0.0, tmp_path, TrainOptions(), log=lambda *_: None)
+    acc = evaluate(ctx, None, ctx.task_model, "test")["accuracy"]
+    assert m["test_accuracy"] == pytest.approx(acc)
+    assert m["payload_bytes"] == 784 and m["z"] is None
+
+
+def test_stuck_run_is_detected_and_restarted(ctx, tmp_path, monkeypatch):
+    """A run whose codec sits at chance is restarted with a new seed, and the metrics say so."""
+    import tasknet_edge.training as tr
+
+    calls = []
+    real = tr._train_once
+
+    def first_stuck(*a, **k):
+        codec, net, info = real(*a, **k)
+        calls.append(a[5])  # seed
+        return codec, net, {**info, "stuck": len(calls) == 1}
+
+    monkeypatch.setattr(tr, "_train_once", first_stuck)
+    m = train_point(ctx, "tasknet", 2, 0.01, tmp_path, TrainOptions(epochs=1, limit=1000, max_restarts=2,
+                                                                    progress=False), log=lambda *_: None)
+    assert calls == [0, 1000]
+    assert m["restarts"] == 1 and m["recovered"] is True
+    assert "stuck" in m["restart_reasons"][0]
+
+
+def test_sweep_writes_results_and_resumes(mnist_home, tmp_path):
+    out = tmp_path / "sweep"
+    opts = TrainOptions(epochs=1, limit=1200, test_limit=400, progress=False)
+    logs: list[str] = []
+    res = sweep("mnist", ["tasknet", "uncompressed"], [2, 3], [0.01], out, opts=opts, home=mnist_home,
+                log=logs.append)
+    assert len(res) == 3
+    for name in ("tasknet_z2_lam0.01", "tasknet_z3_lam0.01", "uncompressed"):
+        m = json.loads((out / name / "metrics.json").read_text())
+        man = json.loads((out / name / "manifest.json").read_text())
+        assert man["config"]["recipe"] == "mnist" and "torch" in man["versions"]
+        assert man["inputs"]["task_model"] and man["inputs"]["data"]
+        for k in REQUIRED:
+            assert k in m
+    for f in ("results.csv", "results.json", "results.png"):
+        assert (out / f).stat().st_size > 0
+    assert (out / "results.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    logs.clear()
+    again = sweep("mnist", ["tasknet", "uncompressed"], [2, 3], [0.01], out, opts=opts, home=mnist_home,
+                  log=logs.append)
+    assert sum("skipped" in line for line in logs) == 3
+    assert [r["test_accuracy"] for r in again] == [r["test_accuracy"] for r in res]
+    assert not list(out.rglob("*.tmp")) and not list(out.rglob("last.pt"))
+
+
+def test_interrupted_point_resumes_from_its_epoch_checkpoint(ctx, tmp_path):
+    import tasknet_edge.training as tr
+
+    opts = TrainOptions(epochs=2, limit=1000, max_restarts=0, progress=False)
+    scheme = get_scheme("tasknet")
+    # Train one epoch's worth and keep its checkpoint, as an interrupted run would leave it.
+    tr._train_once(ctx, scheme, 3, 0.01, TrainOptions(epochs=1, limit=1000, progress=False), 0, 2e-3, tmp_path,
+                   lambda *_: None)
+    state = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert state["epoch"] == 1
+    logs: list[str] = []
+    _, _, info = tr._train_once(ctx, scheme, 3, 0.01, opts, 0, 2e-3, tmp_path, logs.append)
+    assert any("resuming from epoch 1" in line for line in logs)
+    assert [h["epoch"] for h in info["history"]] == [1, 2]
+
+
+def test_idx_directory_round_trip(tmp_path):
+    import gzip
+    import struct
+
+    from tasknet_edge.data import load_idx_dir
+
+    rng = np.random.default_rng(0)
+
+    def write(name, arr):
+        dims = arr.shape
+        head = bytes([0, 0, 0x08, len(dims)]) + struct.pack(f">{len(dims)}I", *dims)
+        with gzip.open(tmp_path / f"{name}.gz", "wb") as f:
+            f.write(head + arr.astype(np.uint8).tobytes())
+
+    xtr = rng.integers(0, 256, (100, 28, 28))
+    write("train-images-idx3-ubyte", xtr)
+    write("train-labels-idx1-ubyte", rng.integers(0, 10, 100))
+    write("t10k-images-idx3-ubyte", rng.integers(0, 256, (30, 28, 28)))
+    write("t10k-labels-idx1-ubyte", rng.integers(0, 10, 30))
+    s = load_idx_dir(tmp_path)
+    assert s.train.x.shape == (80, 1, 28, 28) and s.valid.x.shape == (20, 1, 28, 28) and len(s.test) == 30
+    assert np.allclose(s.train.x[0, 0], xtr[0] / 255.0)
