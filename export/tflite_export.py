@@ -43,17 +43,15 @@ def to_tf_layout(x: np.ndarray) -> np.ndarray:
 
 
 def pin_unit_range(calib: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Append one calibration sample that touches 0 and 1, so the input range is exactly [0, 1].
+    """Append one calibration sample that touches 0 and 1, so an image input's range is exactly [0, 1].
 
     The converter derives the input quantization from the calibration minimum and maximum; a set
     whose brightest pixel is 0.998 would give a scale that is not 1/255 and raw uint8 pixels
     would no longer be the model's input.  The extra sample is a real one with two pixels set.
     """
     lo, hi = float(calib.min()), float(calib.max())
-    if lo < 0.0 or hi > 1.0:
-        raise UserError(f"calibration inputs must lie in [0, 1] (images scaled by 1/255), got [{lo:.3g}, {hi:.3g}]")
-    if lo == 0.0 and hi == 1.0:
-        return calib, False
+    if lo < 0.0 or hi > 1.0 or (lo == 0.0 and hi == 1.0):
+        return calib, False  # not [0, 1] images (features, say): the input range stays the calibrated one
     extra = calib[:1].copy().reshape(1, -1)
     extra[0, 0], extra[0, -1] = 0.0, 1.0
     return np.concatenate([calib, extra.reshape(calib[:1].shape)]), True
@@ -264,6 +262,8 @@ def tflite_summary(model: str | os.PathLike | bytes) -> dict[str, Any]:
         counts[t["type"]] = counts.get(t["type"], 0) + 1
     # Integer-only: activations/weights 8-bit, biases (and shape/paddings constants) int32; nothing float.
     non_int = [t["name"] for t in tensors if t["type"] not in ("INT8", "UINT8", "INT32")]
+    int32_act = [t["name"] for t in tensors if t["type"] == "INT32" and not t["const_bytes"]]
     return {"operators": operators, "ops_total": len(operators), "tensor_types": counts,
-            "full_integer": not non_int, "non_integer_tensors": non_int[:20], "param_bytes": param_bytes,
+            "full_integer": not non_int, "non_integer_tensors": non_int[:20],
+            "int32_activations": int32_act[:20], "param_bytes": param_bytes,
             "input": io(sg.Inputs(0)), "output": io(sg.Outputs(0)), "bytes": len(buf)}

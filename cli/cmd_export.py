@@ -1,0 +1,99 @@
+"""``tasknet export``: a trained run -> robot.tflite + server.onnx, with the Edge TPU report and a parity table."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import click
+from tasknet_edge.cli.main import top
+
+
+def _fmt(v: Any, pct: bool = False) -> str:
+    if v is None:
+        return "-"
+    if pct:
+        return f"{100 * v:.2f}%"
+    return f"{v:.4f}" if isinstance(v, float) else str(v)
+
+
+def parity_table(rep: dict[str, Any]) -> list[str]:
+    """The figures that say whether the deployed pair behaves like the trained one."""
+    ag = rep["message_agreement"]
+    rows = [
+        ("robot model", f"{rep['robot_tflite']} ({rep['robot_tflite_bytes']:,} B, {rep['input_type']} input "
+                        f"scale {_fmt(rep['robot_input']['scale'])} zero point {rep['robot_input']['zero_point']})"),
+        ("message", f"{rep['message_bytes']} int8 bytes, output scale {_fmt(rep['robot_output']['scale'])} "
+                    f"zero point {rep['robot_output']['zero_point']}"),
+        ("server model", f"{rep['server_onnx']} ({rep['server_onnx_bytes']:,} B, int8 [N, {rep['message_bytes']}] "
+                         f"input; onnxruntime vs PyTorch max |diff| {rep['server_ort_vs_torch_max_abs_diff']:.2e})"),
+        ("bytes equal to PyTorch", f"{_fmt(ag['exact_fraction'], True)} of {ag['values']:,} values "
+                                   f"({_fmt(ag['samples_all_exact_fraction'], True)} of samples entirely)"),
+        ("within 1 step", _fmt(ag["within_1_step_fraction"], True)),
+        ("max difference", f"{ag['max_abs_steps']} step(s) of 1/128 (mean {ag['mean_abs_steps']:.3f})"),
+    ]
+    if rep.get("task") == "classification":
+        rows += [
+            ("accuracy, deployed int8", f"{_fmt(rep['int8_test_accuracy'])}  (robot.tflite -> bytes -> server.onnx, "
+                                        f"{rep['test_samples']} test samples)"),
+            ("accuracy, PyTorch", f"{_fmt(rep['float_test_accuracy'])}  (float robot, int8 message as in training)"),
+            ("same prediction", _fmt(rep["prediction_agreement"], True)),
+        ]
+    else:
+        rows += [("MSE, deployed int8", _fmt(rep.get("int8_test_mse"))), ("MSE, PyTorch", _fmt(rep.get("float_test_mse")))]
+    if rep.get("ops_on_edgetpu") is not None:
+        rows.append(("Edge TPU (emulated)", f"{rep['ops_on_edgetpu']}/{rep['ops_total']} ops mapped, "
+                                            f"verdict {rep['edgetpu_verdict']}; parameters {rep['param_bytes']:,} B "
+                                            f"({rep['on_chip_param_bytes']:,} on-chip, "
+                                            f"{rep['off_chip_param_bytes']:,} off-chip)"))
+    else:
+        rows.append(("operators", f"{rep['ops_total']} (parameters {rep['param_bytes']:,} B)"))
+    rows.append(("export time", f"{rep['export_seconds']:.1f} s"))
+    width = max(len(k) for k, _ in rows)
+    return [f"  {k:<{width}}  {v}" for k, v in rows]
+
+
+@top
+@click.command("export")
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--target", type=click.Choice(["edgetpu", "cpu"]), default="edgetpu", show_default=True,
+              help="edgetpu: full-integer int8 robot model checked against the Edge TPU rules; "
+                   "cpu: float32 robot model for a robot CPU.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Output directory (default RUN_DIR/export_<target>); replaced atomically.")
+@click.option("--input-type", type=click.Choice(["int8", "uint8"]), default=None,
+              help="Robot input tensor type for --target edgetpu (default int8; uint8 takes raw camera bytes).")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate on the first N test samples only.")
+@click.option("--budget-mib", type=float, default=None,
+              help="On-chip parameter budget for the Edge TPU check (default 6 MiB).")
+def export_cmd(run_dir: str, target: str, out_dir: str | None, input_type: str | None, limit: int | None,
+               budget_mib: float | None) -> None:
+    """Export the trained run RUN_DIR: robot.tflite, server.onnx, export.json, manifest.json.
+
+    Verifies the deployed pair on the test split (message bytes vs PyTorch, task accuracy through
+    int8 TFLite -> bytes -> ONNX) and, for --target edgetpu, prints the emulated Edge TPU compiler
+    report.  An op the Edge TPU cannot map is reported, not an error."""
+    from tasknet_edge.errors import UserError
+
+    if target == "cpu" and input_type is not None:
+        raise UserError("--input-type applies to --target edgetpu; --target cpu writes a float32 model")
+    t0 = time.perf_counter()
+
+    def progress(msg: str) -> None:
+        click.echo(f"[{time.perf_counter() - t0:6.1f} s] {msg}", err=True)
+
+    def log(text: str) -> None:
+        click.echo("--- Edge TPU compiler report (EMULATION, not edgetpu_compiler) ---")
+        click.echo(text.rstrip("\n"))
+        click.echo("--- end of emulated report ---")
+
+    from tasknet_edge.export.runs_export import export_run
+
+    rep = export_run(run_dir, target=target, out_dir=out_dir, input_type=input_type or "int8", limit=limit,
+                     budget_mib=budget_mib, log=log, progress=progress)
+    click.echo("Parity of the exported pair:")
+    for line in parity_table(rep):
+        click.echo(line)
+    if rep.get("edgetpu_check_missing"):
+        click.echo(f"note: {rep['edgetpu_check_missing']}")
+    click.echo(f"wrote {rep['out_dir']}")

@@ -1,0 +1,266 @@
+"""The export pipeline: int8 TFLite robot, int8-input ONNX server, parity, atomicity, bad input.
+
+onnx2tf takes 20-40 s per model on these machines, so the suite converts one tiny pair once per
+session (shared with test_robot_runtime.py through ``cached_tiny_export``) and one real MNIST run
+end to end; every other test reuses those files or stubs the conversion out.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from tasknet_edge.artifacts import sha256_file
+from tasknet_edge.errors import UserError
+
+
+def _has_edgetpu_check() -> bool:
+    try:
+        from tasknet_edge.export.edgetpu_check import check_model  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory):
+    from tasknet_edge.benchmarks.export_bench import cached_tiny_export
+
+    return cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+
+
+def test_robot_tflite_is_integer_only(tiny):
+    from tasknet_edge.export.tflite_export import tflite_summary
+
+    s = tflite_summary(tiny["out_dir"] / "robot.tflite")
+    assert s["full_integer"], s["non_integer_tensors"]
+    assert set(s["tensor_types"]) <= {"INT8", "INT32"} and not s["int32_activations"]  # int32: biases only
+    assert all(o["version"] <= 4 for o in s["operators"])  # compiler 16 parses op versions up to ~4
+    assert s["input"]["type"] == "INT8" and s["input"]["shape"] == [1, 28, 28, 1]
+    # images in [0, 1]: the natural input quantization (the calibration range is pinned to [0, 1])
+    assert s["input"]["scale"] == pytest.approx(1 / 255) and s["input"]["zero_point"] == -128
+    assert "TRANSPOSE" not in {o["op"] for o in s["operators"]}  # the NHWC flatten rewrite held
+
+
+def test_output_tensor_is_the_int8_message(tiny):
+    rep = tiny["report"]
+    out = rep["robot_output"]
+    assert out["type"] == "INT8" and out["shape"] == [1, 8]
+    assert out["scale"] == 1 / 128 and out["zero_point"] == 0
+
+
+def test_message_bytes_match_pytorch(tiny):
+    import torch
+
+    from tasknet_edge.codec import to_message
+    from tasknet_edge.runtime import RobotEncoder
+
+    x = tiny["data"]["test"][0][:64]
+    enc = RobotEncoder(tiny["out_dir"] / "robot.tflite")
+    got = np.stack([np.frombuffer(enc.encode(f), np.int8) for f in x])
+    with torch.no_grad():
+        ref = to_message(tiny["robot"](torch.from_numpy(x))).numpy()
+    d = np.abs(got.astype(int) - ref.astype(int))
+    assert np.mean(d == 0) >= 0.85 and np.mean(d <= 1) >= 0.95 and d.max() <= 4
+    ag = tiny["report"]["message_agreement"]
+    assert ag["exact_fraction"] >= 0.85 and ag["max_abs_steps"] <= 4 and ag["samples"] == 256
+
+
+def test_server_onnx_takes_int8_messages_with_any_batch(tiny):
+    import onnxruntime as ort
+    import torch
+
+    from tasknet_edge.runtime import ServerDecoder
+
+    sess = ort.InferenceSession(str(tiny["out_dir"] / "server.onnx"), providers=["CPUExecutionProvider"])
+    inp = sess.get_inputs()[0]
+    assert inp.type == "tensor(int8)" and inp.shape[1] == 8 and not isinstance(inp.shape[0], int)
+    q = np.random.default_rng(1).integers(-128, 128, size=(5, 8), dtype=np.int8)
+    with torch.no_grad():
+        ref = tiny["server"](torch.from_numpy(q)).numpy()
+    dec = ServerDecoder(tiny["out_dir"] / "server.onnx")
+    np.testing.assert_allclose(dec.decode_many(q), ref, atol=1e-4)
+    np.testing.assert_allclose(dec.decode(q[2].tobytes()), ref[2], atol=1e-4)
+    with pytest.raises(ValueError, match="expects 8"):
+        dec.decode(b"\x00" * 7)
+
+
+def test_deployed_pair_accuracy_is_reported(tiny):
+    rep = tiny["report"]
+    assert rep["task"] == "classification" and rep["test_samples"] == 256
+    assert rep["float_test_accuracy"] >= 0.9  # the synthetic task is easy; the pair learned it
+    assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.03
+    assert rep["prediction_agreement"] >= 0.97
+
+
+def test_export_json_and_manifest(tiny):
+    from tasknet_edge.export.pipeline import EXPORT_KEYS
+
+    out = tiny["out_dir"]
+    rep = json.loads((out / "export.json").read_text())
+    missing = [k for k in EXPORT_KEYS if k not in rep]
+    assert not missing
+    assert rep["robot_tflite_bytes"] == (out / "robot.tflite").stat().st_size
+    assert rep["export_seconds"] > 0 and rep["param_bytes"] > 0
+    man = json.loads((out / "manifest.json").read_text())
+    for name in ("robot.tflite", "server.onnx", "export.json"):
+        assert man["outputs"][name] == sha256_file(out / name)
+    assert man["config"]["target"] == "edgetpu" and man["inputs"]["robot_state_sha256"]
+    assert not list(out.parent.glob(".*.tmp"))
+
+
+@pytest.mark.skipif(not _has_edgetpu_check(), reason="export/edgetpu_check.py not importable yet")
+def test_edgetpu_check_is_in_the_report(tiny):
+    rep, out = tiny["report"], tiny["out_dir"]
+    check = rep["edgetpu_check"]
+    assert check["emulated"] is True and rep["edgetpu_verdict"] == check["verdict"]
+    assert rep["ops_total"] == check["ops_total"] and rep["ops_on_edgetpu"] == check["ops_on_edgetpu"]
+    assert rep["on_chip_param_bytes"] + rep["off_chip_param_bytes"] == rep["param_bytes"]
+    log = (out / "robot_edgetpu_check.log").read_text()
+    assert "EMULATION" in log and "Operator" in log
+    assert rep["ops_on_edgetpu"] == rep["ops_total"]  # the default codec is all Edge TPU-mappable ops
+
+
+def test_runtime_accepts_nchw_nhwc_hw_and_uint8_frames(tiny):
+    from tasknet_edge.runtime import RobotEncoder
+
+    enc = RobotEncoder(tiny["out_dir"] / "robot.tflite")
+    x = tiny["data"]["test"][0][3]  # (1, 28, 28) float in [0, 1]
+    ref = enc.encode(x)
+    assert len(ref) == enc.message_size == 8
+    assert enc.encode(np.transpose(x, (1, 2, 0))) == ref  # NHWC camera layout
+    assert enc.encode(x[None]) == ref and enc.encode(x[0]) == ref  # batch of one; plain (H, W)
+    u8 = np.rint(x * 255).astype(np.uint8)
+    assert enc.encode(u8) == enc.encode(u8.astype(np.float32) / 255)  # raw pixels mean the same image
+    with pytest.raises(ValueError, match="does not fit"):
+        enc.encode(np.zeros((3, 28, 28), np.float32))
+
+
+def _fake_conversion(src: Path):
+    """Stand-in for the 20-40 s conversion: copy a robot.tflite exported earlier."""
+
+    def fake(module, calib, out_path, **kwargs):
+        shutil.copyfile(src, out_path)
+        return Path(out_path)
+
+    return fake
+
+
+def test_failed_export_leaves_nothing_behind(tiny, tmp_path, monkeypatch):
+    import tasknet_edge.export.pipeline as pipeline
+    import tasknet_edge.export.tflite_export as tflite_export
+
+    monkeypatch.setattr(tflite_export, "torch_to_int8_tflite", _fake_conversion(tiny["out_dir"] / "robot.tflite"))
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated failure after robot.tflite and server.onnx were written")
+
+    monkeypatch.setattr(pipeline, "message_agreement", boom)
+    data = tiny["data"]
+    kw = dict(calib_x=data["train"][0][:32], test_x=data["test"][0][:16], test_y=data["test"][1][:16],
+              log=None)
+    out = tmp_path / "fresh"
+    with pytest.raises(RuntimeError, match="simulated"):
+        pipeline.export_pair(tiny["robot"], tiny["server"], out_dir=out, **kw)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    # a previous export in out_dir survives a failed re-export untouched
+    prev = tmp_path / "prev"
+    shutil.copytree(tiny["out_dir"], prev)
+    before = {p.name: sha256_file(p) for p in prev.iterdir()}
+    with pytest.raises(RuntimeError, match="simulated"):
+        pipeline.export_pair(tiny["robot"], tiny["server"], out_dir=prev, **kw)
+    assert {p.name: sha256_file(p) for p in prev.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["prev"]
+
+
+def test_bad_export_inputs_are_user_errors(tiny, tmp_path):
+    from tasknet_edge.export.pipeline import export_pair
+
+    data = tiny["data"]
+    kw = dict(calib_x=data["train"][0][:8], test_x=data["test"][0][:8], test_y=data["test"][1][:8], log=None)
+    r, s = tiny["robot"], tiny["server"]
+    with pytest.raises(UserError, match="unknown target 'gpu'; valid: cpu, edgetpu"):
+        export_pair(r, s, out_dir=tmp_path / "a", target="gpu", **kw)
+    with pytest.raises(UserError, match="unknown input type 'float16'"):
+        export_pair(r, s, out_dir=tmp_path / "a", input_type="float16", **kw)
+    with pytest.raises(UserError, match="differ in length"):
+        export_pair(r, s, out_dir=tmp_path / "a", **{**kw, "test_y": data["test"][1][:3]})
+    with pytest.raises(UserError, match="NaN"):
+        export_pair(r, s, out_dir=tmp_path / "a", **{**kw, "test_x": np.full((2, 1, 28, 28), np.nan, np.float32),
+                                                    "test_y": np.zeros(2, np.int64)})
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("someone's files")
+    with pytest.raises(UserError, match="not empty and holds no previous export"):
+        export_pair(r, s, out_dir=busy, **kw)
+    assert (busy / "notes.txt").read_text() == "someone's files"
+    assert not (tmp_path / "a").exists()
+
+
+def _cli(args: list[str]):
+    from tasknet_edge.cli.main import main
+
+    return CliRunner().invoke(main, args)
+
+
+def test_cli_rejects_unknown_target_and_non_run_dirs(tmp_path):
+    res = _cli(["export", str(tmp_path), "--target", "tpu"])
+    assert res.exit_code == 2 and "Invalid value for '--target'" in res.output
+    res = _cli(["export", str(tmp_path)])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert res.output.strip().startswith("error:") and len(res.output.strip().splitlines()) == 1
+    assert "not a trained run" in res.output
+    res = _cli(["export", str(tmp_path / "missing")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    res = _cli(["export", str(tmp_path), "--target", "cpu", "--input-type", "uint8"])
+    assert res.exit_code == 2 and "applies to --target edgetpu" in res.output
+    res = _cli(["export", str(tmp_path), "--limit", "0"])
+    assert res.exit_code == 2
+
+
+def test_help_is_fast_and_lists_export():
+    import subprocess
+    import sys
+    import time
+
+    t0 = time.perf_counter()
+    exe = Path(sys.executable).parent / "tasknet"
+    res = subprocess.run([str(exe), "export", "--help"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "--target [edgetpu|cpu]" in res.stdout
+    assert time.perf_counter() - t0 < 5  # no torch/TF at import time (about 0.3 s when the machine is idle)
+    mods = subprocess.run([sys.executable, "-c", "import sys, tasknet_edge.cli.cmd_export, "
+                           "tasknet_edge.export.pipeline, tasknet_edge.export.runs_export; "
+                           "print(sorted(m for m in ('torch', 'tensorflow', 'onnx', 'onnxruntime') if m in sys.modules))"],
+                          capture_output=True, text=True, timeout=60)
+    assert mods.stdout.strip() == "[]", mods.stderr
+
+
+@pytest.mark.slow
+def test_export_a_trained_mnist_run_end_to_end(mnist_home, tmp_path, monkeypatch):
+    """tasknet train (tiny) -> tasknet export: real MNIST digits, real calibration, deployed parity."""
+    from tasknet_edge.training import TrainOptions, sweep
+
+    sweep("mnist", ["tasknet"], [8], [0.01], tmp_path / "sweep", opts=TrainOptions(epochs=1, limit=1500,
+          test_limit=300, progress=False), home=mnist_home, log=lambda *_: None)
+    run = tmp_path / "sweep" / "tasknet_z8_lam0.01"
+    res = _cli(["export", str(run), "--limit", "200", "--input-type", "uint8", "--budget-mib", "4"])
+    assert res.exit_code == 0, res.output
+    out = run / "export_edgetpu"
+    rep = json.loads((out / "export.json").read_text())
+    assert {"robot.tflite", "server.onnx", "export.json", "manifest.json"} <= {p.name for p in out.iterdir()}
+    assert rep["input_type"] == "uint8" and rep["robot_input"]["type"] == "UINT8"
+    assert rep["robot_input"]["scale"] == pytest.approx(1 / 255) and rep["robot_input"]["zero_point"] == 0
+    ag = rep["message_agreement"]  # a briefly trained codec: few saturated values, so fewer exact bytes
+    assert rep["test_samples"] == 200 and ag["exact_fraction"] >= 0.6 and ag["within_1_step_fraction"] >= 0.95
+    assert ag["max_abs_steps"] <= 4
+    assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["config"]["recipe"] == "mnist" and man["config"]["on_chip_budget_bytes"] == 4 * 2**20
+    assert "Parity of the exported pair" in res.output and "bytes equal to PyTorch" in res.output
+    if _has_edgetpu_check():
+        assert "EMULATION" in res.output and (out / "robot_edgetpu_check.log").is_file()
