@@ -13,6 +13,7 @@ are; a float model's output is rounded onto the same grid.
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any
 
 import numpy as np
@@ -56,16 +57,23 @@ class RobotEncoder:
     give it, with or without a leading batch of 1; float frames are in [0, 1], uint8 frames are raw
     pixels (0..255).  Quantization to the model's input type happens here, with the model's own
     input scale and zero point, so callers never see it.
+
+    The CPU kernels are TFLite's built-in ones, without the default XNNPACK delegate: XNNPACK's
+    int8 kernels in ai-edge-litert 2.3 round a few values differently from tflite-runtime 2.14,
+    and a message should not depend on which interpreter encoded it.  ``xnnpack=True`` trades
+    that for speed.  (An Edge TPU computes its own int8 arithmetic; its bytes may differ by a step.)
     """
 
-    def __init__(self, model_path: str | os.PathLike, *, edgetpu: bool = False, num_threads: int | None = 1):
+    def __init__(self, model_path: str | os.PathLike, *, edgetpu: bool = False, num_threads: int | None = 1,
+                 xnnpack: bool = False):
         mod = _interpreter_module()
         kwargs: dict[str, Any] = {"model_path": os.fspath(model_path)}
         if num_threads is not None:
             kwargs["num_threads"] = num_threads
+        resolver = getattr(mod, "OpResolverType", None)
+        if not xnnpack and resolver is not None:
+            kwargs["experimental_op_resolver_type"] = resolver.BUILTIN_WITHOUT_DEFAULT_DELEGATES
         if edgetpu:  # a compiled *_edgetpu.tflite needs the Edge TPU delegate from libedgetpu
-            import sys
-
             lib = EDGETPU_LIBRARY.get(sys.platform, "libedgetpu.so.1")
             kwargs["experimental_delegates"] = [mod.load_delegate(lib)]
         self.interpreter = mod.Interpreter(**kwargs)
