@@ -36,6 +36,19 @@ def _umask() -> int:
 _UMASK = _umask()
 
 
+def check_output_dir(path: str | os.PathLike) -> Path:
+    """Fail early, creating nothing, when ``path`` cannot become a writable directory."""
+    p = Path(path).absolute()
+    probe = p
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise UserError(f"output directory {str(path)!r} is not writable: {str(probe)!r} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise UserError(f"output directory {str(path)!r} is not writable: no write permission on {str(probe)!r}")
+    return p
+
+
 def ensure_writable_dir(path: str | os.PathLike) -> Path:
     """Create ``path`` if needed and prove we can write there (a clear error instead of a traceback later)."""
     p = Path(path)

@@ -31,6 +31,7 @@ from torch import nn
 
 from .artifacts import (
     atomic_path,
+    check_output_dir,
     ensure_writable_dir,
     load_checkpoint,
     manifest,
@@ -424,33 +425,41 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     for s in scheme_objs:  # validate every lambda/scheme pair before anything is written
         for lam in lams:
             effective_lam(s, lam)
-    out = ensure_writable_dir(out)
+    out = Path(out)
+    check_output_dir(out)
     plan: list[tuple[Scheme, float, int | None]] = []
     for s in scheme_objs:
         lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
         for lam in lam_set:
             for z in ([None] if not s.trains_codec else zs):
                 plan.append((s, lam, z))
-    results: list[dict[str, Any]] = []
-    ctx: TrainingContext | None = None
+    finished: dict[int, dict[str, Any]] = {}
+    for i, (s, lam, z) in enumerate(plan):
+        run_dir = out / point_name(s.name, z, lam, cut)
+        if (run_dir / "metrics.json").exists() and not force:
+            old = read_json(run_dir / "manifest.json", "run manifest") if (run_dir / "manifest.json").exists() \
+                else {}
+            if old.get("config") != _point_config(recipe.name, s.name, z, lam, cut, opts):
+                raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
+                                f"another --out")
+            finished[i] = read_json(run_dir / "metrics.json", "run metrics")
     native = getattr(recipe, "train_point", None)
+    # Everything that can fail on bad input (data, task model, cut) fails here, before anything is written.
+    ctx = None
+    if native is None and len(finished) < len(plan):
+        ctx = build_context(recipe.name, cut=cut, opts=opts, home=home, log=log)
+    ensure_writable_dir(out)
+    results: list[dict[str, Any]] = []
     t_sweep = time.time()
-    for i, (s, lam, z) in enumerate(plan, 1):
+    for i, (s, lam, z) in enumerate(plan):
         name = point_name(s.name, z, lam, cut)
         run_dir = out / name
         cfg = _point_config(recipe.name, s.name, z, lam, cut, opts)
-        metrics_path = run_dir / "metrics.json"
-        if metrics_path.exists() and not force:
-            old = read_json(run_dir / "manifest.json", "run manifest") if (run_dir / "manifest.json").exists() \
-                else {}
-            if old.get("config") == cfg:
-                m = read_json(metrics_path, "run metrics")
-                log(f"[{i}/{len(plan)}] {name}: done already, skipped")
-                results.append(m)
-                continue
-            raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
-                            f"another --out")
-        log(f"[{i}/{len(plan)}] {name}")
+        if i in finished:
+            log(f"[{i + 1}/{len(plan)}] {name}: done already, skipped")
+            results.append(finished[i])
+            continue
+        log(f"[{i + 1}/{len(plan)}] {name}")
         run_dir.mkdir(parents=True, exist_ok=True)
         if native is not None:  # recipes solved without a task network (the linear case)
             t0 = time.time()
@@ -458,21 +467,17 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
             m.setdefault("train_seconds", time.time() - t0)
             write_json(run_dir / "manifest.json", manifest(cfg))
         else:
-            if ctx is None:
-                ctx = build_context(recipe.name, cut=cut, opts=opts, home=home, log=log)
+            assert ctx is not None
             floor = None
             if s.uses_task and z is not None and recipe.task == "classification":
-                prev = [r["test_accuracy"] for r in results
-                        if r["scheme"] == s.name and r["lam"] == lam and r.get("z") is not None and r["z"] < z
-                        and r.get("test_accuracy") is not None]
                 prev_valid = [r["attempts"][r.get("chosen_attempt", 0)]["valid"].get("accuracy") for r in results
                               if r["scheme"] == s.name and r["lam"] == lam and r.get("z") is not None
                               and r["z"] < z and r.get("attempts")]
-                floor = max(prev_valid) if prev_valid else (max(prev) if prev else None)
+                floor = max(prev_valid) if prev_valid else None
             write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
                                                                   ctx.data.source, "task_model": ctx.task_sha256}))
             m = train_point(ctx, s.name, z, lam, run_dir, opts, floor_accuracy=floor, log=log)
-        write_json(metrics_path, m)
+        write_json(run_dir / "metrics.json", m)
         results.append(m)
         acc = m.get("test_accuracy")
         metric = f"accuracy {acc:.4f}" if acc is not None else f"task loss {m['task_loss']:.3g}"

@@ -6,6 +6,11 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
+
+# Small test models gain nothing from two threads, and on a shared 2-core machine OpenMP spinning
+# between threads makes them many times slower.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
