@@ -17,14 +17,24 @@ def _fmt(v: Any, pct: bool = False) -> str:
     return f"{v:.4f}" if isinstance(v, float) else str(v)
 
 
+def _quant(t: dict[str, Any]) -> str:
+    """'int8, scale 1/255, zero point -128' (the reciprocal form when the scale is 1/n)."""
+    if t.get("scale") is None:
+        return f"{t['type'].lower()}, not quantized"
+    inv = 1.0 / t["scale"]
+    scale = f"1/{round(inv)}" if abs(inv - round(inv)) < 1e-3 * inv else f"{t['scale']:.6g}"
+    return f"{t['type'].lower()}, scale {scale}, zero point {t['zero_point']}"
+
+
 def parity_table(rep: dict[str, Any]) -> list[str]:
     """The figures that say whether the deployed pair behaves like the trained one."""
     ag = rep["message_agreement"]
     rows = [
-        ("robot model", f"{rep['robot_tflite']} ({rep['robot_tflite_bytes']:,} B, {rep['input_type']} input "
-                        f"scale {_fmt(rep['robot_input']['scale'])} zero point {rep['robot_input']['zero_point']})"),
-        ("message", f"{rep['message_bytes']} int8 bytes, output scale {_fmt(rep['robot_output']['scale'])} "
-                    f"zero point {rep['robot_output']['zero_point']}"),
+        ("robot model", f"{rep['robot_tflite']} ({rep['robot_tflite_bytes']:,} B)"),
+        ("robot input", _quant(rep["robot_input"]) + f", shape {rep['robot_input']['shape']}"),
+        ("robot output", _quant(rep["robot_output"]) + (f" = the message ({rep['message_bytes']} bytes)"
+                         if rep["robot_output"].get("scale") else
+                         f" -> rounded to the int8 message ({rep['message_bytes']} bytes)")),
         ("server model", f"{rep['server_onnx']} ({rep['server_onnx_bytes']:,} B, int8 [N, {rep['message_bytes']}] "
                          f"input; onnxruntime vs PyTorch max |diff| {rep['server_ort_vs_torch_max_abs_diff']:.2e})"),
         ("bytes equal to PyTorch", f"{_fmt(ag['exact_fraction'], True)} of {ag['values']:,} values "
@@ -34,13 +44,13 @@ def parity_table(rep: dict[str, Any]) -> list[str]:
     ]
     if rep.get("task") == "classification":
         rows += [
-            ("accuracy, deployed int8", f"{_fmt(rep['int8_test_accuracy'])}  (robot.tflite -> bytes -> server.onnx, "
+            ("accuracy, deployed", f"{_fmt(rep['int8_test_accuracy'])}  (robot.tflite -> bytes -> server.onnx, "
                                         f"{rep['test_samples']} test samples)"),
             ("accuracy, PyTorch", f"{_fmt(rep['float_test_accuracy'])}  (float robot, int8 message as in training)"),
             ("same prediction", _fmt(rep["prediction_agreement"], True)),
         ]
     else:
-        rows += [("MSE, deployed int8", _fmt(rep.get("int8_test_mse"))), ("MSE, PyTorch", _fmt(rep.get("float_test_mse")))]
+        rows += [("MSE, deployed", _fmt(rep.get("int8_test_mse"))), ("MSE, PyTorch", _fmt(rep.get("float_test_mse")))]
     if rep.get("ops_on_edgetpu") is not None:
         rows.append(("Edge TPU (emulated)", f"{rep['ops_on_edgetpu']}/{rep['ops_total']} ops mapped, "
                                             f"verdict {rep['edgetpu_verdict']}; parameters {rep['param_bytes']:,} B "

@@ -164,6 +164,8 @@ def _task_metrics(out_int8: np.ndarray, out_float: np.ndarray, y: np.ndarray) ->
         p8, pf = out_int8.argmax(axis=1), out_float.argmax(axis=1)
         return {"task": "classification", "int8_test_accuracy": float(np.mean(p8 == y)),
                 "float_test_accuracy": float(np.mean(pf == y)), "prediction_agreement": float(np.mean(p8 == pf))}
+    if y.size != out_int8.size:
+        raise UserError(f"test targets have {y.size} values, the server outputs {out_int8.size}")
     yy = y.reshape(out_int8.shape).astype(np.float32)
     return {"task": "regression", "int8_test_accuracy": None, "float_test_accuracy": None,
             "int8_test_mse": float(np.mean((out_int8 - yy) ** 2)), "float_test_mse": float(np.mean((out_float - yy) ** 2)),
@@ -216,7 +218,10 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         raise UserError(f"calibration inputs {calib.shape[1:]} and test inputs {tx.shape[1:]} differ in shape")
     robot, server = robot.eval(), server.eval()
     with torch.no_grad():
-        z = int(robot(torch.from_numpy(tx[:1])).reshape(1, -1).shape[1])
+        probe = robot(torch.from_numpy(tx[:1]))
+    if probe.ndim != 2:  # a 4-D output would come back from onnx2tf in NHWC order: other bytes
+        raise UserError(f"the robot side must output z as [N, Z], got shape {tuple(probe.shape)}")
+    z = int(probe.shape[1])
     budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_BUDGET_MIB * 2**20)
     say = progress or (lambda s: None)
     steps: dict[str, float] = {}

@@ -264,3 +264,14 @@ def test_export_a_trained_mnist_run_end_to_end(mnist_home, tmp_path, monkeypatch
     assert "Parity of the exported pair" in res.output and "bytes equal to PyTorch" in res.output
     if _has_edgetpu_check():
         assert "EMULATION" in res.output and (out / "robot_edgetpu_check.log").is_file()
+
+    # --target cpu: a float32 robot model, no Edge TPU rules; its rounded output is PyTorch's message
+    res = _cli(["export", str(run), "--target", "cpu", "--limit", "100"])
+    assert res.exit_code == 0, res.output
+    cpu = run / "export_cpu"
+    rep = json.loads((cpu / "export.json").read_text())
+    assert rep["input_type"] == "float" and rep["robot_input"]["type"] == "FLOAT32"
+    assert rep["edgetpu_check"] is None and rep["ops_on_edgetpu"] is None and rep["ops_total"] > 0
+    assert not (cpu / "robot_edgetpu_check.log").exists() and "EMULATION" not in res.output
+    assert rep["message_agreement"]["exact_fraction"] >= 0.99 and rep["message_agreement"]["max_abs_steps"] <= 1
+    assert (out / "export.json").is_file()  # the edgetpu export beside it is untouched
