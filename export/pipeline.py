@@ -27,6 +27,7 @@ import numpy as np
 
 from tasknet_edge.artifacts import (
     atomic_dir,
+    ensure_writable_dir,
     manifest,
     sha256_bytes,
     sha256_file,
@@ -120,6 +121,7 @@ def _check_out_dir(out_dir: Path) -> None:
         if entries and "export.json" not in entries:
             raise UserError(f"output directory {str(out_dir)!r} is not empty and holds no previous export; "
                             f"choose a new --out")
+    ensure_writable_dir(out_dir.parent)  # the staging directory is created beside out_dir
 
 
 def _as_batch(name: str, x: Any) -> np.ndarray:
@@ -209,7 +211,6 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
     if target == "edgetpu" and input_type not in EDGETPU_INPUT_TYPES:
         raise choices("input type", input_type, EDGETPU_INPUT_TYPES)
     out_dir = Path(out_dir)
-    _check_out_dir(out_dir)
     calib, tx = _as_batch("calibration data", calib_x), _as_batch("test inputs", test_x)
     ty = np.asarray(test_y)
     if len(ty) != len(tx):
@@ -222,6 +223,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
     if probe.ndim != 2:  # a 4-D output would come back from onnx2tf in NHWC order: other bytes
         raise UserError(f"the robot side must output z as [N, Z], got shape {tuple(probe.shape)}")
     z = int(probe.shape[1])
+    _check_out_dir(out_dir)
     budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_BUDGET_MIB * 2**20)
     say = progress or (lambda s: None)
     steps: dict[str, float] = {}
