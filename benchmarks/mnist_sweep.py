@@ -1,0 +1,73 @@
+"""The MNIST targets of the training core, measured on the real data:
+
+- ``tasknet`` (lambda = 0.01) at Z = 3 with int8 messages within 1.0 point of the uncompressed accuracy,
+  and ``task-agnostic`` at Z = 32 falling short of that (the paper's 10x);
+- the full sweep, Z in {1,2,3,4,8,16,32} x four schemes (+ the uncompressed reference), in <= 30 minutes;
+- peak memory under 4 GiB;
+- no collapsed point: ``tasknet`` never drops by more than 0.5 points as Z grows, and Z = 1 reaches >= 95%.
+
+    python -m tasknet_edge.benchmarks.mnist_sweep --out runs/mnist-sweep
+
+Resumable like any sweep (finished points are skipped; the time then counts only the new ones).
+Needs the stored task net: ``tasknet pretrain mnist``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+SCHEMES = ["tasknet", "task-aware", "task-agnostic", "end-to-end", "uncompressed"]
+ZS = [1, 2, 3, 4, 8, 16, 32]
+
+
+def check_targets(results: list[dict], sweep_seconds: float, peak_mib: float) -> list[tuple[str, bool, str]]:
+    by = {(r["scheme"], r.get("z")): r for r in results}
+    unc = by[("uncompressed", None)]["test_accuracy"]
+    checks = []
+    t3 = by[("tasknet", 3)]["test_accuracy"]
+    checks.append(("tasknet Z=3 within 1.0 pt of uncompressed", unc - t3 <= 0.010,
+                   f"{100 * t3:.2f}% vs {100 * unc:.2f}% ({100 * (unc - t3):+.2f} pt)"))
+    a32 = by[("task-agnostic", 32)]["test_accuracy"]
+    checks.append(("task-agnostic Z=32 falls short of that", unc - a32 > 0.010,
+                   f"{100 * a32:.2f}% ({100 * (unc - a32):+.2f} pt below uncompressed)"))
+    tn = [by[("tasknet", z)]["test_accuracy"] for z in ZS]
+    worst = max((max(tn[:i]) - tn[i] for i in range(1, len(tn))), default=0.0)
+    checks.append(("tasknet never drops > 0.5 pt as Z grows", worst <= 0.005, f"largest drop {100 * worst:.2f} pt"))
+    checks.append(("tasknet Z=1 (one byte) >= 95%", tn[0] >= 0.95, f"{100 * tn[0]:.2f}%"))
+    checks.append(("full sweep <= 30 min", sweep_seconds <= 1800, f"{sweep_seconds / 60:.1f} min"))
+    checks.append(("peak memory < 4 GiB", peak_mib < 4096, f"{peak_mib:.0f} MiB"))
+    return checks
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="runs/mnist-sweep")
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--lam", type=float, default=0.01)
+    args = ap.parse_args(argv)
+
+    from tasknet_edge.report import table
+    from tasknet_edge.training import TrainOptions, peak_rss_mib, sweep
+
+    t0 = time.time()
+    results = sweep("mnist", SCHEMES, ZS, [args.lam], args.out, opts=TrainOptions(epochs=args.epochs, progress=False))
+    seconds = time.time() - t0
+    peak = peak_rss_mib()
+    print(table(results))
+    checks = check_targets(results, seconds, peak)
+    print("\nMNIST targets (int8 messages, test split):")
+    for name, ok, detail in checks:
+        print(f"  [{'PASS' if ok else 'FAIL'}] {name}: {detail}")
+    recovered = [(r["scheme"], r["z"], r.get("restart_reasons")) for r in results if r.get("restarts")]
+    print(f"  restarted points: {recovered or 'none'}")
+    Path(args.out, "targets.json").write_text(json.dumps(
+        {"sweep_seconds": seconds, "peak_rss_mib": peak, "restarted": recovered,
+         "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]}, indent=2))
+    return 0 if all(ok for _, ok, _ in checks) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
