@@ -115,6 +115,13 @@ def main(argv: list[str] | None = None) -> None:
                     "train_seconds": train_seconds}, tmp)
         tmp.replace(ckpt_path)
     if history:
+        model.eval()
+        with torch.no_grad():
+            pred = torch.cat([model(xt[i:i + 256]).argmax(1) for i in range(0, len(xt), 256)])
+        conf = torch.zeros(RECIPE.num_classes, RECIPE.num_classes, dtype=torch.int64)
+        conf.index_put_((yt, pred), torch.ones_like(yt), accumulate=True)
+        log("test confusion (rows: true, cols: predicted): " + "; ".join(
+            f"{name}: {conf[i].tolist()}" for i, name in enumerate(RECIPE.classes)))
         log(f"done: test accuracy {history[-1]['test_accuracy']:.4f} after {epochs} epochs, "
             f"{train_seconds / 60:.1f} min of training")
         (args.out / "history.json").write_text(json.dumps(history, indent=2) + "\n")

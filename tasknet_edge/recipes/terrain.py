@@ -81,7 +81,7 @@ class TerrainRecipe(Recipe):
     input_shape = (3, 64, 64)
     codec_kwargs = {"channels": (32, 64, 64), "hidden": 256, "out_activation": "sigmoid"}
     # Keys of tasknet_edge.task_models.fit_classifier (AdamW, one-cycle cosine schedule).
-    pretrain_kwargs = {"epochs": 10, "lr": 3e-3, "batch_size": 64, "weight_decay": 0.05, "label_smoothing": 0.1,
+    pretrain_kwargs = {"epochs": 16, "lr": 3e-3, "batch_size": 64, "weight_decay": 0.05, "label_smoothing": 0.1,
                        "augment": "fliprot"}
     min_task_accuracy = 0.90
     classes = CLASSES
