@@ -39,6 +39,9 @@ CLASSES: tuple[str, ...] = ("other", "crater", "dark dune", "slope streak", "bri
 # Seed ranges of the recipe's splits: disjoint by construction (each split is far below 10^7).
 SPLIT_SEEDS = {"train": 0, "valid": 10_000_000, "test": 20_000_000}
 
+Arr = np.ndarray
+Rng = np.random.Generator
+
 
 def config(size: int = 64) -> dict:
     """What determines the generated pixels (hashed into cache keys and manifests)."""
@@ -126,7 +129,8 @@ def _rotated(x: np.ndarray, y: np.ndarray, cx: float, cy: float, ang: float) -> 
     return dx * c + dy * s, -dx * s + dy * c
 
 
-def _powerlaw(rng: np.random.Generator, rmin: float, rmax: float, n: int | None = None, slope: float = 2.0):
+def _powerlaw(rng: np.random.Generator, rmin: float, rmax: float, n: int | None = None,
+              slope: float = 2.0) -> np.ndarray:
     """Radii with a cumulative size-frequency distribution N(>R) ~ R^-slope on [rmin, rmax]."""
     u = rng.random(n)
     a, b = rmin ** -slope, rmax ** -slope
@@ -136,7 +140,8 @@ def _powerlaw(rng: np.random.Generator, rmin: float, rmax: float, n: int | None 
 # --------------------------------------------------------------------------- landforms
 
 
-def _crater(x, y, cx, cy, radius, fresh, rng, floor=0.0):
+def _crater(x: Arr, y: Arr, cx: float, cy: float, radius: float, fresh: float, rng: Rng,
+            floor: float = 0.0) -> tuple[Arr, Arr]:
     """Height of a simple crater (units of image width): bowl, raised rim, ejecta blanket.
 
     depth/diameter ~ 0.2 and rim height ~ 0.04 D when fresh (``fresh`` = 1); old craters are
@@ -158,7 +163,8 @@ def _crater(x, y, cx, cy, radius, fresh, rng, floor=0.0):
     return np.where(rho < 1.0, inside, outside), rho
 
 
-def _background_craters(rng, x, y, size, h, mean_count: float, rmax: float = 0.05):
+def _background_craters(rng: Rng, x: Arr, y: Arr, size: int, h: Arr, mean_count: float,
+                        rmax: float = 0.05) -> None:
     """Small superposed craters, on every class (a nuisance that also makes 'other' non-empty)."""
     for _ in range(rng.poisson(mean_count)):
         r = float(_powerlaw(rng, 1.6 / size, rmax))
@@ -173,7 +179,7 @@ def _ridge_profile(phase: np.ndarray, q: float) -> np.ndarray:
     return np.where(p < q, p / q, (1.0 - p) / (1.0 - q))
 
 
-def _dunes(rng, x, y, size, bright: bool):
+def _dunes(rng: Rng, x: Arr, y: Arr, size: int, bright: bool) -> tuple[Arr, Arr]:
     """Wind-aligned dunes: sinuous transverse ridges, or a field of barchans.  Returns (h, sand mask)."""
     wind = rng.uniform(0, 2 * np.pi)
     s, t = _rotated(x, y, 0.0, 0.0, wind)
@@ -210,7 +216,7 @@ def _dunes(rng, x, y, size, bright: bool):
     return h, mask
 
 
-def _slope_streaks(rng, x, y, size):
+def _slope_streaks(rng: Rng, x: Arr, y: Arr, size: int) -> tuple[Arr, Arr]:
     """Dark, downslope-elongated fans on a dust-mantled slope.  Returns (tilt height, darkening in [0,1])."""
     down = rng.uniform(0, 2 * np.pi)
     grade = rng.uniform(0.25, 0.7)
@@ -232,7 +238,7 @@ def _slope_streaks(rng, x, y, size):
     return tilt, dark
 
 
-def _swiss_cheese(rng, x, y, size):
+def _swiss_cheese(rng: Rng, x: Arr, y: Arr, size: int) -> tuple[Arr, Arr]:
     """Flat-floored, steep-walled pits in a CO2 ice slab.  Returns (height, pit-floor mask)."""
     field = np.full_like(x, -1.0)
     n = rng.integers(4, 22)
@@ -255,7 +261,7 @@ def _swiss_cheese(rng, x, y, size):
     return -depth * pit, pit
 
 
-def _spider(rng, x, y, size):
+def _spider(rng: Rng, x: Arr, y: Arr, size: int) -> tuple[Arr, Arr]:
     """Araneiform terrain: radial, branching troughs from a centre.  Returns (trough density, broad fans)."""
     cx, cy = rng.normal(0, 0.08, 2)
     pts_x, pts_y, pts_w = [], [], []
@@ -264,7 +270,7 @@ def _spider(rng, x, y, size):
     reach = rng.uniform(0.2, 0.45)
     curl = rng.uniform(0.02, 0.12)
 
-    def arm(x0, y0, ang, length, weight, depth):
+    def arm(x0: float, y0: float, ang: float, length: float, weight: float, depth: int) -> None:
         n = max(int(length / step), 2)
         angs = ang + np.cumsum(rng.normal(0, curl, n))
         xs = x0 + np.cumsum(np.cos(angs)) * step
@@ -295,7 +301,7 @@ def _spider(rng, x, y, size):
     return np.maximum(troughs, centre), fans
 
 
-def _ejecta_rays(rng, x, y, cx, cy, radius):
+def _ejecta_rays(rng: Rng, x: Arr, y: Arr, cx: float, cy: float, radius: float) -> Arr:
     """Albedo of a fresh impact's ejecta: continuous blanket plus radial rays.  In [0, 1]."""
     r = np.sqrt((x - cx) ** 2 + (y - cy) ** 2)
     th = np.arctan2(y - cy, x - cx)
