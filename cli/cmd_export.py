@@ -42,6 +42,11 @@ def parity_table(rep: dict[str, Any]) -> list[str]:
         ("within 1 step", _fmt(ag["within_1_step_fraction"], True)),
         ("max difference", f"{ag['max_abs_steps']} step(s) of 1/128 (mean {ag['mean_abs_steps']:.3f})"),
     ]
+    bound = (rep.get("tanh_input") or {}).get("grid_only_agreement")
+    if bound and rep.get("target") == "edgetpu":
+        rows.append(("TANH input grid alone", f"{_fmt(bound['exact_fraction'], True)} exact at best "
+                     f"(int8 input scale {rep['tanh_input']['tanh_input_clamp']:g}/128; the rest is int8 "
+                     f"rounding upstream)"))
     if rep.get("task") == "classification":
         rows += [
             ("accuracy, deployed", f"{_fmt(rep['int8_test_accuracy'])}  (robot.tflite -> bytes -> server.onnx, "

@@ -53,19 +53,32 @@ EXPORT_KEYS = ("target", "input_type", "robot_tflite", "robot_tflite_bytes", "se
                "export_seconds")
 
 
-# tanh(clamp(u, -C, C)) sends the same bytes as tanh(u) for any C >= atanh(127.5/128) = 3.118 (both round
-# to +-127/-128), and confines the int8 TANH input to [-C, C]: about 4x finer steps than an unclamped
-# pre-tanh range of +-13, which is what makes the exported bytes match PyTorch's.
-PRE_TANH_CLAMP = 3.25
+# The int8 TANH that ends the robot model sees its input on one uniform int8 grid.  Clamping the pre-tanh
+# value u to [-C, C*127/128] makes that grid exactly C/128 per level (zero point 0) instead of the
+# calibrated range (|u| up to ~13 in an untrained codec).  Near u = 0 one input level is C message
+# steps, so no int8 TANH can reproduce every byte there; C = 3.15 is the smallest clamp that changes no
+# byte in float arithmetic (128 * tanh(3.15 * 127/128) still rounds to 127).  Measured on an MNIST codec,
+# a data-chosen C (2.5) gained only 2 points of exact bytes, so the byte-preserving clamp is the default.
+KEEP_BYTES_CLAMP = 3.15
 
 
-def robot_for_export(robot: nn.Module, check_x: np.ndarray) -> tuple[nn.Module, list[str]]:
-    """An export-friendly equivalent of a :class:`RobotSide`: same message bytes, better int8 graph.
+def _simulated_messages(u: np.ndarray, clamp: float | None) -> np.ndarray:
+    """The message an int8 TANH with input grid clamp/128 would send, with no other int8 error."""
+    if clamp is not None:
+        step = clamp / 128.0
+        u = np.clip(np.rint(u / step), -128, 127) * step
+    return np.clip(np.rint(np.tanh(u) * 128.0), -128, 127)
 
-    Two rewrites, each kept only if the messages on ``check_x`` stay byte-identical:
-    the flatten before the encoder's MLP happens in NHWC order with permuted weights, so onnx2tf
-    emits no TRANSPOSE (which the Edge TPU restricts); and the pre-tanh value is clamped (see
-    ``PRE_TANH_CLAMP``).  Any other module is exported as it is.
+
+def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
+                     pre_tanh_clamp: float | None = None) -> tuple[nn.Module, dict[str, Any]]:
+    """An export-friendly form of a :class:`RobotSide` whose int8 model sends (nearly) PyTorch's bytes.
+
+    Two rewrites.  The flatten before the encoder's MLP happens in NHWC order with permuted weights,
+    so onnx2tf emits no TRANSPOSE (which the Edge TPU restricts); it is kept only if the float
+    messages on ``check_x`` stay the same.  The pre-tanh value is clamped to [-C, C*127/128] (see
+    ``KEEP_BYTES_CLAMP``; ``pre_tanh_clamp`` overrides C).  Any other module is exported as it is.
+    Returns the module and a description for export.json.
     """
     import torch
     from torch import nn
@@ -73,7 +86,7 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray) -> tuple[nn.Module, 
     from tasknet_edge.codec import Encoder, RobotSide
 
     if not (isinstance(robot, RobotSide) and isinstance(robot.encoder, Encoder)):
-        return robot, []
+        return robot, {"rewrites": [], "tanh_input_clamp": None}
     enc = robot.encoder
     fc = list(enc.fc)
     c, h, w = enc.conv_shape
@@ -81,10 +94,11 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray) -> tuple[nn.Module, 
             and fc[1].in_features == c * h * w)
 
     class _ExportRobot(nn.Module):
-        def __init__(self) -> None:
+        def __init__(self, use_nhwc: bool, clamp: float | None) -> None:
             super().__init__()
-            self.prefix, self.convs, self.mean = robot.prefix, enc.convs, enc.mean
-            if nhwc:
+            self.prefix, self.convs, self.mean, self.use_nhwc, self.clamp = robot.prefix, enc.convs, enc.mean, \
+                use_nhwc, clamp
+            if use_nhwc:
                 lin = fc[1]
                 self.lin = nn.Linear(lin.in_features, lin.out_features, bias=lin.bias is not None)
                 with torch.no_grad():
@@ -95,21 +109,42 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray) -> tuple[nn.Module, 
             else:
                 self.fc = enc.fc
 
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
+        def pre_tanh(self, x: torch.Tensor) -> torch.Tensor:
             f = self.convs(self.prefix(x))
-            if nhwc:
-                hid = self.rest(self.lin(f.permute(0, 2, 3, 1).reshape(f.shape[0], -1)))
-            else:
-                hid = self.fc(f)
-            return torch.tanh(torch.clamp(self.mean(hid), -PRE_TANH_CLAMP, PRE_TANH_CLAMP))
+            if self.use_nhwc:
+                return self.mean(self.rest(self.lin(f.permute(0, 2, 3, 1).reshape(f.shape[0], -1))))
+            return self.mean(self.fc(f))
 
-    wrapped = _ExportRobot().eval()
-    if not np.array_equal(_torch_messages(wrapped, check_x), _torch_messages(robot, check_x)):
-        return robot, []  # a custom encoder this rewrite does not understand: export it unchanged
-    notes = [f"pre-tanh clamp to +-{PRE_TANH_CLAMP} (same message bytes, finer int8 TANH input)"]
-    if nhwc:
-        notes.insert(0, "encoder flatten in NHWC order with permuted weights (no TRANSPOSE op)")
-    return wrapped, notes
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            u = self.pre_tanh(x)
+            if self.clamp is not None:
+                u = torch.clamp(u, -self.clamp, self.clamp * 127.0 / 128.0)
+            return torch.tanh(u)
+
+    ref = _torch_messages(robot, check_x).astype(int)
+
+    def same(m: nn.Module) -> bool:  # a permuted sum may round differently at a .5 boundary, nothing more
+        d = np.abs(_torch_messages(m, check_x).astype(int) - ref)
+        return bool(d.max() <= 1 and np.mean(d == 0) >= 0.999)
+
+    nhwc = nhwc and same(_ExportRobot(True, None).eval())
+    probe = _ExportRobot(nhwc, None).eval()
+    if not same(probe):
+        return robot, {"rewrites": [], "tanh_input_clamp": None}  # not the structure this rewrite assumes
+    with torch.no_grad():
+        u = probe.pre_tanh(torch.from_numpy(check_x)).numpy()
+    clamp = float(pre_tanh_clamp) if pre_tanh_clamp is not None else KEEP_BYTES_CLAMP
+    if not clamp > 0:
+        raise UserError(f"pre-tanh clamp must be > 0, got {clamp}")
+    d = np.abs(_simulated_messages(u, clamp) - _simulated_messages(u, None))
+    info = {"rewrites": (["encoder flatten in NHWC order with permuted weights (no TRANSPOSE op)"] if nhwc else [])
+            + [f"pre-tanh clamp to [-{clamp:g}, {clamp * 127 / 128:g}]: int8 TANH input scale {clamp:g}/128"],
+            "tanh_input_clamp": clamp, "tanh_input_scale": clamp / 128.0,
+            "clamp_keeps_float_bytes": clamp >= KEEP_BYTES_CLAMP,
+            # the bound the TANH input grid alone sets on agreement (calibration inputs, float elsewhere)
+            "grid_only_agreement": {"samples": int(len(check_x)), "exact_fraction": float(np.mean(d == 0)),
+                                    "mean_abs_steps": float(d.mean()), "max_abs_steps": int(d.max())}}
+    return _ExportRobot(nhwc, clamp).eval(), info
 
 
 def _check_out_dir(out_dir: Path) -> None:
@@ -189,7 +224,7 @@ def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any] 
 def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, test_x: np.ndarray,
                 test_y: np.ndarray, out_dir: str | os.PathLike, target: str = "edgetpu", input_type: str = "int8",
                 extra_manifest: dict[str, Any] | None = None, on_chip_budget_bytes: int | None = None,
-                log: Callable[[str], None] | None = print,
+                pre_tanh_clamp: float | None = None, log: Callable[[str], None] | None = print,
                 progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Export (robot, server), verify the deployed pair on the test set, and write ``out_dir``; returns export.json.
 
@@ -231,7 +266,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
     def step(name: str, t0: float) -> None:
         steps[name] = round(time.perf_counter() - t0, 3)
 
-    export_robot, rewrites = robot_for_export(robot, calib[:64])
+    export_robot, robot_rewrite = robot_for_export(robot, calib, pre_tanh_clamp=pre_tanh_clamp)
     with atomic_dir(out_dir) as stage, tempfile.TemporaryDirectory(prefix="tasknet-export-") as work:
         robot_path = stage / ROBOT_FILE
         t0 = time.perf_counter()
@@ -289,7 +324,8 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             "robot_tflite_bytes": robot_path.stat().st_size,
             "robot_input": summary["input"],
             "robot_output": summary["output"],
-            "robot_graph_rewrites": rewrites,
+            "robot_graph_rewrites": robot_rewrite["rewrites"],
+            "tanh_input": {k: v for k, v in robot_rewrite.items() if k != "rewrites"},
             "robot_full_integer": summary["full_integer"],
             "robot_tensor_types": summary["tensor_types"],
             "server_onnx": SERVER_FILE,

@@ -6,9 +6,9 @@ training samples.  onnx2tf's own ``-oiqt`` quantization is never used: for 3-cha
 downloads calibration samples from the internet.  Batch is fixed at 1 because the Edge TPU needs
 static shapes and a robot encodes one frame at a time.
 
-Images enter in [0, 1].  The calibration set is made to span exactly [0, 1] so that the input
-quantization is the natural one (scale 1/255; zero point -128 for int8, 0 for uint8, so raw
-camera bytes are the uint8 input).
+Images enter in [0, 1].  The calibration set is made to span exactly the data's pixel grid so
+that the input quantization is the natural one (scale 1/255 for camera bytes / 255, 1/256 for
+the MNIST pickle's k/256; zero point -128 for int8, 0 for uint8, so raw bytes are the uint8 input).
 """
 
 from __future__ import annotations
@@ -42,19 +42,35 @@ def to_tf_layout(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x)
 
 
-def pin_unit_range(calib: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Append one calibration sample that touches 0 and 1, so an image input's range is exactly [0, 1].
+def pixel_grid(calib: np.ndarray) -> int | None:
+    """255 when the inputs are k/255 (camera bytes / 255), 256 for k/256 (the MNIST pickle), else None."""
+    for n in (255, 256):
+        k = calib * n
+        if np.all(np.abs(k - np.rint(k)) < 1e-3):
+            return n
+    return None
 
-    The converter derives the input quantization from the calibration minimum and maximum; a set
-    whose brightest pixel is 0.998 would give a scale that is not 1/255 and raw uint8 pixels
-    would no longer be the model's input.  The extra sample is a real one with two pixels set.
+
+def pin_input_range(calib: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """Make the calibrated input range exactly [0, 255/n] for images on a k/n pixel grid (else [0, 1]).
+
+    The converter derives the input quantization from the calibration minimum and maximum.  Pinned
+    to the data's own grid, the input scale is 1/n and every pixel is represented exactly (an
+    input scale of 1/255 for k/256 data would already round every pixel); for n = 255, raw camera
+    bytes are the uint8 input.  The pin appends one real sample with two pixels set to the ends of
+    the range.  Inputs outside [0, 1] (features, say) keep their calibrated range.
     """
     lo, hi = float(calib.min()), float(calib.max())
-    if lo < 0.0 or hi > 1.0 or (lo == 0.0 and hi == 1.0):
-        return calib, False  # not [0, 1] images (features, say): the input range stays the calibrated one
+    if lo < 0.0 or hi > 1.0:
+        return calib, {"pinned": False, "pixel_grid": None}
+    n = pixel_grid(calib)
+    top = 255.0 / n if n is not None else 1.0
+    info = {"pinned": True, "pixel_grid": f"1/{n}" if n else None, "range": [0.0, top]}
+    if lo == 0.0 and hi == top:
+        return calib, info
     extra = calib[:1].copy().reshape(1, -1)
-    extra[0, 0], extra[0, -1] = 0.0, 1.0
-    return np.concatenate([calib, extra.reshape(calib[:1].shape)]), True
+    extra[0, 0], extra[0, -1] = 0.0, top
+    return np.concatenate([calib, extra.reshape(calib[:1].shape)]), info
 
 
 def torch_to_onnx(module: nn.Module, example: np.ndarray, path: str | os.PathLike, *,
@@ -187,7 +203,7 @@ def torch_to_int8_tflite(module: nn.Module, calib_nchw: np.ndarray, out_path: st
     calib = np.asarray(calib_nchw, dtype=np.float32)
     if calib.ndim < 2 or len(calib) == 0:
         raise UserError(f"calibration data must be a non-empty batch (N, C, H, W), got shape {calib.shape}")
-    calib, _ = pin_unit_range(calib)
+    calib, _ = pin_input_range(calib)
     with _work_dir(work_dir) as work:
         keras_model, _ = _prepare(module, calib, work)
         data = _convert(keras_model, calib_nhwc=to_tf_layout(calib), input_type=input_type,

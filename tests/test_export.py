@@ -65,10 +65,15 @@ def test_message_bytes_match_pytorch(tiny):
     got = np.stack([np.frombuffer(enc.encode(f), np.int8) for f in x])
     with torch.no_grad():
         ref = to_message(tiny["robot"](torch.from_numpy(x))).numpy()
+    # Exact bytes are bounded by the int8 TANH input grid (3.15/128 per level = 3 message steps near 0),
+    # so a codec in its linear range agrees to within a step rather than byte for byte.
     d = np.abs(got.astype(int) - ref.astype(int))
-    assert np.mean(d == 0) >= 0.85 and np.mean(d <= 1) >= 0.95 and d.max() <= 4
-    ag = tiny["report"]["message_agreement"]
-    assert ag["exact_fraction"] >= 0.85 and ag["max_abs_steps"] <= 4 and ag["samples"] == 256
+    assert np.mean(d == 0) >= 0.6 and np.mean(d <= 1) >= 0.95 and d.max() <= 3
+    rep = tiny["report"]
+    ag, bound = rep["message_agreement"], rep["tanh_input"]["grid_only_agreement"]
+    assert ag["exact_fraction"] >= 0.6 and ag["within_1_step_fraction"] >= 0.95 and ag["max_abs_steps"] <= 3
+    assert ag["samples"] == 256 and ag["exact_fraction"] <= bound["exact_fraction"] + 0.15
+    assert rep["tanh_input"]["tanh_input_scale"] == 3.15 / 128 and rep["tanh_input"]["clamp_keeps_float_bytes"]
 
 
 def test_server_onnx_takes_int8_messages_with_any_batch(tiny):
@@ -254,7 +259,8 @@ def test_export_a_trained_mnist_run_end_to_end(mnist_home, tmp_path, monkeypatch
     rep = json.loads((out / "export.json").read_text())
     assert {"robot.tflite", "server.onnx", "export.json", "manifest.json"} <= {p.name for p in out.iterdir()}
     assert rep["input_type"] == "uint8" and rep["robot_input"]["type"] == "UINT8"
-    assert rep["robot_input"]["scale"] == pytest.approx(1 / 255) and rep["robot_input"]["zero_point"] == 0
+    # the MNIST pickle stores pixels as k/256: the input is pinned to that grid, so every pixel is exact
+    assert rep["robot_input"]["scale"] == 1 / 256 and rep["robot_input"]["zero_point"] == 0
     ag = rep["message_agreement"]  # a briefly trained codec: few saturated values, so fewer exact bytes
     assert rep["test_samples"] == 200 and ag["exact_fraction"] >= 0.6 and ag["within_1_step_fraction"] >= 0.95
     assert ag["max_abs_steps"] <= 4
@@ -275,3 +281,20 @@ def test_export_a_trained_mnist_run_end_to_end(mnist_home, tmp_path, monkeypatch
     assert not (cpu / "robot_edgetpu_check.log").exists() and "EMULATION" not in res.output
     assert rep["message_agreement"]["exact_fraction"] >= 0.99 and rep["message_agreement"]["max_abs_steps"] <= 1
     assert (out / "export.json").is_file()  # the edgetpu export beside it is untouched
+
+
+def test_input_range_is_pinned_to_the_pixel_grid():
+    from tasknet_edge.export.tflite_export import pin_input_range
+
+    rng = np.random.default_rng(0)
+    cam = rng.integers(1, 250, size=(4, 3, 5, 5)) / np.float32(255)  # camera bytes / 255, never 0 or 255
+    out, info = pin_input_range(cam.astype(np.float32))
+    assert info["pixel_grid"] == "1/255" and len(out) == 5 and (out.min(), out.max()) == (0.0, 1.0)
+    mn = (rng.integers(0, 256, size=(4, 1, 5, 5)) / np.float32(256)).astype(np.float32)  # the MNIST pickle
+    out, info = pin_input_range(mn)
+    assert info["pixel_grid"] == "1/256" and out.max() == np.float32(255 / 256) and out.min() == 0.0
+    out, info = pin_input_range(rng.uniform(0.1, 0.9, size=(4, 8)).astype(np.float32))
+    assert info["pixel_grid"] is None and (out.min(), out.max()) == (0.0, 1.0)
+    feats = rng.normal(size=(4, 8)).astype(np.float32)  # not images: left as calibrated
+    out, info = pin_input_range(feats)
+    assert out is feats and not info["pinned"]
