@@ -55,7 +55,8 @@ class RobotEncoder:
 
     ``frame`` may be channels-first (C, H, W) as in training or channels-last (H, W, C) as cameras
     give it, with or without a leading batch of 1; float frames are in [0, 1], uint8 frames are raw
-    pixels (0..255).  Quantization to the model's input type happens here, with the model's own
+    pixel codes k on the grid the model was calibrated on (k/255 for camera data, k/256 for the MNIST
+    pickle; k/255 for a float model), so they reach the quantized input exactly.  Quantization to the model's input type happens here, with the model's own
     input scale and zero point, so callers never see it.
 
     The CPU kernels are TFLite's built-in ones, without the default XNNPACK delegate: XNNPACK's
@@ -89,6 +90,17 @@ class RobotEncoder:
         self.output_quantization = _quant(self._out)
         self.message_size = int(np.prod(self._out["shape"]))
         self._direct = self.output_dtype == np.int8 and self.output_quantization == (1.0 / MESSAGE_SCALE, 0)
+        self.pixel_scale = self._pixel_scale()
+
+    def _pixel_scale(self) -> float:
+        """What one uint8 pixel code is worth: the input's own 1/255 or 1/256 grid, else 1/255."""
+        scale, zero = self.input_quantization
+        grid_zero = {np.dtype(np.uint8): 0, np.dtype(np.int8): -128}.get(self.input_dtype)
+        if scale > 0 and zero == grid_zero:
+            n = round(1.0 / scale)
+            if n in (255, 256) and abs(n * scale - 1.0) < 1e-6:
+                return 1.0 / n
+        return 1.0 / 255.0
 
     def _layout(self, frame: np.ndarray) -> np.ndarray:
         """Bring ``frame`` to the model's input shape (NHWC for images), accepting NCHW or NHWC."""
@@ -110,10 +122,9 @@ class RobotEncoder:
     def _quantize_input(self, x: np.ndarray) -> np.ndarray:
         """Float [0, 1] (or raw uint8 pixels) -> the model's input dtype with its scale and zero point."""
         if x.dtype == np.uint8:
-            scale, zero = self.input_quantization
-            if self.input_dtype == np.uint8 and abs(scale * 255.0 - 1.0) < 1e-6 and zero == 0:
-                return x  # raw pixels are already the model's input (scale 1/255, zero point 0)
-            x = x.astype(np.float32) / 255.0
+            if self.input_dtype == np.uint8 and self.pixel_scale == self.input_quantization[0]:
+                return x  # raw pixel codes are already the model's input
+            x = x.astype(np.float32) * np.float32(self.pixel_scale)
         x = x.astype(np.float32, copy=False)
         if self.input_dtype == np.float32:
             return x
