@@ -98,6 +98,8 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
             super().__init__()
             self.prefix, self.convs, self.mean, self.use_nhwc, self.clamp = robot.prefix, enc.convs, enc.mean, \
                 use_nhwc, clamp
+            # pre-tanh standardisation, if the encoder has one (RobotSide folds it into ``mean``: Identity)
+            self.post = getattr(enc, "standardize", None) or nn.Identity()
             if use_nhwc:
                 lin = fc[1]
                 self.lin = nn.Linear(lin.in_features, lin.out_features, bias=lin.bias is not None)
@@ -112,8 +114,8 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
         def pre_tanh(self, x: torch.Tensor) -> torch.Tensor:
             f = self.convs(self.prefix(x))
             if self.use_nhwc:
-                return self.mean(self.rest(self.lin(f.permute(0, 2, 3, 1).reshape(f.shape[0], -1))))
-            return self.mean(self.fc(f))
+                return self.post(self.mean(self.rest(self.lin(f.permute(0, 2, 3, 1).reshape(f.shape[0], -1)))))
+            return self.post(self.mean(self.fc(f)))
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             u = self.pre_tanh(x)
