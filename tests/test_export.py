@@ -305,3 +305,39 @@ def test_input_range_is_pinned_to_the_pixel_grid():
     feats = rng.normal(size=(4, 8)).astype(np.float32)  # not images: left as calibrated
     out, info = pin_input_range(feats)
     assert out is feats and not info["pinned"]
+
+
+def _int8_tflite_with_leaky_relu(path: Path, calib_nhwc: np.ndarray) -> Path:
+    """A full-integer model ending in TANH with a LEAKY_RELU (not an Edge TPU op) inside: keras, no onnx2tf."""
+    import tensorflow as tf
+
+    inp = tf.keras.Input((28, 28, 1), batch_size=1)
+    h = tf.keras.layers.Dense(16)(tf.keras.layers.Flatten()(inp))
+    out = tf.keras.layers.Activation("tanh")(tf.keras.layers.Dense(8)(tf.nn.leaky_relu(h, 0.1)))
+    conv = tf.lite.TFLiteConverter.from_keras_model(tf.keras.Model(inp, out))
+    conv.optimizations = [tf.lite.Optimize.DEFAULT]
+    conv.representative_dataset = lambda: ([calib_nhwc[i:i + 1]] for i in range(len(calib_nhwc)))
+    conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+    conv.inference_input_type = conv.inference_output_type = tf.int8
+    path.write_bytes(conv.convert())
+    return path
+
+
+@pytest.mark.skipif(not _has_edgetpu_check(), reason="export/edgetpu_check.py not importable yet")
+@pytest.mark.filterwarnings("ignore:Statistics for quantized inputs")
+def test_an_op_the_edgetpu_cannot_map_is_reported_not_fatal(tiny, tmp_path, monkeypatch):
+    import tasknet_edge.export.tflite_export as tflite_export
+    from tasknet_edge.export.pipeline import export_pair
+
+    data = tiny["data"]
+    model = _int8_tflite_with_leaky_relu(tmp_path / "leaky.tflite",
+                                         np.transpose(data["train"][0][:32], (0, 2, 3, 1)).copy())
+    monkeypatch.setattr(tflite_export, "torch_to_int8_tflite", _fake_conversion(model))
+    logs: list[str] = []
+    rep = export_pair(tiny["robot"], tiny["server"], calib_x=data["train"][0][:32], test_x=data["test"][0][:16],
+                      test_y=data["test"][1][:16], out_dir=tmp_path / "out", log=logs.append)
+    assert rep["edgetpu_verdict"] == "partial" and rep["ops_on_edgetpu"] < rep["ops_total"]
+    assert "LEAKY_RELU" in {o["op"] for o in rep["edgetpu_check"]["operators"] if o["status"] != "Mapped to Edge TPU"}
+    assert "LEAKY_RELU" in logs[0] and "EMULATION" in logs[0]
+    assert (tmp_path / "out" / "robot_edgetpu_check.log").read_text() == logs[0]
+    assert (tmp_path / "out" / "export.json").is_file()
