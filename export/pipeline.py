@@ -240,7 +240,13 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
     from tasknet_edge.runtime import RobotEncoder, interpreter_name
 
     from .server_export import export_server_onnx, run_server_onnx
-    from .tflite_export import _tf_quiet, tflite_summary, torch_to_float_tflite, torch_to_int8_tflite
+    from .tflite_export import (
+        _tf_quiet,
+        tflite_summary,
+        to_tf_layout,
+        torch_to_float_tflite,
+        torch_to_int8_tflite,
+    )
 
     t_start = time.perf_counter()
     if target not in TARGETS:
@@ -280,6 +286,10 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             torch_to_float_tflite(export_robot, calib[:8], robot_path, work_dir=Path(work) / "robot")
         step("robot_tflite", t0)
         summary = tflite_summary(robot_path)
+        want_in = list(to_tf_layout(calib[:1]).shape)
+        if summary["output"]["shape"] != [1, z] or summary["input"]["shape"] != want_in:
+            raise RuntimeError(f"the converter changed the robot's shapes: input {summary['input']['shape']} "
+                               f"(expected {want_in}), output {summary['output']['shape']} (expected [1, {z}])")
         out_q = (summary["output"]["scale"], summary["output"]["zero_point"])
         if target == "edgetpu" and (summary["output"]["type"] != "INT8" or out_q != MESSAGE_QUANT):
             raise UserError(f"robot output tensor is {summary['output']['type']} with quantization {out_q}, "

@@ -116,13 +116,34 @@ def check_onnx(module: nn.Module, onnx_path: str | os.PathLike, x: np.ndarray, *
     return diff
 
 
-def onnx_to_keras(onnx_path: str | os.PathLike, work_dir: str | os.PathLike) -> Any:
-    """onnx2tf: ONNX -> a tf_keras model in NHWC (its own float TFLite files land in ``work_dir``)."""
+def onnx_to_keras(onnx_path: str | os.PathLike, work_dir: str | os.PathLike,
+                  sample_nhwc: np.ndarray | None = None) -> Any:
+    """onnx2tf: ONNX -> a tf_keras model in NHWC (its own float TFLite files land in ``work_dir``).
+
+    onnx2tf 1.29 downloads 20 sample images from GitHub for *every* model whose input is 4-D with 3
+    channels (even without ``-oiqt``), to feed its per-op ONNX/TF comparison, and fails offline.  Its
+    downloader is replaced for the call by one that returns ``sample_nhwc`` (our real samples).
+    """
+    import sys
+
     with _tf_quiet():
         import onnx2tf
 
-        return onnx2tf.convert(input_onnx_file_path=os.fspath(onnx_path), output_folder_path=os.fspath(work_dir),
-                               non_verbose=True, verbosity="error")
+        mod = sys.modules["onnx2tf.onnx2tf"]
+        original = mod.download_test_image_data
+        samples = None if sample_nhwc is None else np.ascontiguousarray(sample_nhwc[:20], dtype=np.float32)
+
+        def offline() -> np.ndarray:
+            if samples is None:
+                raise RuntimeError("onnx2tf asked for sample images and none were given (no network access)")
+            return samples
+
+        mod.download_test_image_data = offline
+        try:
+            return onnx2tf.convert(input_onnx_file_path=os.fspath(onnx_path),
+                                   output_folder_path=os.fspath(work_dir), non_verbose=True, verbosity="error")
+        finally:
+            mod.download_test_image_data = original
 
 
 @contextlib.contextmanager
@@ -171,10 +192,28 @@ def _convert(keras_model: Any, *, calib_nhwc: np.ndarray | None, input_type: str
         return conv.convert()
 
 
+def fold_onnx_constants(path: str | os.PathLike) -> Path:
+    """Fold constant subgraphs in place (onnx-graphsurgeon), so onnx2tf sees literal pads and shapes.
+
+    The TorchScript exporter writes ``nn.ZeroPad2d`` (EfficientNet's static same padding) as a
+    Concat/Reshape/Slice/Transpose/Cast chain that computes the pads; onnx2tf 1.29 reorders such
+    computed NCHW pads wrongly for NHWC and the model comes out with garbage shapes
+    ([4, 32, 29, 16] for a [1, 16, 32, 32] EfficientNet stem).  Folded, the pads are a constant it reads.
+    """
+    import onnx
+    import onnx_graphsurgeon as gs
+
+    graph = gs.import_onnx(onnx.load(os.fspath(path)))
+    graph.fold_constants().cleanup().toposort()
+    onnx.save(gs.export_onnx(graph), os.fspath(path))
+    return Path(path)
+
+
 def _prepare(module: nn.Module, example_nchw: np.ndarray, work: Path) -> tuple[Any, float]:
-    onnx_path = torch_to_onnx(module, example_nchw[:1], work / "model.onnx")
+    onnx_path = fold_onnx_constants(torch_to_onnx(module, example_nchw[:1], work / "model.onnx"))
     diff = check_onnx(module, onnx_path, example_nchw[: min(4, len(example_nchw))])
-    return onnx_to_keras(onnx_path, work / "onnx2tf"), diff
+    sample = to_tf_layout(example_nchw[:20]) if example_nchw.ndim == 4 else None
+    return onnx_to_keras(onnx_path, work / "onnx2tf", sample), diff
 
 
 @contextlib.contextmanager

@@ -341,3 +341,23 @@ def test_an_op_the_edgetpu_cannot_map_is_reported_not_fatal(tiny, tmp_path, monk
     assert "LEAKY_RELU" in logs[0] and "EMULATION" in logs[0]
     assert (tmp_path / "out" / "robot_edgetpu_check.log").read_text() == logs[0]
     assert (tmp_path / "out" / "export.json").is_file()
+
+
+def test_computed_pads_are_folded_before_onnx2tf(tmp_path):
+    """EfficientNet's ZeroPad2d exports as a pads-computing subgraph that onnx2tf misreads; it must fold."""
+    import onnx
+    import torch
+    from tasknet_edge.export.tflite_export import check_onnx, fold_onnx_constants, torch_to_onnx
+    from torch import nn
+
+    m = nn.Sequential(nn.ZeroPad2d((0, 1, 0, 1)), nn.Conv2d(3, 4, 3, stride=2), nn.SiLU()).eval()
+    x = np.random.default_rng(0).random((2, 3, 16, 16), dtype=np.float32)
+    path = torch_to_onnx(m, x[:1], tmp_path / "pad.onnx")
+    assert {"Concat", "Slice"} & {n.op_type for n in onnx.load(path).graph.node}  # what the exporter writes
+    fold_onnx_constants(path)
+    g = onnx.load(path).graph
+    assert {n.op_type for n in g.node} <= {"Pad", "Conv", "Sigmoid", "Mul"}
+    pads = next(n for n in g.node if n.op_type == "Pad").input[1]
+    assert pads in {i.name for i in g.initializer}
+    with torch.no_grad():
+        assert check_onnx(m, path, x) < 1e-5
