@@ -52,13 +52,31 @@ class Encoder(nn.Module):
         self.conv_shape = (c, h, w)
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c * h * w, hidden), nn.ReLU())
         self.mean = nn.Linear(hidden, z)
+        # Standardising the pre-tanh values keeps tanh out of saturation, where its gradient vanishes and a
+        # small bottleneck collapses to a constant message.  At export it folds into ``mean`` (fold()).
+        self.standardize: nn.Module = nn.BatchNorm1d(z, affine=False, momentum=0.05)
         self.logvar = nn.Linear(hidden, z) if variational else None
         self.z = z
 
     def forward_stats(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Pre-tanh mean (and log-variance for a variational encoder)."""
         hid = self.fc(self.convs(x))
-        return self.mean(hid), (self.logvar(hid) if self.logvar is not None else None)
+        return self.standardize(self.mean(hid)), (self.logvar(hid) if self.logvar is not None else None)
+
+    def fold(self) -> Encoder:
+        """A copy for deployment: the standardisation folded into the last linear layer (same outputs in eval)."""
+        import copy
+
+        enc = copy.deepcopy(self).eval()
+        bn = enc.standardize
+        if isinstance(bn, nn.BatchNorm1d):
+            inv = torch.rsqrt(bn.running_var + bn.eps)
+            with torch.no_grad():
+                enc.mean.weight.mul_(inv[:, None])
+                enc.mean.bias.sub_(bn.running_mean).mul_(inv)
+            enc.standardize = nn.Identity()
+        enc.logvar = None
+        return enc
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The deterministic message path the robot runs: z = tanh(mean) in [-1, 1]."""
@@ -128,7 +146,7 @@ class RobotSide(nn.Module):
     def __init__(self, encoder: Encoder, prefix: nn.Module | None = None):
         super().__init__()
         self.prefix = prefix if prefix is not None else nn.Identity()
-        self.encoder = encoder
+        self.encoder = encoder.fold()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.encoder(self.prefix(x))
