@@ -44,9 +44,9 @@ def parity_table(rep: dict[str, Any]) -> list[str]:
     ]
     bound = (rep.get("tanh_input") or {}).get("grid_only_agreement")
     if bound and rep.get("target") == "edgetpu":
-        rows.append(("TANH input grid alone", f"{_fmt(bound['exact_fraction'], True)} exact at best "
-                     f"(int8 input scale {rep['tanh_input']['tanh_input_clamp']:g}/128; the rest is int8 "
-                     f"rounding upstream)"))
+        rows.append(("TANH input grid alone", f"{_fmt(bound['exact_fraction'], True)} exact, max "
+                     f"{bound['max_abs_steps']} step(s) (int8 input range [{bound['range'][0]:.2f}, "
+                     f"{bound['range'][1]:.2f}]; the rest is int8 rounding upstream)"))
     if rep.get("task") == "classification":
         rows += [
             ("accuracy, deployed", f"{_fmt(rep['int8_test_accuracy'])}  (robot.tflite -> bytes -> server.onnx, "

@@ -53,20 +53,21 @@ EXPORT_KEYS = ("target", "input_type", "robot_tflite", "robot_tflite_bytes", "se
                "export_seconds")
 
 
-# The int8 TANH that ends the robot model sees its input on one uniform int8 grid.  Clamping the pre-tanh
-# value u to [-C, C*127/128] makes that grid exactly C/128 per level (zero point 0) instead of the
-# calibrated range (|u| up to ~13 in an untrained codec).  Near u = 0 one input level is C message
-# steps, so no int8 TANH can reproduce every byte there; C = 3.15 is the smallest clamp that changes no
-# byte in float arithmetic (128 * tanh(3.15 * 127/128) still rounds to 127).  Measured on an MNIST codec,
-# a data-chosen C (2.5) gained only 2 points of exact bytes, so the byte-preserving clamp is the default.
+# The int8 TANH that ends the robot model sees its input on one uniform int8 grid: the calibrated range of
+# the pre-tanh value u (|u| up to ~13 in an untrained codec), capped by a clamp to [-C, C*127/128].  Near
+# u = 0 one input level is (range / 256) * 128 message steps, so no int8 TANH reproduces every byte there.
+# C = 3.15 is the smallest clamp that changes no byte in float arithmetic (128 * tanh(3.15 * 127/128) still
+# rounds to 127); a codec whose u stays inside it keeps its finer calibrated grid.
 KEEP_BYTES_CLAMP = 3.15
 
 
-def _simulated_messages(u: np.ndarray, clamp: float | None) -> np.ndarray:
-    """The message an int8 TANH with input grid clamp/128 would send, with no other int8 error."""
-    if clamp is not None:
-        step = clamp / 128.0
-        u = np.clip(np.rint(u / step), -128, 127) * step
+def grid_messages(u: np.ndarray, scale: float | None, zero_point: int = 0) -> np.ndarray:
+    """The message an int8 TANH sends for pre-tanh ``u`` on input grid (scale, zero point), with no other error.
+
+    ``scale=None`` is the float reference, ``to_message(tanh(u))``.
+    """
+    if scale is not None:
+        u = (np.clip(np.rint(u / scale) + zero_point, -128, 127) - zero_point) * scale
     return np.clip(np.rint(np.tanh(u) * 128.0), -128, 127)
 
 
@@ -133,20 +134,33 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
     probe = _ExportRobot(nhwc, None).eval()
     if not same(probe):
         return robot, {"rewrites": [], "tanh_input_clamp": None}  # not the structure this rewrite assumes
-    with torch.no_grad():
-        u = probe.pre_tanh(torch.from_numpy(check_x)).numpy()
     clamp = float(pre_tanh_clamp) if pre_tanh_clamp is not None else KEEP_BYTES_CLAMP
     if not clamp > 0:
         raise UserError(f"pre-tanh clamp must be > 0, got {clamp}")
-    d = np.abs(_simulated_messages(u, clamp) - _simulated_messages(u, None))
     info = {"rewrites": (["encoder flatten in NHWC order with permuted weights (no TRANSPOSE op)"] if nhwc else [])
-            + [f"pre-tanh clamp to [-{clamp:g}, {clamp * 127 / 128:g}]: int8 TANH input scale {clamp:g}/128"],
-            "tanh_input_clamp": clamp, "tanh_input_scale": clamp / 128.0,
-            "clamp_keeps_float_bytes": clamp >= KEEP_BYTES_CLAMP,
-            # the bound the TANH input grid alone sets on agreement (calibration inputs, float elsewhere)
-            "grid_only_agreement": {"samples": int(len(check_x)), "exact_fraction": float(np.mean(d == 0)),
-                                    "mean_abs_steps": float(d.mean()), "max_abs_steps": int(d.max())}}
+            + [f"pre-tanh clamp to [-{clamp:g}, {clamp * 127 / 128:g}] (int8 TANH input at most {clamp:g}/128 "
+               f"per level)"],
+            "tanh_input_clamp": clamp, "clamp_keeps_float_bytes": clamp >= KEEP_BYTES_CLAMP}
     return _ExportRobot(nhwc, clamp).eval(), info
+
+
+def tanh_grid_bound(export_robot: nn.Module, x: np.ndarray, tanh_input: dict[str, Any] | None) -> dict[str, Any] | None:
+    """How well the exported TANH input grid alone could match PyTorch on ``x`` (everything else exact).
+
+    Separates the disagreement the int8 TANH input forces from the int8 rounding upstream of it.
+    """
+    if tanh_input is None or tanh_input.get("scale") is None or not hasattr(export_robot, "pre_tanh"):
+        return None
+    import torch
+
+    with torch.no_grad():
+        u = np.concatenate([export_robot.pre_tanh(torch.from_numpy(x[i:i + 256])).numpy()
+                            for i in range(0, len(x), 256)])
+    d = np.abs(grid_messages(u, tanh_input["scale"], tanh_input["zero_point"]) - grid_messages(u, None))
+    return {"samples": int(len(x)), "exact_fraction": float(np.mean(d == 0)), "mean_abs_steps": float(d.mean()),
+            "max_abs_steps": int(d.max()), "scale": tanh_input["scale"], "zero_point": tanh_input["zero_point"],
+            "range": [(-128 - tanh_input["zero_point"]) * tanh_input["scale"],
+                      (127 - tanh_input["zero_point"]) * tanh_input["scale"]]}
 
 
 def _check_out_dir(out_dir: Path) -> None:
@@ -337,7 +351,8 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             "robot_input": summary["input"],
             "robot_output": summary["output"],
             "robot_graph_rewrites": robot_rewrite["rewrites"],
-            "tanh_input": {k: v for k, v in robot_rewrite.items() if k != "rewrites"},
+            "tanh_input": {**{k: v for k, v in robot_rewrite.items() if k != "rewrites"},
+                           "grid_only_agreement": tanh_grid_bound(export_robot, tx, summary.get("tanh_input"))},
             "robot_full_integer": summary["full_integer"],
             "robot_tensor_types": summary["tensor_types"],
             "server_onnx": SERVER_FILE,

@@ -286,11 +286,13 @@ def tflite_summary(model: str | os.PathLike | bytes) -> dict[str, Any]:
     ops_names, type_names = _enum_names(tflite.BuiltinOperator), _enum_names(tflite.TensorType)
     sg = m.Subgraphs(0)
     operators: list[dict[str, Any]] = []
+    last_inputs: list[int] = []
     for i in range(sg.OperatorsLength()):
         op = sg.Operators(i)
         oc = m.OperatorCodes(op.OpcodeIndex())
         code = max(oc.BuiltinCode(), oc.DeprecatedBuiltinCode())
         operators.append({"op": ops_names.get(code, str(code)), "version": int(oc.Version())})
+        last_inputs = [int(op.Inputs(j)) for j in range(op.InputsLength())]
     tensors: list[dict[str, Any]] = []
     param_bytes = 0
     for i in range(sg.TensorsLength()):
@@ -318,7 +320,9 @@ def tflite_summary(model: str | os.PathLike | bytes) -> dict[str, Any]:
     # Integer-only: activations/weights 8-bit, biases (and shape/paddings constants) int32; nothing float.
     non_int = [t["name"] for t in tensors if t["type"] not in ("INT8", "UINT8", "INT32")]
     int32_act = [t["name"] for t in tensors if t["type"] == "INT32" and not t["const_bytes"]]
-    return {"operators": operators, "ops_total": len(operators), "tensor_types": counts,
+    # the int8 grid the final TANH reads (the message's resolution limit), when the model ends in one
+    tanh_input = io(last_inputs[0]) if operators and operators[-1]["op"] == "TANH" and last_inputs else None
+    return {"operators": operators, "ops_total": len(operators), "tensor_types": counts, "tanh_input": tanh_input,
             "full_integer": not non_int, "non_integer_tensors": non_int[:20],
             "int32_activations": int32_act[:20], "param_bytes": param_bytes,
             "input": io(sg.Inputs(0)), "output": io(sg.Outputs(0)), "bytes": len(buf)}

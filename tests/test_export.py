@@ -65,15 +65,16 @@ def test_message_bytes_match_pytorch(tiny):
     got = np.stack([np.frombuffer(enc.encode(f), np.int8) for f in x])
     with torch.no_grad():
         ref = to_message(tiny["robot"](torch.from_numpy(x))).numpy()
-    # Exact bytes are bounded by the int8 TANH input grid (3.15/128 per level = 3 message steps near 0),
-    # so a codec in its linear range agrees to within a step rather than byte for byte.
+    # Exact bytes are bounded by the int8 TANH input grid (up to 3.15/128 per level = 3 message steps near
+    # 0), so a codec in its linear range agrees to within a step rather than byte for byte.
     d = np.abs(got.astype(int) - ref.astype(int))
     assert np.mean(d == 0) >= 0.6 and np.mean(d <= 1) >= 0.95 and d.max() <= 3
     rep = tiny["report"]
     ag, bound = rep["message_agreement"], rep["tanh_input"]["grid_only_agreement"]
     assert ag["exact_fraction"] >= 0.6 and ag["within_1_step_fraction"] >= 0.95 and ag["max_abs_steps"] <= 3
     assert ag["samples"] == 256 and ag["exact_fraction"] <= bound["exact_fraction"] + 0.15
-    assert rep["tanh_input"]["tanh_input_scale"] == 3.15 / 128 and rep["tanh_input"]["clamp_keeps_float_bytes"]
+    assert bound["samples"] == 256 and bound["scale"] <= 3.15 / 128 + 1e-9 and bound["range"][1] <= 3.126
+    assert rep["tanh_input"]["tanh_input_clamp"] == 3.15 and rep["tanh_input"]["clamp_keeps_float_bytes"]
 
 
 def test_server_onnx_takes_int8_messages_with_any_batch(tiny):
