@@ -45,7 +45,7 @@ def check_targets(results: list[dict], sweep_seconds: float, peak_mib: float) ->
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/mnist-sweep")
-    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--lam", type=float, default=0.01)
     args = ap.parse_args(argv)
 

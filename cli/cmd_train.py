@@ -22,9 +22,13 @@ def _echo(msg: str) -> None:
               "(quick looks; skips the accuracy target).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--force", is_flag=True, help="Retrain even if a task model is stored.")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None,
+              help="Adopt these pre-trained weights (a state dict, loaded as data) instead of training.")
 def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: int | None, seed: int,
-                 force: bool) -> None:
-    """Train RECIPE's task network once and store it (with its hash) for every later command."""
+                 force: bool, weights: str | None) -> None:
+    """Train RECIPE's task network once and store it (with its hash) for every later command.
+
+    With --weights, store a network trained elsewhere instead, after measuring its test accuracy."""
     from tasknet_edge.errors import UserError
     from tasknet_edge.recipes import get_recipe
 
@@ -33,6 +37,11 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
         raise UserError(f"recipe {recipe!r} has no task network to pre-train (its task is analytic)")
     if epochs is not None and epochs < 1:
         raise UserError(f"epochs must be >= 1, got {epochs}")
+    if weights is not None:
+        from tasknet_edge.task_models import adopt
+
+        adopt(r, weights, data_dir=data_dir, log=_echo)
+        return
     from tasknet_edge.task_models import pretrain
 
     pretrain(r, data_dir=data_dir, epochs=epochs, limit=limit, seed=seed, force=force, log=_echo)
@@ -53,9 +62,9 @@ def _split_names(text: str) -> list[str]:
 @click.option("--cut", default=None, help="Split the task network after this block (see 'tasknet bench split').")
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Sweep directory "
               "(default runs/<recipe>).")
-@click.option("--epochs", type=int, default=2, show_default=True)
+@click.option("--epochs", type=int, default=3, show_default=True)
 @click.option("--batch-size", type=int, default=128, show_default=True)
-@click.option("--lr", type=float, default=2e-3, show_default=True)
+@click.option("--lr", type=float, default=3e-3, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--limit", type=int, default=None, help="Use only the first N training samples.")
 @click.option("--test-limit", type=int, default=None, help="Evaluate on the first N test samples.")
@@ -119,9 +128,7 @@ def demo_cmd(out: str, no_export: bool) -> None:
     run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8, 32], [0.01], out, opts=TrainOptions())
     if no_export:
         return
-    try:
-        from tasknet_edge.export.runs_export import export_run
-    except ImportError:
-        click.echo("export is not available in this build; skipped")
-        return
-    export_run(Path(out) / "tasknet_z3_lam0.01", target="edgetpu", log=_echo)
+    from tasknet_edge.cli.cmd_export import export_cmd
+
+    click.get_current_context().invoke(export_cmd, run_dir=str(Path(out) / "tasknet_z3_lam0.01"), target="edgetpu",
+                                       out_dir=None, input_type=None, limit=None, budget_mib=None)

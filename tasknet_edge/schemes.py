@@ -80,6 +80,6 @@ def objective(scheme: Scheme, task: str, lam: float, *, x, x_hat, y, y_hat, kl, 
     recon = recon_loss_sum(x, x_hat)
     if scheme.variational:
         recon = recon + kl
-    if not scheme.uses_task:
+    if not scheme.uses_task or y_hat is None:  # task-agnostic, or a reconstruction warm-up step
         return recon
     return task_loss(task, y, y_hat, labels) + lam * recon

@@ -197,6 +197,43 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     return info
 
 
+def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, home: Path | None = None,
+          log=print) -> dict[str, Any]:
+    """Store a task network trained elsewhere (a user's own pre-trained weights, or a longer run) as the
+    recipe's frozen task model, after loading it as data and measuring its test accuracy."""
+    state = load_checkpoint(weights, "task model weights")
+    sd = state.get("state_dict", state.get("model", state))
+    model = recipe.build_task_model()
+    try:
+        model.load_state_dict(sd)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise UserError(f"weights {str(weights)!r} do not fit the {recipe.name!r} task architecture: "
+                        f"{str(e).splitlines()[0][:200]}") from None
+    model.eval()
+    data = recipe.load_data(data_dir)
+    test_acc = accuracy(predict_logits(model, data.test.x, batch_size=256), data.test.y)
+    valid_acc = accuracy(predict_logits(model, data.valid.x, batch_size=256), data.valid.y)
+    if test_acc < recipe.min_task_accuracy:
+        raise UserError(f"these weights reach {test_acc:.4f} test accuracy, below the recipe's target "
+                        f"{recipe.min_task_accuracy:.2f}")
+    out = model_dir(recipe.name, home)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "task_model.pt"
+    save_checkpoint(path, {"state_dict": model.state_dict()})
+    info = {
+        "recipe": recipe.name, "test_accuracy": test_acc, "valid_accuracy": valid_acc, "train_seconds": None,
+        "limit": None, "weights": path.name, "file_sha256": sha256_file(path), "state_sha256": state_dict_sha256(model),
+        "adopted_from": {"path": str(Path(weights).resolve()), "sha256": sha256_file(weights),
+                         "epoch": state.get("epoch"), "train_seconds": state.get("train_seconds"),
+                         "history": state.get("history")},
+        "manifest": manifest({"recipe": recipe.name, "data_dir": data_dir, "adopted": str(weights)},
+                             {"data": data.sha256, "weights": sha256_file(weights)}),
+    }
+    write_json(out / "task_model.json", info)
+    log(f"task model for {recipe.name!r} adopted from {weights}: test accuracy {test_acc:.4f} -> {path}")
+    return info
+
+
 def load_task_model(recipe, home: Path | None = None) -> tuple[nn.Module, dict[str, Any]]:
     """The stored, frozen task network of a recipe, after checking its file hash."""
     out = model_dir(recipe.name, home)

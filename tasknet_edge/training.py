@@ -50,13 +50,14 @@ from .task_models import load_task_model, tasknet_home
 class TrainOptions:
     """How each point is trained.  Defaults fit a full MNIST sweep in minutes on two CPU cores."""
 
-    epochs: int = 2
+    epochs: int = 3
     batch_size: int = 128
-    lr: float = 2e-3
+    lr: float = 3e-3
     seed: int = 0
     limit: int | None = None  # use only the first N training samples (tests, quick looks)
     test_limit: int | None = None  # evaluate on the first N test samples
     targets: str = "task"  # "task": y = f(x) (Algorithm 1); "labels": the data's own labels
+    warmup_steps: int = 200  # reconstruction-only steps first, so x_hat starts on the data manifold
     max_restarts: int = 2  # retries of a stuck or non-monotone point
     data_dir: str | None = None
     progress: bool = True
@@ -70,6 +71,8 @@ class TrainOptions:
             raise UserError(f"learning rate must be > 0, got {self.lr}")
         if self.targets not in ("task", "labels"):
             raise UserError(f"unknown targets {self.targets!r}; valid: labels, task")
+        if self.warmup_steps < 0:
+            raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
         if self.limit is not None and self.limit < 1:
             raise UserError(f"limit must be >= 1, got {self.limit}")
 
@@ -274,7 +277,11 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                 bidx = np.sort(bidx)
             x, idx = torch.as_tensor(np.asarray(x_all[bidx])), torch.as_tensor(bidx)
             x_hat, _, kl = codec(x)
-            y_hat = task_net(x_hat) if scheme.uses_task else None
+            # A schedule against the collapse of small bottlenecks: the first steps fit reconstruction only
+            # (cheap: f is not run), so the task loss starts from images f can read.
+            warm = scheme.uses_task and not scheme.trains_task and epoch * steps_per_epoch + i // opts.batch_size \
+                < opts.warmup_steps
+            y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
             loss = objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat, kl=kl,
                              labels=labels_all[idx] if opts.targets == "labels" else None)
             opt.zero_grad(set_to_none=True)
