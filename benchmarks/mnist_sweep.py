@@ -47,7 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="runs/mnist-sweep")
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--lam", type=float, default=0.01)
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
 
     from tasknet_edge.report import table
     from tasknet_edge.training import TrainOptions, peak_rss_mib, sweep

@@ -12,6 +12,17 @@ def _echo(msg: str) -> None:
     click.echo(msg, err=False)
 
 
+THREADS = click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+                       help="CPU threads for torch. Small models train fastest on one; on a shared machine "
+                            "OpenMP spinning makes extra threads many times slower.")
+
+
+def _set_threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
+
+
 @top
 @click.command("pretrain")
 @click.argument("recipe")
@@ -24,8 +35,9 @@ def _echo(msg: str) -> None:
 @click.option("--force", is_flag=True, help="Retrain even if a task model is stored.")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None,
               help="Adopt these pre-trained weights (a state dict, loaded as data) instead of training.")
+@THREADS
 def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: int | None, seed: int,
-                 force: bool, weights: str | None) -> None:
+                 force: bool, weights: str | None, threads: int) -> None:
     """Train RECIPE's task network once and store it (with its hash) for every later command.
 
     With --weights, store a network trained elsewhere instead, after measuring its test accuracy."""
@@ -37,6 +49,7 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
         raise UserError(f"recipe {recipe!r} has no task network to pre-train (its task is analytic)")
     if epochs is not None and epochs < 1:
         raise UserError(f"epochs must be >= 1, got {epochs}")
+    _set_threads(threads)
     if weights is not None:
         from tasknet_edge.task_models import adopt
 
@@ -73,9 +86,10 @@ def _split_names(text: str) -> list[str]:
 @click.option("--data-dir", type=click.Path(), default=None)
 @click.option("--force", is_flag=True, help="Retrain finished points.")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
+@THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
               epochs: int, batch_size: int, lr: float, seed: int, limit: int | None, test_limit: int | None,
-              targets: str, data_dir: str | None, force: bool, no_progress: bool) -> None:
+              targets: str, data_dir: str | None, force: bool, no_progress: bool, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
     Finished points are skipped, so an interrupted sweep resumes.  Writes a run directory per point
@@ -95,6 +109,7 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
     opts = TrainOptions(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, limit=limit, test_limit=test_limit,
                         targets=targets, data_dir=data_dir, progress=not no_progress)
     opts.validate()
+    _set_threads(threads)
     run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cut, opts=opts, force=force)
 
 
@@ -116,7 +131,8 @@ def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force
 @click.command("demo")
 @click.option("--out", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
 @click.option("--no-export", is_flag=True, help="Stop after training (skip the Edge TPU export).")
-def demo_cmd(out: str, no_export: bool) -> None:
+@THREADS
+def demo_cmd(out: str, no_export: bool, threads: int) -> None:
     """The main job on the embedded default: pre-train the MNIST task net (once), train tasknet and
     task-agnostic codecs at a few Z, print the table and write the plot, then export the Z = 3 codec
     for the Edge TPU and check it with the emulated compiler."""
@@ -124,6 +140,7 @@ def demo_cmd(out: str, no_export: bool) -> None:
     from tasknet_edge.task_models import pretrain
     from tasknet_edge.training import TrainOptions
 
+    _set_threads(threads)
     pretrain(get_recipe("mnist"), log=_echo)
     run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8, 32], [0.01], out, opts=TrainOptions())
     if no_export:
