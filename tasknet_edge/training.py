@@ -250,6 +250,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     steps_per_epoch = (n + opts.batch_size - 1) // opts.batch_size
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=opts.epochs * steps_per_epoch,
                                                 pct_start=0.15)
+    warmup = min(opts.warmup_steps, opts.epochs * steps_per_epoch // 4)  # never more than a quarter of training
     start_epoch, history = 0, []
     last = run_dir / "last.pt"
     if last.is_file():
@@ -280,7 +281,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             # A schedule against the collapse of small bottlenecks: the first steps fit reconstruction only
             # (cheap: f is not run), so the task loss starts from images f can read.
             warm = scheme.uses_task and not scheme.trains_task and epoch * steps_per_epoch + i // opts.batch_size \
-                < opts.warmup_steps
+                < warmup
             y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
             loss = objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat, kl=kl,
                              labels=labels_all[idx] if opts.targets == "labels" else None)
