@@ -43,7 +43,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/terrain_trial"))
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--epochs", type=int, default=None, help="default: the recipe's pretrain_kwargs")
+    ap.add_argument("--epochs", type=int, default=None,
+                    help="default: the recipe's pretrain_kwargs (keep it unchanged when resuming)")
     ap.add_argument("--train-limit", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -107,13 +108,13 @@ def main(argv: list[str] | None = None) -> None:
         va, ta = evaluate(model, xv, yv), evaluate(model, xt, yt)
         history.append({"epoch": epoch + 1, "train_loss": total / len(x), "valid_accuracy": va, "test_accuracy": ta,
                         "epoch_seconds": time.time() - te})
-        log(f"epoch {epoch + 1}/{epochs}: train loss {total / len(x):.4f}, valid {va:.4f}, test {ta:.4f}, "
-            f"{time.time() - te:.0f} s")
         tmp = ckpt_path.with_suffix(".tmp")
         torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                     "gen": gen.get_state(), "epoch": epoch + 1, "history": json.dumps(history),
                     "train_seconds": train_seconds}, tmp)
-        tmp.replace(ckpt_path)
+        tmp.replace(ckpt_path)  # checkpoint first, then log: a logged epoch is always resumable
+        log(f"epoch {epoch + 1}/{epochs}: train loss {total / len(x):.4f}, valid {va:.4f}, test {ta:.4f}, "
+            f"{time.time() - te:.0f} s")
     if history:
         model.eval()
         with torch.no_grad():
