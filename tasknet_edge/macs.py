@@ -90,7 +90,7 @@ def count(model: nn.Module, input_shape: Sequence[int] | None = None, *, example
     """Count MACs and parameters of ``model`` on one input of shape ``input_shape`` (no batch dim).
 
     ``example`` may be given instead (it must have batch 1).  The model is run once under
-    ``torch.no_grad()`` in its current mode; shared parameters are counted once.
+    ``torch.no_grad()`` in eval mode (its mode is restored); shared parameters are counted once.
     """
     if example is None:
         if input_shape is None:
@@ -119,10 +119,13 @@ def count(model: nn.Module, input_shape: Sequence[int] | None = None, *, example
     for name, mod in model.named_modules():  # each module once; a module called twice fires twice
         if not any(True for _ in mod.children()) or isinstance(mod, _CONV + _TCONV + (nn.Linear,)):
             hooks.append(mod.register_forward_hook(hook(name or type(mod).__name__)))
+    was_training = model.training
+    model.eval()  # one example in eval mode: batch norm of a single sample is only defined on running stats
     try:
         with torch.no_grad():
             model(example)
     finally:
+        model.train(was_training)
         for h in hooks:
             h.remove()
 

@@ -255,7 +255,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     last = run_dir / "last.pt"
     if last.is_file():
         state = load_checkpoint(last, "epoch checkpoint")
-        if state.get("seed") == seed and state.get("z") == z:
+        if state.get("seed") == seed and state.get("z") == z and state.get("epochs") == opts.epochs:
             codec.load_state_dict(state["codec"])
             opt.load_state_dict(state["opt"])
             sched.load_state_dict(state["sched"])
@@ -297,7 +297,8 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))
         save_checkpoint(last, {"codec": codec.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                                "task": task_net.state_dict() if scheme.trains_task else {},
-                               "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "seed": seed, "z": z})
+                               "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "seed": seed, "z": z,
+                               "epochs": opts.epochs})
         if _stuck(ctx, scheme, val.get("accuracy")):
             stuck = True
             break
@@ -345,7 +346,8 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         elif floor_accuracy is not None and acc is not None and acc < floor_accuracy - 0.005:
             reason = f"valid accuracy {acc:.4f} below a smaller Z's {floor_accuracy:.4f} by more than 0.5 points"
         attempts.append({"seed": seed, "lr": lr, "valid": val, "reason": reason, "epochs": len(info["history"])})
-        score = acc if acc is not None else -val["task_loss"]
+        # Prefer a healthy attempt over a stuck or non-monotone one, then the better validation score.
+        score = (reason is None, acc if acc is not None else -val["task_loss"])
         if best is None or score > best[0]:
             best = (score, codec, task_net, info, attempt)
         if reason is None:

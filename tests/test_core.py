@@ -143,16 +143,25 @@ def test_sweep_writes_results_and_resumes(mnist_home, tmp_path):
     assert not list(out.rglob("*.tmp")) and not list(out.rglob("last.pt"))
 
 
-def test_interrupted_point_resumes_from_its_epoch_checkpoint(ctx, tmp_path):
+def test_interrupted_point_resumes_from_its_epoch_checkpoint(ctx, tmp_path, monkeypatch):
     import tasknet_edge.training as tr
 
     opts = TrainOptions(epochs=2, limit=1000, max_restarts=0, progress=False)
     scheme = get_scheme("tasknet")
-    # Train one epoch's worth and keep its checkpoint, as an interrupted run would leave it.
-    tr._train_once(ctx, scheme, 3, 0.01, TrainOptions(epochs=1, limit=1000, progress=False), 0, 2e-3, tmp_path,
-                   lambda *_: None)
-    state = torch.load(tmp_path / "last.pt", weights_only=True)
-    assert state["epoch"] == 1
+    real_eval, calls = tr.evaluate, []
+
+    def interrupt_after_first_epoch(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_eval(*a, **k)
+
+    monkeypatch.setattr(tr, "evaluate", interrupt_after_first_epoch)
+    monkeypatch.setattr(tr, "_stuck", lambda *a: False)  # a tiny slice may sit near chance after one epoch
+    with pytest.raises(KeyboardInterrupt):
+        tr._train_once(ctx, scheme, 3, 0.01, opts, 0, 2e-3, tmp_path, lambda *_: None)
+    assert torch.load(tmp_path / "last.pt", weights_only=True)["epoch"] == 1
+    monkeypatch.setattr(tr, "evaluate", real_eval)
     logs: list[str] = []
     _, _, info = tr._train_once(ctx, scheme, 3, 0.01, opts, 0, 2e-3, tmp_path, logs.append)
     assert any("resuming from epoch 1" in line for line in logs)

@@ -314,7 +314,7 @@ def _int8_tflite_with_leaky_relu(path: Path, calib_nhwc: np.ndarray) -> Path:
 
     inp = tf.keras.Input((28, 28, 1), batch_size=1)
     h = tf.keras.layers.Dense(16)(tf.keras.layers.Flatten()(inp))
-    out = tf.keras.layers.Activation("tanh")(tf.keras.layers.Dense(8)(tf.nn.leaky_relu(h, 0.1)))
+    out = tf.keras.layers.Activation("tanh")(tf.keras.layers.Dense(8)(tf.keras.layers.LeakyReLU(0.1)(h)))
     conv = tf.lite.TFLiteConverter.from_keras_model(tf.keras.Model(inp, out))
     conv.optimizations = [tf.lite.Optimize.DEFAULT]
     conv.representative_dataset = lambda: ([calib_nhwc[i:i + 1]] for i in range(len(calib_nhwc)))
