@@ -19,26 +19,15 @@ import torch
 from torch import nn
 
 
-def flip_rot(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """Flips and 90-degree rotations (valid symmetries of an orbital image), one draw per batch."""
-    k = int(torch.randint(0, 4, (1,), generator=gen))
-    x = torch.rot90(x, k, dims=(2, 3))
-    if int(torch.randint(0, 2, (1,), generator=gen)):
-        x = torch.flip(x, dims=(3,))
-    return x
+def evaluate(model: nn.Module, x: torch.Tensor, y: torch.Tensor) -> float:
+    from tasknet_edge.task_models import accuracy, predict_logits
 
-
-@torch.no_grad()
-def evaluate(model: nn.Module, x: torch.Tensor, y: torch.Tensor, batch_size: int = 256) -> float:
-    model.eval()
-    correct = 0
-    for i in range(0, len(x), batch_size):
-        correct += int((model(x[i:i + batch_size]).argmax(1) == y[i:i + batch_size]).sum())
-    return correct / max(len(x), 1)
+    return accuracy(predict_logits(model, x, batch_size=256), y)
 
 
 def main(argv: list[str] | None = None) -> None:
     from tasknet_edge.recipes.terrain import RECIPE
+    from tasknet_edge.task_models import flip_rot_augment
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/terrain_trial"))
@@ -98,7 +87,7 @@ def main(argv: list[str] | None = None) -> None:
         total = 0.0
         for i in range(0, len(x), bs):
             idx = perm[i:i + bs]
-            loss = loss_fn(model(flip_rot(x[idx], gen)), y[idx])
+            loss = loss_fn(model(flip_rot_augment(x[idx], gen)), y[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

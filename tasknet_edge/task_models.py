@@ -84,7 +84,7 @@ def _shift_augment(x: torch.Tensor, max_shift: int, gen: torch.Generator) -> tor
     return pad[:, :, dy : dy + h, dx : dx + w]
 
 
-def _flip_rot_augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+def flip_rot_augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     """Flips and 90-degree rotations: physically valid for orbital terrain images."""
     k = int(torch.randint(0, 4, (1,), generator=gen))
     x = torch.rot90(x, k, dims=(2, 3))
@@ -129,7 +129,7 @@ def fit_classifier(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, bat
         for i in bar:
             idx = perm[i : i + batch_size]
             xb = x[idx]
-            xb = _shift_augment(xb, max_shift, gen) if augment == "shift" else _flip_rot_augment(xb, gen) \
+            xb = _shift_augment(xb, max_shift, gen) if augment == "shift" else flip_rot_augment(xb, gen) \
                 if augment == "fliprot" else xb
             loss = loss_fn(model(xb), y[idx])
             opt.zero_grad(set_to_none=True)

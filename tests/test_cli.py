@@ -159,8 +159,14 @@ def test_tiny_end_to_end_train(mnist_home, tmp_path):
 
 
 def test_wheel_has_one_top_level_package(tmp_path):
+    import shutil
+
+    # Build from a copy, so no build/ directory is left in (or reused from) the source tree.
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv*", ".git", "build", "dist", "runs", "*.egg-info",
+                                                             "__pycache__", ".hypothesis", "docs"))
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                    str(tmp_path), str(ROOT)], check=True, capture_output=True)
+                    str(tmp_path), str(src)], check=True, capture_output=True)
     (wheel,) = tmp_path.glob("tasknet_edge-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names}
