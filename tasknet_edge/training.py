@@ -204,7 +204,7 @@ def evaluate(ctx: TrainingContext, codec: Codec | None, task_net: nn.Module, spl
         codec.eval()
     outs, se, n_el = [], 0.0, 0
     for i in range(0, len(x_all), batch_size):
-        x = torch.as_tensor(np.asarray(x_all[i : i + batch_size]))
+        x = torch.from_numpy(np.array(x_all[i : i + batch_size]))  # a copy: memmaps are read-only
         if codec is None:
             x_hat = x
         else:
@@ -323,7 +323,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
             "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
     t0 = time.time()
     if not scheme.trains_codec:
-        res = evaluate(ctx, None, ctx.task_model, "test")
+        res = evaluate(ctx, None, ctx.suffix, "test")  # the inputs are the prefix's features at a cut
         return {**base, "z": None, "test_accuracy": res.get("accuracy"), "task_loss": res["task_loss"],
                 "recon_loss": 0.0, "payload_bytes": in_bytes, "payload_bytes_float32": 4 * in_bytes,
                 "train_seconds": 0.0, "restarts": 0, "recovered": False, "peak_rss_mib": peak_rss_mib()}

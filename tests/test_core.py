@@ -98,6 +98,22 @@ def test_uncompressed_reference_is_f_on_x(ctx, tmp_path):
     assert m["payload_bytes"] == 784 and m["z"] is None
 
 
+def test_training_at_a_cut_uses_cached_features(mnist_home, tmp_path):
+    """Split mode: the codec compresses the prefix's feature map; uncompressed at a cut equals f on x."""
+    out = tmp_path / "cut"
+    opts = TrainOptions(epochs=1, limit=600, test_limit=200, progress=False)
+    res = sweep("mnist", ["tasknet", "uncompressed"], [4], [0.01], out, cut="stage1", opts=opts, home=mnist_home,
+                log=lambda *_: None)
+    by = {r["scheme"]: r for r in res}
+    assert by["tasknet"]["cut"] == "stage1" and by["tasknet"]["payload_bytes"] == 4
+    plain = sweep("mnist", ["uncompressed"], [4], [0.01], tmp_path / "plain", opts=opts, home=mnist_home,
+                  log=lambda *_: None)
+    assert by["uncompressed"]["test_accuracy"] == pytest.approx(plain[0]["test_accuracy"])
+    assert list((mnist_home / "cache" / "mnist").glob("*cutstage1-train*.npy")), "prefix features are cached"
+    ckpt = torch.load(out / "tasknet_z4_lam0.01_cutstage1" / "codec.pt", weights_only=True)
+    assert ckpt["in_shape"] == [16, 14, 14]
+
+
 def test_stuck_run_is_detected_and_restarted(ctx, tmp_path, monkeypatch):
     """A run whose codec sits at chance is restarted with a new seed, and the metrics say so."""
     import tasknet_edge.training as tr
