@@ -87,6 +87,10 @@ class TerrainRecipe(Recipe):
                        "augment": "fliprot"}
     min_task_accuracy = 0.90
     classes = CLASSES
+    default_zs = (8, 16, 32, 64, 128)  # the paper's terrain sweep
+    # Reconstruction at a cut is the squared error summed over a C x H x W feature map (1,792 values at 5c, of
+    # order 1 each), so lambda must be small for the task loss to matter (1e-4 measured at 5c, Z = 16).
+    default_lam = 1e-4
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
         """Synthetic splits (disjoint seed ranges), or the real HiRISE v3 set from ``data_dir``."""
