@@ -27,13 +27,6 @@ ROW_KEYS = {"cut", "prefix_macs", "suffix_macs", "robot_macs", "server_macs", "r
             "robot_cpu_ms", "edgetpu_ms_estimate", "accuracy", "encoder_macs", "decoder_macs"}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
 
 def _b0(image_size: int = 32):
     from efficientnet_pytorch import EfficientNet

@@ -9,14 +9,6 @@ from torch import nn
 from tasknet_edge.macs import count, macs, params
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def test_hand_counts_conv_grouped_depthwise_linear_transposed():
     net = nn.Sequential(
         nn.Conv2d(3, 8, 3, stride=2, padding=1),           # 3x17x17 -> 8x9x9

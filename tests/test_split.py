@@ -15,14 +15,6 @@ from tasknet_edge.split import feature_codec_kwargs, is_splittable, list_cuts, s
 B0_BLOCKS = ["1a", "2a", "2b", "3a", "3b", "4a", "4b", "4c", "5a", "5b", "5c", "6a", "6b", "6c", "6d", "7a"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Two shared cores: oversubscribed intra-op threads are many times slower than one."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
 
 @pytest.fixture(scope="module")
 def b0():
