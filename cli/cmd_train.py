@@ -114,7 +114,6 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
 
 
 def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False) -> list[dict]:
-    from tasknet_edge.recipes import get_recipe
     from tasknet_edge.report import table
     from tasknet_edge.training import sweep
 
@@ -123,7 +122,6 @@ def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force
     click.echo(table(results))
     click.echo(f"\nresults: {Path(out) / 'results.csv'}, {Path(out) / 'results.json'}, plot: "
                f"{Path(out) / 'results.png'}")
-    del get_recipe
     return results
 
 

@@ -88,10 +88,7 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
         ax.set_xlabel("bottleneck Z (int8 values = bytes per message)")
         ax.grid(alpha=0.3)
     ax1.set_ylabel("test error (%)" if classification else "test task loss")
-    if not classification:
-        ax1.set_yscale("log")
-    elif any(groups.values()):
-        ax1.set_yscale("log")
+    ax1.set_yscale("log")  # errors and losses span decades across Z
     ax2.set_ylabel("reconstruction MSE (per element)")
     ax1.set_title("task")
     ax2.set_title("reconstruction")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -63,7 +64,7 @@ def residual_cnn(in_channels: int = 1, num_classes: int = 10, widths: tuple[int,
     for i in range(1, len(widths)):
         layers[f"stage{i}"] = ResBlock(widths[i - 1], widths[i], stride=2)
     layers["head"] = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(widths[-1], num_classes))
-    return nn.Sequential(__import__("collections").OrderedDict(layers))
+    return nn.Sequential(OrderedDict(layers))
 
 
 def freeze(model: nn.Module) -> nn.Module:
