@@ -86,10 +86,13 @@ def _split_names(text: str) -> list[str]:
 @click.option("--data-dir", type=click.Path(), default=None)
 @click.option("--force", is_flag=True, help="Retrain finished points.")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Train this many points at once, in worker processes of one thread each (e.g. the number "
+                   "of CPU cores).")
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
               epochs: int, batch_size: int, lr: float, seed: int, limit: int | None, test_limit: int | None,
-              targets: str, data_dir: str | None, force: bool, no_progress: bool, threads: int) -> None:
+              targets: str, data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
     Finished points are skipped, so an interrupted sweep resumes.  Writes a run directory per point
@@ -110,14 +113,15 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
                         targets=targets, data_dir=data_dir, progress=not no_progress)
     opts.validate()
     _set_threads(threads)
-    run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cut, opts=opts, force=force)
+    run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cut, opts=opts, force=force,
+              jobs=jobs)
 
 
-def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False) -> list[dict]:
+def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
     from tasknet_edge.report import table
     from tasknet_edge.training import sweep
 
-    results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, log=_echo)
+    results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, jobs=jobs, log=_echo)
     click.echo("")
     click.echo(table(results))
     click.echo(f"\nresults: {Path(out) / 'results.csv'}, {Path(out) / 'results.json'}, plot: "

@@ -33,6 +33,31 @@ def from_message(q: torch.Tensor) -> torch.Tensor:
     return q.to(torch.float32) / MESSAGE_SCALE
 
 
+def _norm(norm: bool, channels: int, dims: int) -> list[nn.Module]:
+    """A batch norm after a conv/linear layer when ``norm``: faster, steadier training of the deep chain
+    encoder -> decoder -> frozen f; at deployment it folds into the layer before it."""
+    if not norm:
+        return []
+    return [nn.BatchNorm2d(channels) if dims == 2 else nn.BatchNorm1d(channels)]
+
+
+def _fold_norms(seq: nn.Sequential) -> None:
+    """Fold each eval-mode batch norm into the conv/linear layer right before it, in place."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
+
+    mods = list(seq)
+    for i in range(1, len(mods)):
+        prev, bn = mods[i - 1], mods[i]
+        if isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d)):
+            if isinstance(prev, nn.Conv2d):
+                seq[i - 1] = fuse_conv_bn_eval(prev, bn)
+            elif isinstance(prev, nn.Linear):
+                seq[i - 1] = fuse_linear_bn_eval(prev, bn)
+            else:
+                continue
+            seq[i] = nn.Identity()
+
+
 class Encoder(nn.Module):
     """Strided 3x3 convolutions (ReLU), then a small MLP down to Z, then tanh.
 
@@ -41,16 +66,16 @@ class Encoder(nn.Module):
     """
 
     def __init__(self, in_shape: Sequence[int], z: int, channels: Sequence[int] = (16, 32),
-                 hidden: int = 128, variational: bool = False):
+                 hidden: int = 128, variational: bool = False, norm: bool = False):
         super().__init__()
         c, h, w = in_shape
         layers: list[nn.Module] = []
         for ch in channels:
-            layers += [nn.Conv2d(c, ch, 3, stride=2, padding=1), nn.ReLU()]
+            layers += [nn.Conv2d(c, ch, 3, stride=2, padding=1), *_norm(norm, ch, 2), nn.ReLU()]
             c, h, w = ch, math.ceil(h / 2), math.ceil(w / 2)
         self.convs = nn.Sequential(*layers)
         self.conv_shape = (c, h, w)
-        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c * h * w, hidden), nn.ReLU())
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c * h * w, hidden), *_norm(norm, hidden, 1), nn.ReLU())
         self.mean = nn.Linear(hidden, z)
         # Standardising the pre-tanh values keeps tanh out of saturation, where its gradient vanishes and a
         # small bottleneck collapses to a constant message.  At export it folds into ``mean`` (fold()).
@@ -64,10 +89,13 @@ class Encoder(nn.Module):
         return self.standardize(self.mean(hid)), (self.logvar(hid) if self.logvar is not None else None)
 
     def fold(self) -> Encoder:
-        """A copy for deployment: the standardisation folded into the last linear layer (same outputs in eval)."""
+        """A copy for deployment: batch norms and the standardisation folded into the layers before them
+        (same outputs in eval mode), so the robot runs only CONV_2D, FULLY_CONNECTED, RELU and TANH."""
         import copy
 
         enc = copy.deepcopy(self).eval()
+        _fold_norms(enc.convs)
+        _fold_norms(enc.fc)
         bn = enc.standardize
         if isinstance(bn, nn.BatchNorm1d):
             inv = torch.rsqrt(bn.running_var + bn.eps)
@@ -87,11 +115,13 @@ class Decoder(nn.Module):
     """Mirror of :class:`Encoder`: MLP, reshape, transposed convolutions back to ``out_shape``."""
 
     def __init__(self, out_shape: Sequence[int], z: int, conv_shape: Sequence[int],
-                 channels: Sequence[int] = (16, 32), hidden: int = 128, out_activation: str = "none"):
+                 channels: Sequence[int] = (16, 32), hidden: int = 128, out_activation: str = "none",
+                 norm: bool = False):
         super().__init__()
         c, h, w = conv_shape
         self.conv_shape = tuple(conv_shape)
-        self.fc = nn.Sequential(nn.Linear(z, hidden), nn.ReLU(), nn.Linear(hidden, c * h * w), nn.ReLU())
+        self.fc = nn.Sequential(nn.Linear(z, hidden), *_norm(norm, hidden, 1), nn.ReLU(),
+                                nn.Linear(hidden, c * h * w), nn.ReLU())
         # Sizes the encoder produced at each stage, so transposed convs land exactly on them.
         sizes = [tuple(out_shape[1:])]
         for _ in channels:
@@ -103,7 +133,7 @@ class Decoder(nn.Module):
             pad = (th - (2 * sh - 1), tw - (2 * sw - 1))  # output_padding for k=3, s=2, p=1
             layers.append(nn.ConvTranspose2d(channels[i], outs[i], 3, stride=2, padding=1, output_padding=pad))
             if i > 0:
-                layers.append(nn.ReLU())
+                layers += [*_norm(norm, outs[i], 2), nn.ReLU()]
         if out_activation == "sigmoid":
             layers.append(nn.Sigmoid())
         elif out_activation != "none":
@@ -118,11 +148,11 @@ class Codec(nn.Module):
     """Encoder + int8 message + decoder, trained as one (Algorithm 1's theta_e, theta_d)."""
 
     def __init__(self, in_shape: Sequence[int], z: int, channels: Sequence[int] = (16, 32),
-                 hidden: int = 128, variational: bool = False, out_activation: str = "none"):
+                 hidden: int = 128, variational: bool = False, out_activation: str = "none", norm: bool = False):
         super().__init__()
         self.in_shape = tuple(in_shape)
-        self.encoder = Encoder(in_shape, z, channels, hidden, variational)
-        self.decoder = Decoder(in_shape, z, self.encoder.conv_shape, channels, hidden, out_activation)
+        self.encoder = Encoder(in_shape, z, channels, hidden, variational, norm)
+        self.decoder = Decoder(in_shape, z, self.encoder.conv_shape, channels, hidden, out_activation, norm)
         self.variational = variational
         self.z = z
 

@@ -418,8 +418,10 @@ def _point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut:
 
 def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Sequence[float], out: str | Path,
           *, cut: str | None = None, opts: TrainOptions | None = None, home: Path | None = None,
-          force: bool = False, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Train every (scheme, lambda, Z) point, skipping finished ones; write results.csv/.json/.png."""
+          force: bool = False, jobs: int = 1, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Train every (scheme, lambda, Z) point, skipping finished ones; write results.csv/.json/.png.
+
+    ``jobs`` > 1 trains points in that many worker processes (see :func:`_run_parallel`)."""
     from .report import write_results
 
     opts = opts or TrainOptions()
@@ -459,40 +461,119 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     if native is None and len(finished) < len(plan):
         ctx = build_context(recipe.name, cut=cut, opts=opts, home=home, log=log)
     ensure_writable_dir(out)
-    results: list[dict[str, Any]] = []
     t_sweep = time.time()
-    for i, (s, lam, z) in enumerate(plan):
-        name = point_name(s.name, z, lam, cut)
-        run_dir = out / name
-        cfg = _point_config(recipe.name, s.name, z, lam, cut, opts)
-        if i in finished:
-            log(f"[{i + 1}/{len(plan)}] {name}: done already, skipped")
-            results.append(finished[i])
-            continue
-        log(f"[{i + 1}/{len(plan)}] {name}")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if native is not None:  # recipes solved without a task network (the linear case)
-            t0 = time.time()
-            m = native(s.name, z, lam, cut, run_dir, seed=opts.seed)
-            m.setdefault("train_seconds", time.time() - t0)
-            write_json(run_dir / "manifest.json", manifest(cfg))
-        else:
-            assert ctx is not None
-            floor = None
-            if s.uses_task and z is not None and recipe.task == "classification":
-                prev_valid = [r["attempts"][r.get("chosen_attempt", 0)]["valid"].get("accuracy") for r in results
-                              if r["scheme"] == s.name and r["lam"] == lam and r.get("z") is not None
-                              and r["z"] < z and r.get("attempts")]
-                floor = max(prev_valid) if prev_valid else None
-            write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
-                                                                  ctx.data.source, "task_model": ctx.task_sha256}))
-            m = train_point(ctx, s.name, z, lam, run_dir, opts, floor_accuracy=floor, log=log)
-        write_json(run_dir / "metrics.json", m)
-        results.append(m)
+    names = [point_name(s.name, z, lam, cut) for s, lam, z in plan]
+    done: dict[int, dict[str, Any]] = dict(finished)
+    for i in finished:
+        log(f"[{i + 1}/{len(plan)}] {names[i]}: done already, skipped")
+
+    def floor_for(i: int) -> float | None:
+        """Best validation accuracy of a smaller Z in the same (scheme, lambda) chain (for the restart rule)."""
+        s, lam, z = plan[i]
+        if not (s.uses_task and z is not None and recipe.task == "classification"):
+            return None
+        prev = [done[j]["attempts"][done[j].get("chosen_attempt", 0)]["valid"].get("accuracy")
+                for j, (s2, lam2, z2) in enumerate(plan)
+                if j in done and s2.name == s.name and lam2 == lam and z2 is not None and z2 < z
+                and done[j].get("attempts")]
+        return max(prev) if prev else None
+
+    def report(i: int, m: dict[str, Any]) -> None:
+        done[i] = m
         acc = m.get("test_accuracy")
         metric = f"accuracy {acc:.4f}" if acc is not None else f"task loss {m['task_loss']:.3g}"
         restarts = f", {m['restarts']} restart(s)" if m.get("restarts") else ""
-        log(f"  -> {metric}, recon {m['recon_loss']:.4g}, {m['train_seconds']:.0f} s{restarts}")
-    summary = {"sweep_seconds": time.time() - t_sweep, "peak_rss_mib": peak_rss_mib()}
+        log(f"  -> [{i + 1}/{len(plan)}] {names[i]}: {metric}, recon {m['recon_loss']:.4g}, "
+            f"{m['train_seconds']:.0f} s{restarts}")
+
+    pending = [i for i in range(len(plan)) if i not in finished]
+    jobs = max(1, min(int(jobs), len(pending))) if pending else 1
+    if native is not None or jobs == 1:
+        for i in pending:
+            s, lam, z = plan[i]
+            log(f"[{i + 1}/{len(plan)}] {names[i]}")
+            report(i, _run_point(ctx, recipe, s.name, lam, z, cut, opts, out / names[i], floor_for(i), log))
+    else:
+        _run_parallel(plan, pending, names, jobs, recipe.name, cut, opts, out, home, floor_for, report, log)
+    results = [done[i] for i in range(len(plan))]
+    summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs, "peak_rss_mib": peak_rss_mib(),
+               "peak_rss_mib_worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0}
     write_results(out, results, recipe, summary=summary)
     return results
+
+
+def _run_point(ctx: TrainingContext | None, recipe, scheme: str, lam: float, z: int | None, cut: str | None,
+               opts: TrainOptions, run_dir: Path, floor: float | None, log: Callable[[str], None]) -> dict[str, Any]:
+    """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence = finished)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg = _point_config(recipe.name, scheme, z, lam, cut, opts)
+    native = getattr(recipe, "train_point", None)
+    if native is not None:  # recipes solved without a task network (the linear case)
+        t0 = time.time()
+        m = native(scheme, z, lam, cut, run_dir, seed=opts.seed)
+        m.setdefault("train_seconds", time.time() - t0)
+        write_json(run_dir / "manifest.json", manifest(cfg))
+    else:
+        assert ctx is not None
+        write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
+                                                              ctx.data.source, "task_model": ctx.task_sha256}))
+        m = train_point(ctx, scheme, z, lam, run_dir, opts, floor_accuracy=floor, log=log)
+    write_json(run_dir / "metrics.json", m)
+    return m
+
+
+_WORKER: dict[str, Any] = {}  # per worker process: the training context and options, set up once
+
+
+def _worker_init(recipe_name: str, cut: str | None, opts: TrainOptions, home: Path | None, threads: int) -> None:
+    torch.set_num_threads(threads)
+    _WORKER["opts"] = opts
+    _WORKER["ctx"] = build_context(recipe_name, cut=cut, opts=opts, home=home, log=lambda _m: None)
+
+
+def _worker_point(scheme: str, lam: float, z: int | None, run_dir: Path, floor: float | None,
+                  name: str) -> dict[str, Any]:
+    ctx = _WORKER["ctx"]
+
+    def log(msg: str) -> None:
+        print(f"[{name}] {msg.strip()}", flush=True)
+
+    return _run_point(ctx, ctx.recipe, scheme, lam, z, ctx.cut, _WORKER["opts"], run_dir, floor, log)
+
+
+def _run_parallel(plan, pending: list[int], names: list[str], jobs: int, recipe_name: str, cut: str | None,
+                  opts: TrainOptions, out: Path, home: Path | None, floor_for, report, log) -> None:
+    """Train points in ``jobs`` worker processes, one torch thread each (on a small machine that is about
+    ``jobs`` times the throughput of one process; more threads in one process spin instead).  A point
+    starts only when every smaller Z of its (scheme, lambda) chain is finished, so the restart rule
+    still sees them; among the ready points the longest remaining chain goes first."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    chain = {i: (plan[i][0].name, plan[i][1]) for i in pending}
+    cost = {i: (1 if not plan[i][0].uses_task else 3) * (0 if not plan[i][0].trains_codec else 1) + 0.1
+            for i in pending}
+    wopts = replace(opts, progress=False)
+    todo, running = list(pending), {}
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(recipe_name, cut, wopts, home, 1)) as pool:
+        while todo or running:
+            busy = {chain[j] for j in running.values()}
+            ready = [i for i in todo if chain[i] not in busy
+                     and not any(j in todo and chain[j] == chain[i] and (plan[j][2] or 0) < (plan[i][2] or 0)
+                                 for j in todo)]
+            ready.sort(key=lambda i: -sum(cost[j] for j in todo if chain[j] == chain[i]))
+            for i in ready[: jobs - len(running)]:
+                s, lam, z = plan[i]
+                log(f"[{i + 1}/{len(plan)}] {names[i]} started")
+                fut = pool.submit(_worker_point, s.name, lam, z, out / names[i], floor_for(i), names[i])
+                running[fut] = i
+                todo.remove(i)
+                busy.add(chain[i])
+            if not running:
+                break
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in finished:
+                i = running.pop(fut)
+                report(i, fut.result())
+

@@ -159,6 +159,37 @@ def test_sweep_writes_results_and_resumes(mnist_home, tmp_path):
     assert not list(out.rglob("*.tmp")) and not list(out.rglob("last.pt"))
 
 
+def test_parallel_sweep_gives_the_sequential_results(mnist_home, tmp_path):
+    """jobs=2 trains the same points (same seeds, one thread each) as jobs=1, chain order kept."""
+    opts = TrainOptions(epochs=1, limit=1000, test_limit=300, max_restarts=0, progress=False)
+    kw = dict(opts=opts, home=mnist_home, log=lambda *_: None)
+    seq = sweep("mnist", ["tasknet", "task-agnostic", "uncompressed"], [2, 3], [0.01], tmp_path / "a", **kw)
+    logs: list[str] = []
+    par = sweep("mnist", ["tasknet", "task-agnostic", "uncompressed"], [2, 3], [0.01], tmp_path / "b", jobs=2,
+                opts=opts, home=mnist_home, log=logs.append)
+    assert [(r["scheme"], r["z"]) for r in par] == [(r["scheme"], r["z"]) for r in seq]
+    for a, b in zip(seq, par, strict=True):
+        assert a["test_accuracy"] == pytest.approx(b["test_accuracy"], abs=0.02)
+    # a larger Z of a chain starts only after the smaller one finished (the restart rule needs it)
+    started = [line for line in logs if line.endswith("started")]
+    done = [i for i, line in enumerate(logs) if "tasknet_z2_lam0.01:" in line]
+    assert done and logs.index(next(x for x in started if "tasknet_z3" in x)) > done[0]
+    summary = json.loads((tmp_path / "b" / "results.json").read_text())["summary"]
+    assert summary["jobs"] == 2 and summary["peak_rss_mib_worker"] > 0
+
+
+def test_batch_norm_codec_folds_for_the_robot():
+    c = Codec((1, 28, 28), 3, norm=True, out_activation="sigmoid")
+    c.train()
+    for _ in range(3):
+        c(torch.rand(32, 1, 28, 28))
+    c.eval()
+    x = torch.rand(6, 1, 28, 28)
+    enc = c.encoder.fold()
+    assert not any(isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)) for m in enc.modules())
+    assert torch.allclose(enc(x), c.encoder(x), atol=1e-5)
+
+
 def test_interrupted_point_resumes_from_its_epoch_checkpoint(ctx, tmp_path, monkeypatch):
     import tasknet_edge.training as tr
 
