@@ -6,7 +6,10 @@
 - peak memory under 4 GiB;
 - no collapsed point: ``tasknet`` never drops by more than 0.5 points as Z grows, and Z = 1 reaches >= 95%.
 
-    python -m tasknet_edge.benchmarks.mnist_sweep --out runs/mnist-sweep
+    python -m tasknet_edge.benchmarks.mnist_sweep --out runs/mnist-sweep [--jobs 2]
+
+Trains with the recipe's defaults (6 epochs, task-loss temperature 4, no warm-up), two points at a time
+(``--jobs 2``: one worker process per core, one torch thread each).
 
 Resumable like any sweep (finished points are skipped; the time then counts only the new ones).
 Needs the stored task net: ``tasknet pretrain mnist``.
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 from pathlib import Path
 
@@ -45,21 +49,24 @@ def check_targets(results: list[dict], sweep_seconds: float, peak_mib: float) ->
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/mnist-sweep")
-    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--lam", type=float, default=0.01)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--jobs", type=int, default=2, help="points trained at once (worker processes)")
     args = ap.parse_args(argv)
     import torch
 
     torch.set_num_threads(args.threads)
 
     from tasknet_edge.report import table
-    from tasknet_edge.training import TrainOptions, peak_rss_mib, sweep
+    from tasknet_edge.training import peak_rss_mib, sweep, train_options
 
     t0 = time.time()
-    results = sweep("mnist", SCHEMES, ZS, [args.lam], args.out, opts=TrainOptions(epochs=args.epochs, progress=False))
+    results = sweep("mnist", SCHEMES, ZS, [args.lam], args.out, jobs=args.jobs,
+                    opts=train_options("mnist", epochs=args.epochs, progress=False))
     seconds = time.time() - t0
-    peak = peak_rss_mib()
+    # every process of the sweep at its peak at once: an upper bound on the sweep's resident memory
+    peak = peak_rss_mib() + (args.jobs if args.jobs > 1 else 0) * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(table(results))
     checks = check_targets(results, seconds, peak)
     print("\nMNIST targets (int8 messages, test split):")

@@ -72,12 +72,17 @@ def _split_names(text: str) -> list[str]:
 @click.option("--z", "zs", default=None, help="Comma-separated bottleneck sizes (default: the recipe's sweep).")
 @click.option("--lam", "lams", default=None, help="Comma-separated reconstruction weights lambda >= 0 "
               "(default: the recipe's).")
-@click.option("--cut", default=None, help="Split the task network after this block (see 'tasknet bench split').")
+@click.option("--cut", default=None, help="Split the task network after this block (see 'tasknet bench split'); "
+              "several, comma-separated, sweep over cut blocks.")
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Sweep directory "
               "(default runs/<recipe>).")
-@click.option("--epochs", type=int, default=3, show_default=True)
+@click.option("--epochs", type=int, default=None, help="Epochs per point (default: the recipe's; mnist 6).")
 @click.option("--batch-size", type=int, default=128, show_default=True)
 @click.option("--lr", type=float, default=3e-3, show_default=True)
+@click.option("--temperature", type=float, default=None, help="Distillation temperature T of the "
+              "classification task loss (default: the recipe's; mnist 4, else 1).")
+@click.option("--warmup-steps", type=int, default=None, help="Reconstruction-only steps before the task loss "
+              "(default: the recipe's; mnist 0, else 200).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--limit", type=int, default=None, help="Use only the first N training samples.")
 @click.option("--test-limit", type=int, default=None, help="Evaluate on the first N test samples.")
@@ -91,7 +96,8 @@ def _split_names(text: str) -> list[str]:
                    "of CPU cores).")
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
-              epochs: int, batch_size: int, lr: float, seed: int, limit: int | None, test_limit: int | None,
+              epochs: int | None, batch_size: int, lr: float, temperature: float | None, warmup_steps: int | None,
+              seed: int, limit: int | None, test_limit: int | None,
               targets: str, data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
@@ -99,21 +105,23 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
     (manifest.json, codec.pt, metrics.json) and results.csv/.json/.png, and prints a table."""
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.schemes import get_scheme
-    from tasknet_edge.training import TrainOptions, parse_float_list, parse_int_list
+    from tasknet_edge.training import parse_float_list, parse_int_list, train_options
 
     r = get_recipe(recipe)
     scheme_list = [get_scheme(s).name for s in _split_names(schemes)]
     z_list = parse_int_list(zs, "Z") if zs else list(getattr(r, "default_zs", (1, 2, 4, 8, 16, 32)))
     lam_list = parse_float_list(lams, "lambda") if lams else [float(getattr(r, "default_lam", 0.01))]
-    if cut is not None and cut not in r.cuts():
-        from tasknet_edge.errors import UserError
+    cuts = _split_names(cut) if cut is not None else None
+    for c in cuts or []:
+        if c not in r.cuts():
+            from tasknet_edge.errors import UserError
 
-        raise UserError(f"unknown cut {cut!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
-    opts = TrainOptions(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, limit=limit, test_limit=test_limit,
-                        targets=targets, data_dir=data_dir, progress=not no_progress)
-    opts.validate()
+            raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
+    opts = train_options(r.name, epochs=epochs, batch_size=batch_size, lr=lr, temperature=temperature,
+                         warmup_steps=warmup_steps, seed=seed, limit=limit, test_limit=test_limit, targets=targets,
+                         data_dir=data_dir, progress=not no_progress)
     _set_threads(threads)
-    run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cut, opts=opts, force=force,
+    run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cuts, opts=opts, force=force,
               jobs=jobs)
 
 
@@ -140,11 +148,13 @@ def demo_cmd(out: str, no_export: bool, threads: int) -> None:
     for the Edge TPU and check it with the emulated compiler."""
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.task_models import pretrain
-    from tasknet_edge.training import TrainOptions
+    from tasknet_edge.training import train_options
 
     _set_threads(threads)
     pretrain(get_recipe("mnist"), log=_echo)
-    run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8, 32], [0.01], out, opts=TrainOptions())
+    # 3 epochs (half the recipe's) keep the demo short; the two schemes train side by side on two cores.
+    run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8, 32], [0.01], out,
+              opts=train_options("mnist", epochs=3), jobs=2)
     if no_export:
         return
     from tasknet_edge.cli.cmd_export import export_cmd

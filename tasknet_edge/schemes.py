@@ -57,14 +57,21 @@ def effective_lam(scheme: Scheme, lam: float) -> float:
     return lam
 
 
-def task_loss(task: str, y: torch.Tensor, y_hat: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
+def task_loss(task: str, y: torch.Tensor, y_hat: torch.Tensor, labels: torch.Tensor | None = None,
+              temperature: float = 1.0) -> torch.Tensor:
     """Compare f(x) with f(x_hat): KL divergence between the classifier's output distributions (equal, up to
     a constant, to cross-entropy against f's soft predictions), or MSE for a regressor.  With ``labels``,
-    cross-entropy against the data's labels."""
+    cross-entropy against the data's labels.
+
+    ``temperature`` T > 1 compares the distributions softened by T (knowledge distillation), times T^2 so
+    gradients keep their scale: a confident f gives near one-hot targets at T = 1, while at T = 4 they also
+    say which classes f finds close, a richer signal that trains a small bottleneck in fewer epochs."""
     if task == "classification":
         if labels is not None:
             return F.cross_entropy(y_hat, labels)
-        return F.kl_div(F.log_softmax(y_hat, 1), F.log_softmax(y, 1), log_target=True, reduction="batchmean")
+        t = float(temperature)
+        return F.kl_div(F.log_softmax(y_hat / t, 1), F.log_softmax(y / t, 1), log_target=True,
+                        reduction="batchmean") * (t * t)
     if task == "regression":
         return F.mse_loss(y_hat, labels if labels is not None else y)
     raise UserError(f"unknown task type {task!r}; valid: classification, regression")
@@ -76,10 +83,11 @@ def recon_loss_sum(x: torch.Tensor, x_hat: torch.Tensor) -> torch.Tensor:
     return (x_hat - x).pow(2).flatten(1).sum(1).mean()
 
 
-def objective(scheme: Scheme, task: str, lam: float, *, x, x_hat, y, y_hat, kl, labels=None) -> torch.Tensor:
+def objective(scheme: Scheme, task: str, lam: float, *, x, x_hat, y, y_hat, kl, labels=None,
+              temperature: float = 1.0) -> torch.Tensor:
     recon = recon_loss_sum(x, x_hat)
     if scheme.variational:
         recon = recon + kl
     if not scheme.uses_task or y_hat is None:  # task-agnostic, or a reconstruction warm-up step
         return recon
-    return task_loss(task, y, y_hat, labels) + lam * recon
+    return task_loss(task, y, y_hat, labels, temperature) + lam * recon

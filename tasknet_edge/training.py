@@ -58,6 +58,7 @@ class TrainOptions:
     test_limit: int | None = None  # evaluate on the first N test samples
     targets: str = "task"  # "task": y = f(x) (Algorithm 1); "labels": the data's own labels
     warmup_steps: int = 200  # reconstruction-only steps first, so x_hat starts on the data manifold
+    temperature: float = 1.0  # distillation temperature of the classification task loss (reported loss: T = 1)
     max_restarts: int = 2  # retries of a stuck or non-monotone point
     data_dir: str | None = None
     progress: bool = True
@@ -71,10 +72,21 @@ class TrainOptions:
             raise UserError(f"learning rate must be > 0, got {self.lr}")
         if self.targets not in ("task", "labels"):
             raise UserError(f"unknown targets {self.targets!r}; valid: labels, task")
+        if not (self.temperature > 0 and math.isfinite(self.temperature)):
+            raise UserError(f"temperature must be > 0, got {self.temperature}")
         if self.warmup_steps < 0:
             raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
         if self.limit is not None and self.limit < 1:
             raise UserError(f"limit must be >= 1, got {self.limit}")
+
+
+def train_options(recipe_name: str, **overrides: Any) -> TrainOptions:
+    """TrainOptions for a recipe: its ``train_defaults``, then every override that is not None."""
+    recipe = get_recipe(recipe_name)
+    opts = TrainOptions(**{**getattr(recipe, "train_defaults", {}),
+                           **{k: v for k, v in overrides.items() if v is not None}})
+    opts.validate()
+    return opts
 
 
 def peak_rss_mib() -> float:
@@ -284,7 +296,8 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                 < warmup
             y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
             loss = objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat, kl=kl,
-                             labels=labels_all[idx] if opts.targets == "labels" else None)
+                             labels=labels_all[idx] if opts.targets == "labels" else None,
+                             temperature=opts.temperature)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -417,16 +430,20 @@ def _point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut:
 
 
 def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Sequence[float], out: str | Path,
-          *, cut: str | None = None, opts: TrainOptions | None = None, home: Path | None = None,
+          *, cut: str | Sequence[str] | None = None, opts: TrainOptions | None = None, home: Path | None = None,
           force: bool = False, jobs: int = 1, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Train every (scheme, lambda, Z) point, skipping finished ones; write results.csv/.json/.png.
+    """Train every (cut, scheme, lambda, Z) point, skipping finished ones; write results.csv/.json/.png.
 
-    ``jobs`` > 1 trains points in that many worker processes (see :func:`_run_parallel`)."""
+    ``cut`` is one cut, several (a sweep over cut blocks), or None (no split).  ``jobs`` > 1 trains
+    points in that many worker processes (see :func:`_run_parallel`)."""
     from .report import write_results
 
     opts = opts or TrainOptions()
     opts.validate()
     recipe = get_recipe(recipe_name)
+    cuts: list[str | None] = [cut] if cut is None or isinstance(cut, str) else list(dict.fromkeys(cut))
+    if not cuts:
+        raise UserError("the list of cuts is empty")
     scheme_objs = [get_scheme(s) for s in schemes]
     zs = sorted(set(int(z) for z in zs))
     if any(z < 1 for z in zs):
@@ -439,43 +456,44 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
             effective_lam(s, lam)
     out = Path(out)
     check_output_dir(out)
-    plan: list[tuple[Scheme, float, int | None]] = []
-    for s in scheme_objs:
-        lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
-        for lam in lam_set:
-            for z in ([None] if not s.trains_codec else zs):
-                plan.append((s, lam, z))
+    plan: list[Point] = []
+    for c in cuts:
+        for s in scheme_objs:
+            lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
+            for lam in lam_set:
+                for z in ([None] if not s.trains_codec else zs):
+                    plan.append(Point(s, lam, z, c))
     finished: dict[int, dict[str, Any]] = {}
-    for i, (s, lam, z) in enumerate(plan):
-        run_dir = out / point_name(s.name, z, lam, cut)
+    for i, p in enumerate(plan):
+        run_dir = out / p.name
         if (run_dir / "metrics.json").exists() and not force:
             old = read_json(run_dir / "manifest.json", "run manifest") if (run_dir / "manifest.json").exists() \
                 else {}
-            if old.get("config") != _point_config(recipe.name, s.name, z, lam, cut, opts):
+            if old.get("config") != _point_config(recipe.name, p.scheme.name, p.z, p.lam, p.cut, opts):
                 raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
                                 f"another --out")
             finished[i] = read_json(run_dir / "metrics.json", "run metrics")
     native = getattr(recipe, "train_point", None)
-    # Everything that can fail on bad input (data, task model, cut) fails here, before anything is written.
-    ctx = None
-    if native is None and len(finished) < len(plan):
-        ctx = build_context(recipe.name, cut=cut, opts=opts, home=home, log=log)
+    # Everything that can fail on bad input (data, task model, cut) fails here, before anything is written;
+    # it also fills the on-disk caches (f(x), prefix features) that worker processes then only read.
+    ctxs: dict[str | None, TrainingContext] = {}
+    if native is None:
+        for c in dict.fromkeys(p.cut for i, p in enumerate(plan) if i not in finished):
+            ctxs[c] = build_context(recipe.name, cut=c, opts=opts, home=home, log=log)
     ensure_writable_dir(out)
     t_sweep = time.time()
-    names = [point_name(s.name, z, lam, cut) for s, lam, z in plan]
     done: dict[int, dict[str, Any]] = dict(finished)
     for i in finished:
-        log(f"[{i + 1}/{len(plan)}] {names[i]}: done already, skipped")
+        log(f"[{i + 1}/{len(plan)}] {plan[i].name}: done already, skipped")
 
     def floor_for(i: int) -> float | None:
-        """Best validation accuracy of a smaller Z in the same (scheme, lambda) chain (for the restart rule)."""
-        s, lam, z = plan[i]
-        if not (s.uses_task and z is not None and recipe.task == "classification"):
+        """Best validation accuracy of a smaller Z in the same chain (for the restart rule)."""
+        p = plan[i]
+        if not (p.scheme.uses_task and p.z is not None and recipe.task == "classification"):
             return None
         prev = [done[j]["attempts"][done[j].get("chosen_attempt", 0)]["valid"].get("accuracy")
-                for j, (s2, lam2, z2) in enumerate(plan)
-                if j in done and s2.name == s.name and lam2 == lam and z2 is not None and z2 < z
-                and done[j].get("attempts")]
+                for j, q in enumerate(plan)
+                if j in done and q.chain == p.chain and q.z is not None and q.z < p.z and done[j].get("attempts")]
         return max(prev) if prev else None
 
     def report(i: int, m: dict[str, Any]) -> None:
@@ -483,18 +501,18 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
         acc = m.get("test_accuracy")
         metric = f"accuracy {acc:.4f}" if acc is not None else f"task loss {m['task_loss']:.3g}"
         restarts = f", {m['restarts']} restart(s)" if m.get("restarts") else ""
-        log(f"  -> [{i + 1}/{len(plan)}] {names[i]}: {metric}, recon {m['recon_loss']:.4g}, "
+        log(f"  -> [{i + 1}/{len(plan)}] {plan[i].name}: {metric}, recon {m['recon_loss']:.4g}, "
             f"{m['train_seconds']:.0f} s{restarts}")
 
     pending = [i for i in range(len(plan)) if i not in finished]
     jobs = max(1, min(int(jobs), len(pending))) if pending else 1
     if native is not None or jobs == 1:
         for i in pending:
-            s, lam, z = plan[i]
-            log(f"[{i + 1}/{len(plan)}] {names[i]}")
-            report(i, _run_point(ctx, recipe, s.name, lam, z, cut, opts, out / names[i], floor_for(i), log))
+            p = plan[i]
+            log(f"[{i + 1}/{len(plan)}] {p.name}")
+            report(i, _run_point(ctxs.get(p.cut), recipe, p, opts, out / p.name, floor_for(i), log))
     else:
-        _run_parallel(plan, pending, names, jobs, recipe.name, cut, opts, out, home, floor_for, report, log)
+        _run_parallel(plan, pending, jobs, recipe.name, opts, out, home, floor_for, report, log)
     results = [done[i] for i in range(len(plan))]
     summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs, "peak_rss_mib": peak_rss_mib(),
                "peak_rss_mib_worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0}
@@ -502,78 +520,99 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     return results
 
 
-def _run_point(ctx: TrainingContext | None, recipe, scheme: str, lam: float, z: int | None, cut: str | None,
-               opts: TrainOptions, run_dir: Path, floor: float | None, log: Callable[[str], None]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Point:
+    """One planned point of a sweep."""
+
+    scheme: Scheme
+    lam: float
+    z: int | None
+    cut: str | None
+
+    @property
+    def name(self) -> str:
+        return point_name(self.scheme.name, self.z, self.lam, self.cut)
+
+    @property
+    def chain(self) -> tuple[str, float, str | None]:
+        """Points of one chain differ only in Z; they train in increasing Z (the restart rule compares them)."""
+        return self.scheme.name, self.lam, self.cut
+
+    @property
+    def cost(self) -> float:
+        """Relative training cost, for scheduling: a codec step that runs f costs about 3 of one that does not."""
+        return 0.1 if not self.scheme.trains_codec else 3.0 if self.scheme.uses_task else 1.0
+
+
+def _run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions, run_dir: Path,
+               floor: float | None, log: Callable[[str], None]) -> dict[str, Any]:
     """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence = finished)."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    cfg = _point_config(recipe.name, scheme, z, lam, cut, opts)
+    cfg = _point_config(recipe.name, p.scheme.name, p.z, p.lam, p.cut, opts)
     native = getattr(recipe, "train_point", None)
     if native is not None:  # recipes solved without a task network (the linear case)
         t0 = time.time()
-        m = native(scheme, z, lam, cut, run_dir, seed=opts.seed)
+        m = native(p.scheme.name, p.z, p.lam, p.cut, run_dir, seed=opts.seed)
         m.setdefault("train_seconds", time.time() - t0)
         write_json(run_dir / "manifest.json", manifest(cfg))
     else:
         assert ctx is not None
         write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
                                                               ctx.data.source, "task_model": ctx.task_sha256}))
-        m = train_point(ctx, scheme, z, lam, run_dir, opts, floor_accuracy=floor, log=log)
+        m = train_point(ctx, p.scheme.name, p.z, p.lam, run_dir, opts, floor_accuracy=floor, log=log)
     write_json(run_dir / "metrics.json", m)
     return m
 
 
-_WORKER: dict[str, Any] = {}  # per worker process: the training context and options, set up once
+_WORKER: dict[str, Any] = {"ctx": {}}  # per worker process: options, and a training context per cut
 
 
-def _worker_init(recipe_name: str, cut: str | None, opts: TrainOptions, home: Path | None, threads: int) -> None:
+def _worker_init(recipe_name: str, opts: TrainOptions, home: Path | None, threads: int) -> None:
     torch.set_num_threads(threads)
-    _WORKER["opts"] = opts
-    _WORKER["ctx"] = build_context(recipe_name, cut=cut, opts=opts, home=home, log=lambda _m: None)
+    _WORKER.update(recipe=recipe_name, opts=opts, home=home)
 
 
-def _worker_point(scheme: str, lam: float, z: int | None, run_dir: Path, floor: float | None,
-                  name: str) -> dict[str, Any]:
-    ctx = _WORKER["ctx"]
+def _worker_point(p: Point, run_dir: Path, floor: float | None) -> dict[str, Any]:
+    if p.cut not in _WORKER["ctx"]:  # the caches exist already: this only reads them
+        _WORKER["ctx"][p.cut] = build_context(_WORKER["recipe"], cut=p.cut, opts=_WORKER["opts"],
+                                              home=_WORKER["home"], log=lambda _m: None)
+    ctx = _WORKER["ctx"][p.cut]
 
     def log(msg: str) -> None:
-        print(f"[{name}] {msg.strip()}", flush=True)
+        print(f"[{p.name}] {msg.strip()}", flush=True)
 
-    return _run_point(ctx, ctx.recipe, scheme, lam, z, ctx.cut, _WORKER["opts"], run_dir, floor, log)
+    return _run_point(ctx, ctx.recipe, p, _WORKER["opts"], run_dir, floor, log)
 
 
-def _run_parallel(plan, pending: list[int], names: list[str], jobs: int, recipe_name: str, cut: str | None,
-                  opts: TrainOptions, out: Path, home: Path | None, floor_for, report, log) -> None:
+def _run_parallel(plan: list[Point], pending: list[int], jobs: int, recipe_name: str, opts: TrainOptions,
+                  out: Path, home: Path | None, floor_for, report, log) -> None:
     """Train points in ``jobs`` worker processes, one torch thread each (on a small machine that is about
     ``jobs`` times the throughput of one process; more threads in one process spin instead).  A point
-    starts only when every smaller Z of its (scheme, lambda) chain is finished, so the restart rule
-    still sees them; among the ready points the longest remaining chain goes first."""
+    starts only when every smaller Z of its chain is finished, so the restart rule still sees them; among
+    the ready points, the one whose chain has the most work left goes first."""
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    chain = {i: (plan[i][0].name, plan[i][1]) for i in pending}
-    cost = {i: (1 if not plan[i][0].uses_task else 3) * (0 if not plan[i][0].trains_codec else 1) + 0.1
-            for i in pending}
     wopts = replace(opts, progress=False)
     todo, running = list(pending), {}
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(recipe_name, cut, wopts, home, 1)) as pool:
+                             initargs=(recipe_name, wopts, home, 1)) as pool:
         while todo or running:
-            busy = {chain[j] for j in running.values()}
-            ready = [i for i in todo if chain[i] not in busy
-                     and not any(j in todo and chain[j] == chain[i] and (plan[j][2] or 0) < (plan[i][2] or 0)
-                                 for j in todo)]
-            ready.sort(key=lambda i: -sum(cost[j] for j in todo if chain[j] == chain[i]))
-            for i in ready[: jobs - len(running)]:
-                s, lam, z = plan[i]
-                log(f"[{i + 1}/{len(plan)}] {names[i]} started")
-                fut = pool.submit(_worker_point, s.name, lam, z, out / names[i], floor_for(i), names[i])
-                running[fut] = i
+            busy = {plan[j].chain for j in running.values()}
+            heads = {}
+            for i in todo:  # the smallest unfinished Z of each idle chain
+                c = plan[i].chain
+                if c not in busy and (c not in heads or (plan[i].z or 0) < (plan[heads[c]].z or 0)):
+                    heads[c] = i
+            left = {c: sum(plan[j].cost for j in todo if plan[j].chain == c) for c in heads}
+            for c in sorted(heads, key=lambda c: -left[c])[: jobs - len(running)]:
+                i = heads[c]
+                log(f"[{i + 1}/{len(plan)}] {plan[i].name} started")
+                running[pool.submit(_worker_point, plan[i], out / plan[i].name, floor_for(i))] = i
                 todo.remove(i)
-                busy.add(chain[i])
             if not running:
                 break
             finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for fut in finished:
                 i = running.pop(fut)
                 report(i, fut.result())
-

@@ -53,6 +53,30 @@ def test_task_loss_is_zero_only_when_outputs_agree():
         float(torch.nn.functional.cross_entropy(y, labels)))
 
 
+def test_soft_target_temperature():
+    y = torch.randn(8, 10) * 5
+    assert float(task_loss("classification", y, y, temperature=4.0)) == pytest.approx(0.0, abs=1e-5)
+    y_hat = torch.randn(8, 10)
+    soft = torch.nn.functional.kl_div(torch.log_softmax(y_hat / 4, 1), torch.log_softmax(y / 4, 1),
+                                      log_target=True, reduction="batchmean") * 16
+    assert float(task_loss("classification", y, y_hat, temperature=4.0)) == pytest.approx(float(soft), rel=1e-5)
+    assert float(task_loss("regression", y, y_hat, temperature=4.0)) == pytest.approx(
+        float(task_loss("regression", y, y_hat)))
+
+
+def test_recipe_training_defaults_and_overrides():
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.training import train_options
+
+    o = train_options("mnist")
+    assert (o.epochs, o.temperature, o.warmup_steps) == (6, 4.0, 0)
+    o = train_options("mnist", epochs=2, temperature=None)
+    assert (o.epochs, o.temperature) == (2, 4.0)
+    assert train_options("terrain").temperature == 1.0
+    with pytest.raises(UserError, match="temperature"):
+        train_options("mnist", temperature=0.0)
+
+
 def test_weighted_objective_matches_eq_1():
     x, x_hat = torch.rand(4, 1, 2, 2), torch.rand(4, 1, 2, 2)
     y, y_hat = torch.randn(4, 10), torch.randn(4, 10)
@@ -176,6 +200,16 @@ def test_parallel_sweep_gives_the_sequential_results(mnist_home, tmp_path):
     assert done and logs.index(next(x for x in started if "tasknet_z3" in x)) > done[0]
     summary = json.loads((tmp_path / "b" / "results.json").read_text())["summary"]
     assert summary["jobs"] == 2 and summary["peak_rss_mib_worker"] > 0
+
+
+def test_sweep_over_several_cuts_in_parallel(mnist_home, tmp_path):
+    opts = TrainOptions(epochs=1, limit=600, test_limit=200, max_restarts=0, progress=False)
+    res = sweep("mnist", ["task-aware", "uncompressed"], [4], [0.01], tmp_path, cut=["stem", "stage1"], jobs=2,
+                opts=opts, home=mnist_home, log=lambda *_: None)
+    assert [(r["scheme"], r["cut"]) for r in res] == [("task-aware", "stem"), ("uncompressed", "stem"),
+                                                      ("task-aware", "stage1"), ("uncompressed", "stage1")]
+    assert (tmp_path / "task-aware_z4_lam0_cutstage1" / "metrics.json").is_file()
+    assert res[1]["test_accuracy"] == res[3]["test_accuracy"]  # f on x, whichever side of the cut
 
 
 def test_batch_norm_codec_folds_for_the_robot():

@@ -47,6 +47,7 @@ class Recipe:
     codec_kwargs: dict[str, Any] = {}  # passed to tasknet_edge.codec.Codec
     pretrain_kwargs: dict[str, Any] = {}  # epochs, lr, batch_size, ... for task_models.pretrain
     min_task_accuracy: float = 0.0  # pretraining must reach this on the test split
+    train_defaults: dict[str, Any] = {}  # TrainOptions fields this domain trains best with (epochs, ...)
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
         raise NotImplementedError
