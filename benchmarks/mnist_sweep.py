@@ -8,7 +8,7 @@
 
     python -m tasknet_edge.benchmarks.mnist_sweep --out runs/mnist-sweep [--jobs 2]
 
-Trains with the recipe's defaults (6 epochs, task-loss temperature 4, no warm-up), two points at a time
+Trains with the recipe's defaults (5 epochs, task-loss temperature 4, no warm-up), two points at a time
 (``--jobs 2``: one worker process per core, one torch thread each).
 
 Resumable like any sweep (finished points are skipped; the time then counts only the new ones).

@@ -76,11 +76,14 @@ def _split_names(text: str) -> list[str]:
               "several, comma-separated, sweep over cut blocks.")
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Sweep directory "
               "(default runs/<recipe>).")
-@click.option("--epochs", type=int, default=None, help="Epochs per point (default: the recipe's; mnist 6).")
+@click.option("--epochs", type=int, default=None, help="Epochs per point (default: the recipe's; mnist 5).")
 @click.option("--batch-size", type=int, default=128, show_default=True)
 @click.option("--lr", type=float, default=3e-3, show_default=True)
 @click.option("--temperature", type=float, default=None, help="Distillation temperature T of the "
               "classification task loss (default: the recipe's; mnist 4, else 1).")
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
+              help="Training arithmetic: bf16 autocast (auto: where the CPU has native bf16). Evaluation is "
+                   "always float32.")
 @click.option("--warmup-steps", type=int, default=None, help="Reconstruction-only steps before the task loss "
               "(default: the recipe's; mnist 0, else 200).")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -96,7 +99,8 @@ def _split_names(text: str) -> list[str]:
                    "of CPU cores).")
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
-              epochs: int | None, batch_size: int, lr: float, temperature: float | None, warmup_steps: int | None,
+              epochs: int | None, batch_size: int, lr: float, temperature: float | None, precision: str,
+              warmup_steps: int | None,
               seed: int, limit: int | None, test_limit: int | None,
               targets: str, data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
@@ -118,7 +122,7 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
 
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
     opts = train_options(r.name, epochs=epochs, batch_size=batch_size, lr=lr, temperature=temperature,
-                         warmup_steps=warmup_steps, seed=seed, limit=limit, test_limit=test_limit, targets=targets,
+                         precision=precision, warmup_steps=warmup_steps, seed=seed, limit=limit, test_limit=test_limit, targets=targets,
                          data_dir=data_dir, progress=not no_progress)
     _set_threads(threads)
     run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cuts, opts=opts, force=force,

@@ -159,7 +159,10 @@ class Codec(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns (x_hat, z_sent, kl).  In training a variational codec samples u ~ N(mean, var)."""
         mean, logvar = self.encoder.forward_stats(x)
-        kl = x.new_zeros(())
+        # The message is computed in float32 even under bf16 autocast: the int8 grid needs the precision.
+        mean = mean.float()
+        logvar = logvar.float() if logvar is not None else None
+        kl = mean.new_zeros(())
         u = mean
         if logvar is not None:
             logvar = logvar.clamp(-12, 6)

@@ -59,6 +59,7 @@ class TrainOptions:
     targets: str = "task"  # "task": y = f(x) (Algorithm 1); "labels": the data's own labels
     warmup_steps: int = 200  # reconstruction-only steps first, so x_hat starts on the data manifold
     temperature: float = 1.0  # distillation temperature of the classification task loss (reported loss: T = 1)
+    precision: str = "auto"  # training arithmetic: "bf16" autocast, "fp32", or "auto" (bf16 where the CPU has it)
     max_restarts: int = 2  # retries of a stuck or non-monotone point
     data_dir: str | None = None
     progress: bool = True
@@ -74,6 +75,8 @@ class TrainOptions:
             raise UserError(f"unknown targets {self.targets!r}; valid: labels, task")
         if not (self.temperature > 0 and math.isfinite(self.temperature)):
             raise UserError(f"temperature must be > 0, got {self.temperature}")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise UserError(f"unknown precision {self.precision!r}; valid: auto, bf16, fp32")
         if self.warmup_steps < 0:
             raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
         if self.limit is not None and self.limit < 1:
@@ -87,6 +90,18 @@ def train_options(recipe_name: str, **overrides: Any) -> TrainOptions:
                            **{k: v for k, v in overrides.items() if v is not None}})
     opts.validate()
     return opts
+
+
+def use_bf16(precision: str) -> bool:
+    """Whether training steps run under bfloat16 autocast.  "auto" picks it where the CPU has native bf16
+    (AVX512-BF16 or AMX): there a codec + f step is ~1.5x faster.  Evaluation is always float32, so every
+    accuracy reported is that of the float32/int8 pipeline that is deployed."""
+    if precision != "auto":
+        return precision == "bf16"
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:
+        return False
 
 
 def peak_rss_mib() -> float:
@@ -265,9 +280,12 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     warmup = min(opts.warmup_steps, opts.epochs * steps_per_epoch // 4)  # never more than a quarter of training
     start_epoch, history = 0, []
     last = run_dir / "last.pt"
+    # An epoch checkpoint is resumed only by the very same attempt: same scheme, Z, lambda, options, seed, lr.
+    attempt_key = repr(sorted({**_point_config(ctx.recipe.name, scheme.name, z, lam, ctx.cut, opts),
+                               "attempt_seed": seed, "attempt_lr": lr}.items()))
     if last.is_file():
         state = load_checkpoint(last, "epoch checkpoint")
-        if state.get("seed") == seed and state.get("z") == z and state.get("epochs") == opts.epochs:
+        if state.get("attempt") == attempt_key:
             codec.load_state_dict(state["codec"])
             opt.load_state_dict(state["opt"])
             sched.load_state_dict(state["sched"])
@@ -277,6 +295,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             start_epoch, history = int(state["epoch"]), list(state["history"])
             log(f"  resuming from epoch {start_epoch}")
     stuck = False
+    bf16 = use_bf16(opts.precision)
     for epoch in range(start_epoch, opts.epochs):
         codec.train()
         task_net.train() if scheme.trains_task else task_net.eval()
@@ -289,12 +308,14 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             if isinstance(x_all, np.memmap):  # sorted reads are sequential on disk
                 bidx = np.sort(bidx)
             x, idx = torch.as_tensor(np.asarray(x_all[bidx])), torch.as_tensor(bidx)
-            x_hat, _, kl = codec(x)
             # A schedule against the collapse of small bottlenecks: the first steps fit reconstruction only
             # (cheap: f is not run), so the task loss starts from images f can read.
             warm = scheme.uses_task and not scheme.trains_task and epoch * steps_per_epoch + i // opts.batch_size \
                 < warmup
-            y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                x_hat, _, kl = codec(x)
+                y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
+            x_hat, y_hat = x_hat.float(), (y_hat.float() if y_hat is not None else None)
             loss = objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat, kl=kl,
                              labels=labels_all[idx] if opts.targets == "labels" else None,
                              temperature=opts.temperature)
@@ -310,8 +331,8 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))
         save_checkpoint(last, {"codec": codec.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                                "task": task_net.state_dict() if scheme.trains_task else {},
-                               "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "seed": seed, "z": z,
-                               "epochs": opts.epochs})
+                               "gen": gen.get_state(), "epoch": epoch + 1, "history": history,
+                               "attempt": attempt_key})
         if _stuck(ctx, scheme, val.get("accuracy")):
             stuck = True
             break
@@ -384,6 +405,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         "payload_bytes_float32": 4 * z,  # the paper's figure (Z float32 values)
         "train_seconds": time.time() - t0,
         "epochs": opts.epochs,
+        "training_precision": "bf16" if use_bf16(opts.precision) else "fp32",
         "restarts": len(attempts) - 1,
         "recovered": len(attempts) > 1 and attempts[chosen]["reason"] is None,
         "restart_reasons": [a["reason"] for a in attempts if a["reason"]],

@@ -69,7 +69,7 @@ def test_recipe_training_defaults_and_overrides():
     from tasknet_edge.training import train_options
 
     o = train_options("mnist")
-    assert (o.epochs, o.temperature, o.warmup_steps) == (6, 4.0, 0)
+    assert (o.epochs, o.temperature, o.warmup_steps) == (5, 4.0, 0)
     o = train_options("mnist", epochs=2, temperature=None)
     assert (o.epochs, o.temperature) == (2, 4.0)
     assert train_options("terrain").temperature == 1.0
