@@ -75,6 +75,9 @@ def test_recipe_training_defaults_and_overrides():
     assert train_options("terrain").temperature == 1.0
     with pytest.raises(UserError, match="temperature"):
         train_options("mnist", temperature=0.0)
+    with pytest.raises(UserError, match="precision"):
+        train_options("mnist", precision="fp8")
+    assert train_options("mnist", precision="fp32").precision == "fp32"
 
 
 def test_weighted_objective_matches_eq_1():
