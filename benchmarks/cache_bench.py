@@ -40,21 +40,22 @@ def _b0(image_size: int) -> nn.Module:
 
 
 def _step_times(get_feats, get_target, codec, suffix, loss: str, steps: int, batch: int, n: int,
-                warmup: int = 2) -> list[float]:
+                bf16: bool = False, warmup: int = 2) -> list[float]:
     opt = torch.optim.Adam(codec.parameters(), lr=1e-3)
     times = []
     rng = np.random.default_rng(0)
     for i in range(warmup + steps):
         idx = np.sort(rng.choice(n, size=batch, replace=False))
         t = time.perf_counter()
-        feats = get_feats(idx)
-        x_hat, _, _ = codec(feats)
-        if loss == "feature":
-            obj = nn.functional.mse_loss(x_hat, feats)
-        else:
-            target = get_target(idx, feats)
-            obj = nn.functional.kl_div(torch.log_softmax(suffix(x_hat), dim=1), target, log_target=True,
-                                       reduction="batchmean")
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # as the training loop runs it
+            feats = get_feats(idx).float()
+            x_hat, _, _ = codec(feats)
+            if loss == "feature":
+                obj = nn.functional.mse_loss(x_hat.float(), feats)
+            else:
+                target = get_target(idx, feats)
+                obj = nn.functional.kl_div(torch.log_softmax(suffix(x_hat).float(), dim=1), target,
+                                           log_target=True, reduction="batchmean")
         opt.zero_grad(set_to_none=True)
         obj.backward()
         opt.step()
@@ -73,8 +74,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--z", type=int, default=16)
     ap.add_argument("--loss", choices=("feature", "task", "both"), default="both")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
+                    help="training arithmetic, as in 'tasknet train' (auto: bf16 where the CPU has it)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    from tasknet_edge.training import use_bf16
+
+    bf16 = use_bf16(args.precision)
 
     from tasknet_edge.codec import Codec
     from tasknet_edge.feature_cache import cached_features, feature_cache_key
@@ -85,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     sp = split_model(model, args.cut, (3, size, size))
     x = np.random.default_rng(1).random((args.n, 3, size, size), dtype=np.float32)
     print(f"EfficientNet-B0 {size}x{size}, cut {sp.cut}, features {sp.feature_shape}, Z={args.z}, "
-          f"batch {args.batch}, {args.steps} steps, {torch.get_num_threads()} thread(s)")
+          f"batch {args.batch}, {args.steps} steps, {torch.get_num_threads()} thread(s), "
+          f"{'bf16 autocast' if bf16 else 'float32'}")
 
     with tempfile.TemporaryDirectory() as d:
         key = feature_cache_key("bench-random-init", sp.cut, "bench-random-data", (3, size, size))
@@ -122,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                 torch.manual_seed(0)
                 codec = Codec(sp.feature_shape, args.z, **feature_codec_kwargs(sp.feature_shape, args.z))
                 res[name] = statistics.median(_step_times(fn, tg, codec, sp.suffix, loss, args.steps,
-                                                          args.batch, args.n))
+                                                          args.batch, args.n, bf16))
             speedups[loss] = res["recompute"] / res["cached"]
             breakeven = build_s / max(1e-9, res["recompute"] - res["cached"])
             print(f"{loss:>7} loss: recompute {1e3 * res['recompute']:.1f} ms/step, cached "

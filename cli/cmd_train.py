@@ -76,16 +76,17 @@ def _split_names(text: str) -> list[str]:
               "several, comma-separated, sweep over cut blocks.")
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Sweep directory "
               "(default runs/<recipe>).")
-@click.option("--epochs", type=int, default=None, help="Epochs per point (default: the recipe's; mnist 5).")
+@click.option("--epochs", type=int, default=None,
+              help="Epochs per point (default: the recipe's; mnist 5, terrain 10).")
 @click.option("--batch-size", type=int, default=128, show_default=True)
 @click.option("--lr", type=float, default=3e-3, show_default=True)
 @click.option("--temperature", type=float, default=None, help="Distillation temperature T of the "
-              "classification task loss (default: the recipe's; mnist 4, else 1).")
+              "classification task loss (default: the recipe's; mnist and terrain 4).")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
               help="Training arithmetic: bf16 autocast (auto: where the CPU has native bf16). Evaluation is "
                    "always float32.")
 @click.option("--warmup-steps", type=int, default=None, help="Reconstruction-only steps before the task loss "
-              "(default: the recipe's; mnist 0, else 200).")
+              "(default: the recipe's; mnist and terrain 0).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--limit", type=int, default=None, help="Use only the first N training samples.")
 @click.option("--test-limit", type=int, default=None, help="Evaluate on the first N test samples.")
@@ -156,7 +157,7 @@ def demo_cmd(out: str, no_export: bool, threads: int) -> None:
 
     _set_threads(threads)
     pretrain(get_recipe("mnist"), log=_echo)
-    # 3 epochs (half the recipe's) keep the demo short; the two schemes train side by side on two cores.
+    # 3 epochs (the recipe's 5 would take longer) keep the demo short; the two schemes train side by side on two cores.
     run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8, 32], [0.01], out,
               opts=train_options("mnist", epochs=3), jobs=2)
     if no_export:

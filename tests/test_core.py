@@ -72,7 +72,8 @@ def test_recipe_training_defaults_and_overrides():
     assert (o.epochs, o.temperature, o.warmup_steps) == (5, 4.0, 0)
     o = train_options("mnist", epochs=2, temperature=None)
     assert (o.epochs, o.temperature) == (2, 4.0)
-    assert train_options("terrain").temperature == 1.0
+    assert train_options("terrain").epochs == 10
+    assert train_options("linear").temperature == 1.0
     with pytest.raises(UserError, match="temperature"):
         train_options("mnist", temperature=0.0)
     with pytest.raises(UserError, match="precision"):
