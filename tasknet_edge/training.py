@@ -166,7 +166,7 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
         for s in ("train", "valid", "test"):
             split = getattr(data, s)
             key = f"{info['state_sha256'][:16]}-{data.sha256[:16]}-cut{cut}-{s}-n{len(split)}"
-            inputs[s] = cached_features(prefix, split.x, cache_dir, key)
+            inputs[s] = cached_features(prefix, split.x, cache_dir, key, progress=opts.progress)
     targets = {}
     for s in ("train", "valid", "test"):
         targets[s] = _cached_targets(task_model, getattr(data, s).x, cache_dir,
