@@ -54,6 +54,8 @@ def test_recipes_lists_every_recipe():
     (["train", "mnist", "--lam", "-1"], ["lambda must be >= 0"]),
     (["train", "mnist", "--scheme", "tasknet", "--lam", "0"], ["needs lambda > 0"]),
     (["train", "mnist", "--cut", "block99"], ["unknown cut 'block99'", "stage1"]),
+    (["train", "mnist", "--cut", "stage1,block99"], ["unknown cut 'block99'", "stage1"]),
+    (["train", "mnist", "--temperature", "0"], ["temperature must be > 0"]),
     (["pretrain", "nope"], ["unknown recipe"]),
     (["pretrain", "linear"], ["no task network"]),
 ])
