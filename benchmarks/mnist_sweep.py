@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
                     opts=train_options("mnist", epochs=args.epochs, progress=False))
     seconds = time.time() - t0
     # every process of the sweep at its peak at once: an upper bound on the sweep's resident memory
-    peak = peak_rss_mib() + (args.jobs if args.jobs > 1 else 0) * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    workers = args.jobs if args.jobs > 1 else 0
+    peak = peak_rss_mib() + workers * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(table(results))
     checks = check_targets(results, seconds, peak)
     print("\nMNIST targets (int8 messages, test split):")

@@ -101,9 +101,8 @@ def _split_names(text: str) -> list[str]:
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
               epochs: int | None, batch_size: int, lr: float, temperature: float | None, precision: str,
-              warmup_steps: int | None,
-              seed: int, limit: int | None, test_limit: int | None,
-              targets: str, data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
+              warmup_steps: int | None, seed: int, limit: int | None, test_limit: int | None, targets: str,
+              data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
     Finished points are skipped, so an interrupted sweep resumes.  Writes a run directory per point
@@ -123,8 +122,8 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
 
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
     opts = train_options(r.name, epochs=epochs, batch_size=batch_size, lr=lr, temperature=temperature,
-                         precision=precision, warmup_steps=warmup_steps, seed=seed, limit=limit, test_limit=test_limit, targets=targets,
-                         data_dir=data_dir, progress=not no_progress)
+                         precision=precision, warmup_steps=warmup_steps, seed=seed, limit=limit,
+                         test_limit=test_limit, targets=targets, data_dir=data_dir, progress=not no_progress)
     _set_threads(threads)
     run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cuts, opts=opts, force=force,
               jobs=jobs)
@@ -157,7 +156,7 @@ def demo_cmd(out: str, no_export: bool, threads: int) -> None:
 
     _set_threads(threads)
     pretrain(get_recipe("mnist"), log=_echo)
-    # 3 epochs (the recipe's 5 would take longer) keep the demo short; the two schemes train side by side on two cores.
+    # 3 epochs (not the recipe's 5) keep the demo short; the two schemes train side by side on two cores.
     run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8, 32], [0.01], out,
               opts=train_options("mnist", epochs=3), jobs=2)
     if no_export:

@@ -608,8 +608,8 @@ def _worker_point(p: Point, run_dir: Path, floor: float | None) -> dict[str, Any
 
 def _run_parallel(plan: list[Point], pending: list[int], jobs: int, recipe_name: str, opts: TrainOptions,
                   out: Path, home: Path | None, floor_for, report, log) -> None:
-    """Train points in ``jobs`` worker processes, one torch thread each (on a small machine that is about
-    ``jobs`` times the throughput of one process; more threads in one process spin instead).  A point
+    """Train points in ``jobs`` worker processes, one torch thread each (measured on the 2-vCPU machine:
+    two workers give ~1.3x the throughput of one process; more threads in one process spin instead).  A point
     starts only when every smaller Z of its chain is finished, so the restart rule still sees them; among
     the ready points, the one whose chain has the most work left goes first."""
     import multiprocessing as mp
