@@ -26,22 +26,30 @@ def _quant(t: dict[str, Any]) -> str:
     return f"{t['type'].lower()}, scale {scale}, zero point {t['zero_point']}"
 
 
+def _output_means(rep: dict[str, Any]) -> str:
+    n = rep["message_bytes"]
+    if rep.get("message") == "categorical":
+        return f" = {n} x 256 code logits; the message is their argmax ({n} byte(s), on the robot CPU)"
+    if rep["robot_output"].get("scale"):
+        return f" = the message ({n} bytes)"
+    return f" -> rounded to the int8 message ({n} bytes)"
+
+
 def parity_table(rep: dict[str, Any]) -> list[str]:
     """The figures that say whether the deployed pair behaves like the trained one."""
     ag = rep["message_agreement"]
     rows = [
         ("robot model", f"{rep['robot_tflite']} ({rep['robot_tflite_bytes']:,} B)"),
         ("robot input", _quant(rep["robot_input"]) + f", shape {rep['robot_input']['shape']}"),
-        ("robot output", _quant(rep["robot_output"]) + (f" = the message ({rep['message_bytes']} bytes)"
-                         if rep["robot_output"].get("scale") else
-                         f" -> rounded to the int8 message ({rep['message_bytes']} bytes)")),
+        ("robot output", _quant(rep["robot_output"]) + _output_means(rep)),
         ("server model", f"{rep['server_onnx']} ({rep['server_onnx_bytes']:,} B, int8 [N, {rep['message_bytes']}] "
                          f"input; onnxruntime vs PyTorch max |diff| {rep['server_ort_vs_torch_max_abs_diff']:.2e})"),
         ("bytes equal to PyTorch", f"{_fmt(ag['exact_fraction'], True)} of {ag['values']:,} values "
                                    f"({_fmt(ag['samples_all_exact_fraction'], True)} of samples entirely)"),
-        ("within 1 step", _fmt(ag["within_1_step_fraction"], True)),
-        ("max difference", f"{ag['max_abs_steps']} step(s) of 1/128 (mean {ag['mean_abs_steps']:.3f})"),
     ]
+    if rep.get("message", "scalar") == "scalar":  # code indices have no distance worth showing
+        rows += [("within 1 step", _fmt(ag["within_1_step_fraction"], True)),
+                 ("max difference", f"{ag['max_abs_steps']} step(s) of 1/128 (mean {ag['mean_abs_steps']:.3f})")]
     bound = (rep.get("tanh_input") or {}).get("grid_only_agreement")
     if bound and rep.get("target") == "edgetpu":
         rows.append(("TANH input grid alone", f"{_fmt(bound['exact_fraction'], True)} exact, max "

@@ -87,6 +87,9 @@ def _split_names(text: str) -> list[str]:
                    "always float32.")
 @click.option("--warmup-steps", type=int, default=None, help="Reconstruction-only steps before the task loss "
               "(default: the recipe's; mnist and terrain 0).")
+@click.option("--message", type=click.Choice(["auto", "scalar", "categorical"]), default="auto",
+              show_default=True, help="Message bytes: an int8 value each (scalar) or the index of one of 256 "
+                                      "learned codes (categorical); auto: categorical for Z <= 2, scalar above.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--limit", type=int, default=None, help="Use only the first N training samples.")
 @click.option("--test-limit", type=int, default=None, help="Evaluate on the first N test samples.")
@@ -101,7 +104,7 @@ def _split_names(text: str) -> list[str]:
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
               epochs: int | None, batch_size: int, lr: float, temperature: float | None, precision: str,
-              warmup_steps: int | None, seed: int, limit: int | None, test_limit: int | None, targets: str,
+              warmup_steps: int | None, message: str, seed: int, limit: int | None, test_limit: int | None, targets: str,
               data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
@@ -122,7 +125,7 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
 
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
     opts = train_options(r.name, epochs=epochs, batch_size=batch_size, lr=lr, temperature=temperature,
-                         precision=precision, warmup_steps=warmup_steps, seed=seed, limit=limit,
+                         precision=precision, warmup_steps=warmup_steps, message=message, seed=seed, limit=limit,
                          test_limit=test_limit, targets=targets, data_dir=data_dir, progress=not no_progress)
     _set_threads(threads)
     run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cuts, opts=opts, force=force,

@@ -4,7 +4,8 @@ One call writes, atomically, into ``out_dir``:
 
 - ``robot.tflite``: the robot side (``--target edgetpu``: full-integer int8, the candidate one feeds
   to ``edgetpu_compiler``, which would write ``robot_edgetpu.tflite`` beside it; ``--target cpu``:
-  float32 for a robot CPU).  Its output tensor is the message: int8, scale 1/128, zero point 0.
+  float32 for a robot CPU).  Its output tensor is the message: int8, scale 1/128, zero point 0
+  (scalar messages), or the code logits whose argmax per byte is the message (categorical).
 - ``server.onnx``: the server side, int8 message [N, Z] -> task output.
 - ``robot_edgetpu_check.log`` (edgetpu target): the emulated Edge TPU compiler report.
 - ``export.json``: what was measured; ``manifest.json``: config, versions and hashes.
@@ -36,6 +37,7 @@ from tasknet_edge.artifacts import (
     write_text,
 )
 from tasknet_edge.errors import UserError, choices
+from tasknet_edge.runtime import CODES
 
 if TYPE_CHECKING:
     from torch import nn
@@ -89,6 +91,7 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
     if not (isinstance(robot, RobotSide) and isinstance(robot.encoder, Encoder)):
         return robot, {"rewrites": [], "tanh_input_clamp": None}
     enc = robot.encoder
+    categorical = enc.message == "categorical"  # the robot model ends in the code logits: no tanh to clamp
     fc = list(enc.fc)
     c, h, w = enc.conv_shape
     nhwc = (len(fc) >= 2 and isinstance(fc[0], nn.Flatten) and isinstance(fc[1], nn.Linear)
@@ -99,6 +102,7 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
             super().__init__()
             self.prefix, self.convs, self.mean, self.use_nhwc, self.clamp = robot.prefix, enc.convs, enc.mean, \
                 use_nhwc, clamp
+            self.message = enc.message
             # pre-tanh standardisation, if the encoder has one (RobotSide folds it into ``mean``: Identity)
             self.post = getattr(enc, "standardize", None) or nn.Identity()
             if use_nhwc:
@@ -120,6 +124,8 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             u = self.pre_tanh(x)
+            if categorical:
+                return u
             if self.clamp is not None:
                 u = torch.clamp(u, -self.clamp, self.clamp * 127.0 / 128.0)
             return torch.tanh(u)
@@ -134,11 +140,13 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
     probe = _ExportRobot(nhwc, None).eval()
     if not same(probe):
         return robot, {"rewrites": [], "tanh_input_clamp": None}  # not the structure this rewrite assumes
+    rewrites = ["encoder flatten in NHWC order with permuted weights (no TRANSPOSE op)"] if nhwc else []
+    if categorical:
+        return probe, {"rewrites": rewrites, "tanh_input_clamp": None}
     clamp = float(pre_tanh_clamp) if pre_tanh_clamp is not None else KEEP_BYTES_CLAMP
     if not clamp > 0:
         raise UserError(f"pre-tanh clamp must be > 0, got {clamp}")
-    info = {"rewrites": (["encoder flatten in NHWC order with permuted weights (no TRANSPOSE op)"] if nhwc else [])
-            + [f"pre-tanh clamp to [-{clamp:g}, {clamp * 127 / 128:g}] (int8 TANH input at most {clamp:g}/128 "
+    info = {"rewrites": rewrites + [f"pre-tanh clamp to [-{clamp:g}, {clamp * 127 / 128:g}] (int8 TANH input at most {clamp:g}/128 "
                f"per level)"],
             "tanh_input_clamp": clamp, "clamp_keeps_float_bytes": clamp >= KEEP_BYTES_CLAMP}
     return _ExportRobot(nhwc, clamp).eval(), info
@@ -190,8 +198,9 @@ def _torch_messages(robot: nn.Module, x: np.ndarray, batch: int = 256) -> np.nda
 
     from tasknet_edge.codec import to_message
 
+    kind = getattr(robot, "message", "scalar")
     with torch.no_grad():
-        out = [to_message(robot(torch.from_numpy(x[i:i + batch]))).numpy() for i in range(0, len(x), batch)]
+        out = [to_message(robot(torch.from_numpy(x[i:i + batch])), kind).numpy() for i in range(0, len(x), batch)]
     return np.concatenate(out).reshape(len(x), -1)
 
 
@@ -279,7 +288,9 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         probe = robot(torch.from_numpy(tx[:1]))
     if probe.ndim != 2:  # a 4-D output would come back from onnx2tf in NHWC order: other bytes
         raise UserError(f"the robot side must output z as [N, Z], got shape {tuple(probe.shape)}")
-    z = int(probe.shape[1])
+    message = getattr(robot, "message", "scalar")
+    width = int(probe.shape[1])  # Z, or Z x 256 code logits for a categorical message
+    z = width // CODES if message == "categorical" else width
     _check_out_dir(out_dir)
     budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_BUDGET_MIB * 2**20)
     say = progress or (lambda s: None)
@@ -301,11 +312,11 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         step("robot_tflite", t0)
         summary = tflite_summary(robot_path)
         want_in = list(to_tf_layout(calib[:1]).shape)
-        if summary["output"]["shape"] != [1, z] or summary["input"]["shape"] != want_in:
+        if summary["output"]["shape"] != [1, width] or summary["input"]["shape"] != want_in:
             raise RuntimeError(f"the converter changed the robot's shapes: input {summary['input']['shape']} "
-                               f"(expected {want_in}), output {summary['output']['shape']} (expected [1, {z}])")
+                               f"(expected {want_in}), output {summary['output']['shape']} (expected [1, {width}])")
         out_q = (summary["output"]["scale"], summary["output"]["zero_point"])
-        if target == "edgetpu" and (summary["output"]["type"] != "INT8" or out_q != MESSAGE_QUANT):
+        if target == "edgetpu" and message == "scalar" and (summary["output"]["type"] != "INT8" or out_q != MESSAGE_QUANT):
             raise UserError(f"robot output tensor is {summary['output']['type']} with quantization {out_q}, "
                             f"not the int8 message (1/128, 0): the robot side must end in tanh")
 
@@ -331,7 +342,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         t0 = time.perf_counter()
         say(f"parity: {len(tx)} test samples through robot.tflite -> bytes -> server.onnx, and through PyTorch")
         with _tf_quiet():  # the interpreter announces its XNNPACK delegate on stderr
-            enc = RobotEncoder(robot_path)
+            enc = RobotEncoder(robot_path, message=message)
         got_msgs = enc.encode_many(tx)
         agreement = message_agreement(got_msgs, ref_msgs)
         out_int8 = run_server_onnx(stage / SERVER_FILE, got_msgs)
@@ -359,6 +370,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             "server_onnx_bytes": (stage / SERVER_FILE).stat().st_size,
             "server_check": server_check,
             "server_ort_vs_torch_max_abs_diff": float(np.max(np.abs(out_ort_ref - out_float))),
+            "message": message,
             "message_bytes": z,
             **metrics,
             "message_agreement": agreement,

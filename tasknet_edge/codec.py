@@ -1,9 +1,17 @@
 """Codecs: a robot encoder x -> z and a server decoder z -> x_hat, with an int8 message in between.
 
-The bottleneck is what goes on the wire, so training sees it exactly as it will be sent:
-``z = tanh(u)`` is rounded to int8 with scale 1/128 (straight-through gradient).  That scale is
-the fixed output quantization TFLite uses for an int8 TANH, so the exported robot model's int8
-output tensor *is* the message, byte for byte, with no calibration of its own.
+The bottleneck is what goes on the wire, so training sees it exactly as it will be sent.  Each of
+the Z message bytes is one of two kinds (``MESSAGES``):
+
+- ``scalar``: ``z = tanh(u)`` rounded to int8 with scale 1/128 (straight-through gradient).  That
+  scale is the fixed output quantization TFLite uses for an int8 TANH, so the exported robot
+  model's int8 output tensor *is* the message, byte for byte, with no calibration of its own.
+- ``categorical``: the byte is the index of one of 256 learned codes (a one-byte vector quantizer):
+  the encoder gives 256 logits per byte, the robot sends the argmax, the decoder's first layer is
+  the code book.  Trained straight-through (hard one-hot forward, softmax gradient), so the
+  gradient says which *code* would serve each input better, not only which way to move a scalar.
+  At Z = 1 this matters: one scalar byte must order all classes along a line and errs between
+  neighbours (MNIST tasknet 89.3% scalar vs 96.8% categorical, 5 epochs each).
 """
 
 from __future__ import annotations
@@ -15,6 +23,14 @@ import torch
 from torch import nn
 
 MESSAGE_SCALE = 128.0  # z = q / 128, q in [-128, 127]: TFLite's fixed int8 TANH output quantization
+MESSAGES = ("scalar", "categorical")
+CODES = 256  # codes per categorical byte: byte q in [-128, 127] names code q + 128
+
+
+def check_message(message: str) -> str:
+    if message not in MESSAGES:
+        raise ValueError(f"unknown message kind {message!r}; valid: {', '.join(MESSAGES)}")
+    return message
 
 
 def quantize_message(z: torch.Tensor) -> torch.Tensor:
@@ -23,14 +39,26 @@ def quantize_message(z: torch.Tensor) -> torch.Tensor:
     return z + (q - z).detach()
 
 
-def to_message(z: torch.Tensor) -> torch.Tensor:
-    """The int8 bytes sent for z (one byte per value)."""
-    return torch.clamp(torch.round(z * MESSAGE_SCALE), -128, 127).to(torch.int8)
+def to_message(out: torch.Tensor, message: str = "scalar") -> torch.Tensor:
+    """The int8 bytes [N, Z] sent for the robot's output: z in [-1, 1] (scalar), or logits [N, Z * 256]
+    (categorical: the byte is the argmax code, minus 128)."""
+    if check_message(message) == "categorical":
+        return (out.reshape(out.shape[0], -1, CODES).argmax(-1) - 128).to(torch.int8)
+    return torch.clamp(torch.round(out * MESSAGE_SCALE), -128, 127).to(torch.int8)
 
 
-def from_message(q: torch.Tensor) -> torch.Tensor:
-    """Dequantize received int8 bytes back to z."""
+def from_message(q: torch.Tensor, message: str = "scalar") -> torch.Tensor:
+    """Received int8 bytes [N, Z] -> the decoder's input: z (scalar), or one-hot codes [N, Z * 256]."""
+    if check_message(message) == "categorical":
+        codes = torch.arange(CODES, dtype=torch.int64, device=q.device)
+        onehot = (q.to(torch.int64).unsqueeze(-1) + 128 == codes).to(torch.float32)
+        return onehot.reshape(q.shape[0], -1)
     return q.to(torch.float32) / MESSAGE_SCALE
+
+
+def decoder_inputs(z: int, message: str = "scalar") -> int:
+    """Width of the decoder's input for Z message bytes."""
+    return z * CODES if check_message(message) == "categorical" else z
 
 
 def _norm(norm: bool, channels: int, dims: int) -> list[nn.Module]:
@@ -59,15 +87,20 @@ def _fold_norms(seq: nn.Sequential) -> None:
 
 
 class Encoder(nn.Module):
-    """Strided 3x3 convolutions (ReLU), then a small MLP down to Z, then tanh.
+    """Strided 3x3 convolutions (ReLU), then a small MLP down to Z, then tanh (scalar message) or to
+    Z x 256 code logits (categorical message).
 
     Only Edge TPU-mappable operations (CONV_2D, RELU, FULLY_CONNECTED, TANH), so the robot side
     exports cleanly.  When ``variational``, a second head gives log-variances (training only).
     """
 
     def __init__(self, in_shape: Sequence[int], z: int, channels: Sequence[int] = (16, 32),
-                 hidden: int = 128, variational: bool = False, norm: bool = False):
+                 hidden: int = 128, variational: bool = False, norm: bool = False, message: str = "scalar"):
         super().__init__()
+        if check_message(message) == "categorical" and variational:
+            raise ValueError("a variational (task-agnostic VAE) codec needs scalar messages")
+        self.message = message
+        outs = decoder_inputs(z, message)
         c, h, w = in_shape
         layers: list[nn.Module] = []
         for ch in channels:
@@ -76,10 +109,11 @@ class Encoder(nn.Module):
         self.convs = nn.Sequential(*layers)
         self.conv_shape = (c, h, w)
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c * h * w, hidden), *_norm(norm, hidden, 1), nn.ReLU())
-        self.mean = nn.Linear(hidden, z)
+        self.mean = nn.Linear(hidden, outs)
         # Standardising the pre-tanh values keeps tanh out of saturation, where its gradient vanishes and a
-        # small bottleneck collapses to a constant message.  At export it folds into ``mean`` (fold()).
-        self.standardize: nn.Module = nn.BatchNorm1d(z, affine=False, momentum=0.05)
+        # small bottleneck collapses to a constant message (for code logits: keeps every code in play).
+        # At export it folds into ``mean`` (fold()).
+        self.standardize: nn.Module = nn.BatchNorm1d(outs, affine=False, momentum=0.05)
         self.logvar = nn.Linear(hidden, z) if variational else None
         self.z = z
 
@@ -107,8 +141,9 @@ class Encoder(nn.Module):
         return enc
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """The deterministic message path the robot runs: z = tanh(mean) in [-1, 1]."""
-        return torch.tanh(self.forward_stats(x)[0])
+        """The deterministic path the robot runs: z = tanh(mean) in [-1, 1], or the code logits."""
+        u = self.forward_stats(x)[0]
+        return u if self.message == "categorical" else torch.tanh(u)
 
 
 class Decoder(nn.Module):
@@ -116,11 +151,13 @@ class Decoder(nn.Module):
 
     def __init__(self, out_shape: Sequence[int], z: int, conv_shape: Sequence[int],
                  channels: Sequence[int] = (16, 32), hidden: int = 128, out_activation: str = "none",
-                 norm: bool = False):
+                 norm: bool = False, message: str = "scalar"):
         super().__init__()
         c, h, w = conv_shape
         self.conv_shape = tuple(conv_shape)
-        self.fc = nn.Sequential(nn.Linear(z, hidden), *_norm(norm, hidden, 1), nn.ReLU(),
+        self.message = check_message(message)
+        self.in_features = decoder_inputs(z, message)  # categorical: the first Linear is the code book
+        self.fc = nn.Sequential(nn.Linear(self.in_features, hidden), *_norm(norm, hidden, 1), nn.ReLU(),
                                 nn.Linear(hidden, c * h * w), nn.ReLU())
         # Sizes the encoder produced at each stage, so transposed convs land exactly on them.
         sizes = [tuple(out_shape[1:])]
@@ -148,19 +185,33 @@ class Codec(nn.Module):
     """Encoder + int8 message + decoder, trained as one (Algorithm 1's theta_e, theta_d)."""
 
     def __init__(self, in_shape: Sequence[int], z: int, channels: Sequence[int] = (16, 32),
-                 hidden: int = 128, variational: bool = False, out_activation: str = "none", norm: bool = False):
+                 hidden: int = 128, variational: bool = False, out_activation: str = "none", norm: bool = False,
+                 message: str = "scalar"):
         super().__init__()
         self.in_shape = tuple(in_shape)
-        self.encoder = Encoder(in_shape, z, channels, hidden, variational, norm)
-        self.decoder = Decoder(in_shape, z, self.encoder.conv_shape, channels, hidden, out_activation, norm)
+        self.encoder = Encoder(in_shape, z, channels, hidden, variational, norm, message)
+        self.decoder = Decoder(in_shape, z, self.encoder.conv_shape, channels, hidden, out_activation, norm,
+                               message)
         self.variational = variational
+        self.message = message
         self.z = z
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns (x_hat, z_sent, kl).  In training a variational codec samples u ~ N(mean, var)."""
+        """Returns (x_hat, z_sent, kl).  In training a variational codec samples u ~ N(mean, var).
+
+        For a categorical message ``z_sent`` is the one-hot codes [N, Z * 256] the decoder reads.
+        """
         mean, logvar = self.encoder.forward_stats(x)
         # The message is computed in float32 even under bf16 autocast: the int8 grid needs the precision.
         mean = mean.float()
+        if self.message == "categorical":
+            logits = mean.view(mean.shape[0], self.z, CODES)
+            hard = nn.functional.one_hot(logits.argmax(-1), CODES).to(logits.dtype)
+            if self.training:  # straight-through: the hard code forward, the softmax's gradient backward
+                soft = torch.softmax(logits, -1)
+                hard = hard + soft - soft.detach()
+            onehot = hard.reshape(mean.shape[0], -1)
+            return self.decoder(onehot), onehot, mean.new_zeros(())
         logvar = logvar.float() if logvar is not None else None
         kl = mean.new_zeros(())
         u = mean
@@ -174,24 +225,28 @@ class Codec(nn.Module):
 
 
 class RobotSide(nn.Module):
-    """What runs on the robot: an optional frozen prefix, then the encoder.  Output: z in [-1, 1]."""
+    """What runs on the robot: an optional frozen prefix, then the encoder.  Output: z in [-1, 1]
+    (scalar message) or code logits [N, Z * 256] (categorical); ``to_message`` makes the bytes."""
 
     def __init__(self, encoder: Encoder, prefix: nn.Module | None = None):
         super().__init__()
         self.prefix = prefix if prefix is not None else nn.Identity()
         self.encoder = encoder.fold()
+        self.message = encoder.message
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.encoder(self.prefix(x))
 
 
 class ServerSide(nn.Module):
-    """What runs on the server: dequantize the int8 message, decode, run the rest of the task network."""
+    """What runs on the server: the int8 message -> z (or one-hot codes), decode, run the rest of the
+    task network."""
 
     def __init__(self, decoder: Decoder, suffix: nn.Module):
         super().__init__()
         self.decoder = decoder
         self.suffix = suffix
+        self.message = decoder.message
 
     def forward(self, message: torch.Tensor) -> torch.Tensor:
-        return self.suffix(self.decoder(message.to(torch.float32) / MESSAGE_SCALE))
+        return self.suffix(self.decoder(from_message(message, self.message)))

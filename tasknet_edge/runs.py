@@ -52,9 +52,9 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
     ckpt = load_checkpoint(d / "codec.pt", "codec checkpoint")
     try:
         codec = build_codec(recipe, tuple(ckpt["in_shape"]), int(ckpt["z"]), variational=bool(ckpt["variational"]),
-                            cut=cfg.get("cut"))
+                            cut=cfg.get("cut"), message=str(ckpt.get("message", "scalar")))
         codec.load_state_dict(ckpt["codec"])
-    except (KeyError, RuntimeError, TypeError) as e:
+    except (KeyError, RuntimeError, TypeError, ValueError) as e:
         raise UserError(f"codec checkpoint in {str(d)!r} is corrupt or does not match its config: "
                         f"{str(e).splitlines()[0][:200]}") from None
     codec.eval()

@@ -5,9 +5,11 @@ interpreter (``tflite_runtime`` as on a Coral board, else ``ai_edge_litert``) an
 this package: copy it next to ``robot.tflite`` and it runs under Python 3.11 with numpy 1.26.
 The server side (:class:`ServerDecoder`) imports onnxruntime only when it is built.
 
-The message is ``z = tanh(u)`` on the int8 grid with scale 1/128, zero point 0 (TFLite's fixed int8
-TANH output quantization), so for a full-integer model the output tensor's bytes are sent as they
-are; a float model's output is rounded onto the same grid.
+A scalar message is ``z = tanh(u)`` on the int8 grid with scale 1/128, zero point 0 (TFLite's fixed
+int8 TANH output quantization), so for a full-integer model the output tensor's bytes are sent as they
+are; a float model's output is rounded onto the same grid.  A categorical message (``message=
+"categorical"``, see export.json) is the argmax of each group of 256 code logits, minus 128: the
+model ends in its last FULLY_CONNECTED and the argmax, a few hundred comparisons, runs here.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from typing import Any
 import numpy as np
 
 MESSAGE_SCALE = 128.0  # same grid as tasknet_edge.codec: z = q / 128, q in [-128, 127]
+CODES = 256  # codes per categorical byte, as in tasknet_edge.codec
+MESSAGES = ("scalar", "categorical")
 EDGETPU_LIBRARY = {"linux": "libedgetpu.so.1", "darwin": "libedgetpu.1.dylib", "win32": "edgetpu.dll"}
 
 
@@ -65,8 +69,11 @@ class RobotEncoder:
     that for speed.  (An Edge TPU computes its own int8 arithmetic; its bytes may differ by a step.)
     """
 
-    def __init__(self, model_path: str | os.PathLike, *, edgetpu: bool = False, num_threads: int | None = 1,
-                 xnnpack: bool = False):
+    def __init__(self, model_path: str | os.PathLike, *, message: str = "scalar", edgetpu: bool = False,
+                 num_threads: int | None = 1, xnnpack: bool = False):
+        if message not in MESSAGES:
+            raise ValueError(f"unknown message kind {message!r}; valid: {', '.join(MESSAGES)}")
+        self.message = message
         mod = _interpreter_module()
         kwargs: dict[str, Any] = {"model_path": os.fspath(model_path)}
         if num_threads is not None:
@@ -89,6 +96,11 @@ class RobotEncoder:
         self.output_dtype = np.dtype(self._out["dtype"])
         self.output_quantization = _quant(self._out)
         self.message_size = int(np.prod(self._out["shape"]))
+        if message == "categorical":
+            if self.message_size % CODES:
+                raise ValueError(f"a categorical robot model outputs Z x {CODES} code logits, this one "
+                                 f"{self.message_size} values")
+            self.message_size //= CODES
         self._direct = self.output_dtype == np.int8 and self.output_quantization == (1.0 / MESSAGE_SCALE, 0)
         self.pixel_scale = self._pixel_scale()
 
@@ -139,8 +151,10 @@ class RobotEncoder:
         return self.interpreter.get_tensor(self._out["index"]).copy()
 
     def encode(self, frame: np.ndarray) -> bytes:
-        """One frame -> ``message_size`` bytes (int8 z values) to send to the server."""
+        """One frame -> ``message_size`` bytes (int8 z values, or code indices - 128) to send to the server."""
         out = self.run(frame)
+        if self.message == "categorical":  # argmax is the same on int8 logits as on their float values
+            return (out.reshape(-1, CODES).argmax(axis=1) - 128).astype(np.int8).tobytes()
         if self._direct:
             return out.astype(np.int8, copy=False).tobytes()
         if self.output_dtype != np.float32:  # some other quantization: back to float, onto the message grid

@@ -39,7 +39,7 @@ from .artifacts import (
     save_checkpoint,
     write_json,
 )
-from .codec import Codec
+from .codec import MESSAGES, Codec
 from .errors import UserError
 from .recipes import get_recipe
 from .schemes import Scheme, effective_lam, get_scheme, objective, task_loss
@@ -60,6 +60,7 @@ class TrainOptions:
     warmup_steps: int = 200  # reconstruction-only steps first, so x_hat starts on the data manifold
     temperature: float = 1.0  # distillation temperature of the classification task loss (reported loss: T = 1)
     precision: str = "auto"  # training arithmetic: "bf16" autocast, "fp32", or "auto" (bf16 where the CPU has it)
+    message: str = "auto"  # message bytes: "scalar", "categorical", or "auto" (see message_kind)
     max_restarts: int = 2  # retries of a stuck or non-monotone point
     data_dir: str | None = None
     progress: bool = True
@@ -77,6 +78,8 @@ class TrainOptions:
             raise UserError(f"temperature must be > 0, got {self.temperature}")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise UserError(f"unknown precision {self.precision!r}; valid: auto, bf16, fp32")
+        if self.message not in ("auto", *MESSAGES):
+            raise UserError(f"unknown message kind {self.message!r}; valid: auto, {', '.join(MESSAGES)}")
         if self.warmup_steps < 0:
             raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
         if self.limit is not None and self.limit < 1:
@@ -90,6 +93,22 @@ def train_options(recipe_name: str, **overrides: Any) -> TrainOptions:
                            **{k: v for k, v in overrides.items() if v is not None}})
     opts.validate()
     return opts
+
+
+AUTO_CATEGORICAL_MAX_Z = 2  # "auto" sends categorical bytes up to this Z, scalar bytes above it
+
+
+def message_kind(message: str, z: int, scheme: Scheme) -> str:
+    """The message kind a point is trained with.  "auto": categorical for Z <= 2, where a scalar byte or two
+    must lay every class out along a line or a plane and errs between neighbours (MNIST tasknet, 5 epochs:
+    Z = 1 89.3% scalar / 96.8% categorical, Z = 2 96.6% / 97.7%), scalar above (Z = 3 98.4% scalar /
+    97.9% categorical, and Z outputs instead of Z x 256).  A variational codec (the task-agnostic VAE)
+    always sends scalars: its KL term is defined on a continuous code."""
+    if scheme.variational:
+        return "scalar"
+    if message == "auto":
+        return "categorical" if z <= AUTO_CATEGORICAL_MAX_Z else "scalar"
+    return message
 
 
 def use_bf16(precision: str) -> bool:
@@ -200,7 +219,8 @@ def _cached_targets(model: nn.Module, x: np.ndarray, cache_dir: Path, key: str) 
     return out
 
 
-def build_codec(recipe, in_shape: tuple[int, ...], z: int, *, variational: bool, cut: str | None) -> Codec:
+def build_codec(recipe, in_shape: tuple[int, ...], z: int, *, variational: bool, cut: str | None,
+                message: str = "scalar") -> Codec:
     """The codec for a recipe's input, or for the feature map at a cut."""
     n_in = int(np.prod(in_shape))
     if z > n_in:
@@ -212,11 +232,12 @@ def build_codec(recipe, in_shape: tuple[int, ...], z: int, *, variational: bool,
 
         kwargs = dict(feature_codec_kwargs(tuple(in_shape), z))
         kwargs.setdefault("out_activation", "none")
-    return Codec(tuple(in_shape), z, variational=variational, **kwargs)
+    return Codec(tuple(in_shape), z, variational=variational, message=message, **kwargs)
 
 
-def make_codec(ctx: TrainingContext, scheme: Scheme, z: int) -> Codec:
-    return build_codec(ctx.recipe, ctx.codec_in_shape, z, variational=scheme.variational, cut=ctx.cut)
+def make_codec(ctx: TrainingContext, scheme: Scheme, z: int, message: str = "scalar") -> Codec:
+    return build_codec(ctx.recipe, ctx.codec_in_shape, z, variational=scheme.variational, cut=ctx.cut,
+                       message=message_kind(message, z, scheme))
 
 
 @torch.no_grad()
@@ -262,7 +283,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    codec = make_codec(ctx, scheme, z)
+    codec = make_codec(ctx, scheme, z, opts.message)
     task_net = ctx.suffix
     if scheme.trains_task:  # end-to-end: f is trainable, initialised from the pre-trained weights
         task_net = copy.deepcopy(ctx.suffix)
@@ -390,7 +411,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     _, codec, task_net, info, chosen = best
     test = evaluate(ctx, codec, task_net, "test")
     ckpt = {"codec": codec.state_dict(), "z": z, "in_shape": list(ctx.codec_in_shape),
-            "variational": scheme.variational}
+            "variational": scheme.variational, "message": codec.message}
     if scheme.trains_task:
         ckpt["task"] = task_net.state_dict()
     save_checkpoint(run_dir / "codec.pt", ckpt)
@@ -401,7 +422,8 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         "task_loss": test["task_loss"],
         "recon_loss": test["recon_loss"],
         "agreement_with_f": test.get("agreement_with_f"),
-        "payload_bytes": z,  # one int8 per value: exactly the message the robot sends
+        "message": codec.message,
+        "payload_bytes": z,  # one byte per value: exactly the message the robot sends
         "payload_bytes_float32": 4 * z,  # the paper's figure (Z float32 values)
         "train_seconds": time.time() - t0,
         "epochs": opts.epochs,

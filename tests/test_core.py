@@ -9,9 +9,18 @@ import pytest
 import torch
 
 from tasknet_edge.artifacts import state_dict_sha256
-from tasknet_edge.codec import MESSAGE_SCALE, Codec, from_message, quantize_message, to_message
+from tasknet_edge.codec import (
+    CODES,
+    MESSAGE_SCALE,
+    Codec,
+    RobotSide,
+    ServerSide,
+    from_message,
+    quantize_message,
+    to_message,
+)
 from tasknet_edge.schemes import SCHEMES, get_scheme, objective, recon_loss_sum, task_loss
-from tasknet_edge.training import TrainOptions, build_context, evaluate, sweep, train_point
+from tasknet_edge.training import TrainOptions, build_context, evaluate, message_kind, sweep, train_point
 
 REQUIRED = ["recipe", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
             "recon_loss", "payload_bytes", "payload_bytes_float32", "train_seconds"]
@@ -41,6 +50,43 @@ def test_codec_shapes_and_message_bytes():
     assert x_hat.shape == x.shape and z.shape == (5, 3) and float(kl) == 0.0
     assert torch.equal(to_message(c.encoder(x)), to_message(z))
     assert float(x_hat.min()) >= 0 and float(x_hat.max()) <= 1
+
+
+def test_categorical_message_is_the_code_index_and_the_decoder_sees_its_one_hot():
+    torch.manual_seed(0)
+    c = Codec((1, 28, 28), 2, out_activation="sigmoid", message="categorical")
+    x = torch.rand(6, 1, 28, 28)
+    c.train()
+    x_hat, onehot, _ = c(x)  # training: hard one-hot forward, softmax gradient backward
+    assert onehot.shape == (6, 2 * CODES) and torch.allclose(onehot.detach().sum(1), torch.full((6,), 2.0))
+    x_hat.sum().backward()
+    assert c.encoder.mean.weight.grad is not None and float(c.encoder.mean.weight.grad.abs().sum()) > 0
+    c.eval()
+    with torch.no_grad():
+        x_hat, onehot, _ = c(x)
+        robot, server = RobotSide(c.encoder).eval(), ServerSide(c.decoder, torch.nn.Identity()).eval()
+        q = to_message(robot(x), "categorical")
+        assert q.dtype == torch.int8 and q.shape == (6, 2)  # one byte per code index
+        assert torch.equal(from_message(q, "categorical"), onehot)  # the bytes carry exactly the codes used
+        assert torch.allclose(server(q), x_hat, atol=1e-6)
+    # every byte value names a code: -128 -> code 0, 127 -> code 255
+    edge = from_message(torch.tensor([[-128, 127]], dtype=torch.int8), "categorical")
+    assert edge[0, 0] == 1 and edge[0, 2 * CODES - 1] == 1 and float(edge.sum()) == 2
+    with pytest.raises(ValueError, match="scalar"):
+        Codec((1, 28, 28), 2, variational=True, message="categorical")
+    with pytest.raises(ValueError, match="valid: scalar, categorical"):
+        Codec((1, 28, 28), 2, message="vector")
+
+
+def test_message_kind_auto_rule():
+    assert message_kind("auto", 1, get_scheme("tasknet")) == "categorical"
+    assert message_kind("auto", 2, get_scheme("task-aware")) == "categorical"
+    assert message_kind("auto", 3, get_scheme("end-to-end")) == "scalar"
+    assert message_kind("categorical", 32, get_scheme("tasknet")) == "categorical"
+    assert message_kind("auto", 1, get_scheme("task-agnostic")) == "scalar"  # the VAE's code is continuous
+    assert message_kind("categorical", 1, get_scheme("task-agnostic")) == "scalar"
+    with pytest.raises(Exception, match="valid: auto, scalar, categorical"):
+        TrainOptions(message="vector").validate()
 
 
 def test_task_loss_is_zero_only_when_outputs_agree():
