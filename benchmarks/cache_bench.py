@@ -29,6 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from tasknet_edge.training import channels_last
+
 
 def _b0(image_size: int) -> nn.Module:
     from efficientnet_pytorch import EfficientNet
@@ -48,7 +50,7 @@ def _step_times(get_feats, get_target, codec, suffix, loss: str, steps: int, bat
         idx = np.sort(rng.choice(n, size=batch, replace=False))
         t = time.perf_counter()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # as the training loop runs it
-            feats = get_feats(idx).float()
+            feats = channels_last(get_feats(idx).float())
             x_hat, _, _ = codec(feats)
             if loss == "feature":
                 obj = nn.functional.mse_loss(x_hat.float(), feats)
@@ -89,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     size = args.image_size
     model = _b0(size)
     sp = split_model(model, args.cut, (3, size, size))
+    model.to(memory_format=torch.channels_last)  # as training runs the task net (both halves)
     x = np.random.default_rng(1).random((args.n, 3, size, size), dtype=np.float32)
     print(f"EfficientNet-B0 {size}x{size}, cut {sp.cut}, features {sp.feature_shape}, Z={args.z}, "
           f"batch {args.batch}, {args.steps} steps, {torch.get_num_threads()} thread(s), "
@@ -106,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
 
         def recompute(idx):
             with torch.no_grad():
-                return sp.prefix(torch.from_numpy(x[idx]))
+                return sp.prefix(channels_last(torch.from_numpy(x[idx])))
 
         def cached(idx):
             return torch.from_numpy(np.ascontiguousarray(feats[idx]))
@@ -127,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
             res = {}
             for name, fn, tg in (("recompute", recompute, target_now), ("cached", cached, target_cached)):
                 torch.manual_seed(0)
-                codec = Codec(sp.feature_shape, args.z, **feature_codec_kwargs(sp.feature_shape, args.z))
+                codec = Codec(sp.feature_shape, args.z, **feature_codec_kwargs(sp.feature_shape, args.z)).to(
+                    memory_format=torch.channels_last)
                 res[name] = statistics.median(_step_times(fn, tg, codec, sp.suffix, loss, args.steps,
                                                           args.batch, args.n, bf16))
             speedups[loss] = res["recompute"] / res["cached"]

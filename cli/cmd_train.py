@@ -82,9 +82,10 @@ def _split_names(text: str) -> list[str]:
 @click.option("--lr", type=float, default=3e-3, show_default=True)
 @click.option("--temperature", type=float, default=None, help="Distillation temperature T of the "
               "classification task loss (default: the recipe's; mnist and terrain 4).")
-@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
-              help="Training arithmetic: bf16 autocast (auto: where the CPU has native bf16). Evaluation is "
-                   "always float32.")
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
+              help="Training arithmetic: bf16 autocast (auto: where the CPU has native bf16). Default: the "
+                   "recipe's (terrain fp32: bf16 is slower on EfficientNet-B0; else auto). Evaluation is always "
+                   "float32.")
 @click.option("--warmup-steps", type=int, default=None, help="Reconstruction-only steps before the task loss "
               "(default: the recipe's; mnist and terrain 0).")
 @click.option("--message", type=click.Choice(["auto", "scalar", "categorical"]), default="auto",
@@ -103,9 +104,9 @@ def _split_names(text: str) -> list[str]:
                    "of CPU cores).")
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
-              epochs: int | None, batch_size: int, lr: float, temperature: float | None, precision: str,
-              warmup_steps: int | None, message: str, seed: int, limit: int | None, test_limit: int | None, targets: str,
-              data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
+              epochs: int | None, batch_size: int, lr: float, temperature: float | None, precision: str | None,
+              warmup_steps: int | None, message: str, seed: int, limit: int | None, test_limit: int | None,
+              targets: str, data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
     Finished points are skipped, so an interrupted sweep resumes.  Writes a run directory per point

@@ -12,7 +12,8 @@ from typing import Any
 from .artifacts import atomic_path, write_json
 
 COLUMNS = ["recipe", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
-           "recon_loss", "payload_bytes", "payload_bytes_float32", "train_seconds", "restarts", "recovered"]
+           "recon_loss", "payload_bytes", "payload_bytes_float32", "message", "train_seconds", "restarts",
+           "recovered"]
 COLORS = {"tasknet": "tab:orange", "task-aware": "tab:blue", "task-agnostic": "tab:red", "end-to-end": "black",
           "uncompressed": "tab:green"}
 
@@ -28,9 +29,10 @@ def _fmt(v: Any) -> str:
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    cols = ["scheme", "z", "lam", "cut", "test_accuracy", "task_loss", "recon_loss", "payload_bytes",
+    cols = ["scheme", "z", "lam", "cut", "test_accuracy", "task_loss", "recon_loss", "payload_bytes", "message",
             "train_seconds", "restarts"]
-    heads = ["scheme", "Z", "lambda", "cut", "accuracy", "task loss", "recon MSE", "bytes", "seconds", "restarts"]
+    heads = ["scheme", "Z", "lambda", "cut", "accuracy", "task loss", "recon MSE", "bytes", "message", "seconds",
+             "restarts"]
     rows = [[_fmt(r.get(c)) if c != "train_seconds" else f"{r.get(c, 0):.0f}" for c in cols]
             for r in sorted(results, key=_order)]
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(heads)]

@@ -95,6 +95,7 @@ def train_options(recipe_name: str, **overrides: Any) -> TrainOptions:
     return opts
 
 
+EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
 AUTO_CATEGORICAL_MAX_Z = 2  # "auto" sends categorical bytes up to this Z, scalar bytes above it
 
 
@@ -121,6 +122,11 @@ def use_bf16(precision: str) -> bool:
         return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
     except AttributeError:
         return False
+
+
+def channels_last(x: torch.Tensor) -> torch.Tensor:
+    """A batch of images or feature maps in NHWC memory order (the layout the fast CPU kernels use)."""
+    return x.contiguous(memory_format=torch.channels_last) if x.ndim == 4 else x
 
 
 def peak_rss_mib() -> float:
@@ -190,6 +196,9 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
     for s in ("train", "valid", "test"):
         targets[s] = _cached_targets(task_model, getattr(data, s).x, cache_dir,
                                      f"{info['state_sha256'][:16]}-{data.sha256[:16]}-{s}-n{len(getattr(data, s))}")
+    # Channels-last convolutions: CPU conv (and above all depthwise-conv) backward is much faster in NHWC
+    # (EfficientNet-B0 suffix at 5c, fwd + bwd: 246 -> 89 ms; MNIST f: 31 -> 17 ms).  Values are unchanged.
+    suffix.to(memory_format=torch.channels_last)
     ctx = TrainingContext(recipe, data, task_model, info, cut, prefix, suffix, codec_in_shape, inputs, targets)
     ctx.timings["context_seconds"] = time.time() - t0
     log(f"context: {recipe.name} {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
@@ -242,17 +251,18 @@ def make_codec(ctx: TrainingContext, scheme: Scheme, z: int, message: str = "sca
 
 @torch.no_grad()
 def evaluate(ctx: TrainingContext, codec: Codec | None, task_net: nn.Module, split: str = "test",
-             batch_size: int = 1000) -> dict[str, float]:
-    """Task metric of the int8-message pipeline on a split, task loss against f(x), reconstruction MSE."""
-    x_all = ctx.inputs[split]
-    y_all = ctx.targets[split]
-    labels = torch.as_tensor(getattr(ctx.data, split).y)
+             batch_size: int = 1000, limit: int | None = None) -> dict[str, float]:
+    """Task metric of the int8-message pipeline on a split (its first ``limit`` samples), task loss against
+    f(x), reconstruction MSE."""
+    x_all = ctx.inputs[split][:limit]
+    y_all = ctx.targets[split][:limit]
+    labels = torch.as_tensor(getattr(ctx.data, split).y[:limit])
     task_net.eval()
     if codec is not None:
         codec.eval()
     outs, se, n_el = [], 0.0, 0
     for i in range(0, len(x_all), batch_size):
-        x = torch.from_numpy(np.array(x_all[i : i + batch_size]))  # a copy: memmaps are read-only
+        x = channels_last(torch.from_numpy(np.array(x_all[i : i + batch_size])))  # a copy: memmaps are read-only
         if codec is None:
             x_hat = x
         else:
@@ -283,7 +293,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    codec = make_codec(ctx, scheme, z, opts.message)
+    codec = make_codec(ctx, scheme, z, opts.message).to(memory_format=torch.channels_last)
     task_net = ctx.suffix
     if scheme.trains_task:  # end-to-end: f is trainable, initialised from the pre-trained weights
         task_net = copy.deepcopy(ctx.suffix)
@@ -328,7 +338,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             bidx = perm[i : i + opts.batch_size].numpy()
             if isinstance(x_all, np.memmap):  # sorted reads are sequential on disk
                 bidx = np.sort(bidx)
-            x, idx = torch.as_tensor(np.asarray(x_all[bidx])), torch.as_tensor(bidx)
+            x, idx = channels_last(torch.as_tensor(np.asarray(x_all[bidx]))), torch.as_tensor(bidx)
             # A schedule against the collapse of small bottlenecks: the first steps fit reconstruction only
             # (cheap: f is not run), so the task loss starts from images f can read.
             warm = scheme.uses_task and not scheme.trains_task and epoch * steps_per_epoch + i // opts.batch_size \
@@ -346,7 +356,9 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             sched.step()
             total += float(loss.detach()) * len(idx)
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-        val = evaluate(ctx, codec, task_net, "valid")
+        # Per-epoch figures only watch the run (history, stuck detection): a slice of the valid split
+        # does; train_point judges the finished attempt on all of it.
+        val = evaluate(ctx, codec, task_net, "valid", limit=EPOCH_VALID_SAMPLES)
         history.append({"epoch": epoch + 1, "train_objective": total / n, **{f"valid_{k}": v for k, v in val.items()}})
         log(f"  epoch {epoch + 1}/{opts.epochs}: objective {total / n:.4f}, valid "
             + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))

@@ -94,7 +94,9 @@ class TerrainRecipe(Recipe):
     # Measured at Z = 128, 10 epochs: with T = 4 soft targets and no warm-up, task-aware at 5c reached 91.69%
     # test (f: 92.06%), where T = 1 with a 200-step warm-up gave 90.31%; T = 4 passes on f's view of which
     # terrain classes look alike, which a confident f's near one-hot outputs hide.
-    train_defaults = {"epochs": 10, "temperature": 4.0, "warmup_steps": 0}
+    # fp32: on EfficientNet-B0 bf16 autocast is slower on this kind of CPU (5c suffix step with channels-last
+    # convs: 105 ms fp32 vs 231 ms bf16, `cache_bench --precision`).
+    train_defaults = {"epochs": 10, "temperature": 4.0, "warmup_steps": 0, "precision": "fp32"}
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
         """Synthetic splits (disjoint seed ranges), or the real HiRISE v3 set from ``data_dir``."""
