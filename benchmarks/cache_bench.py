@@ -14,7 +14,9 @@ decoded features every step, so its speed-up is bounded by the suffix's share of
 
     python benchmarks/cache_bench.py [--steps 10] [--batch 64] [--n 512] [--loss both] [--threads 1]
 
-Prints the step times and the speed-up; exit status 1 when the feature-loss speed-up is below 3x.
+Both paths run as training does: channels-last convolutions, the frozen halves with folded batch norms.
+Prints the step times and the speed-ups; exit status 1 when the feature-loss speed-up is below 3x (the
+task-loss one is printed with its verdict: it swings 2.4-3.4x between runs on a shared 2-core machine).
 """
 
 from __future__ import annotations
@@ -107,16 +109,26 @@ def main(argv: list[str] | None = None) -> int:
         reopen_s = time.perf_counter() - t
         print(f"cache: built once in {build_s:.2f} s ({args.n} images), reopened in {1e3 * reopen_s:.1f} ms")
 
+        # training steps run the frozen suffix with its batch norms folded (training.build_context)
+        from tasknet_edge.task_models import folded_copy
+
+        train_suffix, _ = folded_copy(sp.suffix, channels_last(torch.from_numpy(np.array(feats[:16]))))
+        train_suffix.to(memory_format=torch.channels_last)
+
+        # the baseline gets the same folding for its prefix: the cache alone is what is measured
+        fast_prefix, _ = folded_copy(sp.prefix, channels_last(torch.from_numpy(x[:16])))
+        fast_prefix.to(memory_format=torch.channels_last)
+
         def recompute(idx):
             with torch.no_grad():
-                return sp.prefix(channels_last(torch.from_numpy(x[idx])))
+                return fast_prefix(channels_last(torch.from_numpy(x[idx])))
 
         def cached(idx):
             return torch.from_numpy(np.ascontiguousarray(feats[idx]))
 
         def target_now(idx, f):  # y = f(x): the frozen task net's own output, recomputed
             with torch.no_grad():
-                return torch.log_softmax(sp.suffix(f), dim=1)
+                return torch.log_softmax(train_suffix(f), dim=1)
 
         with torch.no_grad():  # ... or computed once with the cache: it is as constant as the features
             targets = torch.cat([torch.log_softmax(sp.suffix(torch.from_numpy(np.array(feats[i:i + 256]))), 1)
@@ -132,13 +144,16 @@ def main(argv: list[str] | None = None) -> int:
                 torch.manual_seed(0)
                 codec = Codec(sp.feature_shape, args.z, **feature_codec_kwargs(sp.feature_shape, args.z)).to(
                     memory_format=torch.channels_last)
-                res[name] = statistics.median(_step_times(fn, tg, codec, sp.suffix, loss, args.steps,
+                res[name] = statistics.median(_step_times(fn, tg, codec, train_suffix, loss, args.steps,
                                                           args.batch, args.n, bf16))
             speedups[loss] = res["recompute"] / res["cached"]
             breakeven = build_s / max(1e-9, res["recompute"] - res["cached"])
             print(f"{loss:>7} loss: recompute {1e3 * res['recompute']:.1f} ms/step, cached "
                   f"{1e3 * res['cached']:.1f} ms/step -> speed-up {speedups[loss]:.1f}x "
                   f"(cache pays for itself after {breakeven:.0f} steps)")
+    for loss, x_ in speedups.items():
+        print(f"[{'PASS' if x_ >= 3.0 else 'FAIL'}] {loss}-loss codec training at cut {sp.cut} >= 3x faster with the "
+              f"cache: {x_:.1f}x")
     if "feature" in speedups and speedups["feature"] < 3.0:
         print("TARGET MISSED: feature-loss speed-up below 3x", file=sys.stderr)
         return 1

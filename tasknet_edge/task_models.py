@@ -67,6 +67,47 @@ def residual_cnn(in_channels: int = 1, num_classes: int = 10, widths: tuple[int,
     return nn.Sequential(OrderedDict(layers))
 
 
+# (convolution, batch norm right after it) attribute pairs of the task nets shipped here: efficientnet_pytorch's
+# MBConvBlock, stem and head (also on EfficientNetPrefix/Suffix), and ResBlock.
+_CONV_BN_PAIRS = (("_expand_conv", "_bn0"), ("_depthwise_conv", "_bn1"), ("_project_conv", "_bn2"),
+                  ("_conv_stem", "_bn0"), ("_conv_head", "_bn1"), ("conv1", "bn1"), ("conv2", "bn2"))
+
+
+def folded_copy(model: nn.Module, example: torch.Tensor, atol: float = 1e-4) -> tuple[nn.Module, int]:
+    """A frozen copy of ``model`` with each eval-mode batch norm folded into the convolution before it.
+
+    Frozen, a batch norm is an affine map per channel, but it still costs a pass forward and one backward
+    in every training step of a codec; folded, those passes are gone (EfficientNet-B0 has 49 of them).
+    Pairs come from ``nn.Sequential`` neighbours and the known attribute names above; the copy is checked
+    against ``model`` on ``example`` and, if it disagrees, the unfolded copy is returned.  Returns
+    (copy, number of folded norms).
+    """
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    out = freeze(copy.deepcopy(model))
+    folded = 0
+    for mod in list(out.modules()):
+        pairs: list[tuple[str, str]] = []
+        if isinstance(mod, nn.Sequential):
+            names = [n for n, _ in mod.named_children()]
+            pairs += list(zip(names, names[1:], strict=False))
+        pairs += [p for p in _CONV_BN_PAIRS if hasattr(mod, p[0]) and hasattr(mod, p[1])]
+        for conv_name, bn_name in pairs:
+            conv, bn = getattr(mod, conv_name), getattr(mod, bn_name)
+            if (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and bn.track_running_stats
+                    and conv.out_channels == bn.num_features):
+                setattr(mod, conv_name, freeze(fuse_conv_bn_eval(conv, bn)))
+                setattr(mod, bn_name, nn.Identity())
+                folded += 1
+    with torch.no_grad():
+        ref, got = freeze(model)(example), out(example)
+    if not torch.allclose(got, ref, atol=atol, rtol=1e-3):
+        return freeze(copy.deepcopy(model)), 0
+    return out, folded
+
+
 def freeze(model: nn.Module) -> nn.Module:
     """Clamp a task model (Algorithm 1, line 3): eval mode, no gradients for its parameters."""
     model.eval()

@@ -43,7 +43,7 @@ from .codec import MESSAGES, Codec
 from .errors import UserError
 from .recipes import get_recipe
 from .schemes import Scheme, effective_lam, get_scheme, objective, task_loss
-from .task_models import load_task_model, tasknet_home
+from .task_models import folded_copy, load_task_model, tasknet_home
 
 
 @dataclass
@@ -153,6 +153,7 @@ class TrainingContext:
     inputs: dict[str, np.ndarray]  # codec inputs per split: x itself, or the prefix's features
     targets: dict[str, torch.Tensor]  # f(x) per split (logits or regression outputs)
     timings: dict[str, float] = field(default_factory=dict)
+    train_suffix: nn.Module | None = None  # the frozen suffix with its batch norms folded (training steps only)
 
     @property
     def task_sha256(self) -> str:
@@ -199,7 +200,14 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
     # Channels-last convolutions: CPU conv (and above all depthwise-conv) backward is much faster in NHWC
     # (EfficientNet-B0 suffix at 5c, fwd + bwd: 246 -> 89 ms; MNIST f: 31 -> 17 ms).  Values are unchanged.
     suffix.to(memory_format=torch.channels_last)
-    ctx = TrainingContext(recipe, data, task_model, info, cut, prefix, suffix, codec_in_shape, inputs, targets)
+    # Training steps of the frozen schemes run a copy with folded batch norms (the same function, fewer
+    # passes); evaluation and end-to-end use f itself.
+    example = channels_last(torch.as_tensor(np.array(inputs["valid"][:16])))
+    train_suffix, n_folded = folded_copy(suffix, example)
+    train_suffix.to(memory_format=torch.channels_last)
+    ctx = TrainingContext(recipe, data, task_model, info, cut, prefix, suffix, codec_in_shape, inputs, targets,
+                          train_suffix=train_suffix)
+    ctx.timings["folded_batch_norms"] = n_folded
     ctx.timings["context_seconds"] = time.time() - t0
     log(f"context: {recipe.name} {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
         f"cut {cut or 'none'}, codec input {codec_in_shape}, task model test accuracy "
@@ -294,11 +302,12 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     codec = make_codec(ctx, scheme, z, opts.message).to(memory_format=torch.channels_last)
-    task_net = ctx.suffix
+    task_net = ctx.train_suffix if ctx.train_suffix is not None else ctx.suffix
     if scheme.trains_task:  # end-to-end: f is trainable, initialised from the pre-trained weights
         task_net = copy.deepcopy(ctx.suffix)
         for p in task_net.parameters():
             p.requires_grad_(True)
+    eval_net = task_net if scheme.trains_task else ctx.suffix  # accuracy is always that of f itself
     params = list(codec.parameters()) + (list(task_net.parameters()) if scheme.trains_task else [])
     opt = torch.optim.Adam(params, lr=lr)
     x_all = ctx.inputs["train"]
@@ -358,7 +367,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
         # Per-epoch figures only watch the run (history, stuck detection): a slice of the valid split
         # does; train_point judges the finished attempt on all of it.
-        val = evaluate(ctx, codec, task_net, "valid", limit=EPOCH_VALID_SAMPLES)
+        val = evaluate(ctx, codec, eval_net, "valid", limit=EPOCH_VALID_SAMPLES)
         history.append({"epoch": epoch + 1, "train_objective": total / n, **{f"valid_{k}": v for k, v in val.items()}})
         log(f"  epoch {epoch + 1}/{opts.epochs}: objective {total / n:.4f}, valid "
             + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))
@@ -369,7 +378,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         if _stuck(ctx, scheme, val.get("accuracy")):
             stuck = True
             break
-    return codec, task_net, {"history": history, "stuck": stuck}
+    return codec, eval_net, {"history": history, "stuck": stuck}
 
 
 def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,

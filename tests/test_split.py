@@ -198,3 +198,56 @@ def test_feature_cache_computes_once_and_reuses(tmp_path):
     assert prefix.calls == 6
     with pytest.raises(UserError, match="safe file name"):
         cached_features(prefix, x, tmp_path, "../escape", progress=False)
+
+
+def _randomize_norms(model: nn.Module) -> None:
+    """Trained-looking batch-norm statistics, so that folding them is not a no-op."""
+    g = torch.Generator().manual_seed(1)
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+
+
+def test_folded_copy_is_the_same_function_without_batch_norms(b0):
+    import copy
+
+    from tasknet_edge.artifacts import state_dict_sha256
+    from tasknet_edge.task_models import folded_copy, residual_cnn
+
+    model = copy.deepcopy(b0)
+    _randomize_norms(model)
+    sp = split_model(model, "5c", (3, 64, 64))
+    feats = sp.prefix(torch.rand(4, 3, 64, 64))
+    before = state_dict_sha256(sp.suffix)
+    folded, n = folded_copy(sp.suffix, feats)
+    remaining = [m for m in folded.modules() if isinstance(m, nn.BatchNorm2d)]
+    assert n == 5 * 3 + 1 and not remaining  # blocks 6a-7a, three norms each, and the head
+    assert torch.allclose(folded(feats), sp.suffix(feats), atol=1e-4, rtol=1e-3)
+    assert state_dict_sha256(sp.suffix) == before  # f itself is untouched
+    assert not any(p.requires_grad for p in folded.parameters())
+    cnn = residual_cnn()
+    _randomize_norms(cnn)
+    x = torch.rand(3, 1, 28, 28)
+    folded, n = folded_copy(cnn.eval(), x)
+    assert n == 7 and torch.allclose(folded(x), cnn(x), atol=1e-5)  # stem, 2 blocks x (2 + shortcut)
+
+
+def test_folded_copy_falls_back_when_a_pair_is_not_adjacent():
+    from tasknet_edge.task_models import folded_copy
+
+    class Odd(nn.Module):  # bn1 normalises the input, not conv1's output: folding would change the function
+        def __init__(self):
+            super().__init__()
+            self.conv1, self.bn1 = nn.Conv2d(3, 3, 1), nn.BatchNorm2d(3)
+
+        def forward(self, x):
+            return self.conv1(self.bn1(x))
+
+    m = Odd().eval()
+    _randomize_norms(m)
+    x = torch.rand(2, 3, 4, 4)
+    folded, n = folded_copy(m, x)
+    assert n == 0 and torch.allclose(folded(x), m(x))
