@@ -185,9 +185,11 @@ def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[
 def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_bps, header_bytes,
                  codec_sweep_dir, robot_tflite, repeats, warmup, budget_bytes, recipe, model_name,
                  measure_latency, usb_bytes_per_s, progress) -> dict[str, Any]:
-    from tasknet_edge.codec import Codec, RobotSide
+    from tasknet_edge.codec import CODES, Codec, RobotSide
     from tasknet_edge.macs import count
+    from tasknet_edge.schemes import get_scheme
     from tasknet_edge.split import canonical_cut, feature_codec_kwargs, list_cuts, split_model
+    from tasknet_edge.training import message_kind
 
     t0 = time.perf_counter()
     input_shape = tuple(int(d) for d in input_shape)
@@ -223,10 +225,11 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
         sp = split_model(model, cut, input_shape)
         ck = feature_codec_kwargs(sp.feature_shape, z)
         torch.manual_seed(0)
-        codec = Codec(sp.feature_shape, z, **ck).eval()
+        # the codec 'tasknet train' would build at this Z (categorical bytes for small Z)
+        codec = Codec(sp.feature_shape, z, message=message_kind("auto", z, get_scheme("tasknet")), **ck).eval()
         robot = RobotSide(codec.encoder, sp.prefix).eval()
         pc, sc = count(sp.prefix, input_shape), count(sp.suffix, sp.feature_shape)
-        ec, dc = count(codec.encoder, sp.feature_shape), count(codec.decoder, (z,))
+        ec, dc = count(codec.encoder, sp.feature_shape), count(codec.decoder, (codec.decoder.in_features,))
         robot_macs, server_macs = pc.macs + ec.macs, dc.macs + sc.macs
         robot_params = pc.params + ec.params
         robot_bytes = pc.int8_bytes + ec.int8_bytes
@@ -237,6 +240,8 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
             if encoder_cls is not None:
                 try:
                     enc = encoder_cls(tflite[cut])
+                    if enc.message_size == z * CODES:  # a categorical robot model ends in Z x 256 code logits
+                        enc = encoder_cls(tflite[cut], message="categorical")
                 except ImportError:  # no tflite_runtime / ai_edge_litert interpreter here
                     enc = None
                 except Exception as e:  # an unreadable file from the user
@@ -262,7 +267,7 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
             "cut": cut,
             "feature_shape": list(sp.feature_shape),
             "feature_bytes_int8": math.prod(sp.feature_shape),
-            "codec": {"channels": list(ck["channels"]), "hidden": ck["hidden"]},
+            "codec": {"channels": list(ck["channels"]), "hidden": ck["hidden"], "message": codec.message},
             "prefix_macs": pc.macs,
             "suffix_macs": sc.macs,
             "encoder_macs": ec.macs,
