@@ -95,6 +95,7 @@ def train_options(recipe_name: str, **overrides: Any) -> TrainOptions:
     return opts
 
 
+STUCK_AFTER = 0.3  # share of the epochs after which a near-chance point counts as stuck
 EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
 AUTO_CATEGORICAL_MAX_Z = 2  # "auto" sends categorical bytes up to this Z, scalar bytes above it
 
@@ -375,7 +376,9 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                                "task": task_net.state_dict() if scheme.trains_task else {},
                                "gen": gen.get_state(), "epoch": epoch + 1, "history": history,
                                "attempt": attempt_key})
-        if _stuck(ctx, scheme, val.get("accuracy")):
+        # Judged only after the first 30% of the epochs: a hard point (terrain cut 2b, Z = 8: 17-24% after
+        # epoch 1 of 10, chance 12.5%) is still in its learning-rate warm-up there, not stuck.
+        if epoch + 1 >= math.ceil(STUCK_AFTER * opts.epochs) and _stuck(ctx, scheme, val.get("accuracy")):
             stuck = True
             break
     return codec, eval_net, {"history": history, "stuck": stuck}

@@ -208,6 +208,24 @@ def test_stuck_run_is_detected_and_restarted(ctx, tmp_path, monkeypatch):
     assert "stuck" in m["restart_reasons"][0]
 
 
+def test_stuck_is_judged_only_after_the_first_30_percent_of_epochs(ctx, tmp_path, monkeypatch):
+    """A slow starter is not cut off in its warm-up: with 4 epochs the first verdict comes after epoch 2."""
+    import tasknet_edge.training as tr
+
+    judged: list[int] = []
+    real_eval = tr.evaluate
+
+    def counting_eval(*a, **k):
+        judged.append(len(judged) + 1)
+        return real_eval(*a, **k)
+
+    monkeypatch.setattr(tr, "evaluate", counting_eval)
+    monkeypatch.setattr(tr, "_stuck", lambda *a: True)  # always "near chance"
+    opts = TrainOptions(epochs=4, limit=300, progress=False, warmup_steps=0)
+    _, _, info = tr._train_once(ctx, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
+    assert info["stuck"] and len(info["history"]) == 2  # epochs 1 and 2 ran; the verdict came after epoch 2
+
+
 def test_sweep_writes_results_and_resumes(mnist_home, tmp_path):
     out = tmp_path / "sweep"
     opts = TrainOptions(epochs=1, limit=1200, test_limit=400, progress=False)
