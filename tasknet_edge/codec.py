@@ -22,6 +22,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from .task_models import fold_norms
+
 MESSAGE_SCALE = 128.0  # z = q / 128, q in [-128, 127]: TFLite's fixed int8 TANH output quantization
 MESSAGES = ("scalar", "categorical")
 CODES = 256  # codes per categorical byte: byte q in [-128, 127] names code q + 128
@@ -69,23 +71,6 @@ def _norm(norm: bool, channels: int, dims: int) -> list[nn.Module]:
     return [nn.BatchNorm2d(channels) if dims == 2 else nn.BatchNorm1d(channels)]
 
 
-def _fold_norms(seq: nn.Sequential) -> None:
-    """Fold each eval-mode batch norm into the conv/linear layer right before it, in place."""
-    from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
-
-    mods = list(seq)
-    for i in range(1, len(mods)):
-        prev, bn = mods[i - 1], mods[i]
-        if isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d)):
-            if isinstance(prev, nn.Conv2d):
-                seq[i - 1] = fuse_conv_bn_eval(prev, bn)
-            elif isinstance(prev, nn.Linear):
-                seq[i - 1] = fuse_linear_bn_eval(prev, bn)
-            else:
-                continue
-            seq[i] = nn.Identity()
-
-
 class Encoder(nn.Module):
     """Strided 3x3 convolutions (ReLU), then a small MLP down to Z, then tanh (scalar message) or to
     Z x 256 code logits (categorical message).
@@ -128,8 +113,8 @@ class Encoder(nn.Module):
         import copy
 
         enc = copy.deepcopy(self).eval()
-        _fold_norms(enc.convs)
-        _fold_norms(enc.fc)
+        fold_norms(enc.convs)
+        fold_norms(enc.fc)
         bn = enc.standardize
         if isinstance(bn, nn.BatchNorm1d):
             inv = torch.rsqrt(bn.running_var + bn.eps)

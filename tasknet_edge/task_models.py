@@ -73,39 +73,52 @@ _CONV_BN_PAIRS = (("_expand_conv", "_bn0"), ("_depthwise_conv", "_bn1"), ("_proj
                   ("_conv_stem", "_bn0"), ("_conv_head", "_bn1"), ("conv1", "bn1"), ("conv2", "bn2"))
 
 
+def fold_norms(seq: nn.Sequential) -> int:
+    """Fold each eval-mode batch norm into the conv/linear layer right before it in ``seq``, in place
+    (the norm becomes Identity).  Returns how many were folded."""
+    names = [n for n, _ in seq.named_children()]
+    return sum(_fold_pair(seq, a, b) for a, b in zip(names, names[1:], strict=False))
+
+
+def _fold_pair(mod: nn.Module, layer_name: str, bn_name: str) -> bool:
+    from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
+
+    layer, bn = getattr(mod, layer_name), getattr(mod, bn_name)
+    if not (isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d)) and bn.track_running_stats):
+        return False
+    if isinstance(layer, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and layer.out_channels == bn.num_features:
+        fused = fuse_conv_bn_eval(layer, bn)
+    elif isinstance(layer, nn.Linear) and isinstance(bn, nn.BatchNorm1d) and layer.out_features == bn.num_features:
+        fused = fuse_linear_bn_eval(layer, bn)
+    else:
+        return False
+    fused.requires_grad_(layer.weight.requires_grad)
+    setattr(mod, layer_name, fused)
+    setattr(mod, bn_name, nn.Identity())
+    return True
+
+
 def folded_copy(model: nn.Module, example: torch.Tensor, atol: float = 1e-4) -> tuple[nn.Module, int]:
     """A frozen copy of ``model`` with each eval-mode batch norm folded into the convolution before it.
 
     Frozen, a batch norm is an affine map per channel, but it still costs a pass forward and one backward
     in every training step of a codec; folded, those passes are gone (EfficientNet-B0 has 49 of them).
     Pairs come from ``nn.Sequential`` neighbours and the known attribute names above; the copy is checked
-    against ``model`` on ``example`` and, if it disagrees, the unfolded copy is returned.  Returns
-    (copy, number of folded norms).
+    against the unfolded (eval-mode) model on ``example`` and, if it disagrees, the unfolded copy is
+    returned.  ``model`` itself is not touched.  Returns (copy, number of folded norms).
     """
     import copy
 
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
-
-    out = freeze(copy.deepcopy(model))
+    plain = freeze(copy.deepcopy(model))
+    out = copy.deepcopy(plain)
     folded = 0
     for mod in list(out.modules()):
-        pairs: list[tuple[str, str]] = []
         if isinstance(mod, nn.Sequential):
-            names = [n for n, _ in mod.named_children()]
-            pairs += list(zip(names, names[1:], strict=False))
-        pairs += [p for p in _CONV_BN_PAIRS if hasattr(mod, p[0]) and hasattr(mod, p[1])]
-        for conv_name, bn_name in pairs:
-            conv, bn = getattr(mod, conv_name), getattr(mod, bn_name)
-            if (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and bn.track_running_stats
-                    and conv.out_channels == bn.num_features):
-                setattr(mod, conv_name, freeze(fuse_conv_bn_eval(conv, bn)))
-                setattr(mod, bn_name, nn.Identity())
-                folded += 1
+            folded += fold_norms(mod)
+        folded += sum(_fold_pair(mod, a, b) for a, b in _CONV_BN_PAIRS if hasattr(mod, a) and hasattr(mod, b))
     with torch.no_grad():
-        ref, got = freeze(model)(example), out(example)
-    if not torch.allclose(got, ref, atol=atol, rtol=1e-3):
-        return freeze(copy.deepcopy(model)), 0
-    return out, folded
+        same = torch.allclose(out(example), plain(example), atol=atol, rtol=1e-3)
+    return (out, folded) if same else (plain, 0)
 
 
 def freeze(model: nn.Module) -> nn.Module:

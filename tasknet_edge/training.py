@@ -208,11 +208,11 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
     train_suffix.to(memory_format=torch.channels_last)
     ctx = TrainingContext(recipe, data, task_model, info, cut, prefix, suffix, codec_in_shape, inputs, targets,
                           train_suffix=train_suffix)
-    ctx.timings["folded_batch_norms"] = n_folded
     ctx.timings["context_seconds"] = time.time() - t0
     log(f"context: {recipe.name} {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
         f"cut {cut or 'none'}, codec input {codec_in_shape}, task model test accuracy "
-        f"{info['test_accuracy']:.4f} ({ctx.timings['context_seconds']:.1f} s)")
+        f"{info['test_accuracy']:.4f}, {n_folded} batch norms folded for training "
+        f"({ctx.timings['context_seconds']:.1f} s)")
     return ctx
 
 
