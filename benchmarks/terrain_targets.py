@@ -17,7 +17,6 @@ too, since it isolates what compression costs from what f gets wrong anyway.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 CUTS_4C_ON = ["4c", "5a", "5b", "5c", "6a", "6b", "6c", "6d"]
@@ -52,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    from tasknet_edge.benchmarks.feature_probe import probe
+
+    from tasknet_edge.artifacts import write_json
     from tasknet_edge.report import table
     from tasknet_edge.training import sweep, train_options
 
@@ -66,8 +68,13 @@ def main(argv: list[str] | None = None) -> int:
     print("\nterrain targets (synthetic terrain, 1,600 test images, int8 messages):")
     for name, ok, detail in checks:
         print(f"  [{'PASS' if ok else 'FAIL'}] {name}: {detail}")
-    (out / "targets.json").write_text(json.dumps(
-        {"checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]}, indent=2))
+    # The reference that says whether the task-agnostic fit is converged and how much any codec can gain at 5c
+    ref = probe("terrain", "5c", [16], log=lambda *_: None)["rows"][0]
+    agnostic = next(r for r in z16 if r["scheme"] == "task-agnostic")
+    print(f"  reference, 5c Z=16 linear MSE-optimal code (PCA, feature_probe): MSE/value {ref['mse_per_value']:.4f} "
+          f"(trained task-agnostic: {agnostic['recon_loss']:.4f}), f on it {100 * ref['accuracy']:.2f}%")
+    write_json(out / "targets.json", {"checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks],
+                                      "pca_reference_5c_z16": ref})
     return 0 if all(ok for _, ok, _ in checks) else 1
 
 

@@ -78,6 +78,9 @@ def _split_names(text: str) -> list[str]:
               "(default runs/<recipe>).")
 @click.option("--epochs", type=int, default=None,
               help="Epochs per point (default: the recipe's; mnist 5, terrain 10).")
+@click.option("--baseline-epochs", type=int, default=None,
+              help="Epochs of the task-agnostic fit (default: the recipe's, terrain 40; else --epochs). "
+                   "Reconstruction alone converges more slowly, and a benchmark must be converged.")
 @click.option("--batch-size", type=int, default=128, show_default=True)
 @click.option("--lr", type=float, default=3e-3, show_default=True)
 @click.option("--temperature", type=float, default=None, help="Distillation temperature T of the "
@@ -104,7 +107,7 @@ def _split_names(text: str) -> list[str]:
                    "of CPU cores).")
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
-              epochs: int | None, batch_size: int, lr: float, temperature: float | None, precision: str | None,
+              epochs: int | None, baseline_epochs: int | None, batch_size: int, lr: float, temperature: float | None, precision: str | None,
               warmup_steps: int | None, message: str, seed: int, limit: int | None, test_limit: int | None,
               targets: str, data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
@@ -125,7 +128,7 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
             from tasknet_edge.errors import UserError
 
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
-    opts = train_options(r.name, epochs=epochs, batch_size=batch_size, lr=lr, temperature=temperature,
+    opts = train_options(r.name, epochs=epochs, baseline_epochs=baseline_epochs, batch_size=batch_size, lr=lr, temperature=temperature,
                          precision=precision, warmup_steps=warmup_steps, message=message, seed=seed, limit=limit,
                          test_limit=test_limit, targets=targets, data_dir=data_dir, progress=not no_progress)
     _set_threads(threads)

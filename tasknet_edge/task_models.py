@@ -157,7 +157,8 @@ def predict_logits(model: nn.Module, x: np.ndarray | torch.Tensor, batch_size: i
 
 
 def accuracy(logits: torch.Tensor, y: np.ndarray | torch.Tensor) -> float:
-    return float((logits.argmax(1) == torch.as_tensor(y)).float().mean()) if len(logits) else float("nan")
+    """Share of correct predictions, counted exactly (a float32 mean puts 1440/1600 just below 0.90)."""
+    return int((logits.argmax(1) == torch.as_tensor(y)).sum()) / len(logits) if len(logits) else float("nan")
 
 
 class SceneHead(nn.Module):

@@ -51,6 +51,10 @@ class TrainOptions:
     """How each point is trained.  Defaults fit a full MNIST sweep in minutes on two CPU cores."""
 
     epochs: int = 3
+    # Epochs of the task-agnostic fit (None: ``epochs``).  It learns reconstruction alone, which converges
+    # far more slowly than the task objectives (terrain 5c, 10 epochs: the same feature MSE at every Z from
+    # 8 to 128) and costs no suffix passes, so a recipe gives it more: the benchmark must be a converged fit.
+    baseline_epochs: int | None = None
     batch_size: int = 128
     lr: float = 3e-3
     seed: int = 0
@@ -68,6 +72,8 @@ class TrainOptions:
     def validate(self) -> None:
         if self.epochs < 1:
             raise UserError(f"epochs must be >= 1, got {self.epochs}")
+        if self.baseline_epochs is not None and self.baseline_epochs < 1:
+            raise UserError(f"baseline epochs must be >= 1, got {self.baseline_epochs}")
         if self.batch_size < 1:
             raise UserError(f"batch size must be >= 1, got {self.batch_size}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
@@ -87,12 +93,24 @@ class TrainOptions:
 
 
 def train_options(recipe_name: str, **overrides: Any) -> TrainOptions:
-    """TrainOptions for a recipe: its ``train_defaults``, then every override that is not None."""
+    """TrainOptions for a recipe: its ``train_defaults``, then every override that is not None.
+
+    Overriding ``epochs`` alone sets them for every scheme (the recipe's ``baseline_epochs`` is dropped).
+    """
     recipe = get_recipe(recipe_name)
-    opts = TrainOptions(**{**getattr(recipe, "train_defaults", {}),
-                           **{k: v for k, v in overrides.items() if v is not None}})
+    given = {k: v for k, v in overrides.items() if v is not None}
+    defaults = dict(getattr(recipe, "train_defaults", {}))
+    if "epochs" in given and "baseline_epochs" not in given:
+        defaults.pop("baseline_epochs", None)
+    opts = TrainOptions(**{**defaults, **given})
     opts.validate()
     return opts
+
+
+def scheme_options(opts: TrainOptions, scheme: str) -> TrainOptions:
+    """The options one scheme's points train with: task-agnostic takes ``baseline_epochs`` when set."""
+    epochs = opts.baseline_epochs if scheme == "task-agnostic" and opts.baseline_epochs else opts.epochs
+    return replace(opts, epochs=epochs, baseline_epochs=None)
 
 
 STUCK_AFTER = 0.3  # share of the epochs after which a near-chance point counts as stuck
@@ -395,6 +413,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     """
     scheme = get_scheme(scheme_name)
     lam = effective_lam(scheme, lam)
+    opts = scheme_options(opts, scheme.name)
     recipe = ctx.recipe
     in_bytes = int(np.prod(recipe.input_shape))
     base = {"recipe": recipe.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
@@ -492,8 +511,9 @@ def parse_float_list(text: str, what: str = "lambda") -> list[float]:
 
 def _point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: str | None,
                   opts: TrainOptions) -> dict[str, Any]:
-    o = asdict(opts)
+    o = asdict(scheme_options(opts, scheme))
     o.pop("progress")
+    o.pop("baseline_epochs")  # folded into epochs: configs of the other schemes stay as they were
     return {"recipe": recipe_name, "scheme": scheme, "z": z, "lam": lam, "cut": cut, **o}
 
 

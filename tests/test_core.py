@@ -127,6 +127,27 @@ def test_recipe_training_defaults_and_overrides():
     assert train_options("mnist", precision="fp32").precision == "fp32"
 
 
+def test_task_agnostic_baseline_epochs():
+    """The reconstruction-only fit gets the recipe's baseline epochs; --epochs alone sets every scheme's."""
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.training import _point_config, scheme_options, train_options
+
+    o = train_options("terrain")
+    assert (scheme_options(o, "task-agnostic").epochs, scheme_options(o, "task-aware").epochs) == (40, 10)
+    assert scheme_options(o, "tasknet").baseline_epochs is None
+    quick = train_options("terrain", epochs=3)
+    assert scheme_options(quick, "task-agnostic").epochs == 3 and quick.baseline_epochs is None
+    both = train_options("terrain", epochs=3, baseline_epochs=5)
+    assert scheme_options(both, "task-agnostic").epochs == 5 and scheme_options(both, "tasknet").epochs == 3
+    assert scheme_options(train_options("mnist"), "task-agnostic").epochs == 5  # none set: epochs
+    # a point's config records the epochs it trains with, and nothing else changes for the other schemes
+    cfg = _point_config("terrain", "task-agnostic", 16, 0.0, "5c", o)
+    assert cfg["epochs"] == 40 and "baseline_epochs" not in cfg
+    assert _point_config("terrain", "tasknet", 16, 1e-4, "5c", o)["epochs"] == 10
+    with pytest.raises(UserError, match="baseline epochs"):
+        train_options("terrain", baseline_epochs=0)
+
+
 def test_weighted_objective_matches_eq_1():
     x, x_hat = torch.rand(4, 1, 2, 2), torch.rand(4, 1, 2, 2)
     y, y_hat = torch.randn(4, 10), torch.randn(4, 10)

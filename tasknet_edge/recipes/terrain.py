@@ -96,7 +96,11 @@ class TerrainRecipe(Recipe):
     # terrain classes look alike, which a confident f's near one-hot outputs hide.
     # fp32: on EfficientNet-B0 bf16 autocast is slower on this kind of CPU (5c suffix step with channels-last
     # convs: 105 ms fp32 vs 231 ms bf16, `cache_bench --precision`).
-    train_defaults = {"epochs": 10, "temperature": 4.0, "warmup_steps": 0, "precision": "fp32"}
+    # baseline_epochs: the feature-MSE fit (task-agnostic) at 10 epochs is not converged (5c: the same MSE,
+    # 0.28, at every Z from 8 to 128; Z = 16 at 30 epochs: 0.217 and 92.19% instead of 90.94%); it trains on
+    # cached features without the suffix, so 40 epochs cost ~70 s at 5c.
+    train_defaults = {"epochs": 10, "baseline_epochs": 40, "temperature": 4.0, "warmup_steps": 0,
+                      "precision": "fp32"}
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
         """Synthetic splits (disjoint seed ranges), or the real HiRISE v3 set from ``data_dir``."""
