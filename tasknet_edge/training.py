@@ -115,6 +115,10 @@ def scheme_options(opts: TrainOptions, scheme: str) -> TrainOptions:
 
 STUCK_AFTER = 0.3  # share of the epochs after which a near-chance point counts as stuck
 EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
+# A VAE's KL term is annealed in over its first epoch (weight 0 -> 1), the standard remedy for posterior
+# collapse: without it the MNIST VAE sat at 10-25% accuracy for 3 epochs and reached 74.46% at Z = 32 in 5
+# epochs (88.07% in 20); with it, 90.27% in 5.
+KL_WARMUP_EPOCHS = 1.0
 AUTO_CATEGORICAL_MAX_Z = 2  # "auto" sends categorical bytes up to this Z, scalar bytes above it
 
 
@@ -369,13 +373,14 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             x, idx = channels_last(torch.as_tensor(np.asarray(x_all[bidx]))), torch.as_tensor(bidx)
             # A schedule against the collapse of small bottlenecks: the first steps fit reconstruction only
             # (cheap: f is not run), so the task loss starts from images f can read.
-            warm = scheme.uses_task and not scheme.trains_task and epoch * steps_per_epoch + i // opts.batch_size \
-                < warmup
+            step = epoch * steps_per_epoch + i // opts.batch_size
+            warm = scheme.uses_task and not scheme.trains_task and step < warmup
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 x_hat, _, kl = codec(x)
                 y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
             x_hat, y_hat = x_hat.float(), (y_hat.float() if y_hat is not None else None)
-            loss = objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat, kl=kl,
+            loss = objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat,
+                             kl=kl * min(1.0, (step + 1) / (KL_WARMUP_EPOCHS * steps_per_epoch)),
                              labels=labels_all[idx] if opts.targets == "labels" else None,
                              temperature=opts.temperature)
             opt.zero_grad(set_to_none=True)
@@ -514,6 +519,8 @@ def _point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut:
     o = asdict(scheme_options(opts, scheme))
     o.pop("progress")
     o.pop("baseline_epochs")  # folded into epochs: configs of the other schemes stay as they were
+    if get_scheme(scheme).variational:
+        o["kl_warmup_epochs"] = KL_WARMUP_EPOCHS
     return {"recipe": recipe_name, "scheme": scheme, "z": z, "lam": lam, "cut": cut, **o}
 
 

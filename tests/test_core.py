@@ -144,6 +144,9 @@ def test_task_agnostic_baseline_epochs():
     cfg = _point_config("terrain", "task-agnostic", 16, 0.0, "5c", o)
     assert cfg["epochs"] == 40 and "baseline_epochs" not in cfg
     assert _point_config("terrain", "tasknet", 16, 1e-4, "5c", o)["epochs"] == 10
+    # the VAE's KL annealing is part of its config (runs trained without it are not resumed as equal)
+    assert cfg["kl_warmup_epochs"] == 1.0 and "kl_warmup_epochs" not in _point_config("mnist", "tasknet", 3, 0.01,
+                                                                                      None, o)
     with pytest.raises(UserError, match="baseline epochs"):
         train_options("terrain", baseline_epochs=0)
 
