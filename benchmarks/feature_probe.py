@@ -43,11 +43,12 @@ def probe(recipe: str, cut: str, zs: list[int], fit_samples: int = 3200, *, limi
         raise UserError(f"the feature probe scores classification task nets; {recipe!r} is {ctx.recipe.task}")
     shape = ctx.codec_in_shape
     dim = int(np.prod(shape))
-    bad = [z for z in zs if not 1 <= z <= min(dim, fit_samples)]
+    train = np.asarray(ctx.inputs["train"][:fit_samples], dtype=np.float64).reshape(-1, dim)
+    top = min(dim, len(train))  # components a fit on these samples has
+    bad = [z for z in zs if not 1 <= z <= top]
     if bad:
         raise UserError(f"Z {bad[0]} out of range: the feature map at {cut} has {dim} values and the fit uses "
-                        f"{fit_samples} samples; valid Z: 1..{min(dim, fit_samples)}")
-    train = np.asarray(ctx.inputs["train"][:fit_samples], dtype=np.float64).reshape(-1, dim)
+                        f"{len(train)} samples; valid Z: 1..{top}")
     test = np.asarray(ctx.inputs["test"], dtype=np.float64).reshape(-1, dim)
     mean = train.mean(0)
     _, s, vt = np.linalg.svd(train - mean, full_matrices=False)

@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.epochs:
         kw["epochs"] = args.epochs
     data = RECIPE.load_data()
+    torch.manual_seed(args.seed)  # initial weights from the seed, as in tasknet pretrain
     model = RECIPE.build_task_model()
     t0 = time.time()
     hist = fit_classifier(model, data, seed=args.seed, progress=True, **kw)

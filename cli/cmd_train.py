@@ -107,7 +107,8 @@ def _split_names(text: str) -> list[str]:
                    "of CPU cores).")
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
-              epochs: int | None, baseline_epochs: int | None, batch_size: int, lr: float, temperature: float | None, precision: str | None,
+              epochs: int | None, baseline_epochs: int | None, batch_size: int, lr: float,
+              temperature: float | None, precision: str | None,
               warmup_steps: int | None, message: str, seed: int, limit: int | None, test_limit: int | None,
               targets: str, data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
@@ -128,7 +129,8 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
             from tasknet_edge.errors import UserError
 
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
-    opts = train_options(r.name, epochs=epochs, baseline_epochs=baseline_epochs, batch_size=batch_size, lr=lr, temperature=temperature,
+    opts = train_options(r.name, epochs=epochs, baseline_epochs=baseline_epochs, batch_size=batch_size, lr=lr,
+                         temperature=temperature,
                          precision=precision, warmup_steps=warmup_steps, message=message, seed=seed, limit=limit,
                          test_limit=test_limit, targets=targets, data_dir=data_dir, progress=not no_progress)
     _set_threads(threads)

@@ -277,6 +277,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     kwargs = dict(recipe.pretrain_kwargs)
     if epochs is not None:
         kwargs["epochs"] = epochs
+    torch.manual_seed(seed)  # the initial weights too, not only the training order, come from the seed
     model = recipe.build_task_model()
     t0 = time.time()
     hist = fit_classifier(model, data, seed=seed, progress=progress, log=log, **kwargs)

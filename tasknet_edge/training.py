@@ -108,8 +108,11 @@ def train_options(recipe_name: str, **overrides: Any) -> TrainOptions:
 
 
 def scheme_options(opts: TrainOptions, scheme: str) -> TrainOptions:
-    """The options one scheme's points train with: task-agnostic takes ``baseline_epochs`` when set."""
-    epochs = opts.baseline_epochs if scheme == "task-agnostic" and opts.baseline_epochs else opts.epochs
+    """The options one scheme's points train with: a reconstruction-only codec (task-agnostic) takes
+    ``baseline_epochs`` when set."""
+    s = get_scheme(scheme)
+    baseline = s.trains_codec and not s.uses_task
+    epochs = opts.baseline_epochs if baseline and opts.baseline_epochs else opts.epochs
     return replace(opts, epochs=epochs, baseline_epochs=None)
 
 
@@ -633,10 +636,11 @@ class Point:
         """Points of one chain differ only in Z; they train in increasing Z (the restart rule compares them)."""
         return self.scheme.name, self.lam, self.cut
 
-    @property
-    def cost(self) -> float:
-        """Relative training cost, for scheduling: a codec step that runs f costs about 3 of one that does not."""
-        return 0.1 if not self.scheme.trains_codec else 3.0 if self.scheme.uses_task else 1.0
+    def cost(self, opts: TrainOptions) -> float:
+        """Relative training cost, for scheduling: epochs x step cost (a codec step that runs f costs about 3
+        of one that does not)."""
+        step = 0.1 if not self.scheme.trains_codec else 3.0 if self.scheme.uses_task else 1.0
+        return step * scheme_options(opts, self.scheme.name).epochs
 
 
 def _run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions, run_dir: Path,
@@ -699,7 +703,7 @@ def _run_parallel(plan: list[Point], pending: list[int], jobs: int, recipe_name:
                 c = plan[i].chain
                 if c not in busy and (c not in heads or (plan[i].z or 0) < (plan[heads[c]].z or 0)):
                     heads[c] = i
-            left = {c: sum(plan[j].cost for j in todo if plan[j].chain == c) for c in heads}
+            left = {c: sum(plan[j].cost(opts) for j in todo if plan[j].chain == c) for c in heads}
             for c in sorted(heads, key=lambda c: -left[c])[: jobs - len(running)]:
                 i = heads[c]
                 log(f"[{i + 1}/{len(plan)}] {plan[i].name} started")

@@ -22,7 +22,8 @@ def mnist_home(tmp_path_factory) -> Path:
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.task_models import pretrain
 
-    pretrain(get_recipe("mnist"), home=home, epochs=1, limit=3000, progress=False, log=lambda *_: None)
+    # 3 epochs: from the seeded initial weights, 1 epoch on this slice stays at chance (11%); 3 reach 78%
+    pretrain(get_recipe("mnist"), home=home, epochs=3, limit=3000, progress=False, log=lambda *_: None)
     yield home
     if old is None:
         os.environ.pop("TASKNET_HOME", None)
