@@ -32,7 +32,7 @@ clean:
 	rm -rf build dist *.egg-info .pytest_cache .ruff_cache
 
 # make robot-venv : what a Coral robot has -- Python 3.11, numpy 1.26 and tflite-runtime 2.14, nothing else.
-# tests/test_robot_runtime.py runs the exported robot model there through tasknet_edge/runtime.py alone.
+# tests/test_robot_runtime.py runs the exported robot model there through export/runtime.py alone.
 ROBOT_VENV  := .venv-robot
 ROBOT_STAMP := $(ROBOT_VENV)/.installed
 

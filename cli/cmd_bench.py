@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 from tasknet_edge.cli.main import top
+from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
 
 @top
@@ -50,7 +51,7 @@ def _parse_robot_models(values: tuple[str, ...]) -> str | dict[str, str] | None:
               help="A codec sweep directory (metrics.json files) to fill the accuracy column.")
 @click.option("--robot-model", "robot_model", multiple=True,
               help="Exported int8 robot .tflite to time instead of PyTorch: PATH (one cut) or CUT=PATH.")
-@click.option("--budget-mib", type=float, default=6.0, show_default=True,
+@click.option("--budget-mib", type=float, default=DEFAULT_ON_CHIP_BUDGET_MIB, show_default=True,
               help="Edge TPU on-chip parameter budget in MiB.")
 @click.option("--repeats", type=int, default=5, show_default=True, help="Timed runs per cut (median).")
 @click.option("--out", "out", default=None, type=click.Path(file_okay=False),
@@ -62,12 +63,11 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
     split.csv, split.png and manifest.json to --out."""
     from pathlib import Path
 
-    from tasknet_edge.benchmarks.split_bench import bench_split, format_table, parse_link, plot, to_csv
-
     from tasknet_edge.artifacts import ensure_writable_dir, manifest, write_json, write_text
     from tasknet_edge.errors import UserError
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.split import list_cuts
+    from tasknet_edge.split_bench import bench_split, format_table, parse_link, plot, to_csv
 
     rec = get_recipe(recipe)
     link_bps = parse_link(link)

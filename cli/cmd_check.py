@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 from tasknet_edge.cli.main import top
+from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
 from tasknet_edge.errors import UserError
 
@@ -15,7 +16,7 @@ from tasknet_edge.errors import UserError
 @top
 @click.command("check")
 @click.argument("model", type=click.Path(path_type=Path, dir_okay=True))
-@click.option("--budget-mib", type=float, default=6.0, show_default=True,
+@click.option("--budget-mib", type=float, default=DEFAULT_ON_CHIP_BUDGET_MIB, show_default=True,
               help="On-chip memory offered to parameters (MiB, 0 to 8); what does not fit is reported as "
                    "streamed. Real compilers offer 6.9-7.9 MiB on most models, far less on some.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path, file_okay=False), default=None,

@@ -7,6 +7,7 @@ from typing import Any
 
 import click
 from tasknet_edge.cli.main import top
+from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
 
 def _fmt(v: Any, pct: bool = False) -> str:
@@ -88,7 +89,7 @@ def parity_table(rep: dict[str, Any]) -> list[str]:
               help="Robot input tensor type for --target edgetpu (default int8; uint8 takes raw camera bytes).")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate on the first N test samples only.")
 @click.option("--budget-mib", type=float, default=None,
-              help="On-chip parameter budget for the Edge TPU check (default 6 MiB).")
+              help=f"On-chip parameter budget for the Edge TPU check (default {DEFAULT_ON_CHIP_BUDGET_MIB:g} MiB).")
 def export_cmd(run_dir: str, target: str, out_dir: str | None, input_type: str | None, limit: int | None,
                budget_mib: float | None) -> None:
     """Export the trained run RUN_DIR: robot.tflite, server.onnx, export.json, manifest.json.

@@ -37,16 +37,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES, EMULATED_COMPILER_VERSION, MIB
 
 from tasknet_edge.artifacts import write_json, write_text
 from tasknet_edge.errors import UserError
 
-RULE_SET = "tasknet-edgetpu-emu 1.0 (Edge TPU Compiler 16.0.384591198, TFLite 2.5.0 op versions)"
-EMULATED_COMPILER_VERSION = "16.0.384591198"
-MIB = 1024 * 1024
+RULE_SET = f"tasknet-edgetpu-emu 1.0 (Edge TPU Compiler {EMULATED_COMPILER_VERSION}, TFLite 2.5.0 op versions)"
 KIB = 1024
 ON_CHIP_SRAM_BYTES = 8 * MIB  # coral.ai: 8 MB on-chip SRAM shared by cached parameters and activations
-DEFAULT_ON_CHIP_BUDGET_BYTES = 6 * MIB  # conservative: real logs offer 6.9-7.9 MiB, sometimes 1.1-1.9 MiB
 MAX_FILE_BYTES = 2**31 - 1  # a FlatBuffer cannot address more; compiler 16 predates external buffers
 SCHEMA_VERSION = 3  # TFLITE_SCHEMA_VERSION; the interpreter refuses any other
 REAL_COMPILER_TIMEOUT_S = 300.0

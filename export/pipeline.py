@@ -25,7 +25,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES
 
+from tasknet_edge import message as msg
 from tasknet_edge.artifacts import (
     atomic_dir,
     ensure_writable_dir,
@@ -37,18 +39,15 @@ from tasknet_edge.artifacts import (
     write_text,
 )
 from tasknet_edge.errors import UserError, choices
-from tasknet_edge.runtime import CODES
 
 if TYPE_CHECKING:
     from torch import nn
 
 TARGETS = ("edgetpu", "cpu")
 EDGETPU_INPUT_TYPES = ("int8", "uint8")
-DEFAULT_BUDGET_MIB = 6.0  # conservative on-chip parameter room (real compiler logs: 1.1-7.9 MiB)
 ROBOT_FILE = "robot.tflite"
 SERVER_FILE = "server.onnx"
 CHECK_LOG = "robot_edgetpu_check.log"
-MESSAGE_QUANT = (1.0 / 128.0, 0)
 EXPORT_KEYS = ("target", "input_type", "robot_tflite", "robot_tflite_bytes", "server_onnx", "server_onnx_bytes",
                "message_bytes", "int8_test_accuracy", "float_test_accuracy", "message_agreement", "ops_total",
                "ops_on_edgetpu", "param_bytes", "on_chip_param_bytes", "off_chip_param_bytes", "edgetpu_check",
@@ -66,11 +65,11 @@ KEEP_BYTES_CLAMP = 3.15
 def grid_messages(u: np.ndarray, scale: float | None, zero_point: int = 0) -> np.ndarray:
     """The message an int8 TANH sends for pre-tanh ``u`` on input grid (scale, zero point), with no other error.
 
-    ``scale=None`` is the float reference, ``to_message(tanh(u))``.
+    ``scale=None`` is the float reference, ``message.scalar_bytes(tanh(u))``.
     """
     if scale is not None:
         u = (np.clip(np.rint(u / scale) + zero_point, -128, 127) - zero_point) * scale
-    return np.clip(np.rint(np.tanh(u) * 128.0), -128, 127)
+    return msg.scalar_bytes(np.tanh(u)).astype(np.float64)
 
 
 def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
@@ -259,8 +258,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
     ``progress`` one line per slow step.
     """
     import torch
-
-    from tasknet_edge.runtime import RobotEncoder, interpreter_name
+    from tasknet_edge.export.runtime import RobotEncoder, interpreter_name
 
     from .server_export import export_server_onnx, run_server_onnx
     from .tflite_export import (
@@ -290,9 +288,9 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         raise UserError(f"the robot side must output z as [N, Z], got shape {tuple(probe.shape)}")
     message = getattr(robot, "message", "scalar")
     width = int(probe.shape[1])  # Z, or Z x 256 code logits for a categorical message
-    z = width // CODES if message == "categorical" else width
+    z = width // msg.CODES if message == "categorical" else width
     _check_out_dir(out_dir)
-    budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_BUDGET_MIB * 2**20)
+    budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_ON_CHIP_BUDGET_BYTES)
     say = progress or (lambda s: None)
     steps: dict[str, float] = {}
 
@@ -316,7 +314,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             raise RuntimeError(f"the converter changed the robot's shapes: input {summary['input']['shape']} "
                                f"(expected {want_in}), output {summary['output']['shape']} (expected [1, {width}])")
         out_q = (summary["output"]["scale"], summary["output"]["zero_point"])
-        if target == "edgetpu" and message == "scalar" and (summary["output"]["type"] != "INT8" or out_q != MESSAGE_QUANT):
+        if target == "edgetpu" and message == "scalar" and (summary["output"]["type"] != "INT8" or out_q != msg.TFLITE_QUANT):
             raise UserError(f"robot output tensor is {summary['output']['type']} with quantization {out_q}, "
                             f"not the int8 message (1/128, 0): the robot side must end in tanh")
 

@@ -39,7 +39,8 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     from tasknet_edge.artifacts import sha256_file
     from tasknet_edge.runs import load_run
 
-    from .pipeline import DEFAULT_BUDGET_MIB, export_pair
+    from .edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
+    from .pipeline import export_pair
 
     if limit is not None and limit < 1:
         raise UserError(f"--limit must be >= 1, got {limit}")
@@ -62,7 +63,7 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
              "codec_sha256": sha256_file(codec_file) if codec_file.is_file() else None,
              "data_source": getattr(data, "source", None), "data_sha256": getattr(data, "sha256", None),
              "calib_samples": int(len(calib)), "calib_seed": 0, "test_limit": limit}
-    budget = int((budget_mib if budget_mib is not None else DEFAULT_BUDGET_MIB) * 2**20)
+    budget = int((budget_mib if budget_mib is not None else DEFAULT_ON_CHIP_BUDGET_MIB) * 2**20)
     report = export_pair(run.robot, run.server, calib_x=calib, test_x=test.x, test_y=test.y, out_dir=out,
                          target=target, input_type=input_type, extra_manifest=extra, on_chip_budget_bytes=budget,
                          log=log, progress=progress)

@@ -256,7 +256,7 @@ def torch_to_float_tflite(module: nn.Module, example_nchw: np.ndarray, out_path:
                           work_dir: str | os.PathLike | None = None) -> Path:
     """A float32 TFLite model for a robot CPU (``--target cpu``): no quantization, no Edge TPU rules.
 
-    Its output is float z; :mod:`tasknet_edge.runtime` rounds it onto the int8 message grid.
+    Its output is float z; :mod:`tasknet_edge.export.runtime` rounds it onto the int8 message grid.
     """
     example = np.asarray(example_nchw, dtype=np.float32)
     with _work_dir(work_dir) as work:

@@ -22,22 +22,18 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from .message import CODES, MESSAGES, QMAX, QMIN, decoder_inputs
+from .message import SCALE as MESSAGE_SCALE
+from .message import check_kind as check_message
 from .task_models import fold_norms
 
-MESSAGE_SCALE = 128.0  # z = q / 128, q in [-128, 127]: TFLite's fixed int8 TANH output quantization
-MESSAGES = ("scalar", "categorical")
-CODES = 256  # codes per categorical byte: byte q in [-128, 127] names code q + 128
-
-
-def check_message(message: str) -> str:
-    if message not in MESSAGES:
-        raise ValueError(f"unknown message kind {message!r}; valid: {', '.join(MESSAGES)}")
-    return message
+__all__ = ["CODES", "MESSAGES", "MESSAGE_SCALE", "Codec", "Decoder", "Encoder", "RobotSide", "ServerSide",
+           "check_message", "decoder_inputs", "from_message", "quantize_message", "to_message"]
 
 
 def quantize_message(z: torch.Tensor) -> torch.Tensor:
     """Round z in [-1, 1] to the int8 grid it is sent on, with a straight-through gradient."""
-    q = torch.clamp(torch.round(z * MESSAGE_SCALE), -128, 127) / MESSAGE_SCALE
+    q = torch.clamp(torch.round(z * MESSAGE_SCALE), QMIN, QMAX) / MESSAGE_SCALE
     return z + (q - z).detach()
 
 
@@ -46,7 +42,7 @@ def to_message(out: torch.Tensor, message: str = "scalar") -> torch.Tensor:
     (categorical: the byte is the argmax code, minus 128)."""
     if check_message(message) == "categorical":
         return (out.reshape(out.shape[0], -1, CODES).argmax(-1) - 128).to(torch.int8)
-    return torch.clamp(torch.round(out * MESSAGE_SCALE), -128, 127).to(torch.int8)
+    return torch.clamp(torch.round(out * MESSAGE_SCALE), QMIN, QMAX).to(torch.int8)
 
 
 def from_message(q: torch.Tensor, message: str = "scalar") -> torch.Tensor:
@@ -56,11 +52,6 @@ def from_message(q: torch.Tensor, message: str = "scalar") -> torch.Tensor:
         onehot = (q.to(torch.int64).unsqueeze(-1) + 128 == codes).to(torch.float32)
         return onehot.reshape(q.shape[0], -1)
     return q.to(torch.float32) / MESSAGE_SCALE
-
-
-def decoder_inputs(z: int, message: str = "scalar") -> int:
-    """Width of the decoder's input for Z message bytes."""
-    return z * CODES if check_message(message) == "categorical" else z
 
 
 def _norm(norm: bool, channels: int, dims: int) -> list[nn.Module]:

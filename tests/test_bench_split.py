@@ -9,17 +9,15 @@ import math
 import pytest
 import torch
 from click.testing import CliRunner
-from tasknet_edge.benchmarks.split_bench import (
-    DEFAULT_BUDGET_BYTES,
+from tasknet_edge.export.edgetpu_facts import (
+    DEFAULT_ON_CHIP_BUDGET_BYTES,
     EDGETPU_MACS_PER_S,
-    HEADER_BYTES,
     USB_BYTES_PER_S,
-    bench_split,
     edgetpu_estimate_ms,
-    parse_link,
 )
 
 from tasknet_edge.errors import UserError
+from tasknet_edge.split_bench import HEADER_BYTES, bench_split, parse_link
 
 ROW_KEYS = {"cut", "prefix_macs", "suffix_macs", "robot_macs", "server_macs", "robot_share", "robot_params",
             "robot_param_bytes_int8", "fits_on_chip", "feature_shape", "feature_bytes_int8", "payload_bytes",
@@ -63,7 +61,7 @@ def test_rows_keys_and_consistency(result):
         assert 0 <= r["robot_share"] <= 1
         assert math.isclose(r["robot_share"], r["robot_macs"] / (r["robot_macs"] + r["server_macs"]))
         assert r["robot_params"] == r["prefix_params"] + r["encoder_params"]
-        assert r["fits_on_chip"] == (r["robot_param_bytes_int8"] <= DEFAULT_BUDGET_BYTES)
+        assert r["fits_on_chip"] == (r["robot_param_bytes_int8"] <= DEFAULT_ON_CHIP_BUDGET_BYTES)
         assert r["feature_bytes_int8"] == math.prod(shape)
         assert r["payload_bytes"] == 8 and r["message_bytes"] == 8 + HEADER_BYTES
         assert math.isclose(r["payload_pct_of_input"], 100 * 8 / (3 * 32 * 32))
@@ -78,7 +76,7 @@ def test_rows_keys_and_consistency(result):
 
 
 def test_edgetpu_estimate_formula():
-    ms = edgetpu_estimate_ms(2_000_000_000, DEFAULT_BUDGET_BYTES + 4_000_000, 150_528, 16)
+    ms = edgetpu_estimate_ms(2_000_000_000, DEFAULT_ON_CHIP_BUDGET_BYTES + 4_000_000, 150_528, 16)
     assert math.isclose(ms, 1e3 * (2e9 / EDGETPU_MACS_PER_S + (4_000_000 + 150_528 + 16) / USB_BYTES_PER_S))
     assert edgetpu_estimate_ms(0, 10, 0, 0, budget_bytes=100) == 0.0
 
@@ -188,7 +186,7 @@ def test_cli_bad_input_exits_2_with_one_line(cli, tmp_path, args, msg):
 
 
 def test_robot_tflite_is_timed_with_the_runtime(tmp_path, monkeypatch):
-    import tasknet_edge.runtime as runtime
+    import tasknet_edge.export.runtime as runtime
 
     class FakeEncoder:
         def __init__(self, path):

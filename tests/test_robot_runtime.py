@@ -1,9 +1,10 @@
 """The robot runtime in a robot's environment: Python 3.11, numpy 1.26, tflite-runtime 2.14, nothing else.
 
-``make robot-venv`` builds ``.venv-robot``; this test builds it when missing (PyPI needed) and
-otherwise skips with the reason.  ``tasknet_edge/runtime.py`` is copied alone into a temporary
-directory, so an import of the rest of the package would fail there, and its message bytes for
-the exported tiny model must equal the main environment's (ai-edge-litert, numpy 2).
+``make test`` builds ``.venv-robot`` (``make robot-venv``); run alone, this test builds it when missing
+and otherwise skips with the reason (pytest -rs prints it).  Only the robot's files of the package
+(``export/runtime.py`` and the torch-free ``message.py`` it imports) are copied into a temporary
+directory, so an import of anything else of the package fails there, and their message bytes for the
+exported tiny model must equal the main environment's (ai-edge-litert, numpy 2).
 """
 
 from __future__ import annotations
@@ -20,19 +21,22 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_VENV = ROOT / ".venv-robot"
-RUNTIME = ROOT / "tasknet_edge" / "runtime.py"
+ROBOT_FILES = {"tasknet_edge/__init__.py": ROOT / "tasknet_edge" / "__init__.py",
+               "tasknet_edge/message.py": ROOT / "tasknet_edge" / "message.py",
+               "tasknet_edge/export/__init__.py": ROOT / "export" / "__init__.py",
+               "tasknet_edge/export/runtime.py": ROOT / "export" / "runtime.py"}
 
 ROBOT_SCRIPT = r"""
 import json, sys
-sys.path.insert(0, sys.argv[1])  # the directory holding only runtime.py
+sys.path.insert(0, sys.argv[1])  # the directory holding only the robot's files of the package
 import numpy as np
-import runtime
+from tasknet_edge.export import runtime
 enc = runtime.RobotEncoder(sys.argv[2])
 with open(sys.argv[4], "wb") as f:
     for name in ("nchw_float", "nhwc_uint8"):
         for frame in np.load(sys.argv[3])[name]:
             f.write(enc.encode(frame))
-heavy = ("tasknet_edge", "torch", "tensorflow", "onnx", "onnxruntime", "ai_edge_litert")
+heavy = ("torch", "tensorflow", "onnx", "onnxruntime", "ai_edge_litert")
 print(json.dumps({"interpreter": runtime.interpreter_name(), "numpy": np.__version__,
                   "python": list(sys.version_info[:2]),
                   "heavy_modules": sorted(m for m in sys.modules if m.split(".")[0] in heavy)}))
@@ -54,14 +58,15 @@ def _robot_python() -> Path:
 
 def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
     """Statically: module-level imports are stdlib + numpy; interpreters and onnxruntime load lazily."""
-    tree = ast.parse(RUNTIME.read_text())
-    top: set[str] = set()
-    for node in tree.body:
-        if isinstance(node, ast.Import):
-            top |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom):
-            top.add((node.module or "").split(".")[0])
-    assert top <= {"__future__", "os", "sys", "typing", "numpy"}, top
+    for name in ("tasknet_edge/message.py", "tasknet_edge/export/runtime.py"):
+        tree = ast.parse(ROBOT_FILES[name].read_text())
+        top: set[str] = set()
+        for node in tree.body:
+            if isinstance(node, ast.Import):
+                top |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                top.add(node.module or "")
+        assert top <= {"__future__", "os", "sys", "typing", "numpy", "tasknet_edge"}, (name, top)
     inner = {(n.module or "").split(".")[0] if isinstance(n, ast.ImportFrom) else n.names[0].name.split(".")[0]
              for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)} - top
     assert inner <= {"tflite_runtime", "ai_edge_litert", "onnxruntime"}, inner
@@ -69,8 +74,7 @@ def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
 
 def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
     from tasknet_edge.benchmarks.export_bench import cached_tiny_export
-
-    from tasknet_edge.runtime import RobotEncoder
+    from tasknet_edge.export.runtime import RobotEncoder
 
     py = _robot_python()
     tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
@@ -79,8 +83,9 @@ def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
     frames = {"nchw_float": x, "nhwc_uint8": np.rint(np.transpose(x[:8], (0, 2, 3, 1)) * 255).astype(np.uint8)}
     np.savez(tmp_path / "frames.npz", **frames)
     lib = tmp_path / "robot_lib"
-    lib.mkdir()
-    shutil.copy(RUNTIME, lib / "runtime.py")
+    for rel, src in ROBOT_FILES.items():
+        (lib / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src, lib / rel)
     (tmp_path / "robot.py").write_text(ROBOT_SCRIPT)
     res = subprocess.run([str(py), "-I", str(tmp_path / "robot.py"), str(lib), str(model),
                           str(tmp_path / "frames.npz"), str(tmp_path / "robot.bin")],

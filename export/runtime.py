@@ -1,15 +1,15 @@
 """The robot runtime: camera frame -> int8 message bytes, and the server's bytes -> task output.
 
-This one file is what a robot needs besides its model, so it imports only numpy and a TFLite
-interpreter (``tflite_runtime`` as on a Coral board, else ``ai_edge_litert``) and nothing else from
-this package: copy it next to ``robot.tflite`` and it runs under Python 3.11 with numpy 1.26.
-The server side (:class:`ServerDecoder`) imports onnxruntime only when it is built.
+It runs what export makes, on the robot, so it imports only numpy, a TFLite interpreter
+(``tflite_runtime`` as on a Coral board, else ``ai_edge_litert``) and the torch-free message format
+(:mod:`tasknet_edge.message`): the package installed with ``--no-deps`` runs it under Python 3.11 with
+numpy 1.26 (``make robot-venv``).  The server side (:class:`ServerDecoder`) imports onnxruntime only
+when it is built.
 
-A scalar message is ``z = tanh(u)`` on the int8 grid with scale 1/128, zero point 0 (TFLite's fixed
-int8 TANH output quantization), so for a full-integer model the output tensor's bytes are sent as they
-are; a float model's output is rounded onto the same grid.  A categorical message (``message=
-"categorical"``, see export.json) is the argmax of each group of 256 code logits, minus 128: the
-model ends in its last FULLY_CONNECTED and the argmax, a few hundred comparisons, runs here.
+For a full-integer model whose output is the int8 TANH (1/128, 0) the output tensor's bytes are the
+scalar message as they are; a float model's output is rounded onto the same grid.  A categorical model
+ends in its last FULLY_CONNECTED; the argmax over each byte's code logits, a few hundred comparisons,
+runs here.
 """
 
 from __future__ import annotations
@@ -20,9 +20,8 @@ from typing import Any
 
 import numpy as np
 
-MESSAGE_SCALE = 128.0  # same grid as tasknet_edge.codec: z = q / 128, q in [-128, 127]
-CODES = 256  # codes per categorical byte, as in tasknet_edge.codec
-MESSAGES = ("scalar", "categorical")
+from tasknet_edge import message as msg
+
 EDGETPU_LIBRARY = {"linux": "libedgetpu.so.1", "darwin": "libedgetpu.1.dylib", "win32": "edgetpu.dll"}
 
 
@@ -48,12 +47,6 @@ def _quant(detail: dict) -> tuple[float, int]:
     return float(scale), int(zero)
 
 
-def to_message(z: np.ndarray) -> bytes:
-    """Round float z in [-1, 1] onto the int8 message grid (half to even, like ``torch.round``)."""
-    q = np.clip(np.rint(np.asarray(z, dtype=np.float32) * MESSAGE_SCALE), -128, 127)
-    return q.astype(np.int8).tobytes()
-
-
 class RobotEncoder:
     """Runs the exported robot model on one frame at a time and returns the message bytes.
 
@@ -71,9 +64,7 @@ class RobotEncoder:
 
     def __init__(self, model_path: str | os.PathLike, *, message: str = "scalar", edgetpu: bool = False,
                  num_threads: int | None = 1, xnnpack: bool = False):
-        if message not in MESSAGES:
-            raise ValueError(f"unknown message kind {message!r}; valid: {', '.join(MESSAGES)}")
-        self.message = message
+        self.message = msg.check_kind(message)
         mod = _interpreter_module()
         kwargs: dict[str, Any] = {"model_path": os.fspath(model_path)}
         if num_threads is not None:
@@ -97,11 +88,11 @@ class RobotEncoder:
         self.output_quantization = _quant(self._out)
         self.message_size = int(np.prod(self._out["shape"]))
         if message == "categorical":
-            if self.message_size % CODES:
-                raise ValueError(f"a categorical robot model outputs Z x {CODES} code logits, this one "
+            if self.message_size % msg.CODES:
+                raise ValueError(f"a categorical robot model outputs Z x {msg.CODES} code logits, this one "
                                  f"{self.message_size} values")
-            self.message_size //= CODES
-        self._direct = self.output_dtype == np.int8 and self.output_quantization == (1.0 / MESSAGE_SCALE, 0)
+            self.message_size //= msg.CODES
+        self._direct = self.output_dtype == np.int8 and self.output_quantization == msg.TFLITE_QUANT
         self.pixel_scale = self._pixel_scale()
 
     def _pixel_scale(self) -> float:
@@ -154,17 +145,17 @@ class RobotEncoder:
         """One frame -> ``message_size`` bytes (int8 z values, or code indices - 128) to send to the server."""
         out = self.run(frame)
         if self.message == "categorical":  # argmax is the same on int8 logits as on their float values
-            return (out.reshape(-1, CODES).argmax(axis=1) - 128).astype(np.int8).tobytes()
+            return msg.to_bytes(msg.categorical_bytes(out.reshape(1, -1)))
         if self._direct:
-            return out.astype(np.int8, copy=False).tobytes()
+            return msg.to_bytes(out)
         if self.output_dtype != np.float32:  # some other quantization: back to float, onto the message grid
             scale, zero = self.output_quantization
             out = (out.astype(np.float32) - zero) * scale
-        return to_message(out)
+        return msg.to_bytes(msg.scalar_bytes(out))
 
     def encode_many(self, frames: np.ndarray) -> np.ndarray:
         """A batch of frames (N, ...) -> int8 messages (N, message_size), one invoke per frame."""
-        return np.stack([np.frombuffer(self.encode(f), dtype=np.int8) for f in frames]) if len(frames) else \
+        return np.stack([msg.from_bytes(self.encode(f)) for f in frames]) if len(frames) else \
             np.zeros((0, self.message_size), np.int8)
 
 
@@ -191,4 +182,4 @@ class ServerDecoder:
         """One message (Z bytes) -> its task output (e.g. class logits), without a batch axis."""
         if len(message) != self.message_size:
             raise ValueError(f"message has {len(message)} bytes, the server model expects {self.message_size}")
-        return self.decode_many(np.frombuffer(message, dtype=np.int8)[None])[0]
+        return self.decode_many(msg.from_bytes(message, self.message_size))[0]

@@ -3,7 +3,8 @@
 For every cut of a task network the robot runs the prefix plus a codec encoder sized for that feature
 map (:func:`tasknet_edge.split.feature_codec_kwargs`) and sends Z int8 values; the server decodes and
 runs the suffix.  MAC and parameter counts are exact (:mod:`tasknet_edge.macs`); the robot's CPU
-latency is measured; the Edge TPU latency is an ESTIMATE from the model in :func:`edgetpu_estimate_ms`.
+latency is measured; the Edge TPU latency is an ESTIMATE from the model in
+:func:`tasknet_edge.export.edgetpu_facts.edgetpu_estimate_ms`.
 
 Message framing (``HEADER_BYTES`` = 12): a uint32 sequence number (4 B) and a uint64 capture
 timestamp in microseconds (8 B) before the Z payload bytes.  Lower-layer overhead (radio, IP, UDP)
@@ -25,34 +26,15 @@ import torch
 from torch import nn
 
 from tasknet_edge.errors import UserError
+from tasknet_edge.export.edgetpu_facts import (
+    DEFAULT_ON_CHIP_BUDGET_BYTES,
+    EDGETPU_MODEL,
+    USB_BYTES_PER_S,
+    edgetpu_estimate_ms,
+)
 
 HEADER_BYTES = 12  # uint32 sequence number + uint64 timestamp (microseconds)
 HEADER_LAYOUT = "uint32 sequence number (4 B) + uint64 capture timestamp in microseconds (8 B)"
-DEFAULT_BUDGET_BYTES = 6 * 2**20  # conservative Edge TPU parameter cache (shared/notes/edgetpu.md)
-
-# --- Edge TPU latency ESTIMATE -------------------------------------------------------------------------
-# t = MACs / EDGETPU_MACS_PER_S + (max(0, param_bytes - budget) + input_bytes + output_bytes) / USB_BYTES_PER_S
-# EDGETPU_MACS_PER_S: calibrated on Coral's published latencies (coral.ai/docs/edgetpu/benchmarks, USB 3
-#   host): MobileNet v1 (569 M MACs, Howard et al. 2017) 2.4 ms, MobileNet v2 (300 M MACs, Sandler et al.
-#   2018) 2.6 ms; after taking off the 224x224x3 input transfer (0.38 ms) that is 0.28 and 0.135 T MAC/s,
-#   geometric mean ~0.2 T MAC/s (shared/notes/edgetpu.md: "effective about 0.1-0.25 T MAC/s").
-# USB_BYTES_PER_S: ASSUMED practical USB 3 bulk throughput (5 Gbit/s link, ~400 MB/s usable); parameters
-#   that do not fit the on-chip cache are streamed over it on every inference.  USB 2 hosts are ~4x
-#   slower (edgetpu #151, #497): pass usb_bytes_per_s=100e6.
-# Check: ResNet-50 (4.1 G MACs, 25.6 M params, ~19 MB past a 6 MiB cache) -> 20.5 + 48 + 0.4 = ~69 ms
-#   against Coral's 49 ms: this is an order-of-magnitude figure, not a measurement.
-EDGETPU_MACS_PER_S = 0.2e12
-USB_BYTES_PER_S = 400e6
-EDGETPU_MODEL = {
-    "formula": "ms = 1e3 * (robot_macs / macs_per_s + (max(0, robot_param_bytes_int8 - budget_bytes) "
-               "+ input_bytes + payload_bytes) / usb_bytes_per_s)",
-    "macs_per_s": EDGETPU_MACS_PER_S,
-    "usb_bytes_per_s": USB_BYTES_PER_S,
-    "sources": "macs_per_s calibrated to coral.ai/docs/edgetpu/benchmarks (MobileNet v1 2.4 ms / 569 M MACs, "
-               "v2 2.6 ms / 300 M MACs, USB 3); usb_bytes_per_s assumed (USB 3 bulk); budget per "
-               "shared/notes/edgetpu.md; ResNet-50 check gives ~69 ms vs 49 ms measured",
-    "caveats": "ESTIMATE: ignores ops that fall back to the CPU, activation limits, compiler caching decisions",
-}
 NOTE = ("edgetpu_ms_estimate is an ESTIMATE from MACs, parameter bytes beyond the on-chip budget and USB "
         "transfer (see edgetpu_model), not a measurement; robot_cpu_ms is measured on this machine.")
 
@@ -78,14 +60,6 @@ def parse_link(text: str | float | int) -> float:
     if not math.isfinite(bps) or bps <= 0:
         raise UserError(f"link rate {text!r} must be a positive number of bits per second")
     return bps
-
-
-def edgetpu_estimate_ms(macs: int, param_bytes: int, input_bytes: int, output_bytes: int, *,
-                        budget_bytes: int = DEFAULT_BUDGET_BYTES, macs_per_s: float = EDGETPU_MACS_PER_S,
-                        usb_bytes_per_s: float = USB_BYTES_PER_S) -> float:
-    """Edge TPU latency ESTIMATE in ms (formula and sources: ``EDGETPU_MODEL``)."""
-    streamed = max(0, param_bytes - budget_bytes)
-    return 1e3 * (macs / macs_per_s + (streamed + input_bytes + output_bytes) / usb_bytes_per_s)
 
 
 def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[str, Any]]:
@@ -159,7 +133,7 @@ def _robot_models(robot_tflite: str | Path | dict[str, str | Path] | None, cuts:
 def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[str] | None = None, z: int = 16,
                 link_bps: float = 2e6, header_bytes: int = HEADER_BYTES, codec_sweep_dir: str | Path | None = None,
                 robot_tflite: str | Path | dict[str, str | Path] | None = None, repeats: int = 5, warmup: int = 2,
-                budget_bytes: int = DEFAULT_BUDGET_BYTES, recipe: str | None = None, model_name: str | None = None,
+                budget_bytes: int = DEFAULT_ON_CHIP_BUDGET_BYTES, recipe: str | None = None, model_name: str | None = None,
                 measure_latency: bool = True, usb_bytes_per_s: float = USB_BYTES_PER_S,
                 threads: int | None = 1, progress: bool = False) -> dict[str, Any]:
     """One row per cut of ``model`` (see the module docstring); no training.  ``input_shape`` is (C, H, W).
@@ -209,7 +183,7 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
     encoder_cls = None
     if tflite:
         try:
-            from tasknet_edge.runtime import RobotEncoder as encoder_cls
+            from tasknet_edge.export.runtime import RobotEncoder as encoder_cls
         except ImportError:
             encoder_cls = None
 
@@ -248,7 +222,7 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
                     raise UserError(f"cannot load robot model {str(tflite[cut])!r}: {type(e).__name__}: "
                                     f"{str(e)[:160]}") from None
             if enc is None:
-                notes.append(f"cut {cut}: no TFLite interpreter (tasknet_edge.runtime, tflite-runtime or "
+                notes.append(f"cut {cut}: no TFLite interpreter (tasknet_edge.export.runtime, tflite-runtime or "
                              f"ai-edge-litert missing); measured the PyTorch float robot side instead")
             else:
                 if enc.message_size != z:
