@@ -4,7 +4,7 @@ EfficientNet-B0 (8 classes, 64x64 input) cut after block 5c; a codec sized by ``
 (Z = 16) is trained for a few Adam steps two ways, on the same random images:
 
 * ``recompute``: every step runs the frozen prefix on the batch, then the codec step;
-* ``cached``:    the prefix ran once (:func:`tasknet_edge.feature_cache.cached_features`, timed
+* ``cached``:    the prefix ran once (:func:`tasknet_edge.cache.cached_features`, timed
   separately as the one-off cost); every step reads its batch from the memory-mapped ``.npy``.
 
 Two losses: ``feature`` (MSE on the feature map: the authors' task-agnostic fit on cached feature maps)
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tasknet_edge.training import channels_last
+from tasknet_edge.hardware import channels_last
 
 
 def _b0(image_size: int) -> nn.Module:
@@ -82,12 +82,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="training arithmetic, as in 'tasknet train' (auto: bf16 where the CPU has it)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from tasknet_edge.training import use_bf16
+    from tasknet_edge.hardware import use_bf16
 
     bf16 = use_bf16(args.precision)
 
+    from tasknet_edge.cache import cache_key, cached_features
     from tasknet_edge.codec import Codec
-    from tasknet_edge.feature_cache import cached_features, feature_cache_key
     from tasknet_edge.split import feature_codec_kwargs, split_model
 
     size = args.image_size
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{'bf16 autocast' if bf16 else 'float32'}")
 
     with tempfile.TemporaryDirectory() as d:
-        key = feature_cache_key("bench-random-init", sp.cut, "bench-random-data", (3, size, size))
+        key = cache_key("bench-random-init", sp.cut, "bench-random-data", (3, size, size))
         t = time.perf_counter()
         feats = cached_features(sp.prefix, x, d, key, batch_size=args.batch, progress=False)
         build_s = time.perf_counter() - t

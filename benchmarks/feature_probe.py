@@ -35,7 +35,9 @@ def probe(recipe: str, cut: str, zs: list[int], fit_samples: int = 3200, *, limi
     ``limit``/``test_limit`` take data slices as in ``tasknet train`` (tests); ``home`` a task-model home.
     """
     from tasknet_edge.artifacts import manifest
-    from tasknet_edge.training import TrainOptions, build_context, channels_last
+    from tasknet_edge.context import build_context
+    from tasknet_edge.hardware import channels_last
+    from tasknet_edge.options import TrainOptions
 
     ctx = build_context(recipe, cut=cut, opts=TrainOptions(progress=False, limit=limit, test_limit=test_limit),
                         home=home, log=log)
@@ -85,8 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="directory for probe.json")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    from tasknet_edge.cli.lists import parse_int_list
+
     from tasknet_edge.artifacts import write_json
-    from tasknet_edge.training import parse_int_list
 
     try:
         res = probe(args.recipe, args.cut, parse_int_list(args.z, "Z"), args.fit_samples)

@@ -58,8 +58,10 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
 
+    from tasknet_edge.hardware import peak_rss_mib
+    from tasknet_edge.options import train_options
     from tasknet_edge.report import table
-    from tasknet_edge.training import peak_rss_mib, sweep, train_options
+    from tasknet_edge.sweep import sweep
 
     t0 = time.time()
     results = sweep("mnist", SCHEMES, ZS, [args.lam], args.out, jobs=args.jobs,

@@ -54,8 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.benchmarks.feature_probe import probe
 
     from tasknet_edge.artifacts import write_json
+    from tasknet_edge.options import train_options
     from tasknet_edge.report import table
-    from tasknet_edge.training import sweep, train_options
+    from tasknet_edge.sweep import sweep
 
     opts = train_options("terrain", progress=False)
     out = Path(args.out)

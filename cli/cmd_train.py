@@ -40,7 +40,8 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
                  force: bool, weights: str | None, threads: int) -> None:
     """Train RECIPE's task network once and store it (with its hash) for every later command.
 
-    With --weights, store a network trained elsewhere instead, after measuring its test accuracy."""
+    With --weights, store a network trained elsewhere instead, after measuring its accuracy
+    (gated on the validation split; the test split is only reported)."""
     from tasknet_edge.errors import UserError
     from tasknet_edge.recipes import get_recipe
 
@@ -60,8 +61,17 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
     pretrain(r, data_dir=data_dir, epochs=epochs, limit=limit, seed=seed, force=force, log=_echo)
 
 
-def _split_names(text: str) -> list[str]:
-    return [s.strip() for s in text.split(",") if s.strip()]
+def _train_options(cmd):
+    """The TrainOptions schema as click options, with no default of their own: a value not given falls
+    through to the recipe's ``train_defaults``, then to the library default (both shown in ``--help``)."""
+    from tasknet_edge.options import cli_fields
+
+    for name, meta, default in reversed(cli_fields()):
+        kind = click.Choice(list(meta["choices"])) if meta["choices"] else meta["type"]
+        shown = f" [default: the recipe's, else {default}]" if default is not None else ""
+        cmd = click.option(f"--{name.replace('_', '-')}", name, type=kind, default=None,
+                           help=meta["help"] + shown)(cmd)
+    return cmd
 
 
 @top
@@ -76,63 +86,35 @@ def _split_names(text: str) -> list[str]:
               "several, comma-separated, sweep over cut blocks.")
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Sweep directory "
               "(default runs/<recipe>).")
-@click.option("--epochs", type=int, default=None,
-              help="Epochs per point (default: the recipe's; mnist 5, terrain 10).")
-@click.option("--baseline-epochs", type=int, default=None,
-              help="Epochs of the task-agnostic fit (default: the recipe's, terrain 40; else --epochs). "
-                   "Reconstruction alone converges more slowly, and a benchmark must be converged.")
-@click.option("--batch-size", type=int, default=128, show_default=True)
-@click.option("--lr", type=float, default=3e-3, show_default=True)
-@click.option("--temperature", type=float, default=None, help="Distillation temperature T of the "
-              "classification task loss (default: the recipe's; mnist and terrain 4).")
-@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
-              help="Training arithmetic: bf16 autocast (auto: where the CPU has native bf16). Default: the "
-                   "recipe's (terrain fp32: bf16 is slower on EfficientNet-B0; else auto). Evaluation is always "
-                   "float32.")
-@click.option("--warmup-steps", type=int, default=None, help="Reconstruction-only steps before the task loss "
-              "(default: the recipe's; mnist and terrain 0).")
-@click.option("--message", type=click.Choice(["auto", "scalar", "categorical"]), default="auto",
-              show_default=True, help="Message bytes: an int8 value each (scalar) or the index of one of 256 "
-                                      "learned codes (categorical); auto: categorical for Z <= 2, scalar above.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--limit", type=int, default=None, help="Use only the first N training samples.")
-@click.option("--test-limit", type=int, default=None, help="Evaluate on the first N test samples.")
-@click.option("--targets", type=click.Choice(["task", "labels"]), default="task", show_default=True,
-              help="Task-loss targets: f(x) (Algorithm 1) or the data's labels.")
-@click.option("--data-dir", type=click.Path(), default=None)
+@_train_options
 @click.option("--force", is_flag=True, help="Retrain finished points.")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+@click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Train this many points at once, in worker processes of one thread each (e.g. the number "
                    "of CPU cores).")
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
-              epochs: int | None, baseline_epochs: int | None, batch_size: int, lr: float,
-              temperature: float | None, precision: str | None,
-              warmup_steps: int | None, message: str, seed: int, limit: int | None, test_limit: int | None,
-              targets: str, data_dir: str | None, force: bool, no_progress: bool, jobs: int, threads: int) -> None:
+              force: bool, no_progress: bool, jobs: int, threads: int, **options) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
     Finished points are skipped, so an interrupted sweep resumes.  Writes a run directory per point
     (manifest.json, codec.pt, metrics.json) and results.csv/.json/.png, and prints a table."""
+    from tasknet_edge.cli.lists import parse_float_list, parse_int_list, split_names
+
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.options import train_options
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.schemes import get_scheme
-    from tasknet_edge.training import parse_float_list, parse_int_list, train_options
 
     r = get_recipe(recipe)
-    scheme_list = [get_scheme(s).name for s in _split_names(schemes)]
-    z_list = parse_int_list(zs, "Z") if zs else list(getattr(r, "default_zs", (1, 2, 4, 8, 16, 32)))
-    lam_list = parse_float_list(lams, "lambda") if lams else [float(getattr(r, "default_lam", 0.01))]
-    cuts = _split_names(cut) if cut is not None else None
+    scheme_list = [get_scheme(s).name for s in split_names(schemes, "scheme")]
+    z_list = parse_int_list(zs, "Z") if zs is not None else list(getattr(r, "default_zs", (1, 2, 4, 8, 16, 32)))
+    lam_list = parse_float_list(lams, "lambda") if lams is not None else [float(getattr(r, "default_lam", 0.01))]
+    cuts = split_names(cut, "cut") if cut is not None else None
     for c in cuts or []:
         if c not in r.cuts():
-            from tasknet_edge.errors import UserError
-
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
-    opts = train_options(r.name, epochs=epochs, baseline_epochs=baseline_epochs, batch_size=batch_size, lr=lr,
-                         temperature=temperature,
-                         precision=precision, warmup_steps=warmup_steps, message=message, seed=seed, limit=limit,
-                         test_limit=test_limit, targets=targets, data_dir=data_dir, progress=not no_progress)
+    opts = train_options(r, **options, progress=not no_progress)
     _set_threads(threads)
     run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cuts, opts=opts, force=force,
               jobs=jobs)
@@ -140,7 +122,7 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
 
 def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
     from tasknet_edge.report import table
-    from tasknet_edge.training import sweep
+    from tasknet_edge.sweep import sweep
 
     results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, jobs=jobs, log=_echo)
     click.echo("")
@@ -159,9 +141,9 @@ def demo_cmd(out: str, no_export: bool, threads: int) -> None:
     """The main job on the embedded default: pre-train the MNIST task net (once), train tasknet and
     task-agnostic codecs at a few Z, print the table and write the plot, then export the Z = 3 codec
     for the Edge TPU and check it with the emulated compiler."""
+    from tasknet_edge.options import train_options
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.task_models import pretrain
-    from tasknet_edge.training import train_options
 
     _set_threads(threads)
     pretrain(get_recipe("mnist"), log=_echo)

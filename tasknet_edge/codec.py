@@ -1,7 +1,8 @@
 """Codecs: a robot encoder x -> z and a server decoder z -> x_hat, with an int8 message in between.
 
-The bottleneck is what goes on the wire, so training sees it exactly as it will be sent.  Each of
-the Z message bytes is one of two kinds (``MESSAGES``):
+The bottleneck is what goes on the wire, so training sees it exactly as it will be sent.  The format
+itself is defined in :mod:`tasknet_edge.message`; this module is its torch side.  Each of the Z message
+bytes is one of two kinds (``MESSAGES``):
 
 - ``scalar``: ``z = tanh(u)`` rounded to int8 with scale 1/128 (straight-through gradient).  That
   scale is the fixed output quantization TFLite uses for an int8 TANH, so the exported robot
@@ -164,6 +165,11 @@ class Codec(nn.Module):
                  hidden: int = 128, variational: bool = False, out_activation: str = "none", norm: bool = False,
                  message: str = "scalar"):
         super().__init__()
+        # Every constructor argument, stored in checkpoints: a run is rebuilt from what it was built with,
+        # never from today's defaults (a later change of a default cannot silently break an old run).
+        self.config = {"in_shape": [int(d) for d in in_shape], "z": int(z), "channels": [int(c) for c in channels],
+                       "hidden": int(hidden), "variational": bool(variational), "out_activation": str(out_activation),
+                       "norm": bool(norm), "message": str(message)}
         self.in_shape = tuple(in_shape)
         self.encoder = Encoder(in_shape, z, channels, hidden, variational, norm, message)
         self.decoder = Decoder(in_shape, z, self.encoder.conv_shape, channels, hidden, out_activation, norm,
@@ -171,6 +177,12 @@ class Codec(nn.Module):
         self.variational = variational
         self.message = message
         self.z = z
+
+    @classmethod
+    def from_config(cls, config: dict) -> Codec:
+        """The codec a checkpoint's ``codec_config`` describes (weights not loaded)."""
+        cfg = dict(config)
+        return cls(tuple(cfg.pop("in_shape")), int(cfg.pop("z")), channels=tuple(cfg.pop("channels")), **cfg)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns (x_hat, z_sent, kl).  In training a variational codec samples u ~ N(mean, var).

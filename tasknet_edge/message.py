@@ -1,7 +1,8 @@
 """The message format: what the robot's bytes mean.  One definition for training, export, the robot
 runtime, the server and ``bench split``.
 
-This module imports numpy only (never torch), because the robot runtime imports it on a Coral board.
+This module needs numpy only (never torch), because the robot runtime imports it on a Coral board; numpy
+is imported inside the functions so that the CLI can read the constants at start-up for free.
 The torch side of the same format (straight-through rounding for training) lives in
 :mod:`tasknet_edge.codec` and takes every constant from here.
 
@@ -17,7 +18,10 @@ A message is Z bytes, each an int8 value q in [-128, 127] of one of two kinds (`
 
 from __future__ import annotations
 
-import numpy as np
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 SCALE = 128.0  # scalar bytes: z = q / 128, q in [-128, 127]
 TFLITE_QUANT = (1.0 / SCALE, 0)  # (scale, zero point) of an int8 TANH output in TFLite
@@ -45,6 +49,8 @@ def encoder_outputs(z: int, message: str = "scalar") -> int:
 
 def scalar_bytes(z: np.ndarray) -> np.ndarray:
     """Float z in [-1, 1] -> int8 values on the message grid (round half to even, as ``torch.round``)."""
+    import numpy as np
+
     q = np.clip(np.rint(np.asarray(z, dtype=np.float32) * SCALE), QMIN, QMAX)
     return q.astype(np.int8)
 
@@ -52,12 +58,16 @@ def scalar_bytes(z: np.ndarray) -> np.ndarray:
 def categorical_bytes(logits: np.ndarray) -> np.ndarray:
     """Code logits [N, Z * CODES] (any dtype: the argmax of int8 logits is that of their float values)
     -> int8 code bytes [N, Z]."""
+    import numpy as np
+
     a = np.asarray(logits)
     return (a.reshape(a.shape[0], -1, CODES).argmax(-1) - 128).astype(np.int8)
 
 
 def encode(out: np.ndarray, message: str = "scalar") -> np.ndarray:
     """The robot encoder's output [N, ...] -> int8 message bytes [N, Z]."""
+    import numpy as np
+
     if check_kind(message) == "categorical":
         return categorical_bytes(out)
     a = np.asarray(out)
@@ -66,6 +76,8 @@ def encode(out: np.ndarray, message: str = "scalar") -> np.ndarray:
 
 def decode(q: np.ndarray, message: str = "scalar") -> np.ndarray:
     """Received int8 bytes [N, Z] -> the decoder's float input: z (scalar), or one-hot codes [N, Z * CODES]."""
+    import numpy as np
+
     q = np.asarray(q, dtype=np.int8)
     if check_kind(message) == "categorical":
         onehot = (q.astype(np.int64)[..., None] + 128 == np.arange(CODES)).astype(np.float32)
@@ -75,11 +87,15 @@ def decode(q: np.ndarray, message: str = "scalar") -> np.ndarray:
 
 def to_bytes(q: np.ndarray) -> bytes:
     """int8 message values -> the bytes on the wire (one byte per value, in order)."""
+    import numpy as np
+
     return np.ascontiguousarray(q, dtype=np.int8).tobytes()
 
 
 def from_bytes(data: bytes, z: int | None = None) -> np.ndarray:
     """Bytes on the wire -> int8 values [N, Z] (``z`` given) or [len] (not)."""
+    import numpy as np
+
     q = np.frombuffer(data, dtype=np.int8)
     if z is None:
         return q

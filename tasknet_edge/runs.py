@@ -32,7 +32,7 @@ class LoadedRun:
 
 def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None = None) -> LoadedRun:
     """Load a finished point of ``tasknet train``; a directory without a trained codec is a UserError."""
-    from .training import build_codec
+    from .context import build_codec
 
     d = Path(run_dir)
     if not d.is_dir():
@@ -51,8 +51,12 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
                         f"one ({info['state_sha256'][:12]})")
     ckpt = load_checkpoint(d / "codec.pt", "codec checkpoint")
     try:
-        codec = build_codec(recipe, tuple(ckpt["in_shape"]), int(ckpt["z"]), variational=bool(ckpt["variational"]),
-                            cut=cfg.get("cut"), message=str(ckpt.get("message", "scalar")))
+        if "codec_config" in ckpt:  # the architecture the codec was built with, stored with its weights
+            codec = Codec.from_config(ckpt["codec_config"])
+        else:  # runs written before checkpoints described themselves: today's factory
+            codec = build_codec(recipe, tuple(ckpt["in_shape"]), int(ckpt["z"]),
+                                variational=bool(ckpt["variational"]), cut=cfg.get("cut"),
+                                message=str(ckpt.get("message", "scalar")))
         codec.load_state_dict(ckpt["codec"])
     except (KeyError, RuntimeError, TypeError, ValueError) as e:
         raise UserError(f"codec checkpoint in {str(d)!r} is corrupt or does not match its config: "

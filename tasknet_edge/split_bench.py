@@ -160,10 +160,10 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
                  codec_sweep_dir, robot_tflite, repeats, warmup, budget_bytes, recipe, model_name,
                  measure_latency, usb_bytes_per_s, progress) -> dict[str, Any]:
     from tasknet_edge.codec import CODES, Codec, RobotSide
+    from tasknet_edge.context import message_kind
     from tasknet_edge.macs import count
     from tasknet_edge.schemes import get_scheme
     from tasknet_edge.split import canonical_cut, feature_codec_kwargs, list_cuts, split_model
-    from tasknet_edge.training import message_kind
 
     t0 = time.perf_counter()
     input_shape = tuple(int(d) for d in input_shape)

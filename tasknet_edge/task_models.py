@@ -161,96 +161,37 @@ def accuracy(logits: torch.Tensor, y: np.ndarray | torch.Tensor) -> float:
     return int((logits.argmax(1) == torch.as_tensor(y)).sum()) / len(logits) if len(logits) else float("nan")
 
 
-class SceneHead(nn.Module):
-    """Auxiliary pre-training head: the coarse (8 x 8) input image from the last feature map of an EfficientNet.
-
-    Why: a task net trained from scratch on a few labels keeps little else in its mid-level features (the
-    terrain net's block-5c map: 92% of its variance in 16 principal directions, all of them class), whereas
-    the paper's task nets are ImageNet-initialised backbones whose features describe the whole scene.  With
-    no downloadable weights, predicting the image's layout next to the label is how pre-training here gives
-    the features that generality.  The head is dropped afterwards: the frozen task net is the classifier.
-    """
-
-    GRID = 8
-
-    def __init__(self, channels: int, feature_side: int):
-        super().__init__()
-        if self.GRID % feature_side:
-            raise ValueError(f"feature map side {feature_side} does not divide the {self.GRID}x{self.GRID} grid")
-        r = self.GRID // feature_side
-        self.head = nn.Sequential(nn.Conv2d(channels, r * r, 1), nn.PixelShuffle(r))
-
-    @classmethod
-    def target(cls, x: torch.Tensor) -> torch.Tensor:
-        """The standardised 8 x 8 mean image (first channel): what the head must predict."""
-        t = nn.functional.adaptive_avg_pool2d(x[:, :1], cls.GRID)
-        return (t - t.mean(dim=(2, 3), keepdim=True)) / (t.std(dim=(2, 3), keepdim=True) + 1e-3)
-
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
-        return self.head(feats)
-
-
-def _efficientnet_forward(model: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(logits, last feature map) of an ``efficientnet_pytorch`` model, as its own ``forward`` computes them."""
-    feats = model.extract_features(x)
-    pooled = model._avg_pooling(feats).flatten(start_dim=1)
-    return model._fc(model._dropout(pooled)), feats
-
-
 def fit_classifier(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, batch_size: int = 128,
                    weight_decay: float = 1e-4, label_smoothing: float = 0.0, augment: str = "shift",
-                   max_shift: int = 2, scene_weight: float = 0.0, seed: int = 0, progress: bool = True,
-                   log=print) -> dict[str, Any]:
-    """Supervised pre-training of a task network (AdamW, one-cycle schedule); returns its history.
-
-    ``scene_weight`` > 0 (EfficientNets only) adds that weight times the MSE of a :class:`SceneHead`.
-    """
-    from tqdm import tqdm
+                   max_shift: int = 2, seed: int = 0, progress: bool = True, log=print) -> dict[str, Any]:
+    """Supervised pre-training of a task network (AdamW, one-cycle schedule); returns its history, with
+    the validation accuracy after each epoch (the split that selects; test is only reported)."""
+    from .loop import run_epochs
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     x = torch.as_tensor(data.train.x)
     y = torch.as_tensor(data.train.y)
-    scene = None
-    params = list(model.parameters())
-    if scene_weight > 0:
-        if not hasattr(model, "extract_features"):
-            raise ValueError("scene_weight needs an efficientnet_pytorch model (extract_features)")
-        with torch.no_grad():
-            fmap = model.extract_features(x[:2])
-        scene = SceneHead(fmap.shape[1], fmap.shape[-1])
-        params += list(scene.parameters())
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
     steps = epochs * ((len(x) + batch_size - 1) // batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.2)
     loss_fn = nn.CrossEntropyLoss(label_smoothing=label_smoothing)
-    history = []
-    for epoch in range(epochs):
-        model.train()
-        perm = torch.randperm(len(x), generator=gen)
-        bar = tqdm(range(0, len(x), batch_size), desc=f"pretrain epoch {epoch + 1}/{epochs}", disable=not progress,
-                   leave=False)
-        total = 0.0
-        for i in bar:
-            idx = perm[i : i + batch_size]
-            xb = x[idx]
-            xb = _shift_augment(xb, max_shift, gen) if augment == "shift" else flip_rot_augment(xb, gen) \
-                if augment == "fliprot" else xb
-            if scene is None:
-                loss = loss_fn(model(xb), y[idx])
-            else:
-                logits, fmap = _efficientnet_forward(model, xb)
-                loss = loss_fn(logits, y[idx]) + scene_weight * nn.functional.mse_loss(scene(fmap),
-                                                                                        SceneHead.target(xb))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += float(loss.detach()) * len(idx)
-            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+    history: list[dict[str, Any]] = []
+
+    def step(idx: torch.Tensor, _global_step: int) -> torch.Tensor:
+        xb = x[idx]
+        xb = _shift_augment(xb, max_shift, gen) if augment == "shift" else flip_rot_augment(xb, gen) \
+            if augment == "fliprot" else xb
+        return loss_fn(model(xb), y[idx])
+
+    def end_epoch(epoch: int, mean_loss: float) -> bool:
         va = accuracy(predict_logits(model, data.valid.x), data.valid.y)
-        history.append({"epoch": epoch + 1, "train_loss": total / len(x), "valid_accuracy": va})
-        log(f"pretrain epoch {epoch + 1}/{epochs}: train loss {total / len(x):.4f}, valid accuracy {va:.4f}")
+        history.append({"epoch": epoch + 1, "train_loss": mean_loss, "valid_accuracy": va})
+        log(f"pretrain epoch {epoch + 1}/{epochs}: train loss {mean_loss:.4f}, valid accuracy {va:.4f}")
+        return False
+
+    run_epochs(step, n=len(x), batch_size=batch_size, epochs=epochs, opt=opt, sched=sched, gen=gen,
+               begin_epoch=lambda _e: model.train(), end_epoch=end_epoch, desc="pretrain epoch", progress=progress)
     return {"history": history}
 
 
@@ -283,9 +224,10 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     hist = fit_classifier(model, data, seed=seed, progress=progress, log=log, **kwargs)
     seconds = time.time() - t0
     model.eval()
-    test_acc = accuracy(predict_logits(model, data.test.x), data.test.y)
-    if not limit and test_acc < recipe.min_task_accuracy:
-        raise UserError(f"pretraining reached {test_acc:.4f} test accuracy, below the recipe's target "
+    valid_acc = accuracy(predict_logits(model, data.valid.x), data.valid.y)
+    test_acc = accuracy(predict_logits(model, data.test.x), data.test.y)  # reported, never a gate
+    if not limit and valid_acc < recipe.min_task_accuracy:
+        raise UserError(f"pretraining reached {valid_acc:.4f} validation accuracy, below the recipe's target "
                         f"{recipe.min_task_accuracy:.2f}; try more --epochs")
     out.mkdir(parents=True, exist_ok=True)
     weights = out / "task_model.pt"
@@ -293,7 +235,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     info = {
         "recipe": recipe.name,
         "test_accuracy": test_acc,
-        "valid_accuracy": hist["history"][-1]["valid_accuracy"] if hist["history"] else None,
+        "valid_accuracy": valid_acc,
         "train_seconds": seconds,
         "limit": limit,
         "weights": weights.name,
@@ -324,8 +266,8 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, home: Pat
     data = recipe.load_data(data_dir)
     test_acc = accuracy(predict_logits(model, data.test.x, batch_size=256), data.test.y)
     valid_acc = accuracy(predict_logits(model, data.valid.x, batch_size=256), data.valid.y)
-    if test_acc < recipe.min_task_accuracy:
-        raise UserError(f"these weights reach {test_acc:.4f} test accuracy, below the recipe's target "
+    if valid_acc < recipe.min_task_accuracy:
+        raise UserError(f"these weights reach {valid_acc:.4f} validation accuracy, below the recipe's target "
                         f"{recipe.min_task_accuracy:.2f}")
     out = model_dir(recipe.name, home)
     out.mkdir(parents=True, exist_ok=True)

@@ -19,8 +19,11 @@ from tasknet_edge.codec import (
     quantize_message,
     to_message,
 )
+from tasknet_edge.context import build_context, evaluate, message_kind
+from tasknet_edge.options import TrainOptions
 from tasknet_edge.schemes import SCHEMES, get_scheme, objective, recon_loss_sum, task_loss
-from tasknet_edge.training import TrainOptions, build_context, evaluate, message_kind, sweep, train_point
+from tasknet_edge.sweep import sweep
+from tasknet_edge.training import train_point
 
 REQUIRED = ["recipe", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
             "recon_loss", "payload_bytes", "payload_bytes_float32", "train_seconds"]
@@ -112,7 +115,7 @@ def test_soft_target_temperature():
 
 def test_recipe_training_defaults_and_overrides():
     from tasknet_edge.errors import UserError
-    from tasknet_edge.training import train_options
+    from tasknet_edge.options import train_options
 
     o = train_options("mnist")
     assert (o.epochs, o.temperature, o.warmup_steps) == (5, 4.0, 0)
@@ -130,7 +133,8 @@ def test_recipe_training_defaults_and_overrides():
 def test_task_agnostic_baseline_epochs():
     """The reconstruction-only fit gets the recipe's baseline epochs; --epochs alone sets every scheme's."""
     from tasknet_edge.errors import UserError
-    from tasknet_edge.training import _point_config, scheme_options, train_options
+    from tasknet_edge.options import scheme_options, train_options
+    from tasknet_edge.sweep import point_config as _point_config
 
     o = train_options("terrain")
     assert (scheme_options(o, "task-agnostic").epochs, scheme_options(o, "task-aware").epochs) == (40, 10)
@@ -207,7 +211,7 @@ def test_training_at_a_cut_uses_cached_features(mnist_home, tmp_path):
     plain = sweep("mnist", ["uncompressed"], [4], [0.01], tmp_path / "plain", opts=opts, home=mnist_home,
                   log=lambda *_: None)
     assert by["uncompressed"]["test_accuracy"] == pytest.approx(plain[0]["test_accuracy"])
-    assert list((mnist_home / "cache" / "mnist").glob("*cutstage1-train*.npy")), "prefix features are cached"
+    assert list((mnist_home / "cache" / "mnist").glob("features-stage1-*.npy")), "prefix features are cached"
     ckpt = torch.load(out / "tasknet_z4_lam0.01_cutstage1" / "codec.pt", weights_only=True)
     assert ckpt["in_shape"] == [16, 14, 14]
 
@@ -244,7 +248,9 @@ def test_stuck_is_judged_only_after_the_first_30_percent_of_epochs(ctx, tmp_path
         return real_eval(*a, **k)
 
     monkeypatch.setattr(tr, "evaluate", counting_eval)
-    monkeypatch.setattr(tr, "_stuck", lambda *a: True)  # always "near chance"
+    import tasknet_edge.restarts as rs
+
+    monkeypatch.setattr(rs, "chance_threshold", lambda _n: 2.0)  # every accuracy is "near chance"
     opts = TrainOptions(epochs=4, limit=300, progress=False, warmup_steps=0)
     _, _, info = tr._train_once(ctx, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
     assert info["stuck"] and len(info["history"]) == 2  # epochs 1 and 2 ran; the verdict came after epoch 2
@@ -330,7 +336,7 @@ def test_interrupted_point_resumes_from_its_epoch_checkpoint(ctx, tmp_path, monk
         return real_eval(*a, **k)
 
     monkeypatch.setattr(tr, "evaluate", interrupt_after_first_epoch)
-    monkeypatch.setattr(tr, "_stuck", lambda *a: False)  # a tiny slice may sit near chance after one epoch
+    monkeypatch.setattr(tr, "is_stuck", lambda *a: False)  # a tiny slice may sit near chance after one epoch
     with pytest.raises(KeyboardInterrupt):
         tr._train_once(ctx, scheme, 3, 0.01, opts, 0, 2e-3, tmp_path, lambda *_: None)
     assert torch.load(tmp_path / "last.pt", weights_only=True)["epoch"] == 1

@@ -248,7 +248,8 @@ def test_help_is_fast_and_lists_export():
 @pytest.mark.slow
 def test_export_a_trained_mnist_run_end_to_end(mnist_home, tmp_path, monkeypatch):
     """tasknet train (tiny) -> tasknet export: real MNIST digits, real calibration, deployed parity."""
-    from tasknet_edge.training import TrainOptions, sweep
+    from tasknet_edge.options import TrainOptions
+    from tasknet_edge.sweep import sweep
 
     sweep("mnist", ["tasknet"], [8], [0.01], tmp_path / "sweep", opts=TrainOptions(epochs=1, limit=1500,
           test_limit=300, progress=False), home=mnist_home, log=lambda *_: None)
@@ -296,7 +297,8 @@ def test_export_a_categorical_one_byte_run(mnist_home, tmp_path):
     runtime sends their argmax as the one byte, the server ONNX turns it back into the code."""
     from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
 
-    from tasknet_edge.training import TrainOptions, sweep
+    from tasknet_edge.options import TrainOptions
+    from tasknet_edge.sweep import sweep
 
     sweep("mnist", ["tasknet"], [1], [0.01], tmp_path / "sweep", opts=TrainOptions(epochs=1, limit=1500,
           test_limit=300, progress=False, warmup_steps=0), home=mnist_home, log=lambda *_: None)

@@ -7,9 +7,9 @@ import pytest
 import torch
 from torch import nn
 
+from tasknet_edge.cache import cache_key, cached_features
 from tasknet_edge.codec import Codec
 from tasknet_edge.errors import UserError
-from tasknet_edge.feature_cache import cached_features, feature_cache_key
 from tasknet_edge.split import feature_codec_kwargs, is_splittable, list_cuts, split_model
 
 B0_BLOCKS = ["1a", "2a", "2b", "3a", "3b", "4a", "4b", "4c", "5a", "5b", "5c", "6a", "6b", "6c", "6d", "7a"]
@@ -177,7 +177,7 @@ def test_feature_cache_computes_once_and_reuses(tmp_path):
     torch.manual_seed(0)
     prefix = CountingPrefix().eval()
     x = np.random.default_rng(0).random((10, 1, 8, 8), dtype=np.float32)
-    key = feature_cache_key("modelhash", "stage1", "datahash", (1, 8, 8))
+    key = cache_key("modelhash", "stage1", "datahash", (1, 8, 8))
     f1 = cached_features(prefix, x, tmp_path, key, batch_size=4, progress=False)
     assert prefix.calls == 3 and isinstance(f1, np.memmap) and f1.shape == (10, 2, 4, 4)
     with torch.no_grad():
@@ -187,9 +187,9 @@ def test_feature_cache_computes_once_and_reuses(tmp_path):
     np.testing.assert_array_equal(f1, f2)
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
     # the key changes with the model, the cut and the data
-    keys = {key, feature_cache_key("other", "stage1", "datahash", (1, 8, 8)),
-            feature_cache_key("modelhash", "stage2", "datahash", (1, 8, 8)),
-            feature_cache_key("modelhash", "stage1", "otherdata", (1, 8, 8))}
+    keys = {key, cache_key("other", "stage1", "datahash", (1, 8, 8)),
+            cache_key("modelhash", "stage2", "datahash", (1, 8, 8)),
+            cache_key("modelhash", "stage1", "otherdata", (1, 8, 8))}
     assert len(keys) == 4
     # a truncated file is not trusted
     path = tmp_path / f"features-{key}.npy"

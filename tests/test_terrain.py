@@ -227,32 +227,3 @@ def test_area_resize_preserves_mean():
     a = np.arange(30 * 20, dtype=np.float64).reshape(30, 20)
     r = area_resize(a, 8)
     assert r.shape == (8, 8) and abs(r.mean() - a.mean()) < 1e-9
-
-
-def test_scene_head_pretraining_keeps_only_the_classifier():
-    """The auxiliary scene head (coarse image from the last feature map) trains with f and is then dropped."""
-    from tasknet_edge.recipes.base import ArraySplit, Splits
-    from tasknet_edge.task_models import SceneHead, _efficientnet_forward, fit_classifier
-
-    x = torch.rand(4, 3, 32, 32)
-    t = SceneHead.target(x)
-    assert t.shape == (4, 1, 8, 8)
-    assert torch.allclose(t.mean(dim=(2, 3)), torch.zeros(4, 1), atol=1e-5)
-    torch.manual_seed(0)
-    model = RECIPE.build_task_model(32)
-    model.eval()
-    logits, fmap = _efficientnet_forward(model, x)
-    assert torch.allclose(logits, model(x), atol=1e-5)  # the same forward as the model's own
-    assert SceneHead(fmap.shape[1], fmap.shape[-1])(fmap).shape == (4, 1, 8, 8)
-
-    keys = set(model.state_dict())
-    rng = np.random.default_rng(0)
-    split = ArraySplit(rng.random((16, 3, 32, 32), dtype=np.float32), np.arange(16) % 8)
-    data = Splits(train=split, valid=split, test=split, source="random", sha256="0")
-    hist = fit_classifier(model, data, epochs=1, batch_size=8, augment="fliprot", scene_weight=1.0, progress=False,
-                          log=lambda *_: None)
-    assert len(hist["history"]) == 1 and np.isfinite(hist["history"][0]["train_loss"])
-    assert set(model.state_dict()) == keys  # nothing of the head is part of the task net
-    with pytest.raises(ValueError, match="efficientnet"):
-        fit_classifier(torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(3 * 32 * 32, 8)), data, epochs=1,
-                       scene_weight=1.0, progress=False, log=lambda *_: None)

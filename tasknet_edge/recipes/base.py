@@ -46,7 +46,7 @@ class Recipe:
     input_shape: tuple[int, ...] = ()  # (C, H, W) of one input
     codec_kwargs: dict[str, Any] = {}  # passed to tasknet_edge.codec.Codec
     pretrain_kwargs: dict[str, Any] = {}  # epochs, lr, batch_size, ... for task_models.pretrain
-    min_task_accuracy: float = 0.0  # pretraining must reach this on the test split
+    min_task_accuracy: float = 0.0  # pretraining must reach this on the validation split (test is reported)
     train_defaults: dict[str, Any] = {}  # TrainOptions fields this domain trains best with (epochs, ...)
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:

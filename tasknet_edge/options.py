@@ -1,0 +1,113 @@
+"""How a codec is trained: one schema (:class:`TrainOptions`) from which the library defaults, a recipe's
+defaults and the CLI's options all come.
+
+A field's ``metadata["cli"]`` says how ``tasknet train`` offers it; the CLI builds its options from these
+fields with no default of its own, so a value the user did not give falls through to the recipe's
+``train_defaults`` and then to the default here.  Importable without torch or numpy (the CLI reads it at
+start-up).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from .errors import UserError
+from .message import MESSAGES
+
+PRECISIONS = ("auto", "bf16", "fp32")
+TARGETS = ("task", "labels")
+MESSAGE_CHOICES = ("auto", *MESSAGES)
+
+
+def _cli(help: str, type: Any = None, choices: tuple[str, ...] | None = None) -> dict[str, Any]:
+    return {"cli": {"help": help, "type": type, "choices": choices}}
+
+
+@dataclass
+class TrainOptions:
+    """How each point is trained.  Defaults fit a full MNIST sweep in minutes on two CPU cores."""
+
+    epochs: int = field(default=3, metadata=_cli("Epochs per point.", int))
+    # Reconstruction alone converges far more slowly than the task objectives (terrain 5c, 10 epochs: the
+    # same feature MSE at every Z), and a benchmark must be a converged fit; None: ``epochs``.
+    baseline_epochs: int | None = field(default=None, metadata=_cli(
+        "Epochs of the task-agnostic fit (else --epochs).", int))
+    batch_size: int = field(default=128, metadata=_cli("Mini-batch size.", int))
+    lr: float = field(default=3e-3, metadata=_cli("Peak learning rate of the one-cycle schedule.", float))
+    seed: int = field(default=0, metadata=_cli("Seed of the codec's weights and of the batch order.", int))
+    limit: int | None = field(default=None, metadata=_cli("Use only the first N training samples.", int))
+    test_limit: int | None = field(default=None, metadata=_cli("Evaluate on the first N test samples.", int))
+    targets: str = field(default="task", metadata=_cli(
+        "Task-loss targets: f(x) (Algorithm 1) or the data's labels.", str, TARGETS))
+    warmup_steps: int = field(default=200, metadata=_cli(
+        "Reconstruction-only steps before the task loss (x_hat starts on the data manifold).", int))
+    temperature: float = field(default=1.0, metadata=_cli(
+        "Distillation temperature T of the classification task loss (reported loss: T = 1).", float))
+    precision: str = field(default="auto", metadata=_cli(
+        "Training arithmetic: bf16 autocast, fp32, or auto (bf16 where the CPU has it natively). Evaluation "
+        "is always float32.", str, PRECISIONS))
+    message: str = field(default="auto", metadata=_cli(
+        "Message bytes: an int8 value each (scalar) or the index of one of 256 learned codes (categorical); "
+        "auto: categorical for Z <= 2, scalar above.", str, MESSAGE_CHOICES))
+    max_restarts: int = field(default=2, metadata=_cli("Retries of a stuck or non-monotone point.", int))
+    data_dir: str | None = field(default=None, metadata=_cli(
+        "Data directory instead of the embedded default (IDX files for mnist, HiRISE v3 for terrain).", str))
+    progress: bool = True
+
+    def validate(self) -> None:
+        """Raise a UserError naming the first value out of range (before anything is written)."""
+        for name in ("epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise UserError(f"{name.replace('_', ' ')} must be >= 1, got {getattr(self, name)}")
+        for name in ("baseline_epochs", "limit", "test_limit"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise UserError(f"{name.replace('_', ' ')} must be >= 1, got {v}")
+        for name in ("lr", "temperature"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise UserError(f"{name.replace('lr', 'learning rate')} must be > 0, got {v}")
+        for name, valid in (("targets", TARGETS), ("precision", PRECISIONS), ("message", MESSAGE_CHOICES)):
+            if getattr(self, name) not in valid:
+                raise UserError(f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(valid)}")
+        if self.warmup_steps < 0:
+            raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
+        if self.max_restarts < 0:
+            raise UserError(f"max restarts must be >= 0, got {self.max_restarts}")
+
+
+def cli_fields() -> list[tuple[str, dict[str, Any], Any]]:
+    """(name, cli metadata, library default) of every option ``tasknet train`` offers."""
+    return [(f.name, f.metadata["cli"], f.default) for f in fields(TrainOptions) if "cli" in f.metadata]
+
+
+def train_options(recipe, **overrides: Any) -> TrainOptions:
+    """TrainOptions for a recipe (object or name): its ``train_defaults``, then every override that is not None.
+
+    Overriding ``epochs`` alone sets them for every scheme (the recipe's ``baseline_epochs`` is dropped).
+    """
+    if isinstance(recipe, str):
+        from .recipes import get_recipe
+
+        recipe = get_recipe(recipe)
+    given = {k: v for k, v in overrides.items() if v is not None}
+    defaults = dict(getattr(recipe, "train_defaults", {}))
+    if "epochs" in given and "baseline_epochs" not in given:
+        defaults.pop("baseline_epochs", None)
+    opts = TrainOptions(**{**defaults, **given})
+    opts.validate()
+    return opts
+
+
+def scheme_options(opts: TrainOptions, scheme) -> TrainOptions:
+    """The options one scheme's points train with: a reconstruction-only codec (task-agnostic) takes
+    ``baseline_epochs`` when set."""
+    if isinstance(scheme, str):
+        from .schemes import get_scheme
+
+        scheme = get_scheme(scheme)
+    baseline = scheme.trains_codec and not scheme.uses_task
+    epochs = opts.baseline_epochs if baseline and opts.baseline_epochs else opts.epochs
+    return replace(opts, epochs=epochs, baseline_epochs=None)

@@ -1,0 +1,364 @@
+"""Sweeps: plan every (cut, scheme, lambda, Z) point, skip the finished ones, run the rest through an
+executor, write results.csv/.json/.png.
+
+Each point writes a run directory::
+
+    <out>/<scheme>_z<Z>_lam<lambda>[_cut<b>]/
+        manifest.json   config, package versions, data and task-model hashes
+        codec.pt        trained weights and the codec's own constructor arguments (weights_only loadable)
+        metrics.json    written last: its presence means the point is finished
+
+A finished point with the same config is never retrained, so an interrupted sweep resumes where it
+stopped (an unfinished point resumes from its last epoch checkpoint).  Points of one chain (same scheme,
+lambda and cut) run in increasing Z, because the restart rule compares a point with the smaller Z of its
+chain.  Where a point runs is the executor's business (:class:`SerialExecutor` in this process,
+:class:`ProcessExecutor` in local worker processes); a distributed engine can take their place without
+touching training.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, wait
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from .artifacts import check_output_dir, ensure_writable_dir, manifest, read_json, write_json
+from .context import TrainingContext, build_context
+from .errors import UserError
+from .hardware import peak_rss_mib
+from .options import TrainOptions, scheme_options
+from .recipes import get_recipe
+from .schemes import Scheme, effective_lam, get_scheme
+from .training import KL_WARMUP_EPOCHS, train_point
+
+LOCK_FILE = ".sweep.lock"
+
+
+def point_name(scheme: str, z: int | None, lam: float, cut: str | None) -> str:
+    name = f"{scheme}_z{z}_lam{lam:g}" if z is not None else scheme
+    return f"{name}_cut{cut}" if cut else name
+
+
+def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: str | None,
+                 opts: TrainOptions) -> dict[str, Any]:
+    """What a finished point was trained with: a rerun resumes it only if this is unchanged."""
+    o = asdict(scheme_options(opts, scheme))
+    o.pop("progress")
+    o.pop("baseline_epochs")  # folded into epochs: configs of the other schemes stay as they were
+    if get_scheme(scheme).variational:
+        o["kl_warmup_epochs"] = KL_WARMUP_EPOCHS
+    return {"recipe": recipe_name, "scheme": scheme, "z": z, "lam": lam, "cut": cut, **o}
+
+
+@dataclass(frozen=True)
+class Point:
+    """One planned point of a sweep."""
+
+    scheme: Scheme
+    lam: float
+    z: int | None
+    cut: str | None
+
+    @property
+    def name(self) -> str:
+        return point_name(self.scheme.name, self.z, self.lam, self.cut)
+
+    @property
+    def chain(self) -> tuple[str, float, str | None]:
+        """Points of one chain differ only in Z; they train in increasing Z (the restart rule compares them)."""
+        return self.scheme.name, self.lam, self.cut
+
+    def cost(self, opts: TrainOptions) -> float:
+        """Relative training cost, for scheduling: epochs x step cost (a codec step that runs f costs about 3
+        of one that does not)."""
+        step = 0.1 if not self.scheme.trains_codec else 3.0 if self.scheme.uses_task else 1.0
+        return step * scheme_options(opts, self.scheme).epochs
+
+
+def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[float],
+                cuts: Sequence[str | None]) -> list[Point]:
+    """Every point of a sweep, in chain order and increasing Z."""
+    plan = []
+    for c in cuts:
+        for s in schemes:
+            lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
+            for lam in lam_set:
+                for z in ([None] if not s.trains_codec else zs):
+                    plan.append(Point(s, lam, z, c))
+    return plan
+
+
+def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions, run_dir: Path,
+              floor: float | None, log: Callable[[str], None]) -> dict[str, Any]:
+    """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence = finished)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg = point_config(recipe.name, p.scheme.name, p.z, p.lam, p.cut, opts)
+    native = getattr(recipe, "train_point", None)
+    if native is not None:  # recipes solved without a task network (the linear case)
+        t0 = time.time()
+        m = native(p.scheme.name, p.z, p.lam, p.cut, run_dir, seed=opts.seed)
+        m.setdefault("train_seconds", time.time() - t0)
+        write_json(run_dir / "manifest.json", manifest(cfg))
+    else:
+        assert ctx is not None
+        write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
+                                                              ctx.data.source, "task_model": ctx.task_sha256}))
+        m = train_point(ctx, p.scheme.name, p.z, p.lam, run_dir, opts, floor_accuracy=floor, log=log)
+    write_json(run_dir / "metrics.json", m)
+    return m
+
+
+# --- executors ---------------------------------------------------------------------------------------------
+
+class Executor(Protocol):
+    """Runs points somewhere and hands back futures of their metrics."""
+
+    slots: int
+
+    def submit(self, p: Point, run_dir: Path, floor: float | None) -> Future: ...
+
+    def close(self) -> None: ...
+
+
+class SerialExecutor:
+    """In this process, one point at a time, with the sweep's contexts (built once per cut)."""
+
+    slots = 1
+
+    def __init__(self, recipe, opts: TrainOptions, ctxs: dict[str | None, TrainingContext],
+                 log: Callable[[str], None]):
+        self.recipe, self.opts, self.ctxs, self.log = recipe, opts, ctxs, log
+
+    def submit(self, p: Point, run_dir: Path, floor: float | None) -> Future:
+        fut: Future = Future()
+        try:
+            fut.set_result(run_point(self.ctxs.get(p.cut), self.recipe, p, self.opts, run_dir, floor, self.log))
+        except BaseException as e:  # noqa: BLE001 -- re-raised by fut.result() in the scheduler
+            fut.set_exception(e)
+        return fut
+
+    def close(self) -> None:
+        pass
+
+
+_WORKER: dict[str, Any] = {"ctx": {}}  # per worker process: options, and a training context per cut
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to kill this worker when the sweep's process dies (even by SIGKILL), so no orphan keeps
+    training into ``--out`` beside a rerun."""
+    import ctypes
+    import signal
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+
+
+def _worker_init(recipe_name: str, opts: TrainOptions, home: Path | None, threads: int, parent: int) -> None:
+    _die_with_parent()
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+    torch.set_num_threads(threads)
+    _WORKER.update(recipe=recipe_name, opts=opts, home=home)
+
+
+def _worker_point(p: Point, run_dir: Path, floor: float | None) -> dict[str, Any]:
+    if p.cut not in _WORKER["ctx"]:  # the caches exist already: this only reads them
+        _WORKER["ctx"][p.cut] = build_context(_WORKER["recipe"], cut=p.cut, opts=_WORKER["opts"],
+                                              home=_WORKER["home"], log=lambda _m: None)
+    ctx = _WORKER["ctx"][p.cut]
+
+    def log(msg: str) -> None:
+        print(f"[{p.name}] {msg.strip()}", flush=True)
+
+    return run_point(ctx, ctx.recipe, p, _WORKER["opts"], run_dir, floor, log)
+
+
+class ProcessExecutor:
+    """Local worker processes of one torch thread each (measured on the 2-vCPU machine: two workers give
+    ~1.3x the throughput of one process; more threads in one process spin instead).  Workers die with
+    the sweep's process."""
+
+    def __init__(self, jobs: int, recipe_name: str, opts: TrainOptions, home: Path | None):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.slots = jobs
+        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
+                                        initializer=_worker_init,
+                                        initargs=(recipe_name, replace(opts, progress=False), home, 1, os.getpid()))
+
+    def submit(self, p: Point, run_dir: Path, floor: float | None) -> Future:
+        return self.pool.submit(_worker_point, p, run_dir, floor)
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def schedule(plan: list[Point], pending: list[int], executor: Executor, opts: TrainOptions,
+             floor_for: Callable[[int], float | None], report: Callable[[int, dict[str, Any]], None],
+             out: Path, log: Callable[[str], None]) -> None:
+    """Run the pending points: a point starts only when every smaller Z of its chain is finished.  With
+    one slot points run in plan order; with more, the ready point whose chain has the most work left
+    goes first."""
+    todo, running = list(pending), {}
+    while todo or running:
+        busy = {plan[j].chain for j in running.values()}
+        heads: dict[tuple, int] = {}
+        for i in todo:  # the smallest unfinished Z of each idle chain
+            c = plan[i].chain
+            if c not in busy and (c not in heads or (plan[i].z or 0) < (plan[heads[c]].z or 0)):
+                heads[c] = i
+        if executor.slots == 1:
+            order = sorted(heads, key=lambda c: heads[c])
+        else:
+            left = {c: sum(plan[j].cost(opts) for j in todo if plan[j].chain == c) for c in heads}
+            order = sorted(heads, key=lambda c: -left[c])
+        for c in order[: executor.slots - len(running)]:
+            i = heads[c]
+            log(f"[{i + 1}/{len(plan)}] {plan[i].name}" + (" started" if executor.slots > 1 else ""))
+            todo.remove(i)
+            running[executor.submit(plan[i], out / plan[i].name, floor_for(i))] = i
+        if not running:
+            break
+        finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+        for fut in finished:
+            i = running.pop(fut)
+            report(i, fut.result())
+
+
+@contextlib.contextmanager
+def sweep_lock(out: Path) -> Iterator[None]:
+    """One sweep at a time into a directory: a second one is refused with one line (the lock dies with its
+    process, so a killed sweep never blocks a rerun)."""
+    import fcntl
+
+    path = out / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            raise UserError(f"another sweep (pid {holder}) is writing to {str(out)!r}; wait for it or use "
+                            f"another --out") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)
+
+
+def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Sequence[float], out: str | Path,
+          *, cut: str | Sequence[str] | None = None, opts: TrainOptions | None = None, home: Path | None = None,
+          force: bool = False, jobs: int = 1, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Train every (cut, scheme, lambda, Z) point, skipping finished ones; write results.csv/.json/.png.
+
+    ``cut`` is one cut, several (a sweep over cut blocks), or None (no split).  ``jobs`` > 1 trains
+    points in that many worker processes.  Everything that can fail on bad input fails before anything
+    is written."""
+    from .report import write_results
+
+    opts = opts or TrainOptions()
+    opts.validate()
+    recipe = get_recipe(recipe_name)
+    cuts: list[str | None] = [cut] if cut is None or isinstance(cut, str) else list(dict.fromkeys(cut))
+    if not cuts:
+        raise UserError("the list of cuts is empty")
+    if not schemes:
+        raise UserError("the list of schemes is empty")
+    scheme_objs = [get_scheme(s) for s in schemes]
+    zs = sorted(set(int(z) for z in zs))
+    if not zs or not lams:
+        raise UserError("the list of " + ("Z" if not zs else "lambda") + " values is empty")
+    if any(z < 1 for z in zs):
+        raise UserError(f"Z must be >= 1, got {min(zs)}")
+    for lam in lams:
+        if not (0 <= lam < float("inf")):
+            raise UserError(f"lambda must be >= 0 and finite, got {lam}")
+    for s in scheme_objs:  # validate every lambda/scheme pair before anything is written
+        for lam in lams:
+            effective_lam(s, lam)
+    out = Path(out)
+    check_output_dir(out)
+    plan = plan_points(scheme_objs, zs, lams, cuts)
+    finished: dict[int, dict[str, Any]] = {}
+    for i, p in enumerate(plan):
+        run_dir = out / p.name
+        if (run_dir / "metrics.json").exists() and not force:
+            old = read_json(run_dir / "manifest.json", "run manifest") if (run_dir / "manifest.json").exists() \
+                else {}
+            if not isinstance(old, dict) or old.get("config") != point_config(recipe.name, p.scheme.name, p.z,
+                                                                               p.lam, p.cut, opts):
+                raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
+                                f"another --out")
+            m = read_json(run_dir / "metrics.json", "run metrics")
+            if not isinstance(m, dict):
+                raise UserError(f"{run_dir / 'metrics.json'} is not a metrics object; delete that point or --force")
+            finished[i] = m
+    native = getattr(recipe, "train_point", None)
+    # Data, task model and cut fail here, before anything is written; this also fills the on-disk caches
+    # (f(x), prefix features) that worker processes then only read.
+    ctxs: dict[str | None, TrainingContext] = {}
+    if native is None:
+        for c in dict.fromkeys(p.cut for i, p in enumerate(plan) if i not in finished):
+            ctxs[c] = build_context(recipe.name, cut=c, opts=opts, home=home, log=log)
+        for c, ctx in ctxs.items():
+            n_in = int(np.prod(ctx.codec_in_shape))
+            if zs[-1] > n_in and any(p.scheme.trains_codec for p in plan):
+                raise UserError(f"Z = {zs[-1]} is larger than the codec's input at cut {c or 'none'} ({n_in} values, "
+                                f"shape {ctx.codec_in_shape}); valid: 1 to {n_in}")
+    ensure_writable_dir(out)
+    with sweep_lock(out):
+        t_sweep = time.time()
+        results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log)
+        summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs_used, "peak_rss_mib": peak_rss_mib(),
+                   "peak_rss_mib_worker": peak_rss_mib(children=True)}
+        write_results(out, results, recipe, summary=summary)
+    return results
+
+
+def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: TrainOptions, out: Path,
+         home: Path | None, jobs: int, ctxs: dict[str | None, TrainingContext],
+         log: Callable[[str], None]) -> tuple[list[dict[str, Any]], int]:
+    """Run the unfinished points; return the metrics of every point in plan order, and the jobs used."""
+    done: dict[int, dict[str, Any]] = dict(finished)
+    for i in finished:
+        log(f"[{i + 1}/{len(plan)}] {plan[i].name}: done already, skipped")
+
+    def floor_for(i: int) -> float | None:
+        """Best validation accuracy of a smaller Z in the same chain (for the restart rule)."""
+        p = plan[i]
+        if not (p.scheme.uses_task and p.z is not None and recipe.task == "classification"):
+            return None
+        prev = [done[j]["attempts"][done[j].get("chosen_attempt", 0)]["valid"].get("accuracy")
+                for j, q in enumerate(plan)
+                if j in done and q.chain == p.chain and q.z is not None and q.z < p.z and done[j].get("attempts")]
+        return max(prev) if prev else None
+
+    def report(i: int, m: dict[str, Any]) -> None:
+        done[i] = m
+        acc = m.get("test_accuracy")
+        metric = f"accuracy {acc:.4f}" if acc is not None else f"task loss {m['task_loss']:.3g}"
+        restarts = f", {m['restarts']} restart(s)" if m.get("restarts") else ""
+        log(f"  -> [{i + 1}/{len(plan)}] {plan[i].name}: {metric}, recon {m['recon_loss']:.4g}, "
+            f"{m['train_seconds']:.0f} s{restarts}")
+
+    pending = [i for i in range(len(plan)) if i not in finished]
+    jobs = max(1, min(int(jobs), len(pending))) if pending else 1
+    native = getattr(recipe, "train_point", None)
+    executor: Executor = (SerialExecutor(recipe, opts, ctxs, log) if native is not None or jobs == 1
+                          else ProcessExecutor(jobs, recipe.name, opts, home))
+    try:
+        schedule(plan, pending, executor, opts, floor_for, report, out, log)
+    finally:
+        executor.close()
+    return [done[i] for i in range(len(plan))], jobs
