@@ -22,8 +22,10 @@ $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
 demo: venv
 	$(BIN)/tasknet demo --out $(OUT)
 
-test: venv
-	$(BIN)/pytest
+# The robot-runtime test runs in .venv-robot, so the test target builds it; pytest -rs prints the reason of
+# any skip (a test never passes silently for want of its environment).
+test: venv robot-venv
+	$(BIN)/pytest -rs
 
 lint: venv
 	$(BIN)/ruff check .
@@ -32,7 +34,7 @@ clean:
 	rm -rf build dist *.egg-info .pytest_cache .ruff_cache
 
 # make robot-venv : what a Coral robot has -- Python 3.11, numpy 1.26 and tflite-runtime 2.14, nothing else.
-# tests/test_robot_runtime.py runs the exported robot model there through export/runtime.py alone.
+# tests/test_robot_runtime.py runs the exported robot model there through the package's robot files alone.
 ROBOT_VENV  := .venv-robot
 ROBOT_STAMP := $(ROBOT_VENV)/.installed
 

@@ -9,12 +9,7 @@ import math
 import pytest
 import torch
 from click.testing import CliRunner
-from tasknet_edge.export.edgetpu_facts import (
-    DEFAULT_ON_CHIP_BUDGET_BYTES,
-    EDGETPU_MACS_PER_S,
-    USB_BYTES_PER_S,
-    edgetpu_estimate_ms,
-)
+from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES, edgetpu_estimate_ms
 
 from tasknet_edge.errors import UserError
 from tasknet_edge.split_bench import HEADER_BYTES, bench_split, parse_link
@@ -75,10 +70,16 @@ def test_rows_keys_and_consistency(result):
     json.dumps(result)  # serialisable as is
 
 
-def test_edgetpu_estimate_formula():
-    ms = edgetpu_estimate_ms(2_000_000_000, DEFAULT_ON_CHIP_BUDGET_BYTES + 4_000_000, 150_528, 16)
-    assert math.isclose(ms, 1e3 * (2e9 / EDGETPU_MACS_PER_S + (4_000_000 + 150_528 + 16) / USB_BYTES_PER_S))
-    assert edgetpu_estimate_ms(0, 10, 0, 0, budget_bytes=100) == 0.0
+@pytest.mark.parametrize("name,macs,params,ms", [
+    ("MobileNet v1", 569e6, 4.2e6, 2.4),  # coral.ai/docs/edgetpu/benchmarks, USB 3 host
+    ("MobileNet v2", 300e6, 3.5e6, 2.6),
+    ("ResNet-50", 4.1e9, 25.6e6, 49.0),  # parameters stream past the on-chip cache
+])
+def test_edgetpu_estimate_is_within_2x_of_coral_measurements(name, macs, params, ms):
+    """The estimate against Coral's own published latencies (not against its own formula)."""
+    est = edgetpu_estimate_ms(int(macs), int(params), 224 * 224 * 3, 1001)
+    assert ms / 2 <= est <= 2 * ms, (name, est, ms)
+    assert edgetpu_estimate_ms(0, 10, 0, 0, budget_bytes=100) == 0.0  # parameters that fit cost no transfer
 
 
 @pytest.mark.parametrize("text,bps", [("2Mbit/s", 2e6), ("2 mbit/s", 2e6), ("250kbps", 2.5e5), ("1.5 Gbit/s", 1.5e9),

@@ -19,7 +19,7 @@ from tasknet_edge.codec import (
     quantize_message,
     to_message,
 )
-from tasknet_edge.context import build_context, evaluate, message_kind
+from tasknet_edge.context import build_context, message_kind
 from tasknet_edge.options import TrainOptions
 from tasknet_edge.schemes import SCHEMES, get_scheme, objective, recon_loss_sum, task_loss
 from tasknet_edge.sweep import sweep
@@ -190,13 +190,30 @@ def test_each_scheme_trains_only_its_parameters(ctx, tmp_path, scheme):
     for k in REQUIRED:
         assert k in m, k
     assert m["payload_bytes"] == 4 and m["payload_bytes_float32"] == 16
-    assert 0.0 <= m["test_accuracy"] <= 1.0
+    # The reported accuracy is that of the bytes: robot side -> int8 message -> server side, rebuilt from
+    # the checkpoint alone (the variational codec sends its mean).
+    codec = Codec.from_config(ckpt["codec_config"])
+    codec.load_state_dict(ckpt["codec"])
+    suffix = ctx.suffix
+    if SCHEMES[scheme].trains_task:
+        import copy
+
+        suffix = copy.deepcopy(ctx.suffix)
+        suffix.load_state_dict(ckpt["task"])
+    robot, server = RobotSide(codec.encoder).eval(), ServerSide(codec.decoder, suffix).eval()
+    x, y = ctx.data.test.x, ctx.data.test.y
+    with torch.no_grad():
+        pred = server(to_message(robot(torch.as_tensor(x)), robot.message)).argmax(1).numpy()
+    assert m["test_accuracy"] == pytest.approx(float(np.mean(pred == y)), abs=0.01)  # folded norms may flip one
 
 
 def test_uncompressed_reference_is_f_on_x(ctx, tmp_path):
     m = train_point(ctx, "uncompressed", None, 0.0, tmp_path, TrainOptions(), log=lambda *_: None)
-    acc = evaluate(ctx, None, ctx.task_model, "test")["accuracy"]
-    assert m["test_accuracy"] == pytest.approx(acc)
+    from tasknet_edge.task_models import predict_logits
+
+    pred = predict_logits(ctx.task_model, ctx.data.test.x).argmax(1).numpy()
+    assert m["test_accuracy"] == pytest.approx(float(np.mean(pred == ctx.data.test.y)))
+    assert m["test_accuracy"] == pytest.approx(ctx.task_info["test_accuracy"], abs=0.05)  # a slice of f's test
     assert m["payload_bytes"] == 784 and m["z"] is None
 
 

@@ -29,7 +29,7 @@ def _has_edgetpu_check() -> bool:
 
 @pytest.fixture(scope="session")
 def tiny(tmp_path_factory):
-    from tasknet_edge.benchmarks.export_bench import cached_tiny_export
+    from tasknet_edge.samples import cached_tiny_export
 
     return cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
 

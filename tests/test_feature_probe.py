@@ -22,7 +22,14 @@ def test_probe_is_monotone_and_exact_at_full_rank(mnist_home):
     full = probe("mnist", "stage2", [400], fit_samples=400, limit=400, test_limit=300, home=mnist_home,
                  log=lambda *_: None)
     assert full["rows"][0]["variance_kept"] == pytest.approx(1.0)
-    assert 0 <= res["f_test_accuracy"] <= 1 and np.isfinite(res["feature_variance_per_value"])
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.task_models import load_task_model, predict_logits
+
+    f, _ = load_task_model(get_recipe("mnist"), mnist_home)
+    test = get_recipe("mnist").load_data().test.head(300)
+    assert res["f_test_accuracy"] == pytest.approx(float(np.mean(predict_logits(f, test.x).argmax(1).numpy()
+                                                                 == test.y)))
+    assert np.isfinite(res["feature_variance_per_value"])
 
 
 def test_probe_bad_input(mnist_home, capsys):

@@ -73,8 +73,9 @@ def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
 
 
 def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
-    from tasknet_edge.benchmarks.export_bench import cached_tiny_export
     from tasknet_edge.export.runtime import RobotEncoder
+
+    from tasknet_edge.samples import cached_tiny_export
 
     py = _robot_python()
     tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")

@@ -1,0 +1,97 @@
+"""The paper's central claim on tiny data, the restart rules themselves, and self-describing checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tasknet_edge import restarts
+from tasknet_edge.context import build_context
+from tasknet_edge.options import TrainOptions
+from tasknet_edge.training import train_point
+
+
+@pytest.fixture(scope="module")
+def small(mnist_home):
+    return build_context("mnist", opts=TrainOptions(limit=3000, test_limit=1000), home=mnist_home,
+                         log=lambda *_: None)
+
+
+@pytest.fixture(scope="module")
+def sharp_home(tmp_path_factory):
+    """A task net good enough for the claim (about 95% test accuracy): 2 epochs on 10,000 digits."""
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.task_models import pretrain
+
+    home = tmp_path_factory.mktemp("sharp_home")
+    pretrain(get_recipe("mnist"), home=home, epochs=2, limit=10000, progress=False, log=lambda *_: None)
+    return home
+
+
+def test_tasknet_at_z2_beats_chance_and_the_task_agnostic_codec(sharp_home, tmp_path):
+    """Algorithm 1's claim on a slice, seeded: two task-aware bytes carry the class, two reconstruction-
+    trained values do not (6,000 digits, 4 epochs each; measured 0.80 for tasknet)."""
+    ctx = build_context("mnist", opts=TrainOptions(limit=6000, test_limit=1000), home=sharp_home,
+                        log=lambda *_: None)
+    opts = TrainOptions(epochs=4, limit=6000, batch_size=32, max_restarts=0, progress=False, warmup_steps=0,
+                        temperature=4.0)
+    tn = train_point(ctx, "tasknet", 2, 0.01, tmp_path / "tn", opts, log=lambda *_: None)
+    ag = train_point(ctx, "task-agnostic", 2, 0.01, tmp_path / "ag", opts, log=lambda *_: None)
+    assert ctx.task_info["test_accuracy"] > 0.9
+    assert tn["test_accuracy"] > 0.6, tn["test_accuracy"]  # chance is 0.1
+    assert tn["test_accuracy"] > ag["test_accuracy"] + 0.15, (tn["test_accuracy"], ag["test_accuracy"])
+    assert tn["agreement_with_f"] > ag["agreement_with_f"]
+
+
+def test_chance_threshold_and_when_it_is_judged():
+    assert restarts.chance_threshold(10) == pytest.approx(0.3)  # 3x chance
+    assert restarts.chance_threshold(2) == 0.5  # capped: 3x chance would be 1.5
+    assert restarts.judged_after(10) == 3 and restarts.judged_after(4) == 2 and restarts.judged_after(1) == 1
+    assert not restarts.is_stuck(0.05, 10, epoch=2, epochs=10)  # still in its warm-up
+    assert restarts.is_stuck(0.05, 10, epoch=3, epochs=10)
+    assert not restarts.is_stuck(0.31, 10, epoch=3, epochs=10)
+    assert not restarts.is_stuck(None, 10, epoch=9, epochs=10)  # no accuracy (a regressor): never stuck
+
+
+def test_floor_rule():
+    assert restarts.restart_reason(0.970, stuck=False, floor=0.974) is None  # within 0.5 points
+    why = restarts.restart_reason(0.968, stuck=False, floor=0.974)
+    assert why is not None and "below a smaller Z's 0.9740" in why
+    assert restarts.restart_reason(0.1, stuck=False, floor=None) is None
+    assert "stuck" in restarts.restart_reason(0.1, stuck=True, floor=None)
+    assert restarts.attempt_settings(7, 4e-3, 0) == (7, 4e-3)
+    assert restarts.attempt_settings(7, 4e-3, 2) == (2007, 1e-3)
+
+
+def test_a_point_below_its_floor_is_restarted_and_says_why(small, tmp_path):
+    """The floor rule in train_point: an impossible floor forces every attempt; the best one is kept."""
+    opts = TrainOptions(epochs=1, limit=1000, max_restarts=1, progress=False)
+    m = train_point(small, "task-aware", 3, 0.0, tmp_path, opts, floor_accuracy=1.5, log=lambda *_: None)
+    assert m["restarts"] == 1 and not m["recovered"]
+    assert all("below a smaller Z's 1.5000" in r for r in m["restart_reasons"]) and len(m["restart_reasons"]) == 2
+    assert [a["seed"] for a in m["attempts"]] == [0, 1000]
+    valid = [a["valid"]["accuracy"] for a in m["attempts"]]
+    assert m["chosen_attempt"] == int(np.argmax(valid))
+
+
+def test_codec_checkpoint_describes_its_architecture(mnist_home, tmp_path, monkeypatch):
+    """load_run rebuilds a codec from what it was built with, not from today's factory defaults."""
+    import tasknet_edge.context as context
+    from tasknet_edge.runs import load_run
+    from tasknet_edge.sweep import sweep
+
+    sweep("mnist", ["tasknet"], [4], [0.01], tmp_path, opts=TrainOptions(epochs=1, limit=600, test_limit=100,
+          progress=False), home=mnist_home, log=lambda *_: None)
+    ckpt = torch.load(tmp_path / "tasknet_z4_lam0.01" / "codec.pt", weights_only=True)
+    assert ckpt["codec_config"]["z"] == 4 and ckpt["codec_config"]["in_shape"] == [1, 28, 28]
+
+    def changed_factory(*a, **k):
+        raise AssertionError("a self-describing checkpoint must not go through today's codec factory")
+
+    monkeypatch.setattr(context, "build_codec", changed_factory)
+    run = load_run(tmp_path / "tasknet_z4_lam0.01", load_data=False, home=mnist_home)
+    assert run.codec.config == ckpt["codec_config"]
+    assert json.loads((tmp_path / "tasknet_z4_lam0.01" / "metrics.json").read_text())["z"] == 4
