@@ -2,16 +2,20 @@
 
 Why it exists: the real compiler ships only from Coral's apt repository, which these machines cannot reach,
 yet every ``--target edgetpu`` export needs a verdict (which operations map, where the graph is cut, whether
-the parameters fit on-chip).  This module reads the FlatBuffer itself -- no TensorFlow, so it runs anywhere --
-applies the public rules gathered in ``shared/notes/edgetpu.md``, and labels its output as an emulation with
-the rule-set version.  When a real ``edgetpu_compiler`` is on PATH it runs that as well and reports both
-verdicts side by side.
+the parameters fit on-chip).  This module reads the FlatBuffer through the ``tflite`` package -- no
+TensorFlow, so it runs anywhere -- applies the public rules gathered in ``edgetpu_facts`` (one rule per
+supported operation, registered in :data:`RULES`, each citing the documentation line it implements),
+partitions the graph by data dependency as the real compiler does, and labels its output as an emulation
+with the rule-set version.  When a real ``edgetpu_compiler`` is on PATH it runs that as well and reports both
+verdicts side by side.  ``benchmarks/golden_agreement.py`` measures the placement against the real
+compiler's output on Coral's own models.
 
-Files come from strangers, so the reader trusts nothing: every read goes through :class:`_Buf` and
-:class:`_Table`, which bounds-check each offset and length against the file, every index (operator code,
-tensor, buffer) is range-checked, and the total number of vector elements read is capped by the file size.
-A truncated, oversized or fuzzed file therefore ends in :class:`InvalidModelError` (a ``UserError``), never
-in another exception, a hang, or a read outside the file.
+Files come from strangers, so the reader trusts nothing: every call into ``tflite`` runs under
+:func:`_guarded`, which turns the package's ``struct``/``numpy``/range errors into :class:`InvalidModelError`;
+every vector is charged to a budget sized by the file (overlapping offsets cannot make a small file cost
+quadratic time or memory); every index (operator code, tensor, buffer) is range-checked.  A truncated,
+oversized or fuzzed file therefore ends in :class:`InvalidModelError` (a ``UserError``: one line, exit 2),
+never in another exception, a hang, or a read outside the file.
 
 Library use (the export calls this)::
 
@@ -31,243 +35,57 @@ import struct
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterable
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES, EMULATED_COMPILER_VERSION, MIB
+from tasknet_edge.export import edgetpu_facts as facts
+from tasknet_edge.export.edgetpu_facts import (
+    DATA_TYPE,
+    DEFAULT_ON_CHIP_BUDGET_BYTES,
+    EMULATED_COMPILER_VERSION,
+    MAPPED,
+    MIB,
+    NOT_SUPPORTED,
+    ON_CHIP_SRAM_BYTES,
+    RANK,
+    SUBGRAPH,
+    UNSPECIFIED,
+    VERSION,
+)
 
 from tasknet_edge.artifacts import write_json, write_text
 from tasknet_edge.errors import UserError
 
-RULE_SET = f"tasknet-edgetpu-emu 1.0 (Edge TPU Compiler {EMULATED_COMPILER_VERSION}, TFLite 2.5.0 op versions)"
+__all__ = ["DATA_TYPE", "MAPPED", "NOT_SUPPORTED", "RANK", "SUBGRAPH", "UNSPECIFIED", "VERSION", "RULES",
+           "CheckReport", "InvalidModelError", "OpResult", "check_model", "compiled_cpu_ops", "format_size",
+           "parse_compiler_output", "run_real_compiler", "write_report"]
+
+RULE_SET = (f"tasknet-edgetpu-emu 2.0 (Edge TPU Compiler {EMULATED_COMPILER_VERSION}, TFLite 2.5.0 op versions, "
+            "partition by data dependency)")
 KIB = 1024
-ON_CHIP_SRAM_BYTES = 8 * MIB  # coral.ai: 8 MB on-chip SRAM shared by cached parameters and activations
 MAX_FILE_BYTES = 2**31 - 1  # a FlatBuffer cannot address more; compiler 16 predates external buffers
 SCHEMA_VERSION = 3  # TFLITE_SCHEMA_VERSION; the interpreter refuses any other
 REAL_COMPILER_TIMEOUT_S = 300.0
 MAX_TABLES = 1_000_000  # tables read per file: far above any real model, low enough to answer in seconds
-
-# --- statuses, spelled exactly as in real edgetpu_compiler logs ------------------------------------------
-MAPPED = "Mapped to Edge TPU"
-SUBGRAPH = "More than one subgraph is not supported"
-UNSPECIFIED = "Operation is otherwise supported, but not mapped due to some unspecified limitation"
-DATA_TYPE = "Operation is working on an unsupported data type"
-NOT_SUPPORTED = "Operation not supported"
-VERSION = "Operation version not supported"  # not emitted: no public per-op limits below the parse limit
-RANK = "Tensor has unsupported rank (up to 3 innermost dimensions mapped)"
+EDGETPU_CUSTOM_OP = "edgetpu-custom-op"  # what the real compiler puts in place of the ops it mapped
 
 LIMITATIONS = (
     "It decides from the file alone: full-integer or not, operation and operation-version support, static "
-    "shapes, the rank rule, the documented per-operation constraints, the single cut at the first unsupported "
-    "operation, and parameter bytes against a budget.",
+    "shapes, the rank rule, the documented per-operation constraints, the partition by data dependency (an "
+    "operation runs on the CPU when it cannot be mapped or reads the output of a CPU operation), and "
+    "parameter bytes against a budget.",
     "It cannot promise that the real compiler maps the same operations: the compiler has undisclosed size and "
-    "precision limits (large RESHAPEs, RESIZE precision, TRANSPOSE, very large activations).",
-    "It cannot promise the exact on-chip/off-chip split: the compiler re-lays parameters out, and the room it "
-    "offers varies by model (6.9-7.9 MiB in most real logs, 1.1-1.9 MiB in some).",
+    "precision limits (large RESHAPEs, the RESIZE size limits assumed here, TRANSPOSE, very large "
+    "activations).",
+    f"It cannot promise the exact on-chip/off-chip split: caching is modelled {facts.CACHING_MODEL}; the room "
+    "the real compiler offers varies by model (6.9-7.9 MiB in most real logs, 1.1-1.9 MiB in some).",
     "It gives no latency; run the model on a real Edge TPU for that.",
 )
-
-# --- op versions the last compiler can parse ---------------------------------------------------------------
-# edgetpu_compiler 16.0.384591198 embeds a TF ~2.5 TFLite.  Its BuiltinOpResolver refuses any newer op version
-# with "Didn't find op for builtin opcode 'X' version 'N'" and the compiler then prints "Invalid model" /
-# "Model could not be parsed" (google-coral/edgetpu #631: CONV_2D v6 from TF 2.9; libedgetpu #71: EXP v2;
-# #845: TRANSPOSE_CONV v4; #879: QUANTIZE v3).  Each maximum below is the highest version that
-# tensorflow/lite/tools/versioning/runtime_version.cc maps to a minimum runtime <= "2.5.0" (so the version
-# shipped in the TF 2.5.0 kernels/register.cc AddBuiltin calls); the comment names the first version it
-# refuses and the runtime that introduced it.  Ops absent here did not exist in TF 2.5's resolver.
-# Entries are (min_version, max_version).
-_TF25_OP_VERSIONS: dict[str, tuple[int, int]] = {
-    "ABS": (1, 3),  # v4: 2.6.0
-    "ADD": (1, 3),  # v4: 2.6.0
-    "ADD_N": (1, 1),
-    "ARG_MAX": (1, 2),  # v3: 2.9.0
-    "ARG_MIN": (1, 2),  # v3: 2.9.0
-    "AVERAGE_POOL_2D": (1, 3),
-    "BATCH_MATMUL": (1, 4),  # v4: 2.5.0
-    "BATCH_TO_SPACE_ND": (1, 3),
-    "BIDIRECTIONAL_SEQUENCE_LSTM": (1, 3),
-    "BIDIRECTIONAL_SEQUENCE_RNN": (1, 3),
-    "BROADCAST_TO": (2, 3),  # v1 was rolled back; register.cc registers 2..3
-    "CALL_ONCE": (1, 1),
-    "CAST": (1, 1),  # v2: 2.7.0
-    "CEIL": (1, 1),
-    "COMPLEX_ABS": (1, 1),
-    "CONCATENATION": (1, 3),
-    "CONV_2D": (1, 5),  # v5: 2.4.0; v6: 2.9.0 (#631)
-    "CONV_3D": (1, 1),
-    "COS": (1, 1),
-    "CUMSUM": (1, 1),
-    "DENSIFY": (1, 1),
-    "DEPTH_TO_SPACE": (1, 2),  # v2: 2.5.0
-    "DEPTHWISE_CONV_2D": (1, 6),  # v6: 2.3.0; v7 later
-    "DEQUANTIZE": (1, 4),  # v5: 2.7.0
-    "DIV": (1, 2),
-    "ELU": (1, 1),
-    "EMBEDDING_LOOKUP": (1, 3),
-    "EMBEDDING_LOOKUP_SPARSE": (1, 1),
-    "EQUAL": (1, 3),
-    "EXP": (1, 1),  # v2 later (libedgetpu #71)
-    "EXPAND_DIMS": (1, 1),
-    "FAKE_QUANT": (1, 2),
-    "FILL": (1, 3),  # v3: 2.5.0
-    "FLOOR": (1, 1),
-    "FLOOR_DIV": (1, 2),
-    "FLOOR_MOD": (1, 1),
-    "FULLY_CONNECTED": (1, 9),  # v9: 2.3.0; v10+ later
-    "GATHER": (1, 5),  # v5: 2.5.0
-    "GATHER_ND": (1, 3),  # v3: 2.5.0
-    "GREATER": (1, 2),
-    "GREATER_EQUAL": (1, 2),
-    "HARD_SWISH": (1, 1),
-    "HASHTABLE": (1, 1),
-    "HASHTABLE_FIND": (1, 1),
-    "HASHTABLE_IMPORT": (1, 1),
-    "HASHTABLE_LOOKUP": (1, 1),
-    "HASHTABLE_SIZE": (1, 1),
-    "IF": (1, 1),
-    "IMAG": (1, 1),
-    "L2_NORMALIZATION": (1, 2),
-    "L2_POOL_2D": (1, 1),
-    "LEAKY_RELU": (1, 2),
-    "LESS": (1, 2),
-    "LESS_EQUAL": (1, 2),
-    "LOCAL_RESPONSE_NORMALIZATION": (1, 1),
-    "LOG": (1, 1),
-    "LOG_SOFTMAX": (1, 2),
-    "LOGICAL_AND": (1, 1),
-    "LOGICAL_NOT": (1, 1),
-    "LOGICAL_OR": (1, 1),
-    "LOGISTIC": (1, 3),
-    "LSH_PROJECTION": (1, 1),
-    "LSTM": (1, 4),
-    "MATRIX_DIAG": (1, 1),
-    "MATRIX_SET_DIAG": (1, 1),
-    "MAX_POOL_2D": (1, 3),
-    "MAXIMUM": (1, 4),
-    "MEAN": (1, 3),
-    "MINIMUM": (1, 4),
-    "MIRROR_PAD": (1, 2),
-    "MUL": (1, 4),  # v5: 2.6.0
-    "NEG": (1, 1),
-    "NON_MAX_SUPPRESSION_V4": (1, 1),
-    "NON_MAX_SUPPRESSION_V5": (1, 1),
-    "NOT_EQUAL": (1, 3),
-    "ONE_HOT": (1, 1),
-    "PACK": (1, 3),
-    "PAD": (1, 3),  # v4: 2.6.0
-    "PADV2": (1, 3),  # v4: 2.6.0
-    "POW": (1, 1),
-    "PRELU": (1, 1),
-    "QUANTIZE": (1, 2),  # v3: 2.7.0 (#879)
-    "RANGE": (1, 1),
-    "RANK": (1, 1),
-    "REAL": (1, 1),
-    "REDUCE_ANY": (1, 1),
-    "REDUCE_MAX": (1, 3),  # v3: 2.5.0
-    "REDUCE_MIN": (1, 3),  # v3: 2.5.0
-    "REDUCE_PROD": (1, 1),  # v2: 2.6.0
-    "RELU": (1, 3),  # v3: 2.5.0
-    "RELU6": (1, 3),  # v3: 2.5.0
-    "RELU_N1_TO_1": (1, 1),
-    "RESHAPE": (1, 1),
-    "RESIZE_BILINEAR": (1, 4),  # v4: 2.5.0
-    "RESIZE_NEAREST_NEIGHBOR": (1, 4),
-    "REVERSE_SEQUENCE": (1, 1),
-    "REVERSE_V2": (1, 3),
-    "RFFT2D": (1, 1),
-    "RNN": (1, 3),
-    "ROUND": (1, 1),
-    "RSQRT": (1, 2),  # v2: 2.5.0
-    "SCATTER_ND": (1, 1),
-    "SEGMENT_SUM": (1, 1),
-    "SELECT": (1, 2),
-    "SELECT_V2": (1, 1),
-    "SHAPE": (1, 1),
-    "SIN": (1, 1),
-    "SKIP_GRAM": (1, 1),
-    "SLICE": (1, 5),  # v5: 2.5.0
-    "SOFTMAX": (1, 3),
-    "SPACE_TO_BATCH_ND": (1, 3),
-    "SPACE_TO_DEPTH": (1, 2),
-    "SPARSE_TO_DENSE": (1, 3),
-    "SPLIT": (1, 4),
-    "SPLIT_V": (1, 2),
-    "SQRT": (1, 1),
-    "SQUARE": (1, 1),
-    "SQUARED_DIFFERENCE": (1, 2),  # v2: 2.5.0
-    "SQUEEZE": (1, 2),  # v2: 2.5.0
-    "STRIDED_SLICE": (1, 5),  # v5: 2.5.0; v6: 2.6.0
-    "SUB": (1, 5),
-    "SUM": (1, 2),
-    "SVDF": (1, 4),
-    "TANH": (1, 3),
-    "TILE": (1, 2),  # v3: 2.8.0
-    "TOPK_V2": (1, 2),
-    "TRANSPOSE": (1, 5),  # v5: 2.4.0
-    "TRANSPOSE_CONV": (1, 3),  # v4 later (#845)
-    "UNIDIRECTIONAL_SEQUENCE_LSTM": (1, 3),
-    "UNIDIRECTIONAL_SEQUENCE_RNN": (1, 3),
-    "UNIQUE": (1, 1),
-    "UNPACK": (1, 4),
-    "WHERE": (1, 1),  # v2: 2.8.0
-    "WHILE": (1, 1),
-    "ZEROS_LIKE": (1, 1),
-}
-
-# --- what the Edge TPU maps (Coral's supported-operations table, mirrored in edgetpu.md) ------------------
-_SUPPORTED = frozenset({
-    "ADD", "SUB", "MUL", "MAXIMUM", "MINIMUM", "LOGISTIC", "TANH", "RELU", "RELU6", "RELU_N1_TO_1",
-    "L2_NORMALIZATION", "SLICE", "SPACE_TO_DEPTH", "AVERAGE_POOL_2D", "MAX_POOL_2D", "CONCATENATION",
-    "CONV_2D", "DEPTHWISE_CONV_2D", "FULLY_CONNECTED", "MEAN", "SUM", "REDUCE_MAX", "REDUCE_MIN", "PAD",
-    "PACK", "SPLIT", "PRELU", "LSTM", "UNIDIRECTIONAL_SEQUENCE_LSTM", "RESHAPE", "RESIZE_BILINEAR",
-    "RESIZE_NEAREST_NEIGHBOR", "SOFTMAX", "SQUEEZE", "STRIDED_SLICE", "EXPAND_DIMS", "QUANTIZE",
-    "TRANSPOSE_CONV", "RSQRT", "SQUARED_DIFFERENCE", "TRANSPOSE",
-})
-
-# What to change, for operations that cut the graph.
-_GENERIC_HINT = ("replace it with supported operations, or move it past the robot/server cut so the server "
-                 "runs it (supported list: g.co/coral/model-reqs)")
-_HINTS: dict[str, str] = {
-    "HARD_SWISH": "use RELU/RELU6 or LOGISTIC+MUL (swish) instead of hard-swish",
-    "LEAKY_RELU": "use RELU/RELU6, or PRELU with a 1-D alpha, instead of leaky ReLU",
-    "ELU": "use RELU/RELU6 or LOGISTIC+MUL instead of ELU",
-    "GELU": "use RELU/RELU6 or LOGISTIC+MUL instead of GELU",
-    "EXP": "avoid EXP on the robot side: use LOGISTIC/TANH, or move it past the cut",
-    "GATHER": "index with SLICE/STRIDED_SLICE using constant bounds, or move the lookup past the cut",
-    "GATHER_ND": "index with SLICE/STRIDED_SLICE using constant bounds, or move the lookup past the cut",
-    "DEQUANTIZE": "keep the graph int8 end to end (full-integer quantization, int8/uint8 inference_input_type "
-                  "and inference_output_type); no float island inside the model",
-    "DIV": "multiply by a constant reciprocal (MUL) instead of dividing",
-    "SPLIT_V": "use SPLIT into equal parts, or SLICE/STRIDED_SLICE",
-    "PADV2": "use PAD (zero padding)",
-    "MIRROR_PAD": "use PAD (zero padding)",
-    "BATCH_MATMUL": "use FULLY_CONNECTED with constant weights, or a 1x1 CONV_2D",
-    "CAST": "keep tensors int8 end to end; remove the cast",
-    "SQRT": "use RSQRT (and MUL) instead of SQRT",
-    "FLOOR_MOD": "move it past the cut; the Edge TPU has no modulo",
-    "REVERSE_V2": "reverse the data on the host or past the cut",
-    "DEPTH_TO_SPACE": "use TRANSPOSE_CONV or RESIZE_NEAREST_NEIGHBOR for upsampling",
-    "BIDIRECTIONAL_SEQUENCE_LSTM": "use a unidirectional LSTM",
-    "SHAPE": "give the model a fixed batch size (e.g. Input(batch_size=1)) so shapes fold to constants",
-    "CUSTOM": "custom operations never run on the Edge TPU; replace it with builtin supported operations",
-}
-
-# Inputs that hold shapes, axes or indices: they must be constant (static shapes) and are not parameters.
-_SHAPE_INPUTS: dict[str, tuple[int, ...]] = {
-    "RESHAPE": (1,), "PAD": (1,), "MEAN": (1,), "SUM": (1,), "REDUCE_MAX": (1,), "REDUCE_MIN": (1,),
-    "SLICE": (1, 2), "STRIDED_SLICE": (1, 2, 3), "RESIZE_BILINEAR": (1,), "RESIZE_NEAREST_NEIGHBOR": (1,),
-    "TRANSPOSE": (1,), "SPLIT": (0,), "EXPAND_DIMS": (1,), "TRANSPOSE_CONV": (0,),
-}
-# Weights and biases must be constant: the Edge TPU caches them, it cannot take them as activations.
-_WEIGHT_INPUTS: dict[str, tuple[int, ...]] = {
-    "CONV_2D": (1, 2), "DEPTHWISE_CONV_2D": (1, 2), "FULLY_CONNECTED": (1, 2), "TRANSPOSE_CONV": (1, 3),
-    "PRELU": (1,),
-}
-_BIAS_INPUT = {"CONV_2D": 2, "DEPTHWISE_CONV_2D": 2, "FULLY_CONNECTED": 2, "TRANSPOSE_CONV": 3}
-_LSTM_OPS = frozenset({"LSTM", "UNIDIRECTIONAL_SEQUENCE_LSTM"})
 
 # TensorType codes (tflite.TensorType) and their byte sizes.
 _FLOAT32, _FLOAT16, _INT32, _UINT8, _INT64, _INT16, _INT8, _FLOAT64 = 0, 1, 2, 3, 4, 7, 9, 10
@@ -275,10 +93,6 @@ _EIGHT_BIT = frozenset({_INT8, _UINT8})
 _FLOATS = frozenset({_FLOAT32, _FLOAT16, _FLOAT64, 18})  # 18 = BFLOAT16
 _ITEMSIZE = {0: 4, 1: 2, 2: 4, 3: 1, 4: 8, 6: 1, 7: 2, 8: 8, 9: 1, 10: 8, 11: 16, 12: 8, 15: 4, 16: 2, 18: 2}
 _ACTIVATION_NAMES = {0: "NONE", 1: "RELU", 2: "RELU_N1_TO_1", 3: "RELU6", 4: "TANH", 5: "SIGN_BIT"}
-
-# BuiltinOptions union codes (tflite.BuiltinOptions) and the schema.fbs field slots read below.
-_OPT_CONV2D, _OPT_DEPTHWISE, _OPT_POOL2D, _OPT_FC, _OPT_CONCAT = 1, 2, 5, 8, 10
-_OPT_SQUEEZE, _OPT_STRIDED_SLICE, _OPT_PACK = 30, 32, 59
 
 
 class InvalidModelError(UserError):
@@ -289,110 +103,61 @@ class _Malformed(Exception):
     """Internal: a FlatBuffer offset, length or index that does not fit the file."""
 
 
-_U8, _I8 = struct.Struct("<B"), struct.Struct("<b")
-_U16, _I32, _U32 = struct.Struct("<H"), struct.Struct("<i"), struct.Struct("<I")
-_U64 = struct.Struct("<Q")
+# What the tflite package (flatbuffers' Table, struct.unpack_from, numpy.frombuffer) raises on bytes that
+# are not what they claim to be: offsets past the end, negative or >32-bit positions, short vectors.
+_READ_ERRORS = (struct.error, TypeError, ValueError, IndexError, OverflowError, MemoryError, RecursionError)
 
 
-class _Buf:
-    """Bounds-checked reads from the file; also caps the total vector elements read (no quadratic blow-up)."""
+@contextmanager
+def _guarded(what: str) -> Iterator[None]:
+    """Turn a read failure inside the tflite package into :class:`_Malformed`, naming what was read."""
+    try:
+        yield
+    except _Malformed:
+        raise
+    except _READ_ERRORS as e:
+        raise _Malformed(f"{what} cannot be read ({type(e).__name__}: {str(e)[:120]})") from None
 
-    __slots__ = ("data", "n", "budget", "tables_left")
 
-    def __init__(self, data: bytes) -> None:
-        self.data = data
-        self.n = len(data)
-        self.budget = self.n + 65536  # vector elements; a real model reads far fewer than it has bytes
-        self.tables_left = MAX_TABLES
+class _Budget:
+    """Caps what a file may make the reader do: vector elements (sized by the file) and tables."""
 
-    def need(self, pos: int, size: int) -> None:
-        if pos < 0 or size < 0 or pos + size > self.n:
-            raise _Malformed(f"offset {pos} (+{size} bytes) lies outside the {self.n}-byte file")
+    __slots__ = ("n", "elements", "tables")
 
-    def get(self, fmt: struct.Struct, pos: int) -> int:
-        self.need(pos, fmt.size)
-        return fmt.unpack_from(self.data, pos)[0]
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.elements = n + 65536  # a real model reads far fewer elements than it has bytes
+        self.tables = MAX_TABLES
 
-    def charge(self, count: int) -> None:
-        self.budget -= count
-        if self.budget < 0:
+    def charge(self, count: int, elem_size: int = 1, what: str = "a vector") -> int:
+        """Account for ``count`` elements about to be read; refuse lengths the file cannot hold."""
+        if count < 0 or count * elem_size > self.n:
+            raise _Malformed(f"{what} claims {count} entries, more than the {self.n}-byte file holds")
+        self.elements -= count
+        if self.elements < 0:
             raise _Malformed("its vectors reference far more data than the file holds (overlapping offsets)")
+        return count
 
-
-class _Table:
-    """One FlatBuffer table whose vtable and inline fields were checked to lie inside the file."""
-
-    __slots__ = ("buf", "pos", "vt", "vt_len", "obj_len")
-
-    def __init__(self, buf: _Buf, pos: int) -> None:
-        buf.tables_left -= 1
-        if buf.tables_left < 0:
+    def tables_of(self, count: int, what: str) -> range:
+        """Indices of a vector of ``count`` tables (each costs a table from the budget)."""
+        self.charge(count, 4, what)
+        self.tables -= count
+        if self.tables < 0:
             raise _Malformed(f"it holds more than {MAX_TABLES} tables")
-        self.buf, self.pos = buf, pos
-        self.vt = pos - buf.get(_I32, pos)
-        self.vt_len = buf.get(_U16, self.vt)
-        self.obj_len = buf.get(_U16, self.vt + 2)
-        if self.vt_len < 4 or self.vt_len % 2 or self.obj_len < 4:
-            raise _Malformed(f"table at {pos} has an impossible vtable ({self.vt_len}, {self.obj_len})")
-        buf.need(self.vt, self.vt_len)
-        buf.need(pos, self.obj_len)
+        return range(count)
 
-    def _field(self, slot: int, width: int) -> int | None:
-        vo = 4 + 2 * slot
-        if vo + 2 > self.vt_len:
+    def ints(self, arr: Any, what: str) -> tuple[int, ...]:
+        """A tflite ``...AsNumpy()`` result (0 when absent, else a view into the file) as ints."""
+        if isinstance(arr, int):
+            return ()
+        self.charge(int(arr.size), 1, what)
+        return tuple(arr.tolist())
+
+    def text(self, raw: bytes | None, limit: int = 200) -> str | None:
+        if raw is None:
             return None
-        off = self.buf.get(_U16, self.vt + vo)
-        if off == 0:
-            return None
-        if off + width > self.obj_len:
-            raise _Malformed(f"field {slot} of the table at {self.pos} runs past the table")
-        return self.pos + off
-
-    def scalar(self, slot: int, fmt: struct.Struct, default: int) -> int:
-        p = self._field(slot, fmt.size)
-        return default if p is None else self.buf.get(fmt, p)
-
-    def _target(self, slot: int) -> int | None:
-        p = self._field(slot, 4)
-        return None if p is None else p + self.buf.get(_U32, p)
-
-    def vector(self, slot: int, elem_size: int) -> tuple[int, int] | None:
-        """(start, length) of a vector field, with all its elements inside the file."""
-        t = self._target(slot)
-        if t is None:
-            return None
-        length = self.buf.get(_U32, t)
-        self.buf.need(t + 4, length * elem_size)
-        return t + 4, length
-
-    def ints(self, slot: int, dtype: str = "<i4") -> tuple[int, ...] | None:
-        v = self.vector(slot, np.dtype(dtype).itemsize)
-        if v is None:
-            return None
-        start, length = v
-        self.buf.charge(length)
-        return tuple(np.frombuffer(self.buf.data, dtype=dtype, count=length, offset=start).tolist())
-
-    def table(self, slot: int) -> _Table | None:
-        t = self._target(slot)
-        return None if t is None else _Table(self.buf, t)
-
-    def tables(self, slot: int) -> list[_Table]:
-        v = self.vector(slot, 4)
-        if v is None:
-            return []
-        start, length = v
-        self.buf.charge(length)
-        return [_Table(self.buf, p + self.buf.get(_U32, p)) for p in range(start, start + 4 * length, 4)]
-
-    def string(self, slot: int, limit: int = 200) -> str | None:
-        v = self.vector(slot, 1)
-        if v is None:
-            return None
-        start, length = v
-        length = min(length, limit)
-        self.buf.charge(length)
-        return self.buf.data[start:start + length].decode("utf-8", "replace")
+        self.charge(len(raw), 0)
+        return raw[:limit].decode("utf-8", "replace")
 
 
 @dataclass(frozen=True)
@@ -408,12 +173,6 @@ class _Tensor:
 
 
 @dataclass(frozen=True)
-class _BufferInfo:
-    start: int  # where the bytes lie in the file
-    size: int
-
-
-@dataclass(frozen=True)
 class _Op:
     index: int
     code: int
@@ -422,17 +181,28 @@ class _Op:
     custom: str | None
     inputs: tuple[int, ...]
     outputs: tuple[int, ...]
-    options_type: int
-    options: _Table | None
+    options: Any  # the tflite ``XOptions`` object of this op's BuiltinOptions union, or None
+
+    @property
+    def label(self) -> str:
+        """The name the compiler's log shows; custom ops also carry their custom code."""
+        return f"CUSTOM:{self.custom}" if self.name == "CUSTOM" else self.name
+
+    def opt(self, kind: str, getter: str, default: Any) -> Any:
+        """One field of the op's builtin options when they are of type ``kind``, else ``default``."""
+        if type(self.options).__name__ != kind:
+            return default
+        with _guarded(f"the {kind} of operator {self.index}"):
+            return getattr(self.options, getter)()
 
 
 @dataclass
 class _Model:
-    buf: _Buf
+    budget: _Budget
     schema_version: int
     opcodes: list[tuple[int, str, int, str | None]]  # (builtin code, name, version, custom code)
     tensors: list[_Tensor]
-    buffers: list[_BufferInfo]
+    buffers: list[np.ndarray]  # each buffer's bytes as uint8 (a view into the file; empty when none)
     ops: list[_Op]
     inputs: tuple[int, ...]
     outputs: tuple[int, ...]
@@ -441,18 +211,16 @@ class _Model:
     def const(self, t: int) -> bool:
         """A tensor is constant when its buffer holds data (buffer 0 is the empty sentinel)."""
         b = self.tensors[t].buffer
-        return b > 0 and self.buffers[b].size > 0
+        return b > 0 and len(self.buffers[b]) > 0
 
-    def const_bytes(self, t: int) -> memoryview:
-        info = self.buffers[self.tensors[t].buffer]
-        return memoryview(self.buf.data)[info.start:info.start + info.size]
+    def const_bytes(self, t: int) -> np.ndarray:
+        return self.buffers[self.tensors[t].buffer]
 
     def const_ints(self, t: int, limit: int = 1 << 16) -> list[int] | None:
         """The values of a small constant int32/int64 tensor (axes, shapes, paddings), else None."""
         if t < 0 or not self.const(t):
             return None
-        tensor = self.tensors[t]
-        dtype = {_INT32: "<i4", _INT64: "<i8"}.get(tensor.type)
+        dtype = {_INT32: "<i4", _INT64: "<i8"}.get(self.tensors[t].type)
         if dtype is None:
             return None
         raw = self.const_bytes(t)
@@ -461,94 +229,134 @@ class _Model:
             return None
         return np.frombuffer(raw, dtype=dtype, count=count).tolist()
 
+    def shape(self, op: _Op, k: int = 0, outputs: bool = False) -> tuple[int, ...]:
+        """Shape of the op's k-th input (or output); () when it has none."""
+        idx = op.outputs if outputs else op.inputs
+        return self.tensors[idx[k]].shape if k < len(idx) and idx[k] >= 0 else ()
+
 
 @functools.lru_cache(maxsize=1)
-def _op_names() -> dict[int, str]:
-    from tflite.BuiltinOperator import BuiltinOperator
+def _enum_names(enum: str) -> dict[int, str]:
+    import tflite
 
-    return {v: k for k, v in vars(BuiltinOperator).items() if not k.startswith("_") and isinstance(v, int)}
+    return {v: k for k, v in vars(getattr(tflite, enum)).items() if not k.startswith("_") and isinstance(v, int)}
 
 
-@functools.lru_cache(maxsize=64)
 def _type_name(code: int) -> str:
-    from tflite.TensorType import TensorType
+    return _enum_names("TensorType").get(code, f"type {code}")
 
-    names = {v: k for k, v in vars(TensorType).items() if not k.startswith("_") and isinstance(v, int)}
-    return names.get(code, f"type {code}")
+
+def _options(op: Any) -> Any:
+    """The op's BuiltinOptions union as its tflite class (``Conv2DOptions``...), or None."""
+    import tflite
+
+    table = op.BuiltinOptions()
+    cls = getattr(tflite, _enum_names("BuiltinOptions").get(op.BuiltinOptionsType(), ""), None)
+    if table is None or not isinstance(cls, type):
+        return None
+    obj = cls()
+    obj.Init(table.Bytes, table.Pos)
+    return obj
 
 
 def _parse(data: bytes, name: str) -> _Model:
-    """Read the parts of the FlatBuffer the check needs, validating every offset and index on the way."""
+    """Read the parts of the model the check needs through ``tflite``, validating every index on the way."""
     if len(data) < 8:
         raise InvalidModelError(f"{name} is not a TFLite model: only {len(data)} bytes")
     if data[4:8] != b"TFL3":
         raise InvalidModelError(f"{name} is not a TFLite model: FlatBuffer identifier {bytes(data[4:8])!r}, "
                                 "expected b'TFL3'")
-    buf = _Buf(data)
     try:
-        return _parse_tables(buf)
+        with _guarded("the model"):
+            return _read(data)
     except _Malformed as e:
         raise InvalidModelError(f"{name} is a corrupt or truncated TFLite file: {e}") from None
-    except (struct.error, ValueError, OverflowError, IndexError) as e:  # belt and braces
-        raise InvalidModelError(f"{name} is a corrupt or truncated TFLite file: {e}") from None
 
 
-def _parse_tables(buf: _Buf) -> _Model:
-    names = _op_names()
-    root = _Table(buf, buf.get(_U32, 0))
-    schema_version = root.scalar(0, _U32, 0)
+def _read(data: bytes) -> _Model:
+    import tflite
+
+    g = _Budget(len(data))
+    names = _enum_names("BuiltinOperator")
+    with _guarded("the model table"):
+        model = tflite.Model.GetRootAs(data, 0)
+        schema_version = model.Version()
     opcodes = []
-    for oc in root.tables(1):
-        code = max(oc.scalar(0, _I8, 0), oc.scalar(3, _I32, 0))  # TFLite's GetBuiltinCode()
-        opcodes.append((code, names.get(code, f"BUILTIN_{code}"), oc.scalar(2, _I32, 1), oc.string(1)))
+    for i in g.tables_of(model.OperatorCodesLength(), "the operator codes"):
+        with _guarded(f"operator code {i}"):
+            oc = model.OperatorCodes(i)
+            code = max(oc.DeprecatedBuiltinCode(), oc.BuiltinCode())  # TFLite's GetBuiltinCode()
+            opcodes.append((code, names.get(code, f"BUILTIN_{code}"), oc.Version(), g.text(oc.CustomCode())))
     buffers = []
-    for b in root.tables(4):
-        vec = b.vector(0, 1)
-        start, size = vec if vec is not None else (0, 0)
-        offset, ext_size = b.scalar(1, _U64, 0), b.scalar(2, _U64, 0)
-        if size == 0 and offset > 1:  # data stored after the FlatBuffer (models > 2 GB)
-            buf.need(offset, ext_size)
-            start, size = offset, ext_size
-        buffers.append(_BufferInfo(start, size))
-    subgraphs = root.tables(2)
-    if not subgraphs:
+    empty = np.empty(0, np.uint8)
+    for i in g.tables_of(model.BuffersLength(), "the buffers"):
+        with _guarded(f"buffer {i}"):
+            b = model.Buffers(i)
+            arr = b.DataAsNumpy() if b.DataLength() else empty  # a view into the file, no copy
+            offset, ext_size = b.Offset(), b.Size()
+        if not arr.size and offset > 1:  # data stored after the FlatBuffer (models > 2 GB)
+            if offset + ext_size > len(data):
+                raise _Malformed(f"buffer {i} lies at offset {offset} (+{ext_size} bytes), outside the file")
+            arr = np.frombuffer(data, np.uint8, count=ext_size, offset=offset)
+        buffers.append(arr)
+    n_subgraphs = model.SubgraphsLength()
+    if not n_subgraphs:
         raise _Malformed("it has no subgraph")
-    sg = subgraphs[0]
+    g.tables_of(n_subgraphs, "the subgraphs")
+    with _guarded("the main subgraph"):
+        sg = model.Subgraphs(0)
     tensors = []
-    for i, t in enumerate(sg.tables(0)):
-        shape = t.ints(0) or ()
+    for i in g.tables_of(sg.TensorsLength(), "the tensors"):
+        with _guarded(f"tensor {i}"):
+            t = sg.Tensors(i)
+            shape = g.ints(t.ShapeAsNumpy(), f"the shape of tensor {i}")
+            sig = g.ints(t.ShapeSignatureAsNumpy(), f"the shape signature of tensor {i}") or None
+            q = t.Quantization()
+            zps = g.ints(q.ZeroPointAsNumpy(), f"the zero points of tensor {i}") if q is not None else ()
+            tensor = _Tensor(i, g.text(t.Name()) or f"tensor_{i}", t.Type(), shape, sig, t.Buffer(),
+                             zps[0] if zps else None, bool(t.IsVariable()))
         if any(d < 0 for d in shape):
             raise _Malformed(f"tensor {i} has a negative dimension {list(shape)}")
-        b = t.scalar(2, _U32, 0)
-        if b >= max(len(buffers), 1):
-            raise _Malformed(f"tensor {i} refers to buffer {b} of {len(buffers)}")
-        q = t.table(4)
-        zps = q.ints(3, "<i8") if q is not None else None
-        tensors.append(_Tensor(i, t.string(3) or f"tensor_{i}", t.scalar(1, _I8, 0), shape, t.ints(7), b,
-                               zps[0] if zps else None, bool(t.scalar(5, _U8, 0))))
+        if tensor.buffer >= max(len(buffers), 1):
+            raise _Malformed(f"tensor {i} refers to buffer {tensor.buffer} of {len(buffers)}")
+        tensors.append(tensor)
     if not buffers:
-        buffers.append(_BufferInfo(0, 0))
+        buffers.append(empty)
 
-    def check_indices(what: str, idx: Iterable[int], allow_optional: bool) -> tuple[int, ...]:
-        idx = tuple(idx)
+    def indices(what: str, idx: tuple[int, ...], allow_optional: bool) -> tuple[int, ...]:
         for j in idx:
             if not (-1 if allow_optional else 0) <= j < len(tensors):
                 raise _Malformed(f"{what} refers to tensor {j} of {len(tensors)}")
         return idx
 
     ops = []
-    for i, o in enumerate(sg.tables(3)):
-        oi = o.scalar(0, _U32, 0)
+    for i in g.tables_of(sg.OperatorsLength(), "the operators"):
+        with _guarded(f"operator {i}"):
+            o = sg.Operators(i)
+            oi = o.OpcodeIndex()
+            ins = g.ints(o.InputsAsNumpy(), f"the inputs of operator {i}")
+            outs = g.ints(o.OutputsAsNumpy(), f"the outputs of operator {i}")
+            options = _options(o)
         if oi >= len(opcodes):
             raise _Malformed(f"operator {i} uses operator code {oi} of {len(opcodes)}")
         code, op_name, version, custom = opcodes[oi]
-        ops.append(_Op(i, code, op_name, version, custom,
-                       check_indices(f"operator {i}", o.ints(1) or (), True),
-                       check_indices(f"operator {i}", o.ints(2) or (), False),
-                       o.scalar(3, _U8, 0), o.table(4)))
-    return _Model(buf, schema_version, opcodes, tensors, buffers, ops,
-                  check_indices("the subgraph inputs", sg.ints(1) or (), False),
-                  check_indices("the subgraph outputs", sg.ints(2) or (), False), len(subgraphs))
+        ops.append(_Op(i, code, op_name, version, custom, indices(f"operator {i}", ins, True),
+                       indices(f"operator {i}", outs, False), options))
+    with _guarded("the subgraph inputs and outputs"):
+        ins = g.ints(sg.InputsAsNumpy(), "the subgraph inputs")
+        outs = g.ints(sg.OutputsAsNumpy(), "the subgraph outputs")
+    return _Model(g, schema_version, opcodes, tensors, buffers, ops, indices("the subgraph inputs", ins, False),
+                  indices("the subgraph outputs", outs, False), n_subgraphs)
+
+
+def compiled_cpu_ops(model: str | os.PathLike[str] | bytes) -> Counter[str]:
+    """The operations a compiled ``*_edgetpu.tflite`` left on the CPU: every op but ``edgetpu-custom-op``.
+
+    This is how the golden tests read the real compiler's placement (shared/coral-golden/README.md).
+    """
+    data = _read_file(Path(model)) if not isinstance(model, bytes) else model
+    parsed = _parse(data, "compiled model")
+    return Counter(op.label for op in parsed.ops if op.custom != EDGETPU_CUSTOM_OP)
 
 
 # --- report ----------------------------------------------------------------------------------------------
@@ -574,14 +382,22 @@ class OpResult:
     reason: str = ""
     hint: str = ""
     output: str = ""
+    rule: str = ""  # the documentation line behind the status (see RULES and edgetpu_facts)
+    custom: str | None = None
 
     @property
     def on_edgetpu(self) -> bool:
         return self.status == MAPPED
 
+    @property
+    def label(self) -> str:
+        """The op name, with the custom code for custom ops (how golden placements are compared)."""
+        return f"CUSTOM:{self.custom}" if self.op == "CUSTOM" else self.op
+
     def to_dict(self) -> dict[str, Any]:
-        return {"index": self.index, "op": self.op, "version": self.version, "status": self.status,
-                "on_edgetpu": self.on_edgetpu, "reason": self.reason, "hint": self.hint, "output": self.output}
+        return {"index": self.index, "op": self.op, "custom": self.custom, "version": self.version,
+                "status": self.status, "on_edgetpu": self.on_edgetpu, "reason": self.reason, "hint": self.hint,
+                "output": self.output, "rule": self.rule}
 
 
 def operator_table(rows: Iterable[tuple[str, str]]) -> list[dict[str, Any]]:
@@ -614,6 +430,7 @@ class CheckReport:
     param_bytes: int = 0
     on_chip_param_bytes: int = 0
     off_chip_param_bytes: int = 0
+    off_chip_min_param_bytes: int = 0  # what any layer-wise packing must stream: max(0, params - budget)
     model_param_bytes: int = 0
     largest_activation_bytes: int = 0
     cut_index: int | None = None
@@ -651,7 +468,12 @@ class CheckReport:
 
     @property
     def cut(self) -> OpResult | None:
+        """The first operation that cannot be mapped for its own reasons (not for depending on the CPU)."""
         return None if self.cut_index is None else self.ops[self.cut_index]
+
+    def cpu_ops(self) -> Counter[str]:
+        """The multiset of operations left on the CPU, labelled as in a compiled model (golden tests)."""
+        return Counter(r.label for r in self.ops if not r.on_edgetpu)
 
     # verdicts ---------------------------------------------------------------------------------------------
     @property
@@ -717,12 +539,16 @@ class CheckReport:
             "param_bytes": self.param_bytes,
             "on_chip_param_bytes": self.on_chip_param_bytes,
             "off_chip_param_bytes": self.off_chip_param_bytes,
+            "off_chip_min_param_bytes": self.off_chip_min_param_bytes,
+            "caching_model": facts.CACHING_MODEL,
+            "partition_rule": facts.DOC_PARTITION,
             "on_chip_budget_bytes": self.on_chip_budget_bytes,
             "on_chip_remaining_bytes": self.on_chip_remaining_bytes,
             "model_param_bytes": self.model_param_bytes,
             "largest_activation_bytes": self.largest_activation_bytes,
             "operators": self.operators,
             "cut": None if cut is None else cut.to_dict(),
+            "cpu_ops": dict(sorted(self.cpu_ops().items())),
             "changes": list(self.changes),
             "warnings": list(self.warnings),
             "ops": [r.to_dict() for r in self.ops],
@@ -745,7 +571,8 @@ class CheckReport:
         else:
             lines += [
                 "",
-                f"Model analysed successfully in {self.elapsed_ms:.0f} ms (emulation: nothing was compiled).",
+                f"Model compiled successfully in {self.elapsed_ms:.0f} ms (emulated: analysed, nothing was "
+                "compiled).",
                 "",
                 f"Input model: {self.model_name}",
                 f"Input size: {format_size(self.input_size_bytes)}",
@@ -762,7 +589,8 @@ class CheckReport:
             ]
             if self.ops_on_cpu:
                 lines += [
-                    "Model successfully compiled but not all operations are supported by the Edge TPU. A "
+                    "Model successfully compiled (emulated) but not all operations are supported by the Edge "
+                    "TPU. A "
                     "percentage of the model will instead run on the CPU, which is slower. If possible, "
                     "consider updating your model to use only operations supported by the Edge TPU. For "
                     "details, visit g.co/coral/model-reqs.",
@@ -776,13 +604,7 @@ class CheckReport:
         lines += ["", f"Verdict (emulated): {self.summary()} -> exit code {self.emulated_exit_code}"]
         for extra in self.fatal_details[1:]:
             lines.append(f"  also: {extra}")
-        cut = self.cut
-        if cut is not None:
-            after = self.ops_total - cut.index - 1
-            where = f" (output '{cut.output}')" if cut.output else ""
-            lines.append(
-                f"Graph cut: the Edge TPU subgraph stops at operation #{cut.index} {cut.op} v{cut.version}"
-                f"{where}: {cut.status}: {cut.reason}. It and the {after} operation(s) after it run on the CPU.")
+        lines += self._cut_lines()
         if self.changes:
             lines.append("What to change:")
             lines += [f"  - {c}" for c in self.changes]
@@ -792,6 +614,24 @@ class CheckReport:
         lines += ["", *self._real_lines(), "", "What this emulation cannot promise:"]
         lines += [f"  - {x}" for x in LIMITATIONS]
         return "\n".join(lines) + "\n"
+
+    def _cut_lines(self) -> list[str]:
+        """Where the graph is cut, what depends on the cut, and what maps after it in file order."""
+        cut = self.cut
+        if cut is None:
+            return []
+        later = self.ops[cut.index + 1:]
+        dependent = sum(r.status == SUBGRAPH for r in self.ops)
+        after_mapped = sum(r.on_edgetpu for r in later)
+        where = f" (output '{cut.output}')" if cut.output else ""
+        lines = [f"Graph cut: the Edge TPU subgraph stops at operation #{cut.index} {cut.label} v{cut.version}"
+                 f"{where}: {cut.status}: {cut.reason}. The {dependent} operation(s) that depend on a CPU "
+                 f"operation run on the CPU too; {after_mapped} later operation(s) that do not still map."]
+        own = [r for r in later if not r.on_edgetpu and r.status != SUBGRAPH]
+        if own:
+            lines.append("Also on the CPU for their own reasons: " + ", ".join(
+                f"#{r.index} {r.label} ({r.status})" for r in own[:8]) + (" ..." if len(own) > 8 else ""))
+        return lines
 
     def _real_lines(self) -> list[str]:
         real = self.real_compiler
@@ -829,6 +669,9 @@ class CheckReport:
 
 # --- the rules -------------------------------------------------------------------------------------------
 
+Verdict = tuple[str, str, str]  # (status, reason, what to change)
+_OK: Verdict = (MAPPED, "", "")
+
 
 def _nbytes(t: _Tensor) -> int:
     return math.prod(t.shape) * _ITEMSIZE.get(t.type, 1) if t.shape else _ITEMSIZE.get(t.type, 1)
@@ -843,12 +686,210 @@ def _non_unit(shape: tuple[int, ...]) -> int:
     return sum(d != 1 for d in shape)
 
 
-def _axes(values: list[int], rank: int) -> set[int]:
+def _axes(values: Iterable[int], rank: int) -> set[int]:
     return {v + rank if v < 0 else v for v in values}
 
 
+@dataclass(frozen=True)
+class Rule:
+    """The documented constraint of one supported operation: ``check`` returns a refusal or None."""
+
+    op: str
+    doc: str  # the line of Coral's supported-operations table it implements (edgetpu_facts.SUPPORTED_OPS)
+    check: Callable[[_Model, _Op], Verdict | None] | None = None
+
+
+RULES: dict[str, Rule] = {}
+
+
+def _rule(*ops: str) -> Callable[[Callable[[_Model, _Op], Verdict | None]],
+                                 Callable[[_Model, _Op], Verdict | None]]:
+    """Register ``fn`` as the rule of ``ops``; its documentation line comes from ``SUPPORTED_OPS``."""
+    def register(fn: Callable[[_Model, _Op], Verdict | None]) -> Callable[[_Model, _Op], Verdict | None]:
+        for op in ops:
+            if op in RULES:
+                raise RuntimeError(f"two rules for {op}")
+            RULES[op] = Rule(op, facts.SUPPORTED_OPS[op], fn)
+        return fn
+    return register
+
+
+def _refuse(op: _Op, reason: str, hint: str, status: str = UNSPECIFIED) -> Verdict:
+    return status, reason, f"{op.name}: {hint}"
+
+
+@_rule("AVERAGE_POOL_2D", "MAX_POOL_2D")
+def _pool(m: _Model, op: _Op) -> Verdict | None:
+    act = op.opt("Pool2DOptions", "FusedActivationFunction", 0)
+    if act:
+        return _refuse(op, f"it has a fused {_ACTIVATION_NAMES.get(act, act)} activation",
+                       "apply the activation before the pooling (fused into the convolution), not after")
+    return None
+
+
+@_rule("CONCATENATION")
+def _concat(m: _Model, op: _Op) -> Verdict | None:
+    act = op.opt("ConcatenationOptions", "FusedActivationFunction", 0)
+    if act:
+        return _refuse(op, f"it has a fused {_ACTIVATION_NAMES.get(act, act)} activation",
+                       "apply the activation before the concatenation")
+    consts = [t for t in op.inputs if t >= 0 and m.const(t)]
+    if consts and (len(op.inputs) != 2 or not all(_all_zero(m, t) for t in consts)):
+        return _refuse(op, "a constant input is allowed only with exactly 2 inputs and all zeros",
+                       "concatenate activations only (or a single all-zero constant)")
+    return None
+
+
+@_rule("CONV_2D", "DEPTHWISE_CONV_2D")
+def _conv(m: _Model, op: _Op) -> Verdict | None:
+    kind = "Conv2DOptions" if op.name == "CONV_2D" else "DepthwiseConv2DOptions"
+    dw, dh = op.opt(kind, "DilationWFactor", 1), op.opt(kind, "DilationHFactor", 1)
+    if dw != dh:
+        return _refuse(op, f"dilation differs in x ({dw}) and y ({dh})", "use the same dilation in x and y")
+    return None
+
+
+@_rule("FULLY_CONNECTED")
+def _fully_connected(m: _Model, op: _Op) -> Verdict | None:
+    if op.opt("FullyConnectedOptions", "WeightsFormat", 0) != 0:
+        return _refuse(op, "its weights use a shuffled (non-default) format", "use the default weight format")
+    out = m.shape(op, outputs=True)
+    if out and math.prod(out[:-1]) > 1:
+        return _refuse(op, f"its output {list(out)} is 2-D (more than one row)",
+                       "run it with batch 1 (output [1, N]), or express it as a 1x1 CONV_2D")
+    return None
+
+
+@_rule("MEAN", "SUM", "REDUCE_MAX", "REDUCE_MIN")
+def _reduce(m: _Model, op: _Op) -> Verdict | None:
+    shape = m.shape(op)
+    axes = _axes(m.const_ints(op.inputs[1]) or [], len(shape)) if len(op.inputs) > 1 else set()
+    if len(shape) >= 2 and 0 in axes:
+        return _refuse(op, "it reduces over the batch axis", "reduce over the spatial or channel axes only")
+    if op.name == "MEAN" and shape and (len(shape) - 1) in axes and shape[-1] % facts.MEAN_Z_MULTIPLE:
+        return _refuse(op, f"MEAN over the channel axis needs a multiple of {facts.MEAN_Z_MULTIPLE} channels, "
+                       f"not {shape[-1]}", "pad the channels to a multiple of 4 or reduce over other axes")
+    return None
+
+
+@_rule("PAD")
+def _pad(m: _Model, op: _Op) -> Verdict | None:
+    pads = m.const_ints(op.inputs[1]) if len(op.inputs) > 1 else None
+    if pads and len(m.shape(op)) >= 2 and any(pads[:2]):
+        return _refuse(op, "it pads the batch axis", "pad the spatial or channel axes only")
+    return None
+
+
+@_rule("PACK")
+def _pack(m: _Model, op: _Op) -> Verdict | None:
+    out_rank = len(m.shape(op, outputs=True))
+    axis = op.opt("PackOptions", "Axis", 0)
+    if out_rank >= 2 and (axis + out_rank if axis < 0 else axis) == 0:
+        return _refuse(op, "it packs along the batch axis", "pack along a spatial or channel axis")
+    return None
+
+
+@_rule("SPLIT")
+def _split(m: _Model, op: _Op) -> Verdict | None:
+    shape = m.shape(op, 1)
+    axes = _axes(m.const_ints(op.inputs[0]) or [], len(shape)) if op.inputs else set()
+    if len(shape) >= 2 and 0 in axes:
+        return _refuse(op, "it splits the batch axis", "split along a spatial or channel axis")
+    return None
+
+
+@_rule("PRELU")
+def _prelu(m: _Model, op: _Op) -> Verdict | None:
+    alpha = m.shape(op, 1)
+    if _non_unit(alpha) > 1:
+        return _refuse(op, f"its alpha has shape {list(alpha)}, not 1-D", "use a per-channel (1-D) alpha")
+    return None
+
+
+@_rule("RESIZE_BILINEAR", "RESIZE_NEAREST_NEIGHBOR")
+def _resize(m: _Model, op: _Op) -> Verdict | None:
+    kind = "ResizeBilinearOptions" if op.name == "RESIZE_BILINEAR" else "ResizeNearestNeighborOptions"
+    if op.opt(kind, "HalfPixelCenters", False):
+        return _refuse(op, "it uses half_pixel_centers (TF 2.x resize), which the compiler does not map",
+                       "resize with half_pixel_centers=False (tf.compat.v1.image.resize_* or "
+                       "align_corners=True), or move it past the cut", status=VERSION)
+    src, dst = m.shape(op), m.shape(op, outputs=True)
+    if len(src) >= 3 and len(dst) >= 3:
+        factors = [o / i for i, o in zip(src[-3:-1], dst[-3:-1], strict=True) if i > 0]
+        if factors and max(factors) > facts.RESIZE_MAX_UPSCALE:
+            return _refuse(op, f"it upsamples {list(src[-3:-1])} -> {list(dst[-3:-1])} (x{max(factors):.3g}); "
+                           f"the emulation assumes the compiler keeps upscales above x{facts.RESIZE_MAX_UPSCALE} "
+                           "on the CPU for precision (the real compiler did so for DeepLab's x33)",
+                           "upsample in steps of x2 (or with TRANSPOSE_CONV), or past the cut")
+    out_bytes = _nbytes(m.tensors[op.outputs[0]]) if op.outputs else 0
+    if out_bytes >= facts.RESIZE_MAX_OUTPUT_BYTES:
+        return _refuse(op, f"its output is {format_size(out_bytes)}; the emulation assumes resizes to "
+                       f"{format_size(facts.RESIZE_MAX_OUTPUT_BYTES)} or more stay on the CPU (edgetpu #31)",
+                       "resize a smaller tensor (fewer channels or a lower resolution)")
+    return None
+
+
+@_rule("SOFTMAX")
+def _softmax(m: _Model, op: _Op) -> Verdict | None:
+    shape = m.shape(op)
+    if _non_unit(shape) > 1:
+        return _refuse(op, f"its input {list(shape)} is not 1-D", "apply SOFTMAX to a 1-D vector ([1, N])")
+    if shape and math.prod(shape) > facts.SOFTMAX_MAX_ELEMENTS:
+        return _refuse(op, f"its input has {math.prod(shape)} elements (at most "
+                       f"{facts.SOFTMAX_MAX_ELEMENTS:,})", "apply SOFTMAX to fewer elements, or past the cut")
+    return None
+
+
+@_rule("SQUEEZE")
+def _squeeze(m: _Model, op: _Op) -> Verdict | None:
+    shape = m.shape(op)
+    dims = _axes(m.budget.ints(op.opt("SqueezeOptions", "SqueezeDimsAsNumpy", 0), "the squeeze dims"),
+                 len(shape))
+    if not dims:
+        dims = {i for i, d in enumerate(shape) if d == 1}
+    leading = next((i for i, d in enumerate(shape) if d != 1), len(shape))  # length of the leading run of 1s
+    if dims and max(dims) >= leading:
+        return _refuse(op, f"it squeezes axes {sorted(dims)} of {list(shape)}, not only leading 1s",
+                       "squeeze only unit dimensions that precede every non-unit one (or use RESHAPE)")
+    return None
+
+
+@_rule("STRIDED_SLICE")
+def _strided_slice(m: _Model, op: _Op) -> Verdict | None:
+    strides = m.const_ints(op.inputs[3]) if len(op.inputs) > 3 else None
+    if strides and any(s != 1 for s in strides):
+        return _refuse(op, f"its strides {strides} are not all 1", "use strides of 1 (or SLICE)")
+    if op.opt("StridedSliceOptions", "EllipsisMask", 0) or op.opt("StridedSliceOptions", "NewAxisMask", 0):
+        return _refuse(op, "it uses an ellipsis or new-axis mask", "use plain begin/end/strides")
+    return None
+
+
+@_rule("TRANSPOSE")
+def _transpose(m: _Model, op: _Op) -> Verdict | None:
+    shape = m.shape(op)
+    perm = m.const_ints(op.inputs[1]) if len(op.inputs) > 1 else None
+    moved = [p for p in (perm or []) if 0 <= p < len(shape) and shape[p] != 1]
+    if perm is None or moved != sorted(moved):
+        return _refuse(op, "TRANSPOSE that moves non-unit dimensions: real compilers disagree on mapping it "
+                       "(#193, #317), so the emulation assumes it stays on the CPU",
+                       "keep one layout (NHWC) through the robot side so no transpose is needed")
+    return None
+
+
+for _name, _doc in facts.SUPPORTED_OPS.items():  # the ops whose documentation lists no constraint
+    RULES.setdefault(_name, Rule(_name, _doc))
+
+
+def _all_zero(m: _Model, t: int) -> bool:
+    tensor, raw = m.tensors[t], m.const_bytes(t)
+    if tensor.type in _EIGHT_BIT:
+        vals = raw.view(np.int8 if tensor.type == _INT8 else np.uint8)
+        return bool(np.all(vals == (tensor.zero_point or 0)))
+    return not raw.any()
+
+
 class _Judge:
-    """Applies the per-operation rules to one parsed model."""
+    """Applies the model-level requirements and the per-operation rules to one parsed model."""
 
     def __init__(self, m: _Model) -> None:
         self.m = m
@@ -865,9 +906,14 @@ class _Judge:
 
     # -- edges and activations
     def activations(self, op: _Op) -> list[int]:
-        skip = set(_SHAPE_INPUTS.get(op.name, ()))
+        skip = set(facts.SHAPE_INPUTS.get(op.name, ()))
         ins = [t for k, t in enumerate(op.inputs) if t >= 0 and k not in skip and not self.m.const(t)]
         return ins + list(op.outputs)
+
+    def data_constants(self, op: _Op) -> list[int]:
+        """Constant inputs that are parameters (weights, biases, constant operands), not shapes or axes."""
+        skip = set(facts.SHAPE_INPUTS.get(op.name, ()))
+        return [t for k, t in enumerate(op.inputs) if t >= 0 and k not in skip and self.m.const(t)]
 
     def is_input_edge(self, op: _Op) -> bool:
         """QUANTIZE of a float model input: the CPU runs it before the Edge TPU subgraph."""
@@ -881,6 +927,9 @@ class _Judge:
         if op.name != "DEQUANTIZE" or not op.inputs or op.inputs[0] < 0 or self.m.const(op.inputs[0]):
             return False
         return bool(op.outputs) and all(t in self.model_outputs and t not in self.consumers for t in op.outputs)
+
+    def is_edge(self, op: _Op) -> bool:
+        return self.is_input_edge(op) or self.is_output_edge(op)
 
     # -- model-level fatal rules
     def fatal_findings(self, name: str) -> list[tuple[str, str, list[str]]]:
@@ -898,7 +947,7 @@ class _Judge:
         for _code, op_name, version, _custom in m.opcodes:
             if op_name == "CUSTOM":
                 continue  # custom ops resolve late; they run on the CPU (judged per operation)
-            lo_hi = _TF25_OP_VERSIONS.get(op_name)
+            lo_hi = facts.OP_VERSIONS.get(op_name)
             if lo_hi is None or not lo_hi[0] <= version <= lo_hi[1]:
                 limit = ("it did not exist in TFLite 2.5" if lo_hi is None
                          else f"the compiler's TFLite 2.5 parses versions {lo_hi[0]}..{lo_hi[1]}")
@@ -927,10 +976,14 @@ class _Judge:
         return out
 
     def not_quantized(self) -> str | None:
-        """Why the compiler would say "Model not quantized" (float, dynamic-range or float16 models), or None."""
+        """Why the compiler would say "Model not quantized" (float, dynamic-range or float16 models), or None.
+
+        Custom ops are left out: they run on the CPU whatever their types, so a TFLite_Detection_PostProcess
+        with uint8 inputs, uint8 anchors and float outputs does not make a uint8 SSD a dynamic-range model.
+        """
         m, integer_ops = self.m, 0
         for op in m.ops:
-            if self.is_input_edge(op) or self.is_output_edge(op):
+            if self.is_edge(op) or op.name == "CUSTOM":
                 continue
             if op.name == "DEQUANTIZE" and op.inputs and op.inputs[0] >= 0 and m.const(op.inputs[0]):
                 return (f"operation #{op.index} DEQUANTIZE turns constant weights into float (a float16 or "
@@ -938,10 +991,7 @@ class _Judge:
                         "representative dataset")
             acts = [m.tensors[t] for t in self.activations(op)]
             if any(t.type in _FLOATS for t in acts):
-                skip = set(_SHAPE_INPUTS.get(op.name, ()))
-                weights = [m.tensors[t] for k, t in enumerate(op.inputs)
-                           if t >= 0 and k not in skip and m.const(t)]
-                if any(w.type in _EIGHT_BIT for w in weights):
+                if any(m.tensors[w].type in _EIGHT_BIT for w in self.data_constants(op)):
                     return (f"operation #{op.index} {op.name} computes in float with 8-bit weights (a "
                             "dynamic-range model); use full-integer post-training quantization with a "
                             "representative dataset")
@@ -953,184 +1003,110 @@ class _Judge:
         return None
 
     # -- per-operation rules
-    def judge(self, op: _Op) -> tuple[str, str, str]:
-        """(status, reason, what to change) for one operation as if nothing before it had cut the graph."""
+    def judge(self, op: _Op) -> tuple[str, str, str, str]:
+        """(status, reason, what to change, documentation line) for one operation on its own merits, as if
+        nothing before it ran on the CPU."""
         m, name = self.m, op.name
         if self.is_input_edge(op):
             return (UNSPECIFIED, "it quantizes the float model input, which runs on the CPU",
                     "QUANTIZE (float input): give the model int8/uint8 input (inference_input_type) to skip "
-                    "this CPU step")
+                    "this CPU step", facts.DOC_QUANTIZED)
         if self.is_output_edge(op):
             return (DATA_TYPE, "it dequantizes to the float model output, which runs on the CPU",
                     "DEQUANTIZE (float output): give the model int8/uint8 output (inference_output_type) to "
-                    "skip this CPU step")
+                    "skip this CPU step", facts.DOC_QUANTIZED)
         if name == "CUSTOM":
-            if op.custom == "edgetpu-custom-op":
+            if op.custom == EDGETPU_CUSTOM_OP:
                 return (NOT_SUPPORTED, "this model is already compiled for the Edge TPU",
-                        "check the model before compiling it, not the *_edgetpu.tflite output")
-            return NOT_SUPPORTED, f"custom operation '{op.custom}'", _HINTS["CUSTOM"]
-        if name not in _SUPPORTED:
+                        "check the model before compiling it, not the *_edgetpu.tflite output", facts.DOC_SUPPORTED)
+            return NOT_SUPPORTED, f"custom operation '{op.custom}'", facts.HINTS["CUSTOM"], facts.DOC_SUPPORTED
+        rule = RULES.get(name)
+        if rule is None:
             return (NOT_SUPPORTED, f"{name} is not among the Edge TPU's supported operations",
-                    f"{name}: {_HINTS.get(name, _GENERIC_HINT)}")
-        for k in _SHAPE_INPUTS.get(name, ()):
+                    f"{name}: {facts.HINTS.get(name, facts.GENERIC_HINT)}", facts.DOC_SUPPORTED)
+        generic = self._generic(op)
+        if generic is not None:
+            return generic
+        verdict = rule.check(m, op) if rule.check is not None else None
+        return (*verdict, rule.doc) if verdict is not None else (*_OK, rule.doc)
+
+    def _generic(self, op: _Op) -> tuple[str, str, str, str] | None:
+        """The model requirements every supported operation must meet (models-intro#model-requirements)."""
+        m, name = self.m, op.name
+        top = facts.MAPPED_OP_VERSIONS.get(name)
+        if top is not None and op.version > top:
+            return (VERSION, f"{name} version {op.version} (the Edge TPU maps versions up to {top}; v3 of a "
+                    "resize means half_pixel_centers)", f"{name}: convert so that it keeps version <= {top}",
+                    facts.SUPPORTED_OPS[name])
+        for k in facts.SHAPE_INPUTS.get(name, ()):
             if k < len(op.inputs) and op.inputs[k] >= 0 and not m.const(op.inputs[k]):
                 if name == "RESHAPE" and op.outputs and m.tensors[op.outputs[0]].shape:
                     continue  # the converter often keeps a computed shape input; the output shape is static
                 t = m.tensors[op.inputs[k]]
                 return (UNSPECIFIED, f"input '{t.name}' (a shape/axis/index operand) is not constant",
-                        f"{name}: make its shape/axis operands constants (static shapes, fixed batch size)")
-        for k in _WEIGHT_INPUTS.get(name, ()):
+                        f"{name}: make its shape/axis operands constants (static shapes, fixed batch size)",
+                        facts.DOC_STATIC)
+        for k in facts.WEIGHT_INPUTS.get(name, ()):
             if k < len(op.inputs) and op.inputs[k] >= 0 and not m.const(op.inputs[k]):
                 t = m.tensors[op.inputs[k]]
                 return (UNSPECIFIED, f"its weights/bias '{t.name}' are not constant",
-                        f"{name}: the Edge TPU needs constant parameters; multiply by constant weights")
-        lstm = name in _LSTM_OPS
+                        f"{name}: the Edge TPU needs constant parameters; multiply by constant weights",
+                        facts.DOC_CONSTANT)
+        lstm = name in facts.LSTM_OPS
         for t_idx in self.activations(op):
             t = m.tensors[t_idx]
-            if t.type in _EIGHT_BIT or (lstm and t.type == _INT16):
-                continue
-            return (DATA_TYPE, f"tensor '{t.name}' is {_type_name(t.type)}; the Edge TPU computes in int8/uint8",
-                    f"{name}: quantize it to int8 (full-integer quantization)")
+            if t.type not in _EIGHT_BIT and not (lstm and t.type == _INT16):
+                return (DATA_TYPE, f"tensor '{t.name}' is {_type_name(t.type)}; the Edge TPU computes in "
+                        "int8/uint8", f"{name}: quantize it to int8 (full-integer quantization)",
+                        facts.DOC_QUANTIZED)
         if not lstm:
-            skip = set(_SHAPE_INPUTS.get(name, ()))
-            bias = _BIAS_INPUT.get(name)
-            for k, t_idx in enumerate(op.inputs):
-                if t_idx < 0 or k in skip or not m.const(t_idx):
-                    continue
+            bias = facts.BIAS_INPUT.get(name)
+            for t_idx in self.data_constants(op):
                 t = m.tensors[t_idx]
-                ok = {_INT32} if k == bias else _EIGHT_BIT
+                ok = {_INT32} if bias is not None and bias < len(op.inputs) and op.inputs[bias] == t_idx \
+                    else _EIGHT_BIT
                 if t.type not in ok:
                     return (DATA_TYPE, f"constant '{t.name}' is {_type_name(t.type)}",
-                            f"{name}: weights must be int8/uint8 and biases int32 (full-integer quantization)")
+                            f"{name}: weights must be int8/uint8 and biases int32 (full-integer quantization)",
+                            facts.DOC_QUANTIZED)
         for t_idx in self.activations(op):
             t = m.tensors[t_idx]
             if _bad_rank(t.shape):
                 return (RANK, f"tensor '{t.name}' has shape {list(t.shape)}",
-                        f"{name}: keep tensors at most 3-D, or 4-D with a leading 1 (batch 1)")
-        return self.constraints(op)
+                        f"{name}: keep tensors at most 3-D, or 4-D with a leading 1 (batch 1)", facts.DOC_RANK)
+        return None
 
-    def _opts(self, op: _Op, kind: int) -> _Table | None:
-        return op.options if op.options_type == kind else None
 
-    def _shape(self, op: _Op, k: int = 0) -> tuple[int, ...]:
-        return self.m.tensors[op.inputs[k]].shape if k < len(op.inputs) and op.inputs[k] >= 0 else ()
-
-    def constraints(self, op: _Op) -> tuple[str, str, str]:
-        """The documented per-operation limits of Coral's supported-operations table."""
-        m, name = self.m, op.name
-        ok = (MAPPED, "", "")
-
-        def refuse(reason: str, hint: str) -> tuple[str, str, str]:
-            return UNSPECIFIED, reason, f"{name}: {hint}"
-
-        if name in ("AVERAGE_POOL_2D", "MAX_POOL_2D"):
-            o = self._opts(op, _OPT_POOL2D)
-            act = o.scalar(5, _I8, 0) if o else 0
-            if act:
-                return refuse(f"it has a fused {_ACTIVATION_NAMES.get(act, act)} activation",
-                              "apply the activation before the pooling (fused into the convolution), not after")
-        elif name == "CONCATENATION":
-            o = self._opts(op, _OPT_CONCAT)
-            act = o.scalar(1, _I8, 0) if o else 0
-            if act:
-                return refuse(f"it has a fused {_ACTIVATION_NAMES.get(act, act)} activation",
-                              "apply the activation before the concatenation")
-            consts = [t for t in op.inputs if t >= 0 and m.const(t)]
-            if consts and (len(op.inputs) != 2 or not all(self._all_zero(t) for t in consts)):
-                return refuse("a constant input is allowed only with exactly 2 inputs and all zeros",
-                              "concatenate activations only (or a single all-zero constant)")
-        elif name in ("CONV_2D", "DEPTHWISE_CONV_2D"):
-            o = self._opts(op, _OPT_CONV2D if name == "CONV_2D" else _OPT_DEPTHWISE)
-            w_slot = 4 if name == "CONV_2D" else 5
-            dw, dh = (o.scalar(w_slot, _I32, 1), o.scalar(w_slot + 1, _I32, 1)) if o else (1, 1)
-            if dw != dh:
-                return refuse(f"dilation differs in x ({dw}) and y ({dh})", "use the same dilation in x and y")
-        elif name == "FULLY_CONNECTED":
-            o = self._opts(op, _OPT_FC)
-            if o and o.scalar(1, _I8, 0) != 0:
-                return refuse("its weights use a shuffled (non-default) format", "use the default weight format")
-            out = m.tensors[op.outputs[0]].shape if op.outputs else ()
-            if out and math.prod(out[:-1]) > 1:
-                return refuse(f"its output {list(out)} is 2-D (more than one row)",
-                              "run it with batch 1 (output [1, N]), or express it as a 1x1 CONV_2D")
-        elif name in ("MEAN", "SUM", "REDUCE_MAX", "REDUCE_MIN"):
-            shape = self._shape(op)
-            axes = _axes(m.const_ints(op.inputs[1]) or [], len(shape)) if len(op.inputs) > 1 else set()
-            if len(shape) >= 2 and 0 in axes:
-                return refuse("it reduces over the batch axis", "reduce over the spatial or channel axes only")
-            if name == "MEAN" and shape and (len(shape) - 1) in axes and shape[-1] % 4:
-                return refuse(f"MEAN over the channel axis needs a multiple of 4 channels, not {shape[-1]}",
-                              "pad the channels to a multiple of 4 or reduce over other axes")
-        elif name == "PAD":
-            pads = m.const_ints(op.inputs[1]) if len(op.inputs) > 1 else None
-            if pads and len(self._shape(op)) >= 2 and any(pads[:2]):
-                return refuse("it pads the batch axis", "pad the spatial or channel axes only")
-        elif name == "PACK":
-            o = self._opts(op, _OPT_PACK)
-            out_rank = len(m.tensors[op.outputs[0]].shape) if op.outputs else 0
-            axis = o.scalar(1, _I32, 0) if o else 0
-            if out_rank >= 2 and (axis + out_rank if axis < 0 else axis) == 0:
-                return refuse("it packs along the batch axis", "pack along a spatial or channel axis")
-        elif name == "SPLIT":
-            shape = self._shape(op, 1)
-            axes = _axes(m.const_ints(op.inputs[0]) or [], len(shape)) if op.inputs else set()
-            if len(shape) >= 2 and 0 in axes:
-                return refuse("it splits the batch axis", "split along a spatial or channel axis")
-        elif name == "PRELU":
-            alpha = self._shape(op, 1)
-            if _non_unit(alpha) > 1:
-                return refuse(f"its alpha has shape {list(alpha)}, not 1-D", "use a per-channel (1-D) alpha")
-        elif name == "SOFTMAX":
-            shape = self._shape(op)
-            if _non_unit(shape) > 1:
-                return refuse(f"its input {list(shape)} is not 1-D", "apply SOFTMAX to a 1-D vector ([1, N])")
-            if shape and math.prod(shape) > 16000:
-                return refuse(f"its input has {math.prod(shape)} elements (at most 16,000)",
-                              "apply SOFTMAX to at most 16,000 elements, or past the cut")
-        elif name == "SQUEEZE":
-            shape = self._shape(op)
-            o = self._opts(op, _OPT_SQUEEZE)
-            dims = _axes(list(o.ints(0) or ()), len(shape)) if o else set()
-            if not dims:
-                dims = {i for i, d in enumerate(shape) if d == 1}
-            if sorted(dims) != list(range(len(dims))):
-                return refuse(f"it squeezes axes {sorted(dims)} of {list(shape)}, not only leading 1s",
-                              "squeeze only leading unit dimensions (or use RESHAPE)")
-        elif name == "STRIDED_SLICE":
-            strides = m.const_ints(op.inputs[3]) if len(op.inputs) > 3 else None
-            if strides and any(s != 1 for s in strides):
-                return refuse(f"its strides {strides} are not all 1", "use strides of 1 (or SLICE)")
-            o = self._opts(op, _OPT_STRIDED_SLICE)
-            if o and (o.scalar(2, _I32, 0) or o.scalar(3, _I32, 0)):
-                return refuse("it uses an ellipsis or new-axis mask", "use plain begin/end/strides")
-        elif name == "TRANSPOSE":
-            shape = self._shape(op)
-            perm = m.const_ints(op.inputs[1]) if len(op.inputs) > 1 else None
-            moved = [p for p in (perm or []) if 0 <= p < len(shape) and shape[p] != 1]
-            if perm is None or moved != sorted(moved):
-                return refuse("TRANSPOSE that moves non-unit dimensions: real compilers disagree on mapping "
-                              "it (#193, #317), so the emulation assumes it stays on the CPU",
-                              "keep one layout (NHWC) through the robot side so no transpose is needed")
-        return ok
-
-    def _all_zero(self, t: int) -> bool:
-        tensor, raw = self.m.tensors[t], self.m.const_bytes(t)
-        if tensor.type in _EIGHT_BIT:
-            vals = np.frombuffer(raw, dtype=np.int8 if tensor.type == _INT8 else np.uint8)
-            return bool(np.all(vals == (tensor.zero_point or 0)))
-        return not any(raw)
-
-    def data_constants(self, op: _Op) -> list[int]:
-        """Constant inputs that are parameters (weights, biases, constant operands), not shapes or axes."""
-        skip = set(_SHAPE_INPUTS.get(op.name, ()))
-        return [t for k, t in enumerate(op.inputs) if t >= 0 and k not in skip and self.m.const(t)]
+def _partition(m: _Model, judge: _Judge) -> tuple[list[OpResult], int | None]:
+    """One verdict per op in execution order, partitioned by data dependency (``facts.DOC_PARTITION``): an op
+    runs on the CPU when it cannot be mapped or reads a tensor a CPU op wrote; the float-input QUANTIZE and
+    float-output DEQUANTIZE edges run on the CPU without pulling their neighbours along."""
+    results: list[OpResult] = []
+    on_cpu: dict[int, int] = {}  # tensor -> the CPU op that wrote it
+    cut: int | None = None
+    for op in m.ops:
+        status, reason, hint, doc = judge.judge(op)
+        output = m.tensors[op.outputs[0]].name if op.outputs else ""
+        edge = judge.is_edge(op)
+        if not edge:
+            dep = next((t for t in op.inputs if t in on_cpu), None)
+            if status == MAPPED and dep is not None:
+                status, hint, doc = SUBGRAPH, "", facts.DOC_PARTITION
+                reason = (f"it reads '{m.tensors[dep].name}', written by operation #{on_cpu[dep]} on the CPU, "
+                          "and the compiler makes a single Edge TPU subgraph")
+            elif status != MAPPED and cut is None:
+                cut = op.index
+            if status != MAPPED:
+                on_cpu.update(dict.fromkeys(op.outputs, op.index))
+        results.append(OpResult(op.index, op.name, op.version, status, reason, hint, output, doc, op.custom))
+    return results, cut
 
 
 def _analyse(m: _Model, report: CheckReport) -> None:
-    """Fill ``report``: model-level rejections first (as the compiler meets them), else one verdict per op
-    in execution order with a single cut, then the parameter split and the warnings."""
+    """Fill ``report``: model-level rejections first (as the compiler meets them), else the partition, the
+    parameter split and the warnings."""
     judge = _Judge(m)
-    report.model_param_bytes = sum(b.size for i, b in enumerate(m.buffers) if i > 0)
+    report.model_param_bytes = sum(len(b) for b in m.buffers[1:])
     findings = judge.fatal_findings(report.model_name)
     if findings:
         report.fatal = findings[0][0]
@@ -1138,60 +1114,57 @@ def _analyse(m: _Model, report: CheckReport) -> None:
         report.fatal_log = findings[0][2]
         report.changes = list(dict.fromkeys(detail for _, detail, _ in findings))
         return
-    results: list[OpResult] = []
-    changes: dict[str, None] = {}
-    cut: int | None = None
-    for op in m.ops:
-        status, reason, hint = judge.judge(op)
-        output = m.tensors[op.outputs[0]].name if op.outputs else ""
-        edge = judge.is_input_edge(op) or judge.is_output_edge(op)
-        if cut is not None and not edge:
-            if status == MAPPED:
-                status, reason, hint = SUBGRAPH, f"it comes after the cut at operation #{cut}", ""
-        elif status != MAPPED and not edge:
-            cut = op.index
-        if hint:
-            changes.setdefault(hint, None)
-        results.append(OpResult(op.index, op.name, op.version, status, reason, hint, output))
-    report.ops, report.cut_index, report.changes = results, cut, list(changes)
+    report.ops, report.cut_index = _partition(m, judge)
+    report.changes = list(dict.fromkeys(r.hint for r in report.ops if r.hint))
+    _cache(m, judge, report)
+    _warn(m, report)
 
-    # Parameters of the Edge TPU subgraph, cached first-fit in execution order; the rest streams.
+
+def _cache(m: _Model, judge: _Judge, report: CheckReport) -> None:
+    """Parameters of the Edge TPU subgraph, cached per layer, all or nothing (``facts.CACHING_MODEL``)."""
     seen: set[int] = set()
-    on_chip = off_chip = 0
-    largest = 0
-    for op, res in zip(m.ops, results, strict=True):
+    on_chip = off_chip = largest = 0
+    for op, res in zip(m.ops, report.ops, strict=True):
         if not res.on_edgetpu:
             continue
+        layer = 0
         for t in judge.data_constants(op):
             b = m.tensors[t].buffer
-            if b in seen:
-                continue
-            seen.add(b)
-            size = m.buffers[b].size
-            if on_chip + size <= report.on_chip_budget_bytes:
-                on_chip += size
-            else:
-                off_chip += size
+            if b not in seen:
+                seen.add(b)
+                layer += len(m.buffers[b])
+        if on_chip + layer <= report.on_chip_budget_bytes:
+            on_chip += layer
+        else:
+            off_chip += layer
         for t in judge.activations(op):
             largest = max(largest, _nbytes(m.tensors[t]))
     report.on_chip_param_bytes, report.off_chip_param_bytes = on_chip, off_chip
     report.param_bytes = on_chip + off_chip
+    report.off_chip_min_param_bytes = max(0, report.param_bytes - report.on_chip_budget_bytes)
     report.largest_activation_bytes = largest
-    room = ON_CHIP_SRAM_BYTES - on_chip
-    if largest > room:
+
+
+def _warn(m: _Model, report: CheckReport) -> None:
+    room = ON_CHIP_SRAM_BYTES - report.on_chip_param_bytes
+    if report.largest_activation_bytes > room:
         report.warnings.append(
-            f"the largest activation on the Edge TPU is {format_size(largest)}, more than the "
-            f"{format_size(room)} of on-chip memory left after cached parameters; the real compiler may fail "
-            "with 'Compilation failed due to large activation tensors in model.' or an internal error; reduce "
-            "the input resolution or the channels before the cut")
-    if off_chip:
+            f"the largest activation on the Edge TPU is {format_size(report.largest_activation_bytes)}, more "
+            f"than the {format_size(room)} of on-chip memory left after cached parameters; the real compiler "
+            "may fail with 'Compilation failed due to large activation tensors in model.' or an internal error; "
+            "reduce the input resolution or the channels before the cut")
+    if report.off_chip_param_bytes:
         report.warnings.append(
-            f"{format_size(off_chip)} of parameters do not fit the {format_size(report.on_chip_budget_bytes)} "
-            "on-chip budget and would stream from host memory on every inference (slower); shrink the robot "
-            "side or raise --budget-mib if the real compiler offers more room")
-    if any(r.on_edgetpu and r.op.startswith("RESIZE_") for r in results):
-        report.warnings.append("RESIZE_BILINEAR/RESIZE_NEAREST_NEIGHBOR map only if the compiler accepts their "
-                               "precision; the emulation cannot check that")
+            f"{format_size(report.off_chip_param_bytes)} of parameters do not fit the "
+            f"{format_size(report.on_chip_budget_bytes)} on-chip budget and would stream from host memory on "
+            f"every inference (slower); with whole layers cached first-fit in execution order (an assumed "
+            f"order), any packing streams at least {format_size(report.off_chip_min_param_bytes)}; shrink the "
+            "robot side or raise --budget-mib if the real compiler offers more room")
+    if any(r.on_edgetpu and r.op.startswith("RESIZE_") for r in report.ops):
+        report.warnings.append(
+            f"RESIZE_BILINEAR/RESIZE_NEAREST_NEIGHBOR map here up to x{facts.RESIZE_MAX_UPSCALE} upsampling and "
+            f"{format_size(facts.RESIZE_MAX_OUTPUT_BYTES)} outputs; the real compiler's size/precision limit is "
+            "not public, so it may keep them on the CPU")
     batch_dynamic = [t.name for t in m.tensors if t.signature and t.signature[:1] == (-1,)]
     if batch_dynamic:
         report.warnings.append(f"{len(batch_dynamic)} tensor(s) have a dynamic batch dimension (e.g. "
@@ -1286,7 +1259,7 @@ def run_real_compiler(model_path: str | os.PathLike[str], exe: str | None = None
 # --- entry points ----------------------------------------------------------------------------------------
 
 
-def _read(path: Path) -> bytes:
+def _read_file(path: Path) -> bytes:
     """The file's bytes; refuses directories, devices and FIFOs (which could block or never end) and files
     larger than a FlatBuffer can address, and never reads more than that limit."""
     try:
@@ -1335,7 +1308,7 @@ def check_model(model: str | os.PathLike[str] | bytes | bytearray | memoryview, 
     else:
         path = Path(model)
         name = model_name or path.name
-        data = _read(path)
+        data = _read_file(path)
     t0 = time.perf_counter()
     parsed = _parse(data, name)
     report = CheckReport(model_name=name, model_path=str(path) if path else None, input_size_bytes=len(data),
