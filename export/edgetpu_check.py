@@ -62,7 +62,8 @@ from tasknet_edge.artifacts import write_json, write_text
 from tasknet_edge.errors import UserError
 
 __all__ = ["DATA_TYPE", "MAPPED", "NOT_SUPPORTED", "RANK", "SUBGRAPH", "UNSPECIFIED", "VERSION", "RULES",
-           "CheckReport", "InvalidModelError", "OpResult", "check_model", "compiled_cpu_ops", "format_size",
+           "CheckReport", "InvalidModelError", "OpResult", "check_model", "compiled_cpu_ops",
+           "compiled_placement", "format_size",
            "parse_compiler_output", "run_real_compiler", "write_report"]
 
 RULE_SET = (f"tasknet-edgetpu-emu 2.0 (Edge TPU Compiler {EMULATED_COMPILER_VERSION}, TFLite 2.5.0 op versions, "
@@ -132,7 +133,7 @@ class _Budget:
     def charge(self, count: int, elem_size: int = 1, what: str = "a vector") -> int:
         """Account for ``count`` elements about to be read; refuse lengths the file cannot hold."""
         if count < 0 or count * elem_size > self.n:
-            raise _Malformed(f"{what} claims {count} entries, more than the {self.n}-byte file holds")
+            raise _Malformed(f"{what}: {count} entries claimed, more than the {self.n}-byte file holds")
         self.elements -= count
         if self.elements < 0:
             raise _Malformed("its vectors reference far more data than the file holds (overlapping offsets)")
@@ -349,14 +350,24 @@ def _read(data: bytes) -> _Model:
                   indices("the subgraph outputs", outs, False), n_subgraphs)
 
 
+def _compiled(model: str | os.PathLike[str] | bytes) -> _Model:
+    data = model if isinstance(model, bytes) else _read_file(Path(model))
+    return _parse(data, "compiled model" if isinstance(model, bytes) else Path(model).name)
+
+
 def compiled_cpu_ops(model: str | os.PathLike[str] | bytes) -> Counter[str]:
     """The operations a compiled ``*_edgetpu.tflite`` left on the CPU: every op but ``edgetpu-custom-op``.
 
     This is how the golden tests read the real compiler's placement (shared/coral-golden/README.md).
     """
-    data = _read_file(Path(model)) if not isinstance(model, bytes) else model
-    parsed = _parse(data, "compiled model")
-    return Counter(op.label for op in parsed.ops if op.custom != EDGETPU_CUSTOM_OP)
+    return Counter(op.label for op in _compiled(model).ops if op.custom != EDGETPU_CUSTOM_OP)
+
+
+def compiled_placement(model: str | os.PathLike[str] | bytes) -> dict[str, bool]:
+    """Tensor name -> True when the real compiler computes it on the Edge TPU (an ``edgetpu-custom-op``
+    output), False when a CPU op writes it; tensors inside the Edge TPU subgraph are gone from the file."""
+    m = _compiled(model)
+    return {m.tensors[t].name: op.custom == EDGETPU_CUSTOM_OP for op in m.ops for t in op.outputs}
 
 
 # --- report ----------------------------------------------------------------------------------------------
@@ -384,6 +395,7 @@ class OpResult:
     output: str = ""
     rule: str = ""  # the documentation line behind the status (see RULES and edgetpu_facts)
     custom: str | None = None
+    outputs: tuple[str, ...] = ()  # names of all output tensors (``output`` is the first)
 
     @property
     def on_edgetpu(self) -> bool:
@@ -470,6 +482,11 @@ class CheckReport:
     def cut(self) -> OpResult | None:
         """The first operation that cannot be mapped for its own reasons (not for depending on the CPU)."""
         return None if self.cut_index is None else self.ops[self.cut_index]
+
+    def placement(self) -> dict[str, bool]:
+        """Output tensor name -> whether the emulation computes it on the Edge TPU (compare with
+        :func:`compiled_placement`)."""
+        return {name: r.on_edgetpu for r in self.ops for name in r.outputs}
 
     def cpu_ops(self) -> Counter[str]:
         """The multiset of operations left on the CPU, labelled as in a compiled model (golden tests)."""
@@ -1098,7 +1115,8 @@ def _partition(m: _Model, judge: _Judge) -> tuple[list[OpResult], int | None]:
                 cut = op.index
             if status != MAPPED:
                 on_cpu.update(dict.fromkeys(op.outputs, op.index))
-        results.append(OpResult(op.index, op.name, op.version, status, reason, hint, output, doc, op.custom))
+        results.append(OpResult(op.index, op.name, op.version, status, reason, hint, output, doc, op.custom,
+                                tuple(m.tensors[t].name for t in op.outputs)))
     return results, cut
 
 

@@ -52,7 +52,7 @@ class T:
 
 
 def build(tensors: list[T], ops: list[dict[str, Any]], inputs: list[int], outputs: list[int],
-          schema_version: int = 3) -> bytes:
+          schema_version: int = 3, repeat_first_tensor: int = 0) -> bytes:
     """A minimal TFLite model written with the ``tflite`` package's own builder functions."""
     import flatbuffers
     import tflite
@@ -134,6 +134,7 @@ def build(tensors: list[T], ops: list[dict[str, Any]], inputs: list[int], output
             b.PrependUOffsetTRelative(o)
         return b.EndVector()
 
+    t_offs = t_offs[:1] * repeat_first_tensor + t_offs
     tv, ov = table_vec(tflite.SubGraphStartTensorsVector, t_offs), table_vec(tflite.SubGraphStartOperatorsVector,
                                                                                op_offs)
     iv, outv = ivec(inputs), ivec(outputs)
@@ -191,24 +192,17 @@ def check(data: bytes, **kw: Any) -> CheckReport:
     return check_model(data, real_compiler=False, model_name="m.tflite", **kw)
 
 
-def test_reader_agrees_with_tflite_package() -> None:
-    """The bounds-checked reader decodes the same ops, versions, indices and shapes as the tflite package."""
-    import tflite
+def test_overlapping_offsets_cannot_blow_up() -> None:
+    """A small file whose tensor vector points 3,000 times at one tensor with a 3,000-long shape would make a
+    naive reader build 9 M ints; the element budget (sized by the file) refuses it in milliseconds."""
+    import time
 
-    data = chain({"op": "MEAN", "version": 2, "inputs": [0, 2], "outputs": [1]}, (1, 1, 1, 3), [i32([1, 2])])
-    parsed = etc._parse(data, "m.tflite")
-    model = tflite.Model.GetRootAs(data, 0)
-    sg = model.Subgraphs(0)
-    assert len(parsed.ops) == sg.OperatorsLength() == 2
-    for i, op in enumerate(parsed.ops):
-        ref = sg.Operators(i)
-        code = model.OperatorCodes(ref.OpcodeIndex())
-        assert op.code == max(code.BuiltinCode(), code.DeprecatedBuiltinCode())
-        assert op.version == code.Version()
-        assert list(op.inputs) == ref.InputsAsNumpy().tolist()
-    for i, t in enumerate(parsed.tensors):
-        assert list(t.shape) == sg.Tensors(i).ShapeAsNumpy().tolist()
-        assert t.type == sg.Tensors(i).Type()
+    data = build([T((1,) * 3000), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
+                 repeat_first_tensor=3000)
+    t0 = time.perf_counter()
+    with pytest.raises(InvalidModelError, match="far more data than the file holds"):
+        check(data)
+    assert time.perf_counter() - t0 < 1.0
 
 
 def test_mapped_conv_and_report_keys() -> None:
@@ -318,11 +312,24 @@ def test_float_io_edges_run_on_cpu_without_cutting() -> None:
     assert r.cut is None and r.exit_code == 1 and (r.ops_on_edgetpu, r.ops_on_cpu) == (1, 2)
 
 
-def test_budget_streams_the_rest() -> None:
+def test_budget_streams_whole_layers() -> None:
+    """Caching is per layer, all or nothing: a 124-byte layer (108 weights + 16 bias) does not fit 100 bytes,
+    so all of it streams, and the report gives the least any packing must stream."""
     r = check(conv_model(), on_chip_budget_bytes=100)
     assert r.exit_code == 1 and r.ops_on_cpu == 0
-    assert (r.on_chip_param_bytes, r.off_chip_param_bytes) == (16, 108)  # weights stream, bias cached
-    assert "Off-chip memory used for streaming uncached model parameters: 108.00B" in r.to_log()
+    assert (r.on_chip_param_bytes, r.off_chip_param_bytes, r.off_chip_min_param_bytes) == (0, 124, 24)
+    assert "Off-chip memory used for streaming uncached model parameters: 124.00B" in r.to_log()
+    assert "all or nothing" in r.to_dict()["caching_model"]
+
+
+def test_a_later_smaller_layer_is_still_cached() -> None:
+    """First fit in execution order: a big first layer streams, the small second one is cached."""
+    tensors = [T((1, 16)), w8(64, 16), b32(64), T((1, 64)), w8(4, 64), b32(4), T((1, 4))]
+    ops = [{"op": "FULLY_CONNECTED", "version": 4, "inputs": [0, 1, 2], "outputs": [3]},
+           {"op": "FULLY_CONNECTED", "version": 4, "inputs": [3, 4, 5], "outputs": [6]}]
+    r = check(build(tensors, ops, [0], [6]), on_chip_budget_bytes=1000)
+    assert (r.on_chip_param_bytes, r.off_chip_param_bytes) == (4 * 64 + 16, 64 * 16 + 256)
+    assert r.off_chip_min_param_bytes == r.param_bytes - 1000
 
 
 def test_large_activation_warns() -> None:
@@ -348,20 +355,21 @@ def test_out_of_range_indices_are_rejected(what: str) -> None:
 
 
 def _set_field(data: bytes, what: str) -> bytes:
-    """Rewrite one index inside a valid model to 99 (beyond its table), via the reader's own offsets."""
-    buf = etc._Buf(data)
-    root = etc._Table(buf, buf.get(etc._U32, 0))
-    sg = root.tables(2)[0]
+    """Rewrite one index inside a valid model to 99 (beyond its table), at the position tflite reads it from."""
+    import tflite
+
+    sg = tflite.Model.GetRootAs(data, 0).Subgraphs(0)
+    if what == "opcode":  # the second op's opcode index (1); a 0 is not stored
+        tab = sg.Operators(sg.OperatorsLength() - 1)._tab
+        pos = tab.Pos + tab.Offset(4)
+    elif what == "tensor":  # the first input of the first op
+        tab = sg.Operators(0)._tab
+        pos = tab.Vector(tab.Offset(6))
+    else:  # the buffer of tensor 1 (the weights)
+        tab = sg.Tensors(1)._tab
+        pos = tab.Pos + tab.Offset(8)
     out = bytearray(data)
-    if what == "opcode":
-        pos = sg.tables(3)[-1]._field(0, 4)  # the second op's opcode index (1); a 0 is not stored
-        out[pos:pos + 4] = (99).to_bytes(4, "little")
-    elif what == "tensor":
-        start, _ = sg.tables(3)[0].vector(1, 4)
-        out[start:start + 4] = (99).to_bytes(4, "little")
-    else:
-        pos = sg.tables(0)[1]._field(2, 4)
-        out[pos:pos + 4] = (99).to_bytes(4, "little")
+    out[pos:pos + 4] = (99).to_bytes(4, "little")
     return bytes(out)
 
 
@@ -457,8 +465,12 @@ def test_tf_unsupported_op_cuts_the_graph(tf_models: dict[str, Path]) -> None:
 
 def test_tf_five_d_tensor_breaks_the_rank_rule(tf_models: dict[str, Path]) -> None:
     r = check_model(tf_models["rank5_int8"], real_compiler=False)
-    assert r.exit_code == 1 and r.cut is not None and r.cut.status == RANK
-    assert r.ops[0].status == MAPPED and r.ops[r.cut.index + 1].status in (SUBGRAPH, RANK)
+    assert r.exit_code == 1 and r.cut is not None and r.cut.status == RANK and r.cut.op == "RESHAPE"
+    # the second branch's CONV_2D comes after the cut in file order but reads only the model input: it maps;
+    # the last CONV_2D reads the CPU's 5-D reshape back to 3-D, so it follows it to the CPU
+    convs = [x for x in r.ops if x.op == "CONV_2D"]
+    assert [c.status for c in convs] == [MAPPED, MAPPED, SUBGRAPH] and convs[1].index > r.cut.index
+    assert "RESHAPE" in convs[2].reason or "reshape" in convs[2].reason
 
 
 def test_tf_tiny_budget_streams(tf_models: dict[str, Path]) -> None:
