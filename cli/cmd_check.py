@@ -24,9 +24,15 @@ from tasknet_edge.errors import UserError
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON report instead of the log.")
 @click.pass_context
 def check_cmd(ctx: click.Context, model: Path, budget_mib: float, out_dir: Path | None, as_json: bool) -> None:
-    """Judge MODEL.tflite the way edgetpu_compiler 16.0 would (an emulation; a real edgetpu_compiler on
-    PATH runs too). Exit code 0: every operation maps and the parameters fit; 1: some operations run on the
-    CPU or parameters stream; 2: the compiler would reject the model, or it is not a valid TFLite file."""
+    """Judge MODEL.tflite the way edgetpu_compiler 16.0 would. This is an EMULATION (nothing is compiled; the
+    log says so on its "compiled" lines); a real edgetpu_compiler on PATH runs too, and its verdict wins.
+
+    \b
+    Exit codes (this tool's own convention; the real compiler exits 0 even for a partial mapping):
+      0: every operation maps to the Edge TPU and the parameters fit on-chip
+      1: some operations run on the CPU, or parameters stream from host memory
+      2: the compiler would reject the model, or it is not a valid TFLite file (one line on stderr)
+    """
     from tasknet_edge.export.edgetpu_check import MIB, ON_CHIP_SRAM_BYTES, check_model, write_report
 
     if not math.isfinite(budget_mib) or not 0 <= budget_mib * MIB <= ON_CHIP_SRAM_BYTES:

@@ -643,7 +643,8 @@ class CheckReport:
         where = f" (output '{cut.output}')" if cut.output else ""
         lines = [f"Graph cut: the Edge TPU subgraph stops at operation #{cut.index} {cut.label} v{cut.version}"
                  f"{where}: {cut.status}: {cut.reason}. The {dependent} operation(s) that depend on a CPU "
-                 f"operation run on the CPU too; {after_mapped} later operation(s) that do not still map."]
+                 f"operation run on the CPU too; {after_mapped} later operation(s) that do not depend on one "
+                 "still map."]
         own = [r for r in later if not r.on_edgetpu and r.status != SUBGRAPH]
         if own:
             lines.append("Also on the CPU for their own reasons: " + ", ".join(

@@ -1,5 +1,6 @@
-"""The emulated Edge TPU compiler check: known verdicts on real converter output, each rule on hand-built
-FlatBuffers, the log layout, the real-compiler path (with a fake compiler), and fuzzing for robustness."""
+"""The emulated Edge TPU compiler check: placement against the real compiler's own output on Coral's models
+(tests/data/coral), known verdicts on real converter output, each rule on hand-built FlatBuffers, the log
+layout, the real-compiler path (with a fake compiler), and fuzzing for robustness."""
 
 from __future__ import annotations
 
@@ -7,6 +8,9 @@ import json
 import os
 import re
 import stat
+import subprocess
+import sys
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,15 +28,24 @@ from tasknet_edge.export.edgetpu_check import (
     RANK,
     SUBGRAPH,
     UNSPECIFIED,
+    VERSION,
     CheckReport,
     InvalidModelError,
     check_model,
+    compiled_cpu_ops,
+    compiled_placement,
     format_size,
     parse_compiler_output,
     write_report,
 )
 
 from tasknet_edge.errors import UserError
+
+CORAL = Path(__file__).parent / "data" / "coral"
+GOLDEN_PAIRS = sorted(p for p in CORAL.glob("*.tflite")
+                      if not p.stem.endswith("_edgetpu") and p.with_name(f"{p.stem}_edgetpu.tflite").is_file())
+DEEPLAB = CORAL / "deeplabv3_mnv2_pascal_quant.tflite"
+SSD_HEAD = CORAL / "tools__ssd_mobilenet_v1_coco_quant_postprocess_head_layers.tflite"
 
 FLOAT32, FLOAT16, INT32, UINT8, INT8 = 0, 1, 2, 3, 9
 
@@ -378,6 +391,158 @@ def test_format_size_matches_the_compiler() -> None:
         ["0.00B", "512.00B", "1.00KiB", "7.75KiB", "6.86MiB"]
 
 
+# --- golden: the real compiler's own placement on Coral's models -----------------------------------------
+
+
+def _twin(model: Path) -> Path:
+    return model.with_name(f"{model.stem}_edgetpu.tflite")
+
+
+def test_golden_pairs_are_shipped() -> None:
+    assert {p.name for p in GOLDEN_PAIRS} >= {DEEPLAB.name,
+                                              "posenet__posenet_mobilenet_v1_075_481_641_quant_decoder.tflite"}
+
+
+@pytest.mark.parametrize("model", GOLDEN_PAIRS, ids=lambda p: p.stem[:24])
+def test_golden_cpu_placement_matches_the_real_compiler(model: Path) -> None:
+    """The multiset of CPU ops, and where each tensor the compiled file still shows is computed, agree with
+    what the real edgetpu_compiler produced (every op of X_edgetpu.tflite but edgetpu-custom-op)."""
+    r = check_model(model, real_compiler=False)
+    assert r.fatal is None
+    assert r.cpu_ops() == compiled_cpu_ops(_twin(model))
+    real_at, ours = compiled_placement(_twin(model)), r.placement()
+    shared = [name for name in real_at if name in ours]
+    assert shared and {n: ours[n] for n in shared} == {n: real_at[n] for n in shared}
+
+
+def test_deeplab_keeps_an_independent_op_after_the_cut_on_the_edgetpu() -> None:
+    """The real compiler mapped ops that come after its first unmapped op in file order but do not read its
+    output (DeepLab's 'aspp0' CONV_2D after the 1x1 -> 33x33 RESIZE_BILINEAR); the emulation does too."""
+    real_at = compiled_placement(_twin(DEEPLAB))
+    r = check_model(DEEPLAB, real_compiler=False)
+    assert r.cut is not None and r.cut.op == "RESIZE_BILINEAR" and r.cut.status == UNSPECIFIED
+    assert real_at[r.cut.output] is False  # the real compiler left the cut on the CPU too
+    later_on_tpu = [x for x in r.ops[r.cut.index + 1:] if x.on_edgetpu]
+    assert later_on_tpu and all(real_at.get(x.output, True) for x in later_on_tpu)
+    assert any(real_at.get(x.output) is True for x in later_on_tpu)  # visible as an edgetpu-custom-op output
+    dependent = [x for x in r.ops if x.status == SUBGRAPH]
+    assert dependent and all(real_at.get(x.output, False) is False for x in dependent)
+    log = r.to_log()
+    assert f"stops at operation #{r.cut.index} RESIZE_BILINEAR" in log
+    assert f"{len(later_on_tpu)} later operation(s) that do not depend on one still map" in log
+
+
+def test_uint8_ssd_head_compiles_with_the_postprocess_on_the_cpu() -> None:
+    """A custom op with uint8 inputs (and uint8 anchors) and float outputs does not make the model
+    'dynamic range': the real compiler compiles the SSD head and leaves the custom op on the CPU."""
+    r = check_model(SSD_HEAD, real_compiler=False)
+    assert r.fatal is None and r.exit_code == 1
+    assert r.cpu_ops() == Counter({"CUSTOM:TFLite_Detection_PostProcess": 1})
+    assert r.ops[-1].status == NOT_SUPPORTED and r.ops_on_edgetpu == r.ops_total - 1
+
+
+def test_golden_agreement_benchmark_counts_every_pair(tmp_path: Path) -> None:
+    from tasknet_edge.benchmarks import golden_agreement as ga
+
+    rows = [ga.compare(m, t) for m, t in ga.golden_models([CORAL])]
+    pairs = [r for r in rows if r["real_cpu_ops"] is not None]
+    assert len(pairs) == len(GOLDEN_PAIRS) and all(r["agrees"] for r in rows), rows
+
+
+def test_a_compiled_model_is_not_checked_as_a_model() -> None:
+    r = check_model(_twin(DEEPLAB), real_compiler=False)
+    assert r.ops[0].status == NOT_SUPPORTED and "already compiled" in r.ops[0].reason
+
+
+# --- partition, resize, squeeze, custom ops: hand-built ------------------------------------------------
+
+
+def test_an_op_that_does_not_read_a_cpu_output_still_maps() -> None:
+    """input -> HARD_SWISH (CPU); input -> CONV_2D (after it in the file, independent) maps; CONCATENATION of
+    both reads a CPU output and follows it to the CPU."""
+    tensors = [T((1, 8, 8, 3)), T((1, 8, 8, 3)), w8(3, 1, 1, 3), b32(3), T((1, 8, 8, 3)), T((1, 8, 8, 6))]
+    ops = [{"op": "HARD_SWISH", "inputs": [0], "outputs": [1]},
+           {"op": "CONV_2D", "version": 3, "inputs": [0, 2, 3], "outputs": [4]},
+           {"op": "CONCATENATION", "inputs": [1, 4], "outputs": [5],
+            "options": ("ConcatenationOptions", {"Axis": 3})}]
+    r = check(build(tensors, ops, [0], [5]))
+    assert statuses(r) == [NOT_SUPPORTED, MAPPED, SUBGRAPH] and r.cut is not None and r.cut.index == 0
+    assert "operation #0" in r.ops[2].reason and r.ops[2].rule == etc.facts.DOC_PARTITION
+    assert "1 later operation(s) that do not depend on one still map" in r.to_log()
+
+
+def _resize(op: str, src: tuple[int, ...], dst: tuple[int, ...], version: int = 1, **options: Any) -> bytes:
+    kind = "ResizeBilinearOptions" if op == "RESIZE_BILINEAR" else "ResizeNearestNeighborOptions"
+    tensors = [T(src), i32(list(dst[1:3])), T(dst)]
+    return build(tensors, [{"op": op, "version": version, "inputs": [0, 1], "outputs": [2],
+                            "options": (kind, options)}], [0], [2])
+
+
+@pytest.mark.parametrize(("data", "expected"), [
+    (_resize("RESIZE_BILINEAR", (1, 8, 8, 3), (1, 16, 16, 3)), MAPPED),
+    (_resize("RESIZE_NEAREST_NEIGHBOR", (1, 8, 8, 3), (1, 16, 16, 3), version=2), MAPPED),
+    (_resize("RESIZE_BILINEAR", (1, 1, 1, 8), (1, 33, 33, 8), AlignCorners=True), UNSPECIFIED),  # DeepLab's
+    (_resize("RESIZE_BILINEAR", (1, 8, 8, 3), (1, 16, 16, 3), version=3, HalfPixelCenters=True), VERSION),
+    (_resize("RESIZE_NEAREST_NEIGHBOR", (1, 8, 8, 3), (1, 16, 16, 3), version=3), VERSION),
+    (_resize("RESIZE_BILINEAR", (1, 256, 256, 32), (1, 512, 512, 32)), UNSPECIFIED),  # 8 MiB output, #31
+], ids=["bilinear-x2", "nearest-x2", "x33", "half-pixel-centers", "nearest-v3", "8mib-output"])
+def test_resize_limits(data: bytes, expected: str) -> None:
+    r = check(data)
+    assert r.ops[0].status == expected, r.ops[0]
+    assert r.ops[0].rule.startswith("RESIZE_")
+    if expected == MAPPED:
+        assert any("RESIZE_BILINEAR/RESIZE_NEAREST_NEIGHBOR map here" in w for w in r.warnings)
+
+
+@pytest.mark.parametrize(("shape", "dims", "out", "expected"), [
+    ((1, 1, 1, 16), [1, 2], (1, 16), MAPPED),  # pool-then-squeeze
+    ((1, 1, 1, 16), [], (16,), MAPPED),
+    ((1, 1, 1, 16), [-3, -2], (1, 16), MAPPED),
+    ((1, 8, 1, 3), [2], (1, 8, 3), UNSPECIFIED),
+    ((1, 8, 1, 3), [], (8, 3), UNSPECIFIED),
+])
+def test_squeeze_of_leading_ones(shape: tuple[int, ...], dims: list[int], out: tuple[int, ...],
+                                 expected: str) -> None:
+    data = build([T(shape), T(out)], [{"op": "SQUEEZE", "inputs": [0], "outputs": [1],
+                                       "options": ("SqueezeOptions", {"SqueezeDims": dims})}], [0], [1])
+    assert check(data).ops[0].status == expected
+
+
+def test_custom_op_with_int_inputs_and_float_outputs_is_not_dynamic_range() -> None:
+    tensors = [T((1, 8), UINT8), T((1, 8), UINT8), T((8,), UINT8, bytes(range(8))), T((1, 8), FLOAT32)]
+    ops = [{"op": "RELU", "inputs": [0], "outputs": [1]},
+           {"op": "CUSTOM", "custom": "TFLite_Detection_PostProcess", "inputs": [1, 2], "outputs": [3]}]
+    r = check(build(tensors, ops, [0], [3]))
+    assert r.fatal is None and r.exit_code == 1 and statuses(r) == [MAPPED, NOT_SUPPORTED]
+
+
+def test_every_supported_op_has_one_rule_citing_its_documentation_line() -> None:
+    facts = etc.facts
+    assert set(etc.RULES) == set(facts.SUPPORTED_OPS)
+    for name, rule in etc.RULES.items():
+        assert rule.op == name and rule.doc == facts.SUPPORTED_OPS[name] and rule.doc.startswith(name)
+    assert "HARD_SWISH" not in etc.RULES and "ARG_MAX" not in etc.RULES
+    constrained = {n for n, r in etc.RULES.items() if r.check is not None}
+    assert constrained >= {"CONV_2D", "RESIZE_BILINEAR", "SQUEEZE", "SOFTMAX", "CONCATENATION"}
+    assert all("no constraints" in etc.RULES[n].doc for n in set(etc.RULES) - constrained - {"LSTM", "RESHAPE",
+                                                                                              "UNIDIRECTIONAL_SEQUENCE_LSTM"})
+
+
+def test_facts_import_without_numpy_or_torch() -> None:
+    code = ("import sys; sys.modules['numpy'] = sys.modules['torch'] = None; "
+            "import tasknet_edge.export.edgetpu_facts as f; print(len(f.SUPPORTED_OPS), len(f.OP_VERSIONS))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split()[0] == "41"
+
+
+def test_log_says_emulated_on_the_compiled_lines() -> None:
+    log = check(chain({"op": "HARD_SWISH", "inputs": [0], "outputs": [1]}, (1, 8, 8, 3))).to_log()
+    compiled = [ln for ln in log.splitlines() if "compiled successfully" in ln or "successfully compiled" in ln]
+    assert len(compiled) == 2 and all("(emulated" in ln for ln in compiled)
+    assert re.search(r"^Model compiled successfully in \d+ ms \(emulated", log, re.M)
+    assert log.count("Model successfully compiled (emulated) but not all operations") == 1
+
+
 # --- real converter output (TensorFlow, built once per session) ----------------------------------------
 
 
@@ -559,6 +724,15 @@ def test_cli_rejects_bad_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     assert _cli([str(path), "--budget-mib", "12"], monkeypatch, tmp_path).exit_code == 2
 
 
+def test_cli_help_states_the_exit_code_convention(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    res = _cli(["--help"], monkeypatch, tmp_path)
+    assert res.exit_code == 0
+    text = " ".join(res.output.split())
+    for needle in ("0: every operation maps", "1: some operations run on the CPU", "2: the compiler would reject",
+                   "this tool's own convention", "EMULATION"):
+        assert needle in text, needle
+
+
 # --- a real compiler on PATH (faked) ------------------------------------------------------------------
 
 _FAKE_OK = """Edge TPU Compiler version 16.0.384591198
@@ -686,6 +860,30 @@ def _mutated(draw: st.DrawFn) -> bytes:
 @given(_mutated())
 def test_fuzz_never_crashes(data: bytes) -> None:
     _outcome(data)
+
+
+def _assert_fuzz_contract(res: dict[str, Any], count: int) -> None:
+    assert sum(res["exit_codes"].values()) + sum("ran past" in b["breach"] for b in res["breaches"]) == count
+    assert not res["breaches"], res["breaches"][:3]
+    assert set(res["exit_codes"]) <= {"0", "1", "2"} and res["slowest_s"] < 5.0
+
+
+def test_fuzz_cli_on_mutants_of_a_real_model() -> None:
+    """300 mutants of the SSD head through 'tasknet check': exit 0/1/2, one error line, no traceback."""
+    from tasknet_edge.benchmarks import check_fuzz
+
+    res = check_fuzz.run([SSD_HEAD], 300, seed=1)
+    _assert_fuzz_contract(res, 300)
+
+
+@pytest.mark.slow
+def test_fuzz_cli_on_1200_mutants_of_real_models() -> None:
+    """The contract on 1,200 mutants of DeepLab, PoseNet and the SSD head; memory stays bounded."""
+    from tasknet_edge.benchmarks import check_fuzz
+
+    res = check_fuzz.run(list(check_fuzz.DEFAULT_MODELS), 1200, seed=0)
+    _assert_fuzz_contract(res, 1200)
+    assert res["rss_growth_mib"] < 512
 
 
 def test_fuzz_every_truncation_of_a_real_model(tf_models: dict[str, Path]) -> None:
