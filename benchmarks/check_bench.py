@@ -1,7 +1,9 @@
 """Time the emulated Edge TPU check on a ~5 MB full-integer model (target: under 2 s).
 
 The check runs inside every ``--target edgetpu`` export and on strangers' files, so it must stay cheap next to
-the conversion itself.  The model is built once with TensorFlow and cached under /tmp; later runs only time.
+the conversion itself.  Two figures: ``check_model`` in-process (warm), and the ``tasknet check`` command end to
+end in a fresh process (interpreter start, imports, reading, the log and JSON written) -- what a user waits for.
+The model is built once with TensorFlow and cached under /tmp; later runs only time.
 
     python -m tasknet_edge.benchmarks.check_bench [--model X.tflite] [--repeat 5]
 """
@@ -11,6 +13,9 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -69,7 +74,22 @@ def main() -> None:
     print(f"model: {path} ({format_size(path.stat().st_size)}, {report.ops_total} ops, "
           f"verdict {report.verdict}, {format_size(report.param_bytes)} of Edge TPU parameters)")
     print(f"check_model: {statistics.median(warm) * 1000:.1f} ms median of {len(warm)} warm runs "
-          f"(min {min(warm) * 1000:.1f} ms); first call incl. imports {cold * 1000:.0f} ms; target < 2000 ms")
+          f"(min {min(warm) * 1000:.1f} ms); first call incl. imports {cold * 1000:.0f} ms")
+    cli = [time_cli(path) for _ in range(max(args.repeat // 2, 1))]
+    print(f"tasknet check (fresh process, end to end): {statistics.median(cli) * 1000:.0f} ms median of "
+          f"{len(cli)} (max {max(cli) * 1000:.0f} ms); target < 2000 ms")
+
+
+def time_cli(path: Path) -> float:
+    """Wall time of ``tasknet check PATH`` in a new interpreter (exit 0/1 expected)."""
+    with tempfile.TemporaryDirectory(prefix="tasknet-check-bench-") as out:
+        t = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "tasknet_edge.cli.main", "check", str(path), "--out", out],
+                              capture_output=True, text=True, check=False)
+        elapsed = time.perf_counter() - t
+    if proc.returncode not in (0, 1):
+        raise SystemExit(f"tasknet check exited {proc.returncode}: {proc.stderr.strip()[-300:]}")
+    return elapsed
 
 
 if __name__ == "__main__":
