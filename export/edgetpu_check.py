@@ -38,7 +38,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -72,7 +72,11 @@ KIB = 1024
 MAX_FILE_BYTES = 2**31 - 1  # a FlatBuffer cannot address more; compiler 16 predates external buffers
 SCHEMA_VERSION = 3  # TFLITE_SCHEMA_VERSION; the interpreter refuses any other
 REAL_COMPILER_TIMEOUT_S = 300.0
-MAX_TABLES = 1_000_000  # tables read per file: far above any real model, low enough to answer in seconds
+MAX_TABLES = 100_000  # distinct tables read per file: real Edge TPU models hold a few thousand
+TABLE_COST = 32  # element-budget units per distinct table: a real table takes more file bytes than that
+# Reading stops after this long: a real model (a few thousand tables) reads in well under a second even on a
+# busy machine, so only a file built to make the reader work (vectors of repeated offsets) gets here.
+READ_DEADLINE_S = 3.0
 EDGETPU_CUSTOM_OP = "edgetpu-custom-op"  # what the real compiler puts in place of the ops it mapped
 
 LIMITATIONS = (
@@ -123,12 +127,13 @@ def _guarded(what: str) -> Iterator[None]:
 class _Budget:
     """Caps what a file may make the reader do: vector elements (sized by the file) and tables."""
 
-    __slots__ = ("n", "elements", "tables")
+    __slots__ = ("n", "elements", "tables", "deadline")
 
     def __init__(self, n: int) -> None:
         self.n = n
         self.elements = n + 65536  # a real model reads far fewer elements than it has bytes
         self.tables = MAX_TABLES
+        self.deadline = time.perf_counter() + READ_DEADLINE_S
 
     def charge(self, count: int, elem_size: int = 1, what: str = "a vector") -> int:
         """Account for ``count`` elements about to be read; refuse lengths the file cannot hold."""
@@ -139,13 +144,36 @@ class _Budget:
             raise _Malformed("its vectors reference far more data than the file holds (overlapping offsets)")
         return count
 
-    def tables_of(self, count: int, what: str) -> range:
-        """Indices of a vector of ``count`` tables (each costs a table from the budget)."""
+    def distinct(self, count: int, get: Callable[[int], Any], read: Callable[[int, Any], Any],
+                 what: str) -> list[Any]:
+        """Read a vector of ``count`` tables: ``get(i)`` locates table i, ``read(i, table)`` parses it.
+
+        A table that the vector references again (the same position) is parsed once and reused with its own
+        index, so repeated offsets cost next to nothing; each distinct table is charged
+        TABLE_COST against the element budget and counted against MAX_TABLES, which bounds the work a file
+        can ask for by its size (the tflite package reads a table in tens of microseconds).
+        """
         self.charge(count, 4, what)
-        self.tables -= count
-        if self.tables < 0:
-            raise _Malformed(f"it holds more than {MAX_TABLES} tables")
-        return range(count)
+        seen: dict[int, Any] = {}
+        out = []
+        for i in range(count):
+            if i % 512 == 511 and time.perf_counter() > self.deadline:
+                raise _Malformed(f"reading it takes longer than any real model does ({READ_DEADLINE_S:.0f} s, "
+                                 f"{MAX_TABLES - self.tables} tables; {what} alone has {count} entries)")
+            with _guarded(f"{what} entry {i}"):
+                table = get(i)
+                pos = table._tab.Pos
+                if pos in seen:
+                    first = seen[pos]
+                    out.append(replace(first, index=i) if hasattr(first, "index") else first)
+                    continue
+                self.charge(TABLE_COST, 0)
+                self.tables -= 1
+                if self.tables < 0:
+                    raise _Malformed(f"it holds more than {MAX_TABLES} distinct tables")
+                seen[pos] = item = read(i, table)
+            out.append(item)
+        return out
 
     def ints(self, arr: Any, what: str) -> tuple[int, ...]:
         """A tflite ``...AsNumpy()`` result (0 when absent, else a view into the file) as ints."""
@@ -169,8 +197,7 @@ class _Tensor:
     shape: tuple[int, ...]
     signature: tuple[int, ...] | None
     buffer: int
-    zero_point: int | None
-    is_variable: bool
+    raw: Any = field(compare=False, repr=False, default=None)  # the tflite Tensor, for fields read lazily
 
 
 @dataclass(frozen=True)
@@ -213,6 +240,14 @@ class _Model:
         """A tensor is constant when its buffer holds data (buffer 0 is the empty sentinel)."""
         b = self.tensors[t].buffer
         return b > 0 and len(self.buffers[b]) > 0
+
+    def zero_point(self, t: int) -> int:
+        """The tensor's (first) zero point, read only for the few rules that need it."""
+        raw = self.tensors[t].raw
+        with _guarded(f"the quantization of tensor {t}"):
+            q = raw.Quantization() if raw is not None else None
+            zps = self.budget.ints(q.ZeroPointAsNumpy(), f"the zero points of tensor {t}") if q else ()
+        return zps[0] if zps else 0
 
     def const_bytes(self, t: int) -> np.ndarray:
         return self.buffers[self.tensors[t].buffer]
@@ -282,47 +317,41 @@ def _read(data: bytes) -> _Model:
     with _guarded("the model table"):
         model = tflite.Model.GetRootAs(data, 0)
         schema_version = model.Version()
-    opcodes = []
-    for i in g.tables_of(model.OperatorCodesLength(), "the operator codes"):
-        with _guarded(f"operator code {i}"):
-            oc = model.OperatorCodes(i)
-            code = max(oc.DeprecatedBuiltinCode(), oc.BuiltinCode())  # TFLite's GetBuiltinCode()
-            opcodes.append((code, names.get(code, f"BUILTIN_{code}"), oc.Version(), g.text(oc.CustomCode())))
-    buffers = []
+    def opcode(i: int, oc: Any) -> tuple[int, str, int, str | None]:
+        code = max(oc.DeprecatedBuiltinCode(), oc.BuiltinCode())  # TFLite's GetBuiltinCode()
+        return code, names.get(code, f"BUILTIN_{code}"), oc.Version(), g.text(oc.CustomCode())
+
+    opcodes = g.distinct(model.OperatorCodesLength(), model.OperatorCodes, opcode, "the operator codes")
     empty = np.empty(0, np.uint8)
-    for i in g.tables_of(model.BuffersLength(), "the buffers"):
-        with _guarded(f"buffer {i}"):
-            b = model.Buffers(i)
-            arr = b.DataAsNumpy() if b.DataLength() else empty  # a view into the file, no copy
-            offset, ext_size = b.Offset(), b.Size()
+
+    def buffer(i: int, b: Any) -> np.ndarray:
+        arr = b.DataAsNumpy() if b.DataLength() else empty  # a view into the file, no copy
+        offset, ext_size = b.Offset(), b.Size()
         if not arr.size and offset > 1:  # data stored after the FlatBuffer (models > 2 GB)
             if offset + ext_size > len(data):
                 raise _Malformed(f"buffer {i} lies at offset {offset} (+{ext_size} bytes), outside the file")
             arr = np.frombuffer(data, np.uint8, count=ext_size, offset=offset)
-        buffers.append(arr)
+        return arr
+
+    buffers = g.distinct(model.BuffersLength(), model.Buffers, buffer, "the buffers") or [empty]
     n_subgraphs = model.SubgraphsLength()
     if not n_subgraphs:
         raise _Malformed("it has no subgraph")
-    g.tables_of(n_subgraphs, "the subgraphs")
+    g.charge(n_subgraphs, 4, "the subgraphs")
     with _guarded("the main subgraph"):
         sg = model.Subgraphs(0)
-    tensors = []
-    for i in g.tables_of(sg.TensorsLength(), "the tensors"):
-        with _guarded(f"tensor {i}"):
-            t = sg.Tensors(i)
-            shape = g.ints(t.ShapeAsNumpy(), f"the shape of tensor {i}")
-            sig = g.ints(t.ShapeSignatureAsNumpy(), f"the shape signature of tensor {i}") or None
-            q = t.Quantization()
-            zps = g.ints(q.ZeroPointAsNumpy(), f"the zero points of tensor {i}") if q is not None else ()
-            tensor = _Tensor(i, g.text(t.Name()) or f"tensor_{i}", t.Type(), shape, sig, t.Buffer(),
-                             zps[0] if zps else None, bool(t.IsVariable()))
+
+    def tensor(i: int, t: Any) -> _Tensor:
+        shape = g.ints(t.ShapeAsNumpy(), f"the shape of tensor {i}")
         if any(d < 0 for d in shape):
             raise _Malformed(f"tensor {i} has a negative dimension {list(shape)}")
-        if tensor.buffer >= max(len(buffers), 1):
-            raise _Malformed(f"tensor {i} refers to buffer {tensor.buffer} of {len(buffers)}")
-        tensors.append(tensor)
-    if not buffers:
-        buffers.append(empty)
+        b = t.Buffer()
+        if b >= len(buffers):
+            raise _Malformed(f"tensor {i} refers to buffer {b} of {len(buffers)}")
+        sig = g.ints(t.ShapeSignatureAsNumpy(), f"the shape signature of tensor {i}") or None
+        return _Tensor(i, g.text(t.Name()) or f"tensor_{i}", t.Type(), shape, sig, b, t)
+
+    tensors = g.distinct(sg.TensorsLength(), sg.Tensors, tensor, "the tensors")
 
     def indices(what: str, idx: tuple[int, ...], allow_optional: bool) -> tuple[int, ...]:
         for j in idx:
@@ -330,19 +359,16 @@ def _read(data: bytes) -> _Model:
                 raise _Malformed(f"{what} refers to tensor {j} of {len(tensors)}")
         return idx
 
-    ops = []
-    for i in g.tables_of(sg.OperatorsLength(), "the operators"):
-        with _guarded(f"operator {i}"):
-            o = sg.Operators(i)
-            oi = o.OpcodeIndex()
-            ins = g.ints(o.InputsAsNumpy(), f"the inputs of operator {i}")
-            outs = g.ints(o.OutputsAsNumpy(), f"the outputs of operator {i}")
-            options = _options(o)
+    def operator(i: int, o: Any) -> _Op:
+        oi = o.OpcodeIndex()
         if oi >= len(opcodes):
             raise _Malformed(f"operator {i} uses operator code {oi} of {len(opcodes)}")
         code, op_name, version, custom = opcodes[oi]
-        ops.append(_Op(i, code, op_name, version, custom, indices(f"operator {i}", ins, True),
-                       indices(f"operator {i}", outs, False), options))
+        ins = indices(f"operator {i}", g.ints(o.InputsAsNumpy(), f"the inputs of operator {i}"), True)
+        outs = indices(f"operator {i}", g.ints(o.OutputsAsNumpy(), f"the outputs of operator {i}"), False)
+        return _Op(i, code, op_name, version, custom, ins, outs, _options(o))
+
+    ops = g.distinct(sg.OperatorsLength(), sg.Operators, operator, "the operators")
     with _guarded("the subgraph inputs and outputs"):
         ins = g.ints(sg.InputsAsNumpy(), "the subgraph inputs")
         outs = g.ints(sg.OutputsAsNumpy(), "the subgraph outputs")
@@ -902,7 +928,7 @@ def _all_zero(m: _Model, t: int) -> bool:
     tensor, raw = m.tensors[t], m.const_bytes(t)
     if tensor.type in _EIGHT_BIT:
         vals = raw.view(np.int8 if tensor.type == _INT8 else np.uint8)
-        return bool(np.all(vals == (tensor.zero_point or 0)))
+        return bool(np.all(vals == m.zero_point(t)))
     return not raw.any()
 
 

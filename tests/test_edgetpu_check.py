@@ -65,7 +65,7 @@ class T:
 
 
 def build(tensors: list[T], ops: list[dict[str, Any]], inputs: list[int], outputs: list[int],
-          schema_version: int = 3, repeat_first_tensor: int = 0) -> bytes:
+          schema_version: int = 3, repeat_first_tensor: int = 0, share_shapes: bool = False) -> bytes:
     """A minimal TFLite model written with the ``tflite`` package's own builder functions."""
     import flatbuffers
     import tflite
@@ -83,10 +83,12 @@ def build(tensors: list[T], ops: list[dict[str, Any]], inputs: list[int], output
         if vec is not None:
             tflite.BufferAddData(b, vec)
         buf_offs.append(tflite.BufferEnd(b))
-    t_offs, next_buf = [], 1
+    t_offs, next_buf, shapes = [], 1, {}
     for i, t in enumerate(tensors):
         name = b.CreateString(t.name or f"t{i}")
-        shape = ivec(t.shape)
+        if t.shape not in shapes or not share_shapes:
+            shapes[t.shape] = ivec(t.shape)
+        shape = shapes[t.shape]
         sig = ivec(t.signature) if t.signature is not None else None
         scale, zp = ivec([0.05], np.float32), ivec([t.zero_point], np.int64)
         tflite.QuantizationParametersStart(b)
@@ -205,17 +207,33 @@ def check(data: bytes, **kw: Any) -> CheckReport:
     return check_model(data, real_compiler=False, model_name="m.tflite", **kw)
 
 
-def test_overlapping_offsets_cannot_blow_up() -> None:
-    """A small file whose tensor vector points 3,000 times at one tensor with a 3,000-long shape would make a
-    naive reader build 9 M ints; the element budget (sized by the file) refuses it in milliseconds."""
+def test_repeated_offsets_are_read_once() -> None:
+    """A tensor vector that points 3,000 times at one tensor with a 3,000-long shape would make a naive reader
+    build 9 M ints; each distinct table is parsed once, so it answers at once."""
     import time
 
     data = build([T((1,) * 3000), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
                  repeat_first_tensor=3000)
     t0 = time.perf_counter()
+    _outcome(data)
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_shared_vectors_exhaust_the_element_budget() -> None:
+    """2,000 distinct tensors sharing one 3,000-long shape vector (a 150 KB file asking for 6 M ints)."""
+    tensors = [T((1,) * 3000) for _ in range(2000)] + [T((1, 4))]
+    data = build(tensors, [{"op": "RELU", "inputs": [0], "outputs": [2000]}], [0], [2000], share_shapes=True)
+    assert len(data) < 200_000
     with pytest.raises(InvalidModelError, match="far more data than the file holds"):
         check(data)
-    assert time.perf_counter() - t0 < 1.0
+
+
+def test_reading_stops_at_the_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(etc, "READ_DEADLINE_S", -1.0)
+    data = build([T((1, 4)), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
+                 repeat_first_tensor=600)
+    with pytest.raises(InvalidModelError, match="takes longer than any real model"):
+        check(data)
 
 
 def test_mapped_conv_and_report_keys() -> None:
