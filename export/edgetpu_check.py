@@ -1330,6 +1330,11 @@ def _read_file(path: Path) -> bytes:
     return data
 
 
+def _printable(name: str) -> str:
+    """The model name with control characters escaped, so that an error about it stays one line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in name)
+
+
 def check_model(model: str | os.PathLike[str] | bytes | bytearray | memoryview, *,
                 on_chip_budget_bytes: int = DEFAULT_ON_CHIP_BUDGET_BYTES, model_name: str | None = None,
                 real_compiler: bool | None = None,
@@ -1349,10 +1354,10 @@ def check_model(model: str | os.PathLike[str] | bytes | bytearray | memoryview, 
         data = bytes(model)
         if len(data) > MAX_FILE_BYTES:
             raise InvalidModelError("the model is larger than the 2 GiB a TFLite FlatBuffer can address")
-        name = model_name or "model.tflite"
+        name = _printable(model_name or "model.tflite")
     else:
         path = Path(model)
-        name = model_name or path.name
+        name = _printable(model_name or path.name)
         data = _read_file(path)
     t0 = time.perf_counter()
     parsed = _parse(data, name)

@@ -922,3 +922,11 @@ def test_oversized_file_is_refused_without_reading(tmp_path: Path, monkeypatch: 
     monkeypatch.setattr(etc, "MAX_FILE_BYTES", 100)
     with pytest.raises(InvalidModelError, match="larger than"):
         check_model(path, real_compiler=False)
+
+
+def test_a_file_name_with_a_newline_still_gives_one_error_line(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "bad\nname.tflite"
+    path.write_bytes(b"\x1c\x00\x00\x00TFL3" + bytes(20))
+    res = _cli([str(path)], monkeypatch, tmp_path)
+    assert res.exit_code == 2 and res.stderr.count("\n") == 1 and "bad\\nname" in res.stderr
