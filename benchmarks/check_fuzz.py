@@ -6,7 +6,7 @@ harmless) goes through the CLI as a user would run it.  The contract: exit code 
 file gives exactly one ``error:`` line; never a traceback; no mutant takes more than 5 s; memory stays
 bounded (peak RSS reported).  Prints the counts and writes them as JSON.
 
-    python -m tasknet_edge.benchmarks.check_fuzz [--mutants 1200] [--seed 0] [--json check_fuzz.json] [MODEL ...]
+    python -m tasknet_edge.benchmarks.check_fuzz [--mutants 1200] [--seed 0] [--json runs/bench/check_fuzz.json] [MODEL ...]
 
 Default models: the real models in tests/data/coral (DeepLab v3, PoseNet, the SSD head).
 """
@@ -165,7 +165,8 @@ def main() -> None:
     ap.add_argument("models", nargs="*", type=Path, help="real .tflite models to mutate")
     ap.add_argument("--mutants", type=int, default=1200)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, default=Path("check_fuzz.json"), help="where to write the figures")
+    ap.add_argument("--json", type=Path, default=Path("runs/bench/check_fuzz.json"),
+                    help="where to write the figures")
     args = ap.parse_args()
     res = run(list(args.models or DEFAULT_MODELS), args.mutants, args.seed)
     print(f"{res['mutants']} mutants of {', '.join(res['models'])}: exit codes {res['exit_codes']}; "
@@ -173,6 +174,7 @@ def main() -> None:
           f"total {res['total_s']} s; peak RSS {res['peak_rss_mib']} MiB (+{res['rss_growth_mib']} MiB)")
     for b in res["breaches"][:10]:
         print("  BREACH", b)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {args.json}")
 

@@ -6,7 +6,7 @@ compiled file but ``edgetpu-custom-op``), and, by output tensor name, where each
 A model without a compiled twin only counts as "accepted" (the real compiler compiled it, so the emulation
 must not reject it).  Prints one line per model and writes the figures as JSON.
 
-    python -m tasknet_edge.benchmarks.golden_agreement [DIR ...] [--json golden_agreement.json]
+    python -m tasknet_edge.benchmarks.golden_agreement [DIR ...] [--json runs/bench/golden_agreement.json]
 
 Default DIRs: tests/data/coral (shipped with the project) and ../shared/coral-golden when it exists.
 """
@@ -58,7 +58,8 @@ def compare(model: Path, twin: Path | None) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dirs", nargs="*", type=Path, help="folders of X.tflite / X_edgetpu.tflite pairs")
-    ap.add_argument("--json", type=Path, default=Path("golden_agreement.json"), help="where to write the figures")
+    ap.add_argument("--json", type=Path, default=Path("runs/bench/golden_agreement.json"),
+                    help="where to write the figures")
     args = ap.parse_args()
     dirs = args.dirs or [d for d in DEFAULT_DIRS if d.is_dir()]
     rows = [compare(m, t) for m, t in golden_models(dirs)]
@@ -72,6 +73,7 @@ def main() -> None:
                "models": rows}
     print(f"agreement with the real edgetpu_compiler: {summary['pairs_agree']} of {summary['pairs']} compiled "
           f"pairs; {summary['unpaired_accepted']} of {summary['unpaired']} models without a twin accepted")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {args.json}")
 
