@@ -734,22 +734,24 @@ def _axes(values: Iterable[int], rank: int) -> set[int]:
     return {v + rank if v < 0 else v for v in values}
 
 
+Check = Callable[["_Model", "_Op"], "Verdict | None"]  # a documented constraint: a refusal, or None
+
+
 @dataclass(frozen=True)
 class Rule:
     """The documented constraint of one supported operation: ``check`` returns a refusal or None."""
 
     op: str
     doc: str  # the line of Coral's supported-operations table it implements (edgetpu_facts.SUPPORTED_OPS)
-    check: Callable[[_Model, _Op], Verdict | None] | None = None
+    check: Check | None = None
 
 
 RULES: dict[str, Rule] = {}
 
 
-def _rule(*ops: str) -> Callable[[Callable[[_Model, _Op], Verdict | None]],
-                                 Callable[[_Model, _Op], Verdict | None]]:
+def _rule(*ops: str) -> Callable[[Check], Check]:
     """Register ``fn`` as the rule of ``ops``; its documentation line comes from ``SUPPORTED_OPS``."""
-    def register(fn: Callable[[_Model, _Op], Verdict | None]) -> Callable[[_Model, _Op], Verdict | None]:
+    def register(fn: Check) -> Check:
         for op in ops:
             if op in RULES:
                 raise RuntimeError(f"two rules for {op}")
