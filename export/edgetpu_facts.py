@@ -45,8 +45,9 @@ DOC_SUPPORTED = "models-intro: 'The model uses only the operations supported by 
 # the CONCATENATION that reads it and everything downstream run on the CPU ("More than one subgraph is not
 # supported", maintainer in #461).  So: an op runs on the CPU when it cannot be mapped or when one of its
 # inputs comes from a CPU op; every other op maps, whatever its position in the file.
-DOC_PARTITION = ("compiler docs: 'the compiler ... maps ops until it hits an unsupported op; that op and "
-                 "everything after it [in the data flow] run on the CPU' (edgetpu #663, #461; DeepLab golden pair)")
+DOC_PARTITION = ("models-intro (compiling) and edgetpu #663/#461: the Edge TPU subgraph ends at the first op "
+                 "that cannot be mapped, and the ops after it run on the CPU; the real compiler's DeepLab output "
+                 "shows 'after' means 'reading its output' (tests/data/coral)")
 
 # --- op versions the last compiler can parse ---------------------------------------------------------------
 # edgetpu_compiler 16.0.384591198 embeds a TF ~2.5 TFLite.  Its BuiltinOpResolver refuses any newer op version
@@ -206,7 +207,8 @@ MAPPED_OP_VERSIONS: dict[str, int] = {
 }
 
 # --- what the Edge TPU maps: Coral's supported-operations table (models-intro#supported-operations, mirrored
-# on Axis ARTPEC-7 docs), one documentation line per op.  edgetpu_check registers exactly one rule per key.
+# on Axis ARTPEC-7 docs), one documentation line per op; quoted text is the table's, text in parentheses is
+# this project's reading of it.  edgetpu_check registers exactly one rule per key.
 SUPPORTED_OPS: dict[str, str] = {
     "ADD": "ADD: no constraints listed",
     "SUB": "SUB: no constraints listed",
@@ -248,8 +250,8 @@ SUPPORTED_OPS: dict[str, str] = {
                                "input/output size, this operation may not be mapped to the Edge TPU to avoid "
                                "loss in precision'",
     "SOFTMAX": "SOFTMAX: 'Supports only 1-D input tensor with a max of 16,000 elements'",
-    "SQUEEZE": "SQUEEZE: 'Supported only when input tensor has leading 1s' (the squeezed axes lie in the "
-               "leading run of 1s, e.g. [1,1,1,16] over axes 1,2)",
+    "SQUEEZE": "SQUEEZE: only leading 1-dimensions may be squeezed (Coral table); read here as: every "
+               "squeezed axis lies in the leading run of 1s, e.g. [1,1,1,16] over axes 1,2",
     "STRIDED_SLICE": "STRIDED_SLICE: 'Supported only when all strides are equal to 1 (that is, effectively a "
                      "Slice op), and with ellipsis-axis-mask == 0, and new-axis-max == 0'",
     "EXPAND_DIMS": "EXPAND_DIMS: no constraints listed (runtime 13+)",
