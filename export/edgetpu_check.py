@@ -271,10 +271,19 @@ class _Model:
         return self.tensors[idx[k]].shape if k < len(idx) and idx[k] >= 0 else ()
 
 
-@functools.lru_cache(maxsize=1)
-def _enum_names(enum: str) -> dict[int, str]:
-    import tflite
+def _tflite() -> Any:
+    """The ``tflite`` package (the FlatBuffer schema, pure Python), or a one-line UserError without it."""
+    try:
+        import tflite
+    except ImportError:
+        raise UserError("the Edge TPU check reads models with the 'tflite' package, which is not installed "
+                        "(pip install tflite==2.18.0, or 'make venv')") from None
+    return tflite
 
+
+@functools.lru_cache(maxsize=8)
+def _enum_names(enum: str) -> dict[int, str]:
+    tflite = _tflite()
     return {v: k for k, v in vars(getattr(tflite, enum)).items() if not k.startswith("_") and isinstance(v, int)}
 
 
@@ -284,10 +293,8 @@ def _type_name(code: int) -> str:
 
 def _options(op: Any) -> Any:
     """The op's BuiltinOptions union as its tflite class (``Conv2DOptions``...), or None."""
-    import tflite
-
     table = op.BuiltinOptions()
-    cls = getattr(tflite, _enum_names("BuiltinOptions").get(op.BuiltinOptionsType(), ""), None)
+    cls = getattr(_tflite(), _enum_names("BuiltinOptions").get(op.BuiltinOptionsType(), ""), None)
     if table is None or not isinstance(cls, type):
         return None
     obj = cls()
@@ -310,8 +317,7 @@ def _parse(data: bytes, name: str) -> _Model:
 
 
 def _read(data: bytes) -> _Model:
-    import tflite
-
+    tflite = _tflite()
     g = _Budget(len(data))
     names = _enum_names("BuiltinOperator")
     with _guarded("the model table"):
