@@ -550,7 +550,7 @@ def test_facts_import_without_numpy_or_torch() -> None:
     code = ("import sys; sys.modules['numpy'] = sys.modules['torch'] = None; "
             "import tasknet_edge.export.edgetpu_facts as f; print(len(f.SUPPORTED_OPS), len(f.OP_VERSIONS))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.split()[0] == "41"
+    assert out.split() == [str(len(etc.facts.SUPPORTED_OPS)), str(len(etc.facts.OP_VERSIONS))]
 
 
 def test_log_says_emulated_on_the_compiled_lines() -> None:
