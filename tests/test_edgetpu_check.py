@@ -1,5 +1,6 @@
-"""The emulated Edge TPU compiler check: known verdicts on real converter output, each rule on hand-built
-FlatBuffers, the log layout, the real-compiler path (with a fake compiler), and fuzzing for robustness."""
+"""The emulated Edge TPU compiler check: placement against the real compiler's own output on Coral's models
+(tests/data/coral), known verdicts on real converter output, each rule on hand-built FlatBuffers, the log
+layout, the real-compiler path (with a fake compiler), and fuzzing for robustness."""
 
 from __future__ import annotations
 
@@ -7,6 +8,9 @@ import json
 import os
 import re
 import stat
+import subprocess
+import sys
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,15 +28,24 @@ from tasknet_edge.export.edgetpu_check import (
     RANK,
     SUBGRAPH,
     UNSPECIFIED,
+    VERSION,
     CheckReport,
     InvalidModelError,
     check_model,
+    compiled_cpu_ops,
+    compiled_placement,
     format_size,
     parse_compiler_output,
     write_report,
 )
 
 from tasknet_edge.errors import UserError
+
+CORAL = Path(__file__).parent / "data" / "coral"
+GOLDEN_PAIRS = sorted(p for p in CORAL.glob("*.tflite")
+                      if not p.stem.endswith("_edgetpu") and p.with_name(f"{p.stem}_edgetpu.tflite").is_file())
+DEEPLAB = CORAL / "deeplabv3_mnv2_pascal_quant.tflite"
+SSD_HEAD = CORAL / "tools__ssd_mobilenet_v1_coco_quant_postprocess_head_layers.tflite"
 
 FLOAT32, FLOAT16, INT32, UINT8, INT8 = 0, 1, 2, 3, 9
 
@@ -52,7 +65,7 @@ class T:
 
 
 def build(tensors: list[T], ops: list[dict[str, Any]], inputs: list[int], outputs: list[int],
-          schema_version: int = 3) -> bytes:
+          schema_version: int = 3, repeat_first_tensor: int = 0, share_shapes: bool = False) -> bytes:
     """A minimal TFLite model written with the ``tflite`` package's own builder functions."""
     import flatbuffers
     import tflite
@@ -70,10 +83,12 @@ def build(tensors: list[T], ops: list[dict[str, Any]], inputs: list[int], output
         if vec is not None:
             tflite.BufferAddData(b, vec)
         buf_offs.append(tflite.BufferEnd(b))
-    t_offs, next_buf = [], 1
+    t_offs, next_buf, shapes = [], 1, {}
     for i, t in enumerate(tensors):
         name = b.CreateString(t.name or f"t{i}")
-        shape = ivec(t.shape)
+        if t.shape not in shapes or not share_shapes:
+            shapes[t.shape] = ivec(t.shape)
+        shape = shapes[t.shape]
         sig = ivec(t.signature) if t.signature is not None else None
         scale, zp = ivec([0.05], np.float32), ivec([t.zero_point], np.int64)
         tflite.QuantizationParametersStart(b)
@@ -134,6 +149,7 @@ def build(tensors: list[T], ops: list[dict[str, Any]], inputs: list[int], output
             b.PrependUOffsetTRelative(o)
         return b.EndVector()
 
+    t_offs = t_offs[:1] * repeat_first_tensor + t_offs
     tv, ov = table_vec(tflite.SubGraphStartTensorsVector, t_offs), table_vec(tflite.SubGraphStartOperatorsVector,
                                                                                op_offs)
     iv, outv = ivec(inputs), ivec(outputs)
@@ -191,24 +207,33 @@ def check(data: bytes, **kw: Any) -> CheckReport:
     return check_model(data, real_compiler=False, model_name="m.tflite", **kw)
 
 
-def test_reader_agrees_with_tflite_package() -> None:
-    """The bounds-checked reader decodes the same ops, versions, indices and shapes as the tflite package."""
-    import tflite
+def test_repeated_offsets_are_read_once() -> None:
+    """A tensor vector that points 3,000 times at one tensor with a 3,000-long shape would make a naive reader
+    build 9 M ints; each distinct table is parsed once, so it answers at once."""
+    import time
 
-    data = chain({"op": "MEAN", "version": 2, "inputs": [0, 2], "outputs": [1]}, (1, 1, 1, 3), [i32([1, 2])])
-    parsed = etc._parse(data, "m.tflite")
-    model = tflite.Model.GetRootAs(data, 0)
-    sg = model.Subgraphs(0)
-    assert len(parsed.ops) == sg.OperatorsLength() == 2
-    for i, op in enumerate(parsed.ops):
-        ref = sg.Operators(i)
-        code = model.OperatorCodes(ref.OpcodeIndex())
-        assert op.code == max(code.BuiltinCode(), code.DeprecatedBuiltinCode())
-        assert op.version == code.Version()
-        assert list(op.inputs) == ref.InputsAsNumpy().tolist()
-    for i, t in enumerate(parsed.tensors):
-        assert list(t.shape) == sg.Tensors(i).ShapeAsNumpy().tolist()
-        assert t.type == sg.Tensors(i).Type()
+    data = build([T((1,) * 3000), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
+                 repeat_first_tensor=3000)
+    t0 = time.perf_counter()
+    _outcome(data)
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_shared_vectors_exhaust_the_element_budget() -> None:
+    """2,000 distinct tensors sharing one 3,000-long shape vector (a 150 KB file asking for 6 M ints)."""
+    tensors = [T((1,) * 3000) for _ in range(2000)] + [T((1, 4))]
+    data = build(tensors, [{"op": "RELU", "inputs": [0], "outputs": [2000]}], [0], [2000], share_shapes=True)
+    assert len(data) < 200_000
+    with pytest.raises(InvalidModelError, match="far more data than the file holds"):
+        check(data)
+
+
+def test_reading_stops_at_the_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(etc, "READ_DEADLINE_S", -1.0)
+    data = build([T((1, 4)), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
+                 repeat_first_tensor=600)
+    with pytest.raises(InvalidModelError, match="takes longer than any real model"):
+        check(data)
 
 
 def test_mapped_conv_and_report_keys() -> None:
@@ -318,11 +343,24 @@ def test_float_io_edges_run_on_cpu_without_cutting() -> None:
     assert r.cut is None and r.exit_code == 1 and (r.ops_on_edgetpu, r.ops_on_cpu) == (1, 2)
 
 
-def test_budget_streams_the_rest() -> None:
+def test_budget_streams_whole_layers() -> None:
+    """Caching is per layer, all or nothing: a 124-byte layer (108 weights + 16 bias) does not fit 100 bytes,
+    so all of it streams, and the report gives the least any packing must stream."""
     r = check(conv_model(), on_chip_budget_bytes=100)
     assert r.exit_code == 1 and r.ops_on_cpu == 0
-    assert (r.on_chip_param_bytes, r.off_chip_param_bytes) == (16, 108)  # weights stream, bias cached
-    assert "Off-chip memory used for streaming uncached model parameters: 108.00B" in r.to_log()
+    assert (r.on_chip_param_bytes, r.off_chip_param_bytes, r.off_chip_min_param_bytes) == (0, 124, 24)
+    assert "Off-chip memory used for streaming uncached model parameters: 124.00B" in r.to_log()
+    assert "all or nothing" in r.to_dict()["caching_model"]
+
+
+def test_a_later_smaller_layer_is_still_cached() -> None:
+    """First fit in execution order: a big first layer streams, the small second one is cached."""
+    tensors = [T((1, 16)), w8(64, 16), b32(64), T((1, 64)), w8(4, 64), b32(4), T((1, 4))]
+    ops = [{"op": "FULLY_CONNECTED", "version": 4, "inputs": [0, 1, 2], "outputs": [3]},
+           {"op": "FULLY_CONNECTED", "version": 4, "inputs": [3, 4, 5], "outputs": [6]}]
+    r = check(build(tensors, ops, [0], [6]), on_chip_budget_bytes=1000)
+    assert (r.on_chip_param_bytes, r.off_chip_param_bytes) == (4 * 64 + 16, 64 * 16 + 256)
+    assert r.off_chip_min_param_bytes == r.param_bytes - 1000
 
 
 def test_large_activation_warns() -> None:
@@ -348,26 +386,179 @@ def test_out_of_range_indices_are_rejected(what: str) -> None:
 
 
 def _set_field(data: bytes, what: str) -> bytes:
-    """Rewrite one index inside a valid model to 99 (beyond its table), via the reader's own offsets."""
-    buf = etc._Buf(data)
-    root = etc._Table(buf, buf.get(etc._U32, 0))
-    sg = root.tables(2)[0]
+    """Rewrite one index inside a valid model to 99 (beyond its table), at the position tflite reads it from."""
+    import tflite
+
+    sg = tflite.Model.GetRootAs(data, 0).Subgraphs(0)
+    if what == "opcode":  # the second op's opcode index (1); a 0 is not stored
+        tab = sg.Operators(sg.OperatorsLength() - 1)._tab
+        pos = tab.Pos + tab.Offset(4)
+    elif what == "tensor":  # the first input of the first op
+        tab = sg.Operators(0)._tab
+        pos = tab.Vector(tab.Offset(6))
+    else:  # the buffer of tensor 1 (the weights)
+        tab = sg.Tensors(1)._tab
+        pos = tab.Pos + tab.Offset(8)
     out = bytearray(data)
-    if what == "opcode":
-        pos = sg.tables(3)[-1]._field(0, 4)  # the second op's opcode index (1); a 0 is not stored
-        out[pos:pos + 4] = (99).to_bytes(4, "little")
-    elif what == "tensor":
-        start, _ = sg.tables(3)[0].vector(1, 4)
-        out[start:start + 4] = (99).to_bytes(4, "little")
-    else:
-        pos = sg.tables(0)[1]._field(2, 4)
-        out[pos:pos + 4] = (99).to_bytes(4, "little")
+    out[pos:pos + 4] = (99).to_bytes(4, "little")
     return bytes(out)
 
 
 def test_format_size_matches_the_compiler() -> None:
     assert [format_size(x) for x in (0, 512, 1024, 7.75 * 1024, 6.86 * 2**20)] == \
         ["0.00B", "512.00B", "1.00KiB", "7.75KiB", "6.86MiB"]
+
+
+# --- golden: the real compiler's own placement on Coral's models -----------------------------------------
+
+
+def _twin(model: Path) -> Path:
+    return model.with_name(f"{model.stem}_edgetpu.tflite")
+
+
+def test_golden_pairs_are_shipped() -> None:
+    assert {p.name for p in GOLDEN_PAIRS} >= {DEEPLAB.name,
+                                              "posenet__posenet_mobilenet_v1_075_481_641_quant_decoder.tflite"}
+
+
+@pytest.mark.parametrize("model", GOLDEN_PAIRS, ids=lambda p: p.stem[:24])
+def test_golden_cpu_placement_matches_the_real_compiler(model: Path) -> None:
+    """The multiset of CPU ops, and where each tensor the compiled file still shows is computed, agree with
+    what the real edgetpu_compiler produced (every op of X_edgetpu.tflite but edgetpu-custom-op)."""
+    r = check_model(model, real_compiler=False)
+    assert r.fatal is None
+    assert r.cpu_ops() == compiled_cpu_ops(_twin(model))
+    real_at, ours = compiled_placement(_twin(model)), r.placement()
+    shared = [name for name in real_at if name in ours]
+    assert shared and {n: ours[n] for n in shared} == {n: real_at[n] for n in shared}
+
+
+def test_deeplab_keeps_an_independent_op_after_the_cut_on_the_edgetpu() -> None:
+    """The real compiler mapped ops that come after its first unmapped op in file order but do not read its
+    output (DeepLab's 'aspp0' CONV_2D after the 1x1 -> 33x33 RESIZE_BILINEAR); the emulation does too."""
+    real_at = compiled_placement(_twin(DEEPLAB))
+    r = check_model(DEEPLAB, real_compiler=False)
+    assert r.cut is not None and r.cut.op == "RESIZE_BILINEAR" and r.cut.status == UNSPECIFIED
+    assert real_at[r.cut.output] is False  # the real compiler left the cut on the CPU too
+    later_on_tpu = [x for x in r.ops[r.cut.index + 1:] if x.on_edgetpu]
+    assert later_on_tpu and all(real_at.get(x.output, True) for x in later_on_tpu)
+    assert any(real_at.get(x.output) is True for x in later_on_tpu)  # visible as an edgetpu-custom-op output
+    dependent = [x for x in r.ops if x.status == SUBGRAPH]
+    assert dependent and all(real_at.get(x.output, False) is False for x in dependent)
+    log = r.to_log()
+    assert f"stops at operation #{r.cut.index} RESIZE_BILINEAR" in log
+    assert f"{len(later_on_tpu)} later operation(s) that do not depend on one still map" in log
+
+
+def test_uint8_ssd_head_compiles_with_the_postprocess_on_the_cpu() -> None:
+    """A custom op with uint8 inputs (and uint8 anchors) and float outputs does not make the model
+    'dynamic range': the real compiler compiles the SSD head and leaves the custom op on the CPU."""
+    r = check_model(SSD_HEAD, real_compiler=False)
+    assert r.fatal is None and r.exit_code == 1
+    assert r.cpu_ops() == Counter({"CUSTOM:TFLite_Detection_PostProcess": 1})
+    assert r.ops[-1].status == NOT_SUPPORTED and r.ops_on_edgetpu == r.ops_total - 1
+
+
+def test_golden_agreement_benchmark_counts_every_pair(tmp_path: Path) -> None:
+    from tasknet_edge.benchmarks import golden_agreement as ga
+
+    rows = [ga.compare(m, t) for m, t in ga.golden_models([CORAL])]
+    pairs = [r for r in rows if r["real_cpu_ops"] is not None]
+    assert len(pairs) == len(GOLDEN_PAIRS) and all(r["agrees"] for r in rows), rows
+
+
+def test_a_compiled_model_is_not_checked_as_a_model() -> None:
+    r = check_model(_twin(DEEPLAB), real_compiler=False)
+    assert r.ops[0].status == NOT_SUPPORTED and "already compiled" in r.ops[0].reason
+
+
+# --- partition, resize, squeeze, custom ops: hand-built ------------------------------------------------
+
+
+def test_an_op_that_does_not_read_a_cpu_output_still_maps() -> None:
+    """input -> HARD_SWISH (CPU); input -> CONV_2D (after it in the file, independent) maps; CONCATENATION of
+    both reads a CPU output and follows it to the CPU."""
+    tensors = [T((1, 8, 8, 3)), T((1, 8, 8, 3)), w8(3, 1, 1, 3), b32(3), T((1, 8, 8, 3)), T((1, 8, 8, 6))]
+    ops = [{"op": "HARD_SWISH", "inputs": [0], "outputs": [1]},
+           {"op": "CONV_2D", "version": 3, "inputs": [0, 2, 3], "outputs": [4]},
+           {"op": "CONCATENATION", "inputs": [1, 4], "outputs": [5],
+            "options": ("ConcatenationOptions", {"Axis": 3})}]
+    r = check(build(tensors, ops, [0], [5]))
+    assert statuses(r) == [NOT_SUPPORTED, MAPPED, SUBGRAPH] and r.cut is not None and r.cut.index == 0
+    assert "operation #0" in r.ops[2].reason and r.ops[2].rule == etc.facts.DOC_PARTITION
+    assert "1 later operation(s) that do not depend on one still map" in r.to_log()
+
+
+def _resize(op: str, src: tuple[int, ...], dst: tuple[int, ...], version: int = 1, **options: Any) -> bytes:
+    kind = "ResizeBilinearOptions" if op == "RESIZE_BILINEAR" else "ResizeNearestNeighborOptions"
+    tensors = [T(src), i32(list(dst[1:3])), T(dst)]
+    return build(tensors, [{"op": op, "version": version, "inputs": [0, 1], "outputs": [2],
+                            "options": (kind, options)}], [0], [2])
+
+
+@pytest.mark.parametrize(("data", "expected"), [
+    (_resize("RESIZE_BILINEAR", (1, 8, 8, 3), (1, 16, 16, 3)), MAPPED),
+    (_resize("RESIZE_NEAREST_NEIGHBOR", (1, 8, 8, 3), (1, 16, 16, 3), version=2), MAPPED),
+    (_resize("RESIZE_BILINEAR", (1, 1, 1, 8), (1, 33, 33, 8), AlignCorners=True), UNSPECIFIED),  # DeepLab's
+    (_resize("RESIZE_BILINEAR", (1, 8, 8, 3), (1, 16, 16, 3), version=3, HalfPixelCenters=True), VERSION),
+    (_resize("RESIZE_NEAREST_NEIGHBOR", (1, 8, 8, 3), (1, 16, 16, 3), version=3), VERSION),
+    (_resize("RESIZE_BILINEAR", (1, 256, 256, 32), (1, 512, 512, 32)), UNSPECIFIED),  # 8 MiB output, #31
+], ids=["bilinear-x2", "nearest-x2", "x33", "half-pixel-centers", "nearest-v3", "8mib-output"])
+def test_resize_limits(data: bytes, expected: str) -> None:
+    r = check(data)
+    assert r.ops[0].status == expected, r.ops[0]
+    assert r.ops[0].rule.startswith("RESIZE_")
+    if expected == MAPPED:
+        assert any("RESIZE_BILINEAR/RESIZE_NEAREST_NEIGHBOR map here" in w for w in r.warnings)
+
+
+@pytest.mark.parametrize(("shape", "dims", "out", "expected"), [
+    ((1, 1, 1, 16), [1, 2], (1, 16), MAPPED),  # pool-then-squeeze
+    ((1, 1, 1, 16), [], (16,), MAPPED),
+    ((1, 1, 1, 16), [-3, -2], (1, 16), MAPPED),
+    ((1, 8, 1, 3), [2], (1, 8, 3), UNSPECIFIED),
+    ((1, 8, 1, 3), [], (8, 3), UNSPECIFIED),
+])
+def test_squeeze_of_leading_ones(shape: tuple[int, ...], dims: list[int], out: tuple[int, ...],
+                                 expected: str) -> None:
+    data = build([T(shape), T(out)], [{"op": "SQUEEZE", "inputs": [0], "outputs": [1],
+                                       "options": ("SqueezeOptions", {"SqueezeDims": dims})}], [0], [1])
+    assert check(data).ops[0].status == expected
+
+
+def test_custom_op_with_int_inputs_and_float_outputs_is_not_dynamic_range() -> None:
+    tensors = [T((1, 8), UINT8), T((1, 8), UINT8), T((8,), UINT8, bytes(range(8))), T((1, 8), FLOAT32)]
+    ops = [{"op": "RELU", "inputs": [0], "outputs": [1]},
+           {"op": "CUSTOM", "custom": "TFLite_Detection_PostProcess", "inputs": [1, 2], "outputs": [3]}]
+    r = check(build(tensors, ops, [0], [3]))
+    assert r.fatal is None and r.exit_code == 1 and statuses(r) == [MAPPED, NOT_SUPPORTED]
+
+
+def test_every_supported_op_has_one_rule_citing_its_documentation_line() -> None:
+    facts = etc.facts
+    assert set(etc.RULES) == set(facts.SUPPORTED_OPS)
+    for name, rule in etc.RULES.items():
+        assert rule.op == name and rule.doc == facts.SUPPORTED_OPS[name] and rule.doc.startswith(name)
+    assert "HARD_SWISH" not in etc.RULES and "ARG_MAX" not in etc.RULES
+    constrained = {n for n, r in etc.RULES.items() if r.check is not None}
+    assert constrained >= {"CONV_2D", "RESIZE_BILINEAR", "SQUEEZE", "SOFTMAX", "CONCATENATION"}
+    assert all("no constraints" in etc.RULES[n].doc for n in set(etc.RULES) - constrained - {"LSTM", "RESHAPE",
+                                                                                              "UNIDIRECTIONAL_SEQUENCE_LSTM"})
+
+
+def test_facts_import_without_numpy_or_torch() -> None:
+    code = ("import sys; sys.modules['numpy'] = sys.modules['torch'] = None; "
+            "import tasknet_edge.export.edgetpu_facts as f; print(len(f.SUPPORTED_OPS), len(f.OP_VERSIONS))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == [str(len(etc.facts.SUPPORTED_OPS)), str(len(etc.facts.OP_VERSIONS))]
+
+
+def test_log_says_emulated_on_the_compiled_lines() -> None:
+    log = check(chain({"op": "HARD_SWISH", "inputs": [0], "outputs": [1]}, (1, 8, 8, 3))).to_log()
+    compiled = [ln for ln in log.splitlines() if "compiled successfully" in ln or "successfully compiled" in ln]
+    assert len(compiled) == 2 and all("(emulated" in ln for ln in compiled)
+    assert re.search(r"^Model compiled successfully in \d+ ms \(emulated", log, re.M)
+    assert log.count("Model successfully compiled (emulated) but not all operations") == 1
 
 
 # --- real converter output (TensorFlow, built once per session) ----------------------------------------
@@ -457,8 +648,12 @@ def test_tf_unsupported_op_cuts_the_graph(tf_models: dict[str, Path]) -> None:
 
 def test_tf_five_d_tensor_breaks_the_rank_rule(tf_models: dict[str, Path]) -> None:
     r = check_model(tf_models["rank5_int8"], real_compiler=False)
-    assert r.exit_code == 1 and r.cut is not None and r.cut.status == RANK
-    assert r.ops[0].status == MAPPED and r.ops[r.cut.index + 1].status in (SUBGRAPH, RANK)
+    assert r.exit_code == 1 and r.cut is not None and r.cut.status == RANK and r.cut.op == "RESHAPE"
+    # the second branch's CONV_2D comes after the cut in file order but reads only the model input: it maps;
+    # the last CONV_2D reads the CPU's 5-D reshape back to 3-D, so it follows it to the CPU
+    convs = [x for x in r.ops if x.op == "CONV_2D"]
+    assert [c.status for c in convs] == [MAPPED, MAPPED, SUBGRAPH] and convs[1].index > r.cut.index
+    assert "RESHAPE" in convs[2].reason or "reshape" in convs[2].reason
 
 
 def test_tf_tiny_budget_streams(tf_models: dict[str, Path]) -> None:
@@ -545,6 +740,15 @@ def test_cli_rejects_bad_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     path = tmp_path / "m.tflite"
     path.write_bytes(conv_model())
     assert _cli([str(path), "--budget-mib", "12"], monkeypatch, tmp_path).exit_code == 2
+
+
+def test_cli_help_states_the_exit_code_convention(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    res = _cli(["--help"], monkeypatch, tmp_path)
+    assert res.exit_code == 0
+    text = " ".join(res.output.split())
+    for needle in ("0: every operation maps", "1: some operations run on the CPU", "2: the compiler would reject",
+                   "this tool's own convention", "EMULATION"):
+        assert needle in text, needle
 
 
 # --- a real compiler on PATH (faked) ------------------------------------------------------------------
@@ -676,6 +880,30 @@ def test_fuzz_never_crashes(data: bytes) -> None:
     _outcome(data)
 
 
+def _assert_fuzz_contract(res: dict[str, Any], count: int) -> None:
+    assert sum(res["exit_codes"].values()) + sum("ran past" in b["breach"] for b in res["breaches"]) == count
+    assert not res["breaches"], res["breaches"][:3]
+    assert set(res["exit_codes"]) <= {"0", "1", "2"} and res["slowest_s"] < 5.0
+
+
+def test_fuzz_cli_on_mutants_of_a_real_model() -> None:
+    """300 mutants of the SSD head through 'tasknet check': exit 0/1/2, one error line, no traceback."""
+    from tasknet_edge.benchmarks import check_fuzz
+
+    res = check_fuzz.run([SSD_HEAD], 300, seed=1)
+    _assert_fuzz_contract(res, 300)
+
+
+@pytest.mark.slow
+def test_fuzz_cli_on_1200_mutants_of_real_models() -> None:
+    """The contract on 1,200 mutants of DeepLab, PoseNet and the SSD head; memory stays bounded."""
+    from tasknet_edge.benchmarks import check_fuzz
+
+    res = check_fuzz.run(list(check_fuzz.DEFAULT_MODELS), 1200, seed=0)
+    _assert_fuzz_contract(res, 1200)
+    assert res["rss_growth_mib"] < 512
+
+
 def test_fuzz_every_truncation_of_a_real_model(tf_models: dict[str, Path]) -> None:
     data = tf_models["cnn_int8"].read_bytes()
     for n in range(0, len(data), 7):
@@ -694,3 +922,11 @@ def test_oversized_file_is_refused_without_reading(tmp_path: Path, monkeypatch: 
     monkeypatch.setattr(etc, "MAX_FILE_BYTES", 100)
     with pytest.raises(InvalidModelError, match="larger than"):
         check_model(path, real_compiler=False)
+
+
+def test_a_file_name_with_a_newline_still_gives_one_error_line(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "bad\nname.tflite"
+    path.write_bytes(b"\x1c\x00\x00\x00TFL3" + bytes(20))
+    res = _cli([str(path)], monkeypatch, tmp_path)
+    assert res.exit_code == 2 and res.stderr.count("\n") == 1 and "bad\\nname" in res.stderr
