@@ -7,7 +7,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= runs/demo
 
-.PHONY: venv demo test lint bench clean robot-venv
+.PHONY: venv demo test lint bench clean robot-venv figures
 
 venv: $(STAMP)
 
@@ -45,3 +45,7 @@ $(ROBOT_STAMP):
 	test -x $(ROBOT_VENV)/bin/python || $(PY) -m venv $(ROBOT_VENV)
 	$(ROBOT_VENV)/bin/pip install --quiet --only-binary=:all: "numpy==1.26.4" "tflite-runtime==2.14.0"
 	touch $(ROBOT_STAMP)
+
+# make figures : the README's figures table, regenerated from the benchmarks' records in docs/figures/
+figures: venv
+	$(BIN)/python -m tasknet_edge.figures

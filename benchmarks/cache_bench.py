@@ -80,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
                     help="training arithmetic, as in 'tasknet train' (auto: bf16 where the CPU has it)")
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     from tasknet_edge.hardware import use_bf16
@@ -154,6 +155,11 @@ def main(argv: list[str] | None = None) -> int:
     for loss, x_ in speedups.items():
         print(f"[{'PASS' if x_ >= 3.0 else 'FAIL'}] {loss}-loss codec training at cut {sp.cut} >= 3x faster with the "
               f"cache: {x_:.1f}x")
+    from tasknet_edge.figures import record
+
+    record("cache_bench", f"python -m tasknet_edge.benchmarks.cache_bench --precision {args.precision} --steps "
+           f"{args.steps}", [(f"prefix cache, codec step at {sp.cut} ({loss} loss)", f"{x_:.1f}x faster")
+                             for loss, x_ in speedups.items()], out_dir=args.figures)
     if "feature" in speedups and speedups["feature"] < 3.0:
         print("TARGET MISSED: feature-loss speed-up below 3x", file=sys.stderr)
         return 1

@@ -58,6 +58,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, help="time this .tflite instead of the cached 5 MB model")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args()
     path = args.model or build_model()
 
@@ -78,6 +79,12 @@ def main() -> None:
     cli = [time_cli(path) for _ in range(max(args.repeat // 2, 1))]
     print(f"tasknet check (fresh process, end to end): {statistics.median(cli) * 1000:.0f} ms median of "
           f"{len(cli)} (max {max(cli) * 1000:.0f} ms); target < 2000 ms")
+    from tasknet_edge.figures import record
+
+    record("check_bench", "python -m tasknet_edge.benchmarks.check_bench",
+           [(f"tasknet check (emulated), {format_size(path.stat().st_size)} int8 model, {report.ops_total} ops",
+             f"{statistics.median(warm) * 1000:.0f} ms in-process, {statistics.median(cli) * 1000:.0f} ms end to end")],
+           out_dir=args.figures)
 
 
 def time_cli(path: Path) -> float:

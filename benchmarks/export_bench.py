@@ -23,6 +23,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", choices=["mnist", "synthetic"], default="mnist")
     ap.add_argument("--steps", type=int, default=600, help="training steps of the codec (batch 64)")
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     data = None
@@ -54,6 +55,14 @@ def main(argv: list[str] | None = None) -> None:
     print(f"accuracy            int8 deployed {rep['int8_test_accuracy']:.4f}, float {rep['float_test_accuracy']:.4f}")
     for step, s in rep.get("step_seconds", {}).items():
         print(f"  {step:<18}{s:8.1f} s")
+    from tasknet_edge.figures import record
+
+    record("export_bench", "python -m tasknet_edge.benchmarks.export_bench", [
+        ("export of an MNIST-sized robot/server pair (z=8) to int8 TFLite + ONNX", f"{secs:.0f} s; robot.tflite "
+         f"{rep['robot_tflite_bytes']} B, {rep['ops_on_edgetpu']}/{rep['ops_total']} ops mapped (emulated)"),
+        ("deployed int8 pair vs PyTorch float", f"{100 * rep['int8_test_accuracy']:.2f}% vs "
+         f"{100 * rep['float_test_accuracy']:.2f}%, {100 * ag['exact_fraction']:.1f}% of message bytes equal"),
+    ], out_dir=args.figures)
 
 
 if __name__ == "__main__":

@@ -60,6 +60,7 @@ def main() -> None:
     ap.add_argument("dirs", nargs="*", type=Path, help="folders of X.tflite / X_edgetpu.tflite pairs")
     ap.add_argument("--json", type=Path, default=Path("runs/bench/golden_agreement.json"),
                     help="where to write the figures")
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args()
     dirs = args.dirs or [d for d in DEFAULT_DIRS if d.is_dir()]
     rows = [compare(m, t) for m, t in golden_models(dirs)]
@@ -76,6 +77,12 @@ def main() -> None:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {args.json}")
+    from tasknet_edge.figures import record
+
+    record("golden_agreement", "python -m tasknet_edge.benchmarks.golden_agreement",
+           [("emulated Edge TPU check vs the real edgetpu_compiler (CPU placement, Coral's models)",
+             f"{summary['pairs_agree']} of {summary['pairs']} compiled pairs agree; {summary['unpaired_accepted']} of "
+             f"{summary['unpaired']} models without a twin accepted")], out_dir=args.figures)
 
 
 if __name__ == "__main__":

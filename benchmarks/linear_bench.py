@@ -121,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", default="gd", choices=["gd", "scaled-gd", "als"], help="tasknet/task-aware solver")
     ap.add_argument("--seed", type=int, default=0, help="gradient-descent start")
     ap.add_argument("--max-iter", type=int, default=20_000)
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -137,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
         {"args": {k: str(v) for k, v in vars(args).items()}, "seconds": elapsed,
          "targets": [{"name": n, "value": v, "pass": ok} for n, v, ok in checks], "results": results}, indent=1))
     print(f"\nwrote {args.out / 'linear_bench.png'} and {args.out / 'results.json'}")
+    from tasknet_edge.figures import record
+
+    record("linear_bench", "python -m tasknet_edge.benchmarks.linear_bench",
+           [(f"linear case: {n}", f"{v:.3e} ({'pass' if ok else 'FAIL'})") for n, v, ok in checks],
+           out_dir=args.figures)
     return 0 if all(ok for _, _, ok in checks) else 1
 
 

@@ -53,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lam", type=float, default=0.01)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=2, help="points trained at once (worker processes)")
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     import torch
 
@@ -80,6 +81,20 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out, "targets.json").write_text(json.dumps(
         {"sweep_seconds": seconds, "peak_rss_mib": peak, "restarted": recovered,
          "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]}, indent=2))
+    from tasknet_edge.figures import record
+
+    by = {(r["scheme"], r.get("z")): r["test_accuracy"] for r in results}
+    pct = lambda a: f"{100 * a:.2f}%"  # noqa: E731
+    record("mnist_sweep", "python -m tasknet_edge.benchmarks.mnist_sweep", [
+        (f"MNIST tasknet Z=3 (lambda {args.lam:g}), int8 messages", f"{pct(by[('tasknet', 3)])} (uncompressed "
+         f"{pct(by[('uncompressed', None)])})"),
+        ("MNIST tasknet Z=1 (one categorical byte) / Z=2", f"{pct(by[('tasknet', 1)])} / {pct(by[('tasknet', 2)])}"),
+        ("MNIST task-aware Z=3", pct(by[("task-aware", 3)])),
+        ("MNIST task-agnostic VAE Z=8 / 16 / 32", " / ".join(pct(by[("task-agnostic", z)]) for z in (8, 16, 32))),
+        ("MNIST end-to-end Z=3", pct(by[("end-to-end", 3)])),
+        (f"full MNIST sweep, {len(results)} points, --jobs {args.jobs}", f"{seconds / 60:.1f} min, peak {peak / 1024:.1f} GiB"),
+        ("MNIST targets met", f"{sum(ok for _, ok, _ in checks)} of {len(checks)}"),
+    ], out_dir=args.figures)
     return 0 if all(ok for _, ok, _ in checks) else 1
 
 

@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="runs/terrain-targets")
     ap.add_argument("--jobs", type=int, default=2, help="points trained at once (worker processes)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     import torch
 
@@ -76,6 +77,12 @@ def main(argv: list[str] | None = None) -> int:
           f"(trained task-agnostic: {agnostic['recon_loss']:.4f}), f on it {100 * ref['accuracy']:.2f}%")
     write_json(out / "targets.json", {"checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks],
                                       "pca_reference_5c_z16": ref})
+    from tasknet_edge.figures import record
+
+    record("terrain_targets", "python -m tasknet_edge.benchmarks.terrain_targets",
+           [(f"terrain (synthetic): {n}", d) for n, _, d in checks]
+           + [("terrain 5c Z=16, PCA reference (feature_probe)", f"f on it {100 * ref['accuracy']:.2f}%, MSE/value "
+               f"{ref['mse_per_value']:.4f}")], out_dir=args.figures)
     return 0 if all(ok for _, ok, _ in checks) else 1
 
 
