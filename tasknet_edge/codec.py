@@ -12,7 +12,7 @@ bytes is one of two kinds (``MESSAGES``):
   the code book.  Trained straight-through (hard one-hot forward, softmax gradient), so the
   gradient says which *code* would serve each input better, not only which way to move a scalar.
   At Z = 1 this matters: one scalar byte must order all classes along a line and errs between
-  neighbours (MNIST tasknet 89.3% scalar vs 96.8% categorical, 5 epochs each).
+  neighbours (the MNIST sweep's Z = 1 rows measure it).
 """
 
 from __future__ import annotations

@@ -38,7 +38,8 @@ def machine() -> str:
         model += ", native bf16" if bf16 else ", no native bf16"
     except (ImportError, AttributeError):
         pass
-    return f"{os.cpu_count()} cores, {model}"
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return f"{os.cpu_count()} cores, {model}, load {load:.1f} at the end"
 
 
 def record(benchmark: str, command: str, rows: list[tuple[str, str]], *, out_dir: str | os.PathLike | None = None,

@@ -9,7 +9,7 @@ import torch
 
 def use_bf16(precision: str) -> bool:
     """Whether training steps run under bfloat16 autocast.  "auto" picks it where the CPU has native bf16
-    (AVX512-BF16 or AMX): there a codec + f step is ~1.5x faster.  Evaluation is always float32, so every
+    (AVX512-BF16 or AMX), where a codec + f step is faster.  Evaluation is always float32, so every
     accuracy reported is that of the float32/int8 pipeline that is deployed."""
     if precision != "auto":
         return precision == "bf16"

@@ -183,9 +183,8 @@ def _worker_point(p: Point, run_dir: Path, floor: float | None) -> dict[str, Any
 
 
 class ProcessExecutor:
-    """Local worker processes of one torch thread each (measured on the 2-vCPU machine: two workers give
-    ~1.3x the throughput of one process; more threads in one process spin instead).  Workers die with
-    the sweep's process."""
+    """Local worker processes of one torch thread each: on a small CPU, points side by side use the cores
+    better than threads inside one point, which spin.  Workers die with the sweep's process."""
 
     def __init__(self, jobs: int, recipe_name: str, opts: TrainOptions, home: Path | None):
         import multiprocessing as mp

@@ -66,8 +66,9 @@ def test_floor_rule():
     assert restarts.attempt_settings(7, 4e-3, 2) == (2007, 1e-3)
 
 
-def test_a_point_below_its_floor_is_restarted_and_says_why(small, tmp_path):
+def test_a_point_below_its_floor_is_restarted_and_says_why(small, tmp_path, monkeypatch):
     """The floor rule in train_point: an impossible floor forces every attempt; the best one is kept."""
+    monkeypatch.setattr(restarts, "chance_threshold", lambda _n: 0.0)  # never stuck: the floor alone decides
     opts = TrainOptions(epochs=1, limit=1000, max_restarts=1, progress=False)
     m = train_point(small, "task-aware", 3, 0.0, tmp_path, opts, floor_accuracy=1.5, log=lambda *_: None)
     assert m["restarts"] == 1 and not m["recovered"]
