@@ -31,8 +31,9 @@ lint: venv
 clean:
 	rm -rf build dist *.egg-info .pytest_cache .ruff_cache
 
-# make robot-venv : what a Coral robot has -- Python 3.11, numpy 1.26 and tflite-runtime 2.14, nothing else.
-# tests/test_robot_runtime.py runs the exported robot model there through export/runtime.py alone.
+# make robot-venv : what a Coral robot has -- Python 3.11, numpy 1.26, tflite-runtime 2.14 and the Zenoh
+# transport (eclipse-zenoh 1.10.2, abi3 wheel), nothing else.  tests/test_robot_runtime.py runs the exported
+# robot model there through export/runtime.py alone; tests/test_link.py runs `python -m tasknet_edge.link.robot`.
 ROBOT_VENV  := .venv-robot
 ROBOT_STAMP := $(ROBOT_VENV)/.installed
 
@@ -41,5 +42,5 @@ robot-venv: $(ROBOT_STAMP)
 $(ROBOT_STAMP):
 	@$(PY) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "robot-venv needs Python 3.11 (tflite-runtime 2.14 wheels); set PY=python3.11")'
 	test -x $(ROBOT_VENV)/bin/python || $(PY) -m venv $(ROBOT_VENV)
-	$(ROBOT_VENV)/bin/pip install --quiet --only-binary=:all: "numpy==1.26.4" "tflite-runtime==2.14.0"
+	$(ROBOT_VENV)/bin/pip install --quiet --only-binary=:all: "numpy==1.26.4" "tflite-runtime==2.14.0" "eclipse-zenoh==1.10.2"
 	touch $(ROBOT_STAMP)

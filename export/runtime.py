@@ -162,11 +162,15 @@ class RobotEncoder:
 class ServerDecoder:
     """Runs the exported server ONNX model on received message bytes (onnxruntime, CPU)."""
 
-    def __init__(self, onnx_path: str | os.PathLike, *, providers: list[str] | None = None):
+    def __init__(self, onnx_path: str | os.PathLike, *, providers: list[str] | None = None,
+                 threads: int | None = None):
         import onnxruntime as ort  # the server side only; robots never import it
 
         opts = ort.SessionOptions()
         opts.log_severity_level = 3
+        if threads is not None:  # a server sharing its cores with the link's own threads
+            opts.intra_op_num_threads = max(1, int(threads))
+            opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(os.fspath(onnx_path), opts,
                                             providers=providers or ["CPUExecutionProvider"])
         inp = self.session.get_inputs()[0]

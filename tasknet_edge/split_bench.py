@@ -6,15 +6,14 @@ runs the suffix.  MAC and parameter counts are exact (:mod:`tasknet_edge.macs`);
 latency is measured; the Edge TPU latency is an ESTIMATE from the model in
 :func:`tasknet_edge.export.edgetpu_facts.edgetpu_estimate_ms`.
 
-Message framing (``HEADER_BYTES`` = 12): a uint32 sequence number (4 B) and a uint64 capture
-timestamp in microseconds (8 B) before the Z payload bytes.  Lower-layer overhead (radio, IP, UDP)
-is not included.
+Message framing is the link's own (:mod:`tasknet_edge.link.frame`, ``HEADER_BYTES`` = 4 for one message
+per frame: version, flags, codec id, sequence number); the rates are computed from it.  ``tasknet bench
+link`` measures them through an emulated link.  Lower-layer overhead (Zenoh, TCP/IP, radio) is not included.
 """
 
 from __future__ import annotations
 
 import math
-import re
 import statistics
 import time
 from collections.abc import Sequence
@@ -32,35 +31,13 @@ from tasknet_edge.export.edgetpu_facts import (
     USB_BYTES_PER_S,
     edgetpu_estimate_ms,
 )
+from tasknet_edge.link import frame
+from tasknet_edge.link.emulator import parse_link
 
-HEADER_BYTES = 12  # uint32 sequence number + uint64 timestamp (microseconds)
-HEADER_LAYOUT = "uint32 sequence number (4 B) + uint64 capture timestamp in microseconds (8 B)"
+HEADER_BYTES = frame.HEADER_BYTES  # the link's real header (tasknet_edge.link.frame), one message per frame
+HEADER_LAYOUT = frame.HEADER_LAYOUT
 NOTE = ("edgetpu_ms_estimate is an ESTIMATE from MACs, parameter bytes beyond the on-chip budget and USB "
         "transfer (see edgetpu_model), not a measurement; robot_cpu_ms is measured on this machine.")
-
-_LINK = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*([A-Za-z]?)(bit/s|bps)?\s*$")
-_PREFIX = {"": 1.0, "k": 1e3, "m": 1e6, "g": 1e9}
-LINK_UNITS = ("bit/s", "kbit/s", "Mbit/s", "Gbit/s", "bps", "kbps", "Mbps", "Gbps")
-
-
-def parse_link(text: str | float | int) -> float:
-    """``'2Mbit/s'`` -> 2e6 bits per second.  Units: bit/s, kbit/s, Mbit/s, Gbit/s (or bps, kbps, Mbps,
-    Gbps); the k/M/G prefix is case-insensitive, the unit is not (``MBps`` would be bytes: refused).
-    A bare number is bits per second."""
-    if isinstance(text, int | float):
-        value, mult = float(text), 1.0
-    else:
-        m = _LINK.match(str(text))
-        prefix = m.group(2).lower() if m else None
-        if not m or prefix not in _PREFIX or (m.group(2) and not m.group(3)):
-            raise UserError(f"cannot read link rate {text!r}: give a number with a unit, one of "
-                            f"{', '.join(LINK_UNITS)} (e.g. 2Mbit/s)")
-        value, mult = float(m.group(1)), _PREFIX[prefix]
-    bps = value * mult
-    if not math.isfinite(bps) or bps <= 0:
-        raise UserError(f"link rate {text!r} must be a positive number of bits per second")
-    return bps
-
 
 def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[str, Any]]:
     """The ``metrics.json`` files of a codec sweep (recipe, scheme, z, lam, cut, test_accuracy each)."""

@@ -1,0 +1,178 @@
+"""The robot's end of the link: numbers each message, frames and sends it, resends what the server has
+not answered, and hands each result to the application once, matched to its input.
+
+Delivery: every message keeps its full sequence number until a result for it arrives; a message
+unanswered after the retransmission timeout (adaptive: 4 x the smoothed round trip, 0.1-2 s, doubled
+for each try) is sent again, so a server restart or a dropped link costs time, not results.  A result is delivered only if its
+message is still pending, so late or repeated answers (a resend that crossed its own result) are
+counted and dropped.  The window bounds the messages in flight (and the robot's memory).
+
+Standard library, numpy-free; driven by :meth:`RobotLink.poll` from one thread (Zenoh's callback only
+appends to a deque).
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from tasknet_edge.link import frame
+from tasknet_edge.link.emulator import EmulatedLink
+from tasknet_edge.link.transport import robot_key
+
+MIN_RTO, MAX_RTO, INITIAL_RTO = 0.1, 2.0, 0.5
+
+
+@dataclass
+class Pending:
+    payload: bytes
+    context: Any
+    submitted: float
+    sent: float = -1.0  # -1: waiting for a batch to fill
+    tries: int = 0
+
+
+@dataclass(frozen=True)
+class Delivered:
+    """One answered message: its sequence number, the caller's context, the result payload, latency."""
+
+    seq: int
+    context: Any
+    result: bytes
+    latency_s: float
+
+
+class RobotLink:
+    """One robot's sender/receiver over a Zenoh session (see the module docstring).
+
+    ``batch`` > 1 packs up to that many queued messages into one frame, waiting at most ``batch_wait_s``
+    for the batch to fill.  ``uplink``/``downlink`` put an :class:`EmulatedLink` in each direction.
+    """
+
+    def __init__(self, session: Any, robot_id: str, codec: int, *, window: int = 64, batch: int = 1,
+                 batch_wait_s: float = 0.002, tag_key: bytes | None = None, epoch: str | None = None,
+                 uplink: EmulatedLink | None = None, downlink: EmulatedLink | None = None,
+                 clock: Callable[[], float] = time.perf_counter):
+        if not 1 <= batch <= frame.MAX_BATCH:
+            raise ValueError(f"batch must be 1..{frame.MAX_BATCH}, got {batch}")
+        if not 1 <= window <= frame.SEQ_MOD // 4:
+            raise ValueError(f"window must be 1..{frame.SEQ_MOD // 4}, got {window}")
+        self.codec, self.window, self.batch, self.batch_wait_s = codec, window, batch, batch_wait_s
+        self.tag_key, self.clock = tag_key, clock
+        self.epoch = epoch or os.urandom(4).hex()
+        self.key_in = robot_key(robot_id, self.epoch, "in")
+        self.key_out = robot_key(robot_id, self.epoch, "out")
+        self.uplink, self.downlink = uplink, downlink
+        self.next_seq = 0
+        self.pending: collections.OrderedDict[int, Pending] = collections.OrderedDict()  # oldest send first
+        self._unsent: list[int] = []
+        self._inbox: collections.deque[bytes] = collections.deque()
+        self.srtt: float | None = None
+        self.stats = collections.Counter()
+        self._pub = session.declare_publisher(self.key_in)
+        self._sub = session.declare_subscriber(self.key_out, lambda s: self._inbox.append(s.payload.to_bytes()))
+
+    @property
+    def rto(self) -> float:
+        return INITIAL_RTO if self.srtt is None else min(MAX_RTO, max(MIN_RTO, 4 * self.srtt))
+
+    def can_submit(self) -> bool:
+        return len(self.pending) < self.window
+
+    def submit(self, payload: bytes, context: Any = None) -> int:
+        """Queue one message; returns its sequence number.  Call only when :meth:`can_submit`."""
+        if not self.can_submit():
+            raise RuntimeError("window full: poll() until can_submit()")
+        seq = self.next_seq
+        self.next_seq += 1
+        self.pending[seq] = Pending(bytes(payload), context, self.clock())
+        self._unsent.append(seq)
+        if len(self._unsent) >= self.batch:
+            self._send(self._unsent)
+            self._unsent = []
+        return seq
+
+    def _send(self, seqs: list[int]) -> None:
+        now = self.clock()
+        for start, n in frame.runs(seqs):
+            part = seqs[start:start + n]
+            data = frame.encode(self.codec, part[0], [self.pending[s].payload for s in part],
+                                tag_key=self.tag_key, key_expr=self.key_in)
+            self.stats["frames_sent"] += 1
+            self.stats["bytes_sent"] += len(data)
+            for s in part:
+                p = self.pending[s]
+                self.stats["payload_bytes_sent"] += len(p.payload)
+                self.stats["messages_sent"] += 1
+                self.stats["resent"] += p.tries > 0
+                p.tries += 1
+                p.sent = now
+                self.pending.move_to_end(s)
+            if self.uplink is not None and self.uplink.active:
+                self.uplink.push(now, data, data)
+            else:
+                self._pub.put(data)
+
+    def poll(self) -> list[Delivered]:
+        """Send what is due, take in results; returns the newly answered messages."""
+        now = self.clock()
+        if self._unsent and now - self.pending[self._unsent[0]].submitted >= self.batch_wait_s:
+            self._send(self._unsent)
+            self._unsent = []
+        if self.uplink is not None:
+            for data in self.uplink.due(now):
+                self._pub.put(data)
+        out: list[Delivered] = []
+        while self._inbox:
+            data = self._inbox.popleft()
+            if self.downlink is not None and self.downlink.active:
+                self.downlink.push(now, data, data)
+            else:
+                out += self._receive(data, now)
+        if self.downlink is not None:
+            for data in self.downlink.due(now):
+                out += self._receive(data, now)
+        overdue, rto = [], self.rto
+        for seq, p in self.pending.items():  # ordered by last send: none after the first within rto is due
+            if p.sent < 0:
+                continue
+            if now - p.sent < rto:
+                break
+            if now - p.sent >= min(MAX_RTO, rto * 2 ** (p.tries - 1)):  # back off while nobody answers
+                overdue.append(seq)
+        if overdue:
+            self._send(sorted(overdue))
+        return out
+
+    def _receive(self, data: bytes, now: float) -> list[Delivered]:
+        self.stats["result_bytes_received"] += len(data)
+        try:
+            f = frame.decode(data, codec=self.codec)
+        except frame.FrameError:
+            self.stats["bad_results"] += 1
+            return []
+        out = []
+        for i, result in enumerate(f.payloads):
+            seq = frame.unwrap((f.seq + i) % frame.SEQ_MOD, self.next_seq - 1)
+            p = self.pending.pop(seq, None)
+            if p is None:
+                self.stats["duplicate_results"] += 1
+                continue
+            if p.tries == 1:  # Karn: only unambiguous round trips update the estimate
+                rtt = now - p.sent
+                self.srtt = rtt if self.srtt is None else 0.875 * self.srtt + 0.125 * rtt
+            self.stats["results"] += 1
+            out.append(Delivered(seq, p.context, result, now - p.submitted))
+        return out
+
+    def close(self) -> None:
+        """Stop receiving (pending messages are abandoned: a restarted robot resubmits its own)."""
+        for ent in (self._sub, self._pub):
+            try:
+                ent.undeclare()
+            except Exception:  # the session may already be closed
+                pass

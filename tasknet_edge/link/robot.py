@@ -1,0 +1,228 @@
+"""The robot: replay inputs through the exported robot model, send the bytes, receive the server's answers,
+and report end-to-end accuracy, bytes on the wire and latency.
+
+It runs in the robot venv (Python 3.11, numpy, tflite-runtime, eclipse-zenoh; no torch, TensorFlow,
+ONNX or click): ``python -m tasknet_edge.link.robot RUN_DIR --data inputs.npz``.  ``tasknet robot``
+is the same program; in the training environment it can also replay the run's own data split
+(``--split test``), which needs the recipe's data loaders.  Every loop is bounded by ``--timeout``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tasknet_edge.errors import UserError
+from tasknet_edge.link import ArgParser, frame
+from tasknet_edge.link.deploy import write_json_atomic
+from tasknet_edge.link.emulator import EmulatedLink, parse_link
+from tasknet_edge.link.transport import DEFAULT_ENDPOINT, check_robot_id
+
+
+def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Inputs (N, ...) and labels (or None): from an .npz with ``x`` (and ``y``), else the run's split."""
+    if data is not None:
+        p = Path(data)
+        if not p.is_file():
+            raise UserError(f"--data {data!r} does not exist; give an .npz with arrays x (and y)")
+        try:
+            with np.load(p, allow_pickle=False) as f:
+                if "x" not in f.files:
+                    raise UserError(f"--data {data!r} has no array 'x' (has: {', '.join(f.files) or 'none'})")
+                x, y = f["x"], (f["y"] if "y" in f.files else None)
+        except (OSError, ValueError) as e:
+            raise UserError(f"cannot read --data {data!r} as .npz: {str(e)[:120]}") from None
+    else:
+        x, y = _run_split(run_dir, split)
+    if y is not None and len(y) != len(x):
+        raise UserError(f"--data has {len(x)} inputs but {len(y)} labels")
+    n = len(x) if limit is None else min(limit, len(x))
+    if n < 1:
+        raise UserError("no inputs to replay")
+    return x[:n], (None if y is None else y[:n])
+
+
+def _run_split(run_dir: str, split: str) -> tuple[np.ndarray, np.ndarray]:
+    """The run's own data split, through its recipe (training environment only)."""
+    from tasknet_edge.link.deploy import find_export, read_json
+
+    config = read_json(find_export(run_dir) / "manifest.json", "export manifest").get("config", {})
+    try:
+        from tasknet_edge.recipes import get_recipe
+    except ImportError:
+        raise UserError("this environment cannot read the run's data split (no training stack); "
+                        "give --data inputs.npz with arrays x and y") from None
+    recipe = get_recipe(str(config.get("recipe")))
+    splits = recipe.load_data((config.get("run_config") or {}).get("data_dir"))
+    part = getattr(splits, split)
+    return part.x, part.y
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None, "mean": None, "max": None}
+    a = 1e3 * np.asarray(values)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean()),
+            "max": float(a.max())}
+
+
+def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str = DEFAULT_ENDPOINT,
+              robot_id: str | None = None, window: int = 32, batch: int = 1, batch_wait_ms: float = 2.0,
+              rate_hz: float | None = None, timeout_s: float = 60.0, tag_key_file: str | None = None,
+              link: str | None = None, delay_ms: float = 0.0, loss: float = 0.0, seed: int = 0,
+              say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Replay ``x`` through the robot model and the server at ``connect``; returns the report."""
+    from tasknet_edge.export.runtime import RobotEncoder, interpreter_name
+    from tasknet_edge.link.client import RobotLink
+    from tasknet_edge.link.deploy import ROBOT_FILE, load_deployment, read_tag_key
+    from tasknet_edge.link.transport import open_session
+
+    if not 0 < timeout_s <= 3600:
+        raise UserError(f"--timeout {timeout_s} must be in (0, 3600] seconds")
+    if rate_hz is not None and not rate_hz > 0:
+        raise UserError(f"--rate {rate_hz} must be > 0 frames per second")
+    if not 1 <= window <= 4096 or not 1 <= batch <= frame.MAX_BATCH:
+        raise UserError(f"--window must be 1..4096 and --batch 1..{frame.MAX_BATCH}")
+    try:
+        links = [EmulatedLink(parse_link(link) if link else None, delay_ms / 1e3, loss, seed + k) for k in (0, 1)]
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    robot_id = check_robot_id(robot_id or f"robot-{os.getpid()}")
+    dep = load_deployment(run_dir, verify=(ROBOT_FILE,))
+    tag_key = read_tag_key(tag_key_file)
+    try:
+        enc = RobotEncoder(dep.robot_model, message=dep.message)
+    except ValueError as e:
+        raise UserError(f"cannot run {dep.robot_model}: {e}") from None
+    if enc.message_size != dep.message_bytes:
+        raise UserError(f"{ROBOT_FILE} sends {enc.message_size} B, export.json says {dep.message_bytes}")
+    classify = dep.task == "classification"
+    session = open_session(connect=(connect,))
+    rl = RobotLink(session, robot_id, dep.codec_id, window=window, batch=batch, batch_wait_s=batch_wait_ms / 1e3,
+                   tag_key=tag_key, uplink=links[0], downlink=links[1])
+    say(f"robot {robot_id}: {len(x)} inputs -> {connect} (codec {dep.codec_id:03x}, Z={dep.message_bytes} B"
+        f"{', emulated link' if links[0].active else ''})")
+    answers: dict[int, bytes] = {}
+    latencies, e2e, encode_s = [], [], []
+    t0 = time.perf_counter()
+    deadline, next_at, i = t0 + timeout_s, t0, 0
+    try:
+        while len(answers) < len(x) and (now := time.perf_counter()) < deadline:
+            busy = False
+            if i < len(x) and rl.can_submit() and (rate_hz is None or now >= next_at):
+                captured = time.perf_counter()
+                try:
+                    payload = enc.encode(x[i])
+                except ValueError as e:
+                    raise UserError(f"input {i}: {e}") from None
+                encode_s.append(time.perf_counter() - captured)
+                rl.submit(payload, (i, captured))
+                i, next_at, busy = i + 1, max(next_at + 1 / rate_hz, now) if rate_hz else now, True
+            for d in rl.poll():
+                idx, captured = d.context
+                answers[idx] = d.result
+                latencies.append(d.latency_s)
+                e2e.append(time.perf_counter() - captured)
+                busy = True
+            if not busy:
+                time.sleep(0.0005)
+    finally:
+        rl.close()
+        session.close()
+    elapsed = time.perf_counter() - t0
+    st = rl.stats
+    correct = None
+    if classify and y is not None and answers:
+        correct = sum(frame.read_class_result(r)[0] == int(y[k]) for k, r in answers.items())
+    report = {
+        "robot_id": robot_id, "connect": connect, "codec_id": f"{dep.codec_id:03x}", "export_dir": str(dep.export_dir),
+        "interpreter": interpreter_name(), "inputs": len(x), "sent": i, "answered": len(answers),
+        "unanswered": len(x) - len(answers), "timed_out": len(answers) < len(x),
+        "accuracy": correct / len(answers) if correct is not None else None,
+        "elapsed_s": elapsed, "messages_per_s": len(answers) / elapsed if elapsed else 0.0,
+        "latency_ms": _percentiles(latencies), "end_to_end_ms": _percentiles(e2e), "encode_ms": _percentiles(encode_s),
+        "uplink": {"frames": st["frames_sent"], "bytes": st["bytes_sent"], "payload_bytes": st["payload_bytes_sent"],
+                   "messages": st["messages_sent"], "resent": st["resent"],
+                   "overhead_bytes_per_message": ((st["bytes_sent"] - st["payload_bytes_sent"]) / st["messages_sent"]
+                                                  if st["messages_sent"] else None)},
+        "downlink": {"bytes": st["result_bytes_received"], "duplicate_results": st["duplicate_results"],
+                     "bad_results": st["bad_results"]},
+        "emulated_link": ({"rate_bps": links[0].rate_bps, "delay_ms": delay_ms, "loss": loss,
+                           "uplink_lost": links[0].lost, "downlink_lost": links[1].lost}
+                          if links[0].active else None),
+        "tagged": tag_key is not None, "window": window, "batch": batch,
+    }
+    return report
+
+
+def format_report(r: dict[str, Any]) -> str:
+    """The report's headline figures as a few aligned lines."""
+    lat, up = r["latency_ms"], r["uplink"]
+
+    def ms(v: float | None) -> str:
+        return "-" if v is None else f"{v:.2f} ms"
+
+    rows = [("answered", f"{r['answered']}/{r['inputs']} in {r['elapsed_s']:.2f} s ({r['messages_per_s']:.0f} msg/s)"),
+            ("accuracy", "-" if r["accuracy"] is None else f"{100 * r['accuracy']:.2f}% (end to end, over the link)"),
+            ("latency", f"p50 {ms(lat['p50'])}, p99 {ms(lat['p99'])} (send -> result); encode p50 "
+                        f"{ms(r['encode_ms']['p50'])}"),
+            ("uplink", f"{up['bytes']} B in {up['frames']} frames for {up['messages']} messages "
+                       f"({up['payload_bytes']} B payload, {up['overhead_bytes_per_message'] or 0:.2f} B framing/msg, "
+                       f"{up['resent']} resent)"),
+            ("downlink", f"{r['downlink']['bytes']} B, {r['downlink']['duplicate_results']} duplicate results dropped")]
+    if r["emulated_link"]:
+        e = r["emulated_link"]
+        rows.append(("EMULATED link", f"{e['rate_bps'] or 'unlimited'} bit/s, {e['delay_ms']:g} ms, loss {e['loss']:g} "
+                                      f"(lost {e['uplink_lost']} up, {e['downlink_lost']} down)"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = ArgParser(prog="tasknet robot", description=__doc__.split("\n\n")[0])
+    p.add_argument("run_dir", help="a trained run with an export, or an export directory")
+    p.add_argument("--data", default=None, help="inputs to replay: .npz with x (N, C, H, W) and optional labels y")
+    p.add_argument("--split", default="test", choices=("train", "valid", "test"),
+                   help="without --data: the run's own split (training environment only; default test)")
+    p.add_argument("--limit", type=int, default=None, help="replay the first N inputs only")
+    p.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"server endpoint (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--robot-id", default=None, help="this robot's name in key expressions (default robot-<pid>)")
+    p.add_argument("--window", type=int, default=32, help="messages in flight at most (default 32)")
+    p.add_argument("--batch", type=int, default=1, help="messages per frame at most (default 1)")
+    p.add_argument("--batch-wait-ms", type=float, default=2.0, help="longest wait for a batch to fill (default 2)")
+    p.add_argument("--rate", type=float, default=None, help="frames per second (default: as fast as the window allows)")
+    p.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds (default 60)")
+    p.add_argument("--tag-key-file", default=None, help="tag every frame with this shared key (16-64 B file)")
+    p.add_argument("--link", default=None, help="EMULATED link rate, e.g. 2Mbit/s (default: none)")
+    p.add_argument("--delay-ms", type=float, default=0.0, help="EMULATED one-way delay (default 0)")
+    p.add_argument("--loss", type=float, default=0.0, help="EMULATED loss probability per frame, each way (default 0)")
+    p.add_argument("--out", default=None, help="write the report as JSON here")
+    a = p.parse_args(argv)
+    try:
+        if a.limit is not None and a.limit < 1:
+            raise UserError(f"--limit {a.limit} must be >= 1")
+        x, y = load_inputs(a.data, a.split, a.run_dir, a.limit)
+        report = run_robot(a.run_dir, x, y, connect=a.connect, robot_id=a.robot_id, window=a.window, batch=a.batch,
+                           batch_wait_ms=a.batch_wait_ms, rate_hz=a.rate, timeout_s=a.timeout,
+                           tag_key_file=a.tag_key_file, link=a.link, delay_ms=a.delay_ms, loss=a.loss)
+        print(format_report(report))
+        if a.out:
+            write_json_atomic(Path(a.out), report)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if report["timed_out"]:
+        print(f"error: {report['unanswered']} of {report['inputs']} inputs unanswered after {a.timeout:g} s "
+              f"(is the server at {a.connect} running this export?)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
