@@ -120,3 +120,59 @@ def _sha(path: str) -> str:
     from tasknet_edge.artifacts import sha256_file
 
     return sha256_file(path)
+
+
+@bench.command("link")
+@click.argument("run_dir", type=click.Path())
+@click.option("--robots", type=int, default=64, show_default=True, help="Simulated robots (one Zenoh session each).")
+@click.option("--duration", type=float, default=5.0, show_default=True, help="Seconds per phase.")
+@click.option("--window", type=int, default=16, show_default=True, help="Messages in flight per robot.")
+@click.option("--batch", type=int, default=8, show_default=True, help="Messages per frame in the batched phases.")
+@click.option("--loss", type=float, default=0.05, show_default=True, help="EMULATED loss each way in the fault phase.")
+@click.option("--link", default="0.5Mbit/s", show_default=True, help="EMULATED link rate of the link phase.")
+@click.option("--delay-ms", type=float, default=10.0, show_default=True, help="EMULATED one-way delay of the link phase.")
+@click.option("--phases", default=",".join(("saturate", "half", "batched", "faults", "link")), show_default=True,
+              help="Comma-separated phases to run.")
+@click.option("--data", default=None, type=click.Path(dir_okay=False),
+              help="Inputs (.npz with x, y) instead of the run's test split.")
+@click.option("--limit", type=int, default=1000, show_default=True, help="Distinct inputs the robots replay.")
+@click.option("--out", "out", default=None, type=click.Path(file_okay=False),
+              help="Output directory (default runs/bench-link).")
+def link_cmd(run_dir: str, robots: int, duration: float, window: int, batch: int, loss: float, link: str,
+             delay_ms: float, phases: str, data: str | None, limit: int, out: str | None) -> None:
+    """64 simulated robots against one 'tasknet serve' on loopback (127.0.0.1 only, bounded in time):
+    sustained messages/s, p50/p99 latency, framing bytes, and lost/duplicated/mismatched results across a
+    server restart, robot restarts and EMULATED loss.  Writes link.json to --out and prints a table."""
+    from pathlib import Path
+
+    from tasknet_edge.artifacts import ensure_writable_dir, manifest, write_json
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.link.bench import bench_link, check_phases, format_table, prepare
+    from tasknet_edge.link.emulator import parse_link
+
+    link_bps = parse_link(link)
+    phase_list = check_phases(tuple(p.strip() for p in phases.split(",") if p.strip()))
+    if limit < 1:
+        raise UserError(f"--limit {limit} must be >= 1")
+    if delay_ms < 0:
+        raise UserError(f"--delay-ms {delay_ms} must be >= 0")
+    out_dir = ensure_writable_dir(out or "runs/bench-link")
+    prep = prepare(run_dir, data, limit)
+    dep = prep["deployment"]
+    click.echo(f"bench link: {robots} robots, {len(prep['payloads'])} real messages of {dep.message_bytes} B "
+               f"(offline accuracy {prep['offline_accuracy']}), codec {dep.codec_id:03x}", err=True)
+    result = bench_link(dep.export_dir, prep["payloads"], prep["expected"], dep.codec_id, robots=robots,
+                        duration_s=duration, window=window, batch=batch, loss=loss, link_bps=link_bps,
+                        delay_ms=delay_ms, phases=phase_list,
+                        say=lambda s: click.echo(s, err=True))
+    result["offline_accuracy"] = prep["offline_accuracy"]
+    click.echo(format_table(result))
+    t = result["tag"]
+    click.echo(f"framing: {result['header_bytes']} B per single-message frame, {result['batch_header_bytes']} B per "
+               f"batch; shared-key tag +{t['tag_bytes_per_frame']} B/frame, encode+check "
+               f"{t['encode_decode_us_plain']:.1f} -> {t['encode_decode_us_tagged']:.1f} us", err=True)
+    config = {"command": "bench link", "run_dir": run_dir, "robots": robots, "duration": duration, "window": window,
+              "batch": batch, "loss": loss, "link_bits_per_second": link_bps, "delay_ms": delay_ms,
+              "phases": phases, "data": data, "limit": limit}
+    write_json(Path(out_dir) / "link.json", {**result, "manifest": manifest(config)})
+    click.echo(f"wrote {Path(out_dir) / 'link.json'}", err=True)

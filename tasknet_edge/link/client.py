@@ -27,7 +27,25 @@ from tasknet_edge.link.transport import robot_key
 MIN_RTO, MAX_RTO, INITIAL_RTO = 0.1, 2.0, 0.5
 
 
-@dataclass
+@dataclass(slots=True)
+class LinkStats:
+    """What one link has sent and received (plain counters: they are updated per message)."""
+
+    frames_sent: int = 0
+    messages_sent: int = 0
+    bytes_sent: int = 0
+    payload_bytes_sent: int = 0
+    resent: int = 0
+    results: int = 0
+    duplicate_results: int = 0
+    bad_results: int = 0
+    result_bytes_received: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {k: getattr(self, k) for k in self.__slots__}
+
+
+@dataclass(slots=True)
 class Pending:
     payload: bytes
     context: Any
@@ -72,7 +90,7 @@ class RobotLink:
         self._unsent: list[int] = []
         self._inbox: collections.deque[bytes] = collections.deque()
         self.srtt: float | None = None
-        self.stats = collections.Counter()
+        self.stats = LinkStats()
         self._pub = session.declare_publisher(self.key_in)
         self._sub = session.declare_subscriber(self.key_out, lambda s: self._inbox.append(s.payload.to_bytes()))
 
@@ -97,23 +115,24 @@ class RobotLink:
         return seq
 
     def _send(self, seqs: list[int]) -> None:
-        now = self.clock()
-        for start, n in frame.runs(seqs):
+        now, st, pending = self.clock(), self.stats, self.pending
+        emulate = self.uplink is not None and self.uplink.active
+        for start, n in frame.runs(seqs) if len(seqs) > 1 else ((0, 1),):
             part = seqs[start:start + n]
-            data = frame.encode(self.codec, part[0], [self.pending[s].payload for s in part],
-                                tag_key=self.tag_key, key_expr=self.key_in)
-            self.stats["frames_sent"] += 1
-            self.stats["bytes_sent"] += len(data)
-            for s in part:
-                p = self.pending[s]
-                self.stats["payload_bytes_sent"] += len(p.payload)
-                self.stats["messages_sent"] += 1
-                self.stats["resent"] += p.tries > 0
+            entries = [pending[s] for s in part]
+            data = frame.encode(self.codec, part[0], [p.payload for p in entries], tag_key=self.tag_key,
+                                key_expr=self.key_in)
+            st.frames_sent += 1
+            st.bytes_sent += len(data)
+            st.messages_sent += n
+            for s, p in zip(part, entries, strict=True):
+                st.payload_bytes_sent += len(p.payload)
+                st.resent += p.tries > 0
                 p.tries += 1
                 p.sent = now
-                self.pending.move_to_end(s)
-            if self.uplink is not None and self.uplink.active:
-                self.uplink.push(now, data, data)
+                pending.move_to_end(s)
+            if emulate:
+                self.uplink.push(now, data, data)  # type: ignore[union-attr]
             else:
                 self._pub.put(data)
 
@@ -149,23 +168,24 @@ class RobotLink:
         return out
 
     def _receive(self, data: bytes, now: float) -> list[Delivered]:
-        self.stats["result_bytes_received"] += len(data)
+        st = self.stats
+        st.result_bytes_received += len(data)
         try:
-            f = frame.decode(data, codec=self.codec)
+            f = frame.decode(data, codec=self.codec, tag_key=self.tag_key, key_expr=self.key_out)
         except frame.FrameError:
-            self.stats["bad_results"] += 1
+            st.bad_results += 1
             return []
         out = []
         for i, result in enumerate(f.payloads):
             seq = frame.unwrap((f.seq + i) % frame.SEQ_MOD, self.next_seq - 1)
             p = self.pending.pop(seq, None)
             if p is None:
-                self.stats["duplicate_results"] += 1
+                st.duplicate_results += 1
                 continue
             if p.tries == 1:  # Karn: only unambiguous round trips update the estimate
                 rtt = now - p.sent
                 self.srtt = rtt if self.srtt is None else 0.875 * self.srtt + 0.125 * rtt
-            self.stats["results"] += 1
+            st.results += 1
             out.append(Delivered(seq, p.context, result, now - p.submitted))
         return out
 

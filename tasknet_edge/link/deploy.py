@@ -1,7 +1,7 @@
 """What both ends of the link read from an export (the model file, its verified hash, the codec id) and the
-few files they read or write beside it (a shared tag key, JSON reports).
+shared tag key.  Standard library only, as is :mod:`tasknet_edge.artifacts` (a robot imports both).
 
-Standard library only (a robot imports it).  ``RUN_DIR`` may be a trained run (its
+``RUN_DIR`` may be a trained run (its
 ``export_edgetpu/`` or ``export_cpu/`` is used) or an export directory itself.  The export's
 ``manifest.json`` holds the SHA-256 of ``robot.tflite`` and ``server.onnx``; the end that loads a model
 checks that file against it, and both derive the frame's codec id from the pair of hashes
@@ -11,13 +11,13 @@ files beyond the export.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.artifacts import sha256_file
 from tasknet_edge.errors import UserError
 from tasknet_edge.link.frame import codec_id
 
@@ -43,14 +43,6 @@ class Deployment:
     @property
     def server_model(self) -> Path:
         return self.export_dir / SERVER_FILE
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_json(path: Path, what: str) -> dict[str, Any]:
@@ -90,7 +82,7 @@ def load_deployment(run_dir: str | os.PathLike, *, verify: tuple[str, ...] = ())
         path = d / name
         if not path.is_file():
             raise UserError(f"{str(path)!r} is missing from the export")
-        if _sha256(path) != outputs[name]:
+        if sha256_file(path) != outputs[name]:
             raise UserError(f"{str(path)!r} does not match the SHA-256 in its export manifest: "
                             f"the file was changed or belongs to another export")
     z = report.get("message_bytes")
@@ -98,13 +90,6 @@ def load_deployment(run_dir: str | os.PathLike, *, verify: tuple[str, ...] = ())
         raise UserError(f"export report {str(d / 'export.json')!r} has no message size (message_bytes)")
     return Deployment(d, codec_id(outputs[ROBOT_FILE], outputs[SERVER_FILE]), str(report.get("message", "scalar")),
                       z, str(report.get("task", "classification")), report)
-
-
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    """Replace ``path`` with ``data`` in one rename, so a reader never sees half a file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
 
 
 def read_tag_key(path: str | None) -> bytes | None:

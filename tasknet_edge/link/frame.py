@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,6 +51,7 @@ SEQ_MOD = 1 << 16
 HEADER_LAYOUT = ("4 B: version (2 bits), batch and tag flags, 12-bit codec id, 16-bit sequence number; "
                  "batches add a count and a length byte (6 B per frame)")
 _BATCH, _TAG = 0x20, 0x10
+_HEAD = struct.Struct("<BBH")
 _RESULT = struct.Struct("<HH")
 RESULT_CLASS_BYTES = _RESULT.size
 
@@ -63,8 +64,7 @@ class FrameError(ValueError):
         self.kind = kind
 
 
-@dataclass(frozen=True)
-class Frame:
+class Frame(NamedTuple):
     """A parsed frame: codec id, the first message's 16-bit sequence number, the payloads in order."""
 
     codec_id: int
@@ -103,14 +103,17 @@ def encode(codec: int, seq: int, payloads: list[bytes], *, tag_key: bytes | None
         raise ValueError(f"a frame carries 1..{MAX_BATCH} messages, not {n}")
     if not 0 <= codec < 1 << CODEC_ID_BITS:
         raise ValueError(f"codec id {codec} does not fit {CODEC_ID_BITS} bits")
+    flags = (_BATCH if n > 1 else 0) | (_TAG if tag_key else 0)
+    head = _HEAD.pack((VERSION << 6) | flags | (codec >> 8), codec & 0xFF, seq & 0xFFFF)
+    if n == 1:  # the common case, kept short: a robot sends one of these per camera frame
+        if not 1 <= len(payloads[0]) <= MAX_PAYLOAD:
+            raise ValueError(f"payloads must be 1..{MAX_PAYLOAD} bytes")
+        body = head + payloads[0]
+        return body + _tag(tag_key, key_expr, body) if tag_key else body
     lengths = {len(p) for p in payloads}
     if min(lengths) < 1 or max(lengths) > MAX_PAYLOAD:
         raise ValueError(f"payloads must be 1..{MAX_PAYLOAD} bytes")
-    flags = (_BATCH if n > 1 else 0) | (_TAG if tag_key else 0)
-    head = bytes(((VERSION << 6) | flags | (codec >> 8), codec & 0xFF, seq & 0xFF, (seq >> 8) & 0xFF))
-    if n == 1:
-        body = head + payloads[0]
-    elif len(lengths) == 1 and (size := lengths.pop()) <= 255:
+    if len(lengths) == 1 and (size := lengths.pop()) <= 255:
         body = head + bytes((n - 1, size)) + b"".join(payloads)
     else:
         body = head + bytes((n - 1, 0)) + b"".join(_varint(len(p)) + p for p in payloads)
@@ -123,7 +126,6 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
     ``codec`` given: a frame of another codec is refused.  ``tag_key`` given: only tagged frames whose
     tag verifies over ``key_expr`` pass.
     """
-    data = bytes(data)
     if len(data) > MAX_FRAME:
         raise FrameError("oversized", f"frame of {len(data)} B exceeds {MAX_FRAME} B")
     if len(data) < HEADER_BYTES + 1:
@@ -135,17 +137,15 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
     if codec is not None and cid != codec:
         raise FrameError("codec", f"codec id {cid:03x}, this server decodes {codec:03x}")
     tagged = bool(b0 & _TAG)
-    if tag_key is not None:
-        if not tagged:
-            raise FrameError("auth", "untagged frame where a tag is required")
+    if tag_key is not None and not tagged:
+        raise FrameError("auth", "untagged frame where a tag is required")
+    if tagged:
         if len(data) < HEADER_BYTES + 1 + TAG_BYTES:
             raise FrameError("truncated", "tagged frame too short for its tag")
-        body, tag = data[:-TAG_BYTES], data[-TAG_BYTES:]
-        if _tag(tag_key, key_expr, body) != tag:
+        body = data[:-TAG_BYTES]
+        if tag_key is not None and _tag(tag_key, key_expr, body) != data[-TAG_BYTES:]:
             raise FrameError("auth", "tag does not verify")
         data = body
-    elif tagged:
-        data = data[:-TAG_BYTES]
     seq = data[2] | (data[3] << 8)
     if not b0 & _BATCH:
         if len(data) - HEADER_BYTES > MAX_PAYLOAD:

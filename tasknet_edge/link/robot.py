@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from tasknet_edge.artifacts import write_json
 from tasknet_edge.errors import UserError
 from tasknet_edge.link import ArgParser, frame
-from tasknet_edge.link.deploy import write_json_atomic
 from tasknet_edge.link.emulator import EmulatedLink, parse_link
 from tasknet_edge.link.transport import DEFAULT_ENDPOINT, check_robot_id
 
@@ -147,12 +147,12 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
         "accuracy": correct / len(answers) if correct is not None else None,
         "elapsed_s": elapsed, "messages_per_s": len(answers) / elapsed if elapsed else 0.0,
         "latency_ms": _percentiles(latencies), "end_to_end_ms": _percentiles(e2e), "encode_ms": _percentiles(encode_s),
-        "uplink": {"frames": st["frames_sent"], "bytes": st["bytes_sent"], "payload_bytes": st["payload_bytes_sent"],
-                   "messages": st["messages_sent"], "resent": st["resent"],
-                   "overhead_bytes_per_message": ((st["bytes_sent"] - st["payload_bytes_sent"]) / st["messages_sent"]
-                                                  if st["messages_sent"] else None)},
-        "downlink": {"bytes": st["result_bytes_received"], "duplicate_results": st["duplicate_results"],
-                     "bad_results": st["bad_results"]},
+        "uplink": {"frames": st.frames_sent, "bytes": st.bytes_sent, "payload_bytes": st.payload_bytes_sent,
+                   "messages": st.messages_sent, "resent": st.resent,
+                   "overhead_bytes_per_message": ((st.bytes_sent - st.payload_bytes_sent) / st.messages_sent
+                                                  if st.messages_sent else None)},
+        "downlink": {"bytes": st.result_bytes_received, "duplicate_results": st.duplicate_results,
+                     "bad_results": st.bad_results},
         "emulated_link": ({"rate_bps": links[0].rate_bps, "delay_ms": delay_ms, "loss": loss,
                            "uplink_lost": links[0].lost, "downlink_lost": links[1].lost}
                           if links[0].active else None),
@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                            tag_key_file=a.tag_key_file, link=a.link, delay_ms=a.delay_ms, loss=a.loss)
         print(format_report(report))
         if a.out:
-            write_json_atomic(Path(a.out), report)
+            write_json(Path(a.out), report)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

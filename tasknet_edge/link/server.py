@@ -6,8 +6,8 @@ at most ``LOG_LINES_PER_S`` lines a second, the rest counted) and counted by kin
 beyond the per-robot share of the queue (a flood) or beyond the whole queue's bound, so memory stays
 at most ``queue_limit`` x Z payload bytes whatever robots send.  The worker takes up to ``max_batch``
 messages, waiting at most ``max_wait_s`` after the first for more (dynamic batching with a bounded
-wait), runs the decoder and suffix (one call), and answers each input frame with one result frame of
-the same sequence numbers on the robot's ``out`` key.
+wait), runs the decoder and suffix (one call), and answers on each robot's ``out`` key with result frames carrying the
+same sequence numbers (one frame per run of consecutive numbers).
 
 Run it with ``tasknet serve RUN_DIR`` or ``python -m tasknet_edge.link.server RUN_DIR`` (no click).
 """
@@ -28,11 +28,20 @@ from typing import Any
 
 import numpy as np
 
+from tasknet_edge.artifacts import write_json
 from tasknet_edge.errors import UserError
 from tasknet_edge.link import ArgParser, frame
-from tasknet_edge.link.transport import DEFAULT_ENDPOINT, SERVER_KEYS, open_session, reply_key, robot_of
+from tasknet_edge.link.transport import (
+    DEFAULT_ENDPOINT,
+    SERVER_KEYS,
+    check_endpoint,
+    open_session,
+    reply_key,
+    robot_of,
+)
 
 LOG_LINES_PER_S = 10
+PUBLISHERS_KEPT = 1024
 
 
 class RateLimitedLog:
@@ -81,6 +90,7 @@ class LinkServer:
         self.stats: collections.Counter[str] = collections.Counter()
         self.errors: collections.Counter[str] = collections.Counter()
         self.high_water = {"queued_messages": 0, "robots_queued": 0}
+        self._pubs: collections.OrderedDict[str, Any] = collections.OrderedDict()
         self._sub = session.declare_subscriber(SERVER_KEYS, self._intake)
 
     def _drop(self, kind: str, key: str, why: str) -> None:
@@ -153,21 +163,38 @@ class LinkServer:
             return 0
         q = np.frombuffer(b"".join(it[2] for it in items), dtype=np.int8).reshape(-1, self.z)
         payloads = self.results(self.decode(q))
+        groups: dict[str, tuple[list[int], list[bytes]]] = {}  # one robot's answers share frames
         at = 0
         for key, seq, _, n, _ in items:
-            out = frame.encode(self.codec, seq, payloads[at:at + n], tag_key=self.tag_key, key_expr=reply_key(key))
+            seqs, res = groups.setdefault(key, ([], []))
+            seqs.extend(range(seq, seq + n))
+            res.extend(payloads[at:at + n])
             at += n
-            try:
-                self.session.put(reply_key(key), out)
-            except Exception as e:  # the robot's key is gone or the session is closing: its resend will ask again
-                self.log(f"could not answer {robot_of(key)}: {type(e).__name__}")
-                self.errors["reply"] += 1
-                continue
-            self.stats["frames_out"] += 1
-            self.stats["bytes_out"] += len(out)
+        for key, (seqs, res) in groups.items():
+            for start, m in frame.runs(seqs):
+                rkey = reply_key(key)
+                out = frame.encode(self.codec, seqs[start], res[start:start + m], tag_key=self.tag_key, key_expr=rkey)
+                try:
+                    self._publisher(rkey).put(out)
+                except Exception as e:  # the session is closing, or the key went away: the robot resends
+                    self.log(f"could not answer {robot_of(key)}: {type(e).__name__}")
+                    self.errors["reply"] += 1
+                    continue
+                self.stats["frames_out"] += 1
+                self.stats["bytes_out"] += len(out)
         self.stats["batches"] += 1
         self.stats["messages"] += len(q)
         return len(q)
+
+    def _publisher(self, key: str) -> Any:
+        """A declared publisher per robot key (Zenoh resolves its route once), the 1,024 most recent kept."""
+        pub = self._pubs.pop(key, None)
+        if pub is None:
+            pub = self.session.declare_publisher(key)
+            if len(self._pubs) >= PUBLISHERS_KEPT:
+                self._pubs.popitem(last=False)[1].undeclare()
+        self._pubs[key] = pub
+        return pub
 
     def snapshot(self) -> dict[str, Any]:
         """Counts so far (JSON-ready)."""
@@ -177,10 +204,12 @@ class LinkServer:
                 "high_water": dict(self.high_water), "queued_now": self._queued}
 
     def close(self) -> None:
-        try:
-            self._sub.undeclare()
-        except Exception:  # the session may be closed already
-            pass
+        for ent in (self._sub, *self._pubs.values()):
+            try:
+                ent.undeclare()
+            except Exception:  # the session may be closed already
+                pass
+        self._pubs.clear()
 
 
 def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256, max_wait_ms: float = 2.0,
@@ -189,10 +218,11 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
           say: Callable[[str], None] = lambda s: print(s, flush=True)) -> dict[str, Any]:
     """Serve the export of ``run_dir`` on ``listen`` until SIGINT/SIGTERM or ``duration_s``; returns the counts."""
     from tasknet_edge.export.runtime import ServerDecoder
-    from tasknet_edge.link.deploy import SERVER_FILE, load_deployment, read_tag_key, write_json_atomic
+    from tasknet_edge.link.deploy import SERVER_FILE, load_deployment, read_tag_key
 
     if duration_s is not None and not duration_s > 0:
         raise UserError(f"--duration {duration_s} must be > 0 seconds")
+    check_endpoint(listen)
     dep = load_deployment(run_dir, verify=(SERVER_FILE,))
     tag_key = read_tag_key(tag_key_file)
     decoder = ServerDecoder(dep.server_model, threads=threads)
@@ -216,7 +246,7 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
     try:
         while not stop.is_set() and (now := time.perf_counter()) < end:
             if stats_path is not None and now >= next_stats:
-                write_json_atomic(stats_path, {**server.snapshot(), "uptime_s": now - t0, "pid": os.getpid()})
+                write_json(stats_path, {**server.snapshot(), "uptime_s": now - t0, "pid": os.getpid()})
                 next_stats = now + 0.5
             server.step(min(end, now + 0.1))
     finally:
@@ -226,7 +256,7 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
             signal.signal(s, h)
     snap = {**server.snapshot(), "uptime_s": time.perf_counter() - t0, "pid": os.getpid()}
     if stats_path is not None:
-        write_json_atomic(stats_path, snap)
+        write_json(stats_path, snap)
     say(f"served {snap.get('messages', 0)} messages in {snap.get('batches', 0)} batches "
         f"(mean {snap['mean_batch']:.1f}); dropped: {json.dumps(snap['errors'])}")
     return snap

@@ -1,0 +1,496 @@
+"""The link: frame format, delivery, the server's defences, Zenoh on loopback, the two commands.
+
+Most tests drive the real server and robot classes through an in-process stand-in for Zenoh (``Bus``),
+so they are exact and take milliseconds; the Zenoh tests use ``tcp/127.0.0.1`` on free ports with
+multicast scouting off (``tasknet_edge.link.transport``), and every loop has a deadline.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tasknet_edge.link import frame
+from tasknet_edge.link.client import RobotLink
+from tasknet_edge.link.emulator import EmulatedLink
+from tasknet_edge.link.server import LinkServer
+
+ROOT = Path(__file__).resolve().parents[1]
+CODEC, Z, CLASSES = 0x2A5, 3, 4
+
+
+# ---------------------------------------------------------------- an in-process stand-in for Zenoh
+class _Payload:
+    def __init__(self, data: bytes):
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _Sample:
+    def __init__(self, key: str, data: bytes):
+        self.key_expr, self.payload = key, _Payload(data)
+
+
+class _Entity:
+    def __init__(self, bus: Bus, key: str, callback=None):
+        self.bus, self.key, self.callback = bus, key, callback
+
+    def put(self, data: bytes) -> None:
+        self.bus.put(self.key, data)
+
+    def undeclare(self) -> None:
+        if self in self.bus.subs:
+            self.bus.subs.remove(self)
+
+
+class Bus:
+    """Publish/subscribe by key expression (``*`` = one chunk), delivered at once; also the session."""
+
+    def __init__(self):
+        self.subs: list[_Entity] = []
+        self.puts = 0
+
+    def declare_publisher(self, key: str) -> _Entity:
+        return _Entity(self, key)
+
+    def declare_subscriber(self, key: str, callback) -> _Entity:
+        sub = _Entity(self, key, callback)
+        self.subs.append(sub)
+        return sub
+
+    def put(self, key: str, data: bytes) -> None:
+        self.puts += 1
+        for s in list(self.subs):
+            if fnmatch.fnmatchcase(key, s.key) and key.count("/") == s.key.count("/"):
+                s.callback(_Sample(key, bytes(data)))
+
+
+def classes_of(q: np.ndarray) -> np.ndarray:
+    """The stand-in decoder's answer: class = first byte mod 4, as logits."""
+    out = np.zeros((len(q), CLASSES), np.float32)
+    out[np.arange(len(q)), q[:, 0].astype(np.int64) % CLASSES] = 5.0
+    return out
+
+
+def make_server(bus, log: list[str] | None = None, **kw) -> LinkServer:
+    return LinkServer(bus, CODEC, Z, classes_of, frame.class_results, log=(log.append if log is not None else
+                                                                            lambda s: None), **kw)
+
+
+def payload(i: int) -> bytes:
+    return bytes([i % 256, (i * 7) % 256, 3])
+
+
+# ---------------------------------------------------------------- the frame format
+def test_header_costs_what_the_issue_allows():
+    single = frame.encode(CODEC, 9, [payload(1)])
+    assert len(single) - Z == frame.HEADER_BYTES == 4
+    batch = frame.encode(CODEC, 9, [payload(i) for i in range(8)])
+    assert (len(batch) - 8 * Z) / 8 == 0.75 == frame.overhead_bytes(8, Z) / 8
+    assert frame.overhead_bytes(6, Z) / 6 <= 1.0 < frame.overhead_bytes(5, Z) / 5
+    assert frame.overhead_bytes(1, Z, tag=True) == 4 + frame.TAG_BYTES
+
+
+def test_split_bench_counts_the_real_header():
+    from tasknet_edge.split_bench import HEADER_BYTES
+
+    assert HEADER_BYTES == frame.HEADER_BYTES
+
+
+@pytest.mark.parametrize("sizes", [[3], [3] * 8, [1, 200, 3000, 2], [300] * 3, [5] * frame.MAX_BATCH])
+def test_frames_round_trip(sizes):
+    rng = np.random.default_rng(len(sizes))
+    ps = [rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in sizes]
+    f = frame.decode(frame.encode(CODEC, 65534, ps), codec=CODEC)
+    assert f.payloads == ps and f.codec_id == CODEC and f.seq == 65534
+    assert f.seqs()[:3] == [65534, 65535, 0][:len(ps)]
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.binary(max_size=64))
+def test_any_bytes_either_parse_or_raise_frame_error(data):
+    try:
+        f = frame.decode(data)
+    except frame.FrameError as e:
+        assert e.kind in {"truncated", "version", "codec", "length", "oversized", "auth"}
+    else:
+        assert f.payloads and all(1 <= len(p) <= frame.MAX_PAYLOAD for p in f.payloads)
+
+
+def test_every_truncation_of_a_batch_is_refused():
+    for ps in ([payload(i) for i in range(5)], [b"a", b"bcd" * 50, b"ef"]):
+        data = frame.encode(CODEC, 3, ps)
+        for cut in range(len(data)):
+            with pytest.raises(frame.FrameError):
+                frame.decode(data[:cut])
+
+
+@pytest.mark.parametrize("mutate,kind", [
+    (lambda d: bytes([d[0] & 0x3F | 0x80]) + d[1:], "version"),  # version 2
+    (lambda d: d[:1] + bytes([d[1] ^ 1]) + d[2:], "codec"),
+    (lambda d: d + bytes(frame.MAX_FRAME), "oversized"),
+    (lambda d: d[:4] + bytes([1, 0]) + b"\xff\xff\x7f" + bytes(8), "oversized"),  # a varint length too big
+])
+def test_bad_frames_say_why(mutate, kind):
+    data = frame.encode(CODEC, 1, [payload(1), payload(2)])
+    with pytest.raises(frame.FrameError) as e:
+        frame.decode(mutate(data), codec=CODEC)
+    assert e.value.kind == kind
+
+
+def test_tags_verify_and_bind_the_key():
+    key = b"k" * 32
+    data = frame.encode(CODEC, 1, [payload(1)], tag_key=key, key_expr="tasknet/a/1/in")
+    assert len(data) == frame.HEADER_BYTES + Z + frame.TAG_BYTES
+    assert frame.decode(data, tag_key=key, key_expr="tasknet/a/1/in").payloads == [payload(1)]
+    for k, expr, d in ((b"x" * 32, "tasknet/a/1/in", data), (key, "tasknet/b/1/in", data),
+                       (key, "tasknet/a/1/in", frame.encode(CODEC, 1, [payload(1)])),
+                       (key, "tasknet/a/1/in", data[:-1] + bytes([data[-1] ^ 1]))):
+        with pytest.raises(frame.FrameError) as e:
+            frame.decode(d, tag_key=k, key_expr=expr)
+        assert e.value.kind == "auth"
+
+
+def test_codec_id_and_sequence_numbers():
+    a, b = frame.codec_id("1" * 64, "2" * 64), frame.codec_id("1" * 64, "3" * 64)
+    assert 0 <= a < 4096 and a != b and a == frame.codec_id("1" * 64, "2" * 64)
+    for ref in (0, 5, 65535, 65536, 1_000_000):
+        for full in (ref - 30000, ref - 1, ref, ref + 1, ref + 30000):
+            assert frame.unwrap(full % frame.SEQ_MOD, ref) == full
+    assert frame.runs([4, 5, 6, 9, 10, 2]) == [(0, 3), (3, 2), (5, 1)]
+    assert frame.runs(list(range(600))) == [(0, 256), (256, 256), (512, 88)]
+
+
+def test_emulated_link_rate_delay_and_loss():
+    link = EmulatedLink(8000.0, 0.010, 0.0)  # 1 kB/s
+    for i in range(3):
+        link.push(0.0, bytes(100), i)  # 0.1 s each on the wire
+    assert link.due(0.109) == [] and link.due(0.111) == [0] and link.due(0.305) == [1] and link.due(0.32) == [2]
+    lossy = EmulatedLink(None, 0.0, 0.05, seed=3)
+    for i in range(20000):
+        lossy.push(0.0, b"x", i)
+    assert 0.04 < lossy.lost / 20000 < 0.06 and len(lossy.due(0.0)) == 20000 - lossy.lost
+
+
+# ---------------------------------------------------------------- delivery (robot <-> server, in process)
+def test_results_match_inputs_across_a_wrap_of_the_sequence_numbers():
+    bus = Bus()
+    server = make_server(bus, max_batch=64)
+    robot = RobotLink(bus, "r1", CODEC, window=64, batch=4)
+    robot.next_seq = frame.SEQ_MOD - 100  # as if it had been running a while
+    got: dict[int, bytes] = {}
+    for i in range(400):
+        robot.submit(payload(i), i)
+        if not robot.can_submit() or i == 399:
+            time.sleep(0.003)  # let the last partial batch go
+            robot.poll()
+            while server.step(time.perf_counter()):
+                pass
+            got.update({d.context: d.result for d in robot.poll()})
+    assert sorted(got) == list(range(400))
+    assert all(frame.read_class_result(r)[0] == payload(i)[0] % CLASSES for i, r in got.items())
+    assert robot.stats.resent == 0 and robot.stats.duplicate_results == 0
+
+
+class Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_unanswered_messages_are_resent_and_answered_once():
+    """A server that was down (first sends lost), then answers everything twice: each input gets exactly
+    one result, the duplicates are counted, and nothing is matched to the wrong input."""
+    bus, clock = Bus(), Clock()
+    robot = RobotLink(bus, "r1", CODEC, window=16, clock=clock)
+    for i in range(10):
+        robot.submit(payload(i), i)  # nobody subscribed: all lost
+    assert robot.poll() == []
+    server = make_server(bus)
+    clock.t += 0.6  # past the initial 0.5 s timeout
+    assert robot.poll() == [] and robot.stats.resent == 10
+    server.step(time.perf_counter())
+    first = robot.poll()
+    clock.t += 5.0
+    robot.poll()  # everything was answered: nothing is due again
+    assert robot.stats.resent == 10
+    for i in range(10):  # the server answers the same sequence numbers again (e.g. a resend crossed its result)
+        bus.put(robot.key_out, frame.encode(CODEC, i, [frame.class_results(classes_of(np.array([[9, 0, 0]])))[0]]))
+    assert robot.poll() == []
+    assert sorted(d.context for d in first) == list(range(10)) and robot.stats.duplicate_results == 10
+    assert all(frame.read_class_result(d.result)[0] == payload(d.context)[0] % CLASSES for d in first)
+
+
+def test_a_lossy_link_loses_nothing():
+    bus = Bus()
+    server = make_server(bus)
+    robot = RobotLink(bus, "r1", CODEC, window=32, uplink=EmulatedLink(None, 0, 0.2, 1),
+                      downlink=EmulatedLink(None, 0, 0.2, 2))
+    got, i, deadline = {}, 0, time.perf_counter() + 20
+    while len(got) < 300 and time.perf_counter() < deadline:
+        while i < 300 and robot.can_submit():
+            robot.submit(payload(i), i)
+            i += 1
+        robot.poll()
+        server.step(time.perf_counter())
+        for d in robot.poll():
+            assert d.context not in got
+            got[d.context] = d.result
+        time.sleep(0.002)
+    assert len(got) == 300 and robot.stats.resent > 0
+    assert all(frame.read_class_result(r)[0] == payload(k)[0] % CLASSES for k, r in got.items())
+
+
+# ---------------------------------------------------------------- the server's defences
+def test_bad_input_is_dropped_with_one_line_each_and_others_are_served():
+    bus, log = Bus(), []
+    server = make_server(bus, log, per_robot_limit=32, queue_limit=256)
+    good = RobotLink(bus, "good", CODEC, window=8)
+    bad = "tasknet/evil/0/in"
+    attacks = {
+        "truncated": frame.encode(CODEC, 0, [payload(1), payload(2)])[:-1],
+        "codec": frame.encode(CODEC ^ 1, 0, [payload(1)]),
+        "oversized": bytes([0x60 | (CODEC >> 8), CODEC & 0xFF, 0, 0, 1]) + bytes(frame.MAX_FRAME),
+        "length": frame.encode(CODEC, 0, [b"12345"]),  # not Z bytes
+        "version": b"\x00\x01\x02\x03\x04",
+    }
+    for data in attacks.values():
+        bus.put(bad, data)
+    assert dict(server.errors) == dict.fromkeys(attacks, 1)
+    assert len(log) == len(attacks) and all(line.startswith("dropped frame from evil/0: ") for line in log)
+    for i in range(500):  # a flood of valid frames from one robot
+        bus.put(bad, frame.encode(CODEC, i, [payload(i)]))
+    assert server.errors["flood"] == 500 - 32 and server.snapshot()["queued_now"] == 32
+    for i in range(8):
+        good.submit(payload(i), i)
+    while server.step(time.perf_counter()):
+        pass
+    assert sorted(d.context for d in good.poll()) == list(range(8))
+    assert server.high_water["queued_messages"] <= 32 + 8
+    assert len(log) <= 2 * 10 and server.log.suppressed > 0  # at most 10 lines a second, the rest counted
+
+
+def test_server_memory_is_bounded_by_the_queue_limit():
+    bus = Bus()
+    server = make_server(bus, per_robot_limit=64, queue_limit=256, max_batch=64)
+    for r in range(40):  # 40 robots x 100 messages, nobody draining
+        for i in range(0, 100, 4):
+            bus.put(f"tasknet/r{r}/0/in", frame.encode(CODEC, i, [payload(i + k) for k in range(4)]))
+    snap = server.snapshot()
+    assert snap["queued_now"] == 256 and snap["high_water"]["queued_messages"] == 256
+    assert server.errors["overload"] + server.errors["flood"] == 40 * 25 - 256 // 4
+    assert sum(len(it[2]) for it in server._queue) == 256 * Z  # payload bytes held: queue limit x Z
+    n = server.step(time.perf_counter())
+    assert n == 64 and server.snapshot()["queued_now"] == 192
+
+
+def test_tagged_server_refuses_untagged_robots():
+    bus = Bus()
+    key = b"s" * 32
+    server = make_server(bus, tag_key=key)
+    good = RobotLink(bus, "good", CODEC, tag_key=key)
+    plain = RobotLink(bus, "plain", CODEC)
+    good.submit(payload(1), 1)
+    plain.submit(payload(2), 2)
+    server.step(time.perf_counter())
+    assert [d.context for d in good.poll()] == [1] and plain.poll() == []
+    assert server.errors["auth"] == 1 and good.stats.bytes_sent == frame.HEADER_BYTES + Z + frame.TAG_BYTES
+
+
+# ---------------------------------------------------------------- Zenoh on loopback
+def _free_endpoint() -> str:
+    from tasknet_edge.link.bench import free_port
+
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def _serve_in_thread(endpoint: str):
+    import threading
+
+    from tasknet_edge.link.transport import open_session
+
+    session = open_session(listen=(endpoint,))
+    server = make_server(session)
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            server.step(time.perf_counter() + 0.05)
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+
+    def close():
+        stop.set()
+        th.join(5)
+        server.close()
+        session.close()
+
+    return server, close
+
+
+def _run_until(robot: RobotLink, n: int, got: dict, start: int = 0, seconds: float = 20.0) -> None:
+    i, deadline = start, time.perf_counter() + seconds
+    while len(got) < n and time.perf_counter() < deadline:
+        while i < n and robot.can_submit():
+            robot.submit(payload(i), i)
+            i += 1
+        for d in robot.poll():
+            assert d.context not in got, "delivered twice"
+            got[d.context] = d.result
+        time.sleep(0.001)
+
+
+def test_zenoh_loopback_survives_a_server_restart_and_a_rude_client():
+    from tasknet_edge.link.transport import config, is_loopback, open_session
+
+    endpoint = _free_endpoint()
+    assert is_loopback(endpoint)
+    assert config(connect=(endpoint,)).get_json("scouting/multicast/enabled") == "false"
+    server, close = _serve_in_thread(endpoint)
+    session = open_session(connect=(endpoint,))
+    try:
+        robot = RobotLink(session, "z1", CODEC, window=16)
+        got: dict[int, bytes] = {}
+        _run_until(robot, 200, got)
+        assert len(got) == 200
+        host, port = endpoint[4:].rsplit(":", 1)
+        for _ in range(3):  # clients that die mid-frame
+            with socket.create_connection((host, int(port)), timeout=5) as s:
+                s.sendall(b"\x13\x00\x07garbage-half-a-zenoh-frame")
+        _run_until(robot, 250, got, start=200)
+        assert len(got) == 250  # still serving
+        close()  # the server goes away with messages in flight ...
+        for i in range(250, 266):
+            robot.submit(payload(i), i)
+        robot.poll()
+        server, close = _serve_in_thread(endpoint)  # ... and comes back on the same port
+        _run_until(robot, 400, got, start=266, seconds=30)
+        assert sorted(got) == list(range(400)), f"lost {sorted(set(range(400)) - set(got))[:10]}"
+        assert all(frame.read_class_result(r)[0] == payload(k)[0] % CLASSES for k, r in got.items())
+        assert robot.stats.resent >= 16
+    finally:
+        session.close()
+        close()
+
+
+# ---------------------------------------------------------------- the commands on the tiny export
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from tasknet_edge.benchmarks.export_bench import cached_tiny_export
+
+    t = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+    data = tmp_path_factory.mktemp("link") / "test.npz"
+    x, y = t["data"]["test"]
+    np.savez(data, x=x[:64], y=y[:64])
+    return {**t, "npz": data}
+
+
+class Serve:
+    """``python -m tasknet_edge.link.server`` on a free loopback port, bounded by --duration."""
+
+    def __init__(self, export_dir: Path, *extra: str, duration: float = 60):
+        self.endpoint = _free_endpoint()
+        self.proc = subprocess.Popen([sys.executable, "-m", "tasknet_edge.link.server", str(export_dir), "--listen",
+                                      self.endpoint, "--duration", str(duration), *extra],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        lines = []
+        while not (lines and lines[-1].startswith("serving ")) and len(lines) < 50:
+            lines.append(self.proc.stdout.readline())
+            assert lines[-1], f"server exited: {''.join(lines)}"
+
+    def stop(self) -> str:
+        self.proc.terminate()
+        out, _ = self.proc.communicate(timeout=20)
+        return out
+
+
+def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
+    from click.testing import CliRunner
+    from tasknet_edge.cli.main import main
+
+    srv = Serve(tiny["out_dir"])
+    try:
+        report = tmp_path / "robot.json"
+        res = CliRunner().invoke(main, ["robot", str(tiny["out_dir"]), "--data", str(tiny["npz"]), "--connect",
+                                        srv.endpoint, "--timeout", "30", "--out", str(report)])
+        assert res.exit_code == 0, res.output
+        assert "accuracy" in res.output and "4.00 B framing/msg" in res.output
+    finally:
+        out = srv.stop()
+    r = json.loads(report.read_text())
+    z = tiny["report"]["message_bytes"]
+    assert r["answered"] == 64 and r["unanswered"] == 0 and r["uplink"]["resent"] == 0
+    assert r["uplink"]["bytes"] == 64 * (z + frame.HEADER_BYTES)
+    # the link changes nothing: the deployed pair's accuracy on these inputs, computed offline
+    from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
+
+    x, y = np.load(tiny["npz"])["x"], np.load(tiny["npz"])["y"]
+    offline = ServerDecoder(tiny["out_dir"] / "server.onnx").decode_many(RobotEncoder(tiny["out_dir"] / "robot.tflite")
+                                                                          .encode_many(x)).argmax(1)
+    assert r["accuracy"] == pytest.approx(float(np.mean(offline == y)))
+    assert "served 64 messages" in out
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["serve", "/nonexistent"], "does not exist"),
+    (["serve", "{out}", "--listen", "udp/1.2.3.4"], "is not tcp/HOST:PORT"),
+    (["serve", "{out}", "--duration", "-1"], "must be > 0"),
+    (["serve", "{out}", "--bogus"], "unrecognized arguments"),
+    (["robot", "{out}", "--data", "/nonexistent.npz"], "does not exist"),
+    (["robot", "{out}", "--data", "{npz}", "--robot-id", "a/b"], "robot id"),
+    (["robot", "{out}", "--data", "{npz}", "--loss", "1.5"], "loss"),
+    (["robot", "{out}", "--data", "{npz}", "--link", "2MB/s"], "cannot read link rate"),
+    (["bench", "link", "{out}", "--data", "{npz}", "--phases", "nope"], "unknown phase"),
+])
+def test_bad_input_is_one_line_and_exit_2(tiny, tmp_path, args, needle):
+    args = [a.format(out=tiny["out_dir"], npz=tiny["npz"]) for a in args]
+    res = subprocess.run([str(Path(sys.executable).with_name("tasknet")), *args], capture_output=True, text=True,
+                         timeout=120, cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
+
+
+def test_a_changed_model_is_refused(tiny, tmp_path):
+    import shutil
+
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.link.deploy import ROBOT_FILE, SERVER_FILE, load_deployment
+
+    d = tmp_path / "export"
+    shutil.copytree(tiny["out_dir"], d)
+    dep = load_deployment(d, verify=(ROBOT_FILE, SERVER_FILE))
+    assert dep.message_bytes == tiny["report"]["message_bytes"]
+    with open(d / ROBOT_FILE, "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(UserError, match="does not match the SHA-256"):
+        load_deployment(d, verify=(ROBOT_FILE,))
+
+
+def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path):
+    from tasknet_edge.link.bench import bench_link, format_table, prepare
+
+    prep = prepare(str(tiny["out_dir"]), str(tiny["npz"]), 64)
+    r = bench_link(tiny["out_dir"], prep["payloads"], prep["expected"], prep["deployment"].codec_id, robots=4,
+                   duration_s=3, window=8, batch=4, loss=0.05, phases=("saturate", "faults"), say=lambda s: None)
+    sat, faults = r["phases"]
+    assert sat["messages_per_s"] > 0 and sat["overhead_bytes_per_message"] <= frame.HEADER_BYTES
+    assert faults["server_restarts"] == 1 and faults["robot_restarts"] == 1
+    assert faults["lost"] == faults["duplicated"] == faults["mismatched"] == 0
+    assert faults["answered"] == faults["submitted"] > 0 and faults["resent"] > 0
+    assert "faults (EMULATED)" in format_table(r)
