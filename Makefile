@@ -39,7 +39,7 @@ ROBOT_STAMP := $(ROBOT_VENV)/.installed
 
 robot-venv: $(ROBOT_STAMP)
 
-$(ROBOT_STAMP):
+$(ROBOT_STAMP): Makefile
 	@$(PY) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "robot-venv needs Python 3.11 (tflite-runtime 2.14 wheels); set PY=python3.11")'
 	test -x $(ROBOT_VENV)/bin/python || $(PY) -m venv $(ROBOT_VENV)
 	$(ROBOT_VENV)/bin/pip install --quiet --only-binary=:all: "numpy==1.26.4" "tflite-runtime==2.14.0" "eclipse-zenoh==1.10.2"

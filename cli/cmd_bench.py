@@ -125,6 +125,7 @@ def _sha(path: str) -> str:
 @bench.command("link")
 @click.argument("run_dir", type=click.Path())
 @click.option("--robots", type=int, default=64, show_default=True, help="Simulated robots (one Zenoh session each).")
+@click.option("--procs", type=int, default=2, show_default=True, help="Processes the simulated robots run in.")
 @click.option("--duration", type=float, default=5.0, show_default=True, help="Seconds per phase.")
 @click.option("--window", type=int, default=16, show_default=True, help="Messages in flight per robot.")
 @click.option("--batch", type=int, default=8, show_default=True, help="Messages per frame in the batched phases.")
@@ -138,7 +139,7 @@ def _sha(path: str) -> str:
 @click.option("--limit", type=int, default=1000, show_default=True, help="Distinct inputs the robots replay.")
 @click.option("--out", "out", default=None, type=click.Path(file_okay=False),
               help="Output directory (default runs/bench-link).")
-def link_cmd(run_dir: str, robots: int, duration: float, window: int, batch: int, loss: float, link: str,
+def link_cmd(run_dir: str, robots: int, procs: int, duration: float, window: int, batch: int, loss: float, link: str,
              delay_ms: float, phases: str, data: str | None, limit: int, out: str | None) -> None:
     """64 simulated robots against one 'tasknet serve' on loopback (127.0.0.1 only, bounded in time):
     sustained messages/s, p50/p99 latency, framing bytes, and lost/duplicated/mismatched results across a
@@ -162,7 +163,7 @@ def link_cmd(run_dir: str, robots: int, duration: float, window: int, batch: int
     click.echo(f"bench link: {robots} robots, {len(prep['payloads'])} real messages of {dep.message_bytes} B "
                f"(offline accuracy {prep['offline_accuracy']}), codec {dep.codec_id:03x}", err=True)
     result = bench_link(dep.export_dir, prep["payloads"], prep["expected"], dep.codec_id, robots=robots,
-                        duration_s=duration, window=window, batch=batch, loss=loss, link_bps=link_bps,
+                        procs=procs, duration_s=duration, window=window, batch=batch, loss=loss, link_bps=link_bps,
                         delay_ms=delay_ms, phases=phase_list,
                         say=lambda s: click.echo(s, err=True))
     result["offline_accuracy"] = prep["offline_accuracy"]
@@ -171,7 +172,7 @@ def link_cmd(run_dir: str, robots: int, duration: float, window: int, batch: int
     click.echo(f"framing: {result['header_bytes']} B per single-message frame, {result['batch_header_bytes']} B per "
                f"batch; shared-key tag +{t['tag_bytes_per_frame']} B/frame, encode+check "
                f"{t['encode_decode_us_plain']:.1f} -> {t['encode_decode_us_tagged']:.1f} us", err=True)
-    config = {"command": "bench link", "run_dir": run_dir, "robots": robots, "duration": duration, "window": window,
+    config = {"command": "bench link", "run_dir": run_dir, "robots": robots, "procs": procs, "duration": duration, "window": window,
               "batch": batch, "loss": loss, "link_bits_per_second": link_bps, "delay_ms": delay_ms,
               "phases": phases, "data": data, "limit": limit}
     write_json(Path(out_dir) / "link.json", {**result, "manifest": manifest(config)})

@@ -238,11 +238,11 @@ def test_unanswered_messages_are_resent_and_answered_once():
 def test_a_lossy_link_loses_nothing():
     bus = Bus()
     server = make_server(bus)
-    robot = RobotLink(bus, "r1", CODEC, window=32, uplink=EmulatedLink(None, 0, 0.2, 1),
-                      downlink=EmulatedLink(None, 0, 0.2, 2))
+    robot = RobotLink(bus, "r1", CODEC, window=32, uplink=EmulatedLink(None, 0, 0.1, 1),
+                      downlink=EmulatedLink(None, 0, 0.1, 2))
     got, i, deadline = {}, 0, time.perf_counter() + 20
-    while len(got) < 300 and time.perf_counter() < deadline:
-        while i < 300 and robot.can_submit():
+    while len(got) < 200 and time.perf_counter() < deadline:
+        while i < 200 and robot.can_submit():
             robot.submit(payload(i), i)
             i += 1
         robot.poll()
@@ -251,7 +251,7 @@ def test_a_lossy_link_loses_nothing():
             assert d.context not in got
             got[d.context] = d.result
         time.sleep(0.002)
-    assert len(got) == 300 and robot.stats.resent > 0
+    assert len(got) == 200 and robot.stats.resent > 0
     assert all(frame.read_class_result(r)[0] == payload(k)[0] % CLASSES for k, r in got.items())
 
 

@@ -1,10 +1,12 @@
-"""The robot runtime in a robot's environment: Python 3.11, numpy 1.26, tflite-runtime 2.14, nothing else.
+"""The robot runtime in a robot's environment: Python 3.11, numpy 1.26, tflite-runtime 2.14, Zenoh, nothing else.
 
 ``make test`` builds ``.venv-robot`` (``make robot-venv``); run alone, this test builds it when missing
 and otherwise skips with the reason (pytest -rs prints it).  Only the robot's files of the package
 (``export/runtime.py`` and the torch-free ``message.py`` it imports) are copied into a temporary
 directory, so an import of anything else of the package fails there, and their message bytes for the
-exported tiny model must equal the main environment's (ai-edge-litert, numpy 2).
+exported tiny model must equal the main environment's (ai-edge-litert, numpy 2).  The same way, the
+robot's end of the link (``python -m tasknet_edge.link.robot``) runs there against a server in the main
+environment.
 """
 
 from __future__ import annotations
@@ -25,6 +27,12 @@ ROBOT_FILES = {"tasknet_edge/__init__.py": ROOT / "tasknet_edge" / "__init__.py"
                "tasknet_edge/message.py": ROOT / "tasknet_edge" / "message.py",
                "tasknet_edge/export/__init__.py": ROOT / "export" / "__init__.py",
                "tasknet_edge/export/runtime.py": ROOT / "export" / "runtime.py"}
+ROBOT_LINK_FILES = {**ROBOT_FILES,
+                    "tasknet_edge/errors.py": ROOT / "tasknet_edge" / "errors.py",
+                    "tasknet_edge/artifacts.py": ROOT / "tasknet_edge" / "artifacts.py",
+                    **{f"tasknet_edge/link/{m}.py": ROOT / "tasknet_edge" / "link" / f"{m}.py"
+                       for m in ("__init__", "frame", "deploy", "transport", "emulator", "client", "robot")}}
+HEAVY = ("torch", "tensorflow", "onnx", "onnxruntime", "ai_edge_litert", "click")
 
 ROBOT_SCRIPT = r"""
 import json, sys
@@ -43,6 +51,27 @@ print(json.dumps({"interpreter": runtime.interpreter_name(), "numpy": np.__versi
 """
 
 
+LINK_SCRIPT = r"""
+import json, runpy, sys
+sys.path.insert(0, sys.argv[1])  # only the robot's files of the package
+sys.argv = ["tasknet robot", *sys.argv[2:]]
+code = 0
+try:
+    runpy.run_module("tasknet_edge.link.robot", run_name="__main__")
+except SystemExit as e:
+    code = e.code
+print(json.dumps({"code": code, "heavy_modules": sorted(m for m in sys.modules if m.split(".")[0] in HEAVY_NAMES),
+                  "zenoh": "zenoh" in sys.modules, "numpy": __import__("numpy").__version__}))
+""".replace("HEAVY_NAMES", repr(HEAVY))
+
+
+def _copy_robot_files(files: dict[str, Path], lib: Path) -> Path:
+    for rel, src in files.items():
+        (lib / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src, lib / rel)
+    return lib
+
+
 def _robot_python() -> Path:
     py = ROBOT_VENV / "bin" / "python"
     if (ROBOT_VENV / ".installed").is_file() and py.exists():
@@ -56,20 +85,37 @@ def _robot_python() -> Path:
     return py
 
 
+def _imports(path: Path) -> tuple[set[str], set[str]]:
+    """(top-level names imported at module level, those imported anywhere else)."""
+    tree = ast.parse(path.read_text())
+    top: set[str] = set()
+    for node in tree.body:
+        if isinstance(node, ast.Import):
+            top |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            top.add((node.module or "").split(".")[0])
+    every = {(n.module or "").split(".")[0] if isinstance(n, ast.ImportFrom) else a.name.split(".")[0]
+             for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)
+             for a in (n.names if isinstance(n, ast.Import) else n.names[:1])}
+    return top, every - top
+
+
 def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
     """Statically: module-level imports are stdlib + numpy; interpreters and onnxruntime load lazily."""
     for name in ("tasknet_edge/message.py", "tasknet_edge/export/runtime.py"):
-        tree = ast.parse(ROBOT_FILES[name].read_text())
-        top: set[str] = set()
-        for node in tree.body:
-            if isinstance(node, ast.Import):
-                top |= {a.name for a in node.names}
-            elif isinstance(node, ast.ImportFrom):
-                top.add(node.module or "")
+        top, inner = _imports(ROBOT_FILES[name])
         assert top <= {"__future__", "os", "sys", "typing", "numpy", "tasknet_edge"}, (name, top)
-    inner = {(n.module or "").split(".")[0] if isinstance(n, ast.ImportFrom) else n.names[0].name.split(".")[0]
-             for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)} - top
     assert inner <= {"tflite_runtime", "ai_edge_litert", "onnxruntime"}, inner
+
+
+def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
+    """The robot's end of the link: stdlib and numpy at module level; zenoh, a TFLite interpreter and
+    (the training environment's) recipes only inside functions; never torch, TensorFlow, ONNX or click."""
+    for name, path in ROBOT_LINK_FILES.items():
+        top, inner = _imports(path)
+        assert not top & set(HEAVY) and top - set(sys.stdlib_module_names) <= {"numpy", "tasknet_edge"}, (name, top)
+        assert inner - set(sys.stdlib_module_names) <= {"zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime",
+                                                         "tasknet_edge"}, (name, inner)
 
 
 def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
@@ -82,10 +128,7 @@ def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
     x = tiny["data"]["test"][0][:48]
     frames = {"nchw_float": x, "nhwc_uint8": np.rint(np.transpose(x[:8], (0, 2, 3, 1)) * 255).astype(np.uint8)}
     np.savez(tmp_path / "frames.npz", **frames)
-    lib = tmp_path / "robot_lib"
-    for rel, src in ROBOT_FILES.items():
-        (lib / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(src, lib / rel)
+    lib = _copy_robot_files(ROBOT_FILES, tmp_path / "robot_lib")
     (tmp_path / "robot.py").write_text(ROBOT_SCRIPT)
     res = subprocess.run([str(py), "-I", str(tmp_path / "robot.py"), str(lib), str(model),
                           str(tmp_path / "frames.npz"), str(tmp_path / "robot.bin")],
@@ -101,3 +144,38 @@ def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
     assert len(robot) == len(main) == 56 * 8
     assert robot == main
     assert sys.version_info[:2] == (3, 11)
+
+
+def test_tasknet_robot_runs_in_the_robot_venv(tmp_path_factory, tmp_path):
+    """``tasknet robot``'s program in the robot venv (tflite-runtime, numpy 1.26, zenoh; only the robot's
+    files of the package) against ``tasknet serve`` in this one, over tcp/127.0.0.1: every input
+    answered, the accuracy the deployed pair has offline, and no heavy module imported."""
+    from tasknet_edge.benchmarks.export_bench import cached_tiny_export
+    from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
+
+    from tasknet_edge.link.bench import free_port
+
+    py = _robot_python()
+    tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+    export = tiny["out_dir"]
+    x, y = tiny["data"]["test"][0][:48], tiny["data"]["test"][1][:48]
+    np.savez(tmp_path / "inputs.npz", x=x, y=y)
+    lib = _copy_robot_files(ROBOT_LINK_FILES, tmp_path / "robot_lib")
+    (tmp_path / "robot.py").write_text(LINK_SCRIPT)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = subprocess.Popen([sys.executable, "-m", "tasknet_edge.link.server", str(export), "--listen", endpoint,
+                               "--duration", "120"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        res = subprocess.run([str(py), "-I", str(tmp_path / "robot.py"), str(lib), str(export), "--data",
+                              str(tmp_path / "inputs.npz"), "--connect", endpoint, "--timeout", "60", "--out",
+                              str(tmp_path / "report.json")], capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    finally:
+        server.terminate()
+        server_out = server.communicate(timeout=30)[0]
+    assert res.returncode == 0, res.stderr[-2000:] + server_out[-2000:]
+    info = json.loads(res.stdout.strip().splitlines()[-1])
+    assert info["code"] in (0, None) and info["heavy_modules"] == [] and info["zenoh"] and info["numpy"] == "1.26.4"
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["interpreter"] == "tflite_runtime" and report["answered"] == 48 and report["uplink"]["resent"] == 0
+    offline = ServerDecoder(export / "server.onnx").decode_many(RobotEncoder(export / "robot.tflite").encode_many(x))
+    assert report["accuracy"] == float(np.mean(offline.argmax(1) == y))

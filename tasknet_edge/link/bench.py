@@ -1,9 +1,9 @@
 """``tasknet bench link``: many simulated robots against one ``tasknet serve`` process, on loopback only.
 
 The server is a real ``python -m tasknet_edge.link.server`` subprocess on ``tcp/127.0.0.1:<free port>``;
-the robots are :class:`~tasknet_edge.link.client.RobotLink` instances in this process, each with its own
-Zenoh session (its own TCP connection), replaying the run's real messages (robot.tflite on the data
-split, encoded once).  Phases, each bounded by ``duration_s``:
+the robots are :class:`~tasknet_edge.link.client.RobotLink` instances spread over a few processes
+(``procs``, like robots they do not share an interpreter), each with its own Zenoh session (its own TCP
+connection), replaying the run's real messages (robot.tflite on the data split, encoded once).  Phases, each bounded by ``duration_s``:
 
 - ``saturate``: as fast as each robot's window allows, one message per frame: sustained messages/s.
 - ``half``: every robot paced so the total is half the saturated rate: p50/p99 latency under load.
@@ -185,6 +185,12 @@ class SimRobot:
         self.link.close()
         self.session.close()
 
+    def record(self, t0: float, t1: float) -> dict[str, Any]:
+        """What the phase summary needs from this robot (latencies answered within [t0, t1])."""
+        return {"latencies": [lat for t, lat in self.latencies if t0 <= t <= t1], "delivered": len(self.delivered),
+                "submitted": self.submitted, "outstanding": len(self.outstanding), "duplicates": self.duplicates,
+                "mismatched": self.mismatched, "restarts": self.restarts, "stats": self.link_stats()}
+
     def link_stats(self) -> dict[str, int]:
         total: dict[str, int] = {}
         for link in (*self.retired, self.link):
@@ -204,6 +210,8 @@ def _drive(robots: list[SimRobot], duration_s: float, events: dict[float, Callab
     while (now := time.perf_counter()) < end:
         while todo and now - t0 >= todo[0][0]:
             todo.pop(0)[1]()
+            end += time.perf_counter() - now  # robots stood still meanwhile: they get that time back
+            now = time.perf_counter()
         busy = False
         for r in robots:
             busy |= r.step(now, True)
@@ -217,23 +225,23 @@ def _drive(robots: list[SimRobot], duration_s: float, events: dict[float, Callab
     return t0, stop
 
 
-def _summary(robots: list[SimRobot], t0: float, t1: float, z: int, drained: bool) -> dict[str, Any]:
-    lat = [latency for r in robots for (t, latency) in r.latencies if t0 + WARMUP_S <= t <= t1]
-    stats = [r.link_stats() for r in robots]
+def _summary(records: list[dict[str, Any]], seconds: float, z: int, drained: bool) -> dict[str, Any]:
+    """One phase's figures from every robot's record (:meth:`SimRobot.record`)."""
+    lat = [v for r in records for v in r["latencies"]]
 
     def tot(k: str) -> int:
-        return sum(s.get(k, 0) for s in stats)
+        return sum(r["stats"].get(k, 0) for r in records)
 
     a = 1e3 * np.asarray(lat) if lat else np.zeros(0)
     sent = tot("messages_sent")
     return {
-        "robots": len(robots),
-        "seconds_counted": t1 - t0 - WARMUP_S,
-        "messages_per_s": len(lat) / (t1 - t0 - WARMUP_S),
+        "robots": len(records),
+        "seconds_counted": seconds,
+        "messages_per_s": len(lat) / seconds,
         "latency_ms_p50": float(np.percentile(a, 50)) if len(a) else None,
         "latency_ms_p99": float(np.percentile(a, 99)) if len(a) else None,
-        "answered": sum(len(r.delivered) for r in robots),
-        "submitted": sum(r.submitted for r in robots),
+        "answered": sum(r["delivered"] for r in records),
+        "submitted": sum(r["submitted"] for r in records),
         "frames_sent": tot("frames_sent"),
         "bytes_sent": tot("bytes_sent"),
         "overhead_bytes_per_message": (tot("bytes_sent") - tot("payload_bytes_sent")) / sent if sent else None,
@@ -241,27 +249,79 @@ def _summary(robots: list[SimRobot], t0: float, t1: float, z: int, drained: bool
         "resent": tot("resent"),
         "duplicate_results_dropped_by_link": tot("duplicate_results"),
         "emulated_frames_lost": tot("emulated_lost"),
-        "lost": sum(len(r.outstanding) for r in robots) if drained else None,  # only after a drain
-        "duplicated": sum(r.duplicates for r in robots),
-        "mismatched": sum(r.mismatched for r in robots),
-        "robot_restarts": sum(r.restarts for r in robots),
+        "lost": sum(r["outstanding"] for r in records) if drained else None,  # only after a drain
+        "duplicated": sum(r["duplicates"] for r in records),
+        "mismatched": sum(r["mismatched"] for r in records),
+        "robot_restarts": sum(r["restarts"] for r in records),
     }
 
 
-def _phase(name: str, endpoint: str, codec: int, payloads: list[bytes], expected: np.ndarray, n: int,
-           duration_s: float, *, window: int, batch: int = 1, rate_hz: float | None = None, loss: float = 0.0,
-           events: Callable[[list[SimRobot]], dict[float, Callable[[], None]]] | None = None,
-           drain_s: float = 0.0, say: Callable[[str], None]) -> dict[str, Any]:
-    say(f"phase {name}: {n} robots, {duration_s:g} s, window {window}, batch {batch}"
-        f"{f', {rate_hz:.0f} msg/s each' if rate_hz else ''}{f', EMULATED loss {loss:g}' if loss else ''}")
-    robots = [SimRobot(f"sim{k:03d}", endpoint, codec, payloads, expected, window=window, batch=batch,
-                       rate_hz=rate_hz, loss=loss, seed=k + 1) for k in range(n)]
+def _worker(conn: Any, spec: dict[str, Any]) -> None:
+    """A process of simulated robots: open their sessions, report ready, start at the agreed wall-clock
+    time, run the phase, send back each robot's record."""
+    robots = [SimRobot(f"sim{k:03d}", spec["endpoint"], spec["codec"], spec["payloads"], spec["expected"],
+                       window=spec["window"], batch=spec["batch"], rate_hz=spec["rate_hz"], loss=spec["loss"],
+                       seed=k + 1) for k in spec["ids"]]
     try:
-        t0, t1 = _drive(robots, duration_s, events(robots) if events else None, drain_s)
-        return {"phase": name, **_summary(robots, t0, t1, len(payloads[0]), drain_s > 0)}
+        conn.send("ready")
+        start = conn.recv()
+        time.sleep(max(0.0, start - time.time()))
+        events = {}
+        if spec["robot_restart_at"] is not None:
+            events[spec["robot_restart_at"]] = lambda: [r.restart() for k, r in zip(spec["ids"], robots, strict=True)
+                                                        if k % 4 == 0]
+        t0, t1 = _drive(robots, spec["duration_s"], events, spec["drain_s"])
+        conn.send([r.record(t0 + WARMUP_S, t1) for r in robots])
     finally:
         for r in robots:
             r.close()
+
+
+def _phase(name: str, endpoint: str, codec: int, payloads: list[bytes], expected: np.ndarray, n: int,
+           duration_s: float, *, window: int, procs: int, batch: int = 1, rate_hz: float | None = None,
+           loss: float = 0.0, server_events: dict[float, Callable[[], None]] | None = None,
+           robot_restart_at: float | None = None, drain_s: float = 0.0,
+           say: Callable[[str], None]) -> dict[str, Any]:
+    """``n`` simulated robots in ``procs`` processes; ``server_events`` run here at their offsets, every
+    fourth robot restarts at ``robot_restart_at``."""
+    import multiprocessing as mp
+
+    say(f"phase {name}: {n} robots in {procs} process(es), {duration_s:g} s, window {window}, batch {batch}"
+        f"{f', {rate_hz:.0f} msg/s each' if rate_hz else ''}{f', EMULATED loss {loss:g}' if loss else ''}")
+    ctx = mp.get_context("spawn")  # never fork a process that has Zenoh's threads
+    spec = {"endpoint": endpoint, "codec": codec, "payloads": payloads, "expected": expected, "window": window,
+            "batch": batch, "rate_hz": rate_hz, "loss": loss, "duration_s": duration_s, "drain_s": drain_s,
+            "robot_restart_at": robot_restart_at}
+    workers = []
+    try:
+        for w in range(procs):
+            here, there = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(there, {**spec, "ids": list(range(w, n, procs))}), daemon=True)
+            proc.start()
+            workers.append((proc, here))
+        for proc, conn in workers:
+            if not conn.poll(120) or conn.recv() != "ready":
+                raise UserError(f"a robot process did not start (exit code {proc.exitcode})")
+        start = time.time() + 0.2
+        for _, conn in workers:
+            conn.send(start)
+        time.sleep(max(0.0, start - time.time()))
+        t0 = time.perf_counter()
+        for at, fire in sorted((server_events or {}).items()):
+            time.sleep(max(0.0, t0 + at - time.perf_counter()))
+            fire()
+        records = []
+        for _, conn in workers:
+            if not conn.poll(duration_s + drain_s + 120):
+                raise UserError(f"a robot process did not finish the {name} phase")
+            records += conn.recv()
+        return {"phase": name, "processes": procs,
+                **_summary(records, duration_s - WARMUP_S, len(payloads[0]), drain_s > 0)}
+    finally:
+        for proc, _ in workers:
+            proc.join(10)
+            if proc.is_alive():
+                proc.kill()
 
 
 def _link_phase(endpoint: str, codec: int, payloads: list[bytes], link_bps: float, delay_ms: float,
@@ -351,14 +411,14 @@ def check_phases(phases: tuple[str, ...]) -> tuple[str, ...]:
 
 def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, codec: int, *, robots: int = 64,
                duration_s: float = 5.0, window: int = 16, batch: int = 8, loss: float = 0.05,
-               link_bps: float = 0.5e6, delay_ms: float = 10.0, phases: tuple[str, ...] = PHASES,
+               link_bps: float = 0.5e6, delay_ms: float = 10.0, phases: tuple[str, ...] = PHASES, procs: int = 2,
                server_args: tuple[str, ...] = (), say: Callable[[str], None] = print) -> dict[str, Any]:
     """Run ``phases`` (see the module docstring) against a fresh server; returns the results (JSON-ready)."""
     import tempfile
 
     check_phases(phases)
-    if not 1 <= robots <= 256 or not 1 <= duration_s <= 60 or not 1 <= window <= 4096:
-        raise UserError("need 1..256 robots, 1..60 s per phase and a window of 1..4096")
+    if not 1 <= robots <= 256 or not 1 <= duration_s <= 60 or not 1 <= window <= 4096 or not 1 <= procs <= robots:
+        raise UserError("need 1..256 robots in 1..robots processes, 1..60 s per phase and a window of 1..4096")
     if not 2 <= batch <= frame.MAX_BATCH or not 0 <= loss < 0.5:
         raise UserError(f"need a batch of 2..{frame.MAX_BATCH} and a loss in [0, 0.5)")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -370,7 +430,7 @@ def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, co
                                lifetime_s=len(PHASES) * (duration_s + 30) + 120)
         server.start()
         say(f"server pid {server.proc.pid} on {endpoint}")  # type: ignore[union-attr]
-        common = {"say": say, "window": window}
+        common = {"say": say, "window": window, "procs": procs}
         try:
             sat = None
             if "saturate" in phases:
@@ -384,20 +444,14 @@ def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, co
                 results.append(_phase("batched", endpoint, codec, payloads, expected, robots, duration_s,
                                       batch=batch, **common))
             if "faults" in phases:
-                def events(rs: list[SimRobot]) -> dict[float, Callable[[], None]]:
-                    def restart_server() -> None:
-                        server.kill()
-                        server.start()
-
-                    def restart_robots() -> None:
-                        for r in rs[::4]:
-                            r.restart()
-
-                    return {duration_s / 3: restart_server, 2 * duration_s / 3: restart_robots}
+                def restart_server() -> None:
+                    server.kill()
+                    server.start()
 
                 results.append(_phase("faults", endpoint, codec, payloads, expected, robots, duration_s,
-                                      rate_hz=half_total / robots, loss=loss, events=events, drain_s=15.0,
-                                      **common))
+                                      rate_hz=half_total / robots, loss=loss, drain_s=15.0,
+                                      server_events={duration_s / 3: restart_server},
+                                      robot_restart_at=2 * duration_s / 3, **common))
                 results[-1]["server_restarts"] = server.restarts
             if "link" in phases:
                 for b in (1, batch):
@@ -405,10 +459,10 @@ def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, co
         finally:
             totals = server.stop()
     return {"export_dir": str(export_dir), "codec_id": f"{codec:03x}", "payload_bytes": z, "endpoint": endpoint,
-            "robots": robots, "phase_seconds": duration_s, "window": window, "batch": batch, "loss": loss,
+            "robots": robots, "robot_processes": procs, "phase_seconds": duration_s, "window": window, "batch": batch, "loss": loss,
             "header_bytes": frame.HEADER_BYTES, "batch_header_bytes": frame.BATCH_HEADER_BYTES,
             "header_layout": frame.HEADER_LAYOUT, "tag": tag_cost(z), "server": totals, "phases": results,
-            "cpu_count": os.cpu_count(), "elapsed_s": time.perf_counter() - t_start,
+            "cpu_count": os.cpu_count(), "load_average_at_end": os.getloadavg(), "elapsed_s": time.perf_counter() - t_start,
             "note": "loopback only; loss and link rates are EMULATED in the robot process, not radio"}
 
 
