@@ -65,9 +65,10 @@ def test_rows_keys_and_consistency(result):
         assert r["feature_bytes_int8"] == math.prod(shape)
         assert r["payload_bytes"] == 8 and r["message_bytes"] == 8 + HEADER_BYTES
         assert math.isclose(r["payload_pct_of_input"], 100 * 8 / (3 * 32 * 32))
-        assert math.isclose(r["message_pct_of_input"], 100 * 20 / (3 * 32 * 32))
-        assert math.isclose(r["messages_per_second"], 1e6 / (8 * 20))
-        assert math.isclose(r["transfer_ms"], 1e3 * 160 / 1e6)
+        assert HEADER_BYTES == 4  # the link's frame header (tasknet_edge.link.frame), one message per frame
+        assert math.isclose(r["message_pct_of_input"], 100 * 12 / (3 * 32 * 32))
+        assert math.isclose(r["messages_per_second"], 1e6 / (8 * 12))
+        assert math.isclose(r["transfer_ms"], 1e3 * 96 / 1e6)
         assert r["robot_cpu_ms"] > 0 and r["robot_cpu_runtime"] == "torch-float32"
         assert r["accuracy"] is None
         assert r["prefix_macs"] > prev

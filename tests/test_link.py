@@ -400,30 +400,14 @@ def tiny(tmp_path_factory):
     return {**t, "npz": data}
 
 
-class Serve:
-    """``python -m tasknet_edge.link.server`` on a free loopback port, bounded by --duration."""
-
-    def __init__(self, export_dir: Path, *extra: str, duration: float = 60):
-        self.endpoint = _free_endpoint()
-        self.proc = subprocess.Popen([sys.executable, "-m", "tasknet_edge.link.server", str(export_dir), "--listen",
-                                      self.endpoint, "--duration", str(duration), *extra],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        lines = []
-        while not (lines and lines[-1].startswith("serving ")) and len(lines) < 50:
-            lines.append(self.proc.stdout.readline())
-            assert lines[-1], f"server exited: {''.join(lines)}"
-
-    def stop(self) -> str:
-        self.proc.terminate()
-        out, _ = self.proc.communicate(timeout=20)
-        return out
-
-
 def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
     from click.testing import CliRunner
     from tasknet_edge.cli.main import main
 
-    srv = Serve(tiny["out_dir"])
+    from tasknet_edge.link.bench import ServerProcess
+
+    srv = ServerProcess(tiny["out_dir"], _free_endpoint(), tmp_path / "server.json", lifetime_s=60)
+    srv.start()  # returns once it serves
     try:
         report = tmp_path / "robot.json"
         res = CliRunner().invoke(main, ["robot", str(tiny["out_dir"]), "--data", str(tiny["npz"]), "--connect",
@@ -431,7 +415,7 @@ def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
         assert res.exit_code == 0, res.output
         assert "accuracy" in res.output and "4.00 B framing/msg" in res.output
     finally:
-        out = srv.stop()
+        served = srv.stop()
     r = json.loads(report.read_text())
     z = tiny["report"]["message_bytes"]
     assert r["answered"] == 64 and r["unanswered"] == 0 and r["uplink"]["resent"] == 0
@@ -443,7 +427,7 @@ def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
     offline = ServerDecoder(tiny["out_dir"] / "server.onnx").decode_many(RobotEncoder(tiny["out_dir"] / "robot.tflite")
                                                                           .encode_many(x)).argmax(1)
     assert r["accuracy"] == pytest.approx(float(np.mean(offline == y)))
-    assert "served 64 messages" in out
+    assert served["messages"] == 64 and served["errors"] == {}
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -494,3 +478,20 @@ def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path)
     assert faults["lost"] == faults["duplicated"] == faults["mismatched"] == 0
     assert faults["answered"] == faults["submitted"] > 0 and faults["resent"] > 0
     assert "faults (EMULATED)" in format_table(r)
+
+
+def test_robot_reads_an_image_folder_with_labels(tmp_path):
+    from PIL import Image
+
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.link.robot import load_inputs
+
+    for label, value in ((3, 10), (1, 200), (3, 30)):
+        (tmp_path / "imgs" / str(label)).mkdir(parents=True, exist_ok=True)
+        Image.fromarray(np.full((28, 28), value, np.uint8)).save(tmp_path / "imgs" / str(label) / f"{value}.png")
+    x, y = load_inputs(str(tmp_path / "imgs"), "test", str(tmp_path), None)
+    assert x.shape == (3, 28, 28) and x.dtype == np.uint8 and sorted(y.tolist()) == [1, 3, 3]
+    assert {int(a[0, 0]) for a, lab in zip(x, y, strict=True) if lab == 3} == {10, 30}
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="holds no images"):
+        load_inputs(str(tmp_path / "empty"), "test", str(tmp_path), None)

@@ -85,6 +85,11 @@ def _robot_python() -> Path:
     return py
 
 
+def _from(node: ast.ImportFrom) -> str:
+    """The top-level package a ``from ... import`` reads (relative imports stay in tasknet_edge)."""
+    return "tasknet_edge" if node.level else (node.module or "").split(".")[0]
+
+
 def _imports(path: Path) -> tuple[set[str], set[str]]:
     """(top-level names imported at module level, those imported anywhere else)."""
     tree = ast.parse(path.read_text())
@@ -93,8 +98,8 @@ def _imports(path: Path) -> tuple[set[str], set[str]]:
         if isinstance(node, ast.Import):
             top |= {a.name.split(".")[0] for a in node.names}
         elif isinstance(node, ast.ImportFrom):
-            top.add((node.module or "").split(".")[0])
-    every = {(n.module or "").split(".")[0] if isinstance(n, ast.ImportFrom) else a.name.split(".")[0]
+            top.add(_from(node))
+    every = {_from(n) if isinstance(n, ast.ImportFrom) else a.name.split(".")[0]
              for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)
              for a in (n.names if isinstance(n, ast.Import) else n.names[:1])}
     return top, every - top
@@ -110,12 +115,13 @@ def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
 
 def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
     """The robot's end of the link: stdlib and numpy at module level; zenoh, a TFLite interpreter and
-    (the training environment's) recipes only inside functions; never torch, TensorFlow, ONNX or click."""
+    Pillow (image folders) and (the training environment's) recipes only inside functions; never torch,
+    TensorFlow, ONNX or click."""
     for name, path in ROBOT_LINK_FILES.items():
         top, inner = _imports(path)
         assert not top & set(HEAVY) and top - set(sys.stdlib_module_names) <= {"numpy", "tasknet_edge"}, (name, top)
         assert inner - set(sys.stdlib_module_names) <= {"zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime",
-                                                         "tasknet_edge"}, (name, inner)
+                                                         "PIL", "tasknet_edge"}, (name, inner)
 
 
 def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
@@ -153,7 +159,7 @@ def test_tasknet_robot_runs_in_the_robot_venv(tmp_path_factory, tmp_path):
     from tasknet_edge.benchmarks.export_bench import cached_tiny_export
     from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
 
-    from tasknet_edge.link.bench import free_port
+    from tasknet_edge.link.bench import ServerProcess, free_port
 
     py = _robot_python()
     tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
@@ -163,16 +169,16 @@ def test_tasknet_robot_runs_in_the_robot_venv(tmp_path_factory, tmp_path):
     lib = _copy_robot_files(ROBOT_LINK_FILES, tmp_path / "robot_lib")
     (tmp_path / "robot.py").write_text(LINK_SCRIPT)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    server = subprocess.Popen([sys.executable, "-m", "tasknet_edge.link.server", str(export), "--listen", endpoint,
-                               "--duration", "120"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    server = ServerProcess(export, endpoint, tmp_path / "server.json", lifetime_s=120)
+    server.start()  # returns once it serves
     try:
         res = subprocess.run([str(py), "-I", str(tmp_path / "robot.py"), str(lib), str(export), "--data",
                               str(tmp_path / "inputs.npz"), "--connect", endpoint, "--timeout", "60", "--out",
                               str(tmp_path / "report.json")], capture_output=True, text=True, timeout=180, cwd=tmp_path)
     finally:
-        server.terminate()
-        server_out = server.communicate(timeout=30)[0]
-    assert res.returncode == 0, res.stderr[-2000:] + server_out[-2000:]
+        served = server.stop()
+    assert res.returncode == 0, res.stderr[-2000:] + "\n".join(server.lines[-5:])
+    assert served["messages"] == 48 and served["errors"] == {}
     info = json.loads(res.stdout.strip().splitlines()[-1])
     assert info["code"] in (0, None) and info["heavy_modules"] == [] and info["zenoh"] and info["numpy"] == "1.26.4"
     report = json.loads((tmp_path / "report.json").read_text())

@@ -55,7 +55,7 @@ class ServerProcess:
                  lifetime_s: float = 600.0):
         self.cmd = [sys.executable, "-m", "tasknet_edge.link.server", str(export_dir), "--listen", endpoint,
                     "--stats-file", str(stats_file), "--duration", f"{lifetime_s:g}", *extra]
-        self.stats_file = stats_file
+        self.endpoint, self.stats_file = endpoint, stats_file
         self.proc: subprocess.Popen | None = None
         self.restarts = 0
         self.totals: dict[str, Any] = {}
@@ -356,9 +356,10 @@ def _link_phase(endpoint: str, codec: int, payloads: list[bytes], link_bps: floa
         session.close()
     counted = [lat for t, lat in answered if t >= t0 + WARMUP_S]
     secs = duration_s - WARMUP_S
+    busy = 8 * rl.stats.bytes_sent / link_bps / duration_s  # < 1: this process, not the link, was the limit
     return {"phase": f"link-batch{batch}", "emulated": True, "link_bps": link_bps, "delay_ms": delay_ms,
             "batch": batch, "bytes_per_message": per_msg, "messages_per_s_on_paper": paper,
-            "messages_per_s": len(counted) / secs,
+            "messages_per_s": len(counted) / secs, "uplink_utilisation": busy,
             "latency_ms_p50": float(np.percentile(1e3 * np.asarray(counted), 50)) if counted else None,
             "latency_ms_p99": float(np.percentile(1e3 * np.asarray(counted), 99)) if counted else None}
 
@@ -476,7 +477,8 @@ def format_table(result: dict[str, Any]) -> str:
 
         rows.append((p["phase"] + (" (EMULATED)" if p.get("emulated") or p["phase"] == "faults" else ""),
                      str(p.get("robots", 1)),
-                     f(p["messages_per_s"], ".0f") + (f" of {p['messages_per_s_on_paper']:.0f}" if "messages_per_s_on_paper" in p else ""),
+                     f(p["messages_per_s"], ".0f") + (f" of {p['messages_per_s_on_paper']:.0f}, link {p['uplink_utilisation']:.0%} busy"
+                                                       if "messages_per_s_on_paper" in p else ""),
                      f(p["latency_ms_p50"], ".2f"), f(p["latency_ms_p99"], ".2f"),
                      f(p.get("overhead_bytes_per_message"), ".2f"), f(p.get("resent"), "d"), f(p.get("lost"), "d"),
                      f(p.get("duplicated"), "d"), f(p.get("mismatched"), "d")))

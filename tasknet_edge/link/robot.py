@@ -26,8 +26,11 @@ from tasknet_edge.link.transport import DEFAULT_ENDPOINT, check_robot_id
 
 
 def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Inputs (N, ...) and labels (or None): from an .npz with ``x`` (and ``y``), else the run's split."""
-    if data is not None:
+    """Inputs (N, ...) and labels (or None): from an .npz with ``x`` (and ``y``), an image folder, else
+    the run's split."""
+    if data is not None and Path(data).is_dir():
+        x, y = _image_folder(Path(data))
+    elif data is not None:
         p = Path(data)
         if not p.is_file():
             raise UserError(f"--data {data!r} does not exist; give an .npz with arrays x (and y)")
@@ -46,6 +49,34 @@ def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -
     if n < 1:
         raise UserError("no inputs to replay")
     return x[:n], (None if y is None else y[:n])
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp")
+
+
+def _image_folder(d: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Images under ``d`` as uint8 camera frames (H, W[, C]); labels when they sit in folders named by
+    class index (``d/3/img.png``).  Needs Pillow."""
+    try:
+        from PIL import Image
+    except ImportError:
+        raise UserError("reading an image folder needs Pillow (pip install pillow); or give --data inputs.npz") from None
+    files = sorted(f for f in d.rglob("*") if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file())
+    if not files:
+        raise UserError(f"--data {str(d)!r} holds no images ({', '.join(IMAGE_SUFFIXES)})")
+    frames = []
+    for f in files:
+        try:
+            with Image.open(f) as im:
+                frames.append(np.asarray(im))
+        except OSError as e:
+            raise UserError(f"cannot read image {str(f)!r}: {str(e)[:120]}") from None
+    if len({a.shape for a in frames}) != 1:
+        raise UserError(f"images under {str(d)!r} differ in size; the robot model takes one size")
+    names = [f.parent.name for f in files]
+    labels = np.array([int(n) for n in names]) if all(n.isdigit() and f.parent != d for n, f in zip(names, files,
+                                                                                                   strict=True)) else None
+    return np.stack(frames), labels
 
 
 def _run_split(run_dir: str, split: str) -> tuple[np.ndarray, np.ndarray]:
@@ -187,7 +218,8 @@ def format_report(r: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = ArgParser(prog="tasknet robot", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", help="a trained run with an export, or an export directory")
-    p.add_argument("--data", default=None, help="inputs to replay: .npz with x (N, C, H, W) and optional labels y")
+    p.add_argument("--data", default=None, help="inputs to replay: .npz with x (N, C, H, W) and optional labels y, "
+                                                "or a folder of images (in class-index subfolders for labels)")
     p.add_argument("--split", default="test", choices=("train", "valid", "test"),
                    help="without --data: the run's own split (training environment only; default test)")
     p.add_argument("--limit", type=int, default=None, help="replay the first N inputs only")
