@@ -132,7 +132,7 @@ def _sha(path: str) -> str:
 @click.option("--loss", type=float, default=0.05, show_default=True, help="EMULATED loss each way in the fault phase.")
 @click.option("--link", default="0.5Mbit/s", show_default=True, help="EMULATED link rate of the link phase.")
 @click.option("--delay-ms", type=float, default=10.0, show_default=True, help="EMULATED one-way delay of the link phase.")
-@click.option("--phases", default=",".join(("saturate", "half", "batched", "faults", "link")), show_default=True,
+@click.option("--phases", default="saturate,half,batched,faults,link,tagged", show_default=True,
               help="Comma-separated phases to run.")
 @click.option("--data", default=None, type=click.Path(dir_okay=False),
               help="Inputs (.npz with x, y) instead of the run's test split.")

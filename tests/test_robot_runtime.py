@@ -120,8 +120,10 @@ def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
     for name, path in ROBOT_LINK_FILES.items():
         top, inner = _imports(path)
         assert not top & set(HEAVY) and top - set(sys.stdlib_module_names) <= {"numpy", "tasknet_edge"}, (name, top)
-        assert inner - set(sys.stdlib_module_names) <= {"zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime",
-                                                         "PIL", "tasknet_edge"}, (name, inner)
+        lazy = {"zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime", "PIL", "tasknet_edge"}
+        if name == "tasknet_edge/artifacts.py":  # its checkpoint helpers (training only) load torch when called
+            lazy.add("torch")
+        assert inner - set(sys.stdlib_module_names) <= lazy, (name, inner)
 
 
 def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):

@@ -13,7 +13,8 @@ connection), replaying the run's real messages (robot.tflite on the data split, 
   the robots drain.  Counts lost, duplicated and mismatched results (each result is compared with the
   class the server model gives the same bytes offline).
 - ``link``: one robot over an EMULATED link (``link_bps``, ``delay_ms``), unbatched and batched: measured
-  messages/s beside the rate the frame format allows on paper.
+  messages/s beside the rate the frame format allows on paper, and how busy the emulated link was.
+- ``tagged``: as ``saturate`` against a server that requires the shared-key tag (8 B per frame).
 """
 
 from __future__ import annotations
@@ -261,7 +262,7 @@ def _worker(conn: Any, spec: dict[str, Any]) -> None:
     time, run the phase, send back each robot's record."""
     robots = [SimRobot(f"sim{k:03d}", spec["endpoint"], spec["codec"], spec["payloads"], spec["expected"],
                        window=spec["window"], batch=spec["batch"], rate_hz=spec["rate_hz"], loss=spec["loss"],
-                       seed=k + 1) for k in spec["ids"]]
+                       seed=k + 1, tag_key=spec["tag_key"]) for k in spec["ids"]]
     try:
         conn.send("ready")
         start = conn.recv()
@@ -280,7 +281,7 @@ def _worker(conn: Any, spec: dict[str, Any]) -> None:
 def _phase(name: str, endpoint: str, codec: int, payloads: list[bytes], expected: np.ndarray, n: int,
            duration_s: float, *, window: int, procs: int, batch: int = 1, rate_hz: float | None = None,
            loss: float = 0.0, server_events: dict[float, Callable[[], None]] | None = None,
-           robot_restart_at: float | None = None, drain_s: float = 0.0,
+           robot_restart_at: float | None = None, drain_s: float = 0.0, tag_key: bytes | None = None,
            say: Callable[[str], None]) -> dict[str, Any]:
     """``n`` simulated robots in ``procs`` processes; ``server_events`` run here at their offsets, every
     fourth robot restarts at ``robot_restart_at``."""
@@ -291,7 +292,7 @@ def _phase(name: str, endpoint: str, codec: int, payloads: list[bytes], expected
     ctx = mp.get_context("spawn")  # never fork a process that has Zenoh's threads
     spec = {"endpoint": endpoint, "codec": codec, "payloads": payloads, "expected": expected, "window": window,
             "batch": batch, "rate_hz": rate_hz, "loss": loss, "duration_s": duration_s, "drain_s": drain_s,
-            "robot_restart_at": robot_restart_at}
+            "robot_restart_at": robot_restart_at, "tag_key": tag_key}
     workers = []
     try:
         for w in range(procs):
@@ -399,7 +400,7 @@ def prepare(run_dir: str, data: str | None = None, limit: int = 1000) -> dict[st
             "offline_accuracy": float(np.mean(expected == y)) if y is not None else None}
 
 
-PHASES = ("saturate", "half", "batched", "faults", "link")
+PHASES = ("saturate", "half", "batched", "faults", "link", "tagged")
 
 
 def check_phases(phases: tuple[str, ...]) -> tuple[str, ...]:
@@ -459,6 +460,18 @@ def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, co
                     results.append(_link_phase(endpoint, codec, payloads, link_bps, delay_ms, b, duration_s, say))
         finally:
             totals = server.stop()
+        if "tagged" in phases:  # a server that requires the shared-key tag, same load as 'saturate'
+            key_file = Path(tmp) / "tag.key"
+            key_file.write_bytes(os.urandom(32).hex().encode())
+            tagged = ServerProcess(export_dir, endpoint, Path(tmp) / "stats-tagged.json",
+                                   (*server_args, "--tag-key-file", str(key_file)), lifetime_s=duration_s + 150)
+            tagged.start()
+            try:
+                res = _phase("tagged", endpoint, codec, payloads, expected, robots, duration_s,
+                             tag_key=key_file.read_bytes(), **common)
+            finally:
+                auth = tagged.stop().get("errors", {}).get("auth", 0)
+            results.append({**res, "server_auth_errors": auth})
     return {"export_dir": str(export_dir), "codec_id": f"{codec:03x}", "payload_bytes": z, "endpoint": endpoint,
             "robots": robots, "robot_processes": procs, "phase_seconds": duration_s, "window": window, "batch": batch, "loss": loss,
             "header_bytes": frame.HEADER_BYTES, "batch_header_bytes": frame.BATCH_HEADER_BYTES,
