@@ -161,12 +161,14 @@ def link_cmd(run_dir: str, robots: int, procs: int, duration: float, window: int
     prep = prepare(run_dir, data, limit)
     dep = prep["deployment"]
     click.echo(f"bench link: {robots} robots, {len(prep['payloads'])} real messages of {dep.message_bytes} B "
-               f"(offline accuracy {prep['offline_accuracy']}), codec {dep.codec_id:03x}", err=True)
+               f"(offline accuracy {prep['offline_accuracy']}), codec {dep.codec_id:03x}; the server model alone "
+               f"answers {prep['server_model_messages_per_s']:.0f} msg/s here (batches of 256, one thread)", err=True)
     result = bench_link(dep.export_dir, prep["payloads"], prep["expected"], dep.codec_id, robots=robots,
                         procs=procs, duration_s=duration, window=window, batch=batch, loss=loss, link_bps=link_bps,
                         delay_ms=delay_ms, phases=phase_list,
                         say=lambda s: click.echo(s, err=True))
     result["offline_accuracy"] = prep["offline_accuracy"]
+    result["server_model_messages_per_s"] = prep["server_model_messages_per_s"]
     click.echo(format_table(result))
     t = result["tag"]
     click.echo(f"framing: {result['header_bytes']} B per single-message frame, {result['batch_header_bytes']} B per "

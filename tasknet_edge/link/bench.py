@@ -382,6 +382,20 @@ def tag_cost(z: int, n: int = 20000) -> dict[str, Any]:
             "encode_decode_us_plain": 1e6 * plain, "encode_decode_us_tagged": 1e6 * tagged}
 
 
+def model_ceiling(server_model: Path, z: int, batch: int = 256, repeats: int = 5) -> float:
+    """Messages/s the server's decoder + suffix alone manage (onnxruntime, one thread, full batches): the
+    most any link can get answered by this server on this machine."""
+    from tasknet_edge.export.runtime import ServerDecoder
+
+    dec = ServerDecoder(server_model, threads=1)
+    q = np.random.default_rng(0).integers(-128, 128, (batch, z)).astype(np.int8)
+    dec.decode_many(q)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        dec.decode_many(q)
+    return batch * repeats / (time.perf_counter() - t)
+
+
 def prepare(run_dir: str, data: str | None = None, limit: int = 1000) -> dict[str, Any]:
     """The run's real messages: ``limit`` inputs through robot.tflite, and the class server.onnx gives each."""
     from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
@@ -397,6 +411,7 @@ def prepare(run_dir: str, data: str | None = None, limit: int = 1000) -> dict[st
     out = ServerDecoder(dep.server_model).decode_many(np.frombuffer(b"".join(payloads), np.int8).reshape(len(x), -1))
     expected = np.array([frame.read_class_result(r)[0] for r in frame.class_results(out)])
     return {"deployment": dep, "payloads": payloads, "expected": expected,
+            "server_model_messages_per_s": model_ceiling(dep.server_model, dep.message_bytes),
             "offline_accuracy": float(np.mean(expected == y)) if y is not None else None}
 
 

@@ -19,7 +19,7 @@ from typing import Any
 
 from tasknet_edge.artifacts import sha256_file
 from tasknet_edge.errors import UserError
-from tasknet_edge.link.frame import codec_id
+from tasknet_edge.link.frame import codec_id, mac_key
 
 ROBOT_FILE, SERVER_FILE = "robot.tflite", "server.onnx"
 EXPORT_DIRS = ("export_edgetpu", "export_cpu")
@@ -93,7 +93,7 @@ def load_deployment(run_dir: str | os.PathLike, *, verify: tuple[str, ...] = ())
 
 
 def read_tag_key(path: str | None) -> bytes | None:
-    """A shared key from a file (16-64 bytes after stripping whitespace), or None."""
+    """The tag key for a shared secret in a file (16-64 bytes after stripping whitespace), or None."""
     if path is None:
         return None
     try:
@@ -102,4 +102,4 @@ def read_tag_key(path: str | None) -> bytes | None:
         raise UserError(f"cannot read tag key file {path!r}: {e.strerror}") from None
     if not 16 <= len(key) <= 64:
         raise UserError(f"tag key file {path!r} holds {len(key)} bytes; a shared key is 16-64 bytes")
-    return key
+    return mac_key(key)

@@ -16,7 +16,8 @@ maps to a numeric id once per session.  What is left is 4 bytes::
     batch  (B = 1):  byte 4 = count - 1 (2..256 messages, sequence numbers consecutive from bytes 2-3)
                      byte 5 = L: every payload is L bytes (1..255), or 0: each payload is preceded by
                      its length as an unsigned LEB128 varint (1..MAX_PAYLOAD)
-    tag (T = 1):     the last TAG_BYTES bytes: keyed BLAKE2s over the key expression and every byte before
+    tag (T = 1):     the last TAG_BYTES bytes: BLAKE2s keyed with :func:`mac_key` of the shared secret, over
+                     the key expression and every byte before (so a frame cannot be replayed on another key)
 
 Overhead per message: 4 B single (``HEADER_BYTES``); a batch of n fixed-length payloads 6/n B
 (<= 1 B from n = 6); variable-length batches add each length's varint (1 B up to 127 B).  A tag adds
@@ -80,6 +81,11 @@ def codec_id(robot_sha256: str, server_sha256: str) -> int:
     """The 12-bit id of a robot/server model pair, from the two models' SHA-256 hex digests."""
     h = hashlib.sha256(f"tasknet-link/{VERSION}\0{robot_sha256}\0{server_sha256}".encode()).digest()
     return int.from_bytes(h[:2], "big") >> (16 - CODEC_ID_BITS)
+
+
+def mac_key(secret: bytes) -> bytes:
+    """The 32-byte BLAKE2s key for a shared secret of any length (what ``tag_key`` arguments take)."""
+    return hashlib.blake2s(secret, digest_size=32, person=b"tasknet1").digest()
 
 
 def _tag(key: bytes, key_expr: str, body: bytes) -> bytes:
