@@ -35,7 +35,7 @@ import numpy as np
 from tasknet_edge.errors import UserError
 from tasknet_edge.link import frame
 from tasknet_edge.link.client import RobotLink
-from tasknet_edge.link.deploy import read_json
+from tasknet_edge.link.deploy import read_json, read_tag_key
 from tasknet_edge.link.emulator import EmulatedLink
 from tasknet_edge.link.transport import open_session
 
@@ -312,10 +312,14 @@ def _phase(name: str, endpoint: str, codec: int, payloads: list[bytes], expected
             time.sleep(max(0.0, t0 + at - time.perf_counter()))
             fire()
         records = []
-        for _, conn in workers:
-            if not conn.poll(duration_s + drain_s + 120):
-                raise UserError(f"a robot process did not finish the {name} phase")
-            records += conn.recv()
+        for proc, conn in workers:
+            try:
+                if not conn.poll(duration_s + drain_s + 120):
+                    raise TimeoutError("no answer")
+                records += conn.recv()
+            except (EOFError, OSError, TimeoutError) as e:
+                raise RuntimeError(f"a robot process failed in the {name} phase (exit code {proc.exitcode}, "
+                                   f"{type(e).__name__}); its traceback is above") from None
         return {"phase": name, "processes": procs,
                 **_summary(records, duration_s - WARMUP_S, len(payloads[0]), drain_s > 0)}
     finally:
@@ -483,7 +487,7 @@ def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, co
             tagged.start()
             try:
                 res = _phase("tagged", endpoint, codec, payloads, expected, robots, duration_s,
-                             tag_key=key_file.read_bytes(), **common)
+                             tag_key=read_tag_key(str(key_file)), **common)
             finally:
                 auth = tagged.stop().get("errors", {}).get("auth", 0)
             results.append({**res, "server_auth_errors": auth})
