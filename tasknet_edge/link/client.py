@@ -2,10 +2,11 @@
 not answered, and hands each result to the application once, matched to its input.
 
 Delivery: every message keeps its full sequence number until a result for it arrives; a message
-unanswered after the retransmission timeout (adaptive: 4 x the smoothed round trip, 0.1-2 s, doubled
-for each try) is sent again, so a server restart or a dropped link costs time, not results.  A result is delivered only if its
-message is still pending, so late or repeated answers (a resend that crossed its own result) are
-counted and dropped.  The window bounds the messages in flight (and the robot's memory).
+unanswered after the retransmission timeout (as TCP's: smoothed round trip + 4 x its mean deviation,
+0.2-3 s, doubled for each try) is sent again, so a server restart or a dropped link costs time, not
+results.  A result is delivered only if its message is still pending, so late or repeated answers (a
+resend that crossed its own result) are counted and dropped.  The window bounds the messages in flight
+(and the robot's memory).
 
 Standard library, numpy-free; driven by :meth:`RobotLink.poll` from one thread (Zenoh's callback only
 appends to a deque).
@@ -24,7 +25,7 @@ from tasknet_edge.link import frame
 from tasknet_edge.link.emulator import EmulatedLink
 from tasknet_edge.link.transport import robot_key
 
-MIN_RTO, MAX_RTO, INITIAL_RTO = 0.1, 2.0, 0.5
+MIN_RTO, MAX_RTO, INITIAL_RTO = 0.2, 3.0, 0.5
 
 
 @dataclass(slots=True)
@@ -90,13 +91,14 @@ class RobotLink:
         self._unsent: list[int] = []
         self._inbox: collections.deque[bytes] = collections.deque()
         self.srtt: float | None = None
+        self.rttvar = 0.0
         self.stats = LinkStats()
         self._pub = session.declare_publisher(self.key_in)
         self._sub = session.declare_subscriber(self.key_out, lambda s: self._inbox.append(s.payload.to_bytes()))
 
     @property
     def rto(self) -> float:
-        return INITIAL_RTO if self.srtt is None else min(MAX_RTO, max(MIN_RTO, 4 * self.srtt))
+        return INITIAL_RTO if self.srtt is None else min(MAX_RTO, max(MIN_RTO, self.srtt + 4 * self.rttvar))
 
     def can_submit(self) -> bool:
         return len(self.pending) < self.window
@@ -184,7 +186,11 @@ class RobotLink:
                 continue
             if p.tries == 1:  # Karn: only unambiguous round trips update the estimate
                 rtt = now - p.sent
-                self.srtt = rtt if self.srtt is None else 0.875 * self.srtt + 0.125 * rtt
+                if self.srtt is None:
+                    self.srtt, self.rttvar = rtt, rtt / 2
+                else:
+                    self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - rtt)
+                    self.srtt = 0.875 * self.srtt + 0.125 * rtt
             st.results += 1
             out.append(Delivered(seq, p.context, result, now - p.submitted))
         return out
