@@ -2,11 +2,12 @@
 not answered, and hands each result to the application once, matched to its input.
 
 Delivery: every message keeps its full sequence number until a result for it arrives; a message
-unanswered after the retransmission timeout (as TCP's: smoothed round trip + 4 x its mean deviation,
-0.2-3 s, doubled for each try) is sent again, so a server restart or a dropped link costs time, not
-results.  A result is delivered only if its message is still pending, so late or repeated answers (a
-resend that crossed its own result) are counted and dropped.  The window bounds the messages in flight
-(and the robot's memory).
+unanswered after the retransmission timeout is sent again, so a server restart or a dropped link costs
+time, not results.  The timeout is TCP's: smoothed round trip + 4 x its mean deviation (0.2-3 s),
+doubled after each timeout until a fresh round trip is measured (Karn), so a queue that builds up at
+the server is not mistaken for loss.  A result is delivered only if its message is still pending, so
+late or repeated answers (a resend that crossed its own result) are counted and dropped.  The window
+bounds the messages in flight (and the robot's memory).
 
 Standard library, numpy-free; driven by :meth:`RobotLink.poll` from one thread (Zenoh's callback only
 appends to a deque).
@@ -92,13 +93,15 @@ class RobotLink:
         self._inbox: collections.deque[bytes] = collections.deque()
         self.srtt: float | None = None
         self.rttvar = 0.0
+        self.backoff = 1  # doubles on each timeout until a fresh round trip is measured (Karn)
         self.stats = LinkStats()
         self._pub = session.declare_publisher(self.key_in)
         self._sub = session.declare_subscriber(self.key_out, lambda s: self._inbox.append(s.payload.to_bytes()))
 
     @property
     def rto(self) -> float:
-        return INITIAL_RTO if self.srtt is None else min(MAX_RTO, max(MIN_RTO, self.srtt + 4 * self.rttvar))
+        base = INITIAL_RTO if self.srtt is None else max(MIN_RTO, self.srtt + 4 * self.rttvar)
+        return min(MAX_RTO, base * self.backoff)
 
     def can_submit(self) -> bool:
         return len(self.pending) < self.window
@@ -158,14 +161,14 @@ class RobotLink:
             for data in self.downlink.due(now):
                 out += self._receive(data, now)
         overdue, rto = [], self.rto
-        for seq, p in self.pending.items():  # ordered by last send: none after the first within rto is due
+        for seq, p in self.pending.items():  # ordered by last send: stop at the first not yet due
             if p.sent < 0:
                 continue
             if now - p.sent < rto:
                 break
-            if now - p.sent >= min(MAX_RTO, rto * 2 ** (p.tries - 1)):  # back off while nobody answers
-                overdue.append(seq)
+            overdue.append(seq)
         if overdue:
+            self.backoff = min(self.backoff * 2, 64)
             self._send(sorted(overdue))
         return out
 
@@ -186,6 +189,7 @@ class RobotLink:
                 continue
             if p.tries == 1:  # Karn: only unambiguous round trips update the estimate
                 rtt = now - p.sent
+                self.backoff = 1
                 if self.srtt is None:
                     self.srtt, self.rttvar = rtt, rtt / 2
                 else:
