@@ -221,7 +221,7 @@ def test_unanswered_messages_are_resent_and_answered_once():
         robot.submit(payload(i), i)  # nobody subscribed: all lost
     assert robot.poll() == []
     server = make_server(bus)
-    clock.t += 0.6  # past the initial 0.5 s timeout
+    clock.t += 1.1  # past the initial 1 s timeout
     assert robot.poll() == [] and robot.stats.resent == 10
     server.step(time.perf_counter())
     first = robot.poll()
@@ -239,7 +239,7 @@ def test_a_lossy_link_loses_nothing():
     bus = Bus()
     server = make_server(bus)
     robot = RobotLink(bus, "r1", CODEC, window=32, uplink=EmulatedLink(None, 0, 0.1, 1),
-                      downlink=EmulatedLink(None, 0, 0.1, 2))
+                      downlink=EmulatedLink(None, 0, 0.1, 2), min_rto_s=0.05)
     got, i, deadline = {}, 0, time.perf_counter() + 20
     while len(got) < 200 and time.perf_counter() < deadline:
         while i < 200 and robot.can_submit():

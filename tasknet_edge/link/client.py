@@ -3,7 +3,7 @@ not answered, and hands each result to the application once, matched to its inpu
 
 Delivery: every message keeps its full sequence number until a result for it arrives; a message
 unanswered after the retransmission timeout is sent again, so a server restart or a dropped link costs
-time, not results.  The timeout is TCP's: smoothed round trip + 4 x its mean deviation (0.2-3 s),
+time, not results.  The timeout is TCP's: smoothed round trip + 4 x its mean deviation (1-4 s),
 doubled after each timeout until a fresh round trip is measured (Karn), so a queue that builds up at
 the server is not mistaken for loss.  A result is delivered only if its message is still pending, so
 late or repeated answers (a resend that crossed its own result) are counted and dropped.  The window
@@ -26,7 +26,7 @@ from tasknet_edge.link import frame
 from tasknet_edge.link.emulator import EmulatedLink
 from tasknet_edge.link.transport import robot_key
 
-MIN_RTO, MAX_RTO, INITIAL_RTO = 0.2, 3.0, 0.5
+MIN_RTO, MAX_RTO, INITIAL_RTO = 1.0, 4.0, 1.0  # RFC 6298: never under 1 s
 
 
 @dataclass(slots=True)
@@ -70,19 +70,20 @@ class RobotLink:
     """One robot's sender/receiver over a Zenoh session (see the module docstring).
 
     ``batch`` > 1 packs up to that many queued messages into one frame, waiting at most ``batch_wait_s``
-    for the batch to fill.  ``uplink``/``downlink`` put an :class:`EmulatedLink` in each direction.
+    for the batch to fill.  ``min_rto_s`` lowers the 1 s floor of the resend timeout where round trips
+    are known to be short and steady.  ``uplink``/``downlink`` put an :class:`EmulatedLink` in each direction.
     """
 
     def __init__(self, session: Any, robot_id: str, codec: int, *, window: int = 64, batch: int = 1,
                  batch_wait_s: float = 0.002, tag_key: bytes | None = None, epoch: str | None = None,
                  uplink: EmulatedLink | None = None, downlink: EmulatedLink | None = None,
-                 clock: Callable[[], float] = time.perf_counter):
+                 min_rto_s: float = MIN_RTO, clock: Callable[[], float] = time.perf_counter):
         if not 1 <= batch <= frame.MAX_BATCH:
             raise ValueError(f"batch must be 1..{frame.MAX_BATCH}, got {batch}")
         if not 1 <= window <= frame.SEQ_MOD // 4:
             raise ValueError(f"window must be 1..{frame.SEQ_MOD // 4}, got {window}")
         self.codec, self.window, self.batch, self.batch_wait_s = codec, window, batch, batch_wait_s
-        self.tag_key, self.clock = tag_key, clock
+        self.tag_key, self.clock, self.min_rto = tag_key, clock, min_rto_s
         self.epoch = epoch or os.urandom(4).hex()
         self.key_in = robot_key(robot_id, self.epoch, "in")
         self.key_out = robot_key(robot_id, self.epoch, "out")
@@ -100,7 +101,7 @@ class RobotLink:
 
     @property
     def rto(self) -> float:
-        base = INITIAL_RTO if self.srtt is None else max(MIN_RTO, self.srtt + 4 * self.rttvar)
+        base = max(self.min_rto, INITIAL_RTO if self.srtt is None else self.srtt + 4 * self.rttvar)
         return min(MAX_RTO, base * self.backoff)
 
     def can_submit(self) -> bool:
