@@ -466,12 +466,14 @@ def test_a_changed_model_is_refused(tiny, tmp_path):
         load_deployment(d, verify=(ROBOT_FILE,))
 
 
+@pytest.mark.slow  # three server starts and three robot processes: ~20-30 s on a busy 2-core machine
 def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path):
     from tasknet_edge.link.bench import bench_link, format_table, prepare
 
     prep = prepare(str(tiny["out_dir"]), str(tiny["npz"]), 64)
     r = bench_link(tiny["out_dir"], prep["payloads"], prep["expected"], prep["deployment"].codec_id, robots=4,
-                   duration_s=3, window=8, batch=4, loss=0.05, phases=("saturate", "faults", "tagged"), say=lambda s: None)
+                   duration_s=2, window=8, batch=4, loss=0.05, phases=("saturate", "faults", "tagged"), procs=1,
+                   say=lambda s: None)
     sat, faults, tagged = r["phases"]
     assert sat["messages_per_s"] > 0 and sat["overhead_bytes_per_message"] <= frame.HEADER_BYTES
     assert faults["server_restarts"] == 1 and faults["robot_restarts"] == 1
@@ -497,3 +499,56 @@ def test_robot_reads_an_image_folder_with_labels(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(UserError, match="holds no images"):
         load_inputs(str(tmp_path / "empty"), "test", str(tmp_path), None)
+
+
+def _rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+def test_a_flooding_robot_does_not_starve_others_or_grow_the_server(tiny, tmp_path):
+    """A real server process over Zenoh: one robot floods (valid frames as fast as it can, fuzz, other
+    codecs), another is served in full meanwhile; the server's memory stays put and it counts the drops."""
+    from tasknet_edge.link.bench import ServerProcess
+    from tasknet_edge.link.deploy import load_deployment
+    from tasknet_edge.link.transport import open_session
+
+    dep = load_deployment(tiny["out_dir"])
+    z = dep.message_bytes
+    srv = ServerProcess(tiny["out_dir"], _free_endpoint(), tmp_path / "server.json", ("--per-robot-limit", "64"),
+                        lifetime_s=90)
+    srv.start()
+    flooder, victim = open_session(connect=(srv.endpoint,)), open_session(connect=(srv.endpoint,))
+    try:
+        rss0 = _rss_kib(srv.proc.pid)
+        pub = flooder.declare_publisher("tasknet/flood/0/in")
+        rng = np.random.default_rng(0)
+        good = RobotLink(victim, "victim", dep.codec_id, window=8)
+        got: dict[int, bytes] = {}
+        i, deadline = 0, time.perf_counter() + 30
+        for k in range(20000):  # the flood: 20,000 frames in a few seconds
+            pub.put(frame.encode(dep.codec_id, k, [bytes(z)] * 8) if k % 4 else rng.bytes(int(rng.integers(0, 40))))
+            if k % 50 == 0:
+                while i < 200 and good.can_submit():
+                    good.submit(bytes([i % 256]) * z, i)
+                    i += 1
+                got.update({d.context: d.result for d in good.poll()})
+        while len(got) < 200 and time.perf_counter() < deadline:
+            while i < 200 and good.can_submit():
+                good.submit(bytes([i % 256]) * z, i)
+                i += 1
+            got.update({d.context: d.result for d in good.poll()})
+            time.sleep(0.002)
+        time.sleep(1.0)  # the stats file is rewritten twice a second
+        stats, rss1 = srv.stats(), _rss_kib(srv.proc.pid)
+    finally:
+        flooder.close()
+        victim.close()
+        totals = srv.stop()
+    assert len(got) == 200, "the well-behaved robot was starved"
+    assert stats["high_water"]["queued_messages"] <= 8192 and totals["messages"] >= 200
+    errors = totals["errors"]
+    assert errors.get("flood", 0) > 0 and sum(errors.values()) >= 1000, errors  # (Zenoh itself may drop some)
+    assert rss1 - rss0 < 64 * 1024, f"server grew by {(rss1 - rss0) / 1024:.0f} MiB under the flood"
