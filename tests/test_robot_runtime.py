@@ -179,7 +179,7 @@ def test_tasknet_robot_runs_in_the_robot_venv(tmp_path_factory, tmp_path):
                               str(tmp_path / "report.json")], capture_output=True, text=True, timeout=180, cwd=tmp_path)
     finally:
         served = server.stop()
-    assert res.returncode == 0, res.stderr[-2000:] + "\n".join(server.lines[-5:])
+    assert res.returncode == 0, res.stderr[-2000:] + "\n".join(list(server.lines)[-5:])
     assert served["messages"] == 48 and served["errors"] == {}
     info = json.loads(res.stdout.strip().splitlines()[-1])
     assert info["code"] in (0, None) and info["heavy_modules"] == [] and info["zenoh"] and info["numpy"] == "1.26.4"

@@ -3,7 +3,8 @@
 The server is a real ``python -m tasknet_edge.link.server`` subprocess on ``tcp/127.0.0.1:<free port>``;
 the robots are :class:`~tasknet_edge.link.client.RobotLink` instances spread over a few processes
 (``procs``, like robots they do not share an interpreter), each with its own Zenoh session (its own TCP
-connection), replaying the run's real messages (robot.tflite on the data split, encoded once).  Phases, each bounded by ``duration_s``:
+connection), replaying the run's real messages (robot.tflite on the data split, encoded once).  Phases,
+each bounded by ``duration_s``:
 
 - ``saturate``: as fast as each robot's window allows, one message per frame: sustained messages/s.
 - ``half``: every robot paced so the total is half the saturated rate: p50/p99 latency under load.
@@ -19,6 +20,7 @@ connection), replaying the run's real messages (robot.tflite on the data split, 
 
 from __future__ import annotations
 
+import collections
 import os
 import signal
 import socket
@@ -65,7 +67,7 @@ class ServerProcess:
         self.stats_file.unlink(missing_ok=True)
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         ready = threading.Event()
-        lines: list[str] = []
+        lines: collections.deque[str] = collections.deque(maxlen=200)  # the server's last log lines
 
         def read() -> None:
             for line in self.proc.stdout:  # type: ignore[union-attr]
@@ -78,7 +80,7 @@ class ServerProcess:
         while not ready.wait(0.1):
             if self.proc.poll() is not None or time.perf_counter() - t0 > timeout_s:
                 self.stop()
-                raise UserError(f"the server did not start: {' | '.join(lines[-3:]) or 'no output'}")
+                raise UserError(f"the server did not start: {' | '.join(list(lines)[-3:]) or 'no output'}")
         self.lines = lines
 
     def stats(self) -> dict[str, Any]:
