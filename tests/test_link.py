@@ -62,6 +62,12 @@ class Bus:
         self.subs: list[_Entity] = []
         self.puts = 0
 
+    def declare_keyexpr(self, key: str) -> str:
+        return key
+
+    def undeclare(self, _key: str) -> None:
+        pass
+
     def declare_publisher(self, key: str) -> _Entity:
         return _Entity(self, key)
 

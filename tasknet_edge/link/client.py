@@ -96,7 +96,9 @@ class RobotLink:
         self.rttvar = 0.0
         self.backoff = 1  # doubles on each timeout until a fresh round trip is measured (Karn)
         self.stats = LinkStats()
-        self._pub = session.declare_publisher(self.key_in)
+        self._session = session
+        self._key = session.declare_keyexpr(self.key_in)  # frames then carry a numeric id, not the key (~25 B)
+        self._pub = session.declare_publisher(self._key)
         self._sub = session.declare_subscriber(self.key_out, lambda s: self._inbox.append(s.payload.to_bytes()))
 
     @property
@@ -202,8 +204,8 @@ class RobotLink:
 
     def close(self) -> None:
         """Stop receiving (pending messages are abandoned: a restarted robot resubmits its own)."""
-        for ent in (self._sub, self._pub):
+        for undeclare in (self._sub.undeclare, self._pub.undeclare, lambda: self._session.undeclare(self._key)):
             try:
-                ent.undeclare()
+                undeclare()
             except Exception:  # the session may already be closed
                 pass

@@ -35,6 +35,7 @@ from tasknet_edge.link.transport import (
     DEFAULT_ENDPOINT,
     SERVER_KEYS,
     check_endpoint,
+    is_loopback,
     open_session,
     reply_key,
     robot_of,
@@ -90,7 +91,7 @@ class LinkServer:
         self.stats: collections.Counter[str] = collections.Counter()
         self.errors: collections.Counter[str] = collections.Counter()
         self.high_water = {"queued_messages": 0, "robots_queued": 0}
-        self._pubs: collections.OrderedDict[str, Any] = collections.OrderedDict()
+        self._pubs: collections.OrderedDict[str, tuple[Any, Any]] = collections.OrderedDict()  # key -> (pub, ke)
         self._sub = session.declare_subscriber(SERVER_KEYS, self._intake)
 
     def _drop(self, kind: str, key: str, why: str) -> None:
@@ -187,14 +188,23 @@ class LinkServer:
         return len(q)
 
     def _publisher(self, key: str) -> Any:
-        """A declared publisher per robot key (Zenoh resolves its route once), the 1,024 most recent kept."""
-        pub = self._pubs.pop(key, None)
-        if pub is None:
-            pub = self.session.declare_publisher(key)
+        """A publisher per robot key on a declared key expression (Zenoh resolves the route once, and frames
+        carry a numeric id instead of the key), the ``PUBLISHERS_KEPT`` most recent kept."""
+        entry = self._pubs.pop(key, None)
+        if entry is None:
+            ke = self.session.declare_keyexpr(key)
+            entry = (self.session.declare_publisher(ke), ke)
             if len(self._pubs) >= PUBLISHERS_KEPT:
-                self._pubs.popitem(last=False)[1].undeclare()
-        self._pubs[key] = pub
-        return pub
+                self._undeclare(self._pubs.popitem(last=False)[1])
+        self._pubs[key] = entry
+        return entry[0]
+
+    def _undeclare(self, entry: tuple[Any, Any]) -> None:
+        try:
+            entry[0].undeclare()
+            self.session.undeclare(entry[1])
+        except Exception:  # the session may be closed already
+            pass
 
     def snapshot(self) -> dict[str, Any]:
         """Counts so far (JSON-ready)."""
@@ -204,11 +214,12 @@ class LinkServer:
                 "high_water": dict(self.high_water), "queued_now": self._queued}
 
     def close(self) -> None:
-        for ent in (self._sub, *self._pubs.values()):
-            try:
-                ent.undeclare()
-            except Exception:  # the session may be closed already
-                pass
+        try:
+            self._sub.undeclare()
+        except Exception:  # the session may be closed already
+            pass
+        for entry in self._pubs.values():
+            self._undeclare(entry)
         self._pubs.clear()
 
 
@@ -239,6 +250,9 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
     t0 = time.perf_counter()
     end = t0 + duration_s if duration_s else float("inf")
+    if not is_loopback(listen):
+        say(f"note: {listen} is not a loopback endpoint: robots beyond this machine can reach this server"
+            f"{'' if tag_key else ' (consider --tag-key-file)'}")
     say(f"serving {dep.export_dir} (codec {dep.codec_id:03x}, Z={dep.message_bytes} B, {dep.task}) on {listen}; "
         f"batches <= {max_batch}, wait <= {max_wait_ms:g} ms{', tags required' if tag_key else ''}")
     stats_path = Path(stats_file) if stats_file else None
