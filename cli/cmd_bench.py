@@ -132,7 +132,7 @@ def _sha(path: str) -> str:
 @click.option("--loss", type=float, default=0.05, show_default=True, help="EMULATED loss each way in the fault phase.")
 @click.option("--link", default="0.5Mbit/s", show_default=True, help="EMULATED link rate of the link phase.")
 @click.option("--delay-ms", type=float, default=10.0, show_default=True, help="EMULATED one-way delay of the link phase.")
-@click.option("--phases", default="saturate,half,batched,faults,link,tagged", show_default=True,
+@click.option("--phases", default="saturate,half,batched,faults,link,wire,tagged", show_default=True,
               help="Comma-separated phases to run.")
 @click.option("--data", default=None, type=click.Path(dir_okay=False),
               help="Inputs (.npz with x, y) instead of the run's test split.")
@@ -170,6 +170,10 @@ def link_cmd(run_dir: str, robots: int, procs: int, duration: float, window: int
     result["offline_accuracy"] = prep["offline_accuracy"]
     result["server_model_messages_per_s"] = prep["server_model_messages_per_s"]
     click.echo(format_table(result))
+    for w in result["wire"]:
+        click.echo(f"{w['phase']}: {w['frame_bytes_per_message_up']:.2f} B/msg in our frames, "
+                   f"{w['tcp_stream_bytes_per_message_up']:.2f} B/msg on the TCP stream with Zenoh's framing "
+                   f"(results {w['frame_bytes_per_message_down']:.2f} -> {w['tcp_stream_bytes_per_message_down']:.2f})")
     t = result["tag"]
     click.echo(f"framing: {result['header_bytes']} B per single-message frame, {result['batch_header_bytes']} B per "
                f"batch; shared-key tag +{t['tag_bytes_per_frame']} B/frame, encode+check "

@@ -478,7 +478,7 @@ def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path)
 
     prep = prepare(str(tiny["out_dir"]), str(tiny["npz"]), 64)
     r = bench_link(tiny["out_dir"], prep["payloads"], prep["expected"], prep["deployment"].codec_id, robots=4,
-                   duration_s=2, window=8, batch=4, loss=0.05, phases=("saturate", "faults", "tagged"), procs=1,
+                   duration_s=2, window=8, batch=4, loss=0.05, phases=("saturate", "faults", "wire", "tagged"), procs=1,
                    say=lambda s: None)
     sat, faults, tagged = r["phases"]
     assert sat["messages_per_s"] > 0 and sat["overhead_bytes_per_message"] <= frame.HEADER_BYTES
@@ -486,6 +486,10 @@ def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path)
     assert faults["lost"] == faults["duplicated"] == faults["mismatched"] == 0
     assert faults["answered"] == faults["submitted"] > 0 and faults["resent"] > 0
     assert tagged["answered"] > 0 and tagged["server_auth_errors"] == 0
+    w1, w4 = r["wire"]
+    assert w1["frame_bytes_per_message_up"] == frame.HEADER_BYTES + prep["deployment"].message_bytes
+    assert w1["tcp_stream_bytes_per_message_up"] > w1["frame_bytes_per_message_up"]  # Zenoh frames ours
+    assert w4["tcp_stream_bytes_per_message_up"] < w1["tcp_stream_bytes_per_message_up"]
     assert tagged["overhead_bytes_per_message"] == frame.HEADER_BYTES + frame.TAG_BYTES
     assert "faults (EMULATED)" in format_table(r)
 
