@@ -95,16 +95,18 @@ class LinkServer:
         self._sub = session.declare_subscriber(SERVER_KEYS, self._intake)
 
     def _drop(self, kind: str, key: str, why: str) -> None:
-        self.errors[kind] += 1
+        with self._cond:
+            self.errors[kind] += 1
         self.log(f"dropped frame from {robot_of(key)}: {kind}: {why}")
 
     def _intake(self, sample: Any) -> None:
-        """Zenoh's callback: check one frame and queue its messages, or drop it."""
+        """Zenoh's callback (from any of its threads): check one frame and queue its messages, or drop it."""
         key = str(sample.key_expr)
         try:
             data = sample.payload.to_bytes()
-            self.stats["frames_in"] += 1
-            self.stats["bytes_in"] += len(data)
+            with self._cond:
+                self.stats["frames_in"] += 1
+                self.stats["bytes_in"] += len(data)
             f = frame.decode(data, codec=self.codec, tag_key=self.tag_key, key_expr=key)
         except frame.FrameError as e:
             return self._drop(e.kind, key, str(e))
@@ -171,6 +173,7 @@ class LinkServer:
             seqs.extend(range(seq, seq + n))
             res.extend(payloads[at:at + n])
             at += n
+        sent = collections.Counter()
         for key, (seqs, res) in groups.items():
             for start, m in frame.runs(seqs):
                 rkey = reply_key(key)
@@ -178,13 +181,12 @@ class LinkServer:
                 try:
                     self._publisher(rkey).put(out)
                 except Exception as e:  # the session is closing, or the key went away: the robot resends
-                    self.log(f"could not answer {robot_of(key)}: {type(e).__name__}")
-                    self.errors["reply"] += 1
+                    self._drop("reply", rkey, f"could not answer: {type(e).__name__}")
                     continue
-                self.stats["frames_out"] += 1
-                self.stats["bytes_out"] += len(out)
-        self.stats["batches"] += 1
-        self.stats["messages"] += len(q)
+                sent["frames_out"] += 1
+                sent["bytes_out"] += len(out)
+        with self._cond:
+            self.stats.update(sent + collections.Counter(batches=1, messages=len(q)))
         return len(q)
 
     def _publisher(self, key: str) -> Any:
@@ -208,10 +210,11 @@ class LinkServer:
 
     def snapshot(self) -> dict[str, Any]:
         """Counts so far (JSON-ready)."""
-        s = dict(self.stats)
-        return {**s, "errors": dict(self.errors), "log_lines_suppressed": self.log.suppressed,
+        with self._cond:
+            s, errors, high, queued = dict(self.stats), dict(self.errors), dict(self.high_water), self._queued
+        return {**s, "errors": errors, "log_lines_suppressed": self.log.suppressed,
                 "mean_batch": s.get("messages", 0) / s["batches"] if s.get("batches") else 0.0,
-                "high_water": dict(self.high_water), "queued_now": self._queued}
+                "high_water": high, "queued_now": queued}
 
     def close(self) -> None:
         try:
