@@ -127,7 +127,7 @@ def _sha(path: str) -> str:
 @click.option("--robots", type=int, default=64, show_default=True, help="Simulated robots (one Zenoh session each).")
 @click.option("--procs", type=int, default=2, show_default=True, help="Processes the simulated robots run in.")
 @click.option("--duration", type=float, default=5.0, show_default=True, help="Seconds per phase.")
-@click.option("--window", type=int, default=16, show_default=True, help="Messages in flight per robot.")
+@click.option("--window", type=int, default=8, show_default=True, help="Messages in flight per robot.")
 @click.option("--batch", type=int, default=8, show_default=True, help="Messages per frame in the batched phases.")
 @click.option("--loss", type=float, default=0.05, show_default=True, help="EMULATED loss each way in the fault phase.")
 @click.option("--link", default="0.5Mbit/s", show_default=True, help="EMULATED link rate of the link phase.")

@@ -501,7 +501,7 @@ def check_phases(phases: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, codec: int, *, robots: int = 64,
-               duration_s: float = 5.0, window: int = 16, batch: int = 8, loss: float = 0.05,
+               duration_s: float = 5.0, window: int = 8, batch: int = 8, loss: float = 0.05,
                link_bps: float = 0.5e6, delay_ms: float = 10.0, phases: tuple[str, ...] = PHASES, procs: int = 2,
                server_args: tuple[str, ...] = (), say: Callable[[str], None] = print) -> dict[str, Any]:
     """Run ``phases`` (see the module docstring) against a fresh server; returns the results (JSON-ready)."""
