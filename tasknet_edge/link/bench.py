@@ -338,7 +338,8 @@ def _link_phase(endpoint: str, codec: int, payloads: list[bytes], link_bps: floa
     z = len(payloads[0])
     per_msg = frame.overhead_bytes(batch, z) / batch + z
     paper = link_bps / (8 * per_msg)
-    window = int(min(4096, max(64, paper * (2 * delay_ms / 1e3 + 0.05) * 2)))
+    # enough in flight to fill the emulated link, but within the server's per-robot queue share (512 by default)
+    window = int(min(256, max(64, paper * (2 * delay_ms / 1e3 + 0.05) * 2)))
     say(f"phase link: 1 robot, EMULATED {link_bps:g} bit/s, {delay_ms:g} ms each way, batch {batch}, window {window}")
     session = open_session(connect=(endpoint,))
     up, down = EmulatedLink(link_bps, delay_ms / 1e3, 0.0, 1), EmulatedLink(link_bps, delay_ms / 1e3, 0.0, 2)
