@@ -486,6 +486,7 @@ def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path)
     assert faults["lost"] == faults["duplicated"] == faults["mismatched"] == 0
     assert faults["answered"] == faults["submitted"] > 0 and faults["resent"] > 0
     assert tagged["answered"] > 0 and tagged["server_auth_errors"] == 0
+    assert r["server"]["errors"] == {}  # well-behaved robots never trip the server's limits
     w1, w4 = r["wire"]
     assert w1["frame_bytes_per_message_up"] == frame.HEADER_BYTES + prep["deployment"].message_bytes
     assert w1["tcp_stream_bytes_per_message_up"] > w1["frame_bytes_per_message_up"]  # Zenoh frames ours
