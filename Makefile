@@ -33,7 +33,7 @@ clean:
 
 # make robot-venv : what a Coral robot has -- Python 3.11, numpy 1.26, tflite-runtime 2.14 and the Zenoh
 # transport (eclipse-zenoh 1.10.2, abi3 wheel), nothing else.  tests/test_robot_runtime.py runs the exported
-# robot model there through export/runtime.py alone; tests/test_link.py runs `python -m tasknet_edge.link.robot`.
+# robot model there through export/runtime.py alone, and `python -m tasknet_edge.link.robot` against a server.
 ROBOT_VENV  := .venv-robot
 ROBOT_STAMP := $(ROBOT_VENV)/.installed
 
