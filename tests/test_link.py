@@ -397,7 +397,7 @@ def test_zenoh_loopback_survives_a_server_restart_and_a_rude_client():
 # ---------------------------------------------------------------- the commands on the tiny export
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    from tasknet_edge.benchmarks.export_bench import cached_tiny_export
+    from tasknet_edge.samples import cached_tiny_export
 
     t = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
     data = tmp_path_factory.mktemp("link") / "test.npz"

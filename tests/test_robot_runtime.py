@@ -159,10 +159,10 @@ def test_tasknet_robot_runs_in_the_robot_venv(tmp_path_factory, tmp_path):
     """``tasknet robot``'s program in the robot venv (tflite-runtime, numpy 1.26, zenoh; only the robot's
     files of the package) against ``tasknet serve`` in this one, over tcp/127.0.0.1: every input
     answered, the accuracy the deployed pair has offline, and no heavy module imported."""
-    from tasknet_edge.benchmarks.export_bench import cached_tiny_export
     from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
 
     from tasknet_edge.link.bench import ServerProcess, free_port
+    from tasknet_edge.samples import cached_tiny_export
 
     py = _robot_python()
     tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
