@@ -6,6 +6,9 @@ import click
 from tasknet_edge.cli.main import top
 from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
+RAW_IMAGE_QUALITIES = ("jpeg=75", "webp=80")  # Pillow's defaults: what a user who does not tune sends
+RAW_IMAGE_SAMPLES = 500  # validation inputs whose mean file size stands for the raw input
+
 
 @top
 @click.group("bench")
@@ -56,8 +59,12 @@ def _parse_robot_models(values: tuple[str, ...]) -> str | dict[str, str] | None:
 @click.option("--repeats", type=int, default=5, show_default=True, help="Timed runs per cut (median).")
 @click.option("--out", "out", default=None, type=click.Path(file_okay=False),
               help="Output directory (default runs/bench-split-<recipe>).")
+@click.option("--image-quality", "image_quality", multiple=True, default=RAW_IMAGE_QUALITIES, show_default=True,
+              help="Raw input as an image file beside the message: FORMAT=Q (repeatable; Pillow's defaults, "
+                   "'tasknet bench codecs' finds the quality within 1 pp); 'none' to leave it out.")
 def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, link: str, codecs: str | None,
-              robot_model: tuple[str, ...], budget_mib: float, repeats: int, out: str | None) -> None:
+              robot_model: tuple[str, ...], budget_mib: float, repeats: int, out: str | None,
+              image_quality: tuple[str, ...] = RAW_IMAGE_QUALITIES) -> None:
     """Per cut of RECIPE's task network: robot MACs and share, on-chip fit, bytes on the wire, link rate,
     robot CPU latency, Edge TPU latency (ESTIMATE) and accuracy (from --codecs).  Writes split.json,
     split.csv, split.png and manifest.json to --out."""
@@ -86,6 +93,8 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
         shape = (shape[0], input_size, input_size)
     cut_list = _parse_cuts(cuts)
     robot = _parse_robot_models(robot_model)
+    raw_codecs = _raw_codecs(image_quality)
+    raw_inputs, raw_note = _raw_inputs(rec, shape) if raw_codecs else (None, None)
     out_dir = ensure_writable_dir(out or f"runs/bench-split-{recipe}")
 
     model = rec.build_task_model(image_size=input_size) if input_size is not None else rec.build_task_model()
@@ -95,7 +104,11 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
                f"link {link_bps:g} bit/s", err=True)
     result = bench_split(model, shape, cuts=cut_list, z=z, link_bps=link_bps, codec_sweep_dir=codecs,
                          robot_tflite=robot, repeats=repeats, budget_bytes=int(budget_mib * 2**20),
-                         recipe=recipe, model_name=f"{recipe}: {type(model).__name__}")
+                         recipe=recipe, model_name=f"{recipe}: {type(model).__name__}", raw_inputs=raw_inputs,
+                         raw_codecs=raw_codecs)
+    if raw_note:
+        result["raw_image_codecs"]["source"] = raw_note
+        result["notes"].append(f"raw-input image sizes: {raw_note}")
     click.echo(format_table(result))
     for n in result["notes"]:
         click.echo(f"note: {n}", err=True)
@@ -105,7 +118,7 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
     plot(result, out_dir / "split.png")
     config = {"command": "bench split", "recipe": recipe, "cuts": cut_list, "z": z, "input_shape": list(shape),
               "link_bits_per_second": link_bps, "codecs": codecs, "robot_model": robot,
-              "budget_bytes": int(budget_mib * 2**20), "repeats": repeats}
+              "budget_bytes": int(budget_mib * 2**20), "repeats": repeats, "image_quality": list(image_quality)}
     inputs = {}
     if isinstance(robot, str):
         inputs[robot] = _sha(robot)
@@ -116,7 +129,145 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
     click.echo(f"wrote {Path(out_dir) / 'split.json'}, split.csv, split.png, manifest.json", err=True)
 
 
+def _raw_codecs(values: tuple[str, ...]) -> list:
+    """``--image-quality`` -> image-codec settings ([] for 'none')."""
+    from tasknet_edge.image_codecs import settings
+
+    if [v.strip().lower() for v in values] in ([], ["none"]):
+        return []
+    q = _parse_qualities(values)
+    return settings(list(q), q)
+
+
+def _raw_inputs(rec, shape: tuple[int, ...]):
+    """The first validation inputs of the recipe at the benchmarked size, and a note saying what they are;
+    (None, note) for a recipe without image data."""
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.image_codecs import resize_inputs
+
+    load = getattr(rec, "load_data", None)
+    try:
+        x = load().valid.x[:RAW_IMAGE_SAMPLES] if load else None
+    except (NotImplementedError, UserError) as e:
+        return None, f"not measured ({str(e) or 'the recipe has no data'})"
+    if x is None or x.ndim != 4:
+        return None, "not measured (the recipe has no image data)"
+    note = f"mean over the first {len(x)} validation inputs of {rec.name!r}"
+    if tuple(x.shape[1:]) != tuple(shape):
+        note += (f", resized from {x.shape[-1]} to {shape[-1]} px (smoother than a camera frame of that size: "
+                 f"a lower bound on its file size)")
+        x = resize_inputs(x, shape[-2:])
+    return x, note
+
+
 def _sha(path: str) -> str:
     from tasknet_edge.artifacts import sha256_file
 
     return sha256_file(path)
+
+
+def _parse_qualities(values: tuple[str, ...]) -> dict[str, list[int]]:
+    """``--quality jpeg=1,5,10`` (repeatable) -> {format: qualities}."""
+    from tasknet_edge.errors import UserError
+
+    out: dict[str, list[int]] = {}
+    for v in values:
+        fmt, sep, qs = v.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            out[fmt.strip().lower()] = [int(q) for q in qs.split(",") if q.strip()]
+        except ValueError:
+            raise UserError(f"--quality {v!r}: give FORMAT=Q[,Q...] with integer qualities, e.g. jpeg=1,5,10") \
+                from None
+    return out
+
+
+def _parse_scales(text: str) -> list[float]:
+    from tasknet_edge.errors import UserError
+
+    try:
+        return [float(s) for s in text.split(",") if s.strip()] or [float("nan")]
+    except ValueError:
+        raise UserError(f"--scales {text!r}: give comma-separated side scales in (0, 1], e.g. 1,0.5") from None
+
+
+@bench.command("codecs")
+@click.argument("recipe")
+@click.option("--codecs", "--sweep", "sweep", default=None, type=click.Path(file_okay=False),
+              help="A 'tasknet train' sweep directory: its tasknet and task-agnostic points join the plot and the "
+                   "headline ratio.")
+@click.option("--formats", default="jpeg,webp,png", show_default=True, help="Image formats (Pillow): jpeg, webp, png.")
+@click.option("--quality", "qualities", multiple=True,
+              help="Qualities of one format, FORMAT=Q[,Q...] (repeatable; JPEG 1..100, WebP 0..100; default "
+                   "jpeg=1,5,10,20,30,50,75,90 webp=0,5,10,20,30,50,75,90).")
+@click.option("--scales", default="1", show_default=True,
+              help="Side scales before coding, e.g. 1,0.5 (the server scales the decoded image back up).")
+@click.option("--limit", type=click.IntRange(min=1), default=None,
+              help="Code only the first N inputs of each split (default: all).")
+@click.option("--tolerance-pp", type=click.FloatRange(min=0, max=100), default=1.0, show_default=True,
+              help="'Within this many points of uncompressed accuracy' for the headline.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="torch threads for f.")
+@click.option("--out", "out", default=None, type=click.Path(file_okay=False),
+              help="Output directory (default runs/bench-codecs-<recipe>).")
+def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[str, ...], scales: str,
+               limit: int | None, tolerance_pp: float, threads: int, out: str | None) -> None:
+    """What a user would send instead: every validation and test input of RECIPE coded as one JPEG, WebP and
+    PNG file (bytes incl. headers) and f's accuracy on the decoded input, beside tasknet's points from
+    --codecs.  Choices (the headline's settings) are made on the validation split; test figures are reported.
+    Writes codecs.json, codecs.csv, codecs.png, codecs.txt and manifest.json to --out."""
+    import time
+    from pathlib import Path
+
+    import torch
+
+    from tasknet_edge.artifacts import check_output_dir, ensure_writable_dir, manifest, write_json, write_text
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.image_codecs import (
+        csv_rows,
+        format_table,
+        headline,
+        learned_points,
+        measure,
+        plot,
+        settings,
+        to_csv,
+    )
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.split_bench import HEADER_BYTES
+    from tasknet_edge.task_models import load_task_model
+
+    rec = get_recipe(recipe)
+    setts = settings([f.strip().lower() for f in formats.split(",") if f.strip()], _parse_qualities(qualities),
+                     _parse_scales(scales))
+    if rec.task != "classification" or len(rec.input_shape) != 3:
+        raise UserError(f"recipe {recipe!r} is not an image classifier; image codecs need one (mnist, terrain)")
+    out_dir = check_output_dir(out or f"runs/bench-codecs-{recipe}")
+    learned = learned_points(sweep, rec.name) if sweep else []  # a bad sweep fails before any work
+    torch.set_num_threads(threads)
+    model, info = load_task_model(rec)
+    data = rec.load_data()
+    splits = {"valid": data.valid.head(limit), "test": data.test.head(limit)}
+    click.echo(f"bench codecs {recipe}: {len(setts)} settings x {len(splits['valid'])} valid + "
+               f"{len(splits['test'])} test inputs", err=True)
+    t0 = time.time()
+    result = measure(model, splits, setts, log=lambda m: click.echo(m, err=True))
+    head = headline(result, learned, tolerance=tolerance_pp / 100, header_bytes=HEADER_BYTES)
+    rows = csv_rows(result, learned)
+    text = format_table(rows, head, recipe)
+    click.echo(text)
+    ensure_writable_dir(out_dir)
+    write_json(out_dir / "codecs.json", {"recipe": recipe, **result, "learned": learned, "headline": head,
+                                         "seconds": time.time() - t0})
+    write_text(out_dir / "codecs.csv", to_csv(rows))
+    write_text(out_dir / "codecs.txt", text + "\n")
+    plot(out_dir / "codecs.png", result, learned, head,
+         f"{recipe}: f's test accuracy vs bytes per message ({len(splits['test'])} test inputs)")
+    config = {"command": "bench codecs", "recipe": recipe, "sweep": sweep,
+              "settings": [s.label for s in setts], "limit": limit, "tolerance_pp": tolerance_pp,
+              "threads": threads}
+    inputs = {"data": data.sha256, "task_model": info["state_sha256"]}
+    inputs.update({f"sweep/{p['source']}": _sha(str(Path(sweep) / p["source"])) for p in learned if "source" in p})
+    write_json(out_dir / "manifest.json", {**manifest(config, inputs),
+                                           "outputs": ["codecs.json", "codecs.csv", "codecs.png", "codecs.txt"]})
+    click.echo(f"wrote {out_dir / 'codecs.json'}, codecs.csv, codecs.png, codecs.txt, manifest.json", err=True)

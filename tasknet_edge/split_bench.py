@@ -63,7 +63,8 @@ def parse_link(text: str | float | int) -> float:
 
 
 def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[str, Any]]:
-    """The ``metrics.json`` files of a codec sweep (recipe, scheme, z, lam, cut, test_accuracy each)."""
+    """The ``metrics.json`` files of a codec sweep (recipe, scheme, z, lam, cut, test_accuracy, payload_bytes,
+    message and the validation accuracy the point was kept by, each)."""
     from tasknet_edge.artifacts import read_json
     from tasknet_edge.split import canonical_cut
 
@@ -81,7 +82,9 @@ def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[st
             raise UserError(f"{str(f)!r} lacks {', '.join(missing)}; is it a codec sweep's metrics.json?")
         out.append({"recipe": m["recipe"], "scheme": m.get("scheme"), "z": m["z"], "lam": m.get("lam"),
                     "cut": canonical_cut(str(m["cut"])) if m["cut"] is not None else None,
-                    "test_accuracy": m["test_accuracy"], "path": str(f.relative_to(d))})
+                    "test_accuracy": m["test_accuracy"], "path": str(f.relative_to(d)),
+                    "payload_bytes": m.get("payload_bytes"), "message": m.get("message"),
+                    "valid_accuracy": _valid_accuracy(m)})
     if recipe is not None:
         others = sorted({str(e["recipe"]) for e in out} - {recipe})
         if others:
@@ -90,11 +93,31 @@ def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[st
     return out
 
 
+def _valid_accuracy(m: dict[str, Any]) -> float | None:
+    """The full validation-split accuracy a sweep point was kept by (its chosen attempt), if recorded."""
+    attempts = m.get("attempts") or []
+    if not attempts:
+        return None
+    return (attempts[int(m.get("chosen_attempt") or 0)].get("valid") or {}).get("accuracy")
+
+
 def best_accuracy(entries: list[dict[str, Any]], cut: str, z: int) -> dict[str, Any] | None:
     """The highest test accuracy among sweep entries at this cut and Z (None when there is none)."""
     match = [e for e in entries if e["cut"] == cut and e["z"] is not None and int(e["z"]) == int(z)
              and e["test_accuracy"] is not None]
     return max(match, key=lambda e: float(e["test_accuracy"])) if match else None
+
+
+def _raw_image_bytes(raw_inputs: np.ndarray | None, raw_codecs: Sequence[Any],
+                     input_shape: tuple[int, ...]) -> dict[str, float]:
+    """Mean file bytes of the raw inputs per image-codec setting (empty when none is given)."""
+    if raw_inputs is None or not raw_codecs:
+        return {}
+    from tasknet_edge.image_codecs import mean_sizes
+
+    if tuple(raw_inputs.shape[1:]) != input_shape:
+        raise UserError(f"raw inputs are {tuple(raw_inputs.shape[1:])}, the benchmarked input {input_shape}")
+    return mean_sizes(raw_inputs, raw_codecs)
 
 
 def _median_ms(fn, repeats: int, warmup: int) -> float:
@@ -135,7 +158,8 @@ def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[
                 robot_tflite: str | Path | dict[str, str | Path] | None = None, repeats: int = 5, warmup: int = 2,
                 budget_bytes: int = DEFAULT_ON_CHIP_BUDGET_BYTES, recipe: str | None = None, model_name: str | None = None,
                 measure_latency: bool = True, usb_bytes_per_s: float = USB_BYTES_PER_S,
-                threads: int | None = 1, progress: bool = False) -> dict[str, Any]:
+                threads: int | None = 1, progress: bool = False, raw_inputs: np.ndarray | None = None,
+                raw_codecs: Sequence[Any] = ()) -> dict[str, Any]:
     """One row per cut of ``model`` (see the module docstring); no training.  ``input_shape`` is (C, H, W).
 
     ``cuts`` defaults to every named cut (:func:`tasknet_edge.split.list_cuts`).  ``robot_tflite`` is an
@@ -143,6 +167,9 @@ def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[
     measured with the TFLite interpreter instead of PyTorch.  ``codec_sweep_dir`` fills ``accuracy``.
     ``threads`` (default 1: a robot-class single core, and immune to the many-fold slow-down of
     oversubscribed intra-op threads on a shared machine) is set for the run and restored after.
+    ``raw_inputs`` (float, ``input_shape`` each) with ``raw_codecs`` (:class:`tasknet_edge.image_codecs.Setting`)
+    give each row the mean file size of the raw input in those formats, and its messages per second on the
+    same link with the same framing: what sending the image instead would cost.
     """
     old_threads = torch.get_num_threads()
     if threads is not None:
@@ -151,14 +178,15 @@ def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[
         return _bench_split(model, input_shape, cuts=cuts, z=z, link_bps=link_bps, header_bytes=header_bytes,
                             codec_sweep_dir=codec_sweep_dir, robot_tflite=robot_tflite, repeats=repeats,
                             warmup=warmup, budget_bytes=budget_bytes, recipe=recipe, model_name=model_name,
-                            measure_latency=measure_latency, usb_bytes_per_s=usb_bytes_per_s, progress=progress)
+                            measure_latency=measure_latency, usb_bytes_per_s=usb_bytes_per_s, progress=progress,
+                            raw_inputs=raw_inputs, raw_codecs=raw_codecs)
     finally:
         torch.set_num_threads(old_threads)
 
 
 def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_bps, header_bytes,
                  codec_sweep_dir, robot_tflite, repeats, warmup, budget_bytes, recipe, model_name,
-                 measure_latency, usb_bytes_per_s, progress) -> dict[str, Any]:
+                 measure_latency, usb_bytes_per_s, progress, raw_inputs, raw_codecs) -> dict[str, Any]:
     from tasknet_edge.codec import CODES, Codec, RobotSide
     from tasknet_edge.macs import count
     from tasknet_edge.schemes import get_scheme
@@ -187,6 +215,7 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
         except ImportError:
             encoder_cls = None
 
+    raw = _raw_image_bytes(raw_inputs, raw_codecs, input_shape)
     was_training = model.training
     model.eval()
     full = count(model, input_shape)
@@ -266,6 +295,8 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
                                                        budget_bytes=budget_bytes, usb_bytes_per_s=usb_bytes_per_s),
             "accuracy": float(acc["test_accuracy"]) if acc else None,
             "accuracy_source": ({k: acc[k] for k in ("scheme", "lam", "path")} if acc else None),
+            "raw_image_bytes": dict(raw),
+            "raw_image_messages_per_second": {k: link_bps / (8 * (b + header_bytes)) for k, b in raw.items()},
         })
         if progress:
             print(f"  cut {cut}: {robot_macs / 1e6:.1f} M robot MACs", flush=True)
@@ -287,6 +318,8 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
         "latency": {"repeats": repeats, "warmup": warmup, "batch": 1, "torch_threads": torch.get_num_threads(),
                     "statistic": "median"},
         "notes": notes,
+        "raw_image_codecs": {"settings": list(raw), "inputs": 0 if raw_inputs is None else len(raw_inputs),
+                             "bytes": "mean encoded file size per raw input, headers included (Pillow)"},
         "rows": rows,
         "elapsed_s": time.perf_counter() - t0,
     }
@@ -306,12 +339,14 @@ def to_csv(result: dict[str, Any]) -> str:
 
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_COLUMNS)
+    raw = (result.get("raw_image_codecs") or {}).get("settings", [])
+    w.writerow([*CSV_COLUMNS, *(f"raw {k} bytes" for k in raw), *(f"raw {k} messages_per_second" for k in raw)])
     for r in result["rows"]:
         vals = []
         for c in CSV_COLUMNS:
             v = r.get(c)
             vals.append("x".join(map(str, v)) if c == "feature_shape" else ("" if v is None else v))
+        vals += [r["raw_image_bytes"][k] for k in raw] + [r["raw_image_messages_per_second"][k] for k in raw]
         w.writerow(vals)
     return buf.getvalue()
 
@@ -325,8 +360,11 @@ def _si(n: float) -> str:
 
 def format_table(result: dict[str, Any]) -> str:
     """A readable fixed-width table of the rows."""
+    raw = (result.get("raw_image_codecs") or {}).get("settings", [])
+    # the raw input as an image file (and its rate on the same link) right after the message it competes with
     head = ("cut", "robot MACs", "share", "robot params", "int8 bytes", "fits", "feature", "payload",
-            "message", "% input", "msgs/s", "xfer ms", "CPU ms", "TPU ms(est)", "accuracy")
+            "message", *(f"{k} msg" for k in raw), "% input", "msgs/s", *(f"{k} msgs/s" for k in raw), "xfer ms", "CPU ms",
+            "TPU ms(est)", "accuracy")
     lines = []
     for r in result["rows"]:
         acc = r["accuracy"]
@@ -334,7 +372,9 @@ def format_table(result: dict[str, Any]) -> str:
             r["cut"], _si(r["robot_macs"]), f"{100 * r['robot_share']:.1f}%", _si(r["robot_params"]),
             f"{r['robot_param_bytes_int8'] / 2**20:.2f}MiB", "yes" if r["fits_on_chip"] else "NO",
             "x".join(map(str, r["feature_shape"])), f"{r['payload_bytes']}B", f"{r['message_bytes']}B",
-            f"{r['message_pct_of_input']:.3f}%", f"{r['messages_per_second']:.0f}", f"{r['transfer_ms']:.3f}",
+            *(f"{r['raw_image_bytes'][k] + result['header_bytes']:.0f}B" for k in raw),
+            f"{r['message_pct_of_input']:.3f}%", f"{r['messages_per_second']:.0f}",
+            *(f"{r['raw_image_messages_per_second'][k]:.0f}" for k in raw), f"{r['transfer_ms']:.3f}",
             "-" if r["robot_cpu_ms"] is None else f"{r['robot_cpu_ms']:.1f}", f"~{r['edgetpu_ms_estimate']:.2f}",
             "-" if acc is None else (f"{100 * acc:.2f}%" if acc <= 1 else f"{acc:.2f}")))
     widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
@@ -370,6 +410,9 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
     ax.semilogy(x, [r["feature_bytes_int8"] for r in rows], "s-", label="raw feature map (int8)")
     ax.semilogy(x, [r["message_bytes"] for r in rows], "o-", label=f"message (Z + {result['header_bytes']} B header)")
     ax.axhline(result["input_bytes"], color="k", ls=":", label="raw uint8 input")
+    for k, b in (rows[0]["raw_image_bytes"] if rows else {}).items():
+        ax.axhline(b + result["header_bytes"], ls="-.", lw=1, color="tab:purple" if "webp" in k else "tab:blue",
+                   label=f"raw input as {k} (+ header)")
     ax.set_ylabel("bytes per frame")
     ax.legend(loc="center right", fontsize="small")
     ax = axes[3]
