@@ -210,8 +210,9 @@ def _parse_scales(text: str) -> list[float]:
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="torch threads for f.")
 @click.option("--out", "out", default=None, type=click.Path(file_okay=False),
               help="Output directory (default runs/bench-codecs-<recipe>).")
+@click.option("--force", is_flag=True, help="Code every input again even if --out holds the same measurement.")
 def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[str, ...], scales: str,
-               limit: int | None, tolerance_pp: float, threads: int, out: str | None) -> None:
+               limit: int | None, tolerance_pp: float, threads: int, out: str | None, force: bool = False) -> None:
     """What a user would send instead: every validation and test input of RECIPE coded as one JPEG, WebP and
     PNG file (bytes incl. headers) and f's accuracy on the decoded input, beside tasknet's points from
     --codecs.  Choices (the headline's settings) are made on the validation split; test figures are reported.
@@ -229,7 +230,9 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
         headline,
         learned_points,
         measure,
+        measure_key,
         plot,
+        reuse_measurement,
         settings,
         to_csv,
     )
@@ -250,22 +253,30 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
     splits = {"valid": data.valid.head(limit), "test": data.test.head(limit)}
     click.echo(f"bench codecs {recipe}: {len(setts)} settings x {len(splits['valid'])} valid + "
                f"{len(splits['test'])} test inputs", err=True)
-    t0 = time.time()
-    result = measure(model, splits, setts, log=lambda m: click.echo(m, err=True))
+    key = measure_key(data.sha256, info["state_sha256"], setts, limit)
+    result = None if force else reuse_measurement(out_dir / "codecs.json", key)
+    reused = result is not None
+    if reused:
+        click.echo(f"same inputs, task net and settings as {out_dir / 'codecs.json'}: its measurement is reused "
+                   f"(--force to code again)", err=True)
+    else:
+        t0 = time.time()
+        result = measure(model, splits, setts, log=lambda m: click.echo(m, err=True))
+        result["measure_seconds"] = time.time() - t0
     head = headline(result, learned, tolerance=tolerance_pp / 100, header_bytes=HEADER_BYTES)
     rows = csv_rows(result, learned)
     text = format_table(rows, head, recipe)
     click.echo(text)
     ensure_writable_dir(out_dir)
-    write_json(out_dir / "codecs.json", {"recipe": recipe, **result, "learned": learned, "headline": head,
-                                         "seconds": time.time() - t0})
+    write_json(out_dir / "codecs.json", {"recipe": recipe, "measure_key": key, **result, "learned": learned,
+                                         "headline": head})
     write_text(out_dir / "codecs.csv", to_csv(rows))
     write_text(out_dir / "codecs.txt", text + "\n")
     plot(out_dir / "codecs.png", result, learned, head,
          f"{recipe}: f's test accuracy vs bytes per message ({len(splits['test'])} test inputs)")
     config = {"command": "bench codecs", "recipe": recipe, "sweep": sweep,
               "settings": [s.label for s in setts], "limit": limit, "tolerance_pp": tolerance_pp,
-              "threads": threads}
+              "threads": threads, "reused_measurement": reused}
     inputs = {"data": data.sha256, "task_model": info["state_sha256"]}
     inputs.update({f"sweep/{p['source']}": _sha(str(Path(sweep) / p["source"])) for p in learned if "source" in p})
     write_json(out_dir / "manifest.json", {**manifest(config, inputs),

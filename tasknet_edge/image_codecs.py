@@ -232,6 +232,29 @@ def measure(model, splits: dict[str, Any], setts: Sequence[Setting], *, batch_si
                        "shape": list(next(iter(px.values())).shape[1:])}}
 
 
+MEASURE_VERSION = 1  # bump when what measure() computes changes
+
+
+def measure_key(data_sha256: str, task_sha256: str, setts: Sequence[Setting], limit: int | None) -> dict[str, Any]:
+    """What a measurement depends on: the data, the task net, the settings and the slice."""
+    return {"version": MEASURE_VERSION, "data": data_sha256, "task_model": task_sha256,
+            "settings": [s.label for s in setts], "limit": limit}
+
+
+def reuse_measurement(path: str | Path, key: dict[str, Any]) -> dict[str, Any] | None:
+    """The measurement stored in ``path`` (a codecs.json) under the same key, else None: adding a sweep to
+    a benchmark then re-reads its classical points instead of coding every input again (minutes)."""
+    import json
+
+    try:
+        old = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(old, dict) or old.get("measure_key") != key:
+        return None
+    return {k: old[k] for k in ("uncompressed", "rows", "pixels", "measure_seconds") if k in old}
+
+
 # ------------------------------------------------------------------------------------------ learned points
 
 
@@ -407,6 +430,12 @@ def headline_lines(head: dict[str, Any], recipe: str) -> list[str]:
             f"{r['classical']} {_b(r['classical_test_bytes'])} B ({_pct(r['classical_test_accuracy'])}): "
             f"{r['ratio_payload']:.1f}x fewer bytes ({r['ratio_framed']:.1f}x with {head['header_bytes']} B of "
             f"framing on each)" if r else "no classical setting reaches it"))
+    if head["matches"]:
+        lines.append(f"{recipe}: each learned point vs the smallest classical code at its valid accuracy:")
+    for m in head["matches"]:
+        lines.append(f"  {m['family']} {m['label']}: {_b(m['test_bytes'])} B, {_pct(m['test_accuracy'])}; " + (
+            f"{m['classical']} {_b(m['classical_test_bytes'])} B ({_pct(m['classical_test_accuracy'])}), "
+            f"{m['ratio_payload']:.1f}x" if m["classical"] else "no classical setting reaches it"))
     return lines
 
 
@@ -425,32 +454,37 @@ def plot(path: str | Path, result: dict[str, Any], learned: Sequence[dict[str, A
 
     from .artifacts import atomic_path
 
-    fig, ax = plt.subplots(figsize=(8.5, 5.2))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
     groups: dict[str, list[dict[str, Any]]] = {}
     for p in [*classical_points(result), *learned]:
         groups.setdefault(p["family"], []).append(p)
-    for fam, ps in groups.items():
-        ps = sorted(ps, key=lambda p: p["test_bytes"])
-        color, marker = FAMILY_STYLE.get(fam.split(" at ")[0], (None, "o"))
-        ls = "--" if " at " in fam else "-"
-        ax.plot([p["test_bytes"] for p in ps], [100 * p["test_accuracy"] for p in ps], ls=ls, marker=marker,
-                color=color, label=fam, ms=6)
     unc = result["uncompressed"]["test"]
-    ax.axhline(100 * unc["accuracy"], color="tab:green", ls="--", lw=1, label="uncompressed input")
-    ax.axhline(100 * (unc["accuracy"] - head["tolerance"]), color="tab:green", ls=":", lw=1,
-               label=f"uncompressed - {100 * head['tolerance']:g} pp")
-    ax.axvline(unc["bytes"], color="k", ls=":", lw=1, label=f"raw 8-bit input ({unc['bytes']} B)")
+    tol = head["tolerance"]
+    for ax in axes:
+        for fam, ps in groups.items():
+            ps = sorted(ps, key=lambda p: p["test_bytes"])
+            color, marker = FAMILY_STYLE.get(fam.split(" at ")[0], (None, "o"))
+            ax.plot([p["test_bytes"] for p in ps], [100 * p["test_accuracy"] for p in ps],
+                    ls="--" if " at " in fam else "-", marker=marker, color=color, label=fam, ms=6)
+        ax.axhline(100 * unc["accuracy"], color="tab:green", ls="--", lw=1, label="uncompressed input")
+        ax.axhline(100 * (unc["accuracy"] - tol), color="tab:green", ls=":", lw=1,
+                   label=f"uncompressed - {100 * tol:g} pp")
+        ax.axvline(unc["bytes"], color="k", ls=":", lw=1, label=f"raw 8-bit input ({unc['bytes']} B)")
+        ax.set_xscale("log")
+        ax.set_xlabel("bytes per message (one file or payload per input; framing not included)")
+        ax.grid(alpha=0.3, which="both")
     for key in ("vs_within_tolerance", "vs_same_accuracy"):
         r = head.get(key)
         if r:
-            ax.annotate(f"{r['ratio_payload']:.0f}x", (r["classical_test_bytes"], 100 * r["classical_test_accuracy"]),
-                        textcoords="offset points", xytext=(6, -12), fontsize=8)
-    ax.set_xscale("log")
-    ax.set_xlabel("bytes per message (one file or one payload per input; framing not included)")
-    ax.set_ylabel("test accuracy of f (%)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="lower right")
-    ax.set_title(title)
+            axes[1].annotate(f"{r['ratio_payload']:.0f}x tasknet's bytes",
+                             (r["classical_test_bytes"], 100 * r["classical_test_accuracy"]),
+                             textcoords="offset points", xytext=(6, -12), fontsize=8)
+    axes[0].set_ylabel("test accuracy of f (%)")
+    fig.suptitle(title)
+    axes[0].set_title("all points")
+    axes[0].legend(fontsize=7, loc="lower right")
+    axes[1].set_ylim(100 * (unc["accuracy"] - 5 * max(tol, 0.002)), 100.2)
+    axes[1].set_title(f"near uncompressed (to {100 * unc['accuracy']:.2f}% - {500 * max(tol, 0.002):g} pp)")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

@@ -233,3 +233,9 @@ def test_cli_measures_writes_and_compares(mnist_home, tmp_path, sweep):
     assert man["config"]["settings"] == ["png", "webp q0", "webp q75"] and "task_model" in man["inputs"]
     assert any(k.startswith("sweep/") for k in man["inputs"])
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    # the same measurement without the sweep: read back, not coded again; the learned points are gone
+    res = _cli("mnist", "--formats", "png,webp", "--quality", "webp=0,75", "--limit", "40", "--out", str(out))
+    assert res.exit_code == 0 and "is reused" in res.output
+    again = json.loads((out / "codecs.json").read_text())
+    assert again["rows"] == data["rows"] and again["learned"] == []
+    assert json.loads((out / "manifest.json").read_text())["config"]["reused_measurement"] is True
