@@ -211,8 +211,11 @@ def _parse_scales(text: str) -> list[float]:
 @click.option("--out", "out", default=None, type=click.Path(file_okay=False),
               help="Output directory (default runs/bench-codecs-<recipe>).")
 @click.option("--force", is_flag=True, help="Code every input again even if --out holds the same measurement.")
+@click.option("--headline-scheme", default="tasknet", show_default=True,
+              help="Which learned scheme of --codecs the headline ratio is for (e.g. task-aware).")
 def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[str, ...], scales: str,
-               limit: int | None, tolerance_pp: float, threads: int, out: str | None, force: bool = False) -> None:
+               limit: int | None, tolerance_pp: float, threads: int, out: str | None, force: bool = False,
+               headline_scheme: str = "tasknet") -> None:
     """What a user would send instead: every validation and test input of RECIPE coded as one JPEG, WebP and
     PNG file (bytes incl. headers) and f's accuracy on the decoded input, beside tasknet's points from
     --codecs.  Choices (the headline's settings) are made on the validation split; test figures are reported.
@@ -237,6 +240,7 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
         to_csv,
     )
     from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.schemes import get_scheme
     from tasknet_edge.split_bench import HEADER_BYTES
     from tasknet_edge.task_models import load_task_model
 
@@ -247,6 +251,7 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
         raise UserError(f"recipe {recipe!r} is not an image classifier; image codecs need one (mnist, terrain)")
     out_dir = check_output_dir(out or f"runs/bench-codecs-{recipe}")
     learned = learned_points(sweep, rec.name) if sweep else []  # a bad sweep fails before any work
+    get_scheme(headline_scheme)
     torch.set_num_threads(threads)
     model, info = load_task_model(rec)
     data = rec.load_data()
@@ -263,7 +268,7 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
         t0 = time.time()
         result = measure(model, splits, setts, log=lambda m: click.echo(m, err=True))
         result["measure_seconds"] = time.time() - t0
-    head = headline(result, learned, tolerance=tolerance_pp / 100, header_bytes=HEADER_BYTES)
+    head = headline(result, learned, tolerance=tolerance_pp / 100, scheme=headline_scheme, header_bytes=HEADER_BYTES)
     rows = csv_rows(result, learned)
     text = format_table(rows, head, recipe)
     click.echo(text)
@@ -276,6 +281,7 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
          f"{recipe}: f's test accuracy vs bytes per message ({len(splits['test'])} test inputs)")
     config = {"command": "bench codecs", "recipe": recipe, "sweep": sweep,
               "settings": [s.label for s in setts], "limit": limit, "tolerance_pp": tolerance_pp,
+              "headline_scheme": headline_scheme,
               "threads": threads, "reused_measurement": reused}
     inputs = {"data": data.sha256, "task_model": info["state_sha256"]}
     inputs.update({f"sweep/{p['source']}": _sha(str(Path(sweep) / p["source"])) for p in learned if "source" in p})

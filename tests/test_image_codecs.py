@@ -204,6 +204,7 @@ def _cli(*args):
     (["cifar"], "unknown recipe 'cifar'"),
     (["linear"], "not an image classifier"),
     (["mnist", "--codecs", "/nonexistent/sweep"], "does not exist"),
+    (["mnist", "--headline-scheme", "magic"], "unknown scheme 'magic'"),
 ])
 def test_cli_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, msg):
     out = tmp_path / "o"
@@ -239,3 +240,24 @@ def test_cli_measures_writes_and_compares(mnist_home, tmp_path, sweep):
     again = json.loads((out / "codecs.json").read_text())
     assert again["rows"] == data["rows"] and again["learned"] == []
     assert json.loads((out / "manifest.json").read_text())["config"]["reused_measurement"] is True
+
+
+def test_bench_split_cli_image_quality(tmp_path):
+    from tasknet_edge.cli.main import main
+
+    def split(*args):
+        return CliRunner().invoke(main, ["bench", "split", "mnist", "--cuts", "stage1", "--z", "3", "--repeats", "1",
+                                         *args])
+
+    res = split("--image-quality", "jpeg=50", "--out", str(tmp_path / "a"))
+    assert res.exit_code == 0, res.output
+    header = next(line for line in res.output.splitlines() if "robot MACs" in line)
+    assert "jpeg q50 msg" in header and "jpeg q50 msgs/s" in header and "webp" not in header
+    data = json.loads((tmp_path / "a" / "split.json").read_text())
+    assert data["raw_image_codecs"]["inputs"] == 500 and "validation inputs" in data["raw_image_codecs"]["source"]
+    res = split("--image-quality", "none", "--out", str(tmp_path / "b"))
+    assert res.exit_code == 0 and " msg " not in res.output
+    for bad, msg in (("gif=3", "unknown image format 'gif'"), ("webp=101", "out of range"), ("jpeg", "FORMAT=Q")):
+        res = split("--image-quality", bad, "--out", str(tmp_path / "c"))
+        assert res.exit_code == 2 and msg in res.output and len(res.output.strip().splitlines()) == 1
+        assert not (tmp_path / "c").exists()
