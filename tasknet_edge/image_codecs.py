@@ -198,12 +198,12 @@ def measure(model, splits: dict[str, Any], setts: Sequence[Setting], *, batch_si
     """f's accuracy on every split (name -> ArraySplit) uncoded, and after each setting; bytes per input."""
     import torch
 
-    from .task_models import predict_logits
+    from .task_models import accuracy, predict_logits
 
     def scores(x: np.ndarray, y: np.ndarray, ref: torch.Tensor | None) -> tuple[float, float, torch.Tensor]:
-        pred = predict_logits(model, x, batch_size).argmax(1)
-        acc = int((pred == torch.as_tensor(y)).sum()) / len(y)
-        return acc, (1.0 if ref is None else int((pred == ref).sum()) / len(y)), pred
+        """(accuracy on the labels, agreement with f's predictions ``ref`` on the raw input, predictions)."""
+        logits = predict_logits(model, x, batch_size)
+        return accuracy(logits, y), (1.0 if ref is None else accuracy(logits, ref)), logits.argmax(1)
 
     lays = {n: layout(sp.x) for n, sp in splits.items()}
     px = {n: to_pixels(sp.x, lays[n]) for n, sp in splits.items()}
