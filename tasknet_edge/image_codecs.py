@@ -37,17 +37,18 @@ class ImageFormat:
     """One classical format: its Pillow name, its quality knob (None: lossless) and the save options used."""
 
     name: str
-    pil: str
+    pil: str  # Pillow's format name
     quality_range: tuple[int, int] | None
     default_qualities: tuple[int, ...]
     options: tuple[tuple[str, Any], ...] = ()
+    display: str = ""
 
 
 # JPEG quality 0 is libjpeg's quality 1, so the range starts at 1; WebP 0 is its own (smallest) setting.
 FORMATS: dict[str, ImageFormat] = {f.name: f for f in (
-    ImageFormat("jpeg", "JPEG", (1, 100), (1, 5, 10, 20, 30, 50, 75, 90), (("optimize", True),)),
-    ImageFormat("webp", "WEBP", (0, 100), (0, 5, 10, 20, 30, 50, 75, 90), (("method", 6),)),
-    ImageFormat("png", "PNG", None, (), (("optimize", True),)),
+    ImageFormat("jpeg", "JPEG", (1, 100), (1, 5, 10, 20, 30, 50, 75, 90), (("optimize", True),), "JPEG"),
+    ImageFormat("webp", "WEBP", (0, 100), (0, 5, 10, 20, 30, 50, 75, 90), (("method", 6),), "WebP"),
+    ImageFormat("png", "PNG", None, (), (("optimize", True),), "PNG"),
 )}
 
 
@@ -291,7 +292,7 @@ def learned_points(sweep_dir: str | Path, recipe: str, sources: Sequence[PointSo
 def classical_points(result: dict[str, Any]) -> list[dict[str, Any]]:
     """The measured settings in the same point form as the learned ones."""
     side = result["pixels"]["shape"][1]
-    return [{"family": r["format"].upper() + ("" if r["scale"] == 1 else f" at {round(side * r['scale'])} px"),
+    return [{"family": FORMATS[r["format"]].display + ("" if r["scale"] == 1 else f" at {round(side * r['scale'])} px"),
              "label": r["label"], "valid_bytes": r["valid"]["mean_bytes"], "test_bytes": r["test"]["mean_bytes"],
              "valid_accuracy": r["valid"]["accuracy"], "test_accuracy": r["test"]["accuracy"]}
             for r in result["rows"]]
@@ -343,6 +344,7 @@ def headline(result: dict[str, Any], learned: Sequence[dict[str, Any]], *, toler
                         "classical_test_accuracy": c["test_accuracy"] if c else None,
                         "ratio_payload": c["test_bytes"] / p["test_bytes"] if c else None})
     return {"tolerance": tolerance, "target_valid_accuracy": target, "header_bytes": header_bytes,
+            "learned_points": len(learned),
             "scheme": scheme, "learned_point": tn, "smallest_classical_within_tolerance": c_tol,
             "vs_within_tolerance": _ratio(c_tol, tn, header_bytes),
             "vs_same_accuracy": _ratio(c_match, tn, header_bytes),
@@ -418,8 +420,8 @@ def headline_lines(head: dict[str, Any], recipe: str) -> list[str]:
              + (f"{c['label']}, {_b(c['test_bytes'])} B, {_pct(c['test_accuracy'])} test" if c else "none")]
     tn = head["learned_point"]
     if tn is None:
-        lines.append(f"{recipe}: no {head['scheme']} point within {tol} on the validation split (give --codecs "
-                     f"SWEEP_DIR with validation accuracies)")
+        lines.append(f"{recipe}: no {head['scheme']} point within {tol} on the validation split" if
+                     head.get("learned_points") else f"{recipe}: no learned points (give --codecs SWEEP_DIR)")
         return lines
     lines.append(f"{recipe}: {head['scheme']} {tn['label']} ({tn['family']}): {_b(tn['test_bytes'])} B, "
                  f"{_pct(tn['test_accuracy'])} test")
@@ -439,7 +441,7 @@ def headline_lines(head: dict[str, Any], recipe: str) -> list[str]:
     return lines
 
 
-FAMILY_STYLE = {"JPEG": ("tab:blue", "s"), "WEBP": ("tab:purple", "D"), "PNG": ("tab:gray", "P"),
+FAMILY_STYLE = {"JPEG": ("tab:blue", "s"), "WebP": ("tab:purple", "D"), "PNG": ("tab:gray", "P"),
                 "tasknet int8": ("tab:orange", "o"), "tasknet categorical": ("tab:red", "*"),
                 "task-agnostic VAE (int8)": ("tab:brown", "v")}
 
@@ -451,6 +453,7 @@ def plot(path: str | Path, result: dict[str, Any], learned: Sequence[dict[str, A
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, NullFormatter
 
     from .artifacts import atomic_path
 
@@ -471,6 +474,8 @@ def plot(path: str | Path, result: dict[str, Any], learned: Sequence[dict[str, A
                    label=f"uncompressed - {100 * tol:g} pp")
         ax.axvline(unc["bytes"], color="k", ls=":", lw=1, label=f"raw 8-bit input ({unc['bytes']} B)")
         ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("bytes per message (one file or payload per input; framing not included)")
         ax.grid(alpha=0.3, which="both")
     for key in ("vs_within_tolerance", "vs_same_accuracy"):
