@@ -235,8 +235,8 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
         measure,
         measure_key,
         plot,
-        reuse_measurement,
         settings,
+        stored_rows,
         to_csv,
     )
     from tasknet_edge.recipes import get_recipe
@@ -258,16 +258,15 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
     splits = {"valid": data.valid.head(limit), "test": data.test.head(limit)}
     click.echo(f"bench codecs {recipe}: {len(setts)} settings x {len(splits['valid'])} valid + "
                f"{len(splits['test'])} test inputs", err=True)
-    key = measure_key(data.sha256, info["state_sha256"], setts, limit)
-    result = None if force else reuse_measurement(out_dir / "codecs.json", key)
-    reused = result is not None
+    key = measure_key(data.sha256, info["state_sha256"], limit)
+    known = {} if force else stored_rows(out_dir / "codecs.json", key)
+    reused = sorted(set(known) & {s.label for s in setts})
     if reused:
-        click.echo(f"same inputs, task net and settings as {out_dir / 'codecs.json'}: its measurement is reused "
-                   f"(--force to code again)", err=True)
-    else:
-        t0 = time.time()
-        result = measure(model, splits, setts, log=lambda m: click.echo(m, err=True))
-        result["measure_seconds"] = time.time() - t0
+        click.echo(f"{len(reused)} of {len(setts)} settings were measured on the same inputs and task net in "
+                   f"{out_dir / 'codecs.json'}: reused (--force to code them again)", err=True)
+    t0 = time.time()
+    result = measure(model, splits, setts, known=known, log=lambda m: click.echo(m, err=True))
+    result["measure_seconds"] = time.time() - t0
     head = headline(result, learned, tolerance=tolerance_pp / 100, scheme=headline_scheme, header_bytes=HEADER_BYTES)
     rows = csv_rows(result, learned)
     text = format_table(rows, head, recipe)
@@ -282,7 +281,7 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
     config = {"command": "bench codecs", "recipe": recipe, "sweep": sweep,
               "settings": [s.label for s in setts], "limit": limit, "tolerance_pp": tolerance_pp,
               "headline_scheme": headline_scheme,
-              "threads": threads, "reused_measurement": reused}
+              "threads": threads, "reused_settings": reused}
     inputs = {"data": data.sha256, "task_model": info["state_sha256"]}
     inputs.update({f"sweep/{p['source']}": _sha(str(Path(sweep) / p["source"])) for p in learned if "source" in p})
     write_json(out_dir / "manifest.json", {**manifest(config, inputs),

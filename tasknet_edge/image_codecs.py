@@ -195,8 +195,12 @@ def _stats(sizes: np.ndarray, acc: float, agree: float, enc_s: float) -> dict[st
 
 
 def measure(model, splits: dict[str, Any], setts: Sequence[Setting], *, batch_size: int = 500,
-            log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """f's accuracy on every split (name -> ArraySplit) uncoded, and after each setting; bytes per input."""
+            known: dict[str, dict[str, Any]] | None = None, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """f's accuracy on every split (name -> ArraySplit) uncoded, and after each setting; bytes per input.
+
+    ``known`` maps setting labels to rows measured before on the same inputs and task net (see
+    :func:`stored_rows`); those settings are not coded again.
+    """
     import torch
 
     from .task_models import accuracy, predict_logits
@@ -217,7 +221,11 @@ def measure(model, splits: dict[str, Any], setts: Sequence[Setting], *, batch_si
         raw[n] = {"accuracy": acc, "accuracy_8bit": acc8, "agreement_8bit": agree8, "bytes": int(px[n][0].size),
                   "n": len(sp)}
     rows = []
+    known = known or {}
     for k, s in enumerate(setts):
+        if s.label in known:
+            rows.append(known[s.label])
+            continue
         row: dict[str, Any] = {"format": s.fmt, "quality": s.quality, "scale": s.scale, "label": s.label}
         for n, sp in splits.items():
             sizes, dec, enc_s = code_images(px[n], s)
@@ -233,27 +241,27 @@ def measure(model, splits: dict[str, Any], setts: Sequence[Setting], *, batch_si
                        "shape": list(next(iter(px.values())).shape[1:])}}
 
 
-MEASURE_VERSION = 1  # bump when what measure() computes changes
+MEASURE_VERSION = 1  # bump when what measure() computes for a setting changes
 
 
-def measure_key(data_sha256: str, task_sha256: str, setts: Sequence[Setting], limit: int | None) -> dict[str, Any]:
-    """What a measurement depends on: the data, the task net, the settings and the slice."""
-    return {"version": MEASURE_VERSION, "data": data_sha256, "task_model": task_sha256,
-            "settings": [s.label for s in setts], "limit": limit}
+def measure_key(data_sha256: str, task_sha256: str, limit: int | None) -> dict[str, Any]:
+    """What a setting's measured row depends on besides the setting: the data, the task net and the slice."""
+    return {"version": MEASURE_VERSION, "data": data_sha256, "task_model": task_sha256, "limit": limit}
 
 
-def reuse_measurement(path: str | Path, key: dict[str, Any]) -> dict[str, Any] | None:
-    """The measurement stored in ``path`` (a codecs.json) under the same key, else None: adding a sweep to
-    a benchmark then re-reads its classical points instead of coding every input again (minutes)."""
+def stored_rows(path: str | Path, key: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The rows (by setting label) of the codecs.json at ``path`` if it was measured under ``key``, else {}:
+    a later run (a sweep added, more qualities) then codes only the settings it has not seen (minutes each)."""
     import json
 
     try:
         old = json.loads(Path(path).read_text())
     except (OSError, ValueError):
-        return None
-    if not isinstance(old, dict) or old.get("measure_key") != key:
-        return None
-    return {k: old[k] for k in ("uncompressed", "rows", "pixels", "measure_seconds") if k in old}
+        return {}
+    old_key = old.get("measure_key") if isinstance(old, dict) else None
+    if not isinstance(old_key, dict) or any(old_key.get(k) != v for k, v in key.items()):
+        return {}
+    return {r["label"]: r for r in old.get("rows", []) if isinstance(r, dict) and "label" in r}
 
 
 # ------------------------------------------------------------------------------------------ learned points

@@ -234,12 +234,14 @@ def test_cli_measures_writes_and_compares(mnist_home, tmp_path, sweep):
     assert man["config"]["settings"] == ["png", "webp q0", "webp q75"] and "task_model" in man["inputs"]
     assert any(k.startswith("sweep/") for k in man["inputs"])
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
-    # the same measurement without the sweep: read back, not coded again; the learned points are gone
-    res = _cli("mnist", "--formats", "png,webp", "--quality", "webp=0,75", "--limit", "40", "--out", str(out))
-    assert res.exit_code == 0 and "is reused" in res.output
+    # again without the sweep and with one more quality: only that one is coded; the learned points are gone
+    res = _cli("mnist", "--formats", "png,webp", "--quality", "webp=0,5,75", "--limit", "40", "--out", str(out))
+    assert res.exit_code == 0 and "3 of 4 settings were measured" in res.output
+    assert "webp q5:" in res.output and "webp q75:" not in res.output  # the progress lines of coded settings
     again = json.loads((out / "codecs.json").read_text())
-    assert again["rows"] == data["rows"] and again["learned"] == []
-    assert json.loads((out / "manifest.json").read_text())["config"]["reused_measurement"] is True
+    assert [r["label"] for r in again["rows"]] == ["png", "webp q0", "webp q5", "webp q75"]
+    assert again["rows"][3] == data["rows"][2] and again["learned"] == []
+    assert json.loads((out / "manifest.json").read_text())["config"]["reused_settings"] == ["png", "webp q0", "webp q75"]
 
 
 def test_bench_split_cli_image_quality(tmp_path):
