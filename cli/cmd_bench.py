@@ -200,7 +200,7 @@ def _parse_scales(text: str) -> list[float]:
 @click.option("--formats", default="jpeg,webp,png", show_default=True, help="Image formats (Pillow): jpeg, webp, png.")
 @click.option("--quality", "qualities", multiple=True,
               help="Qualities of one format, FORMAT=Q[,Q...] (repeatable; JPEG 1..100, WebP 0..100; default "
-                   "jpeg=1,5,10,20,30,50,75,90 webp=0,5,10,20,30,50,75,90).")
+                   "jpeg=1,5,10,20,30,35,40,50,75,90 webp=0,1,2,3,4,5,10,20,30,50,75,90).")
 @click.option("--scales", default="1", show_default=True,
               help="Side scales before coding, e.g. 1,0.5 (the server scales the decoded image back up).")
 @click.option("--limit", type=click.IntRange(min=1), default=None,

@@ -45,9 +45,11 @@ class ImageFormat:
 
 
 # JPEG quality 0 is libjpeg's quality 1, so the range starts at 1; WebP 0 is its own (smallest) setting.
+# Default qualities are dense where MNIST's "within 1 point" answer lies (JPEG 30-50, WebP 0-5), so the
+# smallest classical code is not missed between two coarse steps.
 FORMATS: dict[str, ImageFormat] = {f.name: f for f in (
-    ImageFormat("jpeg", "JPEG", (1, 100), (1, 5, 10, 20, 30, 50, 75, 90), (("optimize", True),), "JPEG"),
-    ImageFormat("webp", "WEBP", (0, 100), (0, 5, 10, 20, 30, 50, 75, 90), (("method", 6),), "WebP"),
+    ImageFormat("jpeg", "JPEG", (1, 100), (1, 5, 10, 20, 30, 35, 40, 50, 75, 90), (("optimize", True),), "JPEG"),
+    ImageFormat("webp", "WEBP", (0, 100), (0, 1, 2, 3, 4, 5, 10, 20, 30, 50, 75, 90), (("method", 6),), "WebP"),
     ImageFormat("png", "PNG", None, (), (("optimize", True),), "PNG"),
 )}
 
