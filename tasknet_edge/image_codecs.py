@@ -296,7 +296,8 @@ POINT_SOURCES: list[PointSource] = [fixed_length_points]
 
 def learned_points(sweep_dir: str | Path, recipe: str, sources: Sequence[PointSource] | None = None) -> list[dict]:
     """Every point the sources find in ``sweep_dir`` (a sweep of ``recipe``)."""
-    return [p for src in (POINT_SOURCES if sources is None else sources) for p in src(Path(sweep_dir), recipe)]
+    pts = [p for src in (POINT_SOURCES if sources is None else sources) for p in src(Path(sweep_dir), recipe)]
+    return sorted(pts, key=lambda p: (p["family"], p["test_bytes"], p["label"]))
 
 
 def classical_points(result: dict[str, Any]) -> list[dict[str, Any]]:
@@ -432,16 +433,17 @@ def headline_lines(head: dict[str, Any], recipe: str) -> list[str]:
     if tn is None:
         lines.append(f"{recipe}: no {head['scheme']} point within {tol} on the validation split" if
                      head.get("learned_points") else f"{recipe}: no learned points (give --codecs SWEEP_DIR)")
-        return lines
-    lines.append(f"{recipe}: {head['scheme']} {tn['label']} ({tn['family']}): {_b(tn['test_bytes'])} B, "
-                 f"{_pct(tn['test_accuracy'])} test")
+    else:
+        lines.append(f"{recipe}: {head['scheme']}'s smallest within {tol} (chosen on valid): {tn['label']} "
+                     f"({tn['family']}): {_b(tn['test_bytes'])} B, {_pct(tn['test_accuracy'])} test")
     for key, what in (("vs_within_tolerance", f"the smallest classical code within {tol}"),
                       ("vs_same_accuracy", f"the smallest classical code at {head['scheme']}'s valid accuracy")):
         r = head[key]
-        lines.append(f"  vs {what}: " + (
-            f"{r['classical']} {_b(r['classical_test_bytes'])} B ({_pct(r['classical_test_accuracy'])}): "
-            f"{r['ratio_payload']:.1f}x fewer bytes ({r['ratio_framed']:.1f}x with {head['header_bytes']} B of "
-            f"framing on each)" if r else "no classical setting reaches it"))
+        if tn is not None:
+            lines.append(f"  vs {what}: " + (
+                f"{r['classical']} {_b(r['classical_test_bytes'])} B ({_pct(r['classical_test_accuracy'])}): "
+                f"{r['ratio_payload']:.1f}x fewer bytes ({r['ratio_framed']:.1f}x with {head['header_bytes']} B "
+                f"of framing on each)" if r else "no classical setting reaches it"))
     if head["matches"]:
         lines.append(f"{recipe}: each learned point vs the smallest classical code at its valid accuracy:")
     for m in head["matches"]:
