@@ -9,6 +9,10 @@ latency is measured; the Edge TPU latency is an ESTIMATE from the model in
 Message framing (``HEADER_BYTES`` = 12): a uint32 sequence number (4 B) and a uint64 capture
 timestamp in microseconds (8 B) before the Z payload bytes.  Lower-layer overhead (radio, IP, UDP)
 is not included.
+
+Beside the message, each row can carry what sending the raw input as an image file would cost instead
+(``raw_inputs``, ``raw_codecs``: mean JPEG/WebP file bytes over sample inputs, and messages per second
+with the same framing), so the link-rate columns compare like with like.
 """
 
 from __future__ import annotations
@@ -363,8 +367,8 @@ def format_table(result: dict[str, Any]) -> str:
     raw = (result.get("raw_image_codecs") or {}).get("settings", [])
     # the raw input as an image file (and its rate on the same link) right after the message it competes with
     head = ("cut", "robot MACs", "share", "robot params", "int8 bytes", "fits", "feature", "payload",
-            "message", *(f"{k} msg" for k in raw), "% input", "msgs/s", *(f"{k} msgs/s" for k in raw), "xfer ms", "CPU ms",
-            "TPU ms(est)", "accuracy")
+            "message", *(f"{k} msg" for k in raw), "% input", "msgs/s", *(f"{k} msgs/s" for k in raw),
+            "xfer ms", "CPU ms", "TPU ms(est)", "accuracy")
     lines = []
     for r in result["rows"]:
         acc = r["accuracy"]
