@@ -437,7 +437,7 @@ def headline_lines(head: dict[str, Any], recipe: str) -> list[str]:
         lines.append(f"{recipe}: {head['scheme']}'s smallest within {tol} (chosen on valid): {tn['label']} "
                      f"({tn['family']}): {_b(tn['test_bytes'])} B, {_pct(tn['test_accuracy'])} test")
     for key, what in (("vs_within_tolerance", f"the smallest classical code within {tol}"),
-                      ("vs_same_accuracy", f"the smallest classical code at {head['scheme']}'s valid accuracy")):
+                      ("vs_same_accuracy", "the smallest classical code at least as accurate on valid")):
         r = head[key]
         if tn is not None:
             lines.append(f"  vs {what}: " + (
@@ -445,7 +445,7 @@ def headline_lines(head: dict[str, Any], recipe: str) -> list[str]:
                 f"{r['ratio_payload']:.1f}x fewer bytes ({r['ratio_framed']:.1f}x with {head['header_bytes']} B "
                 f"of framing on each)" if r else "no classical setting reaches it"))
     if head["matches"]:
-        lines.append(f"{recipe}: each learned point vs the smallest classical code at its valid accuracy:")
+        lines.append(f"{recipe}: each learned point vs the smallest classical code at least as accurate on valid:")
     for m in head["matches"]:
         lines.append(f"  {m['family']} {m['label']}: {_b(m['test_bytes'])} B, {_pct(m['test_accuracy'])}; " + (
             f"{m['classical']} {_b(m['classical_test_bytes'])} B ({_pct(m['classical_test_accuracy'])}), "
