@@ -61,9 +61,10 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
     """Per cut of RECIPE's task network: robot MACs and share, on-chip fit, bytes on the wire, link rate,
     robot CPU latency, Edge TPU latency (ESTIMATE) and accuracy (from --codecs).  Writes split.json,
     split.csv, split.png and manifest.json to --out."""
+    import math
     from pathlib import Path
 
-    from tasknet_edge.artifacts import ensure_writable_dir, manifest, write_json, write_text
+    from tasknet_edge.artifacts import check_output_dir, ensure_writable_dir, manifest, write_json, write_text
     from tasknet_edge.errors import UserError
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.split import list_cuts
@@ -71,12 +72,12 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
 
     rec = get_recipe(recipe)
     link_bps = parse_link(link)
-    if z < 1:
-        raise UserError(f"--z {z} must be a positive number of values")
-    if budget_mib <= 0:
-        raise UserError(f"--budget-mib {budget_mib} must be positive")
-    if repeats < 1:
-        raise UserError(f"--repeats {repeats} must be at least 1")
+    if not 1 <= z <= 1 << 20:
+        raise UserError(f"--z {z} must be a number of values in 1..{1 << 20}")
+    if not (math.isfinite(budget_mib) and 0 < budget_mib <= 8):
+        raise UserError(f"--budget-mib {budget_mib} must be in (0, 8] (the Edge TPU has 8 MiB of SRAM)")
+    if not 1 <= repeats <= 1000:
+        raise UserError(f"--repeats {repeats} must be in 1..1000")
     shape = tuple(rec.input_shape)
     if input_size is not None:
         if input_size < 8 or input_size > 4096:
@@ -86,7 +87,7 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
         shape = (shape[0], input_size, input_size)
     cut_list = _parse_cuts(cuts)
     robot = _parse_robot_models(robot_model)
-    out_dir = ensure_writable_dir(out or f"runs/bench-split-{recipe}")
+    out_dir = check_output_dir(out or f"runs/bench-split-{recipe}")  # created only once there is a result
 
     model = rec.build_task_model(image_size=input_size) if input_size is not None else rec.build_task_model()
     if cut_list is None:
@@ -100,6 +101,7 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
     for n in result["notes"]:
         click.echo(f"note: {n}", err=True)
     click.echo(f"Edge TPU ms is an ESTIMATE ({result['edgetpu_model']['formula']}); see split.json", err=True)
+    ensure_writable_dir(out_dir)
     write_json(out_dir / "split.json", result)
     write_text(out_dir / "split.csv", to_csv(result))
     plot(result, out_dir / "split.png")

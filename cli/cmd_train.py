@@ -43,13 +43,15 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
     With --weights, store a network trained elsewhere instead, after measuring its accuracy
     (gated on the validation split; the test split is only reported)."""
     from tasknet_edge.errors import UserError
+    from tasknet_edge.options import MAX_EPOCHS, check_int, check_seed
     from tasknet_edge.recipes import get_recipe
 
     r = get_recipe(recipe)
     if getattr(r, "train_point", None) is not None:
         raise UserError(f"recipe {recipe!r} has no task network to pre-train (its task is analytic)")
-    if epochs is not None and epochs < 1:
-        raise UserError(f"epochs must be >= 1, got {epochs}")
+    if epochs is not None:
+        check_int("epochs", epochs, 1, MAX_EPOCHS)
+    check_seed(seed)
     _set_threads(threads)
     if weights is not None:
         from tasknet_edge.task_models import adopt

@@ -1,29 +1,37 @@
 """The ``tasknet`` command line: a thin layer over library functions.
 
 Commands live in ``cmd_*.py`` modules beside this one; each imports torch/TensorFlow inside its
-body, so ``tasknet --help`` is instant.  A :class:`~tasknet_edge.errors.UserError` anywhere
-becomes one line on stderr and exit code 2.
+body, so ``tasknet --help`` is instant.  A :class:`~tasknet_edge.errors.UserError` anywhere, and any
+failure :func:`~tasknet_edge.errors.explain` knows to be expected (full or read-only disk, damaged
+compressed data, a numeric blow-up), becomes one line on stderr and exit code 2; anything else is a bug
+and keeps its traceback (``TASKNET_DEBUG=1`` keeps it for the expected ones too).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import pkgutil
 import sys
 
 import click
 
-from tasknet_edge.errors import UserError
+from tasknet_edge.errors import explain
 
 
 class _Group(click.Group):
-    """Turns user errors into one clean line and exit code 2 (click's own usage errors already exit 2)."""
+    """Turns expected failures into one clean line and exit code 2 (click's own usage errors already exit 2)."""
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
-        except UserError as e:
-            click.echo(f"error: {e}", err=True)
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise
+        except Exception as e:
+            line = explain(e)
+            if line is None or os.environ.get("TASKNET_DEBUG"):
+                raise
+            click.echo(f"error: {line}", err=True)
             sys.exit(2)
         except KeyboardInterrupt:
             click.echo("interrupted", err=True)

@@ -30,7 +30,7 @@ from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES
 from tasknet_edge import message as msg
 from tasknet_edge.artifacts import (
     atomic_dir,
-    ensure_writable_dir,
+    check_output_dir,
     manifest,
     sha256_bytes,
     sha256_file,
@@ -179,7 +179,7 @@ def _check_out_dir(out_dir: Path) -> None:
         if entries and "export.json" not in entries:
             raise UserError(f"output directory {str(out_dir)!r} is not empty and holds no previous export; "
                             f"choose a new --out")
-    ensure_writable_dir(out_dir.parent)  # the staging directory is created beside out_dir
+    check_output_dir(out_dir.parent)  # the staging directory is created beside out_dir, once all is checked
 
 
 def _as_batch(name: str, x: Any) -> np.ndarray:
@@ -298,7 +298,9 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         steps[name] = round(time.perf_counter() - t0, 3)
 
     export_robot, robot_rewrite = robot_for_export(robot, calib, pre_tanh_clamp=pre_tanh_clamp)
-    with atomic_dir(out_dir) as stage, tempfile.TemporaryDirectory(prefix="tasknet-export-") as work:
+    # The converters' scratch lives inside the staging directory: it goes with it, and a killed export's
+    # staging directory is removed by the next export (atomic_dir), never left in the system temp dir.
+    with atomic_dir(out_dir) as stage, tempfile.TemporaryDirectory(prefix=".work-", dir=stage) as work:
         robot_path = stage / ROBOT_FILE
         t0 = time.perf_counter()
         if target == "edgetpu":
@@ -407,4 +409,5 @@ def _readable(stage: Path) -> None:
     os.umask(mask)
     stage.chmod(0o777 & ~mask)
     for p in stage.iterdir():
-        p.chmod(0o666 & ~mask)
+        if p.is_file():  # the scratch directory is still there, removed next
+            p.chmod(0o666 & ~mask)

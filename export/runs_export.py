@@ -61,6 +61,7 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     codec_file = Path(run.run_dir) / "codec.pt"
     extra = {"run_dir": os.fspath(run.run_dir), "run_config": run.config, "recipe": run.recipe.name,
              "codec_sha256": sha256_file(codec_file) if codec_file.is_file() else None,
+             "codec_sha256_verified": run.codec_verified,
              "data_source": getattr(data, "source", None), "data_sha256": getattr(data, "sha256", None),
              "calib_samples": int(len(calib)), "calib_seed": 0, "test_limit": limit}
     budget = int((budget_mib if budget_mib is not None else DEFAULT_ON_CHIP_BUDGET_MIB) * 2**20)

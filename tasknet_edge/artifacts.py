@@ -8,6 +8,7 @@ so a crash or a bad input never leaves a half-written file.  Checkpoints are loa
 from __future__ import annotations
 
 import contextlib
+import glob
 import hashlib
 import json
 import os
@@ -21,7 +22,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from .errors import UserError
+from .errors import UserError, one_line, reading
 
 _VERSIONED = ("torch", "numpy", "tensorflow-cpu", "onnx", "onnxruntime", "ai-edge-litert", "onnx2tf",
               "efficientnet-pytorch", "tasknet-edge")
@@ -61,12 +62,64 @@ def ensure_writable_dir(path: str | os.PathLike) -> Path:
     return p
 
 
+SCRATCH_SUFFIX = ".tmp"
+STALE_LEGACY_SECONDS = 3600.0  # scratch names without a pid (older versions): removed once this old
+
+
+def _scratch_prefix(final: Path) -> str:
+    """``.<name>.<pid>-``: a scratch file or directory names the process that owns it."""
+    return f".{final.name}.{os.getpid()}-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_stale_scratch(final: str | os.PathLike) -> list[Path]:
+    """Remove the scratch siblings of ``final`` left by processes that died (``kill -9``, power loss).
+
+    A killed write leaves ``.<name>.<pid>-XXXX.tmp`` beside its target; the next write of the same target
+    removes those whose pid is gone (and pid-less ones of older versions once an hour old), so nothing
+    is left forever.  Returns what was removed."""
+    final = Path(final)
+    removed: list[Path] = []
+    try:
+        siblings = list(final.parent.glob(f".{glob.escape(final.name)}.*{SCRATCH_SUFFIX}"))
+    except OSError:
+        return removed
+    now = time.time()
+    for p in siblings:
+        middle = p.name[len(final.name) + 2: -len(SCRATCH_SUFFIX)]
+        pid_text, dash, _ = middle.partition("-")
+        try:
+            if dash and pid_text.isdigit():
+                if _pid_alive(int(pid_text)):
+                    continue
+            elif now - p.lstat().st_mtime < STALE_LEGACY_SECONDS:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p)
+        except OSError:
+            continue
+    return removed
+
+
 @contextlib.contextmanager
 def atomic_path(final: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``final``; rename it into place only if the block succeeds."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.", suffix=".tmp")
+    clean_stale_scratch(final)
+    fd, tmp = tempfile.mkstemp(dir=final.parent, prefix=_scratch_prefix(final), suffix=SCRATCH_SUFFIX)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -81,10 +134,14 @@ def atomic_path(final: str | os.PathLike) -> Iterator[Path]:
 
 @contextlib.contextmanager
 def atomic_dir(final: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary directory beside ``final``; it replaces ``final`` only if the block succeeds."""
+    """Yield a temporary directory beside ``final``; it replaces ``final`` only if the block succeeds.
+
+    Scratch work that must not outlive the block belongs inside it (it then dies with it, even when a
+    ``kill -9`` leaves it for :func:`clean_stale_scratch` of the next run)."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.", suffix=".tmp"))
+    clean_stale_scratch(final)
+    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=_scratch_prefix(final), suffix=SCRATCH_SUFFIX))
     try:
         yield tmp
         if final.exists():
@@ -93,6 +150,19 @@ def atomic_dir(final: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def require_free_space(path: str | os.PathLike, need_bytes: int, what: str) -> None:
+    """Refuse, before a long computation, to start one whose result cannot be saved under ``path``."""
+    probe = Path(path).absolute()
+    while not probe.exists():
+        probe = probe.parent
+    try:
+        free = shutil.disk_usage(probe).free
+    except OSError:
+        return
+    if free < need_bytes:
+        raise UserError(f"{what}: only {free:,} bytes free under {str(probe)!r}, about {need_bytes:,} needed")
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
@@ -122,9 +192,41 @@ def read_json(path: str | os.PathLike, what: str = "file") -> Any:
     if not p.is_file():
         raise UserError(f"{what} {str(p)!r} does not exist")
     try:
-        return json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{what} {str(p)!r} is not valid JSON: {e}") from None
+        with reading(p, what):
+            return json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise UserError(one_line(f"{what} {str(p)!r} is not valid JSON: {e}")) from None
+
+
+_JSON_TYPES: dict[type, str] = {dict: "an object", list: "a list", str: "a string", bool: "true or false",
+                                int: "an integer", float: "a number", type(None): "null"}
+
+
+def json_field(obj: Any, key: str, types: type | tuple[type, ...], where: str | os.PathLike,
+               default: Any = ...) -> Any:
+    """``obj[key]`` if it has one of ``types`` (int counts as a number; bool never does), else a UserError
+    naming the file and the key.  Every field read from a file someone could have edited goes through here."""
+    types = types if isinstance(types, tuple) else (types,)
+    if not isinstance(obj, dict):
+        raise UserError(f"{os.fspath(where)!r} does not hold a JSON object (it holds {_kind(obj)})")
+    if key not in obj:
+        if default is not ...:
+            return default
+        raise UserError(f"{os.fspath(where)!r} has no {key!r} field")
+    v = obj[key]
+    ok = any(isinstance(v, t) and not (isinstance(v, bool) and t in (int, float)) for t in types) or \
+        (float in types and isinstance(v, int) and not isinstance(v, bool))
+    if not ok:
+        want = " or ".join(_JSON_TYPES.get(t, t.__name__) for t in types)
+        raise UserError(one_line(f"{os.fspath(where)!r}: field {key!r} should be {want}, got {_kind(v)}"))
+    return v
+
+
+def _kind(v: Any) -> str:
+    for t, name in _JSON_TYPES.items():
+        if isinstance(v, t) and not (t is int and isinstance(v, bool)):
+            return f"{name} ({one_line(repr(v), 40)})" if t not in (dict, list) else name
+    return type(v).__name__
 
 
 def sha256_file(path: str | os.PathLike) -> str:
@@ -166,17 +268,29 @@ def manifest(config: dict[str, Any], inputs: dict[str, str] | None = None) -> di
     }
 
 
-def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
-    """Save tensors and plain values only, so that :func:`load_checkpoint` can refuse anything else."""
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> str:
+    """Save tensors and plain values only, so that :func:`load_checkpoint` can refuse anything else.
+
+    Serialised in memory first, so a full disk is an ordinary OSError naming the file (torch's own writer
+    reports it as "unexpected pos"); returns the file's sha256, which the caller records."""
+    import io
+
     import torch
 
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    data = buf.getvalue()
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    return Path(path)
+        tmp.write_bytes(data)
+    return sha256_bytes(data)
 
 
-def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict[str, Any]:
-    """Load a checkpoint as data (``weights_only=True``); a missing, corrupt or code-carrying file is a UserError."""
+def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint", sha256: str | None = None,
+                    fix: str = "") -> dict[str, Any]:
+    """Load a checkpoint as data (``weights_only=True``); a missing, corrupt or code-carrying file is a UserError.
+
+    With ``sha256`` (the hash recorded when it was written) a file whose bytes changed is refused before
+    torch reads a byte of it: flipped bytes inside a zip member load "fine" as absurd weights."""
     import pickle
 
     import torch
@@ -184,13 +298,21 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict[s
     p = Path(path)
     if not p.is_file():
         raise UserError(f"{what} {str(p)!r} does not exist")
+    with reading(p, what):
+        data = p.read_bytes()
+    if sha256 is not None and sha256_bytes(data) != sha256:
+        raise UserError(f"{what} {str(p)!r} does not match its recorded hash (sha256 {sha256[:12]}...): it is "
+                        f"damaged or was replaced" + (f"; {fix}" if fix else ""))
+    import io
+
     try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
+        obj = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else "unpickling refused"
         raise UserError(f"{what} {str(p)!r} was refused: it is not a plain weights file ({first[:160]})") from None
     except Exception as e:  # zip/format errors come in many types
-        raise UserError(f"{what} {str(p)!r} is corrupt or not a checkpoint: {type(e).__name__}: {str(e)[:160]}") from None
+        raise UserError(one_line(f"{what} {str(p)!r} is corrupt or not a checkpoint: {type(e).__name__}: "
+                                 f"{str(e)[:160]}")) from None
     if not isinstance(obj, dict):
         raise UserError(f"{what} {str(p)!r} does not hold a checkpoint dictionary")
     return obj

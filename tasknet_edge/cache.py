@@ -13,17 +13,16 @@ its length) together.  It is the one key function for every cache here.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from .artifacts import atomic_path
 from .errors import UserError
 
 _KEY = re.compile(r"[A-Za-z0-9._-]{1,128}")
@@ -83,10 +82,7 @@ def frozen_outputs(net: nn.Module, x: np.ndarray, cache_dir: str | os.PathLike, 
         device = param.device
     except StopIteration:
         device = torch.device("cpu")
-    fd, tmp_name = tempfile.mkstemp(dir=cache_dir, prefix=f".{kind}-{key}.", suffix=".npy.tmp")
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+    with atomic_path(final) as tmp:  # a killed computation leaves scratch the next one removes
         out: np.memmap | None = None
         with torch.inference_mode(), tqdm(total=n, desc=f"frozen {kind} ({key})", unit="img",
                                           disable=not progress, leave=False) as bar:
@@ -103,11 +99,6 @@ def frozen_outputs(net: nn.Module, x: np.ndarray, cache_dir: str | os.PathLike, 
         assert out is not None
         out.flush()
         del out
-        os.replace(tmp, final)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
     return np.load(final, mmap_mode="r")
 
 

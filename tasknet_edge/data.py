@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UserError
+from .errors import UserError, reading
 from .recipes.base import ArraySplit, Splits
 
 _ALLOWED_GLOBALS = {
@@ -46,11 +46,11 @@ def load_array_pickle(path: str | os.PathLike) -> object:
         raise UserError(f"data file {str(p)!r} does not exist")
     opener = gzip.open if p.suffix == ".gz" else open
     try:
-        with opener(p, "rb") as f:
+        with reading(p, "data file"), opener(p, "rb") as f:
             return ArrayOnlyUnpickler(io.BufferedReader(f), encoding="latin1").load()
     except pickle.UnpicklingError as e:
         raise UserError(f"data file {str(p)!r} was refused: {e}") from None
-    except (OSError, EOFError, ValueError) as e:
+    except (ValueError, MemoryError) as e:
         raise UserError(f"data file {str(p)!r} is corrupt: {e}") from None
 
 
@@ -99,11 +99,8 @@ def read_idx(path: str | os.PathLike) -> np.ndarray:
     """Read an IDX file (optionally gzipped): the MNIST container format of magic, dims, then raw data."""
     p = Path(path)
     opener = gzip.open if p.suffix == ".gz" else open
-    try:
-        with opener(p, "rb") as f:
-            data = f.read()
-    except (OSError, EOFError) as e:
-        raise UserError(f"IDX file {str(p)!r} cannot be read: {e}") from None
+    with reading(p, "IDX file"), opener(p, "rb") as f:
+        data = f.read()
     if len(data) < 4 or data[0] != 0 or data[1] != 0:
         raise UserError(f"{str(p)!r} is not an IDX file (bad magic number)")
     dtypes = {0x08: np.uint8, 0x09: np.int8, 0x0B: ">i2", 0x0C: ">i4", 0x0D: ">f4", 0x0E: ">f8"}
@@ -137,9 +134,13 @@ def _find_idx(d: Path, names: tuple[str, ...]) -> Path | None:
     return None
 
 
-def load_idx_dir(data_dir: str | os.PathLike, valid_size: int = 10_000) -> Splits:
+MIN_TRAIN_IMAGES = 10  # below this no split into train and validation images leaves either one non-empty
+
+
+def load_idx_dir(data_dir: str | os.PathLike, valid_size: int = 10_000, num_classes: int = 10) -> Splits:
     """An MNIST-format directory (MNIST, Fashion-MNIST, a user's own): the last ``valid_size`` training
-    images become the validation split, as in the classic 50k/10k/10k MNIST split."""
+    images become the validation split, as in the classic 50k/10k/10k MNIST split.  Labels must be class
+    indices below ``num_classes`` (an out-of-range label would fail deep inside a loss)."""
     d = Path(data_dir)
     if not d.is_dir():
         raise UserError(f"data directory {str(d)!r} does not exist")
@@ -154,6 +155,12 @@ def load_idx_dir(data_dir: str | os.PathLike, valid_size: int = 10_000) -> Split
             raise UserError(f"IDX {split} files in {str(d)!r} disagree: images {x.shape}, labels {y.shape}")
         if x.shape[1:] != (28, 28):
             raise UserError(f"IDX images in {str(d)!r} are {x.shape[1]}x{x.shape[2]}; this recipe needs 28x28")
+        if len(y) and (int(y.min()) < 0 or int(y.max()) >= num_classes):
+            raise UserError(f"IDX {split} labels in {str(found[f'{split}_y'])!r} range over {int(y.min())}.."
+                            f"{int(y.max())}; class indices must be in 0..{num_classes - 1}")
+    if len(arr["train_x"]) < MIN_TRAIN_IMAGES or len(arr["test_x"]) < 1:
+        raise UserError(f"IDX files in {str(d)!r} hold {len(arr['train_x'])} training and {len(arr['test_x'])} test "
+                        f"images; at least {MIN_TRAIN_IMAGES} training images and 1 test image are needed")
     xtr = arr["train_x"].astype(np.float32) / 255.0
     ytr = arr["train_y"].astype(np.int64)
     valid_size = min(valid_size, len(xtr) // 5)

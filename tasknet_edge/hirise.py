@@ -182,13 +182,15 @@ def load_hirise(data_dir: str | Path, size: int = 64, seed: int = 0, cache: Path
     for (p, y, _), s in zip(entries, splits, strict=True):
         h.update(f"{p.relative_to(root)}\t{y}\t{s}\t{p.stat().st_size}\n".encode())
     digest = h.hexdigest()
+    from tasknet_edge.errors import decode_errors
+
     cache_path = (cache or cache_dir()) / f"hirise-{size}px-{digest[:16]}.npz"
     images: np.ndarray | None = None
     if cache_path.exists():
         try:
             with np.load(cache_path) as f:
                 images = f["x"] if f["x"].shape == (len(entries), size, size) else None
-        except (OSError, KeyError, ValueError):
+        except (OSError, KeyError, ValueError, *decode_errors()):  # damaged or truncated: read the images again
             images = None
     if images is None:
         images = np.stack([read_image(p, size) for p, _, _ in entries])

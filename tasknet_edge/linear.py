@@ -68,6 +68,9 @@ def _check_int(name: str, value: object, lo: int, hi: int) -> int:
     return int(value)
 
 
+MAX_LAM = 1e12  # beyond this lam * ||x||^2 swamps the task term below float64 resolution; 1e308 overflows
+
+
 def _check_lam(lam: object) -> float:
     if isinstance(lam, bool):
         raise UserError(f"lam must be a number >= 0, got {lam!r}")
@@ -77,6 +80,8 @@ def _check_lam(lam: object) -> float:
         raise UserError(f"lam must be a number >= 0, got {lam!r}") from None
     if not np.isfinite(lam_f) or lam_f < 0:
         raise UserError(f"lam must be a finite number >= 0, got {lam!r}")
+    if lam_f > MAX_LAM:
+        raise UserError(f"lam must be at most {MAX_LAM:g} (sqrt(lam) weighs x against K x in float64), got {lam!r}")
     return lam_f
 
 

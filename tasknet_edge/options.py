@@ -16,6 +16,12 @@ from typing import Any
 from .errors import UserError
 from .message import MESSAGES
 
+# Bounds on the values a typo makes absurd: one seed per numpy/torch generator word, more epochs than any
+# recipe needs by two orders of magnitude, restarts that each halve the learning rate.
+MAX_SEED = 2**32 - 1
+MAX_EPOCHS = 1000
+MAX_RESTARTS = 10
+MAX_BATCH = 1 << 16
 PRECISIONS = ("auto", "bf16", "fp32")
 TARGETS = ("task", "labels")
 MESSAGE_CHOICES = ("auto", *MESSAGES)
@@ -58,13 +64,15 @@ class TrainOptions:
 
     def validate(self) -> None:
         """Raise a UserError naming the first value out of range (before anything is written)."""
-        for name in ("epochs", "batch_size"):
-            if getattr(self, name) < 1:
-                raise UserError(f"{name.replace('_', ' ')} must be >= 1, got {getattr(self, name)}")
-        for name in ("baseline_epochs", "limit", "test_limit"):
+        check_int("epochs", self.epochs, 1, MAX_EPOCHS)
+        check_int("batch size", self.batch_size, 1, MAX_BATCH)
+        if self.baseline_epochs is not None:
+            check_int("baseline epochs", self.baseline_epochs, 1, MAX_EPOCHS)
+        for name in ("limit", "test_limit"):  # 0 or -1 would silently mean "all" or "all but one"
             v = getattr(self, name)
-            if v is not None and v < 1:
-                raise UserError(f"{name.replace('_', ' ')} must be >= 1, got {v}")
+            if v is not None:
+                check_int(name.replace("_", " "), v, 1, None)
+        check_seed(self.seed)
         for name in ("lr", "temperature"):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
@@ -74,8 +82,21 @@ class TrainOptions:
                 raise UserError(f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(valid)}")
         if self.warmup_steps < 0:
             raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
-        if self.max_restarts < 0:
-            raise UserError(f"max restarts must be >= 0, got {self.max_restarts}")
+        check_int("max restarts", self.max_restarts, 0, MAX_RESTARTS)
+
+
+def check_int(name: str, value: Any, low: int, high: int | None) -> int:
+    """``value`` as an int in [low, high] (high None: no upper bound), else a UserError naming it."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise UserError(f"{name} must be an integer, got {value!r}")
+    if value < low or (high is not None and value > high):
+        raise UserError(f"{name} must be {'>= ' + str(low) if high is None else f'in {low}..{high}'}, got {value}")
+    return value
+
+
+def check_seed(seed: Any) -> int:
+    """A seed numpy and torch both take (a huge one overflows deep inside them)."""
+    return check_int("seed", seed, 0, MAX_SEED)
 
 
 def cli_fields() -> list[tuple[str, dict[str, Any], Any]]:

@@ -45,4 +45,4 @@ def restart_reason(valid_accuracy: float | None, *, stuck: bool, floor: float | 
 
 def attempt_settings(seed: int, lr: float, attempt: int) -> tuple[int, float]:
     """(seed, learning rate) of attempt number ``attempt`` (0 = the first)."""
-    return seed + 1000 * attempt, lr / (2 ** attempt)
+    return (seed + 1000 * attempt) % 2**32, lr / (2 ** attempt)  # stays a valid seed near the top of the range

@@ -9,10 +9,11 @@ from typing import Any
 
 from torch import nn
 
-from .artifacts import load_checkpoint, read_json
+from .artifacts import load_checkpoint
 from .codec import Codec, RobotSide, ServerSide
 from .errors import UserError
 from .recipes import get_recipe
+from .records import codec_matches, read_metrics, read_run_manifest, run_config
 from .task_models import freeze, load_task_model
 
 
@@ -28,6 +29,7 @@ class LoadedRun:
     robot: RobotSide
     server: ServerSide
     task_model: nn.Module
+    codec_verified: bool = False  # codec.pt matched the sha256 its metrics.json recorded
 
 
 def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None = None) -> LoadedRun:
@@ -40,16 +42,27 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
     if not (d / "metrics.json").is_file() or not (d / "codec.pt").is_file():
         raise UserError(f"{str(d)!r} is not a trained run (no metrics.json and codec.pt); train one with "
                         f"'tasknet train'")
-    metrics = read_json(d / "metrics.json", "run metrics")
-    man = read_json(d / "manifest.json", "run manifest") if (d / "manifest.json").is_file() else {}
-    cfg = man.get("config") or {k: metrics.get(k) for k in ("recipe", "scheme", "z", "lam", "cut")}
+    metrics = read_metrics(d / "metrics.json", strict=False)
+    if (d / "manifest.json").is_file():
+        man = read_run_manifest(d / "manifest.json")
+        cfg = run_config(man, d / "manifest.json")
+    else:  # runs written before manifests
+        man = {}
+        cfg = run_config({"config": {k: metrics.get(k) for k in ("recipe", "scheme", "z", "lam", "cut")}},
+                         d / "metrics.json")
     recipe = get_recipe(cfg["recipe"])
+    # Runs written before codec hashes were recorded load unverified (export.json says so); any other
+    # mismatch is refused before torch reads the file.
+    verified = metrics.get("codec_sha256") is not None
+    why = codec_matches(d, metrics) if verified else None
+    if why is not None:
+        raise UserError(f"run {str(d)!r} cannot be used: {why}; retrain it with 'tasknet train'")
     task_model, info = load_task_model(recipe, home)
     want = (man.get("inputs") or {}).get("task_model")
     if want and want != info["state_sha256"]:
         raise UserError(f"run {str(d)!r} was trained around another task model (hash {want[:12]}), not the stored "
                         f"one ({info['state_sha256'][:12]})")
-    ckpt = load_checkpoint(d / "codec.pt", "codec checkpoint")
+    ckpt = load_checkpoint(d / "codec.pt", "codec checkpoint", sha256=metrics.get("codec_sha256"))
     try:
         if "codec_config" in ckpt:  # the architecture the codec was built with, stored with its weights
             codec = Codec.from_config(ckpt["codec_config"])
@@ -58,9 +71,9 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
                                 variational=bool(ckpt["variational"]), cut=cfg.get("cut"),
                                 message=str(ckpt.get("message", "scalar")))
         codec.load_state_dict(ckpt["codec"])
-    except (KeyError, RuntimeError, TypeError, ValueError) as e:
+    except (KeyError, RuntimeError, TypeError, ValueError, AttributeError) as e:
         raise UserError(f"codec checkpoint in {str(d)!r} is corrupt or does not match its config: "
-                        f"{str(e).splitlines()[0][:200]}") from None
+                        f"{str(e).splitlines()[0][:200] if str(e) else type(e).__name__}") from None
     codec.eval()
     prefix, suffix = None, task_model
     if cfg.get("cut"):
@@ -74,4 +87,4 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
     data = recipe.load_data(cfg.get("data_dir")) if load_data else None
     robot = RobotSide(codec.encoder, prefix).eval()
     server = ServerSide(codec.decoder, suffix).eval()
-    return LoadedRun(d, cfg, metrics, man, recipe, data, codec, robot, server, task_model)
+    return LoadedRun(d, cfg, metrics, man, recipe, data, codec, robot, server, task_model, verified)

@@ -64,7 +64,7 @@ def parse_link(text: str | float | int) -> float:
 
 def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[str, Any]]:
     """The ``metrics.json`` files of a codec sweep (recipe, scheme, z, lam, cut, test_accuracy each)."""
-    from tasknet_edge.artifacts import read_json
+    from tasknet_edge.records import read_metrics
     from tasknet_edge.split import canonical_cut
 
     d = Path(sweep_dir)
@@ -75,7 +75,7 @@ def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[st
         raise UserError(f"no metrics.json under {str(d)!r}; give the output directory of a codec sweep")
     out = []
     for f in files:
-        m = read_json(f, "metrics file")
+        m = read_metrics(f, strict=False)  # every field present has its type
         missing = [k for k in ("recipe", "z", "cut", "test_accuracy") if not isinstance(m, dict) or k not in m]
         if missing:
             raise UserError(f"{str(f)!r} lacks {', '.join(missing)}; is it a codec sweep's metrics.json?")

@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from .artifacts import check_output_dir, ensure_writable_dir, manifest, read_json, write_json
+from .artifacts import check_output_dir, ensure_writable_dir, manifest, write_json
 from .context import TrainingContext, build_context
 from .errors import UserError
 from .hardware import peak_rss_mib
@@ -98,17 +98,19 @@ def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[flo
 
 def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions, run_dir: Path,
               floor: float | None, log: Callable[[str], None]) -> dict[str, Any]:
-    """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence = finished)."""
-    run_dir.mkdir(parents=True, exist_ok=True)
+    """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence, with the
+    sha256 of codec.pt in it, means finished)."""
     cfg = point_config(recipe.name, p.scheme.name, p.z, p.lam, p.cut, opts)
     native = getattr(recipe, "train_point", None)
-    if native is not None:  # recipes solved without a task network (the linear case)
+    if native is not None:  # recipes solved without a task network (the linear case); they write nothing
         t0 = time.time()
         m = native(p.scheme.name, p.z, p.lam, p.cut, run_dir, seed=opts.seed)
         m.setdefault("train_seconds", time.time() - t0)
+        run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "manifest.json", manifest(cfg))
     else:
         assert ctx is not None
+        run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
                                                               ctx.data.source, "task_model": ctx.task_sha256}))
         m = train_point(ctx, p.scheme.name, p.z, p.lam, run_dir, opts, floor_accuracy=floor, log=log)
@@ -290,40 +292,70 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     out = Path(out)
     check_output_dir(out)
     plan = plan_points(scheme_objs, zs, lams, cuts)
-    finished: dict[int, dict[str, Any]] = {}
-    for i, p in enumerate(plan):
-        run_dir = out / p.name
-        if (run_dir / "metrics.json").exists() and not force:
-            old = read_json(run_dir / "manifest.json", "run manifest") if (run_dir / "manifest.json").exists() \
-                else {}
-            if not isinstance(old, dict) or old.get("config") != point_config(recipe.name, p.scheme.name, p.z,
-                                                                               p.lam, p.cut, opts):
-                raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
-                                f"another --out")
-            m = read_json(run_dir / "metrics.json", "run metrics")
-            if not isinstance(m, dict):
-                raise UserError(f"{run_dir / 'metrics.json'} is not a metrics object; delete that point or --force")
-            finished[i] = m
+    check = getattr(recipe, "check_point", None)
+    for p in plan if check is not None else []:  # a native recipe's own limits (Z <= n, ...)
+        check(p.scheme.name, p.z, p.lam, p.cut, seed=opts.seed)
+    finished = finished_points(plan, out, recipe, opts, force, log=lambda _m: None)
     native = getattr(recipe, "train_point", None)
     # Data, task model and cut fail here, before anything is written; this also fills the on-disk caches
     # (f(x), prefix features) that worker processes then only read.
     ctxs: dict[str | None, TrainingContext] = {}
-    if native is None:
-        for c in dict.fromkeys(p.cut for i, p in enumerate(plan) if i not in finished):
-            ctxs[c] = build_context(recipe.name, cut=c, opts=opts, home=home, log=log)
-        for c, ctx in ctxs.items():
-            n_in = int(np.prod(ctx.codec_in_shape))
-            if zs[-1] > n_in and any(p.scheme.trains_codec for p in plan):
-                raise UserError(f"Z = {zs[-1]} is larger than the codec's input at cut {c or 'none'} ({n_in} values, "
-                                f"shape {ctx.codec_in_shape}); valid: 1 to {n_in}")
+
+    def contexts(cut_list) -> None:
+        for c in dict.fromkeys(cut_list):
+            if native is None and c not in ctxs:
+                ctxs[c] = build_context(recipe.name, cut=c, opts=opts, home=home, log=log)
+                _check_z(ctxs[c], c, zs, plan)
+
+    contexts(p.cut for i, p in enumerate(plan) if i not in finished)
     ensure_writable_dir(out)
     with sweep_lock(out):
+        # again under the lock: another sweep may have finished points since, and this one logs why a
+        # point it found earlier is not finished after all
+        finished = finished_points(plan, out, recipe, opts, force, log=log)
+        contexts(p.cut for i, p in enumerate(plan) if i not in finished)
         t_sweep = time.time()
         results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log)
         summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs_used, "peak_rss_mib": peak_rss_mib(),
                    "peak_rss_mib_worker": peak_rss_mib(children=True)}
         write_results(out, results, recipe, summary=summary)
     return results
+
+
+def _check_z(ctx: TrainingContext, cut: str | None, zs: Sequence[int], plan: list[Point]) -> None:
+    n_in = int(np.prod(ctx.codec_in_shape))
+    if zs[-1] > n_in and any(p.scheme.trains_codec for p in plan):
+        raise UserError(f"Z = {zs[-1]} is larger than the codec's input at cut {cut or 'none'} ({n_in} values, "
+                        f"shape {ctx.codec_in_shape}); valid: 1 to {n_in}")
+
+
+def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, force: bool,
+                    log: Callable[[str], None]) -> dict[int, dict[str, Any]]:
+    """The points of ``plan`` already finished in ``out``: metrics.json present and well-formed, the same
+    config, and (for a trained codec) a codec.pt whose sha256 is the one its metrics recorded.  A point
+    whose codec.pt is missing or changed is trained again, never skipped."""
+    from .records import codec_matches, read_metrics, read_run_manifest
+
+    finished: dict[int, dict[str, Any]] = {}
+    if force:
+        return finished
+    native = getattr(recipe, "train_point", None)
+    for i, p in enumerate(plan):
+        run_dir = out / p.name
+        if not (run_dir / "metrics.json").exists():
+            continue
+        man_path = run_dir / "manifest.json"
+        old = read_run_manifest(man_path) if man_path.exists() else {}
+        if old.get("config") != point_config(recipe.name, p.scheme.name, p.z, p.lam, p.cut, opts):
+            raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
+                            f"another --out")
+        m = read_metrics(run_dir / "metrics.json")
+        why = codec_matches(run_dir, m) if native is None and p.scheme.trains_codec else None
+        if why is not None:
+            log(f"{p.name}: not finished after all, {why}; training it again")
+            continue
+        finished[i] = m
+    return finished
 
 
 def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: TrainOptions, out: Path,

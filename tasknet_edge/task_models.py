@@ -20,15 +20,17 @@ import torch
 from torch import nn
 
 from .artifacts import (
+    check_output_dir,
     load_checkpoint,
     manifest,
-    read_json,
+    require_free_space,
     save_checkpoint,
     sha256_file,
     state_dict_sha256,
     write_json,
 )
 from .errors import UserError
+from .records import read_task_model_record
 
 
 def tasknet_home() -> Path:
@@ -195,6 +197,14 @@ def fit_classifier(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, bat
     return {"history": history}
 
 
+def _check_can_store(out: Path, model: nn.Module) -> None:
+    """Before minutes of training: the task model must be storable (a read-only or full TASKNET_HOME is an
+    error now, not after the training)."""
+    check_output_dir(out)
+    weight_bytes = sum(t.numel() * t.element_size() for t in model.state_dict().values())
+    require_free_space(out, 2 * weight_bytes + (1 << 20), f"task model store {str(out)!r}")
+
+
 def model_dir(recipe_name: str, home: Path | None = None) -> Path:
     return (home or tasknet_home()) / "models" / recipe_name
 
@@ -209,7 +219,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     out = model_dir(recipe.name, home)
     info_path = out / "task_model.json"
     if info_path.exists() and not force:
-        info = read_json(info_path, "task model record")
+        info = read_task_model_record(info_path)
         log(f"task model for {recipe.name!r} already trained: test accuracy {info['test_accuracy']:.4f} ({out})")
         return info
     data = recipe.load_data(data_dir)
@@ -220,6 +230,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
         kwargs["epochs"] = epochs
     torch.manual_seed(seed)  # the initial weights too, not only the training order, come from the seed
     model = recipe.build_task_model()
+    _check_can_store(out, model)
     t0 = time.time()
     hist = fit_classifier(model, data, seed=seed, progress=progress, log=log, **kwargs)
     seconds = time.time() - t0
@@ -231,7 +242,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
                         f"{recipe.min_task_accuracy:.2f}; try more --epochs")
     out.mkdir(parents=True, exist_ok=True)
     weights = out / "task_model.pt"
-    save_checkpoint(weights, {"state_dict": model.state_dict()})
+    file_sha256 = save_checkpoint(weights, {"state_dict": model.state_dict()})
     info = {
         "recipe": recipe.name,
         "test_accuracy": test_acc,
@@ -239,7 +250,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
         "train_seconds": seconds,
         "limit": limit,
         "weights": weights.name,
-        "file_sha256": sha256_file(weights),
+        "file_sha256": file_sha256,
         "state_sha256": state_dict_sha256(model),
         "history": hist["history"],
         "manifest": manifest({"recipe": recipe.name, "seed": seed, "data_dir": data_dir, "limit": limit, **kwargs},
@@ -263,19 +274,20 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, home: Pat
         raise UserError(f"weights {str(weights)!r} do not fit the {recipe.name!r} task architecture: "
                         f"{str(e).splitlines()[0][:200]}") from None
     model.eval()
+    out = model_dir(recipe.name, home)
+    _check_can_store(out, model)
     data = recipe.load_data(data_dir)
     test_acc = accuracy(predict_logits(model, data.test.x, batch_size=256), data.test.y)
     valid_acc = accuracy(predict_logits(model, data.valid.x, batch_size=256), data.valid.y)
     if valid_acc < recipe.min_task_accuracy:
         raise UserError(f"these weights reach {valid_acc:.4f} validation accuracy, below the recipe's target "
                         f"{recipe.min_task_accuracy:.2f}")
-    out = model_dir(recipe.name, home)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "task_model.pt"
-    save_checkpoint(path, {"state_dict": model.state_dict()})
+    file_sha256 = save_checkpoint(path, {"state_dict": model.state_dict()})
     info = {
         "recipe": recipe.name, "test_accuracy": test_acc, "valid_accuracy": valid_acc, "train_seconds": None,
-        "limit": None, "weights": path.name, "file_sha256": sha256_file(path), "state_sha256": state_dict_sha256(model),
+        "limit": None, "weights": path.name, "file_sha256": file_sha256, "state_sha256": state_dict_sha256(model),
         "adopted_from": {"path": str(Path(weights).resolve()), "sha256": sha256_file(weights),
                          "epoch": state.get("epoch"), "train_seconds": state.get("train_seconds"),
                          "history": state.get("history")},
@@ -294,14 +306,15 @@ def load_task_model(recipe, home: Path | None = None) -> tuple[nn.Module, dict[s
     if not info_path.exists():
         raise UserError(f"no task model for recipe {recipe.name!r} in {out}; run 'tasknet pretrain {recipe.name}' "
                         f"first")
-    info = read_json(info_path, "task model record")
-    weights = out / info.get("weights", "task_model.pt")
+    info = read_task_model_record(info_path)
+    name = info.get("weights") or "task_model.pt"
+    if Path(name).name != name:
+        raise UserError(f"{str(info_path)!r}: field 'weights' must be a file name beside it, got {name!r}")
+    weights = out / name
     if not weights.is_file():
         raise UserError(f"task model checkpoint {weights} is missing; run 'tasknet pretrain {recipe.name} --force'")
-    if sha256_file(weights) != info.get("file_sha256"):
-        raise UserError(f"task model checkpoint {weights} does not match its recorded hash (corrupt or replaced); "
-                        f"run 'tasknet pretrain {recipe.name} --force'")
-    state = load_checkpoint(weights, "task model checkpoint")
+    state = load_checkpoint(weights, "task model checkpoint", sha256=info["file_sha256"],
+                            fix=f"run 'tasknet pretrain {recipe.name} --force'")
     model = recipe.build_task_model()
     try:
         model.load_state_dict(state["state_dict"])

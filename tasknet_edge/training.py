@@ -44,9 +44,13 @@ def attempt_key(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
 
 
 def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
-                lr: float, run_dir: Path, log: Callable[[str], None]) -> tuple[Codec, nn.Module, dict[str, Any]]:
+                lr: float, run_dir: Path, log: Callable[[str], None],
+                fresh: bool = False) -> tuple[Codec, nn.Module, dict[str, Any]]:
     """One training attempt of Algorithm 1.  Resumes from ``last.pt`` when it belongs to this attempt."""
     from .loop import run_epochs
+
+    if fresh:
+        (run_dir / "last.pt").unlink(missing_ok=True)
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -73,16 +77,22 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     last = run_dir / "last.pt"
     key = attempt_key(ctx, scheme, z, lam, opts, seed, lr)
     if last.is_file():
-        state = load_checkpoint(last, "epoch checkpoint")
-        if state.get("attempt") == key:
-            codec.load_state_dict(state["codec"])
-            opt.load_state_dict(state["opt"])
-            sched.load_state_dict(state["sched"])
-            if scheme.trains_task:
-                task_net.load_state_dict(state["task"])
-            gen.set_state(state["gen"])
-            start_epoch, history = int(state["epoch"]), list(state["history"])
-            log(f"  resuming from epoch {start_epoch}")
+        try:  # scratch of an interrupted attempt: a damaged one costs its epochs, never the sweep
+            state = load_checkpoint(last, "epoch checkpoint")
+            if state.get("attempt") == key:
+                codec.load_state_dict(state["codec"])
+                opt.load_state_dict(state["opt"])
+                sched.load_state_dict(state["sched"])
+                if scheme.trains_task:
+                    task_net.load_state_dict(state["task"])
+                gen.set_state(state["gen"])
+                start_epoch, history = int(state["epoch"]), list(state["history"])
+                if not 0 <= start_epoch <= opts.epochs:
+                    raise ValueError(f"epoch {start_epoch} of {opts.epochs}")
+                log(f"  resuming from epoch {start_epoch}")
+        except (UserError, KeyError, RuntimeError, TypeError, ValueError) as e:
+            log(f"  epoch checkpoint {last} is unusable ({str(e).splitlines()[0][:120]}); starting afresh")
+            return _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, fresh=True)
     stuck = False
     bf16 = use_bf16(opts.precision)
     watch_stuck = scheme.uses_task and ctx.recipe.task == "classification"
@@ -179,10 +189,11 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
             "variational": scheme.variational, "message": codec.message}
     if scheme.trains_task:
         ckpt["task"] = task_net.state_dict()
-    save_checkpoint(run_dir / "codec.pt", ckpt)
+    codec_sha256 = save_checkpoint(run_dir / "codec.pt", ckpt)
     (run_dir / "last.pt").unlink(missing_ok=True)
     return {
         **base,
+        "codec_sha256": codec_sha256,  # load_run and a resumed sweep trust codec.pt only with this hash
         "test_accuracy": test.get("accuracy"),
         "task_loss": test["task_loss"],
         "recon_loss": test["recon_loss"],

@@ -86,6 +86,24 @@ class LinearRecipe(Recipe):
     def cuts(self, model=None) -> list[str]:
         return []
 
+    def check_point(self, scheme: str, z: int | None, lam: float | None, cut: str | None = None,
+                    seed: int = 0, **opts: Any) -> int:
+        """Refuse a point :meth:`train_point` cannot solve, before a sweep writes anything; returns its Z."""
+        if scheme not in SCHEMES:
+            raise choices("scheme", scheme, SCHEMES)
+        if cut is not None:
+            raise UserError(f"the linear recipe has no cut points (got cut={cut!r}); leave the cut unset")
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+        n = self.problem(**opts).n
+        if lam is not None and scheme in ("tasknet", "end-to-end"):
+            lin._check_lam(lam)
+        if scheme == "uncompressed":
+            return n  # sending x itself; a requested Z is ignored
+        if z is None or isinstance(z, bool) or not isinstance(z, int | np.integer) or not 1 <= z <= n:
+            raise UserError(f"z must be an integer in [1, {n}] for scheme {scheme!r}, got {z!r}")
+        return int(z)
+
     def train_point(self, scheme: str, z: int | None, lam: float | None, cut: str | None = None,
                     run_dir: Path | None = None, seed: int = 0, **opts: Any) -> dict[str, Any]:
         """Solve one (scheme, Z, lam) point and return its metrics (written by the caller as metrics.json).
@@ -96,21 +114,11 @@ class LinearRecipe(Recipe):
         atol, rtol (the solvers).  Other options (generic sweep settings) are ignored and listed
         under ``ignored_opts``.  ``run_dir`` is not written to.
         """
-        if scheme not in SCHEMES:
-            raise choices("scheme", scheme, SCHEMES)
-        if cut is not None:
-            raise UserError(f"the linear recipe has no cut points (got cut={cut!r}); leave the cut unset")
-        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-            raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+        z = self.check_point(scheme, z, lam, cut, seed=seed, **opts)
         p = self.problem(**opts)
         K, Xtr, Xte = p.K, p.x_train, p.x_test
         n, m = p.n, p.m
         r = lin.rank_of(K)
-        if scheme == "uncompressed":
-            z = n  # sending x itself; a requested Z is ignored
-        elif z is None or isinstance(z, bool) or not isinstance(z, int | np.integer) or not 1 <= z <= n:
-            raise UserError(f"z must be an integer in [1, {n}] for scheme {scheme!r}, got {z!r}")
-        z = int(z)
         solver = {k: opts[k] for k in SOLVER_OPTS if k in opts and opts[k] is not None}
         if "max_iter" in solver and (not isinstance(solver["max_iter"], int) or solver["max_iter"] < 1):
             raise UserError(f"max_iter must be a positive integer, got {solver['max_iter']!r}")

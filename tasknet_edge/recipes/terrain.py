@@ -51,6 +51,7 @@ def synthetic_arrays(size: int = 64, sizes: dict[str, int] | None = None,
     """
     from tasknet_edge import terrain
     from tasknet_edge.artifacts import atomic_path
+    from tasknet_edge.errors import decode_errors
 
     sizes = dict(sizes or SPLIT_SIZES)
     key = terrain.config_hash(size)[:16]
@@ -63,8 +64,8 @@ def synthetic_arrays(size: int = 64, sizes: dict[str, int] | None = None,
             if all(out[s][0].shape == (n, size, size) and out[s][0].dtype == np.uint8 and len(out[s][1]) == n
                    for s, n in sizes.items()):
                 return out
-        except (OSError, KeyError, ValueError):
-            pass  # a damaged cache file: generate again
+        except (OSError, KeyError, ValueError, *decode_errors()):
+            pass  # a damaged or truncated cache file: generate again
     out = {s: terrain.generate(n, seed=terrain.SPLIT_SEEDS[s], size=size) for s, n in sizes.items()}
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **{f"{s}_{k}": a for s, (x, y) in out.items() for k, a in (("x", x), ("y", y))})
