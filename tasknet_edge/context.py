@@ -50,8 +50,12 @@ class TrainingContext:
 
 
 def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOptions | None = None,
-                  home: Path | None = None, log: Callable[[str], None] = print) -> TrainingContext:
-    """Load data and the frozen task model, split it at ``cut``, and cache f(x) and the prefix's features."""
+                  home: Path | None = None, log: Callable[[str], None] = print,
+                  max_z: int | None = None) -> TrainingContext:
+    """Load data and the frozen task model, split it at ``cut``, and cache f(x) and the prefix's features.
+
+    ``max_z``: the largest Z that will be trained; more than the codec's input values is refused before
+    any cache is written."""
     from .cache import cache_key, cached_features, cached_targets
 
     opts = opts or TrainOptions()
@@ -83,6 +87,11 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
         sp = split_model(task_model, cut, in_shape)
         prefix, suffix = sp.prefix, sp.suffix
         codec_in_shape = tuple(sp.feature_shape)
+    n_in = int(np.prod(codec_in_shape))
+    if max_z is not None and max_z > n_in:
+        raise UserError(f"Z = {max_z} is larger than the codec's input at cut {cut or 'none'} ({n_in} values, "
+                        f"shape {codec_in_shape}); valid: 1 to {n_in}")
+    if cut is not None:
         inputs = {s: cached_features(prefix, getattr(data, s).x, cache_dir, key(cut, s), progress=opts.progress)
                   for s in SPLITS}
     targets = {s: cached_targets(task_model, getattr(data, s).x, cache_dir, key(None, s), progress=False)

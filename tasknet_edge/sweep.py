@@ -27,7 +27,6 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
 import torch
 
 from .artifacts import check_output_dir, ensure_writable_dir, manifest, write_json
@@ -300,12 +299,12 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     # Data, task model and cut fail here, before anything is written; this also fills the on-disk caches
     # (f(x), prefix features) that worker processes then only read.
     ctxs: dict[str | None, TrainingContext] = {}
+    max_z = zs[-1] if any(p.scheme.trains_codec for p in plan) else None
 
     def contexts(cut_list) -> None:
         for c in dict.fromkeys(cut_list):
             if native is None and c not in ctxs:
-                ctxs[c] = build_context(recipe.name, cut=c, opts=opts, home=home, log=log)
-                _check_z(ctxs[c], c, zs, plan)
+                ctxs[c] = build_context(recipe.name, cut=c, opts=opts, home=home, log=log, max_z=max_z)
 
     contexts(p.cut for i, p in enumerate(plan) if i not in finished)
     ensure_writable_dir(out)
@@ -320,13 +319,6 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
                    "peak_rss_mib_worker": peak_rss_mib(children=True)}
         write_results(out, results, recipe, summary=summary)
     return results
-
-
-def _check_z(ctx: TrainingContext, cut: str | None, zs: Sequence[int], plan: list[Point]) -> None:
-    n_in = int(np.prod(ctx.codec_in_shape))
-    if zs[-1] > n_in and any(p.scheme.trains_codec for p in plan):
-        raise UserError(f"Z = {zs[-1]} is larger than the codec's input at cut {cut or 'none'} ({n_in} values, "
-                        f"shape {ctx.codec_in_shape}); valid: 1 to {n_in}")
 
 
 def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, force: bool,
