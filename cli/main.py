@@ -16,7 +16,7 @@ import sys
 
 import click
 
-from tasknet_edge.errors import explain
+from tasknet_edge.errors import explain, one_line
 
 
 class _Group(click.Group):
@@ -25,6 +25,10 @@ class _Group(click.Group):
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
+        except click.UsageError as e:  # a bad option value: one line too, with where to look
+            where = f"; see '{e.ctx.command_path} -h'" if e.ctx is not None else ""
+            click.echo(f"error: {one_line(e.format_message(), 1000).rstrip('.')}{where}", err=True)
+            sys.exit(2)
         except (click.exceptions.Exit, click.ClickException, click.Abort):
             raise
         except Exception as e:

@@ -126,9 +126,11 @@ def atomic_path(final: str | os.PathLike) -> Iterator[Path]:
         yield tmp_path
         os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; artifacts get the usual permissions
         os.replace(tmp_path, final)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if isinstance(e, OSError) and e.filename in (None, str(tmp_path)):  # a write error names no file
+            raise OSError(e.errno, e.strerror or str(e), str(final)) from None
         raise
 
 
