@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import platform
+import re
 import shutil
 import sys
 import tempfile
@@ -81,25 +82,30 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def clean_stale_scratch(final: str | os.PathLike) -> list[Path]:
-    """Remove the scratch siblings of ``final`` left by processes that died (``kill -9``, power loss).
+_SCRATCH = re.compile(r"\.(?P<name>.+)\.(?:(?P<pid>\d+)-)?[a-z0-9_]+\.tmp")
 
-    A killed write leaves ``.<name>.<pid>-XXXX.tmp`` beside its target; the next write of the same target
-    removes those whose pid is gone (and pid-less ones of older versions once an hour old), so nothing
-    is left forever.  Returns what was removed."""
-    final = Path(final)
+
+def clean_stale_scratch(directory: str | os.PathLike, name: str | None = None) -> list[Path]:
+    """Remove the scratch in ``directory`` (of target ``name`` only, if given) left by processes that died.
+
+    A killed write (``kill -9``, power loss) leaves ``.<name>.<pid>-XXXX.tmp`` beside its target; the
+    next write of that target, or the next sweep point in that directory, removes those whose pid is gone
+    (and pid-less ones of older versions once an hour old), so nothing is left forever.  Returns what
+    was removed."""
+    d = Path(directory)
     removed: list[Path] = []
     try:
-        siblings = list(final.parent.glob(f".{glob.escape(final.name)}.*{SCRATCH_SUFFIX}"))
+        candidates = list(d.glob(f".{glob.escape(name)}.*.tmp" if name else ".*.tmp"))
     except OSError:
         return removed
     now = time.time()
-    for p in siblings:
-        middle = p.name[len(final.name) + 2: -len(SCRATCH_SUFFIX)]
-        pid_text, dash, _ = middle.partition("-")
+    for p in candidates:
+        m = _SCRATCH.fullmatch(p.name)
+        if m is None or (name is not None and m["name"] != name):
+            continue
         try:
-            if dash and pid_text.isdigit():
-                if _pid_alive(int(pid_text)):
+            if m["pid"] is not None:
+                if _pid_alive(int(m["pid"])):
                     continue
             elif now - p.lstat().st_mtime < STALE_LEGACY_SECONDS:
                 continue
@@ -118,7 +124,7 @@ def atomic_path(final: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``final``; rename it into place only if the block succeeds."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale_scratch(final)
+    clean_stale_scratch(final.parent, final.name)
     fd, tmp = tempfile.mkstemp(dir=final.parent, prefix=_scratch_prefix(final), suffix=SCRATCH_SUFFIX)
     os.close(fd)
     tmp_path = Path(tmp)
@@ -142,7 +148,7 @@ def atomic_dir(final: str | os.PathLike) -> Iterator[Path]:
     ``kill -9`` leaves it for :func:`clean_stale_scratch` of the next run)."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale_scratch(final)
+    clean_stale_scratch(final.parent, final.name)
     tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=_scratch_prefix(final), suffix=SCRATCH_SUFFIX))
     try:
         yield tmp

@@ -29,7 +29,7 @@ from typing import Any, Protocol
 
 import torch
 
-from .artifacts import check_output_dir, ensure_writable_dir, manifest, write_json
+from .artifacts import check_output_dir, clean_stale_scratch, ensure_writable_dir, manifest, write_json
 from .context import TrainingContext, build_context
 from .errors import UserError
 from .hardware import peak_rss_mib
@@ -100,6 +100,7 @@ def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions,
     """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence, with the
     sha256 of codec.pt in it, means finished)."""
     cfg = point_config(recipe.name, p.scheme.name, p.z, p.lam, p.cut, opts)
+    clean_stale_scratch(run_dir)  # a killed earlier attempt's half-written files
     native = getattr(recipe, "train_point", None)
     if native is not None:  # recipes solved without a task network (the linear case); they write nothing
         t0 = time.time()
@@ -309,6 +310,7 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     contexts(p.cut for i, p in enumerate(plan) if i not in finished)
     ensure_writable_dir(out)
     with sweep_lock(out):
+        clean_stale_scratch(out)
         # again under the lock: another sweep may have finished points since, and this one logs why a
         # point it found earlier is not finished after all
         finished = finished_points(plan, out, recipe, opts, force, log=log)
