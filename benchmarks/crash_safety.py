@@ -61,12 +61,15 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
+TORCH_OWN = "torchinductor_"  # torch creates its compile cache in TMPDIR at import: a cache, not our scratch
+
+
 def leftovers(*dirs: Path) -> list[str]:
     """Scratch that should not outlive its process: ``.*.tmp`` under the outputs, anything in TMPDIR."""
     found = []
     for d in dirs:
         if d.name == "tmp":
-            found += [str(p) for p in d.iterdir()] if d.exists() else []
+            found += [str(p) for p in d.iterdir() if not p.name.startswith(TORCH_OWN)] if d.exists() else []
         elif d.exists():
             found += [str(p) for p in d.rglob(".*.tmp")]
     return found

@@ -350,7 +350,7 @@ def _read(data: bytes) -> _Model:
     def tensor(i: int, t: Any) -> _Tensor:
         shape = g.ints(t.ShapeAsNumpy(), f"the shape of tensor {i}")
         if any(d < 0 for d in shape):
-            raise _Malformed(f"tensor {i} has a negative dimension {list(shape)}")
+            raise _Malformed(f"tensor {i} has a negative dimension {_dims(list(shape))}")
         b = t.Buffer()
         if b >= len(buffers):
             raise _Malformed(f"tensor {i} refers to buffer {b} of {len(buffers)}")
@@ -727,6 +727,17 @@ def _nbytes(t: _Tensor) -> int:
     return math.prod(t.shape) * _ITEMSIZE.get(t.type, 1) if t.shape else _ITEMSIZE.get(t.type, 1)
 
 
+MAX_DIMS_SHOWN = 8  # a report line names at most this many dimensions (a hostile file has millions)
+
+
+def _dims(shape) -> str:
+    """``[1, 28, 28, 1]``, or the first MAX_DIMS_SHOWN dimensions and the count: the report stays bounded."""
+    shape = list(shape)
+    if len(shape) <= MAX_DIMS_SHOWN:
+        return str(shape)
+    return f"[{', '.join(map(str, shape[:MAX_DIMS_SHOWN]))}, ... ({len(shape):,} dimensions)]"
+
+
 def _bad_rank(shape: tuple[int, ...]) -> bool:
     """Edge TPU rule: with more than 3 dimensions, only the 3 innermost may exceed 1."""
     return len(shape) > 3 and any(d != 1 for d in shape[:-3])
@@ -807,7 +818,7 @@ def _fully_connected(m: _Model, op: _Op) -> Verdict | None:
         return _refuse(op, "its weights use a shuffled (non-default) format", "use the default weight format")
     out = m.shape(op, outputs=True)
     if out and math.prod(out[:-1]) > 1:
-        return _refuse(op, f"its output {list(out)} is 2-D (more than one row)",
+        return _refuse(op, f"its output {_dims(list(out))} is 2-D (more than one row)",
                        "run it with batch 1 (output [1, N]), or express it as a 1x1 CONV_2D")
     return None
 
@@ -854,7 +865,7 @@ def _split(m: _Model, op: _Op) -> Verdict | None:
 def _prelu(m: _Model, op: _Op) -> Verdict | None:
     alpha = m.shape(op, 1)
     if _non_unit(alpha) > 1:
-        return _refuse(op, f"its alpha has shape {list(alpha)}, not 1-D", "use a per-channel (1-D) alpha")
+        return _refuse(op, f"its alpha has shape {_dims(list(alpha))}, not 1-D", "use a per-channel (1-D) alpha")
     return None
 
 
@@ -885,7 +896,7 @@ def _resize(m: _Model, op: _Op) -> Verdict | None:
 def _softmax(m: _Model, op: _Op) -> Verdict | None:
     shape = m.shape(op)
     if _non_unit(shape) > 1:
-        return _refuse(op, f"its input {list(shape)} is not 1-D", "apply SOFTMAX to a 1-D vector ([1, N])")
+        return _refuse(op, f"its input {_dims(list(shape))} is not 1-D", "apply SOFTMAX to a 1-D vector ([1, N])")
     if shape and math.prod(shape) > facts.SOFTMAX_MAX_ELEMENTS:
         return _refuse(op, f"its input has {math.prod(shape)} elements (at most "
                        f"{facts.SOFTMAX_MAX_ELEMENTS:,})", "apply SOFTMAX to fewer elements, or past the cut")
@@ -901,7 +912,7 @@ def _squeeze(m: _Model, op: _Op) -> Verdict | None:
         dims = {i for i, d in enumerate(shape) if d == 1}
     leading = next((i for i, d in enumerate(shape) if d != 1), len(shape))  # length of the leading run of 1s
     if dims and max(dims) >= leading:
-        return _refuse(op, f"it squeezes axes {sorted(dims)} of {list(shape)}, not only leading 1s",
+        return _refuse(op, f"it squeezes axes {_dims(sorted(dims))} of {_dims(list(shape))}, not only leading 1s",
                        "squeeze only unit dimensions that precede every non-unit one (or use RESHAPE)")
     return None
 
@@ -1015,7 +1026,7 @@ class _Judge:
             sig = t.signature
             if sig and len(sig) == len(t.shape) and any(d < 0 for d in sig[1:]):
                 out.append(("Compilation failed: Model failed in Tflite interpreter",
-                            f"tensor '{t.name}' has dynamic dimensions {list(sig)}; the Edge TPU needs static "
+                            f"tensor '{t.name}' has dynamic dimensions {_dims(list(sig))}; the Edge TPU needs static "
                             "shapes (fix every dimension at conversion time)",
                             ["ERROR: Attempting to use a delegate that only supports static-sized tensors "
                              "with a graph that has dynamic-sized tensors.",
@@ -1124,7 +1135,7 @@ class _Judge:
         for t_idx in self.activations(op):
             t = m.tensors[t_idx]
             if _bad_rank(t.shape):
-                return (RANK, f"tensor '{t.name}' has shape {list(t.shape)}",
+                return (RANK, f"tensor '{t.name}' has shape {_dims(list(t.shape))}",
                         f"{name}: keep tensors at most 3-D, or 4-D with a leading 1 (batch 1)", facts.DOC_RANK)
         return None
 

@@ -930,3 +930,12 @@ def test_a_file_name_with_a_newline_still_gives_one_error_line(tmp_path: Path,
     path.write_bytes(b"\x1c\x00\x00\x00TFL3" + bytes(20))
     res = _cli([str(path)], monkeypatch, tmp_path)
     assert res.exit_code == 2 and res.stderr.count("\n") == 1 and "bad\\nname" in res.stderr
+
+
+def test_report_of_a_huge_rank_tensor_stays_small():
+    """A 200,000-dimension tensor used to put every dimension into the report (600 kB of log; 1.2 GB at
+    13M dimensions); the report names the first few and the count."""
+    shape = (2,) + (1,) * 199_999
+    rep = check(build([T(shape), T(shape)], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1]))
+    assert len(rep.to_log()) < 20_000 and len(json.dumps(rep.to_dict())) < 40_000
+    assert "200,000 dimensions" in rep.to_log()
