@@ -8,7 +8,6 @@ so a crash or a bad input never leaves a half-written file.  Checkpoints are loa
 from __future__ import annotations
 
 import contextlib
-import glob
 import hashlib
 import json
 import os
@@ -85,29 +84,28 @@ def _pid_alive(pid: int) -> bool:
 _SCRATCH = re.compile(r"\.(?P<name>.+)\.(?:(?P<pid>\d+)-)?[a-z0-9_]+\.tmp")
 
 
-def clean_stale_scratch(directory: str | os.PathLike, name: str | None = None) -> list[Path]:
-    """Remove the scratch in ``directory`` (of target ``name`` only, if given) left by processes that died.
+def clean_stale_scratch(directory: str | os.PathLike, legacy_name: str | None = None) -> list[Path]:
+    """Remove the scratch in ``directory`` left by processes that died.
 
-    A killed write (``kill -9``, power loss) leaves ``.<name>.<pid>-XXXX.tmp`` beside its target; the
-    next write of that target, or the next sweep point in that directory, removes those whose pid is gone
-    (and pid-less ones of older versions once an hour old), so nothing is left forever.  Returns what
-    was removed."""
-    d = Path(directory)
+    A killed write (``kill -9``, power loss) leaves ``.<name>.<pid>-XXXX.tmp`` beside its target; the next
+    write into that directory removes every one whose pid is gone, so nothing is left forever.  Scratch
+    of older versions names no pid: that of ``legacy_name`` is removed once an hour old.  Returns what was
+    removed."""
     removed: list[Path] = []
     try:
-        candidates = list(d.glob(f".{glob.escape(name)}.*.tmp" if name else ".*.tmp"))
+        candidates = list(Path(directory).glob(".*.tmp"))
     except OSError:
         return removed
     now = time.time()
     for p in candidates:
         m = _SCRATCH.fullmatch(p.name)
-        if m is None or (name is not None and m["name"] != name):
+        if m is None:
             continue
         try:
             if m["pid"] is not None:
                 if _pid_alive(int(m["pid"])):
                     continue
-            elif now - p.lstat().st_mtime < STALE_LEGACY_SECONDS:
+            elif m["name"] != legacy_name or now - p.lstat().st_mtime < STALE_LEGACY_SECONDS:
                 continue
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p, ignore_errors=True)

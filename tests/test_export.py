@@ -398,3 +398,21 @@ def test_computed_pads_are_folded_before_onnx2tf(tmp_path):
     assert pads in {i.name for i in g.initializer}
     with torch.no_grad():
         assert check_onnx(m, path, x) < 1e-5
+
+
+def test_exported_models_are_verified_against_their_manifest(tiny, tmp_path):
+    """robot.tflite and server.onnx load only with the bytes their export hashed into manifest.json."""
+    import shutil
+
+    from tasknet_edge.export.runtime import ExportMismatchError, load_export
+
+    robot, server = load_export(tiny["out_dir"])
+    x = tiny["data"]["test"][0][:4]
+    assert server.decode_many(robot.encode_many(x)).shape[0] == 4
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny["out_dir"], bad)
+    data = bytearray((bad / "robot.tflite").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (bad / "robot.tflite").write_bytes(bytes(data))
+    with pytest.raises(ExportMismatchError, match="robot.tflite"):
+        load_export(bad)
