@@ -6,7 +6,8 @@ Each point writes a run directory::
     <out>/<scheme>_z<Z>_lam<lambda>[_cut<b>]/
         manifest.json   config, package versions, data and task-model hashes
         codec.pt        trained weights and the codec's own constructor arguments (weights_only loadable)
-        metrics.json    written last: its presence means the point is finished
+        metrics.json    written last, with codec.pt's sha256: the point is finished when it is there and
+                        codec.pt still has that hash (a damaged codec.pt is trained again, never skipped)
 
 A finished point with the same config is never retrained, so an interrupted sweep resumes where it
 stopped (an unfinished point resumes from its last epoch checkpoint).  Points of one chain (same scheme,

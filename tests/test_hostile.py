@@ -184,14 +184,15 @@ def untrained_home(home: Path) -> Path:
     need a stored model, not an accurate one, and evaluating a trained one on 20,000 images costs ~20 s."""
     import torch
 
-    from tasknet_edge.artifacts import save_checkpoint, state_dict_sha256, write_json
+    from tasknet_edge.artifacts import save_checkpoint, sha256_file, state_dict_sha256, write_json
     from tasknet_edge.recipes import get_recipe
 
     torch.manual_seed(0)
     model = get_recipe("mnist").build_task_model().eval()
     d = home / "models" / "mnist"
     d.mkdir(parents=True)
-    sha = save_checkpoint(d / "task_model.pt", {"state_dict": model.state_dict()})
+    save_checkpoint(d / "task_model.pt", {"state_dict": model.state_dict()})
+    sha = sha256_file(d / "task_model.pt")
     write_json(d / "task_model.json", {"recipe": "mnist", "test_accuracy": 0.1, "valid_accuracy": 0.1,
                                        "limit": 1, "weights": "task_model.pt", "file_sha256": sha,
                                        "state_sha256": state_dict_sha256(model)})
@@ -414,6 +415,31 @@ def run_probe(p: Probe, w: World) -> Outcome:
 def test_hostile_input_is_one_line_and_writes_nothing(world, probe):
     problems = run_probe(probe, world).problems(probe.needles)
     assert not problems, problems
+
+
+# --- the one place that decides what is expected ---------------------------------------------------------------
+
+def test_expected_failures_are_one_line_and_bugs_keep_their_traceback(monkeypatch):
+    import errno
+    import zlib
+
+    from tasknet_edge import errors
+
+    full = OSError(errno.ENOSPC, "No space left on device", "/x/codec.pt")
+    assert errors.explain(full) == "file system error on '/x/codec.pt': No space left on device (ENOSPC)"
+    assert "zlib.error" in errors.explain(zlib.error("invalid stored block lengths"))
+    assert "linear algebra" in errors.explain(np.linalg.LinAlgError("Singular matrix"))
+    assert errors.explain(AttributeError("'list' object has no attribute 'get'")) is None
+    assert errors.explain(KeyError("x")) is None
+
+    import tasknet_edge.recipes as recipes
+
+    def bug(*_a, **_k):
+        raise AttributeError("a genuine bug")
+
+    monkeypatch.setattr(recipes, "get_recipe", bug)
+    res = CliRunner().invoke(main, ["train", "mnist"], catch_exceptions=True)
+    assert isinstance(res.exception, AttributeError) and res.exit_code == 1  # not turned into exit 2
 
 
 # --- damaged artifacts on resume: never "finished" ------------------------------------------------------------
