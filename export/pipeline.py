@@ -17,10 +17,11 @@ not a failure: the export finishes and the report names the op.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -300,7 +301,8 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
     export_robot, robot_rewrite = robot_for_export(robot, calib, pre_tanh_clamp=pre_tanh_clamp)
     # The converters' scratch lives inside the staging directory: it goes with it, and a killed export's
     # staging directory is removed by the next export (atomic_dir), never left in the system temp dir.
-    with atomic_dir(out_dir) as stage, tempfile.TemporaryDirectory(prefix=".work-", dir=stage) as work:
+    with atomic_dir(out_dir) as stage, tempfile.TemporaryDirectory(prefix=".work-", dir=stage) as work, \
+            _temp_files_in(Path(work) / "tmp"):
         robot_path = stage / ROBOT_FILE
         t0 = time.perf_counter()
         if target == "edgetpu":
@@ -401,6 +403,24 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         write_json(stage / "manifest.json", {**manifest(config, inputs), "outputs": outputs})
         _readable(stage)
     return report
+
+
+@contextlib.contextmanager
+def _temp_files_in(path: Path) -> Iterator[None]:
+    """Point the temp dir of this process (Python's and TMPDIR) into the export's scratch for its duration:
+    the converters leave files there (TensorFlow's autograph writes ``__autograph_generated_file*.py`` and
+    never removes them), and those now go with the scratch."""
+    path.mkdir(parents=True, exist_ok=True)
+    old_py, old_env = tempfile.tempdir, os.environ.get("TMPDIR")
+    tempfile.tempdir, os.environ["TMPDIR"] = str(path), str(path)
+    try:
+        yield
+    finally:
+        tempfile.tempdir = old_py
+        if old_env is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = old_env
 
 
 def _readable(stage: Path) -> None:
