@@ -28,6 +28,7 @@ from click.testing import CliRunner
 from tasknet_edge.cli.main import main
 
 RUN = "tasknet_z2_lam0.01"
+_COPIES = itertools.count()  # unique names for the copies and outputs of each probe
 TRAIN = ["--epochs", "1", "--limit", "300", "--test-limit", "50", "--no-progress"]  # the fixture sweep's options
 
 
@@ -220,7 +221,7 @@ class Probe:
 def values(cmd: list[str], needles: tuple[str, ...]) -> Callable[[World], tuple]:
     """Bad values on the command line: the --out (a new directory) must not appear."""
     def setup(w: World):
-        out = w.root / "never"
+        out = w.root / f"never-{next(_COPIES)}"  # one per probe: a probe that wrote cannot spoil the next
         return [*cmd, "--out", str(out)] if cmd[0] in ("train", "bench") else cmd, [w.root], None
     return setup
 
@@ -282,7 +283,8 @@ PROBES: list[Probe] = [Probe(i, values(c, n), n) for i, c, n in VALUE_PROBES]
 
 
 def _export(run: Path, *extra: str) -> list[str]:
-    return ["export", str(run), "--out", str(run.parent.parent / "export_never"), "--limit", "20", *extra]
+    return ["export", str(run), "--out", str(run.parent.parent / f"export-never-{next(_COPIES)}"), "--limit", "20",
+            *extra]
 
 
 def export_values(*extra: str) -> Callable[[World], tuple]:
@@ -316,7 +318,8 @@ def idx_probe(name: str, kw: dict, cmd: str) -> Callable[[World], tuple]:
     def setup(w: World):
         d = idx_dir(w.root / "idx" / cmd, name, **kw)
         if cmd == "train":
-            return _train("--data-dir", str(d), "--targets", "labels", "--out", str(w.root / "never")), [w.root], None
+            return _train("--data-dir", str(d), "--targets", "labels", "--out", str(w.root / f"never-{next(_COPIES)}")), \
+                [w.root], None
         home = w.root / "homes" / f"empty-{name}"
         home.mkdir(parents=True)
         return ["pretrain", "mnist", "--data-dir", str(d), "--epochs", "1"], [w.root], home
@@ -324,9 +327,6 @@ def idx_probe(name: str, kw: dict, cmd: str) -> Callable[[World], tuple]:
 
 
 PROBES += [Probe(f"{n}-{cmd}", idx_probe(n, kw, cmd), nd) for n, kw, nd in IDX_DAMAGE for cmd in ("train", "pretrain")]
-
-
-_COPIES = itertools.count()
 
 
 def damaged_run(file: str, change: Callable[[Path], None], cmd: str) -> Callable[[World], tuple]:
@@ -339,7 +339,7 @@ def damaged_run(file: str, change: Callable[[Path], None], cmd: str) -> Callable
         if cmd == "export":
             return _export(sweep / RUN), [w.root], None
         return ["bench", "split", "mnist", "--codecs", str(sweep), "--repeats", "1", "--out",
-                str(w.root / "never")], [w.root], None
+                str(w.root / f"never-{next(_COPIES)}")], [w.root], None
     return setup
 
 
@@ -389,7 +389,7 @@ def damaged_home(change: Callable[[Path], None], cmd: str) -> Callable[[World], 
     def setup(w: World):
         home = w.copy_home(f"{cmd}-{next(_COPIES)}")
         change(home / "models" / "mnist" / "task_model.json")
-        args = ["pretrain", "mnist"] if cmd == "pretrain" else _train("--out", str(w.root / "never"))
+        args = ["pretrain", "mnist"] if cmd == "pretrain" else _train("--out", str(w.root / f"never-{next(_COPIES)}"))
         return args, [w.root], home
     return setup
 
