@@ -45,6 +45,12 @@ def decode_errors() -> tuple[type[BaseException], ...]:
     return (zlib.error, gzip.BadGzipFile, zipfile.BadZipFile, EOFError)
 
 
+def type_name(e: BaseException) -> str:
+    """``zlib.error``, ``zipfile.BadZipFile``, ``EOFError``: an exception's type as a reader can look it up."""
+    mod = type(e).__module__
+    return type(e).__qualname__ if mod == "builtins" else f"{mod}.{type(e).__qualname__}"
+
+
 def describe_os_error(e: OSError) -> str:
     """'cannot write PATH: No space left on device (ENOSPC)' -- the file and the problem."""
     name = errno.errorcode.get(e.errno or 0, "")
@@ -61,7 +67,7 @@ def explain(e: BaseException) -> str | None:
     if isinstance(e, OSError) and e.errno in EXPECTED_ERRNOS:
         return describe_os_error(e)
     if isinstance(e, decode_errors()):
-        return one_line(f"damaged compressed data ({type(e).__name__}: {e})")
+        return one_line(f"damaged compressed data ({type_name(e)}: {e})")
     if isinstance(e, OverflowError):
         return one_line(f"a value is too large for the computation ({e})")
     try:
@@ -83,6 +89,6 @@ def reading(path: str | os.PathLike, what: str = "file") -> Iterator[None]:
     except (OSError, *decode_errors()) as e:
         if isinstance(e, OSError) and e.errno is not None and e.errno not in EXPECTED_ERRNOS:
             raise
-        problem = e.strerror if isinstance(e, OSError) and e.strerror else f"{type(e).__name__}: {e}"
+        problem = e.strerror if isinstance(e, OSError) and e.strerror else f"{type_name(e)}: {e}"
         raise UserError(one_line(f"{what} {os.fspath(path)!r} cannot be read (damaged or truncated): "
                                  f"{problem}")) from None
