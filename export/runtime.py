@@ -47,46 +47,6 @@ def _quant(detail: dict) -> tuple[float, int]:
     return float(scale), int(zero)
 
 
-class ExportMismatchError(ValueError):
-    """An exported model whose bytes are not the ones its export recorded (the runtime stays import-free of
-    the rest of the package, so this is a ValueError, not the CLI's UserError)."""
-
-
-def verified_bytes(path: str | os.PathLike, sha256: str | None) -> bytes:
-    """The bytes of an exported model, refused if they are not the ones its export recorded (``sha256``)."""
-    import hashlib
-
-    with open(path, "rb") as f:
-        data = f.read()
-    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
-        raise ExportMismatchError(f"exported model {os.fspath(path)!r} does not match the sha256 in its "
-                                  f"manifest.json: damaged or replaced")
-    return data
-
-
-def export_hashes(export_dir: str | os.PathLike) -> dict[str, str]:
-    """{file name: sha256} of an export directory's outputs, from its manifest.json (json only: robot-safe)."""
-    import json
-
-    path = os.path.join(os.fspath(export_dir), "manifest.json")
-    with open(path) as f:
-        man = json.load(f)
-    outputs = man.get("outputs") if isinstance(man, dict) else None
-    if not isinstance(outputs, dict) or not all(isinstance(v, str) for v in outputs.values()):
-        raise ExportMismatchError(f"export manifest {path!r}: 'outputs' should map file names to sha256 strings")
-    return outputs
-
-
-def load_export(export_dir: str | os.PathLike, *, message: str = "scalar",
-                **robot_kw: Any) -> tuple[RobotEncoder, ServerDecoder]:
-    """The robot encoder and server decoder of an export directory, each verified against its manifest."""
-    hashes = export_hashes(export_dir)
-    d = os.fspath(export_dir)
-    return (RobotEncoder(os.path.join(d, "robot.tflite"), message=message, sha256=hashes.get("robot.tflite"),
-                         **robot_kw),
-            ServerDecoder(os.path.join(d, "server.onnx"), sha256=hashes.get("server.onnx")))
-
-
 class RobotEncoder:
     """Runs the exported robot model on one frame at a time and returns the message bytes.
 
@@ -102,12 +62,15 @@ class RobotEncoder:
     that for speed.  (An Edge TPU computes its own int8 arithmetic; its bytes may differ by a step.)
     """
 
-    def __init__(self, model_path: str | os.PathLike, *, message: str = "scalar", edgetpu: bool = False,
-                 num_threads: int | None = 1, xnnpack: bool = False, sha256: str | None = None):
+    def __init__(self, model_path: str | os.PathLike | bytes, *, message: str = "scalar", edgetpu: bool = False,
+                 num_threads: int | None = 1, xnnpack: bool = False):
         self.message = msg.check_kind(message)
         mod = _interpreter_module()
-        self._model = verified_bytes(model_path, sha256)  # kept alive: the interpreter reads from it
-        kwargs: dict[str, Any] = {"model_content": self._model}
+        if isinstance(model_path, bytes):  # bytes already verified by the caller (tasknet_edge.export.verify)
+            self._model = model_path  # kept alive: the interpreter reads from it
+            kwargs: dict[str, Any] = {"model_content": model_path}
+        else:
+            kwargs = {"model_path": os.fspath(model_path)}
         if num_threads is not None:
             kwargs["num_threads"] = num_threads
         resolver = getattr(mod, "OpResolverType", None)
@@ -203,13 +166,13 @@ class RobotEncoder:
 class ServerDecoder:
     """Runs the exported server ONNX model on received message bytes (onnxruntime, CPU)."""
 
-    def __init__(self, onnx_path: str | os.PathLike, *, providers: list[str] | None = None,
-                 sha256: str | None = None):
+    def __init__(self, onnx_path: str | os.PathLike | bytes, *, providers: list[str] | None = None):
         import onnxruntime as ort  # the server side only; robots never import it
 
         opts = ort.SessionOptions()
         opts.log_severity_level = 3
-        self.session = ort.InferenceSession(verified_bytes(onnx_path, sha256), opts,
+        model = onnx_path if isinstance(onnx_path, bytes) else os.fspath(onnx_path)
+        self.session = ort.InferenceSession(model, opts,
                                             providers=providers or ["CPUExecutionProvider"])
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name

@@ -404,7 +404,9 @@ def test_exported_models_are_verified_against_their_manifest(tiny, tmp_path):
     """robot.tflite and server.onnx load only with the bytes their export hashed into manifest.json."""
     import shutil
 
-    from tasknet_edge.export.runtime import ExportMismatchError, load_export
+    from tasknet_edge.export.verify import load_export
+
+    from tasknet_edge.errors import UserError
 
     robot, server = load_export(tiny["out_dir"])
     x = tiny["data"]["test"][0][:4]
@@ -414,5 +416,5 @@ def test_exported_models_are_verified_against_their_manifest(tiny, tmp_path):
     data = bytearray((bad / "robot.tflite").read_bytes())
     data[len(data) // 2] ^= 0xFF
     (bad / "robot.tflite").write_bytes(bytes(data))
-    with pytest.raises(ExportMismatchError, match="robot.tflite"):
+    with pytest.raises(UserError, match="robot.tflite.*does not match the sha256"):
         load_export(bad)
