@@ -15,6 +15,7 @@ import itertools
 import json
 import os
 import shutil
+import signal
 import struct
 import subprocess
 import sys
@@ -567,19 +568,32 @@ def test_full_home_refuses_pretraining_before_it_trains(tmp_path):
 
 # --- counts outside pytest ------------------------------------------------------------------------------------
 
+PROBE_SECONDS = 20  # the promise is about failing fast: a hostile value still running after this was accepted
+
+
 def count(world_root: Path, home: Path) -> dict[str, object]:
     """Run every probe and count how each one broke the promise."""
     w = make_world(world_root, home)
-    tally = {"probes": 0, "kept": 0, "tracebacks": 0, "other_exit_codes": 0, "multi_or_no_line": 0,
-             "missing_file_or_problem": 0, "partial_writes": 0}
+    tally = {"probes": 0, "kept": 0, "tracebacks": 0, "accepted_silently": 0, "other_exit_codes": 0,
+             "multi_or_no_line": 0, "missing_file_or_problem": 0, "partial_writes": 0}
     failed = {}
+    def too_long(*_a) -> None:
+        raise TimeoutError(f"still running after {PROBE_SECONDS} s: the value was accepted")
+
+    signal.signal(signal.SIGALRM, too_long)
     for p in PROBES:
-        o = run_probe(p, w)
+        signal.alarm(PROBE_SECONDS)  # an accepted absurd value (a billion epochs) would run for ever
+        try:
+            o = run_probe(p, w)
+        finally:
+            signal.alarm(0)
         tally["probes"] += 1
         probs = o.problems(p.needles)
         tally["kept"] += not probs
-        tally["tracebacks"] += bool(o.traceback)
-        tally["other_exit_codes"] += o.exit_code != 2 and not o.traceback
+        accepted = o.exit_code == 0 or bool(o.traceback and o.traceback.startswith("TimeoutError"))
+        tally["accepted_silently"] += accepted
+        tally["tracebacks"] += bool(o.traceback) and not accepted
+        tally["other_exit_codes"] += o.exit_code not in (0, 2) and not o.traceback
         tally["multi_or_no_line"] += len(o.error_lines) != 1 and not o.traceback
         tally["partial_writes"] += bool(o.changed)
         tally["missing_file_or_problem"] += any(" not in " in x for x in probs)
