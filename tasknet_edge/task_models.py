@@ -202,7 +202,8 @@ def _check_can_store(out: Path, model: nn.Module) -> None:
     error now, not after the training)."""
     check_output_dir(out)
     weight_bytes = sum(t.numel() * t.element_size() for t in model.state_dict().values())
-    require_free_space(out, 2 * weight_bytes + (1 << 20), f"task model store {str(out)!r}")
+    # the new file beside the one it replaces, and its record
+    require_free_space(out, 2 * weight_bytes + (64 << 10), f"task model store {str(out)!r}")
 
 
 def model_dir(recipe_name: str, home: Path | None = None) -> Path:

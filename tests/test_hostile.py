@@ -562,6 +562,7 @@ def test_read_only_out_and_home_refuse_before_work(world, tmp_path):
 
 def test_full_home_refuses_pretraining_before_it_trains(tmp_path):
     with tmpfs(tmp_path / "fullhome", "1m") as mnt:
+        fill(mnt, 64 * 1024)
         o = invoke(["pretrain", "mnist", "--epochs", "1", "--limit", "100"], [mnt], env={"TASKNET_HOME": str(mnt)})
         assert not o.problems(("bytes free", str(mnt))), o
 
