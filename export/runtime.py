@@ -62,11 +62,15 @@ class RobotEncoder:
     that for speed.  (An Edge TPU computes its own int8 arithmetic; its bytes may differ by a step.)
     """
 
-    def __init__(self, model_path: str | os.PathLike, *, message: str = "scalar", edgetpu: bool = False,
+    def __init__(self, model_path: str | os.PathLike | bytes, *, message: str = "scalar", edgetpu: bool = False,
                  num_threads: int | None = 1, xnnpack: bool = False):
         self.message = msg.check_kind(message)
         mod = _interpreter_module()
-        kwargs: dict[str, Any] = {"model_path": os.fspath(model_path)}
+        if isinstance(model_path, bytes):  # bytes already verified by the caller (tasknet_edge.export.verify)
+            self._model = model_path  # kept alive: the interpreter reads from it
+            kwargs: dict[str, Any] = {"model_content": model_path}
+        else:
+            kwargs = {"model_path": os.fspath(model_path)}
         if num_threads is not None:
             kwargs["num_threads"] = num_threads
         resolver = getattr(mod, "OpResolverType", None)
@@ -162,7 +166,7 @@ class RobotEncoder:
 class ServerDecoder:
     """Runs the exported server ONNX model on received message bytes (onnxruntime, CPU)."""
 
-    def __init__(self, onnx_path: str | os.PathLike, *, providers: list[str] | None = None,
+    def __init__(self, onnx_path: str | os.PathLike | bytes, *, providers: list[str] | None = None,
                  threads: int | None = None):
         import onnxruntime as ort  # the server side only; robots never import it
 
@@ -171,7 +175,8 @@ class ServerDecoder:
         if threads is not None:  # a server sharing its cores with the link's own threads
             opts.intra_op_num_threads = max(1, int(threads))
             opts.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(os.fspath(onnx_path), opts,
+        model = onnx_path if isinstance(onnx_path, bytes) else os.fspath(onnx_path)
+        self.session = ort.InferenceSession(model, opts,
                                             providers=providers or ["CPUExecutionProvider"])
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name
