@@ -114,13 +114,13 @@ def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
 
 
 def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
-    """The robot's end of the link: stdlib and numpy at module level; zenoh, a TFLite interpreter and
+    """The robot's end of the link: stdlib and numpy at module level (message.py imports numpy lazily); zenoh, a TFLite interpreter and
     Pillow (image folders) and (the training environment's) recipes only inside functions; never torch,
     TensorFlow, ONNX or click."""
     for name, path in ROBOT_LINK_FILES.items():
         top, inner = _imports(path)
         assert not top & set(HEAVY) and top - set(sys.stdlib_module_names) <= {"numpy", "tasknet_edge"}, (name, top)
-        lazy = {"zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime", "PIL", "tasknet_edge"}
+        lazy = {"numpy", "zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime", "PIL", "tasknet_edge"}
         if name == "tasknet_edge/artifacts.py":  # its checkpoint helpers (training only) load torch when called
             lazy.add("torch")
         assert inner - set(sys.stdlib_module_names) <= lazy, (name, inner)
