@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         reopen_s = time.perf_counter() - t
         print(f"cache: built once in {build_s:.2f} s ({args.n} images), reopened in {1e3 * reopen_s:.1f} ms")
 
-        # training steps run the frozen suffix with its batch norms folded (training.build_context)
+        # training steps run the frozen suffix with its batch norms folded (context.build_context)
         from tasknet_edge.task_models import folded_copy
 
         train_suffix, _ = folded_copy(sp.suffix, channels_last(torch.from_numpy(np.array(feats[:16]))))

@@ -61,5 +61,5 @@ def test_an_end_to_end_run_exports_its_own_task_network(mnist_home, tmp_path):
 
     loaded = load_run(run, load_data=False, home=mnist_home)
     ckpt = torch.load(run / "codec.pt", weights_only=True)
-    trained = {k: v for k, v in ckpt["task"].items()}
-    assert all(torch.equal(loaded.server.suffix.state_dict()[k], v) for k, v in trained.items())
+    served = loaded.server.suffix.state_dict()
+    assert all(torch.equal(served[k], v) for k, v in ckpt["task"].items())
