@@ -96,16 +96,16 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
     robot = _parse_robot_models(robot_model)
     raw_codecs = _raw_codecs(image_quality)
     raw_inputs, raw_note = _raw_inputs(rec, shape) if raw_codecs else (None, None)
-    out_dir = check_output_dir(out or f"runs/bench-split-{recipe}")  # created only once there is a result
+    out_dir = check_output_dir(out or f"runs/bench-split-{rec.name}")  # created only once there is a result
 
     model = rec.build_task_model(image_size=input_size) if input_size is not None else rec.build_task_model()
     if cut_list is None:
         cut_list = list(rec.cuts(model) or []) or list_cuts(model)
-    click.echo(f"bench split {recipe}: {len(cut_list)} cut(s), input {'x'.join(map(str, shape))}, Z={z}, "
+    click.echo(f"bench split {rec.display_name}: {len(cut_list)} cut(s), input {'x'.join(map(str, shape))}, Z={z}, "
                f"link {link_bps:g} bit/s", err=True)
     result = bench_split(model, shape, cuts=cut_list, z=z, link_bps=link_bps, codec_sweep_dir=codecs,
                          robot_tflite=robot, repeats=repeats, budget_bytes=int(budget_mib * 2**20),
-                         recipe=recipe, model_name=f"{recipe}: {type(model).__name__}", raw_inputs=raw_inputs,
+                         recipe=rec.name, model_name=f"{rec.display_name}: {type(model).__name__}", raw_inputs=raw_inputs,
                          raw_codecs=raw_codecs)
     if raw_note:
         result["raw_image_codecs"]["source"] = raw_note
@@ -152,7 +152,7 @@ def _raw_inputs(rec, shape: tuple[int, ...]):
         x = load().valid.x[:RAW_IMAGE_SAMPLES] if load else None
     except (NotImplementedError, UserError) as e:
         return None, f"not measured ({str(e) or 'the recipe has no data'})"
-    if x is None or x.ndim != 4:
+    if x is None or x.ndim != 4 or x.shape[1] not in (1, 3) or min(x.shape[2:]) < 8:
         return None, "not measured (the recipe has no image data)"
     note = f"mean over the first {len(x)} validation inputs of {rec.name!r}"
     if tuple(x.shape[1:]) != tuple(shape):
@@ -312,14 +312,14 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
                      _parse_scales(scales))
     if rec.task != "classification" or len(rec.input_shape) != 3:
         raise UserError(f"recipe {recipe!r} is not an image classifier; image codecs need one (mnist, terrain)")
-    out_dir = check_output_dir(out or f"runs/bench-codecs-{recipe}")
+    out_dir = check_output_dir(out or f"runs/bench-codecs-{rec.name}")
     learned = learned_points(sweep, rec.name) if sweep else []  # a bad sweep fails before any work
     get_scheme(headline_scheme)
     torch.set_num_threads(threads)
-    model, info = load_task_model(rec)
     data = rec.load_data()
+    model, info = load_task_model(rec, data)
     splits = {"valid": data.valid.head(limit), "test": data.test.head(limit)}
-    click.echo(f"bench codecs {recipe}: {len(setts)} settings x {len(splits['valid'])} valid + "
+    click.echo(f"bench codecs {rec.display_name}: {len(setts)} settings x {len(splits['valid'])} valid + "
                f"{len(splits['test'])} test inputs", err=True)
     key = measure_key(data.sha256, info["state_sha256"], limit)
     known = {} if force else stored_rows(out_dir / "codecs.json", key)
@@ -340,7 +340,7 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
     write_text(out_dir / "codecs.csv", to_csv(rows))
     write_text(out_dir / "codecs.txt", text + "\n")
     plot(out_dir / "codecs.png", result, learned, head,
-         f"{recipe}: f's test accuracy vs bytes per message ({len(splits['test'])} test inputs)")
+         f"{rec.display_name}: f's test accuracy vs bytes per message ({len(splits['test'])} test inputs)")
     config = {"command": "bench codecs", "recipe": recipe, "sweep": sweep,
               "settings": [s.label for s in setts], "limit": limit, "tolerance_pp": tolerance_pp,
               "headline_scheme": headline_scheme,

@@ -35,13 +35,19 @@ def _set_threads(n: int) -> None:
 @click.option("--force", is_flag=True, help="Retrain even if a task model is stored.")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None,
               help="Adopt these pre-trained weights (a state dict, loaded as data) instead of training.")
+@click.option("--min-accuracy", type=click.FloatRange(0, 1), default=None,
+              help="Refuse to store a network below this validation accuracy (no gate unless given).")
+@click.option("--no-progress", is_flag=True, help="No progress bars (for logs).")
 @THREADS
 def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: int | None, seed: int,
-                 force: bool, weights: str | None, threads: int) -> None:
-    """Train RECIPE's task network once and store it (with its hash) for every later command.
+                 force: bool, weights: str | None, min_accuracy: float | None, no_progress: bool,
+                 threads: int) -> None:
+    """Train RECIPE's task network once for its data and store it (with the data's and its own hashes) for
+    every later command.
 
-    With --weights, store a network trained elsewhere instead, after measuring its accuracy
-    (gated on the validation split; the test split is only reported)."""
+    A network that is trained already (--weights, or the recipe's own weights) is not trained: its accuracy
+    on the data is measured and recorded.  Accuracy is a gate only with --min-accuracy, judged on the
+    validation split; the test split is only reported."""
     from tasknet_edge.errors import UserError
     from tasknet_edge.options import MAX_EPOCHS, check_int, check_seed
     from tasknet_edge.recipes import get_recipe
@@ -56,11 +62,12 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
     if weights is not None:
         from tasknet_edge.task_models import adopt
 
-        adopt(r, weights, data_dir=data_dir, log=_echo)
+        adopt(r, weights, data_dir=data_dir, min_accuracy=min_accuracy, log=_echo)
         return
     from tasknet_edge.task_models import pretrain
 
-    pretrain(r, data_dir=data_dir, epochs=epochs, limit=limit, seed=seed, force=force, log=_echo)
+    pretrain(r, data_dir=data_dir, epochs=epochs, limit=limit, seed=seed, force=force, min_accuracy=min_accuracy,
+             progress=not no_progress, log=_echo)
 
 
 def _train_options(cmd):
@@ -114,12 +121,21 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
     lam_list = parse_float_list(lams, "lambda") if lams is not None else [float(getattr(r, "default_lam", 0.01))]
     cuts = split_names(cut, "cut") if cut is not None else None
     for c in cuts or []:
-        if c not in r.cuts():
+        if c not in r.cuts() and not r.any_module_path:
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
     opts = train_options(r, **options, progress=not no_progress)
     _set_threads(threads)
-    run_sweep(recipe, scheme_list, z_list, lam_list, out or f"runs/{recipe}", cut=cuts, opts=opts, force=force,
-              jobs=jobs)
+    run_sweep(r.ref, scheme_list, z_list, lam_list, out or default_out(r, opts.data_dir), cut=cuts, opts=opts,
+              force=force, jobs=jobs)
+
+
+def default_out(recipe, data_dir: str | None) -> str:
+    """``runs/<recipe>``, or ``runs/<recipe>-<data folder>`` for other data than the recipe's own."""
+    import re
+
+    if not data_dir:
+        return f"runs/{recipe.name}"
+    return f"runs/{recipe.name}-{re.sub(r'[^A-Za-z0-9_.-]+', '_', Path(data_dir).resolve().name)[:48]}"
 
 
 def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
@@ -158,3 +174,5 @@ def demo_cmd(out: str, no_export: bool, threads: int) -> None:
 
     click.get_current_context().invoke(export_cmd, run_dir=str(Path(out) / "tasknet_z3_lam0.01"), target="edgetpu",
                                        out_dir=None, input_type=None, limit=None, budget_mib=None)
+    click.echo("\nnext: the 'tasknet' command is in the virtual environment: 'source .venv/bin/activate' (or run "
+               ".venv/bin/tasknet), then 'tasknet --help'")

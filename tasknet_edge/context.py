@@ -62,14 +62,14 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
     recipe = get_recipe(recipe_name)
     if cut is not None:
         valid = recipe.cuts()
-        if cut not in valid:
+        if cut not in valid and not recipe.any_module_path:
             raise UserError(f"unknown cut {cut!r} for recipe {recipe.name!r}; valid: {', '.join(valid) or 'none'}")
     data = recipe.load_data(opts.data_dir)
     if opts.limit:
         data = replace(data, train=data.train.head(opts.limit), valid=data.valid.head(max(opts.limit // 5, 200)))
     if opts.test_limit:
         data = replace(data, test=data.test.head(opts.test_limit))
-    task_model, info = load_task_model(recipe, home)
+    task_model, info = load_task_model(recipe, data, home, log=log)
     t0 = time.time()
     cache_dir = (home or tasknet_home()) / "cache" / recipe.name
     in_shape = tuple(recipe.input_shape)
@@ -107,7 +107,7 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
     ctx = TrainingContext(recipe, data, task_model, info, cut, prefix, suffix, codec_in_shape, inputs, targets,
                           train_suffix=train_suffix)
     ctx.timings["context_seconds"] = time.time() - t0
-    log(f"context: {recipe.name} {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
+    log(f"context: {recipe.display_name} on {data.name}: {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
         f"cut {cut or 'none'}, codec input {codec_in_shape}, task model test accuracy "
         f"{info['test_accuracy']:.4f}, {n_folded} batch norms folded for training "
         f"({ctx.timings['context_seconds']:.1f} s)")

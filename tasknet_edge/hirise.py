@@ -211,7 +211,7 @@ def load_hirise(data_dir: str | Path, size: int = 64, seed: int = 0, cache: Path
         out[s] = ArraySplit(to_input(images[m]), labels[m])
     counts = {s: np.bincount(out[s].y, minlength=len(CLASSES)).tolist() for s in out}
     return Splits(train=out["train"], valid=out["valid"], test=out["test"],
-                  source=f"HiRISE v3 images from {root} ({layout})", sha256=digest,
-                  info={"synthetic": False, "classes": list(CLASSES), "layout": layout, "class_counts": counts,
+                  source=f"HiRISE v3 images from {root} ({layout})", sha256=digest, name="hirise-v3",
+                  info={"synthetic": False, "user_data": True, "classes": list(CLASSES), "layout": layout, "class_counts": counts,
                         "split": "given" if all(s is not None for _, _, s in entries) else
                         f"seeded 80/10/10 by landmark (seed {seed})"})

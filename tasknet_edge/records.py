@@ -72,6 +72,7 @@ def read_run_manifest(path: str | os.PathLike) -> dict[str, Any]:
     man = read_record(path, "run manifest", MANIFEST_REQUIRED, MANIFEST_OPTIONAL)
     inputs = man.get("inputs") or {}
     json_field(inputs, "task_model", OPT_STR, f"{os.fspath(path)} (inputs)", default=None)
+    json_field(inputs, "data", OPT_STR, f"{os.fspath(path)} (inputs)", default=None)
     return man
 
 

@@ -11,9 +11,10 @@ from typing import Any
 
 from .artifacts import atomic_path, write_json
 
-COLUMNS = ["recipe", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
+COLUMNS = ["recipe", "data", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
            "recon_loss", "payload_bytes", "payload_bytes_float32", "message", "train_seconds", "restarts",
            "recovered"]
+LAMBDA_SCHEMES = ("tasknet", "end-to-end")  # the schemes whose objective takes the user's lambda
 COLORS = {"tasknet": "tab:orange", "task-aware": "tab:blue", "task-agnostic": "tab:red", "end-to-end": "black",
           "uncompressed": "tab:green"}
 
@@ -33,8 +34,21 @@ def table(results: list[dict[str, Any]]) -> str:
             "train_seconds", "restarts"]
     heads = ["scheme", "Z", "lambda", "cut", "accuracy", "task loss", "recon MSE", "bytes", "message", "seconds",
              "restarts"]
-    rows = [[_fmt(r.get(c)) if c != "train_seconds" else f"{r.get(c, 0):.0f}" for c in cols]
-            for r in sorted(results, key=_order)]
+    shown = sorted(results, key=_order)
+    if results and not any(r["scheme"] == "uncompressed" for r in results):
+        ref = next((r for r in results if r.get("uncompressed_test_accuracy") is not None), None)
+        if ref is not None:  # f on the raw input, the reference every row is read against
+            shown.append({"scheme": "uncompressed", "cut": ref.get("cut"),
+                          "test_accuracy": ref["uncompressed_test_accuracy"], "message": "raw input"})
+
+    def cell(r: dict[str, Any], c: str) -> str:
+        if c == "train_seconds":
+            return f"{r[c]:.0f}" if r.get(c) is not None else "-"
+        if c == "lam" and r.get("scheme") not in LAMBDA_SCHEMES:
+            return "-"  # lambda is fixed (task-aware: 0) or not part of the objective
+        return _fmt(r.get(c))
+
+    rows = [[cell(r, c) for c in cols] for r in shown]
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(heads)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(heads, widths, strict=True)),
              "  ".join("-" * w for w in widths)]
@@ -73,7 +87,7 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
         rs = sorted(rs, key=lambda r: r["z"])
         zs = [r["z"] for r in rs]
         task = [100 * (1 - r["test_accuracy"]) if classification else max(r["task_loss"], 1e-16) for r in rs]
-        label = scheme + (f" (lambda={lam:g})" if scheme in ("tasknet", "end-to-end") else "") + \
+        label = scheme + (f" (lambda={lam:g})" if scheme in LAMBDA_SCHEMES else "") + \
             (f" cut {cut}" if cut else "")
         kw = {"color": COLORS.get(scheme), "marker": "o", "label": label}
         ax1.plot(zs, task, **kw)
@@ -102,13 +116,21 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
     plt.close(fig)
 
 
-def write_results(out: Path, results: list[dict[str, Any]], recipe, summary: dict[str, Any] | None = None) -> str:
+def title(recipe, data_name: str | None) -> str:
+    """"mnist", or "mnist on fashion-mnist" when the data is not the recipe's own name."""
+    name = recipe.display_name
+    return name if not data_name or data_name == name else f"{name} on {data_name}"
+
+
+def write_results(out: Path, results: list[dict[str, Any]], recipe, summary: dict[str, Any] | None = None,
+                  data_name: str | None = None) -> str:
     """Write results.csv, results.json and results.png into ``out``; return the table text."""
     out = Path(out)
     write_csv(out / "results.csv", results)
-    write_json(out / "results.json", {"recipe": recipe.name, "summary": summary or {},
+    write_json(out / "results.json", {"recipe": recipe.name, "recipe_ref": recipe.ref, "data": data_name,
+                                      "title": title(recipe, data_name), "summary": summary or {},
                                       "points": [{k: v for k, v in r.items() if k not in ("history", "attempts")}
                                                  for r in results]})
     if results:
-        plot(out / "results.png", results, f"{recipe.name}: test task error and reconstruction vs Z")
+        plot(out / "results.png", results, f"{title(recipe, data_name)}: test task error and reconstruction vs Z")
     return table(results)

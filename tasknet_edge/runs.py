@@ -57,8 +57,18 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
     why = codec_matches(d, metrics) if verified else None
     if why is not None:
         raise UserError(f"run {str(d)!r} cannot be used: {why}; retrain it with 'tasknet train'")
-    task_model, info = load_task_model(recipe, home)
-    want = (man.get("inputs") or {}).get("task_model")
+    inputs = man.get("inputs") or {}
+    data = recipe.load_data(cfg.get("data_dir")) if load_data else None
+    made_on = inputs.get("data")
+    if data is not None and made_on and made_on != data.sha256:
+        raise UserError(f"run {str(d)!r} was trained on data {made_on[:12]} ({inputs.get('data_source')}), not this "
+                        f"data {data.sha256[:12]} ({data.source}); retrain it with 'tasknet train'")
+    if data is None and not made_on:
+        data = recipe.load_data(cfg.get("data_dir"))
+    task_model, info = load_task_model(recipe, data if data is not None else made_on, home)
+    if not load_data:
+        data = None
+    want = inputs.get("task_model")
     if want and want != info["state_sha256"]:
         raise UserError(f"run {str(d)!r} was trained around another task model (hash {want[:12]}), not the stored "
                         f"one ({info['state_sha256'][:12]})")
@@ -84,7 +94,6 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
     if "task" in ckpt and ckpt["task"]:  # end-to-end also trained the task network
         suffix.load_state_dict(ckpt["task"])
         freeze(suffix)
-    data = recipe.load_data(cfg.get("data_dir")) if load_data else None
     robot = RobotSide(codec.encoder, prefix).eval()
     server = ServerSide(codec.decoder, suffix).eval()
     return LoadedRun(d, cfg, metrics, man, recipe, data, codec, robot, server, task_model, verified)

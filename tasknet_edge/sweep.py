@@ -100,7 +100,7 @@ def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions,
               floor: float | None, log: Callable[[str], None]) -> dict[str, Any]:
     """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence, with the
     sha256 of codec.pt in it, means finished)."""
-    cfg = point_config(recipe.name, p.scheme.name, p.z, p.lam, p.cut, opts)
+    cfg = point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts)
     clean_stale_scratch(run_dir)  # a killed earlier attempt's half-written files
     native = getattr(recipe, "train_point", None)
     if native is not None:  # recipes solved without a task network (the linear case); they write nothing
@@ -305,7 +305,7 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     def contexts(cut_list) -> None:
         for c in dict.fromkeys(cut_list):
             if native is None and c not in ctxs:
-                ctxs[c] = build_context(recipe.name, cut=c, opts=opts, home=home, log=log, max_z=max_z)
+                ctxs[c] = build_context(recipe.ref, cut=c, opts=opts, home=home, log=log, max_z=max_z)
 
     contexts(p.cut for i, p in enumerate(plan) if i not in finished)
     ensure_writable_dir(out)
@@ -315,12 +315,33 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
         # point it found earlier is not finished after all
         finished = finished_points(plan, out, recipe, opts, force, log=log)
         contexts(p.cut for i, p in enumerate(plan) if i not in finished)
+        _check_inputs(plan, finished, out, ctxs)
         t_sweep = time.time()
         results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log)
         summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs_used, "peak_rss_mib": peak_rss_mib(),
                    "peak_rss_mib_worker": peak_rss_mib(children=True)}
-        write_results(out, results, recipe, summary=summary)
+        data_name = next((c.data.name for c in ctxs.values()), None)
+        write_results(out, results, recipe, summary=summary, data_name=data_name)
     return results
+
+
+def _check_inputs(plan: list[Point], finished: dict[int, dict[str, Any]], out: Path,
+                  ctxs: dict[str | None, TrainingContext]) -> None:
+    """A finished point counts only if it was made from this data and this task model: resuming a sweep
+    over other data (the same --data-dir path, other files) is refused, naming both hashes."""
+    from .records import read_run_manifest
+
+    for i in finished:
+        ctx = ctxs.get(plan[i].cut)
+        man_path = out / plan[i].name / "manifest.json"
+        if ctx is None or not man_path.exists():
+            continue
+        inputs = read_run_manifest(man_path).get("inputs") or {}
+        for key, now in (("data", ctx.data.sha256), ("task_model", ctx.task_sha256)):
+            was = inputs.get(key)
+            if was and was != now:
+                raise UserError(f"{out / plan[i].name} was trained with {key.replace('_', ' ')} {was[:12]}, not this "
+                                f"{key.replace('_', ' ')} {now[:12]}; use --force to retrain or another --out")
 
 
 def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, force: bool,
@@ -340,7 +361,7 @@ def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, fo
             continue
         man_path = run_dir / "manifest.json"
         old = read_run_manifest(man_path) if man_path.exists() else {}
-        if old.get("config") != point_config(recipe.name, p.scheme.name, p.z, p.lam, p.cut, opts):
+        if old.get("config") != point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts):
             raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
                             f"another --out")
         m = read_metrics(run_dir / "metrics.json")
@@ -382,7 +403,7 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
     jobs = max(1, min(int(jobs), len(pending))) if pending else 1
     native = getattr(recipe, "train_point", None)
     executor: Executor = (SerialExecutor(recipe, opts, ctxs, log) if native is not None or jobs == 1
-                          else ProcessExecutor(jobs, recipe.name, opts, home))
+                          else ProcessExecutor(jobs, recipe.ref, opts, home))
     try:
         schedule(plan, pending, executor, opts, floor_for, report, out, log)
     finally:

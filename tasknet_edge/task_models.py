@@ -8,10 +8,12 @@ there and checks the hash before using it.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import time
 from collections import OrderedDict
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +31,7 @@ from .artifacts import (
     state_dict_sha256,
     write_json,
 )
-from .errors import UserError
+from .errors import UserError, one_line
 from .records import read_task_model_record
 
 
@@ -206,24 +208,90 @@ def _check_can_store(out: Path, model: nn.Module) -> None:
     require_free_space(out, 2 * weight_bytes + (64 << 10), f"task model store {str(out)!r}")
 
 
-def model_dir(recipe_name: str, home: Path | None = None) -> Path:
-    return (home or tasknet_home()) / "models" / recipe_name
+def model_identity(recipe, data_sha256: str) -> dict[str, Any]:
+    """What a stored task model is made of: the recipe, its architecture, its given weights (if any) and
+    the data.  A model made for other data or other weights is another model."""
+    return {"recipe": recipe.name, "architecture": recipe.architecture_id(),
+            "weights_sha256": recipe.weights_sha256(), "data_sha256": data_sha256}
+
+
+def model_dir(recipe, data_sha256: str, home: Path | None = None) -> Path:
+    """``$TASKNET_HOME/models/<recipe>/<key>``: one directory per (recipe, architecture, weights, data)."""
+    ident = json.dumps(model_identity(recipe, data_sha256), sort_keys=True).encode()
+    return (home or tasknet_home()) / "models" / recipe.name / hashlib.sha256(ident).hexdigest()[:16]
+
+
+def _records_of(recipe, home: Path | None) -> list[dict[str, Any]]:
+    """The task model records stored for ``recipe`` (any data), readable ones only."""
+    out = []
+    for p in sorted(((home or tasknet_home()) / "models" / recipe.name).glob("*/task_model.json")):
+        try:
+            out.append(read_task_model_record(p))
+        except UserError:
+            continue
+    return out
+
+
+def _gate(recipe, valid_acc: float, min_accuracy: float | None, what: str) -> None:
+    """The accuracy gate exists only when asked for, and reads the validation split (test is reported)."""
+    if min_accuracy is not None and valid_acc < min_accuracy:
+        raise UserError(f"{what} reached {valid_acc:.4f} validation accuracy, below --min-accuracy "
+                        f"{min_accuracy:g}")
+
+
+def _expected_note(recipe, data, valid_acc: float, log) -> None:
+    expected = getattr(recipe, "expected_accuracy", None)
+    if expected and not data.info.get("user_data") and valid_acc < expected:
+        log(f"note: {valid_acc:.4f} validation accuracy is below the {expected:g} this recipe reaches on its "
+            f"default data (more --epochs may help)")
+
+
+def _record(recipe, data, out: Path, model: nn.Module, valid_acc: float, test_acc: float,
+            extra: dict[str, Any], config: dict[str, Any], inputs: dict[str, str]) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    weights = out / "task_model.pt"
+    file_sha256 = save_checkpoint(weights, {"state_dict": model.state_dict()})
+    info = {
+        "recipe": recipe.name,
+        "recipe_ref": recipe.ref,
+        "test_accuracy": test_acc,
+        "valid_accuracy": valid_acc,
+        "weights": weights.name,
+        "file_sha256": file_sha256,
+        "state_sha256": state_dict_sha256(model),
+        "data_sha256": data.sha256,
+        "data_name": data.name,
+        "data_source": data.source,
+        "data_splits": data.info.get("splits"),
+        "identity": model_identity(recipe, data.sha256),
+        **extra,
+        "manifest": manifest({"recipe": recipe.ref, **config}, {"data": data.sha256, **inputs}),
+    }
+    write_json(out / "task_model.json", info)
+    return info
 
 
 def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, epochs: int | None = None,
              limit: int | None = None, seed: int = 0, progress: bool = True, force: bool = False,
-             log=print) -> dict[str, Any]:
-    """Train the recipe's task network once and store it with its hash.  Reuses a stored one unless ``force``.
+             min_accuracy: float | None = None, log=print) -> dict[str, Any]:
+    """Train the recipe's task network once for this data and store it with its hashes.  Reuses a stored
+    one (made for the same data) unless ``force``.  A recipe whose network is already trained (given
+    weights) is not trained: its accuracy is measured and recorded (:func:`adopt`).
 
-    ``limit`` trains on a slice (for tests); such a model is marked so and skips the accuracy target.
+    ``limit`` trains on a slice (for tests).  ``min_accuracy`` gates on the validation split.
     """
-    out = model_dir(recipe.name, home)
+    data = recipe.load_data(data_dir)
+    out = model_dir(recipe, data.sha256, home)
     info_path = out / "task_model.json"
     if info_path.exists() and not force:
         info = read_task_model_record(info_path)
-        log(f"task model for {recipe.name!r} already trained: test accuracy {info['test_accuracy']:.4f} ({out})")
+        log(f"task model for {recipe.display_name!r} on {data.name!r} already stored: valid accuracy "
+            f"{info.get('valid_accuracy', float('nan')):.4f}, test {info['test_accuracy']:.4f} ({out})")
         return info
-    data = recipe.load_data(data_dir)
+    if recipe.weights_file is not None:
+        log(f"{recipe.display_name!r} is trained already ({recipe.weights_file}): measuring it on {data.name!r}, "
+            f"no pre-training")
+        return adopt(recipe, recipe.weights_file, data=data, home=home, min_accuracy=min_accuracy, log=log)
     if limit:
         data = replace(data, train=data.train.head(limit))
     kwargs = dict(recipe.pretrain_kwargs)
@@ -238,88 +306,101 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     model.eval()
     valid_acc = accuracy(predict_logits(model, data.valid.x), data.valid.y)
     test_acc = accuracy(predict_logits(model, data.test.x), data.test.y)  # reported, never a gate
-    if not limit and valid_acc < recipe.min_task_accuracy:
-        raise UserError(f"pretraining reached {valid_acc:.4f} validation accuracy, below the recipe's target "
-                        f"{recipe.min_task_accuracy:.2f}; try more --epochs")
-    out.mkdir(parents=True, exist_ok=True)
-    weights = out / "task_model.pt"
-    file_sha256 = save_checkpoint(weights, {"state_dict": model.state_dict()})
-    info = {
-        "recipe": recipe.name,
-        "test_accuracy": test_acc,
-        "valid_accuracy": valid_acc,
-        "train_seconds": seconds,
-        "limit": limit,
-        "weights": weights.name,
-        "file_sha256": file_sha256,
-        "state_sha256": state_dict_sha256(model),
-        "history": hist["history"],
-        "manifest": manifest({"recipe": recipe.name, "seed": seed, "data_dir": data_dir, "limit": limit, **kwargs},
-                             {"data": data.sha256}),
-    }
-    write_json(info_path, info)
-    log(f"task model for {recipe.name!r}: test accuracy {test_acc:.4f} in {seconds:.0f} s -> {weights}")
+    _gate(recipe, valid_acc, min_accuracy, "pretraining")
+    _expected_note(recipe, data, valid_acc, log)
+    info = _record(recipe, data, out, model, valid_acc, test_acc,
+                   {"train_seconds": seconds, "limit": limit, "history": hist["history"]},
+                   {"seed": seed, "data_dir": data_dir, "limit": limit, **kwargs}, {})
+    log(f"task model for {recipe.display_name!r} on {data.name!r}: valid accuracy {valid_acc:.4f}, test "
+        f"{test_acc:.4f} in {seconds:.0f} s -> {out / 'task_model.pt'}")
     return info
 
 
-def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, home: Path | None = None,
-          log=print) -> dict[str, Any]:
-    """Store a task network trained elsewhere (a user's own pre-trained weights, or a longer run) as the
-    recipe's frozen task model, after loading it as data and measuring its test accuracy."""
+def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None, home: Path | None = None,
+          min_accuracy: float | None = None, log=print) -> dict[str, Any]:
+    """Store a task network trained elsewhere (a user's own weights, or a longer run) as the recipe's
+    frozen task model for this data, after loading it as data and measuring its accuracy (recorded; gated
+    only by ``min_accuracy``, on the validation split)."""
     state = load_checkpoint(weights, "task model weights")
     sd = state.get("state_dict", state.get("model", state))
     model = recipe.build_task_model()
     try:
         model.load_state_dict(sd)
-    except (RuntimeError, TypeError, AttributeError) as e:
-        raise UserError(f"weights {str(weights)!r} do not fit the {recipe.name!r} task architecture: "
-                        f"{str(e).splitlines()[0][:200]}") from None
+    except (RuntimeError, TypeError, AttributeError, KeyError) as e:
+        raise UserError(f"weights {str(weights)!r} do not fit the {recipe.display_name!r} task architecture: "
+                        f"{one_line(str(e).splitlines()[0] if str(e) else type(e).__name__, 200)}") from None
     model.eval()
-    out = model_dir(recipe.name, home)
+    data = data if data is not None else recipe.load_data(data_dir)
+    out = model_dir(recipe, data.sha256, home)
     _check_can_store(out, model)
-    data = recipe.load_data(data_dir)
+    x = data.valid.x[:1]
+    try:
+        predict_logits(model, x)
+    except RuntimeError as e:
+        raise UserError(f"the task network of {recipe.display_name!r} does not take this data (one input "
+                        f"{tuple(x.shape[1:])}): {one_line(str(e), 200)}") from None
     test_acc = accuracy(predict_logits(model, data.test.x, batch_size=256), data.test.y)
     valid_acc = accuracy(predict_logits(model, data.valid.x, batch_size=256), data.valid.y)
-    if valid_acc < recipe.min_task_accuracy:
-        raise UserError(f"these weights reach {valid_acc:.4f} validation accuracy, below the recipe's target "
-                        f"{recipe.min_task_accuracy:.2f}")
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "task_model.pt"
-    file_sha256 = save_checkpoint(path, {"state_dict": model.state_dict()})
-    info = {
-        "recipe": recipe.name, "test_accuracy": test_acc, "valid_accuracy": valid_acc, "train_seconds": None,
-        "limit": None, "weights": path.name, "file_sha256": file_sha256, "state_sha256": state_dict_sha256(model),
-        "adopted_from": {"path": str(Path(weights).resolve()), "sha256": sha256_file(weights),
-                         "epoch": state.get("epoch"), "train_seconds": state.get("train_seconds"),
-                         "history": state.get("history")},
-        "manifest": manifest({"recipe": recipe.name, "data_dir": data_dir, "adopted": str(weights)},
-                             {"data": data.sha256, "weights": sha256_file(weights)}),
-    }
-    write_json(out / "task_model.json", info)
-    log(f"task model for {recipe.name!r} adopted from {weights}: test accuracy {test_acc:.4f} -> {path}")
+    _gate(recipe, valid_acc, min_accuracy, f"weights {str(weights)!r}")
+    info = _record(recipe, data, out, model, valid_acc, test_acc,
+                   {"train_seconds": None, "limit": None,
+                    "adopted_from": {"path": str(Path(weights).resolve()), "sha256": sha256_file(weights),
+                                     "epoch": state.get("epoch"), "train_seconds": state.get("train_seconds"),
+                                     "history": state.get("history")}},
+                   {"data_dir": data_dir, "adopted": str(weights)}, {"weights": sha256_file(weights)})
+    log(f"task model for {recipe.display_name!r} on {data.name!r} from {weights}: valid accuracy "
+        f"{valid_acc:.4f}, test {test_acc:.4f} (measured, not trained) -> {out / 'task_model.pt'}")
     return info
 
 
-def load_task_model(recipe, home: Path | None = None) -> tuple[nn.Module, dict[str, Any]]:
-    """The stored, frozen task network of a recipe, after checking its file hash."""
-    out = model_dir(recipe.name, home)
+@dataclass
+class DataRef:
+    """The identity of a data set without its arrays."""
+
+    sha256: str
+    name: str
+    info: dict[str, Any]
+
+
+def load_task_model(recipe, data, home: Path | None = None, log=print) -> tuple[nn.Module, dict[str, Any]]:
+    """The stored, frozen task network of a recipe for ``data`` (a Splits), after checking its file hash.
+
+    A network that is trained already (the recipe gives weights) is measured and stored on first use.  One
+    stored for other data is refused, naming both data hashes.  ``data`` may be a data hash alone (a run
+    loaded without its data), when the model is stored already."""
+    if isinstance(data, str):
+        data = DataRef(data, data[:12], {})
+    out = model_dir(recipe, data.sha256, home)
     info_path = out / "task_model.json"
+    fix = f"'tasknet pretrain {recipe.ref}" + (" --data-dir DIR'" if data.info.get("user_data") else "'")
     if not info_path.exists():
-        raise UserError(f"no task model for recipe {recipe.name!r} in {out}; run 'tasknet pretrain {recipe.name}' "
-                        f"first")
+        if recipe.weights_file is not None and not isinstance(data, DataRef):
+            adopt(recipe, recipe.weights_file, data=data, home=home, log=log)
+        else:
+            others = [r for r in _records_of(recipe, home) if r.get("data_sha256") != data.sha256]
+            if others:
+                o = others[0]
+                raise UserError(f"the stored task model of {recipe.display_name!r} was made for data "
+                                f"{str(o.get('data_sha256'))[:12]} ({o.get('data_name')}), not this data "
+                                f"{data.sha256[:12]} ({data.name}); run {fix} for this data")
+            raise UserError(f"no task model for {recipe.display_name!r} on data {data.name!r} ({data.sha256[:12]}) "
+                            f"in {out.parent}; run {fix} first")
     info = read_task_model_record(info_path)
+    if info.get("data_sha256") not in (None, data.sha256):
+        raise UserError(f"{str(info_path)!r} was made for data {str(info['data_sha256'])[:12]}, not this data "
+                        f"{data.sha256[:12]}")
     name = info.get("weights") or "task_model.pt"
     if Path(name).name != name:
         raise UserError(f"{str(info_path)!r}: field 'weights' must be a file name beside it, got {name!r}")
     weights = out / name
+    redo = f"run 'tasknet pretrain {recipe.ref} --force'"
     if not weights.is_file():
-        raise UserError(f"task model checkpoint {weights} is missing; run 'tasknet pretrain {recipe.name} --force'")
-    state = load_checkpoint(weights, "task model checkpoint", sha256=info["file_sha256"],
-                            fix=f"run 'tasknet pretrain {recipe.name} --force'")
+        raise UserError(f"task model checkpoint {weights} is missing; {redo}")
+    state = load_checkpoint(weights, "task model checkpoint", sha256=info["file_sha256"], fix=redo)
     model = recipe.build_task_model()
     try:
         model.load_state_dict(state["state_dict"])
     except (KeyError, RuntimeError) as e:
-        raise UserError(f"task model checkpoint {weights} does not fit the {recipe.name!r} architecture: "
+        raise UserError(f"task model checkpoint {weights} does not fit the {recipe.display_name!r} architecture: "
                         f"{str(e).splitlines()[0][:200]}") from None
     return freeze(model), info

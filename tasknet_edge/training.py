@@ -39,7 +39,7 @@ def attempt_key(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     """What identifies one attempt: an epoch checkpoint is resumed only by the very same attempt."""
     from .sweep import point_config
 
-    return repr(sorted({**point_config(ctx.recipe.name, scheme.name, z, lam, ctx.cut, opts),
+    return repr(sorted({**point_config(ctx.recipe.ref, scheme.name, z, lam, ctx.cut, opts),
                         "attempt_seed": seed, "attempt_lr": lr}.items()))
 
 
@@ -153,7 +153,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     opts = scheme_options(opts, scheme.name)
     recipe = ctx.recipe
     in_bytes = int(np.prod(recipe.input_shape))
-    base = {"recipe": recipe.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
+    base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
             "task_metric": "accuracy" if recipe.task == "classification" else "task_loss",
             "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
     t0 = time.time()

@@ -92,7 +92,7 @@ def test_corrupt_task_model_is_refused(mnist_home, tmp_path, monkeypatch):
     home = tmp_path / "home"
     shutil.copytree(mnist_home, home)
     monkeypatch.setenv("TASKNET_HOME", str(home))
-    weights = home / "models" / "mnist" / "task_model.pt"
+    (weights,) = (home / "models" / "mnist").glob("*/task_model.pt")
     data = bytearray(weights.read_bytes())
     data[len(data) // 2] ^= 0xFF
     weights.write_bytes(bytes(data))

@@ -188,10 +188,12 @@ def untrained_home(home: Path) -> Path:
 
     from tasknet_edge.artifacts import save_checkpoint, sha256_file, state_dict_sha256, write_json
     from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.task_models import model_dir
 
     torch.manual_seed(0)
-    model = get_recipe("mnist").build_task_model().eval()
-    d = home / "models" / "mnist"
+    recipe = get_recipe("mnist")
+    model = recipe.build_task_model().eval()
+    d = model_dir(recipe, recipe.load_data().sha256, home)
     d.mkdir(parents=True)
     save_checkpoint(d / "task_model.pt", {"state_dict": model.state_dict()})
     sha = sha256_file(d / "task_model.pt")
@@ -389,7 +391,8 @@ PROBES += [Probe(f"codec-{n}-export", damaged_run("codec.pt", f, "export"), nd) 
 def damaged_home(change: Callable[[Path], None], cmd: str) -> Callable[[World], tuple]:
     def setup(w: World):
         home = w.copy_home(f"{cmd}-{next(_COPIES)}")
-        change(home / "models" / "mnist" / "task_model.json")
+        (record,) = (home / "models" / "mnist").glob("*/task_model.json")
+        change(record)
         args = ["pretrain", "mnist"] if cmd == "pretrain" else _train("--out", str(w.root / f"never-{next(_COPIES)}"))
         return args, [w.root], home
     return setup

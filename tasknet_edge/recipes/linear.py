@@ -78,7 +78,7 @@ class LinearRecipe(Recipe):
         return Splits(train=sp["train"], valid=sp["valid"], test=sp["test"],
                       source=f"generated: tasknet_edge.linear.make_problem({p.config['n']}, {p.config['m']}, "
                              f"rank={p.config['rank']}, seed={p.config['seed']})",
-                      sha256=h.hexdigest(), info={**p.config, "K": p.K.tolist()})
+                      sha256=h.hexdigest(), info={**p.config, "K": p.K.tolist()}, name="linear")
 
     def build_task_model(self, image_size: int | None = None):
         raise UserError("the linear recipe's task module is the matrix K (load_data().info['K']), not a network")

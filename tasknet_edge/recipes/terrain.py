@@ -85,7 +85,7 @@ class TerrainRecipe(Recipe):
     # validation accuracy of 10 stayed too close to the 0.90 target.
     pretrain_kwargs = {"epochs": 16, "lr": 3e-3, "batch_size": 64, "weight_decay": 0.05, "label_smoothing": 0.1,
                        "augment": "fliprot"}
-    min_task_accuracy = 0.90
+    expected_accuracy = 0.90
     classes = CLASSES
     default_zs = (8, 16, 32, 64, 128)  # the paper's terrain sweep
     # Reconstruction at a cut is the squared error summed over a C x H x W feature map (1,792 values at 5c, of
@@ -117,6 +117,7 @@ class TerrainRecipe(Recipe):
             source=f"synthetic Mars-like terrain (tasknet_edge.terrain v{terrain.GENERATOR_VERSION}), "
                    f"HiRISE v3 classes",
             sha256=terrain.config_hash(self.image_size),
+            name="synthetic terrain",
             info={"synthetic": True, "classes": list(terrain.CLASSES), "generator": terrain.config(self.image_size),
                   "seeds": {s: [terrain.SPLIT_SEEDS[s], terrain.SPLIT_SEEDS[s] + n] for s, n in SPLIT_SIZES.items()}},
         )

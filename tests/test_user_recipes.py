@@ -1,0 +1,303 @@
+"""Bring your own network and data: recipe files (TOML, Python), plugins, the data loaders, the identity of
+a stored task model, a network that is trained already, and the sensor recipe written on that interface."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from tasknet_edge.cli.main import main
+
+ROOT = Path(__file__).resolve().parents[1]
+RESNET = ROOT / "examples" / "small_resnet.py"
+
+
+def run(*args: str, env: dict | None = None):
+    return CliRunner().invoke(main, list(args), catch_exceptions=False, env=env)
+
+
+def assert_clean_error(res, *needles: str) -> None:
+    assert res.exit_code == 2, res.output
+    assert "Traceback" not in res.output
+    lines = res.output.strip().splitlines()
+    assert lines[-1].startswith("error: ") and sum(ln.startswith("error") for ln in lines) == 1, res.output
+    for n in needles:
+        assert n in lines[-1], res.output
+
+
+def toy_images(n: int, seed: int, size: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Two classes a tiny CNN tells apart in one epoch: a bright top half or a bright bottom half."""
+    rng = np.random.default_rng(seed)
+    y = rng.integers(0, 2, n)
+    x = rng.random((n, 1, size, size), dtype=np.float32) * 0.3
+    half = size // 2
+    for i, c in enumerate(y):
+        x[i, 0, :half] += 0.7 * (c == 0)
+        x[i, 0, half:] += 0.7 * (c == 1)
+    return x, y.astype(np.int64)
+
+
+RECIPE_TOML = """
+[recipe]
+name = "toy"
+display_name = "Toy halves"
+num_classes = 2
+
+[model]
+build = "small_resnet.py:small_resnet"
+args = {{ in_channels = 1, num_classes = 2, widths = [4, 8, 8] }}
+cuts = ["layer1"]
+{weights}
+[data]
+format = "npz"
+path = "toy.npz"
+name = "toy-halves"
+input_shape = [1, 12, 12]
+split = {{ valid = 0.2, test = 0.2, seed = 3 }}
+
+[pretrain]
+epochs = 3
+lr = 0.01
+batch_size = 32
+
+[train]
+epochs = 6
+batch_size = 16
+
+[codec]
+channels = [8]
+hidden = 16
+"""
+
+
+def make_recipe(d: Path, weights: str = "", body: str | None = None, n: int = 400) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    shutil.copy(RESNET, d / "small_resnet.py")
+    x, y = toy_images(n, 0)
+    np.savez(d / "toy.npz", x=x, y=y)
+    p = d / "toy.toml"
+    p.write_text(body if body is not None else RECIPE_TOML.format(weights=weights))
+    return p
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    """A user recipe (TOML + the user's own ResNet file + an .npz), pre-trained once."""
+    d = tmp_path_factory.mktemp("toy")
+    recipe = make_recipe(d / "recipe")
+    home = d / "home"
+    res = run("pretrain", str(recipe), "--no-progress", env={"TASKNET_HOME": str(home)})
+    assert res.exit_code == 0, res.output
+    return recipe, home
+
+
+def test_a_toml_recipe_trains_at_a_module_path_cut_exports_and_maps(toy, tmp_path):
+    """A model that is neither an EfficientNet nor an nn.Sequential, cut by module path (torch.fx), trained
+    at that cut, exported full-int8 and checked by the emulated Edge TPU compiler: every op mapped."""
+    recipe, home = toy
+    env = {"TASKNET_HOME": str(home)}
+    out = tmp_path / "sweep"
+    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "2", "--cut", "layer1", "--out", str(out),
+              "--no-progress", env=env)
+    assert res.exit_code == 0, res.output
+    results = json.loads((out / "results.json").read_text())
+    assert results["title"] == "Toy halves on toy-halves"
+    (point,) = results["points"]
+    assert point["cut"] == "layer1" and point["test_accuracy"] > 0.8, point
+    assert "uncompressed" in res.output  # the reference row
+    man = json.loads((out / "tasknet_z2_lam0.01_cut" "layer1" / "manifest.json").read_text())
+    assert man["config"]["recipe"] == str(recipe.resolve())
+    res = run("export", str(out / "tasknet_z2_lam0.01_cutlayer1"), "--target", "edgetpu", env=env)
+    assert res.exit_code == 0, res.output
+    rep = json.loads((out / "tasknet_z2_lam0.01_cutlayer1" / "export_edgetpu" / "export.json").read_text())
+    assert rep["robot_full_integer"]
+    assert rep["ops_on_edgetpu"] == rep["ops_total"] > 3, rep["edgetpu_check"]
+    assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
+
+
+def test_the_task_model_store_is_keyed_by_data(toy, tmp_path):
+    """Other data under the same recipe is another task model: refused with both hashes, never reused."""
+    recipe, home = toy
+    other = tmp_path / "other.npz"
+    x, y = toy_images(300, 9)
+    np.savez(other, x=x, y=y)
+    res = run("train", str(recipe), "--z", "2", "--data-dir", str(other), "--out", str(tmp_path / "o"),
+              env={"TASKNET_HOME": str(home)})
+    assert_clean_error(res, "was made for data", "not this data", "tasknet pretrain")
+    assert not (tmp_path / "o").exists()
+    stored = json.loads(next((home / "models" / "toy").glob("*/task_model.json")).read_text())
+    assert stored["data_name"] == "toy-halves" and len(stored["data_sha256"]) == 64
+    assert stored["data_splits"].startswith("made: stratified by class, seed 3")
+
+
+def test_a_trained_network_is_measured_not_pretrained(toy, tmp_path):
+    """A recipe that gives weights needs no pre-training: 'train' measures and records them; a gate only
+    with --min-accuracy, judged on the validation split."""
+    recipe, home = toy
+    (weights,) = (home / "models" / "toy").glob("*/task_model.pt")
+    d = tmp_path / "given"
+    given = make_recipe(d, weights=f'weights = "{weights}"')
+    env = {"TASKNET_HOME": str(tmp_path / "fresh")}
+    x, y = toy_images(300, 4)
+    np.savez(tmp_path / "flipped.npz", x=x, y=1 - y)  # data this network gets wrong
+    res = run("pretrain", str(given), "--data-dir", str(tmp_path / "flipped.npz"), "--min-accuracy", "0.5", env=env)
+    assert_clean_error(res, "validation accuracy", "below --min-accuracy 0.5")
+    res = run("train", str(given), "--z", "2", "--out", str(tmp_path / "o"), "--no-progress", env=env)
+    assert res.exit_code == 0, res.output
+    assert "measured, not trained" in res.output
+    (rec,) = (tmp_path / "fresh" / "models" / "toy").glob("*/task_model.json")
+    info = json.loads(rec.read_text())
+    assert info["adopted_from"]["sha256"] and info["identity"]["weights_sha256"] == info["adopted_from"]["sha256"]
+
+
+def test_a_python_recipe_file_and_a_plugin_work_like_built_ins(tmp_path, monkeypatch):
+    from tasknet_edge.recipes import get_recipe, list_names
+
+    py = tmp_path / "my_recipe.py"
+    py.write_text("from tasknet_edge.recipes.base import Recipe\n"
+                  "class Mine(Recipe):\n    name = 'mine'\n    summary = 'a Python recipe'\n"
+                  "RECIPE = Mine()\n")
+    r = get_recipe(str(py))
+    assert r.name == "mine" and r.ref == str(py.resolve()) and r.source.startswith("file")
+    # an installed plugin: a distribution's entry point in group tasknet_edge.recipes
+    site = tmp_path / "site"
+    dist = site / "toyplug-1.0.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: toyplug\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[tasknet_edge.recipes]\nplugged = toyplug_mod:RECIPE\n")
+    (site / "toyplug_mod.py").write_text(py.read_text().replace("'mine'", "'plugged'"))
+    monkeypatch.syspath_prepend(str(site))
+    assert "plugged" in list_names()
+    p = get_recipe("plugged")
+    assert p.name == "plugged" and p.source == "plugin toyplug" and p.ref == "plugged"
+    res = run("recipes")
+    assert res.exit_code == 0 and "plugged" in res.output and "plugin toyplug" in res.output
+    res = run("recipes", "show", "plugged")
+    assert res.exit_code == 0 and json.loads(res.output)["source"] == "plugin toyplug"
+    sys.modules.pop("toyplug_mod", None)
+
+
+BAD_CONFIGS = [
+    ("missing-table", lambda s: s.replace("[data]", "[dta]"), ["unknown table [dta]"]),
+    ("misspelt-key", lambda s: s.replace("epochs = 3", "epochz = 3"), ["unknown key 'epochz' in [pretrain]", "epochs"]),
+    ("missing-build", lambda s: s.replace('build = "small_resnet.py:small_resnet"', ""), ["[model] has no 'build'"]),
+    ("no-import", lambda s: s.replace("small_resnet.py:small_resnet", "no_such_module_xyz:build"),
+     ["does not import", "no_such_module_xyz"]),
+    ("no-function", lambda s: s.replace("small_resnet.py:small_resnet", "small_resnet.py:nope"), ["no function 'nope'"]),
+    ("stdlib", lambda s: s.replace("small_resnet.py:small_resnet", "os:system"), ["standard-library"]),
+    ("wrong-type", lambda s: s.replace("epochs = 3", 'epochs = "three"'), ["epochs must be an integer"]),
+    ("bad-toml", lambda s: s + "\n[[[", ["not valid TOML"]),
+    ("shape", lambda s: s.replace("input_shape = [1, 12, 12]", "input_shape = [1, 28, 28]"),
+     ["one input is (1, 12, 12)", "input_shape (1, 28, 28)"]),
+    ("weights-missing", lambda s: s.replace("[data]", 'weights = "nope.pt"\n[data]'), ["weights file", "does not exist"]),
+]
+
+
+@pytest.mark.parametrize("name,edit,needles", BAD_CONFIGS, ids=[b[0] for b in BAD_CONFIGS])
+def test_a_bad_recipe_is_one_line_and_writes_nothing(tmp_path, name, edit, needles):
+    recipe = make_recipe(tmp_path / "r", body=edit(RECIPE_TOML.format(weights="")))
+    home = tmp_path / "home"
+    res = run("pretrain", str(recipe), env={"TASKNET_HOME": str(home)})
+    assert_clean_error(res, *needles)
+    assert not home.exists() or not any(home.rglob("*.pt"))
+
+
+def test_weights_that_do_not_fit_are_refused(tmp_path):
+    sys.path.insert(0, str(RESNET.parent))
+    try:
+        from small_resnet import small_resnet
+    finally:
+        sys.path.pop(0)
+    torch.save({"state_dict": small_resnet(1, 2, [4, 8, 16]).state_dict()}, tmp_path / "other.pt")
+    recipe = make_recipe(tmp_path / "r", weights=f'weights = "{tmp_path / "other.pt"}"')
+    res = run("train", str(recipe), "--z", "2", "--out", str(tmp_path / "o"), env={"TASKNET_HOME": str(tmp_path / "h")})
+    assert_clean_error(res, "do not fit", "Toy halves")
+    assert not (tmp_path / "o").exists() and not any((tmp_path / "h").rglob("*.pt"))
+
+
+def test_loaders_image_folder_csv_and_splits(tmp_path):
+    from PIL import Image
+
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.user_data import load_user_data, stratified_split
+
+    # stratified and seeded: every class keeps its share, and the same seed gives the same split
+    y = np.repeat(np.arange(3), [50, 30, 20])
+    a, b = stratified_split(y, 0.2, 0.1, 5), stratified_split(y, 0.2, 0.1, 5)
+    assert all(np.array_equal(a[s], b[s]) for s in a)
+    assert np.bincount(y[a["valid"]]).tolist() == [10, 6, 4]
+    assert sorted(np.concatenate(list(a.values())).tolist()) == list(range(100))
+    # a folder of images by class
+    root = tmp_path / "imgs"
+    for c, v in (("rock", 30), ("sand", 220)):
+        (root / c).mkdir(parents=True)
+        for i in range(10):
+            Image.fromarray(np.full((8, 8, 3), v + i, np.uint8)).save(root / c / f"{i}.png")
+    spec = {"format": "image-folder", "split": {"valid": 0.2, "test": 0.2, "seed": 0}}
+    data, classes = load_user_data(spec, root, (3, 8, 8), "t")
+    assert classes == ["rock", "sand"] and len(data.train) == 12 and len(data.valid) == len(data.test) == 4
+    assert data.info["class_counts"]["valid"] == [2, 2]
+    (root / "sand" / "5.png").write_bytes(b"not a png")
+    with pytest.raises(UserError, match="5.png"):
+        load_user_data(spec, root, (3, 8, 8), "t")
+    shutil.rmtree(root / "sand")
+    with pytest.raises(UserError, match="at least 2 classes"):
+        load_user_data(spec, root, (3, 8, 8), "t")
+    # CSV windows: a window across a label change is dropped; missing columns and NaNs are refused
+    csv = tmp_path / "log.csv"
+    labels = ["a"] * 8 + ["b"] * 6 + ["a"] * 10
+    csv.write_text("t,s1,s2,label\n" + "".join(f"{i},{i},{-i},{lab}\n" for i, lab in enumerate(labels)))
+    spec = {"format": "csv-windows", "columns": ["s1", "s2"], "classes": ["a", "b"], "window": 4,
+            "split": {"valid": 0.2, "test": 0.2, "seed": 0}}
+    data, _ = load_user_data(spec, csv, (2, 1, 4), "t")
+    assert data.info["windows_dropped_across_label_changes"] == 1
+    assert data.train.x.shape[1:] == (2, 1, 4)
+    with pytest.raises(UserError, match="no column 's3'"):
+        load_user_data({**spec, "columns": ["s1", "s3"]}, csv, None, "t")
+    csv.write_text(csv.read_text().replace("5,5,-5", "5,,-5"))
+    with pytest.raises(UserError, match="line 7"):
+        load_user_data(spec, csv, (2, 1, 4), "t")
+    csv.write_text(csv.read_text().replace("5,,-5", "5,nan,-5"))
+    with pytest.raises(UserError, match="missing or non-finite"):
+        load_user_data(spec, csv, (2, 1, 4), "t")
+
+
+def test_the_sensor_simulator_is_seeded_and_physical(tmp_path):
+    """Same config, same bytes; the events have the shapes the docstring promises (on average)."""
+    from tasknet_edge import sensors
+
+    v1, l1 = sensors.simulate_node(60, 64, seed=7)
+    v2, l2 = sensors.simulate_node(60, 64, seed=7)
+    assert all(np.array_equal(v1[c], v2[c]) for c in sensors.COLUMNS) and np.array_equal(l1, l2)
+    w = {c: v1[c].reshape(60, 64) for c in sensors.COLUMNS}
+    lab = l1.reshape(60, 64)[:, 0]
+    rise = w["temperature_c"].max(1) - w["temperature_c"][:, :4].mean(1)
+    jitter = np.abs(np.diff(w["humidity_pct"], axis=1)).mean(1)
+    heat, tamper, normal = (lab == 2), (lab == 1), (lab == 0)
+    assert rise[heat].mean() > 3 * max(rise[normal].mean(), 0.1)
+    assert jitter[tamper].mean() > 3 * jitter[normal].mean()
+    for col, q in sensors.QUANTUM.items():  # ADC steps
+        assert np.allclose(np.round(v1[col] / q) * q, v1[col])
+
+
+def test_sensor_recipe_loads_through_the_csv_loader(tmp_path, monkeypatch):
+    monkeypatch.setenv("TASKNET_HOME", str(tmp_path))
+    monkeypatch.setattr("tasknet_edge.sensors.NODES", {"train": 2, "valid": 1, "test": 1})
+    monkeypatch.setattr("tasknet_edge.sensors.WINDOWS_PER_NODE", {"train": 30, "valid": 30, "test": 30})
+    from tasknet_edge.recipes import RECIPES
+
+    r = RECIPES["sensors"].load()
+    data = r.load_data()
+    assert data.train.x.shape == (60, 4, 1, 64) and data.info["format"] == "csv-windows"
+    assert data.info["splits"] == "given by the files" and "SYNTHETIC" in data.name
+    assert data.info["normalisation"]["kind"] == "standardize"
+    assert abs(float(data.train.x.mean())) < 1e-3
+    model = r.build_task_model()
+    assert model(torch.as_tensor(data.valid.x[:2])).shape == (2, 3)
+    assert r.cuts() == ["stem", "stage1", "stage2"]
