@@ -27,10 +27,10 @@ def _set_threads(n: int) -> None:
 @click.command("pretrain")
 @click.argument("recipe")
 @click.option("--epochs", type=int, default=None, help="Override the recipe's pre-training epochs.")
-@click.option("--data-dir", type=click.Path(), default=None, help="Use this data directory instead of the "
-              "embedded default.")
+@click.option("--data-dir", type=click.Path(), default=None, help="The recipe's data from here instead of its "
+              "default (mnist: an IDX folder; a user recipe: its data.format); a task model is stored per data.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Train on the first N samples only "
-              "(quick looks; skips the accuracy target).")
+              "(quick looks).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--force", is_flag=True, help="Retrain even if a task model is stored.")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None,

@@ -59,7 +59,8 @@ class TrainOptions:
         "auto: categorical for Z <= 2, scalar above.", str, MESSAGE_CHOICES))
     max_restarts: int = field(default=2, metadata=_cli("Retries of a stuck or non-monotone point.", int))
     data_dir: str | None = field(default=None, metadata=_cli(
-        "Data directory instead of the embedded default (IDX files for mnist, HiRISE v3 for terrain).", str))
+        "The recipe's data from here instead of its default (mnist: an IDX folder; terrain: HiRISE v3; a user "
+        "recipe: its data.format). The task model must have been made for this data.", str))
     progress: bool = True
 
     def validate(self) -> None:

@@ -12,6 +12,10 @@ from __future__ import annotations
 import math
 
 STUCK_AFTER = 0.3  # share of the epochs after which a near-chance point counts as stuck
+# A reconstruction-only codec (task-agnostic) is judged on its own objective: it is collapsed when its
+# reconstruction is no better than sending nothing (the data mean), the VAE's posterior collapse.  Its
+# accuracy is not a sign of being stuck: a weak baseline at small Z is a result, not a failure.
+COLLAPSE_RATIO = 0.97
 FLOOR_MARGIN = 0.005  # accuracy a larger Z may lose against a smaller Z of its chain before a restart
 
 
@@ -33,8 +37,24 @@ def is_stuck(valid_accuracy: float | None, num_classes: int, epoch: int, epochs:
     return valid_accuracy < chance_threshold(num_classes)
 
 
-def restart_reason(valid_accuracy: float | None, *, stuck: bool, floor: float | None) -> str | None:
+def is_collapsed(recon_loss: float, mean_mse: float, epoch: int, epochs: int) -> bool:
+    """Whether a reconstruction-only codec sends nothing useful: its reconstruction error after ``epoch``
+    is at least ``COLLAPSE_RATIO`` of predicting the mean."""
+    return epoch >= judged_after(epochs) and mean_mse > 0 and recon_loss >= COLLAPSE_RATIO * mean_mse
+
+
+def rules_for(uses_task: bool, classification: bool) -> list[str]:
+    """The restart rules a point of this kind is judged by (recorded in its metrics)."""
+    if not classification:
+        return ["collapse"] if not uses_task else []
+    return ["stuck-near-chance", "floor"] if uses_task else ["collapse"]
+
+
+def restart_reason(valid_accuracy: float | None, *, stuck: bool, floor: float | None,
+                   collapsed: bool = False) -> str | None:
     """Why a finished attempt is not accepted (None: it is)."""
+    if collapsed:
+        return "collapsed: its reconstruction is no better than the data mean (the message carries nothing)"
     if stuck:
         return f"stuck near chance (valid accuracy {valid_accuracy:.3f})"
     if floor is not None and valid_accuracy is not None and valid_accuracy < floor - FLOOR_MARGIN:

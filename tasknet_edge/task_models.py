@@ -2,8 +2,10 @@
 they are stored.
 
 No pre-trained weights can be downloaded here, so ``tasknet pretrain RECIPE`` trains the task network
-once and stores it under ``$TASKNET_HOME/models/<recipe>/`` with its hash; every later command finds it
-there and checks the hash before using it.
+once and stores it under ``$TASKNET_HOME/models/<recipe>/<key>/`` with its hash, where the key names the
+architecture, the given weights and the data (a model is only ever used with the data it was made for);
+every later command finds it there and checks the hash before using it.  A network that is trained
+already is measured and recorded instead (:func:`adopt`).
 """
 
 from __future__ import annotations

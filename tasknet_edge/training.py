@@ -25,7 +25,7 @@ from .context import TrainingContext, evaluate, make_codec
 from .errors import UserError
 from .hardware import channels_last, peak_rss_mib, use_bf16
 from .options import TrainOptions, scheme_options
-from .restarts import attempt_settings, is_stuck, restart_reason
+from .restarts import attempt_settings, is_collapsed, is_stuck, restart_reason, rules_for
 from .schemes import Scheme, effective_lam, get_scheme, objective
 
 EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
@@ -96,6 +96,9 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     stuck = False
     bf16 = use_bf16(opts.precision)
     watch_stuck = scheme.uses_task and ctx.recipe.task == "classification"
+    watch_collapse = not scheme.uses_task
+    mean_mse = mean_predictor_mse(ctx) if watch_collapse else 0.0
+    collapsed = False
 
     def begin_epoch(_epoch: int) -> None:
         codec.train()
@@ -119,7 +122,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                          temperature=opts.temperature)
 
     def end_epoch(epoch: int, mean_objective: float) -> bool:
-        nonlocal stuck
+        nonlocal stuck, collapsed
         # Per-epoch figures only watch the run (history, stuck detection): a slice of the valid split
         # does; train_point judges the finished attempt on all of it.
         val = evaluate(ctx, codec, eval_net, "valid", limit=EPOCH_VALID_SAMPLES)
@@ -131,12 +134,20 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                                "task": task_net.state_dict() if scheme.trains_task else {},
                                "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "attempt": key})
         stuck = watch_stuck and is_stuck(val.get("accuracy"), ctx.recipe.num_classes, epoch + 1, opts.epochs)
-        return stuck
+        collapsed = watch_collapse and is_collapsed(val["recon_loss"], mean_mse, epoch + 1, opts.epochs)
+        return stuck or collapsed
 
     run_epochs(step, n=n, batch_size=opts.batch_size, epochs=opts.epochs, opt=opt, sched=sched, gen=gen,
                start_epoch=start_epoch, begin_epoch=begin_epoch, end_epoch=end_epoch, desc="  epoch",
                progress=opts.progress)
-    return codec, eval_net, {"history": history, "stuck": stuck}
+    return codec, eval_net, {"history": history, "stuck": stuck, "collapsed": collapsed}
+
+
+def mean_predictor_mse(ctx: TrainingContext, n: int = 5000) -> float:
+    """Per-element MSE on the validation inputs of sending nothing: predicting the training mean."""
+    mean = np.asarray(ctx.inputs["train"][:n], dtype=np.float64).mean(axis=0)
+    val = np.asarray(ctx.inputs["valid"][:EPOCH_VALID_SAMPLES], dtype=np.float64)
+    return float(((val - mean) ** 2).mean()) if len(val) else 0.0
 
 
 def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,
@@ -174,7 +185,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         codec, task_net, info = _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log)
         val = evaluate(ctx, codec, task_net, "valid")
         acc = val.get("accuracy")
-        reason = restart_reason(acc, stuck=info["stuck"], floor=floor_accuracy)
+        reason = restart_reason(acc, stuck=info["stuck"], floor=floor_accuracy, collapsed=info["collapsed"])
         attempts.append({"seed": seed, "lr": lr, "valid": val, "reason": reason, "epochs": len(info["history"])})
         # Prefer a healthy attempt over a stuck or non-monotone one, then the better validation score.
         score = (reason is None, acc if acc is not None else -val["task_loss"])
@@ -207,6 +218,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         "restarts": len(attempts) - 1,
         "recovered": len(attempts) > 1 and attempts[chosen]["reason"] is None,
         "restart_reasons": [a["reason"] for a in attempts if a["reason"]],
+        "restart_rules": rules_for(scheme.uses_task, recipe.task == "classification"),
         "attempts": attempts,
         "chosen_attempt": chosen,
         "history": info["history"],

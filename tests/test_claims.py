@@ -78,6 +78,20 @@ def test_a_point_below_its_floor_is_restarted_and_says_why(small, tmp_path, monk
     assert m["chosen_attempt"] == int(np.argmax(valid))
 
 
+def test_a_collapsed_task_agnostic_codec_is_restarted_and_says_why(small, tmp_path, monkeypatch):
+    """The reconstruction-only codec is judged too, on its own objective: a message that carries nothing
+    (reconstruction no better than the data mean) is a collapse, restarted and recorded."""
+    import tasknet_edge.training as training
+
+    assert restarts.is_collapsed(0.99, 1.0, epoch=1, epochs=1) and not restarts.is_collapsed(0.5, 1.0, 1, 1)
+    assert restarts.rules_for(False, True) == ["collapse"]
+    monkeypatch.setattr(training, "is_collapsed", lambda *a: True)  # as if every attempt collapsed
+    opts = TrainOptions(epochs=1, limit=500, max_restarts=1, progress=False)
+    m = train_point(small, "task-agnostic", 2, 0.0, tmp_path, opts, log=lambda *_: None)
+    assert m["restarts"] == 1 and m["restart_rules"] == ["collapse"]
+    assert all(r.startswith("collapsed") for r in m["restart_reasons"]) and len(m["restart_reasons"]) == 2
+
+
 def test_codec_checkpoint_describes_its_architecture(mnist_home, tmp_path, monkeypatch):
     """load_run rebuilds a codec from what it was built with, not from today's factory defaults."""
     import tasknet_edge.context as context
