@@ -382,14 +382,19 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
         log(f"[{i + 1}/{len(plan)}] {plan[i].name}: done already, skipped")
 
     def floor_for(i: int) -> float | None:
-        """Best validation accuracy of a smaller Z in the same chain (for the restart rule)."""
+        """Best validation accuracy of a smaller Z in the same chain (for the restart rule), at most f's own:
+        a small code that happens to beat f (it regularises) sets no floor above what more bytes approach."""
         p = plan[i]
         if not (p.scheme.uses_task and p.z is not None and recipe.task == "classification"):
             return None
         prev = [done[j]["attempts"][done[j].get("chosen_attempt", 0)]["valid"].get("accuracy")
                 for j, q in enumerate(plan)
                 if j in done and q.chain == p.chain and q.z is not None and q.z < p.z and done[j].get("attempts")]
-        return max(prev) if prev else None
+        if not prev:
+            return None
+        ctx = ctxs.get(p.cut)
+        own = ctx.task_info.get("valid_accuracy") if ctx is not None else None
+        return min(max(prev), own) if isinstance(own, (int, float)) else max(prev)
 
     def report(i: int, m: dict[str, Any]) -> None:
         done[i] = m

@@ -20,21 +20,10 @@ def small(mnist_home):
                          log=lambda *_: None)
 
 
-@pytest.fixture(scope="module")
-def sharp_home(tmp_path_factory):
-    """A task net good enough for the claim (about 95% test accuracy): 2 epochs on 10,000 digits."""
-    from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import pretrain
-
-    home = tmp_path_factory.mktemp("sharp_home")
-    pretrain(get_recipe("mnist"), home=home, epochs=2, limit=10000, progress=False, log=lambda *_: None)
-    return home
-
-
-def test_tasknet_at_z2_beats_chance_and_the_task_agnostic_codec(sharp_home, tmp_path):
+def test_tasknet_at_z2_beats_chance_and_the_task_agnostic_codec(mnist_home, tmp_path):
     """Algorithm 1's claim on a slice, seeded: two task-aware bytes carry the class, two reconstruction-
     trained values do not (6,000 digits, 4 epochs each; measured 0.80 for tasknet)."""
-    ctx = build_context("mnist", opts=TrainOptions(limit=6000, test_limit=1000), home=sharp_home,
+    ctx = build_context("mnist", opts=TrainOptions(limit=6000, test_limit=1000), home=mnist_home,
                         log=lambda *_: None)
     opts = TrainOptions(epochs=4, limit=6000, batch_size=32, max_restarts=0, progress=False, warmup_steps=0,
                         temperature=4.0)

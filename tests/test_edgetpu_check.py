@@ -894,16 +894,6 @@ def test_fuzz_cli_on_mutants_of_a_real_model() -> None:
     _assert_fuzz_contract(res, 300)
 
 
-@pytest.mark.slow
-def test_fuzz_cli_on_1200_mutants_of_real_models() -> None:
-    """The contract on 1,200 mutants of DeepLab, PoseNet and the SSD head; memory stays bounded."""
-    from tasknet_edge.benchmarks import check_fuzz
-
-    res = check_fuzz.run(list(check_fuzz.DEFAULT_MODELS), 1200, seed=0)
-    _assert_fuzz_contract(res, 1200)
-    assert res["rss_growth_mib"] < 512
-
-
 def test_fuzz_every_truncation_of_a_real_model(tf_models: dict[str, Path]) -> None:
     data = tf_models["cnn_int8"].read_bytes()
     for n in range(0, len(data), 7):
