@@ -33,7 +33,8 @@ lint: venv
 clean:
 	rm -rf build dist *.egg-info .pytest_cache .ruff_cache
 
-# make robot-venv : what a Coral robot has -- Python 3.11, numpy 1.26, tflite-runtime 2.14 and the Zenoh
+# make robot-venv : what a Coral robot has -- Python 3.11, numpy 1.26, tflite-runtime 2.14, the entropy coder
+# (constriction 0.5.0, numpy-only) and the Zenoh
 # transport (eclipse-zenoh 1.10.2, abi3 wheel), nothing else.  tests/test_robot_runtime.py runs the package's
 # robot files there, and `python -m tasknet_edge.link.robot` against a server.
 ROBOT_VENV  := .venv-robot
@@ -44,7 +45,7 @@ robot-venv: $(ROBOT_STAMP)
 $(ROBOT_STAMP): Makefile
 	@$(PY) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "robot-venv needs Python 3.11 (tflite-runtime 2.14 wheels); set PY=python3.11")'
 	test -x $(ROBOT_VENV)/bin/python || $(PY) -m venv $(ROBOT_VENV)
-	$(ROBOT_VENV)/bin/pip install --quiet --only-binary=:all: "numpy==1.26.4" "tflite-runtime==2.14.0" "eclipse-zenoh==1.10.2"
+	$(ROBOT_VENV)/bin/pip install --quiet --only-binary=:all: "numpy==1.26.4" "tflite-runtime==2.14.0" "eclipse-zenoh==1.10.2" "constriction==0.5.0"
 	touch $(ROBOT_STAMP)
 
 # make figures : the README's figures table, regenerated from the benchmarks' records in docs/figures/

@@ -48,6 +48,8 @@ TARGETS = ("edgetpu", "cpu")
 EDGETPU_INPUT_TYPES = ("int8", "uint8")
 ROBOT_FILE = "robot.tflite"
 SERVER_FILE = "server.onnx"
+PRIOR_FILE = "prior.json"  # the integer prior table both ends entropy-code with (tasknet_edge.message)
+CODED_BLOCK = 256  # messages per entropy-coded block in the export's own measurement (one batch frame's worth)
 CHECK_LOG = "robot_edgetpu_check.log"
 EXPORT_KEYS = ("target", "input_type", "robot_tflite", "robot_tflite_bytes", "server_onnx", "server_onnx_bytes",
                "message_bytes", "int8_test_accuracy", "float_test_accuracy", "message_agreement", "ops_total",
@@ -211,6 +213,24 @@ def _torch_server(server: nn.Module, q: np.ndarray, batch: int = 256) -> np.ndar
         return np.concatenate([server(torch.from_numpy(q[i:i + batch])).numpy() for i in range(0, len(q), batch)])
 
 
+def _message_histogram(robot: nn.Module, x: np.ndarray) -> np.ndarray:
+    """Byte histogram [Z, 256] of what the robot side sends for ``x`` (PyTorch, as training sends it)."""
+    q = _torch_messages(robot, x).astype(np.int64) + 128
+    return np.stack([np.bincount(q[:, j], minlength=msg.CODES) for j in range(q.shape[1])])
+
+
+def _coded_check(q: np.ndarray, table: np.ndarray) -> dict[str, Any]:
+    """The deployed test messages entropy-coded in blocks of ``CODED_BLOCK`` and decoded again: payload bytes
+    per message (frames not counted), the ideal bits, and whether every block decoded to its messages."""
+    total, exact = 0, True
+    for i in range(0, len(q), CODED_BLOCK):
+        block = msg.code_block(q[i:i + CODED_BLOCK], table)
+        total += len(block)
+        exact &= bool(np.array_equal(msg.decode_block(block, len(q[i:i + CODED_BLOCK]), table), q[i:i + CODED_BLOCK]))
+    return {"block_messages": CODED_BLOCK, "payload_bytes_per_message": total / len(q),
+            "ideal_bits_per_message": float(msg.message_bits(q, table).mean()), "roundtrip_exact": exact}
+
+
 def message_agreement(got: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
     """How exported message bytes compare with PyTorch's: exact fraction and distance in int8 steps."""
     d = np.abs(got.astype(np.int16) - ref.astype(np.int16))
@@ -249,9 +269,13 @@ def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any] 
 def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, test_x: np.ndarray,
                 test_y: np.ndarray, out_dir: str | os.PathLike, target: str = "edgetpu", input_type: str = "int8",
                 extra_manifest: dict[str, Any] | None = None, on_chip_budget_bytes: int | None = None,
-                pre_tanh_clamp: float | None = None, log: Callable[[str], None] | None = print,
+                pre_tanh_clamp: float | None = None, prior: np.ndarray | None = None,
+                log: Callable[[str], None] | None = print,
                 progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Export (robot, server), verify the deployed pair on the test set, and write ``out_dir``; returns export.json.
+
+    ``prior``: the prior table of entropy-coded payloads (``prior.json``), fitted on the training split;
+    None: fitted on the PyTorch messages of ``calib_x`` (training inputs too, fewer of them).
 
     ``calib_x``: real training inputs (N, C, H, W) in [0, 1] for int8 calibration (a few hundred).
     ``input_type`` is the robot model's input tensor type for ``target="edgetpu"`` (int8 or uint8);
@@ -347,6 +371,12 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             enc = RobotEncoder(robot_path, message=message)
         got_msgs = enc.encode_many(tx)
         agreement = message_agreement(got_msgs, ref_msgs)
+        t0 = time.perf_counter()
+        prior_source = "training split" if prior is not None else "calibration inputs"
+        table = msg.check_prior(prior if prior is not None else msg.prior_table(_message_histogram(robot, calib)), z)
+        write_json(stage / PRIOR_FILE, msg.prior_to_json(table, message))
+        coded = _coded_check(got_msgs, table)
+        step("entropy_coding", t0)
         out_int8 = run_server_onnx(stage / SERVER_FILE, got_msgs)
         out_float = _torch_server(server, ref_msgs)
         out_ort_ref = run_server_onnx(stage / SERVER_FILE, ref_msgs)
@@ -376,6 +406,9 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             "message_bytes": z,
             **metrics,
             "message_agreement": agreement,
+            "prior": PRIOR_FILE,
+            "prior_source": prior_source,
+            "entropy_coded": coded,
             "ops_total": chk("ops_total") if check is not None else summary["ops_total"],
             "ops_on_edgetpu": chk("ops_on_edgetpu"),
             "ops_on_cpu": chk("ops_on_cpu") if check is not None else (summary["ops_total"] if target == "cpu" else None),

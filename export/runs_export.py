@@ -65,9 +65,15 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
              "data_source": getattr(data, "source", None), "data_sha256": getattr(data, "sha256", None),
              "calib_samples": int(len(calib)), "calib_seed": 0, "test_limit": limit}
     budget = int((budget_mib if budget_mib is not None else DEFAULT_ON_CHIP_BUDGET_MIB) * 2**20)
+    # The entropy coder's table: the one training fitted on the whole training split, or (runs trained before
+    # tables were stored) the same fit now.
+    from tasknet_edge import message as msg
+    from tasknet_edge.codec import message_counts
+
+    prior = run.prior_table if run.prior_table is not None else msg.prior_table(message_counts(run.robot, data.train.x))
     report = export_pair(run.robot, run.server, calib_x=calib, test_x=test.x, test_y=test.y, out_dir=out,
                          target=target, input_type=input_type, extra_manifest=extra, on_chip_budget_bytes=budget,
-                         log=log, progress=progress)
+                         prior=prior, log=log, progress=progress)
     report["out_dir"] = os.fspath(out)
     report["run_test_accuracy"] = run.metrics.get("test_accuracy")
     return report

@@ -10,6 +10,10 @@ For a full-integer model whose output is the int8 TANH (1/128, 0) the output ten
 scalar message as they are; a float model's output is rounded onto the same grid.  A categorical model
 ends in its last FULLY_CONNECTED; the argmax over each byte's code logits, a few hundred comparisons,
 runs here.
+
+Entropy-coded payloads: :meth:`RobotEncoder.encode_block` codes the messages of several frames as one block
+under the export's prior table (``prior.json``, :func:`read_prior`) with the ``constriction`` range coder,
+and :meth:`ServerDecoder.decode_block` decodes it back to exactly those messages.
 """
 
 from __future__ import annotations
@@ -157,10 +161,31 @@ class RobotEncoder:
             out = (out.astype(np.float32) - zero) * scale
         return msg.to_bytes(msg.scalar_bytes(out))
 
+    def encode_block(self, frames: np.ndarray, table: np.ndarray) -> bytes:
+        """A batch of frames (N >= 1, ...) -> one entropy-coded block of their messages under ``table``."""
+        return msg.code_block(self.encode_many(frames), table)
+
     def encode_many(self, frames: np.ndarray) -> np.ndarray:
         """A batch of frames (N, ...) -> int8 messages (N, message_size), one invoke per frame."""
         return np.stack([msg.from_bytes(self.encode(f)) for f in frames]) if len(frames) else \
             np.zeros((0, self.message_size), np.int8)
+
+
+def read_prior(path: str | os.PathLike | bytes, z: int | None = None) -> np.ndarray:
+    """The prior table of ``prior.json`` (a path, or its bytes already verified by the caller); ValueError if
+    it is not one (for ``z`` bytes)."""
+    import json
+
+    if isinstance(path, bytes):
+        data = path
+    else:
+        with open(path, "rb") as f:
+            data = f.read()
+    try:
+        record = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"prior table is not JSON: {e}") from None
+    return msg.prior_from_json(record, z)
 
 
 class ServerDecoder:
@@ -186,6 +211,10 @@ class ServerDecoder:
         """int8 messages (N, Z) -> task outputs (N, ...)."""
         q = np.ascontiguousarray(messages, dtype=np.int8).reshape(-1, self.message_size)
         return self.session.run(None, {self.input_name: q})[0]
+
+    def decode_block(self, block: bytes, n: int, table: np.ndarray) -> np.ndarray:
+        """One entropy-coded block of ``n`` messages -> their task outputs (n, ...)."""
+        return self.decode_many(msg.decode_block(block, n, table))
 
     def decode(self, message: bytes) -> np.ndarray:
         """One message (Z bytes) -> its task output (e.g. class logits), without a batch axis."""

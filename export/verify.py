@@ -9,11 +9,14 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tasknet_edge.errors import UserError, reading
 
 from .runtime import RobotEncoder, ServerDecoder
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def export_hashes(export_dir: str | os.PathLike) -> dict[str, str]:
@@ -37,6 +40,18 @@ def verified_bytes(path: str | os.PathLike, sha256: str | None) -> bytes:
         raise UserError(f"exported model {os.fspath(path)!r} does not match the sha256 in its manifest.json: "
                         f"damaged or replaced")
     return data
+
+
+def load_prior(export_dir: str | os.PathLike, z: int | None = None) -> np.ndarray:
+    """The export's entropy-coding prior table (``prior.json``), only with the bytes its manifest hashed."""
+    from .runtime import read_prior
+
+    path = Path(export_dir) / "prior.json"
+    data = verified_bytes(path, export_hashes(export_dir).get("prior.json"))
+    try:
+        return read_prior(data, z)
+    except ValueError as e:
+        raise UserError(f"{os.fspath(path)!r}: {e}") from None
 
 
 def load_export(export_dir: str | os.PathLike, *, message: str = "scalar",

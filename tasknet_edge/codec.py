@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -28,8 +29,9 @@ from .message import SCALE as MESSAGE_SCALE
 from .message import check_kind as check_message
 from .task_models import fold_norms
 
-__all__ = ["CODES", "MESSAGES", "MESSAGE_SCALE", "Codec", "Decoder", "Encoder", "RobotSide", "ServerSide",
-           "check_message", "decoder_inputs", "from_message", "quantize_message", "to_message"]
+__all__ = ["CODES", "MESSAGES", "MESSAGE_SCALE", "Codec", "Decoder", "Encoder", "MessagePrior", "RobotSide",
+           "ServerSide", "check_message", "decoder_inputs", "from_message", "message_counts", "quantize_message",
+           "to_message"]
 
 
 def quantize_message(z: torch.Tensor) -> torch.Tensor:
@@ -210,6 +212,68 @@ class Codec(nn.Module):
                 u = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
         z = quantize_message(torch.tanh(u))
         return self.decoder(z), z, kl
+
+
+class MessagePrior(nn.Module):
+    """The rate term's model of the sent bytes: per byte position a distribution over the 256 values, the
+    running maximum-likelihood estimate (an exponential moving average of the training batches' byte
+    histograms), so it tracks the encoder without a learning rate of its own.
+
+    ``bits`` is the code length of each message under it, differentiable in the encoder's output: for
+    categorical bytes through the straight-through one-hot (the softmax's gradient moves probability to
+    cheaper codes); for scalar bytes as a discretised density, the negative log-probability interpolated
+    linearly between the two grid points around 128 z (the gradient points to the cheaper neighbour).
+    What is shipped for coding is not this estimate but the final encoder's exact training-split histogram
+    (:func:`message_counts`, then :func:`tasknet_edge.message.prior_table`).
+    """
+
+    def __init__(self, z: int, momentum: float = 0.01, floor: float = 1e-6):
+        super().__init__()
+        self.register_buffer("probs", torch.full((z, CODES), 1.0 / CODES))
+        self.momentum, self.floor = momentum, floor
+
+    def _histogram(self, z_sent: torch.Tensor, message: str) -> torch.Tensor:
+        n, z = z_sent.shape[0], self.probs.shape[0]
+        if message == "categorical":
+            return z_sent.detach().view(n, z, CODES).sum(0) / n
+        sym = (torch.clamp(torch.round(z_sent.detach() * MESSAGE_SCALE), QMIN, QMAX) - QMIN).long()
+        return nn.functional.one_hot(sym, CODES).float().sum(0) / n
+
+    def bits(self, z_sent: torch.Tensor, message: str) -> torch.Tensor:
+        """Code length in bits [N] of each message (the decoder's input ``z_sent`` of :meth:`Codec.forward`);
+        in training mode the estimate is updated with this batch first."""
+        if self.training:
+            with torch.no_grad():
+                self.probs.mul_(1 - self.momentum).add_(self.momentum * self._histogram(z_sent, message))
+        p = self.probs + self.floor
+        nll = -torch.log2(p / p.sum(-1, keepdim=True))  # [Z, 256], a constant for the encoder's gradient
+        n, z = z_sent.shape[0], nll.shape[0]
+        if message == "categorical":
+            return (z_sent.float().view(n, z, CODES) * nll).sum((1, 2))
+        v = torch.clamp(z_sent.float() * MESSAGE_SCALE, QMIN, QMAX) - QMIN  # [N, Z] in [0, 255]
+        lo = torch.clamp(torch.floor(v.detach()), 0, CODES - 2).long()
+        w = v - lo
+        rows = torch.arange(z, device=v.device).expand(n, z)
+        return ((1 - w) * nll[rows, lo] + w * nll[rows, lo + 1]).sum(1)
+
+
+@torch.no_grad()
+def message_counts(encoder: nn.Module, x, batch_size: int = 1000) -> np.ndarray:
+    """Histogram [Z, 256] (int64) of the bytes ``encoder`` (eval mode) sends for inputs ``x`` (array-like
+    [N, ...]): the weights of the prior table an export ships."""
+    was = encoder.training
+    encoder.eval()
+    message = encoder.message
+    counts = None
+    for i in range(0, len(x), batch_size):
+        xb = torch.from_numpy(np.array(x[i:i + batch_size], dtype=np.float32))
+        q = to_message(encoder(xb), message).to(torch.int64) - QMIN  # [n, Z] in 0..255
+        c = nn.functional.one_hot(q, CODES).sum(0)
+        counts = c if counts is None else counts + c
+    encoder.train(was)
+    if counts is None:
+        raise ValueError("no inputs to count messages on")
+    return counts.numpy().astype(np.int64)
 
 
 class RobotSide(nn.Module):

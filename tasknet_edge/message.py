@@ -14,6 +14,15 @@ A message is Z bytes, each an int8 value q in [-128, 127] of one of two kinds (`
 - ``categorical``: the byte names one of ``CODES`` learned codes, code index q + 128.  The encoder gives
   ``CODES`` logits per byte; the robot sends the argmax; the decoder's first layer is the code book, so
   the decoder's input is the one-hot code (``decoder_inputs`` values).
+
+Entropy-coded payloads (``PAYLOADS``): ``int8`` sends the Z bytes as they are; ``entropy`` codes a block
+of N messages as one range-coded stream (``code_block``/``decode_block``, the ``constriction`` library,
+32-bit words) under a **prior table**: per byte position an integer frequency for each of the 256 byte
+values, each >= 1 (any byte stays codable) and summing to ``PRIOR_TOTAL``.  The table is fitted on the
+training split's messages and shipped in the export (``prior.json``), so robot and server code with the
+very same integers.  A block's words are written big-endian with up to 3 zero bytes of the last word
+dropped (the decoder pads them back): the range coder's final word is mostly zeros, and a block of one
+message then costs 1-2 bytes rather than 4.
 """
 
 from __future__ import annotations
@@ -28,6 +37,10 @@ TFLITE_QUANT = (1.0 / SCALE, 0)  # (scale, zero point) of an int8 TANH output in
 QMIN, QMAX = -128, 127
 CODES = 256  # codes per categorical byte: byte q names code q + 128
 MESSAGES = ("scalar", "categorical")
+PAYLOADS = ("int8", "entropy")  # on the wire: the Z bytes as they are, or a range-coded block of messages
+PRIOR_BITS = 16
+PRIOR_TOTAL = 1 << PRIOR_BITS  # each byte position's frequencies sum to this
+PRIOR_FORMAT = "tasknet-prior/1"
 
 
 def check_kind(message: str) -> str:
@@ -102,3 +115,119 @@ def from_bytes(data: bytes, z: int | None = None) -> np.ndarray:
     if z < 1 or len(q) % z:
         raise ValueError(f"{len(q)} bytes are not a whole number of {z}-byte messages")
     return q.reshape(-1, z)
+
+
+def prior_table(counts: np.ndarray) -> np.ndarray:
+    """Non-negative weights [Z, 256] (e.g. a histogram of sent bytes) -> the integer prior table [Z, 256]:
+    every entry >= 1 and each row summing to ``PRIOR_TOTAL``, shares of the rest by largest remainder
+    (deterministic; an all-zero row becomes uniform)."""
+    import numpy as np
+
+    w = np.asarray(counts, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] != CODES or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError(f"prior weights must be finite, >= 0 and of shape [Z, {CODES}], got {w.shape}")
+    free = PRIOR_TOTAL - CODES
+    rows = []
+    for row in w:
+        total = row.sum()
+        share = row / total * free if total > 0 else np.full(CODES, free / CODES)
+        base = np.floor(share).astype(np.int64)
+        extra = free - int(base.sum())
+        order = np.argsort(-(share - base), kind="stable")[:extra]
+        base[order] += 1
+        rows.append(base + 1)
+    return np.stack(rows)
+
+
+def check_prior(table: object, z: int | None = None) -> np.ndarray:
+    """``table`` as an int64 array [Z, 256] when it is a valid prior table (for ``z`` bytes); else ValueError."""
+    import numpy as np
+
+    try:
+        t = np.asarray(table, dtype=np.int64)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError("prior table is not an integer array") from None
+    if t.ndim != 2 or t.shape[1] != CODES or (z is not None and t.shape[0] != z):
+        raise ValueError(f"prior table of shape {t.shape}, expected [{z if z is not None else 'Z'}, {CODES}]")
+    if np.any(t < 1) or np.any(t.sum(axis=1) != PRIOR_TOTAL):
+        raise ValueError(f"prior table rows must be >= 1 everywhere and sum to {PRIOR_TOTAL}")
+    return t
+
+
+def prior_to_json(table: np.ndarray, message: str) -> dict:
+    """The ``prior.json`` record of an export."""
+    t = check_prior(table)
+    return {"format": PRIOR_FORMAT, "message": check_kind(message), "z": int(t.shape[0]), "total": PRIOR_TOTAL,
+            "table": t.tolist()}
+
+
+def prior_from_json(record: object, z: int | None = None) -> np.ndarray:
+    """A ``prior.json`` record -> the table; ValueError naming what is wrong."""
+    if not isinstance(record, dict) or record.get("format") != PRIOR_FORMAT:
+        raise ValueError(f"not a {PRIOR_FORMAT} record")
+    if record.get("total") != PRIOR_TOTAL:
+        raise ValueError(f"prior total {record.get('total')!r}, this end codes with {PRIOR_TOTAL}")
+    return check_prior(record.get("table"), z)
+
+
+def message_bits(q: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Ideal code length in bits of each message [N, Z] under the table: the rate a perfect coder reaches."""
+    import numpy as np
+
+    t = check_prior(table)
+    sym = np.asarray(q, dtype=np.int8).astype(np.int64) + 128
+    if sym.ndim != 2 or sym.shape[1] != t.shape[0]:
+        raise ValueError(f"messages of shape {sym.shape} for a prior of {t.shape[0]} bytes")
+    p = t[np.arange(t.shape[0]), sym] / PRIOR_TOTAL
+    return -np.log2(p).sum(axis=1)
+
+
+def _models(table: np.ndarray) -> list:
+    """One constriction categorical model per byte position, from the integer table (exact float64 ratios,
+    so both ends build the same fixed-point model)."""
+    import constriction  # the coder: numpy-only and torch-free, as the robot needs
+    import numpy as np
+
+    return [constriction.stream.model.Categorical(row.astype(np.float64) / PRIOR_TOTAL, perfect=False)
+            for row in table]
+
+
+def code_block(q: np.ndarray, table: np.ndarray) -> bytes:
+    """int8 messages [N, Z] (N >= 1) -> one entropy-coded block: byte position by position, then message by
+    message, range-coded under ``table``."""
+    import constriction
+    import numpy as np
+
+    t = check_prior(table)
+    sym = np.asarray(q, dtype=np.int8).astype(np.int32) + 128
+    if sym.ndim != 2 or sym.shape[1] != t.shape[0] or len(sym) < 1:
+        raise ValueError(f"messages of shape {sym.shape} for a prior of {t.shape[0]} bytes")
+    enc = constriction.stream.queue.RangeEncoder()
+    for j, model in enumerate(_models(t)):
+        enc.encode(np.ascontiguousarray(sym[:, j]), model)
+    data = np.asarray(enc.get_compressed(), dtype=np.uint32).astype(">u4").tobytes()
+    cut = 0
+    while cut < 3 and data[len(data) - 1 - cut] == 0:
+        cut += 1
+    return data[:len(data) - cut]
+
+
+def decode_block(data: bytes, n: int, table: np.ndarray) -> np.ndarray:
+    """One entropy-coded block of ``n`` messages -> int8 messages [n, Z]; ValueError if it cannot be one."""
+    import constriction
+    import numpy as np
+
+    t = check_prior(table)
+    if n < 1 or not data:
+        raise ValueError(f"a block holds >= 1 messages in >= 1 bytes, not {n} in {len(data)}")
+    padded = bytes(data) + b"\0" * (-len(data) % 4)
+    words = np.frombuffer(padded, dtype=">u4").astype(np.uint32)
+    dec = constriction.stream.queue.RangeDecoder(words)
+    try:
+        cols = [np.asarray(dec.decode(model, n), dtype=np.int64) for model in _models(t)]
+    except (ValueError, RuntimeError, AssertionError) as e:
+        raise ValueError(f"undecodable block: {e}") from None
+    q = (np.stack(cols, axis=1) - 128).astype(np.int8)
+    if code_block(q, t) != bytes(data):  # only the one encoding of these messages is accepted
+        raise ValueError("block is not the coding of any messages (trailing or altered bytes)")
+    return q

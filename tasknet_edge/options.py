@@ -57,6 +57,10 @@ class TrainOptions:
     message: str = field(default="auto", metadata=_cli(
         "Message bytes: an int8 value each (scalar) or the index of one of 256 learned codes (categorical); "
         "auto: categorical for Z <= 2, scalar above.", str, MESSAGE_CHOICES))
+    # 0 keeps the objective of the paper; > 0 trades task accuracy for fewer entropy-coded bits per message.
+    rate_weight: float = field(default=0.0, metadata=_cli(
+        "Weight of the rate term (bits per message under a learned prior of the message bytes) in the "
+        "objective; 0: none.", float))
     max_restarts: int = field(default=2, metadata=_cli("Retries of a stuck or non-monotone point.", int))
     data_dir: str | None = field(default=None, metadata=_cli(
         "Data directory instead of the embedded default (IDX files for mnist, HiRISE v3 for terrain).", str))
@@ -80,6 +84,8 @@ class TrainOptions:
         for name, valid in (("targets", TARGETS), ("precision", PRECISIONS), ("message", MESSAGE_CHOICES)):
             if getattr(self, name) not in valid:
                 raise UserError(f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(valid)}")
+        if not (self.rate_weight >= 0 and math.isfinite(self.rate_weight)):
+            raise UserError(f"rate weight must be >= 0, got {self.rate_weight}")
         if self.warmup_steps < 0:
             raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
         check_int("max restarts", self.max_restarts, 0, MAX_RESTARTS)

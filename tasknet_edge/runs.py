@@ -30,6 +30,7 @@ class LoadedRun:
     server: ServerSide
     task_model: nn.Module
     codec_verified: bool = False  # codec.pt matched the sha256 its metrics.json recorded
+    prior_table: Any = None  # the entropy coder's table fitted in training (int64 [Z, 256]); None for older runs
 
 
 def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None = None) -> LoadedRun:
@@ -87,4 +88,12 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
     data = recipe.load_data(cfg.get("data_dir")) if load_data else None
     robot = RobotSide(codec.encoder, prefix).eval()
     server = ServerSide(codec.decoder, suffix).eval()
-    return LoadedRun(d, cfg, metrics, man, recipe, data, codec, robot, server, task_model, verified)
+    prior = None
+    if ckpt.get("prior_table") is not None:
+        from .message import check_prior
+
+        try:
+            prior = check_prior(ckpt["prior_table"], codec.z)
+        except ValueError as e:
+            raise UserError(f"codec checkpoint in {str(d)!r} has a bad prior table: {e}") from None
+    return LoadedRun(d, cfg, metrics, man, recipe, data, codec, robot, server, task_model, verified, prior)

@@ -84,10 +84,13 @@ def recon_loss_sum(x: torch.Tensor, x_hat: torch.Tensor) -> torch.Tensor:
 
 
 def objective(scheme: Scheme, task: str, lam: float, *, x, x_hat, y, y_hat, kl, labels=None,
-              temperature: float = 1.0) -> torch.Tensor:
+              temperature: float = 1.0, rate: torch.Tensor | None = None, rate_weight: float = 0.0) -> torch.Tensor:
+    """Eq. 1, plus ``rate_weight`` times the mean bits per message (``rate``, [N]) when that is > 0: the
+    rate + task + lambda x reconstruction objective of entropy-coded payloads."""
     recon = recon_loss_sum(x, x_hat)
     if scheme.variational:
         recon = recon + kl
+    extra = rate_weight * rate.mean() if rate is not None and rate_weight > 0 else 0.0
     if not scheme.uses_task or y_hat is None:  # task-agnostic, or a reconstruction warm-up step
-        return recon
-    return task_loss(task, y, y_hat, labels, temperature) + lam * recon
+        return recon + extra
+    return task_loss(task, y, y_hat, labels, temperature) + lam * recon + extra

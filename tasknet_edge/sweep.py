@@ -53,6 +53,8 @@ def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: 
     o = asdict(scheme_options(opts, scheme))
     o.pop("progress")
     o.pop("baseline_epochs")  # folded into epochs: configs of the other schemes stay as they were
+    if not o["rate_weight"]:  # no rate term: the config of points trained before the option existed
+        o.pop("rate_weight")
     if get_scheme(scheme).variational:
         o["kl_warmup_epochs"] = KL_WARMUP_EPOCHS
     return {"recipe": recipe_name, "scheme": scheme, "z": z, "lam": lam, "cut": cut, **o}

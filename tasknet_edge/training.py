@@ -20,10 +20,11 @@ import torch
 from torch import nn
 
 from .artifacts import load_checkpoint, save_checkpoint
-from .codec import Codec
+from .codec import Codec, MessagePrior, message_counts
 from .context import TrainingContext, evaluate, make_codec
 from .errors import UserError
 from .hardware import channels_last, peak_rss_mib, use_bf16
+from .message import PRIOR_TOTAL, prior_table
 from .options import TrainOptions, scheme_options
 from .restarts import attempt_settings, is_stuck, restart_reason
 from .schemes import Scheme, effective_lam, get_scheme, objective
@@ -61,6 +62,8 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         for p in task_net.parameters():
             p.requires_grad_(True)
     eval_net = task_net if scheme.trains_task else ctx.suffix  # accuracy is always that of f itself
+    # The rate term's prior (a running estimate, no parameters); None without a rate term.
+    prior = MessagePrior(z) if opts.rate_weight > 0 else None
     params = list(codec.parameters()) + (list(task_net.parameters()) if scheme.trains_task else [])
     opt = torch.optim.Adam(params, lr=lr)
     x_all = ctx.inputs["train"]
@@ -85,6 +88,8 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                 sched.load_state_dict(state["sched"])
                 if scheme.trains_task:
                     task_net.load_state_dict(state["task"])
+                if prior is not None:
+                    prior.load_state_dict(state["prior"])
                 gen.set_state(state["gen"])
                 start_epoch, history = int(state["epoch"]), list(state["history"])
                 if not 0 <= start_epoch <= opts.epochs:
@@ -100,6 +105,8 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     def begin_epoch(_epoch: int) -> None:
         codec.train()
         task_net.train() if scheme.trains_task else task_net.eval()
+        if prior is not None:
+            prior.train()
 
     def step(idx: torch.Tensor, global_step: int) -> torch.Tensor:
         bidx = idx.numpy()
@@ -110,10 +117,12 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         # (cheap: f is not run), so the task loss starts from images f can read.
         warm = scheme.uses_task and not scheme.trains_task and global_step < warmup
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            x_hat, _, kl = codec(x)
+            x_hat, z_sent, kl = codec(x)
             y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
         x_hat, y_hat = x_hat.float(), (y_hat.float() if y_hat is not None else None)
+        rate = prior.bits(z_sent, codec.message) if prior is not None else None
         return objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat,
+                         rate=rate, rate_weight=opts.rate_weight,
                          kl=kl * min(1.0, (global_step + 1) / (KL_WARMUP_EPOCHS * steps_per_epoch)),
                          labels=labels_all[idx] if opts.targets == "labels" else None,
                          temperature=opts.temperature)
@@ -129,6 +138,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
             + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))
         save_checkpoint(last, {"codec": codec.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                                "task": task_net.state_dict() if scheme.trains_task else {},
+                               "prior": prior.state_dict() if prior is not None else {},
                                "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "attempt": key})
         stuck = watch_stuck and is_stuck(val.get("accuracy"), ctx.recipe.num_classes, epoch + 1, opts.epochs)
         return stuck
@@ -185,8 +195,13 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     assert best is not None
     _, codec, task_net, info, chosen = best
     test = evaluate(ctx, codec, task_net, "test")
+    # The prior table an entropy-coded export ships: the final encoder's training-split byte histogram.
+    table = prior_table(message_counts(codec.encoder, ctx.inputs["train"]))
+    nll = -np.log2(table / PRIOR_TOTAL)
+    entropy = {f"entropy_bits_{s}": float((message_counts(codec.encoder, ctx.inputs[s]) * nll).sum()
+                                          / len(ctx.inputs[s])) for s in ("valid", "test")}
     ckpt = {"codec": codec.state_dict(), "codec_config": codec.config, "z": z, "in_shape": list(ctx.codec_in_shape),
-            "variational": scheme.variational, "message": codec.message}
+            "variational": scheme.variational, "message": codec.message, "prior_table": table.tolist()}
     if scheme.trains_task:
         ckpt["task"] = task_net.state_dict()
     codec_sha256 = save_checkpoint(run_dir / "codec.pt", ckpt)
@@ -201,6 +216,9 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         "message": codec.message,
         "payload_bytes": z,  # one byte per value: exactly the message the robot sends
         "payload_bytes_float32": 4 * z,  # the paper's figure (Z float32 values)
+        # ideal entropy-coded size (bits per message under the shipped prior table; frames add their overhead)
+        **entropy,
+        "rate_weight": opts.rate_weight,
         "train_seconds": time.time() - t0,
         "epochs": opts.epochs,
         "training_precision": "bf16" if use_bf16(opts.precision) else "fp32",

@@ -106,11 +106,12 @@ def _imports(path: Path) -> tuple[set[str], set[str]]:
 
 
 def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
-    """Statically: module-level imports are stdlib + numpy; interpreters and onnxruntime load lazily."""
+    """Statically: module-level imports are stdlib + numpy; interpreters, onnxruntime and the entropy coder
+    (constriction) load lazily."""
     for name in ("tasknet_edge/message.py", "tasknet_edge/export/runtime.py"):
         top, inner = _imports(ROBOT_FILES[name])
         assert top <= {"__future__", "os", "sys", "typing", "numpy", "tasknet_edge"}, (name, top)
-    assert inner <= {"tflite_runtime", "ai_edge_litert", "onnxruntime"}, inner
+        assert inner <= {"tflite_runtime", "ai_edge_litert", "onnxruntime", "constriction", "json", "numpy"}, inner
 
 
 def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
@@ -120,7 +121,8 @@ def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
     for name, path in ROBOT_LINK_FILES.items():
         top, inner = _imports(path)
         assert not top & set(HEAVY) and top - set(sys.stdlib_module_names) <= {"numpy", "tasknet_edge"}, (name, top)
-        lazy = {"numpy", "zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime", "PIL", "tasknet_edge"}
+        lazy = {"numpy", "zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime", "PIL", "tasknet_edge",
+                "constriction"}
         if name == "tasknet_edge/artifacts.py":  # its checkpoint helpers (training only) load torch when called
             lazy.add("torch")
         assert inner - set(sys.stdlib_module_names) <= lazy, (name, inner)
@@ -153,6 +155,62 @@ def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
     assert len(robot) == len(main) == 56 * 8
     assert robot == main
     assert sys.version_info[:2] == (3, 11)
+
+
+CODED_SCRIPT = r"""
+import json, sys
+sys.path.insert(0, sys.argv[1])  # only the robot's files of the package
+import numpy as np
+from tasknet_edge.export import runtime
+enc = runtime.RobotEncoder(sys.argv[2] + "/robot.tflite")
+table = runtime.read_prior(sys.argv[2] + "/prior.json", enc.message_size)
+x = np.load(sys.argv[3])["x"]
+sizes = [int(s) for s in sys.argv[5].split(",")]
+blocks, at = [], 0
+for n in sizes:
+    blocks.append(enc.encode_block(x[at:at + n], table).hex())
+    at += n
+heavy = ("torch", "tensorflow", "onnx", "onnxruntime", "ai_edge_litert")
+json.dump({"blocks": blocks, "numpy": np.__version__, "constriction": __import__("constriction").__name__,
+           "heavy_modules": sorted(m for m in sys.modules if m.split(".")[0] in heavy)}, open(sys.argv[4], "w"))
+"""
+
+
+def test_entropy_coded_blocks_from_the_robot_venv_decode_exactly_on_the_server(tmp_path_factory, tmp_path):
+    """Entropy-coded payloads across the two environments: the robot venv (numpy 1.26, tflite-runtime,
+    constriction) codes blocks of 1..64 messages of the exported tiny pair under its prior.json; the
+    server's decoder here (numpy 2, onnxruntime) must get back exactly the messages this environment's
+    encoder sends, and the same task outputs."""
+    from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
+    from tasknet_edge.export.verify import load_prior
+
+    from tasknet_edge import message as msg
+    from tasknet_edge.samples import cached_tiny_export
+
+    py = _robot_python()
+    tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+    export = tiny["out_dir"]
+    x = tiny["data"]["test"][0][:120]
+    np.savez(tmp_path / "inputs.npz", x=x)
+    sizes = [1, 2, 3, 7, 8, 35, 64]
+    lib = _copy_robot_files(ROBOT_FILES, tmp_path / "robot_lib")
+    (tmp_path / "coded.py").write_text(CODED_SCRIPT)
+    res = subprocess.run([str(py), "-I", str(tmp_path / "coded.py"), str(lib), str(export), str(tmp_path / "inputs.npz"),
+                          str(tmp_path / "out.json"), ",".join(map(str, sizes))],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert out["numpy"] == "1.26.4" and out["heavy_modules"] == []
+    table = load_prior(export)
+    enc, dec = RobotEncoder(export / "robot.tflite"), ServerDecoder(export / "server.onnx")
+    want = enc.encode_many(x[:sum(sizes)])
+    at = 0
+    for n, block in zip(sizes, out["blocks"], strict=True):
+        data = bytes.fromhex(block)
+        assert data == msg.code_block(want[at:at + n], table)  # the same bytes from both coders
+        assert np.array_equal(msg.decode_block(data, n, table), want[at:at + n])
+        np.testing.assert_array_equal(dec.decode_block(data, n, table), dec.decode_many(want[at:at + n]))
+        at += n
 
 
 def test_tasknet_robot_runs_in_the_robot_venv(tmp_path_factory, tmp_path):

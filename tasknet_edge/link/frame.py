@@ -16,12 +16,14 @@ maps to a numeric id once per session.  What is left is 4 bytes::
     batch  (B = 1):  byte 4 = count - 1 (2..256 messages, sequence numbers consecutive from bytes 2-3)
                      byte 5 = L: every payload is L bytes (1..255), or 0: each payload is preceded by
                      its length as an unsigned LEB128 varint (1..MAX_PAYLOAD)
+                     or 0 then a 0 byte: a *block*, the rest is one payload that holds all count messages
+                     (an entropy-coded block, :func:`tasknet_edge.message.code_block`; 7 B of framing)
     tag (T = 1):     the last TAG_BYTES bytes: BLAKE2s keyed with :func:`mac_key` of the shared secret, over
                      the key expression and every byte before (so a frame cannot be replayed on another key)
 
 Overhead per message: 4 B single (``HEADER_BYTES``); a batch of n fixed-length payloads 6/n B
-(<= 1 B from n = 6); variable-length batches add each length's varint (1 B up to 127 B).  A tag adds
-8 B per frame.  Lower layers (Zenoh, TCP/IP, radio) are not counted here.
+(<= 1 B from n = 6); variable-length batches add each length's varint (1 B up to 127 B); a block of n
+messages 7/n B.  A tag adds 8 B per frame.  Lower layers (Zenoh, TCP/IP, radio) are not counted here.
 
 The codec id is 12 bits of a SHA-256 over the exported robot and server models' own SHA-256 hashes
 (the export manifest), so a server refuses bytes made by another robot model (a random other pair
@@ -66,15 +68,22 @@ class FrameError(ValueError):
 
 
 class Frame(NamedTuple):
-    """A parsed frame: codec id, the first message's 16-bit sequence number, the payloads in order."""
+    """A parsed frame: codec id, the first message's 16-bit sequence number, the payloads in order
+    (``block``: one payload that holds ``block`` messages)."""
 
     codec_id: int
     seq: int
     payloads: list[bytes]
+    block: int = 0
+
+    @property
+    def count(self) -> int:
+        """How many messages the frame carries."""
+        return self.block or len(self.payloads)
 
     def seqs(self) -> list[int]:
-        """The 16-bit sequence number of each payload."""
-        return [(self.seq + i) % SEQ_MOD for i in range(len(self.payloads))]
+        """The 16-bit sequence number of each message."""
+        return [(self.seq + i) % SEQ_MOD for i in range(self.count)]
 
 
 def codec_id(robot_sha256: str, server_sha256: str) -> int:
@@ -126,6 +135,23 @@ def encode(codec: int, seq: int, payloads: list[bytes], *, tag_key: bytes | None
     return body + _tag(tag_key, key_expr, body) if tag_key else body
 
 
+def encode_block(codec: int, seq: int, count: int, block: bytes, *, tag_key: bytes | None = None,
+                 key_expr: str = "") -> bytes:
+    """One frame carrying ``count`` (1..MAX_BATCH) messages with consecutive sequence numbers from ``seq`` as
+    one payload ``block`` (a single-message frame when ``count`` is 1)."""
+    if not 1 <= count <= MAX_BATCH:
+        raise ValueError(f"a frame carries 1..{MAX_BATCH} messages, not {count}")
+    if count == 1:
+        return encode(codec, seq, [block], tag_key=tag_key, key_expr=key_expr)
+    if not 1 <= len(block) <= MAX_BATCH * MAX_PAYLOAD:
+        raise ValueError(f"a block must be 1..{MAX_BATCH * MAX_PAYLOAD} bytes")
+    if not 0 <= codec < 1 << CODEC_ID_BITS:
+        raise ValueError(f"codec id {codec} does not fit {CODEC_ID_BITS} bits")
+    head = _HEAD.pack((VERSION << 6) | _BATCH | (_TAG if tag_key else 0) | (codec >> 8), codec & 0xFF, seq & 0xFFFF)
+    body = head + bytes((count - 1, 0, 0)) + block
+    return body + _tag(tag_key, key_expr, body) if tag_key else body
+
+
 def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = None, key_expr: str = "") -> Frame:
     """Parse and check one frame; any defect raises :class:`FrameError` (nothing is half-accepted).
 
@@ -170,6 +196,10 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
             raise FrameError("truncated" if len(rest) < n * size else "length",
                              f"batch of {n} x {size} B has {len(rest)} B of payload")
         return Frame(cid, seq, [rest[i * size:(i + 1) * size] for i in range(n)])
+    if rest[:1] == b"\0":  # a block: one payload for all n messages
+        if len(rest) < 2:
+            raise FrameError("truncated", "block frame has no payload")
+        return Frame(cid, seq, [rest[1:]], n)
     payloads, pos = [], 0
     for _ in range(n):
         length, shift = 0, 0
@@ -193,9 +223,12 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
     return Frame(cid, seq, payloads)
 
 
-def overhead_bytes(n: int, payload_bytes: int, *, tag: bool = False) -> int:
-    """Bytes of framing for ``n`` messages of ``payload_bytes`` each sent in one frame."""
-    if n == 1:
+def overhead_bytes(n: int, payload_bytes: int, *, tag: bool = False, block: bool = False) -> int:
+    """Bytes of framing for ``n`` messages of ``payload_bytes`` each sent in one frame (``block``: as one
+    payload of n messages)."""
+    if block and n > 1:
+        head = BATCH_HEADER_BYTES + 1
+    elif n == 1:
         head = HEADER_BYTES
     elif payload_bytes <= 255:
         head = BATCH_HEADER_BYTES

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from tasknet_edge import message as msg
 from tasknet_edge.artifacts import write_json
 from tasknet_edge.errors import UserError
 from tasknet_edge.link import ArgParser, frame
@@ -73,6 +74,7 @@ class LinkServer:
     def __init__(self, session: Any, codec: int, z: int, decode: Callable[[np.ndarray], np.ndarray],
                  results: Callable[[np.ndarray], list[bytes]], *, max_batch: int = 256, max_wait_s: float = 0.002,
                  queue_limit: int = 8192, per_robot_limit: int = 512, tag_key: bytes | None = None,
+                 prior: np.ndarray | None = None,
                  log: Callable[[str], None] = lambda s: print(s, file=sys.stderr, flush=True)):
         if max_batch < 1 or queue_limit < max_batch or per_robot_limit < 1:
             raise UserError(f"need max batch >= 1, queue limit >= max batch and per-robot limit >= 1 "
@@ -83,6 +85,7 @@ class LinkServer:
         self.decode, self.results = decode, results
         self.max_batch, self.max_wait_s = max_batch, max_wait_s
         self.queue_limit, self.per_robot_limit, self.tag_key = queue_limit, per_robot_limit, tag_key
+        self.prior = prior  # entropy-coded payloads: every frame's payload is one block under this table
         self.log = RateLimitedLog(log)
         self._queue: collections.deque[tuple[str, int, bytes, int, float]] = collections.deque()
         self._queued = 0  # messages in the queue
@@ -112,8 +115,18 @@ class LinkServer:
             return self._drop(e.kind, key, str(e))
         except Exception as e:  # anything else about a stranger's sample is still only a dropped input
             return self._drop("invalid", key, f"{type(e).__name__}: {str(e)[:100]}")
-        n = len(f.payloads)
-        if any(len(p) != self.z for p in f.payloads):
+        n = f.count
+        if self.prior is not None:
+            try:
+                f = f._replace(payloads=[msg.to_bytes(msg.decode_block(f.payloads[0], n, self.prior))], block=0) \
+                    if len(f.payloads) == 1 else None
+            except ValueError as e:
+                return self._drop("coding", key, str(e)[:100])
+            if f is None:
+                return self._drop("length", key, "separate payloads where this codec sends entropy-coded blocks")
+        elif f.block:
+            return self._drop("length", key, "an entropy-coded block where this codec sends int8 payloads")
+        if any(len(p) != self.z for p in f.payloads) and self.prior is None:
             return self._drop("length", key, f"payload sizes {sorted({len(p) for p in f.payloads})} B, "
                                              f"this codec's messages are {self.z} B")
         robot = robot_of(key)
