@@ -290,6 +290,33 @@ def test_bad_input_is_dropped_with_one_line_each_and_others_are_served():
     assert len(log) <= 2 * 10 and server.log.suppressed > 0  # at most 10 lines a second, the rest counted
 
 
+def test_an_entropy_coded_server_decodes_blocks_and_refuses_the_rest():
+    """With a prior table the server takes each frame's payload as one entropy-coded block of its messages;
+    separate payloads and damaged blocks are dropped, and an int8 server drops blocks."""
+    from tasknet_edge import message as msg
+
+    q = np.random.default_rng(0).integers(-128, 128, size=(40, Z)).astype(np.int8)
+    counts = np.ones((Z, 256))
+    counts[:, :8] = 500
+    table = msg.prior_table(counts)
+    bus, log, got = Bus(), [], []
+    bus.declare_subscriber("tasknet/r/0/out", lambda s: got.append(frame.decode(s.payload.to_bytes(), codec=CODEC)))
+    server = make_server(bus, log, prior=table)
+    block = msg.code_block(q[:32], table)
+    bus.put("tasknet/r/0/in", frame.encode_block(CODEC, 0, 32, block))
+    bus.put("tasknet/r/0/in", frame.encode_block(CODEC, 32, 1, msg.code_block(q[32:33], table)))
+    bus.put("tasknet/r/0/in", frame.encode(CODEC, 33, [q[33].tobytes(), q[34].tobytes()]))
+    bus.put("tasknet/r/0/in", frame.encode_block(CODEC, 35, 5, msg.code_block(q[35:40], table) + b"\x01"))
+    while server.step(time.perf_counter()):
+        pass
+    answers = sorted((s, frame.read_class_result(p)[0]) for f in got for s, p in zip(f.seqs(), f.payloads, strict=True))
+    assert answers == [(i, int(q[i, 0]) % CLASSES) for i in range(33)]
+    assert dict(server.errors) == {"length": 1, "coding": 1}
+    plain = make_server(bus2 := Bus())
+    bus2.put("tasknet/r/0/in", frame.encode_block(CODEC, 0, 32, block))
+    assert dict(plain.errors) == {"length": 1}
+
+
 def test_server_memory_is_bounded_by_the_queue_limit():
     bus = Bus()
     server = make_server(bus, per_robot_limit=64, queue_limit=256, max_batch=64)

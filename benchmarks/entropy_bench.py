@@ -1,0 +1,244 @@
+"""Bytes per message on the wire, counted from real frames: int8, categorical and entropy-coded payloads.
+
+For every trained point given (run directories, or sweep directories holding them) the messages of the
+whole validation and test splits are made as training sends them (the PyTorch robot side, int8 bytes),
+then framed as the link frames them (:mod:`tasknet_edge.link.frame`) in batches of ``--batch`` messages:
+
+- ``int8``/``categorical``: the Z bytes as they are (a batch frame of fixed-length payloads);
+- ``entropy``: one range-coded block per frame under the point's prior table (fitted on the training
+  split, :func:`tasknet_edge.message.code_block`), in a block frame.
+
+Every frame is parsed and decoded again and must give back exactly the messages sent (else the benchmark
+fails); the accuracy is that of the server side on the decoded messages.  Bytes per message = all frame
+bytes / messages.  Selection is on the validation split (the smallest entropy-coded bytes within 1.0 pt of
+the uncompressed validation accuracy); the test split is only reported.
+
+    python -m tasknet_edge.benchmarks.entropy_bench runs/entropy/rate0 runs/entropy/rate0.01 ...
+
+Writes ``--out``/entropy.json and entropy.png (accuracy vs bytes per message, log x) and records the
+figures in docs/figures/entropy_bench.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+TARGET_BYTES = 0.6
+TARGET_PP = 1.0
+
+
+def _runs(paths: list[str]) -> list[Path]:
+    """Trained run directories among ``paths`` and their subdirectories (sorted, each once)."""
+    from tasknet_edge.errors import UserError
+
+    out: list[Path] = []
+    for p in map(Path, paths):
+        cands = [p] if (p / "metrics.json").is_file() else sorted(d for d in p.glob("*") if (d / "codec.pt").is_file())
+        if not cands:
+            raise UserError(f"{str(p)!r} holds no trained run (no codec.pt); train one with 'tasknet train'")
+        out += [c for c in cands if c not in out and (c / "codec.pt").is_file()]
+    return out
+
+
+def frames_for(q, *, payload: str, batch: int, table, cid: int) -> list[bytes]:
+    """The frames a robot sends for messages ``q`` [N, Z] in batches of ``batch``."""
+    from tasknet_edge import message as msg
+    from tasknet_edge.link import frame
+
+    out = []
+    for seq, i in enumerate(range(0, len(q), batch)):
+        part = q[i:i + batch]
+        if payload == "entropy":
+            out.append(frame.encode_block(cid, seq * batch, len(part), msg.code_block(part, table)))
+        else:
+            out.append(frame.encode(cid, seq * batch, [msg.to_bytes(m) for m in part]))
+    return out
+
+
+def messages_of(frames: list[bytes], *, payload: str, z: int, table, cid: int):
+    """Parse and decode frames back to int8 messages [N, Z] (what the server does with them)."""
+    import numpy as np
+
+    from tasknet_edge import message as msg
+    from tasknet_edge.link import frame
+
+    parts = []
+    for data in frames:
+        f = frame.decode(data, codec=cid)
+        if payload == "entropy":
+            parts.append(msg.decode_block(f.payloads[0], f.count, table))
+        else:
+            parts.append(np.stack([msg.from_bytes(p, z)[0] for p in f.payloads]))
+    return np.concatenate(parts)
+
+
+def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
+                  uncompressed: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:
+    """Accuracy and frame bytes per message of one point, valid and test, for each payload and batch size
+    (``uncompressed``: f's accuracies by task-model hash, filled as task models are met)."""
+    import numpy as np
+    import torch
+
+    from tasknet_edge import message as msg
+    from tasknet_edge.codec import message_counts, to_message
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.link import frame
+    from tasknet_edge.runs import load_run
+
+    run = load_run(run_dir, home=home)
+    table = run.prior_table if run.prior_table is not None else msg.prior_table(
+        message_counts(run.robot, run.data.train.x))
+    cid = frame.codec_id(run.metrics.get("codec_sha256") or "", "pytorch")
+    kind = run.codec.message
+    res: dict[str, Any] = {"run": str(run_dir), "z": run.codec.z, "message": kind,
+                           "rate_weight": run.metrics.get("rate_weight", 0.0), "splits": {}}
+    for split in ("valid", "test"):
+        part = getattr(run.data, split)
+        with torch.no_grad():
+            q = np.concatenate([to_message(run.robot(torch.from_numpy(np.asarray(part.x[i:i + 1000]))), kind).numpy()
+                                for i in range(0, len(part.x), 1000)])
+        sizes: dict[str, dict[str, float]] = {"int8": {}, "entropy": {}}
+        decoded_ok = True
+        for payload in ("int8", "entropy"):
+            for b in batches:
+                frames = frames_for(q, payload=payload, batch=b, table=table, cid=cid)
+                back = messages_of(frames, payload=payload, z=run.codec.z, table=table, cid=cid)
+                decoded_ok &= bool(np.array_equal(back, q))
+                sizes[payload][str(b)] = sum(map(len, frames)) / len(q)
+        if not decoded_ok:
+            raise UserError(f"{run_dir}: frames did not decode to the messages sent")
+        with torch.no_grad():
+            out = np.concatenate([run.server(torch.from_numpy(back[i:i + 1000])).numpy()
+                                  for i in range(0, len(back), 1000)])
+        res["splits"][split] = {"accuracy": float(np.mean(out.argmax(1) == np.asarray(part.y))),
+                                "bytes_per_message": sizes, "roundtrip_exact": decoded_ok,
+                                "ideal_bits_per_message": float(msg.message_bits(q, table).mean()),
+                                "messages": len(q)}
+    cache = uncompressed if uncompressed is not None else {}
+    task_hash = str((run.manifest.get("inputs") or {}).get("task_model"))
+    if task_hash not in cache:
+        cache[task_hash] = _uncompressed(run)
+    res["uncompressed"] = cache[task_hash]
+    return res
+
+
+def _uncompressed(run) -> dict[str, float]:
+    """f's own accuracy on the valid and test splits."""
+    import numpy as np
+    import torch
+
+    accs = {}
+    for split in ("valid", "test"):
+        part = getattr(run.data, split)
+        with torch.no_grad():
+            out = np.concatenate([run.task_model(torch.from_numpy(np.asarray(part.x[i:i + 1000]))).numpy()
+                                  for i in range(0, len(part.x), 1000)])
+        accs[split] = float(np.mean(out.argmax(1) == np.asarray(part.y)))
+    return accs
+
+
+def plot(points: list[dict[str, Any]], batch: int, path: Path) -> None:
+    """Accuracy vs bytes per message (frames included), one series per payload, log x."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    series = {"int8 (scalar bytes)": [], "categorical bytes": [], "entropy-coded": []}
+    for p in points:
+        t = p["splits"]["test"]
+        raw = "categorical bytes" if p["message"] == "categorical" else "int8 (scalar bytes)"
+        series[raw].append((t["bytes_per_message"]["int8"][str(batch)], 100 * t["accuracy"], p))
+        series["entropy-coded"].append((t["bytes_per_message"]["entropy"][str(batch)], 100 * t["accuracy"], p))
+    for (name, pts), mark in zip(series.items(), ("s", "^", "o"), strict=True):
+        if pts:
+            ax.scatter([b for b, _, _ in pts], [a for _, a, _ in pts], marker=mark, label=name)
+            for b, a, p in pts:
+                ax.annotate(f"Z={p['z']}" + (f", r={p['rate_weight']:g}" if p["rate_weight"] else ""), (b, a),
+                            fontsize=7, xytext=(3, 3), textcoords="offset points")
+    unc = 100 * points[0]["uncompressed"]["test"]
+    ax.axhline(unc, ls="--", c="k", lw=1, label=f"uncompressed {unc:.2f}%")
+    ax.axhline(unc - TARGET_PP, ls=":", c="gray", lw=1, label=f"{TARGET_PP:g} pt below")
+    ax.axvline(TARGET_BYTES, ls=":", c="r", lw=1, label=f"{TARGET_BYTES} B")
+    ax.set_xscale("log")
+    ax.set_xlabel(f"bytes per message on the wire (frames of {batch} messages, headers included)")
+    ax.set_ylabel("MNIST test accuracy (%)")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", help="run directories or sweep directories")
+    ap.add_argument("--batch", default="1,8,64,256", help="messages per frame (comma-separated); the last is the headline")
+    ap.add_argument("--out", default="runs/entropy-bench")
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    from tasknet_edge.artifacts import write_json
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.figures import record
+
+    try:
+        batches = [int(b) for b in args.batch.split(",")]
+    except ValueError:
+        raise UserError(f"--batch must be comma-separated integers, got {args.batch!r}") from None
+    if not all(1 <= b <= 256 for b in batches):
+        raise UserError(f"--batch values must be in 1..256, got {args.batch!r}")
+    t0 = time.time()
+    seen: dict[str, dict[str, float]] = {}
+    points = [measure_point(r, batches, uncompressed=seen) for r in _runs(args.runs)]
+    if len(seen) > 1:
+        raise UserError("the runs were trained around different task models; give one task model's runs")
+    head = str(batches[-1])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    unc_v, unc_t = points[0]["uncompressed"]["valid"], points[0]["uncompressed"]["test"]
+    print(f"uncompressed: valid {100 * unc_v:.2f}%, test {100 * unc_t:.2f}%")
+    print(f"{'point':<34} {'valid':>7} {'test':>7} {'ideal b':>7}  int8 B/msg @{batches}  entropy B/msg @{batches}")
+    for p in points:
+        v, t = p["splits"]["valid"], p["splits"]["test"]
+        print(f"{Path(p['run']).parent.name + '/' + Path(p['run']).name:<34} {100 * v['accuracy']:6.2f}% "
+              f"{100 * t['accuracy']:6.2f}% {t['ideal_bits_per_message']:7.2f}  "
+              + " ".join(f"{t['bytes_per_message']['int8'][str(b)]:.3f}" for b in batches) + "  "
+              + " ".join(f"{t['bytes_per_message']['entropy'][str(b)]:.3f}" for b in batches))
+    ok = [p for p in points if p["splits"]["valid"]["accuracy"] >= unc_v - TARGET_PP / 100]
+    chosen = min(ok, key=lambda p: p["splits"]["valid"]["bytes_per_message"]["entropy"][head]) if ok else None
+    write_json(out / "entropy.json", {"points": points, "batches": batches, "chosen": chosen and chosen["run"],
+                                      "seconds": time.time() - t0})
+    plot(points, batches[-1], out / "entropy.png")
+    rows = []
+    for p in sorted(points, key=lambda p: p["splits"]["test"]["bytes_per_message"]["entropy"][head]):
+        t = p["splits"]["test"]
+        rows.append((f"MNIST tasknet Z={p['z']} {p['message']}, rate weight {p['rate_weight']:g}: test accuracy; "
+                     f"B/message in frames of {head} as int8 / entropy-coded (ideal)",
+                     f"{100 * t['accuracy']:.2f}%; {t['bytes_per_message']['int8'][head]:.3f} / "
+                     f"{t['bytes_per_message']['entropy'][head]:.3f} ({t['ideal_bits_per_message'] / 8:.3f})"))
+    if chosen is not None:
+        t = chosen["splits"]["test"]
+        met = t["bytes_per_message"]["entropy"][head] <= TARGET_BYTES and unc_t - t["accuracy"] <= TARGET_PP / 100
+        verdict = (f"Z={chosen['z']} rate {chosen['rate_weight']:g}: {t['bytes_per_message']['entropy'][head]:.3f} B at "
+                   f"{100 * t['accuracy']:.2f}% ({100 * (unc_t - t['accuracy']):+.2f} pt); target "
+                   f"{'met' if met else 'NOT met'}")
+    else:
+        met, verdict = False, f"no point within {TARGET_PP:g} pt on validation; target NOT met"
+    print(f"\nchosen on validation: {verdict}")
+    rows.append((f"MNIST entropy-coded, chosen on valid (<= {TARGET_PP:g} pt below uncompressed "
+                 f"{100 * unc_t:.2f}%), target <= {TARGET_BYTES} B/message", verdict))
+    record("entropy_bench", "python -m tasknet_edge.benchmarks.entropy_bench " + " ".join(args.runs), rows,
+           out_dir=args.figures)
+    print(f"wrote {out / 'entropy.json'}, {out / 'entropy.png'} ({time.time() - t0:.0f} s)")
+    return 0 if met else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
