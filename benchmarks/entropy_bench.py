@@ -94,7 +94,8 @@ def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
     cid = frame.codec_id(run.metrics.get("codec_sha256") or "", "pytorch")
     kind = run.codec.message
     res: dict[str, Any] = {"run": str(run_dir), "z": run.codec.z, "message": kind,
-                           "rate_weight": run.metrics.get("rate_weight", 0.0), "splits": {}}
+                           "rate_weight": run.metrics.get("rate_weight", 0.0), "epochs": run.metrics.get("epochs"),
+                           "splits": {}}
     for split in ("valid", "test"):
         part = getattr(run.data, split)
         with torch.no_grad():
@@ -219,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for p in sorted(points, key=lambda p: p["splits"]["test"]["bytes_per_message"]["entropy"][head]):
         t = p["splits"]["test"]
-        rows.append((f"MNIST tasknet Z={p['z']} {p['message']}, rate weight {p['rate_weight']:g}: test accuracy; "
+        rows.append((f"MNIST tasknet Z={p['z']} {p['message']}, rate weight {p['rate_weight']:g}, {p['epochs']} epochs: "
+                     f"test accuracy; "
                      f"B/message in frames of {head} as int8 / entropy-coded (ideal)",
                      f"{100 * t['accuracy']:.2f}%; {t['bytes_per_message']['int8'][head]:.3f} / "
                      f"{t['bytes_per_message']['entropy'][head]:.3f} ({t['ideal_bits_per_message'] / 8:.3f})"))
