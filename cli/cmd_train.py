@@ -165,8 +165,9 @@ def demo_cmd(out: str, no_export: bool, threads: int) -> None:
 
     _set_threads(threads)
     pretrain(get_recipe("mnist"), log=_echo)
-    # 3 epochs (not the recipe's 5) keep the demo short; the two schemes train side by side on two cores.
-    run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8, 32], [0.01], out,
+    # 3 epochs (not the recipe's 5) and three Z keep the demo short; the two schemes train side by side on two
+    # cores (a scheme's points train in increasing Z, so the tasknet chain sets the time).
+    run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8], [0.01], out,
               opts=train_options("mnist", epochs=3), jobs=2)
     if no_export:
         return

@@ -59,7 +59,8 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     test = data.test.head(limit)
     calib = calibration_subset(data.train.x, calib_samples)
     codec_file = Path(run.run_dir) / "codec.pt"
-    extra = {"run_dir": os.fspath(run.run_dir), "run_config": run.config, "recipe": run.recipe.name,
+    extra = {"run_dir": os.fspath(run.run_dir), "run_config": run.config, "recipe": run.recipe.ref,
+             "recipe_name": run.recipe.name,
              "codec_sha256": sha256_file(codec_file) if codec_file.is_file() else None,
              "codec_sha256_verified": run.codec_verified,
              "data_source": getattr(data, "source", None), "data_sha256": getattr(data, "sha256", None),
