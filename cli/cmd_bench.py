@@ -8,6 +8,7 @@ from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
 RAW_IMAGE_QUALITIES = ("jpeg=75", "webp=80")  # Pillow's defaults: what a user who does not tune sends
 RAW_IMAGE_SAMPLES = 500  # validation inputs whose mean file size stands for the raw input
+CHECK_SAMPLES = 200  # of those, the calibration set of --check's int8 robot models
 
 
 @top
@@ -62,22 +63,30 @@ def _parse_robot_models(values: tuple[str, ...]) -> str | dict[str, str] | None:
 @click.option("--image-quality", "image_quality", multiple=True, default=RAW_IMAGE_QUALITIES, show_default=True,
               help="Raw input as an image file beside the message: FORMAT=Q (repeatable; Pillow's defaults, "
                    "'tasknet bench codecs' finds the quality within 1 pp); 'none' to leave it out.")
+@click.option("--check/--no-check", "check", default=False, show_default=True,
+              help="Export each cut's robot side to full-int8 TFLite and count the ops the EMULATED Edge TPU "
+                   "compiler maps (20-60 s per cut).")
 def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, link: str, codecs: str | None,
               robot_model: tuple[str, ...], budget_mib: float, repeats: int, out: str | None,
-              image_quality: tuple[str, ...] = RAW_IMAGE_QUALITIES) -> None:
+              image_quality: tuple[str, ...] = RAW_IMAGE_QUALITIES, check: bool = False) -> None:
     """Per cut of RECIPE's task network: robot MACs and share, on-chip fit, bytes on the wire, link rate,
     robot CPU latency, Edge TPU latency (ESTIMATE) and accuracy (from --codecs).  Writes split.json,
-    split.csv, split.png and manifest.json to --out."""
+    split.csv, split.png and manifest.json to --out.
+
+    RECIPE may list several recipes (terrain,terrain-b0: EfficientNet-Lite0 beside B0): each gets its
+    own split.* in --out/<recipe>/, and compare.txt/compare.json put their rows side by side."""
     import math
     from pathlib import Path
 
     from tasknet_edge.artifacts import check_output_dir, ensure_writable_dir, manifest, write_json, write_text
     from tasknet_edge.errors import UserError
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.split import list_cuts
-    from tasknet_edge.split_bench import bench_split, format_table, parse_link, plot, to_csv
+    from tasknet_edge.split_bench import format_comparison, parse_link
 
-    rec = get_recipe(recipe)
+    names = [r.strip() for r in recipe.split(",") if r.strip()]
+    if not names or len(set(names)) != len(names):
+        raise UserError(f"RECIPE {recipe!r}: give one recipe or distinct comma-separated ones (terrain,terrain-b0)")
+    recs = [get_recipe(n) for n in names]
     link_bps = parse_link(link)
     if not 1 <= z <= 1 << 20:
         raise UserError(f"--z {z} must be a number of values in 1..{1 << 20}")
@@ -85,29 +94,66 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
         raise UserError(f"--budget-mib {budget_mib} must be in (0, 8] (the Edge TPU has 8 MiB of SRAM)")
     if not 1 <= repeats <= 1000:
         raise UserError(f"--repeats {repeats} must be in 1..1000")
-    shape = tuple(rec.input_shape)
-    if input_size is not None:
-        if input_size < 8 or input_size > 4096:
-            raise UserError(f"--input-size {input_size} is out of range; give a side in 8..4096 pixels")
-        if len(shape) != 3:
-            raise UserError(f"recipe {recipe!r} does not take images (input {shape}); leave out --input-size")
-        shape = (shape[0], input_size, input_size)
+    if input_size is not None and not 8 <= input_size <= 4096:
+        raise UserError(f"--input-size {input_size} is out of range; give a side in 8..4096 pixels")
+    shapes = [_bench_shape(r, input_size) for r in recs]
     cut_list = _parse_cuts(cuts)
     robot = _parse_robot_models(robot_model)
+    if robot is not None and len(recs) > 1:
+        raise UserError("--robot-model times one recipe's exported model; benchmark that recipe alone")
     raw_codecs = _raw_codecs(image_quality)
-    raw_inputs, raw_note = _raw_inputs(rec, shape) if raw_codecs else (None, None)
-    out_dir = check_output_dir(out or f"runs/bench-split-{recipe}")  # created only once there is a result
+    out_dir = check_output_dir(out or f"runs/bench-split-{'-vs-'.join(names)}")  # created once there is a result
+    config = {"command": "bench split", "recipe": recipe, "cuts": cut_list, "z": z, "link_bits_per_second": link_bps,
+              "codecs": codecs, "robot_model": robot, "budget_bytes": int(budget_mib * 2**20), "repeats": repeats,
+              "image_quality": list(image_quality), "check": check}
+    results = []
+    for rec, shape in zip(recs, shapes, strict=True):
+        sub = out_dir if len(recs) == 1 else Path(out_dir) / rec.name
+        results.append(_bench_one(rec, shape, input_size, cut_list, z, link_bps, codecs, robot, budget_mib, repeats,
+                                  raw_codecs, check, sub, {**config, "recipe": rec.name, "input_shape": list(shape)}))
+    if len(recs) > 1:
+        click.echo(format_comparison(results))
+        ensure_writable_dir(out_dir)
+        write_text(Path(out_dir) / "compare.txt", format_comparison(results) + "\n")
+        write_json(Path(out_dir) / "compare.json", {"recipes": names, "results": results,
+                                                    "manifest": manifest(config)})
+        click.echo(f"wrote {Path(out_dir) / 'compare.txt'}, compare.json", err=True)
 
+
+def _bench_shape(rec, input_size: int | None) -> tuple[int, ...]:
+    from tasknet_edge.errors import UserError
+
+    shape = tuple(rec.input_shape)
+    if input_size is not None:
+        if len(shape) != 3:
+            raise UserError(f"recipe {rec.name!r} does not take images (input {shape}); leave out --input-size")
+        shape = (shape[0], input_size, input_size)
+    return shape
+
+
+def _bench_one(rec, shape, input_size, cut_list, z, link_bps, codecs, robot, budget_mib, repeats, raw_codecs, check,
+               out_dir, config) -> dict:
+    """One recipe's ``bench split``: rows, table, split.json/csv/png and manifest.json in ``out_dir``."""
+    from pathlib import Path
+
+    from tasknet_edge.artifacts import ensure_writable_dir, manifest, write_json, write_text
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.split import list_cuts
+    from tasknet_edge.split_bench import bench_split, format_table, plot, to_csv
+
+    raw_inputs, raw_note = _raw_inputs(rec, shape) if raw_codecs or check else (None, None)
+    if check and raw_inputs is None:
+        raise UserError(f"--check calibrates on the recipe's validation inputs; {rec.name!r} has none ({raw_note})")
     model = rec.build_task_model(image_size=input_size) if input_size is not None else rec.build_task_model()
-    if cut_list is None:
-        cut_list = list(rec.cuts(model) or []) or list_cuts(model)
-    click.echo(f"bench split {recipe}: {len(cut_list)} cut(s), input {'x'.join(map(str, shape))}, Z={z}, "
-               f"link {link_bps:g} bit/s", err=True)
-    result = bench_split(model, shape, cuts=cut_list, z=z, link_bps=link_bps, codec_sweep_dir=codecs,
+    cuts = cut_list if cut_list is not None else (list(rec.cuts(model) or []) or list_cuts(model))
+    click.echo(f"bench split {rec.name}: {len(cuts)} cut(s), input {'x'.join(map(str, shape))}, Z={z}, "
+               f"link {link_bps:g} bit/s{', robot side checked (emulated Edge TPU)' if check else ''}", err=True)
+    result = bench_split(model, shape, cuts=cuts, z=z, link_bps=link_bps, codec_sweep_dir=codecs,
                          robot_tflite=robot, repeats=repeats, budget_bytes=int(budget_mib * 2**20),
-                         recipe=recipe, model_name=f"{recipe}: {type(model).__name__}", raw_inputs=raw_inputs,
-                         raw_codecs=raw_codecs)
-    if raw_note:
+                         recipe=rec.name, model_name=f"{rec.name}: {type(model).__name__}",
+                         raw_inputs=raw_inputs if raw_codecs else None, raw_codecs=raw_codecs,
+                         check_inputs=raw_inputs[:CHECK_SAMPLES] if check else None, progress=check)
+    if raw_note and raw_codecs:
         result["raw_image_codecs"]["source"] = raw_note
         result["notes"].append(f"raw-input image sizes: {raw_note}")
     click.echo(format_table(result))
@@ -115,20 +161,19 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
         click.echo(f"note: {n}", err=True)
     click.echo(f"Edge TPU ms is an ESTIMATE ({result['edgetpu_model']['formula']}); see split.json", err=True)
     ensure_writable_dir(out_dir)
-    write_json(out_dir / "split.json", result)
-    write_text(out_dir / "split.csv", to_csv(result))
-    plot(result, out_dir / "split.png")
-    config = {"command": "bench split", "recipe": recipe, "cuts": cut_list, "z": z, "input_shape": list(shape),
-              "link_bits_per_second": link_bps, "codecs": codecs, "robot_model": robot,
-              "budget_bytes": int(budget_mib * 2**20), "repeats": repeats, "image_quality": list(image_quality)}
+    write_json(Path(out_dir) / "split.json", result)
+    write_text(Path(out_dir) / "split.csv", to_csv(result))
+    plot(result, Path(out_dir) / "split.png")
+    config = {**config, "cuts": cuts}
     inputs = {}
     if isinstance(robot, str):
         inputs[robot] = _sha(robot)
     elif isinstance(robot, dict):
         inputs.update({p: _sha(p) for p in robot.values()})
-    write_json(out_dir / "manifest.json", {**manifest(config, inputs),
-                                           "outputs": ["split.json", "split.csv", "split.png"]})
+    write_json(Path(out_dir) / "manifest.json", {**manifest(config, inputs),
+                                                "outputs": ["split.json", "split.csv", "split.png"]})
     click.echo(f"wrote {Path(out_dir) / 'split.json'}, split.csv, split.png, manifest.json", err=True)
+    return result
 
 
 def _raw_codecs(values: tuple[str, ...]) -> list:

@@ -6,7 +6,8 @@ training samples.  onnx2tf's own ``-oiqt`` quantization is never used: for 3-cha
 downloads calibration samples from the internet.  Batch is fixed at 1 because the Edge TPU needs
 static shapes and a robot encodes one frame at a time.
 
-Images enter in [0, 1].  The calibration set is made to span exactly the data's pixel grid so
+Images enter in [0, 1]; a feature-map output leaves channels-last (NHWC), like the input, so that no
+TRANSPOSE op ends the model (:func:`channels_last_output`).  The calibration set is made to span exactly the data's pixel grid so
 that the input quantization is the natural one (scale 1/255 for camera bytes / 255, 1/256 for
 the MNIST pickle's k/256; zero point -128 for int8, 0 for uint8, so raw bytes are the uint8 input).
 """
@@ -98,8 +99,17 @@ def _quiet_warnings() -> Iterator[None]:
         yield
 
 
-def check_onnx(module: nn.Module, onnx_path: str | os.PathLike, x: np.ndarray, *, atol: float = 1e-4) -> float:
-    """Run the ONNX file with onnxruntime against PyTorch on ``x``; returns the max abs difference."""
+ONNX_ATOL, ONNX_RTOL = 1e-4, 1e-5
+
+
+def check_onnx(module: nn.Module, onnx_path: str | os.PathLike, x: np.ndarray, *, atol: float = ONNX_ATOL,
+               rtol: float = ONNX_RTOL) -> float:
+    """Run the ONNX file with onnxruntime against PyTorch on ``x``; returns the max abs difference.
+
+    The tolerance scales with the outputs' magnitude, ``atol + rtol * max |output|``: float32 rounding
+    grows with the values (a trained EfficientNet's deep features reach ~40, where a correct export
+    differs by ~1e-4 and an absolute 1e-4 failed it), while a wrong export is off by far more.
+    """
     import onnxruntime as ort
     import torch
 
@@ -111,9 +121,40 @@ def check_onnx(module: nn.Module, onnx_path: str | os.PathLike, x: np.ndarray, *
         ref = np.concatenate([module(torch.from_numpy(x[i:i + 1])).numpy() for i in range(len(x))])
     got = np.concatenate([sess.run(None, {name: x[i:i + 1]})[0] for i in range(len(x))])
     diff = float(np.max(np.abs(got - ref))) if ref.size else 0.0
-    if not diff <= atol:
-        raise RuntimeError(f"ONNX export disagrees with PyTorch: max abs diff {diff:.3g} > {atol}")
+    scale = float(np.max(np.abs(ref))) if ref.size else 0.0
+    tol = atol + rtol * scale
+    if not diff <= tol:
+        raise RuntimeError(f"ONNX export disagrees with PyTorch: max abs diff {diff:.3g} > {tol:.3g} "
+                           f"({atol:g} + {rtol:g} x max |output| {scale:.3g})")
     return diff
+
+
+def channels_last_output(module: nn.Module, example: np.ndarray) -> nn.Module:
+    """``module`` with a 3-D/4-D output permuted to channels-last, the layout onnx2tf computes in.
+
+    onnx2tf works in NHWC and, for an NCHW output, ends the model in a TRANSPOSE back to NCHW, an op the
+    Edge TPU check does not map (so a prefix cut at any block would end on the CPU).  Permuted in PyTorch,
+    the two transposes cancel and the output stays NHWC, the same layout as the input (:func:`to_tf_layout`
+    gives a PyTorch reference the same order).  Other modules are returned as they are.
+    """
+    import torch
+    from torch import nn
+
+    with torch.no_grad():
+        out = module.eval()(torch.from_numpy(np.asarray(example[:1], dtype=np.float32)))
+    if not isinstance(out, torch.Tensor) or out.ndim not in (3, 4):
+        return module
+    order = (0, 2, 3, 1) if out.ndim == 4 else (0, 2, 1)
+
+    class ChannelsLastOutput(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.inner = module
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.inner(x).permute(*order)
+
+    return ChannelsLastOutput().eval()
 
 
 def onnx_to_keras(onnx_path: str | os.PathLike, work_dir: str | os.PathLike,
@@ -210,6 +251,7 @@ def fold_onnx_constants(path: str | os.PathLike) -> Path:
 
 
 def _prepare(module: nn.Module, example_nchw: np.ndarray, work: Path) -> tuple[Any, float]:
+    module = channels_last_output(module, example_nchw)
     onnx_path = fold_onnx_constants(torch_to_onnx(module, example_nchw[:1], work / "model.onnx"))
     diff = check_onnx(module, onnx_path, example_nchw[: min(4, len(example_nchw))])
     sample = to_tf_layout(example_nchw[:20]) if example_nchw.ndim == 4 else None

@@ -107,18 +107,24 @@ class Split:
 
 
 class EfficientNetPrefix(nn.Module):
-    """Stem + blocks ``[0, k]`` of an efficientnet_pytorch model, with the model's drop-connect schedule."""
+    """Stem + blocks ``[0, k]`` of an efficientnet_pytorch model, with the model's drop-connect schedule.
+
+    A model's input normalisation module (``_normalize``, EfficientNet-Lite's) comes first, so the robot
+    side takes the same inputs as the whole model; its activation (``_swish``: Swish for B0, ReLU6 for
+    Lite) is the model's own."""
 
     def __init__(self, model: nn.Module, k: int):
         super().__init__()
         n = len(model._blocks)
         rate = model._global_params.drop_connect_rate or 0.0
+        norm = getattr(model, "_normalize", None)
+        self._normalize = norm if isinstance(norm, nn.Module) else nn.Identity()
         self._conv_stem, self._bn0, self._swish = model._conv_stem, model._bn0, model._swish
         self._blocks = nn.ModuleList(model._blocks[: k + 1])
         self.rates = [rate * i / n for i in range(k + 1)]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self._swish(self._bn0(self._conv_stem(x)))
+        x = self._swish(self._bn0(self._conv_stem(self._normalize(x))))
         for block, r in zip(self._blocks, self.rates, strict=True):
             x = block(x, drop_connect_rate=r or None)
         return x

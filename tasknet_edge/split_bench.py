@@ -140,7 +140,7 @@ def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[
                 budget_bytes: int = DEFAULT_ON_CHIP_BUDGET_BYTES, recipe: str | None = None, model_name: str | None = None,
                 measure_latency: bool = True, usb_bytes_per_s: float = USB_BYTES_PER_S,
                 threads: int | None = 1, progress: bool = False, raw_inputs: np.ndarray | None = None,
-                raw_codecs: Sequence[Any] = ()) -> dict[str, Any]:
+                raw_codecs: Sequence[Any] = (), check_inputs: np.ndarray | None = None) -> dict[str, Any]:
     """One row per cut of ``model`` (see the module docstring); no training.  ``input_shape`` is (C, H, W).
 
     ``cuts`` defaults to every named cut (:func:`tasknet_edge.split.list_cuts`).  ``robot_tflite`` is an
@@ -151,6 +151,9 @@ def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[
     ``raw_inputs`` (float, ``input_shape`` each) with ``raw_codecs`` (:class:`tasknet_edge.image_codecs.Setting`)
     give each row the mean file size of the raw input in those formats, and its messages per second on the
     same link with the same framing: what sending the image instead would cost.
+    ``check_inputs`` (real inputs, ``input_shape`` each) turns on the robot-side check: each cut's robot side
+    is converted to full-int8 TFLite calibrated on them and judged by the EMULATED Edge TPU compiler
+    (:func:`robot_check`): ops mapped, parameter bytes on chip, conversion seconds.
     """
     old_threads = torch.get_num_threads()
     if threads is not None:
@@ -160,14 +163,15 @@ def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[
                             codec_sweep_dir=codec_sweep_dir, robot_tflite=robot_tflite, repeats=repeats,
                             warmup=warmup, budget_bytes=budget_bytes, recipe=recipe, model_name=model_name,
                             measure_latency=measure_latency, usb_bytes_per_s=usb_bytes_per_s, progress=progress,
-                            raw_inputs=raw_inputs, raw_codecs=raw_codecs)
+                            raw_inputs=raw_inputs, raw_codecs=raw_codecs, check_inputs=check_inputs)
     finally:
         torch.set_num_threads(old_threads)
 
 
 def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_bps, header_bytes,
                  codec_sweep_dir, robot_tflite, repeats, warmup, budget_bytes, recipe, model_name,
-                 measure_latency, usb_bytes_per_s, progress, raw_inputs, raw_codecs) -> dict[str, Any]:
+                 measure_latency, usb_bytes_per_s, progress, raw_inputs, raw_codecs,
+                 check_inputs) -> dict[str, Any]:
     from tasknet_edge.codec import CODES, Codec, RobotSide
     from tasknet_edge.context import message_kind
     from tasknet_edge.macs import count
@@ -197,6 +201,8 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
             encoder_cls = None
 
     raw = _raw_image_bytes(raw_inputs, raw_codecs, input_shape)
+    if check_inputs is not None and tuple(check_inputs.shape[1:]) != input_shape:
+        raise UserError(f"check inputs are {tuple(check_inputs.shape[1:])}, the benchmarked input {input_shape}")
     was_training = model.training
     model.eval()
     full = count(model, input_shape)
@@ -246,6 +252,7 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
                 cpu_ms = _median_ms(lambda robot=robot: robot(example), repeats, warmup)
             runtime = "torch-float32"
         acc = best_accuracy(sweep, cut, z) if sweep is not None else None
+        check = robot_check(robot, check_inputs, budget_bytes) if check_inputs is not None else None
         total = robot_macs + server_macs
         rows.append({
             "cut": cut,
@@ -278,9 +285,11 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
             "accuracy_source": ({k: acc[k] for k in ("scheme", "lam", "path")} if acc else None),
             "raw_image_bytes": dict(raw),
             "raw_image_messages_per_second": {k: link_bps / (8 * (b + header_bytes)) for k, b in raw.items()},
+            "robot_check": check,
         })
         if progress:
-            print(f"  cut {cut}: {robot_macs / 1e6:.1f} M robot MACs", flush=True)
+            mapped = "" if check is None else f", {check['ops_on_edgetpu']}/{check['ops_total']} ops mapped (emulated)"
+            print(f"  cut {cut}: {robot_macs / 1e6:.1f} M robot MACs{mapped}", flush=True)
     model.train(was_training)
     return {
         "model": model_name or type(model).__name__,
@@ -301,16 +310,48 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
         "notes": notes,
         "raw_image_codecs": {"settings": list(raw), "inputs": 0 if raw_inputs is None else len(raw_inputs),
                              "bytes": "mean encoded file size per raw input, headers included (Pillow)"},
+        "robot_check": (None if check_inputs is None else
+                        {"calibration_inputs": len(check_inputs), "note": CHECK_NOTE}),
         "rows": rows,
         "elapsed_s": time.perf_counter() - t0,
     }
+
+
+CHECK_NOTE = ("robot side = prefix + an untrained codec encoder of that Z, exported as 'tasknet export' does "
+              "(full-int8 TFLite) and judged by the EMULATED Edge TPU compiler; ops and sizes do not depend on "
+              "the weights")
+
+
+def robot_check(robot: nn.Module, calib_x: np.ndarray, budget_bytes: int) -> dict[str, Any]:
+    """The robot side as it would be deployed: full-int8 TFLite (the export's rewrites, calibrated on
+    ``calib_x``) judged by the EMULATED Edge TPU compiler.  Ops on the Edge TPU, parameter bytes on and
+    off chip, the model's size and how long the conversion took."""
+    import tempfile
+
+    from tasknet_edge.export.edgetpu_check import check_model
+    from tasknet_edge.export.pipeline import robot_for_export
+    from tasknet_edge.export.tflite_export import torch_to_int8_tflite
+
+    calib = np.asarray(calib_x, dtype=np.float32)
+    t = time.perf_counter()
+    export_robot, _ = robot_for_export(robot, calib)
+    with tempfile.TemporaryDirectory(prefix="tasknet-bench-") as d:
+        path = torch_to_int8_tflite(export_robot, calib, Path(d) / "robot.tflite", work_dir=Path(d) / "work")
+        seconds = time.perf_counter() - t
+        rep = check_model(path, on_chip_budget_bytes=budget_bytes).to_dict()
+        size = path.stat().st_size
+    unmapped = sorted(rep.get("cpu_ops") or {})
+    return {"emulated": True, "ops_total": rep["ops_total"], "ops_on_edgetpu": rep["ops_on_edgetpu"],
+            "ops_on_cpu": rep["ops_on_cpu"], "ops_not_mapped": unmapped, "param_bytes": rep["param_bytes"],
+            "on_chip_param_bytes": rep["on_chip_param_bytes"], "off_chip_param_bytes": rep["off_chip_param_bytes"],
+            "verdict": rep["verdict"], "tflite_bytes": size, "convert_seconds": round(seconds, 1)}
 
 
 CSV_COLUMNS = ("cut", "feature_shape", "feature_bytes_int8", "prefix_macs", "suffix_macs", "encoder_macs",
                "decoder_macs", "robot_macs", "server_macs", "robot_share", "robot_params", "robot_param_bytes_int8",
                "fits_on_chip", "payload_bytes", "message_bytes", "payload_pct_of_input", "message_pct_of_input",
                "messages_per_second", "transfer_ms", "robot_cpu_ms", "robot_cpu_runtime", "edgetpu_ms_estimate",
-               "accuracy")
+               "accuracy", "robot_ops_on_edgetpu", "robot_ops_total")
 
 
 def to_csv(result: dict[str, Any]) -> str:
@@ -324,12 +365,17 @@ def to_csv(result: dict[str, Any]) -> str:
     w.writerow([*CSV_COLUMNS, *(f"raw {k} bytes" for k in raw), *(f"raw {k} messages_per_second" for k in raw)])
     for r in result["rows"]:
         vals = []
+        check = r.get("robot_check") or {}
         for c in CSV_COLUMNS:
-            v = r.get(c)
+            v = check.get(c.removeprefix("robot_")) if c.startswith("robot_ops_") else r.get(c)
             vals.append("x".join(map(str, v)) if c == "feature_shape" else ("" if v is None else v))
         vals += [r["raw_image_bytes"][k] for k in raw] + [r["raw_image_messages_per_second"][k] for k in raw]
         w.writerow(vals)
     return buf.getvalue()
+
+
+def _mapped(check: dict[str, Any] | None) -> str:
+    return "-" if check is None else f"{check['ops_on_edgetpu']}/{check['ops_total']}"
 
 
 def _si(n: float) -> str:
@@ -343,9 +389,10 @@ def format_table(result: dict[str, Any]) -> str:
     """A readable fixed-width table of the rows."""
     raw = (result.get("raw_image_codecs") or {}).get("settings", [])
     # the raw input as an image file (and its rate on the same link) right after the message it competes with
+    checked = any(r.get("robot_check") for r in result["rows"])
     head = ("cut", "robot MACs", "share", "robot params", "int8 bytes", "fits", "feature", "payload",
             "message", *(f"{k} msg" for k in raw), "% input", "msgs/s", *(f"{k} msgs/s" for k in raw),
-            "xfer ms", "CPU ms", "TPU ms(est)", "accuracy")
+            "xfer ms", "CPU ms", "TPU ms(est)", "accuracy", *(("mapped (emul.)",) if checked else ()))
     lines = []
     for r in result["rows"]:
         acc = r["accuracy"]
@@ -357,11 +404,39 @@ def format_table(result: dict[str, Any]) -> str:
             f"{r['message_pct_of_input']:.3f}%", f"{r['messages_per_second']:.0f}",
             *(f"{r['raw_image_messages_per_second'][k]:.0f}" for k in raw), f"{r['transfer_ms']:.3f}",
             "-" if r["robot_cpu_ms"] is None else f"{r['robot_cpu_ms']:.1f}", f"~{r['edgetpu_ms_estimate']:.2f}",
-            "-" if acc is None else (f"{100 * acc:.2f}%" if acc <= 1 else f"{acc:.2f}")))
+            "-" if acc is None else (f"{100 * acc:.2f}%" if acc <= 1 else f"{acc:.2f}"),
+            *((_mapped(r.get("robot_check")),) if checked else ())))
     widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
     fmt = "  ".join(f"{{:<{w}}}" if i in (0, 6) else f"{{:>{w}}}" for i, w in enumerate(widths))
     out = [fmt.format(*head), fmt.format(*("-" * w for w in widths))] + [fmt.format(*line) for line in lines]
     return "\n".join(out)
+
+
+def format_comparison(results: list[dict[str, Any]]) -> str:
+    """Several task nets' rows side by side, cut by cut: robot MACs and parameters, on-chip fit, the robot
+    side's ops mapped by the EMULATED Edge TPU compiler (with ``check_inputs``), message bytes."""
+    head = ("cut", "net", "robot MACs", "robot params", "int8 bytes", "fits", "ops mapped (emulated)",
+            "tflite", "message", "whole net MACs")
+    by_cut: dict[str, list[tuple[dict[str, Any], dict[str, Any]]]] = {}
+    for res in results:
+        for r in res["rows"]:
+            by_cut.setdefault(r["cut"], []).append((res, r))
+    lines = []
+    for cut, pairs in by_cut.items():
+        for res, r in pairs:
+            c = r.get("robot_check")
+            mapped = "-" if c is None else f"{c['ops_on_edgetpu']}/{c['ops_total']}" + (
+                f" (CPU: {', '.join(c['ops_not_mapped'])})" if c["ops_not_mapped"] else "")
+            lines.append((cut, str(res.get("recipe") or res["model"]), _si(r["robot_macs"]), _si(r["robot_params"]),
+                          f"{r['robot_param_bytes_int8'] / 2**20:.2f}MiB", "yes" if r["fits_on_chip"] else "NO",
+                          mapped, "-" if c is None else f"{c['tflite_bytes'] / 1024:.0f}KiB",
+                          f"{r['message_bytes']}B", _si(res["full_model_macs"])))
+    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
+    fmt = "  ".join(f"{{:<{w}}}" if i in (0, 1, 6) else f"{{:>{w}}}" for i, w in enumerate(widths))
+    out = [fmt.format(*head), fmt.format(*("-" * w for w in widths))] + [fmt.format(*line) for line in lines]
+    shapes = ", ".join(f"{res.get('recipe') or res['model']} {'x'.join(map(str, res['input_shape']))}"
+                       for res in results)
+    return "\n".join([*out, f"inputs: {shapes}; Z = {results[0]['z']} + {results[0]['header_bytes']} B header"])
 
 
 def plot(result: dict[str, Any], path: str | Path) -> Path:

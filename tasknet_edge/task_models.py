@@ -168,13 +168,15 @@ def fit_classifier(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, bat
                    max_shift: int = 2, seed: int = 0, progress: bool = True, log=print) -> dict[str, Any]:
     """Supervised pre-training of a task network (AdamW, one-cycle schedule); returns its history, with
     the validation accuracy after each epoch (the split that selects; test is only reported)."""
+    from .hardware import channels_last
     from .loop import run_epochs
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     x = torch.as_tensor(data.train.x)
     y = torch.as_tensor(data.train.y)
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    # parameters a recipe froze for fine-tuning (requires_grad False) are left out of the optimiser
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=weight_decay)
     steps = epochs * ((len(x) + batch_size - 1) // batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.2)
     loss_fn = nn.CrossEntropyLoss(label_smoothing=label_smoothing)
@@ -184,7 +186,7 @@ def fit_classifier(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, bat
         xb = x[idx]
         xb = _shift_augment(xb, max_shift, gen) if augment == "shift" else flip_rot_augment(xb, gen) \
             if augment == "fliprot" else xb
-        return loss_fn(model(xb), y[idx])
+        return loss_fn(model(channels_last(xb)), y[idx])  # NHWC: the fast CPU conv kernels
 
     def end_epoch(epoch: int, mean_loss: float) -> bool:
         va = accuracy(predict_logits(model, data.valid.x), data.valid.y)
@@ -232,6 +234,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     torch.manual_seed(seed)  # the initial weights too, not only the training order, come from the seed
     model = recipe.build_task_model()
     _check_can_store(out, model)
+    init = recipe.init_pretraining(model)
     t0 = time.time()
     hist = fit_classifier(model, data, seed=seed, progress=progress, log=log, **kwargs)
     seconds = time.time() - t0
@@ -254,8 +257,10 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
         "file_sha256": file_sha256,
         "state_sha256": state_dict_sha256(model),
         "history": hist["history"],
+        "init": init,
         "manifest": manifest({"recipe": recipe.name, "seed": seed, "data_dir": data_dir, "limit": limit, **kwargs},
-                             {"data": data.sha256}),
+                             {"data": data.sha256, **({"init_weights": init["init"]["sha256"]}
+                                                      if isinstance(init.get("init"), dict) else {})}),
     }
     write_json(info_path, info)
     log(f"task model for {recipe.name!r}: test accuracy {test_acc:.4f} in {seconds:.0f} s -> {weights}")

@@ -217,3 +217,72 @@ def test_robot_tflite_is_timed_with_the_runtime(tmp_path, monkeypatch):
     monkeypatch.setattr(runtime, "RobotEncoder", NoInterpreter)
     r = bench_split(_b0(), (3, 32, 32), cuts=["5c"], z=8, repeats=1, warmup=0, robot_tflite=model_file)
     assert r["rows"][0]["robot_cpu_runtime"] == "torch-float32" and "no TFLite interpreter" in r["notes"][0]
+
+
+class _ToyLite(_ToyRecipe):
+    name = "toy-lite"
+
+    def build_task_model(self, image_size=None):
+        from tasknet_edge.backbones import efficientnet_lite0
+
+        torch.manual_seed(0)
+        return efficientnet_lite0(8, image_size or 32)
+
+
+@pytest.fixture
+def cli2(monkeypatch):
+    from tasknet_edge.cli.main import main
+
+    import tasknet_edge.recipes as recipes
+
+    real = recipes.get_recipe
+    toys = {"toy": _ToyRecipe(), "toy-lite": _ToyLite()}
+    monkeypatch.setattr(recipes, "get_recipe", lambda name: toys[name] if name in toys else real(name))
+    return lambda *args: CliRunner().invoke(main, ["bench", "split", *args])
+
+
+def test_two_nets_side_by_side(cli2, tmp_path):
+    out = tmp_path / "cmp"
+    res = cli2("toy-lite,toy", "--z", "16", "--repeats", "1", "--image-quality", "none", "--out", str(out))
+    assert res.exit_code == 0, res.output
+    data = json.loads((out / "compare.json").read_text())
+    lite, b0 = data["results"]
+    assert [r["cut"] for r in lite["rows"]] == ["2b", "5c"] and lite["recipe"] == "toy-lite"
+    # no squeeze-excitation: the same blocks cost Lite0 fewer parameters than B0 at every cut
+    assert all(a["robot_params"] < b["robot_params"] for a, b in zip(lite["rows"], b0["rows"], strict=True))
+    text = (out / "compare.txt").read_text()
+    assert text.count("toy-lite") >= 2 and "ops mapped (emulated)" in text
+    assert (out / "toy" / "split.json").is_file() and (out / "toy-lite" / "split.png").is_file()
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["toy,toy"], "distinct"),
+    (["toy", "--check"], "calibrates on the recipe's validation inputs"),
+    (["toy-lite,toy", "--robot-model", "x.tflite"], "one recipe"),
+])
+def test_compare_and_check_bad_input(cli2, tmp_path, args, msg):
+    res = cli2(*args, "--out", str(tmp_path / "o"))
+    assert res.exit_code == 2 and msg in res.output, res.output
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_robot_side_check_counts_mapped_ops_for_lite0_and_b0():
+    """The robot side at 2b (prefix + encoder, as exported) maps fully for both nets (emulated)."""
+    import numpy as np
+
+    from tasknet_edge.split_bench import format_comparison
+
+    x = np.round(np.random.default_rng(0).random((24, 3, 32, 32), dtype=np.float32) * 255) / 255
+    results = []
+    for name, model in (("lite0", _ToyLite().build_task_model()), ("b0", _b0())):
+        r = bench_split(model, (3, 32, 32), cuts=["2b"], z=8, repeats=1, warmup=0, measure_latency=False,
+                        recipe=name, check_inputs=x)
+        c = r["rows"][0]["robot_check"]
+        assert c["emulated"] and c["ops_on_edgetpu"] == c["ops_total"] > 10 and not c["ops_not_mapped"], c
+        assert c["off_chip_param_bytes"] == 0 and c["tflite_bytes"] > 10_000
+        results.append(r)
+    text = format_comparison(results)
+    assert "lite0" in text and "b0" in text
+    with pytest.raises(UserError, match="check inputs"):
+        bench_split(_b0(), (3, 32, 32), cuts=["2b"], measure_latency=False, check_inputs=x[:, :, :16])

@@ -418,3 +418,31 @@ def test_exported_models_are_verified_against_their_manifest(tiny, tmp_path):
     (bad / "robot.tflite").write_bytes(bytes(data))
     with pytest.raises(UserError, match="robot.tflite.*does not match the sha256"):
         load_export(bad)
+
+
+def test_onnx_check_tolerance_scales_with_the_outputs(tmp_path):
+    """Large features (a trained EfficientNet's reach ~40) differ by more than 1e-4 in float32 rounding
+    alone; the check accepts that relative error and still refuses a model that computes something else."""
+    import pytest
+    import torch
+    from tasknet_edge.export.tflite_export import check_onnx, torch_to_onnx
+    from torch import nn
+
+    class Scaled(nn.Module):
+        def __init__(self, lin: nn.Linear, factor: float) -> None:
+            super().__init__()
+            self.lin, self.factor = lin, factor
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.lin(x) * self.factor
+
+    torch.manual_seed(0)
+    lin = nn.Linear(8, 4)
+    with torch.no_grad():
+        lin.weight.mul_(500.0)
+    x = np.random.default_rng(0).random((3, 8), dtype=np.float32)
+    path = torch_to_onnx(Scaled(lin, 1.0), x[:1], tmp_path / "big.onnx")
+    near = Scaled(lin, 1.0 + 2e-6)  # a relative 2e-6 of outputs ~500: ~1e-3 absolute
+    assert check_onnx(near, path, x) > 1e-4
+    with pytest.raises(RuntimeError, match="disagrees"):
+        check_onnx(Scaled(lin, 1.001), path, x)

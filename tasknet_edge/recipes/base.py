@@ -56,6 +56,11 @@ class Recipe:
         """The untrained task architecture (weights come from ``tasknet pretrain``)."""
         raise NotImplementedError
 
+    def init_pretraining(self, model: nn.Module) -> dict[str, Any]:
+        """Prepare the untrained ``model`` for ``tasknet pretrain`` (load shipped weights, freeze layers that
+        fine-tuning keeps) and say what was done, for the task model's record.  Default: random weights."""
+        return {"init": "random"}
+
     def cuts(self, model: nn.Module | None = None) -> list[str]:
         """Named cut points (robot prefix / server suffix boundaries); empty when the recipe is not split."""
         return []

@@ -5,11 +5,17 @@ physics-inspired generator of the 8 HiRISE v3 landmark classes (clearly syntheti
 docstring).  A user who has the real set (Zenodo 2538136) passes ``--data-dir`` and gets it
 through :mod:`tasknet_edge.hirise` instead, resized to the same 64 x 64.
 
-Task net: EfficientNet-B0 (``efficientnet_pytorch``), trained from scratch (no weights can be
-downloaded).  ``build_task_model`` returns the bare ``EfficientNet`` object, *not* a wrapper, so
-:mod:`tasknet_edge.split` can cut it by the paper's block names.  It takes inputs in [0, 1]
-(grayscale replicated to 3 channels) with no mean/std normalisation: it is trained on exactly
-that, so the robot's input stays [0, 1] and there is no extra layer to cut around.
+Two task nets, one recipe each (the stored task model is per recipe name):
+
+* ``terrain``: EfficientNet-Lite0 (:mod:`tasknet_edge.backbones`), initialised from its ImageNet weights
+  (the paper's f started from ImageNet too) and fine-tuned; the Edge TPU's own variant (ReLU6, no
+  squeeze-excitation).  Its (x - 127) / 128 normalisation is a module inside the model, so inputs stay
+  [0, 1] and the robot prefix carries it.
+* ``terrain-b0``: EfficientNet-B0 (``efficientnet_pytorch``) trained from scratch, inputs [0, 1] with no
+  normalisation.
+
+Either way ``build_task_model`` returns the ``EfficientNet`` object itself, *not* a wrapper, so
+:mod:`tasknet_edge.split` cuts it by the paper's block names (grayscale replicated to 3 channels).
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ import numpy as np
 from tasknet_edge.recipes.base import ArraySplit, Recipe, Splits
 from tasknet_edge.terrain import CLASSES
 
-# The paper's EfficientNet-B0 block names (Keras block1a ... block7a), one per entry of model._blocks.
+# The paper's EfficientNet-B0 block names (Keras block1a ... block7a), one per entry of model._blocks; Lite0
+# has the same 16 blocks.
 EFFNET_B0_BLOCKS: tuple[str, ...] = ("1a", "2a", "2b", "3a", "3b", "4a", "4b", "4c", "5a", "5b", "5c", "6a", "6b",
                                      "6c", "6d", "7a")
 
@@ -73,30 +80,34 @@ def synthetic_arrays(size: int = 64, sizes: dict[str, int] | None = None,
 
 
 class TerrainRecipe(Recipe):
+    """Synthetic terrain with an ImageNet-initialised EfficientNet-Lite0, fine-tuned (the default task net)."""
+
     name = "terrain"
-    summary = ("SYNTHETIC Mars-like terrain (physics-inspired generator), HiRISE v3 classes, EfficientNet-B0; "
-               "--data-dir for the real HiRISE v3 set")
+    summary = ("SYNTHETIC Mars-like terrain (physics-inspired generator), HiRISE v3 classes, EfficientNet-Lite0 "
+               "from ImageNet weights, fine-tuned; --data-dir for the real HiRISE v3 set")
     task = "classification"
     num_classes = 8
     image_size = 64
     input_shape = (3, 64, 64)
     codec_kwargs = {"channels": (32, 64, 64), "hidden": 256, "out_activation": "sigmoid"}
-    # Keys of tasknet_edge.task_models.fit_classifier (AdamW, one-cycle cosine schedule).  16 epochs: the
-    # validation accuracy of 10 stayed too close to the 0.90 target.
-    pretrain_kwargs = {"epochs": 16, "lr": 3e-3, "batch_size": 64, "weight_decay": 0.05, "label_smoothing": 0.1,
+    # Fine-tuning from ImageNet (keys of tasknet_edge.task_models.fit_classifier, AdamW, one-cycle cosine).
+    # The stem and blocks 1a..2b keep ImageNet's filters (no backward through the 32x32 and 16x16 maps, the
+    # costliest on a CPU); lr 1e-3, a tenth of a from-scratch run's.
+    pretrain_kwargs = {"epochs": 6, "lr": 1e-3, "batch_size": 64, "weight_decay": 0.01, "label_smoothing": 0.1,
                        "augment": "fliprot"}
+    frozen_blocks = 3  # stem + 1a, 2a, 2b
     min_task_accuracy = 0.90
     classes = CLASSES
     default_zs = (8, 16, 32, 64, 128)  # the paper's terrain sweep
     # Reconstruction at a cut is the squared error summed over a C x H x W feature map (1,792 values at 5c, of
     # order 1 each), so lambda must be small for the task loss to matter (1e-4 measured at 5c, Z = 16).
     default_lam = 1e-4
-    # Measured at Z = 128, 10 epochs: with T = 4 soft targets and no warm-up, task-aware at 5c reached 91.69%
-    # test (f: 92.06%), where T = 1 with a 200-step warm-up gave 90.31%; T = 4 passes on f's view of which
-    # terrain classes look alike, which a confident f's near one-hot outputs hide.
+    # Measured with the B0 net at Z = 128, 10 epochs: with T = 4 soft targets and no warm-up, task-aware at 5c
+    # reached 91.69% test (f: 92.06%), where T = 1 with a 200-step warm-up gave 90.31%; T = 4 passes on f's
+    # view of which terrain classes look alike, which a confident f's near one-hot outputs hide.
     # fp32: on EfficientNet-B0 bf16 autocast is slower on this kind of CPU (5c suffix step with channels-last
     # convs: 105 ms fp32 vs 231 ms bf16, `cache_bench --precision`).
-    # baseline_epochs: the feature-MSE fit (task-agnostic) at 10 epochs is not converged (5c: the same MSE,
+    # baseline_epochs: the feature-MSE fit (task-agnostic) at 10 epochs is not converged (B0 5c: the same MSE,
     # 0.28, at every Z from 8 to 128; Z = 16 at 30 epochs: 0.217 and 92.19% instead of 90.94%); it trains on
     # cached features without the suffix, so 40 epochs cost ~70 s at 5c.
     train_defaults = {"epochs": 10, "baseline_epochs": 40, "temperature": 4.0, "warmup_steps": 0,
@@ -122,12 +133,40 @@ class TerrainRecipe(Recipe):
         )
 
     def build_task_model(self, image_size: int | None = None):
-        """EfficientNet-B0 from scratch: 8 classes, static 'same' padding for ``image_size``, plain Swish.
+        """EfficientNet-Lite0 with an 8-class head and static 'same' padding for ``image_size``; untrained
+        (the ImageNet start comes from :meth:`init_pretraining`, the fine-tuned weights from the store).
 
-        Returns the ``EfficientNet`` object itself (blocks in ``._blocks``, named by :meth:`cuts`);
-        inputs are float [0, 1], 3 channels, no normalisation layer.  Batch-norm momentum is 0.1
-        (the library's 0.01 suits ImageNet-length runs, not a few thousand steps from scratch).
-        """
+        Batch-norm momentum 0.1 (the library's 0.01 suits ImageNet-length runs, not a few hundred steps)."""
+        from tasknet_edge.backbones import efficientnet_lite0
+
+        return efficientnet_lite0(self.num_classes, int(image_size or self.image_size), batch_norm_momentum=0.9)
+
+    def init_pretraining(self, model) -> dict:
+        """ImageNet weights (all but the classifier) and the frozen front of fine-tuning."""
+        from tasknet_edge.backbones import freeze_front, load_lite0_imagenet
+
+        info = load_lite0_imagenet(model)
+        return {"init": info, "frozen_blocks": self.frozen_blocks,
+                "frozen_params": freeze_front(model, self.frozen_blocks)}
+
+    def cuts(self, model=None) -> list[str]:
+        """The 16 block names 1a ... 7a: cut after that block (Keras ``block<name>_add``)."""
+        return list(EFFNET_B0_BLOCKS)
+
+
+class TerrainB0Recipe(TerrainRecipe):
+    """Synthetic terrain with EfficientNet-B0 trained from scratch (no B0 weights ship offline)."""
+
+    name = "terrain-b0"
+    summary = ("SYNTHETIC Mars-like terrain, HiRISE v3 classes, EfficientNet-B0 trained from scratch; "
+               "--data-dir for the real HiRISE v3 set")
+    # 16 epochs: the validation accuracy of 10 stayed too close to the 0.90 target.
+    pretrain_kwargs = {"epochs": 16, "lr": 3e-3, "batch_size": 64, "weight_decay": 0.05, "label_smoothing": 0.1,
+                       "augment": "fliprot"}
+
+    def build_task_model(self, image_size: int | None = None):
+        """EfficientNet-B0 from scratch: 8 classes, static 'same' padding for ``image_size``, plain Swish;
+        inputs float [0, 1], no normalisation layer.  Batch-norm momentum 0.1, as for Lite0."""
         from efficientnet_pytorch import EfficientNet
 
         model = EfficientNet.from_name("efficientnet-b0", num_classes=self.num_classes,
@@ -135,9 +174,10 @@ class TerrainRecipe(Recipe):
         model.set_swish(memory_efficient=False)  # the memory-efficient Swish is a custom autograd op: no export
         return model
 
-    def cuts(self, model=None) -> list[str]:
-        """The 16 block names 1a ... 7a: cut after that block (Keras ``block<name>_add``)."""
-        return list(EFFNET_B0_BLOCKS)
+    def init_pretraining(self, model) -> dict:
+        """From scratch: the seed's random initial weights, nothing frozen."""
+        return {"init": "random"}
 
 
 RECIPE = TerrainRecipe()
+RECIPE_B0 = TerrainB0Recipe()
