@@ -134,7 +134,10 @@ def test_bad_inputs_are_user_errors(tmp_path):
         bench_split(m, (3, 32, 32), cuts=["5c"], codec_sweep_dir=tmp_path / "nope", measure_latency=False)
 
 
-class _ToyRecipe:
+from tasknet_edge.recipes.base import Recipe  # noqa: E402
+
+
+class _ToyRecipe(Recipe):
     name = "toy"
     input_shape = (3, 32, 32)
 

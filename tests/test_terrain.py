@@ -120,7 +120,7 @@ def test_recipe_attributes_and_registry():
 
     assert get_recipe("terrain") is RECIPE and "SYNTHETIC" in RECIPES["terrain"].summary
     assert RECIPE.num_classes == 8 and RECIPE.input_shape == (3, 64, 64) and RECIPE.task == "classification"
-    assert RECIPE.min_task_accuracy == 0.90
+    assert RECIPE.expected_accuracy == 0.90
     assert {"epochs", "lr", "batch_size"} <= set(RECIPE.pretrain_kwargs)
     from tasknet_edge.codec import Codec
 
