@@ -25,7 +25,8 @@ def test_probe_is_monotone_and_exact_at_full_rank(mnist_home):
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.task_models import load_task_model, predict_logits
 
-    f, _ = load_task_model(get_recipe("mnist"), mnist_home)
+    recipe = get_recipe("mnist")
+    f, _ = load_task_model(recipe, recipe.load_data(), mnist_home)
     test = get_recipe("mnist").load_data().test.head(300)
     assert res["f_test_accuracy"] == pytest.approx(float(np.mean(predict_logits(f, test.x).argmax(1).numpy()
                                                                  == test.y)))
