@@ -29,10 +29,6 @@ RECIPES = {
 }
 
 
-def _acc(results: list[dict], scheme: str, z: int | None, key: str = "test_accuracy") -> float:
-    return next(r[key] for r in results if r["scheme"] == scheme and r.get("z") == z)
-
-
 def _valid(r: dict) -> float:
     return r["attempts"][r.get("chosen_attempt", 0)]["valid"]["accuracy"]
 

@@ -59,13 +59,12 @@ def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None =
     if why is not None:
         raise UserError(f"run {str(d)!r} cannot be used: {why}; retrain it with 'tasknet train'")
     inputs = man.get("inputs") or {}
-    data = recipe.load_data(cfg.get("data_dir")) if load_data else None
     made_on = inputs.get("data")
+    # the data is read to check it, or (runs whose manifest names no data hash) to find their task model
+    data = recipe.load_data(cfg.get("data_dir")) if load_data or not made_on else None
     if data is not None and made_on and made_on != data.sha256:
         raise UserError(f"run {str(d)!r} was trained on data {made_on[:12]} ({inputs.get('data_source')}), not this "
                         f"data {data.sha256[:12]} ({data.source}); retrain it with 'tasknet train'")
-    if data is None and not made_on:
-        data = recipe.load_data(cfg.get("data_dir"))
     task_model, info = load_task_model(recipe, data if data is not None else made_on, home)
     if not load_data:
         data = None
