@@ -24,8 +24,10 @@ demo: venv
 
 # The robot-runtime test runs in .venv-robot, so the test target builds it; pytest -rs prints the reason of
 # any skip (a test never passes silently for want of its environment).
+# Tests run on every core (pytest-xdist, work stealing: a few long export tests set the pace).
+JOBS ?= $(shell nproc)
 test: venv robot-venv
-	$(BIN)/pytest -rs
+	$(BIN)/pytest -rs -n $(JOBS) --dist worksteal
 
 lint: venv
 	$(BIN)/ruff check .

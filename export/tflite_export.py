@@ -159,7 +159,7 @@ def channels_last_output(module: nn.Module, example: np.ndarray) -> nn.Module:
 
 def onnx_to_keras(onnx_path: str | os.PathLike, work_dir: str | os.PathLike,
                   sample_nhwc: np.ndarray | None = None) -> Any:
-    """onnx2tf: ONNX -> a tf_keras model in NHWC (its own float TFLite files land in ``work_dir``).
+    """onnx2tf: ONNX -> a tf_keras model in NHWC (built in memory; nothing of it is saved).
 
     onnx2tf 1.29 downloads 20 sample images from GitHub for *every* model whose input is 4-D with 3
     channels (even without ``-oiqt``), to feed its per-op ONNX/TF comparison, and fails offline.  Its
@@ -181,8 +181,12 @@ def onnx_to_keras(onnx_path: str | os.PathLike, work_dir: str | os.PathLike,
 
         mod.download_test_image_data = offline
         try:
+            # disable_model_save: the Keras model is all we use; saving it (SavedModel + float32 and float16
+            # TFLite files) took half of every conversion.  onnxsim is not installed (onnx2tf would spawn it
+            # three times and carry on without it): said so instead.  Same bytes either way (measured).
             return onnx2tf.convert(input_onnx_file_path=os.fspath(onnx_path),
-                                   output_folder_path=os.fspath(work_dir), non_verbose=True, verbosity="error")
+                                   output_folder_path=os.fspath(work_dir), non_verbose=True, verbosity="error",
+                                   disable_model_save=True, not_use_onnxsim=True)
         finally:
             mod.download_test_image_data = original
 

@@ -1,4 +1,5 @@
-"""Shared fixtures: a task-model home with a small MNIST task net, trained once per test session."""
+"""Shared fixtures: a task-model home with a small MNIST task net, trained once per test run (one
+pre-training shared by every pytest-xdist worker, behind a file lock)."""
 
 from __future__ import annotations
 
@@ -7,23 +8,45 @@ from pathlib import Path
 
 import pytest
 import torch
+from filelock import FileLock
 
 # Small test models gain nothing from two threads, and on a shared 2-core machine OpenMP spinning
 # between threads makes them many times slower.
 torch.set_num_threads(1)
 
 
+def shared_root(tmp_path_factory) -> Path:
+    """This run's temporary root, the same for every pytest-xdist worker (each worker's base is below it)."""
+    root = tmp_path_factory.getbasetemp()
+    return root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
+
+
+@pytest.fixture(scope="session")
+def tiny_export(tmp_path_factory) -> dict:
+    """The tiny trained pair exported for the Edge TPU once per run (see samples.cached_tiny_export)."""
+    from tasknet_edge.samples import cached_tiny_export
+
+    root = shared_root(tmp_path_factory)
+    with FileLock(str(root / "tiny_export.lock")):
+        return cached_tiny_export(root / "tiny_export_cache")
+
+
 @pytest.fixture(scope="session")
 def mnist_home(tmp_path_factory) -> Path:
     """TASKNET_HOME with an MNIST task net pre-trained on a 10,000-image slice for 2 epochs (about 95% test
-    accuracy: good enough for the paper's claim in test_claims, and one pre-training for the whole suite)."""
-    home = tmp_path_factory.mktemp("tasknet_home")
+    accuracy: good enough for the paper's claim in test_claims, and one pre-training for the whole run)."""
+    root = shared_root(tmp_path_factory)
+    home = root / "tasknet_home"
+    with FileLock(str(root / "tasknet_home.lock")):
+        if not (home / ".ready").is_file():
+            from tasknet_edge.recipes import get_recipe
+            from tasknet_edge.task_models import pretrain
+
+            home.mkdir(exist_ok=True)
+            pretrain(get_recipe("mnist"), home=home, epochs=2, limit=10000, progress=False, log=lambda *_: None)
+            (home / ".ready").touch()
     old = os.environ.get("TASKNET_HOME")
     os.environ["TASKNET_HOME"] = str(home)
-    from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import pretrain
-
-    pretrain(get_recipe("mnist"), home=home, epochs=2, limit=10000, progress=False, log=lambda *_: None)
     yield home
     if old is None:
         os.environ.pop("TASKNET_HOME", None)

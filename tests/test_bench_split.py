@@ -270,22 +270,23 @@ def test_compare_and_check_bad_input(cli2, tmp_path, args, msg):
 
 
 @pytest.mark.slow
-def test_robot_side_check_counts_mapped_ops_for_lite0_and_b0():
-    """The robot side at 2b (prefix + encoder, as exported) maps fully for both nets (emulated)."""
+def test_robot_side_check_counts_mapped_ops():
+    """The robot side at 2b (prefix + encoder, as exported) maps fully (emulated); the comparison table
+    shows the count beside a net benchmarked without the check.  (B0's robot side at 2b is converted and
+    checked in test_export_cuts; one conversion here is enough for the bench's own bookkeeping.)"""
     import numpy as np
 
     from tasknet_edge.split_bench import format_comparison
 
     x = np.round(np.random.default_rng(0).random((24, 3, 32, 32), dtype=np.float32) * 255) / 255
-    results = []
-    for name, model in (("lite0", _ToyLite().build_task_model()), ("b0", _b0())):
-        r = bench_split(model, (3, 32, 32), cuts=["2b"], z=8, repeats=1, warmup=0, measure_latency=False,
-                        recipe=name, check_inputs=x)
-        c = r["rows"][0]["robot_check"]
-        assert c["emulated"] and c["ops_on_edgetpu"] == c["ops_total"] > 10 and not c["ops_not_mapped"], c
-        assert c["off_chip_param_bytes"] == 0 and c["tflite_bytes"] > 10_000
-        results.append(r)
-    text = format_comparison(results)
-    assert "lite0" in text and "b0" in text
+    lite = bench_split(_ToyLite().build_task_model(), (3, 32, 32), cuts=["2b"], z=8, repeats=1, warmup=0,
+                       measure_latency=False, recipe="lite0", check_inputs=x)
+    c = lite["rows"][0]["robot_check"]
+    assert c["emulated"] and c["ops_on_edgetpu"] == c["ops_total"] > 10 and not c["ops_not_mapped"], c
+    assert c["off_chip_param_bytes"] == 0 and c["tflite_bytes"] > 10_000
+    b0 = bench_split(_b0(), (3, 32, 32), cuts=["2b"], z=8, repeats=1, warmup=0, measure_latency=False, recipe="b0")
+    assert b0["rows"][0]["robot_check"] is None
+    text = format_comparison([lite, b0])
+    assert "lite0" in text and "b0" in text and f"{c['ops_on_edgetpu']}/{c['ops_total']}" in text, text
     with pytest.raises(UserError, match="check inputs"):
         bench_split(_b0(), (3, 32, 32), cuts=["2b"], measure_latency=False, check_inputs=x[:, :, :16])

@@ -90,7 +90,7 @@ def test_corrupt_task_model_is_refused(mnist_home, tmp_path, monkeypatch):
     import shutil
 
     home = tmp_path / "home"
-    shutil.copytree(mnist_home, home)
+    shutil.copytree(mnist_home / "models", home / "models")  # not the caches other workers may be writing
     monkeypatch.setenv("TASKNET_HOME", str(home))
     (weights,) = (home / "models" / "mnist").glob("*/task_model.pt")
     data = bytearray(weights.read_bytes())

@@ -28,10 +28,8 @@ def _has_edgetpu_check() -> bool:
 
 
 @pytest.fixture(scope="session")
-def tiny(tmp_path_factory):
-    from tasknet_edge.samples import cached_tiny_export
-
-    return cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+def tiny(tiny_export):
+    return tiny_export
 
 
 def test_robot_tflite_is_integer_only(tiny):

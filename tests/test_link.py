@@ -423,10 +423,8 @@ def test_zenoh_loopback_survives_a_server_restart_and_a_rude_client():
 
 # ---------------------------------------------------------------- the commands on the tiny export
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    from tasknet_edge.samples import cached_tiny_export
-
-    t = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+def tiny(tmp_path_factory, tiny_export):
+    t = tiny_export
     data = tmp_path_factory.mktemp("link") / "test.npz"
     x, y = t["data"]["test"]
     np.savez(data, x=x[:64], y=y[:64])

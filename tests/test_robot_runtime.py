@@ -128,13 +128,12 @@ def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
         assert inner - set(sys.stdlib_module_names) <= lazy, (name, inner)
 
 
-def test_robot_venv_gives_the_same_bytes(tmp_path_factory, tmp_path):
+def test_robot_venv_gives_the_same_bytes(tiny_export, tmp_path):
     from tasknet_edge.export.runtime import RobotEncoder
 
-    from tasknet_edge.samples import cached_tiny_export
 
     py = _robot_python()
-    tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+    tiny = tiny_export
     model = tiny["out_dir"] / "robot.tflite"
     x = tiny["data"]["test"][0][:48]
     frames = {"nchw_float": x, "nhwc_uint8": np.rint(np.transpose(x[:8], (0, 2, 3, 1)) * 255).astype(np.uint8)}
@@ -176,7 +175,7 @@ json.dump({"blocks": blocks, "numpy": np.__version__, "constriction": __import__
 """
 
 
-def test_entropy_coded_blocks_from_the_robot_venv_decode_exactly_on_the_server(tmp_path_factory, tmp_path):
+def test_entropy_coded_blocks_from_the_robot_venv_decode_exactly_on_the_server(tiny_export, tmp_path):
     """Entropy-coded payloads across the two environments: the robot venv (numpy 1.26, tflite-runtime,
     constriction) codes blocks of 1..64 messages of the exported tiny pair under its prior.json; the
     server's decoder here (numpy 2, onnxruntime) must get back exactly the messages this environment's
@@ -185,10 +184,9 @@ def test_entropy_coded_blocks_from_the_robot_venv_decode_exactly_on_the_server(t
     from tasknet_edge.export.verify import load_prior
 
     from tasknet_edge import message as msg
-    from tasknet_edge.samples import cached_tiny_export
 
     py = _robot_python()
-    tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+    tiny = tiny_export
     export = tiny["out_dir"]
     x = tiny["data"]["test"][0][:120]
     np.savez(tmp_path / "inputs.npz", x=x)
@@ -213,17 +211,16 @@ def test_entropy_coded_blocks_from_the_robot_venv_decode_exactly_on_the_server(t
         at += n
 
 
-def test_tasknet_robot_runs_in_the_robot_venv(tmp_path_factory, tmp_path):
+def test_tasknet_robot_runs_in_the_robot_venv(tiny_export, tmp_path):
     """``tasknet robot``'s program in the robot venv (tflite-runtime, numpy 1.26, zenoh; only the robot's
     files of the package) against ``tasknet serve`` in this one, over tcp/127.0.0.1: every input
     answered, the accuracy the deployed pair has offline, and no heavy module imported."""
     from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
 
     from tasknet_edge.link.bench import ServerProcess, free_port
-    from tasknet_edge.samples import cached_tiny_export
 
     py = _robot_python()
-    tiny = cached_tiny_export(tmp_path_factory.getbasetemp() / "tiny_export_cache")
+    tiny = tiny_export
     export = tiny["out_dir"]
     x, y = tiny["data"]["test"][0][:48], tiny["data"]["test"][1][:48]
     np.savez(tmp_path / "inputs.npz", x=x, y=y)
