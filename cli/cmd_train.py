@@ -150,9 +150,6 @@ def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force
     return results
 
 
-DEMO_LIMIT = 15000  # training digits per demo codec (the full sweep: `tasknet train mnist`)
-
-
 @top
 @click.command("demo")
 @click.option("--out", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
@@ -168,11 +165,10 @@ def demo_cmd(out: str, no_export: bool, threads: int) -> None:
 
     _set_threads(threads)
     pretrain(get_recipe("mnist"), log=_echo)
-    # The codecs train on the first DEMO_LIMIT training digits for 3 epochs (not all 60,000 for the recipe's 5)
-    # at three Z, to keep the demo to minutes; the two schemes train side by side on two cores (a scheme's
-    # points train in increasing Z, so the tasknet chain sets the time).  Validation and test are whole.
+    # 3 epochs (not the recipe's 5) and three Z keep the demo short; the two schemes train side by side on two
+    # cores (a scheme's points train in increasing Z, so the tasknet chain sets the time).
     run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8], [0.01], out,
-              opts=train_options("mnist", epochs=3, limit=DEMO_LIMIT), jobs=2)
+              opts=train_options("mnist", epochs=3), jobs=2)
     if no_export:
         return
     from tasknet_edge.cli.cmd_export import export_cmd
