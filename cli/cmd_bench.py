@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import click
 from tasknet_edge.cli.main import top
 from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
@@ -253,13 +255,16 @@ def link_cmd(run_dir: str, robots: int, procs: int, duration: float, window: int
     dep = prep["deployment"]
     click.echo(f"bench link: {robots} robots, {len(prep['payloads'])} real messages of {dep.message_bytes} B "
                f"(offline accuracy {prep['offline_accuracy']}), codec {dep.codec_id:03x}; the server model alone "
-               f"answers {prep['server_model_messages_per_s']:.0f} msg/s here (batches of 256, one thread)", err=True)
+               f"answers {prep['server_model_messages_per_s']:.0f} msg/s here (batches of 256, one thread; "
+               f"{prep['server_model_messages_per_s_all_cores']:.0f} on all {os.cpu_count()} cores, the most any "
+               f"link could get answered)", err=True)
     result = bench_link(dep.export_dir, prep["payloads"], prep["expected"], dep.codec_id, robots=robots,
                         procs=procs, duration_s=duration, window=window, batch=batch, loss=loss, link_bps=link_bps,
                         delay_ms=delay_ms, phases=phase_list,
                         say=lambda s: click.echo(s, err=True))
     result["offline_accuracy"] = prep["offline_accuracy"]
     result["server_model_messages_per_s"] = prep["server_model_messages_per_s"]
+    result["server_model_messages_per_s_all_cores"] = prep["server_model_messages_per_s_all_cores"]
     click.echo(format_table(result))
     for w in result["wire"]:
         click.echo(f"{w['phase']}: {w['frame_bytes_per_message_up']:.2f} B/msg in our frames, "

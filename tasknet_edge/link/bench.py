@@ -457,12 +457,12 @@ def tag_cost(z: int, n: int = 20000) -> dict[str, Any]:
             "encode_decode_us_plain": 1e6 * plain, "encode_decode_us_tagged": 1e6 * tagged}
 
 
-def model_ceiling(server_model: Path, z: int, batch: int = 256, repeats: int = 5) -> float:
-    """Messages/s the server's decoder + suffix alone manage (onnxruntime, one thread, full batches): the
-    most any link can get answered by this server on this machine."""
+def model_ceiling(server_model: Path, z: int, batch: int = 256, repeats: int = 5, threads: int = 1) -> float:
+    """Messages/s the server's decoder + suffix alone manage (onnxruntime, ``threads`` intra-op threads, full
+    batches): with every core, the most any link can get answered by this server on this machine."""
     from tasknet_edge.export.runtime import ServerDecoder
 
-    dec = ServerDecoder(server_model, threads=1)
+    dec = ServerDecoder(server_model, threads=threads)
     q = np.random.default_rng(0).integers(-128, 128, (batch, z)).astype(np.int8)
     dec.decode_many(q)
     t = time.perf_counter()
@@ -487,6 +487,8 @@ def prepare(run_dir: str, data: str | None = None, limit: int = 1000) -> dict[st
     expected = np.array([frame.read_class_result(r)[0] for r in frame.class_results(out)])
     return {"deployment": dep, "payloads": payloads, "expected": expected,
             "server_model_messages_per_s": model_ceiling(dep.server_model, dep.message_bytes),
+            "server_model_messages_per_s_all_cores": model_ceiling(dep.server_model, dep.message_bytes,
+                                                                   threads=os.cpu_count() or 1),
             "offline_accuracy": float(np.mean(expected == y)) if y is not None else None}
 
 
