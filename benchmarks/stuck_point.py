@@ -44,7 +44,7 @@ def analyse(run_dir: str | Path, split: str = "valid", batch: int = 1000) -> dic
     np.add.at(conf, (a, b), 1)
     off = conf.copy()
     np.fill_diagonal(off, 0)
-    worst = np.dstack(np.unravel_index(np.argsort(off, axis=None)[::-1][:3], off.shape))[0]
+    worst = [divmod(int(i), k) for i in np.argsort(off, axis=None)[::-1][:3]]  # (f on input, f on decoded)
     per_byte = []
     for j in range(q.shape[1]):
         v = q[:, j].astype(np.float64)

@@ -1,7 +1,7 @@
 """The export pipeline: int8 TFLite robot, int8-input ONNX server, parity, atomicity, bad input.
 
 onnx2tf takes 20-40 s per model on these machines, so the suite converts one tiny pair once per
-session (shared with test_robot_runtime.py through ``cached_tiny_export``) and one real MNIST run
+session (conftest's ``tiny_export``, shared with test_link.py and test_robot_runtime.py) and one real MNIST run
 end to end; every other test reuses those files or stubs the conversion out.
 """
 
@@ -27,15 +27,10 @@ def _has_edgetpu_check() -> bool:
     return True
 
 
-@pytest.fixture(scope="session")
-def tiny(tiny_export):
-    return tiny_export
-
-
-def test_robot_tflite_is_integer_only(tiny):
+def test_robot_tflite_is_integer_only(tiny_export):
     from tasknet_edge.export.tflite_export import tflite_summary
 
-    s = tflite_summary(tiny["out_dir"] / "robot.tflite")
+    s = tflite_summary(tiny_export["out_dir"] / "robot.tflite")
     assert s["full_integer"], s["non_integer_tensors"]
     assert set(s["tensor_types"]) <= {"INT8", "INT32"} and not s["int32_activations"]  # int32: biases only
     assert all(o["version"] <= 4 for o in s["operators"])  # compiler 16 parses op versions up to ~4
@@ -45,29 +40,29 @@ def test_robot_tflite_is_integer_only(tiny):
     assert "TRANSPOSE" not in {o["op"] for o in s["operators"]}  # the NHWC flatten rewrite held
 
 
-def test_output_tensor_is_the_int8_message(tiny):
-    rep = tiny["report"]
+def test_output_tensor_is_the_int8_message(tiny_export):
+    rep = tiny_export["report"]
     out = rep["robot_output"]
     assert out["type"] == "INT8" and out["shape"] == [1, 8]
     assert out["scale"] == 1 / 128 and out["zero_point"] == 0
 
 
-def test_message_bytes_match_pytorch(tiny):
+def test_message_bytes_match_pytorch(tiny_export):
     import torch
     from tasknet_edge.export.runtime import RobotEncoder
 
     from tasknet_edge.codec import to_message
 
-    x = tiny["data"]["test"][0][:64]
-    enc = RobotEncoder(tiny["out_dir"] / "robot.tflite")
+    x = tiny_export["data"]["test"][0][:64]
+    enc = RobotEncoder(tiny_export["out_dir"] / "robot.tflite")
     got = np.stack([np.frombuffer(enc.encode(f), np.int8) for f in x])
     with torch.no_grad():
-        ref = to_message(tiny["robot"](torch.from_numpy(x))).numpy()
+        ref = to_message(tiny_export["robot"](torch.from_numpy(x))).numpy()
     # Exact bytes are bounded by the int8 TANH input grid (up to 3.15/128 per level = 3 message steps near
     # 0), so a codec in its linear range agrees to within a step rather than byte for byte.
     d = np.abs(got.astype(int) - ref.astype(int))
     assert np.mean(d == 0) >= 0.6 and np.mean(d <= 1) >= 0.95 and d.max() <= 3
-    rep = tiny["report"]
+    rep = tiny_export["report"]
     ag, bound = rep["message_agreement"], rep["tanh_input"]["grid_only_agreement"]
     assert ag["exact_fraction"] >= 0.6 and ag["within_1_step_fraction"] >= 0.95 and ag["max_abs_steps"] <= 3
     assert ag["samples"] == 256 and ag["exact_fraction"] <= bound["exact_fraction"] + 0.15
@@ -75,36 +70,36 @@ def test_message_bytes_match_pytorch(tiny):
     assert rep["tanh_input"]["tanh_input_clamp"] == 3.15 and rep["tanh_input"]["clamp_keeps_float_bytes"]
 
 
-def test_server_onnx_takes_int8_messages_with_any_batch(tiny):
+def test_server_onnx_takes_int8_messages_with_any_batch(tiny_export):
     import onnxruntime as ort
     import torch
     from tasknet_edge.export.runtime import ServerDecoder
 
-    sess = ort.InferenceSession(str(tiny["out_dir"] / "server.onnx"), providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(str(tiny_export["out_dir"] / "server.onnx"), providers=["CPUExecutionProvider"])
     inp = sess.get_inputs()[0]
     assert inp.type == "tensor(int8)" and inp.shape[1] == 8 and not isinstance(inp.shape[0], int)
     q = np.random.default_rng(1).integers(-128, 128, size=(5, 8), dtype=np.int8)
     with torch.no_grad():
-        ref = tiny["server"](torch.from_numpy(q)).numpy()
-    dec = ServerDecoder(tiny["out_dir"] / "server.onnx")
+        ref = tiny_export["server"](torch.from_numpy(q)).numpy()
+    dec = ServerDecoder(tiny_export["out_dir"] / "server.onnx")
     np.testing.assert_allclose(dec.decode_many(q), ref, atol=1e-4)
     np.testing.assert_allclose(dec.decode(q[2].tobytes()), ref[2], atol=1e-4)
     with pytest.raises(ValueError, match="expects 8"):
         dec.decode(b"\x00" * 7)
 
 
-def test_deployed_pair_accuracy_is_reported(tiny):
-    rep = tiny["report"]
+def test_deployed_pair_accuracy_is_reported(tiny_export):
+    rep = tiny_export["report"]
     assert rep["task"] == "classification" and rep["test_samples"] == 256
     assert rep["float_test_accuracy"] >= 0.9  # the synthetic task is easy; the pair learned it
     assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.03
     assert rep["prediction_agreement"] >= 0.97
 
 
-def test_export_json_and_manifest(tiny):
+def test_export_json_and_manifest(tiny_export):
     from tasknet_edge.export.pipeline import EXPORT_KEYS
 
-    out = tiny["out_dir"]
+    out = tiny_export["out_dir"]
     rep = json.loads((out / "export.json").read_text())
     missing = [k for k in EXPORT_KEYS if k not in rep]
     assert not missing
@@ -118,8 +113,8 @@ def test_export_json_and_manifest(tiny):
 
 
 @pytest.mark.skipif(not _has_edgetpu_check(), reason="export/edgetpu_check.py not importable yet")
-def test_edgetpu_check_is_in_the_report(tiny):
-    rep, out = tiny["report"], tiny["out_dir"]
+def test_edgetpu_check_is_in_the_report(tiny_export):
+    rep, out = tiny_export["report"], tiny_export["out_dir"]
     check = rep["edgetpu_check"]
     assert check["emulated"] is True and rep["edgetpu_verdict"] == check["verdict"]
     assert rep["ops_total"] == check["ops_total"] and rep["ops_on_edgetpu"] == check["ops_on_edgetpu"]
@@ -129,11 +124,11 @@ def test_edgetpu_check_is_in_the_report(tiny):
     assert rep["ops_on_edgetpu"] == rep["ops_total"]  # the default codec is all Edge TPU-mappable ops
 
 
-def test_runtime_accepts_nchw_nhwc_hw_and_uint8_frames(tiny):
+def test_runtime_accepts_nchw_nhwc_hw_and_uint8_frames(tiny_export):
     from tasknet_edge.export.runtime import RobotEncoder
 
-    enc = RobotEncoder(tiny["out_dir"] / "robot.tflite")
-    x = tiny["data"]["test"][0][3]  # (1, 28, 28) float in [0, 1]
+    enc = RobotEncoder(tiny_export["out_dir"] / "robot.tflite")
+    x = tiny_export["data"]["test"][0][3]  # (1, 28, 28) float in [0, 1]
     ref = enc.encode(x)
     assert len(ref) == enc.message_size == 8
     assert enc.encode(np.transpose(x, (1, 2, 0))) == ref  # NHWC camera layout
@@ -154,39 +149,39 @@ def _fake_conversion(src: Path):
     return fake
 
 
-def test_failed_export_leaves_nothing_behind(tiny, tmp_path, monkeypatch):
+def test_failed_export_leaves_nothing_behind(tiny_export, tmp_path, monkeypatch):
     import tasknet_edge.export.pipeline as pipeline
     import tasknet_edge.export.tflite_export as tflite_export
 
-    monkeypatch.setattr(tflite_export, "torch_to_int8_tflite", _fake_conversion(tiny["out_dir"] / "robot.tflite"))
+    monkeypatch.setattr(tflite_export, "torch_to_int8_tflite", _fake_conversion(tiny_export["out_dir"] / "robot.tflite"))
 
     def boom(*a, **k):
         raise RuntimeError("simulated failure after robot.tflite and server.onnx were written")
 
     monkeypatch.setattr(pipeline, "message_agreement", boom)
-    data = tiny["data"]
+    data = tiny_export["data"]
     kw = dict(calib_x=data["train"][0][:32], test_x=data["test"][0][:16], test_y=data["test"][1][:16],
               log=None)
     out = tmp_path / "fresh"
     with pytest.raises(RuntimeError, match="simulated"):
-        pipeline.export_pair(tiny["robot"], tiny["server"], out_dir=out, **kw)
+        pipeline.export_pair(tiny_export["robot"], tiny_export["server"], out_dir=out, **kw)
     assert not out.exists() and list(tmp_path.iterdir()) == []
     # a previous export in out_dir survives a failed re-export untouched
     prev = tmp_path / "prev"
-    shutil.copytree(tiny["out_dir"], prev)
+    shutil.copytree(tiny_export["out_dir"], prev)
     before = {p.name: sha256_file(p) for p in prev.iterdir()}
     with pytest.raises(RuntimeError, match="simulated"):
-        pipeline.export_pair(tiny["robot"], tiny["server"], out_dir=prev, **kw)
+        pipeline.export_pair(tiny_export["robot"], tiny_export["server"], out_dir=prev, **kw)
     assert {p.name: sha256_file(p) for p in prev.iterdir()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["prev"]
 
 
-def test_bad_export_inputs_are_user_errors(tiny, tmp_path):
+def test_bad_export_inputs_are_user_errors(tiny_export, tmp_path):
     from tasknet_edge.export.pipeline import export_pair
 
-    data = tiny["data"]
+    data = tiny_export["data"]
     kw = dict(calib_x=data["train"][0][:8], test_x=data["test"][0][:8], test_y=data["test"][1][:8], log=None)
-    r, s = tiny["robot"], tiny["server"]
+    r, s = tiny_export["robot"], tiny_export["server"]
     with pytest.raises(UserError, match="unknown target 'gpu'; valid: cpu, edgetpu"):
         export_pair(r, s, out_dir=tmp_path / "a", target="gpu", **kw)
     with pytest.raises(UserError, match="unknown input type 'float16'"):
@@ -360,16 +355,16 @@ def _int8_tflite_with_leaky_relu(path: Path, calib_nhwc: np.ndarray) -> Path:
 
 @pytest.mark.skipif(not _has_edgetpu_check(), reason="export/edgetpu_check.py not importable yet")
 @pytest.mark.filterwarnings("ignore:Statistics for quantized inputs")
-def test_an_op_the_edgetpu_cannot_map_is_reported_not_fatal(tiny, tmp_path, monkeypatch):
+def test_an_op_the_edgetpu_cannot_map_is_reported_not_fatal(tiny_export, tmp_path, monkeypatch):
     import tasknet_edge.export.tflite_export as tflite_export
     from tasknet_edge.export.pipeline import export_pair
 
-    data = tiny["data"]
+    data = tiny_export["data"]
     model = _int8_tflite_with_leaky_relu(tmp_path / "leaky.tflite",
                                          np.transpose(data["train"][0][:32], (0, 2, 3, 1)).copy())
     monkeypatch.setattr(tflite_export, "torch_to_int8_tflite", _fake_conversion(model))
     logs: list[str] = []
-    rep = export_pair(tiny["robot"], tiny["server"], calib_x=data["train"][0][:32], test_x=data["test"][0][:16],
+    rep = export_pair(tiny_export["robot"], tiny_export["server"], calib_x=data["train"][0][:32], test_x=data["test"][0][:16],
                       test_y=data["test"][1][:16], out_dir=tmp_path / "out", log=logs.append)
     assert rep["edgetpu_verdict"] == "partial" and rep["ops_on_edgetpu"] < rep["ops_total"]
     assert "LEAKY_RELU" in {o["op"] for o in rep["edgetpu_check"]["operators"] if o["status"] != "Mapped to Edge TPU"}
@@ -398,7 +393,7 @@ def test_computed_pads_are_folded_before_onnx2tf(tmp_path):
         assert check_onnx(m, path, x) < 1e-5
 
 
-def test_exported_models_are_verified_against_their_manifest(tiny, tmp_path):
+def test_exported_models_are_verified_against_their_manifest(tiny_export, tmp_path):
     """robot.tflite and server.onnx load only with the bytes their export hashed into manifest.json."""
     import shutil
 
@@ -406,11 +401,11 @@ def test_exported_models_are_verified_against_their_manifest(tiny, tmp_path):
 
     from tasknet_edge.errors import UserError
 
-    robot, server = load_export(tiny["out_dir"])
-    x = tiny["data"]["test"][0][:4]
+    robot, server = load_export(tiny_export["out_dir"])
+    x = tiny_export["data"]["test"][0][:4]
     assert server.decode_many(robot.encode_many(x)).shape[0] == 4
     bad = tmp_path / "bad"
-    shutil.copytree(tiny["out_dir"], bad)
+    shutil.copytree(tiny_export["out_dir"], bad)
     data = bytearray((bad / "robot.tflite").read_bytes())
     data[len(data) // 2] ^= 0xFF
     (bad / "robot.tflite").write_bytes(bytes(data))

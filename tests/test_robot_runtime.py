@@ -131,11 +131,9 @@ def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
 def test_robot_venv_gives_the_same_bytes(tiny_export, tmp_path):
     from tasknet_edge.export.runtime import RobotEncoder
 
-
     py = _robot_python()
-    tiny = tiny_export
-    model = tiny["out_dir"] / "robot.tflite"
-    x = tiny["data"]["test"][0][:48]
+    model = tiny_export["out_dir"] / "robot.tflite"
+    x = tiny_export["data"]["test"][0][:48]
     frames = {"nchw_float": x, "nhwc_uint8": np.rint(np.transpose(x[:8], (0, 2, 3, 1)) * 255).astype(np.uint8)}
     np.savez(tmp_path / "frames.npz", **frames)
     lib = _copy_robot_files(ROBOT_FILES, tmp_path / "robot_lib")
@@ -186,9 +184,8 @@ def test_entropy_coded_blocks_from_the_robot_venv_decode_exactly_on_the_server(t
     from tasknet_edge import message as msg
 
     py = _robot_python()
-    tiny = tiny_export
-    export = tiny["out_dir"]
-    x = tiny["data"]["test"][0][:120]
+    export = tiny_export["out_dir"]
+    x = tiny_export["data"]["test"][0][:120]
     np.savez(tmp_path / "inputs.npz", x=x)
     sizes = [1, 2, 3, 7, 8, 35, 64]
     lib = _copy_robot_files(ROBOT_FILES, tmp_path / "robot_lib")
@@ -220,9 +217,8 @@ def test_tasknet_robot_runs_in_the_robot_venv(tiny_export, tmp_path):
     from tasknet_edge.link.bench import ServerProcess, free_port
 
     py = _robot_python()
-    tiny = tiny_export
-    export = tiny["out_dir"]
-    x, y = tiny["data"]["test"][0][:48], tiny["data"]["test"][1][:48]
+    export = tiny_export["out_dir"]
+    x, y = tiny_export["data"]["test"][0][:48], tiny_export["data"]["test"][1][:48]
     np.savez(tmp_path / "inputs.npz", x=x, y=y)
     lib = _copy_robot_files(ROBOT_LINK_FILES, tmp_path / "robot_lib")
     (tmp_path / "robot.py").write_text(LINK_SCRIPT)
