@@ -18,13 +18,13 @@ from torch import nn
 from .codec import Codec
 from .errors import UserError
 from .hardware import channels_last
+from .message import resolve_kind
 from .options import TrainOptions
 from .recipes import get_recipe
 from .schemes import Scheme, task_loss
 from .task_models import folded_copy, load_task_model, tasknet_home
 
 SPLITS = ("train", "valid", "test")
-AUTO_CATEGORICAL_MAX_Z = 2  # "auto" sends categorical bytes up to this Z, scalar bytes above it
 
 
 @dataclass
@@ -114,18 +114,6 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
     return ctx
 
 
-def message_kind(message: str, z: int, scheme: Scheme) -> str:
-    """The message kind a point is trained with.  "auto": categorical for Z <= 2, where a scalar byte or two
-    must lay every class out along a line or a plane and errs between neighbours, scalar above (Z outputs
-    instead of Z x 256).  A variational codec (the task-agnostic VAE) always sends scalars: its KL term is
-    defined on a continuous code."""
-    if scheme.variational:
-        return "scalar"
-    if message == "auto":
-        return "categorical" if z <= AUTO_CATEGORICAL_MAX_Z else "scalar"
-    return message
-
-
 def build_codec(recipe, in_shape: tuple[int, ...], z: int, *, variational: bool, cut: str | None,
                 message: str = "scalar") -> Codec:
     """The codec for a recipe's input, or for the feature map at a cut."""
@@ -144,7 +132,7 @@ def build_codec(recipe, in_shape: tuple[int, ...], z: int, *, variational: bool,
 
 def make_codec(ctx: TrainingContext, scheme: Scheme, z: int, message: str = "scalar") -> Codec:
     return build_codec(ctx.recipe, ctx.codec_in_shape, z, variational=scheme.variational, cut=ctx.cut,
-                       message=message_kind(message, z, scheme))
+                       message=resolve_kind(message, z, scheme.variational))
 
 
 @torch.no_grad()

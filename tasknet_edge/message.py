@@ -41,6 +41,11 @@ PAYLOADS = ("int8", "entropy")  # on the wire: the Z bytes as they are, or a ran
 PRIOR_BITS = 16
 PRIOR_TOTAL = 1 << PRIOR_BITS  # each byte position's frequencies sum to this
 PRIOR_FORMAT = "tasknet-prior/1"
+# "auto" sends categorical bytes up to this Z and scalar bytes above it.  Measured on MNIST (issue 18): with
+# scalar bytes at Z = 3 a codec can map a whole class into a region of the 3-D grid the decoder renders as
+# another class (task-aware: 1,053 validation 1s decoded as 4s, 86.8%); categorical bytes at Z = 3 reached
+# 97.9% (task-aware) and 98.1% (tasknet) with no restart.
+AUTO_CATEGORICAL_MAX_Z = 3
 
 
 def check_kind(message: str) -> str:
@@ -48,6 +53,20 @@ def check_kind(message: str) -> str:
     if message not in MESSAGES:
         raise ValueError(f"unknown message kind {message!r}; valid: {', '.join(MESSAGES)}")
     return message
+
+
+def resolve_kind(message: str, z: int | None, variational: bool = False) -> str:
+    """The message kind a codec with Z bytes is built with, for a ``--message`` choice (``auto`` or a kind).
+
+    "auto": categorical up to ``AUTO_CATEGORICAL_MAX_Z``, where a few scalar bytes must lay every class
+    out along a line or in a small grid and err between neighbours; scalar above (Z outputs instead of
+    Z x 256).  A variational codec (the task-agnostic VAE) always sends scalars: its KL term is defined on
+    a continuous code."""
+    if variational:
+        return "scalar"
+    if message == "auto":
+        return "categorical" if z is not None and z <= AUTO_CATEGORICAL_MAX_Z else "scalar"
+    return check_kind(message)
 
 
 def decoder_inputs(z: int, message: str = "scalar") -> int:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from .errors import UserError
-from .message import MESSAGES
+from .message import AUTO_CATEGORICAL_MAX_Z, MESSAGES
 
 # Bounds on the values a typo makes absurd: one seed per numpy/torch generator word, more epochs than any
 # recipe needs by two orders of magnitude, restarts that each halve the learning rate.
@@ -40,6 +40,10 @@ class TrainOptions:
     # same feature MSE at every Z), and a benchmark must be a converged fit; None: ``epochs``.
     baseline_epochs: int | None = field(default=None, metadata=_cli(
         "Epochs of the task-agnostic fit (else --epochs).", int))
+    # Categorical bytes (Z x 256 code logits, straight-through) are still improving when scalar codecs have
+    # converged (MNIST tasknet Z=3, valid: 98.01% after 5 epochs, 98.20% after 8); None: ``epochs``.
+    categorical_epochs: int | None = field(default=None, metadata=_cli(
+        "Epochs of a point whose message bytes are categorical (else --epochs).", int))
     batch_size: int = field(default=128, metadata=_cli("Mini-batch size.", int))
     lr: float = field(default=3e-3, metadata=_cli("Peak learning rate of the one-cycle schedule.", float))
     seed: int = field(default=0, metadata=_cli("Seed of the codec's weights and of the batch order.", int))
@@ -56,7 +60,7 @@ class TrainOptions:
         "is always float32.", str, PRECISIONS))
     message: str = field(default="auto", metadata=_cli(
         "Message bytes: an int8 value each (scalar) or the index of one of 256 learned codes (categorical); "
-        "auto: categorical for Z <= 2, scalar above.", str, MESSAGE_CHOICES))
+        f"auto: categorical for Z <= {AUTO_CATEGORICAL_MAX_Z}, scalar above.", str, MESSAGE_CHOICES))
     # 0 keeps the objective of the paper; > 0 trades task accuracy for fewer entropy-coded bits per message.
     rate_weight: float = field(default=0.0, metadata=_cli(
         "Weight of the rate term (bits per message under a learned prior of the message bytes) in the "
@@ -71,8 +75,9 @@ class TrainOptions:
         """Raise a UserError naming the first value out of range (before anything is written)."""
         check_int("epochs", self.epochs, 1, MAX_EPOCHS)
         check_int("batch size", self.batch_size, 1, MAX_BATCH)
-        if self.baseline_epochs is not None:
-            check_int("baseline epochs", self.baseline_epochs, 1, MAX_EPOCHS)
+        for name in ("baseline_epochs", "categorical_epochs"):
+            if getattr(self, name) is not None:
+                check_int(name.replace("_", " "), getattr(self, name), 1, MAX_EPOCHS)
         for name in ("limit", "test_limit"):  # 0 or -1 would silently mean "all" or "all but one"
             v = getattr(self, name)
             if v is not None:
@@ -114,7 +119,8 @@ def cli_fields() -> list[tuple[str, dict[str, Any], Any]]:
 def train_options(recipe, **overrides: Any) -> TrainOptions:
     """TrainOptions for a recipe (object or name): its ``train_defaults``, then every override that is not None.
 
-    Overriding ``epochs`` alone sets them for every scheme (the recipe's ``baseline_epochs`` is dropped).
+    Overriding ``epochs`` alone sets them for every point (the recipe's ``baseline_epochs`` and
+    ``categorical_epochs`` are dropped unless given too).
     """
     if isinstance(recipe, str):
         from .recipes import get_recipe
@@ -122,20 +128,28 @@ def train_options(recipe, **overrides: Any) -> TrainOptions:
         recipe = get_recipe(recipe)
     given = {k: v for k, v in overrides.items() if v is not None}
     defaults = dict(getattr(recipe, "train_defaults", {}))
-    if "epochs" in given and "baseline_epochs" not in given:
-        defaults.pop("baseline_epochs", None)
+    if "epochs" in given:
+        for name in ("baseline_epochs", "categorical_epochs"):
+            if name not in given:
+                defaults.pop(name, None)
     opts = TrainOptions(**{**defaults, **given})
     opts.validate()
     return opts
 
 
-def scheme_options(opts: TrainOptions, scheme) -> TrainOptions:
-    """The options one scheme's points train with: a reconstruction-only codec (task-agnostic) takes
-    ``baseline_epochs`` when set."""
+def scheme_options(opts: TrainOptions, scheme, z: int | None = None) -> TrainOptions:
+    """The options one point trains with: a reconstruction-only codec (task-agnostic) takes
+    ``baseline_epochs`` when set, a codec with categorical bytes (at this Z) ``categorical_epochs``."""
     if isinstance(scheme, str):
         from .schemes import get_scheme
 
         scheme = get_scheme(scheme)
-    baseline = scheme.trains_codec and not scheme.uses_task
-    epochs = opts.baseline_epochs if baseline and opts.baseline_epochs else opts.epochs
-    return replace(opts, epochs=epochs, baseline_epochs=None)
+    from .message import resolve_kind
+
+    epochs = opts.epochs
+    if scheme.trains_codec and not scheme.uses_task and opts.baseline_epochs:
+        epochs = opts.baseline_epochs
+    elif (scheme.trains_codec and opts.categorical_epochs and z is not None
+          and resolve_kind(opts.message, z, scheme.variational) == "categorical"):
+        epochs = opts.categorical_epochs
+    return replace(opts, epochs=epochs, baseline_epochs=None, categorical_epochs=None)

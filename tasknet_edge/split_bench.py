@@ -173,9 +173,8 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
                  measure_latency, usb_bytes_per_s, progress, raw_inputs, raw_codecs,
                  check_inputs) -> dict[str, Any]:
     from tasknet_edge.codec import CODES, Codec, RobotSide
-    from tasknet_edge.context import message_kind
     from tasknet_edge.macs import count
-    from tasknet_edge.schemes import get_scheme
+    from tasknet_edge.message import resolve_kind
     from tasknet_edge.split import canonical_cut, feature_codec_kwargs, list_cuts, split_model
 
     t0 = time.perf_counter()
@@ -216,7 +215,7 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
         ck = feature_codec_kwargs(sp.feature_shape, z)
         torch.manual_seed(0)
         # the codec 'tasknet train' would build at this Z (categorical bytes for small Z)
-        codec = Codec(sp.feature_shape, z, message=message_kind("auto", z, get_scheme("tasknet")), **ck).eval()
+        codec = Codec(sp.feature_shape, z, message=resolve_kind("auto", z), **ck).eval()
         robot = RobotSide(codec.encoder, sp.prefix).eval()
         pc, sc = count(sp.prefix, input_shape), count(sp.suffix, sp.feature_shape)
         ec, dc = count(codec.encoder, sp.feature_shape), count(codec.decoder, (codec.decoder.in_features,))

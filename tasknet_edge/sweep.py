@@ -34,6 +34,7 @@ from .artifacts import check_output_dir, clean_stale_scratch, ensure_writable_di
 from .context import TrainingContext, build_context
 from .errors import UserError
 from .hardware import peak_rss_mib
+from .message import resolve_kind
 from .options import TrainOptions, scheme_options
 from .recipes import get_recipe
 from .schemes import Scheme, effective_lam, get_scheme
@@ -50,13 +51,17 @@ def point_name(scheme: str, z: int | None, lam: float, cut: str | None) -> str:
 def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: str | None,
                  opts: TrainOptions) -> dict[str, Any]:
     """What a finished point was trained with: a rerun resumes it only if this is unchanged."""
-    o = asdict(scheme_options(opts, scheme))
+    o = asdict(scheme_options(opts, scheme, z))
     o.pop("progress")
-    o.pop("baseline_epochs")  # folded into epochs: configs of the other schemes stay as they were
+    for folded in ("baseline_epochs", "categorical_epochs"):  # folded into epochs: other configs stay as they were
+        o.pop(folded)
     if not o["rate_weight"]:  # no rate term: the config of points trained before the option existed
         o.pop("rate_weight")
-    if get_scheme(scheme).variational:
+    sch = get_scheme(scheme)
+    if sch.variational:
         o["kl_warmup_epochs"] = KL_WARMUP_EPOCHS
+    if sch.trains_codec:  # the kind actually built, so a changed "auto" rule cannot reuse a point of the old kind
+        o["message"] = resolve_kind(o["message"], z, sch.variational)
     return {"recipe": recipe_name, "scheme": scheme, "z": z, "lam": lam, "cut": cut, **o}
 
 
@@ -82,7 +87,7 @@ class Point:
         """Relative training cost, for scheduling: epochs x step cost (a codec step that runs f costs about 3
         of one that does not)."""
         step = 0.1 if not self.scheme.trains_codec else 3.0 if self.scheme.uses_task else 1.0
-        return step * scheme_options(opts, self.scheme).epochs
+        return step * scheme_options(opts, self.scheme, self.z).epochs
 
 
 def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[float],
@@ -346,6 +351,16 @@ def _check_inputs(plan: list[Point], finished: dict[int, dict[str, Any]], out: P
                                 f"{key.replace('_', ' ')} {now[:12]}; use --force to retrain or another --out")
 
 
+def same_config(old: dict[str, Any] | None, cfg: dict[str, Any], metrics: dict[str, Any]) -> bool:
+    """Whether a finished point's recorded config is ``cfg``.  Points recorded before the config named the
+    message kind actually built say ``"auto"``; their metrics say which kind it was."""
+    if old == cfg:
+        return True
+    if old is None or old.get("message") != "auto" or cfg.get("message") == "auto":
+        return False
+    return {**old, "message": metrics.get("message", "scalar")} == cfg
+
+
 def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, force: bool,
                     log: Callable[[str], None]) -> dict[int, dict[str, Any]]:
     """The points of ``plan`` already finished in ``out``: metrics.json present and well-formed, the same
@@ -363,10 +378,10 @@ def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, fo
             continue
         man_path = run_dir / "manifest.json"
         old = read_run_manifest(man_path) if man_path.exists() else {}
-        if old.get("config") != point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts):
+        m = read_metrics(run_dir / "metrics.json")
+        if not same_config(old.get("config"), point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts), m):
             raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
                             f"another --out")
-        m = read_metrics(run_dir / "metrics.json")
         why = codec_matches(run_dir, m) if native is None and p.scheme.trains_codec else None
         if why is not None:
             log(f"{p.name}: not finished after all, {why}; training it again")

@@ -171,7 +171,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     """
     scheme = get_scheme(scheme_name)
     lam = effective_lam(scheme, lam)
-    opts = scheme_options(opts, scheme.name)
+    opts = scheme_options(opts, scheme.name, z)
     recipe = ctx.recipe
     in_bytes = int(np.prod(recipe.input_shape))
     base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,

@@ -19,7 +19,8 @@ from tasknet_edge.codec import (
     quantize_message,
     to_message,
 )
-from tasknet_edge.context import build_context, message_kind
+from tasknet_edge.context import build_context
+from tasknet_edge.message import resolve_kind
 from tasknet_edge.options import TrainOptions
 from tasknet_edge.schemes import SCHEMES, get_scheme, objective, recon_loss_sum, task_loss
 from tasknet_edge.sweep import sweep
@@ -82,14 +83,31 @@ def test_categorical_message_is_the_code_index_and_the_decoder_sees_its_one_hot(
 
 
 def test_message_kind_auto_rule():
-    assert message_kind("auto", 1, get_scheme("tasknet")) == "categorical"
-    assert message_kind("auto", 2, get_scheme("task-aware")) == "categorical"
-    assert message_kind("auto", 3, get_scheme("end-to-end")) == "scalar"
-    assert message_kind("categorical", 32, get_scheme("tasknet")) == "categorical"
-    assert message_kind("auto", 1, get_scheme("task-agnostic")) == "scalar"  # the VAE's code is continuous
-    assert message_kind("categorical", 1, get_scheme("task-agnostic")) == "scalar"
-    with pytest.raises(Exception, match="valid: auto, scalar, categorical"):
-        TrainOptions(message="vector").validate()
+    assert resolve_kind("auto", 1) == "categorical"
+    assert resolve_kind("auto", 3) == "categorical"
+    assert resolve_kind("auto", 4) == "scalar"
+    assert resolve_kind("categorical", 32) == "categorical"
+    assert resolve_kind("auto", 1, variational=True) == "scalar"  # the VAE's code is continuous
+    assert resolve_kind("categorical", 1, variational=True) == "scalar"
+    with pytest.raises(ValueError, match="valid: scalar, categorical"):
+        resolve_kind("ternary", 3)
+
+
+def test_point_config_records_the_built_message_kind():
+    """A sweep's resume key names the kind a point was built with, so a changed "auto" rule cannot reuse a
+    point of the old kind; points recorded with "auto" still resume when their metrics name the same kind."""
+    from tasknet_edge.sweep import point_config, same_config
+
+    o = TrainOptions()
+    assert point_config("mnist", "tasknet", 3, 0.01, None, o)["message"] == "categorical"
+    assert point_config("mnist", "tasknet", 8, 0.01, None, o)["message"] == "scalar"
+    assert point_config("mnist", "task-agnostic", 1, 0.0, None, o)["message"] == "scalar"
+    assert point_config("mnist", "uncompressed", None, 0.0, None, o)["message"] == "auto"
+    cfg = point_config("mnist", "tasknet", 3, 0.01, None, o)
+    legacy = {**cfg, "message": "auto"}
+    assert same_config(legacy, cfg, {"message": "categorical"})
+    assert not same_config(legacy, cfg, {"message": "scalar"})  # trained under the old rule: retrain
+    assert not same_config({**cfg, "epochs": 9}, cfg, {"message": "categorical"})
 
 
 def test_task_loss_is_zero_only_when_outputs_agree():
@@ -153,6 +171,27 @@ def test_task_agnostic_baseline_epochs():
                                                                                       None, o)
     with pytest.raises(UserError, match="baseline epochs"):
         train_options("terrain", baseline_epochs=0)
+
+
+def test_categorical_epochs():
+    """Points with categorical bytes get the recipe's categorical epochs (MNIST: Z <= 3 under "auto"), the
+    VAE and scalar points its epochs; --epochs alone sets every point's; the config records what trains."""
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.options import scheme_options, train_options
+    from tasknet_edge.sweep import point_config as _point_config
+
+    o = train_options("mnist")
+    assert [scheme_options(o, "tasknet", z).epochs for z in (1, 3, 4, 32)] == [8, 8, 5, 5]
+    assert scheme_options(o, "end-to-end", 2).epochs == 8
+    assert scheme_options(o, "task-agnostic", 1).epochs == 5  # the VAE sends scalars
+    assert scheme_options(train_options("mnist", message="scalar"), "tasknet", 1).epochs == 5
+    assert scheme_options(train_options("mnist", message="categorical"), "tasknet", 32).epochs == 8
+    assert scheme_options(train_options("mnist", epochs=3), "tasknet", 1).epochs == 3
+    assert scheme_options(train_options("mnist", epochs=3, categorical_epochs=4), "tasknet", 1).epochs == 4
+    cfg = _point_config("mnist", "tasknet", 3, 0.01, None, o)
+    assert cfg["epochs"] == 8 and "categorical_epochs" not in cfg
+    with pytest.raises(UserError, match="categorical epochs"):
+        train_options("mnist", categorical_epochs=0)
 
 
 def test_weighted_objective_matches_eq_1():
