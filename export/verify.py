@@ -43,15 +43,11 @@ def verified_bytes(path: str | os.PathLike, sha256: str | None) -> bytes:
 
 
 def load_prior(export_dir: str | os.PathLike, z: int | None = None) -> np.ndarray:
-    """The export's entropy-coding prior table (``prior.json``), only with the bytes its manifest hashed."""
-    from .runtime import read_prior
+    """The export's entropy-coding prior table (``prior.json``), only with the bytes its manifest hashed (one
+    reader for both: the link's, which a robot imports without this module)."""
+    from tasknet_edge.link.deploy import load_prior as read_verified_prior
 
-    path = Path(export_dir) / "prior.json"
-    data = verified_bytes(path, export_hashes(export_dir).get("prior.json"))
-    try:
-        return read_prior(data, z)
-    except ValueError as e:
-        raise UserError(f"{os.fspath(path)!r}: {e}") from None
+    return read_verified_prior(Path(export_dir), export_hashes(export_dir), z)
 
 
 def load_export(export_dir: str | os.PathLike, *, message: str = "scalar",

@@ -99,6 +99,14 @@ def payload(i: int) -> bytes:
     return bytes([i % 256, (i * 7) % 256, 3])
 
 
+def prior_of(payloads: list[bytes]) -> np.ndarray:
+    """A prior table fitted on these messages (as an export fits one on the training split's)."""
+    from tasknet_edge import message as msg
+
+    sym = np.frombuffer(b"".join(payloads), np.int8).reshape(len(payloads), -1).astype(np.int64) + 128
+    return msg.prior_table(np.stack([np.bincount(col, minlength=msg.CODES) for col in sym.T]))
+
+
 # ---------------------------------------------------------------- the frame format
 def test_header_costs_what_the_issue_allows():
     single = frame.encode(CODEC, 9, [payload(1)])
@@ -317,6 +325,42 @@ def test_an_entropy_coded_server_decodes_blocks_and_refuses_the_rest():
     assert dict(plain.errors) == {"length": 1}
 
 
+def test_an_entropy_coded_robot_sends_one_block_per_frame():
+    """``RobotLink(prior=...)`` codes each batch (and each run of resends) as one block frame: every input is
+    answered by an entropy server, in fewer payload bytes than int8; an int8 server drops every such frame."""
+    from tasknet_edge import message as msg
+
+    sent = [payload(i) for i in range(64)]
+    table = prior_of(sent)
+    bus, clock, frames = Bus(), Clock(), []
+    bus.declare_subscriber("tasknet/*/*/in", lambda s: frames.append(frame.decode(s.payload.to_bytes())))
+    server = make_server(bus, prior=table)
+    plain = make_server(bus)
+    robot = RobotLink(bus, "r1", CODEC, window=64, batch=8, prior=table, clock=clock)
+    for i, p in enumerate(sent):
+        robot.submit(p, i)
+    assert [f.count for f in frames] == [8] * 8 and all(f.block == 8 for f in frames)
+    assert b"".join(msg.to_bytes(msg.decode_block(f.payloads[0], 8, table)) for f in frames) == b"".join(sent)
+    st = robot.stats
+    assert st.payload_bytes_sent == sum(len(f.payloads[0]) for f in frames) < 64 * Z
+    assert st.bytes_sent == st.payload_bytes_sent + 8 * frame.overhead_bytes(8, Z, block=True)
+    assert dict(plain.errors) == {"length": 8}
+    plain.close()
+    while server.step(time.perf_counter()):
+        pass
+    got = {d.context: d.result for d in robot.poll()}
+    assert got.keys() == set(range(64)) and server.errors == {}
+    assert all(frame.read_class_result(r)[0] == sent[i][0] % CLASSES for i, r in got.items())
+    for i in range(64, 67):  # a partial batch, sent once the batch wait is over, unanswered (the server is not
+        robot.submit(payload(i), i)  # stepped), then resent as one new block of 3
+    for dt in (0.01, 1.1):
+        clock.t += dt
+        robot.poll()
+    assert robot.stats.resent == 3 and [f.block for f in frames[8:]] == [3, 3]
+    with pytest.raises(ValueError, match="prior table codes 3 B"):
+        robot.submit(b"12345")
+
+
 def test_server_memory_is_bounded_by_the_queue_limit():
     bus = Bus()
     server = make_server(bus, per_robot_limit=64, queue_limit=256, max_batch=64)
@@ -431,34 +475,103 @@ def tiny(tmp_path_factory, tiny_export):
     return {**t, "npz": data}
 
 
-def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
+def _robot_command(tiny, endpoint: str, report: Path, *args: str):
+    """``tasknet robot`` on the tiny export's 64 test inputs (in process); returns (exit code, output, report)."""
     from click.testing import CliRunner
     from tasknet_edge.cli.main import main
 
+    res = CliRunner().invoke(main, ["robot", str(tiny["out_dir"]), "--data", str(tiny["npz"]), "--connect", endpoint,
+                                    "--out", str(report), *args])
+    return res.exit_code, res.output, (json.loads(report.read_text()) if report.is_file() else None)
+
+
+def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
+    """int8 and entropy-coded payloads, each against a server of its kind: the same answers, those of the
+    deployed pair offline; entropy-coded blocks in fewer payload bytes per message; and a robot of the
+    other kind is refused as ``codec``, not decoded."""
     from tasknet_edge.link.bench import ServerProcess
 
-    srv = ServerProcess(tiny["out_dir"], _free_endpoint(), tmp_path / "server.json", lifetime_s=60)
-    srv.start()  # returns once it serves
-    try:
-        report = tmp_path / "robot.json"
-        res = CliRunner().invoke(main, ["robot", str(tiny["out_dir"]), "--data", str(tiny["npz"]), "--connect",
-                                        srv.endpoint, "--timeout", "30", "--out", str(report)])
-        assert res.exit_code == 0, res.output
-        assert "accuracy" in res.output and "4.00 B framing/msg" in res.output
-    finally:
-        served = srv.stop()
-    r = json.loads(report.read_text())
     z = tiny["report"]["message_bytes"]
-    assert r["answered"] == 64 and r["unanswered"] == 0 and r["uplink"]["resent"] == 0
-    assert r["uplink"]["bytes"] == 64 * (z + frame.HEADER_BYTES)
-    # the link changes nothing: the deployed pair's accuracy on these inputs, computed offline
+    runs = {"int8": ("--timeout", "30"), "entropy": ("--timeout", "30", "--batch", "32", "--batch-wait-ms", "50")}
+    reports, served = {}, {}
+    for kind, args in runs.items():
+        srv = ServerProcess(tiny["out_dir"], _free_endpoint(), tmp_path / f"server_{kind}.json", ("--payload", kind),
+                            lifetime_s=60)
+        srv.start()  # returns once it serves
+        try:
+            code, out, reports[kind] = _robot_command(tiny, srv.endpoint, tmp_path / f"{kind}.json", "--payload", kind,
+                                                      *args)
+            assert code == 0, out
+            assert "accuracy" in out and f"{kind} payload" in out
+            assert kind != "int8" or "4.00 B framing/msg" in out
+            if kind == "entropy":  # the other kind: nothing answered, every frame dropped as another codec's
+                code, out, wrong = _robot_command(tiny, srv.endpoint, tmp_path / "wrong.json", "--limit", "8",
+                                                  "--timeout", "2")
+                assert code == 1 and wrong["answered"] == 0, out
+        finally:
+            served[kind] = srv.stop()
+    i8, ent = reports["int8"], reports["entropy"]
+    for r in (i8, ent):
+        assert r["answered"] == 64 and r["unanswered"] == 0 and r["uplink"]["resent"] == 0
+    assert i8["payload"] == "int8" and i8["uplink"]["bytes"] == 64 * (z + frame.HEADER_BYTES)
+    assert i8["uplink"]["payload_bytes_per_message"] == z
+    assert ent["payload"] == "entropy" and ent["codec_id"] != i8["codec_id"]
+    assert ent["uplink"]["frames"] == 2 and ent["uplink"]["payload_bytes_per_message"] < z
+    assert ent["uplink"]["bytes"] == ent["uplink"]["payload_bytes"] + 2 * frame.overhead_bytes(32, z, block=True)
+    # the link and its coding change nothing: the deployed pair's answers on these inputs, computed offline
     from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
 
     x, y = np.load(tiny["npz"])["x"], np.load(tiny["npz"])["y"]
     offline = ServerDecoder(tiny["out_dir"] / "server.onnx").decode_many(RobotEncoder(tiny["out_dir"] / "robot.tflite")
                                                                           .encode_many(x)).argmax(1)
-    assert r["accuracy"] == pytest.approx(float(np.mean(offline == y)))
-    assert served["messages"] == 64 and served["errors"] == {}
+    assert ent["classes"] == i8["classes"] == offline.tolist()
+    assert i8["accuracy"] == ent["accuracy"] == pytest.approx(float(np.mean(offline == y)))
+    assert served["int8"]["messages"] == 64 and served["int8"]["errors"] == {}
+    assert served["entropy"]["messages"] == 64 and set(served["entropy"]["errors"]) == {"codec"}
+
+
+@pytest.fixture(scope="module")
+def bad_priors(tiny, tmp_path_factory) -> dict[str, Path]:
+    """Copies of the tiny export, each with its prior.json wrong one way: not in the manifest (an export from
+    before entropy coding), missing, changed after export, or hashed but no prior table (not JSON; Z + 1 rows)."""
+    import shutil
+
+    from tasknet_edge import message as msg
+    from tasknet_edge.artifacts import sha256_bytes
+
+    root, out = tmp_path_factory.mktemp("bad_priors"), {}
+    z = tiny["report"]["message_bytes"]
+    rehashed = {"corrupt": b'{"format": "tasknet-prior/1", "tab',
+                "wrong_z": json.dumps(msg.prior_to_json(msg.prior_table(np.ones((z + 1, msg.CODES))), "scalar")).encode()}
+    for name in ("unlisted", "missing", "changed", *rehashed):
+        d = out[name] = root / name
+        shutil.copytree(tiny["out_dir"], d)
+        manifest, prior = json.loads((d / "manifest.json").read_text()), d / "prior.json"
+        if name in ("unlisted", "missing"):
+            prior.unlink()
+            if name == "unlisted":
+                del manifest["outputs"]["prior.json"]
+        elif name == "changed":
+            prior.write_bytes(prior.read_bytes() + b" ")
+        else:
+            prior.write_bytes(rehashed[name])
+            manifest["outputs"]["prior.json"] = sha256_bytes(rehashed[name])
+        (d / "manifest.json").write_text(json.dumps(manifest))
+    return out
+
+
+def test_entropy_deployment_reads_the_prior_its_manifest_hashed(tiny, bad_priors):
+    """Both ends take the prior from the bytes the export manifest hashed (as verify.load_prior does), and an
+    entropy deployment has a codec id of its own; int8 never reads prior.json."""
+    from tasknet_edge.export.verify import load_prior
+
+    from tasknet_edge.link.deploy import load_deployment
+
+    i8, ent = load_deployment(tiny["out_dir"]), load_deployment(tiny["out_dir"], payload="entropy")
+    assert i8.prior is None and i8.payload == "int8" and ent.payload == "entropy"
+    assert np.array_equal(ent.prior, load_prior(tiny["out_dir"], i8.message_bytes)) and ent.codec_id != i8.codec_id
+    for d in bad_priors.values():
+        assert load_deployment(d).codec_id == i8.codec_id
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -471,9 +584,19 @@ def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
     (["robot", "{out}", "--data", "{npz}", "--loss", "1.5"], "loss"),
     (["robot", "{out}", "--data", "{npz}", "--link", "2MB/s"], "cannot read link rate"),
     (["bench", "link", "{out}", "--data", "{npz}", "--phases", "nope"], "unknown phase"),
+    (["robot", "{out}", "--data", "{npz}", "--payload", "zip"], "invalid choice: 'zip'"),
+    (["serve", "{out}", "--payload", "zip"], "invalid choice: 'zip'"),
+    (["serve", "{unlisted}", "--payload", "entropy"], "has no prior.json in its manifest"),
+    (["robot", "{unlisted}", "--data", "{npz}", "--payload", "entropy"], "or use --payload int8"),
+    (["serve", "{missing}", "--payload", "entropy"], "prior.json' is missing from the export"),
+    (["robot", "{missing}", "--data", "{npz}", "--payload", "entropy"], "prior.json' is missing from the export"),
+    (["serve", "{changed}", "--payload", "entropy"], "prior.json' does not match the SHA-256"),
+    (["robot", "{changed}", "--data", "{npz}", "--payload", "entropy"], "prior.json' does not match the SHA-256"),
+    (["serve", "{corrupt}", "--payload", "entropy"], "is not a prior table for"),
+    (["robot", "{wrong_z}", "--data", "{npz}", "--payload", "entropy"], "prior table of shape"),
 ])
-def test_bad_input_is_one_line_and_exit_2(tiny, tmp_path, args, needle):
-    args = [a.format(out=tiny["out_dir"], npz=tiny["npz"]) for a in args]
+def test_bad_input_is_one_line_and_exit_2(tiny, bad_priors, tmp_path, args, needle):
+    args = [a.format(out=tiny["out_dir"], npz=tiny["npz"], **bad_priors) for a in args]
     res = subprocess.run([str(Path(sys.executable).with_name("tasknet")), *args], capture_output=True, text=True,
                          timeout=120, cwd=tmp_path)
     assert res.returncode == 2, res.stderr

@@ -9,8 +9,13 @@ the server is not mistaken for loss.  A result is delivered only if its message 
 late or repeated answers (a resend that crossed its own result) are counted and dropped.  The window
 bounds the messages in flight (and the robot's memory).
 
-Standard library, numpy-free; driven by :meth:`RobotLink.poll` from one thread (Zenoh's callback only
-appends to a deque).
+Entropy-coded payloads (``prior`` given): each frame's messages (a batch, or a run of resends) go as one
+range-coded block under the prior table (:func:`tasknet_edge.message.code_block`, in a block frame,
+:func:`tasknet_edge.link.frame.encode_block`); the messages are kept as int8 bytes, so a resend is coded
+afresh with whatever else goes in its frame.
+
+Standard library (numpy only through :mod:`tasknet_edge.message` for entropy-coded blocks); driven by
+:meth:`RobotLink.poll` from one thread (Zenoh's callback only appends to a deque).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from tasknet_edge import message as msg
 from tasknet_edge.link import frame
 from tasknet_edge.link.emulator import EmulatedLink
 from tasknet_edge.link.transport import robot_key
@@ -36,7 +42,7 @@ class LinkStats:
     frames_sent: int = 0
     messages_sent: int = 0
     bytes_sent: int = 0
-    payload_bytes_sent: int = 0
+    payload_bytes_sent: int = 0  # as sent: the coded blocks' bytes for entropy-coded payloads
     resent: int = 0
     results: int = 0
     duplicate_results: int = 0
@@ -72,12 +78,13 @@ class RobotLink:
     ``batch`` > 1 packs up to that many queued messages into one frame, waiting at most ``batch_wait_s``
     for the batch to fill.  ``min_rto_s`` lowers the 1 s floor of the resend timeout where round trips
     are known to be short and steady.  ``uplink``/``downlink`` put an :class:`EmulatedLink` in each direction.
+    ``prior`` (a prior table [Z, 256]) sends each frame's messages, all Z bytes, as one entropy-coded block.
     """
 
     def __init__(self, session: Any, robot_id: str, codec: int, *, window: int = 64, batch: int = 1,
                  batch_wait_s: float = 0.002, tag_key: bytes | None = None, epoch: str | None = None,
                  uplink: EmulatedLink | None = None, downlink: EmulatedLink | None = None,
-                 min_rto_s: float = MIN_RTO, clock: Callable[[], float] = time.perf_counter):
+                 min_rto_s: float = MIN_RTO, prior: Any = None, clock: Callable[[], float] = time.perf_counter):
         if not 1 <= batch <= frame.MAX_BATCH:
             raise ValueError(f"batch must be 1..{frame.MAX_BATCH}, got {batch}")
         if not 1 <= window <= frame.SEQ_MOD // 4:
@@ -88,6 +95,7 @@ class RobotLink:
         self.key_in = robot_key(robot_id, self.epoch, "in")
         self.key_out = robot_key(robot_id, self.epoch, "out")
         self.uplink, self.downlink = uplink, downlink
+        self.prior = None if prior is None else msg.check_prior(prior)
         self.next_seq = 0
         self.pending: collections.OrderedDict[int, Pending] = collections.OrderedDict()  # oldest send first
         self._unsent: list[int] = []
@@ -113,6 +121,8 @@ class RobotLink:
         """Queue one message; returns its sequence number.  Call only when :meth:`can_submit`."""
         if not self.can_submit():
             raise RuntimeError("window full: poll() until can_submit()")
+        if self.prior is not None and len(payload) != len(self.prior):
+            raise ValueError(f"a message of {len(payload)} B where the prior table codes {len(self.prior)} B")
         seq = self.next_seq
         self.next_seq += 1
         self.pending[seq] = Pending(bytes(payload), context, self.clock())
@@ -128,13 +138,19 @@ class RobotLink:
         for start, n in frame.runs(seqs) if len(seqs) > 1 else ((0, 1),):
             part = seqs[start:start + n]
             entries = [pending[s] for s in part]
-            data = frame.encode(self.codec, part[0], [p.payload for p in entries], tag_key=self.tag_key,
-                                key_expr=self.key_in)
+            if self.prior is None:
+                data = frame.encode(self.codec, part[0], [p.payload for p in entries], tag_key=self.tag_key,
+                                    key_expr=self.key_in)
+                st.payload_bytes_sent += sum(len(p.payload) for p in entries)
+            else:
+                block = msg.code_block(msg.from_bytes(b"".join(p.payload for p in entries), len(self.prior)),
+                                       self.prior)
+                data = frame.encode_block(self.codec, part[0], n, block, tag_key=self.tag_key, key_expr=self.key_in)
+                st.payload_bytes_sent += len(block)
             st.frames_sent += 1
             st.bytes_sent += len(data)
             st.messages_sent += n
             for s, p in zip(part, entries, strict=True):
-                st.payload_bytes_sent += len(p.payload)
                 st.resent += p.tries > 0
                 p.tries += 1
                 p.sent = now

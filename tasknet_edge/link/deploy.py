@@ -1,5 +1,6 @@
 """What both ends of the link read from an export (the model file, its verified hash, the codec id) and the
-shared tag key.  Standard library only, as is :mod:`tasknet_edge.artifacts` (a robot imports both).
+shared tag key.  Standard library only, as are :mod:`tasknet_edge.artifacts` and :mod:`tasknet_edge.message` at
+import (a robot imports them); numpy only to read an entropy-coding prior.
 
 ``RUN_DIR`` may be a trained run (its
 ``export_edgetpu/`` or ``export_cpu/`` is used) or an export directory itself.  The export's
@@ -7,6 +8,10 @@ shared tag key.  Standard library only, as is :mod:`tasknet_edge.artifacts` (a r
 checks that file against it, and both derive the frame's codec id from the pair of hashes
 (:func:`tasknet_edge.link.frame.codec_id`), so a robot and a server agree on the id without sharing
 files beyond the export.
+
+Entropy-coded payloads (``payload="entropy"``) also read the export's ``prior.json``, only as the bytes
+its manifest hashed (as :func:`tasknet_edge.export.verify.load_prior`, which a robot cannot import), and
+take the codec id of the pair *and* that prior, so an int8 end and an entropy end refuse each other's frames.
 """
 
 from __future__ import annotations
@@ -17,11 +22,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tasknet_edge.artifacts import sha256_file
+from tasknet_edge.artifacts import sha256_bytes, sha256_file
 from tasknet_edge.errors import UserError
 from tasknet_edge.link.frame import codec_id, mac_key
+from tasknet_edge.message import PAYLOADS
 
-ROBOT_FILE, SERVER_FILE = "robot.tflite", "server.onnx"
+ROBOT_FILE, SERVER_FILE, PRIOR_FILE = "robot.tflite", "server.onnx", "prior.json"
 EXPORT_DIRS = ("export_edgetpu", "export_cpu")
 
 
@@ -35,6 +41,8 @@ class Deployment:
     message_bytes: int  # Z
     task: str  # "classification" or "regression"
     report: dict[str, Any]
+    payload: str = "int8"  # tasknet_edge.message.PAYLOADS
+    prior: Any = None  # the prior table [Z, 256] (numpy) of entropy-coded payloads, else None
 
     @property
     def robot_model(self) -> Path:
@@ -69,8 +77,16 @@ def find_export(run_dir: str | os.PathLike) -> Path:
                     f"'tasknet export {str(d)} --target edgetpu' first")
 
 
-def load_deployment(run_dir: str | os.PathLike, *, verify: tuple[str, ...] = ()) -> Deployment:
-    """Read an export; each file named in ``verify`` (ROBOT_FILE, SERVER_FILE) must match its manifest hash."""
+def _not_the_manifests(path: Path) -> UserError:
+    return UserError(f"{str(path)!r} does not match the SHA-256 in its export manifest: "
+                     f"the file was changed or belongs to another export")
+
+
+def load_deployment(run_dir: str | os.PathLike, *, verify: tuple[str, ...] = (), payload: str = "int8") -> Deployment:
+    """Read an export; each file named in ``verify`` (ROBOT_FILE, SERVER_FILE) must match its manifest hash.
+    ``payload="entropy"``: also its prior table (:func:`load_prior`), and the codec id that goes with it."""
+    if payload not in PAYLOADS:
+        raise UserError(f"unknown payload {payload!r}; valid: {', '.join(PAYLOADS)}")
     d = find_export(run_dir)
     manifest = read_json(d / "manifest.json", "export manifest")
     report = read_json(d / "export.json", "export report")
@@ -83,13 +99,39 @@ def load_deployment(run_dir: str | os.PathLike, *, verify: tuple[str, ...] = ())
         if not path.is_file():
             raise UserError(f"{str(path)!r} is missing from the export")
         if sha256_file(path) != outputs[name]:
-            raise UserError(f"{str(path)!r} does not match the SHA-256 in its export manifest: "
-                            f"the file was changed or belongs to another export")
+            raise _not_the_manifests(path)
     z = report.get("message_bytes")
     if not isinstance(z, int) or z < 1:
         raise UserError(f"export report {str(d / 'export.json')!r} has no message size (message_bytes)")
-    return Deployment(d, codec_id(outputs[ROBOT_FILE], outputs[SERVER_FILE]), str(report.get("message", "scalar")),
-                      z, str(report.get("task", "classification")), report)
+    prior = load_prior(d, outputs, z) if payload == "entropy" else None
+    cid = codec_id(outputs[ROBOT_FILE], outputs[SERVER_FILE], outputs[PRIOR_FILE] if prior is not None else None)
+    return Deployment(d, cid, str(report.get("message", "scalar")), z, str(report.get("task", "classification")),
+                      report, payload, prior)
+
+
+def load_prior(export_dir: Path, outputs: dict[str, Any], z: int | None) -> Any:
+    """The prior table of ``export_dir/prior.json`` for ``z``-byte messages (None: any Z), read once and used
+    only if those bytes are the ones ``outputs`` (the manifest's hashes) recorded."""
+    from tasknet_edge.export.runtime import read_prior  # numpy: only where entropy coding is asked for
+
+    path = export_dir / PRIOR_FILE
+    if not isinstance(outputs.get(PRIOR_FILE), str):
+        raise UserError(f"export {str(export_dir)!r} has no {PRIOR_FILE} in its manifest, so it cannot send "
+                        f"entropy-coded payloads: re-export the run ('tasknet export'), or use --payload int8")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise UserError(f"{str(path)!r} is missing from the export (entropy-coded payloads need it; "
+                        f"or use --payload int8)") from None
+    except OSError as e:
+        raise UserError(f"cannot read {str(path)!r}: {e.strerror}") from None
+    if sha256_bytes(data) != outputs[PRIOR_FILE]:
+        raise _not_the_manifests(path)
+    try:
+        return read_prior(data, z)
+    except ValueError as e:
+        raise UserError(f"{str(path)!r} is not a prior table{f' for {z}-byte messages' if z else ''}: "
+                        f"{str(e)[:120]}") from None
 
 
 def read_tag_key(path: str | None) -> bytes | None:

@@ -26,8 +26,9 @@ Overhead per message: 4 B single (``HEADER_BYTES``); a batch of n fixed-length p
 messages 7/n B.  A tag adds 8 B per frame.  Lower layers (Zenoh, TCP/IP, radio) are not counted here.
 
 The codec id is 12 bits of a SHA-256 over the exported robot and server models' own SHA-256 hashes
-(the export manifest), so a server refuses bytes made by another robot model (a random other pair
-passes with probability 1/4096; a tag key per deployment closes that).  Sequence numbers are 16 bits on
+(the export manifest; for entropy-coded payloads also over the prior table's, and never the same id as
+the pair's int8 payloads), so a server refuses bytes made by another robot model or coded the other way
+(a random other pair passes with probability 1/4096; a tag key per deployment closes that).  Sequence numbers are 16 bits on
 the wire; each end widens them against its own counter (:func:`unwrap`), which is exact while fewer
 than 32,768 messages are outstanding.  Results travel in the same format on ``.../out``: the payload of
 a classifier's result is its class (uint16) and confidence (uint16, p * 65535), little-endian, else
@@ -86,10 +87,20 @@ class Frame(NamedTuple):
         return [(self.seq + i) % SEQ_MOD for i in range(self.count)]
 
 
-def codec_id(robot_sha256: str, server_sha256: str) -> int:
-    """The 12-bit id of a robot/server model pair, from the two models' SHA-256 hex digests."""
-    h = hashlib.sha256(f"tasknet-link/{VERSION}\0{robot_sha256}\0{server_sha256}".encode()).digest()
-    return int.from_bytes(h[:2], "big") >> (16 - CODEC_ID_BITS)
+def codec_id(robot_sha256: str, server_sha256: str, prior_sha256: str | None = None) -> int:
+    """The 12-bit id of a robot/server model pair, from the two models' SHA-256 hex digests.
+
+    With ``prior_sha256`` (the SHA-256 of the export's ``prior.json``): the id of that pair sending
+    entropy-coded payloads under that prior, never the pair's int8 id, so a server of one payload refuses
+    the other's frames as ``codec`` (a single-message frame alone does not say which payload it carries)."""
+    def cid(text: str) -> int:
+        return int.from_bytes(hashlib.sha256(text.encode()).digest()[:2], "big") >> (16 - CODEC_ID_BITS)
+
+    plain = cid(f"tasknet-link/{VERSION}\0{robot_sha256}\0{server_sha256}")
+    if prior_sha256 is None:
+        return plain
+    coded = cid(f"tasknet-link/{VERSION}\0{robot_sha256}\0{server_sha256}\0entropy\0{prior_sha256}")
+    return coded if coded != plain else (coded + 1) % (1 << CODEC_ID_BITS)
 
 
 def mac_key(secret: bytes) -> bytes:

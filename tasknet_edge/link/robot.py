@@ -5,6 +5,10 @@ It runs in the robot venv (Python 3.11, numpy, tflite-runtime, eclipse-zenoh; no
 ONNX or click): ``python -m tasknet_edge.link.robot RUN_DIR --data inputs.npz``.  ``tasknet robot``
 is the same program; in the training environment it can also replay the run's own data split
 (``--split test``), which needs the recipe's data loaders.  Every loop is bounded by ``--timeout``.
+
+``--payload entropy`` codes the messages of each frame it sends (up to ``--batch`` of them) as one
+range-coded block under the export's ``prior.json`` (verified against the export manifest; the coder is
+``constriction``, numpy-only); the server must run with ``--payload entropy`` too.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from tasknet_edge.errors import UserError
 from tasknet_edge.link import ArgParser, frame
 from tasknet_edge.link.emulator import EmulatedLink, parse_link
 from tasknet_edge.link.transport import DEFAULT_ENDPOINT, check_robot_id
+from tasknet_edge.message import PAYLOADS
 
 
 def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -107,8 +112,9 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
               robot_id: str | None = None, window: int = 32, batch: int = 1, batch_wait_ms: float = 2.0,
               rate_hz: float | None = None, timeout_s: float = 60.0, tag_key_file: str | None = None,
               link: str | None = None, delay_ms: float = 0.0, loss: float = 0.0, seed: int = 0,
-              say: Callable[[str], None] = print) -> dict[str, Any]:
-    """Replay ``x`` through the robot model and the server at ``connect``; returns the report."""
+              payload: str = "int8", say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Replay ``x`` through the robot model and the server at ``connect``; returns the report.
+    ``payload``: "int8" (Z bytes per message) or "entropy" (each frame's messages as one coded block)."""
     from tasknet_edge.export.runtime import RobotEncoder, interpreter_name
     from tasknet_edge.link.client import RobotLink
     from tasknet_edge.link.deploy import ROBOT_FILE, load_deployment, read_tag_key
@@ -125,7 +131,7 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
     except ValueError as e:
         raise UserError(str(e)) from None
     robot_id = check_robot_id(robot_id or f"robot-{os.getpid()}")
-    dep = load_deployment(run_dir, verify=(ROBOT_FILE,))
+    dep = load_deployment(run_dir, verify=(ROBOT_FILE,), payload=payload)
     tag_key = read_tag_key(tag_key_file)
     try:
         enc = RobotEncoder(dep.robot_model, message=dep.message)
@@ -136,9 +142,9 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
     classify = dep.task == "classification"
     session = open_session(connect=(connect,))
     rl = RobotLink(session, robot_id, dep.codec_id, window=window, batch=batch, batch_wait_s=batch_wait_ms / 1e3,
-                   tag_key=tag_key, uplink=links[0], downlink=links[1])
-    say(f"robot {robot_id}: {len(x)} inputs -> {connect} (codec {dep.codec_id:03x}, Z={dep.message_bytes} B"
-        f"{', emulated link' if links[0].active else ''})")
+                   tag_key=tag_key, uplink=links[0], downlink=links[1], prior=dep.prior)
+    say(f"robot {robot_id}: {len(x)} inputs -> {connect} (codec {dep.codec_id:03x}, Z={dep.message_bytes} B, "
+        f"{'entropy-coded' if dep.prior is not None else 'int8'} payloads{', emulated link' if links[0].active else ''})")
     answers: dict[int, bytes] = {}
     latencies, e2e, encode_s = [], [], []
     t0 = time.perf_counter()
@@ -168,11 +174,16 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
         session.close()
     elapsed = time.perf_counter() - t0
     st = rl.stats
+    classes = None  # per input, the class the server answered (None: unanswered)
+    if classify:
+        got = {k: frame.read_class_result(r)[0] for k, r in answers.items()}
+        classes = [got.get(k) for k in range(len(x))]
     correct = None
-    if classify and y is not None and answers:
-        correct = sum(frame.read_class_result(r)[0] == int(y[k]) for k, r in answers.items())
+    if classes is not None and y is not None and answers:
+        correct = sum(c == int(y[k]) for k, c in enumerate(classes) if c is not None)
     report = {
         "robot_id": robot_id, "connect": connect, "codec_id": f"{dep.codec_id:03x}", "export_dir": str(dep.export_dir),
+        "payload": dep.payload, "message_bytes": dep.message_bytes,
         "interpreter": interpreter_name(), "inputs": len(x), "sent": i, "answered": len(answers),
         "unanswered": len(x) - len(answers), "timed_out": len(answers) < len(x),
         "accuracy": correct / len(answers) if correct is not None else None,
@@ -180,6 +191,8 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
         "latency_ms": _percentiles(latencies), "end_to_end_ms": _percentiles(e2e), "encode_ms": _percentiles(encode_s),
         "uplink": {"frames": st.frames_sent, "bytes": st.bytes_sent, "payload_bytes": st.payload_bytes_sent,
                    "messages": st.messages_sent, "resent": st.resent,
+                   "payload_bytes_per_message": st.payload_bytes_sent / st.messages_sent if st.messages_sent else None,
+                   "bytes_per_message": st.bytes_sent / st.messages_sent if st.messages_sent else None,
                    "overhead_bytes_per_message": ((st.bytes_sent - st.payload_bytes_sent) / st.messages_sent
                                                   if st.messages_sent else None)},
         "downlink": {"bytes": st.result_bytes_received, "duplicate_results": st.duplicate_results,
@@ -187,7 +200,7 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
         "emulated_link": ({"rate_bps": links[0].rate_bps, "delay_ms": delay_ms, "loss": loss,
                            "uplink_lost": links[0].lost, "downlink_lost": links[1].lost}
                           if links[0].active else None),
-        "tagged": tag_key is not None, "window": window, "batch": batch,
+        "tagged": tag_key is not None, "window": window, "batch": batch, "classes": classes,
     }
     return report
 
@@ -204,8 +217,8 @@ def format_report(r: dict[str, Any]) -> str:
             ("latency", f"p50 {ms(lat['p50'])}, p99 {ms(lat['p99'])} (send -> result); encode p50 "
                         f"{ms(r['encode_ms']['p50'])}"),
             ("uplink", f"{up['bytes']} B in {up['frames']} frames for {up['messages']} messages "
-                       f"({up['payload_bytes']} B payload, {up['overhead_bytes_per_message'] or 0:.2f} B framing/msg, "
-                       f"{up['resent']} resent)"),
+                       f"({up['payload_bytes']} B {r['payload']} payload = {up['payload_bytes_per_message'] or 0:.2f} "
+                       f"B/msg, {up['overhead_bytes_per_message'] or 0:.2f} B framing/msg, {up['resent']} resent)"),
             ("downlink", f"{r['downlink']['bytes']} B, {r['downlink']['duplicate_results']} duplicate results dropped")]
     if r["emulated_link"]:
         e = r["emulated_link"]
@@ -227,6 +240,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot-id", default=None, help="this robot's name in key expressions (default robot-<pid>)")
     p.add_argument("--window", type=int, default=32, help="messages in flight at most (default 32)")
     p.add_argument("--batch", type=int, default=1, help="messages per frame at most (default 1)")
+    p.add_argument("--payload", default="int8", choices=PAYLOADS,
+                   help="int8: each message's Z bytes as they are (default); entropy: each frame's messages (up to "
+                        "--batch) as one range-coded block under the export's prior.json (the server must run "
+                        "--payload entropy too)")
     p.add_argument("--batch-wait-ms", type=float, default=2.0, help="longest wait for a batch to fill (default 2)")
     p.add_argument("--rate", type=float, default=None, help="frames per second (default: as fast as the window allows)")
     p.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds (default 60)")
@@ -242,7 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         x, y = load_inputs(a.data, a.split, a.run_dir, a.limit)
         report = run_robot(a.run_dir, x, y, connect=a.connect, robot_id=a.robot_id, window=a.window, batch=a.batch,
                            batch_wait_ms=a.batch_wait_ms, rate_hz=a.rate, timeout_s=a.timeout,
-                           tag_key_file=a.tag_key_file, link=a.link, delay_ms=a.delay_ms, loss=a.loss)
+                           tag_key_file=a.tag_key_file, link=a.link, delay_ms=a.delay_ms, loss=a.loss,
+                           payload=a.payload)
         print(format_report(report))
         if a.out:
             write_json(Path(a.out), report)
@@ -251,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if report["timed_out"]:
         print(f"error: {report['unanswered']} of {report['inputs']} inputs unanswered after {a.timeout:g} s "
-              f"(is the server at {a.connect} running this export?)", file=sys.stderr)
+              f"(is the server at {a.connect} running this export with --payload {a.payload}?)", file=sys.stderr)
         return 1
     return 0
 

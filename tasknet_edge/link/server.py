@@ -9,6 +9,12 @@ messages, waiting at most ``max_wait_s`` after the first for more (dynamic batch
 wait), runs the decoder and suffix (one call), and answers on each robot's ``out`` key with result frames carrying the
 same sequence numbers (one frame per run of consecutive numbers).
 
+A server decodes one payload kind.  ``--payload int8`` (default): every payload is one message's Z bytes,
+and entropy-coded block frames are dropped as ``length``.  ``--payload entropy``: every frame's payload
+is one range-coded block of its messages under the export's ``prior.json`` (verified against the export
+manifest), a damaged block is dropped as ``coding``, and the frames carry the codec id of the models and
+that prior, so int8 frames (and an int8 server's view of entropy frames) are refused as ``codec``.
+
 Run it with ``tasknet serve RUN_DIR`` or ``python -m tasknet_edge.link.server RUN_DIR`` (no click).
 """
 
@@ -241,16 +247,17 @@ class LinkServer:
 
 def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256, max_wait_ms: float = 2.0,
           queue_limit: int = 8192, per_robot_limit: int = 512, tag_key_file: str | None = None,
-          duration_s: float | None = None, stats_file: str | None = None, threads: int = 1,
+          duration_s: float | None = None, stats_file: str | None = None, threads: int = 1, payload: str = "int8",
           say: Callable[[str], None] = lambda s: print(s, flush=True)) -> dict[str, Any]:
-    """Serve the export of ``run_dir`` on ``listen`` until SIGINT/SIGTERM or ``duration_s``; returns the counts."""
+    """Serve the export of ``run_dir`` on ``listen`` until SIGINT/SIGTERM or ``duration_s``; returns the counts.
+    ``payload``: "int8" or "entropy" (see the module docstring)."""
     from tasknet_edge.export.runtime import ServerDecoder
     from tasknet_edge.link.deploy import SERVER_FILE, load_deployment, read_tag_key
 
     if duration_s is not None and not duration_s > 0:
         raise UserError(f"--duration {duration_s} must be > 0 seconds")
     check_endpoint(listen)
-    dep = load_deployment(run_dir, verify=(SERVER_FILE,))
+    dep = load_deployment(run_dir, verify=(SERVER_FILE,), payload=payload)
     tag_key = read_tag_key(tag_key_file)
     decoder = ServerDecoder(dep.server_model, threads=threads)
     if decoder.message_size != dep.message_bytes:
@@ -260,7 +267,7 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
     session = open_session(listen=(listen,))
     server = LinkServer(session, dep.codec_id, dep.message_bytes, decoder.decode_many, results,
                         max_batch=max_batch, max_wait_s=max_wait_ms / 1e3, queue_limit=queue_limit,
-                        per_robot_limit=per_robot_limit, tag_key=tag_key)
+                        per_robot_limit=per_robot_limit, tag_key=tag_key, prior=dep.prior)
     stop = threading.Event()
     main_thread = threading.current_thread() is threading.main_thread()  # only it may set signal handlers
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
@@ -269,7 +276,8 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
     if not is_loopback(listen):
         say(f"note: {listen} is not a loopback endpoint: robots beyond this machine can reach this server"
             f"{'' if tag_key else ' (consider --tag-key-file)'}")
-    say(f"serving {dep.export_dir} (codec {dep.codec_id:03x}, Z={dep.message_bytes} B, {dep.task}) on {listen}; "
+    say(f"serving {dep.export_dir} (codec {dep.codec_id:03x}, Z={dep.message_bytes} B, "
+        f"{'entropy-coded' if dep.prior is not None else 'int8'} payloads, {dep.task}) on {listen}; "
         f"batches <= {max_batch}, wait <= {max_wait_ms:g} ms{', tags required' if tag_key else ''}")
     stats_path = Path(stats_file) if stats_file else None
     next_stats = t0
@@ -304,6 +312,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: on SIGINT)")
     p.add_argument("--stats-file", default=None, help="keep the counts in this JSON file (rewritten twice a second)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    p.add_argument("--payload", default="int8", choices=msg.PAYLOADS,
+                   help="int8: payloads of Z bytes per message (default); entropy: each frame's payload is one "
+                        "range-coded block of its messages under the export's prior.json. One kind per server: "
+                        "robots must send the same --payload (the other kind's frames carry another codec id "
+                        "and are dropped as 'codec')")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -313,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         serve(a.run_dir, listen=a.listen, max_batch=a.max_batch, max_wait_ms=a.max_wait_ms,
               queue_limit=a.queue_limit, per_robot_limit=a.per_robot_limit, tag_key_file=a.tag_key_file,
-              duration_s=a.duration, stats_file=a.stats_file, threads=a.threads)
+              duration_s=a.duration, stats_file=a.stats_file, threads=a.threads, payload=a.payload)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
