@@ -138,6 +138,9 @@ def default_out(recipe, data_dir: str | None) -> str:
     return f"runs/{recipe.name}-{re.sub(r'[^A-Za-z0-9_.-]+', '_', Path(data_dir).resolve().name)[:48]}"
 
 
+DEMO_ZS, DEMO_EPOCHS = (1, 3), 3
+
+
 def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
     from tasknet_edge.report import table
     from tasknet_edge.sweep import sweep
@@ -154,21 +157,28 @@ def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force
 @click.command("demo")
 @click.option("--out", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
 @click.option("--no-export", is_flag=True, help="Stop after training (skip the Edge TPU export).")
+@click.option("--pretrain", "do_pretrain", is_flag=True,
+              help="Pre-train the MNIST task net here (~4-5 min on 2 cores) instead of adopting the weights the "
+                   "package ships (made by 'tasknet pretrain mnist').")
 @THREADS
-def demo_cmd(out: str, no_export: bool, threads: int) -> None:
-    """The main job on the embedded default: pre-train the MNIST task net (once), train tasknet and
-    task-agnostic codecs at a few Z, print the table and write the plot, then export the Z = 3 codec
-    for the Edge TPU and check it with the emulated compiler."""
+def demo_cmd(out: str, no_export: bool, do_pretrain: bool, threads: int) -> None:
+    """The main job on the embedded default: the MNIST task net (the shipped weights, measured on the data;
+    or pre-trained here), tasknet and task-agnostic codecs at Z = 1 and 3, the table and the plot, then the
+    Z = 3 codec exported for the Edge TPU and checked with the emulated compiler."""
     from tasknet_edge.options import train_options
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import pretrain
+    from tasknet_edge.task_models import pretrain, shipped_task_model
 
     _set_threads(threads)
-    pretrain(get_recipe("mnist"), log=_echo)
-    # 3 epochs (not the recipe's 5) and three Z keep the demo short; the two schemes train side by side on two
-    # cores (a scheme's points train in increasing Z, so the tasknet chain sets the time).
-    run_sweep("mnist", ["tasknet", "task-agnostic"], [1, 3, 8], [0.01], out,
-              opts=train_options("mnist", epochs=3), jobs=2)
+    recipe = get_recipe("mnist")
+    if do_pretrain:
+        pretrain(recipe, log=_echo)
+    else:
+        shipped_task_model(recipe, log=_echo)
+    # DEMO_EPOCHS epochs (not the recipe's 5/8) and two Z keep the demo short; the two schemes train side by
+    # side on two cores (a scheme's points train in increasing Z, so the tasknet chain sets the time).
+    run_sweep("mnist", ["tasknet", "task-agnostic"], list(DEMO_ZS), [0.01], out,
+              opts=train_options("mnist", epochs=DEMO_EPOCHS), jobs=2)
     if no_export:
         return
     from tasknet_edge.cli.cmd_export import export_cmd

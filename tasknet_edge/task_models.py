@@ -33,7 +33,7 @@ from .artifacts import (
     state_dict_sha256,
     write_json,
 )
-from .errors import UserError, one_line
+from .errors import UserError, one_line, reading
 from .records import read_task_model_record
 
 
@@ -322,8 +322,35 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     return info
 
 
+def shipped_task_model(recipe, *, home: Path | None = None, log=print) -> dict[str, Any]:
+    """The recipe's task model on its default data from the weights shipped with it (made by ``tasknet
+    pretrain``, see ``Recipe.shipped_weights``): reused when stored already, else checked against its record
+    (file hash, data hash) and adopted -- measured on this data, not trained."""
+    weights = recipe.shipped_weights
+    if weights is None or not Path(weights).is_file():
+        raise UserError(f"{recipe.display_name!r} ships no task model weights; run 'tasknet pretrain {recipe.ref}'")
+    data = recipe.load_data(None)
+    info_path = model_dir(recipe, data.sha256, home) / "task_model.json"
+    if info_path.exists():
+        return pretrain(recipe, home=home, log=log)  # stored already: says so and reuses it
+    record_path = Path(weights).with_suffix(".json")
+    with reading(record_path, "shipped task model record"):
+        record = json.loads(record_path.read_text())
+    reinstall = f"reinstall tasknet-edge, or run 'tasknet pretrain {recipe.ref}'"
+    if not isinstance(record, dict) or sha256_file(weights) != record.get("file_sha256"):
+        raise UserError(f"shipped weights {str(weights)!r} do not match their record {str(record_path)!r}; {reinstall}")
+    if record.get("data_sha256") != data.sha256:
+        raise UserError(f"shipped weights {str(weights)!r} were made for data {str(record.get('data_sha256'))[:12]}, "
+                        f"not the default data {data.sha256[:12]}; {reinstall}")
+    log(f"task model for {recipe.display_name!r}: the shipped weights made by '{record.get('command')}' "
+        f"(valid {record.get('valid_accuracy')}, test {record.get('test_accuracy')} when made); measuring them")
+    return adopt(recipe, weights, data=data, home=home, log=log,
+                 provenance={k: record.get(k) for k in ("command", "seed", "train_seconds", "valid_accuracy",
+                                                         "test_accuracy", "state_sha256", "made")})
+
+
 def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None, home: Path | None = None,
-          min_accuracy: float | None = None, log=print) -> dict[str, Any]:
+          min_accuracy: float | None = None, log=print, provenance: dict[str, Any] | None = None) -> dict[str, Any]:
     """Store a task network trained elsewhere (a user's own weights, or a longer run) as the recipe's
     frozen task model for this data, after loading it as data and measuring its accuracy (recorded; gated
     only by ``min_accuracy``, on the validation split)."""
@@ -352,7 +379,7 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None
                    {"train_seconds": None, "limit": None,
                     "adopted_from": {"path": str(Path(weights).resolve()), "sha256": sha256_file(weights),
                                      "epoch": state.get("epoch"), "train_seconds": state.get("train_seconds"),
-                                     "history": state.get("history")}},
+                                     "history": state.get("history"), "provenance": provenance}},
                    {"data_dir": data_dir, "adopted": str(weights)}, {"weights": sha256_file(weights)})
     log(f"task model for {recipe.display_name!r} on {data.name!r} from {weights}: valid accuracy "
         f"{valid_acc:.4f}, test {test_acc:.4f} (measured, not trained) -> {out / 'task_model.pt'}")

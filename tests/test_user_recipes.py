@@ -301,3 +301,31 @@ def test_sensor_recipe_loads_through_the_csv_loader(tmp_path, monkeypatch):
     model = r.build_task_model()
     assert model(torch.as_tensor(data.valid.x[:2])).shape == (2, 3)
     assert r.cuts() == ["stem", "stage1", "stage2"]
+
+
+def test_the_shipped_mnist_task_net_is_checked_and_measured(tmp_path, monkeypatch):
+    """The demo's task net comes from weights `tasknet pretrain mnist` made and the package ships: their
+    record's file hash and data hash are checked, then the weights are measured on the data (not trained,
+    not taken on trust); damaged weights are one line."""
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.task_models import load_task_model, shipped_task_model
+
+    recipe = get_recipe("mnist")
+    record = json.loads(recipe.shipped_weights.with_suffix(".json").read_text())
+    assert record["command"].startswith("tasknet pretrain mnist") and record["seed"] == 0
+    info = shipped_task_model(recipe, home=tmp_path / "home", log=lambda s: None)
+    assert info["valid_accuracy"] >= 0.99 and info["valid_accuracy"] == pytest.approx(record["valid_accuracy"], abs=1e-4)
+    assert info["adopted_from"]["provenance"]["command"] == record["command"]
+    _, again = load_task_model(recipe, recipe.load_data(None), home=tmp_path / "home", log=lambda s: None)
+    assert again["state_sha256"] == record["state_sha256"]
+    bad = tmp_path / "bad" / "mnist_task_net.pt"
+    bad.parent.mkdir()
+    data = bytearray(recipe.shipped_weights.read_bytes())
+    data[-10] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    shutil.copy(recipe.shipped_weights.with_suffix(".json"), bad.with_suffix(".json"))
+    monkeypatch.setattr(type(recipe), "shipped_weights", bad)
+    with pytest.raises(UserError, match="do not match their record"):
+        shipped_task_model(recipe, home=tmp_path / "other", log=lambda s: None)
+    assert not (tmp_path / "other").exists()

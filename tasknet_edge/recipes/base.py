@@ -47,6 +47,9 @@ class Recipe:
     summary: str = ""
     source: str = "built-in"  # "built-in", "plugin <distribution>", "file <path>"
     weights_file: Path | None = None  # a network trained already: measured, never pre-trained
+    # Weights this project's own ``tasknet pretrain`` made on the default data, shipped beside the recipe with
+    # their record (``<name>.json``: command, hashes, accuracies, versions), so the demo needs no pre-training.
+    shipped_weights: Path | None = None
     any_module_path: bool = False  # a cut may be any module path of the model, not only a listed one
     task: str = "classification"  # or "regression"
     num_classes: int = 0

@@ -17,6 +17,7 @@ class MnistRecipe(Recipe):
     codec_kwargs = {"channels": (16, 32), "hidden": 128, "out_activation": "sigmoid"}
     pretrain_kwargs = {"epochs": 6, "lr": 4e-3, "batch_size": 128, "weight_decay": 1e-4, "augment": "shift"}
     expected_accuracy = 0.99
+    shipped_weights = Path(__file__).with_name("mnist_task_net.pt")  # `tasknet pretrain mnist`, seed 0
     default_zs = (1, 2, 3, 4, 8, 16, 32)
     default_lam = 0.01
     # Measured: with T = 4 soft targets and no reconstruction-only warm-up, tasknet at Z = 3 came within
