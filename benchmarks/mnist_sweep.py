@@ -1,6 +1,6 @@
 """The MNIST targets of the training core, measured on the real data:
 
-- ``tasknet`` (lambda = 0.01) at Z = 3 with int8 messages within 1.0 point of the uncompressed accuracy,
+- ``tasknet`` (lambda = 0.01) at Z = 3 with 3-byte messages within 1.0 point of the uncompressed accuracy,
   and ``task-agnostic`` at Z = 32 falling short of that (the paper's 10x);
 - the full sweep, Z in {1,2,3,4,8,16,32} x four schemes (+ the uncompressed reference), in <= 30 minutes;
 - peak memory under 4 GiB;
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     peak = peak_rss_mib() + workers * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(table(results))
     checks = check_targets(results, seconds, peak)
-    print("\nMNIST targets (int8 messages, test split):")
+    print("\nMNIST targets (Z-byte messages, test split):")
     for name, ok, detail in checks:
         print(f"  [{'PASS' if ok else 'FAIL'}] {name}: {detail}")
     recovered = [(r["scheme"], r["z"], r.get("restart_reasons")) for r in results if r.get("restarts")]
@@ -84,9 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.figures import record
 
     by = {(r["scheme"], r.get("z")): r["test_accuracy"] for r in results}
+    kind3 = next(r.get("message") for r in results if r["scheme"] == "tasknet" and r.get("z") == 3)
     pct = lambda a: f"{100 * a:.2f}%"  # noqa: E731
     record("mnist_sweep", "python -m tasknet_edge.benchmarks.mnist_sweep", [
-        (f"MNIST tasknet Z=3 (lambda {args.lam:g}), int8 messages", f"{pct(by[('tasknet', 3)])} (uncompressed "
+        (f"MNIST tasknet Z=3 (lambda {args.lam:g}), 3 {kind3} bytes", f"{pct(by[('tasknet', 3)])} (uncompressed "
          f"{pct(by[('uncompressed', None)])})"),
         ("MNIST tasknet Z=1 (one categorical byte) / Z=2", f"{pct(by[('tasknet', 1)])} / {pct(by[('tasknet', 2)])}"),
         ("MNIST task-aware Z=3", pct(by[("task-aware", 3)])),

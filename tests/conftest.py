@@ -33,17 +33,17 @@ def tiny_export(tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="session")
 def mnist_home(tmp_path_factory) -> Path:
-    """TASKNET_HOME with an MNIST task net pre-trained on a 10,000-image slice for 2 epochs (about 95% test
-    accuracy: good enough for the paper's claim in test_claims, and one pre-training for the whole run)."""
+    """TASKNET_HOME with the MNIST task net the package ships (made by ``tasknet pretrain mnist``, 99.2% test),
+    adopted once for the whole run (measured on the data: seconds, where pre-training takes minutes)."""
     root = shared_root(tmp_path_factory)
     home = root / "tasknet_home"
     with FileLock(str(root / "tasknet_home.lock")):
         if not (home / ".ready").is_file():
             from tasknet_edge.recipes import get_recipe
-            from tasknet_edge.task_models import pretrain
+            from tasknet_edge.task_models import shipped_task_model
 
             home.mkdir(exist_ok=True)
-            pretrain(get_recipe("mnist"), home=home, epochs=2, limit=10000, progress=False, log=lambda *_: None)
+            shipped_task_model(get_recipe("mnist"), home=home, log=lambda *_: None)
             (home / ".ready").touch()
     old = os.environ.get("TASKNET_HOME")
     os.environ["TASKNET_HOME"] = str(home)
