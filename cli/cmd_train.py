@@ -159,7 +159,8 @@ def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force
 @click.option("--no-export", is_flag=True, help="Stop after training (skip the Edge TPU export).")
 @click.option("--pretrain", "do_pretrain", is_flag=True,
               help="Pre-train the MNIST task net here (~4-5 min on 2 cores) instead of adopting the weights the "
-                   "package ships (made by 'tasknet pretrain mnist').")
+                   "package ships (made by 'tasknet pretrain mnist'); either way a task net already stored in "
+                   "TASKNET_HOME is reused.")
 @THREADS
 def demo_cmd(out: str, no_export: bool, do_pretrain: bool, threads: int) -> None:
     """The main job on the embedded default: the MNIST task net (the shipped weights, measured on the data;

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from .errors import UserError
-from .message import AUTO_CATEGORICAL_MAX_Z, MESSAGES
+from .message import AUTO_CATEGORICAL_MAX_Z, MESSAGES, resolve_kind
 
 # Bounds on the values a typo makes absurd: one seed per numpy/torch generator word, more epochs than any
 # recipe needs by two orders of magnitude, restarts that each halve the learning rate.
@@ -144,8 +144,6 @@ def scheme_options(opts: TrainOptions, scheme, z: int | None = None) -> TrainOpt
         from .schemes import get_scheme
 
         scheme = get_scheme(scheme)
-    from .message import resolve_kind
-
     epochs = opts.epochs
     if scheme.trains_codec and not scheme.uses_task and opts.baseline_epochs:
         epochs = opts.baseline_epochs

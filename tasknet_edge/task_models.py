@@ -275,6 +275,17 @@ def _record(recipe, data, out: Path, model: nn.Module, valid_acc: float, test_ac
     return info
 
 
+def _stored(recipe, data, out: Path, log) -> dict[str, Any] | None:
+    """The record of the task model stored in ``out`` (saying so), or None when there is none."""
+    info_path = out / "task_model.json"
+    if not info_path.exists():
+        return None
+    info = read_task_model_record(info_path)
+    log(f"task model for {recipe.display_name!r} on {data.name!r} already stored: valid accuracy "
+        f"{info.get('valid_accuracy', float('nan')):.4f}, test {info['test_accuracy']:.4f} ({out})")
+    return info
+
+
 def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, epochs: int | None = None,
              limit: int | None = None, seed: int = 0, progress: bool = True, force: bool = False,
              min_accuracy: float | None = None, log=print) -> dict[str, Any]:
@@ -286,11 +297,7 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     """
     data = recipe.load_data(data_dir)
     out = model_dir(recipe, data.sha256, home)
-    info_path = out / "task_model.json"
-    if info_path.exists() and not force:
-        info = read_task_model_record(info_path)
-        log(f"task model for {recipe.display_name!r} on {data.name!r} already stored: valid accuracy "
-            f"{info.get('valid_accuracy', float('nan')):.4f}, test {info['test_accuracy']:.4f} ({out})")
+    if not force and (info := _stored(recipe, data, out, log)) is not None:
         return info
     if recipe.weights_file is not None:
         log(f"{recipe.display_name!r} is trained already ({recipe.weights_file}): measuring it on {data.name!r}, "
@@ -330,9 +337,8 @@ def shipped_task_model(recipe, *, home: Path | None = None, log=print) -> dict[s
     if weights is None or not Path(weights).is_file():
         raise UserError(f"{recipe.display_name!r} ships no task model weights; run 'tasknet pretrain {recipe.ref}'")
     data = recipe.load_data(None)
-    info_path = model_dir(recipe, data.sha256, home) / "task_model.json"
-    if info_path.exists():
-        return pretrain(recipe, home=home, log=log)  # stored already: says so and reuses it
+    if (info := _stored(recipe, data, model_dir(recipe, data.sha256, home), log)) is not None:
+        return info
     record_path = Path(weights).with_suffix(".json")
     with reading(record_path, "shipped task model record"):
         record = json.loads(record_path.read_text())

@@ -41,8 +41,12 @@ class Deployment:
     message_bytes: int  # Z
     task: str  # "classification" or "regression"
     report: dict[str, Any]
-    payload: str = "int8"  # tasknet_edge.message.PAYLOADS
     prior: Any = None  # the prior table [Z, 256] (numpy) of entropy-coded payloads, else None
+
+    @property
+    def payload(self) -> str:
+        """The payload kind (tasknet_edge.message.PAYLOADS) these ends send: entropy-coded when a prior is loaded."""
+        return "int8" if self.prior is None else "entropy"
 
     @property
     def robot_model(self) -> Path:
@@ -106,7 +110,7 @@ def load_deployment(run_dir: str | os.PathLike, *, verify: tuple[str, ...] = (),
     prior = load_prior(d, outputs, z) if payload == "entropy" else None
     cid = codec_id(outputs[ROBOT_FILE], outputs[SERVER_FILE], outputs[PRIOR_FILE] if prior is not None else None)
     return Deployment(d, cid, str(report.get("message", "scalar")), z, str(report.get("task", "classification")),
-                      report, payload, prior)
+                      report, prior)
 
 
 def load_prior(export_dir: Path, outputs: dict[str, Any], z: int | None) -> Any:
