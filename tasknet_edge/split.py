@@ -9,6 +9,8 @@ Three ways to name a cut, tried in this order:
 * **Any other model**: a module path such as ``layer3.1``.  The model is traced with ``torch.fx`` (that
   module kept as one call) and the graph is cut at its output, which must be the *only* value that
   crosses from the robot's half to the server's: a skip connection around the cut is refused.
+  A ``torch.export`` program (:mod:`tasknet_edge.programs`) is cut the same way, its graph read as saved
+  and the module found from each op's ``nn_module_stack``; a TorchScript program cannot be cut.
 
 The halves share their modules (and so their weights) with the original model, so loading weights into
 the model before or after splitting are the same thing; they come back frozen (eval mode, no gradients),
@@ -27,6 +29,7 @@ import torch
 from torch import nn
 
 from .errors import UserError
+from .programs import has_module_stacks, module_stack_cut
 
 # ---------------------------------------------------------------------------------------------- names
 
@@ -194,7 +197,11 @@ def split_model(model: nn.Module, cut: str, input_shape: Sequence[int]) -> Split
             prefix = nn.Sequential(OrderedDict(children[: k + 1]))
             suffix = nn.Sequential(OrderedDict(children[k + 1:]))
             kind = "sequential"
-    elif cut and _has_module(model, cut) and not (isinstance(model, nn.Sequential) and cut == _last_child(model)):
+    elif isinstance(model, torch.jit.ScriptModule):
+        raise UserError(f"a TorchScript program cannot be cut (at {cut!r}): it runs whole on the server; to cut it "
+                        f"by module path, save the model with torch.export instead")
+    elif cut and (has_module_stacks(model) or _has_module(model, cut)) and not (
+            isinstance(model, nn.Sequential) and cut == _last_child(model)):
         prefix, suffix = _fx_split(model, cut)
         kind = "fx"
     else:
@@ -247,22 +254,29 @@ def _fx_split(model: nn.Module, path: str) -> tuple[nn.Module, nn.Module]:
     """Cut the fx graph of ``model`` at the output of module ``path`` (see the module docstring)."""
     from torch import fx
 
-    tracer = _CutTracer(path)
-    try:
-        graph = tracer.trace(model)
-    except Exception as e:  # TraceError, TypeError from data-dependent control flow, ...
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
-        raise UserError(f"cannot trace {type(model).__name__} with torch.fx to cut it at {path!r} "
-                        f"({type(e).__name__}: {first}); data-dependent Python control flow cannot be split "
-                        f"by module path -- wrap the model's blocks in an nn.Sequential instead") from None
+    if has_module_stacks(model):  # a torch.export program: flat aten graph, module paths in node metadata
+        graph = model.graph
+    else:
+        tracer = _CutTracer(path)
+        try:
+            graph = tracer.trace(model)
+        except Exception as e:  # TraceError, TypeError from data-dependent control flow, ...
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            raise UserError(f"cannot trace {type(model).__name__} with torch.fx to cut it at {path!r} "
+                            f"({type(e).__name__}: {first}); data-dependent Python control flow cannot be split "
+                            f"by module path -- wrap the model's blocks in an nn.Sequential instead, or save "
+                            f"it with torch.export") from None
     placeholders = [n for n in graph.nodes if n.op == "placeholder"]
     if len(placeholders) != 1:
         raise UserError(f"{type(model).__name__}.forward takes {len(placeholders)} inputs; a split needs exactly one")
-    calls = [n for n in graph.nodes if n.op == "call_module" and n.target == path]
-    if len(calls) != 1:
-        why = "is never called in forward()" if not calls else f"is called {len(calls)} times in forward()"
-        raise UserError(f"cannot cut at {path!r}: that module {why}; give a module that runs exactly once")
-    cut = calls[0]
+    if has_module_stacks(model):
+        cut = module_stack_cut(graph, path)
+    else:
+        calls = [n for n in graph.nodes if n.op == "call_module" and n.target == path]
+        if len(calls) != 1:
+            why = "is never called in forward()" if not calls else f"is called {len(calls)} times in forward()"
+            raise UserError(f"cannot cut at {path!r}: that module {why}; give a module that runs exactly once")
+        cut = calls[0]
 
     prefix_nodes: set[fx.Node] = set()
     stack = [cut]

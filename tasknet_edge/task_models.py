@@ -360,14 +360,18 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None
     """Store a task network trained elsewhere (a user's own weights, or a longer run) as the recipe's
     frozen task model for this data, after loading it as data and measuring its accuracy (recorded; gated
     only by ``min_accuracy``, on the validation split)."""
-    state = load_checkpoint(weights, "task model weights")
-    sd = state.get("state_dict", state.get("model", state))
+    program = getattr(recipe, "program_file", None)
     model = recipe.build_task_model()
-    try:
-        model.load_state_dict(sd)
-    except (RuntimeError, TypeError, AttributeError, KeyError) as e:
-        raise UserError(f"weights {str(weights)!r} do not fit the {recipe.display_name!r} task architecture: "
-                        f"{one_line(str(e).splitlines()[0] if str(e) else type(e).__name__, 200)}") from None
+    if program is not None and Path(weights).resolve() == program:
+        state: dict[str, Any] = {}  # a saved program carries its weights
+    else:
+        state = load_checkpoint(weights, "task model weights")
+        sd = state.get("state_dict", state.get("model", state))
+        try:
+            model.load_state_dict(sd)
+        except (RuntimeError, TypeError, AttributeError, KeyError) as e:
+            raise UserError(f"weights {str(weights)!r} do not fit the {recipe.display_name!r} task architecture: "
+                            f"{one_line(str(e).splitlines()[0] if str(e) else type(e).__name__, 200)}") from None
     model.eval()
     data = data if data is not None else recipe.load_data(data_dir)
     out = model_dir(recipe, data.sha256, home)

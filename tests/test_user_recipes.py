@@ -121,6 +121,110 @@ def test_a_toml_recipe_trains_at_a_module_path_cut_exports_and_maps(toy, tmp_pat
     assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
 
 
+def _program_recipe(toy, d: Path, kind: str, cuts: str) -> Path:
+    """The toy recipe with its trained network saved as a program (no source file beside it)."""
+    recipe, home = toy
+    (weights,) = (home / "models" / "toy").glob("*/task_model.pt")
+    sys.path.insert(0, str(RESNET.parent))
+    try:
+        from small_resnet import small_resnet
+    finally:
+        sys.path.pop(0)
+    net = small_resnet(1, 2, [4, 8, 8])
+    net.load_state_dict(torch.load(weights, weights_only=True)["state_dict"])
+    net.eval()
+    d.mkdir(parents=True)
+    if kind == "export":
+        ep = torch.export.export(net, (torch.zeros(4, 1, 12, 12),), dynamic_shapes=({0: torch.export.Dim("batch")},))
+        torch.export.save(ep, d / "net.pt2")
+        program = "net.pt2"
+    else:
+        torch.jit.save(torch.jit.script(net), d / "net.pt")
+        program = "net.pt"
+    shutil.copy(recipe.parent / "toy.npz", d / "toy.npz")
+    body = RECIPE_TOML.format(weights="").replace('build = "small_resnet.py:small_resnet"', f'program = "{program}"')
+    body = body.replace("args = { in_channels = 1, num_classes = 2, widths = [4, 8, 8] }\n", "")
+    p = d / "toy.toml"
+    p.write_text(body.replace('cuts = ["layer1"]', f"cuts = {cuts}"))
+    return p
+
+
+def test_a_torch_export_program_is_measured_cut_by_module_path_trained_and_exported(toy, tmp_path):
+    """A network given only as a torch.export program: measured (not pre-trained), cut at a module path read
+    from the program's own op metadata, trained there, exported full-int8 and mapped (emulated)."""
+    recipe = _program_recipe(toy, tmp_path / "prog", "export", '"auto"')
+    env = {"TASKNET_HOME": str(tmp_path / "home")}
+    res = run("recipes", "show", str(recipe), env=env)
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["cuts"] == ["conv", "bn", "layer1", "layer2"]
+    out = tmp_path / "sweep"
+    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "2", "--cut", "layer1", "--out", str(out),
+              "--no-progress", env=env)
+    assert res.exit_code == 0, res.output
+    assert "measured, not trained" in res.output
+    (point,) = json.loads((out / "results.json").read_text())["points"]
+    assert point["cut"] == "layer1" and point["test_accuracy"] > 0.8, point
+    assert point["uncompressed_test_accuracy"] > 0.8
+    (rec,) = (tmp_path / "home" / "models" / "toy").glob("*/task_model.json")
+    info = json.loads(rec.read_text())
+    assert info["identity"]["weights_sha256"] == info["adopted_from"]["sha256"]
+    assert json.loads(info["identity"]["architecture"])["program"] == "export"
+    run_dir = out / "tasknet_z2_lam0.01_cutlayer1"
+    res = run("export", str(run_dir), "--target", "edgetpu", env=env)
+    assert res.exit_code == 0, res.output
+    rep = json.loads((run_dir / "export_edgetpu" / "export.json").read_text())
+    assert rep["ops_on_edgetpu"] == rep["ops_total"] > 3, rep["edgetpu_check"]
+    assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
+
+
+def test_a_torchscript_program_runs_whole_on_the_server(toy, tmp_path):
+    """TorchScript cannot be cut: the codec codes the input and the whole program runs on the server (and in
+    the server's ONNX); asking for a cut is one line."""
+    recipe = _program_recipe(toy, tmp_path / "ts", "torchscript", "[]")
+    env = {"TASKNET_HOME": str(tmp_path / "home")}
+    out = tmp_path / "sweep"
+    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--epochs", "20", "--out", str(out),
+              "--no-progress", env=env)  # the input codec needs more epochs than the recipe's cut one
+    assert res.exit_code == 0, res.output
+    (point,) = json.loads((out / "results.json").read_text())["points"]
+    assert point["cut"] is None and point["test_accuracy"] > 0.8, point
+    res = run("train", str(recipe), "--z", "4", "--cut", "layer1", "--out", str(tmp_path / "o"), env=env)
+    assert_clean_error(res, "cannot be cut", "torch.export")
+    assert not (tmp_path / "o").exists()
+    bad = recipe.read_text().replace("cuts = []", 'cuts = ["layer1"]')
+    recipe.write_text(bad)
+    res = run("recipes", "show", str(recipe), env=env)
+    assert_clean_error(res, "TorchScript program cannot be cut")
+
+
+@pytest.mark.parametrize("what", ["state-dict", "not-zip", "both", "with-weights", "fixed-batch"])
+def test_a_bad_program_is_one_line(toy, tmp_path, what):
+    recipe = _program_recipe(toy, tmp_path / "p", "export", '"auto"')
+    body = recipe.read_text()
+    needles = {"state-dict": ["neither a TorchScript nor a torch.export"], "not-zip": ["not a saved program"],
+               "both": ["exactly one of 'build'", "not both"], "with-weights": ["drop 'weights'"],
+               "fixed-batch": ["for a batch of 1"]}[what]
+    if what == "state-dict":
+        torch.save({"w": torch.zeros(2)}, tmp_path / "p" / "net.pt2")
+    elif what == "not-zip":
+        (tmp_path / "p" / "net.pt2").write_bytes(b"garbage")
+    elif what == "both":
+        body = body.replace('program = "net.pt2"', 'program = "net.pt2"\nbuild = "x.py:y"')
+    elif what == "with-weights":
+        body = body.replace('program = "net.pt2"', 'program = "net.pt2"\nweights = "w.pt"')
+    else:
+        class Fixed(torch.nn.Module):  # a reshape baked for a batch of 4
+            def forward(self, x):
+                return x.reshape(4, -1)[:, :2]
+
+        torch.export.save(torch.export.export(Fixed(), (torch.zeros(4, 1, 12, 12),)), tmp_path / "p" / "net.pt2")
+    recipe.write_text(body)
+    home = tmp_path / "home"
+    res = run("pretrain", str(recipe), env={"TASKNET_HOME": str(home)})
+    assert_clean_error(res, *needles)
+    assert not home.exists() or not any(home.rglob("*.pt"))
+
+
 def test_the_task_model_store_is_keyed_by_data(toy, tmp_path):
     """Other data under the same recipe is another task model: refused with both hashes, never reused."""
     recipe, home = toy
@@ -186,7 +290,7 @@ def test_a_python_recipe_file_and_a_plugin_work_like_built_ins(tmp_path, monkeyp
 BAD_CONFIGS = [
     ("missing-table", lambda s: s.replace("[data]", "[dta]"), ["unknown table [dta]"]),
     ("misspelt-key", lambda s: s.replace("epochs = 3", "epochz = 3"), ["unknown key 'epochz' in [pretrain]", "epochs"]),
-    ("missing-build", lambda s: s.replace('build = "small_resnet.py:small_resnet"', ""), ["[model] has no 'build'"]),
+    ("missing-build", lambda s: s.replace('build = "small_resnet.py:small_resnet"', ""), ["[model] needs exactly one of 'build'", "'program'"]),
     ("no-import", lambda s: s.replace("small_resnet.py:small_resnet", "no_such_module_xyz:build"),
      ["does not import", "no_such_module_xyz"]),
     ("no-function", lambda s: s.replace("small_resnet.py:small_resnet", "small_resnet.py:nope"), ["no function 'nope'"]),

@@ -12,6 +12,8 @@ A TOML recipe (all paths relative to the file)::
     build = "my_net.py:build"             # or "package.module:function"; called with [model.args]
     args = { num_classes = 10 }
     weights = "my_net.pt"                 # optional: a state dict of a network trained already
+    # or, instead of build/args/weights, a saved program (trained already; no source needed):
+    # program = "my_net.pt2"              # torch.export (cut by module path) or TorchScript (not cut)
     cuts = ["layer1", "layer2"]           # module paths, or "auto" (default)
 
     [data]
@@ -28,7 +30,8 @@ A TOML recipe (all paths relative to the file)::
 
 Safety: a config is data.  The only code that runs is what it names explicitly (``build``, a data
 ``generator``), and those must be a Python file the config points at or an installed, non-standard-library
-module; weights load with ``weights_only=True``.  Every problem is one :class:`UserError` naming the file.
+module; weights load with ``weights_only=True``; a ``program`` loads with ``torch.jit.load`` /
+``torch.export.load`` (:mod:`tasknet_edge.programs`), which run no Python from the file.  Every problem is one :class:`UserError` naming the file.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,63}")
 SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "recipe": {"name": (str,), "display_name": (str,), "summary": (str,), "task": (str,), "num_classes": (int,),
                "expected_accuracy": (float, int)},
-    "model": {"build": (str,), "args": (dict,), "weights": (str,), "cuts": (str, list)},
+    "model": {"build": (str,), "program": (str,), "args": (dict,), "weights": (str,), "cuts": (str, list)},
     "data": {"format": (str,), "path": (str,), "generator": (str,), "generator_args": (dict,),
              "input_shape": (list,), "name": (str,), "classes": (list,), "normalize": (str, dict),
              "split": (dict,), "columns": (list,), "label_column": (str,), "window": (int,), "stride": (int,)},
@@ -60,7 +63,7 @@ SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "codec": {"channels": (list,), "hidden": (int,), "out_activation": (str,), "norm": (bool,)},
     "sweep": {"z": (list,), "lam": (float, int)},
 }
-REQUIRED = {"recipe": ("name",), "model": ("build",), "data": ("format",)}
+REQUIRED = {"recipe": ("name",), "model": (), "data": ("format",)}
 AUGMENTS = ("none", "shift", "fliprot")
 PRETRAIN_DEFAULTS = {"epochs": 6, "lr": 3e-3, "batch_size": 128, "weight_decay": 1e-4, "augment": "none"}
 
@@ -81,7 +84,7 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
         raise UserError(f"{where}: unknown table [{unknown[0]}]; valid: {', '.join('[' + s + ']' for s in SCHEMA)}")
     for table, keys in REQUIRED.items():
         if table not in cfg:
-            raise UserError(f"{where}: missing table [{table}] (it needs {', '.join(keys)})")
+            raise UserError(f"{where}: missing table [{table}] (it needs {', '.join(keys) or 'build or program'})")
         for k in keys:
             if k not in cfg[table]:
                 raise UserError(f"{where}: [{table}] has no {k!r} (required)")
@@ -95,6 +98,13 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
             types = SCHEMA[table].get(k)
             if types and not (isinstance(v, types) and not (isinstance(v, bool) and bool not in types)):
                 raise UserError(f"{where}: [{table}] {k} must be {_type_names(types)}, got {one_line(repr(v), 60)}")
+    model = cfg["model"]
+    if ("build" in model) == ("program" in model):
+        raise UserError(f"{where}: [model] needs exactly one of 'build' (a module:function) or 'program' (a saved "
+                        f"TorchScript / torch.export file)" + (", not both" if "build" in model else ""))
+    if "program" in model and ("weights" in model or "args" in model):
+        raise UserError(f"{where}: [model] program carries its own weights and architecture; drop "
+                        f"{' and '.join(repr(k) for k in ('weights', 'args') if k in model)}")
     if not NAME.fullmatch(cfg["recipe"]["name"]):
         raise UserError(f"{where}: [recipe] name {cfg['recipe']['name']!r} must be letters, digits, '-' or '_' "
                         f"(starting with a letter, at most 64)")
@@ -175,6 +185,14 @@ class ConfigRecipe(Recipe):
         self.weights_file = (self.base / m["weights"]).resolve() if m.get("weights") else None
         if self.weights_file is not None and not self.weights_file.is_file():
             raise UserError(f"{self.where}: [model] weights file {str(self.weights_file)!r} does not exist")
+        self.program_file: Path | None = None
+        self.program_kind: str | None = None
+        if m.get("program"):
+            from tasknet_edge.programs import program_kind
+
+            # a program is a network trained already: its own file is its weights (measured, never pre-trained)
+            self.program_file = self.weights_file = (self.base / m["program"]).resolve()
+            self.program_kind = program_kind(self.program_file, self.where)
         shape = d.get("input_shape")
         if shape is None and d["format"] == "csv-windows" and d.get("columns"):
             shape = [len(d["columns"]), 1, d.get("window", 64)]
@@ -197,17 +215,25 @@ class ConfigRecipe(Recipe):
             self.default_zs = tuple(sweep["z"])
         if "lam" in sweep:
             self.default_lam = float(sweep["lam"])
-        self._builder = resolve_callable(m["build"], self.base, self.where, "[model] build")
+        self._builder = resolve_callable(m["build"], self.base, self.where, "[model] build") if "build" in m else None
 
     def architecture_id(self) -> str:
         import json
 
+        if self.program_file is not None:
+            return json.dumps({"program": self.program_kind, "sha256": self.weights_sha256()}, sort_keys=True)
         return json.dumps({"build": self.cfg["model"]["build"], "args": self.cfg["model"].get("args", {})},
                           sort_keys=True)
 
     def build_task_model(self, image_size: int | None = None):
         from torch import nn
 
+        if self.program_file is not None:
+            from tasknet_edge.programs import check_batch_free, load_program
+
+            model, _ = load_program(self.program_file, self.where)
+            check_batch_free(model, self.input_shape, f"{self.where}: [model] program {str(self.program_file)!r}")
+            return model
         try:
             model = self._builder(**self.cfg["model"].get("args", {}))
         except UserError:
@@ -226,6 +252,9 @@ class ConfigRecipe(Recipe):
         if isinstance(spec, list):
             if not all(isinstance(c, str) and c for c in spec):
                 raise UserError(f"{self.where}: [model] cuts must be module paths (strings), got {spec!r}")
+            if spec and self.program_kind == "torchscript":
+                raise UserError(f"{self.where}: [model] cuts: a TorchScript program cannot be cut (it runs whole "
+                                f"on the server); give cuts = [] or save the model with torch.export")
             return list(spec)
         if spec != "auto":
             raise UserError(f"{self.where}: [model] cuts must be a list of module paths or 'auto', got {spec!r}")
