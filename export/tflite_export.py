@@ -84,8 +84,14 @@ def torch_to_onnx(module: nn.Module, example: np.ndarray, path: str | os.PathLik
     if input_dtype is not None:
         x = x.to(input_dtype)
     axes = {input_name: {0: "batch"}, output_name: {0: "batch"}} if dynamic_batch else None
+    module = module.eval()
     with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()), _quiet_warnings():
-        torch.onnx.export(module.eval(), (x,), os.fspath(path), dynamo=False, opset_version=ONNX_OPSET,
+        if not isinstance(module, torch.jit.ScriptModule) and any(
+                isinstance(m, torch.jit.ScriptModule) for m in module.modules()):
+            # a TorchScript task net inside: the exporter's own trace refuses scripted submodules
+            # (pytorch/pytorch#86261); torch.jit.trace takes them, and the exporter takes its result
+            module = torch.jit.trace(module, (x,))
+        torch.onnx.export(module, (x,), os.fspath(path), dynamo=False, opset_version=ONNX_OPSET,
                           input_names=[input_name], output_names=[output_name], dynamic_axes=axes)
     return Path(path)
 

@@ -5,6 +5,7 @@ A program carries its weights, so it is a network trained already: it is measure
 A ``torch.export`` program keeps the module path of every op (``nn_module_stack``), so it can be cut by
 module path like the user's own ``nn.Module`` (:func:`tasknet_edge.split.split_model`); a TorchScript
 program cannot be cut and runs whole on the server (the codec then codes the input, as for MNIST).
+TorchScript is deprecated since torch 2.11 (it still loads and trains here); prefer ``torch.export``.
 
 Loading is explicit: only a file a recipe names is loaded, with ``torch.jit.load`` / ``torch.export.load``
 (neither runs Python code from the file).  Every problem is one :class:`UserError` naming the file.

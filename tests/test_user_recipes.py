@@ -188,6 +188,11 @@ def test_a_torchscript_program_runs_whole_on_the_server(toy, tmp_path):
     assert res.exit_code == 0, res.output
     (point,) = json.loads((out / "results.json").read_text())["points"]
     assert point["cut"] is None and point["test_accuracy"] > 0.8, point
+    res = run("export", str(out / "tasknet_z4_lam0.01"), "--target", "edgetpu", env=env)
+    assert res.exit_code == 0, res.output
+    rep = json.loads((out / "tasknet_z4_lam0.01" / "export_edgetpu" / "export.json").read_text())
+    assert rep["ops_on_edgetpu"] == rep["ops_total"], rep["edgetpu_check"]
+    assert rep["server_onnx_bytes"] > 0 and rep["server_ort_vs_torch_max_abs_diff"] < 1e-3, rep
     res = run("train", str(recipe), "--z", "4", "--cut", "layer1", "--out", str(tmp_path / "o"), env=env)
     assert_clean_error(res, "cannot be cut", "torch.export")
     assert not (tmp_path / "o").exists()
