@@ -138,7 +138,7 @@ def default_out(recipe, data_dir: str | None) -> str:
     return f"runs/{recipe.name}-{re.sub(r'[^A-Za-z0-9_.-]+', '_', Path(data_dir).resolve().name)[:48]}"
 
 
-DEMO_ZS, DEMO_EPOCHS = (1, 3), 3
+DEMO_ZS, DEMO_EPOCHS = (1, 3), 2
 
 
 def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
@@ -176,8 +176,8 @@ def demo_cmd(out: str, no_export: bool, do_pretrain: bool, threads: int) -> None
         pretrain(recipe, log=_echo)
     else:
         shipped_task_model(recipe, log=_echo)
-    # DEMO_EPOCHS epochs (not the recipe's 5/8) and two Z keep the demo short; the two schemes train side by
-    # side on two cores (a scheme's points train in increasing Z, so the tasknet chain sets the time).
+    # DEMO_EPOCHS epochs (not the recipe's 5/8) and two Z keep the demo short; the points train two at a time
+    # (tasknet's chain sets the pace, so its Z = 3 starts speculatively beside Z = 1's end: sweep.schedule).
     run_sweep("mnist", ["tasknet", "task-agnostic"], list(DEMO_ZS), [0.01], out,
               opts=train_options("mnist", epochs=DEMO_EPOCHS), jobs=2)
     if no_export:

@@ -12,7 +12,9 @@ Each point writes a run directory::
 A finished point with the same config is never retrained, so an interrupted sweep resumes where it
 stopped (an unfinished point resumes from its last epoch checkpoint).  Points of one chain (same scheme,
 lambda and cut) run in increasing Z, because the restart rule compares a point with the smaller Z of its
-chain.  Where a point runs is the executor's business (:class:`SerialExecutor` in this process,
+chain -- except when that chain alone would keep the workers waiting (more than its share of the work
+left): then its next point starts *speculatively*, before the smaller Z is known, and is judged by the rule
+when it is (a point that fails it trains again, its first attempt counted as a restart).  Where a point runs is the executor's business (:class:`SerialExecutor` in this process,
 :class:`ProcessExecutor` in local worker processes); a distributed engine can take their place without
 touching training.
 """
@@ -37,6 +39,7 @@ from .hardware import peak_rss_mib
 from .message import resolve_kind
 from .options import TrainOptions, scheme_options
 from .recipes import get_recipe
+from .restarts import restart_reason
 from .schemes import Scheme, effective_lam, get_scheme
 from .training import KL_WARMUP_EPOCHS, train_point
 
@@ -80,7 +83,8 @@ class Point:
 
     @property
     def chain(self) -> tuple[str, float, str | None]:
-        """Points of one chain differ only in Z; they train in increasing Z (the restart rule compares them)."""
+        """Points of one chain differ only in Z; they train in increasing Z (the restart rule compares them),
+        a larger Z starting early only speculatively (:func:`schedule`)."""
         return self.scheme.name, self.lam, self.cut
 
     def cost(self, opts: TrainOptions) -> float:
@@ -103,10 +107,20 @@ def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[flo
     return plan
 
 
+@dataclass(frozen=True)
+class Job:
+    """What a point trains with: the restart rule's floor (None: no smaller Z known), the attempts a
+    speculative start already made (judged by the floor afterwards), and whether this start is speculative."""
+
+    floor: float | None = None
+    prior_attempts: tuple[dict[str, Any], ...] = ()
+    speculative: bool = False
+
+
 def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions, run_dir: Path,
-              floor: float | None, log: Callable[[str], None]) -> dict[str, Any]:
+              job: Job, log: Callable[[str], None]) -> dict[str, Any]:
     """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence, with the
-    sha256 of codec.pt in it, means finished)."""
+    sha256 of codec.pt in it, means finished; ``floor_pending`` in it: a speculative start not yet judged)."""
     cfg = point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts)
     clean_stale_scratch(run_dir)  # a killed earlier attempt's half-written files
     native = getattr(recipe, "train_point", None)
@@ -121,7 +135,10 @@ def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions,
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
                                                               ctx.data.source, "task_model": ctx.task_sha256}))
-        m = train_point(ctx, p.scheme.name, p.z, p.lam, run_dir, opts, floor_accuracy=floor, log=log)
+        m = train_point(ctx, p.scheme.name, p.z, p.lam, run_dir, opts, floor_accuracy=job.floor,
+                        prior_attempts=list(job.prior_attempts), log=log)
+    if job.speculative:
+        m["floor_pending"] = True
     write_json(run_dir / "metrics.json", m)
     return m
 
@@ -133,7 +150,7 @@ class Executor(Protocol):
 
     slots: int
 
-    def submit(self, p: Point, run_dir: Path, floor: float | None) -> Future: ...
+    def submit(self, p: Point, run_dir: Path, job: Job) -> Future: ...
 
     def close(self) -> None: ...
 
@@ -147,10 +164,10 @@ class SerialExecutor:
                  log: Callable[[str], None]):
         self.recipe, self.opts, self.ctxs, self.log = recipe, opts, ctxs, log
 
-    def submit(self, p: Point, run_dir: Path, floor: float | None) -> Future:
+    def submit(self, p: Point, run_dir: Path, job: Job) -> Future:
         fut: Future = Future()
         try:
-            fut.set_result(run_point(self.ctxs.get(p.cut), self.recipe, p, self.opts, run_dir, floor, self.log))
+            fut.set_result(run_point(self.ctxs.get(p.cut), self.recipe, p, self.opts, run_dir, job, self.log))
         except BaseException as e:  # noqa: BLE001 -- re-raised by fut.result() in the scheduler
             fut.set_exception(e)
         return fut
@@ -180,7 +197,7 @@ def _worker_init(recipe_name: str, opts: TrainOptions, home: Path | None, thread
     _WORKER.update(recipe=recipe_name, opts=opts, home=home)
 
 
-def _worker_point(p: Point, run_dir: Path, floor: float | None) -> dict[str, Any]:
+def _worker_point(p: Point, run_dir: Path, job: Job) -> dict[str, Any]:
     if p.cut not in _WORKER["ctx"]:  # the caches exist already: this only reads them
         _WORKER["ctx"][p.cut] = build_context(_WORKER["recipe"], cut=p.cut, opts=_WORKER["opts"],
                                               home=_WORKER["home"], log=lambda _m: None)
@@ -189,7 +206,7 @@ def _worker_point(p: Point, run_dir: Path, floor: float | None) -> dict[str, Any
     def log(msg: str) -> None:
         print(f"[{p.name}] {msg.strip()}", flush=True)
 
-    return run_point(ctx, ctx.recipe, p, _WORKER["opts"], run_dir, floor, log)
+    return run_point(ctx, ctx.recipe, p, _WORKER["opts"], run_dir, job, log)
 
 
 class ProcessExecutor:
@@ -205,8 +222,8 @@ class ProcessExecutor:
                                         initializer=_worker_init,
                                         initargs=(recipe_name, replace(opts, progress=False), home, 1, os.getpid()))
 
-    def submit(self, p: Point, run_dir: Path, floor: float | None) -> Future:
-        return self.pool.submit(_worker_point, p, run_dir, floor)
+    def submit(self, p: Point, run_dir: Path, job: Job) -> Future:
+        return self.pool.submit(_worker_point, p, run_dir, job)
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
@@ -214,34 +231,78 @@ class ProcessExecutor:
 
 def schedule(plan: list[Point], pending: list[int], executor: Executor, opts: TrainOptions,
              floor_for: Callable[[int], float | None], report: Callable[[int, dict[str, Any]], None],
-             out: Path, log: Callable[[str], None]) -> None:
-    """Run the pending points: a point starts only when every smaller Z of its chain is finished.  With
-    one slot points run in plan order; with more, the ready point whose chain has the most work left
-    goes first."""
+             out: Path, log: Callable[[str], None], held: dict[int, dict[str, Any]] | None = None) -> None:
+    """Run the pending points.  A point is *ready* when every smaller Z of its chain is finished; with one
+    slot points run in plan order; with more, the chain with the most work left goes first, and a chain
+    with more than its share of the work left (total / slots) may start its next point speculatively.
+    ``held``: speculative points finished but not yet judged (their smaller Zs still unfinished)."""
     todo, running = list(pending), {}
+    held = dict(held or {})
+    done = set(range(len(plan))) - set(pending) - set(held)
+    prior: dict[int, tuple[dict[str, Any], ...]] = {}
+
+    def smaller(i: int) -> list[int]:
+        return [j for j, q in enumerate(plan) if q.chain == plan[i].chain and (q.z or 0) < (plan[i].z or 0)]
+
+    def judge_held() -> None:
+        """Judge each held point whose smaller Zs are all finished: accept it, or train it again."""
+        for i in sorted(held, key=lambda k: plan[k].z or 0):
+            if not all(j in done for j in smaller(i)):
+                continue
+            m = held.pop(i)
+            floor = floor_for(i)
+            attempts = m.get("attempts") or []
+            acc = attempts[m.get("chosen_attempt", 0)]["valid"].get("accuracy") if attempts else None
+            reason = restart_reason(acc, stuck=False, floor=floor)
+            if reason is None or len(attempts) > opts.max_restarts:
+                m.pop("floor_pending", None)
+                m["speculative_start"] = {"floor": floor, "accepted": reason is None}
+                write_json(out / plan[i].name / "metrics.json", m)
+                report(i, m)
+                done.add(i)
+            else:
+                log(f"[{i + 1}/{len(plan)}] {plan[i].name}: started before its smaller Z; {reason}: training again")
+                prior[i] = tuple({**a, "reason": a["reason"] or reason} for a in attempts)
+                todo.append(i)
+
+    judge_held()
     while todo or running:
-        busy = {plan[j].chain for j in running.values()}
         heads: dict[tuple, int] = {}
-        for i in todo:  # the smallest unfinished Z of each idle chain
+        for i in todo:  # the smallest unstarted Z of each chain
             c = plan[i].chain
-            if c not in busy and (c not in heads or (plan[i].z or 0) < (plan[heads[c]].z or 0)):
+            if c not in heads or (plan[i].z or 0) < (plan[heads[c]].z or 0):
                 heads[c] = i
+        ready = {c: i for c, i in heads.items() if all(j in done for j in smaller(i))}
         if executor.slots == 1:
-            order = sorted(heads, key=lambda c: heads[c])
+            order = sorted(ready, key=lambda c: ready[c])
+            spec: set[tuple] = set()
         else:
-            left = {c: sum(plan[j].cost(opts) for j in todo if plan[j].chain == c) for c in heads}
-            order = sorted(heads, key=lambda c: -left[c])
+            left = {c: sum(plan[j].cost(opts) for j in [*todo, *running.values()] if plan[j].chain == c)
+                    for c in heads}
+            share = sum(left.values()) / executor.slots
+            spec = {c for c in heads if c not in ready and left[c] > share}
+            order = sorted([*ready, *spec], key=lambda c: -left[c])
         for c in order[: executor.slots - len(running)]:
             i = heads[c]
-            log(f"[{i + 1}/{len(plan)}] {plan[i].name}" + (" started" if executor.slots > 1 else ""))
+            job = Job(floor=None, speculative=True) if c in spec else Job(floor_for(i), prior.pop(i, ()))
+            log(f"[{i + 1}/{len(plan)}] {plan[i].name}" + (" started" if executor.slots > 1 else "")
+                + (" (speculatively: a smaller Z is unfinished)" if job.speculative else ""))
             todo.remove(i)
-            running[executor.submit(plan[i], out / plan[i].name, floor_for(i))] = i
+            running[executor.submit(plan[i], out / plan[i].name, job)] = i
         if not running:
             break
         finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
         for fut in finished:
             i = running.pop(fut)
-            report(i, fut.result())
+            m = fut.result()
+            if m.get("floor_pending"):
+                held[i] = m
+            else:
+                report(i, m)
+                done.add(i)
+        judge_held()
+    if held:  # cannot happen: a held point's smaller Zs are all planned and run
+        raise RuntimeError(f"speculative points left unjudged: {sorted(held)}")
 
 
 @contextlib.contextmanager
@@ -394,8 +455,9 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
          home: Path | None, jobs: int, ctxs: dict[str | None, TrainingContext],
          log: Callable[[str], None]) -> tuple[list[dict[str, Any]], int]:
     """Run the unfinished points; return the metrics of every point in plan order, and the jobs used."""
-    done: dict[int, dict[str, Any]] = dict(finished)
-    for i in finished:
+    held = {i: m for i, m in finished.items() if m.get("floor_pending")}  # speculative, judged when they can be
+    done: dict[int, dict[str, Any]] = {i: m for i, m in finished.items() if i not in held}
+    for i in done:
         log(f"[{i + 1}/{len(plan)}] {plan[i].name}: done already, skipped")
 
     def floor_for(i: int) -> float | None:
@@ -421,13 +483,13 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
         log(f"  -> [{i + 1}/{len(plan)}] {plan[i].name}: {metric}, recon {m['recon_loss']:.4g}, "
             f"{m['train_seconds']:.0f} s{restarts}")
 
-    pending = [i for i in range(len(plan)) if i not in finished]
+    pending = [i for i in range(len(plan)) if i not in done]
     jobs = max(1, min(int(jobs), len(pending))) if pending else 1
     native = getattr(recipe, "train_point", None)
     executor: Executor = (SerialExecutor(recipe, opts, ctxs, log) if native is not None or jobs == 1
                           else ProcessExecutor(jobs, recipe.ref, opts, home))
     try:
-        schedule(plan, pending, executor, opts, floor_for, report, out, log)
+        schedule(plan, [i for i in pending if i not in held], executor, opts, floor_for, report, out, log, held)
     finally:
         executor.close()
     return [done[i] for i in range(len(plan))], jobs

@@ -162,12 +162,14 @@ def mean_predictor_mse(ctx: TrainingContext, n: int = 5000) -> float:
 
 def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,
                 opts: TrainOptions, *, floor_accuracy: float | None = None,
+                prior_attempts: list[dict[str, Any]] | None = None,
                 log: Callable[[str], None] = print) -> dict[str, Any]:
     """Train one (scheme, Z, lambda) point and return its metrics.
 
     Recovery: a run stuck near chance accuracy, or one that falls more than 0.5 points below a smaller
     Z of the same sweep (``floor_accuracy``), is restarted with a new seed and a lower learning rate, up to
     ``opts.max_restarts`` times; the best attempt by validation accuracy is kept and the metrics say so.
+    ``prior_attempts``: attempts made already (a speculative start the floor refused): counted, not rerun.
     """
     scheme = get_scheme(scheme_name)
     lam = effective_lam(scheme, lam)
@@ -185,9 +187,9 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
                 "train_seconds": 0.0, "restarts": 0, "recovered": False, "peak_rss_mib": peak_rss_mib()}
     if z is None or z < 1:
         raise UserError(f"Z must be >= 1, got {z}")
-    attempts: list[dict[str, Any]] = []
+    attempts: list[dict[str, Any]] = list(prior_attempts or [])
     best = None
-    for attempt in range(opts.max_restarts + 1):
+    for attempt in range(len(attempts), max(opts.max_restarts, len(attempts)) + 1):
         seed, lr = attempt_settings(opts.seed, opts.lr, attempt)
         if attempt:
             log(f"  restart {attempt}/{opts.max_restarts} (seed {seed}, lr {lr:g}): {attempts[-1]['reason']}")

@@ -348,12 +348,83 @@ def test_parallel_sweep_gives_the_sequential_results(mnist_home, tmp_path):
     assert [(r["scheme"], r["z"]) for r in par] == [(r["scheme"], r["z"]) for r in seq]
     for a, b in zip(seq, par, strict=True):
         assert a["test_accuracy"] == pytest.approx(b["test_accuracy"], abs=0.02)
-    # a larger Z of a chain starts only after the smaller one finished (the restart rule needs it)
-    started = [line for line in logs if line.endswith("started")]
+    # a larger Z of a chain starts after the smaller one finished (the restart rule needs it), or says it
+    # starts speculatively (judged by the rule when the smaller one is)
+    start = next(i for i, line in enumerate(logs) if "tasknet_z3" in line and "started" in line)
     done = [i for i, line in enumerate(logs) if "tasknet_z2_lam0.01:" in line]
-    assert done and logs.index(next(x for x in started if "tasknet_z3" in x)) > done[0]
+    assert done and (start > done[0] or "speculatively" in logs[start])
     summary = json.loads((tmp_path / "b" / "results.json").read_text())["summary"]
     assert summary["jobs"] == 2 and summary["peak_rss_mib_worker"] > 0
+
+
+class TimedExecutor:
+    """Points "train" for a fixed time per scheme on threads, with the accuracy a test gives each attempt."""
+
+    def __init__(self, slots: int, seconds: dict[str, float], accuracy):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.slots, self.seconds, self.accuracy = slots, seconds, accuracy
+        self.pool = ThreadPoolExecutor(slots)
+        self.jobs: list[tuple[str, object]] = []
+
+    def submit(self, p, run_dir, job):
+        import time
+
+        self.jobs.append((p.name, job))
+
+        def train():
+            time.sleep(self.seconds[p.scheme.name])
+            attempts = [*job.prior_attempts, {"valid": {"accuracy": self.accuracy(p, job)}, "reason": None}]
+            run_dir.mkdir(parents=True, exist_ok=True)
+            m = {"attempts": attempts, "chosen_attempt": len(attempts) - 1, "test_accuracy": 0.0, "recon_loss": 0.0,
+                 "train_seconds": 0.0, "restarts": len(attempts) - 1}
+            return {**m, "floor_pending": True} if job.speculative else m
+
+        return self.pool.submit(train)
+
+    def close(self):
+        self.pool.shutdown()
+
+
+@pytest.mark.parametrize("refused", [False, True])
+def test_a_chain_that_sets_the_pace_starts_its_next_z_speculatively(tmp_path, refused):
+    """With two slots, tasknet's chain (3x the work of task-agnostic's) starts Z = 3 before Z = 1 finished,
+    instead of leaving a slot idle; the restart rule then judges it against Z = 1, and a refused start trains
+    again with its attempt counted."""
+    from tasknet_edge.sweep import plan_points, schedule
+
+    plan = plan_points([get_scheme("tasknet"), get_scheme("task-agnostic")], [1, 3], [0.01], [None])
+    opts = TrainOptions(epochs=3, max_restarts=2)
+    done: dict[int, dict] = {}
+
+    def floor_for(i):
+        prev = [done[j]["attempts"][done[j]["chosen_attempt"]]["valid"]["accuracy"] for j, q in enumerate(plan)
+                if j in done and q.chain == plan[i].chain and q.z < plan[i].z and q.scheme.uses_task]
+        return max(prev) if prev else None
+
+    def accuracy(p, job):
+        return 0.5 if (refused and p.z == 3 and p.scheme.name == "tasknet" and job.speculative) else 0.9
+
+    ex = TimedExecutor(2, {"tasknet": 0.6, "task-agnostic": 0.2}, accuracy)
+    logs: list[str] = []
+    schedule(plan, list(range(len(plan))), ex, opts, floor_for, lambda i, m: done.__setitem__(i, m), tmp_path,
+             logs.append)
+    ex.close()
+    names = [n for n, _ in ex.jobs]
+    assert names[:3] == ["tasknet_z1_lam0.01", "task-agnostic_z1_lam0.01", "tasknet_z3_lam0.01"], names
+    assert ex.jobs[2][1].speculative and "speculatively" in logs[2]
+    assert sorted(done) == [0, 1, 2, 3]
+    t3 = done[1]
+    assert "floor_pending" not in t3
+    if refused:
+        assert names.count("tasknet_z3_lam0.01") == 2
+        again = [j for n, j in ex.jobs if n == "tasknet_z3_lam0.01"][1]
+        assert not again.speculative and again.floor == 0.9 and len(again.prior_attempts) == 1
+        assert "below a smaller Z" in again.prior_attempts[0]["reason"]
+        assert t3["restarts"] == 1 and any("training again" in line for line in logs)
+    else:
+        assert names.count("tasknet_z3_lam0.01") == 1 and t3["speculative_start"] == {"floor": 0.9, "accepted": True}
+        assert json.loads((tmp_path / "tasknet_z3_lam0.01" / "metrics.json").read_text())["speculative_start"]
 
 
 def test_sweep_over_several_cuts_in_parallel(mnist_home, tmp_path):
