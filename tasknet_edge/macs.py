@@ -14,6 +14,10 @@ activations, pooling, element-wise adds/multiplies (squeeze-excitation scaling, 
 ``torch.nn.functional`` call made outside a module.  Leaf modules that own parameters but are none of
 the above are listed in ``Count.uncounted`` so nothing is silently missed.
 
+A ``torch.export`` program (:mod:`tasknet_edge.programs`: an fx graph of aten ops, no modules called) is
+counted op by op from its graph, with the same rules (``aten.conv*``, ``aten.linear``), shapes from one
+propagation of the same input.
+
 ``int8_bytes`` is the parameter storage of a full-integer TFLite model after batch-norm folding: one
 byte per conv/linear weight plus an int32 bias (4 bytes) per output channel; norm layers fold away;
 any other parameter is one byte.
@@ -23,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import nn
@@ -76,6 +80,75 @@ def layer_macs(module: nn.Module, inp: torch.Tensor, out: torch.Tensor) -> int:
     return 0
 
 
+_GRAPH_CONV = {"conv1d", "conv2d", "conv3d", "convolution"}
+_GRAPH_TCONV = {"conv_transpose1d", "conv_transpose2d", "conv_transpose3d"}
+_GRAPH_NORM = {"batch_norm", "_native_batch_norm_legit_no_training", "layer_norm", "group_norm", "instance_norm"}
+
+
+def is_aten_graph(module: nn.Module) -> bool:
+    """An fx graph of aten ops (what a torch.export program becomes): its modules hold weights, never run."""
+    from torch import fx
+
+    return isinstance(module, fx.GraphModule) and not any(n.op == "call_module" for n in module.graph.nodes) \
+        and any(isinstance(n.target, torch._ops.OpOverload) for n in module.graph.nodes)
+
+
+def _op(n) -> str:
+    return str(getattr(n.target, "__name__", n.target)).split(".")[0]
+
+
+def _graph_layers(gm: nn.Module, example: torch.Tensor) -> list[LayerCount]:
+    """Per-op counts of an aten graph on ``example`` (conv / transposed conv / linear by the rules above)."""
+    from torch.fx.passes.shape_prop import ShapeProp
+
+    ShapeProp(gm).propagate(example)
+    layers = []
+    for n in gm.graph.nodes:
+        op = _op(n) if n.op == "call_function" else ""
+        if op not in _GRAPH_CONV | _GRAPH_TCONV | {"linear"}:
+            continue
+        out, w, x = (a.meta.get("tensor_meta") if hasattr(a, "meta") else None for a in (n, n.args[1], n.args[0]))
+        if out is None or w is None or x is None:
+            continue
+        if op == "convolution" and len(n.args) > 6 and n.args[6]:  # transposed
+            op = "conv_transpose"
+        k = math.prod(w.shape[2:])
+        if op in _GRAPH_CONV:
+            macs = math.prod(out.shape[1:]) * w.shape[1] * k
+        elif op == "linear":
+            macs = math.prod(out.shape[1:]) * w.shape[1]
+        else:
+            macs = math.prod(x.shape[1:]) * w.shape[1] * k
+        stack = n.meta.get("nn_module_stack") or {}
+        path = str(list(stack.values())[-1][0]) if stack else n.name
+        layers.append(LayerCount(path, f"aten.{op}", macs, math.prod(w.shape), 1, tuple(out.shape[1:])))
+    return layers
+
+
+def _graph_int8_bytes(gm: nn.Module) -> int:
+    """int8 storage of an aten graph's parameters: conv/linear weights a byte each plus an int32 bias per
+    output channel, norm parameters folded away, anything else a byte per value."""
+    roles: dict[str, str] = {}
+    for n in gm.graph.nodes:
+        op = _op(n) if n.op == "call_function" else ""
+        args = [a for a in n.args if getattr(a, "op", None) == "get_attr"]
+        if op in _GRAPH_CONV | _GRAPH_TCONV | {"linear"} and len(n.args) > 1 and getattr(n.args[1], "op", None) == "get_attr":
+            roles[n.args[1].target] = "weight"
+            if len(n.args) > 2 and getattr(n.args[2], "op", None) == "get_attr":
+                roles[n.args[2].target] = "bias"
+        elif op in _GRAPH_NORM:
+            for a in args:
+                roles[a.target] = "norm"
+    total = 0
+    for name, p in gm.named_parameters():
+        role = roles.get(name, "other")
+        if role == "weight":
+            total += p.numel() + 4 * p.shape[0]
+        elif role == "other":
+            total += p.numel()
+    return total
+
+
 def _int8_bytes(module: nn.Module) -> int:
     if isinstance(module, _CONV + _TCONV + (nn.Linear,)):
         out_ch = module.out_features if isinstance(module, nn.Linear) else module.out_channels
@@ -116,7 +189,27 @@ def count(model: nn.Module, input_shape: Sequence[int] | None = None, *, example
                 lc.calls += 1
         return fn
 
+    graphs = [(name, mod) for name, mod in model.named_modules() if is_aten_graph(mod)]
+
+    def inside_graph(name: str) -> bool:
+        return any(g == "" or name == g or name.startswith(g + ".") for g, _ in graphs)
+
+    def graph_hook(prefix: str):
+        def fn(mod: nn.Module, args: tuple, out: object) -> None:
+            for lc in _graph_layers(mod, args[0]):
+                key = f"{prefix}.{lc.name}" if prefix else lc.name
+                if key in stats:
+                    stats[key].macs += lc.macs
+                    stats[key].calls += 1
+                else:
+                    stats[key] = replace(lc, name=key)
+        return fn
+
+    for name, mod in graphs:
+        hooks.append(mod.register_forward_hook(graph_hook(name)))
     for name, mod in model.named_modules():  # each module once; a module called twice fires twice
+        if inside_graph(name):
+            continue
         if not any(True for _ in mod.children()) or isinstance(mod, _CONV + _TCONV + (nn.Linear,)):
             hooks.append(mod.register_forward_hook(hook(name or type(mod).__name__)))
     was_training = model.training
@@ -138,8 +231,10 @@ def count(model: nn.Module, input_shape: Sequence[int] | None = None, *, example
     int8 = 0
     uncounted = []
     seen_mods: set[int] = set()
+    for _, g in graphs:
+        int8 += _graph_int8_bytes(g)
     for name, mod in model.named_modules():
-        if id(mod) in seen_mods:
+        if id(mod) in seen_mods or inside_graph(name):
             continue
         seen_mods.add(id(mod))
         int8 += _int8_bytes(mod)

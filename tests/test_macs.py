@@ -78,3 +78,32 @@ def test_efficientnet_b0_matches_published_size():
 def test_batch_must_be_one():
     with pytest.raises(ValueError, match="batch 1"):
         count(nn.Linear(2, 2), example=torch.zeros(2, 2))
+
+
+def test_a_torch_export_program_counts_as_its_module(tmp_path):
+    """A program (an aten graph whose modules never run) gets the counts of the module it was exported from,
+    whole and for the robot prefix at each cut (what `bench split` shows for a program recipe)."""
+    import sys
+    from pathlib import Path
+
+    from tasknet_edge.programs import load_program
+    from tasknet_edge.split import split_model
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    try:
+        from small_resnet import small_resnet
+    finally:
+        sys.path.pop(0)
+    net = small_resnet(1, 10).eval()
+    ep = torch.export.export(net, (torch.zeros(2, 1, 28, 28),), dynamic_shapes=({0: torch.export.Dim("batch")},))
+    torch.export.save(ep, tmp_path / "net.pt2")
+    program, _ = load_program(tmp_path / "net.pt2", "test")
+    a, b = count(net, (1, 28, 28)), count(program, (1, 28, 28))
+    assert (a.macs, a.params, a.int8_bytes) == (b.macs, b.params, b.int8_bytes) and not b.uncounted
+    for cut in ("conv", "layer1", "layer2"):
+        pa = count(split_model(net, cut, (1, 28, 28)).prefix, (1, 28, 28))
+        pb = count(split_model(program, cut, (1, 28, 28)).prefix, (1, 28, 28))
+        assert (pa.macs, pa.int8_bytes) == (pb.macs, pb.int8_bytes) and pb.macs > 0, cut
+    robot = nn.Sequential(split_model(program, "layer1", (1, 28, 28)).prefix, nn.Conv2d(32, 4, 1))
+    assert count(robot, (1, 28, 28)).macs == count(split_model(net, "layer1", (1, 28, 28)).prefix, (1, 28, 28)).macs \
+        + 4 * 32 * 14 * 14
