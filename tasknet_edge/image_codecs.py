@@ -287,11 +287,37 @@ def fixed_length_points(sweep_dir: Path, recipe: str) -> list[dict[str, Any]]:
     return out
 
 
+ENTROPY_FRAME = 256  # messages per range-coded block frame (the link's largest; the bench's headline size)
+
+
+def entropy_points(sweep_dir: Path, recipe: str) -> list[dict[str, Any]]:
+    """tasknet's and task-aware's points as the link sends them entropy-coded: range-coded block frames of
+    ``ENTROPY_FRAME`` messages under each point's prior, bytes per message counted from the frames (headers
+    included) and every frame decoded back (:func:`tasknet_edge.wire_bytes.measure_point`)."""
+    from .split_bench import load_sweep
+    from .wire_bytes import measure_point
+
+    out = []
+    for e in load_sweep(sweep_dir, recipe):
+        run_dir = Path(sweep_dir) / Path(e["path"]).parent
+        if e["z"] is None or e["scheme"] not in ("tasknet", "task-aware") or e["test_accuracy"] is None \
+                or not (run_dir / "codec.pt").is_file():  # a metrics record without a trained codec: nothing to code
+            continue
+        m = measure_point(run_dir, [ENTROPY_FRAME])
+        v, t = m["splits"]["valid"], m["splits"]["test"]
+        key = str(ENTROPY_FRAME)
+        out.append({"family": f"{e['scheme']} entropy-coded", "scheme": e["scheme"], "z": e["z"], "cut": e.get("cut"),
+                    "label": f"Z={e['z']}" + (f" cut {e['cut']}" if e.get("cut") else ""), "message": "entropy",
+                    "valid_bytes": v["bytes_per_message"]["entropy"][key],
+                    "test_bytes": t["bytes_per_message"]["entropy"][key], "valid_accuracy": v["accuracy"],
+                    "test_accuracy": t["accuracy"], "frame_messages": ENTROPY_FRAME, "source": e["path"]})
+    return out
+
+
 PointSource = Callable[[Path, str], list[dict[str, Any]]]
 # Where learned points come from: each source reads a sweep directory and returns points with family, label,
-# valid/test bytes per message and valid/test accuracy.  An entropy-coded payload (its measured mean coded
-# length per message) would be one more source appended here; none exists yet.
-POINT_SOURCES: list[PointSource] = [fixed_length_points]
+# valid/test bytes per message and valid/test accuracy.
+POINT_SOURCES: list[PointSource] = [fixed_length_points, entropy_points]
 
 
 def learned_points(sweep_dir: str | Path, recipe: str, sources: Sequence[PointSource] | None = None) -> list[dict]:
@@ -342,7 +368,8 @@ def headline(result: dict[str, Any], learned: Sequence[dict[str, Any]], *, toler
         from tasknet_edge.link.frame import HEADER_BYTES as header_bytes
     classical = classical_points(result)
     target = result["uncompressed"]["valid"]["accuracy"] - tolerance
-    ours = [p for p in learned if p.get("scheme") == scheme]
+    # one message per frame, as a robot that cannot wait sends it; entropy-coded blocks are listed in matches
+    ours = [p for p in learned if p.get("scheme") == scheme and p.get("message") != "entropy"]
     tn = smallest_at(ours, target)
     c_tol = smallest_at(classical, target)
     c_match = smallest_at(classical, tn["valid_accuracy"]) if tn else None
@@ -458,6 +485,7 @@ def headline_lines(head: dict[str, Any], recipe: str) -> list[str]:
 
 FAMILY_STYLE = {"JPEG": ("tab:blue", "s"), "WebP": ("tab:purple", "D"), "PNG": ("tab:gray", "P"),
                 "tasknet int8": ("tab:orange", "o"), "tasknet categorical": ("tab:red", "*"),
+                "tasknet entropy-coded": ("tab:olive", "X"), "task-aware entropy-coded": ("tab:cyan", "X"),
                 "task-agnostic VAE (int8)": ("tab:brown", "v")}
 
 

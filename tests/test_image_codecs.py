@@ -166,6 +166,26 @@ def test_learned_points_from_a_sweep(sweep):
     assert seen == [(sweep, "mnist")]  # a new payload kind is one more source
 
 
+def test_entropy_coded_points_are_counted_from_real_frames(mnist_home, tmp_path):
+    """A trained sweep's tasknet point also appears entropy-coded: bytes per message from the block frames the
+    link would send (decoded back exactly, else measure_point fails), beside its fixed-length bytes; the
+    headline keeps to one message per frame."""
+    from tasknet_edge.options import TrainOptions
+    from tasknet_edge.sweep import sweep
+
+    opts = TrainOptions(epochs=1, limit=600, test_limit=200, max_restarts=0, progress=False)
+    sweep("mnist", ["tasknet"], [2], [0.01], tmp_path / "s", opts=opts, home=mnist_home, log=lambda *_: None)
+    pts = {p["family"]: p for p in ic.learned_points(tmp_path / "s", "mnist")}
+    coded, raw = pts["tasknet entropy-coded"], pts["tasknet categorical"]
+    assert coded["label"] == raw["label"] == "Z=2" and coded["frame_messages"] == ic.ENTROPY_FRAME
+    assert 0 < coded["test_bytes"] < raw["test_bytes"] and 0 < coded["valid_bytes"] < 2
+    assert 0 < coded["test_accuracy"] <= 1
+    result = {"uncompressed": {"valid": {"accuracy": 0.0}}, "rows": [], "pixels": {"shape": [1, 28, 28]}}
+    head = ic.headline(result, list(pts.values()), header_bytes=4)
+    assert head["learned_point"]["family"] == "tasknet categorical"
+    assert any(m["family"] == "tasknet entropy-coded" for m in head["matches"])
+
+
 def test_bench_split_puts_raw_image_sizes_beside_the_message():
     from tasknet_edge.split_bench import HEADER_BYTES, bench_split, format_table, to_csv
 
