@@ -63,6 +63,22 @@ def figure_rows(res: dict[str, Any], label: str) -> list[tuple[str, str]]:
                          f"{r['classical']} {_b(r['classical_test_bytes'])} B ({_pct(r['classical_test_accuracy'])}):"
                          f" **{r['ratio_payload']:.1f}x** fewer bytes ({r['ratio_framed']:.1f}x with "
                          f"{head['header_bytes']} B framing each)" if r else "no classical setting reaches it"))
+    def vs(m: dict[str, Any]) -> str:
+        return (f"{_b(m['test_bytes'])} B, {_pct(m['test_accuracy'])}; " + (
+            f"{m['classical']} {_b(m['classical_test_bytes'])} B ({_pct(m['classical_test_accuracy'])}) is "
+            f"as accurate on valid: **{m['ratio_payload']:.1f}x** the bytes" if m["classical"]
+            else "no classical setting is as accurate on valid"))
+
+    mine = [m for m in head["matches"] if m["family"].startswith(head["scheme"] + " ")]
+    fixed = [m for m in mine if not m["family"].endswith("entropy-coded")]
+    coded = [m for m in mine if m["family"].endswith("entropy-coded")]
+    if fixed:  # the scheme's smallest message, whatever its accuracy
+        m = min(fixed, key=lambda m: (m["test_bytes"], -m["test_accuracy"]))
+        rows.append((f"{label}: {head['scheme']}'s smallest message, {m['family']} {m['label']}", vs(m)))
+    if coded:  # entropy-coded in block frames: the smallest, and the best within the tolerance if any
+        m = min(coded, key=lambda m: m["test_bytes"])
+        rows.append((f"{label}: {m['family']} {m['label']} (block frames of 256, headers in)",
+                     vs(m)))
     vae = [m for m in head["matches"] if m["family"].startswith("task-agnostic")]
     if vae:  # the paper's baseline at its largest message in the sweep
         m = max(vae, key=lambda m: m["test_bytes"])
@@ -77,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     ap.add_argument("--docs", default="docs", help="where the tables' copies go")
+    ap.add_argument("--recorded", action="store_true",
+                    help="record the figures from the codecs.json files already in --out (made by this command) "
+                         "without coding anything again")
     args = ap.parse_args(argv)
     from click.testing import CliRunner
     from tasknet_edge.cli.main import main as cli
@@ -91,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         rows: list[tuple[str, str]] = []
         for recipe, sweep, scheme in targets:
             out = Path(args.out) / recipe
+            if args.recorded:
+                result = read_json(out / "codecs.json", "codecs result")
+                rows += figure_rows(result, f"{get_recipe(recipe).display_name} codecs ({len(result['rows'])} settings)")
+                continue
             res = CliRunner().invoke(cli, ["bench", "codecs", recipe, "--codecs", sweep, "--headline-scheme", scheme,
                                            "--threads", str(args.threads), "--out", str(out)],
                                      catch_exceptions=False)

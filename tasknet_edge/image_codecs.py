@@ -519,7 +519,8 @@ def plot(path: str | Path, result: dict[str, Any], learned: Sequence[dict[str, A
         ax.set_xscale("log")
         ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.xaxis.set_minor_formatter(NullFormatter())
-        ax.set_xlabel("bytes per message (one file or payload per input; framing not included)")
+        ax.set_xlabel("bytes per message (one file or payload per input, no framing; entropy-coded: "
+                      f"blocks of {ENTROPY_FRAME}, frame headers included)")
         ax.grid(alpha=0.3, which="both")
     for key in ("vs_within_tolerance", "vs_same_accuracy"):
         r = head.get(key)
