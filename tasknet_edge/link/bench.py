@@ -161,7 +161,8 @@ class SimRobot:
 
     def step(self, now: float, submitting: bool) -> bool:
         busy = False
-        while submitting and self.link.can_submit() and (self.rate_hz is None or now >= self.next_at):
+        # what a restart left unanswered is resubmitted first, during the drain too (else it is counted lost)
+        while self.link.can_submit() and (self.redo or (submitting and (self.rate_hz is None or now >= self.next_at))):
             if self.redo:
                 app = self.redo.pop(0)
             else:
