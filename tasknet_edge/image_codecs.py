@@ -298,12 +298,13 @@ def entropy_points(sweep_dir: Path, recipe: str) -> list[dict[str, Any]]:
     from .wire_bytes import measure_point
 
     out = []
+    seen: dict[str, dict[str, float]] = {}  # f's own accuracy, measured once per task model
     for e in load_sweep(sweep_dir, recipe):
         run_dir = Path(sweep_dir) / Path(e["path"]).parent
         if e["z"] is None or e["scheme"] not in ("tasknet", "task-aware") or e["test_accuracy"] is None \
                 or not (run_dir / "codec.pt").is_file():  # a metrics record without a trained codec: nothing to code
             continue
-        m = measure_point(run_dir, [ENTROPY_FRAME])
+        m = measure_point(run_dir, [ENTROPY_FRAME], uncompressed=seen)
         v, t = m["splits"]["valid"], m["splits"]["test"]
         key = str(ENTROPY_FRAME)
         out.append({"family": f"{e['scheme']} entropy-coded", "scheme": e["scheme"], "z": e["z"], "cut": e.get("cut"),

@@ -133,7 +133,8 @@ def _graph_int8_bytes(gm: nn.Module) -> int:
         op = _op(n) if n.op == "call_function" else ""
         args = [a for a in n.args if getattr(a, "op", None) == "get_attr"]
         if op in _GRAPH_CONV | _GRAPH_TCONV | {"linear"} and len(n.args) > 1 and getattr(n.args[1], "op", None) == "get_attr":
-            roles[n.args[1].target] = "weight"
+            transposed = op in _GRAPH_TCONV or (op == "convolution" and len(n.args) > 6 and bool(n.args[6]))
+            roles[n.args[1].target] = "weight_t" if transposed else "weight"  # [C_in, C_out/groups, k...]
             if len(n.args) > 2 and getattr(n.args[2], "op", None) == "get_attr":
                 roles[n.args[2].target] = "bias"
         elif op in _GRAPH_NORM:
@@ -142,8 +143,8 @@ def _graph_int8_bytes(gm: nn.Module) -> int:
     total = 0
     for name, p in gm.named_parameters():
         role = roles.get(name, "other")
-        if role == "weight":
-            total += p.numel() + 4 * p.shape[0]
+        if role in ("weight", "weight_t"):
+            total += p.numel() + 4 * p.shape[1 if role == "weight_t" else 0]
         elif role == "other":
             total += p.numel()
     return total

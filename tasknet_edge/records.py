@@ -67,6 +67,14 @@ def read_metrics(path: str | os.PathLike, strict: bool = True) -> dict[str, Any]
     return m
 
 
+def chosen_valid_accuracy(m: dict[str, Any]) -> float | None:
+    """The full validation-split accuracy a trained point was kept by (its chosen attempt), if recorded."""
+    attempts = m.get("attempts") or []
+    if not attempts:
+        return None
+    return (attempts[int(m.get("chosen_attempt") or 0)].get("valid") or {}).get("accuracy")
+
+
 def read_run_manifest(path: str | os.PathLike) -> dict[str, Any]:
     """A point's manifest.json: its config (what it was trained with) and the hashes of its inputs."""
     man = read_record(path, "run manifest", MANIFEST_REQUIRED, MANIFEST_OPTIONAL)

@@ -46,7 +46,7 @@ NOTE = ("edgetpu_ms_estimate is an ESTIMATE from MACs, parameter bytes beyond th
 def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[str, Any]]:
     """The ``metrics.json`` files of a codec sweep (recipe, scheme, z, lam, cut, test_accuracy, payload_bytes,
     message and the validation accuracy the point was kept by, each)."""
-    from tasknet_edge.records import read_metrics
+    from tasknet_edge.records import chosen_valid_accuracy, read_metrics
     from tasknet_edge.split import canonical_cut
 
     d = Path(sweep_dir)
@@ -65,21 +65,13 @@ def load_sweep(sweep_dir: str | Path, recipe: str | None = None) -> list[dict[st
                     "cut": canonical_cut(str(m["cut"])) if m["cut"] is not None else None,
                     "test_accuracy": m["test_accuracy"], "path": str(f.relative_to(d)),
                     "payload_bytes": m.get("payload_bytes"), "message": m.get("message"),
-                    "valid_accuracy": _valid_accuracy(m)})
+                    "valid_accuracy": chosen_valid_accuracy(m)})
     if recipe is not None:
         others = sorted({str(e["recipe"]) for e in out} - {recipe})
         if others:
             raise UserError(f"codec sweep {str(d)!r} holds results of recipe {', '.join(others)}, not {recipe!r}; "
                             f"give a sweep of {recipe!r}")
     return out
-
-
-def _valid_accuracy(m: dict[str, Any]) -> float | None:
-    """The full validation-split accuracy a sweep point was kept by (its chosen attempt), if recorded."""
-    attempts = m.get("attempts") or []
-    if not attempts:
-        return None
-    return (attempts[int(m.get("chosen_attempt") or 0)].get("valid") or {}).get("accuracy")
 
 
 def best_accuracy(entries: list[dict[str, Any]], cut: str, z: int) -> dict[str, Any] | None:

@@ -39,6 +39,7 @@ from .hardware import peak_rss_mib
 from .message import resolve_kind
 from .options import TrainOptions, scheme_options
 from .recipes import get_recipe
+from .records import chosen_valid_accuracy
 from .restarts import restart_reason
 from .schemes import Scheme, effective_lam, get_scheme
 from .training import KL_WARMUP_EPOCHS, train_point
@@ -252,8 +253,7 @@ def schedule(plan: list[Point], pending: list[int], executor: Executor, opts: Tr
             m = held.pop(i)
             floor = floor_for(i)
             attempts = m.get("attempts") or []
-            acc = attempts[m.get("chosen_attempt", 0)]["valid"].get("accuracy") if attempts else None
-            reason = restart_reason(acc, stuck=False, floor=floor)
+            reason = restart_reason(chosen_valid_accuracy(m), stuck=False, floor=floor)
             if reason is None or len(attempts) > opts.max_restarts:
                 m.pop("floor_pending", None)
                 m["speculative_start"] = {"floor": floor, "accepted": reason is None}
@@ -466,8 +466,7 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
         p = plan[i]
         if not (p.scheme.uses_task and p.z is not None and recipe.task == "classification"):
             return None
-        prev = [done[j]["attempts"][done[j].get("chosen_attempt", 0)]["valid"].get("accuracy")
-                for j, q in enumerate(plan)
+        prev = [chosen_valid_accuracy(done[j]) for j, q in enumerate(plan)
                 if j in done and q.chain == p.chain and q.z is not None and q.z < p.z and done[j].get("attempts")]
         if not prev:
             return None

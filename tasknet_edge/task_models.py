@@ -360,9 +360,8 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None
     """Store a task network trained elsewhere (a user's own weights, or a longer run) as the recipe's
     frozen task model for this data, after loading it as data and measuring its accuracy (recorded; gated
     only by ``min_accuracy``, on the validation split)."""
-    program = getattr(recipe, "program_file", None)
     model = recipe.build_task_model()
-    if program is not None and Path(weights).resolve() == program:
+    if recipe.program_file is not None and Path(weights).resolve() == recipe.program_file:
         state: dict[str, Any] = {}  # a saved program carries its weights
     else:
         state = load_checkpoint(weights, "task model weights")

@@ -47,6 +47,7 @@ class Recipe:
     summary: str = ""
     source: str = "built-in"  # "built-in", "plugin <distribution>", "file <path>"
     weights_file: Path | None = None  # a network trained already: measured, never pre-trained
+    program_file: Path | None = None  # a saved program (its own weights): then weights_file is this file
     # Weights this project's own ``tasknet pretrain`` made on the default data, shipped beside the recipe with
     # their record (``<name>.json``: command, hashes, accuracies, versions), so the demo needs no pre-training.
     shipped_weights: Path | None = None

@@ -185,8 +185,8 @@ class ConfigRecipe(Recipe):
         self.weights_file = (self.base / m["weights"]).resolve() if m.get("weights") else None
         if self.weights_file is not None and not self.weights_file.is_file():
             raise UserError(f"{self.where}: [model] weights file {str(self.weights_file)!r} does not exist")
-        self.program_file: Path | None = None
         self.program_kind: str | None = None
+        self._program_checked = False
         if m.get("program"):
             from tasknet_edge.programs import program_kind
 
@@ -232,7 +232,9 @@ class ConfigRecipe(Recipe):
             from tasknet_edge.programs import check_batch_free, load_program
 
             model, _ = load_program(self.program_file, self.where)
-            check_batch_free(model, self.input_shape, f"{self.where}: [model] program {str(self.program_file)!r}")
+            if not self._program_checked:  # the file is the same each time (its hash is the identity)
+                check_batch_free(model, self.input_shape, f"{self.where}: [model] program {str(self.program_file)!r}")
+                self._program_checked = True
             return model
         try:
             model = self._builder(**self.cfg["model"].get("args", {}))
