@@ -27,7 +27,8 @@ SCHEMES = ["tasknet", "task-aware", "task-agnostic", "end-to-end", "uncompressed
 ZS = [1, 2, 3, 4, 8, 16, 32]
 
 
-def check_targets(results: list[dict], sweep_seconds: float, peak_mib: float) -> list[tuple[str, bool, str]]:
+def check_targets(results: list[dict], sweep_seconds: float, peak_mib: float,
+                  reused: int = 0) -> list[tuple[str, bool, str]]:
     by = {(r["scheme"], r.get("z")): r for r in results}
     unc = by[("uncompressed", None)]["test_accuracy"]
     checks = []
@@ -41,7 +42,11 @@ def check_targets(results: list[dict], sweep_seconds: float, peak_mib: float) ->
     worst = max((max(tn[:i]) - tn[i] for i in range(1, len(tn))), default=0.0)
     checks.append(("tasknet never drops > 0.5 pt as Z grows", worst <= 0.005, f"largest drop {100 * worst:.2f} pt"))
     checks.append(("tasknet Z=1 (one byte) >= 95%", tn[0] >= 0.95, f"{100 * tn[0]:.2f}%"))
-    checks.append(("full sweep <= 30 min", sweep_seconds <= 1800, f"{sweep_seconds / 60:.1f} min"))
+    if reused:
+        checks.append(("full sweep <= 30 min", False, f"not measured: a resumed run ({reused} finished points "
+                       f"reused, the rest trained in {sweep_seconds / 60:.1f} min)"))
+    else:
+        checks.append(("full sweep <= 30 min", sweep_seconds <= 1800, f"{sweep_seconds / 60:.1f} min"))
     checks.append(("peak memory < 4 GiB", peak_mib < 4096, f"{peak_mib:.0f} MiB"))
     return checks
 
@@ -68,11 +73,17 @@ def main(argv: list[str] | None = None) -> int:
     results = sweep("mnist", SCHEMES, ZS, [args.lam], args.out, jobs=args.jobs,
                     opts=train_options("mnist", epochs=args.epochs, progress=False))
     seconds = time.time() - t0
+    # A resumed sweep reuses finished points: its time is not the full sweep's, and is recorded as such
+    from tasknet_edge.sweep import point_name
+
+    trained = [r for r in results if r.get("z") is not None]
+    reused = [r for r in trained if (Path(args.out) / point_name(r["scheme"], r["z"], r["lam"], r.get("cut"))
+                                     / "metrics.json").stat().st_mtime < t0]
     # every process of the sweep at its peak at once: an upper bound on the sweep's resident memory
     workers = args.jobs if args.jobs > 1 else 0
     peak = peak_rss_mib() + workers * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(table(results))
-    checks = check_targets(results, seconds, peak)
+    checks = check_targets(results, seconds, peak, reused=len(reused))
     print("\nMNIST targets (Z-byte messages, test split):")
     for name, ok, detail in checks:
         print(f"  [{'PASS' if ok else 'FAIL'}] {name}: {detail}")
@@ -93,7 +104,10 @@ def main(argv: list[str] | None = None) -> int:
         ("MNIST task-aware Z=3", pct(by[("task-aware", 3)])),
         ("MNIST task-agnostic VAE Z=8 / 16 / 32", " / ".join(pct(by[("task-agnostic", z)]) for z in (8, 16, 32))),
         ("MNIST end-to-end Z=3", pct(by[("end-to-end", 3)])),
-        (f"full MNIST sweep, {len(results)} points, --jobs {args.jobs}", f"{seconds / 60:.1f} min, peak {peak / 1024:.1f} GiB"),
+        (f"full MNIST sweep, {len(results)} points, --jobs {args.jobs}",
+         f"{seconds / 60:.1f} min, peak {peak / 1024:.1f} GiB" if not reused else
+         f"not measured: resumed ({len(reused)} of {len(trained)} points reused; {len(trained) - len(reused)} "
+         f"trained in {seconds / 60:.1f} min), peak {peak / 1024:.1f} GiB"),
         ("MNIST targets met", f"{sum(ok for _, ok, _ in checks)} of {len(checks)}"),
     ], out_dir=args.figures)
     return 0 if all(ok for _, ok, _ in checks) else 1

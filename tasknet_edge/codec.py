@@ -165,13 +165,15 @@ class Codec(nn.Module):
 
     def __init__(self, in_shape: Sequence[int], z: int, channels: Sequence[int] = (16, 32),
                  hidden: int = 128, variational: bool = False, out_activation: str = "none", norm: bool = False,
-                 message: str = "scalar"):
+                 message: str = "scalar", softmax_gain: bool = False):
         super().__init__()
         # Every constructor argument, stored in checkpoints: a run is rebuilt from what it was built with,
         # never from today's defaults (a later change of a default cannot silently break an old run).
         self.config = {"in_shape": [int(d) for d in in_shape], "z": int(z), "channels": [int(c) for c in channels],
                        "hidden": int(hidden), "variational": bool(variational), "out_activation": str(out_activation),
                        "norm": bool(norm), "message": str(message)}
+        if softmax_gain:  # only when set, so the configs (and state dicts) of earlier codecs stay as they were
+            self.config["softmax_gain"] = True
         self.in_shape = tuple(in_shape)
         self.encoder = Encoder(in_shape, z, channels, hidden, variational, norm, message)
         self.decoder = Decoder(in_shape, z, self.encoder.conv_shape, channels, hidden, out_activation, norm,
@@ -179,6 +181,17 @@ class Codec(nn.Module):
         self.variational = variational
         self.message = message
         self.z = z
+        # Categorical bytes: the code logits are standardised per code over the batch (Encoder.standardize),
+        # which caps how peaked the softmax over 256 codes can get (a code one input in ten uses reaches a
+        # logit ~3.3 above the rest: probability ~0.1).  A learned gain (log scale) lets the training softmax
+        # become as sure as the argmax the robot sends; the argmax, and so the export, do not depend on it.
+        if softmax_gain and check_message(message) != "categorical":
+            raise ValueError("softmax_gain is for categorical messages")
+        self.log_gain = nn.Parameter(torch.zeros(())) if softmax_gain else None
+
+    def code_probs(self, logits: torch.Tensor) -> torch.Tensor:
+        """Training softmax over each byte's 256 codes (``logits`` [..., 256]), with the learned gain."""
+        return torch.softmax(logits * self.log_gain.exp() if self.log_gain is not None else logits, -1)
 
     @classmethod
     def from_config(cls, config: dict) -> Codec:
@@ -198,7 +211,7 @@ class Codec(nn.Module):
             logits = mean.view(mean.shape[0], self.z, CODES)
             hard = nn.functional.one_hot(logits.argmax(-1), CODES).to(logits.dtype)
             if self.training:  # straight-through: the hard code forward, the softmax's gradient backward
-                soft = torch.softmax(logits, -1)
+                soft = self.code_probs(logits)
                 hard = hard + soft - soft.detach()
             onehot = hard.reshape(mean.shape[0], -1)
             return self.decoder(onehot), onehot, mean.new_zeros(())

@@ -21,7 +21,7 @@ from .hardware import channels_last
 from .message import resolve_kind
 from .options import TrainOptions
 from .recipes import get_recipe
-from .schemes import Scheme, task_loss
+from .schemes import Scheme, task_loss, trains_on_expected_code
 from .task_models import folded_copy, load_task_model, tasknet_home
 
 SPLITS = ("train", "valid", "test")
@@ -69,13 +69,16 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
         data = replace(data, train=data.train.head(opts.limit), valid=data.valid.head(max(opts.limit // 5, 200)))
     if opts.test_limit:
         data = replace(data, test=data.test.head(opts.test_limit))
-    task_model, info = load_task_model(recipe, data, home, log=log)
+    task_model, info = load_task_model(recipe, data, home, log=log)  # made for the data as it is, not its views
+    if opts.augment != "none":
+        data = replace(data, train=data.train.augmented(opts.augment))
     t0 = time.time()
     cache_dir = (home or tasknet_home()) / "cache" / recipe.name
     in_shape = tuple(recipe.input_shape)
 
     def key(c: str | None, s: str) -> str:
-        return cache_key(info["state_sha256"], c, data.sha256, in_shape, f"{s}-n{len(getattr(data, s))}")
+        views = f"-{opts.augment}" if s == "train" and opts.augment != "none" else ""
+        return cache_key(info["state_sha256"], c, data.sha256, in_shape, f"{s}-n{len(getattr(data, s))}{views}")
 
     if cut is None:
         prefix, suffix = None, task_model
@@ -115,7 +118,7 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
 
 
 def build_codec(recipe, in_shape: tuple[int, ...], z: int, *, variational: bool, cut: str | None,
-                message: str = "scalar") -> Codec:
+                message: str = "scalar", softmax_gain: bool = False) -> Codec:
     """The codec for a recipe's input, or for the feature map at a cut."""
     n_in = int(np.prod(in_shape))
     if z > n_in:
@@ -127,12 +130,13 @@ def build_codec(recipe, in_shape: tuple[int, ...], z: int, *, variational: bool,
 
         kwargs = dict(feature_codec_kwargs(tuple(in_shape), z))
         kwargs.setdefault("out_activation", "none")
-    return Codec(tuple(in_shape), z, variational=variational, message=message, **kwargs)
+    return Codec(tuple(in_shape), z, variational=variational, message=message, softmax_gain=softmax_gain, **kwargs)
 
 
 def make_codec(ctx: TrainingContext, scheme: Scheme, z: int, message: str = "scalar") -> Codec:
+    kind = resolve_kind(message, z, scheme.variational)
     return build_codec(ctx.recipe, ctx.codec_in_shape, z, variational=scheme.variational, cut=ctx.cut,
-                       message=resolve_kind(message, z, scheme.variational))
+                       message=kind, softmax_gain=trains_on_expected_code(scheme, z, kind))
 
 
 @torch.no_grad()

@@ -41,7 +41,7 @@ from .options import TrainOptions, scheme_options
 from .recipes import get_recipe
 from .records import chosen_valid_accuracy
 from .restarts import restart_reason
-from .schemes import Scheme, effective_lam, get_scheme
+from .schemes import Scheme, effective_lam, get_scheme, trains_on_expected_code
 from .training import KL_WARMUP_EPOCHS, train_point
 
 LOCK_FILE = ".sweep.lock"
@@ -61,11 +61,15 @@ def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: 
         o.pop(folded)
     if not o["rate_weight"]:  # no rate term: the config of points trained before the option existed
         o.pop("rate_weight")
+    if o["augment"] == "none":  # likewise: no augmentation is what every earlier point was trained with
+        o.pop("augment")
     sch = get_scheme(scheme)
     if sch.variational:
         o["kl_warmup_epochs"] = KL_WARMUP_EPOCHS
     if sch.trains_codec:  # the kind actually built, so a changed "auto" rule cannot reuse a point of the old kind
         o["message"] = resolve_kind(o["message"], z, sch.variational)
+        if trains_on_expected_code(sch, z, o["message"]):  # not the straight-through points of before
+            o["code_training"] = "expected"
     return {"recipe": recipe_name, "scheme": scheme, "z": z, "lam": lam, "cut": cut, **o}
 
 

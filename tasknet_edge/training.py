@@ -24,10 +24,18 @@ from .codec import Codec, MessagePrior, message_counts
 from .context import TrainingContext, evaluate, make_codec
 from .errors import UserError
 from .hardware import channels_last, peak_rss_mib, use_bf16
-from .message import PRIOR_TOTAL, prior_table
+from .message import CODES, PRIOR_TOTAL, prior_table
 from .options import TrainOptions, scheme_options
 from .restarts import attempt_settings, is_collapsed, is_stuck, restart_reason, rules_for
-from .schemes import Scheme, effective_lam, get_scheme, objective
+from .schemes import (
+    Scheme,
+    effective_lam,
+    expected_code_objective,
+    get_scheme,
+    objective,
+    pairwise_recon,
+    pairwise_task_loss,
+)
 
 EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
 # A VAE's KL term is annealed in over its first epoch (weight 0 -> 1), the standard remedy for posterior
@@ -111,6 +119,27 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         if prior is not None:
             prior.train()
 
+    expected = codec.log_gain is not None  # one categorical byte: its expected loss over the 256 codes
+    code_book = torch.eye(CODES)
+
+    def expected_step(x: torch.Tensor, idx: torch.Tensor, warm: bool) -> torch.Tensor:
+        """Every code decoded and read by f once per batch; each input's loss against each code."""
+        logits = codec.encoder.forward_stats(x)[0].float().view(len(x), CODES)
+        probs, sent = codec.code_probs(logits), logits.argmax(1)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            x_codes = codec.decoder(code_book)
+            y_codes = None if warm else task_net(x_codes)
+        losses = pairwise_recon(x.float(), x_codes.float())
+        if not warm:
+            labels = labels_all[idx] if opts.targets == "labels" else None
+            losses = pairwise_task_loss(ctx.recipe.task, y_all[idx], y_codes.float(), labels, opts.temperature) \
+                + lam * losses
+        loss = expected_code_objective(losses, probs, sent)
+        if prior is not None and opts.rate_weight > 0:
+            hard = nn.functional.one_hot(sent, CODES).to(probs.dtype)
+            loss = loss + opts.rate_weight * prior.bits(hard + probs - probs.detach(), "categorical").mean()
+        return loss
+
     def step(idx: torch.Tensor, global_step: int) -> torch.Tensor:
         bidx = idx.numpy()
         if isinstance(x_all, np.memmap):  # sorted reads are sequential on disk
@@ -119,6 +148,8 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         # A schedule against the collapse of small bottlenecks: the first steps fit reconstruction only
         # (cheap: f is not run), so the task loss starts from images f can read.
         warm = scheme.uses_task and not scheme.trains_task and global_step < warmup
+        if expected:
+            return expected_step(x, idx, warm)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             x_hat, z_sent, kl = codec(x)
             y_hat = task_net(x_hat) if scheme.uses_task and not warm else None

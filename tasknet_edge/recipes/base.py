@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tasknet_edge.errors import UserError
+
 if TYPE_CHECKING:
     from torch import nn
 
@@ -24,6 +26,20 @@ class ArraySplit:
 
     def head(self, n: int | None) -> ArraySplit:
         return self if n is None or n >= len(self) else ArraySplit(self.x[:n], self.y[:n])
+
+    def augmented(self, augment: str) -> ArraySplit:
+        """The split with fixed extra views (``TrainOptions.augment``): "flips" appends each image flipped
+        left-right, up-down and both, labels repeated (4x the samples, in that order); "none": itself."""
+        if augment == "none":
+            return self
+        if augment != "flips":
+            raise UserError(f"unknown augment {augment!r}; valid: none, flips")
+        x = np.asarray(self.x)
+        if x.ndim != 4:
+            raise UserError(f"augment 'flips' needs images (N, C, H, W), got inputs of shape {tuple(x.shape)}; "
+                            f"use augment 'none' for this data")
+        views = [x, x[..., ::-1], x[..., ::-1, :], x[..., ::-1, ::-1]]
+        return ArraySplit(np.ascontiguousarray(np.concatenate(views)), np.concatenate([np.asarray(self.y)] * 4))
 
 
 @dataclass

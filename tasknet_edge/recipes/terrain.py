@@ -109,9 +109,13 @@ class TerrainRecipe(Recipe):
     # convs: 105 ms fp32 vs 231 ms bf16, `cache_bench --precision`).
     # baseline_epochs: the feature-MSE fit (task-agnostic) at 10 epochs is not converged (B0 5c: the same MSE,
     # 0.28, at every Z from 8 to 128; Z = 16 at 30 epochs: 0.217 and 92.19% instead of 90.94%); it trains on
-    # cached features without the suffix, so 40 epochs cost ~70 s at 5c.
-    train_defaults = {"epochs": 10, "baseline_epochs": 40, "temperature": 4.0, "warmup_steps": 0,
-                      "precision": "fp32"}
+    # cached features without the suffix, so 40 epochs cost ~70 s at 5c (now 20 over the 4x augmented split).
+    # augment "flips": codecs trained on the 6,400 training images alone overfit at early cuts (Lite0 4c, Z =
+    # 128, task-aware: train objective 0.07 vs valid 0.15; 90.56% test at 10 epochs, 90.19% at 20, the same
+    # with batch norms in the codec or with lambda = 1e-4); with the flipped views (4x the split), 5 epochs
+    # (twice the steps of 10 unaugmented) gave 92.44%.  Epochs count passes over the augmented split.
+    train_defaults = {"epochs": 5, "baseline_epochs": 20, "temperature": 4.0, "warmup_steps": 0,
+                      "precision": "fp32", "augment": "flips"}
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
         """Synthetic splits (disjoint seed ranges), or the real HiRISE v3 set from ``data_dir``."""
