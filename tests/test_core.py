@@ -139,7 +139,7 @@ def test_recipe_training_defaults_and_overrides():
     assert (o.epochs, o.temperature, o.warmup_steps) == (5, 4.0, 0)
     o = train_options("mnist", epochs=2, temperature=None)
     assert (o.epochs, o.temperature) == (2, 4.0)
-    assert train_options("terrain").epochs == 10
+    assert train_options("terrain").epochs == 5
     assert train_options("linear").temperature == 1.0
     with pytest.raises(UserError, match="temperature"):
         train_options("mnist", temperature=0.0)
@@ -155,7 +155,7 @@ def test_task_agnostic_baseline_epochs():
     from tasknet_edge.sweep import point_config as _point_config
 
     o = train_options("terrain")
-    assert (scheme_options(o, "task-agnostic").epochs, scheme_options(o, "task-aware").epochs) == (40, 10)
+    assert (scheme_options(o, "task-agnostic").epochs, scheme_options(o, "task-aware").epochs) == (20, 5)
     assert scheme_options(o, "tasknet").baseline_epochs is None
     quick = train_options("terrain", epochs=3)
     assert scheme_options(quick, "task-agnostic").epochs == 3 and quick.baseline_epochs is None
@@ -164,8 +164,8 @@ def test_task_agnostic_baseline_epochs():
     assert scheme_options(train_options("mnist"), "task-agnostic").epochs == 5  # none set: epochs
     # a point's config records the epochs it trains with, and nothing else changes for the other schemes
     cfg = _point_config("terrain", "task-agnostic", 16, 0.0, "5c", o)
-    assert cfg["epochs"] == 40 and "baseline_epochs" not in cfg
-    assert _point_config("terrain", "tasknet", 16, 1e-4, "5c", o)["epochs"] == 10
+    assert cfg["epochs"] == 20 and "baseline_epochs" not in cfg
+    assert _point_config("terrain", "tasknet", 16, 1e-4, "5c", o)["epochs"] == 5
     # the VAE's KL annealing is part of its config (runs trained without it are not resumed as equal)
     assert cfg["kl_warmup_epochs"] == 1.0 and "kl_warmup_epochs" not in _point_config("mnist", "tasknet", 3, 0.01,
                                                                                       None, o)
