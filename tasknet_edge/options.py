@@ -67,8 +67,8 @@ class TrainOptions:
         "Weight of the rate term (bits per message under a learned prior of the message bytes) in the "
         "objective; 0: none.", float))
     # Codecs train on cached frozen outputs (prefix features, f(x)), so augmentation is a fixed set of views
-    # computed once: "flips" adds each training image flipped left-right, up-down and both (4x the split).
-    # Measured: terrain 4c, Z = 128, task-aware: 90.56% test without (10 epochs), 92.44% with (5 epochs).
+    # computed once: "flips" adds each training image flipped left-right, up-down and both (4x the split;
+    # why terrain defaults to it: its recipe's train_defaults).
     augment: str = field(default="none", metadata=_cli(
         "Training-split views for codec training: none, or flips (each image also flipped left-right, "
         "up-down and both: 4x the split; for data whose labels a flip keeps, such as terrain seen from orbit).",

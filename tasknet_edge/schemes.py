@@ -111,8 +111,7 @@ def expected_code_objective(losses: torch.Tensor, probs: torch.Tensor, sent: tor
     the decoder (and its code book) learns from the code actually sent (``sent`` [N], the argmax), the
     encoder from the exact gradient of the expected loss under its softmax ``probs`` [N, 256] --
     probs_c (loss_c - expected loss): towards the codes f reads best, measured, not the straight-through
-    guess.  With Z = 1 the 256 codes are one batch through the decoder and f, so the sum is exact.
-    Measured on MNIST (tasknet, Z = 1, 8 epochs): 98.54% test vs 95.84% straight-through."""
+    guess.  With Z = 1 the 256 codes are one batch through the decoder and f, so the sum is exact."""
     return losses.gather(1, sent[:, None]).mean() + (probs * losses.detach()).sum(1).mean()
 
 

@@ -35,6 +35,7 @@ from .schemes import (
     objective,
     pairwise_recon,
     pairwise_task_loss,
+    trains_on_expected_code,
 )
 
 EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
@@ -119,7 +120,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         if prior is not None:
             prior.train()
 
-    expected = codec.log_gain is not None  # one categorical byte: its expected loss over the 256 codes
+    expected = trains_on_expected_code(scheme, z, codec.message)  # one categorical byte: all 256 codes scored
     code_book = torch.eye(CODES)
 
     def expected_step(x: torch.Tensor, idx: torch.Tensor, warm: bool) -> torch.Tensor:
@@ -129,13 +130,13 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             x_codes = codec.decoder(code_book)
             y_codes = None if warm else task_net(x_codes)
-        losses = pairwise_recon(x.float(), x_codes.float())
+        losses = pairwise_recon(x, x_codes.float())
         if not warm:
             labels = labels_all[idx] if opts.targets == "labels" else None
             losses = pairwise_task_loss(ctx.recipe.task, y_all[idx], y_codes.float(), labels, opts.temperature) \
                 + lam * losses
         loss = expected_code_objective(losses, probs, sent)
-        if prior is not None and opts.rate_weight > 0:
+        if prior is not None:  # a rate term
             hard = nn.functional.one_hot(sent, CODES).to(probs.dtype)
             loss = loss + opts.rate_weight * prior.bits(hard + probs - probs.detach(), "categorical").mean()
         return loss
