@@ -16,7 +16,11 @@ the uncompressed validation accuracy); the test split is only reported.
     python -m tasknet_edge.benchmarks.entropy_bench runs/entropy/rate0 runs/entropy/rate0.01 ...
 
 Writes ``--out``/entropy.json and entropy.png (accuracy vs bytes per message, log x) and records the
-figures in docs/figures/entropy_bench.json.
+figures in docs/figures/entropy_bench.json, the MNIST record with its bytes target (<= 0.6 B at <= 1 pt);
+the runs of another recipe (all around one task model) record their curve in entropy_bench_<recipe>.json:
+
+    python -m tasknet_edge.benchmarks.entropy_bench runs/terrain-targets-aug/5c-z16 \
+        runs/terrain-targets-aug/z128/task-aware_z128_lam0_cut5c --out runs/entropy-terrain
 """
 
 from __future__ import annotations
@@ -43,8 +47,9 @@ def _runs(paths: list[str]) -> list[Path]:
     return out
 
 
-def plot(points: list[dict[str, Any]], batch: int, path: Path) -> None:
-    """Accuracy vs bytes per message (frames included), one series per payload, log x."""
+def plot(points: list[dict[str, Any]], batch: int, path: Path, targeted: bool = True) -> None:
+    """Accuracy vs bytes per message (frames included), one series per payload, log x; the points are
+    named by scheme too when they are of several."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -57,19 +62,22 @@ def plot(points: list[dict[str, Any]], batch: int, path: Path) -> None:
         raw = "categorical bytes" if p["message"] == "categorical" else "int8 (scalar bytes)"
         series[raw].append((t["bytes_per_message"]["int8"][str(batch)], 100 * t["accuracy"], p))
         series["entropy-coded"].append((t["bytes_per_message"]["entropy"][str(batch)], 100 * t["accuracy"], p))
+    schemes = {p.get("scheme") for p in points}
     for (name, pts), mark in zip(series.items(), ("s", "^", "o"), strict=True):
         if pts:
             ax.scatter([b for b, _, _ in pts], [a for _, a, _ in pts], marker=mark, label=name)
             for b, a, p in pts:
-                ax.annotate(f"Z={p['z']}" + (f", r={p['rate_weight']:g}" if p["rate_weight"] else ""), (b, a),
+                label = (f"{p.get('scheme')} " if len(schemes) > 1 else "") + f"Z={p['z']}"
+                ax.annotate(label + (f", r={p['rate_weight']:g}" if p["rate_weight"] else ""), (b, a),
                             fontsize=7, xytext=(3, 3), textcoords="offset points")
     unc = 100 * points[0]["uncompressed"]["test"]
     ax.axhline(unc, ls="--", c="k", lw=1, label=f"uncompressed {unc:.2f}%")
     ax.axhline(unc - TARGET_PP, ls=":", c="gray", lw=1, label=f"{TARGET_PP:g} pt below")
-    ax.axvline(TARGET_BYTES, ls=":", c="r", lw=1, label=f"{TARGET_BYTES} B")
+    if targeted:
+        ax.axvline(TARGET_BYTES, ls=":", c="r", lw=1, label=f"{TARGET_BYTES} B")
     ax.set_xscale("log")
     ax.set_xlabel(f"bytes per message on the wire (frames of {batch} messages, headers included)")
-    ax.set_ylabel("MNIST test accuracy (%)")
+    ax.set_ylabel(f"{points[0]['recipe']} test accuracy (%)")
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -103,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     points = [measure_point(r, batches, uncompressed=seen) for r in _runs(args.runs)]
     if len(seen) > 1:
         raise UserError("the runs were trained around different task models; give one task model's runs")
+    name = points[0]["recipe"]
+    # The bytes target is MNIST's (a 10-class decision, log2(10) bits); other recipes report their curve
+    targeted = name == "mnist"
     head = str(batches[-1])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -119,11 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     chosen = min(ok, key=lambda p: p["splits"]["valid"]["bytes_per_message"]["entropy"][head]) if ok else None
     write_json(out / "entropy.json", {"points": points, "batches": batches, "chosen": chosen and chosen["run"],
                                       "seconds": time.time() - t0})
-    plot(points, batches[-1], out / "entropy.png")
+    plot(points, batches[-1], out / "entropy.png", targeted)
     rows = []
     for p in sorted(points, key=lambda p: p["splits"]["test"]["bytes_per_message"]["entropy"][head]):
         t = p["splits"]["test"]
-        rows.append((f"MNIST tasknet Z={p['z']} {p['message']}, rate weight {p['rate_weight']:g}, {p['epochs']} epochs: "
+        cut = f" cut {p['cut']}" if p.get("cut") else ""
+        rows.append((f"{name} {p.get('scheme') or 'tasknet'} Z={p['z']}{cut} {p['message']}, rate weight "
+                     f"{p['rate_weight']:g}, {p['epochs']} epochs: "
                      f"test accuracy; "
                      f"B/message in frames of {head} as int8 / entropy-coded (ideal)",
                      f"{100 * t['accuracy']:.2f}%; {t['bytes_per_message']['int8'][head]:.3f} / "
@@ -131,18 +144,20 @@ def main(argv: list[str] | None = None) -> int:
     if chosen is not None:
         t = chosen["splits"]["test"]
         met = t["bytes_per_message"]["entropy"][head] <= TARGET_BYTES and unc_t - t["accuracy"] <= TARGET_PP / 100
-        verdict = (f"Z={chosen['z']} rate {chosen['rate_weight']:g}: {t['bytes_per_message']['entropy'][head]:.3f} B at "
-                   f"{100 * t['accuracy']:.2f}% ({100 * (unc_t - t['accuracy']):+.2f} pt); target "
-                   f"{'met' if met else 'NOT met'}")
+        verdict = (f"{chosen.get('scheme') or 'tasknet'} Z={chosen['z']} rate {chosen['rate_weight']:g}: "
+                   f"{t['bytes_per_message']['entropy'][head]:.3f} B at {100 * t['accuracy']:.2f}% "
+                   f"({100 * (unc_t - t['accuracy']):+.2f} pt)"
+                   + (f"; target {'met' if met else 'NOT met'}" if targeted else ""))
     else:
-        met, verdict = False, f"no point within {TARGET_PP:g} pt on validation; target NOT met"
+        met, verdict = False, f"no point within {TARGET_PP:g} pt on validation" + ("; target NOT met" if targeted else "")
     print(f"\nchosen on validation: {verdict}")
-    rows.append((f"MNIST entropy-coded, chosen on valid (<= {TARGET_PP:g} pt below uncompressed "
-                 f"{100 * unc_t:.2f}%), target <= {TARGET_BYTES} B/message", verdict))
-    record("entropy_bench", "python -m tasknet_edge.benchmarks.entropy_bench " + " ".join(args.runs), rows,
+    rows.append((f"{name} entropy-coded, smallest chosen on valid (<= {TARGET_PP:g} pt below uncompressed "
+                 f"{100 * unc_t:.2f}%)" + (f", target <= {TARGET_BYTES} B/message" if targeted else ""), verdict))
+    bench = "entropy_bench" if targeted else f"entropy_bench_{name}"
+    record(bench, "python -m tasknet_edge.benchmarks.entropy_bench " + " ".join(args.runs), rows,
            out_dir=args.figures)
     print(f"wrote {out / 'entropy.json'}, {out / 'entropy.png'} ({time.time() - t0:.0f} s)")
-    return 0 if met else 1
+    return 0 if met or not targeted else 1
 
 
 if __name__ == "__main__":
