@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
          " / ".join(pct(r.get("uncompressed")) for r in rows)),
         ("MNIST tasknet Z=3 per seed", " / ".join(pct(r.get("z3")) for r in rows)),
         ("MNIST tasknet Z=1 (one byte) per seed", " / ".join(pct(r.get("z1")) for r in rows)),
-        *[(n, d) for n, _, d in checks if not n.startswith("goal")],
+        *[(f"MNIST {n}", f"{d} ({'pass' if ok else 'FAIL'})") for n, ok, d in checks],
         ("MNIST seed targets met", f"{sum(ok for _, ok, _ in checks)} of {len(checks)} "
                                    f"({len(measured)} of {len(rows)} seeds complete)"),
     ], out_dir=args.figures)
