@@ -13,9 +13,15 @@ venv: $(STAMP)
 
 $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade "pip==26.3"
-	$(BIN)/pip install --quiet --no-compile -r requirements.txt
-	$(BIN)/pip install --quiet --no-compile --no-deps -r requirements-nodeps.txt
+	$(BIN)/pip install --quiet --upgrade "pip==26.3" "uv==0.13.15"
+	@# torch through pip, which takes this machine's CPU build from disk (uv does not look there and would
+	@# pull the multi-GB CUDA build); then the pinned rest through uv, which installs in parallel (seconds,
+	@# where pip took two minutes here), the installed torch satisfying its pin; pip if uv fails
+	$(BIN)/pip install --quiet --no-compile --no-deps "$$(grep '^torch==' requirements.txt)"
+	$(BIN)/uv pip install --python $(BIN)/python --quiet -r requirements.txt \
+		|| $(BIN)/pip install --quiet --no-compile -r requirements.txt
+	$(BIN)/uv pip install --python $(BIN)/python --quiet --no-deps -r requirements-nodeps.txt \
+		|| $(BIN)/pip install --quiet --no-compile --no-deps -r requirements-nodeps.txt
 	$(BIN)/pip install --quiet --no-compile --no-deps --no-build-isolation -e .
 	@# byte-compile on every core (pip compiles file by file on one: 2 of its 4 minutes here); as with pip,
 	@# a file that does not compile (a Python 2 example in a package) is not an error
