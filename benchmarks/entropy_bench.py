@@ -66,10 +66,12 @@ def plot(points: list[dict[str, Any]], batch: int, path: Path, targeted: bool = 
     for (name, pts), mark in zip(series.items(), ("s", "^", "o"), strict=True):
         if pts:
             ax.scatter([b for b, _, _ in pts], [a for _, a, _ in pts], marker=mark, label=name)
-            for b, a, p in pts if name == "entropy-coded" else []:  # one label per point (its raw twin sits beside it)
-                label = (f"{p.get('scheme')} " if len(schemes) > 1 else "") + f"Z={p['z']}"
-                ax.annotate(label + (f", r={p['rate_weight']:g}" if p["rate_weight"] else ""), (b, a),
-                            fontsize=7, xytext=(3, 3), textcoords="offset points")
+        if name != "entropy-coded":  # one label per point: its raw twin sits beside it
+            continue
+        for b, a, p in pts:
+            label = (f"{p.get('scheme')} " if len(schemes) > 1 else "") + f"Z={p['z']}"
+            ax.annotate(label + (f", r={p['rate_weight']:g}" if p["rate_weight"] else ""), (b, a),
+                        fontsize=7, xytext=(3, 3), textcoords="offset points")
     unc = 100 * points[0]["uncompressed"]["test"]
     ax.axhline(unc, ls="--", c="k", lw=1, label=f"uncompressed {unc:.2f}%")
     ax.axhline(unc - TARGET_PP, ls=":", c="gray", lw=1, label=f"{TARGET_PP:g} pt below")

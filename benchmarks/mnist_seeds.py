@@ -62,7 +62,8 @@ def plan(out: Path, seeds: list[int], lam: float) -> list[Task]:
 
 def run_tasks(tasks: list[Task], out: Path, jobs: int, poll_s: float = 2.0) -> None:
     """Run the commands, ``jobs`` at once, each after the one it needs; a failed one skips its dependents.
-    Bounded: every loop turn starts or finishes a command, or waits on a running one."""
+    Bounded: every loop turn starts or finishes a command, or waits on a running one; when none runs and
+    none can start, the rest are skipped."""
     pending = sorted(tasks, key=lambda t: (-t.priority, t.seed))
     running: dict[str, tuple[Task, subprocess.Popen, float]] = {}
     done: dict[str, Task] = {}
@@ -84,7 +85,10 @@ def run_tasks(tasks: list[Task], out: Path, jobs: int, poll_s: float = 2.0) -> N
             running[t.name] = (t, proc, time.time())
             print(f"  started {t.name}: tasknet {' '.join(t.argv)}  (log {t.log})", flush=True)
         if not running:
-            continue
+            for t in pending:  # nothing runs and nothing can start: what they wait on is not among the tasks
+                t.rc = -1
+                done[t.name] = t
+            break
         time.sleep(poll_s)
         for name, (t, proc, t0) in list(running.items()):
             if proc.poll() is not None:
@@ -142,12 +146,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="commands run at once (one torch thread each)")
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
+    from tasknet_edge.errors import UserError
     from tasknet_edge.options import check_seed
 
     try:
         seeds = [check_seed(int(s)) for s in args.seeds.split(",")]
     except ValueError:
         ap.error(f"--seeds takes comma-separated integers, got {args.seeds!r}")
+    except UserError as e:
+        ap.error(str(e))
     if len(set(seeds)) != len(seeds) or not seeds:
         ap.error(f"--seeds must name distinct seeds, got {args.seeds!r}")
     if args.jobs < 1:

@@ -61,7 +61,7 @@ def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
         message_counts(run.robot, run.data.train.x))
     cid = frame.codec_id(run.metrics.get("codec_sha256") or "", "pytorch")
     kind = run.codec.message
-    res: dict[str, Any] = {"run": str(run_dir), "recipe": run.recipe.display_name,
+    res: dict[str, Any] = {"run": str(run_dir), "recipe": run.recipe.name,
                            "scheme": run.config.get("scheme"), "cut": run.config.get("cut"), "z": run.codec.z,
                            "message": kind,
                            "rate_weight": run.metrics.get("rate_weight", 0.0), "epochs": run.metrics.get("epochs"),

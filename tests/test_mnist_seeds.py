@@ -45,3 +45,9 @@ def test_a_failed_command_skips_what_needs_it(tmp_path):
     assert bad.rc == 2 and "no-such-recipe" in (tmp_path / "p.log").read_text()
     assert dep.rc == -1 and not (tmp_path / "z.log").exists()
     assert ok.rc == 0 and "Usage" in (tmp_path / "o.log").read_text()
+
+
+def test_a_task_waiting_on_nothing_known_is_skipped_not_waited_on_forever(tmp_path):
+    orphan = Task("z3-seed9", 9, ["--help"], 1, after="pretrain-seed9", log=tmp_path / "z.log")
+    run_tasks([orphan], Path(tmp_path), jobs=1, poll_s=0.1)
+    assert orphan.rc == -1 and not (tmp_path / "z.log").exists()

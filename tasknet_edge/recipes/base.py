@@ -33,7 +33,9 @@ class ArraySplit:
         if augment == "none":
             return self
         if augment != "flips":
-            raise UserError(f"unknown augment {augment!r}; valid: none, flips")
+            from tasknet_edge.options import AUGMENTS
+
+            raise UserError(f"unknown augment {augment!r}; valid: {', '.join(AUGMENTS)}")
         x = np.asarray(self.x)
         if x.ndim != 4:
             raise UserError(f"augment 'flips' needs images (N, C, H, W), got inputs of shape {tuple(x.shape)}; "
