@@ -8,8 +8,8 @@ codec, from its own fresh ``TASKNET_HOME``, so one lucky f or codec cannot carry
     python -m tasknet_edge.benchmarks.mnist_seeds --out runs/mnist-seeds [--seeds 0,1,2] [--jobs 2]
 
 Each seed k runs the commands a user types, with ``TASKNET_HOME=OUT/home-seedk``: ``tasknet pretrain mnist
---seed k``, then ``tasknet train mnist --scheme tasknet --z Z --lam 0.01 --seed k`` for Z = 1 and 3 (the
-recipe's defaults, so the same restart rules as any user's run).  ``--jobs`` commands run at once (one
+--seed k``, then ``tasknet train mnist --scheme tasknet --z 1,3 --lam 0.01 --seed k`` (the recipe's defaults,
+so the same restart rules as any user's run; Z = 3 refines the sweep's Z = 1 byte).  ``--jobs`` commands run at once (one
 torch thread each), the pre-trainings first.  Resumable: a stored f and finished points are reused (the
 commands themselves skip them).  Logs: OUT/seedk/*.log.  Writes OUT/seeds.json and records the figures
 in docs/figures/mnist_seeds.json.  Accuracies are of the int8-message pipeline in PyTorch (float32), on the
@@ -52,11 +52,10 @@ def plan(out: Path, seeds: list[int], lam: float) -> list[Task]:
         d = out / f"seed{k}"
         tasks.append(Task(f"pretrain-seed{k}", k, ["pretrain", "mnist", "--seed", str(k), "--no-progress"], 3,
                           log=d / "pretrain.log"))
-        for z in ZS:  # Z = 1 first: its expected-code step is the longest point
-            tasks.append(Task(f"z{z}-seed{k}", k, ["train", "mnist", "--scheme", "tasknet", "--z", str(z), "--lam",
-                                                    f"{lam:g}", "--seed", str(k), "--out", str(d / f"z{z}"),
-                                                    "--no-progress"],
-                              2 if z == 1 else 1, after=f"pretrain-seed{k}", log=d / f"z{z}.log"))
+        tasks.append(Task(f"sweep-seed{k}", k, ["train", "mnist", "--scheme", "tasknet", "--z",
+                                                ",".join(map(str, sorted(ZS))), "--lam", f"{lam:g}", "--seed", str(k),
+                                                "--out", str(d / "sweep"), "--no-progress"],
+                          1, after=f"pretrain-seed{k}", log=d / "sweep.log"))
     return tasks
 
 
@@ -108,7 +107,7 @@ def collect(out: Path, seeds: list[int], lam: float) -> list[dict]:
     for k in seeds:
         row: dict = {"seed": k}
         for z in ZS:
-            path = out / f"seed{k}" / f"z{z}" / point_name("tasknet", z, lam, None) / "metrics.json"
+            path = out / f"seed{k}" / "sweep" / point_name("tasknet", z, lam, None) / "metrics.json"
             if not path.is_file():
                 row[f"z{z}"] = None
                 continue

@@ -193,6 +193,59 @@ class Codec(nn.Module):
         """Training softmax over each byte's 256 codes (``logits`` [..., 256]), with the learned gain."""
         return torch.softmax(logits * self.log_gain.exp() if self.log_gain is not None else logits, -1)
 
+    def refine(self, base: Codec) -> Codec:
+        """Start this categorical codec (Z >= 2) from a trained one-byte codec ``base``: byte 1 *is* base's
+        byte (its encoder -- convolutions, MLP, byte-1 head and standardisation -- copied and frozen), and the
+        decoder starts as base's with the new bytes' code-book columns zero, so training starts from exactly
+        base's accuracy and bytes 2..Z learn to refine it.  Straight-through training of Z >= 2 bytes from
+        scratch is the weaker estimator: on MNIST it ended below one exactly trained byte on every seed.
+        The freezing lives in this object (requires_grad, gradient and statistics hooks), not in the
+        checkpoint: a refined codec loads, folds and exports like any other."""
+        mine, theirs = dict(self.config), dict(base.config)
+        if self.message != "categorical" or self.z < 2 or base.message != "categorical" or base.z != 1:
+            raise ValueError("refine starts a categorical Z >= 2 codec from a categorical one-byte codec")
+        for k in ("z", "softmax_gain"):
+            mine.pop(k, None)
+            theirs.pop(k, None)
+        if mine != theirs:
+            raise ValueError(f"the one-byte codec was built otherwise: {theirs} vs {mine}")
+        own, src = self.state_dict(), base.state_dict()
+        with torch.no_grad():
+            for k, t in own.items():
+                v = src[k]
+                if t.shape == v.shape:
+                    t.copy_(v)
+                elif k.startswith(("encoder.mean.", "encoder.standardize.running_")):
+                    t[:CODES].copy_(v)  # byte 1's head and statistics; the new bytes keep their fresh init
+                elif k == "decoder.fc.0.weight":  # the code book: byte 1's columns, the new bytes' start unread
+                    t.zero_()
+                    t[:, :CODES].copy_(v)
+                else:
+                    raise ValueError(f"cannot refine {k}: {tuple(v.shape)} -> {tuple(t.shape)}")
+        self.load_state_dict(own)
+        enc = self.encoder
+        for p in [*enc.convs.parameters(), *enc.fc.parameters()]:
+            p.requires_grad_(False)
+        for part in (enc.convs, enc.fc):  # their batch norms (norm=True) keep base's statistics too
+            part.register_forward_pre_hook(lambda module, _args: module.eval() and None)
+
+        def keep_byte1_grad(g: torch.Tensor) -> torch.Tensor:
+            g = g.clone()
+            g[:CODES] = 0
+            return g
+
+        enc.mean.weight.register_hook(keep_byte1_grad)
+        enc.mean.bias.register_hook(keep_byte1_grad)
+        frozen = {n: b[:CODES].clone() for n, b in enc.standardize.named_buffers() if n.startswith("running_")}
+
+        def keep_byte1_stats(module: nn.Module, _args, _out) -> None:
+            # new tensors, not an in-place write: autograd may hold the ones this forward used
+            for n, v in frozen.items():
+                setattr(module, n, torch.cat([v, getattr(module, n)[CODES:].detach()]))
+
+        enc.standardize.register_forward_hook(keep_byte1_stats)
+        return self
+
     @classmethod
     def from_config(cls, config: dict) -> Codec:
         """The codec a checkpoint's ``codec_config`` describes (weights not loaded)."""

@@ -146,9 +146,11 @@ def train_options(recipe, **overrides: Any) -> TrainOptions:
     return opts
 
 
-def scheme_options(opts: TrainOptions, scheme, z: int | None = None) -> TrainOptions:
+def scheme_options(opts: TrainOptions, scheme, z: int | None = None, refines: bool = False) -> TrainOptions:
     """The options one point trains with: a reconstruction-only codec (task-agnostic) takes
-    ``baseline_epochs`` when set, a codec with categorical bytes (at this Z) ``categorical_epochs``."""
+    ``baseline_epochs`` when set, a codec with categorical bytes (at this Z) trained from scratch
+    ``categorical_epochs`` (straight-through is slow to converge); one that ``refines`` a one-byte codec
+    starts converged and takes ``epochs``."""
     if isinstance(scheme, str):
         from .schemes import get_scheme
 
@@ -156,7 +158,7 @@ def scheme_options(opts: TrainOptions, scheme, z: int | None = None) -> TrainOpt
     epochs = opts.epochs
     if scheme.trains_codec and not scheme.uses_task and opts.baseline_epochs:
         epochs = opts.baseline_epochs
-    elif (scheme.trains_codec and opts.categorical_epochs and z is not None
+    elif (scheme.trains_codec and opts.categorical_epochs and z is not None and not refines
           and resolve_kind(opts.message, z, scheme.variational) == "categorical"):
         epochs = opts.categorical_epochs
     return replace(opts, epochs=epochs, baseline_epochs=None, categorical_epochs=None)

@@ -83,6 +83,13 @@ def trains_on_expected_code(scheme: Scheme, z: int | None, kind: str) -> bool:
     return kind == "categorical" and z == 1 and scheme.uses_task and not scheme.trains_task
 
 
+def refines_one_byte(scheme: Scheme, z: int | None, kind: str) -> bool:
+    """Whether a categorical point at Z >= 2 can start from its chain's one-byte point (:meth:`Codec.refine`):
+    that point trains on the exact expected-code loss, so its byte is the better first byte (MNIST, 3 seeds:
+    one such byte 98.61-98.78%, three straight-through bytes from scratch 98.14-98.33%)."""
+    return kind == "categorical" and z is not None and z >= 2 and trains_on_expected_code(scheme, 1, kind)
+
+
 def pairwise_task_loss(task: str, y: torch.Tensor, y_codes: torch.Tensor, labels: torch.Tensor | None = None,
                        temperature: float = 1.0) -> torch.Tensor:
     """:func:`task_loss` of every (input, code) pair: [N, C] from f(x) ``y`` [N, K] and f's outputs on the

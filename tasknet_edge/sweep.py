@@ -41,7 +41,7 @@ from .options import TrainOptions, scheme_options
 from .recipes import get_recipe
 from .records import chosen_valid_accuracy
 from .restarts import restart_reason
-from .schemes import Scheme, effective_lam, get_scheme, trains_on_expected_code
+from .schemes import Scheme, effective_lam, get_scheme, refines_one_byte, trains_on_expected_code
 from .training import KL_WARMUP_EPOCHS, train_point
 
 LOCK_FILE = ".sweep.lock"
@@ -53,9 +53,9 @@ def point_name(scheme: str, z: int | None, lam: float, cut: str | None) -> str:
 
 
 def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: str | None,
-                 opts: TrainOptions) -> dict[str, Any]:
+                 opts: TrainOptions, refines: bool = False) -> dict[str, Any]:
     """What a finished point was trained with: a rerun resumes it only if this is unchanged."""
-    o = asdict(scheme_options(opts, scheme, z))
+    o = asdict(scheme_options(opts, scheme, z, refines))
     o.pop("progress")
     for folded in ("baseline_epochs", "categorical_epochs"):  # folded into epochs: other configs stay as they were
         o.pop(folded)
@@ -70,6 +70,8 @@ def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: 
         o["message"] = resolve_kind(o["message"], z, sch.variational)
         if trains_on_expected_code(sch, z, o["message"]):  # not the straight-through points of before
             o["code_training"] = "expected"
+        elif refines:
+            o["code_training"] = "refines z1"
     return {"recipe": recipe_name, "scheme": scheme, "z": z, "lam": lam, "cut": cut, **o}
 
 
@@ -81,6 +83,7 @@ class Point:
     lam: float
     z: int | None
     cut: str | None
+    refines: bool = False  # starts from its chain's one-byte point (Codec.refine)
 
     @property
     def name(self) -> str:
@@ -96,20 +99,30 @@ class Point:
         """Relative training cost, for scheduling: epochs x step cost (a codec step that runs f costs about 3
         of one that does not)."""
         step = 0.1 if not self.scheme.trains_codec else 3.0 if self.scheme.uses_task else 1.0
-        return step * scheme_options(opts, self.scheme, self.z).epochs
+        return step * scheme_options(opts, self.scheme, self.z, self.refines).epochs
 
 
 def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[float],
-                cuts: Sequence[str | None]) -> list[Point]:
-    """Every point of a sweep, in chain order and increasing Z."""
+                cuts: Sequence[str | None], message: str = "auto") -> list[Point]:
+    """Every point of a sweep, in chain order and increasing Z.  A categorical point at Z >= 2 refines its
+    chain's one-byte point when the sweep has one (Z = 1 in ``zs``)."""
     plan = []
     for c in cuts:
         for s in schemes:
             lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
             for lam in lam_set:
                 for z in ([None] if not s.trains_codec else zs):
-                    plan.append(Point(s, lam, z, c))
+                    refines = z is not None and 1 in zs and refines_one_byte(
+                        s, z, resolve_kind(message, z, s.variational))
+                    plan.append(Point(s, lam, z, c, refines))
     return plan
+
+
+def one_byte_point(plan: list[Point], i: int) -> int | None:
+    """The index of the one-byte point that point ``i`` refines (None: it refines none)."""
+    if not plan[i].refines:
+        return None
+    return next(j for j, q in enumerate(plan) if q.chain == plan[i].chain and q.z == 1)
 
 
 @dataclass(frozen=True)
@@ -120,13 +133,14 @@ class Job:
     floor: float | None = None
     prior_attempts: tuple[dict[str, Any], ...] = ()
     speculative: bool = False
+    refine_from: Path | None = None  # the run directory of the one-byte point it refines
 
 
 def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions, run_dir: Path,
               job: Job, log: Callable[[str], None]) -> dict[str, Any]:
     """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence, with the
     sha256 of codec.pt in it, means finished; ``floor_pending`` in it: a speculative start not yet judged)."""
-    cfg = point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts)
+    cfg = point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts, p.refines)
     clean_stale_scratch(run_dir)  # a killed earlier attempt's half-written files
     native = getattr(recipe, "train_point", None)
     if native is not None:  # recipes solved without a task network (the linear case); they write nothing
@@ -141,7 +155,7 @@ def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions,
         write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
                                                               ctx.data.source, "task_model": ctx.task_sha256}))
         m = train_point(ctx, p.scheme.name, p.z, p.lam, run_dir, opts, floor_accuracy=job.floor,
-                        prior_attempts=list(job.prior_attempts), log=log)
+                        prior_attempts=list(job.prior_attempts), refine_from=job.refine_from, log=log)
     if job.speculative:
         m["floor_pending"] = True
     write_json(run_dir / "metrics.json", m)
@@ -239,7 +253,8 @@ def schedule(plan: list[Point], pending: list[int], executor: Executor, opts: Tr
              out: Path, log: Callable[[str], None], held: dict[int, dict[str, Any]] | None = None) -> None:
     """Run the pending points.  A point is *ready* when every smaller Z of its chain is finished; with one
     slot points run in plan order; with more, the chain with the most work left goes first, and a chain
-    with more than its share of the work left (total / slots) may start its next point speculatively.
+    with more than its share of the work left (total / slots) may start its next point speculatively (a
+    refining point only once the one-byte point it starts from is finished).
     ``held``: speculative points finished but not yet judged (their smaller Zs still unfinished)."""
     todo, running = list(pending), {}
     held = dict(held or {})
@@ -284,11 +299,15 @@ def schedule(plan: list[Point], pending: list[int], executor: Executor, opts: Tr
             left = {c: sum(plan[j].cost(opts) for j in [*todo, *running.values()] if plan[j].chain == c)
                     for c in heads}
             share = sum(left.values()) / executor.slots
-            spec = {c for c in heads if c not in ready and left[c] > share}
+            spec = {c for c in heads if c not in ready and left[c] > share
+                    and one_byte_point(plan, heads[c]) in {*done, None}}
             order = sorted([*ready, *spec], key=lambda c: -left[c])
         for c in order[: executor.slots - len(running)]:
             i = heads[c]
-            job = Job(floor=None, speculative=True) if c in spec else Job(floor_for(i), prior.pop(i, ()))
+            base = one_byte_point(plan, i)
+            refine = {"refine_from": out / plan[base].name} if base is not None else {}
+            job = Job(floor=None, speculative=True, **refine) if c in spec else Job(floor_for(i), prior.pop(i, ()),
+                                                                                    **refine)
             log(f"[{i + 1}/{len(plan)}] {plan[i].name}" + (" started" if executor.slots > 1 else "")
                 + (" (speculatively: a smaller Z is unfinished)" if job.speculative else ""))
             todo.remove(i)
@@ -363,7 +382,11 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
             effective_lam(s, lam)
     out = Path(out)
     check_output_dir(out)
-    plan = plan_points(scheme_objs, zs, lams, cuts)
+    plan = plan_points(scheme_objs, zs, lams, cuts, opts.message)
+    if any(p.z and p.z >= 2 and not p.refines and 1 not in zs
+           and refines_one_byte(p.scheme, p.z, resolve_kind(opts.message, p.z, p.scheme.variational)) for p in plan):
+        log("note: categorical points at Z >= 2 train straight-through from scratch; with Z = 1 in the sweep "
+            "(--z 1,...) they refine its exactly trained byte instead, which was more accurate (MNIST Z = 3)")
     check = getattr(recipe, "check_point", None)
     for p in plan if check is not None else []:  # a native recipe's own limits (Z <= n, ...)
         check(p.scheme.name, p.z, p.lam, p.cut, seed=opts.seed)
@@ -444,10 +467,16 @@ def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, fo
         man_path = run_dir / "manifest.json"
         old = read_run_manifest(man_path) if man_path.exists() else {}
         m = read_metrics(run_dir / "metrics.json")
-        if not same_config(old.get("config"), point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts), m):
+        if not same_config(old.get("config"), point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts,
+                                                           p.refines), m):
             raise UserError(f"{run_dir} holds a finished run with another config; use --force to retrain or "
                             f"another --out")
         why = codec_matches(run_dir, m) if native is None and p.scheme.trains_codec else None
+        base = one_byte_point(plan, i)
+        if why is None and base is not None:  # the one-byte point it refined: finished, and the very same one
+            b = finished.get(base)
+            if b is None or (m.get("refines") or {}).get("codec_sha256") != b.get("codec_sha256"):
+                why = f"the one-byte point it refines ({plan[base].name}) is not the one it started from"
         if why is not None:
             log(f"{p.name}: not finished after all, {why}; training it again")
             continue

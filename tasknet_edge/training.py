@@ -24,7 +24,7 @@ from .codec import Codec, MessagePrior, message_counts
 from .context import TrainingContext, evaluate, make_codec
 from .errors import UserError
 from .hardware import channels_last, peak_rss_mib, use_bf16
-from .message import CODES, PRIOR_TOTAL, prior_table
+from .message import CODES, PRIOR_TOTAL, prior_table, resolve_kind
 from .options import TrainOptions, scheme_options
 from .restarts import attempt_settings, is_collapsed, is_stuck, restart_reason, rules_for
 from .schemes import (
@@ -35,6 +35,7 @@ from .schemes import (
     objective,
     pairwise_recon,
     pairwise_task_loss,
+    refines_one_byte,
     trains_on_expected_code,
 )
 
@@ -45,17 +46,33 @@ KL_WARMUP_EPOCHS = 1.0
 
 
 def attempt_key(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
-                lr: float) -> str:
-    """What identifies one attempt: an epoch checkpoint is resumed only by the very same attempt."""
+                lr: float, base: dict[str, Any] | None = None) -> str:
+    """What identifies one attempt: an epoch checkpoint is resumed only by the very same attempt (and, for
+    a refining point, the very same one-byte codec)."""
     from .sweep import point_config
 
-    return repr(sorted({**point_config(ctx.recipe.ref, scheme.name, z, lam, ctx.cut, opts),
-                        "attempt_seed": seed, "attempt_lr": lr}.items()))
+    return repr(sorted({**point_config(ctx.recipe.ref, scheme.name, z, lam, ctx.cut, opts, base is not None),
+                        "attempt_seed": seed, "attempt_lr": lr,
+                        **({"refines": base["codec_sha256"]} if base else {})}.items()))
+
+
+def load_one_byte_codec(run_dir: Path) -> tuple[Codec, dict[str, Any]]:
+    """The finished one-byte codec a refining point starts from, and {"run", "codec_sha256"} to record."""
+    from .artifacts import sha256_file
+
+    path = Path(run_dir) / "codec.pt"
+    ckpt = load_checkpoint(path, "one-byte codec")
+    try:
+        base = Codec.from_config(ckpt["codec_config"])
+        base.load_state_dict(ckpt["codec"])
+    except (KeyError, RuntimeError, TypeError, ValueError) as e:
+        raise UserError(f"{path} is not a usable codec checkpoint ({str(e).splitlines()[0][:120]})") from None
+    return base, {"run": Path(run_dir).name, "codec_sha256": sha256_file(path)}
 
 
 def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
-                lr: float, run_dir: Path, log: Callable[[str], None],
-                fresh: bool = False) -> tuple[Codec, nn.Module, dict[str, Any]]:
+                lr: float, run_dir: Path, log: Callable[[str], None], fresh: bool = False,
+                base: tuple[Codec, dict[str, Any]] | None = None) -> tuple[Codec, nn.Module, dict[str, Any]]:
     """One training attempt of Algorithm 1.  Resumes from ``last.pt`` when it belongs to this attempt."""
     from .loop import run_epochs
 
@@ -64,7 +81,10 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    codec = make_codec(ctx, scheme, z, opts.message).to(memory_format=torch.channels_last)
+    codec = make_codec(ctx, scheme, z, opts.message)
+    if base is not None:
+        codec.refine(base[0])
+    codec = codec.to(memory_format=torch.channels_last)
     task_net = ctx.train_suffix if ctx.train_suffix is not None else ctx.suffix
     if scheme.trains_task:  # end-to-end: f is trainable, initialised from the pre-trained weights
         task_net = copy.deepcopy(ctx.suffix)
@@ -87,7 +107,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     warmup = min(opts.warmup_steps, opts.epochs * steps_per_epoch // 4)  # never more than a quarter of training
     start_epoch, history = 0, []
     last = run_dir / "last.pt"
-    key = attempt_key(ctx, scheme, z, lam, opts, seed, lr)
+    key = attempt_key(ctx, scheme, z, lam, opts, seed, lr, base[1] if base else None)
     if last.is_file():
         try:  # scratch of an interrupted attempt: a damaged one costs its epochs, never the sweep
             state = load_checkpoint(last, "epoch checkpoint")
@@ -106,7 +126,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                 log(f"  resuming from epoch {start_epoch}")
         except (UserError, KeyError, RuntimeError, TypeError, ValueError) as e:
             log(f"  epoch checkpoint {last} is unusable ({str(e).splitlines()[0][:120]}); starting afresh")
-            return _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, fresh=True)
+            return _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, fresh=True, base=base)
     stuck = False
     bf16 = use_bf16(opts.precision)
     watch_stuck = scheme.uses_task and ctx.recipe.task == "classification"
@@ -194,7 +214,7 @@ def mean_predictor_mse(ctx: TrainingContext, n: int = 5000) -> float:
 
 def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,
                 opts: TrainOptions, *, floor_accuracy: float | None = None,
-                prior_attempts: list[dict[str, Any]] | None = None,
+                prior_attempts: list[dict[str, Any]] | None = None, refine_from: Path | None = None,
                 log: Callable[[str], None] = print) -> dict[str, Any]:
     """Train one (scheme, Z, lambda) point and return its metrics.
 
@@ -202,10 +222,18 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     Z of the same sweep (``floor_accuracy``), is restarted with a new seed and a lower learning rate, up to
     ``opts.max_restarts`` times; the best attempt by validation accuracy is kept and the metrics say so.
     ``prior_attempts``: attempts made already (a speculative start the floor refused): counted, not rerun.
+    ``refine_from``: the run directory of a finished one-byte point of the same chain; a categorical point
+    at Z >= 2 then starts from its codec (:meth:`Codec.refine`) instead of from scratch.
     """
     scheme = get_scheme(scheme_name)
     lam = effective_lam(scheme, lam)
-    opts = scheme_options(opts, scheme.name, z)
+    one_byte = None
+    if refine_from is not None:
+        if not refines_one_byte(scheme, z, resolve_kind(opts.message, z or 0, scheme.variational)):
+            raise UserError(f"only a categorical point at Z >= 2 of a task-trained scheme refines a one-byte "
+                            f"codec, not {scheme.name} at Z = {z}")
+        one_byte = load_one_byte_codec(refine_from)
+    opts = scheme_options(opts, scheme.name, z, refines=one_byte is not None)
     recipe = ctx.recipe
     in_bytes = int(np.prod(recipe.input_shape))
     base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
@@ -226,7 +254,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         if attempt:
             log(f"  restart {attempt}/{opts.max_restarts} (seed {seed}, lr {lr:g}): {attempts[-1]['reason']}")
             (run_dir / "last.pt").unlink(missing_ok=True)
-        codec, task_net, info = _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log)
+        codec, task_net, info = _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, base=one_byte)
         val = evaluate(ctx, codec, task_net, "valid")
         acc = val.get("accuracy")
         reason = restart_reason(acc, stuck=info["stuck"], floor=floor_accuracy, collapsed=info["collapsed"])
@@ -259,6 +287,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         "recon_loss": test["recon_loss"],
         "agreement_with_f": test.get("agreement_with_f"),
         "message": codec.message,
+        **({"refines": one_byte[1]} if one_byte else {}),  # the one-byte point it started from (its codec's hash)
         "payload_bytes": z,  # one byte per value: exactly the message the robot sends
         "payload_bytes_float32": 4 * z,  # the paper's figure (Z float32 values)
         # ideal entropy-coded size (bits per message under the shipped prior table; frames add their overhead)

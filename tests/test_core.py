@@ -393,8 +393,8 @@ def test_a_chain_that_sets_the_pace_starts_its_next_z_speculatively(tmp_path, re
     again with its attempt counted."""
     from tasknet_edge.sweep import plan_points, schedule
 
-    plan = plan_points([get_scheme("tasknet"), get_scheme("task-agnostic")], [1, 3], [0.01], [None])
-    opts = TrainOptions(epochs=3, max_restarts=2)
+    plan = plan_points([get_scheme("tasknet"), get_scheme("task-agnostic")], [1, 3], [0.01], [None], "scalar")
+    opts = TrainOptions(epochs=3, max_restarts=2, message="scalar")
     done: dict[int, dict] = {}
 
     def floor_for(i):
@@ -425,6 +425,26 @@ def test_a_chain_that_sets_the_pace_starts_its_next_z_speculatively(tmp_path, re
     else:
         assert names.count("tasknet_z3_lam0.01") == 1 and t3["speculative_start"] == {"floor": 0.9, "accepted": True}
         assert json.loads((tmp_path / "tasknet_z3_lam0.01" / "metrics.json").read_text())["speculative_start"]
+
+
+def test_a_refining_point_waits_for_its_one_byte_point_and_is_told_where_it_is(tmp_path):
+    """Categorical bytes (auto at Z <= 3): tasknet Z = 3 refines Z = 1, so it never starts before Z = 1 is
+    finished (no speculative start), and its job names Z = 1's run directory; task-agnostic refines nothing."""
+    from tasknet_edge.sweep import one_byte_point, plan_points, schedule
+
+    plan = plan_points([get_scheme("tasknet"), get_scheme("task-agnostic")], [1, 3], [0.01], [None])
+    assert [p.refines for p in plan] == [False, True, False, False]
+    assert one_byte_point(plan, 1) == 0 and one_byte_point(plan, 0) is None
+    assert not any(p.refines for p in plan_points([get_scheme("tasknet")], [2, 3], [0.01], [None]))  # no Z = 1
+    ex = TimedExecutor(2, {"tasknet": 0.6, "task-agnostic": 0.2}, lambda p, job: 0.9)
+    logs: list[str] = []
+    schedule(plan, list(range(len(plan))), ex, TrainOptions(epochs=3), lambda i: None, lambda i, m: None,
+             tmp_path, logs.append)
+    ex.close()
+    jobs = dict(ex.jobs)
+    assert not jobs["tasknet_z3_lam0.01"].speculative and not any("speculatively" in line for line in logs)
+    assert jobs["tasknet_z3_lam0.01"].refine_from == tmp_path / "tasknet_z1_lam0.01"
+    assert jobs["tasknet_z1_lam0.01"].refine_from is None and jobs["task-agnostic_z3_lam0.01"].refine_from is None
 
 
 def test_sweep_over_several_cuts_in_parallel(mnist_home, tmp_path):

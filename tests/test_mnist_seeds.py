@@ -29,11 +29,11 @@ def test_a_missing_seed_fails_rather_than_being_averaged_away():
 
 def test_plan_gives_each_seed_its_own_home_pretraining_first(tmp_path):
     tasks = plan(tmp_path, [0, 5], 0.01)
-    assert [t.name for t in tasks] == ["pretrain-seed0", "z3-seed0", "z1-seed0", "pretrain-seed5", "z3-seed5",
-                                       "z1-seed5"]
-    z1 = tasks[-1]
-    assert z1.after == "pretrain-seed5" and z1.argv[z1.argv.index("--seed") + 1] == "5"
-    assert z1.argv[z1.argv.index("--out") + 1] == str(tmp_path / "seed5" / "z1")
+    assert [t.name for t in tasks] == ["pretrain-seed0", "sweep-seed0", "pretrain-seed5", "sweep-seed5"]
+    sw = tasks[-1]
+    assert sw.after == "pretrain-seed5" and sw.argv[sw.argv.index("--seed") + 1] == "5"
+    assert sw.argv[sw.argv.index("--z") + 1] == "1,3"  # one sweep: Z = 3 refines its Z = 1 byte
+    assert sw.argv[sw.argv.index("--out") + 1] == str(tmp_path / "seed5" / "sweep")
 
 
 def test_a_failed_command_skips_what_needs_it(tmp_path):
