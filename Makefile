@@ -9,6 +9,10 @@ OUT     ?= runs/demo
 
 .PHONY: venv demo test lint bench clean robot-venv figures
 
+WARM_TF    := import tensorflow, onnx2tf, tf_keras, ai_edge_litert.interpreter
+WARM_TORCH := import torch, torch.onnx, onnx, onnxscript, onnxruntime, matplotlib.pyplot, PIL.Image, zenoh, \
+              constriction, efficientnet_pytorch, pytest, xdist, hypothesis, tasknet_edge.cli.main
+
 venv: $(STAMP)
 
 $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
@@ -23,9 +27,11 @@ $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
 	$(BIN)/uv pip install --python $(BIN)/python --quiet --no-deps -r requirements-nodeps.txt \
 		|| $(BIN)/pip install --quiet --no-compile --no-deps -r requirements-nodeps.txt
 	$(BIN)/pip install --quiet --no-compile --no-deps --no-build-isolation -e .
-	@# byte-compile on every core (pip compiles file by file on one: 2 of its 4 minutes here); as with pip,
-	@# a file that does not compile (a Python 2 example in a package) is not an error
-	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true
+	@# byte-compile what the commands and tests import, by importing it once (TensorFlow's side and torch's
+	@# side in two processes at once), not every file of the stack: compileall of all of site-packages took
+	@# longer than the rest of this target here (133 s of ~3 min); a module imported later compiles on first
+	@# use, as Python always does
+	$(BIN)/python -c "$(WARM_TF)" & $(BIN)/python -c "$(WARM_TORCH)" & wait
 	touch $(STAMP)
 
 demo: venv

@@ -22,15 +22,16 @@ def small(mnist_home):
 
 def test_tasknet_at_z2_beats_chance_and_the_task_agnostic_codec(mnist_home, tmp_path):
     """Algorithm 1's claim on a slice, seeded: two task-aware bytes carry the class, two reconstruction-
-    trained values do not (6,000 digits, 4 epochs each; measured 0.80 for tasknet)."""
+    trained values do not (6,000 digits, 2 epochs each at twice the default peak rate: measured 0.51 for tasknet,
+    0.09 for task-agnostic; 4 epochs at the default rate gave 0.80 in twice the time)."""
     ctx = build_context("mnist", opts=TrainOptions(limit=6000, test_limit=1000), home=mnist_home,
                         log=lambda *_: None)
-    opts = TrainOptions(epochs=4, limit=6000, batch_size=32, max_restarts=0, progress=False, warmup_steps=0,
-                        temperature=4.0)
+    opts = TrainOptions(epochs=2, limit=6000, batch_size=32, lr=6e-3, max_restarts=0, progress=False,
+                        warmup_steps=0, temperature=4.0)
     tn = train_point(ctx, "tasknet", 2, 0.01, tmp_path / "tn", opts, log=lambda *_: None)
     ag = train_point(ctx, "task-agnostic", 2, 0.01, tmp_path / "ag", opts, log=lambda *_: None)
     assert ctx.task_info["test_accuracy"] > 0.9
-    assert tn["test_accuracy"] > 0.6, tn["test_accuracy"]  # chance is 0.1
+    assert tn["test_accuracy"] > 0.35, tn["test_accuracy"]  # chance is 0.1
     assert tn["test_accuracy"] > ag["test_accuracy"] + 0.15, (tn["test_accuracy"], ag["test_accuracy"])
     assert tn["agreement_with_f"] > ag["agreement_with_f"]
 

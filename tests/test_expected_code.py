@@ -83,14 +83,15 @@ def test_the_gain_is_stored_with_the_codec_and_does_not_change_what_is_sent():
 
 
 def test_one_byte_trained_on_the_expected_code_carries_the_digit(mnist_home, tmp_path):
-    """The path end to end on a slice, seeded: two epochs of 6,000 digits already carry the class in one
-    byte well above chance (measured 0.66 on the shipped net; straight-through on such a slice stays near chance), and the
-    gain and the code-training kind are stored with the codec."""
+    """The path end to end on a slice, seeded: two epochs of 6,000 digits in batches of 64 already carry the
+    class in one byte well above chance (measured 0.44 on the shipped net, 188 steps; batches of 32 gave 0.66 in
+    twice the steps; straight-through on such a slice stays near chance), and the gain and the code-training
+    kind are stored with the codec."""
     from tasknet_edge.artifacts import load_checkpoint
     from tasknet_edge.context import build_context
     from tasknet_edge.training import train_point
 
-    opts = TrainOptions(epochs=2, limit=6000, batch_size=32, max_restarts=0, progress=False, warmup_steps=0,
+    opts = TrainOptions(epochs=2, limit=6000, batch_size=64, lr=1e-2, max_restarts=0, progress=False, warmup_steps=0,
                         temperature=4.0)
     ctx = build_context("mnist", opts=TrainOptions(limit=6000, test_limit=1000), home=mnist_home,
                         log=lambda *_: None)
