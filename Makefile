@@ -9,6 +9,10 @@ OUT     ?= runs/demo
 
 .PHONY: venv demo test lint bench clean robot-venv figures
 
+# Python's default: cache compiled bytecode in the venv.  With PYTHONDONTWRITEBYTECODE=1 in the environment
+# (as on the CI machines here) every test process would compile torch and TensorFlow from source again.
+export PYTHONDONTWRITEBYTECODE :=
+
 WARM_TF    := import tensorflow, onnx2tf, tf_keras, ai_edge_litert.interpreter
 WARM_TORCH := import torch, torch.onnx, onnx, onnxscript, onnxruntime, matplotlib.pyplot, PIL.Image, zenoh, \
               constriction, efficientnet_pytorch, pytest, xdist, hypothesis, tasknet_edge.cli.main
@@ -28,10 +32,9 @@ $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
 		|| $(BIN)/pip install --quiet --no-compile --no-deps -r requirements-nodeps.txt
 	$(BIN)/pip install --quiet --no-compile --no-deps --no-build-isolation -e .
 	@# byte-compile what the commands and tests import, by importing it once (TensorFlow's side and torch's
-	@# side in two processes at once), not every file of the stack: compileall of all of site-packages took
-	@# longer than the rest of this target here (133 s of ~3 min); a module imported later compiles on first
-	@# use, as Python always does
-	$(BIN)/python -c "$(WARM_TF)" & $(BIN)/python -c "$(WARM_TORCH)" & wait
+	@# side in two processes at once: 42 s here), not all 12,700 files of the stack (compileall: 82 s); a
+	@# module imported later compiles on first use and is cached, as Python does by default
+	TF_CPP_MIN_LOG_LEVEL=2 $(BIN)/python -c "$(WARM_TF)" & $(BIN)/python -c "$(WARM_TORCH)" & wait
 	touch $(STAMP)
 
 demo: venv
