@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     by = {(r["scheme"], r.get("z")): r["test_accuracy"] for r in results}
     kind3 = next(r.get("message") for r in results if r["scheme"] == "tasknet" and r.get("z") == 3)
     pct = lambda a: f"{100 * a:.2f}%"  # noqa: E731
-    record("mnist_sweep", "python -m tasknet_edge.benchmarks.mnist_sweep", [
+    record("mnist_sweep", f"python -m tasknet_edge.benchmarks.mnist_sweep --out {args.out} --jobs {args.jobs}", [
         (f"MNIST tasknet Z=3 (lambda {args.lam:g}), 3 {kind3} bytes", f"{pct(by[('tasknet', 3)])} (uncompressed "
          f"{pct(by[('uncompressed', None)])})"),
         ("MNIST tasknet Z=1 (one categorical byte) / Z=2", f"{pct(by[('tasknet', 1)])} / {pct(by[('tasknet', 2)])}"),
