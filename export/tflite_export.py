@@ -226,7 +226,13 @@ def _tf_quiet() -> Iterator[None]:
 def _convert(keras_model: Any, *, calib_nhwc: np.ndarray | None, input_type: str, output_int8: bool) -> bytes:
     import tensorflow as tf
 
-    conv = tf.lite.TFLiteConverter.from_keras_model(keras_model)
+    # From the model's concrete function, frozen, not through from_keras_model: that one first saves the
+    # Keras model as a SavedModel, and serialising onnx2tf's many-layer Keras model was ~80% of a conversion
+    # (8 of 10 s per model here) for the same graph.
+    (spec,) = [tf.TensorSpec(t.shape, t.dtype) for t in keras_model.inputs]
+    func = tf.function(lambda x: keras_model(x, training=False)).get_concrete_function(spec)
+    conv = tf.lite.TFLiteConverter.from_concrete_functions([func], keras_model)
+    conv.experimental_lower_to_saved_model = False
     if calib_nhwc is not None:
         conv.optimizations = [tf.lite.Optimize.DEFAULT]
 
