@@ -21,13 +21,17 @@ venv: $(STAMP)
 
 $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade "pip==26.3" "uv==0.13.15"
-	@# torch through pip, which takes this machine's CPU build from disk (uv does not look there and would
-	@# pull the multi-GB CUDA build); then the pinned rest through uv, which installs in parallel (seconds,
-	@# where pip took two minutes here), the installed torch satisfying its pin; pip if uv fails
-	$(BIN)/pip install --quiet --no-compile --no-deps "$$(grep '^torch==' requirements.txt)"
-	$(BIN)/uv pip install --python $(BIN)/python --quiet -r requirements.txt \
-		|| $(BIN)/pip install --quiet --no-compile -r requirements.txt
+	$(BIN)/pip install --quiet "uv==0.13.15"
+	@# torch: the CPU build this machine keeps on disk, which pip finds through its find-links (PIP_FIND_LINKS;
+	@# any other torch 2.13.0 is the multi-GB CUDA build).  uv does not read pip's settings, so the links are
+	@# handed to it (6 s here, where pip took 20 s); pip when they are not set or uv fails.  Then the pinned
+	@# rest through uv, in parallel (seconds, where pip took two minutes here), the installed torch
+	@# satisfying its pin; pip if uv fails
+	$(if $(PIP_FIND_LINKS),$(BIN)/uv pip install --python $(BIN)/python --quiet --no-deps \
+		$(foreach l,$(PIP_FIND_LINKS),--find-links $(l)) "$$(grep '^torch==' requirements.txt)" ||) \
+		$(BIN)/pip install --quiet --no-compile --no-deps "$$(grep '^torch==' requirements.txt)"
+	$(BIN)/uv pip install --python $(BIN)/python --quiet "pip==26.3" -r requirements.txt \
+		|| $(BIN)/pip install --quiet --no-compile "pip==26.3" -r requirements.txt
 	$(BIN)/uv pip install --python $(BIN)/python --quiet --no-deps -r requirements-nodeps.txt \
 		|| $(BIN)/pip install --quiet --no-compile --no-deps -r requirements-nodeps.txt
 	$(BIN)/pip install --quiet --no-compile --no-deps --no-build-isolation -e .
