@@ -63,13 +63,17 @@ clean:
 # robot files there, and `python -m tasknet_edge.link.robot` against a server.
 ROBOT_VENV  := .venv-robot
 ROBOT_STAMP := $(ROBOT_VENV)/.installed
+ROBOT_PKGS  := --only-binary=:all: "numpy==1.26.4" "tflite-runtime==2.14.0" "eclipse-zenoh==1.10.2" "constriction==0.5.0"
 
 robot-venv: $(ROBOT_STAMP)
 
 $(ROBOT_STAMP): Makefile
 	@$(PY) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "robot-venv needs Python 3.11 (tflite-runtime 2.14 wheels); set PY=python3.11")'
-	test -x $(ROBOT_VENV)/bin/python || $(PY) -m venv $(ROBOT_VENV)
-	$(ROBOT_VENV)/bin/pip install --quiet --only-binary=:all: "numpy==1.26.4" "tflite-runtime==2.14.0" "eclipse-zenoh==1.10.2" "constriction==0.5.0"
+	@# through the main venv's uv when it is there (1 s, and no pip to set up; pip took 14 s here), else pip
+	test -x $(ROBOT_VENV)/bin/python || $(PY) -m venv $(if $(wildcard $(BIN)/uv),--without-pip) $(ROBOT_VENV)
+	{ test -x $(BIN)/uv && $(BIN)/uv pip install --python $(ROBOT_VENV)/bin/python --quiet $(ROBOT_PKGS); } \
+		|| { $(ROBOT_VENV)/bin/python -m ensurepip --upgrade > /dev/null \
+			&& $(ROBOT_VENV)/bin/python -m pip install --quiet $(ROBOT_PKGS); }
 	touch $(ROBOT_STAMP)
 
 # make figures : the README's figures table, regenerated from the benchmarks' records in docs/figures/
