@@ -83,11 +83,16 @@ def trains_on_expected_code(scheme: Scheme, z: int | None, kind: str) -> bool:
     return kind == "categorical" and z == 1 and scheme.uses_task and not scheme.trains_task
 
 
-def refines_one_byte(scheme: Scheme, z: int | None, kind: str) -> bool:
+def refines_one_byte(scheme: Scheme, z: int | None, message: str) -> bool:
     """Whether a categorical point at Z >= 2 can start from its chain's one-byte point (:meth:`Codec.refine`):
     that point trains on the exact expected-code loss, so its byte is the better first byte (MNIST, 3 seeds:
-    one such byte 98.61-98.78%, three straight-through bytes from scratch 98.14-98.33%)."""
-    return kind == "categorical" and z is not None and z >= 2 and trains_on_expected_code(scheme, 1, kind)
+    one such byte 98.61-98.78%, three straight-through bytes from scratch 98.14-98.33%).  ``message``: the
+    ``--message`` choice (auto or a kind), resolved at Z and at Z = 1."""
+    from .message import resolve_kind
+
+    if z is None or z < 2 or resolve_kind(message, z, scheme.variational) != "categorical":
+        return False
+    return trains_on_expected_code(scheme, 1, resolve_kind(message, 1, scheme.variational))
 
 
 def pairwise_task_loss(task: str, y: torch.Tensor, y_codes: torch.Tensor, labels: torch.Tensor | None = None,

@@ -112,9 +112,7 @@ def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[flo
             lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
             for lam in lam_set:
                 for z in ([None] if not s.trains_codec else zs):
-                    refines = z is not None and 1 in zs and refines_one_byte(
-                        s, z, resolve_kind(message, z, s.variational))
-                    plan.append(Point(s, lam, z, c, refines))
+                    plan.append(Point(s, lam, z, c, 1 in zs and refines_one_byte(s, z, message)))
     return plan
 
 
@@ -383,8 +381,7 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     out = Path(out)
     check_output_dir(out)
     plan = plan_points(scheme_objs, zs, lams, cuts, opts.message)
-    if any(p.z and p.z >= 2 and not p.refines and 1 not in zs
-           and refines_one_byte(p.scheme, p.z, resolve_kind(opts.message, p.z, p.scheme.variational)) for p in plan):
+    if 1 not in zs and any(refines_one_byte(p.scheme, p.z, opts.message) for p in plan):
         log("note: categorical points at Z >= 2 train straight-through from scratch; with Z = 1 in the sweep "
             "(--z 1,...) they refine its exactly trained byte instead, which was more accurate (MNIST Z = 3)")
     check = getattr(recipe, "check_point", None)

@@ -24,7 +24,7 @@ from .codec import Codec, MessagePrior, message_counts
 from .context import TrainingContext, evaluate, make_codec
 from .errors import UserError
 from .hardware import channels_last, peak_rss_mib, use_bf16
-from .message import CODES, PRIOR_TOTAL, prior_table, resolve_kind
+from .message import CODES, PRIOR_TOTAL, prior_table
 from .options import TrainOptions, scheme_options
 from .restarts import attempt_settings, is_collapsed, is_stuck, restart_reason, rules_for
 from .schemes import (
@@ -229,7 +229,7 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     lam = effective_lam(scheme, lam)
     one_byte = None
     if refine_from is not None:
-        if not refines_one_byte(scheme, z, resolve_kind(opts.message, z or 0, scheme.variational)):
+        if not refines_one_byte(scheme, z, opts.message):
             raise UserError(f"only a categorical point at Z >= 2 of a task-trained scheme refines a one-byte "
                             f"codec, not {scheme.name} at Z = {z}")
         one_byte = load_one_byte_codec(refine_from)
