@@ -22,6 +22,12 @@ def shared_root(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def shared_tmp(tmp_path_factory) -> Path:
+    """A directory every pytest-xdist worker of this run sees: for artifacts built once behind a file lock."""
+    return shared_root(tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
 def tiny_export(tmp_path_factory) -> dict:
     """The tiny trained pair exported for the Edge TPU once per run (see samples.cached_tiny_export)."""
     from tasknet_edge.samples import cached_tiny_export

@@ -565,12 +565,24 @@ def test_log_says_emulated_on_the_compiled_lines() -> None:
 
 
 @pytest.fixture(scope="session")
-def tf_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Tiny Keras models converted once: full int8, float, dynamic-range, LEAKY_RELU mid-graph, 5-D tensor."""
+def tf_models(shared_tmp: Path) -> dict[str, Path]:
+    """Tiny Keras models converted once per run (shared by the pytest-xdist workers, behind a file lock):
+    full int8, float, dynamic-range, LEAKY_RELU mid-graph, 5-D tensor."""
+    from filelock import FileLock
+
+    with FileLock(str(shared_tmp / "tf_models.lock")):
+        return _tf_models(shared_tmp / "tf_models")
+
+
+def _tf_models(out: Path) -> dict[str, Path]:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    names = ["cnn_int8", "cnn_float", "dense_dynamic", "leaky_int8", "rank5_int8"]
+    paths = {name: out / f"{name}.tflite" for name in names}
+    if (out / ".ready").is_file():
+        return paths
     tf = pytest.importorskip("tensorflow")
     L = tf.keras.layers
-    out = tmp_path_factory.mktemp("tflite")
+    out.mkdir(exist_ok=True)
 
     def convert(model: Any, quant: str) -> bytes:
         conv = tf.lite.TFLiteConverter.from_keras_model(model)
@@ -608,12 +620,11 @@ def tf_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     def dense() -> Any:  # big enough (2,048 weights) for dynamic-range quantization to apply
         return tf.keras.Sequential([L.Input((64,), batch_size=1), L.Dense(32, activation="relu"), L.Dense(4)])
 
-    paths = {}
     for name, make, quant in [("cnn_int8", cnn, "int8"), ("cnn_float", cnn, "float"),
                               ("dense_dynamic", dense, "dynamic"), ("leaky_int8", leaky, "int8"),
                               ("rank5_int8", rank5, "int8")]:
-        paths[name] = out / f"{name}.tflite"
         paths[name].write_bytes(convert(make(), quant))
+    (out / ".ready").touch()
     return paths
 
 
