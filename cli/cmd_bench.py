@@ -317,7 +317,8 @@ def _parse_scales(text: str) -> list[float]:
 @click.option("--scales", default="1", show_default=True,
               help="Side scales before coding, e.g. 1,0.5 (the server scales the decoded image back up).")
 @click.option("--limit", type=click.IntRange(min=1), default=None,
-              help="Code only the first N inputs of each split (default: all).")
+              help="Code only the first N inputs of each split (default: all); the entropy-coded learned points "
+                   "are measured on the same inputs.")
 @click.option("--tolerance-pp", type=click.FloatRange(min=0, max=100), default=1.0, show_default=True,
               help="'Within this many points of uncompressed accuracy' for the headline.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="torch threads for f.")
@@ -363,7 +364,7 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
     if rec.task != "classification" or len(rec.input_shape) != 3:
         raise UserError(f"recipe {recipe!r} is not an image classifier; image codecs need one (mnist, terrain)")
     out_dir = check_output_dir(out or f"runs/bench-codecs-{rec.name}")
-    learned = learned_points(sweep, rec.name) if sweep else []  # a bad sweep fails before any work
+    learned = learned_points(sweep, rec.name, limit=limit) if sweep else []  # a bad sweep fails before any work
     get_scheme(headline_scheme)
     torch.set_num_threads(threads)
     data = rec.load_data()

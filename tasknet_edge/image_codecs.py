@@ -269,8 +269,9 @@ def stored_rows(path: str | Path, key: dict[str, Any]) -> dict[str, dict[str, An
 # ------------------------------------------------------------------------------------------ learned points
 
 
-def fixed_length_points(sweep_dir: Path, recipe: str) -> list[dict[str, Any]]:
-    """tasknet's int8 / categorical messages and the task-agnostic VAE: Z bytes per message, every message."""
+def fixed_length_points(sweep_dir: Path, recipe: str, limit: int | None = None) -> list[dict[str, Any]]:
+    """tasknet's int8 / categorical messages and the task-agnostic VAE: Z bytes per message, every message;
+    the accuracies each run recorded on its whole splits (``limit`` does not apply: nothing is re-measured)."""
     from .split_bench import load_sweep
 
     out = []
@@ -290,10 +291,11 @@ def fixed_length_points(sweep_dir: Path, recipe: str) -> list[dict[str, Any]]:
 ENTROPY_FRAME = 256  # messages per range-coded block frame (the link's largest; the bench's headline size)
 
 
-def entropy_points(sweep_dir: Path, recipe: str) -> list[dict[str, Any]]:
+def entropy_points(sweep_dir: Path, recipe: str, limit: int | None = None) -> list[dict[str, Any]]:
     """tasknet's and task-aware's points as the link sends them entropy-coded: range-coded block frames of
     ``ENTROPY_FRAME`` messages under each point's prior, bytes per message counted from the frames (headers
-    included) and every frame decoded back (:func:`tasknet_edge.wire_bytes.measure_point`)."""
+    included) and every frame decoded back (:func:`tasknet_edge.wire_bytes.measure_point`), on the first
+    ``limit`` inputs of each split (the codecs' slice; None: all)."""
     from .split_bench import load_sweep
     from .wire_bytes import measure_point
 
@@ -304,7 +306,7 @@ def entropy_points(sweep_dir: Path, recipe: str) -> list[dict[str, Any]]:
         if e["z"] is None or e["scheme"] not in ("tasknet", "task-aware") or e["test_accuracy"] is None \
                 or not (run_dir / "codec.pt").is_file():  # a metrics record without a trained codec: nothing to code
             continue
-        m = measure_point(run_dir, [ENTROPY_FRAME], uncompressed=seen)
+        m = measure_point(run_dir, [ENTROPY_FRAME], uncompressed=seen, limit=limit)
         v, t = m["splits"]["valid"], m["splits"]["test"]
         key = str(ENTROPY_FRAME)
         out.append({"family": f"{e['scheme']} entropy-coded", "scheme": e["scheme"], "z": e["z"], "cut": e.get("cut"),
@@ -315,15 +317,18 @@ def entropy_points(sweep_dir: Path, recipe: str) -> list[dict[str, Any]]:
     return out
 
 
-PointSource = Callable[[Path, str], list[dict[str, Any]]]
+PointSource = Callable[[Path, str, "int | None"], list[dict[str, Any]]]
 # Where learned points come from: each source reads a sweep directory and returns points with family, label,
-# valid/test bytes per message and valid/test accuracy.
+# valid/test bytes per message and valid/test accuracy (measured on the first ``limit`` inputs of each split
+# where the source measures anything).
 POINT_SOURCES: list[PointSource] = [fixed_length_points, entropy_points]
 
 
-def learned_points(sweep_dir: str | Path, recipe: str, sources: Sequence[PointSource] | None = None) -> list[dict]:
-    """Every point the sources find in ``sweep_dir`` (a sweep of ``recipe``)."""
-    pts = [p for src in (POINT_SOURCES if sources is None else sources) for p in src(Path(sweep_dir), recipe)]
+def learned_points(sweep_dir: str | Path, recipe: str, sources: Sequence[PointSource] | None = None,
+                   limit: int | None = None) -> list[dict]:
+    """Every point the sources find in ``sweep_dir`` (a sweep of ``recipe``); what a source measures, it
+    measures on the first ``limit`` inputs of each split (the slice ``bench codecs --limit`` codes)."""
+    pts = [p for src in (POINT_SOURCES if sources is None else sources) for p in src(Path(sweep_dir), recipe, limit)]
     return sorted(pts, key=lambda p: (p["family"], p["test_bytes"], p["label"]))
 
 

@@ -44,9 +44,10 @@ def messages_of(frames: list[bytes], *, payload: str, z: int, table, cid: int):
 
 
 def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
-                  uncompressed: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:
+                  uncompressed: dict[str, dict[str, float]] | None = None, limit: int | None = None) -> dict[str, Any]:
     """Accuracy and frame bytes per message of one point, valid and test, for each payload and batch size
-    (``uncompressed``: f's accuracies by task-model hash, filled as task models are met)."""
+    (``uncompressed``: f's accuracies by task-model hash and slice, filled as task models are met), on the
+    first ``limit`` inputs of each split (None: all)."""
     import numpy as np
     import torch
 
@@ -65,9 +66,9 @@ def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
                            "scheme": run.config.get("scheme"), "cut": run.config.get("cut"), "z": run.codec.z,
                            "message": kind,
                            "rate_weight": run.metrics.get("rate_weight", 0.0), "epochs": run.metrics.get("epochs"),
-                           "splits": {}}
+                           "limit": limit, "splits": {}}
     for split in ("valid", "test"):
-        part = getattr(run.data, split)
+        part = getattr(run.data, split).head(limit)
         with torch.no_grad():
             q = np.concatenate([to_message(run.robot(torch.from_numpy(np.asarray(part.x[i:i + 1000]))), kind).numpy()
                                 for i in range(0, len(part.x), 1000)])
@@ -89,21 +90,21 @@ def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
                                 "ideal_bits_per_message": float(msg.message_bits(q, table).mean()),
                                 "messages": len(q)}
     cache = uncompressed if uncompressed is not None else {}
-    task_hash = str((run.manifest.get("inputs") or {}).get("task_model"))
-    if task_hash not in cache:
-        cache[task_hash] = _uncompressed(run)
-    res["uncompressed"] = cache[task_hash]
+    task_key = f"{(run.manifest.get('inputs') or {}).get('task_model')}:{limit}"
+    if task_key not in cache:
+        cache[task_key] = _uncompressed(run, limit)
+    res["uncompressed"] = cache[task_key]
     return res
 
 
-def _uncompressed(run) -> dict[str, float]:
-    """f's own accuracy on the valid and test splits."""
+def _uncompressed(run, limit: int | None) -> dict[str, float]:
+    """f's own accuracy on the valid and test splits (their first ``limit`` inputs)."""
     import numpy as np
     import torch
 
     accs = {}
     for split in ("valid", "test"):
-        part = getattr(run.data, split)
+        part = getattr(run.data, split).head(limit)
         with torch.no_grad():
             out = np.concatenate([run.task_model(torch.from_numpy(np.asarray(part.x[i:i + 1000]))).numpy()
                                   for i in range(0, len(part.x), 1000)])

@@ -162,8 +162,8 @@ def test_learned_points_from_a_sweep(sweep):
     with pytest.raises(UserError, match="not 'terrain'"):
         ic.learned_points(sweep, "terrain")
     seen = []
-    assert ic.learned_points(sweep, "mnist", [lambda d, r: seen.append((d, r)) or []]) == []
-    assert seen == [(sweep, "mnist")]  # a new payload kind is one more source
+    assert ic.learned_points(sweep, "mnist", [lambda d, r, n: seen.append((d, r, n)) or []], limit=7) == []
+    assert seen == [(sweep, "mnist", 7)]  # a new payload kind is one more source
 
 
 def test_entropy_coded_points_are_counted_from_real_frames(mnist_home, tmp_path):
@@ -172,12 +172,16 @@ def test_entropy_coded_points_are_counted_from_real_frames(mnist_home, tmp_path)
     headline keeps to one message per frame."""
     from tasknet_edge.options import TrainOptions
     from tasknet_edge.sweep import sweep
+    from tasknet_edge.wire_bytes import measure_point
 
     opts = TrainOptions(epochs=1, limit=600, test_limit=200, max_restarts=0, progress=False)
     sweep("mnist", ["tasknet"], [2], [0.01], tmp_path / "s", opts=opts, home=mnist_home, log=lambda *_: None)
-    pts = {p["family"]: p for p in ic.learned_points(tmp_path / "s", "mnist")}
+    pts = {p["family"]: p for p in ic.learned_points(tmp_path / "s", "mnist", limit=600)}
     coded, raw = pts["tasknet entropy-coded"], pts["tasknet categorical"]
     assert coded["label"] == raw["label"] == "Z=2" and coded["frame_messages"] == ic.ENTROPY_FRAME
+    m = measure_point(tmp_path / "s" / "tasknet_z2_lam0.01", [ic.ENTROPY_FRAME], limit=600)
+    assert m["limit"] == 600 and m["splits"]["test"]["messages"] == m["splits"]["valid"]["messages"] == 600
+    assert coded["test_bytes"] == m["splits"]["test"]["bytes_per_message"]["entropy"][str(ic.ENTROPY_FRAME)]
     assert 0 < coded["test_bytes"] < raw["test_bytes"] and 0 < coded["valid_bytes"] < 2
     assert 0 < coded["test_accuracy"] <= 1
     result = {"uncompressed": {"valid": {"accuracy": 0.0}}, "rows": [], "pixels": {"shape": [1, 28, 28]}}
