@@ -20,8 +20,12 @@ WARM_TORCH := import torch, torch.onnx, onnx, onnxscript, onnxruntime, matplotli
 venv: $(STAMP)
 
 $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
-	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet "uv==0.13.15"
+	@# a venv without pip of its own (0.3 s; ensurepip took 8 s here), uv put in it by the system's pip, and pip
+	@# 26.3 by uv (the fallbacks below use it); ensurepip where the system's pip is too old for --python
+	test -x $(BIN)/python || $(PY) -m venv --without-pip $(VENV)
+	$(PY) -m pip --python $(BIN)/python install --quiet "uv==0.13.15" \
+		|| { $(BIN)/python -m ensurepip --upgrade > /dev/null && $(BIN)/python -m pip install --quiet "uv==0.13.15"; }
+	$(BIN)/uv pip install --python $(BIN)/python --quiet "pip==26.3" || $(BIN)/python -m ensurepip --upgrade > /dev/null
 	@# torch: the CPU build this machine keeps on disk, which pip finds through its find-links (PIP_FIND_LINKS;
 	@# any other torch 2.13.0 is the multi-GB CUDA build).  uv does not read pip's settings, so the links are
 	@# handed to it (6 s here, where pip took 20 s); pip when they are not set or uv fails.  Then the pinned
@@ -34,7 +38,8 @@ $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
 		|| $(BIN)/pip install --quiet --no-compile "pip==26.3" -r requirements.txt
 	$(BIN)/uv pip install --python $(BIN)/python --quiet --no-deps -r requirements-nodeps.txt \
 		|| $(BIN)/pip install --quiet --no-compile --no-deps -r requirements-nodeps.txt
-	$(BIN)/pip install --quiet --no-compile --no-deps --no-build-isolation -e .
+	$(BIN)/uv pip install --python $(BIN)/python --quiet --no-deps --no-build-isolation -e . \
+		|| $(BIN)/pip install --quiet --no-compile --no-deps --no-build-isolation -e .
 	@# byte-compile what the commands and tests import, by importing it once (TensorFlow's side and torch's
 	@# side in two processes at once: 42 s here), not all 12,700 files of the stack (compileall: 82 s); a
 	@# module imported later compiles on first use and is cached, as Python does by default
