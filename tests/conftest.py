@@ -6,9 +6,15 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pytest
-import torch
-from filelock import FileLock
+# Each pytest-xdist worker has a core: the libraries' own thread pools (OpenMP, TensorFlow's converter and
+# calibration) would only contend with the other workers (the suite: 399 s of CPU instead of 422 here).  Set
+# before torch is imported; subprocesses inherit it.
+for _var in ("OMP_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from filelock import FileLock  # noqa: E402
 
 # Small test models gain nothing from two threads, and on a shared 2-core machine OpenMP spinning
 # between threads makes them many times slower.
