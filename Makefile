@@ -13,9 +13,11 @@ OUT     ?= runs/demo
 # (as on the CI machines here) every test process would compile torch and TensorFlow from source again.
 export PYTHONDONTWRITEBYTECODE :=
 
-WARM_TF    := import tensorflow, onnx2tf, tf_keras, ai_edge_litert.interpreter
-WARM_TORCH := import torch, torch.onnx, onnx, onnxscript, onnxruntime, matplotlib.pyplot, PIL.Image, zenoh, \
-              constriction, efficientnet_pytorch, pytest, xdist, hypothesis, tasknet_edge.cli.main
+WARM_TF    := import tensorflow, onnx2tf, tf_keras, ai_edge_litert.interpreter, tflite, networkx
+WARM_TORCH := import torch, torch.onnx, torch._dynamo, torch.export, onnx, onnxscript, onnxruntime, \
+              matplotlib.pyplot, PIL.Image, zenoh, constriction, efficientnet_pytorch, pytest, xdist, \
+              hypothesis.strategies, pip._internal.commands.wheel, tasknet_edge.cli.main, \
+              tasknet_edge.export.edgetpu_check; PIL.Image.init()
 
 venv: $(STAMP)
 
