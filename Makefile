@@ -13,11 +13,11 @@ OUT     ?= runs/demo
 # (as on the CI machines here) every test process would compile torch and TensorFlow from source again.
 export PYTHONDONTWRITEBYTECODE :=
 
-WARM_TF    := import tensorflow, onnx2tf, tf_keras, ai_edge_litert.interpreter, tflite, networkx
+WARM_TF    := import tensorflow, onnx2tf, tf_keras.api._v2.keras, ai_edge_litert.interpreter, tflite, networkx
 WARM_TORCH := import torch, torch.onnx, torch._dynamo, torch.export, onnx, onnxscript, onnxruntime, \
               matplotlib.pyplot, PIL.Image, zenoh, constriction, efficientnet_pytorch, pytest, xdist, \
-              hypothesis.strategies, pip._internal.commands.wheel, tasknet_edge.cli.main, \
-              tasknet_edge.export.edgetpu_check; PIL.Image.init()
+              hypothesis.strategies, hypothesis.internal.conjecture.engine, pip._internal.commands.wheel, \
+              tasknet_edge.cli.main, tasknet_edge.export.edgetpu_check; PIL.Image.init()
 
 venv: $(STAMP)
 
@@ -43,8 +43,9 @@ $(STAMP): requirements.txt requirements-nodeps.txt pyproject.toml
 	$(BIN)/uv pip install --python $(BIN)/python --quiet --no-deps --no-build-isolation -e . \
 		|| $(BIN)/pip install --quiet --no-compile --no-deps --no-build-isolation -e .
 	@# byte-compile what the commands and tests import, by importing it once (TensorFlow's side and torch's
-	@# side in two processes at once: 42 s here), not all 12,700 files of the stack (compileall: 82 s); a
-	@# module imported later compiles on first use and is cached, as Python does by default
+	@# side in two processes at once: 22-42 s here), not all 12,700 files of the stack (compileall: 82 s); a
+	@# module imported later compiles on first use and is cached, as Python does by default (a fresh clone's
+	@# suite compiled 1,512 modules this list did not reach, in both workers where both met them)
 	TF_CPP_MIN_LOG_LEVEL=2 $(BIN)/python -c "$(WARM_TF)" & $(BIN)/python -c "$(WARM_TORCH)" & wait
 	touch $(STAMP)
 
