@@ -122,14 +122,12 @@ def cached_tiny_export(root: str | os.PathLike, *, target: str = "edgetpu", inpu
     (``root/tiny_pair.pt``), so a later caller -- another test process -- loads the very pair that was exported
     instead of training it again (~8 s here).
     """
-    import torch
-
-    from tasknet_edge.artifacts import save_checkpoint
+    from tasknet_edge.artifacts import load_checkpoint, save_checkpoint
     from tasknet_edge.export.pipeline import export_pair
 
     out = Path(root) / f"tiny_{target}_{input_type}"
     weights_path = Path(root) / "tiny_pair.pt"
-    weights = torch.load(weights_path, weights_only=True) if weights_path.is_file() else None
+    weights = load_checkpoint(weights_path, "tiny pair weights") if weights_path.is_file() else None
     robot, server, data = tiny_pair(weights=weights)
     if weights is None:
         save_checkpoint(weights_path, {"robot": robot.state_dict(), "server": server.state_dict()})

@@ -14,6 +14,7 @@ import torch
 from torch.nn import functional as F
 
 from .errors import UserError, choices
+from .message import resolve_kind
 
 
 @dataclass(frozen=True)
@@ -88,8 +89,6 @@ def refines_one_byte(scheme: Scheme, z: int | None, message: str) -> bool:
     that point trains on the exact expected-code loss, so its byte is the better first byte (MNIST, 3 seeds:
     one such byte 98.61-98.78%, three straight-through bytes from scratch 98.14-98.33%).  ``message``: the
     ``--message`` choice (auto or a kind), resolved at Z and at Z = 1."""
-    from .message import resolve_kind
-
     if z is None or z < 2 or resolve_kind(message, z, scheme.variational) != "categorical":
         return False
     return trains_on_expected_code(scheme, 1, resolve_kind(message, 1, scheme.variational))

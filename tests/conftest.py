@@ -21,35 +21,29 @@ from filelock import FileLock  # noqa: E402
 torch.set_num_threads(1)
 
 
-def shared_root(tmp_path_factory) -> Path:
-    """This run's temporary root, the same for every pytest-xdist worker (each worker's base is below it)."""
+@pytest.fixture(scope="session")
+def shared_tmp(tmp_path_factory) -> Path:
+    """This run's temporary root, the same for every pytest-xdist worker (each worker's base is below it):
+    for artifacts built once behind a file lock."""
     root = tmp_path_factory.getbasetemp()
     return root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
 
 
 @pytest.fixture(scope="session")
-def shared_tmp(tmp_path_factory) -> Path:
-    """A directory every pytest-xdist worker of this run sees: for artifacts built once behind a file lock."""
-    return shared_root(tmp_path_factory)
-
-
-@pytest.fixture(scope="session")
-def tiny_export(tmp_path_factory) -> dict:
+def tiny_export(shared_tmp) -> dict:
     """The tiny trained pair exported for the Edge TPU once per run (see samples.cached_tiny_export)."""
     from tasknet_edge.samples import cached_tiny_export
 
-    root = shared_root(tmp_path_factory)
-    with FileLock(str(root / "tiny_export.lock")):
-        return cached_tiny_export(root / "tiny_export_cache")
+    with FileLock(str(shared_tmp / "tiny_export.lock")):
+        return cached_tiny_export(shared_tmp / "tiny_export_cache")
 
 
 @pytest.fixture(scope="session")
-def mnist_home(tmp_path_factory) -> Path:
+def mnist_home(shared_tmp) -> Path:
     """TASKNET_HOME with the MNIST task net the package ships (made by ``tasknet pretrain mnist``, 99.2% test),
     adopted once for the whole run (measured on the data: seconds, where pre-training takes minutes)."""
-    root = shared_root(tmp_path_factory)
-    home = root / "tasknet_home"
-    with FileLock(str(root / "tasknet_home.lock")):
+    home = shared_tmp / "tasknet_home"
+    with FileLock(str(shared_tmp / "tasknet_home.lock")):
         if not (home / ".ready").is_file():
             from tasknet_edge.recipes import get_recipe
             from tasknet_edge.task_models import shipped_task_model
