@@ -17,7 +17,7 @@ WARM_TF    := import tensorflow, onnx2tf, tf_keras.api._v2.keras, ai_edge_litert
 WARM_TORCH := import torch, torch.onnx, torch._dynamo, torch.export, onnx, onnxscript, onnxruntime, \
               matplotlib.pyplot, PIL.Image, zenoh, constriction, efficientnet_pytorch, pytest, xdist, \
               hypothesis.strategies, hypothesis.internal.conjecture.engine, pip._internal.commands.wheel, \
-              tasknet_edge.cli.main, tasknet_edge.export.edgetpu_check; PIL.Image.init()
+              tasknet_edge.cli.main, tasknet_edge.check.emulator; PIL.Image.init()
 
 venv: $(STAMP)
 

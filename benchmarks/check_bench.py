@@ -63,7 +63,8 @@ def main() -> None:
     path = args.model or build_model()
 
     t0 = time.perf_counter()
-    from tasknet_edge.export.edgetpu_check import check_model, format_size
+    from tasknet_edge.check.emulator import check_model
+    from tasknet_edge.check.facts import format_size
 
     report = check_model(path, real_compiler=False)
     cold = time.perf_counter() - t0  # includes importing the tflite package (~200 modules) and reading

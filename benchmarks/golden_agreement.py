@@ -36,7 +36,8 @@ def golden_models(dirs: list[Path]) -> list[tuple[Path, Path | None]]:
 
 def compare(model: Path, twin: Path | None) -> dict[str, Any]:
     """The emulation's placement of ``model`` against the real compiler's ``twin``."""
-    from tasknet_edge.export.edgetpu_check import check_model, compiled_cpu_ops, compiled_placement
+    from tasknet_edge.check.emulator import check_model
+    from tasknet_edge.check.reader import compiled_cpu_ops, compiled_placement
 
     report = check_model(model, real_compiler=False)
     row: dict[str, Any] = {"model": model.name, "verdict": report.verdict, "fatal": report.fatal,

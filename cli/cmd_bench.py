@@ -5,8 +5,10 @@ from __future__ import annotations
 import os
 
 import click
+from tasknet_edge.cli.budget import budget_option
 from tasknet_edge.cli.main import top
-from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
+
+from tasknet_edge.check.facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
 RAW_IMAGE_QUALITIES = ("jpeg=75", "webp=80")  # Pillow's defaults: what a user who does not tune sends
 RAW_IMAGE_SAMPLES = 500  # validation inputs whose mean file size stands for the raw input
@@ -57,8 +59,7 @@ def _parse_robot_models(values: tuple[str, ...]) -> str | dict[str, str] | None:
               help="A codec sweep directory (metrics.json files) to fill the accuracy column.")
 @click.option("--robot-model", "robot_model", multiple=True,
               help="Exported int8 robot .tflite to time instead of PyTorch: PATH (one cut) or CUT=PATH.")
-@click.option("--budget-mib", type=float, default=DEFAULT_ON_CHIP_BUDGET_MIB, show_default=True,
-              help="Edge TPU on-chip parameter budget in MiB.")
+@budget_option(DEFAULT_ON_CHIP_BUDGET_MIB, "Edge TPU on-chip parameter budget in MiB.")
 @click.option("--repeats", type=int, default=5, show_default=True, help="Timed runs per cut (median).")
 @click.option("--out", "out", default=None, type=click.Path(file_okay=False),
               help="Output directory (default runs/bench-split-<recipe>).")
@@ -77,7 +78,6 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
 
     RECIPE may list several recipes (terrain,terrain-b0: EfficientNet-Lite0 beside B0): each gets its
     own split.* in --out/<recipe>/, and compare.txt/compare.json put their rows side by side."""
-    import math
     from pathlib import Path
 
     from tasknet_edge.artifacts import check_output_dir, ensure_writable_dir, manifest, write_json, write_text
@@ -92,8 +92,6 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
     link_bps = parse_link(link)
     if not 1 <= z <= 1 << 20:
         raise UserError(f"--z {z} must be a number of values in 1..{1 << 20}")
-    if not (math.isfinite(budget_mib) and 0 < budget_mib <= 8):
-        raise UserError(f"--budget-mib {budget_mib} must be in (0, 8] (the Edge TPU has 8 MiB of SRAM)")
     if not 1 <= repeats <= 1000:
         raise UserError(f"--repeats {repeats} must be in 1..1000")
     if input_size is not None and not 8 <= input_size <= 4096:

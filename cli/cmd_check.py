@@ -3,22 +3,21 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import click
+from tasknet_edge.cli.budget import budget_option
 from tasknet_edge.cli.main import top
-from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
-from tasknet_edge.errors import UserError
+from tasknet_edge.check.facts import DEFAULT_ON_CHIP_BUDGET_MIB, MIB
 
 
 @top
 @click.command("check")
 @click.argument("model", type=click.Path(path_type=Path, dir_okay=True))
-@click.option("--budget-mib", type=float, default=DEFAULT_ON_CHIP_BUDGET_MIB, show_default=True,
-              help="On-chip memory offered to parameters (MiB, 0 to 8); what does not fit is reported as "
-                   "streamed. Real compilers offer 6.9-7.9 MiB on most models, far less on some.")
+@budget_option(DEFAULT_ON_CHIP_BUDGET_MIB,
+               "On-chip memory offered to parameters (MiB, more than 0, at most 8); what does not fit is reported "
+               "as streamed. Real compilers offer 6.9-7.9 MiB on most models, far less on some.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Directory for <model>_edgetpu_check.log and .json [default: next to the model].")
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON report instead of the log.")
@@ -33,11 +32,9 @@ def check_cmd(ctx: click.Context, model: Path, budget_mib: float, out_dir: Path 
       1: some operations run on the CPU, or parameters stream from host memory
       2: the compiler would reject the model, or it is not a valid TFLite file (one line on stderr)
     """
-    from tasknet_edge.export.edgetpu_check import MIB, ON_CHIP_SRAM_BYTES, check_model, write_report
+    from tasknet_edge.check.emulator import check_model
+    from tasknet_edge.check.report import write_report
 
-    if not math.isfinite(budget_mib) or not 0 <= budget_mib * MIB <= ON_CHIP_SRAM_BYTES:
-        raise UserError(f"--budget-mib {budget_mib} is out of range; valid: 0 to 8 (the Edge TPU has 8 MiB "
-                        "of on-chip memory)")
     report = check_model(model, on_chip_budget_bytes=round(budget_mib * MIB))
     log_path, json_path = write_report(report, out_dir if out_dir is not None else model.parent)
     if as_json:

@@ -6,8 +6,10 @@ import time
 from typing import Any
 
 import click
+from tasknet_edge.cli.budget import budget_option
 from tasknet_edge.cli.main import top
-from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
+
+from tasknet_edge.check.facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
 
 def _fmt(v: Any, pct: bool = False) -> str:
@@ -88,8 +90,7 @@ def parity_table(rep: dict[str, Any]) -> list[str]:
 @click.option("--input-type", type=click.Choice(["int8", "uint8"]), default=None,
               help="Robot input tensor type for --target edgetpu (default int8; uint8 takes raw camera bytes).")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate on the first N test samples only.")
-@click.option("--budget-mib", type=float, default=None,
-              help=f"On-chip parameter budget for the Edge TPU check (default {DEFAULT_ON_CHIP_BUDGET_MIB:g} MiB).")
+@budget_option(None, f"On-chip parameter budget for the Edge TPU check (default {DEFAULT_ON_CHIP_BUDGET_MIB:g} MiB).")
 def export_cmd(run_dir: str, target: str, out_dir: str | None, input_type: str | None, limit: int | None,
                budget_mib: float | None) -> None:
     """Export the trained run RUN_DIR: robot.tflite, server.onnx, export.json, manifest.json.

@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES
 
 from tasknet_edge import message as msg
 from tasknet_edge.artifacts import (
@@ -39,6 +38,7 @@ from tasknet_edge.artifacts import (
     write_json,
     write_text,
 )
+from tasknet_edge.check.facts import DEFAULT_ON_CHIP_BUDGET_BYTES
 from tasknet_edge.errors import UserError, choices
 
 if TYPE_CHECKING:
@@ -257,7 +257,7 @@ def _task_metrics(out_int8: np.ndarray, out_float: np.ndarray, y: np.ndarray) ->
 def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any] | None, str | None, str | None]:
     """Run the emulated Edge TPU compiler check; (dict, log, None) or (None, None, why it is missing)."""
     try:
-        from tasknet_edge.export.edgetpu_check import check_model
+        from tasknet_edge.check.emulator import check_model
     except ImportError as e:
         return None, None, f"emulated Edge TPU check unavailable ({e})"
     rep = check_model(model_path, on_chip_budget_bytes=budget_bytes)

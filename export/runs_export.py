@@ -37,17 +37,17 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     budget the Edge TPU check uses.  A directory without a trained codec is a UserError.
     """
     from tasknet_edge.artifacts import sha256_file
+    from tasknet_edge.check.facts import BUDGET_RULE, DEFAULT_ON_CHIP_BUDGET_MIB, MIB, valid_budget_bytes
     from tasknet_edge.runs import load_run
 
-    from .edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
     from .pipeline import export_pair
 
     if limit is not None and limit < 1:
         raise UserError(f"--limit must be >= 1, got {limit}")
     if calib_samples < 1:
         raise UserError(f"calibration samples must be >= 1, got {calib_samples}")
-    if budget_mib is not None and not (0 < budget_mib <= 8):
-        raise UserError(f"--budget-mib must be in (0, 8] (the Edge TPU has 8 MiB of SRAM), got {budget_mib:g}")
+    if budget_mib is not None and not valid_budget_bytes(budget_mib * MIB):
+        raise UserError(f"--budget-mib {budget_mib!r} is out of range; valid: {BUDGET_RULE}")
     say = progress or (lambda s: None)
     run = load_run(run_dir, home=home)
     data = run.data
@@ -65,7 +65,7 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
              "codec_sha256_verified": run.codec_verified,
              "data_source": getattr(data, "source", None), "data_sha256": getattr(data, "sha256", None),
              "calib_samples": int(len(calib)), "calib_seed": 0, "test_limit": limit}
-    budget = int((budget_mib if budget_mib is not None else DEFAULT_ON_CHIP_BUDGET_MIB) * 2**20)
+    budget = int((budget_mib if budget_mib is not None else DEFAULT_ON_CHIP_BUDGET_MIB) * MIB)
     # The entropy coder's table: the one training fitted on the whole training split, or (runs trained before
     # tables were stored) the same fit now.
     from tasknet_edge import message as msg

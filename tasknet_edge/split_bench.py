@@ -4,7 +4,7 @@ For every cut of a task network the robot runs the prefix plus a codec encoder s
 map (:func:`tasknet_edge.split.feature_codec_kwargs`) and sends Z int8 values; the server decodes and
 runs the suffix.  MAC and parameter counts are exact (:mod:`tasknet_edge.macs`); the robot's CPU
 latency is measured; the Edge TPU latency is an ESTIMATE from the model in
-:func:`tasknet_edge.export.edgetpu_facts.edgetpu_estimate_ms`.
+:func:`tasknet_edge.check.facts.edgetpu_estimate_ms`.
 
 Message framing is the link's own (:mod:`tasknet_edge.link.frame`, ``HEADER_BYTES`` = 4 for one message
 per frame: version, flags, codec id, sequence number); the rates are computed from it.  ``tasknet bench
@@ -28,13 +28,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from tasknet_edge.errors import UserError
-from tasknet_edge.export.edgetpu_facts import (
+from tasknet_edge.check.facts import (
     DEFAULT_ON_CHIP_BUDGET_BYTES,
     EDGETPU_MODEL,
     USB_BYTES_PER_S,
     edgetpu_estimate_ms,
 )
+from tasknet_edge.errors import UserError
 from tasknet_edge.link import frame
 from tasknet_edge.link.emulator import parse_link
 
@@ -319,7 +319,7 @@ def robot_check(robot: nn.Module, calib_x: np.ndarray, budget_bytes: int) -> dic
     off chip, the model's size and how long the conversion took."""
     import tempfile
 
-    from tasknet_edge.export.edgetpu_check import check_model
+    from tasknet_edge.check.emulator import check_model
     from tasknet_edge.export.pipeline import robot_for_export
     from tasknet_edge.export.tflite_export import torch_to_int8_tflite
 

@@ -9,8 +9,8 @@ import math
 import pytest
 import torch
 from click.testing import CliRunner
-from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES, edgetpu_estimate_ms
 
+from tasknet_edge.check.facts import DEFAULT_ON_CHIP_BUDGET_BYTES, edgetpu_estimate_ms
 from tasknet_edge.errors import UserError
 from tasknet_edge.split_bench import HEADER_BYTES, bench_split, parse_link
 

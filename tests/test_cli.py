@@ -173,7 +173,7 @@ def test_wheel_has_one_top_level_package(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names}
     assert top == {"tasknet_edge", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}, top
-    for sub in ("cli/main.py", "export/edgetpu_check.py", "split_bench.py", "export/runtime.py", "message.py", "recipes/mnist.py"):
+    for sub in ("cli/main.py", "check/emulator.py", "split_bench.py", "export/runtime.py", "message.py", "recipes/mnist.py"):
         assert f"tasknet_edge/{sub}" in names, sub
     entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "tasknet = tasknet_edge.cli.main:main" in entry

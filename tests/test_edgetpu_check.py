@@ -15,13 +15,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import click
 import numpy as np
 import pytest
 from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from tasknet_edge.export import edgetpu_check as etc
-from tasknet_edge.export.edgetpu_check import (
+
+from tasknet_edge.check import facts, reader
+from tasknet_edge.check.emulator import check_model
+from tasknet_edge.check.facts import (
     DATA_TYPE,
     MAPPED,
     NOT_SUPPORTED,
@@ -29,16 +32,12 @@ from tasknet_edge.export.edgetpu_check import (
     SUBGRAPH,
     UNSPECIFIED,
     VERSION,
-    CheckReport,
-    InvalidModelError,
-    check_model,
-    compiled_cpu_ops,
-    compiled_placement,
     format_size,
-    parse_compiler_output,
-    write_report,
 )
-
+from tasknet_edge.check.reader import InvalidModelError, compiled_cpu_ops, compiled_placement
+from tasknet_edge.check.real_compiler import parse_compiler_output
+from tasknet_edge.check.report import RULE_SET, CheckReport, write_report
+from tasknet_edge.check.rules import RULES
 from tasknet_edge.errors import UserError
 
 CORAL = Path(__file__).parent / "data" / "coral"
@@ -229,7 +228,7 @@ def test_shared_vectors_exhaust_the_element_budget() -> None:
 
 
 def test_reading_stops_at_the_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(etc, "READ_DEADLINE_S", -1.0)
+    monkeypatch.setattr(reader, "READ_DEADLINE_S", -1.0)
     data = build([T((1, 4)), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
                  repeat_first_tensor=600)
     with pytest.raises(InvalidModelError, match="takes longer than any real model"):
@@ -370,7 +369,7 @@ def test_large_activation_warns() -> None:
     assert any("large activation" in w for w in r.warnings)
 
 
-@pytest.mark.parametrize(("budget"), [-1, 9 * 2**20, float("nan"), True])
+@pytest.mark.parametrize(("budget"), [0, -1, 9 * 2**20, float("nan"), True])
 def test_bad_budget_is_a_user_error(budget: Any) -> None:
     with pytest.raises(UserError, match="budget"):
         check(conv_model(), on_chip_budget_bytes=budget)
@@ -485,7 +484,7 @@ def test_an_op_that_does_not_read_a_cpu_output_still_maps() -> None:
             "options": ("ConcatenationOptions", {"Axis": 3})}]
     r = check(build(tensors, ops, [0], [5]))
     assert statuses(r) == [NOT_SUPPORTED, MAPPED, SUBGRAPH] and r.cut is not None and r.cut.index == 0
-    assert "operation #0" in r.ops[2].reason and r.ops[2].rule == etc.facts.DOC_PARTITION
+    assert "operation #0" in r.ops[2].reason and r.ops[2].rule == facts.DOC_PARTITION
     assert "1 later operation(s) that do not depend on one still map" in r.to_log()
 
 
@@ -535,22 +534,21 @@ def test_custom_op_with_int_inputs_and_float_outputs_is_not_dynamic_range() -> N
 
 
 def test_every_supported_op_has_one_rule_citing_its_documentation_line() -> None:
-    facts = etc.facts
-    assert set(etc.RULES) == set(facts.SUPPORTED_OPS)
-    for name, rule in etc.RULES.items():
+    assert set(RULES) == set(facts.SUPPORTED_OPS)
+    for name, rule in RULES.items():
         assert rule.op == name and rule.doc == facts.SUPPORTED_OPS[name] and rule.doc.startswith(name)
-    assert "HARD_SWISH" not in etc.RULES and "ARG_MAX" not in etc.RULES
-    constrained = {n for n, r in etc.RULES.items() if r.check is not None}
+    assert "HARD_SWISH" not in RULES and "ARG_MAX" not in RULES
+    constrained = {n for n, r in RULES.items() if r.check is not None}
     assert constrained >= {"CONV_2D", "RESIZE_BILINEAR", "SQUEEZE", "SOFTMAX", "CONCATENATION"}
-    assert all("no constraints" in etc.RULES[n].doc for n in set(etc.RULES) - constrained - {"LSTM", "RESHAPE",
+    assert all("no constraints" in RULES[n].doc for n in set(RULES) - constrained - {"LSTM", "RESHAPE",
                                                                                               "UNIDIRECTIONAL_SEQUENCE_LSTM"})
 
 
 def test_facts_import_without_numpy_or_torch() -> None:
     code = ("import sys; sys.modules['numpy'] = sys.modules['torch'] = None; "
-            "import tasknet_edge.export.edgetpu_facts as f; print(len(f.SUPPORTED_OPS), len(f.OP_VERSIONS))")
+            "import tasknet_edge.check.facts as f; print(len(f.SUPPORTED_OPS), len(f.OP_VERSIONS))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.split() == [str(len(etc.facts.SUPPORTED_OPS)), str(len(etc.facts.OP_VERSIONS))]
+    assert out.split() == [str(len(facts.SUPPORTED_OPS)), str(len(facts.OP_VERSIONS))]
 
 
 def test_log_says_emulated_on_the_compiled_lines() -> None:
@@ -677,7 +675,7 @@ def test_log_layout(tf_models: dict[str, Path]) -> None:
     """Header, counts and the Operator/Count/Status table follow edgetpu_compiler -s."""
     r = check_model(tf_models["leaky_int8"], real_compiler=False)
     lines = r.to_log().splitlines()
-    assert lines[0].startswith("EMULATION") and etc.RULE_SET in lines[0]
+    assert lines[0].startswith("EMULATION") and RULE_SET in lines[0]
     assert lines[1] == "Edge TPU Compiler version 16.0.384591198 (emulated)"
     size = r"\d+\.\d\d(MiB|KiB|B)"
     for pattern in ["Input model: leaky_int8.tflite", f"Input size: {size}",
@@ -751,6 +749,42 @@ def test_cli_rejects_bad_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     path = tmp_path / "m.tflite"
     path.write_bytes(conv_model())
     assert _cli([str(path), "--budget-mib", "12"], monkeypatch, tmp_path).exit_code == 2
+
+
+def _budget_commands() -> list[tuple[str, click.Command]]:
+    """Every tasknet command (sub-commands of groups included) that takes --budget-mib."""
+    from tasknet_edge.cli.main import main
+
+    found, todo = [], [("", main)]
+    while todo:
+        prefix, cmd = todo.pop()
+        if isinstance(cmd, click.Group):
+            todo += [(f"{prefix} {name}".strip(), sub) for name, sub in cmd.commands.items()]
+        elif any("--budget-mib" in p.opts for p in cmd.params):
+            found.append((prefix, cmd))
+    return sorted(found, key=lambda x: x[0])
+
+
+def test_budget_mib_is_one_rule_in_every_command() -> None:
+    """check, export and bench split accept and refuse the same --budget-mib values (0 included: refused)."""
+    from tasknet_edge.cli.budget import BUDGET_MIB
+
+    commands = _budget_commands()
+    assert {name for name, _ in commands} >= {"check", "export", "bench split"}
+    for name, cmd in commands:
+        (param,) = [p for p in cmd.params if "--budget-mib" in p.opts]
+        assert param.type is BUDGET_MIB, name
+    for bad in ("0", "-1", "8.5", "nan", "inf", "x"):
+        with pytest.raises(click.BadParameter, match="more than 0 and at most 8 MiB"):
+            BUDGET_MIB.convert(bad, None, None)
+    assert [BUDGET_MIB.convert(v, None, None) for v in ("0.0001", "6", "8")] == [0.0001, 6.0, 8.0]
+
+
+def test_cli_refuses_a_zero_budget_in_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "m.tflite"
+    path.write_bytes(conv_model())
+    res = _cli([str(path), "--budget-mib", "0"], monkeypatch, tmp_path)
+    assert res.exit_code == 2 and "--budget-mib" in res.output and not (tmp_path / "m_edgetpu_check.log").exists()
 
 
 def test_cli_help_states_the_exit_code_convention(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -920,7 +954,7 @@ def test_devices_and_directories_are_refused(tmp_path: Path) -> None:
 def test_oversized_file_is_refused_without_reading(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = tmp_path / "big.tflite"
     path.write_bytes(conv_model())
-    monkeypatch.setattr(etc, "MAX_FILE_BYTES", 100)
+    monkeypatch.setattr(reader, "MAX_FILE_BYTES", 100)
     with pytest.raises(InvalidModelError, match="larger than"):
         check_model(path, real_compiler=False)
 

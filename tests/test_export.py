@@ -21,7 +21,7 @@ from tasknet_edge.errors import UserError
 
 def _has_edgetpu_check() -> bool:
     try:
-        from tasknet_edge.export.edgetpu_check import check_model  # noqa: F401
+        from tasknet_edge.check.emulator import check_model  # noqa: F401
     except ImportError:
         return False
     return True

@@ -59,9 +59,9 @@ def test_a_prefix_alone_exports_channels_last_without_a_trailing_transpose(tmp_p
     """A feature-map output used to end in onnx2tf's TRANSPOSE back to NCHW (not mapped): it now stays NHWC,
     every op maps, and the int8 features are PyTorch's (in NHWC order) within a few quantization steps."""
     from ai_edge_litert.interpreter import Interpreter
-    from tasknet_edge.export.edgetpu_check import check_model
     from tasknet_edge.export.tflite_export import tflite_summary, to_tf_layout, torch_to_int8_tflite
 
+    from tasknet_edge.check.emulator import check_model
     from tasknet_edge.split import split_model
 
     sp = split_model(_imagenet_lite0(32), "2b", (3, 32, 32))

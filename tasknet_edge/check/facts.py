@@ -4,13 +4,26 @@ limits the emulation assumes, and the constants of the latency ESTIMATE.  Source
 (Coral documentation, the google-coral/edgetpu issue tracker, coral.ai/docs/edgetpu/benchmarks) and the real
 compiler's output on Coral's own models (tests/data/coral/).
 
-Plain data, importable without numpy or torch: the CLI reads defaults from here at start-up, and
-export/edgetpu_check.py turns these facts into rules.
+Plain data, importable without numpy or torch: the CLI reads defaults from here at start-up, and the other
+modules of ``tasknet_edge.check`` turn these facts into rules.
 """
 
 from __future__ import annotations
 
+import math
+
+KIB = 1024
 MIB = 1024 * 1024
+
+
+def format_size(nbytes: float) -> str:
+    """Sizes the way edgetpu_compiler prints them: MiB / KiB / B with two decimals."""
+    if nbytes >= MIB:
+        return f"{nbytes / MIB:.2f}MiB"
+    if nbytes >= KIB:
+        return f"{nbytes / KIB:.2f}KiB"
+    return f"{nbytes:.2f}B"
+
 
 # On-chip memory is 8 MB; the room the real compiler offers parameters varies by model (real logs: usually
 # 6.9-7.9 MiB, sometimes 1.1-1.9 MiB).  6 MiB is a conservative default; every command lets a user change it.
@@ -20,6 +33,16 @@ DEFAULT_ON_CHIP_BUDGET_BYTES = int(DEFAULT_ON_CHIP_BUDGET_MIB * MIB)
 EMULATED_COMPILER_VERSION = "16.0.384591198"  # the last edgetpu_compiler release; embeds a TF ~2.5 TFLite
 
 ON_CHIP_SRAM_BYTES = 8 * MIB  # coral.ai: 8 MB on-chip SRAM shared by cached parameters and activations
+
+# The one rule for an on-chip parameter budget, in every command and in the library: no real compiler offers
+# parameters no room at all, and none offers more than the SRAM.
+BUDGET_RULE = "more than 0 and at most 8 MiB (the Edge TPU has 8 MiB of on-chip SRAM)"
+
+
+def valid_budget_bytes(nbytes: object) -> bool:
+    """Whether ``nbytes`` is a budget :data:`BUDGET_RULE` allows (a finite number, not a bool)."""
+    return (isinstance(nbytes, int | float) and not isinstance(nbytes, bool) and math.isfinite(nbytes)
+            and 0 < nbytes <= ON_CHIP_SRAM_BYTES)
 
 # --- statuses, spelled exactly as in real edgetpu_compiler logs ------------------------------------------
 MAPPED = "Mapped to Edge TPU"
@@ -208,7 +231,7 @@ MAPPED_OP_VERSIONS: dict[str, int] = {
 
 # --- what the Edge TPU maps: Coral's supported-operations table (models-intro#supported-operations, mirrored
 # on Axis ARTPEC-7 docs), one documentation line per op; quoted text is the table's, text in parentheses is
-# this project's reading of it.  edgetpu_check registers exactly one rule per key.
+# this project's reading of it.  check/rules.py registers exactly one rule per key.
 SUPPORTED_OPS: dict[str, str] = {
     "ADD": "ADD: no constraints listed",
     "SUB": "SUB: no constraints listed",
