@@ -41,8 +41,19 @@ from tasknet_edge.check.rules import RULES
 from tasknet_edge.errors import UserError
 
 CORAL = Path(__file__).parent / "data" / "coral"
-GOLDEN_PAIRS = sorted(p for p in CORAL.glob("*.tflite")
-                      if not p.stem.endswith("_edgetpu") and p.with_name(f"{p.stem}_edgetpu.tflite").is_file())
+SHARED_CORAL = Path(__file__).resolve().parents[2] / "shared" / "coral-golden"  # more pairs, when present
+
+
+def _golden_pairs() -> list[Path]:
+    """Every model with a compiled twin: the shipped pairs, then ../shared/coral-golden's (a name shipped here
+    wins), as benchmarks/golden_agreement.py reads them."""
+    from tasknet_edge.benchmarks.golden_agreement import golden_models
+
+    dirs = [d for d in (CORAL, SHARED_CORAL) if d.is_dir()]
+    return [model for model, twin in golden_models(dirs) if twin is not None]
+
+
+GOLDEN_PAIRS = _golden_pairs()
 DEEPLAB = CORAL / "deeplabv3_mnv2_pascal_quant.tflite"
 SSD_HEAD = CORAL / "tools__ssd_mobilenet_v1_coco_quant_postprocess_head_layers.tflite"
 
@@ -418,9 +429,12 @@ def _twin(model: Path) -> Path:
 def test_golden_pairs_are_shipped() -> None:
     assert {p.name for p in GOLDEN_PAIRS} >= {DEEPLAB.name,
                                               "posenet__posenet_mobilenet_v1_075_481_641_quant_decoder.tflite"}
+    if SHARED_CORAL.is_dir():  # the classifier pairs are read from there, not shipped
+        assert {p.name for p in GOLDEN_PAIRS} >= {"mobilenet_v2_1.0_224_quant.tflite",
+                                                  "mobilenet_edgetpu_0.75_224_post_training_quant.tflite"}
 
 
-@pytest.mark.parametrize("model", GOLDEN_PAIRS, ids=lambda p: p.stem[:24])
+@pytest.mark.parametrize("model", GOLDEN_PAIRS, ids=lambda p: f"{p.parent.name}/{p.stem[:24]}")
 def test_golden_cpu_placement_matches_the_real_compiler(model: Path) -> None:
     """The multiset of CPU ops, and where each tensor the compiled file still shows is computed, agree with
     what the real edgetpu_compiler produced (every op of X_edgetpu.tflite but edgetpu-custom-op)."""
@@ -461,9 +475,21 @@ def test_uint8_ssd_head_compiles_with_the_postprocess_on_the_cpu() -> None:
 def test_golden_agreement_benchmark_counts_every_pair(tmp_path: Path) -> None:
     from tasknet_edge.benchmarks import golden_agreement as ga
 
-    rows = [ga.compare(m, t) for m, t in ga.golden_models([CORAL])]
+    rows = [ga.compare(m, t) for m, t in ga.golden_models([d for d in (CORAL, SHARED_CORAL) if d.is_dir()])]
     pairs = [r for r in rows if r["real_cpu_ops"] is not None]
     assert len(pairs) == len(GOLDEN_PAIRS) and all(r["agrees"] for r in rows), rows
+
+
+@pytest.mark.skipif(not SHARED_CORAL.is_dir(), reason=f"{SHARED_CORAL} is absent (pairs not shipped here)")
+def test_requantizing_quantize_ops_map_as_in_the_real_compiler() -> None:
+    """MobileNet-EdgeTPU's uint8 -> int8 input QUANTIZE and int8 -> uint8 output QUANTIZE are inside the
+    real compiler's edgetpu-custom-op; the emulation maps both (the only golden QUANTIZEs that are not a
+    float input edge)."""
+    model = SHARED_CORAL / "mobilenet_edgetpu_0.75_224_post_training_quant.tflite"
+    r = check_model(model, real_compiler=False)
+    quantize = [x for x in r.ops if x.op == "QUANTIZE"]
+    assert [x.index for x in quantize] == [0, r.ops_total - 1] and all(x.on_edgetpu for x in quantize)
+    assert compiled_cpu_ops(_twin(model)) == Counter() == r.cpu_ops()
 
 
 def test_a_compiled_model_is_not_checked_as_a_model() -> None:
@@ -509,6 +535,124 @@ def test_resize_limits(data: bytes, expected: str) -> None:
     assert r.ops[0].rule.startswith("RESIZE_")
     if expected == MAPPED:
         assert any("RESIZE_BILINEAR/RESIZE_NEAREST_NEIGHBOR map here" in w for w in r.warnings)
+
+
+def _resize_row(op: str, hw_in: tuple[int, int], hw_out: tuple[int, int], channels: int, align: bool,
+                half_pixel: bool) -> bytes:
+    return _resize(op, (1, *hw_in, channels), (1, *hw_out, channels), version=3 if half_pixel else 1,
+                   AlignCorners=align, HalfPixelCenters=half_pixel)
+
+
+@pytest.mark.parametrize("row", facts.RESIZE_EVIDENCE, ids=lambda r: r[0][:40])
+def test_resize_rule_reproduces_every_evidence_row(row: tuple[Any, ...]) -> None:
+    """Each published or real-compiler observation the resize rule rests on, rebuilt as a model: the rule
+    must place it where the real compiler did."""
+    _source, op, hw_in, hw_out, channels, align, half_pixel, where = row
+    r = check(_resize_row(op, hw_in, hw_out, channels, align, half_pixel))
+    assert ("edgetpu" if r.ops[0].on_edgetpu else "cpu") == where, r.ops[0]
+
+
+@pytest.mark.parametrize(("op", "hw_in", "hw_out", "channels", "align", "expected"), [
+    ("RESIZE_BILINEAR", (16, 16), (32, 32), 8, False, MAPPED),  # x2: the common upsampling
+    ("RESIZE_BILINEAR", (1, 1), (33, 33), 256, False, MAPPED),  # x33, integer: the old "above x8" guess refused
+    ("RESIZE_BILINEAR", (1, 1), (33, 33), 256, True, UNSPECIFIED),  # DeepLab's: no span on a 1-pixel axis
+    ("RESIZE_BILINEAR", (17, 17), (33, 33), 8, True, MAPPED),  # align_corners, spans 16 -> 32
+    ("RESIZE_BILINEAR", (16, 16), (32, 32), 8, True, UNSPECIFIED),  # align_corners, spans 15 -> 31
+    ("RESIZE_BILINEAR", (20, 20), (30, 30), 8, False, UNSPECIFIED),  # x1.5
+    ("RESIZE_BILINEAR", (32, 32), (16, 16), 8, False, MAPPED),  # integer downscale
+    ("RESIZE_BILINEAR", (30, 30), (20, 20), 8, False, UNSPECIFIED),  # x2/3
+    ("RESIZE_BILINEAR", (33, 33), (33, 33), 21, True, MAPPED),  # identity (DeepLab's op 68 shape)
+    ("RESIZE_BILINEAR", (33, 33), (513, 513), 8, True, MAPPED),  # x16 on the grid, 2 MiB
+    ("RESIZE_BILINEAR", (33, 33), (513, 513), 21, True, UNSPECIFIED),  # the same at 5.3 MiB (DeepLab's op 69)
+    ("RESIZE_BILINEAR", (64, 64), (128, 128), 256, False, MAPPED),  # exactly 4 MiB
+    ("RESIZE_BILINEAR", (64, 64), (128, 128), 257, False, UNSPECIFIED),  # 4 MiB + 16 KiB
+    ("RESIZE_NEAREST_NEIGHBOR", (20, 20), (40, 40), 128, False, MAPPED),
+    ("RESIZE_NEAREST_NEIGHBOR", (1, 1), (33, 33), 16, True, UNSPECIFIED),
+], ids=lambda v: str(v).replace(" ", ""))
+def test_resize_rule_per_hypothesis(op: str, hw_in: tuple[int, int], hw_out: tuple[int, int], channels: int,
+                                    align: bool, expected: str) -> None:
+    """One model per hypothesis the rule makes, scale, size and flags varied: integer grid scales (both
+    ways, with and without align_corners) map, off-grid ones do not, and the output size caps both."""
+    r = check(_resize_row(op, hw_in, hw_out, channels, align, False))
+    assert r.ops[0].status == expected, r.ops[0]
+    if expected != MAPPED:
+        assert "assumption 'resize-" in r.ops[0].reason
+
+
+def _segmentation_model() -> bytes:
+    """The structure of a MobileNet-EdgeTPU DeepLab on city scenes: a backbone at 33x33, an image-pooling
+    branch upsampled x33 from 1x1 (no align_corners), a decoder x2 nearest resize with align_corners, and the
+    final 19-class upscale to 513x513 (4.77 MiB) before ARG_MAX."""
+    tensors = [T((1, 65, 65, 3)), w8(16, 3, 3, 3), b32(16), T((1, 33, 33, 16)),  # 0-3 input, stem conv
+               T((1, 1, 1, 16)), w8(16, 1, 1, 16), b32(16), T((1, 1, 1, 16)),  # 4-7 pool, 1x1 conv
+               i32([33, 33]), T((1, 33, 33, 16)), T((1, 33, 33, 32)),  # 8-10 image-pool resize, concat
+               w8(19, 1, 1, 32), b32(19), T((1, 33, 33, 19)),  # 11-13 logits
+               i32([65, 65]), T((1, 65, 65, 19)), i32([513, 513]), T((1, 513, 513, 19)),  # 14-17 resizes
+               i32([3]), T((1, 513, 513), INT32)]  # 18-19 arg-max
+    conv = {"op": "CONV_2D", "version": 3, "options": ("Conv2DOptions", {"StrideW": 2, "StrideH": 2})}
+    ops = [{**conv, "inputs": [0, 1, 2], "outputs": [3]},
+           {"op": "AVERAGE_POOL_2D", "inputs": [3], "outputs": [4],
+            "options": ("Pool2DOptions", {"FilterWidth": 33, "FilterHeight": 33})},
+           {"op": "CONV_2D", "version": 3, "inputs": [4, 5, 6], "outputs": [7]},
+           {"op": "RESIZE_BILINEAR", "inputs": [7, 8], "outputs": [9],
+            "options": ("ResizeBilinearOptions", {"AlignCorners": False})},
+           {"op": "CONCATENATION", "inputs": [3, 9], "outputs": [10],
+            "options": ("ConcatenationOptions", {"Axis": 3})},
+           {"op": "CONV_2D", "version": 3, "inputs": [10, 11, 12], "outputs": [13]},
+           {"op": "RESIZE_NEAREST_NEIGHBOR", "version": 2, "inputs": [13, 14], "outputs": [15],
+            "options": ("ResizeNearestNeighborOptions", {"AlignCorners": True})},
+           {"op": "RESIZE_BILINEAR", "inputs": [15, 16], "outputs": [17],
+            "options": ("ResizeBilinearOptions", {"AlignCorners": True})},
+           {"op": "ARG_MAX", "inputs": [17, 18], "outputs": [19]}]
+    return build(tensors, ops, [0], [19])
+
+
+def test_segmentation_resizes_of_several_scales_leave_only_the_final_upscale_on_the_cpu() -> None:
+    """Real compiler 16 on a cityscapes MobileNet-EdgeTPU DeepLab (issue report) left exactly the final large
+    RESIZE_BILINEAR and ARG_MAX on the CPU and mapped its smaller resizes; DeepLab-pascal's pair keeps its
+    align_corners 1x1 -> 33x33 on the CPU (see test_resize_rule_per_hypothesis)."""
+    r = check(_segmentation_model())
+    assert r.cpu_ops() == Counter({"RESIZE_BILINEAR": 1, "ARG_MAX": 1}), [(x.op, x.status) for x in r.ops]
+    assert r.cut is not None and r.cut.index == 7 and "resize-size" in r.cut.reason
+    resizes = [x for x in r.ops if x.op.startswith("RESIZE_")]
+    assert [x.on_edgetpu for x in resizes] == [True, True, False]
+
+
+def _pose_model() -> bytes:
+    """A pose network's shape: a uint8 camera input requantized to int8 by QUANTIZE, a conv backbone (CONV_2D,
+    DEPTHWISE_CONV_2D, ADD, an x2 RESIZE_BILINEAR, LOGISTIC heatmaps), and a post-processing head the Edge TPU
+    cannot run (ARG_MAX, FLOOR_DIV, CAST, DEQUANTIZE and float arithmetic)."""
+    tensors = [T((1, 32, 32, 3), UINT8, zero_point=128), T((1, 32, 32, 3)),  # 0-1 input, requantized
+               w8(8, 3, 3, 3), b32(8), T((1, 16, 16, 8)),  # 2-4 conv
+               w8(1, 3, 3, 8), b32(8), T((1, 16, 16, 8)), T((1, 16, 16, 8)),  # 5-8 depthwise, add
+               i32([32, 32]), T((1, 32, 32, 8)), T((1, 32, 32, 8)),  # 9-11 resize, logistic
+               i32([3]), T((1, 32, 32), INT32), i32([4]), T((1, 32, 32), INT32),  # 12-15 arg-max, floor-div
+               T((1, 32, 32), FLOAT32), T((1, 32, 32, 8), FLOAT32),  # 16-17 cast, dequantize
+               T((1,), FLOAT32, np.float32([0.5]).tobytes()), T((1, 32, 32, 8), FLOAT32)]  # 18-19 mul
+    ops = [{"op": "QUANTIZE", "inputs": [0], "outputs": [1]},
+           {"op": "CONV_2D", "version": 3, "inputs": [1, 2, 3], "outputs": [4],
+            "options": ("Conv2DOptions", {"StrideW": 2, "StrideH": 2})},
+           {"op": "DEPTHWISE_CONV_2D", "version": 3, "inputs": [4, 5, 6], "outputs": [7]},
+           {"op": "ADD", "inputs": [4, 7], "outputs": [8]},
+           {"op": "RESIZE_BILINEAR", "inputs": [8, 9], "outputs": [10]},
+           {"op": "LOGISTIC", "inputs": [10], "outputs": [11]},
+           {"op": "ARG_MAX", "inputs": [11, 12], "outputs": [13]},
+           {"op": "FLOOR_DIV", "inputs": [13, 14], "outputs": [15]},
+           {"op": "CAST", "inputs": [15], "outputs": [16]},
+           {"op": "DEQUANTIZE", "inputs": [11], "outputs": [17]},
+           {"op": "MUL", "inputs": [17, 18], "outputs": [19]}]
+    return build(tensors, ops, [0], [16, 19])
+
+
+def test_pose_model_requantized_uint8_input_maps_with_its_backbone() -> None:
+    """A QUANTIZE that requantizes the uint8 input to int8 maps (Coral's table lists QUANTIZE; the
+    MobileNet-EdgeTPU pair maps exactly this op; real compiler 16 maps a pose model's backbone behind it):
+    only the head runs on the CPU."""
+    r = check(_pose_model())
+    assert r.fatal is None
+    assert [x.on_edgetpu for x in r.ops[:6]] == [True] * 6, [(x.op, x.status, x.reason) for x in r.ops]
+    assert r.cpu_ops() == Counter({"ARG_MAX": 1, "FLOOR_DIV": 1, "CAST": 1, "DEQUANTIZE": 1, "MUL": 1})
+    assert r.cut is not None and r.cut.op == "ARG_MAX"
 
 
 @pytest.mark.parametrize(("shape", "dims", "out", "expected"), [
@@ -574,7 +718,7 @@ def tf_models(shared_tmp: Path) -> dict[str, Path]:
 
 def _tf_models(out: Path) -> dict[str, Path]:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    names = ["cnn_int8", "cnn_float", "dense_dynamic", "leaky_int8", "rank5_int8"]
+    names = ["cnn_int8", "cnn_uint8", "cnn_float", "dense_dynamic", "leaky_int8", "rank5_int8"]
     paths = {name: out / f"{name}.tflite" for name in names}
     if (out / ".ready").is_file():
         return paths
@@ -584,9 +728,9 @@ def _tf_models(out: Path) -> dict[str, Path]:
 
     def convert(model: Any, quant: str) -> bytes:
         conv = tf.lite.TFLiteConverter.from_keras_model(model)
-        if quant in ("int8", "dynamic"):
+        if quant in ("int8", "uint8", "dynamic"):
             conv.optimizations = [tf.lite.Optimize.DEFAULT]
-        if quant == "int8":
+        if quant in ("int8", "uint8"):
             shape = [1, *model.input_shape[1:]]
 
             def rep() -> Any:
@@ -596,7 +740,7 @@ def _tf_models(out: Path) -> dict[str, Path]:
 
             conv.representative_dataset = rep
             conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
-            conv.inference_input_type = conv.inference_output_type = tf.int8
+            conv.inference_input_type = conv.inference_output_type = getattr(tf, quant)
         return conv.convert()
 
     def cnn() -> Any:
@@ -618,7 +762,7 @@ def _tf_models(out: Path) -> dict[str, Path]:
     def dense() -> Any:  # big enough (2,048 weights) for dynamic-range quantization to apply
         return tf.keras.Sequential([L.Input((64,), batch_size=1), L.Dense(32, activation="relu"), L.Dense(4)])
 
-    for name, make, quant in [("cnn_int8", cnn, "int8"), ("cnn_float", cnn, "float"),
+    for name, make, quant in [("cnn_int8", cnn, "int8"), ("cnn_uint8", cnn, "uint8"), ("cnn_float", cnn, "float"),
                               ("dense_dynamic", dense, "dynamic"), ("leaky_int8", leaky, "int8"),
                               ("rank5_int8", rank5, "int8")]:
         paths[name].write_bytes(convert(make(), quant))
@@ -631,6 +775,15 @@ def test_tf_int8_cnn_maps_fully(tf_models: dict[str, Path]) -> None:
     assert r.exit_code == 0, r.to_log()
     assert r.ops_total == r.ops_on_edgetpu == 7 and r.cut is None
     assert {row["op"] for row in r.operators} >= {"CONV_2D", "DEPTHWISE_CONV_2D", "FULLY_CONNECTED", "SOFTMAX"}
+
+
+def test_tf_uint8_io_model_requantizes_on_the_edgetpu(tf_models: dict[str, Path]) -> None:
+    """The converter's uint8 input/output (inference_input_type=tf.uint8) adds a QUANTIZE uint8 -> int8 before
+    the first convolution and int8 -> uint8 after the last op: both map, as in the MobileNet-EdgeTPU pair."""
+    r = check_model(tf_models["cnn_uint8"], real_compiler=False)
+    quantize = [x for x in r.ops if x.op == "QUANTIZE"]
+    assert quantize and quantize[0].index == 0 and r.ops[1].op == "CONV_2D", [x.op for x in r.ops]
+    assert r.ops_on_edgetpu == r.ops_total and r.exit_code == 0, [(x.op, x.status) for x in r.ops]
 
 
 def test_tf_float_model_is_not_quantized(tf_models: dict[str, Path]) -> None:

@@ -288,15 +288,6 @@ SUPPORTED_OPS: dict[str, str] = {
 SOFTMAX_MAX_ELEMENTS = 16_000
 MEAN_Z_MULTIPLE = 4
 
-# --- size limits the documentation leaves unspecified: the EMULATION's assumptions, with their evidence ----
-# RESIZE_*: "depending on input/output size ... may not be mapped".  Evidence: the real compiler left DeepLab
-# v3's 1x1 -> 33x33 (x33) RESIZE_BILINEAR on the CPU (tests/data/coral/); x2 upsampling maps (edgetpu #31 at
-# 128x128, UNet/YOLO reports); a 512x512x32 (8 MiB) output was refused (#31).  The threshold between x2 and
-# x33 is not public: the emulation refuses an upscale factor above 8 per spatial axis, and outputs of 8 MiB or
-# more, and says so in its reason.
-RESIZE_MAX_UPSCALE = 8
-RESIZE_MAX_OUTPUT_BYTES = ON_CHIP_SRAM_BYTES
-
 # --- parameter caching -----------------------------------------------------------------------------------
 # The real compiler caches parameters per layer, all or nothing: a layer whose parameters do not fit in the
 # room left streams entirely (Coral compiler docs, "parameter data caching"; edgetpu #518 for co-compilation).
@@ -305,6 +296,65 @@ RESIZE_MAX_OUTPUT_BYTES = ON_CHIP_SRAM_BYTES
 # packing streams at least max(0, parameters - room), reported beside it as the lower bound.
 CACHING_MODEL = ("per layer, all or nothing, first fit in execution order (ASSUMED order; the real compiler's "
                  "is not public); off-chip bytes are at least max(0, parameters - budget) under any packing")
+
+# --- RESIZE_*: what the documentation leaves unspecified ("depending on input/output size, this operation may
+# not be mapped ... to avoid loss in precision").  The emulation's rule, each part pinned by the evidence in
+# RESIZE_EVIDENCE (tests rebuild every row and require the rule to reproduce it):
+# - the sampling grid: every resized axis must be unchanged or an integer multiple/divisor of the input
+#   (with align_corners the corner-to-corner spans, out-1 and in-1, and a 1-pixel axis has no span, so
+#   DeepLab's 1x1 -> 33x33 with align_corners stays on the CPU while integer x2 upsampling maps);
+# - the output size: at most RESIZE_MAX_OUTPUT_BYTES (half the 8 MiB SRAM), a boundary put between the largest
+#   output seen mapped (512 KiB, #31) and the smallest seen refused on its own (8 MiB, #31; the final upscale
+#   of a cityscapes DeepLab on compiler 16, ~4.8 MiB for the family's 19 classes at 513x513, issue report);
+# - half_pixel_centers (op version 3) is "Operation version not supported" (MAPPED_OP_VERSIONS).
+# The upscale factor alone does not decide: compiler 16 maps a large-factor resize of a small tensor in
+# EdgeTPU-DeepLab, and the earlier "above x8 stays on the CPU" guess disagreed with it.
+RESIZE_MAX_OUTPUT_BYTES = ON_CHIP_SRAM_BYTES // 2
+
+# (source, op, input HxW, output HxW, channels, align_corners, half_pixel_centers, where it ran on its own merits)
+RESIZE_EVIDENCE: tuple[tuple[str, str, tuple[int, int], tuple[int, int], int, bool, bool, str], ...] = (
+    ("deeplabv3_mnv2_pascal_quant pair (tests/data/coral), op 63", "RESIZE_BILINEAR", (1, 1), (33, 33), 256,
+     True, False, "cpu"),
+    ("edgetpu #31: Keras UpSampling2D(bilinear) after a 512x512 input", "RESIZE_BILINEAR", (256, 256),
+     (512, 512), 32, False, False, "cpu"),
+    ("edgetpu #31: the same model at 128x128", "RESIZE_BILINEAR", (64, 64), (128, 128), 32, False, False,
+     "edgetpu"),
+    ("edgetpu #206: TF 2.4 nearest resize (half_pixel_centers, op version 3), 1x4x834x128 -> 1x4x1668x128",
+     "RESIZE_NEAREST_NEIGHBOR", (4, 834), (4, 1668), 128, False, True, "cpu"),
+)
+
+# What the emulation ASSUMES where Coral's documentation is silent, and what each assumption rests on.  The
+# report lists these; every rule that applies one names it in its reason.
+ASSUMPTIONS: tuple[tuple[str, str, str], ...] = (
+    ("partition", "an op runs on the CPU when it cannot be mapped or reads a CPU op's output; ops that do not "
+     "depend on one map, wherever they are in the file",
+     "deeplabv3_mnv2_pascal_quant pair: CONV_2D 'aspp0' after the unmapped resize in file order maps; the "
+     "CONCATENATION that reads the resize and all after it run on the CPU (edgetpu #663, #461)"),
+    ("quantize", "a QUANTIZE between int8 and uint8 (static requantization) maps; only QUANTIZE of a float model "
+     "input runs on the CPU, without pulling the graph along (as DEQUANTIZE to a float model output does)",
+     "Coral's table lists QUANTIZE; mobilenet_edgetpu_0.75_224_post_training_quant pair "
+     "(../shared/coral-golden): its uint8 -> int8 input QUANTIZE and int8 -> uint8 output QUANTIZE are inside "
+     "the edgetpu-custom-op; real compiler 16 maps a pose model's uint8 -> int8 input QUANTIZE with its "
+     "backbone (issue report)"),
+    ("resize-grid", "RESIZE_* maps only when each resized axis keeps its size or scales by an integer (with "
+     "align_corners: the spans out-1 and in-1; a 1-pixel axis has none)",
+     "RESIZE_EVIDENCE: deeplabv3_mnv2_pascal_quant pair (1x1 -> 33x33, align_corners, CPU), edgetpu #31 (x2 "
+     "maps); Coral's table ('depending on input/output size ... to avoid loss in precision')"),
+    ("resize-size", f"RESIZE_* outputs above {RESIZE_MAX_OUTPUT_BYTES // MIB} MiB stay on the CPU",
+     "RESIZE_EVIDENCE: edgetpu #31 (512 KiB maps, 8 MiB refused); compiler 16 keeps the final upscale of a "
+     "cityscapes DeepLab on the CPU and maps its smaller resizes (issue report; ~4.8 MiB assumes the model "
+     "family's 19 classes at 513x513, not read from the file)"),
+    ("resize-version", "RESIZE_* op version 3 (half_pixel_centers) is 'Operation version not supported'",
+     "edgetpu #206, #396, #420; edge-tpu-tiny-yolo #10 (compilers 14-16)"),
+    ("transpose", "TRANSPOSE maps only when it moves unit dimensions",
+     "conflicting reports: edgetpu #193 (not supported), #317 (mapped in some models)"),
+    ("squeeze", "SQUEEZE maps when every squeezed axis lies in the leading run of 1s",
+     "Coral's table ('only leading 1-dimensions'), read literally"),
+    ("fully-connected", "FULLY_CONNECTED with more than one output row stays on the CPU",
+     "Coral's table ('output tensor is one-dimensional'); edgetpu #27"),
+    ("caching", CACHING_MODEL.replace(" (ASSUMED order; the real compiler's is not public)", ""),
+     "Coral compiler docs (parameter data caching, per layer); edgetpu #518; the fill order is not public"),
+)
 
 # What to change, for operations that cut the graph.
 GENERIC_HINT = ("replace it with supported operations, or move it past the robot/server cut so the server "

@@ -98,9 +98,9 @@ def warn(m: Model, report: CheckReport) -> None:
             "robot side or raise --budget-mib if the real compiler offers more room")
     if any(r.on_edgetpu and r.op.startswith("RESIZE_") for r in report.ops):
         report.warnings.append(
-            f"RESIZE_BILINEAR/RESIZE_NEAREST_NEIGHBOR map here up to x{facts.RESIZE_MAX_UPSCALE} upsampling and "
-            f"{format_size(facts.RESIZE_MAX_OUTPUT_BYTES)} outputs; the real compiler's size/precision limit is "
-            "not public, so it may keep them on the CPU")
+            "RESIZE_BILINEAR/RESIZE_NEAREST_NEIGHBOR map here on integer scales of the input grid with outputs "
+            f"up to {format_size(facts.RESIZE_MAX_OUTPUT_BYTES)} (assumptions 'resize-grid', 'resize-size'); the "
+            "real compiler's size/precision limit is not public, so it may keep them on the CPU")
     batch_dynamic = [t.name for t in m.tensors if t.signature and t.signature[:1] == (-1,)]
     if batch_dynamic:
         report.warnings.append(f"{len(batch_dynamic)} tensor(s) have a dynamic batch dimension (e.g. "

@@ -153,26 +153,40 @@ def _prelu(m: Model, op: Op) -> Verdict | None:
     return None
 
 
+def resize_axis_on_grid(size_in: int, size_out: int, align_corners: bool) -> bool:
+    """Whether one resized axis keeps the input's sampling grid (``facts.ASSUMPTIONS`` "resize-grid"): the same
+    size, or an integer scale up or down -- of the corner-to-corner spans with align_corners."""
+    if size_in == size_out:
+        return True
+    a, b = (size_in - 1, size_out - 1) if align_corners else (size_in, size_out)
+    return a > 0 and b > 0 and (b % a == 0 or a % b == 0)
+
+
 @_rule("RESIZE_BILINEAR", "RESIZE_NEAREST_NEIGHBOR")
 def _resize(m: Model, op: Op) -> Verdict | None:
     kind = "ResizeBilinearOptions" if op.name == "RESIZE_BILINEAR" else "ResizeNearestNeighborOptions"
     if op.opt(kind, "HalfPixelCenters", False):
-        return _refuse(op, "it uses half_pixel_centers (TF 2.x resize), which the compiler does not map",
+        return _refuse(op, "it uses half_pixel_centers (TF 2.x resize), which the compiler does not map "
+                       "(assumption 'resize-version')",
                        "resize with half_pixel_centers=False (tf.compat.v1.image.resize_* or "
                        "align_corners=True), or move it past the cut", status=VERSION)
     src, dst = m.shape(op), m.shape(op, outputs=True)
+    align = bool(op.opt(kind, "AlignCorners", False))
     if len(src) >= 3 and len(dst) >= 3:
-        factors = [o / i for i, o in zip(src[-3:-1], dst[-3:-1], strict=True) if i > 0]
-        if factors and max(factors) > facts.RESIZE_MAX_UPSCALE:
-            return _refuse(op, f"it upsamples {list(src[-3:-1])} -> {list(dst[-3:-1])} (x{max(factors):.3g}); "
-                           f"the emulation assumes the compiler keeps upscales above x{facts.RESIZE_MAX_UPSCALE} "
-                           "on the CPU for precision (the real compiler did so for DeepLab's x33)",
-                           "upsample in steps of x2 (or with TRANSPOSE_CONV), or past the cut")
+        hw_in, hw_out = list(src[-3:-1]), list(dst[-3:-1])
+        if not all(resize_axis_on_grid(i, o, align) for i, o in zip(hw_in, hw_out, strict=True)):
+            span = " (align_corners: spans of size-1)" if align else ""
+            return _refuse(op, f"it resizes {hw_in} -> {hw_out}{span}, not an integer scale of the input grid; "
+                           "the emulation assumes such a resize stays on the CPU for precision (assumption "
+                           "'resize-grid', from DeepLab's 1x1 -> 33x33 with align_corners)",
+                           "resize by integer factors (x2 steps; with align_corners make out-1 a multiple of "
+                           "in-1), or do it past the cut")
     out_bytes = nbytes(m.tensors[op.outputs[0]]) if op.outputs else 0
-    if out_bytes >= facts.RESIZE_MAX_OUTPUT_BYTES:
-        return _refuse(op, f"its output is {format_size(out_bytes)}; the emulation assumes resizes to "
-                       f"{format_size(facts.RESIZE_MAX_OUTPUT_BYTES)} or more stay on the CPU (edgetpu #31)",
-                       "resize a smaller tensor (fewer channels or a lower resolution)")
+    if out_bytes > facts.RESIZE_MAX_OUTPUT_BYTES:
+        return _refuse(op, f"its output is {format_size(out_bytes)}; the emulation assumes resizes to more than "
+                       f"{format_size(facts.RESIZE_MAX_OUTPUT_BYTES)} stay on the CPU (assumption "
+                       "'resize-size', from edgetpu #31 and compiler 16 on a cityscapes DeepLab)",
+                       "resize a smaller tensor (fewer channels or a lower resolution), or past the cut")
     return None
 
 
