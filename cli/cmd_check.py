@@ -21,8 +21,12 @@ from tasknet_edge.check.facts import DEFAULT_ON_CHIP_BUDGET_MIB, MIB
 @click.option("--out", "out_dir", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Directory for <model>_edgetpu_check.log and .json [default: next to the model].")
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON report instead of the log.")
+@click.option("--explain", "explain_index", type=click.IntRange(min=0), default=None, metavar="OP_INDEX",
+              help="Print why operation OP_INDEX (as numbered in the JSON report) runs where it runs: its rule "
+                   "or assumption, and for a data-dependency verdict the CPU operations it depends on.")
 @click.pass_context
-def check_cmd(ctx: click.Context, model: Path, budget_mib: float, out_dir: Path | None, as_json: bool) -> None:
+def check_cmd(ctx: click.Context, model: Path, budget_mib: float, out_dir: Path | None, as_json: bool,
+              explain_index: int | None) -> None:
     """Judge MODEL.tflite the way edgetpu_compiler 16.0 would. This is an EMULATION (nothing is compiled; the
     log says so on its "compiled" lines); a real edgetpu_compiler on PATH runs too, and its verdict wins.
 
@@ -33,11 +37,15 @@ def check_cmd(ctx: click.Context, model: Path, budget_mib: float, out_dir: Path 
       2: the compiler would reject the model, or it is not a valid TFLite file (one line on stderr)
     """
     from tasknet_edge.check.emulator import check_model
+    from tasknet_edge.check.explain import explain, format_explanation
     from tasknet_edge.check.report import write_report
 
     report = check_model(model, on_chip_budget_bytes=round(budget_mib * MIB))
+    why = explain(report, explain_index) if explain_index is not None else None  # a bad index: nothing written
     log_path, json_path = write_report(report, out_dir if out_dir is not None else model.parent)
-    if as_json:
+    if why is not None:
+        click.echo(json.dumps(why, indent=2) if as_json else format_explanation(why), nl=as_json)
+    elif as_json:
         click.echo(json.dumps(report.to_dict(), indent=2))
     else:
         click.echo(report.to_log(), nl=False)

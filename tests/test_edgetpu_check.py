@@ -492,6 +492,60 @@ def test_requantizing_quantize_ops_map_as_in_the_real_compiler() -> None:
     assert compiled_cpu_ops(_twin(model)) == Counter() == r.cpu_ops()
 
 
+def test_explain_follows_a_dependency_back_to_the_cut() -> None:
+    """DeepLab's second CONV_2D after the cut: on the CPU because it reads the CONCATENATION, which reads the
+    align_corners 1x1 -> 33x33 resize the real compiler also left on the CPU."""
+    from tasknet_edge.check.explain import explain, format_explanation
+
+    r = check_model(DEEPLAB, real_compiler=False)
+    e = explain(r, 66)
+    assert e["where"] == "the CPU" and e["status"] == SUBGRAPH and not e["is_cut"]
+    assert [(x["index"], x["op"]) for x in e["chain"]] == [(65, "CONCATENATION"), (63, "RESIZE_BILINEAR")]
+    assert [a["name"] for a in e["assumptions"]] == ["partition", "resize-grid"]
+    assert all(a["derived_from"] for a in e["assumptions"])
+    text = format_explanation(e)
+    assert "#66 CONV_2D" in text and "<- #63 RESIZE_BILINEAR" in text and "emulated" in text
+    cut = explain(r, 63)
+    assert cut["is_cut"] and cut["chain"] == [] and "resize-grid" in cut["why"]
+    mapped = explain(r, 64)  # 'aspp0': after the cut in file order, independent of it
+    assert mapped["where"] == "the Edge TPU" and mapped["inputs_from"] == "#60 CONV_2D (on the Edge TPU)"
+
+
+def test_explain_a_float_input_edge_and_a_bad_index() -> None:
+    from tasknet_edge.check.explain import explain
+
+    tensors = [T((1, 8, 8, 3), FLOAT32), T((1, 8, 8, 3)), T((1, 8, 8, 3))]
+    ops = [{"op": "QUANTIZE", "inputs": [0], "outputs": [1]}, {"op": "RELU", "inputs": [1], "outputs": [2]}]
+    r = check(build(tensors, ops, [0], [2]))
+    edge = explain(r, 0)
+    assert edge["where"] == "the CPU" and [a["name"] for a in edge["assumptions"]] == ["quantize"]
+    assert explain(r, 1)["where"] == "the Edge TPU" and explain(r, 1)["inputs_from"].startswith("#0 QUANTIZE")
+    with pytest.raises(UserError, match="has 2 operations; valid: 0 to 1"):
+        explain(r, 2)
+
+
+def test_cli_explain_prints_one_operation(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    res = _cli([str(DEEPLAB), "--out", str(tmp_path / "o"), "--explain", "63"], monkeypatch, tmp_path)
+    assert res.exit_code == 1 and res.stdout.startswith("Operation #63 RESIZE_BILINEAR"), res.output
+    assert "assumption 'resize-grid'" in res.stdout
+    bad = _cli([str(DEEPLAB), "--out", str(tmp_path / "bad"), "--explain", "71"], monkeypatch, tmp_path)
+    assert bad.exit_code == 2 and "valid: 0 to 70" in bad.output and not (tmp_path / "bad").exists()
+    js = _cli([str(DEEPLAB), "--out", str(tmp_path / "o"), "--explain", "66", "--json"], monkeypatch, tmp_path)
+    assert json.loads(js.stdout)["chain"][-1]["index"] == 63
+
+
+def test_every_assumption_names_its_source_and_every_named_one_exists() -> None:
+    """The report lists each assumption with what it was derived from; every rule reason that applies one
+    names an assumption that exists."""
+    names = [n for n, _, _ in facts.ASSUMPTIONS]
+    assert len(names) == len(set(names)) and all(src and st for _, st, src in facts.ASSUMPTIONS)
+    r = check_model(DEEPLAB, real_compiler=False)
+    assert [a["name"] for a in r.to_dict()["assumptions"]] == names
+    assert "What it assumes where Coral's documentation is silent" in r.to_log()
+    source = "".join(p.read_text() for p in Path(facts.__file__).parent.glob("*.py"))
+    assert set(re.findall(r"assumption '([a-z-]+)'", source)) <= set(names)
+
+
 def test_a_compiled_model_is_not_checked_as_a_model() -> None:
     r = check_model(_twin(DEEPLAB), real_compiler=False)
     assert r.ops[0].status == NOT_SUPPORTED and "already compiled" in r.ops[0].reason

@@ -33,6 +33,7 @@ _EXPORTS = {
     "check_model": "emulator", "CheckReport": "report", "OpResult": "report", "write_report": "report",
     "report_paths": "report", "InvalidModelError": "reader", "compiled_cpu_ops": "reader",
     "compiled_placement": "reader", "parse_compiler_output": "real_compiler", "run_real_compiler": "real_compiler",
+    "explain": "explain", "format_explanation": "explain",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -142,11 +142,13 @@ class Judge:
         nothing before it ran on the CPU."""
         m, name = self.m, op.name
         if self.is_input_edge(op):
-            return (UNSPECIFIED, "it quantizes the float model input, which runs on the CPU",
+            return (UNSPECIFIED, "it quantizes the float model input, which runs on the CPU before the Edge TPU "
+                    "subgraph without cutting it (assumption 'quantize')",
                     "QUANTIZE (float input): give the model int8/uint8 input (inference_input_type) to skip "
                     "this CPU step", facts.DOC_QUANTIZED)
         if self.is_output_edge(op):
-            return (DATA_TYPE, "it dequantizes to the float model output, which runs on the CPU",
+            return (DATA_TYPE, "it dequantizes to the float model output, which runs on the CPU after the Edge "
+                    "TPU subgraph (assumption 'quantize')",
                     "DEQUANTIZE (float output): give the model int8/uint8 output (inference_output_type) to "
                     "skip this CPU step", facts.DOC_QUANTIZED)
         if name == "CUSTOM":

@@ -22,19 +22,20 @@ def partition(m: Model, judge: Judge) -> tuple[list[OpResult], int | None]:
     for op in m.ops:
         status, reason, hint, doc = judge.judge(op)
         output = m.tensors[op.outputs[0]].name if op.outputs else ""
-        edge = judge.is_edge(op)
-        if not edge:
+        via = None
+        if not judge.is_edge(op):
             dep = next((t for t in op.inputs if t in on_cpu), None)
             if status == MAPPED and dep is not None:
-                status, hint, doc = SUBGRAPH, "", facts.DOC_PARTITION
-                reason = (f"it reads '{m.tensors[dep].name}', written by operation #{on_cpu[dep]} on the CPU, "
-                          "and the compiler makes a single Edge TPU subgraph")
+                status, hint, doc, via = SUBGRAPH, "", facts.DOC_PARTITION, on_cpu[dep]
+                reason = (f"it reads '{m.tensors[dep].name}', written by operation #{via} on the CPU, and the "
+                          "compiler makes a single Edge TPU subgraph (assumption 'partition')")
             elif status != MAPPED and cut is None:
                 cut = op.index
             if status != MAPPED:
                 on_cpu.update(dict.fromkeys(op.outputs, op.index))
+        producers = tuple(judge.producer.get(t, -1) for t in judge.activations(op) if t not in op.outputs)
         results.append(OpResult(op.index, op.name, op.version, status, reason, hint, output, doc, op.custom,
-                                tuple(m.tensors[t].name for t in op.outputs)))
+                                tuple(m.tensors[t].name for t in op.outputs), producers, via))
     return results, cut
 
 

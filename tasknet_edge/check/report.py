@@ -15,16 +15,16 @@ from tasknet_edge.artifacts import ensure_writable_dir, write_json, write_text
 from tasknet_edge.check import facts
 from tasknet_edge.check.facts import EMULATED_COMPILER_VERSION, MAPPED, SUBGRAPH, format_size
 
-RULE_SET = (f"tasknet-edgetpu-emu 2.0 (Edge TPU Compiler {EMULATED_COMPILER_VERSION}, TFLite 2.5.0 op versions, "
-            "partition by data dependency)")
+RULE_SET = (f"tasknet-edgetpu-emu 2.1 (Edge TPU Compiler {EMULATED_COMPILER_VERSION}, TFLite 2.5.0 op versions, "
+            "partition by data dependency, resize on the input grid)")
 LIMITATIONS = (
     "It decides from the file alone: full-integer or not, operation and operation-version support, static "
     "shapes, the rank rule, the documented per-operation constraints, the partition by data dependency (an "
     "operation runs on the CPU when it cannot be mapped or reads the output of a CPU operation), and "
     "parameter bytes against a budget.",
     "It cannot promise that the real compiler maps the same operations: the compiler has undisclosed size and "
-    "precision limits (large RESHAPEs, the RESIZE size limits assumed here, TRANSPOSE, very large "
-    "activations).",
+    "precision limits (large RESHAPEs, the RESIZE limits assumed here, TRANSPOSE, very large activations); "
+    "where it assumes, the assumptions below say from what.",
     f"It cannot promise the exact on-chip/off-chip split: caching is modelled {facts.CACHING_MODEL}; the room "
     "the real compiler offers varies by model (6.9-7.9 MiB in most real logs, 1.1-1.9 MiB in some).",
     "It gives no latency; run the model on a real Edge TPU for that.",
@@ -46,6 +46,8 @@ class OpResult:
     rule: str = ""  # the documentation line behind the status (see rules.RULES and facts)
     custom: str | None = None
     outputs: tuple[str, ...] = ()  # names of all output tensors (``output`` is the first)
+    producers: tuple[int, ...] = ()  # the op that wrote each activation input, -1 for a model input
+    via: int | None = None  # for a data-dependency verdict: the CPU op whose output it reads
 
     @property
     def on_edgetpu(self) -> bool:
@@ -59,7 +61,7 @@ class OpResult:
     def to_dict(self) -> dict[str, Any]:
         return {"index": self.index, "op": self.op, "custom": self.custom, "version": self.version,
                 "status": self.status, "on_edgetpu": self.on_edgetpu, "reason": self.reason, "hint": self.hint,
-                "output": self.output, "rule": self.rule}
+                "output": self.output, "rule": self.rule, "via": self.via}
 
 
 def operator_table(rows: Iterable[tuple[str, str]]) -> list[dict[str, Any]]:
@@ -220,6 +222,7 @@ class CheckReport:
             "warnings": list(self.warnings),
             "ops": [r.to_dict() for r in self.ops],
             "limitations": list(LIMITATIONS),
+            "assumptions": [{"name": n, "statement": st, "derived_from": src} for n, st, src in facts.ASSUMPTIONS],
             "elapsed_ms": round(self.elapsed_ms, 3),
             "real_compiler": self.real_compiler,
         }
@@ -280,6 +283,8 @@ class CheckReport:
             lines += [f"  - {w}" for w in self.warnings]
         lines += ["", *self._real_lines(), "", "What this emulation cannot promise:"]
         lines += [f"  - {x}" for x in LIMITATIONS]
+        lines.append("What it assumes where Coral's documentation is silent (and from what):")
+        lines += [f"  - {n}: {st} [from: {src}]" for n, st, src in facts.ASSUMPTIONS]
         return "\n".join(lines) + "\n"
 
     def _cut_lines(self) -> list[str]:

@@ -102,7 +102,8 @@ def _fully_connected(m: Model, op: Op) -> Verdict | None:
         return _refuse(op, "its weights use a shuffled (non-default) format", "use the default weight format")
     out = m.shape(op, outputs=True)
     if out and math.prod(out[:-1]) > 1:
-        return _refuse(op, f"its output {dims_text(list(out))} is 2-D (more than one row)",
+        return _refuse(op, f"its output {dims_text(list(out))} is 2-D (more than one row; assumption "
+                       "'fully-connected')",
                        "run it with batch 1 (output [1, N]), or express it as a 1x1 CONV_2D")
     return None
 
@@ -210,7 +211,8 @@ def _squeeze(m: Model, op: Op) -> Verdict | None:
         dims = {i for i, d in enumerate(shape) if d == 1}
     leading = next((i for i, d in enumerate(shape) if d != 1), len(shape))  # length of the leading run of 1s
     if dims and max(dims) >= leading:
-        return _refuse(op, f"it squeezes axes {dims_text(sorted(dims))} of {dims_text(list(shape))}, not only leading 1s",
+        return _refuse(op, f"it squeezes axes {dims_text(sorted(dims))} of {dims_text(list(shape))}, not only "
+                       "leading 1s (assumption 'squeeze')",
                        "squeeze only unit dimensions that precede every non-unit one (or use RESHAPE)")
     return None
 
@@ -232,7 +234,7 @@ def _transpose(m: Model, op: Op) -> Verdict | None:
     moved = [p for p in (perm or []) if 0 <= p < len(shape) and shape[p] != 1]
     if perm is None or moved != sorted(moved):
         return _refuse(op, "TRANSPOSE that moves non-unit dimensions: real compilers disagree on mapping it "
-                       "(#193, #317), so the emulation assumes it stays on the CPU",
+                       "(#193, #317), so the emulation assumes it stays on the CPU (assumption 'transpose')",
                        "keep one layout (NHWC) through the robot side so no transpose is needed")
     return None
 
