@@ -662,9 +662,9 @@ def _segmentation_model() -> bytes:
 
 
 def test_segmentation_resizes_of_several_scales_leave_only_the_final_upscale_on_the_cpu() -> None:
-    """Real compiler 16 on a cityscapes MobileNet-EdgeTPU DeepLab (issue report) left exactly the final large
-    RESIZE_BILINEAR and ARG_MAX on the CPU and mapped its smaller resizes; DeepLab-pascal's pair keeps its
-    align_corners 1x1 -> 33x33 on the CPU (see test_resize_rule_per_hypothesis)."""
+    """Real compiler 16 on a cityscapes MobileNet-EdgeTPU DeepLab (a pair not held here, compared op by op)
+    left exactly the final large RESIZE_BILINEAR and ARG_MAX on the CPU and mapped its smaller resizes;
+    DeepLab-pascal's pair keeps its align_corners 1x1 -> 33x33 on the CPU (test_resize_rule_per_hypothesis)."""
     r = check(_segmentation_model())
     assert r.cpu_ops() == Counter({"RESIZE_BILINEAR": 1, "ARG_MAX": 1}), [(x.op, x.status) for x in r.ops]
     assert r.cut is not None and r.cut.index == 7 and "resize-size" in r.cut.reason

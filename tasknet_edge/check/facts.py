@@ -305,7 +305,7 @@ CACHING_MODEL = ("per layer, all or nothing, first fit in execution order (ASSUM
 #   DeepLab's 1x1 -> 33x33 with align_corners stays on the CPU while integer x2 upsampling maps);
 # - the output size: at most RESIZE_MAX_OUTPUT_BYTES (half the 8 MiB SRAM), a boundary put between the largest
 #   output seen mapped (512 KiB, #31) and the smallest seen refused on its own (8 MiB, #31; the final upscale
-#   of a cityscapes DeepLab on compiler 16, ~4.8 MiB for the family's 19 classes at 513x513, issue report);
+#   of a cityscapes DeepLab on compiler 16, ~4.8 MiB for the family's 19 classes at 513x513, pair not held);
 # - half_pixel_centers (op version 3) is "Operation version not supported" (MAPPED_OP_VERSIONS).
 # The upscale factor alone does not decide: compiler 16 maps a large-factor resize of a small tensor in
 # EdgeTPU-DeepLab, and the earlier "above x8 stays on the CPU" guess disagreed with it.
@@ -335,14 +335,14 @@ ASSUMPTIONS: tuple[tuple[str, str, str], ...] = (
      "Coral's table lists QUANTIZE; mobilenet_edgetpu_0.75_224_post_training_quant pair "
      "(../shared/coral-golden): its uint8 -> int8 input QUANTIZE and int8 -> uint8 output QUANTIZE are inside "
      "the edgetpu-custom-op; real compiler 16 maps a pose model's uint8 -> int8 input QUANTIZE with its "
-     "backbone (issue report)"),
+     "backbone (a pair not held here, compared op by op)"),
     ("resize-grid", "RESIZE_* maps only when each resized axis keeps its size or scales by an integer (with "
      "align_corners: the spans out-1 and in-1; a 1-pixel axis has none)",
      "RESIZE_EVIDENCE: deeplabv3_mnv2_pascal_quant pair (1x1 -> 33x33, align_corners, CPU), edgetpu #31 (x2 "
      "maps); Coral's table ('depending on input/output size ... to avoid loss in precision')"),
     ("resize-size", f"RESIZE_* outputs above {RESIZE_MAX_OUTPUT_BYTES // MIB} MiB stay on the CPU",
      "RESIZE_EVIDENCE: edgetpu #31 (512 KiB maps, 8 MiB refused); compiler 16 keeps the final upscale of a "
-     "cityscapes DeepLab on the CPU and maps its smaller resizes (issue report; ~4.8 MiB assumes the model "
+     "cityscapes DeepLab on the CPU and maps its smaller resizes (a pair not held here; ~4.8 MiB assumes the model "
      "family's 19 classes at 513x513, not read from the file)"),
     ("resize-version", "RESIZE_* op version 3 (half_pixel_centers) is 'Operation version not supported'",
      "edgetpu #206, #396, #420; edge-tpu-tiny-yolo #10 (compilers 14-16)"),
