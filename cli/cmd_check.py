@@ -37,7 +37,7 @@ def check_cmd(ctx: click.Context, model: Path, budget_mib: float, out_dir: Path 
       2: the compiler would reject the model, or it is not a valid TFLite file (one line on stderr)
     """
     from tasknet_edge.check.emulator import check_model
-    from tasknet_edge.check.explain import explain, format_explanation
+    from tasknet_edge.check.explanation import explain, format_explanation
     from tasknet_edge.check.report import write_report
 
     report = check_model(model, on_chip_budget_bytes=round(budget_mib * MIB))

@@ -495,7 +495,7 @@ def test_requantizing_quantize_ops_map_as_in_the_real_compiler() -> None:
 def test_explain_follows_a_dependency_back_to_the_cut() -> None:
     """DeepLab's second CONV_2D after the cut: on the CPU because it reads the CONCATENATION, which reads the
     align_corners 1x1 -> 33x33 resize the real compiler also left on the CPU."""
-    from tasknet_edge.check.explain import explain, format_explanation
+    from tasknet_edge.check.explanation import explain, format_explanation
 
     r = check_model(DEEPLAB, real_compiler=False)
     e = explain(r, 66)
@@ -512,7 +512,7 @@ def test_explain_follows_a_dependency_back_to_the_cut() -> None:
 
 
 def test_explain_a_float_input_edge_and_a_bad_index() -> None:
-    from tasknet_edge.check.explain import explain
+    from tasknet_edge.check.explanation import explain
 
     tensors = [T((1, 8, 8, 3), FLOAT32), T((1, 8, 8, 3)), T((1, 8, 8, 3))]
     ops = [{"op": "QUANTIZE", "inputs": [0], "outputs": [1]}, {"op": "RELU", "inputs": [1], "outputs": [2]}]
@@ -747,6 +747,16 @@ def test_facts_import_without_numpy_or_torch() -> None:
             "import tasknet_edge.check.facts as f; print(len(f.SUPPORTED_OPS), len(f.OP_VERSIONS))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == [str(len(facts.SUPPORTED_OPS)), str(len(facts.OP_VERSIONS))]
+
+
+def test_package_exports_are_the_public_functions_and_classes() -> None:
+    import types
+
+    import tasknet_edge.check as pkg
+
+    for name in pkg.__all__:
+        assert not isinstance(getattr(pkg, name), types.ModuleType), name
+    assert pkg.check_model is check_model
 
 
 def test_log_says_emulated_on_the_compiled_lines() -> None:

@@ -13,8 +13,8 @@ against the real compiler's output on Coral's own models.
 The package, one module per concept: ``facts`` (the published facts and the emulation's assumptions, no
 numpy), ``reader`` (a budgeted FlatBuffer reader for untrusted files), ``rules`` (one rule per supported
 operation), ``judge`` (the model-level requirements and each op's own verdict), ``partition`` (the cut by data
-dependency, parameter caching, warnings), ``report`` (the log and JSON), ``real_compiler`` (running and
-parsing a real compiler), ``emulator`` (the entry point).
+dependency, parameter caching, warnings), ``report`` (the log and JSON), ``explanation`` (why one op went where
+it went), ``real_compiler`` (running and parsing a real compiler), ``emulator`` (the entry point).
 
 Library use (the export calls this)::
 
@@ -33,7 +33,7 @@ _EXPORTS = {
     "check_model": "emulator", "CheckReport": "report", "OpResult": "report", "write_report": "report",
     "report_paths": "report", "InvalidModelError": "reader", "compiled_cpu_ops": "reader",
     "compiled_placement": "reader", "parse_compiler_output": "real_compiler", "run_real_compiler": "real_compiler",
-    "explain": "explain", "format_explanation": "explain",
+    "explain": "explanation", "format_explanation": "explanation",
 }
 __all__ = sorted(_EXPORTS)
 
