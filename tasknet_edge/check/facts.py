@@ -352,7 +352,7 @@ ASSUMPTIONS: tuple[tuple[str, str, str], ...] = (
      "Coral's table ('only leading 1-dimensions'), read literally"),
     ("fully-connected", "FULLY_CONNECTED with more than one output row stays on the CPU",
      "Coral's table ('output tensor is one-dimensional'); edgetpu #27"),
-    ("caching", CACHING_MODEL.replace(" (ASSUMED order; the real compiler's is not public)", ""),
+    ("caching", "parameters are cached per layer, all or nothing, first fit in execution order",
      "Coral compiler docs (parameter data caching, per layer); edgetpu #518; the fill order is not public"),
 )
 
