@@ -307,8 +307,8 @@ CACHING_MODEL = ("per layer, all or nothing, first fit in execution order (ASSUM
 #   output seen mapped (512 KiB, #31) and the smallest seen refused on its own (8 MiB, #31; the final upscale
 #   of a cityscapes DeepLab on compiler 16, ~4.8 MiB for the family's 19 classes at 513x513, pair not held);
 # - half_pixel_centers (op version 3) is "Operation version not supported" (MAPPED_OP_VERSIONS).
-# The upscale factor alone does not decide: compiler 16 maps a large-factor resize of a small tensor in
-# EdgeTPU-DeepLab, and the earlier "above x8 stays on the CPU" guess disagreed with it.
+# The upscale factor alone does not decide: compiler 16 maps a resize of more than x8 on a small tensor in a
+# cityscapes EdgeTPU-DeepLab (pair not held) while keeping DeepLab-pascal's x33 from one pixel on the CPU.
 RESIZE_MAX_OUTPUT_BYTES = ON_CHIP_SRAM_BYTES // 2
 
 # (source, op, input HxW, output HxW, channels, align_corners, half_pixel_centers, where it ran on its own merits)
