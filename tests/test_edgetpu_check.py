@@ -15,13 +15,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import click
 import numpy as np
 import pytest
 from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from tasknet_edge.export import edgetpu_check as etc
-from tasknet_edge.export.edgetpu_check import (
+
+from tasknet_edge.check import facts, reader
+from tasknet_edge.check.emulator import check_model
+from tasknet_edge.check.facts import (
     DATA_TYPE,
     MAPPED,
     NOT_SUPPORTED,
@@ -29,21 +32,28 @@ from tasknet_edge.export.edgetpu_check import (
     SUBGRAPH,
     UNSPECIFIED,
     VERSION,
-    CheckReport,
-    InvalidModelError,
-    check_model,
-    compiled_cpu_ops,
-    compiled_placement,
     format_size,
-    parse_compiler_output,
-    write_report,
 )
-
+from tasknet_edge.check.reader import InvalidModelError, compiled_cpu_ops, compiled_placement
+from tasknet_edge.check.real_compiler import parse_compiler_output
+from tasknet_edge.check.report import RULE_SET, CheckReport, write_report
+from tasknet_edge.check.rules import RULES
 from tasknet_edge.errors import UserError
 
 CORAL = Path(__file__).parent / "data" / "coral"
-GOLDEN_PAIRS = sorted(p for p in CORAL.glob("*.tflite")
-                      if not p.stem.endswith("_edgetpu") and p.with_name(f"{p.stem}_edgetpu.tflite").is_file())
+SHARED_CORAL = Path(__file__).resolve().parents[2] / "shared" / "coral-golden"  # more pairs, when present
+
+
+def _golden_pairs() -> list[Path]:
+    """Every model with a compiled twin: the shipped pairs, then ../shared/coral-golden's (a name shipped here
+    wins), as benchmarks/golden_agreement.py reads them."""
+    from tasknet_edge.benchmarks.golden_agreement import golden_models
+
+    dirs = [d for d in (CORAL, SHARED_CORAL) if d.is_dir()]
+    return [model for model, twin in golden_models(dirs) if twin is not None]
+
+
+GOLDEN_PAIRS = _golden_pairs()
 DEEPLAB = CORAL / "deeplabv3_mnv2_pascal_quant.tflite"
 SSD_HEAD = CORAL / "tools__ssd_mobilenet_v1_coco_quant_postprocess_head_layers.tflite"
 
@@ -229,7 +239,7 @@ def test_shared_vectors_exhaust_the_element_budget() -> None:
 
 
 def test_reading_stops_at_the_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(etc, "READ_DEADLINE_S", -1.0)
+    monkeypatch.setattr(reader, "READ_DEADLINE_S", -1.0)
     data = build([T((1, 4)), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
                  repeat_first_tensor=600)
     with pytest.raises(InvalidModelError, match="takes longer than any real model"):
@@ -370,7 +380,7 @@ def test_large_activation_warns() -> None:
     assert any("large activation" in w for w in r.warnings)
 
 
-@pytest.mark.parametrize(("budget"), [-1, 9 * 2**20, float("nan"), True])
+@pytest.mark.parametrize(("budget"), [0, -1, 9 * 2**20, float("nan"), True])
 def test_bad_budget_is_a_user_error(budget: Any) -> None:
     with pytest.raises(UserError, match="budget"):
         check(conv_model(), on_chip_budget_bytes=budget)
@@ -419,9 +429,12 @@ def _twin(model: Path) -> Path:
 def test_golden_pairs_are_shipped() -> None:
     assert {p.name for p in GOLDEN_PAIRS} >= {DEEPLAB.name,
                                               "posenet__posenet_mobilenet_v1_075_481_641_quant_decoder.tflite"}
+    if SHARED_CORAL.is_dir():  # the classifier pairs are read from there, not shipped
+        assert {p.name for p in GOLDEN_PAIRS} >= {"mobilenet_v2_1.0_224_quant.tflite",
+                                                  "mobilenet_edgetpu_0.75_224_post_training_quant.tflite"}
 
 
-@pytest.mark.parametrize("model", GOLDEN_PAIRS, ids=lambda p: p.stem[:24])
+@pytest.mark.parametrize("model", GOLDEN_PAIRS, ids=lambda p: f"{p.parent.name}/{p.stem[:24]}")
 def test_golden_cpu_placement_matches_the_real_compiler(model: Path) -> None:
     """The multiset of CPU ops, and where each tensor the compiled file still shows is computed, agree with
     what the real edgetpu_compiler produced (every op of X_edgetpu.tflite but edgetpu-custom-op)."""
@@ -462,9 +475,75 @@ def test_uint8_ssd_head_compiles_with_the_postprocess_on_the_cpu() -> None:
 def test_golden_agreement_benchmark_counts_every_pair(tmp_path: Path) -> None:
     from tasknet_edge.benchmarks import golden_agreement as ga
 
-    rows = [ga.compare(m, t) for m, t in ga.golden_models([CORAL])]
+    rows = [ga.compare(m, t) for m, t in ga.golden_models([d for d in (CORAL, SHARED_CORAL) if d.is_dir()])]
     pairs = [r for r in rows if r["real_cpu_ops"] is not None]
     assert len(pairs) == len(GOLDEN_PAIRS) and all(r["agrees"] for r in rows), rows
+
+
+@pytest.mark.skipif(not SHARED_CORAL.is_dir(), reason=f"{SHARED_CORAL} is absent (pairs not shipped here)")
+def test_requantizing_quantize_ops_map_as_in_the_real_compiler() -> None:
+    """MobileNet-EdgeTPU's uint8 -> int8 input QUANTIZE and int8 -> uint8 output QUANTIZE are inside the
+    real compiler's edgetpu-custom-op; the emulation maps both (the only golden QUANTIZEs that are not a
+    float input edge)."""
+    model = SHARED_CORAL / "mobilenet_edgetpu_0.75_224_post_training_quant.tflite"
+    r = check_model(model, real_compiler=False)
+    quantize = [x for x in r.ops if x.op == "QUANTIZE"]
+    assert [x.index for x in quantize] == [0, r.ops_total - 1] and all(x.on_edgetpu for x in quantize)
+    assert compiled_cpu_ops(_twin(model)) == Counter() == r.cpu_ops()
+
+
+def test_explain_follows_a_dependency_back_to_the_cut() -> None:
+    """DeepLab's second CONV_2D after the cut: on the CPU because it reads the CONCATENATION, which reads the
+    align_corners 1x1 -> 33x33 resize the real compiler also left on the CPU."""
+    from tasknet_edge.check.explanation import explain, format_explanation
+
+    r = check_model(DEEPLAB, real_compiler=False)
+    e = explain(r, 66)
+    assert e["where"] == "the CPU" and e["status"] == SUBGRAPH and not e["is_cut"]
+    assert [(x["index"], x["op"]) for x in e["chain"]] == [(65, "CONCATENATION"), (63, "RESIZE_BILINEAR")]
+    assert [a["name"] for a in e["assumptions"]] == ["partition", "resize-grid"]
+    assert all(a["derived_from"] for a in e["assumptions"])
+    text = format_explanation(e)
+    assert "#66 CONV_2D" in text and "<- #63 RESIZE_BILINEAR" in text and "emulated" in text
+    cut = explain(r, 63)
+    assert cut["is_cut"] and cut["chain"] == [] and "resize-grid" in cut["why"]
+    mapped = explain(r, 64)  # 'aspp0': after the cut in file order, independent of it
+    assert mapped["where"] == "the Edge TPU" and mapped["inputs_from"] == "#60 CONV_2D (on the Edge TPU)"
+
+
+def test_explain_a_float_input_edge_and_a_bad_index() -> None:
+    from tasknet_edge.check.explanation import explain
+
+    tensors = [T((1, 8, 8, 3), FLOAT32), T((1, 8, 8, 3)), T((1, 8, 8, 3))]
+    ops = [{"op": "QUANTIZE", "inputs": [0], "outputs": [1]}, {"op": "RELU", "inputs": [1], "outputs": [2]}]
+    r = check(build(tensors, ops, [0], [2]))
+    edge = explain(r, 0)
+    assert edge["where"] == "the CPU" and [a["name"] for a in edge["assumptions"]] == ["quantize"]
+    assert explain(r, 1)["where"] == "the Edge TPU" and explain(r, 1)["inputs_from"].startswith("#0 QUANTIZE")
+    with pytest.raises(UserError, match="has 2 operations; valid: 0 to 1"):
+        explain(r, 2)
+
+
+def test_cli_explain_prints_one_operation(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    res = _cli([str(DEEPLAB), "--out", str(tmp_path / "o"), "--explain", "63"], monkeypatch, tmp_path)
+    assert res.exit_code == 1 and res.stdout.startswith("Operation #63 RESIZE_BILINEAR"), res.output
+    assert "assumption 'resize-grid'" in res.stdout
+    bad = _cli([str(DEEPLAB), "--out", str(tmp_path / "bad"), "--explain", "71"], monkeypatch, tmp_path)
+    assert bad.exit_code == 2 and "valid: 0 to 70" in bad.output and not (tmp_path / "bad").exists()
+    js = _cli([str(DEEPLAB), "--out", str(tmp_path / "o"), "--explain", "66", "--json"], monkeypatch, tmp_path)
+    assert json.loads(js.stdout)["chain"][-1]["index"] == 63
+
+
+def test_every_assumption_names_its_source_and_every_named_one_exists() -> None:
+    """The report lists each assumption with what it was derived from; every rule reason that applies one
+    names an assumption that exists."""
+    names = [n for n, _, _ in facts.ASSUMPTIONS]
+    assert len(names) == len(set(names)) and all(src and st for _, st, src in facts.ASSUMPTIONS)
+    r = check_model(DEEPLAB, real_compiler=False)
+    assert [a["name"] for a in r.to_dict()["assumptions"]] == names
+    assert "What it assumes where Coral's documentation is silent" in r.to_log()
+    source = "".join(p.read_text() for p in Path(facts.__file__).parent.glob("*.py"))
+    assert set(re.findall(r"assumption '([a-z-]+)'", source)) <= set(names)
 
 
 def test_a_compiled_model_is_not_checked_as_a_model() -> None:
@@ -485,7 +564,7 @@ def test_an_op_that_does_not_read_a_cpu_output_still_maps() -> None:
             "options": ("ConcatenationOptions", {"Axis": 3})}]
     r = check(build(tensors, ops, [0], [5]))
     assert statuses(r) == [NOT_SUPPORTED, MAPPED, SUBGRAPH] and r.cut is not None and r.cut.index == 0
-    assert "operation #0" in r.ops[2].reason and r.ops[2].rule == etc.facts.DOC_PARTITION
+    assert "operation #0" in r.ops[2].reason and r.ops[2].rule == facts.DOC_PARTITION
     assert "1 later operation(s) that do not depend on one still map" in r.to_log()
 
 
@@ -512,6 +591,124 @@ def test_resize_limits(data: bytes, expected: str) -> None:
         assert any("RESIZE_BILINEAR/RESIZE_NEAREST_NEIGHBOR map here" in w for w in r.warnings)
 
 
+def _resize_row(op: str, hw_in: tuple[int, int], hw_out: tuple[int, int], channels: int, align: bool,
+                half_pixel: bool) -> bytes:
+    return _resize(op, (1, *hw_in, channels), (1, *hw_out, channels), version=3 if half_pixel else 1,
+                   AlignCorners=align, HalfPixelCenters=half_pixel)
+
+
+@pytest.mark.parametrize("row", facts.RESIZE_EVIDENCE, ids=lambda r: r[0][:40])
+def test_resize_rule_reproduces_every_evidence_row(row: tuple[Any, ...]) -> None:
+    """Each published or real-compiler observation the resize rule rests on, rebuilt as a model: the rule
+    must place it where the real compiler did."""
+    _source, op, hw_in, hw_out, channels, align, half_pixel, where = row
+    r = check(_resize_row(op, hw_in, hw_out, channels, align, half_pixel))
+    assert ("edgetpu" if r.ops[0].on_edgetpu else "cpu") == where, r.ops[0]
+
+
+@pytest.mark.parametrize(("op", "hw_in", "hw_out", "channels", "align", "expected"), [
+    ("RESIZE_BILINEAR", (16, 16), (32, 32), 8, False, MAPPED),  # x2: the common upsampling
+    ("RESIZE_BILINEAR", (1, 1), (33, 33), 256, False, MAPPED),  # x33, integer: the old "above x8" guess refused
+    ("RESIZE_BILINEAR", (1, 1), (33, 33), 256, True, UNSPECIFIED),  # DeepLab's: no span on a 1-pixel axis
+    ("RESIZE_BILINEAR", (17, 17), (33, 33), 8, True, MAPPED),  # align_corners, spans 16 -> 32
+    ("RESIZE_BILINEAR", (16, 16), (32, 32), 8, True, UNSPECIFIED),  # align_corners, spans 15 -> 31
+    ("RESIZE_BILINEAR", (20, 20), (30, 30), 8, False, UNSPECIFIED),  # x1.5
+    ("RESIZE_BILINEAR", (32, 32), (16, 16), 8, False, MAPPED),  # integer downscale
+    ("RESIZE_BILINEAR", (30, 30), (20, 20), 8, False, UNSPECIFIED),  # x2/3
+    ("RESIZE_BILINEAR", (33, 33), (33, 33), 21, True, MAPPED),  # identity (DeepLab's op 68 shape)
+    ("RESIZE_BILINEAR", (33, 33), (513, 513), 8, True, MAPPED),  # x16 on the grid, 2 MiB
+    ("RESIZE_BILINEAR", (33, 33), (513, 513), 21, True, UNSPECIFIED),  # the same at 5.3 MiB (DeepLab's op 69)
+    ("RESIZE_BILINEAR", (64, 64), (128, 128), 256, False, MAPPED),  # exactly 4 MiB
+    ("RESIZE_BILINEAR", (64, 64), (128, 128), 257, False, UNSPECIFIED),  # 4 MiB + 16 KiB
+    ("RESIZE_NEAREST_NEIGHBOR", (20, 20), (40, 40), 128, False, MAPPED),
+    ("RESIZE_NEAREST_NEIGHBOR", (1, 1), (33, 33), 16, True, UNSPECIFIED),
+], ids=lambda v: str(v).replace(" ", ""))
+def test_resize_rule_per_hypothesis(op: str, hw_in: tuple[int, int], hw_out: tuple[int, int], channels: int,
+                                    align: bool, expected: str) -> None:
+    """One model per hypothesis the rule makes, scale, size and flags varied: integer grid scales (both
+    ways, with and without align_corners) map, off-grid ones do not, and the output size caps both."""
+    r = check(_resize_row(op, hw_in, hw_out, channels, align, False))
+    assert r.ops[0].status == expected, r.ops[0]
+    if expected != MAPPED:
+        assert "assumption 'resize-" in r.ops[0].reason
+
+
+def _segmentation_model() -> bytes:
+    """The structure of a MobileNet-EdgeTPU DeepLab on city scenes: a backbone at 33x33, an image-pooling
+    branch upsampled x33 from 1x1 (no align_corners), a decoder x2 nearest resize with align_corners, and the
+    final 19-class upscale to 513x513 (4.77 MiB) before ARG_MAX."""
+    tensors = [T((1, 65, 65, 3)), w8(16, 3, 3, 3), b32(16), T((1, 33, 33, 16)),  # 0-3 input, stem conv
+               T((1, 1, 1, 16)), w8(16, 1, 1, 16), b32(16), T((1, 1, 1, 16)),  # 4-7 pool, 1x1 conv
+               i32([33, 33]), T((1, 33, 33, 16)), T((1, 33, 33, 32)),  # 8-10 image-pool resize, concat
+               w8(19, 1, 1, 32), b32(19), T((1, 33, 33, 19)),  # 11-13 logits
+               i32([65, 65]), T((1, 65, 65, 19)), i32([513, 513]), T((1, 513, 513, 19)),  # 14-17 resizes
+               i32([3]), T((1, 513, 513), INT32)]  # 18-19 arg-max
+    conv = {"op": "CONV_2D", "version": 3, "options": ("Conv2DOptions", {"StrideW": 2, "StrideH": 2})}
+    ops = [{**conv, "inputs": [0, 1, 2], "outputs": [3]},
+           {"op": "AVERAGE_POOL_2D", "inputs": [3], "outputs": [4],
+            "options": ("Pool2DOptions", {"FilterWidth": 33, "FilterHeight": 33})},
+           {"op": "CONV_2D", "version": 3, "inputs": [4, 5, 6], "outputs": [7]},
+           {"op": "RESIZE_BILINEAR", "inputs": [7, 8], "outputs": [9],
+            "options": ("ResizeBilinearOptions", {"AlignCorners": False})},
+           {"op": "CONCATENATION", "inputs": [3, 9], "outputs": [10],
+            "options": ("ConcatenationOptions", {"Axis": 3})},
+           {"op": "CONV_2D", "version": 3, "inputs": [10, 11, 12], "outputs": [13]},
+           {"op": "RESIZE_NEAREST_NEIGHBOR", "version": 2, "inputs": [13, 14], "outputs": [15],
+            "options": ("ResizeNearestNeighborOptions", {"AlignCorners": True})},
+           {"op": "RESIZE_BILINEAR", "inputs": [15, 16], "outputs": [17],
+            "options": ("ResizeBilinearOptions", {"AlignCorners": True})},
+           {"op": "ARG_MAX", "inputs": [17, 18], "outputs": [19]}]
+    return build(tensors, ops, [0], [19])
+
+
+def test_segmentation_resizes_of_several_scales_leave_only_the_final_upscale_on_the_cpu() -> None:
+    """Real compiler 16 on a cityscapes MobileNet-EdgeTPU DeepLab (a pair not held here, compared op by op)
+    left exactly the final large RESIZE_BILINEAR and ARG_MAX on the CPU and mapped its smaller resizes;
+    DeepLab-pascal's pair keeps its align_corners 1x1 -> 33x33 on the CPU (test_resize_rule_per_hypothesis)."""
+    r = check(_segmentation_model())
+    assert r.cpu_ops() == Counter({"RESIZE_BILINEAR": 1, "ARG_MAX": 1}), [(x.op, x.status) for x in r.ops]
+    assert r.cut is not None and r.cut.index == 7 and "resize-size" in r.cut.reason
+    resizes = [x for x in r.ops if x.op.startswith("RESIZE_")]
+    assert [x.on_edgetpu for x in resizes] == [True, True, False]
+
+
+def _pose_model() -> bytes:
+    """A pose network's shape: a uint8 camera input requantized to int8 by QUANTIZE, a conv backbone (CONV_2D,
+    DEPTHWISE_CONV_2D, ADD, an x2 RESIZE_BILINEAR, LOGISTIC heatmaps), and a post-processing head the Edge TPU
+    cannot run (ARG_MAX, FLOOR_DIV, CAST, DEQUANTIZE and float arithmetic)."""
+    tensors = [T((1, 32, 32, 3), UINT8, zero_point=128), T((1, 32, 32, 3)),  # 0-1 input, requantized
+               w8(8, 3, 3, 3), b32(8), T((1, 16, 16, 8)),  # 2-4 conv
+               w8(1, 3, 3, 8), b32(8), T((1, 16, 16, 8)), T((1, 16, 16, 8)),  # 5-8 depthwise, add
+               i32([32, 32]), T((1, 32, 32, 8)), T((1, 32, 32, 8)),  # 9-11 resize, logistic
+               i32([3]), T((1, 32, 32), INT32), i32([4]), T((1, 32, 32), INT32),  # 12-15 arg-max, floor-div
+               T((1, 32, 32), FLOAT32), T((1, 32, 32, 8), FLOAT32),  # 16-17 cast, dequantize
+               T((1,), FLOAT32, np.float32([0.5]).tobytes()), T((1, 32, 32, 8), FLOAT32)]  # 18-19 mul
+    ops = [{"op": "QUANTIZE", "inputs": [0], "outputs": [1]},
+           {"op": "CONV_2D", "version": 3, "inputs": [1, 2, 3], "outputs": [4],
+            "options": ("Conv2DOptions", {"StrideW": 2, "StrideH": 2})},
+           {"op": "DEPTHWISE_CONV_2D", "version": 3, "inputs": [4, 5, 6], "outputs": [7]},
+           {"op": "ADD", "inputs": [4, 7], "outputs": [8]},
+           {"op": "RESIZE_BILINEAR", "inputs": [8, 9], "outputs": [10]},
+           {"op": "LOGISTIC", "inputs": [10], "outputs": [11]},
+           {"op": "ARG_MAX", "inputs": [11, 12], "outputs": [13]},
+           {"op": "FLOOR_DIV", "inputs": [13, 14], "outputs": [15]},
+           {"op": "CAST", "inputs": [15], "outputs": [16]},
+           {"op": "DEQUANTIZE", "inputs": [11], "outputs": [17]},
+           {"op": "MUL", "inputs": [17, 18], "outputs": [19]}]
+    return build(tensors, ops, [0], [16, 19])
+
+
+def test_pose_model_requantized_uint8_input_maps_with_its_backbone() -> None:
+    """A QUANTIZE that requantizes the uint8 input to int8 maps (Coral's table lists QUANTIZE; the
+    MobileNet-EdgeTPU pair maps exactly this op; real compiler 16 maps a pose model's backbone behind it):
+    only the head runs on the CPU."""
+    r = check(_pose_model())
+    assert r.fatal is None
+    assert [x.on_edgetpu for x in r.ops[:6]] == [True] * 6, [(x.op, x.status, x.reason) for x in r.ops]
+    assert r.cpu_ops() == Counter({"ARG_MAX": 1, "FLOOR_DIV": 1, "CAST": 1, "DEQUANTIZE": 1, "MUL": 1})
+    assert r.cut is not None and r.cut.op == "ARG_MAX"
+
+
 @pytest.mark.parametrize(("shape", "dims", "out", "expected"), [
     ((1, 1, 1, 16), [1, 2], (1, 16), MAPPED),  # pool-then-squeeze
     ((1, 1, 1, 16), [], (16,), MAPPED),
@@ -535,22 +732,31 @@ def test_custom_op_with_int_inputs_and_float_outputs_is_not_dynamic_range() -> N
 
 
 def test_every_supported_op_has_one_rule_citing_its_documentation_line() -> None:
-    facts = etc.facts
-    assert set(etc.RULES) == set(facts.SUPPORTED_OPS)
-    for name, rule in etc.RULES.items():
+    assert set(RULES) == set(facts.SUPPORTED_OPS)
+    for name, rule in RULES.items():
         assert rule.op == name and rule.doc == facts.SUPPORTED_OPS[name] and rule.doc.startswith(name)
-    assert "HARD_SWISH" not in etc.RULES and "ARG_MAX" not in etc.RULES
-    constrained = {n for n, r in etc.RULES.items() if r.check is not None}
+    assert "HARD_SWISH" not in RULES and "ARG_MAX" not in RULES
+    constrained = {n for n, r in RULES.items() if r.check is not None}
     assert constrained >= {"CONV_2D", "RESIZE_BILINEAR", "SQUEEZE", "SOFTMAX", "CONCATENATION"}
-    assert all("no constraints" in etc.RULES[n].doc for n in set(etc.RULES) - constrained - {"LSTM", "RESHAPE",
+    assert all("no constraints" in RULES[n].doc for n in set(RULES) - constrained - {"LSTM", "RESHAPE",
                                                                                               "UNIDIRECTIONAL_SEQUENCE_LSTM"})
 
 
 def test_facts_import_without_numpy_or_torch() -> None:
     code = ("import sys; sys.modules['numpy'] = sys.modules['torch'] = None; "
-            "import tasknet_edge.export.edgetpu_facts as f; print(len(f.SUPPORTED_OPS), len(f.OP_VERSIONS))")
+            "import tasknet_edge.check.facts as f; print(len(f.SUPPORTED_OPS), len(f.OP_VERSIONS))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.split() == [str(len(etc.facts.SUPPORTED_OPS)), str(len(etc.facts.OP_VERSIONS))]
+    assert out.split() == [str(len(facts.SUPPORTED_OPS)), str(len(facts.OP_VERSIONS))]
+
+
+def test_package_exports_are_the_public_functions_and_classes() -> None:
+    import types
+
+    import tasknet_edge.check as pkg
+
+    for name in pkg.__all__:
+        assert not isinstance(getattr(pkg, name), types.ModuleType), name
+    assert pkg.check_model is check_model
 
 
 def test_log_says_emulated_on_the_compiled_lines() -> None:
@@ -576,7 +782,7 @@ def tf_models(shared_tmp: Path) -> dict[str, Path]:
 
 def _tf_models(out: Path) -> dict[str, Path]:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    names = ["cnn_int8", "cnn_float", "dense_dynamic", "leaky_int8", "rank5_int8"]
+    names = ["cnn_int8", "cnn_uint8", "cnn_float", "dense_dynamic", "leaky_int8", "rank5_int8"]
     paths = {name: out / f"{name}.tflite" for name in names}
     if (out / ".ready").is_file():
         return paths
@@ -586,9 +792,9 @@ def _tf_models(out: Path) -> dict[str, Path]:
 
     def convert(model: Any, quant: str) -> bytes:
         conv = tf.lite.TFLiteConverter.from_keras_model(model)
-        if quant in ("int8", "dynamic"):
+        if quant in ("int8", "uint8", "dynamic"):
             conv.optimizations = [tf.lite.Optimize.DEFAULT]
-        if quant == "int8":
+        if quant in ("int8", "uint8"):
             shape = [1, *model.input_shape[1:]]
 
             def rep() -> Any:
@@ -598,7 +804,7 @@ def _tf_models(out: Path) -> dict[str, Path]:
 
             conv.representative_dataset = rep
             conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
-            conv.inference_input_type = conv.inference_output_type = tf.int8
+            conv.inference_input_type = conv.inference_output_type = getattr(tf, quant)
         return conv.convert()
 
     def cnn() -> Any:
@@ -620,7 +826,7 @@ def _tf_models(out: Path) -> dict[str, Path]:
     def dense() -> Any:  # big enough (2,048 weights) for dynamic-range quantization to apply
         return tf.keras.Sequential([L.Input((64,), batch_size=1), L.Dense(32, activation="relu"), L.Dense(4)])
 
-    for name, make, quant in [("cnn_int8", cnn, "int8"), ("cnn_float", cnn, "float"),
+    for name, make, quant in [("cnn_int8", cnn, "int8"), ("cnn_uint8", cnn, "uint8"), ("cnn_float", cnn, "float"),
                               ("dense_dynamic", dense, "dynamic"), ("leaky_int8", leaky, "int8"),
                               ("rank5_int8", rank5, "int8")]:
         paths[name].write_bytes(convert(make(), quant))
@@ -633,6 +839,15 @@ def test_tf_int8_cnn_maps_fully(tf_models: dict[str, Path]) -> None:
     assert r.exit_code == 0, r.to_log()
     assert r.ops_total == r.ops_on_edgetpu == 7 and r.cut is None
     assert {row["op"] for row in r.operators} >= {"CONV_2D", "DEPTHWISE_CONV_2D", "FULLY_CONNECTED", "SOFTMAX"}
+
+
+def test_tf_uint8_io_model_requantizes_on_the_edgetpu(tf_models: dict[str, Path]) -> None:
+    """The converter's uint8 input/output (inference_input_type=tf.uint8) adds a QUANTIZE uint8 -> int8 before
+    the first convolution and int8 -> uint8 after the last op: both map, as in the MobileNet-EdgeTPU pair."""
+    r = check_model(tf_models["cnn_uint8"], real_compiler=False)
+    quantize = [x for x in r.ops if x.op == "QUANTIZE"]
+    assert quantize and quantize[0].index == 0 and r.ops[1].op == "CONV_2D", [x.op for x in r.ops]
+    assert r.ops_on_edgetpu == r.ops_total and r.exit_code == 0, [(x.op, x.status) for x in r.ops]
 
 
 def test_tf_float_model_is_not_quantized(tf_models: dict[str, Path]) -> None:
@@ -677,7 +892,7 @@ def test_log_layout(tf_models: dict[str, Path]) -> None:
     """Header, counts and the Operator/Count/Status table follow edgetpu_compiler -s."""
     r = check_model(tf_models["leaky_int8"], real_compiler=False)
     lines = r.to_log().splitlines()
-    assert lines[0].startswith("EMULATION") and etc.RULE_SET in lines[0]
+    assert lines[0].startswith("EMULATION") and RULE_SET in lines[0]
     assert lines[1] == "Edge TPU Compiler version 16.0.384591198 (emulated)"
     size = r"\d+\.\d\d(MiB|KiB|B)"
     for pattern in ["Input model: leaky_int8.tflite", f"Input size: {size}",
@@ -751,6 +966,42 @@ def test_cli_rejects_bad_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     path = tmp_path / "m.tflite"
     path.write_bytes(conv_model())
     assert _cli([str(path), "--budget-mib", "12"], monkeypatch, tmp_path).exit_code == 2
+
+
+def _budget_commands() -> list[tuple[str, click.Command]]:
+    """Every tasknet command (sub-commands of groups included) that takes --budget-mib."""
+    from tasknet_edge.cli.main import main
+
+    found, todo = [], [("", main)]
+    while todo:
+        prefix, cmd = todo.pop()
+        if isinstance(cmd, click.Group):
+            todo += [(f"{prefix} {name}".strip(), sub) for name, sub in cmd.commands.items()]
+        elif any("--budget-mib" in p.opts for p in cmd.params):
+            found.append((prefix, cmd))
+    return sorted(found, key=lambda x: x[0])
+
+
+def test_budget_mib_is_one_rule_in_every_command() -> None:
+    """check, export and bench split accept and refuse the same --budget-mib values (0 included: refused)."""
+    from tasknet_edge.cli.budget import BUDGET_MIB
+
+    commands = _budget_commands()
+    assert {name for name, _ in commands} >= {"check", "export", "bench split"}
+    for name, cmd in commands:
+        (param,) = [p for p in cmd.params if "--budget-mib" in p.opts]
+        assert param.type is BUDGET_MIB, name
+    for bad in ("0", "-1", "8.5", "nan", "inf", "x"):
+        with pytest.raises(click.BadParameter, match="more than 0 and at most 8 MiB"):
+            BUDGET_MIB.convert(bad, None, None)
+    assert [BUDGET_MIB.convert(v, None, None) for v in ("0.0001", "6", "8")] == [0.0001, 6.0, 8.0]
+
+
+def test_cli_refuses_a_zero_budget_in_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "m.tflite"
+    path.write_bytes(conv_model())
+    res = _cli([str(path), "--budget-mib", "0"], monkeypatch, tmp_path)
+    assert res.exit_code == 2 and "--budget-mib" in res.output and not (tmp_path / "m_edgetpu_check.log").exists()
 
 
 def test_cli_help_states_the_exit_code_convention(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -920,7 +1171,7 @@ def test_devices_and_directories_are_refused(tmp_path: Path) -> None:
 def test_oversized_file_is_refused_without_reading(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = tmp_path / "big.tflite"
     path.write_bytes(conv_model())
-    monkeypatch.setattr(etc, "MAX_FILE_BYTES", 100)
+    monkeypatch.setattr(reader, "MAX_FILE_BYTES", 100)
     with pytest.raises(InvalidModelError, match="larger than"):
         check_model(path, real_compiler=False)
 

@@ -4,13 +4,26 @@ limits the emulation assumes, and the constants of the latency ESTIMATE.  Source
 (Coral documentation, the google-coral/edgetpu issue tracker, coral.ai/docs/edgetpu/benchmarks) and the real
 compiler's output on Coral's own models (tests/data/coral/).
 
-Plain data, importable without numpy or torch: the CLI reads defaults from here at start-up, and
-export/edgetpu_check.py turns these facts into rules.
+Plain data, importable without numpy or torch: the CLI reads defaults from here at start-up, and the other
+modules of ``tasknet_edge.check`` turn these facts into rules.
 """
 
 from __future__ import annotations
 
+import math
+
+KIB = 1024
 MIB = 1024 * 1024
+
+
+def format_size(nbytes: float) -> str:
+    """Sizes the way edgetpu_compiler prints them: MiB / KiB / B with two decimals."""
+    if nbytes >= MIB:
+        return f"{nbytes / MIB:.2f}MiB"
+    if nbytes >= KIB:
+        return f"{nbytes / KIB:.2f}KiB"
+    return f"{nbytes:.2f}B"
+
 
 # On-chip memory is 8 MB; the room the real compiler offers parameters varies by model (real logs: usually
 # 6.9-7.9 MiB, sometimes 1.1-1.9 MiB).  6 MiB is a conservative default; every command lets a user change it.
@@ -20,6 +33,16 @@ DEFAULT_ON_CHIP_BUDGET_BYTES = int(DEFAULT_ON_CHIP_BUDGET_MIB * MIB)
 EMULATED_COMPILER_VERSION = "16.0.384591198"  # the last edgetpu_compiler release; embeds a TF ~2.5 TFLite
 
 ON_CHIP_SRAM_BYTES = 8 * MIB  # coral.ai: 8 MB on-chip SRAM shared by cached parameters and activations
+
+# The one rule for an on-chip parameter budget, in every command and in the library: no real compiler offers
+# parameters no room at all, and none offers more than the SRAM.
+BUDGET_RULE = "more than 0 and at most 8 MiB (the Edge TPU has 8 MiB of on-chip SRAM)"
+
+
+def valid_budget_bytes(nbytes: object) -> bool:
+    """Whether ``nbytes`` is a budget :data:`BUDGET_RULE` allows (a finite number, not a bool)."""
+    return (isinstance(nbytes, int | float) and not isinstance(nbytes, bool) and math.isfinite(nbytes)
+            and 0 < nbytes <= ON_CHIP_SRAM_BYTES)
 
 # --- statuses, spelled exactly as in real edgetpu_compiler logs ------------------------------------------
 MAPPED = "Mapped to Edge TPU"
@@ -208,7 +231,7 @@ MAPPED_OP_VERSIONS: dict[str, int] = {
 
 # --- what the Edge TPU maps: Coral's supported-operations table (models-intro#supported-operations, mirrored
 # on Axis ARTPEC-7 docs), one documentation line per op; quoted text is the table's, text in parentheses is
-# this project's reading of it.  edgetpu_check registers exactly one rule per key.
+# this project's reading of it.  check/rules.py registers exactly one rule per key.
 SUPPORTED_OPS: dict[str, str] = {
     "ADD": "ADD: no constraints listed",
     "SUB": "SUB: no constraints listed",
@@ -265,15 +288,6 @@ SUPPORTED_OPS: dict[str, str] = {
 SOFTMAX_MAX_ELEMENTS = 16_000
 MEAN_Z_MULTIPLE = 4
 
-# --- size limits the documentation leaves unspecified: the EMULATION's assumptions, with their evidence ----
-# RESIZE_*: "depending on input/output size ... may not be mapped".  Evidence: the real compiler left DeepLab
-# v3's 1x1 -> 33x33 (x33) RESIZE_BILINEAR on the CPU (tests/data/coral/); x2 upsampling maps (edgetpu #31 at
-# 128x128, UNet/YOLO reports); a 512x512x32 (8 MiB) output was refused (#31).  The threshold between x2 and
-# x33 is not public: the emulation refuses an upscale factor above 8 per spatial axis, and outputs of 8 MiB or
-# more, and says so in its reason.
-RESIZE_MAX_UPSCALE = 8
-RESIZE_MAX_OUTPUT_BYTES = ON_CHIP_SRAM_BYTES
-
 # --- parameter caching -----------------------------------------------------------------------------------
 # The real compiler caches parameters per layer, all or nothing: a layer whose parameters do not fit in the
 # room left streams entirely (Coral compiler docs, "parameter data caching"; edgetpu #518 for co-compilation).
@@ -282,6 +296,65 @@ RESIZE_MAX_OUTPUT_BYTES = ON_CHIP_SRAM_BYTES
 # packing streams at least max(0, parameters - room), reported beside it as the lower bound.
 CACHING_MODEL = ("per layer, all or nothing, first fit in execution order (ASSUMED order; the real compiler's "
                  "is not public); off-chip bytes are at least max(0, parameters - budget) under any packing")
+
+# --- RESIZE_*: what the documentation leaves unspecified ("depending on input/output size, this operation may
+# not be mapped ... to avoid loss in precision").  The emulation's rule, each part pinned by the evidence in
+# RESIZE_EVIDENCE (tests rebuild every row and require the rule to reproduce it):
+# - the sampling grid: every resized axis must be unchanged or an integer multiple/divisor of the input
+#   (with align_corners the corner-to-corner spans, out-1 and in-1, and a 1-pixel axis has no span, so
+#   DeepLab's 1x1 -> 33x33 with align_corners stays on the CPU while integer x2 upsampling maps);
+# - the output size: at most RESIZE_MAX_OUTPUT_BYTES (half the 8 MiB SRAM), a boundary put between the largest
+#   output seen mapped (512 KiB, #31) and the smallest seen refused on its own (8 MiB, #31; the final upscale
+#   of a cityscapes DeepLab on compiler 16, ~4.8 MiB for the family's 19 classes at 513x513, pair not held);
+# - half_pixel_centers (op version 3) is "Operation version not supported" (MAPPED_OP_VERSIONS).
+# The upscale factor alone does not decide: compiler 16 maps a resize of more than x8 on a small tensor in a
+# cityscapes EdgeTPU-DeepLab (pair not held) while keeping DeepLab-pascal's x33 from one pixel on the CPU.
+RESIZE_MAX_OUTPUT_BYTES = ON_CHIP_SRAM_BYTES // 2
+
+# (source, op, input HxW, output HxW, channels, align_corners, half_pixel_centers, where it ran on its own merits)
+RESIZE_EVIDENCE: tuple[tuple[str, str, tuple[int, int], tuple[int, int], int, bool, bool, str], ...] = (
+    ("deeplabv3_mnv2_pascal_quant pair (tests/data/coral), op 63", "RESIZE_BILINEAR", (1, 1), (33, 33), 256,
+     True, False, "cpu"),
+    ("edgetpu #31: Keras UpSampling2D(bilinear) after a 512x512 input", "RESIZE_BILINEAR", (256, 256),
+     (512, 512), 32, False, False, "cpu"),
+    ("edgetpu #31: the same model at 128x128", "RESIZE_BILINEAR", (64, 64), (128, 128), 32, False, False,
+     "edgetpu"),
+    ("edgetpu #206: TF 2.4 nearest resize (half_pixel_centers, op version 3), 1x4x834x128 -> 1x4x1668x128",
+     "RESIZE_NEAREST_NEIGHBOR", (4, 834), (4, 1668), 128, False, True, "cpu"),
+)
+
+# What the emulation ASSUMES where Coral's documentation is silent, and what each assumption rests on.  The
+# report lists these; every rule that applies one names it in its reason.
+ASSUMPTIONS: tuple[tuple[str, str, str], ...] = (
+    ("partition", "an op runs on the CPU when it cannot be mapped or reads a CPU op's output; ops that do not "
+     "depend on one map, wherever they are in the file",
+     "deeplabv3_mnv2_pascal_quant pair: CONV_2D 'aspp0' after the unmapped resize in file order maps; the "
+     "CONCATENATION that reads the resize and all after it run on the CPU (edgetpu #663, #461)"),
+    ("quantize", "a QUANTIZE between int8 and uint8 (static requantization) maps; only QUANTIZE of a float model "
+     "input runs on the CPU, without pulling the graph along (as DEQUANTIZE to a float model output does)",
+     "Coral's table lists QUANTIZE; mobilenet_edgetpu_0.75_224_post_training_quant pair "
+     "(../shared/coral-golden): its uint8 -> int8 input QUANTIZE and int8 -> uint8 output QUANTIZE are inside "
+     "the edgetpu-custom-op; real compiler 16 maps a pose model's uint8 -> int8 input QUANTIZE with its "
+     "backbone (a pair not held here, compared op by op)"),
+    ("resize-grid", "RESIZE_* maps only when each resized axis keeps its size or scales by an integer (with "
+     "align_corners: the spans out-1 and in-1; a 1-pixel axis has none)",
+     "RESIZE_EVIDENCE: deeplabv3_mnv2_pascal_quant pair (1x1 -> 33x33, align_corners, CPU), edgetpu #31 (x2 "
+     "maps); Coral's table ('depending on input/output size ... to avoid loss in precision')"),
+    ("resize-size", f"RESIZE_* outputs above {RESIZE_MAX_OUTPUT_BYTES // MIB} MiB stay on the CPU",
+     "RESIZE_EVIDENCE: edgetpu #31 (512 KiB maps, 8 MiB refused); compiler 16 keeps the final upscale of a "
+     "cityscapes DeepLab on the CPU and maps its smaller resizes (a pair not held here; ~4.8 MiB assumes the model "
+     "family's 19 classes at 513x513, not read from the file)"),
+    ("resize-version", "RESIZE_* op version 3 (half_pixel_centers) is 'Operation version not supported'",
+     "edgetpu #206, #396, #420; edge-tpu-tiny-yolo #10 (compilers 14-16)"),
+    ("transpose", "TRANSPOSE maps only when it moves unit dimensions",
+     "conflicting reports: edgetpu #193 (not supported), #317 (mapped in some models)"),
+    ("squeeze", "SQUEEZE maps when every squeezed axis lies in the leading run of 1s",
+     "Coral's table ('only leading 1-dimensions'), read literally"),
+    ("fully-connected", "FULLY_CONNECTED with more than one output row stays on the CPU",
+     "Coral's table ('output tensor is one-dimensional'); edgetpu #27"),
+    ("caching", "parameters are cached per layer, all or nothing, first fit in execution order",
+     "Coral compiler docs (parameter data caching, per layer); edgetpu #518; the fill order is not public"),
+)
 
 # What to change, for operations that cut the graph.
 GENERIC_HINT = ("replace it with supported operations, or move it past the robot/server cut so the server "
