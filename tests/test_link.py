@@ -26,7 +26,7 @@ from tasknet_edge.link.emulator import EmulatedLink
 from tasknet_edge.link.server import LinkServer
 
 ROOT = Path(__file__).resolve().parents[1]
-CODEC, Z, CLASSES = 0x2A5, 3, 4
+CODEC, Z = 0x2A5, 3
 
 
 # ---------------------------------------------------------------- an in-process stand-in for Zenoh
@@ -55,8 +55,26 @@ class _Entity:
             self.bus.subs.remove(self)
 
 
+def _chunk_meets(a: str, b: str) -> bool:
+    return a == b or "*" in a and fnmatch.fnmatchcase(b, a.replace("$*", "*")) or \
+        "*" in b and fnmatch.fnmatchcase(a, b.replace("$*", "*"))
+
+
+def intersects(a: list[str], b: list[str]) -> bool:
+    """Whether two key expressions (as chunks) share a key, as Zenoh decides where a put goes: ``*`` one
+    chunk, ``**`` any number of chunks, ``$*`` part of a chunk, on either side."""
+    if not a or not b:
+        return all(c == "**" for c in a + b)
+    if a[0] == "**":
+        return intersects(a[1:], b) or intersects(a, b[1:])
+    if b[0] == "**":
+        return intersects(b, a)
+    return _chunk_meets(a[0], b[0]) and intersects(a[1:], b[1:])
+
+
 class Bus:
-    """Publish/subscribe by key expression (``*`` = one chunk), delivered at once; also the session."""
+    """Publish/subscribe by key expression, delivered at once to every subscriber whose expression
+    intersects the put's (a put on a wildcard key reaches them all, as in Zenoh); also the session."""
 
     def __init__(self):
         self.subs: list[_Entity] = []
@@ -79,24 +97,30 @@ class Bus:
     def put(self, key: str, data: bytes) -> None:
         self.puts += 1
         for s in list(self.subs):
-            if fnmatch.fnmatchcase(key, s.key) and key.count("/") == s.key.count("/"):
+            if intersects(key.split("/"), s.key.split("/")):
                 s.callback(_Sample(key, bytes(data)))
 
 
-def classes_of(q: np.ndarray) -> np.ndarray:
-    """The stand-in decoder's answer: class = first byte mod 4, as logits."""
-    out = np.zeros((len(q), CLASSES), np.float32)
-    out[np.arange(len(q)), q[:, 0].astype(np.int64) % CLASSES] = 5.0
-    return out
+def decode_stand_in(q: np.ndarray) -> np.ndarray:
+    """The stand-in decoder: every byte of the message, transformed (2x + 1), so a result names the very
+    message it answers and one matched to another message or robot differs."""
+    return q.astype(np.float32) * 2 + 1
+
+
+def answered(result: bytes) -> bytes:
+    """The message a stand-in result answers (the inverse of :func:`decode_stand_in` on float16 values)."""
+    v = np.frombuffer(result, np.float16).astype(np.float32)
+    return ((v - 1) / 2).astype(np.int8).tobytes()
 
 
 def make_server(bus, log: list[str] | None = None, **kw) -> LinkServer:
-    return LinkServer(bus, CODEC, Z, classes_of, frame.class_results, log=(log.append if log is not None else
-                                                                            lambda s: None), **kw)
+    return LinkServer(bus, CODEC, Z, decode_stand_in, frame.value_results,
+                      log=(log.append if log is not None else lambda s: None), **kw)
 
 
-def payload(i: int) -> bytes:
-    return bytes([i % 256, (i * 7) % 256, 3])
+def payload(i: int, robot: int = 0) -> bytes:
+    """Message ``i`` of robot number ``robot``: distinct for every robot and every i < 65536."""
+    return bytes([robot % 256, i % 256, (i >> 8) % 256])
 
 
 def prior_of(payloads: list[bytes]) -> np.ndarray:
@@ -214,7 +238,7 @@ def test_results_match_inputs_across_a_wrap_of_the_sequence_numbers():
                 pass
             got.update({d.context: d.result for d in robot.poll()})
     assert sorted(got) == list(range(400))
-    assert all(frame.read_class_result(r)[0] == payload(i)[0] % CLASSES for i, r in got.items())
+    assert all(answered(r) == payload(i) for i, r in got.items())
     assert robot.stats.resent == 0 and robot.stats.duplicate_results == 0
 
 
@@ -243,10 +267,12 @@ def test_unanswered_messages_are_resent_and_answered_once():
     robot.poll()  # everything was answered: nothing is due again
     assert robot.stats.resent == 10
     for i in range(10):  # the server answers the same sequence numbers again (e.g. a resend crossed its result)
-        bus.put(robot.key_out, frame.encode(CODEC, i, [frame.class_results(classes_of(np.array([[9, 0, 0]])))[0]]))
+        again = frame.value_results(decode_stand_in(np.frombuffer(payload(i), np.int8)[None]))[0]
+        bus.put(robot.key_out, frame.encode(CODEC, i, [again]))
     assert robot.poll() == []
     assert sorted(d.context for d in first) == list(range(10)) and robot.stats.duplicate_results == 10
-    assert all(frame.read_class_result(d.result)[0] == payload(d.context)[0] % CLASSES for d in first)
+    assert all(answered(d.result) == payload(d.context) for d in first)
+    assert robot.suspect_results == 0  # the same answers again are no sign of forgery
 
 
 def test_a_lossy_link_loses_nothing():
@@ -266,7 +292,7 @@ def test_a_lossy_link_loses_nothing():
             got[d.context] = d.result
         time.sleep(0.002)
     assert len(got) == 200 and robot.stats.resent > 0
-    assert all(frame.read_class_result(r)[0] == payload(k)[0] % CLASSES for k, r in got.items())
+    assert all(answered(r) == payload(k) for k, r in got.items())
 
 
 # ---------------------------------------------------------------- the server's defences
@@ -317,8 +343,8 @@ def test_an_entropy_coded_server_decodes_blocks_and_refuses_the_rest():
     bus.put("tasknet/r/0/in", frame.encode_block(CODEC, 35, 5, msg.code_block(q[35:40], table) + b"\x01"))
     while server.step(time.perf_counter()):
         pass
-    answers = sorted((s, frame.read_class_result(p)[0]) for f in got for s, p in zip(f.seqs(), f.payloads, strict=True))
-    assert answers == [(i, int(q[i, 0]) % CLASSES) for i in range(33)]
+    answers = sorted((s, answered(p)) for f in got for s, p in zip(f.seqs(), f.payloads, strict=True))
+    assert answers == [(i, q[i].tobytes()) for i in range(33)]
     assert dict(server.errors) == {"length": 1, "coding": 1}
     plain = make_server(bus2 := Bus())
     bus2.put("tasknet/r/0/in", frame.encode_block(CODEC, 0, 32, block))
@@ -350,7 +376,7 @@ def test_an_entropy_coded_robot_sends_one_block_per_frame():
         pass
     got = {d.context: d.result for d in robot.poll()}
     assert got.keys() == set(range(64)) and server.errors == {}
-    assert all(frame.read_class_result(r)[0] == sent[i][0] % CLASSES for i, r in got.items())
+    assert all(answered(r) == sent[i] for i, r in got.items())
     for i in range(64, 67):  # a partial batch, sent once the batch wait is over, unanswered (the server is not
         robot.submit(payload(i), i)  # stepped), then resent as one new block of 3
     for dt in (0.01, 1.1):
@@ -370,7 +396,7 @@ def test_server_memory_is_bounded_by_the_queue_limit():
     snap = server.snapshot()
     assert snap["queued_now"] == 256 and snap["high_water"]["queued_messages"] == 256
     assert server.errors["overload"] + server.errors["flood"] == 40 * 25 - 256 // 4
-    assert sum(len(it[2]) for it in server._queue) == 256 * Z  # payload bytes held: queue limit x Z
+    assert sum(len(it[2]) for r in server._turns.values() for it in r.items) == 256 * Z  # payload bytes held: queue limit x Z
     n = server.step(time.perf_counter())
     assert n == 64 and server.snapshot()["queued_now"] == 192
 
@@ -386,6 +412,197 @@ def test_tagged_server_refuses_untagged_robots():
     server.step(time.perf_counter())
     assert [d.context for d in good.poll()] == [1] and plain.poll() == []
     assert server.errors["auth"] == 1 and good.stats.bytes_sent == frame.HEADER_BYTES + Z + frame.TAG_BYTES
+
+
+# ---------------------------------------------------------------- hostile peers (no tag unless said)
+def _drain(server: LinkServer) -> None:
+    while server.step(time.perf_counter()):
+        pass
+
+
+def _served(robot: RobotLink, n: int, server: LinkServer, robot_no: int = 0, start: int = 0) -> dict[int, bytes]:
+    """Submit messages start..n-1 of robot number ``robot_no``, let the server answer; returns context -> result."""
+    got: dict[int, bytes] = {}
+    for i in range(start, n):
+        robot.submit(payload(i, robot_no), i)
+        if not robot.can_submit() or i == n - 1:
+            time.sleep(0.003)
+            got.update({d.context: d.result for d in robot.poll()})  # sends a partial batch
+            _drain(server)
+            got.update({d.context: d.result for d in robot.poll()})
+    return got
+
+
+@pytest.mark.parametrize("key", ["tasknet/*/*/in", "tasknet/**/in", "tasknet/**", "tasknet/vic$*/*/in",
+                                 "tasknet/victim/*/in", "tasknet/*/e1/in"])
+def test_the_server_takes_and_answers_concrete_keys_only(key):
+    """A frame on a wildcard key would be answered on a wildcard out key, which reaches every robot (a peer
+    pre-answered a victim's sequence numbers this way): such frames are dropped as ``key``, nothing is
+    answered on them, and the victim's own answers are its messages'."""
+    bus, log = Bus(), []
+    server = make_server(bus, log)
+    victim = RobotLink(bus, "victim", CODEC, window=64, epoch="e1")
+    for i in range(40):  # the attacker's answers-to-be: valid frames for the victim's next sequence numbers
+        bus.put(key, frame.encode(CODEC, i, [payload(i, 9)]))
+    _drain(server)
+    assert server.errors["key"] == 40 and server.stats["frames_out"] == 0 and victim.poll() == []
+    assert all(line.startswith(f"dropped frame from {key!r}: key:") for line in log[:10])
+    got = _served(victim, 40, server)
+    assert sorted(got) == list(range(40)) and all(answered(r) == payload(i) for i, r in got.items())
+    st = victim.stats  # a put on tasknet/** reached the victim's own subscriber too: counted, not delivered
+    assert st.conflicting_results == st.unsolicited_results == st.bad_results == 0
+    assert st.wrong_key_results == (40 if key == "tasknet/**" else 0)
+
+
+def test_a_result_on_a_wildcard_key_reaches_no_robot():
+    """Any peer can put on ``tasknet/*/*/out``: the robot takes results only on its own out key, counts the
+    rest, and its answers stay its own."""
+    bus = Bus()
+    server = make_server(bus)
+    victim = RobotLink(bus, "victim", CODEC, window=64)
+    forged = frame.value_results(decode_stand_in(np.zeros((1, Z), np.int8)))[0]
+    for i in range(32):
+        bus.put("tasknet/*/*/out", frame.encode(CODEC, i, [forged]))
+        bus.put("tasknet/**", frame.encode(CODEC, i, [forged]))
+    got = _served(victim, 32, server)
+    assert all(answered(r) == payload(i) for i, r in got.items()) and len(got) == 32
+    assert victim.stats.wrong_key_results == 64 and victim.suspect_results == 64
+
+
+def test_limits_hold_per_robot_id_whatever_epochs_it_claims():
+    """300k frames on fresh epochs once made 8,155 "robots" that filled the queue: epochs of one robot id
+    share its limit, and new epochs of an id are let in a few a second."""
+    from tasknet_edge.link.server import EPOCH_BURST
+
+    bus = Bus()
+    server = make_server(bus, per_robot_limit=64, queue_limit=512, max_batch=64)
+    victim = RobotLink(bus, "victim", CODEC, window=32)
+    got = _served(victim, 8, server)  # the victim is known before the flood
+    for k in range(5000):
+        bus.put(f"tasknet/flood/{k:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
+    # the first frame makes the robot id known, its allowance lets in EPOCH_BURST more epochs
+    assert server.errors["new_epoch"] == 5000 - 1 - EPOCH_BURST and server.snapshot()["queued_now"] <= 64
+    for k in range(5000):  # the epochs it was let in (the last EPOCH_BURST are kept): still one robot's share
+        bus.put(f"tasknet/flood/{k % EPOCH_BURST + 1:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
+    assert server.snapshot()["queued_now"] == 64 and server.errors["flood"] > 4000
+    got.update(_served(victim, 40, server, start=8))
+    assert sorted(got) == list(range(40)) and all(answered(r) == payload(i) for i, r in got.items())
+
+
+def test_new_robot_ids_are_rate_limited_and_bounded():
+    """Fresh robot ids come in a burst, then at ``new_robots_per_s``; at most ``max_robots`` ids are known,
+    and a known robot keeps being served meanwhile."""
+    from tasknet_edge.link.server import NEW_ROBOT_BURST
+
+    bus = Bus()
+    server = make_server(bus, per_robot_limit=64, queue_limit=4096, max_batch=64, new_robots_per_s=1.0)
+    victim = RobotLink(bus, "victim", CODEC, window=32)
+    got = _served(victim, 8, server)
+    for k in range(3000):
+        bus.put(f"tasknet/f{k}/0/in", frame.encode(CODEC, k, [payload(k, 5)]))
+    assert NEW_ROBOT_BURST <= server.high_water["robots_known"] <= NEW_ROBOT_BURST + 2
+    assert server.errors["new_robot"] >= 3000 - NEW_ROBOT_BURST - 2
+    capped = make_server(bus2 := Bus(), max_robots=100, new_robots_per_s=1e4)
+    for k in range(3000):
+        bus2.put(f"tasknet/f{k}/0/in", frame.encode(CODEC, k, [payload(k, 5)]))
+    assert capped.high_water["robots_known"] == 100 and capped.errors["robots"] == 2900
+    got.update(_served(victim, 40, server, start=8))
+    assert sorted(got) == list(range(40)) and all(answered(r) == payload(i) for i, r in got.items())
+
+
+def test_a_full_queue_makes_room_from_the_heaviest_robot_and_batches_take_turns():
+    """Robots that each stay under their limit can still fill the whole queue: a light robot's frame then
+    displaces the newest of the heaviest, and the next batch takes one frame of each robot in turn."""
+    bus = Bus()
+    server = make_server(bus, per_robot_limit=256, queue_limit=1024, max_batch=64)
+    victim = RobotLink(bus, "victim", CODEC, window=8)
+    for r in range(4):
+        for i in range(64):
+            bus.put(f"tasknet/heavy{r}/0/in", frame.encode(CODEC, 4 * i, [payload(4 * i + k, r + 1) for k in range(4)]))
+    assert server.snapshot()["queued_now"] == 1024 and "overload" not in server.errors
+    for i in range(8):
+        victim.submit(payload(i), i)
+    assert server.errors["overload"] == 2  # two heavy 4-message frames made room for 8 single messages
+    server.step(time.perf_counter())  # a batch of 64 in rounds of one frame per robot: 4 of the victim's 8
+    first = sorted(d.context for d in victim.poll())
+    server.step(time.perf_counter())  # (first in, first out, it would wait for 1024 messages: 16 batches)
+    assert first == [0, 1, 2, 3] and sorted(d.context for d in victim.poll()) == [4, 5, 6, 7]
+
+
+def test_results_are_tagged_like_requests_and_forgeries_are_counted():
+    """With a tag key the server tags its results over the robot's out key; a forged result (untagged, or
+    tagged with another key) is counted and never delivered, and every delivered answer is its message's."""
+    bus = Bus()
+    key = frame.mac_key(b"s" * 32)
+    server = make_server(bus, tag_key=key)
+    robot = RobotLink(bus, "r1", CODEC, window=64, tag_key=key)
+    forger = bus.declare_subscriber("tasknet/*/*/in", lambda s: [bus.put(s.key_expr[:-2] + "out", frame.encode(
+        CODEC, f.seq, [frame.value_results(np.zeros((1, Z)))[0]], tag_key=k, key_expr=s.key_expr[:-2] + "out"))
+        for f in [frame.decode(s.payload.to_bytes())] for k in (None, frame.mac_key(b"x" * 32))])
+    got = _served(robot, 20, server)
+    assert sorted(got) == list(range(20)) and all(answered(r) == payload(i) for i, r in got.items())
+    assert robot.stats.bad_results == 40 and robot.suspect_results == 40
+    forger.undeclare()
+
+
+def test_an_untagged_robot_notices_answers_that_contradict():
+    """Without a tag a peer that sees a frame can answer it before the server: the first answer is
+    delivered (nothing tells it apart), but the server's different answer is counted as conflicting and
+    answers for messages never sent as unsolicited, so the run can say its answers were tampered with."""
+    bus = Bus()
+    server = make_server(bus)
+    robot = RobotLink(bus, "r1", CODEC, window=64)
+    wrong = frame.value_results(np.full((1, Z), 99.0))[0]
+    bus.declare_subscriber("tasknet/*/*/in", lambda s: bus.put(
+        s.key_expr[:-2] + "out", frame.encode(CODEC, frame.decode(s.payload.to_bytes()).seq, [wrong])))
+    bus.put(robot.key_out, frame.encode(CODEC, 500, [wrong]))  # an answer ahead of anything sent
+    got = _served(robot, 10, server)
+    assert len(got) == 10 and all(r == wrong for r in got.values())
+    st = robot.stats
+    assert st.conflicting_results == 10 and st.unsolicited_results == 1 and robot.suspect_results == 11
+
+
+def test_tag_key_files_are_bounded_regular_files_read_as_bytes(tmp_path):
+    """A FIFO or a device is refused at once (not read), a key's bytes are kept exactly (whitespace
+    included), and only a printable text key may end with one newline that is not part of it."""
+    import os
+
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.link.deploy import read_tag_key
+
+    def key_of(data: bytes) -> bytes:
+        (p := tmp_path / "k").write_bytes(data)
+        return read_tag_key(str(p))
+
+    binary = b"\x00\x01 \t\n" * 4 + b"\x0b\x0c \n"
+    assert key_of(binary) == frame.mac_key(binary) != frame.mac_key(binary.strip())
+    text = b"0123456789abcdef" * 2
+    assert key_of(text + b"\n") == key_of(text + b"\r\n") == key_of(text) == frame.mac_key(text)
+    assert key_of(b" pass phrase with spaces \n") == frame.mac_key(b" pass phrase with spaces ")
+    os.mkfifo(fifo := tmp_path / "fifo")
+    for path, why in ((fifo, "not a regular file"), ("/dev/zero", "not a regular file"),
+                      (tmp_path, "not a regular file"), (tmp_path / "none", "cannot read")):
+        with pytest.raises(UserError, match=why):
+            read_tag_key(str(path))
+    for data, why in ((b"a" * 15, "15-byte key"), (b"a" * 65, "65-byte key"), (b"a" * 4096, "4096 bytes")):
+        with pytest.raises(UserError, match=why):
+            key_of(data)
+
+
+def test_serve_refuses_to_listen_beyond_loopback_unprotected():
+    """As Redis' protected mode: a non-loopback endpoint needs a tag key or TLS, or --insecure."""
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.link.server import check_exposure
+    from tasknet_edge.link.transport import TlsFiles
+
+    for ep in ("tcp/0.0.0.0:7447", "tcp/192.168.1.4:7447", "tcp/[::]:7447", "tcp/robots.example:7447"):
+        with pytest.raises(UserError, match="refusing to listen"):
+            check_exposure(ep, tag_key=None, tls=None, insecure=False)
+        check_exposure(ep, tag_key=b"k" * 32, tls=None, insecure=False)
+        check_exposure(ep, tag_key=None, tls=TlsFiles("c", "k", "a"), insecure=False)
+        check_exposure(ep, tag_key=None, tls=None, insecure=True)
+    for ep in ("tcp/127.0.0.1:7447", "tcp/localhost:7447", "tcp/[::1]:7447"):
+        check_exposure(ep, tag_key=None, tls=None, insecure=False)
 
 
 # ---------------------------------------------------------------- Zenoh on loopback
@@ -458,7 +675,7 @@ def test_zenoh_loopback_survives_a_server_restart_and_a_rude_client():
         server, close = _serve_in_thread(endpoint)  # ... and comes back on the same port
         _run_until(robot, 400, got, start=266, seconds=30)
         assert sorted(got) == list(range(400)), f"lost {sorted(set(range(400)) - set(got))[:10]}"
-        assert all(frame.read_class_result(r)[0] == payload(k)[0] % CLASSES for k, r in got.items())
+        assert all(answered(r) == payload(k) for k, r in got.items())
         assert robot.stats.resent >= 16
     finally:
         session.close()
@@ -594,14 +811,34 @@ def test_entropy_deployment_reads_the_prior_its_manifest_hashed(tiny, bad_priors
     (["robot", "{changed}", "--data", "{npz}", "--payload", "entropy"], "prior.json' does not match the SHA-256"),
     (["serve", "{corrupt}", "--payload", "entropy"], "is not a prior table for"),
     (["robot", "{wrong_z}", "--data", "{npz}", "--payload", "entropy"], "prior table of shape"),
+    (["serve", "{out}", "--threads", "0"], "--threads 0 must be in 1..256"),
+    (["serve", "{out}", "--max-wait-ms", "-1"], "--max-wait-ms -1 must be in 0..1000 ms"),
+    (["robot", "{out}", "--data", "{npz}", "--batch-wait-ms", "-1"], "--batch-wait-ms -1 must be in 0..1000 ms"),
+    (["serve", "{out}", "--stats-file", "{tmp}/missing/stats.json"], "does not exist (it is not created)"),
+    (["serve", "{out}", "--tag-key-file", "{tmp}/fifo"], "is not a regular file"),
+    (["robot", "{out}", "--data", "{npz}", "--tag-key-file", "{tmp}/fifo"], "is not a regular file"),
+    (["serve", "{out}", "--tag-key-file", "/dev/zero"], "is not a regular file"),
+    (["serve", "{out}", "--tag-key-file", "{tmp}/big.key"], "at most 66 are allowed"),
+    (["serve", "{out}", "--listen", "tcp/0.0.0.0:7447"], "refusing to listen on tcp/0.0.0.0:7447"),
+    (["serve", "{out}", "--listen", "tls/127.0.0.1:7447"], "a tls/ endpoint needs --tls-cert"),
+    (["serve", "{out}", "--tls-cert", "{tmp}/big.key"], "missing --tls-key, --tls-ca"),
+    (["robot", "{out}", "--data", "{npz}", "--tls-cert", "{tmp}/big.key", "--tls-key", "{tmp}/big.key",
+      "--tls-ca", "{tmp}/fifo"], "--tls-ca"),
+    (["robot", "{out}", "--data", "{npz}", "--tls-cert", "{tmp}/big.key", "--tls-key", "{tmp}/big.key",
+      "--tls-ca", "{tmp}/big.key"], "with --tls-cert/--tls-key/--tls-ca give a tls/HOST:PORT endpoint"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tiny, bad_priors, tmp_path, args, needle):
-    args = [a.format(out=tiny["out_dir"], npz=tiny["npz"], **bad_priors) for a in args]
+    import os
+
+    os.mkfifo(tmp_path / "fifo")  # read by anything, it would block until someone writes
+    (tmp_path / "big.key").write_bytes(b"k" * 4096)
+    args = [a.format(out=tiny["out_dir"], npz=tiny["npz"], tmp=tmp_path, **bad_priors) for a in args]
     res = subprocess.run([str(Path(sys.executable).with_name("tasknet")), *args], capture_output=True, text=True,
-                         timeout=120, cwd=tmp_path)
+                         timeout=60, cwd=tmp_path)
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
+    assert not (tmp_path / "missing").exists()
 
 
 def test_a_changed_model_is_refused(tiny, tmp_path):
@@ -669,13 +906,25 @@ def _rss_kib(pid: int) -> int:
 
 def test_a_flooding_robot_does_not_starve_others_or_grow_the_server(tiny, tmp_path):
     """A real server process over Zenoh: one robot floods (valid frames as fast as it can, fuzz, other
-    codecs), another is served in full meanwhile; the server's memory stays put and it counts the drops."""
+    codecs), another is served in full meanwhile, each of its answers the deployed pair's for its own
+    message; the server's memory stays put and it counts the drops."""
+    from tasknet_edge.export.runtime import ServerDecoder
+
     from tasknet_edge.link.bench import ServerProcess
     from tasknet_edge.link.deploy import load_deployment
     from tasknet_edge.link.transport import open_session
 
     dep = load_deployment(tiny["out_dir"])
     z = dep.message_bytes
+    # distinct messages, whose classes differ from one message to the next: an answer to another message shows
+    pool = np.random.default_rng(1).integers(-128, 128, (4000, z)).astype(np.int8)
+    pool_classes = ServerDecoder(dep.server_model).decode_many(pool).argmax(1)
+    keep = [0]
+    for k in range(1, len(pool)):
+        if pool_classes[k] != pool_classes[keep[-1]] and len(keep) < 200:
+            keep.append(k)
+    assert len(keep) == 200, "the tiny pair answers too few classes for this test"
+    sent, expected = [pool[k].tobytes() for k in keep], pool_classes[keep]
     srv = ServerProcess(tiny["out_dir"], _free_endpoint(), tmp_path / "server.json", ("--per-robot-limit", "64"),
                         lifetime_s=90)
     srv.start()
@@ -691,12 +940,12 @@ def test_a_flooding_robot_does_not_starve_others_or_grow_the_server(tiny, tmp_pa
             pub.put(frame.encode(dep.codec_id, k, [bytes(z)] * 8) if k % 4 else rng.bytes(int(rng.integers(0, 40))))
             if k % 50 == 0:
                 while i < 200 and good.can_submit():
-                    good.submit(bytes([i % 256]) * z, i)
+                    good.submit(sent[i], i)
                     i += 1
                 got.update({d.context: d.result for d in good.poll()})
         while len(got) < 200 and time.perf_counter() < deadline:
             while i < 200 and good.can_submit():
-                good.submit(bytes([i % 256]) * z, i)
+                good.submit(sent[i], i)
                 i += 1
             got.update({d.context: d.result for d in good.poll()})
             time.sleep(0.002)
@@ -707,6 +956,8 @@ def test_a_flooding_robot_does_not_starve_others_or_grow_the_server(tiny, tmp_pa
         victim.close()
         totals = srv.stop()
     assert len(got) == 200, "the well-behaved robot was starved"
+    assert [frame.read_class_result(got[i])[0] for i in range(200)] == expected.tolist()
+    assert good.suspect_results == 0
     assert stats["high_water"]["queued_messages"] <= 8192 and totals["messages"] >= 200
     errors = totals["errors"]
     assert errors.get("flood", 0) > 0 and sum(errors.values()) >= 1000, errors  # (Zenoh itself may drop some)

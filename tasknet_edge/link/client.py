@@ -9,6 +9,12 @@ the server is not mistaken for loss.  A result is delivered only if its message 
 late or repeated answers (a resend that crossed its own result) are counted and dropped.  The window
 bounds the messages in flight (and the robot's memory).
 
+Results are trusted only as far as the link allows: one on another key than this robot's own ``out`` key
+(a wildcard put reaches every robot), one that fails its codec or tag check (with a tag key, results are
+tagged like requests), one for a sequence number never sent, and a second result that disagrees with
+the one delivered (``same_result``; without a tag a peer can answer before the server) are each counted
+(:class:`LinkStats`); :attr:`RobotLink.suspect_results` sums them.
+
 Entropy-coded payloads (``prior`` given): each frame's messages (a batch, or a run of resends) go as one
 range-coded block under the prior table (:func:`tasknet_edge.message.code_block`, in a block frame,
 :func:`tasknet_edge.link.frame.encode_block`); the messages are kept as int8 bytes, so a resend is coded
@@ -46,7 +52,10 @@ class LinkStats:
     resent: int = 0
     results: int = 0
     duplicate_results: int = 0
-    bad_results: int = 0
+    bad_results: int = 0  # failed the codec, format or tag check
+    wrong_key_results: int = 0  # arrived on a key other than this robot's out key (e.g. a wildcard)
+    unsolicited_results: int = 0  # for a sequence number this robot never sent
+    conflicting_results: int = 0  # a second result for a message, unlike the one delivered
     result_bytes_received: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -84,7 +93,8 @@ class RobotLink:
     def __init__(self, session: Any, robot_id: str, codec: int, *, window: int = 64, batch: int = 1,
                  batch_wait_s: float = 0.002, tag_key: bytes | None = None, epoch: str | None = None,
                  uplink: EmulatedLink | None = None, downlink: EmulatedLink | None = None,
-                 min_rto_s: float = MIN_RTO, prior: Any = None, clock: Callable[[], float] = time.perf_counter):
+                 min_rto_s: float = MIN_RTO, prior: Any = None, clock: Callable[[], float] = time.perf_counter,
+                 same_result: Callable[[bytes, bytes], bool] = bytes.__eq__):
         if not 1 <= batch <= frame.MAX_BATCH:
             raise ValueError(f"batch must be 1..{frame.MAX_BATCH}, got {batch}")
         if not 1 <= window <= frame.SEQ_MOD // 4:
@@ -99,7 +109,10 @@ class RobotLink:
         self.next_seq = 0
         self.pending: collections.OrderedDict[int, Pending] = collections.OrderedDict()  # oldest send first
         self._unsent: list[int] = []
-        self._inbox: collections.deque[bytes] = collections.deque()
+        self._inbox: collections.deque[tuple[str, bytes]] = collections.deque()
+        self.same_result = same_result
+        self._answered: collections.OrderedDict[int, bytes] = collections.OrderedDict()  # recent results, to compare
+        self._answered_kept = max(1024, 4 * window)
         self.srtt: float | None = None
         self.rttvar = 0.0
         self.backoff = 1  # doubles on each timeout until a fresh round trip is measured (Karn)
@@ -107,7 +120,14 @@ class RobotLink:
         self._session = session
         self._key = session.declare_keyexpr(self.key_in)  # frames then carry a numeric id, not the key (~25 B)
         self._pub = session.declare_publisher(self._key)
-        self._sub = session.declare_subscriber(self.key_out, lambda s: self._inbox.append(s.payload.to_bytes()))
+        self._sub = session.declare_subscriber(
+            self.key_out, lambda s: self._inbox.append((str(s.key_expr), s.payload.to_bytes())))
+
+    @property
+    def suspect_results(self) -> int:
+        """Results that were rejected or disagreed with the one delivered: a sign that someone else answers."""
+        st = self.stats
+        return st.bad_results + st.wrong_key_results + st.unsolicited_results + st.conflicting_results
 
     @property
     def rto(self) -> float:
@@ -171,14 +191,14 @@ class RobotLink:
                 self._pub.put(data)
         out: list[Delivered] = []
         while self._inbox:
-            data = self._inbox.popleft()
+            key, data = self._inbox.popleft()
             if self.downlink is not None and self.downlink.active:
-                self.downlink.push(now, data, data)
+                self.downlink.push(now, data, (key, data))
             else:
-                out += self._receive(data, now)
+                out += self._receive(key, data, now)
         if self.downlink is not None:
-            for data in self.downlink.due(now):
-                out += self._receive(data, now)
+            for key, data in self.downlink.due(now):
+                out += self._receive(key, data, now)
         overdue, rto = [], self.rto
         for seq, p in self.pending.items():  # ordered by last send: stop at the first not yet due
             if p.sent < 0:
@@ -191,9 +211,12 @@ class RobotLink:
             self._send(sorted(overdue))
         return out
 
-    def _receive(self, data: bytes, now: float) -> list[Delivered]:
+    def _receive(self, key: str, data: bytes, now: float) -> list[Delivered]:
         st = self.stats
         st.result_bytes_received += len(data)
+        if key != self.key_out:
+            st.wrong_key_results += 1
+            return []
         try:
             f = frame.decode(data, codec=self.codec, tag_key=self.tag_key, key_expr=self.key_out)
         except frame.FrameError:
@@ -204,8 +227,16 @@ class RobotLink:
             seq = frame.unwrap((f.seq + i) % frame.SEQ_MOD, self.next_seq - 1)
             p = self.pending.pop(seq, None)
             if p is None:
-                st.duplicate_results += 1
+                if not 0 <= seq < self.next_seq:
+                    st.unsolicited_results += 1
+                elif seq in self._answered and not self.same_result(self._answered[seq], result):
+                    st.conflicting_results += 1
+                else:
+                    st.duplicate_results += 1
                 continue
+            self._answered[seq] = result
+            if len(self._answered) > self._answered_kept:
+                self._answered.popitem(last=False)
             if p.tries == 1:  # Karn: only unambiguous round trips update the estimate
                 rtt = now - p.sent
                 self.backoff = 1

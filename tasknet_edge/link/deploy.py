@@ -25,6 +25,7 @@ from typing import Any
 from tasknet_edge.artifacts import sha256_bytes, sha256_file
 from tasknet_edge.errors import UserError
 from tasknet_edge.link.frame import codec_id, mac_key
+from tasknet_edge.link.transport import read_small_file
 from tasknet_edge.message import PAYLOADS
 
 ROBOT_FILE, SERVER_FILE, PRIOR_FILE = "robot.tflite", "server.onnx", "prior.json"
@@ -138,14 +139,23 @@ def load_prior(export_dir: Path, outputs: dict[str, Any], z: int | None) -> Any:
                         f"{str(e)[:120]}") from None
 
 
+TAG_KEY_BYTES = (16, 64)
+_TEXT_KEY = frozenset(range(0x20, 0x7F))  # printable ASCII: hex, base64, a passphrase
+
+
 def read_tag_key(path: str | None) -> bytes | None:
-    """The tag key for a shared secret in a file (16-64 bytes after stripping whitespace), or None."""
+    """The tag key for a shared secret in a file, or None.
+
+    The file must be a regular file (a FIFO or device is refused at once, never read) holding 16-64 bytes.
+    A *text* key (every byte printable ASCII, e.g. ``openssl rand -hex 32 > key``) may end with one
+    newline (``\\n`` or ``\\r\\n``), which is not part of the key; any other file is the key byte for
+    byte, whitespace bytes included."""
     if path is None:
         return None
-    try:
-        key = Path(path).read_bytes().strip()
-    except OSError as e:
-        raise UserError(f"cannot read tag key file {path!r}: {e.strerror}") from None
-    if not 16 <= len(key) <= 64:
-        raise UserError(f"tag key file {path!r} holds {len(key)} bytes; a shared key is 16-64 bytes")
+    data = read_small_file(path, "tag key file", TAG_KEY_BYTES[1] + 2)
+    text = data.removesuffix(b"\n").removesuffix(b"\r") if data.endswith(b"\n") else data
+    key = text if text and set(text) <= _TEXT_KEY else data
+    if not TAG_KEY_BYTES[0] <= len(key) <= TAG_KEY_BYTES[1]:
+        raise UserError(f"tag key file {path!r} holds a {len(key)}-byte key; a shared key is "
+                        f"{TAG_KEY_BYTES[0]}-{TAG_KEY_BYTES[1]} bytes (a text key may end with one newline)")
     return mac_key(key)

@@ -9,6 +9,11 @@ is the same program; in the training environment it can also replay the run's ow
 ``--payload entropy`` codes the messages of each frame it sends (up to ``--batch`` of them) as one
 range-coded block under the export's ``prior.json`` (verified against the export manifest; the coder is
 ``constriction``, numpy-only); the server must run with ``--payload entropy`` too.
+
+Exit codes: 0 every input answered and no result looked forged; 1 inputs unanswered at ``--timeout``;
+2 bad input (one error line); 3 results were rejected or contradicted each other (on another key,
+unauthenticated, for messages never sent, or two different answers to one message): someone else is
+answering, so without a tag key or TLS the answers counted may be forged.
 """
 
 from __future__ import annotations
@@ -26,7 +31,13 @@ from tasknet_edge.artifacts import write_json
 from tasknet_edge.errors import UserError
 from tasknet_edge.link import ArgParser, frame
 from tasknet_edge.link.emulator import EmulatedLink, parse_link
-from tasknet_edge.link.transport import DEFAULT_ENDPOINT, check_robot_id
+from tasknet_edge.link.transport import (
+    DEFAULT_ENDPOINT,
+    TlsFiles,
+    add_tls_arguments,
+    check_endpoint,
+    check_robot_id,
+)
 from tasknet_edge.message import PAYLOADS
 
 
@@ -112,7 +123,8 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
               robot_id: str | None = None, window: int = 32, batch: int = 1, batch_wait_ms: float = 2.0,
               rate_hz: float | None = None, timeout_s: float = 60.0, tag_key_file: str | None = None,
               link: str | None = None, delay_ms: float = 0.0, loss: float = 0.0, seed: int = 0,
-              payload: str = "int8", say: Callable[[str], None] = print) -> dict[str, Any]:
+              payload: str = "int8", tls: TlsFiles | None = None,
+              say: Callable[[str], None] = print) -> dict[str, Any]:
     """Replay ``x`` through the robot model and the server at ``connect``; returns the report.
     ``payload``: "int8" (Z bytes per message) or "entropy" (each frame's messages as one coded block)."""
     from tasknet_edge.export.runtime import RobotEncoder, interpreter_name
@@ -126,6 +138,9 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
         raise UserError(f"--rate {rate_hz} must be > 0 frames per second")
     if not 1 <= window <= 4096 or not 1 <= batch <= frame.MAX_BATCH:
         raise UserError(f"--window must be 1..4096 and --batch 1..{frame.MAX_BATCH}")
+    if not 0 <= batch_wait_ms <= 1000:
+        raise UserError(f"--batch-wait-ms {batch_wait_ms:g} must be in 0..1000 ms")
+    check_endpoint(connect, tls is not None)
     try:
         links = [EmulatedLink(parse_link(link) if link else None, delay_ms / 1e3, loss, seed + k) for k in (0, 1)]
     except ValueError as e:
@@ -140,9 +155,10 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
     if enc.message_size != dep.message_bytes:
         raise UserError(f"{ROBOT_FILE} sends {enc.message_size} B, export.json says {dep.message_bytes}")
     classify = dep.task == "classification"
-    session = open_session(connect=(connect,))
+    session = open_session(connect=(connect,), tls=tls)
     rl = RobotLink(session, robot_id, dep.codec_id, window=window, batch=batch, batch_wait_s=batch_wait_ms / 1e3,
-                   tag_key=tag_key, uplink=links[0], downlink=links[1], prior=dep.prior)
+                   tag_key=tag_key, uplink=links[0], downlink=links[1], prior=dep.prior,
+                   same_result=same_class if classify else same_values)
     say(f"robot {robot_id}: {len(x)} inputs -> {connect} (codec {dep.codec_id:03x}, Z={dep.message_bytes} B, "
         f"{'entropy-coded' if dep.prior is not None else 'int8'} payloads{', emulated link' if links[0].active else ''})")
     answers: dict[int, bytes] = {}
@@ -196,13 +212,40 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
                    "overhead_bytes_per_message": ((st.bytes_sent - st.payload_bytes_sent) / st.messages_sent
                                                   if st.messages_sent else None)},
         "downlink": {"bytes": st.result_bytes_received, "duplicate_results": st.duplicate_results,
-                     "bad_results": st.bad_results},
+                     "bad_results": st.bad_results, "wrong_key_results": st.wrong_key_results,
+                     "unsolicited_results": st.unsolicited_results, "conflicting_results": st.conflicting_results},
+        "suspect_results": rl.suspect_results,
         "emulated_link": ({"rate_bps": links[0].rate_bps, "delay_ms": delay_ms, "loss": loss,
                            "uplink_lost": links[0].lost, "downlink_lost": links[1].lost}
                           if links[0].active else None),
-        "tagged": tag_key is not None, "window": window, "batch": batch, "classes": classes,
+        "tagged": tag_key is not None, "tls": tls is not None, "window": window, "batch": batch, "classes": classes,
     }
     return report
+
+
+def same_class(a: bytes, b: bytes) -> bool:
+    """Two classifier results agree on the class (confidence may differ by batch composition)."""
+    return a[:2] == b[:2]
+
+
+def same_values(a: bytes, b: bytes) -> bool:
+    """Two float16 task outputs agree to 1% (a batch of another size may round differently)."""
+    if len(a) != len(b) or len(a) % 2:
+        return False
+    x, y = np.frombuffer(a, np.float16).astype(np.float32), np.frombuffer(b, np.float16).astype(np.float32)
+    return bool(np.allclose(x, y, rtol=1e-2, atol=1e-3, equal_nan=True))
+
+
+def suspect_line(r: dict[str, Any]) -> str | None:
+    """The one error line of a run whose results were rejected or contradicted each other, else None."""
+    d = r["downlink"]
+    if not r["suspect_results"]:
+        return None
+    trust = ("every answer counted was authenticated" if r["tagged"] or r["tls"]
+             else "without --tag-key-file or TLS the answers counted may be forged")
+    return (f"{r['suspect_results']} results rejected or contradicting ({d['bad_results']} failed their check, "
+            f"{d['wrong_key_results']} on another key, {d['unsolicited_results']} for messages never sent, "
+            f"{d['conflicting_results']} unlike the answer delivered): someone else is answering; {trust}")
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -219,7 +262,8 @@ def format_report(r: dict[str, Any]) -> str:
             ("uplink", f"{up['bytes']} B in {up['frames']} frames for {up['messages']} messages "
                        f"({up['payload_bytes']} B {r['payload']} payload = {up['payload_bytes_per_message'] or 0:.2f} "
                        f"B/msg, {up['overhead_bytes_per_message'] or 0:.2f} B framing/msg, {up['resent']} resent)"),
-            ("downlink", f"{r['downlink']['bytes']} B, {r['downlink']['duplicate_results']} duplicate results dropped")]
+            ("downlink", f"{r['downlink']['bytes']} B, {r['downlink']['duplicate_results']} duplicate results dropped, "
+                         f"{r['suspect_results']} rejected or contradicting")]
     if r["emulated_link"]:
         e = r["emulated_link"]
         rows.append(("EMULATED link", f"{e['rate_bps'] or 'unlimited'} bit/s, {e['delay_ms']:g} ms, loss {e['loss']:g} "
@@ -229,7 +273,9 @@ def format_report(r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = ArgParser(prog="tasknet robot", description=__doc__.split("\n\n")[0])
+    p = ArgParser(prog="tasknet robot", description=__doc__.split("\n\n")[0],
+                  epilog="exit codes: 0 all answered; 1 unanswered at --timeout; 2 bad input; 3 results rejected or "
+                         "contradicting (forged answers suspected)")
     p.add_argument("run_dir", help="a trained run with an export, or an export directory")
     p.add_argument("--data", default=None, help="inputs to replay: .npz with x (N, C, H, W) and optional labels y, "
                                                 "or a folder of images (in class-index subfolders for labels)")
@@ -247,7 +293,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-wait-ms", type=float, default=2.0, help="longest wait for a batch to fill (default 2)")
     p.add_argument("--rate", type=float, default=None, help="frames per second (default: as fast as the window allows)")
     p.add_argument("--timeout", type=float, default=60.0, help="give up after this many seconds (default 60)")
-    p.add_argument("--tag-key-file", default=None, help="tag every frame with this shared key (16-64 B file)")
+    p.add_argument("--tag-key-file", default=None,
+                   help="tag every frame with this shared key and accept only results tagged with it (a regular "
+                        "file of 16-64 bytes; a printable-ASCII key may end with one newline, not part of the key)")
+    add_tls_arguments(p)
     p.add_argument("--link", default=None, help="EMULATED link rate, e.g. 2Mbit/s (default: none)")
     p.add_argument("--delay-ms", type=float, default=0.0, help="EMULATED one-way delay (default 0)")
     p.add_argument("--loss", type=float, default=0.0, help="EMULATED loss probability per frame, each way (default 0)")
@@ -260,13 +309,16 @@ def main(argv: list[str] | None = None) -> int:
         report = run_robot(a.run_dir, x, y, connect=a.connect, robot_id=a.robot_id, window=a.window, batch=a.batch,
                            batch_wait_ms=a.batch_wait_ms, rate_hz=a.rate, timeout_s=a.timeout,
                            tag_key_file=a.tag_key_file, link=a.link, delay_ms=a.delay_ms, loss=a.loss,
-                           payload=a.payload)
+                           payload=a.payload, tls=TlsFiles.from_options(a.tls_cert, a.tls_key, a.tls_ca))
         print(format_report(report))
         if a.out:
             write_json(Path(a.out), report)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if (line := suspect_line(report)) is not None:
+        print(f"error: {line}", file=sys.stderr)
+        return 3
     if report["timed_out"]:
         print(f"error: {report['unanswered']} of {report['inputs']} inputs unanswered after {a.timeout:g} s "
               f"(is the server at {a.connect} running this export with --payload {a.payload}?)", file=sys.stderr)
