@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fnmatch
 import json
+import shutil
 import socket
 import subprocess
 import sys
@@ -612,12 +613,12 @@ def _free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def _serve_in_thread(endpoint: str):
+def _serve_in_thread(endpoint: str, tls=None):
     import threading
 
     from tasknet_edge.link.transport import open_session
 
-    session = open_session(listen=(endpoint,))
+    session = open_session(listen=(endpoint,), tls=tls)
     server = make_server(session)
     stop = threading.Event()
 
@@ -679,6 +680,69 @@ def test_zenoh_loopback_survives_a_server_restart_and_a_rude_client():
         assert robot.stats.resent >= 16
     finally:
         session.close()
+        close()
+
+
+# ---------------------------------------------------------------- Zenoh over mutual TLS
+def _certificates(d: Path) -> dict[str, object]:
+    """A test CA with a server and a client certificate for 127.0.0.1/localhost, and a client certificate of
+    another CA; made here with the openssl CLI (private keys live only in this temporary folder)."""
+    from tasknet_edge.link.transport import TlsFiles
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=60)
+
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+    for ca in ("ca", "rogue_ca"):
+        run("req", "-x509", *ec, "-keyout", f"{ca}.key", "-out", f"{ca}.pem", "-days", "2", "-subj", f"/CN=tasknet {ca}")
+    for name, ca in (("server", "ca"), ("client", "ca"), ("rogue", "rogue_ca")):
+        run("req", *ec, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", "/CN=localhost")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", "san.ext")
+    return {name: TlsFiles(str(d / f"{name}.pem"), str(d / f"{name}.key"), str(d / f"{ca}.pem"))
+            for name, ca in (("server", "ca"), ("client", "ca"), ("rogue", "ca"), ("rogue_own_ca", "rogue_ca"))}
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> dict[str, object]:
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is not installed (it makes this test's certificates)")
+    return _certificates(tmp_path_factory.mktemp("tls"))
+
+
+def test_mutual_tls_round_trip_and_peers_without_a_valid_certificate_are_refused(certs):
+    """Server and robot on tls/localhost with certificates of one CA: every message answered, each answer its
+    own. A peer whose certificate another CA signed, and a plain TCP peer, reach nothing."""
+    from tasknet_edge.link.bench import free_port
+    from tasknet_edge.link.transport import open_session
+
+    endpoint = f"tls/localhost:{free_port()}"
+    server, close = _serve_in_thread(endpoint, tls=certs["server"])
+    sessions = [open_session(connect=(endpoint,), tls=certs["client"])]
+    try:
+        robot = RobotLink(sessions[0], "tls1", CODEC, window=16)
+        got: dict[int, bytes] = {}
+        _run_until(robot, 100, got, seconds=30)
+        assert sorted(got) == list(range(100)) and all(answered(r) == payload(k) for k, r in got.items())
+        frames = server.stats["frames_in"]
+        strangers = []
+        for files, ep in ((certs["rogue"], endpoint), (certs["rogue_own_ca"], endpoint),
+                          (None, endpoint.replace("tls/localhost", "tcp/127.0.0.1"))):
+            sessions.append(open_session(connect=(ep,), tls=files))
+            strangers.append(RobotLink(sessions[-1], f"stranger{len(strangers)}", CODEC, window=8, min_rto_s=0.2))
+        deadline = time.perf_counter() + 4
+        while time.perf_counter() < deadline:
+            for k, s in enumerate(strangers):
+                while s.can_submit():
+                    s.submit(payload(s.next_seq, k + 1))
+                assert s.poll() == []
+            time.sleep(0.05)
+        assert server.stats["frames_in"] == frames and all(s.stats.results == 0 for s in strangers)
+        assert all(s.stats.frames_sent > 8 for s in strangers)  # they kept trying
+    finally:
+        for s in sessions:
+            s.close()
         close()
 
 
@@ -746,6 +810,77 @@ def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
     assert served["int8"]["messages"] == 64 and served["int8"]["errors"] == {}
     assert served["entropy"]["messages"] == 64 and set(served["entropy"]["errors"]) == {"codec"}
 
+
+def test_serve_and_robot_over_mutual_tls(tiny, certs, tmp_path):
+    """``--tls-cert/--tls-key/--tls-ca`` on both commands: the robot's answers are the pair's offline ones;
+    a robot with another CA's certificate gets none (exit 1)."""
+    from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
+
+    from tasknet_edge.link.bench import ServerProcess, free_port
+
+    def tls_args(files) -> list[str]:
+        return ["--tls-cert", files.cert, "--tls-key", files.key, "--tls-ca", files.ca]
+
+    endpoint = f"tls/localhost:{free_port()}"
+    srv = ServerProcess(tiny["out_dir"], endpoint, tmp_path / "server.json", tuple(tls_args(certs["server"])),
+                        lifetime_s=60)
+    srv.start()
+    try:
+        code, out, report = _robot_command(tiny, endpoint, tmp_path / "r.json", "--timeout", "30",
+                                           *tls_args(certs["client"]))
+        assert code == 0 and report["answered"] == 64 and report["tls"], out
+        code, out, rogue = _robot_command(tiny, endpoint, tmp_path / "rogue.json", "--timeout", "3", "--limit", "4",
+                                          *tls_args(certs["rogue"]))
+        assert code == 1 and rogue["answered"] == 0, out
+    finally:
+        served = srv.stop()
+    x = np.load(tiny["npz"])["x"]
+    offline = ServerDecoder(tiny["out_dir"] / "server.onnx").decode_many(RobotEncoder(tiny["out_dir"] / "robot.tflite")
+                                                                          .encode_many(x)).argmax(1)
+    assert report["classes"] == offline.tolist() and served["messages"] == 64
+
+
+def test_a_robot_whose_answers_were_tampered_with_exits_3(tiny, tmp_path):
+    """Something on the server's side of the link (a router, a co-located process) answers every frame
+    before the server does, with the wrong class; without a tag key nothing tells its answers apart, so
+    the robot counts the server's contradicting answers, says so in one line and exits 3, never 0."""
+    import threading
+
+    from tasknet_edge.export.runtime import ServerDecoder
+
+    from tasknet_edge.link.deploy import load_deployment
+    from tasknet_edge.link.transport import open_session, reply_key
+
+    dep = load_deployment(tiny["out_dir"])
+    endpoint = _free_endpoint()
+    session = open_session(listen=(endpoint,))
+    server = LinkServer(session, dep.codec_id, dep.message_bytes, ServerDecoder(dep.server_model).decode_many,
+                        frame.class_results, log=lambda s: None)
+
+    def forge(sample) -> None:
+        f = frame.decode(sample.payload.to_bytes())
+        wrong = [frame.class_results(np.eye(10)[[9]])[0]] * f.count  # class 9 for everything
+        session.put(reply_key(str(sample.key_expr)), frame.encode(dep.codec_id, f.seq, wrong))
+
+    sub = session.declare_subscriber("tasknet/*/*/in", forge)
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.is_set():
+            server.step(time.perf_counter() + 0.05)
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    try:
+        code, out, report = _robot_command(tiny, endpoint, tmp_path / "r.json", "--timeout", "30")
+    finally:
+        stop.set()
+        th.join(5)
+        sub.undeclare()
+        server.close()
+        session.close()
+    assert code == 3 and report["downlink"]["conflicting_results"] > 0, out
+    assert "someone else is answering" in out and "may be forged" in out
 
 @pytest.fixture(scope="module")
 def bad_priors(tiny, tmp_path_factory) -> dict[str, Path]:
