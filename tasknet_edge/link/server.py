@@ -85,7 +85,8 @@ class RateLimitedLog:
         self._second, self._lines, self.suppressed = 0, 0, 0
         self._lock = threading.Lock()
 
-    def __call__(self, line: str) -> None:
+    def __call__(self, line: str | Callable[[], str]) -> None:
+        """Log ``line`` (a callable: formatted only if the line is printed, so a flood costs little)."""
         with self._lock:
             sec = int(time.monotonic())
             if sec != self._second:
@@ -95,7 +96,8 @@ class RateLimitedLog:
                 return
             self._lines += 1
             skipped, self.suppressed = self.suppressed, 0
-        self.write(line + (f" ({skipped} earlier lines suppressed)" if skipped else ""))
+        text = line() if callable(line) else line
+        self.write(text + (f" ({skipped} earlier lines suppressed)" if skipped else ""))
 
 
 class TokenBucket:
@@ -168,10 +170,15 @@ class LinkServer:
         self._sub = session.declare_subscriber(SERVER_KEYS, self._intake)
 
     def _drop(self, kind: str, key: str, why: str, count: int = 1) -> None:
-        with self._cond:
-            self.errors[kind] += count
-        who = robot_of(key) if parse_in_key(key) else repr(key[:80])  # a stranger's key: quoted, bounded
-        self.log(f"dropped frame from {who}: {kind}: {why}")
+        if count:
+            with self._cond:
+                self.errors[kind] += count
+
+        def line() -> str:
+            who = robot_of(key) if parse_in_key(key) else repr(key[:80])  # a stranger's key: quoted, bounded
+            return f"dropped frame from {who}: {kind}: {why}"
+
+        self.log(line)
 
     def _refusal(self, robot: str, epoch: str, now: float, admit: bool) -> tuple[str, str] | None:
         """Why a frame from ``robot``/``epoch`` is not let in (kind, reason), or None; ``admit``: also take
@@ -209,8 +216,10 @@ class LinkServer:
         now = time.perf_counter()
         with self._cond:
             refused = self._refusal(*ids, now, admit=False)  # cheap, before decoding: a flood costs little
+            if refused:
+                self.errors[refused[0]] += 1
         if refused:
-            return self._drop(refused[0], key, refused[1])
+            return self._drop(refused[0], key, refused[1], count=0)
         try:
             data = sample.payload.to_bytes()
             with self._cond:

@@ -32,7 +32,8 @@ DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 SERVER_KEYS = "tasknet/*/*/in"
 _ENDPOINT = re.compile(r"^(tcp|tls)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
 _ROBOT_ID = re.compile(r"^[A-Za-z0-9_\-]{1,32}$")
-_CHUNK = _ROBOT_ID  # a robot id or an epoch: no '*', '$' or '/', so never a wildcard
+# robot id and epoch chunks hold no '*', '$' or '/', so a key that matches is never a wildcard
+_IN_KEY = re.compile(r"^tasknet/([A-Za-z0-9_\-]{1,32})/([A-Za-z0-9_\-]{1,32})/in\Z")
 MAX_PEM_BYTES = 1 << 20  # a certificate chain or a private key is a few KiB
 
 
@@ -131,12 +132,8 @@ def robot_key(robot_id: str, epoch: str, direction: str) -> str:
 def parse_in_key(key: str) -> tuple[str, str] | None:
     """(robot id, epoch) of a concrete ``tasknet/<robot>/<epoch>/in`` key; None for anything else, and for
     any key with a wildcard chunk (``*``, ``**``, ``$*``), which would reach every robot it matches."""
-    parts = key.split("/")
-    if len(parts) != 4 or parts[0] != "tasknet" or parts[3] != "in":
-        return None
-    if not (_CHUNK.match(parts[1]) and _CHUNK.match(parts[2])):
-        return None
-    return parts[1], parts[2]
+    m = _IN_KEY.match(key)
+    return (m.group(1), m.group(2)) if m else None
 
 
 def reply_key(in_key: str) -> str:
