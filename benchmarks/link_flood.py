@@ -1,7 +1,8 @@
 """The link under hostile peers: a legitimate robot's rate and p99 while a peer floods the server.
 
     python -m tasknet_edge.benchmarks.link_flood [RUN_OR_EXPORT_DIR] [--data test.npz] [--frames 300000]
-        [--duration 10] [--rate HZ] [--scenarios none,fresh-epochs,fresh-robots,wildcard] [--figures DIR]
+        [--duration 10] [--rate 500] [--window 64] [--scenarios none,fresh-epochs,fresh-robots,wildcard]
+        [--figures DIR]
 
 Without a run directory it uses the tiny test pair, exported once into ``--cache`` (the same pair the
 test suite uses; about a minute the first time).  Scenarios and figures: :mod:`tasknet_edge.link.flood`.
@@ -64,8 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=1000, help="distinct inputs the robot replays (default 1000)")
     ap.add_argument("--frames", type=int, default=300_000, help="attack frames per scenario at most (default 300000)")
     ap.add_argument("--duration", type=float, default=10.0, help="seconds per scenario (default 10)")
-    ap.add_argument("--window", type=int, default=8, help="the robot's messages in flight (default 8)")
-    ap.add_argument("--rate", type=float, default=None, help="the robot's messages/s (default: as fast as it can)")
+    # a robot at a camera-like fixed rate, its window covering 128 ms of it: what it loses is service, not
+    # this machine's CPU share (a saturating robot measures how the cores are split with the attacker)
+    ap.add_argument("--window", type=int, default=64, help="the robot's messages in flight (default 64)")
+    ap.add_argument("--rate", type=float, default=500.0,
+                    help="the robot's messages/s (default 500; 0: as fast as its window allows)")
     ap.add_argument("--scenarios", default="none,fresh-epochs,fresh-robots,wildcard")
     ap.add_argument("--cache", default="/tmp/tasknet-link-flood", help="where the tiny pair is exported once")
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
@@ -80,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         dep = prep["deployment"]
         result = bench_flood(dep.export_dir, prep["payloads"], prep["expected"], dep.codec_id,
                              scenarios=tuple(s.strip() for s in a.scenarios.split(",") if s.strip()),
-                             frames=a.frames, duration_s=a.duration, window=a.window, rate_hz=a.rate)
+                             frames=a.frames, duration_s=a.duration, window=a.window, rate_hz=a.rate or None)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -55,7 +55,8 @@ LOG_LINES_PER_S = 10
 PUBLISHERS_KEPT = 1024
 EPOCHS_PER_S, EPOCH_BURST = 0.5, 4  # per robot id: a robot restarts now and then, not every frame
 NEW_ROBOT_BURST = 256  # robot ids that may appear at once (a fleet starting together)
-ROBOT_IDLE_S = 30.0  # a known robot id this long silent, with nothing queued, may give its place to a new one
+ROBOT_IDLE_S = 30.0
+SWITCH_INTERVAL_S = 0.00025  # a known robot id this long silent, with nothing queued, may give its place to a new one
 
 
 def check_limits(*, max_batch: int, max_wait_s: float, queue_limit: int, per_robot_limit: int, max_robots: int,
@@ -438,6 +439,9 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
         raise UserError(f"{SERVER_FILE} takes {decoder.message_size} B messages, export.json says {dep.message_bytes}")
     results = frame.class_results if dep.task == "classification" else frame.value_results
     decoder.decode_many(np.zeros((1, dep.message_bytes), np.int8))  # warm up before robots are timed
+    # Zenoh's threads call into Python for every frame, a flood's too: hand the interpreter over often, so
+    # the batching thread and other robots' frames wait for it 0.25 ms at most instead of 5 ms
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     session = open_session(listen=(listen,), tls=tls)
     server = LinkServer(session, dep.codec_id, dep.message_bytes, decoder.decode_many, results,
                         max_batch=max_batch, max_wait_s=max_wait_ms / 1e3, queue_limit=queue_limit,
