@@ -48,8 +48,10 @@ def rows(result: dict[str, Any]) -> list[tuple[str, str]]:
         ratio = s.get("rate_vs_no_attack")
         ok = (ratio is not None and ratio >= TARGET_RATE and p99 is not None and p99 < TARGET_P99_MS
               and r["mismatched"] == 0 and r["answered"] > 0)
+        reached = sum(s["server_drops"].values())  # what got past Zenoh into the server's intake, all dropped
         out.append((f"link flood: legitimate robot under a {s['scenario']} peer "
-                    f"({s['attack_frames']:,} frames at {s['attack_frames_per_s']:,.0f}/s)",
+                    f"({s['attack_frames']:,} frames sent at {s['attack_frames_per_s']:,.0f}/s, {reached:,} reached "
+                    f"the server: {', '.join(f'{v:,} {k}' for k, v in s['server_drops'].items()) or 'none'})",
                     f"{r['messages_per_s']:.0f} msg/s ({100 * (ratio or 0):.0f}% of unattacked), p99 "
                     f"{p99 if p99 is not None else float('nan'):.1f} ms, {r['mismatched']} mismatched "
                     f"({'pass' if ok else 'FAIL'}: >= {TARGET_RATE:.0%}, < {TARGET_P99_MS:g} ms, 0 mismatched)"))

@@ -1097,3 +1097,23 @@ def test_a_flooding_robot_does_not_starve_others_or_grow_the_server(tiny, tmp_pa
     errors = totals["errors"]
     assert errors.get("flood", 0) > 0 and sum(errors.values()) >= 1000, errors  # (Zenoh itself may drop some)
     assert rss1 - rss0 < 64 * 1024, f"server grew by {(rss1 - rss0) / 1024:.0f} MiB under the flood"
+
+
+@pytest.mark.slow  # a server and three short scenarios, each with a robot and an attacker process: ~20 s here
+def test_flood_bench_counts_the_attack_and_checks_the_robots_answers(tiny):
+    """``benchmarks/link_flood.py``'s scenarios on the tiny pair, small: every attack frame that reaches the
+    server is dropped for its kind, and the robot's answers are the offline classes of its messages."""
+    from tasknet_edge.link.bench import prepare
+    from tasknet_edge.link.flood import bench_flood
+
+    prep = prepare(str(tiny["out_dir"]), str(tiny["npz"]), 64)
+    r = bench_flood(tiny["out_dir"], prep["payloads"], prep["expected"], prep["deployment"].codec_id,
+                    scenarios=("none", "fresh-epochs", "wildcard"), frames=3000, duration_s=2.5, rate_hz=200.0,
+                    window=32, say=lambda s: None)
+    none, epochs, wild = r["scenarios"]
+    for s in r["scenarios"]:
+        assert s["robot"]["answered"] > 0 and s["robot"]["mismatched"] == 0 and s["robot"]["lost"] == 0, s
+    assert none["attack_frames"] == 0 and none["server_drops"] == {}
+    assert epochs["attack_frames"] == 3000 and set(epochs["server_drops"]) == {"new_epoch"}
+    assert wild["attack_frames"] == 6000 and set(wild["server_drops"]) == {"key"}
+    assert 0 < epochs["server_drops"]["new_epoch"] <= 3000 and r["server"]["messages"] >= none["robot"]["answered"]
