@@ -6,7 +6,7 @@
 
 Without a run directory it uses the tiny test pair, exported once into ``--cache`` (the same pair the
 test suite uses; about a minute the first time).  Scenarios and figures: :mod:`tasknet_edge.link.flood`.
-Targets (issue: hostile input): under each attack the robot keeps >= 90% of its unattacked rate, p99 <
+Targets: under each attack the robot keeps >= 90% of its unattacked rate, p99 <
 50 ms and no answer unlike the offline class.  Loopback only, every process bounded in time.  Writes
 ``docs/figures/link_flood.json`` (rows plus the full results) and prints one line per scenario.
 """
