@@ -1,13 +1,16 @@
 """The server's end of the link: receive frames from many robots, decode them in batches, answer each.
 
-Intake (Zenoh's callback thread) checks every frame before it is queued: version, codec id, tag,
-lengths, payload size = the codec's Z.  A frame that fails is dropped with one log line (rate-limited:
+Intake (Zenoh's callback thread) checks every frame before it is queued: a concrete key (no wildcard:
+an answer on one would reach every robot), the robot id's limits (:class:`LinkServer`), version, codec
+id, tag, lengths, payload size = the codec's Z.  A frame that fails is dropped with one log line (rate-limited:
 at most ``LOG_LINES_PER_S`` lines a second, the rest counted) and counted by kind; so is a message
 beyond the per-robot share of the queue (a flood) or beyond the whole queue's bound, so memory stays
 at most ``queue_limit`` x Z payload bytes whatever robots send.  The worker takes up to ``max_batch``
 messages, waiting at most ``max_wait_s`` after the first for more (dynamic batching with a bounded
-wait), runs the decoder and suffix (one call), and answers on each robot's ``out`` key with result frames carrying the
-same sequence numbers (one frame per run of consecutive numbers).
+wait), runs the decoder and suffix (one call), and answers on each frame's exact ``out`` key with result
+frames carrying the same sequence numbers (one frame per run of consecutive numbers), tagged when a tag
+key is set.  ``tasknet serve`` listens beyond loopback only with a tag key or mutual TLS (or
+``--insecure``).
 
 A server decodes one payload kind.  ``--payload int8`` (default): every payload is one message's Z bytes,
 and entropy-coded block frames are dropped as ``length``.  ``--payload entropy``: every frame's payload
@@ -55,8 +58,8 @@ LOG_LINES_PER_S = 10
 PUBLISHERS_KEPT = 1024
 EPOCHS_PER_S, EPOCH_BURST = 0.5, 4  # per robot id: a robot restarts now and then, not every frame
 NEW_ROBOT_BURST = 256  # robot ids that may appear at once (a fleet starting together)
-ROBOT_IDLE_S = 30.0
-SWITCH_INTERVAL_S = 0.00025  # a known robot id this long silent, with nothing queued, may give its place to a new one
+ROBOT_IDLE_S = 30.0  # a known robot id this long silent, with nothing queued, may give its place to a new one
+SWITCH_INTERVAL_S = 0.00025
 
 
 def check_limits(*, max_batch: int, max_wait_s: float, queue_limit: int, per_robot_limit: int, max_robots: int,
