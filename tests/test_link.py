@@ -957,16 +957,20 @@ def test_entropy_deployment_reads_the_prior_its_manifest_hashed(tiny, bad_priors
     (["serve", "{out}", "--listen", "tcp/0.0.0.0:7447"], "refusing to listen on tcp/0.0.0.0:7447"),
     (["serve", "{out}", "--listen", "tls/127.0.0.1:7447"], "a tls/ endpoint needs --tls-cert"),
     (["serve", "{out}", "--tls-cert", "{tmp}/big.key"], "missing --tls-key, --tls-ca"),
-    (["robot", "{out}", "--data", "{npz}", "--tls-cert", "{tmp}/big.key", "--tls-key", "{tmp}/big.key",
+    (["robot", "{out}", "--data", "{npz}", "--tls-cert", "{tmp}/c.pem", "--tls-key", "{tmp}/k.pem",
       "--tls-ca", "{tmp}/fifo"], "--tls-ca"),
     (["robot", "{out}", "--data", "{npz}", "--tls-cert", "{tmp}/big.key", "--tls-key", "{tmp}/big.key",
-      "--tls-ca", "{tmp}/big.key"], "with --tls-cert/--tls-key/--tls-ca give a tls/HOST:PORT endpoint"),
+      "--tls-ca", "{tmp}/big.key", "--connect", "tls/127.0.0.1:7447"], "--tls-cert '"),  # not PEM
+    (["robot", "{out}", "--data", "{npz}", "--tls-cert", "{tmp}/c.pem", "--tls-key", "{tmp}/k.pem",
+      "--tls-ca", "{tmp}/c.pem"], "with --tls-cert/--tls-key/--tls-ca give a tls/HOST:PORT endpoint"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tiny, bad_priors, tmp_path, args, needle):
     import os
 
     os.mkfifo(tmp_path / "fifo")  # read by anything, it would block until someone writes
     (tmp_path / "big.key").write_bytes(b"k" * 4096)
+    (tmp_path / "c.pem").write_bytes(b"-----BEGIN CERTIFICATE-----\nMIIB\n-----END CERTIFICATE-----\n")
+    (tmp_path / "k.pem").write_bytes(b"-----BEGIN PRIVATE KEY-----\nMIIB\n-----END PRIVATE KEY-----\n")
     args = [a.format(out=tiny["out_dir"], npz=tiny["npz"], tmp=tmp_path, **bad_priors) for a in args]
     res = subprocess.run([str(Path(sys.executable).with_name("tasknet")), *args], capture_output=True, text=True,
                          timeout=60, cwd=tmp_path)

@@ -57,7 +57,10 @@ class TlsFiles:
         if missing:
             raise UserError(f"TLS needs --tls-cert, --tls-key and --tls-ca together (missing {', '.join(missing)})")
         for opt, path in given.items():
-            read_small_file(path, opt, MAX_PEM_BYTES)  # type: ignore[arg-type]
+            data = read_small_file(path, opt, MAX_PEM_BYTES)  # type: ignore[arg-type]
+            want = (b"-----BEGIN ", b"PRIVATE KEY-----") if opt == "--tls-key" else (b"-----BEGIN CERTIFICATE-----",)
+            if not all(w in data for w in want):  # else a robot would only time out, connecting for ever
+                raise UserError(f"{opt} {path!r} is not a PEM {'private key' if opt == '--tls-key' else 'certificate'}")
         return cls(str(cert), str(key), str(ca))
 
 
