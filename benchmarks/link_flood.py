@@ -2,7 +2,7 @@
 
     python -m tasknet_edge.benchmarks.link_flood [RUN_OR_EXPORT_DIR] [--data test.npz] [--frames 300000]
         [--duration 10] [--rate 500] [--window 64] [--scenarios none,fresh-epochs,fresh-robots,wildcard]
-        [--figures DIR]
+        [--figures DIR] [--record NAME]
 
 Without a run directory it uses the tiny test pair, exported once into ``--cache`` (the same pair the
 test suite uses; about a minute the first time).  Scenarios and figures: :mod:`tasknet_edge.link.flood`.
@@ -75,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default="none,fresh-epochs,fresh-robots,wildcard")
     ap.add_argument("--cache", default="/tmp/tasknet-link-flood", help="where the tiny pair is exported once")
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
+    ap.add_argument("--record", default="link_flood", help="the record's name: FIGURES/NAME.json (default link_flood)")
     a = ap.parse_args(argv)
     try:
         from tasknet_edge.figures import record
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     for what, fig in figure_rows:
         print(f"{what}: {fig}")
     command = "python -m tasknet_edge.benchmarks.link_flood " + " ".join(argv if argv is not None else sys.argv[1:])
-    path = record("link_flood", command.strip(), figure_rows, out_dir=a.figures,
+    path = record(a.record, command.strip(), figure_rows, out_dir=a.figures,
                   extra={"results": result, "server_model_messages_per_s": prep["server_model_messages_per_s"]})
     print(f"wrote {path}")
     return 0 if all("FAIL" not in f for _, f in figure_rows) else 1
