@@ -1,4 +1,5 @@
-"""The link: frame format, delivery, the server's defences, Zenoh on loopback, the two commands.
+"""The link: frame format, delivery, the server's defences (hostile peers included), Zenoh on loopback and
+over mutual TLS, the two commands.
 
 Most tests drive the real server and robot classes through an in-process stand-in for Zenoh (``Bus``),
 so they are exact and take milliseconds; the Zenoh tests use ``tcp/127.0.0.1`` on free ports with
