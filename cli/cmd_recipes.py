@@ -31,10 +31,21 @@ def recipes_cmd(ctx: click.Context) -> None:
 
 @recipes_cmd.command("show")
 @click.argument("recipe")
-def show_cmd(recipe: str) -> None:
-    """Print RECIPE's resolved configuration (JSON): data, task network, cuts, defaults."""
+@click.option("--resolve", is_flag=True, help="also build the task network (a recipe file's build function or "
+              "program runs) to find cuts = 'auto' and check its output")
+def show_cmd(recipe: str, resolve: bool) -> None:
+    """Print RECIPE's configuration (JSON): data, task network, cuts, defaults.  Reading a recipe file runs
+    nothing it names; --resolve builds its network."""
     import json
 
     from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.recipes.user import ConfigRecipe
 
-    click.echo(json.dumps(get_recipe(recipe).describe(), indent=2, default=str))
+    rec = get_recipe(recipe)
+    if isinstance(rec, ConfigRecipe):
+        if resolve:
+            rec.build_task_model()  # checks its output on the declared input shape
+        info = rec.describe(resolve)
+    else:
+        info = rec.describe()
+    click.echo(json.dumps(info, indent=2, default=str, allow_nan=False))

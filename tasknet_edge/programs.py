@@ -7,8 +7,10 @@ module path like the user's own ``nn.Module`` (:func:`tasknet_edge.split.split_m
 program cannot be cut and runs whole on the server (the codec then codes the input, as for MNIST).
 TorchScript is deprecated since torch 2.11 (it still loads and trains here); prefer ``torch.export``.
 
-Loading is explicit: only a file a recipe names is loaded, with ``torch.jit.load`` / ``torch.export.load``
-(neither runs Python code from the file).  Every problem is one :class:`UserError` naming the file.
+Loading is explicit: only a file a recipe names is loaded, with ``torch.jit.load`` / ``torch.export.load``.
+A ``torch.export`` archive is checked first (:mod:`tasknet_edge.program_archive`), since ``torch.export.load``
+would unpickle, ``eval`` or ``exec`` parts of a crafted one.  Every problem is one :class:`UserError` naming
+the file.
 """
 
 from __future__ import annotations
@@ -53,6 +55,9 @@ def load_program(path: Path, where: str) -> tuple[nn.Module, ProgramKind]:
     try:
         if kind == "torchscript":
             return torch.jit.load(str(path), map_location="cpu").eval(), kind
+        from tasknet_edge.program_archive import check_export_archive
+
+        check_export_archive(path, f"{where}: [model] program {str(path)!r}")
         ep = torch.export.load(str(path))
     except UserError:
         raise
@@ -104,23 +109,44 @@ def _training_flag(n: fx.Node) -> bool:
     return False
 
 
+def _forward(model: nn.Module, b: int, input_shape: tuple[int, ...], what: str, hint: str):
+    """The model's output on a batch of ``b`` zero inputs: one (batch, classes) tensor, or one line."""
+    import torch
+
+    try:
+        with torch.no_grad():
+            y = model(torch.zeros(b, *input_shape))
+    except SystemExit as e:
+        raise UserError(f"{what} called sys.exit({one_line(repr(e.code), 40)}) when run") from None
+    except Exception as e:
+        raise UserError(one_line(f"{what} does not run on a batch of {b} inputs of shape {input_shape}: "
+                                 f"{type(e).__name__}: {e}{hint}", 300)) from None
+    if not isinstance(y, torch.Tensor) or y.ndim != 2 or y.shape[0] != b:
+        got = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
+        raise UserError(f"{what} returns {got} for a batch of {b}; a classifier returns one tensor "
+                        f"(batch, classes)")
+    if not torch.isfinite(y).all():
+        raise UserError(f"{what} returns NaN or infinite values for zero inputs; the network is broken")
+    return y
+
+
+def check_task_output(model: nn.Module, input_shape: tuple[int, ...], what: str) -> None:
+    """A built network runs on the declared input shape and returns one (batch, classes) tensor (in eval
+    mode, which is restored)."""
+    was = model.training
+    model.eval()
+    try:
+        _forward(model, 2, input_shape, what, " (check [data] input_shape against the network)")
+    finally:
+        model.train(was)
+
+
 def check_batch_free(model: nn.Module, input_shape: tuple[int, ...], what: str) -> None:
     """A program traced for one batch size fails (or mixes samples) at another: try two sizes."""
     import torch
 
-    outs = []
-    for b in (1, 3):
-        try:
-            with torch.no_grad():
-                y = model(torch.zeros(b, *input_shape))
-        except Exception as e:
-            raise UserError(one_line(f"{what} does not run on a batch of {b} inputs of shape {input_shape}: "
-                                     f"{type(e).__name__}: {e}; export it with a dynamic batch dimension "
-                                     f"(dynamic_shapes) for the declared input_shape", 300)) from None
-        if not isinstance(y, torch.Tensor) or y.ndim != 2 or y.shape[0] != b:
-            got = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
-            raise UserError(f"{what} returns {got} for a batch of {b}; a classifier returns (batch, classes)")
-        outs.append(y)
+    hint = "; export it with a dynamic batch dimension (dynamic_shapes) for the declared input_shape"
+    outs = [_forward(model, b, input_shape, what, hint) for b in (1, 3)]
     if not torch.allclose(outs[0][0], outs[1][0], atol=1e-4, rtol=1e-4):
         raise UserError(f"{what} gives a different answer for the same input in a batch of 3 than alone; it "
                         f"mixes samples (batch statistics?) -- export the model in eval mode")

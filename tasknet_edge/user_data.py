@@ -14,6 +14,7 @@ import csv
 import hashlib
 import json
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -110,7 +111,11 @@ def normalise(splits: dict[str, ArraySplit], norm: Any, where: str) -> tuple[dic
                         f"got {norm!r}")
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
         raise UserError(f"{where}: the normalisation has non-finite values (mean {mean}, std {std})")
-    std = np.where(std > 1e-8, std, 1.0).astype(np.float32)
+    flat = np.flatnonzero(~(std > 1e-8))
+    if flat.size:
+        why = "is constant on the train split" if norm == "standardize" else f"has std {float(std[flat[0]]):g}"
+        raise UserError(f"{where}: normalize: channel {int(flat[0])} {why}; a std must be > 0 (dividing by it "
+                        f"would blow the inputs up)")
     shape = (1, c) + (1,) * (splits["train"].x.ndim - 2)
     out = {s: ArraySplit(((a.x - mean.reshape(shape)) / std.reshape(shape)).astype(np.float32), a.y)
            for s, a in splits.items()}
@@ -151,9 +156,12 @@ def _split_dirs(root: Path) -> dict[str, Path] | None:
 def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str] | None,
                       split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[str], list[Path], str]:
     """``root/<class>/*.png`` (or ``root/{train,valid,test}/<class>/*``): RGB or grey images of exactly the
-    declared size, pixels scaled to [0, 1]."""
-    from PIL import Image, UnidentifiedImageError
+    declared size (checked on each header before decoding), pixels scaled to [0, 1] (16-bit ones from
+    0..65535, palette ones through their palette).  Dotfiles (macOS ``._x.png``) are skipped and counted."""
+    from .input_files import read_image, scale_pixels
 
+    if len(input_shape) != 3:
+        raise UserError(f"image folder {str(root)!r}: input_shape must be [C, H, W], got {list(input_shape)}")
     c, h, w = (int(v) for v in input_shape)
     if c not in (1, 3):
         raise UserError(f"image folder {str(root)!r}: input_shape must have 1 (grey) or 3 (RGB) channels, got {c}")
@@ -162,25 +170,21 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
     names = classes or sorted({p.name for t in tops for p in t.iterdir() if p.is_dir() and not p.name.startswith(".")})
     _class_names(names, f"image folder {str(root)!r}")
     files: list[Path] = []
+    hidden: list[Path] = []
 
     def read(top: Path) -> tuple[np.ndarray, np.ndarray]:
         xs, ys = [], []
         for k, name in enumerate(names):
             d = top / name
-            paths = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) if d.is_dir() else []
+            found = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) if d.is_dir() else []
+            hidden.extend(p for p in found if p.name.startswith("."))
+            paths = [p for p in found if not p.name.startswith(".")]
             if not paths:
                 raise UserError(f"image folder {str(d)!r} holds no images ({', '.join(IMAGE_SUFFIXES)}); every "
                                 f"class needs some")
             for p in paths:
-                try:
-                    with reading(p, "image"), Image.open(p) as im:
-                        im = im.convert("L" if c == 1 else "RGB")
-                        a = np.asarray(im, dtype=np.float32) / 255.0
-                except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
-                    raise UserError(one_line(f"image {str(p)!r} cannot be read: {e}")) from None
-                if a.shape[:2] != (h, w):
-                    raise UserError(f"image {str(p)!r} is {a.shape[1]}x{a.shape[0]}; the recipe declares "
-                                    f"{w}x{h} (input_shape {list(input_shape)})")
+                with reading(p, "image"):
+                    a = scale_pixels(read_image(p, c, size=(w, h)))
                 xs.append(a[None] if c == 1 else a.transpose(2, 0, 1))
                 ys.append(k)
                 files.append(p)
@@ -196,6 +200,10 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
         x, y = read(root)
         given = None
     out, how = _assemble(x, y, given, split, f"image folder {str(root)!r}")
+    if hidden:
+        how += f"; {len(hidden)} hidden files skipped (e.g. {hidden[0].name})"
+        print(f"note: image folder {str(root)!r}: skipped {len(hidden)} hidden files (dotfiles such as "
+              f"{hidden[0].name!r}, e.g. macOS metadata)", file=sys.stderr)
     return out, names, files, how
 
 

@@ -154,7 +154,7 @@ def test_a_torch_export_program_is_measured_cut_by_module_path_trained_and_expor
     from the program's own op metadata, trained there, exported full-int8 and mapped (emulated)."""
     recipe = _program_recipe(toy, tmp_path / "prog", "export", '"auto"')
     env = {"TASKNET_HOME": str(tmp_path / "home")}
-    res = run("recipes", "show", str(recipe), env=env)
+    res = run("recipes", "show", str(recipe), "--resolve", env=env)
     assert res.exit_code == 0, res.output
     assert json.loads(res.output)["cuts"] == ["conv", "bn", "layer1", "layer2"]
     out = tmp_path / "sweep"
@@ -297,9 +297,9 @@ BAD_CONFIGS = [
     ("misspelt-key", lambda s: s.replace("epochs = 3", "epochz = 3"), ["unknown key 'epochz' in [pretrain]", "epochs"]),
     ("missing-build", lambda s: s.replace('build = "small_resnet.py:small_resnet"', ""), ["[model] needs exactly one of 'build'", "'program'"]),
     ("no-import", lambda s: s.replace("small_resnet.py:small_resnet", "no_such_module_xyz:build"),
-     ["does not import", "no_such_module_xyz"]),
+     ["not allowed", "no_such_module_xyz"]),
     ("no-function", lambda s: s.replace("small_resnet.py:small_resnet", "small_resnet.py:nope"), ["no function 'nope'"]),
-    ("stdlib", lambda s: s.replace("small_resnet.py:small_resnet", "os:system"), ["standard-library"]),
+    ("stdlib", lambda s: s.replace("small_resnet.py:small_resnet", "os:system"), ["not allowed", "built-in"]),
     ("wrong-type", lambda s: s.replace("epochs = 3", 'epochs = "three"'), ["epochs must be an integer"]),
     ("bad-toml", lambda s: s + "\n[[[", ["not valid TOML"]),
     ("shape", lambda s: s.replace("input_shape = [1, 12, 12]", "input_shape = [1, 28, 28]"),

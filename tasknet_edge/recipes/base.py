@@ -98,11 +98,13 @@ class Recipe:
 
         return sha256_file(self.weights_file)
 
-    def describe(self) -> dict[str, Any]:
-        """The resolved configuration, for ``tasknet recipes show``."""
+    def describe(self, resolve: bool = True) -> dict[str, Any]:
+        """The configuration, for ``tasknet recipes show``; ``resolve``: cuts found by building the network
+        (a user's recipe names code, which runs only when asked)."""
         return {"name": self.name, "display_name": self.display_name, "source": self.source, "ref": self.ref,
                 "summary": self.summary, "task": self.task, "num_classes": self.num_classes,
-                "input_shape": list(self.input_shape), "cuts": self.cuts(), "weights": str(self.weights_file)
+                "input_shape": list(self.input_shape), "cuts": self.cuts() if resolve else self.declared_cuts(),
+                "weights": str(self.weights_file)
                 if self.weights_file else None, "pretrain": dict(self.pretrain_kwargs),
                 "train_defaults": dict(self.train_defaults), "codec": dict(self.codec_kwargs),
                 "default_zs": list(getattr(self, "default_zs", ()) or ()), "default_lam": getattr(self, "default_lam", None)}
@@ -118,6 +120,10 @@ class Recipe:
         """Prepare the untrained ``model`` for ``tasknet pretrain`` (load shipped weights, freeze layers that
         fine-tuning keeps) and say what was done, for the task model's record.  Default: random weights."""
         return {"init": "random"}
+
+    def declared_cuts(self) -> list[str] | str:
+        """The cuts as the recipe states them, without building anything."""
+        return self.cuts()
 
     def cuts(self, model: nn.Module | None = None) -> list[str]:
         """Named cut points (robot prefix / server suffix boundaries); empty when the recipe is not split."""

@@ -36,18 +36,17 @@ module; weights load with ``weights_only=True``; a ``program`` loads with ``torc
 
 from __future__ import annotations
 
-import hashlib
-import importlib
-import importlib.util
 import re
-import sys
 import tomllib
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 from tasknet_edge.errors import UserError, one_line
+from tasknet_edge.input_files import read_regular
 from tasknet_edge.recipes.base import Recipe, Splits
+from tasknet_edge.recipes.callables import call, check_spec, import_file, load_callable
+from tasknet_edge.recipes.config_bounds import MAX_RECIPE_BYTES, check_depth, check_input_shape, check_tables
 
 NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,63}")
 SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
@@ -79,6 +78,7 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
     from tasknet_edge.options import cli_fields
 
     train_keys = {n for n, _, _ in cli_fields()} - {"data_dir"}
+    check_depth(cfg, where)
     unknown = sorted(set(cfg) - set(SCHEMA))
     if unknown:
         raise UserError(f"{where}: unknown table [{unknown[0]}]; valid: {', '.join('[' + s + ']' for s in SCHEMA)}")
@@ -116,41 +116,9 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
     if aug not in AUGMENTS:
         raise UserError(f"{where}: [pretrain] augment {aug!r}; valid: {', '.join(AUGMENTS)}")
     shape = cfg["data"].get("input_shape")
-    if shape is not None and not (1 <= len(shape) <= 3 and all(isinstance(d, int) and 0 < d <= 65536 for d in shape)):
-        raise UserError(f"{where}: [data] input_shape must be 1 to 3 positive integers, got {shape!r}")
-
-
-def resolve_callable(spec: str, base: Path, where: str, what: str):
-    """``file.py:function`` (relative to ``base``) or ``package.module:function`` -> the function.
-
-    Standard-library and built-in modules are refused: a config names the user's code, nothing else."""
-    if spec.count(":") != 1 or not all(spec.split(":")):
-        raise UserError(f"{where}: {what} {spec!r} must be 'module:function' or 'file.py:function'")
-    mod_name, func = spec.split(":")
-    try:
-        if mod_name.endswith(".py"):
-            path = (base / mod_name).resolve()
-            if not path.is_file():
-                raise UserError(f"{where}: {what} file {str(path)!r} does not exist")
-            module = import_file(path)
-        else:
-            top = mod_name.split(".")[0]
-            if top in sys.stdlib_module_names or top in sys.builtin_module_names or not re.fullmatch(
-                    r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*", mod_name):
-                raise UserError(f"{where}: {what} {spec!r} names a standard-library module; a config may only "
-                                f"point at the user's own code (a .py file or an installed package)")
-            module = importlib.import_module(mod_name)
-    except UserError:
-        raise
-    except SyntaxError as e:
-        raise UserError(one_line(f"{where}: {what} {spec!r} does not import: SyntaxError in {e.filename} "
-                                 f"line {e.lineno}: {e.msg}")) from None
-    except Exception as e:  # an import that fails for any reason is the user's to fix
-        raise UserError(one_line(f"{where}: {what} {spec!r} does not import: {type(e).__name__}: {e}")) from None
-    fn = getattr(module, func, None)
-    if fn is None or not callable(fn):
-        raise UserError(f"{where}: {what} {spec!r}: module {mod_name!r} has no function {func!r}")
-    return fn
+    if shape is not None:
+        check_input_shape(shape, cfg["data"]["format"], where)
+    check_tables(cfg, where)
 
 
 class ConfigRecipe(Recipe):
@@ -163,13 +131,14 @@ class ConfigRecipe(Recipe):
         self.where = str(path)
         if cfg is None:
             try:
-                with open(self.path, "rb") as f:
-                    cfg = tomllib.load(f)
-            except FileNotFoundError:
-                raise UserError(f"recipe file {str(path)!r} does not exist") from None
+                text = read_regular(self.path, MAX_RECIPE_BYTES, f"recipe file {str(path)!r}")
+                cfg = tomllib.loads(text.decode("utf-8"))
             except tomllib.TOMLDecodeError as e:
                 raise UserError(one_line(f"recipe file {str(path)!r} is not valid TOML: {e}")) from None
-            except (OSError, UnicodeDecodeError) as e:
+            except RecursionError:
+                raise UserError(f"recipe file {str(path)!r} nests arrays or tables too deeply to read (a recipe "
+                                f"needs a few levels)") from None
+            except UnicodeDecodeError as e:
                 raise UserError(one_line(f"recipe file {str(path)!r} cannot be read: {e}")) from None
         check_config(cfg, self.where)
         self.cfg = cfg
@@ -215,7 +184,12 @@ class ConfigRecipe(Recipe):
             self.default_zs = tuple(sweep["z"])
         if "lam" in sweep:
             self.default_lam = float(sweep["lam"])
-        self._builder = resolve_callable(m["build"], self.base, self.where, "[model] build") if "build" in m else None
+        # checked now, imported only when the network is built: reading a recipe runs nothing it names
+        if "build" in m:
+            check_spec(m["build"], self.base, "build", self.where)
+        if d.get("generator"):
+            check_spec(d["generator"], self.base, "generator", self.where)
+        self._model_checked = False
 
     def architecture_id(self) -> str:
         import json
@@ -236,16 +210,17 @@ class ConfigRecipe(Recipe):
                 check_batch_free(model, self.input_shape, f"{self.where}: [model] program {str(self.program_file)!r}")
                 self._program_checked = True
             return model
-        try:
-            model = self._builder(**self.cfg["model"].get("args", {}))
-        except UserError:
-            raise
-        except Exception as e:
-            raise UserError(one_line(f"{self.where}: [model] build {self.cfg['model']['build']!r} failed: "
-                                     f"{type(e).__name__}: {e}")) from None
+        spec = self.cfg["model"]["build"]
+        fn = load_callable(spec, self.base, "build", self.where)
+        model = call(fn, self.cfg["model"].get("args", {}), spec, "[model] build", self.where)
         if not isinstance(model, nn.Module):
-            raise UserError(f"{self.where}: [model] build {self.cfg['model']['build']!r} returned "
-                            f"{type(model).__name__}, not a torch nn.Module")
+            raise UserError(f"{self.where}: [model] build {spec!r} returned {type(model).__name__}, not a torch "
+                            f"nn.Module")
+        if not self._model_checked:  # the same spec and args build the same architecture each time
+            from tasknet_edge.programs import check_task_output
+
+            check_task_output(model, self.input_shape, f"{self.where}: [model] build {spec!r}")
+            self._model_checked = True
         return model
 
     @cached_property
@@ -276,8 +251,12 @@ class ConfigRecipe(Recipe):
         elif d.get("path"):
             path = self.base / d["path"]
         elif d.get("generator"):
-            gen = resolve_callable(d["generator"], self.base, self.where, "[data] generator")
-            path = Path(gen(**d.get("generator_args", {})))
+            gen = load_callable(d["generator"], self.base, "generator", self.where)
+            out = call(gen, d.get("generator_args", {}), d["generator"], "[data] generator", self.where)
+            if not isinstance(out, (str, Path)):
+                raise UserError(f"{self.where}: [data] generator {d['generator']!r} returned {type(out).__name__}, "
+                                f"not the path of the data it wrote")
+            path = Path(out)
         else:
             raise UserError(f"{self.where}: [data] needs a path (or a generator), or pass --data-dir")
         data, classes = load_user_data(d, path, self.input_shape, self.where, self.num_classes)
@@ -290,27 +269,13 @@ class ConfigRecipe(Recipe):
             self.classes = classes
         return data
 
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "file": str(self.path), "config": self.cfg,
+    def declared_cuts(self) -> list[str] | str:
+        spec = self.cfg["model"].get("cuts", "auto")
+        return self._cuts if isinstance(spec, list) else spec
+
+    def describe(self, resolve: bool = False) -> dict[str, Any]:
+        return {**super().describe(resolve), "file": str(self.path), "config": self.cfg,
                 "weights_sha256": self.weights_sha256()}
-
-
-def import_file(path: Path):
-    """Import the Python file the user pointed at (once per process), under a name of its own."""
-    name = f"tasknet_user_{hashlib.sha256(str(path).encode()).hexdigest()[:16]}"
-    module = sys.modules.get(name)
-    if module is None:
-        s = importlib.util.spec_from_file_location(name, path)
-        if s is None or s.loader is None:
-            raise UserError(f"{str(path)!r} cannot be imported as Python")
-        module = importlib.util.module_from_spec(s)
-        sys.modules[name] = module
-        try:
-            s.loader.exec_module(module)
-        except BaseException:
-            sys.modules.pop(name, None)
-            raise
-    return module
 
 
 def load_python_recipe(path: str | Path) -> Recipe:
@@ -325,6 +290,9 @@ def load_python_recipe(path: str | Path) -> Recipe:
     except SyntaxError as e:
         raise UserError(one_line(f"recipe file {str(path)!r} does not import: SyntaxError line {e.lineno}: "
                                  f"{e.msg}")) from None
+    except SystemExit as e:
+        raise UserError(f"recipe file {str(path)!r} called sys.exit({one_line(repr(e.code), 40)}) while it was "
+                        f"imported") from None
     except Exception as e:
         raise UserError(one_line(f"recipe file {str(path)!r} does not import: {type(e).__name__}: {e}")) from None
     rec = getattr(module, "RECIPE", None)
@@ -354,7 +322,7 @@ def load_plugin(ep) -> Recipe:
     dist = getattr(getattr(ep, "dist", None), "name", None) or "?"
     try:
         obj = ep.load()
-    except Exception as e:
+    except (Exception, SystemExit) as e:
         raise UserError(one_line(f"recipe plugin {ep.name!r} ({ep.value}, from {dist}) does not load: "
                                  f"{type(e).__name__}: {e}")) from None
     if isinstance(obj, type) and issubclass(obj, Recipe):
