@@ -173,7 +173,8 @@ def require_free_space(path: str | os.PathLike, need_bytes: int, what: str) -> N
 
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+        # allow_nan=False: a bare NaN is not JSON; a non-finite figure must be caught where it is made
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=_json_default, allow_nan=False) + "\n")
     return Path(path)
 
 

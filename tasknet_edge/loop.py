@@ -5,9 +5,16 @@ differ only in their step and their epoch callback, so both run this loop.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
+
+from tasknet_edge.errors import UserError
+
+
+class NonFiniteLoss(UserError):
+    """The loss became NaN or infinite: the run has diverged (its weights are garbage from here on)."""
 
 
 def run_epochs(step: Callable[[torch.Tensor, int], torch.Tensor], *, n: int, batch_size: int, epochs: int,
@@ -36,11 +43,14 @@ def run_epochs(step: Callable[[torch.Tensor, int], torch.Tensor], *, n: int, bat
         for i in bar:
             idx = perm[i : i + batch_size]
             loss = step(idx, epoch * steps_per_epoch + i // batch_size)
+            value = float(loss.detach())
+            if not math.isfinite(value):  # checked before the step: one NaN update spoils every weight
+                raise NonFiniteLoss(f"the loss became {value} at epoch {epoch + 1}, batch {i // batch_size + 1} "
+                                    f"(the run diverged; a lower learning rate or other data may help)")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sched.step()
-            value = float(loss.detach())
             total += value * len(idx)
             bar.set_postfix(loss=f"{value:.4f}")
         if end_epoch is not None and end_epoch(epoch, total / n):

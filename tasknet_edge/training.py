@@ -10,6 +10,7 @@ when it is the very same attempt.
 from __future__ import annotations
 
 import copy
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,6 +25,7 @@ from .codec import Codec, MessagePrior, message_counts
 from .context import TrainingContext, evaluate, make_codec
 from .errors import UserError
 from .hardware import channels_last, peak_rss_mib, use_bf16
+from .loop import NonFiniteLoss
 from .message import CODES, PRIOR_TOTAL, prior_table
 from .options import TrainOptions, scheme_options
 from .restarts import attempt_settings, is_collapsed, is_stuck, restart_reason, rules_for
@@ -205,6 +207,15 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     return codec, eval_net, {"history": history, "stuck": stuck, "collapsed": collapsed}
 
 
+def finite_metrics(metrics: dict[str, Any], what: str) -> dict[str, Any]:
+    """``metrics`` when every number in it is finite; a NaN loss means the pipeline diverged."""
+    bad = [k for k, v in metrics.items() if isinstance(v, float) and not math.isfinite(v)]
+    if bad:
+        raise NonFiniteLoss(f"{what} hold {bad[0]} = {metrics[bad[0]]} (the codec or the task network gives "
+                            f"NaN or infinite values)")
+    return metrics
+
+
 def mean_predictor_mse(ctx: TrainingContext, n: int = 5000) -> float:
     """Per-element MSE on the validation inputs of sending nothing: predicting the training mean."""
     mean = np.asarray(ctx.inputs["train"][:n], dtype=np.float64).mean(axis=0)
@@ -241,7 +252,8 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
             "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
     t0 = time.time()
     if not scheme.trains_codec:
-        res = evaluate(ctx, None, ctx.suffix, "test")  # the inputs are the prefix's features at a cut
+        # the inputs are the prefix's features at a cut
+        res = finite_metrics(evaluate(ctx, None, ctx.suffix, "test"), "the uncompressed test metrics")
         return {**base, "z": None, "test_accuracy": res.get("accuracy"), "task_loss": res["task_loss"],
                 "recon_loss": 0.0, "payload_bytes": in_bytes, "payload_bytes_float32": 4 * in_bytes,
                 "train_seconds": 0.0, "restarts": 0, "recovered": False, "peak_rss_mib": peak_rss_mib()}
@@ -254,8 +266,12 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         if attempt:
             log(f"  restart {attempt}/{opts.max_restarts} (seed {seed}, lr {lr:g}): {attempts[-1]['reason']}")
             (run_dir / "last.pt").unlink(missing_ok=True)
-        codec, task_net, info = _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, base=one_byte)
-        val = evaluate(ctx, codec, task_net, "valid")
+        try:
+            codec, task_net, info = _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, base=one_byte)
+            val = finite_metrics(evaluate(ctx, codec, task_net, "valid"), "the validation metrics")
+        except NonFiniteLoss as e:  # a diverged attempt is a failed one: restarted, never kept
+            attempts.append({"seed": seed, "lr": lr, "valid": {}, "reason": f"diverged: {e}", "epochs": None})
+            continue
         acc = val.get("accuracy")
         reason = restart_reason(acc, stuck=info["stuck"], floor=floor_accuracy, collapsed=info["collapsed"])
         attempts.append({"seed": seed, "lr": lr, "valid": val, "reason": reason, "epochs": len(info["history"])})
@@ -265,9 +281,12 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
             best = (score, codec, task_net, info, attempt)
         if reason is None:
             break
-    assert best is not None
+    if best is None:
+        (run_dir / "last.pt").unlink(missing_ok=True)
+        raise UserError(f"{run_dir.name}: failed: every attempt diverged ({len(attempts)}, the last: "
+                        f"{attempts[-1]['reason']}); no metrics written")
     _, codec, task_net, info, chosen = best
-    test = evaluate(ctx, codec, task_net, "test")
+    test = finite_metrics(evaluate(ctx, codec, task_net, "test"), "the test metrics")
     # The prior table an entropy-coded export ships: the final encoder's training-split byte histogram.
     table = prior_table(message_counts(codec.encoder, ctx.inputs["train"]))
     nll = -np.log2(table / PRIOR_TOTAL)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import os
 import sys
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from .errors import UserError, one_line, reading
+from .input_files import open_regular
 from .recipes.base import ArraySplit, Splits
 
 SPLITS = ("train", "valid", "test")
@@ -210,7 +212,7 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
 def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[Path], str]:
     """An ``.npz`` with ``x`` and ``y`` (split here) or ``x_train, y_train, x_valid, y_valid, x_test, y_test``."""
     try:
-        with reading(path, "npz file"), np.load(path, allow_pickle=False) as f:
+        with reading(path, "npz file"), open_regular(path, "npz file") as raw, np.load(raw, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files}
     except ValueError as e:
         raise UserError(one_line(f"npz file {str(path)!r} cannot be read as plain arrays: {e}")) from None
@@ -295,7 +297,8 @@ def load_csv_windows(root: Path, columns: list[str], label_column: str, classes:
 
 def _read_csv(path: Path, columns: list[str], label_column: str, classes: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """The sensor columns as float32 (T, C) and the labels as class indices (T,)."""
-    with reading(path, "CSV file"), open(path, newline="", encoding="utf-8", errors="strict") as f:
+    with reading(path, "CSV file"), io.TextIOWrapper(open_regular(path, "CSV file"), newline="", encoding="utf-8",
+                                                     errors="strict") as f:
         try:
             rows = list(csv.reader(f))
         except (csv.Error, UnicodeDecodeError) as e:

@@ -95,10 +95,11 @@ def load_deployment(run_dir: str | os.PathLike, *, verify: tuple[str, ...] = (),
     manifest = read_json(d / "manifest.json", "export manifest")
     report = read_json(d / "export.json", "export report")
     outputs = manifest.get("outputs")
-    if not isinstance(outputs, dict) or not all(isinstance(outputs.get(f), str) for f in (ROBOT_FILE, SERVER_FILE)):
-        raise UserError(f"export manifest {str(d / 'manifest.json')!r} lacks the hashes of {ROBOT_FILE} and "
-                        f"{SERVER_FILE}; re-export the run")
-    for name in verify:
+    if not isinstance(outputs, dict) or not all(isinstance(outputs.get(f), str)
+                                                for f in (ROBOT_FILE, SERVER_FILE, "export.json")):
+        raise UserError(f"export manifest {str(d / 'manifest.json')!r} lacks the hashes of {ROBOT_FILE}, "
+                        f"{SERVER_FILE} and export.json; re-export the run")
+    for name in ("export.json", *verify):  # the report too: its message size and task steer both ends
         path = d / name
         if not path.is_file():
             raise UserError(f"{str(path)!r} is missing from the export")

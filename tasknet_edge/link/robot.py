@@ -24,6 +24,7 @@ import numpy as np
 
 from tasknet_edge.artifacts import write_json
 from tasknet_edge.errors import UserError
+from tasknet_edge.input_files import check_input_values, is_hidden, open_regular, read_image, scale_pixels
 from tasknet_edge.link import ArgParser, frame
 from tasknet_edge.link.emulator import EmulatedLink, parse_link
 from tasknet_edge.link.transport import DEFAULT_ENDPOINT, check_robot_id
@@ -37,10 +38,10 @@ def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -
         x, y = _image_folder(Path(data))
     elif data is not None:
         p = Path(data)
-        if not p.is_file():
+        if not p.exists():
             raise UserError(f"--data {data!r} does not exist; give an .npz with arrays x (and y)")
         try:
-            with np.load(p, allow_pickle=False) as f:
+            with open_regular(p, "--data") as raw, np.load(raw, allow_pickle=False) as f:
                 if "x" not in f.files:
                     raise UserError(f"--data {data!r} has no array 'x' (has: {', '.join(f.files) or 'none'})")
                 x, y = f["x"], (f["y"] if "y" in f.files else None)
@@ -53,6 +54,8 @@ def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -
     n = len(x) if limit is None else min(limit, len(x))
     if n < 1:
         raise UserError("no inputs to replay")
+    if data is not None:
+        check_input_values(x[:n], f"--data {data!r}")
     return x[:n], (None if y is None else y[:n])
 
 
@@ -63,21 +66,21 @@ def _image_folder(d: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """Images under ``d`` as uint8 camera frames (H, W[, C]); labels when they sit in folders named by
     class index (``d/3/img.png``).  Needs Pillow."""
     try:
-        from PIL import Image
+        import PIL.Image  # noqa: F401 -- read_image needs it: say so before reading anything
     except ImportError:
         raise UserError("reading an image folder needs Pillow (pip install pillow); or give --data inputs.npz") from None
-    files = sorted(f for f in d.rglob("*") if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file())
+    found = sorted(f for f in d.rglob("*") if f.suffix.lower() in IMAGE_SUFFIXES)
+    files = [f for f in found if not is_hidden(f, d)]
+    if len(files) < len(found):
+        print(f"note: --data {str(d)!r}: skipped {len(found) - len(files)} hidden files (dotfiles such as macOS "
+              f"'._x.png')", file=sys.stderr)
     if not files:
         raise UserError(f"--data {str(d)!r} holds no images ({', '.join(IMAGE_SUFFIXES)})")
-    frames = []
-    for f in files:
-        try:
-            with Image.open(f) as im:
-                frames.append(np.asarray(im))
-        except OSError as e:
-            raise UserError(f"cannot read image {str(f)!r}: {str(e)[:120]}") from None
+    frames = [read_image(f) for f in files]  # 8-bit as uint8 pixels, 16-bit as floats in [0, 1]
     if len({a.shape for a in frames}) != 1:
         raise UserError(f"images under {str(d)!r} differ in size; the robot model takes one size")
+    if any(a.dtype != np.uint8 for a in frames):
+        frames = [scale_pixels(a) for a in frames]
     names = [f.parent.name for f in files]
     labels = np.array([int(n) for n in names]) if all(n.isdigit() and f.parent != d for n, f in zip(names, files,
                                                                                                    strict=True)) else None
