@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import stat
+import warnings
 from pathlib import Path
 from typing import IO
 
@@ -65,7 +66,8 @@ def read_image(path: Path, channels: int | None = None, size: tuple[int, int] | 
     from PIL import Image, UnidentifiedImageError
 
     what = f"image {str(path)!r}"
-    with open_regular(path, "image") as f:
+    with open_regular(path, "image") as f, warnings.catch_warnings():
+        warnings.simplefilter("error", Image.DecompressionBombWarning)  # one line, not a warning and a decode
         try:
             with Image.open(f) as im:
                 w, h = im.size
@@ -76,7 +78,7 @@ def read_image(path: Path, channels: int | None = None, size: tuple[int, int] | 
                 return _pixels(im, channels, what)
         except UserError:
             raise
-        except Image.DecompressionBombError as e:
+        except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
             raise UserError(one_line(f"{what} is too large to decode ({e})")) from None
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError) as e:
             raise UserError(one_line(f"{what} cannot be read: {type(e).__name__}: {e}")) from None

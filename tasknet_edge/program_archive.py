@@ -87,11 +87,11 @@ def _payloads(z: zipfile.ZipFile, name: str, what: str) -> None:
         if not isinstance(meta, dict) or meta.get("use_pickle") is not False or not isinstance(
                 meta.get("tensor_meta"), dict):
             raise UserError(one_line(f"{what} asks to unpickle {fqn!r} ({name}: use_pickle); a program's tensors "
-                                     f"must be stored raw (torch.export.save of a plain network does)"))
+                                     f"must be stored raw (torch.export.save of a plain network does)", 1000))
         path = str(meta.get("path_name", ""))
         if "constants" in name and not path.startswith("tensor_"):
             raise UserError(one_line(f"{what} holds a custom or opaque object {fqn!r} ({path}), which only "
-                                     f"unpickling could read; a task network's constants are tensors"))
+                                     f"unpickling could read; a task network's constants are tensors", 1000))
 
 
 def check_export_archive(path: Path, what: str) -> None:
@@ -113,7 +113,8 @@ def check_export_archive(path: Path, what: str) -> None:
                 continue
             if not MEMBERS.fullmatch(rel):
                 raise UserError(one_line(f"{what} holds {i.filename!r}, which torch.export.save does not write for "
-                                         f"a network (pickled objects, compiled code or legacy weights are refused)"))
+                                         f"a network (pickled objects, compiled code or legacy weights are refused)",
+                                         1000))
             limit = MAX_JSON_BYTES if rel.endswith(".json") else MAX_MEMBER_BYTES
             if i.file_size > limit:
                 raise UserError(f"{what}: member {i.filename!r} is {i.file_size} bytes (at most {limit})")
@@ -126,7 +127,8 @@ def check_export_archive(path: Path, what: str) -> None:
                     torch.load(io.BytesIO(z.read(i.filename)), weights_only=True)
                 except Exception as e:
                     raise UserError(one_line(f"{what}: its sample inputs {i.filename!r} do not load as plain "
-                                             f"tensors ({type(e).__name__}); only unpickling could read them")) from None
+                                             f"tensors ({type(e).__name__}); only unpickling could read them",
+                                             1000)) from None
             elif rel.startswith("models/"):
                 _check_model(z.read(i.filename), i.filename, what)
 
@@ -144,15 +146,17 @@ def _check_model(raw: bytes, name: str, what: str) -> None:
         raise UserError(f"{what}: {name} uses custom (scripted) objects, which only unpickling could read")
     for t in found["target"]:
         if not TARGETS.fullmatch(t) or any(f".{op}." in t for op in REFUSED_OPS):
-            raise UserError(one_line(f"{what}: {name} calls {t!r}; a program may call ATen operators only"))
+            raise UserError(one_line(f"{what}: {name} calls {one_line(repr(t), 80)}; a program may call ATen "
+                                     f"operators only", 1000))
     for e in found["expr_str"]:
         if not safe_expression(e):
-            raise UserError(one_line(f"{what}: {name} has a shape expression {e!r} that is not arithmetic on "
-                                     f"symbols (torch.export.load would evaluate it as Python)", 200))
+            raise UserError(one_line(f"{what}: {name} has a shape expression that is not arithmetic on symbols "
+                                     f"(torch.export.load would evaluate it as Python): {one_line(repr(e), 80)}",
+                                     1000))
     for key in model.get("range_constraints") or {}:
         if not safe_expression(str(key)):
-            raise UserError(one_line(f"{what}: {name} constrains {key!r}, not a shape symbol", 200))
+            raise UserError(one_line(f"{what}: {name} constrains {one_line(repr(key), 80)}, not a shape symbol", 1000))
     guards = model.get("guards_code") or []
     if not isinstance(guards, list) or not all(isinstance(g, str) and safe_expression(g) for g in guards):
         raise UserError(one_line(f"{what}: {name} carries guard code beyond size comparisons "
-                                 f"({one_line(repr(guards), 80)}); ep.module() would execute it", 250))
+                                 f"({one_line(repr(guards), 80)}); ep.module() would execute it", 1000))

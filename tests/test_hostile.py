@@ -10,6 +10,7 @@ tracebacks, other exit codes, multi-line errors, partial writes) as JSON.
 from __future__ import annotations
 
 import contextlib
+import functools
 import gzip
 import itertools
 import json
@@ -611,3 +612,413 @@ if __name__ == "__main__":
 
     base = Path(tempfile.mkdtemp(prefix="hostile-"))
     print(json.dumps(count(base / "world", untrained_home(base / "home")), indent=1))
+
+
+# --- files that must stay data: recipes, programs, images, robot inputs ----------------------------------------
+#
+# Each probe builds its files in a fresh folder and runs one command.  A payload, if it ran, creates the file
+# PWNED there (a code execution); a probe that could hang or allocate without bound runs in a subprocess with a
+# time and memory limit.  A refusal must be one stderr line, exit 2, nothing new on disk; an "ok" probe must
+# exit 0 having run nothing it should not.
+
+MARKER = "PWNED"
+FILE_PROBE_SECONDS = 60  # a subprocess imports torch on a loaded machine; a hang is still a hang
+SUBPROCESS_MEMORY = 6 << 30  # input_shape = [3, 60000, 60000] used to try 43 GB
+NET = """from torch import nn
+
+
+def build(num_classes=2):
+    return nn.Sequential(nn.Flatten(), nn.Linear(144, num_classes))
+"""
+
+TUPLE_NET = NET + """
+
+class Pair(nn.Module):
+    def forward(self, x):
+        return x.flatten(1)[:, :2], x
+"""
+TUPLE_NET = TUPLE_NET.replace("return nn.Sequential(nn.Flatten(), nn.Linear(144, num_classes))", "return Pair()")
+NAN_NET = NET.replace("nn.Linear(144, num_classes))", "nn.Linear(144, num_classes), Nan())") + """
+
+class Nan(nn.Module):
+    def forward(self, x):
+        return x * float("nan")
+"""
+
+
+class Payload:
+    """Unpickling this creates ``path``: the proof that a loader ran code from a file."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def png(path: Path, width: int, height: int) -> Path:
+    """A grey PNG whose header claims ``width`` x ``height`` (only its first rows are stored: a decoder that
+    trusts the header allocates it all)."""
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    rows = zlib.compress(b"\0" * (width + 1) * 4)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+                     + chunk(b"IDAT", rows) + chunk(b"IEND", b""))
+    return path
+
+
+def toy_arrays(n: int = 60) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    return rng.random((n, 1, 12, 12), dtype=np.float32), (np.arange(n) % 2).astype(np.int64)
+
+
+def image_classes(root: Path, n: int = 12, mode: str = "L") -> Path:
+    from PIL import Image
+
+    x, y = toy_arrays(2 * n)
+    for i in range(2 * n):
+        d = root / f"c{y[i]}"
+        d.mkdir(parents=True, exist_ok=True)
+        Image.fromarray((x[i, 0] * 255).astype(np.uint8)).convert(mode).save(d / f"{i}.png")
+    return root
+
+
+def recipe_file(d: Path, model: str = 'build = "net.py:build"', data: str | None = None, extra: str = "",
+                net: str = NET) -> Path:
+    """A small valid recipe in ``d`` (npz data, a linear net beside it), changed by the arguments."""
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "net.py").write_text(net)
+    np.savez(d / "toy.npz", *(), **dict(zip("xy", toy_arrays(), strict=True)))
+    data = data or 'format = "npz"\npath = "toy.npz"\ninput_shape = [1, 12, 12]'
+    r = d / "r.toml"
+    r.write_text(f'[recipe]\nname = "probe"\nnum_classes = 2\n\n[model]\n{model}\ncuts = []\n\n[data]\n{data}\n'
+                 f'\n{extra}\n')
+    return r
+
+
+@functools.cache
+def plain_program(root: str) -> Path:
+    """A torch.export program of a small CNN with a dynamic batch, as the README says to save one."""
+    import torch
+
+    m = torch.nn.Sequential(torch.nn.Conv2d(1, 2, 3), torch.nn.Flatten(), torch.nn.Linear(200, 2)).eval()
+    x = torch.zeros(2, 1, 12, 12)
+    path = Path(root) / "net.pt2"
+    torch.export.save(torch.export.export(m, (x,), dynamic_shapes=({0: torch.export.Dim("batch")},)), str(path))
+    return path
+
+
+def rewrite_zip(src: Path, dst: Path, change: Callable[[str, bytes], bytes]) -> Path:
+    import zipfile
+
+    with zipfile.ZipFile(src) as zi, zipfile.ZipFile(dst, "w") as zo:
+        for info in zi.infolist():
+            zo.writestr(info, change(info.filename, zi.read(info.filename)))
+    return dst
+
+
+def pickled_weight(marker: Path) -> Callable[[str, bytes], bytes]:
+    """The first weight marked use_pickle and replaced by a pickle payload (torch.export.load unpickles it)."""
+    import io
+
+    import torch
+
+    def change(name: str, data: bytes) -> bytes:
+        if name.endswith("_weights_config.json"):
+            cfg = json.loads(data)
+            first = next(iter(cfg["config"].values()))
+            first["use_pickle"] = True
+            return json.dumps(cfg).encode()
+        if name.endswith("data/weights/weight_0"):
+            buf = io.BytesIO()
+            torch.save(Payload(str(marker)), buf)
+            return buf.getvalue()
+        return data
+    return change
+
+
+def model_json(edit_model: Callable[[dict], None]) -> Callable[[str, bytes], bytes]:
+    def change(name: str, data: bytes) -> bytes:
+        if name.endswith("models/model.json"):
+            d = json.loads(data)
+            edit_model(d)
+            return json.dumps(d).encode()
+        return data
+    return change
+
+
+def guard_code(marker: Path) -> Callable[[str, bytes], bytes]:
+    """Guard code ep.module() exec()s."""
+    return model_json(lambda d: d.__setitem__("guards_code", [f"open({str(marker)!r}, 'w') is not None"]))
+
+
+def shape_expression(marker: Path) -> Callable[[str, bytes], bytes]:
+    """A symbolic-shape expression torch.export.load hands to sympy.sympify (eval)."""
+    evil = (f"Max.__new__.__globals__['__builtins__']['open']({str(marker)!r}, 'w') and "
+            f"Symbol('s0', positive=True, integer=True)")
+
+    def edit_model(d: dict) -> None:
+        def walk(o):
+            if isinstance(o, dict):
+                for k, v in o.items():
+                    if k == "expr_str":
+                        o[k] = evil
+                    else:
+                        walk(v)
+            elif isinstance(o, list):
+                for v in o:
+                    walk(v)
+        walk(d)
+    return model_json(edit_model)
+
+
+def program_recipe(d: Path, change: Callable[[Path], Callable[[str, bytes], bytes]]) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    rewrite_zip(plain_program(str(d.parent)), d / "net.pt2", change(d / MARKER))
+    return recipe_file(d, model='program = "net.pt2"')
+
+
+def fifo(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    os.mkfifo(path)
+    return path
+
+
+def outside_module(d: Path) -> Path:
+    """A module outside the recipe's folder that would create the marker when imported."""
+    out = d.parent / f"{d.name}-outside"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "evil.py").write_text(f"open({str(d / MARKER)!r}, 'w').close()\n{NET}")
+    return out / "evil.py"
+
+
+def _symlinked(d: Path) -> str:
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "link.py").symlink_to(outside_module(d))
+    return 'build = "link.py:build"'
+
+
+def _torch_load_payload(d: Path) -> str:
+    import torch
+
+    d.mkdir(parents=True, exist_ok=True)
+    torch.save(Payload(str(d / MARKER)), d / "evil.pkl")
+    return f'build = "torch:load"\nargs = {{ f = "{d / "evil.pkl"}", weights_only = false }}'
+
+
+def _npz(d: Path, x: np.ndarray) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    np.savez(d / "x.npz", x=x)
+    return d / "x.npz"
+
+
+def _edited_export(d: Path) -> Path:
+    """A copy of the tiny export whose export.json claims another accuracy (its manifest hash no longer fits)."""
+    from tasknet_edge.samples import cached_tiny_export
+
+    src = cached_tiny_export(d.parent / "tiny-export-cache")["out_dir"]
+    dst = d / "export"
+    shutil.copytree(src, dst)
+    rep = json.loads((dst / "export.json").read_text())
+    rep["int8_test_accuracy"] = 0.999
+    (dst / "export.json").write_text(json.dumps(rep))
+    return dst
+
+
+def _ok_inputs(d: Path) -> Path:
+    return _npz(d, np.zeros((4, 1, 28, 28), np.float32))
+
+
+@dataclass
+class FileProbe:
+    """``setup(folder)`` builds the files and returns the command; ``expect`` "refused" (one line, exit 2,
+    nothing written) or "ok" (exit 0); ``isolate``: a subprocess with time and memory limits."""
+
+    id: str
+    setup: Callable[[Path], list[str]]
+    needles: tuple[str, ...] = ()
+    expect: str = "refused"
+    isolate: bool = False
+
+
+def show(r: Path) -> list[str]:
+    return ["recipes", "show", str(r)]
+
+
+def pre(r: Path) -> list[str]:
+    return ["pretrain", str(r)]
+
+
+def train(r: Path) -> list[str]:
+    return ["train", str(r), "--z", "2", "--epochs", "1", "--no-progress", "--out", str(r.parent / "sweep")]
+
+
+def bad(model: str = 'build = "net.py:build"', data: str | None = None, extra: str = "", net: str = NET,
+        cmd: Callable[[Path], list[str]] = pre) -> Callable[[Path], list[str]]:
+    return lambda d: cmd(recipe_file(d, model, data, extra, net))
+
+
+FILE_PROBES = [
+    # what a config may run (finding 1)
+    FileProbe("build-reexported-command", lambda d: show(recipe_file(
+        d, f'build = "sympy.utilities.autowrap:check_output"\nargs = {{ args = ["touch", "{d / MARKER}"] }}')),
+        ("not allowed", "module:function")),
+    FileProbe("build-torch-load-pickle", lambda d: show(recipe_file(d, _torch_load_payload(d))), ("not allowed",)),
+    FileProbe("build-absolute-path-outside", lambda d: show(recipe_file(
+        d, f'build = "{outside_module(d)}:build"')), ("outside the config's folder",)),
+    FileProbe("build-dotdot-outside", lambda d: show(recipe_file(
+        d, f'build = "../{outside_module(d).parent.name}/evil.py:build"')), ("outside the config's folder",)),
+    FileProbe("build-symlink-outside", lambda d: show(recipe_file(d, _symlinked(d))), ("outside the config's folder",)),
+    FileProbe("generator-reexported-command", lambda d: pre(recipe_file(
+        d, data=f'format = "npz"\ninput_shape = [1, 12, 12]\ngenerator = "sympy.utilities.autowrap:check_output"\n'
+                f'generator_args = {{ args = ["touch", "{d / MARKER}"] }}')), ("not allowed", "[data] generator")),
+    FileProbe("show-imports-nothing", lambda d: show(recipe_file(
+        d, net=f"open({str(d / MARKER)!r}, 'w').close()\n{NET}")), expect="ok"),
+    # programs (finding 2)
+    FileProbe("program-pickled-weight", lambda d: pre(program_recipe(d, pickled_weight)), ("use_pickle",)),
+    FileProbe("program-guard-code", lambda d: pre(program_recipe(d, guard_code)), ("guard code",)),
+    FileProbe("program-shape-expression", lambda d: pre(program_recipe(d, shape_expression)), ("shape expression",)),
+    # resource bounds and tracebacks (finding 7)
+    FileProbe("toml-100k-deep", lambda d: show(_write(d / "r.toml", "x = " + "[" * 100_000 + "]" * 100_000)),
+              ("too deeply",)),
+    FileProbe("input-shape-43GB", bad(data='format = "npz"\npath = "toy.npz"\ninput_shape = [3, 60000, 60000]',
+                                      cmd=show), ("input_shape", "64 MiB"), isolate=True),
+    FileProbe("input-shape-2d-images", lambda d: pre(recipe_file(
+        d, data=f'format = "image-folder"\npath = "{image_classes(d / "imgs")}"\ninput_shape = [12, 12]')),
+        ("input_shape", "[C, H, W]")),
+    FileProbe("pretrain-batch-zero", bad(extra="[pretrain]\nbatch_size = 0"), ("[pretrain] batch_size",)),
+    FileProbe("pretrain-epochs-negative", bad(extra="[pretrain]\nepochs = -5"), ("[pretrain] epochs",)),
+    FileProbe("pretrain-lr-zero", bad(extra="[pretrain]\nlr = 0"), ("[pretrain] lr",)),
+    FileProbe("codec-channels-string", bad(extra='[codec]\nchannels = ["x"]', cmd=train), ("[codec] channels",)),
+    FileProbe("codec-channels-empty", bad(extra="[codec]\nchannels = []", cmd=train), ("[codec] channels",)),
+    FileProbe("sweep-z-string", bad(extra='[sweep]\nz = ["a"]', cmd=train), ("[sweep] z",)),
+    FileProbe("args-datetime", bad('build = "net.py:build"\nargs = { num_classes = 1979-05-27T07:32:00Z }'),
+              ("[model] args", "datetime")),
+    FileProbe("model-returns-tuple", bad(net=TUPLE_NET), ("tuple",)),
+    FileProbe("module-sys-exit-5", bad(net="import sys\nsys.exit(5)\n"), ("sys.exit(5)",)),
+    FileProbe("image-20000x20000", lambda d: pre(recipe_file(d, data=_one_image_folder(d, 20000, 20000))),
+              ("too large",)),
+    FileProbe("image-12000x12000", lambda d: pre(recipe_file(d, data=_one_image_folder(d, 12000, 12000))),
+              ("12000x12000",)),
+    FileProbe("image-fifo", lambda d: pre(recipe_file(d, data=_one_image_folder(d, 12, 12, fifo_name="x.png"))),
+              ("FIFO",), isolate=True),
+    FileProbe("recipe-file-fifo", lambda d: show(fifo(d / "r.toml")), ("not a regular file",), isolate=True),
+    FileProbe("appledouble-skipped", lambda d: pre(recipe_file(d, data=_one_image_folder(d, 12, 12, apple=True))),
+              ("skipped 1 hidden",), expect="ok"),
+    # data checks (finding 6)
+    FileProbe("normalize-std-zero", bad(data='format = "npz"\npath = "toy.npz"\ninput_shape = [1, 12, 12]\n'
+                                             'normalize = { mean = [0.5], std = [0.0] }'), ("std",)),
+    FileProbe("net-outputs-nan", bad(net=NAN_NET), ("NaN",)),
+    FileProbe("robot-data-nan", lambda d: ["robot", str(d / "no-export"), "--data", str(_npz(
+        d, np.full((4, 1, 28, 28), np.nan, np.float32)))], ("NaN",)),
+    FileProbe("robot-data-0-255-floats", lambda d: ["robot", str(d / "no-export"), "--data", str(_npz(
+        d, np.full((4, 1, 28, 28), 200.0, np.float32)))], ("[0, 1]",)),
+    FileProbe("robot-data-bomb", lambda d: ["robot", str(d / "no-export"), "--data", str(
+        png(_mkdir(d / "imgs") / "x.png", 20000, 20000).parent)], ("too large",)),
+    FileProbe("robot-data-fifo", lambda d: ["robot", str(d / "no-export"), "--data", str(fifo(d / "x.npz"))],
+              ("FIFO",), isolate=True),
+    FileProbe("robot-export-json-edited", lambda d: ["robot", str(_edited_export(d)), "--data", str(_ok_inputs(d)),
+                                                     "--timeout", "2"], ("export.json", "SHA-256")),
+    FileProbe("serve-export-json-edited", lambda d: ["serve", str(_edited_export(d)), "--duration", "2", "--listen",
+                                                     "tcp/127.0.0.1:7391"], ("export.json", "SHA-256")),
+]
+
+
+def _write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def _mkdir(d: Path) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _one_image_folder(d: Path, width: int, height: int, fifo_name: str | None = None, apple: bool = False) -> str:
+    """An image folder of 12 x 12 images with one extra image of ``width`` x ``height`` (or a FIFO, or an
+    AppleDouble file) in class c0: the [data] lines of a recipe reading it."""
+    root = image_classes(d / "imgs")
+    if fifo_name:
+        fifo(root / "c0" / fifo_name)
+    elif apple:
+        (root / "c0" / "._0.png").write_bytes(b"\0\5\26\7\0\2\0\0Mac OS X        ")
+    elif (width, height) != (12, 12):
+        png(root / "c0" / "big.png", width, height)
+    return f'format = "image-folder"\npath = "{root}"\ninput_shape = [1, 12, 12]'
+
+
+@dataclass
+class FileOutcome(Outcome):
+    code_ran: bool = False
+    hung: bool = False
+    stderr: list[str] = field(default_factory=list)
+
+    def file_problems(self, probe: FileProbe) -> list[str]:
+        bad = ["a payload ran (PWNED exists)"] if self.code_ran else []
+        bad += ["hung (killed after the time limit)"] if self.hung else []
+        if probe.expect == "ok":
+            bad += [f"exit code {self.exit_code}: {self.stderr[-3:]}"] if self.exit_code != 0 else []
+            bad += [f"traceback: {self.traceback}"] if self.traceback else []
+            text = " ".join(self.stderr)
+            return bad + [f"{n!r} not in {text!r}" for n in probe.needles if n not in text]
+        # exactly one stderr line, whatever it starts with
+        self.error_lines = self.stderr
+        return bad + self.problems(probe.needles)
+
+
+def run_file_probe(p: FileProbe, folder: Path) -> FileOutcome:
+    folder.mkdir(parents=True, exist_ok=True)
+    home = folder / "home"
+    args = p.setup(folder)
+    before = snapshot(folder)
+    env = {"TASKNET_HOME": str(home)}
+    tb, hung = None, False
+    if p.isolate:
+        def limits() -> None:
+            import resource
+
+            resource.setrlimit(resource.RLIMIT_AS, (SUBPROCESS_MEMORY, SUBPROCESS_MEMORY))
+        try:
+            r = subprocess.run([sys.executable, "-m", "tasknet_edge.cli.main", *map(str, args)], capture_output=True,
+                               text=True, timeout=FILE_PROBE_SECONDS, env={**os.environ, **env}, preexec_fn=limits)
+            code, err = r.returncode, r.stderr
+        except subprocess.TimeoutExpired as e:
+            code, err, hung = -9, (e.stderr or b"").decode(errors="replace") if isinstance(e.stderr, bytes) \
+                else (e.stderr or ""), True
+        if "Traceback" in err:
+            tb = err.strip().splitlines()[-1]
+    else:
+        def too_long(*_a) -> None:
+            raise TimeoutError(f"still running after {FILE_PROBE_SECONDS} s")
+
+        old = signal.signal(signal.SIGALRM, too_long)
+        signal.alarm(FILE_PROBE_SECONDS)
+        try:
+            res = CliRunner().invoke(main, [str(a) for a in args], env=env, catch_exceptions=True)
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, old)
+        code, err = res.exit_code, res.stderr
+        if res.exception is not None and not isinstance(res.exception, SystemExit):
+            hung = isinstance(res.exception, TimeoutError)
+            tb = f"{type(res.exception).__name__}: {res.exception}"
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    marker = any(folder.rglob(MARKER))
+    after = snapshot(folder)
+    changed = sorted({q for q, _ in set(before.items()) ^ set(after.items())} - {str(folder / MARKER)})
+    o = FileOutcome(code, lines, tb, changed if p.expect == "refused" else [], code_ran=marker, hung=hung,
+                    stderr=lines)
+    return o
+
+
+@pytest.mark.parametrize("probe", FILE_PROBES, ids=[p.id for p in FILE_PROBES])
+def test_files_stay_data(probe, tmp_path):
+    """No payload runs, nothing hangs or traces back; a refusal is exactly one stderr line, exit 2, nothing
+    written."""
+    o = run_file_probe(probe, tmp_path / probe.id)
+    problems = o.file_problems(probe)
+    assert not problems, problems

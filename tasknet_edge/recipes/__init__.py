@@ -75,7 +75,7 @@ def get_recipe(ref: str):
     if is_recipe_file(ref):
         p = Path(ref)
         if not p.is_file():
-            raise UserError(f"recipe file {ref!r} does not exist")
+            raise UserError(f"recipe file {ref!r} " + ("is not a regular file" if p.exists() else "does not exist"))
         if p.suffix not in RECIPE_FILE_SUFFIXES:
             raise UserError(f"recipe file {ref!r} must be a .toml or a .py file")
         key = (str(p.resolve()), p.stat().st_mtime)

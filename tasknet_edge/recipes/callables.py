@@ -53,8 +53,8 @@ def confined_file(name: str, base: Path, where: str, what: str) -> Path:
     root = base.resolve()
     path = (root / name).resolve()
     if not path.is_relative_to(root):
-        raise UserError(one_line(f"{where}: {what} {name!r} resolves to {str(path)!r}, outside the config's folder "
-                                 f"{str(root)!r}; a config may only point at files beside it"))
+        raise UserError(one_line(f"{where}: {what} {name!r} is outside the config's folder {str(root)!r} (it "
+                                 f"resolves to {str(path)!r}); a config may only point at files beside it", 1000))
     if not path.is_file():
         raise UserError(f"{where}: {what} file {str(path)!r} does not exist (or is not a regular file)")
     return path
