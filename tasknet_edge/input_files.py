@@ -67,7 +67,8 @@ def read_image(path: Path, channels: int | None = None, size: tuple[int, int] | 
 
     what = f"image {str(path)!r}"
     with open_regular(path, "image") as f, warnings.catch_warnings():
-        warnings.simplefilter("error", Image.DecompressionBombWarning)  # one line, not a warning and a decode
+        # Pillow warns from 89 Mpx on and refuses from 179 Mpx on; the checks below decide (and say) first
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         try:
             with Image.open(f) as im:
                 w, h = im.size
@@ -78,7 +79,7 @@ def read_image(path: Path, channels: int | None = None, size: tuple[int, int] | 
                 return _pixels(im, channels, what)
         except UserError:
             raise
-        except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        except Image.DecompressionBombError as e:
             raise UserError(one_line(f"{what} is too large to decode ({e})")) from None
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError) as e:
             raise UserError(one_line(f"{what} cannot be read: {type(e).__name__}: {e}")) from None

@@ -1022,3 +1022,91 @@ def test_files_stay_data(probe, tmp_path):
     o = run_file_probe(probe, tmp_path / probe.id)
     problems = o.file_problems(probe)
     assert not problems, problems
+
+
+# --- what the probes cannot see from the outside ----------------------------------------------------------------
+
+def test_16bit_and_palette_images_are_converted_not_clipped(tmp_path):
+    """A 16-bit PNG is scaled from 0..65535 (it was clipped: 99.5% of its pixels became 1.0) and a palette
+    image goes through its palette (not its indices), in the recipe loader and in the robot's image folder."""
+    from PIL import Image
+
+    from tasknet_edge.link.robot import load_inputs
+    from tasknet_edge.user_data import load_image_folder
+
+    ramp = (np.arange(144).reshape(12, 12) * 455).astype(np.uint16)  # 0 .. 65065
+    colours = np.zeros((12, 12, 3), np.uint8)
+    colours[..., 0] = 200  # one red: palette index 0
+    for c in ("c0", "c1"):
+        (tmp_path / "sixteen" / c).mkdir(parents=True)
+        (tmp_path / "palette" / c).mkdir(parents=True)
+        for i in range(4):
+            Image.fromarray(ramp).save(tmp_path / "sixteen" / c / f"{i}.png")
+            Image.fromarray(colours).convert("P", palette=Image.ADAPTIVE).save(tmp_path / "palette" / c / f"{i}.png")
+    split = {"valid": 0.25, "test": 0.25}
+    parts, *_ = load_image_folder(tmp_path / "sixteen", (1, 12, 12), None, split)
+    assert np.allclose(parts["train"].x[0, 0], ramp / 65535.0, atol=1e-6)
+    parts, *_ = load_image_folder(tmp_path / "palette", (3, 12, 12), None, split)
+    assert np.allclose(parts["train"].x[0, :, 0, 0], [200 / 255, 0, 0])
+    x, _ = load_inputs(str(tmp_path / "sixteen"), "test", "unused", None)
+    assert x.dtype == np.float32 and np.allclose(x[0], ramp / 65535.0, atol=1e-6)
+    x, _ = load_inputs(str(tmp_path / "palette"), "test", "unused", None)
+    assert x.dtype == np.uint8 and tuple(x[0, 0, 0]) == (200, 0, 0)
+
+
+def test_image_size_is_checked_before_decoding(tmp_path, monkeypatch):
+    """A 12000 x 12000 image in a 12 x 12 recipe was decoded (1.7 GB) before its size was refused."""
+    from PIL import ImageFile
+
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.user_data import load_image_folder
+
+    root = image_classes(tmp_path / "imgs", n=3)
+    png(root / "c1" / "big.png", 12000, 12000)
+
+    load = ImageFile.ImageFile.load
+
+    def no_decoding(self, *a, **k):
+        if self.size == (12000, 12000):
+            raise AssertionError("pixels decoded before the size was checked")
+        return load(self, *a, **k)
+
+    monkeypatch.setattr(ImageFile.ImageFile, "load", no_decoding)
+    with pytest.raises(UserError, match="12000x12000"):
+        load_image_folder(root, (1, 12, 12), None, {})
+
+
+def test_a_nan_loss_is_a_failure_and_json_never_holds_nan(tmp_path):
+    """A NaN loss used to train on (and a NaN-output net wrote bare NaN into metrics.json)."""
+    import torch
+
+    from tasknet_edge.artifacts import write_json
+    from tasknet_edge.loop import NonFiniteLoss, run_epochs
+
+    w = torch.nn.Parameter(torch.ones(3))
+    opt = torch.optim.SGD([w], lr=0.1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _s: 1.0)
+    with pytest.raises(NonFiniteLoss, match="nan at epoch 1, batch 2"):
+        run_epochs(lambda idx, s: w.sum() * (float("nan") if s == 1 else 1.0), n=8, batch_size=4, epochs=2,
+                   opt=opt, sched=sched, gen=torch.Generator().manual_seed(0), progress=False)
+    assert torch.isfinite(w).all()  # the NaN step was never taken
+    with pytest.raises(ValueError):
+        write_json(tmp_path / "m.json", {"task_loss": float("nan")})
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_a_registered_model_factory_is_allowed(tmp_path, monkeypatch):
+    """The third kind of build a config may name: an entry point of group tasknet_edge.models."""
+    from tasknet_edge.recipes.user import ConfigRecipe
+
+    site = tmp_path / "site"
+    dist = site / "netplug-1.0.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: netplug\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[tasknet_edge.models]\nlinear-144 = netplug_mod:build\n")
+    (site / "netplug_mod.py").write_text(NET)
+    monkeypatch.syspath_prepend(str(site))
+    r = recipe_file(tmp_path / "r", 'build = "linear-144"')
+    model = ConfigRecipe(r).build_task_model()
+    assert model[1].out_features == 2
+    sys.modules.pop("netplug_mod", None)
