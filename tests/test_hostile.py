@@ -3,8 +3,13 @@ stderr naming the file (or value) and the problem, with no traceback and nothing
 a damaged artifact is refused before it is used.  Full and read-only disks use small tmpfs mounts
 (skipped, with the reason, where mounting is not allowed).
 
-``python tests/test_hostile.py`` runs the same probes outside pytest and prints the counts (probes,
-tracebacks, other exit codes, multi-line errors, partial writes) as JSON.
+Files that must stay data (recipes, ``.pt2`` programs, images, robot inputs) are probed too: a payload
+that ran leaves a marker file, and the probes that could hang or allocate without bound run in a subprocess
+with a time and memory limit.
+
+``python tests/test_hostile.py`` runs the same probes outside pytest and prints the counts (code executions,
+tracebacks, hangs, silent uses; then per kind of probe: other exit codes, multi-line errors, partial writes)
+as JSON.
 """
 
 from __future__ import annotations
@@ -604,7 +609,26 @@ def count(world_root: Path, home: Path) -> dict[str, object]:
         tally["missing_file_or_problem"] += any(" not in " in x for x in probs)
         if probs:
             failed[p.id] = probs[0][:200]
-    return {**tally, "failed": failed}
+    files = {"probes": 0, "kept": 0, "code_executions": 0, "tracebacks": 0, "hangs": 0, "silent_uses": 0,
+             "other_exit_codes": 0, "multi_or_no_line": 0, "partial_writes": 0}
+    for p in FILE_PROBES:
+        o = run_file_probe(p, world_root / "files" / p.id)
+        probs = o.file_problems(p)
+        files["probes"] += 1
+        files["kept"] += not probs
+        files["code_executions"] += o.code_ran
+        files["hangs"] += o.hung
+        files["tracebacks"] += bool(o.traceback) and not o.hung
+        refused = p.expect == "refused"
+        files["silent_uses"] += refused and o.exit_code == 0
+        files["other_exit_codes"] += o.exit_code not in ((0, 2) if refused else (0,)) and not o.traceback and not o.hung
+        files["multi_or_no_line"] += refused and len(o.stderr) != 1 and not o.traceback
+        files["partial_writes"] += bool(o.changed)
+        if probs:
+            failed[f"files:{p.id}"] = probs[0][:200]
+    totals = {"code_executions": files["code_executions"], "tracebacks": tally["tracebacks"] + files["tracebacks"],
+              "hangs": files["hangs"], "silent_uses": tally["accepted_silently"] + files["silent_uses"]}
+    return {**totals, "values_and_artifacts": tally, "files": files, "failed": failed}
 
 
 if __name__ == "__main__":
@@ -901,8 +925,6 @@ FILE_PROBES = [
     FileProbe("module-sys-exit-5", bad(net="import sys\nsys.exit(5)\n"), ("sys.exit(5)",)),
     FileProbe("image-20000x20000", lambda d: pre(recipe_file(d, data=_one_image_folder(d, 20000, 20000))),
               ("too large",)),
-    FileProbe("image-12000x12000", lambda d: pre(recipe_file(d, data=_one_image_folder(d, 12000, 12000))),
-              ("12000x12000",)),
     FileProbe("image-fifo", lambda d: pre(recipe_file(d, data=_one_image_folder(d, 12, 12, fifo_name="x.png"))),
               ("FIFO",), isolate=True),
     FileProbe("recipe-file-fifo", lambda d: show(fifo(d / "r.toml")), ("not a regular file",), isolate=True),

@@ -9,7 +9,7 @@ A TOML recipe (all paths relative to the file)::
     summary = "..."
 
     [model]
-    build = "my_net.py:build"             # or "package.module:function"; called with [model.args]
+    build = "my_net.py:build"             # a file in this folder, a built-in or a registered factory name
     args = { num_classes = 10 }
     weights = "my_net.pt"                 # optional: a state dict of a network trained already
     # or, instead of build/args/weights, a saved program (trained already; no source needed):
@@ -28,10 +28,12 @@ A TOML recipe (all paths relative to the file)::
     [codec]     channels, hidden, out_activation (none|sigmoid), norm
     [sweep]     z = [1, 3, 8], lam = 0.01
 
-Safety: a config is data.  The only code that runs is what it names explicitly (``build``, a data
-``generator``), and those must be a Python file the config points at or an installed, non-standard-library
-module; weights load with ``weights_only=True``; a ``program`` loads with ``torch.jit.load`` /
-``torch.export.load`` (:mod:`tasknet_edge.programs`), which run no Python from the file.  Every problem is one :class:`UserError` naming the file.
+Safety: a config is data.  Reading one imports nothing; the only code that runs is what it names
+(``build``, a data ``generator``), when the network is built or the data generated, and that must be a file
+inside the config's folder, a built-in or a registered factory (:mod:`tasknet_edge.recipes.callables`);
+weights load with ``weights_only=True``; a ``program``'s archive is checked before ``torch.export.load``
+(:mod:`tasknet_edge.program_archive`).  Every value is bounded (:mod:`tasknet_edge.recipes.config_bounds`).
+Every problem is one :class:`UserError` naming the file.
 """
 
 from __future__ import annotations
