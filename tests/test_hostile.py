@@ -85,7 +85,7 @@ def invoke(args: list[str], watch: list[Path], env: dict[str, str] | None = None
     tb = None
     if res.exception is not None and not isinstance(res.exception, SystemExit):
         tb = f"{type(res.exception).__name__}: {res.exception}"
-    err = [ln for ln in res.stderr.splitlines() if ln.startswith("error") or "Traceback" in ln]
+    err = [ln for ln in res.stderr.splitlines() if ln.strip()]  # a refusal is exactly one line, nothing else
     after = snapshot(*watch)
     changed = sorted(set(before.items()) ^ set(after.items()))
     return Outcome(res.exit_code, err, tb, sorted({p for p, _ in changed}))
