@@ -175,7 +175,7 @@ def main() -> None:
     for b in res["breaches"][:10]:
         print("  BREACH", b)
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(res, indent=2) + "\n")
+    args.json.write_text(json.dumps(res, allow_nan=False, indent=2) + "\n")
     print(f"wrote {args.json}")
 
 

@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     report["total_seconds"] = round(time.time() - t0, 1)
     print(json.dumps(report["counts"]))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.json).write_text(json.dumps(report, indent=1) + "\n")
+    Path(a.json).write_text(json.dumps(report, allow_nan=False, indent=1) + "\n")
     print(f"wrote {a.json}")
     c = report["counts"]
     ok = (c["orphans"] == 0 and c["scratch_left_after_rerun"] == 0 and c["sweeps_identical"] == len(trials)

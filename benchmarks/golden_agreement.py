@@ -75,7 +75,7 @@ def main() -> None:
     print(f"agreement with the real edgetpu_compiler: {summary['pairs_agree']} of {summary['pairs']} compiled "
           f"pairs; {summary['unpaired_accepted']} of {summary['unpaired']} models without a twin accepted")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(summary, indent=2) + "\n")
+    args.json.write_text(json.dumps(summary, allow_nan=False, indent=2) + "\n")
     print(f"wrote {args.json}")
     from tasknet_edge.figures import record
 

@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     plot(results, args.out / "linear_bench.png")
     (args.out / "results.json").write_text(json.dumps(
         {"args": {k: str(v) for k, v in vars(args).items()}, "seconds": elapsed,
-         "targets": [{"name": n, "value": v, "pass": ok} for n, v, ok in checks], "results": results}, indent=1))
+         "targets": [{"name": n, "value": v, "pass": ok} for n, v, ok in checks], "results": results}, allow_nan=False, indent=1))
     print(f"\nwrote {args.out / 'linear_bench.png'} and {args.out / 'results.json'}")
     from tasknet_edge.figures import record
 

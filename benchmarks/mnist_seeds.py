@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
                                "tasks": [{"name": t.name, "argv": t.argv, "rc": t.rc, "seconds": t.seconds}
                                          for t in tasks],
                                "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]},
-                              indent=2))
+                              allow_nan=False, indent=2))
     tmp.replace(out / "seeds.json")
     from tasknet_edge.figures import record
 

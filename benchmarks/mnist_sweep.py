@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  restarted points: {recovered or 'none'}")
     Path(args.out, "targets.json").write_text(json.dumps(
         {"sweep_seconds": seconds, "peak_rss_mib": peak, "restarted": recovered,
-         "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]}, indent=2))
+         "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]}, allow_nan=False, indent=2))
     from tasknet_edge.figures import record
 
     by = {(r["scheme"], r.get("z")): r["test_accuracy"] for r in results}

@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                "pretrain_seconds": pretrain_s, "sweep_seconds": sweep_s, "export_seconds": export_s,
                "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks],
                "points": {f"{r['scheme']} Z={r['z']}": r["test_accuracy"] for r in res}}
-    (out / "targets.json").write_text(json.dumps(summary, indent=2))
+    (out / "targets.json").write_text(json.dumps(summary, allow_nan=False, indent=2))
     from tasknet_edge.figures import record
 
     name = recipe.display_name if args.recipe != "sensors" else "sensors (SYNTHETIC)"

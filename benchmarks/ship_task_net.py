@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     os.replace(tmp, dst)
     rec_path = dst.with_suffix(".json")
     tmp = rec_path.with_name(rec_path.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    tmp.write_text(json.dumps(record, allow_nan=False, indent=2) + "\n")
     os.replace(tmp, rec_path)
     print(f"{dst} ({dst.stat().st_size} B, valid {record['valid_accuracy']:.4f}, test {record['test_accuracy']:.4f})"
           f" and {rec_path}")
