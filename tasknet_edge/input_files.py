@@ -123,3 +123,35 @@ def check_input_values(x: np.ndarray, what: str) -> None:
     if lo < 0.0 or hi > 1.0:
         raise UserError(f"{what} holds floats in [{lo:g}, {hi:g}]; float inputs are pixels in [0, 1] (uint8 "
                         f"arrays may hold 0..255)")
+
+
+MAX_ARRAY_BYTES = 4 << 30  # one array of an .npz: beyond this it is not inputs for a task network
+
+
+def check_npz(f: IO[bytes], what: str, limit: int = MAX_ARRAY_BYTES) -> None:
+    """Every array of an open .npz within ``limit`` bytes, read from its header (numpy allocates what a
+    header claims before reading a byte of a deflated member that may be tiny)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(f) as z:
+            for info in z.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                with z.open(info) as m:
+                    fmt = np.lib.format
+                    version = fmt.read_magic(m)
+                    reader = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(version)
+                    if reader is None:
+                        raise ValueError(f"array format {version} of {info.filename!r}")
+                    shape, _, dtype = reader(m)
+                n = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+                if n > limit:
+                    raise UserError(f"{what}: array {info.filename[:-4]!r} claims shape {shape} ({n:,} bytes); at "
+                                    f"most {limit:,} bytes per array are read")
+    except UserError:
+        raise
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise UserError(one_line(f"{what} is not a readable .npz ({type(e).__name__}: {e})")) from None
+    finally:
+        f.seek(0)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from .errors import UserError, one_line, reading
-from .input_files import open_regular
+from .input_files import check_npz, open_regular
 from .recipes.base import ArraySplit, Splits
 
 SPLITS = ("train", "valid", "test")
@@ -212,8 +212,12 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
 def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[Path], str]:
     """An ``.npz`` with ``x`` and ``y`` (split here) or ``x_train, y_train, x_valid, y_valid, x_test, y_test``."""
     try:
-        with reading(path, "npz file"), open_regular(path, "npz file") as raw, np.load(raw, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
+        with reading(path, "npz file"), open_regular(path, "npz file") as raw:
+            check_npz(raw, f"npz file {str(path)!r}")
+            with np.load(raw, allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files}
+    except UserError:
+        raise
     except ValueError as e:
         raise UserError(one_line(f"npz file {str(path)!r} cannot be read as plain arrays: {e}")) from None
     except Exception as e:  # zipfile.BadZipFile and friends

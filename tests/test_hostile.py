@@ -940,6 +940,11 @@ FILE_PROBES = [
         d, np.full((4, 1, 28, 28), 200.0, np.float32)))], ("[0, 1]",)),
     FileProbe("robot-data-bomb", lambda d: ["robot", str(d / "no-export"), "--data", str(
         png(_mkdir(d / "imgs") / "x.png", 20000, 20000).parent)], ("too large",)),
+    FileProbe("robot-data-npz-claims-4TB", lambda d: ["robot", str(d / "no-export"), "--data", str(
+        huge_npz(d / "x.npz"))], ("claims shape",), isolate=True),
+    FileProbe("recipe-npz-claims-4TB", lambda d: pre(recipe_file(
+        d, data=f'format = "npz"\npath = "{huge_npz(d / "big.npz")}"\ninput_shape = [1, 12, 12]')),
+        ("claims shape",), isolate=True),
     FileProbe("robot-data-fifo", lambda d: ["robot", str(d / "no-export"), "--data", str(fifo(d / "x.npz"))],
               ("FIFO",), isolate=True),
     FileProbe("robot-export-json-edited", lambda d: ["robot", str(_edited_export(d)), "--data", str(_ok_inputs(d)),
@@ -947,6 +952,20 @@ FILE_PROBES = [
     FileProbe("serve-export-json-edited", lambda d: ["serve", str(_edited_export(d)), "--duration", "2", "--listen",
                                                      "tcp/127.0.0.1:7391"], ("export.json", "SHA-256")),
 ]
+
+
+def huge_npz(path: Path) -> Path:
+    """An .npz of a few bytes whose arrays' headers claim 10^12 floats (numpy allocated them before reading)."""
+    import io
+    import zipfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (10**6, 10**6)})
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for name in ("x.npy", "y.npy"):
+            z.writestr(name, header.getvalue())
+    return path
 
 
 def _write(path: Path, text: str) -> Path:

@@ -24,7 +24,14 @@ import numpy as np
 
 from tasknet_edge.artifacts import write_json
 from tasknet_edge.errors import UserError
-from tasknet_edge.input_files import check_input_values, is_hidden, open_regular, read_image, scale_pixels
+from tasknet_edge.input_files import (
+    check_input_values,
+    check_npz,
+    is_hidden,
+    open_regular,
+    read_image,
+    scale_pixels,
+)
 from tasknet_edge.link import ArgParser, frame
 from tasknet_edge.link.emulator import EmulatedLink, parse_link
 from tasknet_edge.link.transport import DEFAULT_ENDPOINT, check_robot_id
@@ -41,10 +48,12 @@ def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -
         if not p.exists():
             raise UserError(f"--data {data!r} does not exist; give an .npz with arrays x (and y)")
         try:
-            with open_regular(p, "--data") as raw, np.load(raw, allow_pickle=False) as f:
-                if "x" not in f.files:
-                    raise UserError(f"--data {data!r} has no array 'x' (has: {', '.join(f.files) or 'none'})")
-                x, y = f["x"], (f["y"] if "y" in f.files else None)
+            with open_regular(p, "--data") as raw:
+                check_npz(raw, f"--data {data!r}")
+                with np.load(raw, allow_pickle=False) as f:
+                    if "x" not in f.files:
+                        raise UserError(f"--data {data!r} has no array 'x' (has: {', '.join(f.files) or 'none'})")
+                    x, y = f["x"], (f["y"] if "y" in f.files else None)
         except (OSError, ValueError) as e:
             raise UserError(f"cannot read --data {data!r} as .npz: {str(e)[:120]}") from None
     else:
