@@ -141,13 +141,15 @@ def _bench_one(rec, shape, input_size, cut_list, z, link_bps, codecs, robot, bud
     from tasknet_edge.artifacts import ensure_writable_dir, manifest, write_json, write_text
     from tasknet_edge.errors import UserError
     from tasknet_edge.split import list_cuts
-    from tasknet_edge.split_bench import bench_split, format_table, plot, to_csv
+    from tasknet_edge.split_bench import bench_split, format_table, load_sweep, plot, to_csv
 
     raw_inputs, raw_note = _raw_inputs(rec, shape) if raw_codecs or check else (None, None)
     if check and raw_inputs is None:
         raise UserError(f"--check calibrates on the recipe's validation inputs; {rec.name!r} has none ({raw_note})")
     model = rec.build_task_model(image_size=input_size) if input_size is not None else rec.build_task_model()
     cuts = cut_list if cut_list is not None else (list(rec.cuts(model) or []) or list_cuts(model))
+    if codecs is not None:  # a damaged sweep is refused before the first line of progress
+        load_sweep(codecs, rec.name)
     click.echo(f"bench split {rec.display_name}: {len(cuts)} cut(s), input {'x'.join(map(str, shape))}, Z={z}, "
                f"link {link_bps:g} bit/s{', robot side checked (emulated Edge TPU)' if check else ''}", err=True)
     result = bench_split(model, shape, cuts=cuts, z=z, link_bps=link_bps, codec_sweep_dir=codecs,

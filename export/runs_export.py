@@ -36,7 +36,7 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     ``limit`` evaluates on the first N test samples only; ``budget_mib`` is the on-chip parameter
     budget the Edge TPU check uses.  A directory without a trained codec is a UserError.
     """
-    from tasknet_edge.artifacts import sha256_file
+    from tasknet_edge.artifacts import check_output_dir, sha256_file
     from tasknet_edge.runs import load_run
 
     from .edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
@@ -51,11 +51,12 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     say = progress or (lambda s: None)
     run = load_run(run_dir, home=home)
     data = run.data
-    say(f"loaded run {os.fspath(run_dir)}: recipe {run.recipe.name}, z={run.config.get('z')}, "
-        f"cut {run.config.get('cut') or 'none'}, {len(data.train)} train / {len(data.test)} test samples")
     out = Path(out_dir) if out_dir is not None else Path(run.run_dir) / f"export_{target}"
     if Path(out).resolve() in {Path(run.run_dir).resolve(), *Path(run.run_dir).resolve().parents}:
         raise UserError(f"--out {os.fspath(out)!r} would replace the run directory itself; choose a new directory")
+    check_output_dir(out.parent)  # refused before the first line of progress
+    say(f"loaded run {os.fspath(run_dir)}: recipe {run.recipe.name}, z={run.config.get('z')}, "
+        f"cut {run.config.get('cut') or 'none'}, {len(data.train)} train / {len(data.test)} test samples")
     test = data.test.head(limit)
     calib = calibration_subset(data.train.x, calib_samples)
     codec_file = Path(run.run_dir) / "codec.pt"
