@@ -31,6 +31,7 @@ SPLIT_DIRS = {"train": ("train",), "valid": ("valid", "val", "validation"), "tes
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".tif", ".tiff", ".webp")
 FORMATS = ("image-folder", "npz", "idx", "csv-windows")
 MAX_CLASSES = 10_000
+MAX_CSV_BYTES = 1 << 30  # one log file; its rows are parsed into memory
 
 
 def files_sha256(paths: Sequence[Path], root: Path | None = None) -> str:
@@ -171,6 +172,10 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
     tops = dirs.values() if dirs else [root]
     names = classes or sorted({p.name for t in tops for p in t.iterdir() if p.is_dir() and not p.name.startswith(".")})
     _class_names(names, f"image folder {str(root)!r}")
+    odd = [n for n in names if not isinstance(n, str) or not n or "/" in n or n in (".", "..")]
+    if odd:
+        raise UserError(f"image folder {str(root)!r}: class {odd[0]!r} is not a folder name (classes name the "
+                        f"folders directly inside it)")
     files: list[Path] = []
     hidden: list[Path] = []
 
@@ -301,8 +306,11 @@ def load_csv_windows(root: Path, columns: list[str], label_column: str, classes:
 
 def _read_csv(path: Path, columns: list[str], label_column: str, classes: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """The sensor columns as float32 (T, C) and the labels as class indices (T,)."""
-    with reading(path, "CSV file"), io.TextIOWrapper(open_regular(path, "CSV file"), newline="", encoding="utf-8",
-                                                     errors="strict") as f:
+    raw = open_regular(path, "CSV file")
+    if os.fstat(raw.fileno()).st_size > MAX_CSV_BYTES:
+        raw.close()
+        raise UserError(f"CSV file {str(path)!r} is larger than {MAX_CSV_BYTES:,} bytes; split the log")
+    with reading(path, "CSV file"), io.TextIOWrapper(raw, newline="", encoding="utf-8", errors="strict") as f:
         try:
             rows = list(csv.reader(f))
         except (csv.Error, UnicodeDecodeError) as e:

@@ -30,6 +30,7 @@ ROBOT_FILES = {"tasknet_edge/__init__.py": ROOT / "tasknet_edge" / "__init__.py"
 ROBOT_LINK_FILES = {**ROBOT_FILES,
                     "tasknet_edge/errors.py": ROOT / "tasknet_edge" / "errors.py",
                     "tasknet_edge/artifacts.py": ROOT / "tasknet_edge" / "artifacts.py",
+                    "tasknet_edge/input_files.py": ROOT / "tasknet_edge" / "input_files.py",
                     **{f"tasknet_edge/link/{m}.py": ROOT / "tasknet_edge" / "link" / f"{m}.py"
                        for m in ("__init__", "frame", "deploy", "transport", "emulator", "client", "robot")}}
 HEAVY = ("torch", "tensorflow", "onnx", "onnxruntime", "ai_edge_litert", "click")
