@@ -631,12 +631,6 @@ def count(world_root: Path, home: Path) -> dict[str, object]:
     return {**totals, "values_and_artifacts": tally, "files": files, "failed": failed}
 
 
-if __name__ == "__main__":
-    import tempfile
-
-    base = Path(tempfile.mkdtemp(prefix="hostile-"))
-    print(json.dumps(count(base / "world", untrained_home(base / "home")), indent=1))
-
 
 # --- files that must stay data: recipes, programs, images, robot inputs ----------------------------------------
 #
@@ -1151,3 +1145,10 @@ def test_a_registered_model_factory_is_allowed(tmp_path, monkeypatch):
     model = ConfigRecipe(r).build_task_model()
     assert model[1].out_features == 2
     sys.modules.pop("netplug_mod", None)
+
+
+if __name__ == "__main__":
+    import tempfile
+
+    base = Path(tempfile.mkdtemp(prefix="hostile-"))
+    print(json.dumps(count(base / "world", untrained_home(base / "home")), indent=1))
