@@ -609,23 +609,7 @@ def count(world_root: Path, home: Path) -> dict[str, object]:
         tally["missing_file_or_problem"] += any(" not in " in x for x in probs)
         if probs:
             failed[p.id] = probs[0][:200]
-    files = {"probes": 0, "kept": 0, "code_executions": 0, "tracebacks": 0, "hangs": 0, "silent_uses": 0,
-             "other_exit_codes": 0, "multi_or_no_line": 0, "partial_writes": 0}
-    for p in FILE_PROBES:
-        o = run_file_probe(p, world_root / "files" / p.id)
-        probs = o.file_problems(p)
-        files["probes"] += 1
-        files["kept"] += not probs
-        files["code_executions"] += o.code_ran
-        files["hangs"] += o.hung
-        files["tracebacks"] += bool(o.traceback) and not o.hung
-        refused = p.expect == "refused"
-        files["silent_uses"] += refused and o.exit_code == 0
-        files["other_exit_codes"] += o.exit_code not in ((0, 2) if refused else (0,)) and not o.traceback and not o.hung
-        files["multi_or_no_line"] += refused and len(o.stderr) != 1 and not o.traceback
-        files["partial_writes"] += bool(o.changed)
-        if probs:
-            failed[f"files:{p.id}"] = probs[0][:200]
+    files = count_files(world_root / "files", failed)
     totals = {"code_executions": files["code_executions"], "tracebacks": tally["tracebacks"] + files["tracebacks"],
               "hangs": files["hangs"], "silent_uses": tally["accepted_silently"] + files["silent_uses"]}
     return {**totals, "values_and_artifacts": tally, "files": files, "failed": failed}
@@ -1145,6 +1129,28 @@ def test_a_registered_model_factory_is_allowed(tmp_path, monkeypatch):
     model = ConfigRecipe(r).build_task_model()
     assert model[1].out_features == 2
     sys.modules.pop("netplug_mod", None)
+
+
+def count_files(root: Path, failed: dict[str, str]) -> dict[str, int]:
+    """Run every file probe under ``root`` and count how each one broke the promise."""
+    files = {"probes": 0, "kept": 0, "code_executions": 0, "tracebacks": 0, "hangs": 0, "silent_uses": 0,
+             "other_exit_codes": 0, "multi_or_no_line": 0, "partial_writes": 0}
+    for p in FILE_PROBES:
+        o = run_file_probe(p, root / p.id)
+        probs = o.file_problems(p)
+        files["probes"] += 1
+        files["kept"] += not probs
+        files["code_executions"] += o.code_ran
+        files["hangs"] += o.hung
+        files["tracebacks"] += bool(o.traceback) and not o.hung
+        refused = p.expect == "refused"
+        files["silent_uses"] += refused and o.exit_code == 0
+        files["other_exit_codes"] += o.exit_code not in ((0, 2) if refused else (0,)) and not o.traceback and not o.hung
+        files["multi_or_no_line"] += refused and len(o.stderr) != 1 and not o.traceback
+        files["partial_writes"] += bool(o.changed)
+        if probs:
+            failed[f"files:{p.id}"] = probs[0][:200]
+    return files
 
 
 if __name__ == "__main__":
