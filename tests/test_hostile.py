@@ -1131,6 +1131,50 @@ def test_a_registered_model_factory_is_allowed(tmp_path, monkeypatch):
     sys.modules.pop("netplug_mod", None)
 
 
+NAN_ON_DATA_NET = """import torch
+from torch import nn
+
+
+class Net(nn.Module):
+    def __init__(self, num_classes=2):
+        super().__init__()
+        self.fc = nn.Linear(144, num_classes)
+
+    def forward(self, x):
+        # finite on zero inputs, NaN on the data (its mean is about 0.5)
+        return self.fc(x.flatten(1)) + torch.sqrt(0.1 - x.flatten(1).mean(dim=1, keepdim=True))
+
+
+def build(num_classes=2):
+    return Net(num_classes)
+"""
+
+
+def test_a_point_whose_loss_is_nan_fails_and_no_json_holds_nan(tmp_path):
+    """A task network that gives NaN on the data: each attempt diverges, the point fails with one line and
+    no metrics (it used to train on and write bare NaN into metrics.json)."""
+    import torch
+
+    from tasknet_edge.recipes.callables import import_file
+
+    d = tmp_path / "r"
+    r = recipe_file(d, 'build = "net.py:build"\nweights = "w.pt"', net=NAN_ON_DATA_NET)
+    torch.manual_seed(0)
+    torch.save(import_file(d / "net.py").build().state_dict(), d / "w.pt")
+    env = {"TASKNET_HOME": str(tmp_path / "home")}
+    assert CliRunner().invoke(main, ["pretrain", str(r)], env=env).exit_code == 0  # measured, not trained
+    res = CliRunner().invoke(main, ["train", str(r), "--z", "2", "--epochs", "1", "--no-progress", "--out",
+                                    str(tmp_path / "sweep")], env=env)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.exit_code == 2 and len(lines) == 1 and "every attempt diverged" in lines[0], res.output
+    assert not list((tmp_path / "sweep").rglob("metrics.json"))
+    def no_constants(c: str) -> None:
+        pytest.fail(f"a JSON file holds {c}")
+
+    for p in tmp_path.rglob("*.json"):
+        json.loads(p.read_text(), parse_constant=no_constants)
+
+
 def count_files(root: Path, failed: dict[str, str]) -> dict[str, int]:
     """Run every file probe under ``root`` and count how each one broke the promise."""
     files = {"probes": 0, "kept": 0, "code_executions": 0, "tracebacks": 0, "hangs": 0, "silent_uses": 0,
