@@ -1155,7 +1155,7 @@ def test_a_point_whose_loss_is_nan_fails_and_no_json_holds_nan(tmp_path):
     no metrics (it used to train on and write bare NaN into metrics.json)."""
     import torch
 
-    from tasknet_edge.recipes.callables import import_file
+    from tasknet_edge.recipes.user import import_file
 
     d = tmp_path / "r"
     r = recipe_file(d, 'build = "net.py:build"\nweights = "w.pt"', net=NAN_ON_DATA_NET)
