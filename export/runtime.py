@@ -103,6 +103,14 @@ class RobotEncoder:
         self._direct = self.output_dtype == np.int8 and self.output_quantization == msg.TFLITE_QUANT
         self.pixel_scale = self._pixel_scale()
 
+    def input_range(self) -> tuple[float, float] | None:
+        """The float values the quantized input represents (None: a float input takes any value)."""
+        scale, zero = self.input_quantization
+        if self.input_dtype == np.float32 or scale <= 0:
+            return None
+        info = np.iinfo(self.input_dtype)
+        return (info.min - zero) * scale, (info.max - zero) * scale
+
     def _pixel_scale(self) -> float:
         """What one uint8 pixel code is worth: the input's own 1/255 or 1/256 grid, else 1/255."""
         scale, zero = self.input_quantization

@@ -107,7 +107,7 @@ def scale_pixels(a: np.ndarray) -> np.ndarray:
 
 
 def check_input_values(x: np.ndarray, what: str) -> None:
-    """Robot inputs are raw uint8 pixels or float32 in [0, 1]: anything else would be clipped or wrapped."""
+    """Robot inputs are raw uint8 pixels or finite floats: other integers would be taken as floats."""
     if x.dtype == np.uint8:
         return
     if x.dtype == np.bool_ or not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
@@ -119,10 +119,19 @@ def check_input_values(x: np.ndarray, what: str) -> None:
     if bad.any():
         raise UserError(f"{what} holds {int(bad.sum())} NaN or infinite values (first at input "
                         f"{int(np.argwhere(bad)[0][0])})")
+
+
+def check_input_range(x: np.ndarray, covered: tuple[float, float] | None, what: str) -> None:
+    """Float inputs on the scale the robot model was calibrated for: values far outside the range its int8
+    input represents (0..255 floats for a [0, 1] model) would all be clipped to its ends."""
+    if covered is None or x.dtype == np.uint8 or not len(x):
+        return
+    low, high = covered
+    slack = 0.5 * (high - low)  # data a little beyond the calibration set is clipped, as it would be on a robot
     lo, hi = float(x.min()), float(x.max())
-    if lo < 0.0 or hi > 1.0:
-        raise UserError(f"{what} holds floats in [{lo:g}, {hi:g}]; float inputs are pixels in [0, 1] (uint8 "
-                        f"arrays may hold 0..255)")
+    if lo < low - slack or hi > high + slack:
+        raise UserError(f"{what} holds values in [{lo:g}, {hi:g}]; the robot model's input covers [{low:g}, "
+                        f"{high:g}] (float pixels in [0, 1] for images; uint8 arrays may hold 0..255)")
 
 
 MAX_ARRAY_BYTES = 4 << 30  # one array of an .npz: beyond this it is not inputs for a task network

@@ -817,13 +817,16 @@ def _npz(d: Path, x: np.ndarray) -> Path:
     return d / "x.npz"
 
 
-def _edited_export(d: Path) -> Path:
-    """A copy of the tiny export whose export.json claims another accuracy (its manifest hash no longer fits)."""
+def _tiny_export(d: Path, edit: bool = True) -> Path:
+    """A copy of the tiny export; ``edit``: its export.json claims another accuracy (its manifest hash no
+    longer fits)."""
     from tasknet_edge.samples import cached_tiny_export
 
     src = cached_tiny_export(d.parent / "tiny-export-cache")["out_dir"]
     dst = d / "export"
     shutil.copytree(src, dst)
+    if not edit:
+        return dst
     rep = json.loads((dst / "export.json").read_text())
     rep["int8_test_accuracy"] = 0.999
     (dst / "export.json").write_text(json.dumps(rep))
@@ -914,8 +917,8 @@ FILE_PROBES = [
     FileProbe("net-outputs-nan", bad(net=NAN_NET), ("NaN",)),
     FileProbe("robot-data-nan", lambda d: ["robot", str(d / "no-export"), "--data", str(_npz(
         d, np.full((4, 1, 28, 28), np.nan, np.float32)))], ("NaN",)),
-    FileProbe("robot-data-0-255-floats", lambda d: ["robot", str(d / "no-export"), "--data", str(_npz(
-        d, np.full((4, 1, 28, 28), 200.0, np.float32)))], ("[0, 1]",)),
+    FileProbe("robot-data-0-255-floats", lambda d: ["robot", str(_tiny_export(d, edit=False)), "--data", str(_npz(
+        d, np.full((4, 1, 28, 28), 200.0, np.float32))), "--timeout", "2"], ("covers [0, 1]",)),
     FileProbe("robot-data-bomb", lambda d: ["robot", str(d / "no-export"), "--data", str(
         png(_mkdir(d / "imgs") / "x.png", 20000, 20000).parent)], ("too large",)),
     FileProbe("robot-data-npz-claims-4TB", lambda d: ["robot", str(d / "no-export"), "--data", str(
@@ -925,9 +928,9 @@ FILE_PROBES = [
         ("claims shape",), isolate=True),
     FileProbe("robot-data-fifo", lambda d: ["robot", str(d / "no-export"), "--data", str(fifo(d / "x.npz"))],
               ("FIFO",), isolate=True),
-    FileProbe("robot-export-json-edited", lambda d: ["robot", str(_edited_export(d)), "--data", str(_ok_inputs(d)),
+    FileProbe("robot-export-json-edited", lambda d: ["robot", str(_tiny_export(d)), "--data", str(_ok_inputs(d)),
                                                      "--timeout", "2"], ("export.json", "SHA-256")),
-    FileProbe("serve-export-json-edited", lambda d: ["serve", str(_edited_export(d)), "--duration", "2", "--listen",
+    FileProbe("serve-export-json-edited", lambda d: ["serve", str(_tiny_export(d)), "--duration", "2", "--listen",
                                                      "tcp/127.0.0.1:7391"], ("export.json", "SHA-256")),
 ]
 

@@ -25,6 +25,7 @@ import numpy as np
 from tasknet_edge.artifacts import write_json
 from tasknet_edge.errors import UserError
 from tasknet_edge.input_files import (
+    check_input_range,
     check_input_values,
     check_npz,
     is_hidden,
@@ -149,6 +150,7 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
         enc = RobotEncoder(dep.robot_model, message=dep.message)
     except ValueError as e:
         raise UserError(f"cannot run {dep.robot_model}: {e}") from None
+    check_input_range(x, enc.input_range(), "the inputs")
     if enc.message_size != dep.message_bytes:
         raise UserError(f"{ROBOT_FILE} sends {enc.message_size} B, export.json says {dep.message_bytes}")
     classify = dep.task == "classification"
