@@ -880,6 +880,10 @@ FILE_PROBES = [
     FileProbe("generator-reexported-command", lambda d: pre(recipe_file(
         d, data=f'format = "npz"\ninput_shape = [1, 12, 12]\ngenerator = "sympy.utilities.autowrap:check_output"\n'
                 f'generator_args = {{ args = ["touch", "{d / MARKER}"] }}')), ("not allowed", "[data] generator")),
+    FileProbe("generator-builtin-replaces-a-folder", lambda d: pre(recipe_file(
+        d, data=f'format = "npz"\ninput_shape = [1, 12, 12]\ngenerator = "tasknet_edge.sensors:simulate"\n'
+                f'generator_args = {{ out_dir = "{_write(d / "victim" / "keep.txt", "mine").parent}" }}')),
+        ("takes no argument 'out_dir'",)),
     FileProbe("show-imports-nothing", lambda d: show(recipe_file(
         d, net=f"open({str(d / MARKER)!r}, 'w').close()\n{NET}")), expect="ok"),
     # programs (finding 2)

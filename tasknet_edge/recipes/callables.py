@@ -28,9 +28,13 @@ from tasknet_edge.errors import UserError, one_line
 
 Kind = Literal["build", "generator"]
 ENTRY_POINT_GROUPS: dict[str, str] = {"build": "tasknet_edge.models", "generator": "tasknet_edge.generators"}
-BUILTINS: dict[str, tuple[str, ...]] = {
-    "build": ("tasknet_edge.sensors:sensor_cnn", "tasknet_edge.backbones:efficientnet_lite0"),
-    "generator": ("tasknet_edge.sensors:simulate",),
+# built-in -> the keyword arguments a config may give it (simulate's out_dir, say, would let a config replace
+# any folder it names)
+BUILTINS: dict[str, dict[str, tuple[str, ...]]] = {
+    "build": {"tasknet_edge.sensors:sensor_cnn": ("channels", "num_classes", "width"),
+              "tasknet_edge.backbones:efficientnet_lite0": ("num_classes", "image_size", "batch_norm_momentum",
+                                                            "dropout_rate", "drop_connect_rate", "pixel_scale")},
+    "generator": {"tasknet_edge.sensors:simulate": ("window",)},
 }
 FUNCTION = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
@@ -106,7 +110,13 @@ def load_callable(spec: str, base: Path, kind: Kind, where: str):
 
 
 def call(fn, kwargs: dict[str, Any], spec: str, what: str, where: str):
-    """``fn(**kwargs)``: any failure of the user's function, ``sys.exit`` included, is one line."""
+    """``fn(**kwargs)``: any failure of the user's function, ``sys.exit`` included, is one line.  A built-in
+    takes only the arguments :data:`BUILTINS` lists for it."""
+    allowed = {**BUILTINS["build"], **BUILTINS["generator"]}.get(spec)
+    extra = sorted(set(kwargs) - set(allowed)) if allowed is not None else []
+    if extra:
+        raise UserError(f"{where}: {what} {spec!r} takes no argument {extra[0]!r} from a config; valid: "
+                        f"{', '.join(allowed)}")
     try:
         return fn(**kwargs)
     except UserError:
