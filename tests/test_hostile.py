@@ -898,6 +898,8 @@ FILE_PROBES = [
     FileProbe("input-shape-2d-images", lambda d: pre(recipe_file(
         d, data=f'format = "image-folder"\npath = "{image_classes(d / "imgs")}"\ninput_shape = [12, 12]')),
         ("input_shape", "[C, H, W]")),
+    FileProbe("num-classes-negative", lambda d: show(_write(d / "r.toml", recipe_file(d).read_text().replace(
+        "num_classes = 2", "num_classes = -1"))), ("[recipe] num_classes",)),
     FileProbe("pretrain-batch-zero", bad(extra="[pretrain]\nbatch_size = 0"), ("[pretrain] batch_size",)),
     FileProbe("pretrain-epochs-negative", bad(extra="[pretrain]\nepochs = -5"), ("[pretrain] epochs",)),
     FileProbe("pretrain-lr-zero", bad(extra="[pretrain]\nlr = 0"), ("[pretrain] lr",)),

@@ -14,6 +14,7 @@ MAX_RECIPE_BYTES = 1 << 20
 # one input as float32 must stay below 64 MiB: a batch of them, f's activations and the codec's are many times that
 MAX_INPUT_ELEMENTS = 1 << 24
 MAX_ZS = 64
+MAX_CLASSES = 10_000  # as many as an image folder may name
 PLAIN = (str, int, float, bool)
 
 
@@ -80,7 +81,13 @@ def check_input_shape(shape: Any, fmt: str, where: str) -> None:
 
 
 def check_tables(cfg: dict[str, Any], where: str) -> None:
-    """``[model] args``, ``[data] generator_args``, ``[pretrain]``, ``[codec]`` and ``[sweep]`` values."""
+    """``[recipe]`` numbers, ``[model] args``, ``[data] generator_args``, ``[pretrain]``, ``[codec]`` and
+    ``[sweep]`` values."""
+    r = cfg["recipe"]
+    if "num_classes" in r:
+        _int(where, "[recipe] num_classes", r["num_classes"], 2, MAX_CLASSES)
+    if "expected_accuracy" in r:
+        _num(where, "[recipe] expected_accuracy", r["expected_accuracy"], 0, 1)
     check_plain(cfg["model"].get("args", {}), where, "[model] args")
     check_plain(cfg["data"].get("generator_args", {}), where, "[data] generator_args")
     p = cfg.get("pretrain", {})
