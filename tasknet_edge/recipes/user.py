@@ -102,8 +102,9 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
                 raise UserError(f"{where}: [{table}] {k} must be {_type_names(types)}, got {one_line(repr(v), 60)}")
     model = cfg["model"]
     if ("build" in model) == ("program" in model):
-        raise UserError(f"{where}: [model] needs exactly one of 'build' (a module:function) or 'program' (a saved "
-                        f"TorchScript / torch.export file)" + (", not both" if "build" in model else ""))
+        raise UserError(f"{where}: [model] needs exactly one of 'build' (a function: file.py:name, a built-in "
+                        f"or a registered factory) or 'program' (a saved TorchScript / torch.export file)"
+                        + (", not both" if "build" in model else ""))
     if "program" in model and ("weights" in model or "args" in model):
         raise UserError(f"{where}: [model] program carries its own weights and architecture; drop "
                         f"{' and '.join(repr(k) for k in ('weights', 'args') if k in model)}")
