@@ -73,8 +73,9 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp")
 
 
 def _image_folder(d: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Images under ``d`` as uint8 camera frames (H, W[, C]); labels when they sit in folders named by
-    class index (``d/3/img.png``).  Needs Pillow."""
+    """Images under ``d`` as camera frames (H, W[, C]): uint8, or floats in [0, 1] when any is 16-bit
+    (palette images through their palette, dotfiles skipped); labels when they sit in folders named by class
+    index (``d/3/img.png``).  Needs Pillow."""
     try:
         import PIL.Image  # noqa: F401 -- read_image needs it: say so before reading anything
     except ImportError:
