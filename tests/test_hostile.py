@@ -689,14 +689,14 @@ def image_classes(root: Path, n: int = 12, mode: str = "L") -> Path:
 
 
 def recipe_file(d: Path, model: str = 'build = "net.py:build"', data: str | None = None, extra: str = "",
-                net: str = NET) -> Path:
+                net: str = NET, cuts: str = "[]") -> Path:
     """A small valid recipe in ``d`` (npz data, a linear net beside it), changed by the arguments."""
     d.mkdir(parents=True, exist_ok=True)
     (d / "net.py").write_text(net)
     np.savez(d / "toy.npz", *(), **dict(zip("xy", toy_arrays(), strict=True)))
     data = data or 'format = "npz"\npath = "toy.npz"\ninput_shape = [1, 12, 12]'
     r = d / "r.toml"
-    r.write_text(f'[recipe]\nname = "probe"\nnum_classes = 2\n\n[model]\n{model}\ncuts = []\n\n[data]\n{data}\n'
+    r.write_text(f'[recipe]\nname = "probe"\nnum_classes = 2\n\n[model]\n{model}\ncuts = {cuts}\n\n[data]\n{data}\n'
                  f'\n{extra}\n')
     return r
 
@@ -868,10 +868,12 @@ def bad(model: str = 'build = "net.py:build"', data: str | None = None, extra: s
 
 FILE_PROBES = [
     # what a config may run (finding 1)
+    # cuts = "auto": reading the recipe used to build the network to find them
     FileProbe("build-reexported-command", lambda d: show(recipe_file(
-        d, f'build = "sympy.utilities.autowrap:check_output"\nargs = {{ args = ["touch", "{d / MARKER}"] }}')),
-        ("not allowed", "module:function")),
-    FileProbe("build-torch-load-pickle", lambda d: show(recipe_file(d, _torch_load_payload(d))), ("not allowed",)),
+        d, f'build = "sympy.utilities.autowrap:check_output"\nargs = {{ args = ["touch", "{d / MARKER}"] }}',
+        cuts='"auto"')), ("not allowed", "module:function")),
+    FileProbe("build-torch-load-pickle", lambda d: show(recipe_file(d, _torch_load_payload(d), cuts='"auto"')),
+              ("not allowed",)),
     FileProbe("build-absolute-path-outside", lambda d: show(recipe_file(
         d, f'build = "{outside_module(d)}:build"')), ("outside the config's folder",)),
     FileProbe("build-dotdot-outside", lambda d: show(recipe_file(
