@@ -45,7 +45,6 @@ from pathlib import Path
 from typing import Any
 
 from tasknet_edge.errors import UserError, one_line
-from tasknet_edge.input_files import read_regular
 from tasknet_edge.recipes.base import Recipe, Splits
 from tasknet_edge.recipes.callables import call, check_spec, import_file, load_callable
 from tasknet_edge.recipes.config_bounds import MAX_RECIPE_BYTES, check_depth, check_input_shape, check_tables
@@ -133,6 +132,9 @@ class ConfigRecipe(Recipe):
         self.path = Path(path).resolve()
         self.where = str(path)
         if cfg is None:
+            # here, not at the top: input_files imports numpy, which reading a recipe does not need
+            from tasknet_edge.input_files import read_regular
+
             try:
                 text = read_regular(self.path, MAX_RECIPE_BYTES, f"recipe file {str(path)!r}")
                 cfg = tomllib.loads(text.decode("utf-8"))
