@@ -86,4 +86,4 @@ $(ROBOT_STAMP): Makefile
 
 # make figures : the README's figures table, regenerated from the benchmarks' records in docs/figures/
 figures: venv
-	$(BIN)/python -m tasknet_edge.figures
+	$(BIN)/python -m tasknet_edge.bench.figures

@@ -4,7 +4,7 @@ EfficientNet-B0 (8 classes, 64x64 input) cut after block 5c; a codec sized by ``
 (Z = 16) is trained for a few Adam steps two ways, on the same random images:
 
 * ``recompute``: every step runs the frozen prefix on the batch, then the codec step;
-* ``cached``:    the prefix ran once (:func:`tasknet_edge.cache.cached_features`, timed
+* ``cached``:    the prefix ran once (:func:`tasknet_edge.train.cache.cached_features`, timed
   separately as the one-off cost); every step reads its batch from the memory-mapped ``.npy``.
 
 Two losses: ``feature`` (MSE on the feature map: the authors' task-agnostic fit on cached feature maps)
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tasknet_edge.hardware import channels_last
+from tasknet_edge.train.hardware import channels_last
 
 
 def _b0(image_size: int) -> nn.Module:
@@ -83,13 +83,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from tasknet_edge.hardware import use_bf16
+    from tasknet_edge.train.hardware import use_bf16
 
     bf16 = use_bf16(args.precision)
 
-    from tasknet_edge.cache import cache_key, cached_features
-    from tasknet_edge.codec import Codec
-    from tasknet_edge.split import feature_codec_kwargs, split_model
+    from tasknet_edge.codec.codec import Codec
+    from tasknet_edge.split.cut import feature_codec_kwargs, split_model
+    from tasknet_edge.train.cache import cache_key, cached_features
 
     size = args.image_size
     model = _b0(size)
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cache: built once in {build_s:.2f} s ({args.n} images), reopened in {1e3 * reopen_s:.1f} ms")
 
         # training steps run the frozen suffix with its batch norms folded (context.build_context)
-        from tasknet_edge.task_models import folded_copy
+        from tasknet_edge.models.store import folded_copy
 
         train_suffix, _ = folded_copy(sp.suffix, channels_last(torch.from_numpy(np.array(feats[:16]))))
         train_suffix.to(memory_format=torch.channels_last)
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     for loss, x_ in speedups.items():
         print(f"[{'PASS' if x_ >= 3.0 else 'FAIL'}] {loss}-loss codec training at cut {sp.cut} >= 3x faster with the "
               f"cache: {x_:.1f}x")
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     record("cache_bench", f"python -m tasknet_edge.benchmarks.cache_bench --precision {args.precision} --steps "
            f"{args.steps}", [(f"prefix cache, codec step at {sp.cut} ({loss} loss)", f"{x_:.1f}x faster")

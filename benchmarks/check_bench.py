@@ -31,7 +31,7 @@ def build_model(path: Path = CACHE) -> Path:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     import tensorflow as tf
 
-    from tasknet_edge.artifacts import atomic_path
+    from tasknet_edge.store.artifacts import atomic_path
 
     # MobileNetV2 (alpha 1.3, random weights: no download): ~5.4 M parameters in ~65 operations, the
     # shape of a real robot-side network; 96x96 input keeps the conversion quick.
@@ -79,7 +79,7 @@ def main() -> None:
     cli = [time_cli(path) for _ in range(max(args.repeat // 2, 1))]
     print(f"tasknet check (fresh process, end to end): {statistics.median(cli) * 1000:.0f} ms median of "
           f"{len(cli)} (max {max(cli) * 1000:.0f} ms); target < 2000 ms")
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     record("check_bench", "python -m tasknet_edge.benchmarks.check_bench",
            [(f"tasknet check (emulated), {format_size(path.stat().st_size)} int8 model, {report.ops_total} ops",

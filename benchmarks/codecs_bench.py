@@ -100,10 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     from click.testing import CliRunner
     from tasknet_edge.cli.main import main as cli
 
-    from tasknet_edge.artifacts import read_json
+    from tasknet_edge.bench.figures import record
     from tasknet_edge.errors import UserError
-    from tasknet_edge.figures import record
     from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.store.artifacts import read_json
 
     try:
         targets = [parse_target(t) for t in args.targets]

@@ -6,7 +6,7 @@ then framed as the link frames them (:mod:`tasknet_edge.link.frame`) in batches 
 
 - ``int8``/``categorical``: the Z bytes as they are (a batch frame of fixed-length payloads);
 - ``entropy``: one range-coded block per frame under the point's prior table (fitted on the training
-  split, :func:`tasknet_edge.message.code_block`), in a block frame.
+  split, :func:`tasknet_edge.codec.message.code_block`), in a block frame.
 
 Every frame is parsed and decoded again and must give back exactly the messages sent (else the benchmark
 fails); the accuracy is that of the server side on the decoded messages.  Bytes per message = all frame
@@ -97,10 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from tasknet_edge.artifacts import write_json
+    from tasknet_edge.bench.figures import record
+    from tasknet_edge.bench.wire_bytes import measure_point
     from tasknet_edge.errors import UserError
-    from tasknet_edge.figures import record
-    from tasknet_edge.wire_bytes import measure_point
+    from tasknet_edge.store.artifacts import write_json
 
     try:
         batches = [int(b) for b in args.batch.split(",")]

@@ -1,6 +1,6 @@
 """Time one export of an MNIST-sized robot/server pair: ``python -m tasknet_edge.benchmarks.export_bench``.
 
-The pair (:mod:`tasknet_edge.samples`) is the default codec for 1x28x28 inputs (two strided convs, a
+The pair (:mod:`tasknet_edge.train.samples`) is the default codec for 1x28x28 inputs (two strided convs, a
 128-unit MLP, z=8) around a small classifier, trained for a few seconds on real MNIST digits.  Target:
 an export under 90 s on 2 CPU cores.
 """
@@ -18,7 +18,7 @@ def main(argv: list[str] | None = None) -> None:
     from tasknet_edge.export.pipeline import export_pair
 
     from tasknet_edge.errors import UserError
-    from tasknet_edge.samples import mnist_arrays, tiny_pair
+    from tasknet_edge.train.samples import mnist_arrays, tiny_pair
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", choices=["mnist", "synthetic"], default="mnist")
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"accuracy            int8 deployed {rep['int8_test_accuracy']:.4f}, float {rep['float_test_accuracy']:.4f}")
     for step, s in rep.get("step_seconds", {}).items():
         print(f"  {step:<18}{s:8.1f} s")
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     record("export_bench", "python -m tasknet_edge.benchmarks.export_bench", [
         ("export of an MNIST-sized robot/server pair (z=8) to int8 TFLite + ONNX", f"{secs:.0f} s; robot.tflite "

@@ -34,10 +34,10 @@ def probe(recipe: str, cut: str, zs: list[int], fit_samples: int = 3200, *, limi
 
     ``limit``/``test_limit`` take data slices as in ``tasknet train`` (tests); ``home`` a task-model home.
     """
-    from tasknet_edge.artifacts import manifest
-    from tasknet_edge.context import build_context
-    from tasknet_edge.hardware import channels_last
-    from tasknet_edge.options import TrainOptions
+    from tasknet_edge.store.artifacts import manifest
+    from tasknet_edge.train.context import build_context
+    from tasknet_edge.train.hardware import channels_last
+    from tasknet_edge.train.options import TrainOptions
 
     ctx = build_context(recipe, cut=cut, opts=TrainOptions(progress=False, limit=limit, test_limit=test_limit),
                         home=home, log=log)
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from tasknet_edge.cli.lists import parse_int_list
 
-    from tasknet_edge.artifacts import write_json
+    from tasknet_edge.store.artifacts import write_json
 
     try:
         res = probe(args.recipe, args.cut, parse_int_list(args.z, "Z"), args.fit_samples)

@@ -77,7 +77,7 @@ def main() -> None:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {args.json}")
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     record("golden_agreement", "python -m tasknet_edge.benchmarks.golden_agreement",
            [("emulated Edge TPU check vs the real edgetpu_compiler (CPU placement, Coral's models)",

@@ -100,8 +100,8 @@ def run_tasks(tasks: list[Task], out: Path, jobs: int, poll_s: float = 2.0) -> N
 
 def collect(out: Path, seeds: list[int], lam: float) -> list[dict]:
     """Per seed: f's test accuracy (the run's own uncompressed reference) and each Z's test accuracy."""
-    from tasknet_edge.records import read_metrics
-    from tasknet_edge.sweep import point_name
+    from tasknet_edge.store.records import read_metrics
+    from tasknet_edge.train.points import point_name
 
     rows = []
     for k in seeds:
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import check_seed
+    from tasknet_edge.train.options import check_seed
 
     try:
         seeds = [check_seed(int(s)) for s in args.seeds.split(",")]
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                                "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]},
                               indent=2))
     tmp.replace(out / "seeds.json")
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     measured = [r for r in rows if r.get("z3") is not None and r.get("z1") is not None]
     record("mnist_seeds", "python -m tasknet_edge.benchmarks.mnist_seeds", [

@@ -64,17 +64,17 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
 
-    from tasknet_edge.hardware import peak_rss_mib
-    from tasknet_edge.options import train_options
-    from tasknet_edge.report import table
-    from tasknet_edge.sweep import sweep
+    from tasknet_edge.bench.report import table
+    from tasknet_edge.train.hardware import peak_rss_mib
+    from tasknet_edge.train.points import train_options
+    from tasknet_edge.train.sweep import sweep
 
     t0 = time.time()
     results = sweep("mnist", SCHEMES, ZS, [args.lam], args.out, jobs=args.jobs,
                     opts=train_options("mnist", epochs=args.epochs, progress=False))
     seconds = time.time() - t0
     # A resumed sweep reuses finished points: its time is not the full sweep's, and is recorded as such
-    from tasknet_edge.sweep import point_name
+    from tasknet_edge.train.points import point_name
 
     trained = [r for r in results if r.get("z") is not None]
     reused = [r for r in trained if (Path(args.out) / point_name(r["scheme"], r["z"], r["lam"], r.get("cut"))
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out, "targets.json").write_text(json.dumps(
         {"sweep_seconds": seconds, "peak_rss_mib": peak, "restarted": recovered,
          "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]}, indent=2))
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     by = {(r["scheme"], r.get("z")): r["test_accuracy"] for r in results}
     kind3 = next(r.get("message") for r in results if r["scheme"] == "tasknet" and r.get("z") == 3)

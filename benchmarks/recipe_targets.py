@@ -45,11 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from tasknet_edge.export.runs_export import export_run
 
-    from tasknet_edge.options import train_options
+    from tasknet_edge.bench.report import table
+    from tasknet_edge.models.store import pretrain
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.report import table
-    from tasknet_edge.sweep import sweep
-    from tasknet_edge.task_models import pretrain
+    from tasknet_edge.train.points import train_options
+    from tasknet_edge.train.sweep import sweep
 
     spec = RECIPES[args.recipe]
     recipe = get_recipe(spec["ref"])
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks],
                "points": {f"{r['scheme']} Z={r['z']}": r["test_accuracy"] for r in res}}
     (out / "targets.json").write_text(json.dumps(summary, indent=2))
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     name = recipe.display_name if args.recipe != "sensors" else "sensors (SYNTHETIC)"
     rows = [(f"{name}: task net (uncompressed), test", pct(unc_test))]

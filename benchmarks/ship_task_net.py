@@ -26,8 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    from tasknet_edge.models.store import model_dir, pretrain
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import model_dir, pretrain
 
     recipe = get_recipe("mnist")
     home = Path(args.home)

@@ -24,8 +24,8 @@ def analyse(run_dir: str | Path, split: str = "valid", batch: int = 1000) -> dic
     """The figures above for one run (JSON-ready)."""
     import torch
 
-    from tasknet_edge.codec import to_message
-    from tasknet_edge.runs import load_run
+    from tasknet_edge.codec.codec import to_message
+    from tasknet_edge.store.runs import load_run
 
     run = load_run(run_dir)
     data = getattr(run.data, split)
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
               f"saturated bytes {sat}; Fisher ratio per byte {fisher}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from tasknet_edge.artifacts import write_json
+    from tasknet_edge.store.artifacts import write_json
 
     write_json(out / "stuck_point.json", rows)
     print(f"wrote {out / 'stuck_point.json'}")

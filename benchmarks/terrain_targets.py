@@ -108,12 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.benchmarks.feature_probe import probe
     from tasknet_edge.export.runs_export import export_run
 
-    from tasknet_edge.artifacts import write_json
+    from tasknet_edge.bench.report import table
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import train_options
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.report import table
-    from tasknet_edge.sweep import point_name, sweep
+    from tasknet_edge.store.artifacts import write_json
+    from tasknet_edge.train.points import point_name, train_options
+    from tasknet_edge.train.sweep import sweep
 
     z128_cuts = [] if args.z128_cuts.strip().lower() == "none" else [c.strip() for c in args.z128_cuts.split(",")
                                                                         if c.strip()]
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     write_json(out / "targets.json", {"recipe": rec.name, "reduced": reduced,
                                       "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks],
                                       "pca_reference_5c_z16": ref, "export_5c": export})
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     argv_used = sys.argv[1:] if argv is None else argv
     label = f"terrain ({rec.name}, synthetic{', REDUCED ' + ' '.join(reduced) if reduced else ''})"

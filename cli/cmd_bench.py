@@ -80,10 +80,16 @@ def split_cmd(recipe: str, cuts: str | None, z: int, input_size: int | None, lin
     import math
     from pathlib import Path
 
-    from tasknet_edge.artifacts import check_output_dir, ensure_writable_dir, manifest, write_json, write_text
+    from tasknet_edge.bench.split import format_comparison, parse_link
     from tasknet_edge.errors import UserError
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.split_bench import format_comparison, parse_link
+    from tasknet_edge.store.artifacts import (
+        check_output_dir,
+        ensure_writable_dir,
+        manifest,
+        write_json,
+        write_text,
+    )
 
     names = [r.strip() for r in recipe.split(",") if r.strip()]
     if not names or len(set(names)) != len(names):
@@ -138,10 +144,10 @@ def _bench_one(rec, shape, input_size, cut_list, z, link_bps, codecs, robot, bud
     """One recipe's ``bench split``: rows, table, split.json/csv/png and manifest.json in ``out_dir``."""
     from pathlib import Path
 
-    from tasknet_edge.artifacts import ensure_writable_dir, manifest, write_json, write_text
+    from tasknet_edge.bench.split import bench_split, format_table, plot, to_csv
     from tasknet_edge.errors import UserError
-    from tasknet_edge.split import list_cuts
-    from tasknet_edge.split_bench import bench_split, format_table, plot, to_csv
+    from tasknet_edge.split.cut import list_cuts
+    from tasknet_edge.store.artifacts import ensure_writable_dir, manifest, write_json, write_text
 
     raw_inputs, raw_note = _raw_inputs(rec, shape) if raw_codecs or check else (None, None)
     if check and raw_inputs is None:
@@ -180,7 +186,7 @@ def _bench_one(rec, shape, input_size, cut_list, z, link_bps, codecs, robot, bud
 
 def _raw_codecs(values: tuple[str, ...]) -> list:
     """``--image-quality`` -> image-codec settings ([] for 'none')."""
-    from tasknet_edge.image_codecs import settings
+    from tasknet_edge.bench.classical import settings
 
     if [v.strip().lower() for v in values] in ([], ["none"]):
         return []
@@ -191,8 +197,8 @@ def _raw_codecs(values: tuple[str, ...]) -> list:
 def _raw_inputs(rec, shape: tuple[int, ...]):
     """The first validation inputs of the recipe at the benchmarked size, and a note saying what they are;
     (None, note) for a recipe without image data."""
+    from tasknet_edge.bench.classical import resize_inputs
     from tasknet_edge.errors import UserError
-    from tasknet_edge.image_codecs import resize_inputs
 
     load = getattr(rec, "load_data", None)
     try:
@@ -210,7 +216,7 @@ def _raw_inputs(rec, shape: tuple[int, ...]):
 
 
 def _sha(path: str) -> str:
-    from tasknet_edge.artifacts import sha256_file
+    from tasknet_edge.store.artifacts import sha256_file
 
     return sha256_file(path)
 
@@ -239,10 +245,10 @@ def link_cmd(run_dir: str, robots: int, procs: int, duration: float, window: int
     server restart, robot restarts and EMULATED loss.  Writes link.json to --out and prints a table."""
     from pathlib import Path
 
-    from tasknet_edge.artifacts import ensure_writable_dir, manifest, write_json
     from tasknet_edge.errors import UserError
     from tasknet_edge.link.bench import bench_link, check_phases, format_table, prepare
     from tasknet_edge.link.emulator import parse_link
+    from tasknet_edge.store.artifacts import ensure_writable_dir, manifest, write_json
 
     link_bps = parse_link(link)
     phase_list = check_phases(tuple(p.strip() for p in phases.split(",") if p.strip()))
@@ -339,9 +345,7 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
 
     import torch
 
-    from tasknet_edge.artifacts import check_output_dir, ensure_writable_dir, manifest, write_json, write_text
-    from tasknet_edge.errors import UserError
-    from tasknet_edge.image_codecs import (
+    from tasknet_edge.bench.classical import (
         csv_rows,
         format_table,
         headline,
@@ -353,10 +357,18 @@ def codecs_cmd(recipe: str, sweep: str | None, formats: str, qualities: tuple[st
         stored_rows,
         to_csv,
     )
+    from tasknet_edge.bench.split import HEADER_BYTES
+    from tasknet_edge.codec.schemes import get_scheme
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.models.store import load_task_model
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.schemes import get_scheme
-    from tasknet_edge.split_bench import HEADER_BYTES
-    from tasknet_edge.task_models import load_task_model
+    from tasknet_edge.store.artifacts import (
+        check_output_dir,
+        ensure_writable_dir,
+        manifest,
+        write_json,
+        write_text,
+    )
 
     rec = get_recipe(recipe)
     setts = settings([f.strip().lower() for f in formats.split(",") if f.strip()], _parse_qualities(qualities),

@@ -49,8 +49,8 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
     on the data is measured and recorded.  Accuracy is a gate only with --min-accuracy, judged on the
     validation split; the test split is only reported."""
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import MAX_EPOCHS, check_int, check_seed
     from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.train.options import MAX_EPOCHS, check_int, check_seed
 
     r = get_recipe(recipe)
     if getattr(r, "train_point", None) is not None:
@@ -60,11 +60,11 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
     check_seed(seed)
     _set_threads(threads)
     if weights is not None:
-        from tasknet_edge.task_models import adopt
+        from tasknet_edge.models.store import adopt
 
         adopt(r, weights, data_dir=data_dir, min_accuracy=min_accuracy, log=_echo)
         return
-    from tasknet_edge.task_models import pretrain
+    from tasknet_edge.models.store import pretrain
 
     pretrain(r, data_dir=data_dir, epochs=epochs, limit=limit, seed=seed, force=force, min_accuracy=min_accuracy,
              progress=not no_progress, log=_echo)
@@ -73,7 +73,7 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
 def _train_options(cmd):
     """The TrainOptions schema as click options, with no default of their own: a value not given falls
     through to the recipe's ``train_defaults``, then to the library default (both shown in ``--help``)."""
-    from tasknet_edge.options import cli_fields
+    from tasknet_edge.train.options import cli_fields
 
     for name, meta, default in reversed(cli_fields()):
         kind = click.Choice(list(meta["choices"])) if meta["choices"] else meta["type"]
@@ -110,10 +110,10 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
     (manifest.json, codec.pt, metrics.json) and results.csv/.json/.png, and prints a table."""
     from tasknet_edge.cli.lists import parse_float_list, parse_int_list, split_names
 
+    from tasknet_edge.codec.schemes import get_scheme
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import train_options
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.schemes import get_scheme
+    from tasknet_edge.train.points import train_options
 
     r = get_recipe(recipe)
     scheme_list = [get_scheme(s).name for s in split_names(schemes, "scheme")]
@@ -142,8 +142,8 @@ DEMO_ZS, DEMO_EPOCHS = (1, 3), 2
 
 
 def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
-    from tasknet_edge.report import table
-    from tasknet_edge.sweep import sweep
+    from tasknet_edge.bench.report import table
+    from tasknet_edge.train.sweep import sweep
 
     results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, jobs=jobs, log=_echo)
     click.echo("")
@@ -166,9 +166,9 @@ def demo_cmd(out: str, no_export: bool, do_pretrain: bool, threads: int) -> None
     """The main job on the embedded default: the MNIST task net (the shipped weights, measured on the data;
     or pre-trained here), tasknet and task-agnostic codecs at Z = 1 and 3, the table and the plot, then the
     Z = 3 codec exported for the Edge TPU and checked with the emulated compiler."""
-    from tasknet_edge.options import train_options
+    from tasknet_edge.models.store import pretrain, shipped_task_model
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import pretrain, shipped_task_model
+    from tasknet_edge.train.points import train_options
 
     _set_threads(threads)
     recipe = get_recipe("mnist")

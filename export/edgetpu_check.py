@@ -58,8 +58,8 @@ from tasknet_edge.export.edgetpu_facts import (
     VERSION,
 )
 
-from tasknet_edge.artifacts import write_json, write_text
 from tasknet_edge.errors import UserError
+from tasknet_edge.store.artifacts import write_json, write_text
 
 __all__ = ["DATA_TYPE", "MAPPED", "NOT_SUPPORTED", "RANK", "SUBGRAPH", "UNSPECIFIED", "VERSION", "RULES",
            "CheckReport", "InvalidModelError", "OpResult", "check_model", "compiled_cpu_ops",
@@ -1417,7 +1417,7 @@ def report_paths(report: CheckReport, out_dir: str | os.PathLike[str]) -> tuple[
 
 def write_report(report: CheckReport, out_dir: str | os.PathLike[str]) -> tuple[Path, Path]:
     """Write the log and the JSON atomically into ``out_dir``; returns their paths."""
-    from tasknet_edge.artifacts import ensure_writable_dir
+    from tasknet_edge.store.artifacts import ensure_writable_dir
 
     ensure_writable_dir(out_dir)
     log_path, json_path = report_paths(report, out_dir)

@@ -28,8 +28,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES
 
-from tasknet_edge import message as msg
-from tasknet_edge.artifacts import (
+from tasknet_edge.codec import message as msg
+from tasknet_edge.errors import UserError, choices
+from tasknet_edge.store.artifacts import (
     atomic_dir,
     check_output_dir,
     manifest,
@@ -39,7 +40,6 @@ from tasknet_edge.artifacts import (
     write_json,
     write_text,
 )
-from tasknet_edge.errors import UserError, choices
 
 if TYPE_CHECKING:
     from torch import nn
@@ -48,7 +48,7 @@ TARGETS = ("edgetpu", "cpu")
 EDGETPU_INPUT_TYPES = ("int8", "uint8")
 ROBOT_FILE = "robot.tflite"
 SERVER_FILE = "server.onnx"
-PRIOR_FILE = "prior.json"  # the integer prior table both ends entropy-code with (tasknet_edge.message)
+PRIOR_FILE = "prior.json"  # the integer prior table both ends entropy-code with (tasknet_edge.codec.message)
 CODED_BLOCK = 256  # messages per entropy-coded block in the export's own measurement (one batch frame's worth)
 CHECK_LOG = "robot_edgetpu_check.log"
 EXPORT_KEYS = ("target", "input_type", "robot_tflite", "robot_tflite_bytes", "server_onnx", "server_onnx_bytes",
@@ -88,7 +88,7 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
     import torch
     from torch import nn
 
-    from tasknet_edge.codec import Encoder, RobotSide
+    from tasknet_edge.codec.codec import Encoder, RobotSide
 
     if not (isinstance(robot, RobotSide) and isinstance(robot.encoder, Encoder)):
         return robot, {"rewrites": [], "tanh_input_clamp": None}
@@ -198,7 +198,7 @@ def _torch_messages(robot: nn.Module, x: np.ndarray, batch: int = 256) -> np.nda
     """What training sends: ``codec.to_message(robot(x))`` as int8 [N, Z]."""
     import torch
 
-    from tasknet_edge.codec import to_message
+    from tasknet_edge.codec.codec import to_message
 
     kind = getattr(robot, "message", "scalar")
     with torch.no_grad():

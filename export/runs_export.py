@@ -36,8 +36,8 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     ``limit`` evaluates on the first N test samples only; ``budget_mib`` is the on-chip parameter
     budget the Edge TPU check uses.  A directory without a trained codec is a UserError.
     """
-    from tasknet_edge.artifacts import sha256_file
-    from tasknet_edge.runs import load_run
+    from tasknet_edge.store.artifacts import sha256_file
+    from tasknet_edge.store.runs import load_run
 
     from .edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
     from .pipeline import export_pair
@@ -68,8 +68,8 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     budget = int((budget_mib if budget_mib is not None else DEFAULT_ON_CHIP_BUDGET_MIB) * 2**20)
     # The entropy coder's table: the one training fitted on the whole training split, or (runs trained before
     # tables were stored) the same fit now.
-    from tasknet_edge import message as msg
-    from tasknet_edge.codec import message_counts
+    from tasknet_edge.codec import message as msg
+    from tasknet_edge.codec.codec import message_counts
 
     prior = run.prior_table if run.prior_table is not None else msg.prior_table(message_counts(run.robot, data.train.x))
     report = export_pair(run.robot, run.server, calib_x=calib, test_x=test.x, test_y=test.y, out_dir=out,

@@ -2,7 +2,7 @@
 
 It runs what export makes, on the robot, so it imports only numpy, a TFLite interpreter
 (``tflite_runtime`` as on a Coral board, else ``ai_edge_litert``) and the torch-free message format
-(:mod:`tasknet_edge.message`): the package installed with ``--no-deps`` runs it under Python 3.11 with
+(:mod:`tasknet_edge.codec.message`): the package installed with ``--no-deps`` runs it under Python 3.11 with
 numpy 1.26 (``make robot-venv``).  The server side (:class:`ServerDecoder`) imports onnxruntime only
 when it is built.
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from tasknet_edge import message as msg
+from tasknet_edge.codec import message as msg
 
 EDGETPU_LIBRARY = {"linux": "libedgetpu.so.1", "darwin": "libedgetpu.1.dylib", "win32": "edgetpu.dll"}
 

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tasknet_edge.artifacts import atomic_path
+from tasknet_edge.store.artifacts import atomic_path
 
 from .tflite_export import torch_to_onnx
 

@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tasknet_edge.artifacts import atomic_path
 from tasknet_edge.errors import UserError
+from tasknet_edge.store.artifacts import atomic_path
 
 if TYPE_CHECKING:
     from torch import nn

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 def export_hashes(export_dir: str | os.PathLike) -> dict[str, str]:
     """{file name: sha256} of an export's outputs, from its manifest.json."""
-    from tasknet_edge.artifacts import json_field, read_json
+    from tasknet_edge.store.artifacts import json_field, read_json
 
     path = Path(export_dir) / "manifest.json"
     outputs = json_field(read_json(path, "export manifest"), "outputs", dict, path)

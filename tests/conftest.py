@@ -32,7 +32,7 @@ def shared_tmp(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_export(shared_tmp) -> dict:
     """The tiny trained pair exported for the Edge TPU once per run (see samples.cached_tiny_export)."""
-    from tasknet_edge.samples import cached_tiny_export
+    from tasknet_edge.train.samples import cached_tiny_export
 
     with FileLock(str(shared_tmp / "tiny_export.lock")):
         return cached_tiny_export(shared_tmp / "tiny_export_cache")
@@ -45,8 +45,8 @@ def mnist_home(shared_tmp) -> Path:
     home = shared_tmp / "tasknet_home"
     with FileLock(str(shared_tmp / "tasknet_home.lock")):
         if not (home / ".ready").is_file():
+            from tasknet_edge.models.store import shipped_task_model
             from tasknet_edge.recipes import get_recipe
-            from tasknet_edge.task_models import shipped_task_model
 
             home.mkdir(exist_ok=True)
             shipped_task_model(get_recipe("mnist"), home=home, log=lambda *_: None)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from tasknet_edge.backbones import InputNorm, efficientnet_lite0, freeze_front, load_lite0_imagenet
+from tasknet_edge.models.backbones import InputNorm, efficientnet_lite0, freeze_front, load_lite0_imagenet
 
 MILITARY_UNIFORM = 652  # ImageNet-1k class of matplotlib's bundled grace_hopper.jpg (TensorFlow's own example)
 
@@ -62,7 +62,7 @@ def test_normalisation_maps_pixels_onto_the_lite_scale():
 
 
 def test_every_cut_of_lite0_recombines_exactly_and_the_prefix_carries_the_normalisation(imagenet_lite0):
-    from tasknet_edge.split import list_cuts, split_model
+    from tasknet_edge.split.cut import list_cuts, split_model
 
     m, _ = imagenet_lite0
     small = efficientnet_lite0(image_size=64)
@@ -96,7 +96,7 @@ def test_a_new_head_keeps_imagenet_features_and_the_front_can_be_frozen(imagenet
 
 
 def test_terrain_recipes_lite0_by_default_b0_selectable():
-    from tasknet_edge.backbones import InputNorm as Norm
+    from tasknet_edge.models.backbones import InputNorm as Norm
     from tasknet_edge.recipes import RECIPES, get_recipe
 
     assert {"terrain", "terrain-b0"} <= set(RECIPES)

@@ -11,8 +11,8 @@ import torch
 from click.testing import CliRunner
 from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES, edgetpu_estimate_ms
 
+from tasknet_edge.bench.split import HEADER_BYTES, bench_split, parse_link
 from tasknet_edge.errors import UserError
-from tasknet_edge.split_bench import HEADER_BYTES, bench_split, parse_link
 
 ROW_KEYS = {"cut", "prefix_macs", "suffix_macs", "robot_macs", "server_macs", "robot_share", "robot_params",
             "robot_param_bytes_int8", "fits_on_chip", "feature_shape", "feature_bytes_int8", "payload_bytes",
@@ -36,9 +36,9 @@ def result():
 
 
 def test_rows_keys_and_consistency(result):
-    from tasknet_edge.codec import Codec
-    from tasknet_edge.macs import count
-    from tasknet_edge.split import feature_codec_kwargs
+    from tasknet_edge.codec.codec import Codec
+    from tasknet_edge.split.cut import feature_codec_kwargs
+    from tasknet_edge.split.macs import count
 
     assert {"model", "input_shape", "z", "link_bits_per_second", "rows", "note"} <= set(result)
     assert "ESTIMATE" in result["note"] and result["z"] == 8 and result["input_shape"] == [3, 32, 32]
@@ -226,7 +226,7 @@ class _ToyLite(_ToyRecipe):
     name = "toy-lite"
 
     def build_task_model(self, image_size=None):
-        from tasknet_edge.backbones import efficientnet_lite0
+        from tasknet_edge.models.backbones import efficientnet_lite0
 
         torch.manual_seed(0)
         return efficientnet_lite0(8, image_size or 32)
@@ -276,7 +276,7 @@ def test_robot_side_check_counts_mapped_ops():
     checked in test_export_cuts; one conversion here is enough for the bench's own bookkeeping.)"""
     import numpy as np
 
-    from tasknet_edge.split_bench import format_comparison
+    from tasknet_edge.bench.split import format_comparison
 
     x = np.round(np.random.default_rng(0).random((24, 3, 32, 32), dtype=np.float32) * 255) / 255
     lite = bench_split(_ToyLite().build_task_model(), (3, 32, 32), cuts=["2b"], z=8, repeats=1, warmup=0,

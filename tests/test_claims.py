@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from tasknet_edge import restarts
-from tasknet_edge.context import build_context
-from tasknet_edge.options import TrainOptions
-from tasknet_edge.training import train_point
+from tasknet_edge.train import restarts
+from tasknet_edge.train.context import build_context
+from tasknet_edge.train.options import TrainOptions
+from tasknet_edge.train.point import train_point
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +71,7 @@ def test_a_point_below_its_floor_is_restarted_and_says_why(small, tmp_path, monk
 def test_a_collapsed_task_agnostic_codec_is_restarted_and_says_why(small, tmp_path, monkeypatch):
     """The reconstruction-only codec is judged too, on its own objective: a message that carries nothing
     (reconstruction no better than the data mean) is a collapse, restarted and recorded."""
-    import tasknet_edge.training as training
+    import tasknet_edge.train.point as training
 
     assert restarts.is_collapsed(0.99, 1.0, epoch=1, epochs=1) and not restarts.is_collapsed(0.5, 1.0, 1, 1)
     assert restarts.rules_for(False, True) == ["collapse"]
@@ -84,9 +84,9 @@ def test_a_collapsed_task_agnostic_codec_is_restarted_and_says_why(small, tmp_pa
 
 def test_codec_checkpoint_describes_its_architecture(mnist_home, tmp_path, monkeypatch):
     """load_run rebuilds a codec from what it was built with, not from today's factory defaults."""
-    import tasknet_edge.context as context
-    from tasknet_edge.runs import load_run
-    from tasknet_edge.sweep import sweep
+    import tasknet_edge.train.context as context
+    from tasknet_edge.store.runs import load_run
+    from tasknet_edge.train.sweep import sweep
 
     sweep("mnist", ["tasknet"], [4], [0.01], tmp_path, opts=TrainOptions(epochs=1, limit=600, test_limit=100,
           progress=False), home=mnist_home, log=lambda *_: None)

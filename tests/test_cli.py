@@ -106,8 +106,8 @@ class _Evil:
 
 
 def test_malicious_checkpoint_is_refused(tmp_path):
-    from tasknet_edge.artifacts import load_checkpoint
     from tasknet_edge.errors import UserError
+    from tasknet_edge.store.artifacts import load_checkpoint
 
     path = tmp_path / "evil.pt"
     torch.save({"state_dict": _Evil()}, path)
@@ -119,7 +119,7 @@ def test_malicious_checkpoint_is_refused(tmp_path):
 def test_malicious_data_pickle_is_refused(tmp_path):
     import gzip
 
-    from tasknet_edge.data import load_array_pickle
+    from tasknet_edge.data.idx import load_array_pickle
     from tasknet_edge.errors import UserError
 
     path = tmp_path / "mnist.pkl.gz"
@@ -132,7 +132,7 @@ def test_malicious_data_pickle_is_refused(tmp_path):
 
 def test_corrupt_codec_checkpoint(mnist_home, tmp_path):
     from tasknet_edge.errors import UserError
-    from tasknet_edge.runs import load_run
+    from tasknet_edge.store.runs import load_run
 
     d = tmp_path / "run"
     d.mkdir()

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tasknet_edge.artifacts import state_dict_sha256
-from tasknet_edge.codec import (
+from tasknet_edge.codec.codec import (
     CODES,
     MESSAGE_SCALE,
     Codec,
@@ -19,12 +18,13 @@ from tasknet_edge.codec import (
     quantize_message,
     to_message,
 )
-from tasknet_edge.context import build_context
-from tasknet_edge.message import resolve_kind
-from tasknet_edge.options import TrainOptions
-from tasknet_edge.schemes import SCHEMES, get_scheme, objective, recon_loss_sum, task_loss
-from tasknet_edge.sweep import sweep
-from tasknet_edge.training import train_point
+from tasknet_edge.codec.message import resolve_kind
+from tasknet_edge.codec.schemes import SCHEMES, get_scheme, objective, recon_loss_sum, task_loss
+from tasknet_edge.store.artifacts import state_dict_sha256
+from tasknet_edge.train.context import build_context
+from tasknet_edge.train.options import TrainOptions
+from tasknet_edge.train.point import train_point
+from tasknet_edge.train.sweep import sweep
 
 REQUIRED = ["recipe", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
             "recon_loss", "payload_bytes", "payload_bytes_float32", "train_seconds"]
@@ -96,7 +96,7 @@ def test_message_kind_auto_rule():
 def test_point_config_records_the_built_message_kind():
     """A sweep's resume key names the kind a point was built with, so a changed "auto" rule cannot reuse a
     point of the old kind; points recorded with "auto" still resume when their metrics name the same kind."""
-    from tasknet_edge.sweep import point_config, same_config
+    from tasknet_edge.train.points import point_config, same_config
 
     o = TrainOptions()
     assert point_config("mnist", "tasknet", 3, 0.01, None, o)["message"] == "categorical"
@@ -133,7 +133,7 @@ def test_soft_target_temperature():
 
 def test_recipe_training_defaults_and_overrides():
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import train_options
+    from tasknet_edge.train.points import train_options
 
     o = train_options("mnist")
     assert (o.epochs, o.temperature, o.warmup_steps) == (5, 4.0, 0)
@@ -151,8 +151,9 @@ def test_recipe_training_defaults_and_overrides():
 def test_task_agnostic_baseline_epochs():
     """The reconstruction-only fit gets the recipe's baseline epochs; --epochs alone sets every scheme's."""
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import scheme_options, train_options
-    from tasknet_edge.sweep import point_config as _point_config
+    from tasknet_edge.train.options import scheme_options
+    from tasknet_edge.train.points import point_config as _point_config
+    from tasknet_edge.train.points import train_options
 
     o = train_options("terrain")
     assert (scheme_options(o, "task-agnostic").epochs, scheme_options(o, "task-aware").epochs) == (20, 5)
@@ -177,8 +178,9 @@ def test_categorical_epochs():
     """Points with categorical bytes get the recipe's categorical epochs (MNIST: Z <= 3 under "auto"), the
     VAE and scalar points its epochs; --epochs alone sets every point's; the config records what trains."""
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import scheme_options, train_options
-    from tasknet_edge.sweep import point_config as _point_config
+    from tasknet_edge.train.options import scheme_options
+    from tasknet_edge.train.points import point_config as _point_config
+    from tasknet_edge.train.points import train_options
 
     o = train_options("mnist")
     assert [scheme_options(o, "tasknet", z).epochs for z in (1, 3, 4, 32)] == [8, 8, 5, 5]
@@ -248,7 +250,7 @@ def test_each_scheme_trains_only_its_parameters(ctx, tmp_path, scheme):
 
 def test_uncompressed_reference_is_f_on_x(ctx, tmp_path):
     m = train_point(ctx, "uncompressed", None, 0.0, tmp_path, TrainOptions(), log=lambda *_: None)
-    from tasknet_edge.task_models import predict_logits
+    from tasknet_edge.models.store import predict_logits
 
     pred = predict_logits(ctx.task_model, ctx.data.test.x).argmax(1).numpy()
     assert m["test_accuracy"] == pytest.approx(float(np.mean(pred == ctx.data.test.y)))
@@ -274,7 +276,7 @@ def test_training_at_a_cut_uses_cached_features(mnist_home, tmp_path):
 
 def test_stuck_run_is_detected_and_restarted(ctx, tmp_path, monkeypatch):
     """A run whose codec sits at chance is restarted with a new seed, and the metrics say so."""
-    import tasknet_edge.training as tr
+    import tasknet_edge.train.point as tr
 
     calls = []
     real = tr._train_once
@@ -294,7 +296,7 @@ def test_stuck_run_is_detected_and_restarted(ctx, tmp_path, monkeypatch):
 
 def test_stuck_is_judged_only_after_the_first_30_percent_of_epochs(ctx, tmp_path, monkeypatch):
     """A slow starter is not cut off in its warm-up: with 4 epochs the first verdict comes after epoch 2."""
-    import tasknet_edge.training as tr
+    import tasknet_edge.train.point as tr
 
     judged: list[int] = []
     real_eval = tr.evaluate
@@ -304,7 +306,7 @@ def test_stuck_is_judged_only_after_the_first_30_percent_of_epochs(ctx, tmp_path
         return real_eval(*a, **k)
 
     monkeypatch.setattr(tr, "evaluate", counting_eval)
-    import tasknet_edge.restarts as rs
+    import tasknet_edge.train.restarts as rs
 
     monkeypatch.setattr(rs, "chance_threshold", lambda _n: 2.0)  # every accuracy is "near chance"
     opts = TrainOptions(epochs=4, limit=300, progress=False, warmup_steps=0)
@@ -391,7 +393,7 @@ def test_a_chain_that_sets_the_pace_starts_its_next_z_speculatively(tmp_path, re
     """With two slots, tasknet's chain (3x the work of task-agnostic's) starts Z = 3 before Z = 1 finished,
     instead of leaving a slot idle; the restart rule then judges it against Z = 1, and a refused start trains
     again with its attempt counted."""
-    from tasknet_edge.sweep import plan_points, schedule
+    from tasknet_edge.train.sweep import plan_points, schedule
 
     plan = plan_points([get_scheme("tasknet"), get_scheme("task-agnostic")], [1, 3], [0.01], [None], "scalar")
     opts = TrainOptions(epochs=3, max_restarts=2, message="scalar")
@@ -430,7 +432,7 @@ def test_a_chain_that_sets_the_pace_starts_its_next_z_speculatively(tmp_path, re
 def test_a_refining_point_waits_for_its_one_byte_point_and_is_told_where_it_is(tmp_path):
     """Categorical bytes (auto at Z <= 3): tasknet Z = 3 refines Z = 1, so it never starts before Z = 1 is
     finished (no speculative start), and its job names Z = 1's run directory; task-agnostic refines nothing."""
-    from tasknet_edge.sweep import one_byte_point, plan_points, schedule
+    from tasknet_edge.train.sweep import one_byte_point, plan_points, schedule
 
     plan = plan_points([get_scheme("tasknet"), get_scheme("task-agnostic")], [1, 3], [0.01], [None])
     assert [p.refines for p in plan] == [False, True, False, False]
@@ -470,7 +472,7 @@ def test_batch_norm_codec_folds_for_the_robot():
 
 
 def test_interrupted_point_resumes_from_its_epoch_checkpoint(ctx, tmp_path, monkeypatch):
-    import tasknet_edge.training as tr
+    import tasknet_edge.train.point as tr
 
     opts = TrainOptions(epochs=2, limit=1000, max_restarts=0, progress=False)
     scheme = get_scheme("tasknet")
@@ -498,7 +500,7 @@ def test_idx_directory_round_trip(tmp_path):
     import gzip
     import struct
 
-    from tasknet_edge.data import load_idx_dir
+    from tasknet_edge.data.idx import load_idx_dir
 
     rng = np.random.default_rng(0)
 

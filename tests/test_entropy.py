@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from tasknet_edge import message as msg
+from tasknet_edge.codec import message as msg
 from tasknet_edge.link import frame
 
 
@@ -95,7 +95,7 @@ def test_block_frames_carry_many_messages_in_one_payload():
 def test_rate_term_pulls_messages_to_cheap_codes():
     """The prior's bits fall for the likely byte values, and their gradient moves an encoder's output
     towards them: for categorical bytes through the one-hot, for scalar bytes along the grid."""
-    from tasknet_edge.codec import MessagePrior
+    from tasknet_edge.codec.codec import MessagePrior
 
     prior = MessagePrior(1, momentum=1.0)
     hot = torch.zeros(8, msg.CODES)
@@ -122,7 +122,7 @@ def test_rate_term_pulls_messages_to_cheap_codes():
 
 def test_rate_weight_is_validated():
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import TrainOptions
+    from tasknet_edge.train.options import TrainOptions
 
     TrainOptions(rate_weight=0.05).validate()
     for bad in (-0.1, float("nan"), float("inf")):

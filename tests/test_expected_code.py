@@ -6,11 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from tasknet_edge.codec import Codec
-from tasknet_edge.errors import UserError
-from tasknet_edge.options import TrainOptions, train_options
-from tasknet_edge.recipes.base import ArraySplit
-from tasknet_edge.schemes import (
+from tasknet_edge.codec.codec import Codec
+from tasknet_edge.codec.schemes import (
     expected_code_objective,
     get_scheme,
     pairwise_recon,
@@ -19,7 +16,10 @@ from tasknet_edge.schemes import (
     task_loss,
     trains_on_expected_code,
 )
-from tasknet_edge.sweep import point_config
+from tasknet_edge.data.splits import ArraySplit
+from tasknet_edge.errors import UserError
+from tasknet_edge.train.options import TrainOptions
+from tasknet_edge.train.points import point_config, train_options
 
 
 @pytest.mark.parametrize("task,labels,t", [("classification", False, 4.0), ("classification", True, 4.0),
@@ -87,9 +87,9 @@ def test_one_byte_trained_on_the_expected_code_carries_the_digit(mnist_home, tmp
     class in one byte well above chance (measured 0.44 on the shipped net, 188 steps; batches of 32 gave 0.66 in
     twice the steps; straight-through on such a slice stays near chance), and the gain and the code-training
     kind are stored with the codec."""
-    from tasknet_edge.artifacts import load_checkpoint
-    from tasknet_edge.context import build_context
-    from tasknet_edge.training import train_point
+    from tasknet_edge.store.artifacts import load_checkpoint
+    from tasknet_edge.train.context import build_context
+    from tasknet_edge.train.point import train_point
 
     opts = TrainOptions(epochs=2, limit=6000, batch_size=64, lr=1e-2, max_restarts=0, progress=False, warmup_steps=0,
                         temperature=4.0)
@@ -124,7 +124,7 @@ def test_flipped_views_and_their_refusals():
 def test_augmented_training_views_get_their_own_cache(mnist_home):
     """A slice with its flipped views has as many rows as a 4x larger slice without: the cache key must
     still tell them apart (flips of digits are not digits)."""
-    from tasknet_edge.context import build_context
+    from tasknet_edge.train.context import build_context
 
     quiet = {"home": mnist_home, "log": lambda *_: None}
     flipped = build_context("mnist", opts=TrainOptions(limit=500, augment="flips", progress=False), **quiet)

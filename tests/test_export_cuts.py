@@ -11,7 +11,7 @@ import torch
 
 def _imagenet_lite0(size: int):
     """Lite0 at ``size`` px with the shipped ImageNet weights (an 8-class head): real feature magnitudes."""
-    from tasknet_edge.backbones import load_lite0_imagenet
+    from tasknet_edge.models.backbones import load_lite0_imagenet
     from tasknet_edge.recipes import get_recipe
 
     model = get_recipe("terrain").build_task_model(size)
@@ -27,9 +27,9 @@ def test_efficientnet_cut_exports_fully_mapped_with_pytorch_bytes(tmp_path, reci
     within a step.  Lite0's prefix starts with its input normalisation."""
     from tasknet_edge.export.pipeline import export_pair
 
-    from tasknet_edge.codec import Codec, RobotSide, ServerSide
+    from tasknet_edge.codec.codec import Codec, RobotSide, ServerSide
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.split import feature_codec_kwargs, split_model
+    from tasknet_edge.split.cut import feature_codec_kwargs, split_model
 
     torch.manual_seed(0)
     model = _imagenet_lite0(32) if recipe == "terrain" else get_recipe(recipe).build_task_model(32).eval()
@@ -62,7 +62,7 @@ def test_a_prefix_alone_exports_channels_last_without_a_trailing_transpose(tmp_p
     from tasknet_edge.export.edgetpu_check import check_model
     from tasknet_edge.export.tflite_export import tflite_summary, to_tf_layout, torch_to_int8_tflite
 
-    from tasknet_edge.split import split_model
+    from tasknet_edge.split.cut import split_model
 
     sp = split_model(_imagenet_lite0(32), "2b", (3, 32, 32))
     x = np.round(np.random.default_rng(1).random((48, 3, 32, 32), dtype=np.float32) * 255) / 255
@@ -92,8 +92,8 @@ def test_an_end_to_end_run_exports_its_own_task_network(mnist_home, tmp_path):
     from click.testing import CliRunner
     from tasknet_edge.cli.main import main
 
-    from tasknet_edge.options import TrainOptions
-    from tasknet_edge.sweep import sweep
+    from tasknet_edge.train.options import TrainOptions
+    from tasknet_edge.train.sweep import sweep
 
     sweep("mnist", ["end-to-end"], [8], [0.01], tmp_path / "sweep", opts=TrainOptions(epochs=1, limit=1500,
           test_limit=300, progress=False), home=mnist_home, log=lambda *_: None)
@@ -106,7 +106,7 @@ def test_an_end_to_end_run_exports_its_own_task_network(mnist_home, tmp_path):
     assert abs(rep["float_test_accuracy"] - metrics["test_accuracy"]) <= 0.05
     assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
 
-    from tasknet_edge.runs import load_run
+    from tasknet_edge.store.runs import load_run
 
     loaded = load_run(run, load_data=False, home=mnist_home)
     ckpt = torch.load(run / "codec.pt", weights_only=True)

@@ -22,8 +22,8 @@ def test_probe_is_monotone_and_exact_at_full_rank(mnist_home):
     full = probe("mnist", "stage2", [400], fit_samples=400, limit=400, test_limit=300, home=mnist_home,
                  log=lambda *_: None)
     assert full["rows"][0]["variance_kept"] == pytest.approx(1.0)
+    from tasknet_edge.models.store import load_task_model, predict_logits
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import load_task_model, predict_logits
 
     recipe = get_recipe("mnist")
     f, _ = load_task_model(recipe, recipe.load_data(), mnist_home)

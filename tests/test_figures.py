@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from tasknet_edge import figures
+from tasknet_edge.bench import figures
 
 
 def test_record_and_readme_table(tmp_path):

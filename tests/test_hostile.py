@@ -186,9 +186,9 @@ def untrained_home(home: Path) -> Path:
     need a stored model, not an accurate one, and evaluating a trained one on 20,000 images costs ~20 s."""
     import torch
 
-    from tasknet_edge.artifacts import save_checkpoint, sha256_file, state_dict_sha256, write_json
+    from tasknet_edge.models.store import model_dir
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import model_dir
+    from tasknet_edge.store.artifacts import save_checkpoint, sha256_file, state_dict_sha256, write_json
 
     torch.manual_seed(0)
     recipe = get_recipe("mnist")
@@ -451,7 +451,7 @@ def test_expected_failures_are_one_line_and_bugs_keep_their_traceback(monkeypatc
 def test_resume_retrains_a_point_whose_codec_changed(world):
     """Only metrics.json used to mark a point finished; now a codec.pt that is not the one metrics.json
     hashed is trained again, and the new one is what the new metrics hash."""
-    from tasknet_edge.artifacts import sha256_file
+    from tasknet_edge.store.artifacts import sha256_file
 
     sweep = world.copy_sweep("resume-flipped")
     flip_zip_member(sweep / RUN / "codec.pt")
@@ -476,7 +476,7 @@ def test_damaged_epoch_checkpoint_restarts_the_point(world):
 
 def test_truncated_terrain_cache_is_regenerated(tmp_path):
     """Its docstring promised it; a truncated .npz (BadZipFile) used to be a traceback."""
-    from tasknet_edge.recipes.terrain import synthetic_arrays
+    from tasknet_edge.data.terrain import synthetic_arrays
 
     sizes = {"train": 2, "valid": 1, "test": 1}
     first = synthetic_arrays(size=32, sizes=sizes, cache=tmp_path)
@@ -490,7 +490,7 @@ def test_truncated_terrain_cache_is_regenerated(tmp_path):
 def test_stale_scratch_of_dead_processes_is_removed(tmp_path):
     """A killed write leaves .<name>.<pid>-XXXX.tmp; the next write of that target removes it, but never
     the scratch of a live process."""
-    from tasknet_edge.artifacts import atomic_dir, write_json
+    from tasknet_edge.store.artifacts import atomic_dir, write_json
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True, check=True).stdout.strip()

@@ -12,9 +12,9 @@ import torch
 from click.testing import CliRunner
 from PIL import Image
 
-from tasknet_edge import image_codecs as ic
+from tasknet_edge.bench import classical as ic
+from tasknet_edge.data.splits import ArraySplit
 from tasknet_edge.errors import UserError
-from tasknet_edge.recipes.base import ArraySplit
 
 MAGIC = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG", "webp": b"RIFF"}
 
@@ -170,9 +170,9 @@ def test_entropy_coded_points_are_counted_from_real_frames(mnist_home, tmp_path)
     """A trained sweep's tasknet point also appears entropy-coded: bytes per message from the block frames the
     link would send (decoded back exactly, else measure_point fails), beside its fixed-length bytes; the
     headline keeps to one message per frame."""
-    from tasknet_edge.options import TrainOptions
-    from tasknet_edge.sweep import sweep
-    from tasknet_edge.wire_bytes import measure_point
+    from tasknet_edge.bench.wire_bytes import measure_point
+    from tasknet_edge.train.options import TrainOptions
+    from tasknet_edge.train.sweep import sweep
 
     opts = TrainOptions(epochs=1, limit=600, test_limit=200, max_restarts=0, progress=False)
     sweep("mnist", ["tasknet"], [2], [0.01], tmp_path / "s", opts=opts, home=mnist_home, log=lambda *_: None)
@@ -191,7 +191,7 @@ def test_entropy_coded_points_are_counted_from_real_frames(mnist_home, tmp_path)
 
 
 def test_bench_split_puts_raw_image_sizes_beside_the_message():
-    from tasknet_edge.split_bench import HEADER_BYTES, bench_split, format_table, to_csv
+    from tasknet_edge.bench.split import HEADER_BYTES, bench_split, format_table, to_csv
 
     x = _digits(8)
     setts = ic.settings(["jpeg", "webp"], {"jpeg": [75], "webp": [80]})

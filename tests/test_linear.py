@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tasknet_edge import linear as lin
+from tasknet_edge.codec import linear as lin
 from tasknet_edge.errors import UserError
 from tasknet_edge.recipes.linear import RECIPE
 

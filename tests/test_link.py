@@ -101,7 +101,7 @@ def payload(i: int) -> bytes:
 
 def prior_of(payloads: list[bytes]) -> np.ndarray:
     """A prior table fitted on these messages (as an export fits one on the training split's)."""
-    from tasknet_edge import message as msg
+    from tasknet_edge.codec import message as msg
 
     sym = np.frombuffer(b"".join(payloads), np.int8).reshape(len(payloads), -1).astype(np.int64) + 128
     return msg.prior_table(np.stack([np.bincount(col, minlength=msg.CODES) for col in sym.T]))
@@ -118,7 +118,7 @@ def test_header_costs_what_the_issue_allows():
 
 
 def test_split_bench_counts_the_real_header():
-    from tasknet_edge.split_bench import HEADER_BYTES
+    from tasknet_edge.bench.split import HEADER_BYTES
 
     assert HEADER_BYTES == frame.HEADER_BYTES
 
@@ -301,7 +301,7 @@ def test_bad_input_is_dropped_with_one_line_each_and_others_are_served():
 def test_an_entropy_coded_server_decodes_blocks_and_refuses_the_rest():
     """With a prior table the server takes each frame's payload as one entropy-coded block of its messages;
     separate payloads and damaged blocks are dropped, and an int8 server drops blocks."""
-    from tasknet_edge import message as msg
+    from tasknet_edge.codec import message as msg
 
     q = np.random.default_rng(0).integers(-128, 128, size=(40, Z)).astype(np.int8)
     counts = np.ones((Z, 256))
@@ -328,7 +328,7 @@ def test_an_entropy_coded_server_decodes_blocks_and_refuses_the_rest():
 def test_an_entropy_coded_robot_sends_one_block_per_frame():
     """``RobotLink(prior=...)`` codes each batch (and each run of resends) as one block frame: every input is
     answered by an entropy server, in fewer payload bytes than int8; an int8 server drops every such frame."""
-    from tasknet_edge import message as msg
+    from tasknet_edge.codec import message as msg
 
     sent = [payload(i) for i in range(64)]
     table = prior_of(sent)
@@ -536,8 +536,8 @@ def bad_priors(tiny, tmp_path_factory) -> dict[str, Path]:
     before entropy coding), missing, changed after export, or hashed but no prior table (not JSON; Z + 1 rows)."""
     import shutil
 
-    from tasknet_edge import message as msg
-    from tasknet_edge.artifacts import sha256_bytes
+    from tasknet_edge.codec import message as msg
+    from tasknet_edge.store.artifacts import sha256_bytes
 
     root, out = tmp_path_factory.mktemp("bad_priors"), {}
     z = tiny["report"]["message_bytes"]

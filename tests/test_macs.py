@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from tasknet_edge.macs import count, macs, params
+from tasknet_edge.split.macs import count, macs, params
 
 
 def test_hand_counts_conv_grouped_depthwise_linear_transposed():
@@ -86,8 +86,8 @@ def test_a_torch_export_program_counts_as_its_module(tmp_path):
     import sys
     from pathlib import Path
 
-    from tasknet_edge.programs import load_program
-    from tasknet_edge.split import split_model
+    from tasknet_edge.models.programs import load_program
+    from tasknet_edge.split.cut import split_model
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
     try:

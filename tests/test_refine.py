@@ -7,9 +7,10 @@ import json
 import pytest
 import torch
 
-from tasknet_edge.codec import Codec, to_message
-from tasknet_edge.message import CODES
-from tasknet_edge.options import TrainOptions, scheme_options, train_options
+from tasknet_edge.codec.codec import Codec, to_message
+from tasknet_edge.codec.message import CODES
+from tasknet_edge.train.options import TrainOptions, scheme_options
+from tasknet_edge.train.points import train_options
 
 
 def _codecs(**base_kw):
@@ -70,8 +71,8 @@ def test_a_refining_point_takes_the_plain_epochs():
 def test_a_sweep_with_one_byte_refines_it_and_retrains_when_it_changes(mnist_home, tmp_path):
     """Z = 2 starts from Z = 1's codec: its first byte is Z = 1's byte on every test input, its metrics name the
     codec (by hash), and a rerun after Z = 1 changed retrains Z = 2 too."""
-    from tasknet_edge.runs import load_run
-    from tasknet_edge.sweep import sweep
+    from tasknet_edge.store.runs import load_run
+    from tasknet_edge.train.sweep import sweep
 
     opts = TrainOptions(epochs=1, limit=600, test_limit=200, max_restarts=0, progress=False)
     kw = dict(opts=opts, home=mnist_home)

@@ -24,12 +24,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_VENV = ROOT / ".venv-robot"
 ROBOT_FILES = {"tasknet_edge/__init__.py": ROOT / "tasknet_edge" / "__init__.py",
-               "tasknet_edge/message.py": ROOT / "tasknet_edge" / "message.py",
+               "tasknet_edge/codec/message.py": ROOT / "tasknet_edge" / "message.py",
                "tasknet_edge/export/__init__.py": ROOT / "export" / "__init__.py",
                "tasknet_edge/export/runtime.py": ROOT / "export" / "runtime.py"}
 ROBOT_LINK_FILES = {**ROBOT_FILES,
                     "tasknet_edge/errors.py": ROOT / "tasknet_edge" / "errors.py",
-                    "tasknet_edge/artifacts.py": ROOT / "tasknet_edge" / "artifacts.py",
+                    "tasknet_edge/store/artifacts.py": ROOT / "tasknet_edge" / "artifacts.py",
                     **{f"tasknet_edge/link/{m}.py": ROOT / "tasknet_edge" / "link" / f"{m}.py"
                        for m in ("__init__", "frame", "deploy", "transport", "emulator", "client", "robot")}}
 HEAVY = ("torch", "tensorflow", "onnx", "onnxruntime", "ai_edge_litert", "click")
@@ -108,7 +108,7 @@ def _imports(path: Path) -> tuple[set[str], set[str]]:
 def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
     """Statically: module-level imports are stdlib + numpy; interpreters, onnxruntime and the entropy coder
     (constriction) load lazily."""
-    for name in ("tasknet_edge/message.py", "tasknet_edge/export/runtime.py"):
+    for name in ("tasknet_edge/codec/message.py", "tasknet_edge/export/runtime.py"):
         top, inner = _imports(ROBOT_FILES[name])
         assert top <= {"__future__", "os", "sys", "typing", "numpy", "tasknet_edge"}, (name, top)
         assert inner <= {"tflite_runtime", "ai_edge_litert", "onnxruntime", "constriction", "json", "numpy"}, inner
@@ -123,7 +123,7 @@ def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
         assert not top & set(HEAVY) and top - set(sys.stdlib_module_names) <= {"numpy", "tasknet_edge"}, (name, top)
         lazy = {"numpy", "zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime", "PIL", "tasknet_edge",
                 "constriction"}
-        if name == "tasknet_edge/artifacts.py":  # its checkpoint helpers (training only) load torch when called
+        if name == "tasknet_edge/store/artifacts.py":  # its checkpoint helpers (training only) load torch when called
             lazy.add("torch")
         assert inner - set(sys.stdlib_module_names) <= lazy, (name, inner)
 
@@ -181,7 +181,7 @@ def test_entropy_coded_blocks_from_the_robot_venv_decode_exactly_on_the_server(t
     from tasknet_edge.export.runtime import RobotEncoder, ServerDecoder
     from tasknet_edge.export.verify import load_prior
 
-    from tasknet_edge import message as msg
+    from tasknet_edge.codec import message as msg
 
     py = _robot_python()
     export = tiny_export["out_dir"]

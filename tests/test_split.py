@@ -7,10 +7,10 @@ import pytest
 import torch
 from torch import nn
 
-from tasknet_edge.cache import cache_key, cached_features
-from tasknet_edge.codec import Codec
+from tasknet_edge.codec.codec import Codec
 from tasknet_edge.errors import UserError
-from tasknet_edge.split import feature_codec_kwargs, is_splittable, list_cuts, split_model
+from tasknet_edge.split.cut import feature_codec_kwargs, is_splittable, list_cuts, split_model
+from tasknet_edge.train.cache import cache_key, cached_features
 
 B0_BLOCKS = ["1a", "2a", "2b", "3a", "3b", "4a", "4b", "4c", "5a", "5b", "5c", "6a", "6b", "6c", "6d", "7a"]
 
@@ -100,7 +100,7 @@ def test_sequential_cut_by_child_name():
 
 
 def test_lead_residual_cnn_is_cut_by_stage():
-    from tasknet_edge.task_models import residual_cnn
+    from tasknet_edge.models.store import residual_cnn
 
     net = residual_cnn(1, 10, (8, 16, 32)).eval()
     x = torch.rand(2, 1, 28, 28)
@@ -214,8 +214,8 @@ def _randomize_norms(model: nn.Module) -> None:
 def test_folded_copy_is_the_same_function_without_batch_norms(b0):
     import copy
 
-    from tasknet_edge.artifacts import state_dict_sha256
-    from tasknet_edge.task_models import folded_copy, residual_cnn
+    from tasknet_edge.models.store import folded_copy, residual_cnn
+    from tasknet_edge.store.artifacts import state_dict_sha256
 
     model = copy.deepcopy(b0)
     _randomize_norms(model)
@@ -236,7 +236,7 @@ def test_folded_copy_is_the_same_function_without_batch_norms(b0):
 
 
 def test_folded_copy_falls_back_when_a_pair_is_not_adjacent():
-    from tasknet_edge.task_models import folded_copy
+    from tasknet_edge.models.store import folded_copy
 
     class Odd(nn.Module):  # bn1 normalises the input, not conv1's output: folding would change the function
         def __init__(self):

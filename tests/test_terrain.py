@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from tasknet_edge import terrain
+from tasknet_edge.data import terrain
+from tasknet_edge.data.hirise import area_resize, landmark_key, load_hirise
+from tasknet_edge.data.terrain import SPLIT_SIZES, synthetic_arrays, to_input
 from tasknet_edge.errors import UserError
-from tasknet_edge.hirise import area_resize, landmark_key, load_hirise
-from tasknet_edge.recipes.terrain import EFFNET_B0_BLOCKS, RECIPE, SPLIT_SIZES, synthetic_arrays, to_input
+from tasknet_edge.recipes.terrain import EFFNET_B0_BLOCKS, RECIPE
 
 # ----------------------------------------------------------------------------- generator
 
@@ -122,7 +123,7 @@ def test_recipe_attributes_and_registry():
     assert RECIPE.num_classes == 8 and RECIPE.input_shape == (3, 64, 64) and RECIPE.task == "classification"
     assert RECIPE.expected_accuracy == 0.90
     assert {"epochs", "lr", "batch_size"} <= set(RECIPE.pretrain_kwargs)
-    from tasknet_edge.codec import Codec
+    from tasknet_edge.codec.codec import Codec
 
     codec = Codec(RECIPE.input_shape, 16, **RECIPE.codec_kwargs)
     x_hat, _, _ = codec(torch.rand(2, *RECIPE.input_shape))
@@ -139,7 +140,7 @@ def test_task_model_forward_and_cuts():
     assert cuts == list(EFFNET_B0_BLOCKS) and len(cuts) == 16 and len(model._blocks) == 16
     assert cuts[10] == "5c"
     try:
-        from tasknet_edge.split import efficientnet_block_names
+        from tasknet_edge.split.cut import efficientnet_block_names
     except ImportError:  # the split engine is another module; when present its names must agree
         return
     assert efficientnet_block_names(model) == cuts

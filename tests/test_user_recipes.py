@@ -333,8 +333,8 @@ def test_weights_that_do_not_fit_are_refused(tmp_path):
 def test_loaders_image_folder_csv_and_splits(tmp_path):
     from PIL import Image
 
+    from tasknet_edge.data.user import load_user_data, stratified_split
     from tasknet_edge.errors import UserError
-    from tasknet_edge.user_data import load_user_data, stratified_split
 
     # stratified and seeded: every class keeps its share, and the same seed gives the same split
     y = np.repeat(np.arange(3), [50, 30, 20])
@@ -379,7 +379,7 @@ def test_loaders_image_folder_csv_and_splits(tmp_path):
 
 def test_the_sensor_simulator_is_seeded_and_physical(tmp_path):
     """Same config, same bytes; the events have the shapes the docstring promises (on average)."""
-    from tasknet_edge import sensors
+    from tasknet_edge.data import sensors
 
     v1, l1 = sensors.simulate_node(60, 64, seed=7)
     v2, l2 = sensors.simulate_node(60, 64, seed=7)
@@ -397,8 +397,8 @@ def test_the_sensor_simulator_is_seeded_and_physical(tmp_path):
 
 def test_sensor_recipe_loads_through_the_csv_loader(tmp_path, monkeypatch):
     monkeypatch.setenv("TASKNET_HOME", str(tmp_path))
-    monkeypatch.setattr("tasknet_edge.sensors.NODES", {"train": 2, "valid": 1, "test": 1})
-    monkeypatch.setattr("tasknet_edge.sensors.WINDOWS_PER_NODE", {"train": 30, "valid": 30, "test": 30})
+    monkeypatch.setattr("tasknet_edge.data.sensors.NODES", {"train": 2, "valid": 1, "test": 1})
+    monkeypatch.setattr("tasknet_edge.data.sensors.WINDOWS_PER_NODE", {"train": 30, "valid": 30, "test": 30})
     from tasknet_edge.recipes import RECIPES
 
     r = RECIPES["sensors"].load()
@@ -417,8 +417,8 @@ def test_the_shipped_mnist_task_net_is_checked_and_measured(tmp_path, monkeypatc
     record's file hash and data hash are checked, then the weights are measured on the data (not trained,
     not taken on trust); damaged weights are one line."""
     from tasknet_edge.errors import UserError
+    from tasknet_edge.models.store import load_task_model, shipped_task_model
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import load_task_model, shipped_task_model
 
     recipe = get_recipe("mnist")
     record = json.loads(recipe.shipped_weights.with_suffix(".json").read_text())

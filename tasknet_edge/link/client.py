@@ -10,11 +10,11 @@ late or repeated answers (a resend that crossed its own result) are counted and 
 bounds the messages in flight (and the robot's memory).
 
 Entropy-coded payloads (``prior`` given): each frame's messages (a batch, or a run of resends) go as one
-range-coded block under the prior table (:func:`tasknet_edge.message.code_block`, in a block frame,
+range-coded block under the prior table (:func:`tasknet_edge.codec.message.code_block`, in a block frame,
 :func:`tasknet_edge.link.frame.encode_block`); the messages are kept as int8 bytes, so a resend is coded
 afresh with whatever else goes in its frame.
 
-Standard library (numpy only through :mod:`tasknet_edge.message` for entropy-coded blocks); driven by
+Standard library (numpy only through :mod:`tasknet_edge.codec.message` for entropy-coded blocks); driven by
 :meth:`RobotLink.poll` from one thread (Zenoh's callback only appends to a deque).
 """
 
@@ -27,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from tasknet_edge import message as msg
+from tasknet_edge.codec import message as msg
 from tasknet_edge.link import frame
 from tasknet_edge.link.emulator import EmulatedLink
 from tasknet_edge.link.transport import robot_key

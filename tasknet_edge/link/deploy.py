@@ -1,5 +1,5 @@
 """What both ends of the link read from an export (the model file, its verified hash, the codec id) and the
-shared tag key.  Standard library only, as are :mod:`tasknet_edge.artifacts` and :mod:`tasknet_edge.message` at
+shared tag key.  Standard library only, as are :mod:`tasknet_edge.store.artifacts` and :mod:`tasknet_edge.codec.message` at
 import (a robot imports them); numpy only to read an entropy-coding prior.
 
 ``RUN_DIR`` may be a trained run (its
@@ -22,10 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tasknet_edge.artifacts import sha256_bytes, sha256_file
+from tasknet_edge.codec.message import PAYLOADS
 from tasknet_edge.errors import UserError
 from tasknet_edge.link.frame import codec_id, mac_key
-from tasknet_edge.message import PAYLOADS
+from tasknet_edge.store.artifacts import sha256_bytes, sha256_file
 
 ROBOT_FILE, SERVER_FILE, PRIOR_FILE = "robot.tflite", "server.onnx", "prior.json"
 EXPORT_DIRS = ("export_edgetpu", "export_cpu")
@@ -37,7 +37,7 @@ class Deployment:
 
     export_dir: Path
     codec_id: int
-    message: str  # message kind (tasknet_edge.message.MESSAGES)
+    message: str  # message kind (tasknet_edge.codec.message.MESSAGES)
     message_bytes: int  # Z
     task: str  # "classification" or "regression"
     report: dict[str, Any]
@@ -45,7 +45,7 @@ class Deployment:
 
     @property
     def payload(self) -> str:
-        """The payload kind (tasknet_edge.message.PAYLOADS) these ends send: entropy-coded when a prior is loaded."""
+        """The payload kind (tasknet_edge.codec.message.PAYLOADS) these ends send: entropy-coded when a prior is loaded."""
         return "int8" if self.prior is None else "entropy"
 
     @property

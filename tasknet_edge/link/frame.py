@@ -2,7 +2,7 @@
 
 One definition for the robot (:mod:`tasknet_edge.link.robot`), the server
 (:mod:`tasknet_edge.link.server`) and ``bench split``'s byte counts (``HEADER_BYTES``).  Standard
-library and numpy only: a Coral robot imports it.  Payload bytes mean what :mod:`tasknet_edge.message`
+library and numpy only: a Coral robot imports it.  Payload bytes mean what :mod:`tasknet_edge.codec.message`
 says; this module only frames them.
 
 The transport (Zenoh) delivers each frame whole with its length, so a frame needs no length field of
@@ -17,7 +17,7 @@ maps to a numeric id once per session.  What is left is 4 bytes::
                      byte 5 = L: every payload is L bytes (1..255), or 0: each payload is preceded by
                      its length as an unsigned LEB128 varint (1..MAX_PAYLOAD)
                      or 0 then a 0 byte: a *block*, the rest is one payload that holds all count messages
-                     (an entropy-coded block, :func:`tasknet_edge.message.code_block`; 7 B of framing)
+                     (an entropy-coded block, :func:`tasknet_edge.codec.message.code_block`; 7 B of framing)
     tag (T = 1):     the last TAG_BYTES bytes: BLAKE2s keyed with :func:`mac_key` of the shared secret, over
                      the key expression and every byte before (so a frame cannot be replayed on another key)
 

@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from tasknet_edge.artifacts import write_json
+from tasknet_edge.codec.message import PAYLOADS
 from tasknet_edge.errors import UserError
 from tasknet_edge.link import ArgParser, frame
 from tasknet_edge.link.emulator import EmulatedLink, parse_link
 from tasknet_edge.link.transport import DEFAULT_ENDPOINT, check_robot_id
-from tasknet_edge.message import PAYLOADS
+from tasknet_edge.store.artifacts import write_json
 
 
 def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -> tuple[np.ndarray, np.ndarray | None]:

@@ -34,8 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from tasknet_edge import message as msg
-from tasknet_edge.artifacts import write_json
+from tasknet_edge.codec import message as msg
 from tasknet_edge.errors import UserError
 from tasknet_edge.link import ArgParser, frame
 from tasknet_edge.link.transport import (
@@ -47,6 +46,7 @@ from tasknet_edge.link.transport import (
     reply_key,
     robot_of,
 )
+from tasknet_edge.store.artifacts import write_json
 
 LOG_LINES_PER_S = 10
 PUBLISHERS_KEPT = 1024

@@ -1,7 +1,7 @@
 """The linear recipe: the paper's Section II-C toy (Theorem 1) as a sweep domain.
 
 No torch: the task module is a matrix K, the codec a pair of matrices, and every point of the
-sweep is solved in milliseconds by :mod:`tasknet_edge.linear`.  ``train_point`` returns the
+sweep is solved in milliseconds by :mod:`tasknet_edge.codec.linear`.  ``train_point`` returns the
 point's metrics; the training core writes them.
 """
 
@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from tasknet_edge import linear as lin
+from tasknet_edge.codec import linear as lin
+from tasknet_edge.data.splits import ArraySplit, Splits
 from tasknet_edge.errors import UserError, choices
-from tasknet_edge.recipes.base import ArraySplit, Recipe, Splits
+from tasknet_edge.recipes.base import Recipe
 
 SCHEMES = ("tasknet", "task-aware", "task-agnostic", "end-to-end", "uncompressed")
 PROBLEM_OPTS = ("n", "m", "rank", "problem_seed", "n_samples", "mixing")
@@ -76,7 +77,7 @@ class LinearRecipe(Recipe):
         for a in (p.K, p.x_train, p.x_valid, p.x_test):
             h.update(np.ascontiguousarray(a).tobytes())
         return Splits(train=sp["train"], valid=sp["valid"], test=sp["test"],
-                      source=f"generated: tasknet_edge.linear.make_problem({p.config['n']}, {p.config['m']}, "
+                      source=f"generated: tasknet_edge.codec.linear.make_problem({p.config['n']}, {p.config['m']}, "
                              f"rank={p.config['rank']}, seed={p.config['seed']})",
                       sha256=h.hexdigest(), info={**p.config, "K": p.K.tolist()}, name="linear")
 

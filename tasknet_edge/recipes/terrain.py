@@ -1,13 +1,13 @@
 """Terrain: the paper's HiRISE experiment (Section IV-B) on SYNTHETIC Mars-like terrain.
 
-No HiRISE images ship here, so by default the data come from :mod:`tasknet_edge.terrain`, a
+No HiRISE images ship here, so by default the data come from :mod:`tasknet_edge.data.terrain`, a
 physics-inspired generator of the 8 HiRISE v3 landmark classes (clearly synthetic, see its
 docstring).  A user who has the real set (Zenodo 2538136) passes ``--data-dir`` and gets it
-through :mod:`tasknet_edge.hirise` instead, resized to the same 64 x 64.
+through :mod:`tasknet_edge.data.hirise` instead, resized to the same 64 x 64.
 
 Two task nets, one recipe each (the stored task model is per recipe name):
 
-* ``terrain``: EfficientNet-Lite0 (:mod:`tasknet_edge.backbones`), initialised from its ImageNet weights
+* ``terrain``: EfficientNet-Lite0 (:mod:`tasknet_edge.models.backbones`), initialised from its ImageNet weights
   (the paper's f started from ImageNet too) and fine-tuned; the Edge TPU's own variant (ReLU6, no
   squeeze-excitation).  Its (x - 127) / 128 normalisation is a module inside the model, so inputs stay
   [0, 1] and the robot prefix carries it.
@@ -20,64 +20,16 @@ Either way ``build_task_model`` returns the ``EfficientNet`` object itself, *not
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-import numpy as np
-
-from tasknet_edge.recipes.base import ArraySplit, Recipe, Splits
-from tasknet_edge.terrain import CLASSES
+from tasknet_edge.data.splits import ArraySplit, Splits
+from tasknet_edge.data.terrain import CLASSES, synthetic_arrays, to_input
+from tasknet_edge.recipes.base import Recipe
 
 # The paper's EfficientNet-B0 block names (Keras block1a ... block7a), one per entry of model._blocks; Lite0
 # has the same 16 blocks.
 EFFNET_B0_BLOCKS: tuple[str, ...] = ("1a", "2a", "2b", "3a", "3b", "4a", "4b", "4c", "5a", "5b", "5c", "6a", "6b",
                                      "6c", "6d", "7a")
-
-# Synthetic split sizes (multiples of 8: exactly balanced), chosen so pretraining fits 2 CPU cores.
-SPLIT_SIZES = {"train": 6400, "valid": 800, "test": 1600}
-
-
-def cache_dir() -> Path:
-    """``$TASKNET_HOME/cache``, else ``~/.cache/tasknet-edge/cache`` (where generated data sets are kept)."""
-    home = os.environ.get("TASKNET_HOME") or str(Path.home() / ".cache" / "tasknet-edge")
-    return Path(home) / "cache"
-
-
-def to_input(images: np.ndarray) -> np.ndarray:
-    """uint8 (N, H, W) grayscale -> float32 (N, 3, H, W) in [0, 1], the task net's input."""
-    x = images.astype(np.float32) / np.float32(255.0)
-    return np.ascontiguousarray(np.repeat(x[:, None], 3, axis=1))
-
-
-def synthetic_arrays(size: int = 64, sizes: dict[str, int] | None = None,
-                     cache: Path | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Generated (uint8 images, labels) per split, cached as one .npz keyed by the generator config.
-
-    Generation takes ~30 s, so it happens once; the file is written atomically and regenerated
-    if it is unreadable or does not match the expected shapes.
-    """
-    from tasknet_edge import terrain
-    from tasknet_edge.artifacts import atomic_path
-    from tasknet_edge.errors import decode_errors
-
-    sizes = dict(sizes or SPLIT_SIZES)
-    key = terrain.config_hash(size)[:16]
-    tag = "-".join(f"{k}{v}" for k, v in sorted(sizes.items()))
-    path = (cache or cache_dir()) / f"terrain-v{terrain.GENERATOR_VERSION}-{size}px-{tag}-{key}.npz"
-    if path.exists():
-        try:
-            with np.load(path) as f:
-                out = {s: (f[f"{s}_x"], f[f"{s}_y"]) for s in sizes}
-            if all(out[s][0].shape == (n, size, size) and out[s][0].dtype == np.uint8 and len(out[s][1]) == n
-                   for s, n in sizes.items()):
-                return out
-        except (OSError, KeyError, ValueError, *decode_errors()):
-            pass  # a damaged or truncated cache file: generate again
-    out = {s: terrain.generate(n, seed=terrain.SPLIT_SEEDS[s], size=size) for s, n in sizes.items()}
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **{f"{s}_{k}": a for s, (x, y) in out.items() for k, a in (("x", x), ("y", y))})
-    return out
-
 
 class TerrainRecipe(Recipe):
     """Synthetic terrain with an ImageNet-initialised EfficientNet-Lite0, fine-tuned (the default task net)."""
@@ -90,7 +42,7 @@ class TerrainRecipe(Recipe):
     image_size = 64
     input_shape = (3, 64, 64)
     codec_kwargs = {"channels": (32, 64, 64), "hidden": 256, "out_activation": "sigmoid"}
-    # Fine-tuning from ImageNet (keys of tasknet_edge.task_models.fit_classifier, AdamW, one-cycle cosine).
+    # Fine-tuning from ImageNet (keys of tasknet_edge.models.store.fit_classifier, AdamW, one-cycle cosine).
     # The stem and blocks 1a..2b keep ImageNet's filters (no backward through the 32x32 and 16x16 maps, the
     # costliest on a CPU); lr 1e-3, a tenth of a from-scratch run's.
     pretrain_kwargs = {"epochs": 6, "lr": 1e-3, "batch_size": 64, "weight_decay": 0.01, "label_smoothing": 0.1,
@@ -120,21 +72,21 @@ class TerrainRecipe(Recipe):
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
         """Synthetic splits (disjoint seed ranges), or the real HiRISE v3 set from ``data_dir``."""
         if data_dir:
-            from tasknet_edge.hirise import load_hirise
+            from tasknet_edge.data.hirise import load_hirise
 
             return load_hirise(data_dir, size=self.image_size)
-        from tasknet_edge import terrain
+        from tasknet_edge.data import terrain
 
         arrays = synthetic_arrays(self.image_size)
         splits = {s: ArraySplit(to_input(x), y) for s, (x, y) in arrays.items()}
         return Splits(
             train=splits["train"], valid=splits["valid"], test=splits["test"],
-            source=f"synthetic Mars-like terrain (tasknet_edge.terrain v{terrain.GENERATOR_VERSION}), "
+            source=f"synthetic Mars-like terrain (tasknet_edge.data.terrain v{terrain.GENERATOR_VERSION}), "
                    f"HiRISE v3 classes",
             sha256=terrain.config_hash(self.image_size),
             name="synthetic terrain",
             info={"synthetic": True, "classes": list(terrain.CLASSES), "generator": terrain.config(self.image_size),
-                  "seeds": {s: [terrain.SPLIT_SEEDS[s], terrain.SPLIT_SEEDS[s] + n] for s, n in SPLIT_SIZES.items()}},
+                  "seeds": {s: [terrain.SPLIT_SEEDS[s], terrain.SPLIT_SEEDS[s] + n] for s, n in terrain.SPLIT_SIZES.items()}},
         )
 
     def build_task_model(self, image_size: int | None = None):
@@ -142,13 +94,13 @@ class TerrainRecipe(Recipe):
         (the ImageNet start comes from :meth:`init_pretraining`, the fine-tuned weights from the store).
 
         Batch-norm momentum 0.1 (the library's 0.01 suits ImageNet-length runs, not a few hundred steps)."""
-        from tasknet_edge.backbones import efficientnet_lite0
+        from tasknet_edge.models.backbones import efficientnet_lite0
 
         return efficientnet_lite0(self.num_classes, int(image_size or self.image_size), batch_norm_momentum=0.9)
 
     def init_pretraining(self, model) -> dict:
         """ImageNet weights (all but the classifier) and the frozen front of fine-tuning."""
-        from tasknet_edge.backbones import freeze_front, load_lite0_imagenet
+        from tasknet_edge.models.backbones import freeze_front, load_lite0_imagenet
 
         info = load_lite0_imagenet(model)
         return {"init": info, "frozen_blocks": self.frozen_blocks,

@@ -31,7 +31,7 @@ A TOML recipe (all paths relative to the file)::
 Safety: a config is data.  The only code that runs is what it names explicitly (``build``, a data
 ``generator``), and those must be a Python file the config points at or an installed, non-standard-library
 module; weights load with ``weights_only=True``; a ``program`` loads with ``torch.jit.load`` /
-``torch.export.load`` (:mod:`tasknet_edge.programs`), which run no Python from the file.  Every problem is one :class:`UserError` naming the file.
+``torch.export.load`` (:mod:`tasknet_edge.models.programs`), which run no Python from the file.  Every problem is one :class:`UserError` naming the file.
 """
 
 from __future__ import annotations
@@ -46,8 +46,9 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.data.splits import Splits
 from tasknet_edge.errors import UserError, one_line
-from tasknet_edge.recipes.base import Recipe, Splits
+from tasknet_edge.recipes.base import Recipe
 
 NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,63}")
 SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
@@ -76,7 +77,7 @@ def _type_names(types: tuple[type, ...]) -> str:
 
 def check_config(cfg: dict[str, Any], where: str) -> None:
     """Unknown or misspelt keys, missing keys and wrong types: one line naming the key and what is valid."""
-    from tasknet_edge.options import cli_fields
+    from tasknet_edge.train.options import cli_fields
 
     train_keys = {n for n, _, _ in cli_fields()} - {"data_dir"}
     unknown = sorted(set(cfg) - set(SCHEMA))
@@ -188,7 +189,7 @@ class ConfigRecipe(Recipe):
         self.program_kind: str | None = None
         self._program_checked = False
         if m.get("program"):
-            from tasknet_edge.programs import program_kind
+            from tasknet_edge.models.programs import program_kind
 
             # a program is a network trained already: its own file is its weights (measured, never pre-trained)
             self.program_file = self.weights_file = (self.base / m["program"]).resolve()
@@ -229,7 +230,7 @@ class ConfigRecipe(Recipe):
         from torch import nn
 
         if self.program_file is not None:
-            from tasknet_edge.programs import check_batch_free, load_program
+            from tasknet_edge.models.programs import check_batch_free, load_program
 
             model, _ = load_program(self.program_file, self.where)
             if not self._program_checked:  # the file is the same each time (its hash is the identity)
@@ -260,7 +261,7 @@ class ConfigRecipe(Recipe):
             return list(spec)
         if spec != "auto":
             raise UserError(f"{self.where}: [model] cuts must be a list of module paths or 'auto', got {spec!r}")
-        from tasknet_edge.split import auto_cuts
+        from tasknet_edge.split.cut import auto_cuts
 
         return auto_cuts(self.build_task_model(), self.input_shape)
 
@@ -268,7 +269,7 @@ class ConfigRecipe(Recipe):
         return self._cuts
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
-        from tasknet_edge.user_data import load_user_data
+        from tasknet_edge.data.user import load_user_data
 
         d = self.cfg["data"]
         if data_dir is not None:

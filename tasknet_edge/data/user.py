@@ -1,0 +1,397 @@
+"""The data a user already has, read into train / valid / test splits: a folder of images by class, ``.npz``
+arrays, IDX files, and CSV time series cut into windows.
+
+Splits are either given by the files (``train/``, ``valid/``, ``test/`` folders or arrays) or made here,
+reproducibly: seeded and stratified by class, so every class keeps its share in every split.  How they
+were made goes into ``Splits.info["splits"]`` and from there into every manifest.  Every file is read as
+data (images through Pillow, arrays with ``allow_pickle=False``, CSV as text); a problem is one
+:class:`UserError` naming the file.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tasknet_edge.data.splits import ArraySplit, Splits
+from tasknet_edge.errors import UserError, one_line, reading
+
+SPLITS = ("train", "valid", "test")
+SPLIT_DIRS = {"train": ("train",), "valid": ("valid", "val", "validation"), "test": ("test",)}
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".tif", ".tiff", ".webp")
+FORMATS = ("image-folder", "npz", "idx", "csv-windows")
+MAX_CLASSES = 10_000
+
+
+def files_sha256(paths: Sequence[Path], root: Path | None = None) -> str:
+    """One hash of many files: their names (relative to ``root``) and bytes, in sorted order."""
+    h = hashlib.sha256()
+    for p in sorted(paths):
+        h.update(str(p.relative_to(root) if root else p.name).encode() + b"\0")
+        with reading(p, "data file"), open(p, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def stratified_split(y: np.ndarray, valid: float, test: float, seed: int) -> dict[str, np.ndarray]:
+    """Indices of train / valid / test: each class shuffled with ``seed`` and cut by the fractions, so a
+    class of n samples gives round(n * valid) to valid and round(n * test) to test (at least one each
+    when it has three or more)."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, list[np.ndarray]] = {s: [] for s in SPLITS}
+    for c in np.unique(y):
+        idx = np.flatnonzero(y == c)
+        rng.shuffle(idx)
+        n = len(idx)
+        n_va = max(1 if n >= 3 and valid > 0 else 0, round(n * valid))
+        n_te = max(1 if n >= 3 and test > 0 else 0, round(n * test))
+        out["valid"].append(idx[:n_va])
+        out["test"].append(idx[n_va:n_va + n_te])
+        out["train"].append(idx[n_va + n_te:])
+    return {s: np.sort(np.concatenate(v)) if v else np.zeros(0, np.int64) for s, v in out.items()}
+
+
+def _check_split_fractions(split: dict[str, Any], where: str) -> tuple[float, float, int]:
+    valid, test, seed = split.get("valid", 0.1), split.get("test", 0.1), split.get("seed", 0)
+    for name, v in (("valid", valid), ("test", test)):
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0 < v < 1:
+            raise UserError(f"{where}: split.{name} must be a fraction in (0, 1), got {v!r}")
+    if valid + test >= 0.9:
+        raise UserError(f"{where}: split.valid + split.test must leave at least 10% to train, got {valid + test:g}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise UserError(f"{where}: split.seed must be an integer in 0..{2**32 - 1}, got {seed!r}")
+    return float(valid), float(test), int(seed)
+
+
+def _assemble(x: np.ndarray, y: np.ndarray, given: dict[str, np.ndarray] | None, split: dict[str, Any],
+              where: str) -> tuple[dict[str, ArraySplit], str]:
+    """Splits from arrays: the given index sets, or a seeded stratified split."""
+    if given is None:
+        valid, test, seed = _check_split_fractions(split, where)
+        given = stratified_split(y, valid, test, seed)
+        how = f"made: stratified by class, seed {seed}, valid {valid:g}, test {test:g}"
+    else:
+        how = "given by the files"
+    out = {s: ArraySplit(np.ascontiguousarray(x[i]), y[i]) for s, i in given.items()}
+    for s in SPLITS:
+        if len(out[s]) == 0:
+            raise UserError(f"{where}: the {s} split is empty ({len(x)} samples in all)")
+    return out, how
+
+
+def normalise(splits: dict[str, ArraySplit], norm: Any, where: str) -> tuple[dict[str, ArraySplit], dict[str, Any]]:
+    """Per-channel normalisation: "none", "standardize" (mean and std of the train split, recorded) or
+    explicit ``{mean = [...], std = [...]}`` (one value per channel, or one for all)."""
+    if norm in (None, "none"):
+        return splits, {"kind": "none"}
+    c = splits["train"].x.shape[1]
+    if norm == "standardize":
+        x = splits["train"].x
+        axes = tuple(i for i in range(x.ndim) if i != 1)
+        mean = x.mean(axis=axes).astype(np.float32)
+        std = x.std(axis=axes).astype(np.float32)
+    elif isinstance(norm, dict) and set(norm) == {"mean", "std"}:
+        mean = np.broadcast_to(np.asarray(norm["mean"], np.float32).reshape(-1), (c,)).copy() \
+            if np.size(norm["mean"]) in (1, c) else None
+        std = np.broadcast_to(np.asarray(norm["std"], np.float32).reshape(-1), (c,)).copy() \
+            if np.size(norm["std"]) in (1, c) else None
+        if mean is None or std is None:
+            raise UserError(f"{where}: normalize.mean and normalize.std need 1 or {c} values (one per channel)")
+    else:
+        raise UserError(f"{where}: normalize must be 'none', 'standardize' or {{mean = [...], std = [...]}}, "
+                        f"got {norm!r}")
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
+        raise UserError(f"{where}: the normalisation has non-finite values (mean {mean}, std {std})")
+    std = np.where(std > 1e-8, std, 1.0).astype(np.float32)
+    shape = (1, c) + (1,) * (splits["train"].x.ndim - 2)
+    out = {s: ArraySplit(((a.x - mean.reshape(shape)) / std.reshape(shape)).astype(np.float32), a.y)
+           for s, a in splits.items()}
+    return out, {"kind": "standardize" if norm == "standardize" else "given", "mean": mean.tolist(),
+                 "std": std.tolist()}
+
+
+def _check_shape(x: np.ndarray, input_shape: Sequence[int], where: str) -> None:
+    if tuple(x.shape[1:]) != tuple(input_shape):
+        raise UserError(f"{where}: one input is {tuple(x.shape[1:])}, the recipe declares input_shape "
+                        f"{tuple(input_shape)}")
+    if not np.all(np.isfinite(x)):
+        raise UserError(f"{where}: the inputs hold NaN or infinite values")
+
+
+def _class_names(names: list[str], where: str) -> None:
+    if len(names) < 2:
+        raise UserError(f"{where}: a classifier needs at least 2 classes, found {len(names)} "
+                        f"({', '.join(names) or 'none'})")
+    if len(names) > MAX_CLASSES:
+        raise UserError(f"{where}: {len(names)} classes is more than {MAX_CLASSES}")
+
+
+# --------------------------------------------------------------------------------------------- formats
+
+
+def _split_dirs(root: Path) -> dict[str, Path] | None:
+    found = {s: next((root / n for n in names if (root / n).is_dir()), None) for s, names in SPLIT_DIRS.items()}
+    if all(v is None for v in found.values()):
+        return None
+    missing = [s for s, v in found.items() if v is None]
+    if missing:
+        raise UserError(f"{str(root)!r} has split folders but no {', '.join(missing)} folder "
+                        f"(give train/, valid/ and test/, or none and let the split be made)")
+    return found  # type: ignore[return-value]
+
+
+def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str] | None,
+                      split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[str], list[Path], str]:
+    """``root/<class>/*.png`` (or ``root/{train,valid,test}/<class>/*``): RGB or grey images of exactly the
+    declared size, pixels scaled to [0, 1]."""
+    from PIL import Image, UnidentifiedImageError
+
+    c, h, w = (int(v) for v in input_shape)
+    if c not in (1, 3):
+        raise UserError(f"image folder {str(root)!r}: input_shape must have 1 (grey) or 3 (RGB) channels, got {c}")
+    dirs = _split_dirs(root)
+    tops = dirs.values() if dirs else [root]
+    names = classes or sorted({p.name for t in tops for p in t.iterdir() if p.is_dir() and not p.name.startswith(".")})
+    _class_names(names, f"image folder {str(root)!r}")
+    files: list[Path] = []
+
+    def read(top: Path) -> tuple[np.ndarray, np.ndarray]:
+        xs, ys = [], []
+        for k, name in enumerate(names):
+            d = top / name
+            paths = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) if d.is_dir() else []
+            if not paths:
+                raise UserError(f"image folder {str(d)!r} holds no images ({', '.join(IMAGE_SUFFIXES)}); every "
+                                f"class needs some")
+            for p in paths:
+                try:
+                    with reading(p, "image"), Image.open(p) as im:
+                        im = im.convert("L" if c == 1 else "RGB")
+                        a = np.asarray(im, dtype=np.float32) / 255.0
+                except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+                    raise UserError(one_line(f"image {str(p)!r} cannot be read: {e}")) from None
+                if a.shape[:2] != (h, w):
+                    raise UserError(f"image {str(p)!r} is {a.shape[1]}x{a.shape[0]}; the recipe declares "
+                                    f"{w}x{h} (input_shape {list(input_shape)})")
+                xs.append(a[None] if c == 1 else a.transpose(2, 0, 1))
+                ys.append(k)
+                files.append(p)
+        return np.stack(xs).astype(np.float32), np.asarray(ys, np.int64)
+
+    if dirs:
+        parts = {s: read(d) for s, d in dirs.items()}
+        x = np.concatenate([parts[s][0] for s in SPLITS])
+        y = np.concatenate([parts[s][1] for s in SPLITS])
+        offsets = np.cumsum([0] + [len(parts[s][1]) for s in SPLITS])
+        given = {s: np.arange(offsets[i], offsets[i + 1]) for i, s in enumerate(SPLITS)}
+    else:
+        x, y = read(root)
+        given = None
+    out, how = _assemble(x, y, given, split, f"image folder {str(root)!r}")
+    return out, names, files, how
+
+
+def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[Path], str]:
+    """An ``.npz`` with ``x`` and ``y`` (split here) or ``x_train, y_train, x_valid, y_valid, x_test, y_test``."""
+    try:
+        with reading(path, "npz file"), np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except ValueError as e:
+        raise UserError(one_line(f"npz file {str(path)!r} cannot be read as plain arrays: {e}")) from None
+    except Exception as e:  # zipfile.BadZipFile and friends
+        raise UserError(one_line(f"npz file {str(path)!r} is damaged or not an .npz: {type(e).__name__}: {e}")) from None
+    where = f"npz file {str(path)!r}"
+    keys = set(arrays)
+    if {"x", "y"} <= keys:
+        x, y, given = arrays["x"], arrays["y"], None
+    elif all(f"{a}_{s}" in keys for a in "xy" for s in SPLITS):
+        x = np.concatenate([arrays[f"x_{s}"] for s in SPLITS])
+        y = np.concatenate([arrays[f"y_{s}"] for s in SPLITS])
+        n = np.cumsum([0] + [len(arrays[f"y_{s}"]) for s in SPLITS])
+        given = {s: np.arange(n[i], n[i + 1]) for i, s in enumerate(SPLITS)}
+        for s in SPLITS:
+            if len(arrays[f"x_{s}"]) != len(arrays[f"y_{s}"]):
+                raise UserError(f"{where}: x_{s} has {len(arrays[f'x_{s}'])} samples, y_{s} {len(arrays[f'y_{s}'])}")
+    else:
+        raise UserError(f"{where} holds arrays {', '.join(sorted(keys)) or 'none'}; it needs x and y, or x_train, "
+                        f"y_train, x_valid, y_valid, x_test and y_test")
+    if len(x) != len(y):
+        raise UserError(f"{where}: x has {len(x)} samples, y has {len(y)}")
+    if not np.issubdtype(x.dtype, np.number) or not np.issubdtype(y.dtype, np.integer) or y.ndim != 1:
+        raise UserError(f"{where}: x must be numeric and y integer class labels of shape (N,), got x {x.dtype}, "
+                        f"y {y.dtype} {y.shape}")
+    x = x.astype(np.float32)
+    if x.ndim == len(input_shape) and tuple(x.shape[1:]) == tuple(input_shape)[1:] and input_shape[0] == 1:
+        x = x[:, None]  # (N, H, W) grey images
+    _check_shape(x, input_shape, where)
+    out, how = _assemble(x, y.astype(np.int64), given, split, where)
+    return out, [path], how
+
+
+def load_csv_windows(root: Path, columns: list[str], label_column: str, classes: list[str], window: int,
+                     stride: int | None, split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[Path], str, dict]:
+    """CSV logs (one file, or a folder of ``*.csv``, or ``train/ valid/ test/`` folders of them) with a column
+    per sensor and a label per sample, cut into windows of ``window`` samples every ``stride`` samples.
+    A window takes its samples' label; a window across a label change is dropped (counted).  Inputs are
+    (channels, 1, window): a 1-D signal laid out as a one-row image, which the Edge TPU maps as CONV_2D."""
+    if not isinstance(window, int) or isinstance(window, bool) or not 4 <= window <= 65536:
+        raise UserError(f"csv-windows: window must be an integer in 4..65536, got {window!r}")
+    stride = window if stride is None else stride
+    if not isinstance(stride, int) or isinstance(stride, bool) or not 1 <= stride <= window:
+        raise UserError(f"csv-windows: stride must be an integer in 1..{window}, got {stride!r}")
+    _class_names(classes, "csv-windows classes")
+    dirs = _split_dirs(root) if root.is_dir() else None
+    tops: dict[str | None, Path] = dict(dirs) if dirs else {None: root}
+    files: list[Path] = []
+    parts: dict[str | None, tuple[list[np.ndarray], list[int]]] = {}
+    dropped = 0
+    for s, top in tops.items():
+        paths = sorted(top.glob("*.csv")) if top.is_dir() else [top]
+        if not paths:
+            raise UserError(f"csv-windows: {str(top)!r} holds no .csv files")
+        xs: list[np.ndarray] = []
+        ys: list[int] = []
+        for p in paths:
+            values, labels = _read_csv(p, columns, label_column, classes)
+            files.append(p)
+            for start in range(0, len(labels) - window + 1, stride):
+                lab = labels[start:start + window]
+                if (lab != lab[0]).any():
+                    dropped += 1
+                    continue
+                xs.append(values[start:start + window].T[:, None, :])
+                ys.append(int(lab[0]))
+        if not xs:
+            raise UserError(f"csv-windows: {str(top)!r} gives no window of {window} samples with one label")
+        parts[s] = (xs, ys)
+    if dirs:
+        x = np.concatenate([np.stack(parts[s][0]) for s in SPLITS]).astype(np.float32)
+        y = np.concatenate([np.asarray(parts[s][1], np.int64) for s in SPLITS])
+        n = np.cumsum([0] + [len(parts[s][1]) for s in SPLITS])
+        given = {s: np.arange(n[i], n[i + 1]) for i, s in enumerate(SPLITS)}
+    else:
+        x = np.stack(parts[None][0]).astype(np.float32)
+        y = np.asarray(parts[None][1], np.int64)
+        given = None
+    out, how = _assemble(x, y, given, split, f"csv-windows {str(root)!r}")
+    return out, files, how, {"windows_dropped_across_label_changes": dropped, "window": window, "stride": stride}
+
+
+def _read_csv(path: Path, columns: list[str], label_column: str, classes: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The sensor columns as float32 (T, C) and the labels as class indices (T,)."""
+    with reading(path, "CSV file"), open(path, newline="", encoding="utf-8", errors="strict") as f:
+        try:
+            rows = list(csv.reader(f))
+        except (csv.Error, UnicodeDecodeError) as e:
+            raise UserError(one_line(f"CSV file {str(path)!r} cannot be parsed: {e}")) from None
+    if not rows:
+        raise UserError(f"CSV file {str(path)!r} is empty")
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in [*columns, label_column] if c not in header]
+    if missing:
+        raise UserError(f"CSV file {str(path)!r} has no column {', '.join(map(repr, missing))}; its columns: "
+                        f"{', '.join(header)}")
+    idx = [header.index(c) for c in columns]
+    li = header.index(label_column)
+    lookup = {c: k for k, c in enumerate(classes)}
+    values = np.empty((len(rows) - 1, len(columns)), np.float32)
+    labels = np.empty(len(rows) - 1, np.int64)
+    for r, row in enumerate(rows[1:]):
+        if len(row) != len(header):
+            raise UserError(f"CSV file {str(path)!r}, line {r + 2}: {len(row)} fields, the header has {len(header)}")
+        try:
+            values[r] = [float(row[i]) for i in idx]
+        except ValueError:
+            raise UserError(f"CSV file {str(path)!r}, line {r + 2}: a sensor value is not a number "
+                            f"({', '.join(row[i] for i in idx)})") from None
+        lab = row[li].strip()
+        if lab not in lookup:
+            raise UserError(f"CSV file {str(path)!r}, line {r + 2}: label {lab!r} is not a class; valid: "
+                            f"{', '.join(classes)}")
+        labels[r] = lookup[lab]
+    bad = ~np.isfinite(values)
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise UserError(f"CSV file {str(path)!r}, line {r + 2}: column {columns[c]!r} is {values[r, c]} "
+                        f"({int(bad.sum())} missing or non-finite values); fill or drop them first")
+    return values, labels
+
+
+def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str,
+                   num_classes: int | None = None) -> tuple[Splits, list[str] | None]:
+    """Read a recipe's ``[data]`` table from ``path`` into Splits (inputs normalised, splits recorded);
+    returns the splits and the class names when the files name them."""
+    fmt = spec.get("format")
+    if fmt not in FORMATS:
+        raise UserError(f"{where}: data.format {fmt!r} is not known; valid: {', '.join(FORMATS)}")
+    if not path.exists():
+        raise UserError(f"{where}: data path {str(path)!r} does not exist")
+    split = spec.get("split") or {}
+    classes = spec.get("classes")
+    extra: dict[str, Any] = {}
+    if fmt == "image-folder":
+        if not path.is_dir():
+            raise UserError(f"{where}: an image folder must be a directory, {str(path)!r} is not")
+        if input_shape is None:
+            raise UserError(f"{where}: an image folder needs data.input_shape = [C, H, W]")
+        parts, classes, files, how = load_image_folder(path, input_shape, classes, split)
+        root = path
+    elif fmt == "npz":
+        if input_shape is None:
+            raise UserError(f"{where}: npz data needs data.input_shape")
+        parts, files, how = load_npz(path, input_shape, split)
+        root = path.parent
+    elif fmt == "idx":
+        from tasknet_edge.data.idx import load_idx_dir
+
+        shape = tuple(input_shape) if input_shape else None
+        sp = load_idx_dir(path, num_classes=num_classes or 10, image_size=shape[1:] if shape else None)
+        parts = {"train": sp.train, "valid": sp.valid, "test": sp.test}
+        how = sp.info["splits"]
+        files = []
+        root = path
+        if shape is not None:
+            _check_shape(sp.train.x, shape, f"IDX directory {str(path)!r}")
+        digest = sp.sha256
+    else:
+        columns = spec.get("columns")
+        if not isinstance(columns, list) or not columns or not all(isinstance(c, str) for c in columns):
+            raise UserError(f"{where}: csv-windows needs data.columns, a list of column names")
+        if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+            raise UserError(f"{where}: csv-windows needs data.classes, the label values in class order")
+        parts, files, how, extra = load_csv_windows(path, columns, str(spec.get("label_column", "label")),
+                                                    classes, spec.get("window", 64), spec.get("stride"), split)
+        root = path if path.is_dir() else path.parent
+        if input_shape is not None:
+            _check_shape(parts["train"].x, input_shape, where)
+    if fmt != "idx":
+        digest = files_sha256(files, root)
+    n_classes = num_classes or (len(classes) if classes else int(max(int(p.y.max()) for p in parts.values())) + 1)
+    for s, p in parts.items():
+        if len(p.y) and (p.y.min() < 0 or p.y.max() >= n_classes):
+            raise UserError(f"{where}: {s} labels range over {int(p.y.min())}..{int(p.y.max())}; class indices must "
+                            f"be in 0..{n_classes - 1}")
+    counts = {s: np.bincount(p.y, minlength=n_classes).tolist() for s, p in parts.items()}
+    if sum(1 for k in counts["train"] if k) < 2:
+        raise UserError(f"{where}: the training split holds {sum(1 for k in counts['train'] if k)} class; a "
+                        f"classifier needs at least 2")
+    parts, norm = normalise(parts, spec.get("normalize", "none"), where)
+    name = spec.get("name") or (path.name if path.is_dir() else path.stem)
+    info = {"user_data": True, "format": fmt, "path": os.fspath(path.resolve()), "splits": how,
+            "class_counts": counts, "normalisation": norm, **extra}
+    if classes:
+        info["classes"] = list(classes)
+    # the arrays depend on the files and on how they are read (window, split, normalisation), not on where
+    # the files are or what the data is called
+    how_read = {k: v for k, v in spec.items() if k not in ("path", "name", "generator")}
+    digest = hashlib.sha256((digest + json.dumps(how_read, sort_keys=True, default=str)).encode()).hexdigest()
+    return Splits(parts["train"], parts["valid"], parts["test"], source=f"{fmt} {path.resolve()}",
+                  sha256=digest, info=info, name=str(name)), classes

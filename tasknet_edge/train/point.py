@@ -1,0 +1,306 @@
+"""Algorithm 1 for one point: train a codec around the frozen task network at one (scheme, Z, lambda),
+with the restart policy of :mod:`tasknet_edge.train.restarts`, and return its metrics.
+
+What is frozen for a whole sweep comes from :mod:`tasknet_edge.train.context`; the epoch loop is
+:func:`tasknet_edge.train.loop.run_epochs`; planning, resuming and scheduling many points is
+:mod:`tasknet_edge.train.sweep`.  An attempt checkpoints after every epoch (``last.pt``) and resumes from it
+when it is the very same attempt.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from tasknet_edge.codec.codec import Codec, MessagePrior, message_counts
+from tasknet_edge.codec.message import CODES, PRIOR_TOTAL, prior_table
+from tasknet_edge.codec.schemes import (
+    Scheme,
+    effective_lam,
+    expected_code_objective,
+    get_scheme,
+    objective,
+    pairwise_recon,
+    pairwise_task_loss,
+    refines_one_byte,
+    trains_on_expected_code,
+)
+from tasknet_edge.errors import UserError
+from tasknet_edge.store.artifacts import load_checkpoint, save_checkpoint
+
+from .context import TrainingContext, evaluate, make_codec
+from .hardware import channels_last, peak_rss_mib, use_bf16
+from .options import TrainOptions, scheme_options
+from .points import KL_WARMUP_EPOCHS, point_config
+from .restarts import attempt_settings, is_collapsed, is_stuck, restart_reason, rules_for
+
+EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
+
+
+def attempt_key(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
+                lr: float, base: dict[str, Any] | None = None) -> str:
+    """What identifies one attempt: an epoch checkpoint is resumed only by the very same attempt (and, for
+    a refining point, the very same one-byte codec)."""
+    return repr(sorted({**point_config(ctx.recipe.ref, scheme.name, z, lam, ctx.cut, opts, base is not None),
+                        "attempt_seed": seed, "attempt_lr": lr,
+                        **({"refines": base["codec_sha256"]} if base else {})}.items()))
+
+
+def load_one_byte_codec(run_dir: Path) -> tuple[Codec, dict[str, Any]]:
+    """The finished one-byte codec a refining point starts from, and {"run", "codec_sha256"} to record."""
+    from tasknet_edge.store.artifacts import sha256_file
+
+    path = Path(run_dir) / "codec.pt"
+    ckpt = load_checkpoint(path, "one-byte codec")
+    try:
+        base = Codec.from_config(ckpt["codec_config"])
+        base.load_state_dict(ckpt["codec"])
+    except (KeyError, RuntimeError, TypeError, ValueError) as e:
+        raise UserError(f"{path} is not a usable codec checkpoint ({str(e).splitlines()[0][:120]})") from None
+    return base, {"run": Path(run_dir).name, "codec_sha256": sha256_file(path)}
+
+
+def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
+                lr: float, run_dir: Path, log: Callable[[str], None], fresh: bool = False,
+                base: tuple[Codec, dict[str, Any]] | None = None) -> tuple[Codec, nn.Module, dict[str, Any]]:
+    """One training attempt of Algorithm 1.  Resumes from ``last.pt`` when it belongs to this attempt."""
+    from .loop import run_epochs
+
+    if fresh:
+        (run_dir / "last.pt").unlink(missing_ok=True)
+
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    codec = make_codec(ctx, scheme, z, opts.message)
+    if base is not None:
+        codec.refine(base[0])
+    codec = codec.to(memory_format=torch.channels_last)
+    task_net = ctx.train_suffix if ctx.train_suffix is not None else ctx.suffix
+    if scheme.trains_task:  # end-to-end: f is trainable, initialised from the pre-trained weights
+        task_net = copy.deepcopy(ctx.suffix)
+        for p in task_net.parameters():
+            p.requires_grad_(True)
+    eval_net = task_net if scheme.trains_task else ctx.suffix  # accuracy is always that of f itself
+    # The rate term's prior (a running estimate, no parameters); None without a rate term.
+    prior = MessagePrior(z) if opts.rate_weight > 0 else None
+    params = list(codec.parameters()) + (list(task_net.parameters()) if scheme.trains_task else [])
+    opt = torch.optim.Adam(params, lr=lr)
+    x_all = ctx.inputs["train"]
+    y_all = ctx.targets["train"]
+    labels_all = torch.as_tensor(ctx.data.train.y)
+    n = len(x_all)
+    if n == 0:
+        raise UserError("the training split is empty")
+    steps_per_epoch = (n + opts.batch_size - 1) // opts.batch_size
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=opts.epochs * steps_per_epoch,
+                                                pct_start=0.15)
+    warmup = min(opts.warmup_steps, opts.epochs * steps_per_epoch // 4)  # never more than a quarter of training
+    start_epoch, history = 0, []
+    last = run_dir / "last.pt"
+    key = attempt_key(ctx, scheme, z, lam, opts, seed, lr, base[1] if base else None)
+    if last.is_file():
+        try:  # scratch of an interrupted attempt: a damaged one costs its epochs, never the sweep
+            state = load_checkpoint(last, "epoch checkpoint")
+            if state.get("attempt") == key:
+                codec.load_state_dict(state["codec"])
+                opt.load_state_dict(state["opt"])
+                sched.load_state_dict(state["sched"])
+                if scheme.trains_task:
+                    task_net.load_state_dict(state["task"])
+                if prior is not None:
+                    prior.load_state_dict(state["prior"])
+                gen.set_state(state["gen"])
+                start_epoch, history = int(state["epoch"]), list(state["history"])
+                if not 0 <= start_epoch <= opts.epochs:
+                    raise ValueError(f"epoch {start_epoch} of {opts.epochs}")
+                log(f"  resuming from epoch {start_epoch}")
+        except (UserError, KeyError, RuntimeError, TypeError, ValueError) as e:
+            log(f"  epoch checkpoint {last} is unusable ({str(e).splitlines()[0][:120]}); starting afresh")
+            return _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, fresh=True, base=base)
+    stuck = False
+    bf16 = use_bf16(opts.precision)
+    watch_stuck = scheme.uses_task and ctx.recipe.task == "classification"
+    watch_collapse = not scheme.uses_task
+    mean_mse = mean_predictor_mse(ctx) if watch_collapse else 0.0
+    collapsed = False
+
+    def begin_epoch(_epoch: int) -> None:
+        codec.train()
+        task_net.train() if scheme.trains_task else task_net.eval()
+        if prior is not None:
+            prior.train()
+
+    expected = trains_on_expected_code(scheme, z, codec.message)  # one categorical byte: all 256 codes scored
+    code_book = torch.eye(CODES)
+
+    def expected_step(x: torch.Tensor, idx: torch.Tensor, warm: bool) -> torch.Tensor:
+        """Every code decoded and read by f once per batch; each input's loss against each code."""
+        logits = codec.encoder.forward_stats(x)[0].float().view(len(x), CODES)
+        probs, sent = codec.code_probs(logits), logits.argmax(1)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            x_codes = codec.decoder(code_book)
+            y_codes = None if warm else task_net(x_codes)
+        losses = pairwise_recon(x, x_codes.float())
+        if not warm:
+            labels = labels_all[idx] if opts.targets == "labels" else None
+            losses = pairwise_task_loss(ctx.recipe.task, y_all[idx], y_codes.float(), labels, opts.temperature) \
+                + lam * losses
+        loss = expected_code_objective(losses, probs, sent)
+        if prior is not None:  # a rate term
+            hard = nn.functional.one_hot(sent, CODES).to(probs.dtype)
+            loss = loss + opts.rate_weight * prior.bits(hard + probs - probs.detach(), "categorical").mean()
+        return loss
+
+    def step(idx: torch.Tensor, global_step: int) -> torch.Tensor:
+        bidx = idx.numpy()
+        if isinstance(x_all, np.memmap):  # sorted reads are sequential on disk
+            bidx = np.sort(bidx)
+        x, idx = channels_last(torch.as_tensor(np.asarray(x_all[bidx]))), torch.as_tensor(bidx)
+        # A schedule against the collapse of small bottlenecks: the first steps fit reconstruction only
+        # (cheap: f is not run), so the task loss starts from images f can read.
+        warm = scheme.uses_task and not scheme.trains_task and global_step < warmup
+        if expected:
+            return expected_step(x, idx, warm)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            x_hat, z_sent, kl = codec(x)
+            y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
+        x_hat, y_hat = x_hat.float(), (y_hat.float() if y_hat is not None else None)
+        rate = prior.bits(z_sent, codec.message) if prior is not None else None
+        return objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat,
+                         rate=rate, rate_weight=opts.rate_weight,
+                         kl=kl * min(1.0, (global_step + 1) / (KL_WARMUP_EPOCHS * steps_per_epoch)),
+                         labels=labels_all[idx] if opts.targets == "labels" else None,
+                         temperature=opts.temperature)
+
+    def end_epoch(epoch: int, mean_objective: float) -> bool:
+        nonlocal stuck, collapsed
+        # Per-epoch figures only watch the run (history, stuck detection): a slice of the valid split
+        # does; train_point judges the finished attempt on all of it.
+        val = evaluate(ctx, codec, eval_net, "valid", limit=EPOCH_VALID_SAMPLES)
+        history.append({"epoch": epoch + 1, "train_objective": mean_objective,
+                        **{f"valid_{k}": v for k, v in val.items()}})
+        log(f"  epoch {epoch + 1}/{opts.epochs}: objective {mean_objective:.4f}, valid "
+            + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))
+        save_checkpoint(last, {"codec": codec.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                               "task": task_net.state_dict() if scheme.trains_task else {},
+                               "prior": prior.state_dict() if prior is not None else {},
+                               "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "attempt": key})
+        stuck = watch_stuck and is_stuck(val.get("accuracy"), ctx.recipe.num_classes, epoch + 1, opts.epochs)
+        collapsed = watch_collapse and is_collapsed(val["recon_loss"], mean_mse, epoch + 1, opts.epochs)
+        return stuck or collapsed
+
+    run_epochs(step, n=n, batch_size=opts.batch_size, epochs=opts.epochs, opt=opt, sched=sched, gen=gen,
+               start_epoch=start_epoch, begin_epoch=begin_epoch, end_epoch=end_epoch, desc="  epoch",
+               progress=opts.progress)
+    return codec, eval_net, {"history": history, "stuck": stuck, "collapsed": collapsed}
+
+
+def mean_predictor_mse(ctx: TrainingContext, n: int = 5000) -> float:
+    """Per-element MSE on the validation inputs of sending nothing: predicting the training mean."""
+    mean = np.asarray(ctx.inputs["train"][:n], dtype=np.float64).mean(axis=0)
+    val = np.asarray(ctx.inputs["valid"][:EPOCH_VALID_SAMPLES], dtype=np.float64)
+    return float(((val - mean) ** 2).mean()) if len(val) else 0.0
+
+
+def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,
+                opts: TrainOptions, *, floor_accuracy: float | None = None,
+                prior_attempts: list[dict[str, Any]] | None = None, refine_from: Path | None = None,
+                log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Train one (scheme, Z, lambda) point and return its metrics.
+
+    Recovery: a run stuck near chance accuracy, or one that falls more than 0.5 points below a smaller
+    Z of the same sweep (``floor_accuracy``), is restarted with a new seed and a lower learning rate, up to
+    ``opts.max_restarts`` times; the best attempt by validation accuracy is kept and the metrics say so.
+    ``prior_attempts``: attempts made already (a speculative start the floor refused): counted, not rerun.
+    ``refine_from``: the run directory of a finished one-byte point of the same chain; a categorical point
+    at Z >= 2 then starts from its codec (:meth:`Codec.refine`) instead of from scratch.
+    """
+    scheme = get_scheme(scheme_name)
+    lam = effective_lam(scheme, lam)
+    one_byte = None
+    if refine_from is not None:
+        if not refines_one_byte(scheme, z, opts.message):
+            raise UserError(f"only a categorical point at Z >= 2 of a task-trained scheme refines a one-byte "
+                            f"codec, not {scheme.name} at Z = {z}")
+        one_byte = load_one_byte_codec(refine_from)
+    opts = scheme_options(opts, scheme.name, z, refines=one_byte is not None)
+    recipe = ctx.recipe
+    in_bytes = int(np.prod(recipe.input_shape))
+    base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
+            "task_metric": "accuracy" if recipe.task == "classification" else "task_loss",
+            "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
+    t0 = time.time()
+    if not scheme.trains_codec:
+        res = evaluate(ctx, None, ctx.suffix, "test")  # the inputs are the prefix's features at a cut
+        return {**base, "z": None, "test_accuracy": res.get("accuracy"), "task_loss": res["task_loss"],
+                "recon_loss": 0.0, "payload_bytes": in_bytes, "payload_bytes_float32": 4 * in_bytes,
+                "train_seconds": 0.0, "restarts": 0, "recovered": False, "peak_rss_mib": peak_rss_mib()}
+    if z is None or z < 1:
+        raise UserError(f"Z must be >= 1, got {z}")
+    attempts: list[dict[str, Any]] = list(prior_attempts or [])
+    best = None
+    for attempt in range(len(attempts), max(opts.max_restarts, len(attempts)) + 1):
+        seed, lr = attempt_settings(opts.seed, opts.lr, attempt)
+        if attempt:
+            log(f"  restart {attempt}/{opts.max_restarts} (seed {seed}, lr {lr:g}): {attempts[-1]['reason']}")
+            (run_dir / "last.pt").unlink(missing_ok=True)
+        codec, task_net, info = _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, base=one_byte)
+        val = evaluate(ctx, codec, task_net, "valid")
+        acc = val.get("accuracy")
+        reason = restart_reason(acc, stuck=info["stuck"], floor=floor_accuracy, collapsed=info["collapsed"])
+        attempts.append({"seed": seed, "lr": lr, "valid": val, "reason": reason, "epochs": len(info["history"])})
+        # Prefer a healthy attempt over a stuck or non-monotone one, then the better validation score.
+        score = (reason is None, acc if acc is not None else -val["task_loss"])
+        if best is None or score > best[0]:
+            best = (score, codec, task_net, info, attempt)
+        if reason is None:
+            break
+    assert best is not None
+    _, codec, task_net, info, chosen = best
+    test = evaluate(ctx, codec, task_net, "test")
+    # The prior table an entropy-coded export ships: the final encoder's training-split byte histogram.
+    table = prior_table(message_counts(codec.encoder, ctx.inputs["train"]))
+    nll = -np.log2(table / PRIOR_TOTAL)
+    entropy = {f"entropy_bits_{s}": float((message_counts(codec.encoder, ctx.inputs[s]) * nll).sum()
+                                          / len(ctx.inputs[s])) for s in ("valid", "test")}
+    ckpt = {"codec": codec.state_dict(), "codec_config": codec.config, "z": z, "in_shape": list(ctx.codec_in_shape),
+            "variational": scheme.variational, "message": codec.message, "prior_table": table.tolist()}
+    if scheme.trains_task:
+        ckpt["task"] = task_net.state_dict()
+    codec_sha256 = save_checkpoint(run_dir / "codec.pt", ckpt)
+    (run_dir / "last.pt").unlink(missing_ok=True)
+    return {
+        **base,
+        "codec_sha256": codec_sha256,  # load_run and a resumed sweep trust codec.pt only with this hash
+        "test_accuracy": test.get("accuracy"),
+        "task_loss": test["task_loss"],
+        "recon_loss": test["recon_loss"],
+        "agreement_with_f": test.get("agreement_with_f"),
+        "message": codec.message,
+        **({"refines": one_byte[1]} if one_byte else {}),  # the one-byte point it started from (its codec's hash)
+        "payload_bytes": z,  # one byte per value: exactly the message the robot sends
+        "payload_bytes_float32": 4 * z,  # the paper's figure (Z float32 values)
+        # ideal entropy-coded size (bits per message under the shipped prior table; frames add their overhead)
+        **entropy,
+        "rate_weight": opts.rate_weight,
+        "train_seconds": time.time() - t0,
+        "epochs": opts.epochs,
+        "training_precision": "bf16" if use_bf16(opts.precision) else "fp32",
+        "restarts": len(attempts) - 1,
+        "recovered": len(attempts) > 1 and attempts[chosen]["reason"] is None,
+        "restart_reasons": [a["reason"] for a in attempts if a["reason"]],
+        "restart_rules": rules_for(scheme.uses_task, recipe.task == "classification"),
+        "attempts": attempts,
+        "chosen_attempt": chosen,
+        "history": info["history"],
+        "codec_params": sum(p.numel() for p in codec.parameters()),
+        "encoder_params": sum(p.numel() for p in codec.encoder.parameters()),
+        "peak_rss_mib": peak_rss_mib(),
+    }
