@@ -31,7 +31,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from tasknet_edge.train.hardware import channels_last
+from tasknet_edge.bench.figures import record
+from tasknet_edge.codec.codec import Codec
+from tasknet_edge.split.cut import feature_codec_kwargs, split_model
+from tasknet_edge.train.cache import cache_key, cached_features
+from tasknet_edge.train.hardware import channels_last, use_bf16
 
 
 def _b0(image_size: int) -> nn.Module:
@@ -83,13 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from tasknet_edge.train.hardware import use_bf16
-
     bf16 = use_bf16(args.precision)
-
-    from tasknet_edge.codec.codec import Codec
-    from tasknet_edge.split.cut import feature_codec_kwargs, split_model
-    from tasknet_edge.train.cache import cache_key, cached_features
 
     size = args.image_size
     model = _b0(size)
@@ -155,8 +153,6 @@ def main(argv: list[str] | None = None) -> int:
     for loss, x_ in speedups.items():
         print(f"[{'PASS' if x_ >= 3.0 else 'FAIL'}] {loss}-loss codec training at cut {sp.cut} >= 3x faster with the "
               f"cache: {x_:.1f}x")
-    from tasknet_edge.bench.figures import record
-
     record("cache_bench", f"python -m tasknet_edge.benchmarks.cache_bench --precision {args.precision} --steps "
            f"{args.steps}", [(f"prefix cache, codec step at {sp.cut} ({loss} loss)", f"{x_:.1f}x faster")
                              for loss, x_ in speedups.items()], out_dir=args.figures)

@@ -20,6 +20,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tasknet_edge.export.edgetpu_check import check_model, format_size
+
+from tasknet_edge.bench.figures import record
+from tasknet_edge.store.artifacts import atomic_path
 
 CACHE = Path(os.environ.get("TASKNET_BENCH_CACHE", "/tmp/tasknet_edge_bench")) / "check_bench_mobilenetv2_int8.tflite"
 
@@ -30,8 +34,6 @@ def build_model(path: Path = CACHE) -> Path:
         return path
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     import tensorflow as tf
-
-    from tasknet_edge.store.artifacts import atomic_path
 
     # MobileNetV2 (alpha 1.3, random weights: no download): ~5.4 M parameters in ~65 operations, the
     # shape of a real robot-side network; 96x96 input keeps the conversion quick.
@@ -63,8 +65,6 @@ def main() -> None:
     path = args.model or build_model()
 
     t0 = time.perf_counter()
-    from tasknet_edge.export.edgetpu_check import check_model, format_size
-
     report = check_model(path, real_compiler=False)
     cold = time.perf_counter() - t0  # includes importing the tflite package (~200 modules) and reading
     warm = []
@@ -79,8 +79,6 @@ def main() -> None:
     cli = [time_cli(path) for _ in range(max(args.repeat // 2, 1))]
     print(f"tasknet check (fresh process, end to end): {statistics.median(cli) * 1000:.0f} ms median of "
           f"{len(cli)} (max {max(cli) * 1000:.0f} ms); target < 2000 ms")
-    from tasknet_edge.bench.figures import record
-
     record("check_bench", "python -m tasknet_edge.benchmarks.check_bench",
            [(f"tasknet check (emulated), {format_size(path.stat().st_size)} int8 model, {report.ops_total} ops",
              f"{statistics.median(warm) * 1000:.0f} ms in-process, {statistics.median(cli) * 1000:.0f} ms end to end")],

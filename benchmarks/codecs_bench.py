@@ -20,10 +20,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.cli.main import main as cli
+
+from tasknet_edge.bench.figures import record
+from tasknet_edge.errors import UserError
+from tasknet_edge.recipes import get_recipe
+from tasknet_edge.store.artifacts import read_json
+
 
 def parse_target(arg: str) -> tuple[str, str, str]:
-    from tasknet_edge.errors import UserError
-
     recipe, sep, rest = arg.partition("=")
     if not sep or not recipe or not rest:
         raise UserError(f"{arg!r}: give RECIPE=SWEEP_DIR[:SCHEME], e.g. mnist=runs/mnist-sweep")
@@ -98,13 +103,6 @@ def main(argv: list[str] | None = None) -> int:
                          "without coding anything again")
     args = ap.parse_args(argv)
     from click.testing import CliRunner
-    from tasknet_edge.cli.main import main as cli
-
-    from tasknet_edge.bench.figures import record
-    from tasknet_edge.errors import UserError
-    from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.store.artifacts import read_json
-
     try:
         targets = [parse_target(t) for t in args.targets]
         rows: list[tuple[str, str]] = []

@@ -30,14 +30,17 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.bench.figures import record
+from tasknet_edge.bench.wire_bytes import measure_point
+from tasknet_edge.errors import UserError
+from tasknet_edge.store.artifacts import write_json
+
 TARGET_BYTES = 0.6
 TARGET_PP = 1.0
 
 
 def _runs(paths: list[str]) -> list[Path]:
     """Trained run directories among ``paths`` and their subdirectories (sorted, each once)."""
-    from tasknet_edge.errors import UserError
-
     out: list[Path] = []
     for p in map(Path, paths):
         cands = [p] if (p / "metrics.json").is_file() else sorted(d for d in p.glob("*") if (d / "codec.pt").is_file())
@@ -97,11 +100,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from tasknet_edge.bench.figures import record
-    from tasknet_edge.bench.wire_bytes import measure_point
-    from tasknet_edge.errors import UserError
-    from tasknet_edge.store.artifacts import write_json
-
     try:
         batches = [int(b) for b in args.batch.split(",")]
     except ValueError:

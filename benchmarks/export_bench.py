@@ -10,6 +10,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from tasknet_edge.bench.figures import record
+from tasknet_edge.errors import UserError
+
 
 def main(argv: list[str] | None = None) -> None:
     import argparse
@@ -17,7 +20,6 @@ def main(argv: list[str] | None = None) -> None:
 
     from tasknet_edge.export.pipeline import export_pair
 
-    from tasknet_edge.errors import UserError
     from tasknet_edge.train.samples import mnist_arrays, tiny_pair
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -55,8 +57,6 @@ def main(argv: list[str] | None = None) -> None:
     print(f"accuracy            int8 deployed {rep['int8_test_accuracy']:.4f}, float {rep['float_test_accuracy']:.4f}")
     for step, s in rep.get("step_seconds", {}).items():
         print(f"  {step:<18}{s:8.1f} s")
-    from tasknet_edge.bench.figures import record
-
     record("export_bench", "python -m tasknet_edge.benchmarks.export_bench", [
         ("export of an MNIST-sized robot/server pair (z=8) to int8 TFLite + ONNX", f"{secs:.0f} s; robot.tflite "
          f"{rep['robot_tflite_bytes']} B, {rep['ops_on_edgetpu']}/{rep['ops_total']} ops mapped (emulated)"),

@@ -24,8 +24,13 @@ import sys
 
 import numpy as np
 import torch
+from tasknet_edge.cli.lists import parse_int_list
 
 from tasknet_edge.errors import UserError
+from tasknet_edge.store.artifacts import manifest, write_json
+from tasknet_edge.train.context import build_context
+from tasknet_edge.train.hardware import channels_last
+from tasknet_edge.train.options import TrainOptions
 
 
 def probe(recipe: str, cut: str, zs: list[int], fit_samples: int = 3200, *, limit: int | None = None,
@@ -34,11 +39,6 @@ def probe(recipe: str, cut: str, zs: list[int], fit_samples: int = 3200, *, limi
 
     ``limit``/``test_limit`` take data slices as in ``tasknet train`` (tests); ``home`` a task-model home.
     """
-    from tasknet_edge.store.artifacts import manifest
-    from tasknet_edge.train.context import build_context
-    from tasknet_edge.train.hardware import channels_last
-    from tasknet_edge.train.options import TrainOptions
-
     ctx = build_context(recipe, cut=cut, opts=TrainOptions(progress=False, limit=limit, test_limit=test_limit),
                         home=home, log=log)
     if ctx.recipe.task != "classification":
@@ -87,10 +87,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="directory for probe.json")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    from tasknet_edge.cli.lists import parse_int_list
-
-    from tasknet_edge.store.artifacts import write_json
-
     try:
         res = probe(args.recipe, args.cut, parse_int_list(args.z, "Z"), args.fit_samples)
     except UserError as e:

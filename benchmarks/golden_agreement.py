@@ -18,6 +18,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.bench.figures import record
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DIRS = (ROOT / "tests" / "data" / "coral", ROOT.parent / "shared" / "coral-golden")
 
@@ -77,8 +79,6 @@ def main() -> None:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {args.json}")
-    from tasknet_edge.bench.figures import record
-
     record("golden_agreement", "python -m tasknet_edge.benchmarks.golden_agreement",
            [("emulated Edge TPU check vs the real edgetpu_compiler (CPU placement, Coral's models)",
              f"{summary['pairs_agree']} of {summary['pairs']} compiled pairs agree; {summary['unpaired_accepted']} of "

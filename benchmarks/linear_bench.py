@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.bench.figures import record
 from tasknet_edge.recipes.linear import RECIPE
 
 ORDER = ("tasknet", "task-aware", "task-agnostic", "end-to-end", "uncompressed")
@@ -138,8 +139,6 @@ def main(argv: list[str] | None = None) -> int:
         {"args": {k: str(v) for k, v in vars(args).items()}, "seconds": elapsed,
          "targets": [{"name": n, "value": v, "pass": ok} for n, v, ok in checks], "results": results}, indent=1))
     print(f"\nwrote {args.out / 'linear_bench.png'} and {args.out / 'results.json'}")
-    from tasknet_edge.bench.figures import record
-
     record("linear_bench", "python -m tasknet_edge.benchmarks.linear_bench",
            [(f"linear case: {n}", f"{v:.3e} ({'pass' if ok else 'FAIL'})") for n, v, ok in checks],
            out_dir=args.figures)

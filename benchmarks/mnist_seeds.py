@@ -27,6 +27,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tasknet_edge.bench.figures import record
+from tasknet_edge.errors import UserError
+from tasknet_edge.store.records import read_metrics
+from tasknet_edge.train.options import check_seed
+
 ZS = (3, 1)
 LIMITS_PT = {3: 1.0, 1: 1.5}  # worst seed
 GOALS_PT = {3: ("mean", 0.5), 1: ("worst", 1.0)}
@@ -100,7 +105,6 @@ def run_tasks(tasks: list[Task], out: Path, jobs: int, poll_s: float = 2.0) -> N
 
 def collect(out: Path, seeds: list[int], lam: float) -> list[dict]:
     """Per seed: f's test accuracy (the run's own uncompressed reference) and each Z's test accuracy."""
-    from tasknet_edge.store.records import read_metrics
     from tasknet_edge.train.points import point_name
 
     rows = []
@@ -145,9 +149,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="commands run at once (one torch thread each)")
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
-    from tasknet_edge.errors import UserError
-    from tasknet_edge.train.options import check_seed
-
     try:
         seeds = [check_seed(int(s)) for s in args.seeds.split(",")]
     except ValueError:
@@ -182,8 +183,6 @@ def main(argv: list[str] | None = None) -> int:
                                "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]},
                               indent=2))
     tmp.replace(out / "seeds.json")
-    from tasknet_edge.bench.figures import record
-
     measured = [r for r in rows if r.get("z3") is not None and r.get("z1") is not None]
     record("mnist_seeds", "python -m tasknet_edge.benchmarks.mnist_seeds", [
         (f"MNIST over {len(seeds)} seeds (fresh f + codec each): f test accuracy",

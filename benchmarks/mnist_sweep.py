@@ -23,6 +23,9 @@ import resource
 import time
 from pathlib import Path
 
+from tasknet_edge.bench.figures import record
+from tasknet_edge.bench.report import table
+
 SCHEMES = ["tasknet", "task-aware", "task-agnostic", "end-to-end", "uncompressed"]
 ZS = [1, 2, 3, 4, 8, 16, 32]
 
@@ -64,7 +67,6 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
 
-    from tasknet_edge.bench.report import table
     from tasknet_edge.train.hardware import peak_rss_mib
     from tasknet_edge.train.points import train_options
     from tasknet_edge.train.sweep import sweep
@@ -92,8 +94,6 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out, "targets.json").write_text(json.dumps(
         {"sweep_seconds": seconds, "peak_rss_mib": peak, "restarted": recovered,
          "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks]}, indent=2))
-    from tasknet_edge.bench.figures import record
-
     by = {(r["scheme"], r.get("z")): r["test_accuracy"] for r in results}
     kind3 = next(r.get("message") for r in results if r["scheme"] == "tasknet" and r.get("z") == 3)
     pct = lambda a: f"{100 * a:.2f}%"  # noqa: E731

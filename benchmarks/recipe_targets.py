@@ -22,6 +22,10 @@ import json
 import time
 from pathlib import Path
 
+from tasknet_edge.bench.figures import record
+from tasknet_edge.bench.report import table
+from tasknet_edge.recipes import get_recipe
+
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = {
     "sensors": {"ref": "sensors", "zs": [1, 2, 4, 8], "export_z": None, "max_z": 4},
@@ -45,9 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from tasknet_edge.export.runs_export import export_run
 
-    from tasknet_edge.bench.report import table
     from tasknet_edge.models.store import pretrain
-    from tasknet_edge.recipes import get_recipe
     from tasknet_edge.train.points import train_options
     from tasknet_edge.train.sweep import sweep
 
@@ -98,8 +100,6 @@ def main(argv: list[str] | None = None) -> int:
                "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks],
                "points": {f"{r['scheme']} Z={r['z']}": r["test_accuracy"] for r in res}}
     (out / "targets.json").write_text(json.dumps(summary, indent=2))
-    from tasknet_edge.bench.figures import record
-
     name = recipe.display_name if args.recipe != "sensors" else "sensors (SYNTHETIC)"
     rows = [(f"{name}: task net (uncompressed), test", pct(unc_test))]
     rows += [(f"{name}: tasknet / task-agnostic Z={z}", f"{pct(tn[z]['test_accuracy'])} / {pct(ag[z]['test_accuracy'])}")

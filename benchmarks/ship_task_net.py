@@ -16,6 +16,8 @@ import os
 import shutil
 from pathlib import Path
 
+from tasknet_edge.recipes import get_recipe
+
 COMMAND = "tasknet pretrain mnist --seed 0 --threads 1"
 
 
@@ -27,8 +29,6 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     from tasknet_edge.models.store import model_dir, pretrain
-    from tasknet_edge.recipes import get_recipe
-
     recipe = get_recipe("mnist")
     home = Path(args.home)
     info = pretrain(recipe, home=home, seed=0, progress=False)

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tasknet_edge.store.artifacts import write_json
+
 
 def analyse(run_dir: str | Path, split: str = "valid", batch: int = 1000) -> dict:
     """The figures above for one run (JSON-ready)."""
@@ -80,8 +82,6 @@ def main(argv: list[str] | None = None) -> int:
               f"saturated bytes {sat}; Fisher ratio per byte {fisher}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from tasknet_edge.store.artifacts import write_json
-
     write_json(out / "stuck_point.json", rows)
     print(f"wrote {out / 'stuck_point.json'}")
     return 0

@@ -28,6 +28,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.bench.figures import record
+from tasknet_edge.bench.report import table
+from tasknet_edge.errors import UserError
+from tasknet_edge.recipes import get_recipe
+from tasknet_edge.store.artifacts import write_json
+
 CUTS_4C_ON = ["4c", "5a", "5b", "5c", "6a", "6b", "6c", "6d"]
 EXPORT_SECONDS_TARGET = 180.0
 INT8_GAP_TARGET = 0.01
@@ -108,10 +114,6 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.benchmarks.feature_probe import probe
     from tasknet_edge.export.runs_export import export_run
 
-    from tasknet_edge.bench.report import table
-    from tasknet_edge.errors import UserError
-    from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.store.artifacts import write_json
     from tasknet_edge.train.points import point_name, train_options
     from tasknet_edge.train.sweep import sweep
 
@@ -158,8 +160,6 @@ def main(argv: list[str] | None = None) -> int:
     write_json(out / "targets.json", {"recipe": rec.name, "reduced": reduced,
                                       "checks": [{"target": n, "pass": ok, "measured": d} for n, ok, d in checks],
                                       "pca_reference_5c_z16": ref, "export_5c": export})
-    from tasknet_edge.bench.figures import record
-
     argv_used = sys.argv[1:] if argv is None else argv
     label = f"terrain ({rec.name}, synthetic{', REDUCED ' + ' '.join(reduced) if reduced else ''})"
     record("terrain_targets", "python -m tasknet_edge.benchmarks.terrain_targets " + shlex.join(argv_used),

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_BYTES
+from tasknet_edge.export.runtime import RobotEncoder, interpreter_name
 
 from tasknet_edge.codec import message as msg
 from tasknet_edge.errors import UserError, choices
@@ -283,7 +284,6 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
     ``progress`` one line per slow step.
     """
     import torch
-    from tasknet_edge.export.runtime import RobotEncoder, interpreter_name
 
     from .server_export import export_server_onnx, run_server_onnx
     from .tflite_export import (

@@ -13,7 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from tasknet_edge.codec import message as msg
 from tasknet_edge.errors import UserError
+from tasknet_edge.store.artifacts import sha256_file
 
 DEFAULT_CALIB_SAMPLES = 256  # the converter's calibration settles within a few hundred samples
 
@@ -36,7 +38,6 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     ``limit`` evaluates on the first N test samples only; ``budget_mib`` is the on-chip parameter
     budget the Edge TPU check uses.  A directory without a trained codec is a UserError.
     """
-    from tasknet_edge.store.artifacts import sha256_file
     from tasknet_edge.store.runs import load_run
 
     from .edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
@@ -68,7 +69,6 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
     budget = int((budget_mib if budget_mib is not None else DEFAULT_ON_CHIP_BUDGET_MIB) * 2**20)
     # The entropy coder's table: the one training fitted on the whole training split, or (runs trained before
     # tables were stored) the same fit now.
-    from tasknet_edge.codec import message as msg
     from tasknet_edge.codec.codec import message_counts
 
     prior = run.prior_table if run.prior_table is not None else msg.prior_table(message_counts(run.robot, data.train.x))

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from tasknet_edge.export.runtime import ServerDecoder
 
 from tasknet_edge.store.artifacts import atomic_path
 
@@ -51,8 +52,6 @@ def export_server_onnx(server: nn.Module, z: int, out_path: str | os.PathLike, *
 def _check(server: nn.Module, path: Path, messages: np.ndarray, atol: float) -> float:
     import onnx
     import torch
-    from tasknet_edge.export.runtime import ServerDecoder
-
     onnx.checker.check_model(os.fspath(path))
     dec = ServerDecoder(path)
     with torch.no_grad():
@@ -67,8 +66,6 @@ def _check(server: nn.Module, path: Path, messages: np.ndarray, atol: float) -> 
 
 def run_server_onnx(path: str | os.PathLike, messages: np.ndarray, batch: int = 256) -> np.ndarray:
     """Decode int8 messages [N, Z] with onnxruntime in chunks (the deployed server path)."""
-    from tasknet_edge.export.runtime import ServerDecoder
-
     dec = ServerDecoder(path)
     outs = [dec.decode_many(messages[i:i + batch]) for i in range(0, len(messages), batch)]
     return np.concatenate(outs) if outs else np.zeros((0,), np.float32)

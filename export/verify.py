@@ -12,6 +12,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from tasknet_edge.errors import UserError, reading
+from tasknet_edge.link.deploy import load_prior as read_verified_prior
+from tasknet_edge.store.artifacts import json_field, read_json
 
 from .runtime import RobotEncoder, ServerDecoder
 
@@ -21,8 +23,6 @@ if TYPE_CHECKING:
 
 def export_hashes(export_dir: str | os.PathLike) -> dict[str, str]:
     """{file name: sha256} of an export's outputs, from its manifest.json."""
-    from tasknet_edge.store.artifacts import json_field, read_json
-
     path = Path(export_dir) / "manifest.json"
     outputs = json_field(read_json(path, "export manifest"), "outputs", dict, path)
     if not all(isinstance(v, str) for v in outputs.values()):
@@ -45,8 +45,6 @@ def verified_bytes(path: str | os.PathLike, sha256: str | None) -> bytes:
 def load_prior(export_dir: str | os.PathLike, z: int | None = None) -> np.ndarray:
     """The export's entropy-coding prior table (``prior.json``), only with the bytes its manifest hashed (one
     reader for both: the link's, which a robot imports without this module)."""
-    from tasknet_edge.link.deploy import load_prior as read_verified_prior
-
     return read_verified_prior(Path(export_dir), export_hashes(export_dir), z)
 
 

@@ -96,7 +96,7 @@ def test_message_kind_auto_rule():
 def test_point_config_records_the_built_message_kind():
     """A sweep's resume key names the kind a point was built with, so a changed "auto" rule cannot reuse a
     point of the old kind; points recorded with "auto" still resume when their metrics name the same kind."""
-    from tasknet_edge.train.points import point_config, same_config
+    from tasknet_edge.train.points import CONFIG_VERSION, point_config, same_config
 
     o = TrainOptions()
     assert point_config("mnist", "tasknet", 3, 0.01, None, o)["message"] == "categorical"
@@ -104,10 +104,15 @@ def test_point_config_records_the_built_message_kind():
     assert point_config("mnist", "task-agnostic", 1, 0.0, None, o)["message"] == "scalar"
     assert point_config("mnist", "uncompressed", None, 0.0, None, o)["message"] == "auto"
     cfg = point_config("mnist", "tasknet", 3, 0.01, None, o)
-    legacy = {**cfg, "message": "auto"}
+    assert cfg["config_version"] == CONFIG_VERSION and cfg["augment"] == "none" and cfg["rate_weight"] == 0.0
+    # version 1 left out the options at their old defaults and could say "auto": migrated, not dropped
+    legacy = {k: v for k, v in cfg.items() if k not in ("config_version", "augment", "rate_weight")}
+    legacy["message"] = "auto"
     assert same_config(legacy, cfg, {"message": "categorical"})
     assert not same_config(legacy, cfg, {"message": "scalar"})  # trained under the old rule: retrain
+    assert not same_config({**legacy, "augment": "flips"}, cfg, {"message": "categorical"})
     assert not same_config({**cfg, "epochs": 9}, cfg, {"message": "categorical"})
+    assert not same_config({**cfg, "message": "auto"}, cfg, {"message": "categorical"})  # v2 names its kind
 
 
 def test_task_loss_is_zero_only_when_outputs_agree():

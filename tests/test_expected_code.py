@@ -118,7 +118,7 @@ def test_flipped_views_and_their_refusals():
     terrain = train_options("terrain")
     assert terrain.augment == "flips"
     assert point_config("terrain", "task-aware", 128, 0.0, "5c", terrain)["augment"] == "flips"
-    assert "augment" not in point_config("mnist", "tasknet", 3, 0.01, None, train_options("mnist"))
+    assert point_config("mnist", "tasknet", 3, 0.01, None, train_options("mnist"))["augment"] == "none"
 
 
 def test_augmented_training_views_get_their_own_cache(mnist_home):

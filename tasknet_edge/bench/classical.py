@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from tasknet_edge.errors import UserError, choices
+from tasknet_edge.store.artifacts import atomic_path
 
 TOLERANCE = 0.01  # "within 1 point of uncompressed accuracy"
 
@@ -504,8 +505,6 @@ def plot(path: str | Path, result: dict[str, Any], learned: Sequence[dict[str, A
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import FuncFormatter, NullFormatter
-
-    from tasknet_edge.store.artifacts import atomic_path
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
     groups: dict[str, list[dict[str, Any]]] = {}

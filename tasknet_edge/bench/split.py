@@ -28,16 +28,25 @@ import numpy as np
 import torch
 from torch import nn
 
+from tasknet_edge.bench.classical import mean_sizes
 from tasknet_edge.bench.sweeps import best_accuracy, load_sweep
+from tasknet_edge.codec.codec import CODES, Codec, RobotSide
+from tasknet_edge.codec.message import resolve_kind
 from tasknet_edge.errors import UserError
+from tasknet_edge.export.edgetpu_check import check_model
 from tasknet_edge.export.edgetpu_facts import (
     DEFAULT_ON_CHIP_BUDGET_BYTES,
     EDGETPU_MODEL,
     USB_BYTES_PER_S,
     edgetpu_estimate_ms,
 )
+from tasknet_edge.export.pipeline import robot_for_export
+from tasknet_edge.export.tflite_export import torch_to_int8_tflite
 from tasknet_edge.link import frame
 from tasknet_edge.link.emulator import parse_link
+from tasknet_edge.split.cut import canonical_cut, feature_codec_kwargs, list_cuts, split_model
+from tasknet_edge.split.macs import count
+from tasknet_edge.store.artifacts import atomic_path
 
 HEADER_BYTES = frame.HEADER_BYTES  # the link's real header (tasknet_edge.link.frame), one message per frame
 HEADER_LAYOUT = frame.HEADER_LAYOUT
@@ -49,8 +58,6 @@ def _raw_image_bytes(raw_inputs: np.ndarray | None, raw_codecs: Sequence[Any],
     """Mean file bytes of the raw inputs per image-codec setting (empty when none is given)."""
     if raw_inputs is None or not raw_codecs:
         return {}
-    from tasknet_edge.bench.classical import mean_sizes
-
     if tuple(raw_inputs.shape[1:]) != input_shape:
         raise UserError(f"raw inputs are {tuple(raw_inputs.shape[1:])}, the benchmarked input {input_shape}")
     return mean_sizes(raw_inputs, raw_codecs)
@@ -68,8 +75,6 @@ def _median_ms(fn, repeats: int, warmup: int) -> float:
 
 
 def _robot_models(robot_tflite: str | Path | dict[str, str | Path] | None, cuts: list[str]) -> dict[str, Path]:
-    from tasknet_edge.split.cut import canonical_cut
-
     if robot_tflite is None:
         return {}
     if isinstance(robot_tflite, dict):
@@ -127,11 +132,6 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
                  codec_sweep_dir, robot_tflite, repeats, warmup, budget_bytes, recipe, model_name,
                  measure_latency, usb_bytes_per_s, progress, raw_inputs, raw_codecs,
                  check_inputs) -> dict[str, Any]:
-    from tasknet_edge.codec.codec import CODES, Codec, RobotSide
-    from tasknet_edge.codec.message import resolve_kind
-    from tasknet_edge.split.cut import canonical_cut, feature_codec_kwargs, list_cuts, split_model
-    from tasknet_edge.split.macs import count
-
     t0 = time.perf_counter()
     input_shape = tuple(int(d) for d in input_shape)
     z = int(z)
@@ -282,10 +282,6 @@ def robot_check(robot: nn.Module, calib_x: np.ndarray, budget_bytes: int) -> dic
     off chip, the model's size and how long the conversion took."""
     import tempfile
 
-    from tasknet_edge.export.edgetpu_check import check_model
-    from tasknet_edge.export.pipeline import robot_for_export
-    from tasknet_edge.export.tflite_export import torch_to_int8_tflite
-
     calib = np.asarray(calib_x, dtype=np.float32)
     t = time.perf_counter()
     export_robot, _ = robot_for_export(robot, calib)
@@ -399,8 +395,6 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from tasknet_edge.store.artifacts import atomic_path
 
     rows = result["rows"]
     cuts = [r["cut"] for r in rows]

@@ -10,10 +10,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.codec import message as msg
+from tasknet_edge.errors import UserError
+
 
 def frames_for(q, *, payload: str, batch: int, table, cid: int) -> list[bytes]:
     """The frames a robot sends for messages ``q`` [N, Z] in batches of ``batch``."""
-    from tasknet_edge.codec import message as msg
     from tasknet_edge.link import frame
 
     out = []
@@ -30,7 +32,6 @@ def messages_of(frames: list[bytes], *, payload: str, z: int, table, cid: int):
     """Parse and decode frames back to int8 messages [N, Z] (what the server does with them)."""
     import numpy as np
 
-    from tasknet_edge.codec import message as msg
     from tasknet_edge.link import frame
 
     parts = []
@@ -51,9 +52,7 @@ def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
     import numpy as np
     import torch
 
-    from tasknet_edge.codec import message as msg
     from tasknet_edge.codec.codec import message_counts, to_message
-    from tasknet_edge.errors import UserError
     from tasknet_edge.link import frame
     from tasknet_edge.store.runs import load_run
 

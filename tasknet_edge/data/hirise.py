@@ -27,7 +27,7 @@ import numpy as np
 
 from tasknet_edge.data.splits import ArraySplit, Splits
 from tasknet_edge.data.terrain import CLASSES, cache_dir, to_input
-from tasknet_edge.errors import UserError
+from tasknet_edge.errors import UserError, decode_errors
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 _AUG_SUFFIX = re.compile(r"-(r90|r180|r270|fh|fv|brt)$", re.IGNORECASE)
@@ -180,8 +180,6 @@ def load_hirise(data_dir: str | Path, size: int = 64, seed: int = 0, cache: Path
     for (p, y, _), s in zip(entries, splits, strict=True):
         h.update(f"{p.relative_to(root)}\t{y}\t{s}\t{p.stat().st_size}\n".encode())
     digest = h.hexdigest()
-    from tasknet_edge.errors import decode_errors
-
     cache_path = (cache or cache_dir()) / f"hirise-{size}px-{digest[:16]}.npz"
     images: np.ndarray | None = None
     if cache_path.exists():

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from tasknet_edge.store.artifacts import atomic_dir, write_json
+
 SIMULATOR_VERSION = 1
 PERIOD_S = 5.0
 CLASSES = ("normal", "tampering", "heat-spike")
@@ -133,8 +135,6 @@ def simulate(window: int = 64, out_dir: str | None = None) -> Path:
     """Write the synthetic logs (once; reused while the simulator and its config are the same) and return
     their folder: ``<TASKNET_HOME>/data/sensors-sim-<hash>/{train,valid,test}/node_XX.csv``."""
     from tasknet_edge.models.store import tasknet_home
-    from tasknet_edge.store.artifacts import atomic_dir, write_json
-
     cfg = config(int(window))
     digest = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:12]
     final = Path(out_dir) if out_dir else tasknet_home() / "data" / f"sensors-sim-{digest}"

@@ -35,6 +35,8 @@ from tasknet_edge.store.artifacts import (
     write_json,
 )
 from tasknet_edge.store.records import read_task_model_record
+from tasknet_edge.train.hardware import channels_last
+from tasknet_edge.train.loop import run_epochs
 
 
 def tasknet_home() -> Path:
@@ -172,9 +174,6 @@ def fit_classifier(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, bat
                    max_shift: int = 2, seed: int = 0, progress: bool = True, log=print) -> dict[str, Any]:
     """Supervised pre-training of a task network (AdamW, one-cycle schedule); returns its history, with
     the validation accuracy after each epoch (the split that selects; test is only reported)."""
-    from tasknet_edge.train.hardware import channels_last
-    from tasknet_edge.train.loop import run_epochs
-
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     x = torch.as_tensor(data.train.x)

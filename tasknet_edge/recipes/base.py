@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from tasknet_edge.data.splits import Splits
+from tasknet_edge.store.artifacts import sha256_file
 
 if TYPE_CHECKING:
     from torch import nn
@@ -50,8 +51,6 @@ class Recipe:
     def weights_sha256(self) -> str | None:
         if self.weights_file is None:
             return None
-        from tasknet_edge.store.artifacts import sha256_file
-
         return sha256_file(self.weights_file)
 
     def describe(self) -> dict[str, Any]:

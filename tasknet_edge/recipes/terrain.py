@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from tasknet_edge.data import terrain
 from tasknet_edge.data.splits import ArraySplit, Splits
 from tasknet_edge.data.terrain import CLASSES, synthetic_arrays, to_input
 from tasknet_edge.recipes.base import Recipe
@@ -75,8 +76,6 @@ class TerrainRecipe(Recipe):
             from tasknet_edge.data.hirise import load_hirise
 
             return load_hirise(data_dir, size=self.image_size)
-        from tasknet_edge.data import terrain
-
         arrays = synthetic_arrays(self.image_size)
         splits = {s: ArraySplit(to_input(x), y) for s, (x, y) in arrays.items()}
         return Splits(

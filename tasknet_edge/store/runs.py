@@ -13,6 +13,7 @@ from tasknet_edge.codec.codec import Codec, RobotSide, ServerSide
 from tasknet_edge.errors import UserError
 from tasknet_edge.models.store import freeze, load_task_model
 from tasknet_edge.recipes import get_recipe
+from tasknet_edge.train.context import build_codec
 
 from .artifacts import load_checkpoint
 from .records import codec_matches, read_metrics, read_run_manifest, run_config
@@ -36,8 +37,6 @@ class LoadedRun:
 
 def load_run(run_dir: str | Path, *, load_data: bool = True, home: Path | None = None) -> LoadedRun:
     """Load a finished point of ``tasknet train``; a directory without a trained codec is a UserError."""
-    from tasknet_edge.train.context import build_codec
-
     d = Path(run_dir)
     if not d.is_dir():
         raise UserError(f"run directory {str(d)!r} does not exist")
