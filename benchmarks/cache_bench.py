@@ -36,6 +36,7 @@ from tasknet_edge.codec.codec import Codec
 from tasknet_edge.split.cut import feature_codec_kwargs, split_model
 from tasknet_edge.train.cache import cache_key, cached_features
 from tasknet_edge.train.hardware import channels_last, use_bf16
+from tasknet_edge.train.options import PRECISIONS
 
 
 def _b0(image_size: int) -> nn.Module:
@@ -82,8 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--z", type=int, default=16)
     ap.add_argument("--loss", choices=("feature", "task", "both"), default="both")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
-                    help="training arithmetic, as in 'tasknet train' (auto: bf16 where the CPU has it)")
+    ap.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                    help="training arithmetic, as in 'tasknet train' (bf16: autocast, opt-in)")
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)

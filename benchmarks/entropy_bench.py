@@ -32,6 +32,7 @@ from typing import Any
 
 from tasknet_edge.bench.figures import record
 from tasknet_edge.bench.wire_bytes import measure_point
+from tasknet_edge.codec.message import kind
 from tasknet_edge.errors import UserError
 from tasknet_edge.store.artifacts import write_json
 
@@ -62,7 +63,7 @@ def plot(points: list[dict[str, Any]], batch: int, path: Path, targeted: bool = 
     series = {"int8 (scalar bytes)": [], "categorical bytes": [], "entropy-coded": []}
     for p in points:
         t = p["splits"]["test"]
-        raw = "categorical bytes" if p["message"] == "categorical" else "int8 (scalar bytes)"
+        raw = "categorical bytes" if kind(p["message"]).learned_codes else "int8 (scalar bytes)"
         series[raw].append((t["bytes_per_message"]["int8"][str(batch)], 100 * t["accuracy"], p))
         series["entropy-coded"].append((t["bytes_per_message"]["entropy"][str(batch)], 100 * t["accuracy"], p))
     schemes = {p.get("scheme") for p in points}

@@ -9,6 +9,8 @@ import click
 from tasknet_edge.cli.main import top
 from tasknet_edge.export.edgetpu_facts import DEFAULT_ON_CHIP_BUDGET_MIB
 
+from tasknet_edge.codec.message import SCALAR, kind
+
 
 def _fmt(v: Any, pct: bool = False) -> str:
     if v is None:
@@ -29,7 +31,7 @@ def _quant(t: dict[str, Any]) -> str:
 
 def _output_means(rep: dict[str, Any]) -> str:
     n = rep["message_bytes"]
-    if rep.get("message") == "categorical":
+    if kind(rep.get("message", SCALAR.name)).learned_codes:
         return f" = {n} x 256 code logits; the message is their argmax ({n} byte(s), on the robot CPU)"
     if rep["robot_output"].get("scale"):
         return f" = the message ({n} bytes)"
@@ -48,7 +50,7 @@ def parity_table(rep: dict[str, Any]) -> list[str]:
         ("bytes equal to PyTorch", f"{_fmt(ag['exact_fraction'], True)} of {ag['values']:,} values "
                                    f"({_fmt(ag['samples_all_exact_fraction'], True)} of samples entirely)"),
     ]
-    if rep.get("message", "scalar") == "scalar":  # code indices have no distance worth showing
+    if not kind(rep.get("message", SCALAR.name)).learned_codes:  # code indices have no distance worth showing
         rows += [("within 1 step", _fmt(ag["within_1_step_fraction"], True)),
                  ("max difference", f"{ag['max_abs_steps']} step(s) of 1/128 (mean {ag['mean_abs_steps']:.3f})")]
     bound = (rep.get("tanh_input") or {}).get("grid_only_agreement")

@@ -94,7 +94,7 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
     if not (isinstance(robot, RobotSide) and isinstance(robot.encoder, Encoder)):
         return robot, {"rewrites": [], "tanh_input_clamp": None}
     enc = robot.encoder
-    categorical = enc.message == "categorical"  # the robot model ends in the code logits: no tanh to clamp
+    categorical = msg.kind(enc.message).learned_codes  # the robot model ends in the code logits: no tanh to clamp
     fc = list(enc.fc)
     c, h, w = enc.conv_shape
     nhwc = (len(fc) >= 2 and isinstance(fc[0], nn.Flatten) and isinstance(fc[1], nn.Linear)
@@ -311,9 +311,9 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         probe = robot(torch.from_numpy(tx[:1]))
     if probe.ndim != 2:  # a 4-D output would come back from onnx2tf in NHWC order: other bytes
         raise UserError(f"the robot side must output z as [N, Z], got shape {tuple(probe.shape)}")
-    message = getattr(robot, "message", "scalar")
+    message = getattr(robot, "message", msg.SCALAR.name)
     width = int(probe.shape[1])  # Z, or Z x 256 code logits for a categorical message
-    z = width // msg.CODES if message == "categorical" else width
+    z = width // msg.CODES if msg.kind(message).learned_codes else width
     _check_out_dir(out_dir)
     budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_ON_CHIP_BUDGET_BYTES)
     say = progress or (lambda s: None)
@@ -342,7 +342,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             raise RuntimeError(f"the converter changed the robot's shapes: input {summary['input']['shape']} "
                                f"(expected {want_in}), output {summary['output']['shape']} (expected [1, {width}])")
         out_q = (summary["output"]["scale"], summary["output"]["zero_point"])
-        if target == "edgetpu" and message == "scalar" and (summary["output"]["type"] != "INT8" or out_q != msg.TFLITE_QUANT):
+        if target == "edgetpu" and not msg.kind(message).learned_codes and (summary["output"]["type"] != "INT8" or out_q != msg.TFLITE_QUANT):
             raise UserError(f"robot output tensor is {summary['output']['type']} with quantization {out_q}, "
                             f"not the int8 message (1/128, 0): the robot side must end in tanh")
 

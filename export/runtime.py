@@ -95,7 +95,7 @@ class RobotEncoder:
         self.output_dtype = np.dtype(self._out["dtype"])
         self.output_quantization = _quant(self._out)
         self.message_size = int(np.prod(self._out["shape"]))
-        if message == "categorical":
+        if msg.kind(message).learned_codes:
             if self.message_size % msg.CODES:
                 raise ValueError(f"a categorical robot model outputs Z x {msg.CODES} code logits, this one "
                                  f"{self.message_size} values")
@@ -152,8 +152,8 @@ class RobotEncoder:
     def encode(self, frame: np.ndarray) -> bytes:
         """One frame -> ``message_size`` bytes (int8 z values, or code indices - 128) to send to the server."""
         out = self.run(frame)
-        if self.message == "categorical":  # argmax is the same on int8 logits as on their float values
-            return msg.to_bytes(msg.categorical_bytes(out.reshape(1, -1)))
+        if msg.kind(self.message).learned_codes:  # argmax is the same on int8 logits as on their float values
+            return msg.to_bytes(msg.CATEGORICAL.encode(out.reshape(1, -1)))
         if self._direct:
             return msg.to_bytes(out)
         if self.output_dtype != np.float32:  # some other quantization: back to float, onto the message grid

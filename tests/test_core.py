@@ -111,6 +111,10 @@ def test_point_config_records_the_built_message_kind():
     assert same_config(legacy, cfg, {"message": "categorical"})
     assert not same_config(legacy, cfg, {"message": "scalar"})  # trained under the old rule: retrain
     assert not same_config({**legacy, "augment": "flips"}, cfg, {"message": "categorical"})
+    # "auto" precision was bf16 only where the CPU had it: the metrics say what trained
+    assert same_config({**legacy, "precision": "auto"}, cfg, {"message": "categorical", "training_precision": "fp32"})
+    assert not same_config({**legacy, "precision": "auto"}, cfg, {"message": "categorical",
+                                                                   "training_precision": "bf16"})
     assert not same_config({**cfg, "epochs": 9}, cfg, {"message": "categorical"})
     assert not same_config({**cfg, "message": "auto"}, cfg, {"message": "categorical"})  # v2 names its kind
 

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from tasknet_edge.codec import message as msg
 from tasknet_edge.errors import UserError, choices
 from tasknet_edge.store.artifacts import atomic_path
 
@@ -279,8 +280,8 @@ def fixed_length_points(sweep_dir: Path, recipe: str, limit: int | None = None) 
     for e in load_sweep(sweep_dir, recipe):
         if e["z"] is None or e.get("payload_bytes") is None or e["test_accuracy"] is None:
             continue  # the uncompressed reference, or a regression point
-        kind = "categorical" if e.get("message") == "categorical" else "int8"
-        family = "task-agnostic VAE (int8)" if e["scheme"] == "task-agnostic" else f"{e['scheme']} {kind}"
+        family = ("task-agnostic VAE (int8)" if e["scheme"] == "task-agnostic"
+                  else f"{e['scheme']} {msg.kind(e.get('message') or msg.SCALAR.name).label}")
         b = float(e["payload_bytes"])
         out.append({"family": family, "label": f"Z={e['z']}" + (f" cut {e['cut']}" if e.get("cut") else ""),
                     "scheme": e["scheme"], "z": e["z"], "cut": e.get("cut"), "message": e.get("message"),

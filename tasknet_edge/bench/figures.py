@@ -1,9 +1,11 @@
 """Figures with their provenance: a benchmark records what it measured, with the command that measured
-it, the date and the machine; the README's figures table is generated from these records
-(``make figures``), so every number in it has one source.
+it, the date and the machine; the figures tables (README's headline rows, docs/benchmarks.md's every row)
+and the PNGs under docs/ are generated from these records (``make figures``), so every number has one source.
 
 A record is ``<dir>/<benchmark>.json``: ``{"benchmark", "command", "measured", "machine", "versions",
-"rows": [{"what", "figure"}, ...]}``.  The default directory is ``docs/figures`` of the working directory
+"rows": [{"what", "figure"}, ...]}``, optionally ``"plot"``: ``{"file": "docs/NAME.png", "title", "xlabel",
+"ylabel", "series": [{"label", "marker", "line", "points": [[x, y, label], ...]}], "hlines": [{"y", "label"}],
+"vlines": [{"x", "label"}]}``.  The default directory is ``docs/figures`` of the working directory
 (benchmarks run from the repository root).
 """
 
@@ -15,7 +17,7 @@ import platform
 from pathlib import Path
 from typing import Any
 
-from tasknet_edge.store.artifacts import read_json, versions, write_json, write_text
+from tasknet_edge.store.artifacts import atomic_path, read_json, versions, write_json, write_text
 
 DEFAULT_DIR = Path("docs") / "figures"
 BEGIN, END = "<!-- figures:begin (make figures) -->", "<!-- figures:end -->"
@@ -53,34 +55,107 @@ def record(benchmark: str, command: str, rows: list[tuple[str, str]], *, out_dir
     return write_json(d / f"{benchmark}.json", rec)
 
 
+def records(records_dir: str | os.PathLike = DEFAULT_DIR) -> list[dict[str, Any]]:
+    return [read_json(p, "figures record") for p in sorted(Path(records_dir).glob("*.json"))]
+
+
 def table(records_dir: str | os.PathLike = DEFAULT_DIR) -> str:
-    """The README's figures table (Markdown) from every record in ``records_dir``, benchmark by name."""
-    recs = [read_json(p, "figures record") for p in sorted(Path(records_dir).glob("*.json"))]
+    """The full figures table (Markdown) from every record in ``records_dir``, benchmark by name."""
     lines = ["| what | figure | command | measured |", "|---|---|---|---|"]
-    for r in recs:
+    for r in records(records_dir):
         for row in r["rows"]:
             lines.append(f"| {row['what']} | {row['figure']} | `{r['command']}` | {r['measured']}, {r['machine']} |")
     return "\n".join(lines)
 
 
-def update_readme(readme: str | os.PathLike = "README.md", records_dir: str | os.PathLike = DEFAULT_DIR) -> bool:
-    """Replace the block between the figure markers of ``readme`` with :func:`table`; True if it changed."""
-    path = Path(readme)
+def headline_table(records_dir: str | os.PathLike = DEFAULT_DIR) -> str:
+    """The README's short table: the rows a record marks ``"headline": true``, with their record's name."""
+    lines = ["| what | figure | record |", "|---|---|---|"]
+    for r in records(records_dir):
+        for row in r["rows"]:
+            if row.get("headline"):
+                lines.append(f"| {row['what']} | {row['figure']} | `{r['benchmark']}` |")
+    return "\n".join(lines)
+
+
+def update_block(path: str | os.PathLike, block: str) -> bool:
+    """Replace the block between the figure markers of the file at ``path``; True if it changed."""
+    path = Path(path)
     text = path.read_text()
     if BEGIN not in text or END not in text:
         raise ValueError(f"{path} has no figures block ({BEGIN} ... {END})")
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    new = f"{head}{BEGIN}\n{table(records_dir)}\n{END}{tail}"
+    new = f"{head}{BEGIN}\n{block}\n{END}{tail}"
     if new != text:
         write_text(path, new)
     return new != text
 
 
+def update_readme(readme: str | os.PathLike = "README.md", records_dir: str | os.PathLike = DEFAULT_DIR) -> bool:
+    """Replace the figures block of ``readme`` with :func:`headline_table`; True if it changed."""
+    return update_block(readme, headline_table(records_dir))
+
+
+def plot_path(rec: dict[str, Any], root: Path) -> Path:
+    """Where a record's plot goes: a .png under ``root``/docs (a record names no other file)."""
+    rel = Path(str(rec["plot"]["file"]))
+    if rel.is_absolute() or ".." in rel.parts or rel.parts[:1] != ("docs",) or rel.suffix != ".png":
+        raise ValueError(f"record {rec.get('benchmark')!r}: plot file {str(rel)!r} is not a .png under docs/")
+    return root / rel
+
+
+def draw(spec: dict[str, Any], path: Path) -> Path:
+    """A record's plot: accuracy (y) against bytes (x, log), a series per family, labelled points."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for s in spec["series"]:
+        xs, ys = [p[0] for p in s["points"]], [p[1] for p in s["points"]]
+        ax.plot(xs, ys, marker=s.get("marker", "o"), ls="-" if s.get("line") else "none", label=s["label"])
+        for p in s["points"]:
+            if len(p) > 2 and len(s["points"]) <= 3:  # long series are read from their line, not labels
+                ax.annotate(str(p[2]), (p[0], p[1]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    for h in spec.get("hlines", []):
+        ax.axhline(h["y"], ls="--", c="k", lw=1, label=h["label"])
+    for v in spec.get("vlines", []):
+        ax.axvline(v["x"], ls=":", c="r", lw=1, label=v["label"])
+    ax.set_xscale("log")
+    ax.set_title(spec.get("title", ""), fontsize=10)
+    ax.set_xlabel(spec["xlabel"])
+    ax.set_ylabel(spec["ylabel"])
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png", metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
+def regenerate(root: str | os.PathLike = ".", records_dir: str | os.PathLike | None = None) -> list[Path]:
+    """Every generated file of ``root``: README's and docs/benchmarks.md's tables, each record's plot, and
+    the synthetic terrain's contact sheet (a pure function of the generator).  Returns what changed."""
+    from tasknet_edge.data.terrain import contact_sheet
+
+    root = Path(root)
+    d = Path(records_dir) if records_dir is not None else root / DEFAULT_DIR
+    changed = [p for p, block in ((root / "README.md", headline_table(d)), (root / "docs" / "benchmarks.md", table(d)))
+               if update_block(p, block)]
+    for rec in records(d):
+        if "plot" in rec:
+            changed.append(draw(rec["plot"], plot_path(rec, root)))
+    changed.append(contact_sheet(root / "docs" / "terrain_contact_sheet.png"))
+    return changed
+
+
 def main() -> None:
-    """``python -m tasknet_edge.bench.figures``: regenerate the README's figures table."""
-    changed = update_readme()
-    print(f"README.md figures table {'updated' if changed else 'unchanged'} from {DEFAULT_DIR}/")
+    """``python -m tasknet_edge.bench.figures``: regenerate the figures tables and PNGs from the records."""
+    for path in regenerate():
+        print(f"wrote {path}")
 
 
 if __name__ == "__main__":

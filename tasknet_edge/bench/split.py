@@ -31,7 +31,7 @@ from torch import nn
 from tasknet_edge.bench.classical import mean_sizes
 from tasknet_edge.bench.sweeps import best_accuracy, load_sweep
 from tasknet_edge.codec.codec import CODES, Codec, RobotSide
-from tasknet_edge.codec.message import resolve_kind
+from tasknet_edge.codec.message import CATEGORICAL, resolve_kind
 from tasknet_edge.errors import UserError
 from tasknet_edge.export.edgetpu_check import check_model
 from tasknet_edge.export.edgetpu_facts import (
@@ -185,7 +185,7 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
                 try:
                     enc = encoder_cls(tflite[cut])
                     if enc.message_size == z * CODES:  # a categorical robot model ends in Z x 256 code logits
-                        enc = encoder_cls(tflite[cut], message="categorical")
+                        enc = encoder_cls(tflite[cut], message=CATEGORICAL.name)
                 except ImportError:  # no tflite_runtime / ai_edge_litert interpreter here
                     enc = None
                 except Exception as e:  # an unreadable file from the user

@@ -26,7 +26,7 @@ from torch import nn
 
 from tasknet_edge.models.store import fold_norms
 
-from .message import CODES, MESSAGES, QMAX, QMIN, decoder_inputs
+from .message import CODES, MESSAGES, QMAX, QMIN, decoder_inputs, kind
 from .message import SCALE as MESSAGE_SCALE
 from .message import check_kind as check_message
 
@@ -44,18 +44,12 @@ def quantize_message(z: torch.Tensor) -> torch.Tensor:
 def to_message(out: torch.Tensor, message: str = "scalar") -> torch.Tensor:
     """The int8 bytes [N, Z] sent for the robot's output: z in [-1, 1] (scalar), or logits [N, Z * 256]
     (categorical: the byte is the argmax code, minus 128)."""
-    if check_message(message) == "categorical":
-        return (out.reshape(out.shape[0], -1, CODES).argmax(-1) - 128).to(torch.int8)
-    return torch.clamp(torch.round(out * MESSAGE_SCALE), QMIN, QMAX).to(torch.int8)
+    return kind(message).to_message(out)
 
 
 def from_message(q: torch.Tensor, message: str = "scalar") -> torch.Tensor:
     """Received int8 bytes [N, Z] -> the decoder's input: z (scalar), or one-hot codes [N, Z * 256]."""
-    if check_message(message) == "categorical":
-        codes = torch.arange(CODES, dtype=torch.int64, device=q.device)
-        onehot = (q.to(torch.int64).unsqueeze(-1) + 128 == codes).to(torch.float32)
-        return onehot.reshape(q.shape[0], -1)
-    return q.to(torch.float32) / MESSAGE_SCALE
+    return kind(message).from_message(q)
 
 
 def _norm(norm: bool, channels: int, dims: int) -> list[nn.Module]:
@@ -77,7 +71,7 @@ class Encoder(nn.Module):
     def __init__(self, in_shape: Sequence[int], z: int, channels: Sequence[int] = (16, 32),
                  hidden: int = 128, variational: bool = False, norm: bool = False, message: str = "scalar"):
         super().__init__()
-        if check_message(message) == "categorical" and variational:
+        if variational and not kind(message).continuous:
             raise ValueError("a variational (task-agnostic VAE) codec needs scalar messages")
         self.message = message
         outs = decoder_inputs(z, message)
@@ -123,7 +117,7 @@ class Encoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The deterministic path the robot runs: z = tanh(mean) in [-1, 1], or the code logits."""
         u = self.forward_stats(x)[0]
-        return u if self.message == "categorical" else torch.tanh(u)
+        return kind(self.message).head(u)
 
 
 class Decoder(nn.Module):
@@ -186,7 +180,7 @@ class Codec(nn.Module):
         # which caps how peaked the softmax over 256 codes can get (a code one input in ten uses reaches a
         # logit ~3.3 above the rest: probability ~0.1).  A learned gain (log scale) lets the training softmax
         # become as sure as the argmax the robot sends; the argmax, and so the export, do not depend on it.
-        if softmax_gain and check_message(message) != "categorical":
+        if softmax_gain and not kind(message).learned_codes:
             raise ValueError("softmax_gain is for categorical messages")
         self.log_gain = nn.Parameter(torch.zeros(())) if softmax_gain else None
 
@@ -203,7 +197,8 @@ class Codec(nn.Module):
         The freezing lives in this object (requires_grad, gradient and statistics hooks), not in the
         checkpoint: a refined codec loads, folds and exports like any other."""
         mine, theirs = dict(self.config), dict(base.config)
-        if self.message != "categorical" or self.z < 2 or base.message != "categorical" or base.z != 1:
+        if not (kind(self.message).learned_codes and kind(base.message).learned_codes and self.z >= 2
+                and base.z == 1):
             raise ValueError("refine starts a categorical Z >= 2 codec from a categorical one-byte codec")
         for k in ("z", "softmax_gain"):
             mine.pop(k, None)
@@ -261,7 +256,7 @@ class Codec(nn.Module):
         mean, logvar = self.encoder.forward_stats(x)
         # The message is computed in float32 even under bf16 autocast: the int8 grid needs the precision.
         mean = mean.float()
-        if self.message == "categorical":
+        if kind(self.message).learned_codes:
             logits = mean.view(mean.shape[0], self.z, CODES)
             hard = nn.functional.one_hot(logits.argmax(-1), CODES).to(logits.dtype)
             if self.training:  # straight-through: the hard code forward, the softmax's gradient backward
@@ -300,11 +295,7 @@ class MessagePrior(nn.Module):
         self.momentum, self.floor = momentum, floor
 
     def _histogram(self, z_sent: torch.Tensor, message: str) -> torch.Tensor:
-        n, z = z_sent.shape[0], self.probs.shape[0]
-        if message == "categorical":
-            return z_sent.detach().view(n, z, CODES).sum(0) / n
-        sym = (torch.clamp(torch.round(z_sent.detach() * MESSAGE_SCALE), QMIN, QMAX) - QMIN).long()
-        return nn.functional.one_hot(sym, CODES).float().sum(0) / n
+        return kind(message).histogram(z_sent, self.probs.shape[0])
 
     def bits(self, z_sent: torch.Tensor, message: str) -> torch.Tensor:
         """Code length in bits [N] of each message (the decoder's input ``z_sent`` of :meth:`Codec.forward`);
@@ -314,14 +305,7 @@ class MessagePrior(nn.Module):
                 self.probs.mul_(1 - self.momentum).add_(self.momentum * self._histogram(z_sent, message))
         p = self.probs + self.floor
         nll = -torch.log2(p / p.sum(-1, keepdim=True))  # [Z, 256], a constant for the encoder's gradient
-        n, z = z_sent.shape[0], nll.shape[0]
-        if message == "categorical":
-            return (z_sent.float().view(n, z, CODES) * nll).sum((1, 2))
-        v = torch.clamp(z_sent.float() * MESSAGE_SCALE, QMIN, QMAX) - QMIN  # [N, Z] in [0, 255]
-        lo = torch.clamp(torch.floor(v.detach()), 0, CODES - 2).long()
-        w = v - lo
-        rows = torch.arange(z, device=v.device).expand(n, z)
-        return ((1 - w) * nll[rows, lo] + w * nll[rows, lo + 1]).sum(1)
+        return kind(message).bits(z_sent, nll)
 
 
 @torch.no_grad()

@@ -1,12 +1,13 @@
 """The message format: what the robot's bytes mean.  One definition for training, export, the robot
 runtime, the server and ``bench split``.
 
-This module needs numpy only (never torch), because the robot runtime imports it on a Coral board; numpy
-is imported inside the functions so that the CLI can read the constants at start-up for free.
-The torch side of the same format (straight-through rounding for training) lives in
-:mod:`tasknet_edge.codec` and takes every constant from here.
+The robot runtime imports this module on a Coral board, so it needs numpy only, and the CLI reads its
+constants at start-up, so numpy is imported where it is used; the message kinds' torch side (training,
+export) imports torch inside the methods that use it.  The straight-through training of
+the codec itself lives in :mod:`tasknet_edge.codec.codec` and takes every constant from here.
 
-A message is Z bytes, each an int8 value q in [-128, 127] of one of two kinds (``MESSAGES``):
+A message is Z bytes, each an int8 value q in [-128, 127] of one of two kinds (``KINDS``, classes
+:class:`ScalarBytes` and :class:`CategoricalBytes`):
 
 - ``scalar``: z = q / ``SCALE`` with z = tanh(u) on the encoder side.  1/128 with zero point 0 is the
   fixed output quantization TFLite gives an int8 TANH, so an exported robot model's int8 output tensor
@@ -36,47 +37,198 @@ SCALE = 128.0  # scalar bytes: z = q / 128, q in [-128, 127]
 TFLITE_QUANT = (1.0 / SCALE, 0)  # (scale, zero point) of an int8 TANH output in TFLite
 QMIN, QMAX = -128, 127
 CODES = 256  # codes per categorical byte: byte q names code q + 128
-MESSAGES = ("scalar", "categorical")
 PAYLOADS = ("int8", "entropy")  # on the wire: the Z bytes as they are, or a range-coded block of messages
 PRIOR_BITS = 16
 PRIOR_TOTAL = 1 << PRIOR_BITS  # each byte position's frequencies sum to this
 PRIOR_FORMAT = "tasknet-prior/1"
-# "auto" sends categorical bytes up to this Z and scalar bytes above it.  Measured on MNIST (issue 18): with
-# scalar bytes at Z = 3 a codec can map a whole class into a region of the 3-D grid the decoder renders as
-# another class (task-aware: 1,053 validation 1s decoded as 4s, 86.8%); categorical bytes at Z = 3 reached
-# 97.9% (task-aware) and 98.1% (tasknet) with no restart.
+# "auto" sends categorical bytes up to this Z: a few scalar bytes must lay every class out along a line or
+# in a small grid and err between neighbours (the MNIST sweep's rows measure it).
 AUTO_CATEGORICAL_MAX_Z = 3
+
+
+class MessageKind:
+    """One kind of message byte: what the robot's int8 values mean, and everything that depends on it --
+    the encoder's output width, the bytes sent, the decoder's input, the prior's view of a batch.  The numpy
+    side runs on the robot; the torch side (training, export) imports torch when it is used."""
+
+    name: str = ""
+    learned_codes: bool = False  # each byte names one of CODES learned codes (the decoder's code book)
+    continuous: bool = True  # a VAE's KL term is defined on it
+    label: str = ""  # what tables and plots call these bytes
+
+    def __repr__(self) -> str:
+        return f"<message kind {self.name}>"
+
+    def encoder_outputs(self, z: int) -> int:
+        """Width of the robot encoder's output (and of the decoder's input) for Z bytes."""
+        return z
+
+    # numpy: the robot runtime and the server
+    def encode(self, out: np.ndarray) -> np.ndarray:
+        """The robot encoder's output [N, ...] -> int8 message bytes [N, Z]."""
+        raise NotImplementedError
+
+    def decode(self, q: np.ndarray) -> np.ndarray:
+        """Received int8 bytes [N, Z] -> the decoder's float input."""
+        raise NotImplementedError
+
+    # torch: training and export
+    def head(self, u):
+        """The encoder's deterministic output from its last layer ``u``."""
+        raise NotImplementedError
+
+    def to_message(self, out):
+        """The int8 bytes [N, Z] (a torch tensor) sent for the robot's output."""
+        raise NotImplementedError
+
+    def from_message(self, q):
+        """Received int8 bytes [N, Z] (torch) -> the decoder's input."""
+        raise NotImplementedError
+
+    def histogram(self, z_sent, z: int):
+        """Share of each of the 256 byte values per position [Z, 256] in a batch of decoder inputs."""
+        raise NotImplementedError
+
+    def bits(self, z_sent, nll):
+        """Code length [N] of each message (decoder inputs ``z_sent``) under per-value costs ``nll`` [Z, 256],
+        differentiable in the encoder's output."""
+        raise NotImplementedError
+
+
+class ScalarBytes(MessageKind):
+    """z = q / ``SCALE``, z = tanh(u) on the encoder side: an exported int8 TANH's output *is* the message."""
+
+    name, continuous, label = "scalar", True, "int8"
+
+    def encode(self, out: np.ndarray) -> np.ndarray:
+        import numpy as np
+
+        a = np.asarray(out)
+        return scalar_bytes(a.reshape(a.shape[0], -1))
+
+    def decode(self, q: np.ndarray) -> np.ndarray:
+        import numpy as np
+
+        return np.asarray(q, dtype=np.int8).astype(np.float32) / np.float32(SCALE)
+
+    def head(self, u):
+        import torch
+
+        return torch.tanh(u)
+
+    def to_message(self, out):
+        import torch
+
+        return torch.clamp(torch.round(out * SCALE), QMIN, QMAX).to(torch.int8)
+
+    def from_message(self, q):
+        import torch
+
+        return q.to(torch.float32) / SCALE
+
+    def histogram(self, z_sent, z: int):
+        import torch
+
+        sym = (torch.clamp(torch.round(z_sent.detach() * SCALE), QMIN, QMAX) - QMIN).long()
+        return torch.nn.functional.one_hot(sym, CODES).float().sum(0) / z_sent.shape[0]
+
+    def bits(self, z_sent, nll):
+        # a discretised density: -log p interpolated between the two grid points around 128 z, so the
+        # gradient points to the cheaper neighbour
+        import torch
+
+        n, z = z_sent.shape[0], nll.shape[0]
+        v = torch.clamp(z_sent.float() * SCALE, QMIN, QMAX) - QMIN  # [N, Z] in [0, 255]
+        lo = torch.clamp(torch.floor(v.detach()), 0, CODES - 2).long()
+        w = v - lo
+        rows = torch.arange(z, device=v.device).expand(n, z)
+        return ((1 - w) * nll[rows, lo] + w * nll[rows, lo + 1]).sum(1)
+
+
+class CategoricalBytes(MessageKind):
+    """The byte names one of ``CODES`` learned codes, code index q + 128: the encoder gives ``CODES`` logits
+    per byte, the robot sends the argmax, the decoder reads the one-hot code (its first layer is the book)."""
+
+    name, learned_codes, continuous, label = "categorical", True, False, "categorical"
+
+    def encoder_outputs(self, z: int) -> int:
+        return z * CODES
+
+    def encode(self, out: np.ndarray) -> np.ndarray:
+        return categorical_bytes(out)
+
+    def decode(self, q: np.ndarray) -> np.ndarray:
+        import numpy as np
+
+        q = np.asarray(q, dtype=np.int8)
+        onehot = (q.astype(np.int64)[..., None] + 128 == np.arange(CODES)).astype(np.float32)
+        return onehot.reshape(q.shape[0], -1)
+
+    def head(self, u):
+        return u  # the code logits; the argmax is the byte
+
+    def to_message(self, out):
+        import torch
+
+        return (out.reshape(out.shape[0], -1, CODES).argmax(-1) - 128).to(torch.int8)
+
+    def from_message(self, q):
+        import torch
+
+        codes = torch.arange(CODES, dtype=torch.int64, device=q.device)
+        onehot = (q.to(torch.int64).unsqueeze(-1) + 128 == codes).to(torch.float32)
+        return onehot.reshape(q.shape[0], -1)
+
+    def histogram(self, z_sent, z: int):
+        n = z_sent.shape[0]
+        return z_sent.detach().view(n, z, CODES).sum(0) / n
+
+    def bits(self, z_sent, nll):
+        # through the straight-through one-hot: the softmax's gradient moves probability to cheaper codes
+        n, z = z_sent.shape[0], nll.shape[0]
+        return (z_sent.float().view(n, z, CODES) * nll).sum((1, 2))
+
+
+SCALAR, CATEGORICAL = ScalarBytes(), CategoricalBytes()
+KINDS: dict[str, MessageKind] = {k.name: k for k in (SCALAR, CATEGORICAL)}
+MESSAGES = tuple(KINDS)
+
+
+def kind(message: str | MessageKind) -> MessageKind:
+    """The message kind named ``message`` (a kind passes through); ValueError naming the valid ones."""
+    if isinstance(message, MessageKind):
+        return message
+    if message not in KINDS:
+        raise ValueError(f"unknown message kind {message!r}; valid: {', '.join(MESSAGES)}")
+    return KINDS[message]
 
 
 def check_kind(message: str) -> str:
     """``message`` itself when it is a known kind; else ValueError naming the valid ones."""
-    if message not in MESSAGES:
-        raise ValueError(f"unknown message kind {message!r}; valid: {', '.join(MESSAGES)}")
-    return message
+    return kind(message).name
 
 
 def resolve_kind(message: str, z: int | None, variational: bool = False) -> str:
     """The message kind a codec with Z bytes is built with, for a ``--message`` choice (``auto`` or a kind).
 
-    "auto": categorical up to ``AUTO_CATEGORICAL_MAX_Z``, where a few scalar bytes must lay every class
-    out along a line or in a small grid and err between neighbours; scalar above (Z outputs instead of
-    Z x 256).  A variational codec (the task-agnostic VAE) always sends scalars: its KL term is defined on
-    a continuous code."""
+    "auto": categorical up to ``AUTO_CATEGORICAL_MAX_Z``, scalar above (Z outputs instead of Z x 256).  A
+    variational codec (the task-agnostic VAE) always sends scalars: its KL term is defined on a continuous
+    code."""
     if variational:
-        return "scalar"
+        return SCALAR.name
     if message == "auto":
-        return "categorical" if z is not None and z <= AUTO_CATEGORICAL_MAX_Z else "scalar"
+        return (CATEGORICAL if z is not None and z <= AUTO_CATEGORICAL_MAX_Z else SCALAR).name
     return check_kind(message)
 
 
 def decoder_inputs(z: int, message: str = "scalar") -> int:
     """Width of the decoder's input for Z message bytes (one-hot codes for categorical bytes)."""
-    return z * CODES if check_kind(message) == "categorical" else z
+    return kind(message).encoder_outputs(z)
 
 
 def encoder_outputs(z: int, message: str = "scalar") -> int:
     """Width of the robot encoder's output for Z message bytes (code logits for categorical bytes)."""
-    return decoder_inputs(z, message)
+    return kind(message).encoder_outputs(z)
 
 
 def scalar_bytes(z: np.ndarray) -> np.ndarray:
@@ -98,23 +250,12 @@ def categorical_bytes(logits: np.ndarray) -> np.ndarray:
 
 def encode(out: np.ndarray, message: str = "scalar") -> np.ndarray:
     """The robot encoder's output [N, ...] -> int8 message bytes [N, Z]."""
-    import numpy as np
-
-    if check_kind(message) == "categorical":
-        return categorical_bytes(out)
-    a = np.asarray(out)
-    return scalar_bytes(a.reshape(a.shape[0], -1))
+    return kind(message).encode(out)
 
 
 def decode(q: np.ndarray, message: str = "scalar") -> np.ndarray:
     """Received int8 bytes [N, Z] -> the decoder's float input: z (scalar), or one-hot codes [N, Z * CODES]."""
-    import numpy as np
-
-    q = np.asarray(q, dtype=np.int8)
-    if check_kind(message) == "categorical":
-        onehot = (q.astype(np.int64)[..., None] + 128 == np.arange(CODES)).astype(np.float32)
-        return onehot.reshape(q.shape[0], -1)
-    return q.astype(np.float32) / np.float32(SCALE)
+    return kind(message).decode(q)
 
 
 def to_bytes(q: np.ndarray) -> bytes:

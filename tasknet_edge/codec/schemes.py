@@ -15,7 +15,7 @@ from torch.nn import functional as F
 
 from tasknet_edge.errors import UserError, choices
 
-from .message import resolve_kind
+from .message import kind, resolve_kind
 
 
 @dataclass(frozen=True)
@@ -79,10 +79,10 @@ def task_loss(task: str, y: torch.Tensor, y_hat: torch.Tensor, labels: torch.Ten
     raise UserError(f"unknown task type {task!r}; valid: classification, regression")
 
 
-def trains_on_expected_code(scheme: Scheme, z: int | None, kind: str) -> bool:
+def trains_on_expected_code(scheme: Scheme, z: int | None, message: str) -> bool:
     """Whether a point's one categorical byte trains on its expected loss over all 256 codes
     (:func:`expected_code_objective`) instead of straight-through: one byte, a task loss, f frozen."""
-    return kind == "categorical" and z == 1 and scheme.uses_task and not scheme.trains_task
+    return kind(message).learned_codes and z == 1 and scheme.uses_task and not scheme.trains_task
 
 
 def refines_one_byte(scheme: Scheme, z: int | None, message: str) -> bool:
@@ -90,7 +90,7 @@ def refines_one_byte(scheme: Scheme, z: int | None, message: str) -> bool:
     that point trains on the exact expected-code loss, so its byte is the better first byte (MNIST, 3 seeds:
     one such byte 98.61-98.78%, three straight-through bytes from scratch 98.14-98.33%).  ``message``: the
     ``--message`` choice (auto or a kind), resolved at Z and at Z = 1."""
-    if z is None or z < 2 or resolve_kind(message, z, scheme.variational) != "categorical":
+    if z is None or z < 2 or not kind(resolve_kind(message, z, scheme.variational)).learned_codes:
         return False
     return trains_on_expected_code(scheme, 1, resolve_kind(message, 1, scheme.variational))
 

@@ -55,20 +55,11 @@ class TerrainRecipe(Recipe):
     # Reconstruction at a cut is the squared error summed over a C x H x W feature map (1,792 values at 5c, of
     # order 1 each), so lambda must be small for the task loss to matter (1e-4 measured at 5c, Z = 16).
     default_lam = 1e-4
-    # Measured with the B0 net at Z = 128, 10 epochs: with T = 4 soft targets and no warm-up, task-aware at 5c
-    # reached 91.69% test (f: 92.06%), where T = 1 with a 200-step warm-up gave 90.31%; T = 4 passes on f's
-    # view of which terrain classes look alike, which a confident f's near one-hot outputs hide.
-    # fp32: on EfficientNet-B0 bf16 autocast is slower on this kind of CPU (5c suffix step with channels-last
-    # convs: 105 ms fp32 vs 231 ms bf16, `cache_bench --precision`).
-    # baseline_epochs: the feature-MSE fit (task-agnostic) at 10 epochs is not converged (B0 5c: the same MSE,
-    # 0.28, at every Z from 8 to 128; Z = 16 at 30 epochs: 0.217 and 92.19% instead of 90.94%); it trains on
-    # cached features without the suffix, so 40 epochs cost ~70 s at 5c (now 20 over the 4x augmented split).
-    # augment "flips": codecs trained on the 6,400 training images alone overfit at early cuts (Lite0 4c, Z =
-    # 128, task-aware: train objective 0.07 vs valid 0.15; 90.56% test at 10 epochs, 90.19% at 20, the same
-    # with batch norms in the codec or with lambda = 1e-4); with the flipped views (4x the split), 5 epochs
-    # (twice the steps of 10 unaugmented) gave 92.44%.  Epochs count passes over the augmented split.
+    # T = 4 soft targets pass on which terrain classes f finds alike; the feature-MSE fit (task-agnostic)
+    # converges slowly, so it gets its own epochs; flipped views keep codecs at early cuts from overfitting
+    # the 6,400 training images (epochs count passes over the 4x split).  Figures: docs/figures/.
     train_defaults = {"epochs": 5, "baseline_epochs": 20, "temperature": 4.0, "warmup_steps": 0,
-                      "precision": "fp32", "augment": "flips"}
+                      "augment": "flips"}
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
         """Synthetic splits (disjoint seed ranges), or the real HiRISE v3 set from ``data_dir``."""

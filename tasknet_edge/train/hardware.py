@@ -1,4 +1,4 @@
-"""What this CPU offers training: bf16 arithmetic, the fast memory layout, and how much memory we used."""
+"""Training arithmetic and memory: bf16 autocast when asked for, the fast memory layout, peak memory."""
 
 from __future__ import annotations
 
@@ -8,15 +8,9 @@ import torch
 
 
 def use_bf16(precision: str) -> bool:
-    """Whether training steps run under bfloat16 autocast.  "auto" picks it where the CPU has native bf16
-    (AVX512-BF16 or AMX), where a codec + f step is faster.  Evaluation is always float32, so every
-    accuracy reported is that of the float32/int8 pipeline that is deployed."""
-    if precision != "auto":
-        return precision == "bf16"
-    try:
-        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-    except AttributeError:
-        return False
+    """Whether training steps run under bfloat16 autocast (only when asked for: ``--precision bf16``).
+    Evaluation is always float32, so every accuracy reported is that of the pipeline that is deployed."""
+    return precision == "bf16"
 
 
 def channels_last(x: torch.Tensor) -> torch.Tensor:

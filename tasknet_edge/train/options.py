@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
-from tasknet_edge.codec.message import AUTO_CATEGORICAL_MAX_Z, MESSAGES, resolve_kind
+from tasknet_edge.codec.message import AUTO_CATEGORICAL_MAX_Z, MESSAGES, kind, resolve_kind
 from tasknet_edge.errors import UserError
 
 # Bounds on the values a typo makes absurd: one seed per numpy/torch generator word, more epochs than any
@@ -22,7 +22,7 @@ MAX_SEED = 2**32 - 1
 MAX_EPOCHS = 1000
 MAX_RESTARTS = 10
 MAX_BATCH = 1 << 16
-PRECISIONS = ("auto", "bf16", "fp32")
+PRECISIONS = ("fp32", "bf16")
 TARGETS = ("task", "labels")
 MESSAGE_CHOICES = ("auto", *MESSAGES)
 AUGMENTS = ("none", "flips")
@@ -56,9 +56,10 @@ class TrainOptions:
         "Reconstruction-only steps before the task loss (x_hat starts on the data manifold).", int))
     temperature: float = field(default=1.0, metadata=_cli(
         "Distillation temperature T of the classification task loss (reported loss: T = 1).", float))
-    precision: str = field(default="auto", metadata=_cli(
-        "Training arithmetic: bf16 autocast, fp32, or auto (bf16 where the CPU has it natively). Evaluation "
-        "is always float32.", str, PRECISIONS))
+    # float32 unless asked: a figure must not depend on the CPU it was trained on
+    precision: str = field(default="fp32", metadata=_cli(
+        "Training arithmetic: fp32, or bf16 autocast (opt-in; the run's metrics say training_precision). "
+        "Evaluation is always float32.", str, PRECISIONS))
     message: str = field(default="auto", metadata=_cli(
         "Message bytes: an int8 value each (scalar) or the index of one of 256 learned codes (categorical); "
         f"auto: categorical for Z <= {AUTO_CATEGORICAL_MAX_Z}, scalar above.", str, MESSAGE_CHOICES))
@@ -138,6 +139,6 @@ def scheme_options(opts: TrainOptions, scheme, z: int | None = None, refines: bo
     if scheme.trains_codec and not scheme.uses_task and opts.baseline_epochs:
         epochs = opts.baseline_epochs
     elif (scheme.trains_codec and opts.categorical_epochs and z is not None and not refines
-          and resolve_kind(opts.message, z, scheme.variational) == "categorical"):
+          and kind(resolve_kind(opts.message, z, scheme.variational)).learned_codes):
         epochs = opts.categorical_epochs
     return replace(opts, epochs=epochs, baseline_epochs=None, categorical_epochs=None)

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from tasknet_edge.codec.codec import Codec, MessagePrior, message_counts
-from tasknet_edge.codec.message import CODES, PRIOR_TOTAL, prior_table
+from tasknet_edge.codec.message import CATEGORICAL, CODES, PRIOR_TOTAL, prior_table
 from tasknet_edge.codec.schemes import (
     Scheme,
     effective_lam,
@@ -155,7 +155,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         loss = expected_code_objective(losses, probs, sent)
         if prior is not None:  # a rate term
             hard = nn.functional.one_hot(sent, CODES).to(probs.dtype)
-            loss = loss + opts.rate_weight * prior.bits(hard + probs - probs.detach(), "categorical").mean()
+            loss = loss + opts.rate_weight * prior.bits(hard + probs - probs.detach(), CATEGORICAL.name).mean()
         return loss
 
     def step(idx: torch.Tensor, global_step: int) -> torch.Tensor:

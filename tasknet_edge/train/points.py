@@ -16,7 +16,7 @@ from tasknet_edge.train.options import TrainOptions, scheme_options
 # collapse (without it the VAE sits near chance for its first epochs).
 KL_WARMUP_EPOCHS = 1.0
 # Version 2: every option is recorded.  Version 1 (no "config_version") left out options at the value every
-# earlier point was trained with, and could say "auto" for the message kind.
+# earlier point was trained with, and could say "auto" for the message kind and the precision.
 CONFIG_VERSION = 2
 V1_LEFT_OUT = {"rate_weight": 0.0, "augment": "none"}
 
@@ -73,6 +73,8 @@ def migrate_config(old: dict[str, Any], metrics: dict[str, Any]) -> dict[str, An
         sch = SCHEMES.get(cfg.get("scheme"))
         if cfg.get("message") == "auto" and sch is not None and sch.trains_codec:  # the kind its metrics name
             cfg["message"] = metrics.get("message", "scalar")
+        if cfg.get("precision") == "auto":  # what "auto" picked on the machine that trained it
+            cfg["precision"] = metrics.get("training_precision", "fp32")
     return cfg
 
 
