@@ -22,6 +22,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -267,6 +268,189 @@ def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any] 
     return d, rep.to_log(), None
 
 
+@dataclass
+class _Pair:
+    """What an export is of, checked once: the two halves, their data and the deployment's settings."""
+
+    robot: nn.Module
+    server: nn.Module
+    calib: np.ndarray
+    tx: np.ndarray
+    ty: np.ndarray
+    target: str
+    input_type: str
+    budget: int
+    message: str
+    width: int  # the robot's output: Z, or Z x 256 code logits
+    z: int
+    pre_tanh_clamp: float | None = None
+
+
+def _pair(robot: nn.Module, server: nn.Module, calib_x: np.ndarray, test_x: np.ndarray, test_y: np.ndarray,
+          target: str, input_type: str, on_chip_budget_bytes: int | None, pre_tanh_clamp: float | None) -> _Pair:
+    import torch
+
+    if target not in TARGETS:
+        raise choices("target", target, TARGETS)
+    if target == "edgetpu" and input_type not in EDGETPU_INPUT_TYPES:
+        raise choices("input type", input_type, EDGETPU_INPUT_TYPES)
+    calib, tx = _as_batch("calibration data", calib_x), _as_batch("test inputs", test_x)
+    ty = np.asarray(test_y)
+    if len(ty) != len(tx):
+        raise UserError(f"test labels ({len(ty)}) and test inputs ({len(tx)}) differ in length")
+    if calib.shape[1:] != tx.shape[1:]:
+        raise UserError(f"calibration inputs {calib.shape[1:]} and test inputs {tx.shape[1:]} differ in shape")
+    robot, server = robot.eval(), server.eval()
+    with torch.no_grad():
+        probe = robot(torch.from_numpy(tx[:1]))
+    if probe.ndim != 2:  # a 4-D output would come back from onnx2tf in NHWC order: other bytes
+        raise UserError(f"the robot side must output z as [N, Z], got shape {tuple(probe.shape)}")
+    message = getattr(robot, "message", msg.SCALAR.name)
+    width = int(probe.shape[1])
+    z = width // msg.CODES if msg.kind(message).learned_codes else width
+    budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_ON_CHIP_BUDGET_BYTES)
+    return _Pair(robot, server, calib, tx, ty, target, input_type, budget, message, width, z, pre_tanh_clamp)
+
+
+@dataclass
+class _Robot:
+    path: Path
+    summary: dict[str, Any]  # tflite_summary of the written model
+    rewrite: dict[str, Any]  # robot_for_export's graph rewrites and tanh-input clamp
+    model: nn.Module  # the module that was converted
+
+
+def _export_robot(p: _Pair, model: nn.Module, rewrite: dict[str, Any], stage: Path, work: Path,
+                  say: Callable[[str], None]) -> _Robot:
+    """Step 1: the robot side (``model``, rewritten for export) to TFLite (int8 for the Edge TPU, float32 for
+    a CPU), its shapes checked."""
+    from .tflite_export import tflite_summary, to_tf_layout, torch_to_float_tflite, torch_to_int8_tflite
+
+    path = stage / ROBOT_FILE
+    if p.target == "edgetpu":
+        say(f"robot: PyTorch -> ONNX -> onnx2tf -> int8 TFLite ({len(p.calib)} calibration samples; ~20-60 s)")
+        torch_to_int8_tflite(model, p.calib, path, input_type=p.input_type, work_dir=work / "robot")
+    else:
+        say("robot: PyTorch -> ONNX -> onnx2tf -> float32 TFLite (~20-60 s)")
+        torch_to_float_tflite(model, p.calib[:8], path, work_dir=work / "robot")
+    summary = tflite_summary(path)
+    want_in = list(to_tf_layout(p.calib[:1]).shape)
+    if summary["output"]["shape"] != [1, p.width] or summary["input"]["shape"] != want_in:
+        raise RuntimeError(f"the converter changed the robot's shapes: input {summary['input']['shape']} "
+                           f"(expected {want_in}), output {summary['output']['shape']} (expected [1, {p.width}])")
+    out_q = (summary["output"]["scale"], summary["output"]["zero_point"])
+    if p.target == "edgetpu" and not msg.kind(p.message).learned_codes and (
+            summary["output"]["type"] != "INT8" or out_q != msg.TFLITE_QUANT):
+        raise UserError(f"robot output tensor is {summary['output']['type']} with quantization {out_q}, "
+                        f"not the int8 message (1/128, 0): the robot side must end in tanh")
+    return _Robot(path, summary, rewrite, model)
+
+
+def _check_robot(p: _Pair, robot: _Robot, stage: Path, log: Callable[[str], None] | None,
+                 say: Callable[[str], None]) -> tuple[dict[str, Any] | None, bool, str | None]:
+    """Step 3 (edgetpu): the emulated compiler check; (report, whether its log was written, why missing)."""
+    if p.target != "edgetpu":
+        return None, False, None
+    say("robot: emulated Edge TPU compiler check")
+    check, check_log, missing = _edgetpu_check(robot.path, p.budget)
+    if check_log is not None:
+        write_text(stage / CHECK_LOG, check_log if check_log.endswith("\n") else check_log + "\n")
+    if log is not None:
+        log(check_log if check_log is not None else f"note: {missing}")
+    return check, check_log is not None, missing
+
+
+@dataclass
+class _Parity:
+    agreement: dict[str, Any]  # deployed message bytes against PyTorch's
+    metrics: dict[str, Any]  # task accuracy (or MSE) of the deployed pair and of the float one
+    coded: dict[str, Any]  # the deployed messages entropy-coded and decoded back
+    prior_source: str
+    ort_vs_torch: float  # server.onnx against the PyTorch server on the same (PyTorch) messages
+
+
+def _parity(p: _Pair, robot: _Robot, stage: Path, ref_msgs: np.ndarray, prior: np.ndarray | None,
+            say: Callable[[str], None], steps: dict[str, float]) -> _Parity:
+    """Step 4: the test split through robot.tflite -> bytes -> server.onnx, and through PyTorch; the
+    entropy coder's prior written and its coding checked on the deployed messages."""
+    from .server_export import run_server_onnx
+    from .tflite_export import _tf_quiet
+
+    say(f"parity: {len(p.tx)} test samples through robot.tflite -> bytes -> server.onnx, and through PyTorch")
+    with _tf_quiet():  # the interpreter announces its XNNPACK delegate on stderr
+        enc = RobotEncoder(robot.path, message=p.message)
+    got_msgs = enc.encode_many(p.tx)
+    agreement = message_agreement(got_msgs, ref_msgs)
+    t0 = time.perf_counter()
+    table = msg.check_prior(prior if prior is not None else msg.prior_table(_message_histogram(p.robot, p.calib)),
+                            p.z)
+    write_json(stage / PRIOR_FILE, msg.prior_to_json(table, p.message))
+    coded = _coded_check(got_msgs, table)
+    steps["entropy_coding"] = round(time.perf_counter() - t0, 3)
+    out_float = _torch_server(p.server, ref_msgs)
+    metrics = _task_metrics(run_server_onnx(stage / SERVER_FILE, got_msgs), out_float, p.ty)
+    ort_diff = float(np.max(np.abs(run_server_onnx(stage / SERVER_FILE, ref_msgs) - out_float)))
+    return _Parity(agreement, metrics, coded, "training split" if prior is not None else "calibration inputs",
+                   ort_diff)
+
+
+@dataclass
+class ExportReport:
+    """What an export measured (``export.json``), assembled from its steps."""
+
+    pair: _Pair
+    robot: _Robot
+    server_check: dict[str, Any]
+    check: dict[str, Any] | None
+    check_logged: bool
+    check_missing: str | None
+    parity: _Parity
+    tanh_grid_agreement: Any
+    steps: dict[str, float]
+    export_seconds: float = 0.0
+
+    def _ops(self) -> dict[str, Any]:
+        c, s, cpu = self.check, self.robot.summary, self.pair.target == "cpu"
+        return {"ops_total": c.get("ops_total") if c else s["ops_total"],
+                "ops_on_edgetpu": c.get("ops_on_edgetpu") if c else None,
+                "ops_on_cpu": c.get("ops_on_cpu") if c else (s["ops_total"] if cpu else None),
+                "param_bytes": c.get("param_bytes") if c else s["param_bytes"],
+                "on_chip_param_bytes": c.get("on_chip_param_bytes") if c else None,
+                "off_chip_param_bytes": c.get("off_chip_param_bytes") if c else None,
+                "on_chip_budget_bytes": self.pair.budget if self.pair.target == "edgetpu" else None,
+                "edgetpu_verdict": c.get("verdict") if c else None}
+
+    def to_dict(self) -> dict[str, Any]:
+        p, r, par = self.pair, self.robot, self.parity
+        return {
+            "target": p.target, "input_type": p.input_type if p.target == "edgetpu" else "float",
+            "robot_tflite": ROBOT_FILE, "robot_tflite_bytes": r.path.stat().st_size,
+            "robot_input": r.summary["input"], "robot_output": r.summary["output"],
+            "robot_graph_rewrites": r.rewrite["rewrites"],
+            "tanh_input": {**{k: v for k, v in r.rewrite.items() if k != "rewrites"},
+                           "grid_only_agreement": self.tanh_grid_agreement},
+            "robot_full_integer": r.summary["full_integer"], "robot_tensor_types": r.summary["tensor_types"],
+            "server_onnx": SERVER_FILE, "server_onnx_bytes": (r.path.parent / SERVER_FILE).stat().st_size,
+            "server_check": self.server_check, "server_ort_vs_torch_max_abs_diff": par.ort_vs_torch,
+            "message": p.message, "message_bytes": p.z, **par.metrics, "message_agreement": par.agreement,
+            "prior": PRIOR_FILE, "prior_source": par.prior_source, "entropy_coded": par.coded,
+            **self._ops(), "edgetpu_check": self.check,
+            "edgetpu_check_log": CHECK_LOG if self.check_logged else None,
+            "edgetpu_check_missing": self.check_missing, "robot_operators": r.summary["operators"],
+            "interpreter": interpreter_name(), "calib_samples": len(p.calib), "test_samples": len(p.tx),
+            "step_seconds": self.steps, "export_seconds": self.export_seconds,
+        }
+
+
+def _write_manifest(p: _Pair, stage: Path, report: dict[str, Any], extra: dict[str, Any] | None) -> None:
+    outputs = {f.name: sha256_file(f) for f in sorted(stage.iterdir()) if f.is_file()}
+    config = {"target": p.target, "input_type": report["input_type"], "on_chip_budget_bytes": p.budget,
+              **(extra or {})}
+    inputs = {"robot_state_sha256": state_dict_sha256(p.robot), "server_state_sha256": state_dict_sha256(p.server),
+              "calib_x_sha256": sha256_bytes(p.calib.tobytes()), "test_x_sha256": sha256_bytes(p.tx.tobytes())}
+    write_json(stage / "manifest.json", {**manifest(config, inputs), "outputs": outputs})
+
+
 def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, test_x: np.ndarray,
                 test_y: np.ndarray, out_dir: str | os.PathLike, target: str = "edgetpu", input_type: str = "int8",
                 extra_manifest: dict[str, Any] | None = None, on_chip_budget_bytes: int | None = None,
@@ -283,157 +467,40 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
     ``target="cpu"`` always writes a float32 model.  ``log`` receives the Edge TPU check log;
     ``progress`` one line per slow step.
     """
-    import torch
-
-    from .server_export import export_server_onnx, run_server_onnx
-    from .tflite_export import (
-        _tf_quiet,
-        tflite_summary,
-        to_tf_layout,
-        torch_to_float_tflite,
-        torch_to_int8_tflite,
-    )
+    from .server_export import export_server_onnx
 
     t_start = time.perf_counter()
-    if target not in TARGETS:
-        raise choices("target", target, TARGETS)
-    if target == "edgetpu" and input_type not in EDGETPU_INPUT_TYPES:
-        raise choices("input type", input_type, EDGETPU_INPUT_TYPES)
+    p = _pair(robot, server, calib_x, test_x, test_y, target, input_type, on_chip_budget_bytes, pre_tanh_clamp)
     out_dir = Path(out_dir)
-    calib, tx = _as_batch("calibration data", calib_x), _as_batch("test inputs", test_x)
-    ty = np.asarray(test_y)
-    if len(ty) != len(tx):
-        raise UserError(f"test labels ({len(ty)}) and test inputs ({len(tx)}) differ in length")
-    if calib.shape[1:] != tx.shape[1:]:
-        raise UserError(f"calibration inputs {calib.shape[1:]} and test inputs {tx.shape[1:]} differ in shape")
-    robot, server = robot.eval(), server.eval()
-    with torch.no_grad():
-        probe = robot(torch.from_numpy(tx[:1]))
-    if probe.ndim != 2:  # a 4-D output would come back from onnx2tf in NHWC order: other bytes
-        raise UserError(f"the robot side must output z as [N, Z], got shape {tuple(probe.shape)}")
-    message = getattr(robot, "message", msg.SCALAR.name)
-    width = int(probe.shape[1])  # Z, or Z x 256 code logits for a categorical message
-    z = width // msg.CODES if msg.kind(message).learned_codes else width
     _check_out_dir(out_dir)
-    budget = int(on_chip_budget_bytes if on_chip_budget_bytes is not None else DEFAULT_ON_CHIP_BUDGET_BYTES)
     say = progress or (lambda s: None)
     steps: dict[str, float] = {}
 
-    def step(name: str, t0: float) -> None:
+    def timed(name: str, fn: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter()
+        out = fn()
         steps[name] = round(time.perf_counter() - t0, 3)
+        return out
 
-    export_robot, robot_rewrite = robot_for_export(robot, calib, pre_tanh_clamp=pre_tanh_clamp)
+    export_robot, rewrite = robot_for_export(p.robot, p.calib, pre_tanh_clamp=p.pre_tanh_clamp)
     # The converters' scratch lives inside the staging directory: it goes with it, and a killed export's
     # staging directory is removed by the next export (atomic_dir), never left in the system temp dir.
     with atomic_dir(out_dir) as stage, tempfile.TemporaryDirectory(prefix=".work-", dir=stage) as work, \
             _temp_files_in(Path(work) / "tmp"):
-        robot_path = stage / ROBOT_FILE
-        t0 = time.perf_counter()
-        if target == "edgetpu":
-            say(f"robot: PyTorch -> ONNX -> onnx2tf -> int8 TFLite ({len(calib)} calibration samples; ~20-60 s)")
-            torch_to_int8_tflite(export_robot, calib, robot_path, input_type=input_type, work_dir=Path(work) / "robot")
-        else:
-            say("robot: PyTorch -> ONNX -> onnx2tf -> float32 TFLite (~20-60 s)")
-            torch_to_float_tflite(export_robot, calib[:8], robot_path, work_dir=Path(work) / "robot")
-        step("robot_tflite", t0)
-        summary = tflite_summary(robot_path)
-        want_in = list(to_tf_layout(calib[:1]).shape)
-        if summary["output"]["shape"] != [1, width] or summary["input"]["shape"] != want_in:
-            raise RuntimeError(f"the converter changed the robot's shapes: input {summary['input']['shape']} "
-                               f"(expected {want_in}), output {summary['output']['shape']} (expected [1, {width}])")
-        out_q = (summary["output"]["scale"], summary["output"]["zero_point"])
-        if target == "edgetpu" and not msg.kind(message).learned_codes and (summary["output"]["type"] != "INT8" or out_q != msg.TFLITE_QUANT):
-            raise UserError(f"robot output tensor is {summary['output']['type']} with quantization {out_q}, "
-                            f"not the int8 message (1/128, 0): the robot side must end in tanh")
-
-        t0 = time.perf_counter()
+        rob = timed("robot_tflite", lambda: _export_robot(p, export_robot, rewrite, stage, Path(work), say))
         say("server: PyTorch -> ONNX (int8 message [N, Z], dynamic batch), checked with onnxruntime")
-        ref_msgs = _torch_messages(robot, tx)
-        server_check = export_server_onnx(server, z, stage / SERVER_FILE, messages=ref_msgs[:64])
-        step("server_onnx", t0)
-
-        check, check_log, check_missing = None, None, None
-        if target == "edgetpu":
-            t0 = time.perf_counter()
-            say("robot: emulated Edge TPU compiler check")
-            check, check_log, check_missing = _edgetpu_check(robot_path, budget)
-            if check_log is not None:
-                write_text(stage / CHECK_LOG, check_log if check_log.endswith("\n") else check_log + "\n")
-                if log is not None:
-                    log(check_log)
-            elif log is not None:
-                log(f"note: {check_missing}")
-            step("edgetpu_check", t0)
-
-        t0 = time.perf_counter()
-        say(f"parity: {len(tx)} test samples through robot.tflite -> bytes -> server.onnx, and through PyTorch")
-        with _tf_quiet():  # the interpreter announces its XNNPACK delegate on stderr
-            enc = RobotEncoder(robot_path, message=message)
-        got_msgs = enc.encode_many(tx)
-        agreement = message_agreement(got_msgs, ref_msgs)
-        t0 = time.perf_counter()
-        prior_source = "training split" if prior is not None else "calibration inputs"
-        table = msg.check_prior(prior if prior is not None else msg.prior_table(_message_histogram(robot, calib)), z)
-        write_json(stage / PRIOR_FILE, msg.prior_to_json(table, message))
-        coded = _coded_check(got_msgs, table)
-        step("entropy_coding", t0)
-        out_int8 = run_server_onnx(stage / SERVER_FILE, got_msgs)
-        out_float = _torch_server(server, ref_msgs)
-        out_ort_ref = run_server_onnx(stage / SERVER_FILE, ref_msgs)
-        metrics = _task_metrics(out_int8, out_float, ty)
-        step("parity", t0)
-
-        def chk(key: str) -> Any:
-            return check.get(key) if check is not None else None
-
-        report: dict[str, Any] = {
-            "target": target,
-            "input_type": input_type if target == "edgetpu" else "float",
-            "robot_tflite": ROBOT_FILE,
-            "robot_tflite_bytes": robot_path.stat().st_size,
-            "robot_input": summary["input"],
-            "robot_output": summary["output"],
-            "robot_graph_rewrites": robot_rewrite["rewrites"],
-            "tanh_input": {**{k: v for k, v in robot_rewrite.items() if k != "rewrites"},
-                           "grid_only_agreement": tanh_grid_bound(export_robot, tx, summary.get("tanh_input"))},
-            "robot_full_integer": summary["full_integer"],
-            "robot_tensor_types": summary["tensor_types"],
-            "server_onnx": SERVER_FILE,
-            "server_onnx_bytes": (stage / SERVER_FILE).stat().st_size,
-            "server_check": server_check,
-            "server_ort_vs_torch_max_abs_diff": float(np.max(np.abs(out_ort_ref - out_float))),
-            "message": message,
-            "message_bytes": z,
-            **metrics,
-            "message_agreement": agreement,
-            "prior": PRIOR_FILE,
-            "prior_source": prior_source,
-            "entropy_coded": coded,
-            "ops_total": chk("ops_total") if check is not None else summary["ops_total"],
-            "ops_on_edgetpu": chk("ops_on_edgetpu"),
-            "ops_on_cpu": chk("ops_on_cpu") if check is not None else (summary["ops_total"] if target == "cpu" else None),
-            "param_bytes": chk("param_bytes") if check is not None else summary["param_bytes"],
-            "on_chip_param_bytes": chk("on_chip_param_bytes"),
-            "off_chip_param_bytes": chk("off_chip_param_bytes"),
-            "on_chip_budget_bytes": budget if target == "edgetpu" else None,
-            "edgetpu_verdict": chk("verdict"),
-            "edgetpu_check": check,
-            "edgetpu_check_log": CHECK_LOG if check_log is not None else None,
-            "edgetpu_check_missing": check_missing,
-            "robot_operators": summary["operators"],
-            "interpreter": interpreter_name(),
-            "calib_samples": len(calib),
-            "test_samples": len(tx),
-            "step_seconds": steps,
-        }
-        report["export_seconds"] = round(time.perf_counter() - t_start, 3)
+        ref_msgs = _torch_messages(p.robot, p.tx)
+        server_check = timed("server_onnx", lambda: export_server_onnx(p.server, p.z, stage / SERVER_FILE,
+                                                                       messages=ref_msgs[:64]))
+        check = (timed("edgetpu_check", lambda: _check_robot(p, rob, stage, log, say)) if target == "edgetpu"
+                 else (None, False, None))
+        par = timed("parity", lambda: _parity(p, rob, stage, ref_msgs, prior, say, steps))
+        grid = tanh_grid_bound(rob.model, p.tx, rob.summary.get("tanh_input"))
+        rep = ExportReport(p, rob, server_check, *check, par, grid, steps)
+        rep.export_seconds = round(time.perf_counter() - t_start, 3)
+        report = rep.to_dict()
         write_json(stage / "export.json", report)
-        outputs = {p.name: sha256_file(p) for p in sorted(stage.iterdir()) if p.is_file()}
-        config = {"target": target, "input_type": report["input_type"], "on_chip_budget_bytes": budget,
-                  **(extra_manifest or {})}
-        inputs = {"robot_state_sha256": state_dict_sha256(robot), "server_state_sha256": state_dict_sha256(server),
-                  "calib_x_sha256": sha256_bytes(calib.tobytes()), "test_x_sha256": sha256_bytes(tx.tobytes())}
-        write_json(stage / "manifest.json", {**manifest(config, inputs), "outputs": outputs})
+        _write_manifest(p, stage, report, extra_manifest)
         _readable(stage)
     return report
 

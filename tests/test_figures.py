@@ -17,11 +17,15 @@ def test_record_and_readme_table(tmp_path):
     assert rec["machine"].startswith(f"{__import__('os').cpu_count()} cores") and "torch" in rec["versions"]
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{figures.BEGIN}\nstale | row\n{figures.END}\noutro\n")
-    assert figures.update_readme(readme, d)
+    assert figures.update_block(readme, figures.headline_table(d, headlines=[("b1", "speed")]))
     text = readme.read_text()
-    assert "stale" not in text and "| speed | 3.0x | `python -m x --y` |" in text
+    assert "stale" not in text and "| speed | 3.0x | `b1` |" in text and "12 B" not in text  # headline rows only
     assert text.startswith("intro\n") and text.endswith("outro\n")
-    assert not figures.update_readme(readme, d)  # idempotent
+    assert not figures.update_block(readme, figures.headline_table(d, headlines=[("b1", "speed")]))  # idempotent
+    full = tmp_path / "benchmarks.md"
+    full.write_text(f"{figures.BEGIN}\n{figures.END}\n")
+    assert figures.update_block(full, figures.table(d))
+    assert "| size | 12 B | `python -m x --y` |" in full.read_text()
 
 
 def test_readme_without_markers_is_refused(tmp_path):
@@ -35,6 +39,24 @@ def test_the_repository_readme_is_up_to_date_with_its_records():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    text = (root / "README.md").read_text()
-    block = text.split(figures.BEGIN, 1)[1].split(figures.END, 1)[0].strip()
-    assert block == figures.table(root / "docs" / "figures"), "run 'make figures'"
+    d = root / "docs" / "figures"
+
+    def block(path: Path) -> str:
+        return path.read_text().split(figures.BEGIN, 1)[1].split(figures.END, 1)[0].strip()
+
+    assert block(root / "README.md") == figures.headline_table(d), "run 'make figures'"
+    assert block(root / "docs" / "benchmarks.md") == figures.table(d), "run 'make figures'"
+    assert figures.headline_table(d).count("\n") == len(figures.HEADLINES) + 1  # every headline row is recorded
+    plotted = [figures.plot_path(r, root) for r in figures.records(d) if "plot" in r]
+    assert plotted and all(p.exists() for p in plotted)
+
+
+def test_a_records_plot_is_drawn_where_it_says_and_only_under_docs(tmp_path):
+    rec = {"benchmark": "b", "plot": {"file": "docs/b.png", "xlabel": "bytes", "ylabel": "accuracy (%)",
+                                      "series": [{"label": "s", "points": [[1, 90.0, "Z=1"], [10, 95.0]]}],
+                                      "hlines": [{"y": 96.0, "label": "f"}]}}
+    path = figures.draw(rec["plot"], figures.plot_path(rec, tmp_path))
+    assert path == tmp_path / "docs" / "b.png" and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for bad in ("../b.png", "/tmp/b.png", "docs/b.txt", "src/b.png"):
+        with pytest.raises(ValueError, match="not a .png under docs"):
+            figures.plot_path({"benchmark": "b", "plot": {"file": bad}}, tmp_path)

@@ -4,7 +4,7 @@ and the PNGs under docs/ are generated from these records (``make figures``), so
 
 A record is ``<dir>/<benchmark>.json``: ``{"benchmark", "command", "measured", "machine", "versions",
 "rows": [{"what", "figure"}, ...]}``, optionally ``"plot"``: ``{"file": "docs/NAME.png", "title", "xlabel",
-"ylabel", "series": [{"label", "marker", "line", "points": [[x, y, label], ...]}], "hlines": [{"y", "label"}],
+"ylabel", "series": [{"label", "marker", "line", "annotate", "points": [[x, y, label], ...]}], "hlines": [{"y", "label"}],
 "vlines": [{"x", "label"}]}``.  The default directory is ``docs/figures`` of the working directory
 (benchmarks run from the repository root).
 """
@@ -20,6 +20,20 @@ from typing import Any
 from tasknet_edge.store.artifacts import atomic_path, read_json, versions, write_json, write_text
 
 DEFAULT_DIR = Path("docs") / "figures"
+# The README's rows: (benchmark, start of the row's "what"); a rerun of the benchmark keeps them.
+HEADLINES = (
+    ("mnist_sweep", "MNIST tasknet Z=3 (lambda 0.01)"), ("mnist_sweep", "MNIST tasknet Z=1 (one categorical byte)"),
+    ("mnist_sweep", "MNIST task-agnostic VAE Z=8"), ("mnist_seeds", "MNIST tasknet Z=3 per seed"),
+    ("codecs_bench", "mnist codecs (23 settings): tasknet Z=1 (1 B, 98.61%) vs that code"),
+    ("codecs_bench", "terrain codecs (23 settings): task-aware Z=128 cut 6c (128 B, 94.00%) vs that code"),
+    ("entropy_bench", "MNIST entropy-coded, chosen on valid"),
+    ("terrain_targets", "terrain (terrain, synthetic): 5c, Z=16"),
+    ("terrain_targets", "terrain (terrain, synthetic): cuts 4c+ at Z=128"),
+    ("export_bench", "deployed int8 pair vs PyTorch float"),
+    ("golden_agreement", "emulated Edge TPU check vs the real edgetpu_compiler"),
+    ("recipe_sensors", "sensors (SYNTHETIC): tasknet / task-agnostic Z=2"),
+    ("recipe_fashion", "Fashion-MNIST: tasknet / task-agnostic Z=3"),
+)
 BEGIN, END = "<!-- figures:begin (make figures) -->", "<!-- figures:end -->"
 
 
@@ -68,12 +82,12 @@ def table(records_dir: str | os.PathLike = DEFAULT_DIR) -> str:
     return "\n".join(lines)
 
 
-def headline_table(records_dir: str | os.PathLike = DEFAULT_DIR) -> str:
-    """The README's short table: the rows a record marks ``"headline": true``, with their record's name."""
+def headline_table(records_dir: str | os.PathLike = DEFAULT_DIR, headlines=HEADLINES) -> str:
+    """The README's short table: the ``headlines`` rows that a record holds, with the record's name."""
     lines = ["| what | figure | record |", "|---|---|---|"]
     for r in records(records_dir):
         for row in r["rows"]:
-            if row.get("headline"):
+            if any(r["benchmark"] == b and row["what"].startswith(w) for b, w in headlines):
                 lines.append(f"| {row['what']} | {row['figure']} | `{r['benchmark']}` |")
     return "\n".join(lines)
 
@@ -116,9 +130,8 @@ def draw(spec: dict[str, Any], path: Path) -> Path:
     for s in spec["series"]:
         xs, ys = [p[0] for p in s["points"]], [p[1] for p in s["points"]]
         ax.plot(xs, ys, marker=s.get("marker", "o"), ls="-" if s.get("line") else "none", label=s["label"])
-        for p in s["points"]:
-            if len(p) > 2 and len(s["points"]) <= 3:  # long series are read from their line, not labels
-                ax.annotate(str(p[2]), (p[0], p[1]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        for p in s["points"] if s.get("annotate") else ():
+            ax.annotate(str(p[2]), (p[0], p[1]), fontsize=7, xytext=(3, 3), textcoords="offset points")
     for h in spec.get("hlines", []):
         ax.axhline(h["y"], ls="--", c="k", lw=1, label=h["label"])
     for v in spec.get("vlines", []):
@@ -127,7 +140,7 @@ def draw(spec: dict[str, Any], path: Path) -> Path:
     ax.set_title(spec.get("title", ""), fontsize=10)
     ax.set_xlabel(spec["xlabel"])
     ax.set_ylabel(spec["ylabel"])
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     with atomic_path(path) as tmp:
