@@ -21,6 +21,7 @@ import math
 import statistics
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -128,11 +129,37 @@ def bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts: Sequence[
         torch.set_num_threads(old_threads)
 
 
-def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_bps, header_bytes,
-                 codec_sweep_dir, robot_tflite, repeats, warmup, budget_bytes, recipe, model_name,
-                 measure_latency, usb_bytes_per_s, progress, raw_inputs, raw_codecs,
-                 check_inputs) -> dict[str, Any]:
-    t0 = time.perf_counter()
+@dataclass
+class _Bench:
+    """A split bench's settings, checked and loaded once."""
+
+    input_shape: tuple[int, ...]
+    z: int
+    link_bps: float
+    header_bytes: int
+    budget_bytes: int
+    usb_bytes_per_s: float
+    repeats: int
+    warmup: int
+    measure_latency: bool
+    sweep: list[dict[str, Any]] | None  # the codec sweep's points, for accuracy
+    tflite: dict[str, Path]  # exported robot models by cut
+    raw: dict[str, float]  # mean file bytes of the raw input per image-codec setting
+    check_inputs: np.ndarray | None
+    example: torch.Tensor = field(default_factory=lambda: torch.empty(0))
+
+    @property
+    def input_bytes(self) -> int:
+        return math.prod(self.input_shape)  # a raw uint8 frame
+
+    @property
+    def message_bytes(self) -> int:
+        return self.z + self.header_bytes
+
+
+def _settings(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_bps, header_bytes, codec_sweep_dir,
+              robot_tflite, repeats, warmup, budget_bytes, recipe, measure_latency, usb_bytes_per_s,
+              raw_inputs, raw_codecs, check_inputs) -> tuple[_Bench, list[str]]:
     input_shape = tuple(int(d) for d in input_shape)
     z = int(z)
     if z < 1:
@@ -141,131 +168,122 @@ def _bench_split(model: nn.Module, input_shape: Sequence[int], *, cuts, z, link_
         raise UserError(f"header bytes {header_bytes} must be >= 0")
     if budget_bytes <= 0:
         raise UserError(f"on-chip budget {budget_bytes} bytes must be positive")
-    link_bps = parse_link(link_bps)
     cut_list = [canonical_cut(c) for c in (cuts if cuts else list_cuts(model))]
     if len(set(cut_list)) != len(cut_list):
         raise UserError(f"cuts repeat: {', '.join(cut_list)}")
-    sweep = load_sweep(codec_sweep_dir, recipe) if codec_sweep_dir is not None else None
-    tflite = _robot_models(robot_tflite, cut_list)
-    encoder_cls = None
-    if tflite:
-        try:
-            from tasknet_edge.export.runtime import RobotEncoder as encoder_cls
-        except ImportError:
-            encoder_cls = None
-
-    raw = _raw_image_bytes(raw_inputs, raw_codecs, input_shape)
     if check_inputs is not None and tuple(check_inputs.shape[1:]) != input_shape:
         raise UserError(f"check inputs are {tuple(check_inputs.shape[1:])}, the benchmarked input {input_shape}")
+    b = _Bench(input_shape, z, parse_link(link_bps), header_bytes, budget_bytes, usb_bytes_per_s, repeats, warmup,
+               measure_latency, load_sweep(codec_sweep_dir, recipe) if codec_sweep_dir is not None else None,
+               _robot_models(robot_tflite, cut_list), _raw_image_bytes(raw_inputs, raw_codecs, input_shape),
+               check_inputs, torch.rand(1, *input_shape, generator=torch.Generator().manual_seed(0)))
+    return b, cut_list
+
+
+def _tflite_encoder(b: _Bench, cut: str, notes: list[str]):
+    """The exported robot model of ``cut`` in the TFLite interpreter; None (and a note) without one."""
+    try:
+        from tasknet_edge.export.runtime import RobotEncoder
+    except ImportError:
+        RobotEncoder = None  # noqa: N806 -- the class or nothing
+    enc = None
+    if RobotEncoder is not None:
+        try:
+            enc = RobotEncoder(b.tflite[cut])
+            if enc.message_size == b.z * CODES:  # a categorical robot model ends in Z x 256 code logits
+                enc = RobotEncoder(b.tflite[cut], message=CATEGORICAL.name)
+        except ImportError:  # no tflite_runtime / ai_edge_litert interpreter here
+            enc = None
+        except Exception as e:  # an unreadable file from the user
+            raise UserError(f"cannot load robot model {str(b.tflite[cut])!r}: {type(e).__name__}: "
+                            f"{str(e)[:160]}") from None
+    if enc is None:
+        notes.append(f"cut {cut}: no TFLite interpreter (tasknet_edge.export.runtime, tflite-runtime or "
+                     f"ai-edge-litert missing); measured the PyTorch float robot side instead")
+    elif enc.message_size != b.z:
+        raise UserError(f"robot model {str(b.tflite[cut])!r} sends {enc.message_size} values, "
+                        f"but Z={b.z}; give --z {enc.message_size}")
+    return enc
+
+
+def _robot_latency(b: _Bench, cut: str, robot: nn.Module, notes: list[str]) -> tuple[float | None, str | None]:
+    """(median ms, runtime) of one frame through the robot side: the exported TFLite model when there is one,
+    else PyTorch float (None when latency is not measured)."""
+    enc = _tflite_encoder(b, cut, notes) if cut in b.tflite else None
+    if enc is not None:
+        frame = b.example[0].numpy()
+        return _median_ms(lambda: enc.encode(frame), b.repeats, b.warmup), f"tflite-int8 ({b.tflite[cut].name})"
+    if not b.measure_latency:
+        return None, None
+    with torch.inference_mode():
+        return _median_ms(lambda: robot(b.example), b.repeats, b.warmup), "torch-float32"
+
+
+def _cut_row(b: _Bench, model: nn.Module, cut: str, notes: list[str]) -> dict[str, Any]:
+    """One cut: the robot prefix + the codec 'tasknet train' would build at this Z, counted and timed."""
+    sp = split_model(model, cut, b.input_shape)
+    ck = feature_codec_kwargs(sp.feature_shape, b.z)
+    torch.manual_seed(0)
+    codec = Codec(sp.feature_shape, b.z, message=resolve_kind("auto", b.z), **ck).eval()
+    robot = RobotSide(codec.encoder, sp.prefix).eval()
+    pc, sc = count(sp.prefix, b.input_shape), count(sp.suffix, sp.feature_shape)
+    ec, dc = count(codec.encoder, sp.feature_shape), count(codec.decoder, (codec.decoder.in_features,))
+    robot_macs, server_macs = pc.macs + ec.macs, dc.macs + sc.macs
+    robot_bytes = pc.int8_bytes + ec.int8_bytes
+    cpu_ms, runtime = _robot_latency(b, cut, robot, notes)
+    acc = best_accuracy(b.sweep, cut, b.z) if b.sweep is not None else None
+    total, mb = robot_macs + server_macs, b.message_bytes
+    return {
+        "cut": cut, "feature_shape": list(sp.feature_shape), "feature_bytes_int8": math.prod(sp.feature_shape),
+        "codec": {"channels": list(ck["channels"]), "hidden": ck["hidden"], "message": codec.message},
+        "prefix_macs": pc.macs, "suffix_macs": sc.macs, "encoder_macs": ec.macs, "decoder_macs": dc.macs,
+        "robot_macs": robot_macs, "server_macs": server_macs, "robot_share": robot_macs / total if total else 0.0,
+        "prefix_params": pc.params, "encoder_params": ec.params, "robot_params": pc.params + ec.params,
+        "robot_param_bytes_int8": robot_bytes, "fits_on_chip": robot_bytes <= b.budget_bytes,
+        "payload_bytes": b.z, "message_bytes": mb, "payload_pct_of_input": 100.0 * b.z / b.input_bytes,
+        "message_pct_of_input": 100.0 * mb / b.input_bytes, "messages_per_second": b.link_bps / (8 * mb),
+        "transfer_ms": 1e3 * 8 * mb / b.link_bps, "robot_cpu_ms": cpu_ms, "robot_cpu_runtime": runtime,
+        "edgetpu_ms_estimate": edgetpu_estimate_ms(robot_macs, robot_bytes, b.input_bytes, b.z,
+                                                   budget_bytes=b.budget_bytes, usb_bytes_per_s=b.usb_bytes_per_s),
+        "accuracy": float(acc["test_accuracy"]) if acc else None,
+        "accuracy_source": ({k: acc[k] for k in ("scheme", "lam", "path")} if acc else None),
+        "raw_image_bytes": dict(b.raw),
+        "raw_image_messages_per_second": {k: b.link_bps / (8 * (v + b.header_bytes)) for k, v in b.raw.items()},
+        "robot_check": robot_check(robot, b.check_inputs, b.budget_bytes) if b.check_inputs is not None else None,
+    }
+
+
+def _bench_split(model: nn.Module, input_shape: Sequence[int], *, model_name, progress, raw_inputs,
+                 **settings) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    b, cut_list = _settings(model, input_shape, raw_inputs=raw_inputs, **settings)
     was_training = model.training
     model.eval()
-    full = count(model, input_shape)
-    input_bytes = math.prod(input_shape)  # raw uint8 frame
-    message_bytes = z + header_bytes
-    example = torch.rand(1, *input_shape, generator=torch.Generator().manual_seed(0))
+    full = count(model, b.input_shape)
     notes: list[str] = []
     rows: list[dict[str, Any]] = []
     for cut in cut_list:
-        sp = split_model(model, cut, input_shape)
-        ck = feature_codec_kwargs(sp.feature_shape, z)
-        torch.manual_seed(0)
-        # the codec 'tasknet train' would build at this Z (categorical bytes for small Z)
-        codec = Codec(sp.feature_shape, z, message=resolve_kind("auto", z), **ck).eval()
-        robot = RobotSide(codec.encoder, sp.prefix).eval()
-        pc, sc = count(sp.prefix, input_shape), count(sp.suffix, sp.feature_shape)
-        ec, dc = count(codec.encoder, sp.feature_shape), count(codec.decoder, (codec.decoder.in_features,))
-        robot_macs, server_macs = pc.macs + ec.macs, dc.macs + sc.macs
-        robot_params = pc.params + ec.params
-        robot_bytes = pc.int8_bytes + ec.int8_bytes
-        runtime = None
-        cpu_ms = None
-        if cut in tflite:
-            enc = None
-            if encoder_cls is not None:
-                try:
-                    enc = encoder_cls(tflite[cut])
-                    if enc.message_size == z * CODES:  # a categorical robot model ends in Z x 256 code logits
-                        enc = encoder_cls(tflite[cut], message=CATEGORICAL.name)
-                except ImportError:  # no tflite_runtime / ai_edge_litert interpreter here
-                    enc = None
-                except Exception as e:  # an unreadable file from the user
-                    raise UserError(f"cannot load robot model {str(tflite[cut])!r}: {type(e).__name__}: "
-                                    f"{str(e)[:160]}") from None
-            if enc is None:
-                notes.append(f"cut {cut}: no TFLite interpreter (tasknet_edge.export.runtime, tflite-runtime or "
-                             f"ai-edge-litert missing); measured the PyTorch float robot side instead")
-            else:
-                if enc.message_size != z:
-                    raise UserError(f"robot model {str(tflite[cut])!r} sends {enc.message_size} values, "
-                                    f"but Z={z}; give --z {enc.message_size}")
-                frame = example[0].numpy()
-                cpu_ms = _median_ms(lambda enc=enc, frame=frame: enc.encode(frame), repeats, warmup)
-                runtime = f"tflite-int8 ({tflite[cut].name})"
-        if cpu_ms is None and measure_latency:
-            with torch.inference_mode():
-                cpu_ms = _median_ms(lambda robot=robot: robot(example), repeats, warmup)
-            runtime = "torch-float32"
-        acc = best_accuracy(sweep, cut, z) if sweep is not None else None
-        check = robot_check(robot, check_inputs, budget_bytes) if check_inputs is not None else None
-        total = robot_macs + server_macs
-        rows.append({
-            "cut": cut,
-            "feature_shape": list(sp.feature_shape),
-            "feature_bytes_int8": math.prod(sp.feature_shape),
-            "codec": {"channels": list(ck["channels"]), "hidden": ck["hidden"], "message": codec.message},
-            "prefix_macs": pc.macs,
-            "suffix_macs": sc.macs,
-            "encoder_macs": ec.macs,
-            "decoder_macs": dc.macs,
-            "robot_macs": robot_macs,
-            "server_macs": server_macs,
-            "robot_share": robot_macs / total if total else 0.0,
-            "prefix_params": pc.params,
-            "encoder_params": ec.params,
-            "robot_params": robot_params,
-            "robot_param_bytes_int8": robot_bytes,
-            "fits_on_chip": robot_bytes <= budget_bytes,
-            "payload_bytes": z,
-            "message_bytes": message_bytes,
-            "payload_pct_of_input": 100.0 * z / input_bytes,
-            "message_pct_of_input": 100.0 * message_bytes / input_bytes,
-            "messages_per_second": link_bps / (8 * message_bytes),
-            "transfer_ms": 1e3 * 8 * message_bytes / link_bps,
-            "robot_cpu_ms": cpu_ms,
-            "robot_cpu_runtime": runtime,
-            "edgetpu_ms_estimate": edgetpu_estimate_ms(robot_macs, robot_bytes, input_bytes, z,
-                                                       budget_bytes=budget_bytes, usb_bytes_per_s=usb_bytes_per_s),
-            "accuracy": float(acc["test_accuracy"]) if acc else None,
-            "accuracy_source": ({k: acc[k] for k in ("scheme", "lam", "path")} if acc else None),
-            "raw_image_bytes": dict(raw),
-            "raw_image_messages_per_second": {k: link_bps / (8 * (b + header_bytes)) for k, b in raw.items()},
-            "robot_check": check,
-        })
+        rows.append(_cut_row(b, model, cut, notes))
         if progress:
+            check = rows[-1]["robot_check"]
             mapped = "" if check is None else f", {check['ops_on_edgetpu']}/{check['ops_total']} ops mapped (emulated)"
-            print(f"  cut {cut}: {robot_macs / 1e6:.1f} M robot MACs{mapped}", flush=True)
+            print(f"  cut {cut}: {rows[-1]['robot_macs'] / 1e6:.1f} M robot MACs{mapped}", flush=True)
     model.train(was_training)
     return {
-        "model": model_name or type(model).__name__,
-        "recipe": recipe,
-        "input_shape": list(input_shape),
-        "input_bytes": input_bytes,
-        "z": z,
-        "link_bits_per_second": link_bps,
-        "header_bytes": header_bytes,
-        "header_layout": HEADER_LAYOUT if header_bytes == HEADER_BYTES else f"{header_bytes} B (caller-defined)",
-        "budget_bytes": budget_bytes,
-        "full_model_macs": full.macs,
-        "full_model_params": full.params,
-        "edgetpu_model": {**EDGETPU_MODEL, "usb_bytes_per_s": usb_bytes_per_s, "budget_bytes": budget_bytes},
+        "model": model_name or type(model).__name__, "recipe": settings["recipe"],
+        "input_shape": list(b.input_shape), "input_bytes": b.input_bytes, "z": b.z, "link_bits_per_second": b.link_bps,
+        "header_bytes": b.header_bytes,
+        "header_layout": HEADER_LAYOUT if b.header_bytes == HEADER_BYTES else f"{b.header_bytes} B (caller-defined)",
+        "budget_bytes": b.budget_bytes, "full_model_macs": full.macs, "full_model_params": full.params,
+        "edgetpu_model": {**EDGETPU_MODEL, "usb_bytes_per_s": b.usb_bytes_per_s, "budget_bytes": b.budget_bytes},
         "note": NOTE,
-        "latency": {"repeats": repeats, "warmup": warmup, "batch": 1, "torch_threads": torch.get_num_threads(),
+        "latency": {"repeats": b.repeats, "warmup": b.warmup, "batch": 1, "torch_threads": torch.get_num_threads(),
                     "statistic": "median"},
         "notes": notes,
-        "raw_image_codecs": {"settings": list(raw), "inputs": 0 if raw_inputs is None else len(raw_inputs),
+        "raw_image_codecs": {"settings": list(b.raw), "inputs": 0 if raw_inputs is None else len(raw_inputs),
                              "bytes": "mean encoded file size per raw input, headers included (Pillow)"},
-        "robot_check": (None if check_inputs is None else
-                        {"calibration_inputs": len(check_inputs), "note": CHECK_NOTE}),
+        "robot_check": (None if b.check_inputs is None else
+                        {"calibration_inputs": len(b.check_inputs), "note": CHECK_NOTE}),
         "rows": rows,
         "elapsed_s": time.perf_counter() - t0,
     }

@@ -349,19 +349,9 @@ def _hillshade(h: np.ndarray, az: float, el: float, size: int) -> np.ndarray:
     return lam * lit
 
 
-def render(image_seed: int, size: int = 64) -> tuple[np.ndarray, int]:
-    """One image (float in [0, 1], size x size) and its label, from its own seed (label = seed % 8)."""
-    label = int(image_seed % len(CLASSES))
-    rng = np.random.default_rng([GENERATOR_VERSION, int(image_seed)])
-    x, y = _grid(size)
-    cls = CLASSES[label]
-
-    # base terrain: fractal height and albedo
-    rough = rng.uniform(0.002, 0.012)
-    h = rough * _fractal(rng, size, rng.uniform(2.8, 4.0))
-    albedo = 1.0 + rng.uniform(0.03, 0.15) * _fractal(rng, size, rng.uniform(2.5, 3.5))
-    n_bg = rng.uniform(0.0, 5.0)
-
+def _landform(cls: str, rng: np.random.Generator, x: np.ndarray, y: np.ndarray, size: int, h: np.ndarray,
+              albedo: np.ndarray, n_bg: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """The class's own relief and albedo on the base terrain, and how many background craters it keeps."""
     if cls == "other":
         mode = rng.integers(0, 4)
         if mode == 1:  # layered bedrock: albedo banding along the height contours
@@ -411,11 +401,12 @@ def render(image_seed: int, size: int = 64) -> tuple[np.ndarray, int]:
         h = 0.4 * h - rng.uniform(0.004, 0.012) * troughs
         albedo *= (1.0 - rng.uniform(0.15, 0.5) * fans) * (1.0 - rng.uniform(0.1, 0.35) * troughs)
         n_bg *= 0.2
+    return h, albedo, n_bg
 
-    if n_bg > 0:
-        _background_craters(rng, x, y, size, h, n_bg)
 
-    # illumination: random sun azimuth and elevation, sky light fills shadows
+def _observe(rng: np.random.Generator, h: np.ndarray, albedo: np.ndarray, size: int) -> np.ndarray:
+    """Terrain seen from orbit: lit by a random sun, stretched as a browse product, through optics and sensor."""
+    # sky light fills shadows
     az = rng.uniform(0, 2 * np.pi)
     el = np.deg2rad(rng.uniform(15.0, 65.0))
     sky = rng.uniform(0.15, 0.35)
@@ -430,7 +421,26 @@ def render(image_seed: int, size: int = 64) -> tuple[np.ndarray, int]:
     img = img + rng.standard_normal(img.shape) * (read + shot * np.sqrt(np.clip(img, 0.0, 1.0)))
     if rng.random() < 0.2:  # detector column (TDI line) striping
         img = img + rng.normal(0, 0.01) * rng.standard_normal(size)[None, :]
-    return np.clip(img, 0.0, 1.0), label
+    return np.clip(img, 0.0, 1.0)
+
+
+def render(image_seed: int, size: int = 64) -> tuple[np.ndarray, int]:
+    """One image (float in [0, 1], size x size) and its label, from its own seed (label = seed % 8)."""
+    label = int(image_seed % len(CLASSES))
+    rng = np.random.default_rng([GENERATOR_VERSION, int(image_seed)])
+    x, y = _grid(size)
+    cls = CLASSES[label]
+
+    # base terrain: fractal height and albedo
+    rough = rng.uniform(0.002, 0.012)
+    h = rough * _fractal(rng, size, rng.uniform(2.8, 4.0))
+    albedo = 1.0 + rng.uniform(0.03, 0.15) * _fractal(rng, size, rng.uniform(2.5, 3.5))
+    n_bg = rng.uniform(0.0, 5.0)
+
+    h, albedo, n_bg = _landform(cls, rng, x, y, size, h, albedo, n_bg)
+    if n_bg > 0:
+        _background_craters(rng, x, y, size, h, n_bg)
+    return _observe(rng, h, albedo, size), label
 
 
 def generate(n: int, *, seed: int, size: int = 64) -> tuple[np.ndarray, np.ndarray]:

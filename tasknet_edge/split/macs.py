@@ -159,6 +159,53 @@ def _int8_bytes(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters(recurse=False))
 
 
+def _layer_hook(stats: dict[str, LayerCount], name: str):
+    """A forward hook adding one call of a leaf module (or conv/linear) to ``stats[name]``."""
+    def fn(mod: nn.Module, args: tuple, out: object) -> None:
+        inp = args[0] if args and isinstance(args[0], torch.Tensor) else None
+        o = out if isinstance(out, torch.Tensor) else None
+        macs = layer_macs(mod, inp, o) if inp is not None and o is not None else 0
+        lc = stats.get(name)
+        if lc is None:
+            stats[name] = LayerCount(name, type(mod).__name__, macs,
+                                     sum(p.numel() for p in mod.parameters(recurse=False)), 1,
+                                     tuple(o.shape[1:]) if o is not None else ())
+        else:
+            lc.macs += macs
+            lc.calls += 1
+    return fn
+
+
+def _graph_hook(stats: dict[str, LayerCount], prefix: str):
+    """A forward hook adding the layers of an aten graph module (a torch.export program) to ``stats``."""
+    def fn(mod: nn.Module, args: tuple, out: object) -> None:
+        for lc in _graph_layers(mod, args[0]):
+            key = f"{prefix}.{lc.name}" if prefix else lc.name
+            if key in stats:
+                stats[key].macs += lc.macs
+                stats[key].calls += 1
+            else:
+                stats[key] = replace(lc, name=key)
+    return fn
+
+
+def _sizes(model: nn.Module, graphs: list[tuple[str, nn.Module]], inside_graph) -> tuple[int, int, list[str]]:
+    """(distinct parameters, int8 bytes, modules whose parameters no rule counts)."""
+    params = sum(p.numel() for p in model.parameters())  # parameters() already de-duplicates shared tensors
+    int8 = sum(_graph_int8_bytes(g) for _, g in graphs)
+    uncounted = []
+    seen_mods: set[int] = set()
+    for name, mod in model.named_modules():
+        if id(mod) in seen_mods or inside_graph(name):
+            continue
+        seen_mods.add(id(mod))
+        int8 += _int8_bytes(mod)
+        own = sum(p.numel() for p in mod.parameters(recurse=False))
+        if own and not isinstance(mod, _CONV + _TCONV + _NORM + (nn.Linear,)):
+            uncounted.append(f"{name or type(mod).__name__} ({type(mod).__name__})")
+    return params, int8, uncounted
+
+
 def count(model: nn.Module, input_shape: Sequence[int] | None = None, *, example: torch.Tensor | None = None,
           ) -> Count:
     """Count MACs and parameters of ``model`` on one input of shape ``input_shape`` (no batch dim).
@@ -173,46 +220,16 @@ def count(model: nn.Module, input_shape: Sequence[int] | None = None, *, example
     if example.shape[0] != 1:
         raise ValueError(f"MACs are counted for batch 1, got batch {example.shape[0]}")
     stats: dict[str, LayerCount] = {}
-    hooks = []
-
-    def hook(name: str):
-        def fn(mod: nn.Module, args: tuple, out: object) -> None:
-            inp = args[0] if args and isinstance(args[0], torch.Tensor) else None
-            o = out if isinstance(out, torch.Tensor) else None
-            macs = layer_macs(mod, inp, o) if inp is not None and o is not None else 0
-            lc = stats.get(name)
-            if lc is None:
-                stats[name] = LayerCount(name, type(mod).__name__, macs,
-                                         sum(p.numel() for p in mod.parameters(recurse=False)), 1,
-                                         tuple(o.shape[1:]) if o is not None else ())
-            else:
-                lc.macs += macs
-                lc.calls += 1
-        return fn
-
     graphs = [(name, mod) for name, mod in model.named_modules() if is_aten_graph(mod)]
 
     def inside_graph(name: str) -> bool:
         return any(g == "" or name == g or name.startswith(g + ".") for g, _ in graphs)
 
-    def graph_hook(prefix: str):
-        def fn(mod: nn.Module, args: tuple, out: object) -> None:
-            for lc in _graph_layers(mod, args[0]):
-                key = f"{prefix}.{lc.name}" if prefix else lc.name
-                if key in stats:
-                    stats[key].macs += lc.macs
-                    stats[key].calls += 1
-                else:
-                    stats[key] = replace(lc, name=key)
-        return fn
-
-    for name, mod in graphs:
-        hooks.append(mod.register_forward_hook(graph_hook(name)))
+    hooks = [mod.register_forward_hook(_graph_hook(stats, name)) for name, mod in graphs]
     for name, mod in model.named_modules():  # each module once; a module called twice fires twice
-        if inside_graph(name):
-            continue
-        if not any(True for _ in mod.children()) or isinstance(mod, _CONV + _TCONV + (nn.Linear,)):
-            hooks.append(mod.register_forward_hook(hook(name or type(mod).__name__)))
+        if not inside_graph(name) and (not any(True for _ in mod.children())
+                                       or isinstance(mod, _CONV + _TCONV + (nn.Linear,))):
+            hooks.append(mod.register_forward_hook(_layer_hook(stats, name or type(mod).__name__)))
     was_training = model.training
     model.eval()  # one example in eval mode: batch norm of a single sample is only defined on running stats
     try:
@@ -222,26 +239,7 @@ def count(model: nn.Module, input_shape: Sequence[int] | None = None, *, example
         model.train(was_training)
         for h in hooks:
             h.remove()
-
-    seen: set[int] = set()
-    params = 0
-    for p in model.parameters():  # parameters() already de-duplicates shared tensors
-        if id(p) not in seen:
-            seen.add(id(p))
-            params += p.numel()
-    int8 = 0
-    uncounted = []
-    seen_mods: set[int] = set()
-    for _, g in graphs:
-        int8 += _graph_int8_bytes(g)
-    for name, mod in model.named_modules():
-        if id(mod) in seen_mods or inside_graph(name):
-            continue
-        seen_mods.add(id(mod))
-        int8 += _int8_bytes(mod)
-        own = sum(p.numel() for p in mod.parameters(recurse=False))
-        if own and not isinstance(mod, _CONV + _TCONV + _NORM + (nn.Linear,)):
-            uncounted.append(f"{name or type(mod).__name__} ({type(mod).__name__})")
+    params, int8, uncounted = _sizes(model, graphs, inside_graph)
     layers = list(stats.values())
     return Count(sum(lc.macs for lc in layers), params, int8, layers, uncounted)
 
