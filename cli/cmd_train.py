@@ -125,7 +125,7 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
     opts = train_options(r, **options, progress=not no_progress)
     _set_threads(threads)
-    run_sweep(r.ref, scheme_list, z_list, lam_list, out or default_out(r, opts.data_dir), cut=cuts, opts=opts,
+    run_sweep(r, scheme_list, z_list, lam_list, out or default_out(r, opts.data_dir), cut=cuts, opts=opts,
               force=force, jobs=jobs)
 
 
@@ -141,7 +141,8 @@ def default_out(recipe, data_dir: str | None) -> str:
 DEMO_ZS, DEMO_EPOCHS = (1, 3), 2
 
 
-def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
+def run_sweep(recipe, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
+    """The sweep of ``recipe`` (the object, resolved once by the command), its table printed."""
     from tasknet_edge.bench.report import table
     from tasknet_edge.train.sweep import sweep
 
@@ -178,8 +179,8 @@ def demo_cmd(out: str, no_export: bool, do_pretrain: bool, threads: int) -> None
         shipped_task_model(recipe, log=_echo)
     # DEMO_EPOCHS epochs (not the recipe's 5/8) and two Z keep the demo short; the points train two at a time
     # (tasknet's chain sets the pace, so its Z = 3 starts speculatively beside Z = 1's end: sweep.schedule).
-    run_sweep("mnist", ["tasknet", "task-agnostic"], list(DEMO_ZS), [0.01], out,
-              opts=train_options("mnist", epochs=DEMO_EPOCHS), jobs=2)
+    run_sweep(recipe, ["tasknet", "task-agnostic"], list(DEMO_ZS), [0.01], out,
+              opts=train_options(recipe, epochs=DEMO_EPOCHS), jobs=2)
     if no_export:
         return
     from tasknet_edge.cli.cmd_export import export_cmd

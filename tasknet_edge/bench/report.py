@@ -110,8 +110,8 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
     ax2.set_title("reconstruction")
     ax1.legend(fontsize=8)
     fig.suptitle(title)
-    # fixed margins: tight_layout measured every tick label of the log axes first (~40% of a plot's time,
-    # and a sweep writes one each time it finishes)
+    # fixed margins: tight_layout measures every tick label of the log axes first, and a sweep writes a
+    # plot each time it finishes
     fig.subplots_adjust(left=0.07, right=0.985, bottom=0.12, top=0.86, wspace=0.22)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

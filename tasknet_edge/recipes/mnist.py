@@ -22,12 +22,8 @@ class MnistRecipe(Recipe):
     shipped_weights = Path(__file__).with_name("mnist_task_net.pt")  # `tasknet pretrain mnist`, seed 0
     default_zs = (1, 2, 3, 4, 8, 16, 32)
     default_lam = 0.01
-    # Measured: with T = 4 soft targets and no reconstruction-only warm-up, tasknet at Z = 3 came within
-    # 1 point of the uncompressed accuracy in 5 epochs (98.35% vs 99.17%, bf16 training); a 200-step warm-up
-    # cost ~0.5 point at 3 epochs (the code then starts organised for reconstruction, not for f).
-    # Categorical points (Z <= 3) were still improving after 5 epochs: tasknet Z=3 valid 98.01% (5) vs 98.20%
-    # (8); a wider codec (32, 64 channels, hidden 256) gave 98.13% at 1.5x the step cost, hidden 256 alone
-    # 98.02%, twice the learning rate 97.63% (fp32, seed 0, the stored task net).
+    # T = 4 soft targets train a small bottleneck in fewer epochs than a reconstruction warm-up would allow;
+    # categorical points converge more slowly than scalar ones, so they get more epochs.
     train_defaults = {"epochs": 5, "categorical_epochs": 8, "temperature": 4.0, "warmup_steps": 0}
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:

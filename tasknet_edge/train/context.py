@@ -21,6 +21,7 @@ from tasknet_edge.codec.schemes import Scheme, task_loss, trains_on_expected_cod
 from tasknet_edge.errors import UserError
 from tasknet_edge.models.store import folded_copy, load_task_model, tasknet_home
 from tasknet_edge.recipes import get_recipe
+from tasknet_edge.recipes.base import Recipe
 
 from .hardware import channels_last
 from .options import TrainOptions
@@ -50,7 +51,7 @@ class TrainingContext:
         return self.task_info["state_sha256"]
 
 
-def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOptions | None = None,
+def build_context(recipe: Recipe | str, *, cut: str | None = None, opts: TrainOptions | None = None,
                   home: Path | None = None, log: Callable[[str], None] = print,
                   max_z: int | None = None) -> TrainingContext:
     """Load data and the frozen task model, split it at ``cut``, and cache f(x) and the prefix's features.
@@ -60,7 +61,7 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
     from .cache import cache_key, cached_features, cached_targets
 
     opts = opts or TrainOptions()
-    recipe = get_recipe(recipe_name)
+    recipe = get_recipe(recipe) if isinstance(recipe, str) else recipe
     if cut is not None:
         valid = recipe.cuts()
         if cut not in valid and not recipe.any_module_path:

@@ -37,12 +37,12 @@ class TrainOptions:
     """How each point is trained.  Defaults fit a full MNIST sweep in minutes on two CPU cores."""
 
     epochs: int = field(default=3, metadata=_cli("Epochs per point.", int))
-    # Reconstruction alone converges far more slowly than the task objectives (terrain 5c, 10 epochs: the
-    # same feature MSE at every Z), and a benchmark must be a converged fit; None: ``epochs``.
+    # Reconstruction alone converges far more slowly than the task objectives, and a baseline must be a
+    # converged fit; None: ``epochs``.
     baseline_epochs: int | None = field(default=None, metadata=_cli(
         "Epochs of the task-agnostic fit (else --epochs).", int))
     # Categorical bytes (Z x 256 code logits, straight-through) are still improving when scalar codecs have
-    # converged (MNIST tasknet Z=3, valid: 98.01% after 5 epochs, 98.20% after 8); None: ``epochs``.
+    # converged; None: ``epochs``.
     categorical_epochs: int | None = field(default=None, metadata=_cli(
         "Epochs of a point whose message bytes are categorical (else --epochs).", int))
     batch_size: int = field(default=128, metadata=_cli("Mini-batch size.", int))

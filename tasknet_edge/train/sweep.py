@@ -40,6 +40,7 @@ from tasknet_edge.codec.schemes import (
 )
 from tasknet_edge.errors import UserError
 from tasknet_edge.recipes import get_recipe
+from tasknet_edge.recipes.base import Recipe
 from tasknet_edge.store.artifacts import (
     check_output_dir,
     clean_stale_scratch,
@@ -332,19 +333,21 @@ def sweep_lock(out: Path) -> Iterator[None]:
         os.close(fd)
 
 
-def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Sequence[float], out: str | Path,
+def sweep(recipe: Recipe | str, schemes: Sequence[str], zs: Sequence[int], lams: Sequence[float], out: str | Path,
           *, cut: str | Sequence[str] | None = None, opts: TrainOptions | None = None, home: Path | None = None,
           force: bool = False, jobs: int = 1, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """Train every (cut, scheme, lambda, Z) point, skipping finished ones; write results.csv/.json/.png.
 
-    ``cut`` is one cut, several (a sweep over cut blocks), or None (no split).  ``jobs`` > 1 trains
+    ``recipe``: resolved once (a name or file is looked up here) and carried as the object through the sweep;
+    worker processes find it again by its ``ref``.  ``cut`` is one cut, several (a sweep over cut blocks), or
+    None (no split).  ``jobs`` > 1 trains
     points in that many worker processes.  Everything that can fail on bad input fails before anything
     is written."""
     from tasknet_edge.bench.report import write_results
 
     opts = opts or TrainOptions()
     opts.validate()
-    recipe = get_recipe(recipe_name)
+    recipe = get_recipe(recipe) if isinstance(recipe, str) else recipe
     cuts: list[str | None] = [cut] if cut is None or isinstance(cut, str) else list(dict.fromkeys(cut))
     if not cuts:
         raise UserError("the list of cuts is empty")
@@ -381,7 +384,7 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     def contexts(cut_list) -> None:
         for c in dict.fromkeys(cut_list):
             if native is None and c not in ctxs:
-                ctxs[c] = build_context(recipe.ref, cut=c, opts=opts, home=home, log=log, max_z=max_z)
+                ctxs[c] = build_context(recipe, cut=c, opts=opts, home=home, log=log, max_z=max_z)
 
     contexts(p.cut for i, p in enumerate(plan) if i not in finished)
     ensure_writable_dir(out)
