@@ -59,8 +59,11 @@ JOBS ?= $(shell nproc)
 test: venv robot-venv
 	$(BIN)/pytest -rs -n $(JOBS) --dist worksteal
 
+# ruff (with the function-size rules) and the house's source checks: no import circles, no function over
+# 80 lines, no module over 600 (they read the source; no torch)
 lint: venv
 	$(BIN)/ruff check .
+	$(BIN)/pytest -q -p no:xdist -p no:cacheprovider --noconftest tests/test_imports.py tests/test_layout.py
 
 clean:
 	rm -rf build dist *.egg-info .pytest_cache .ruff_cache
@@ -84,6 +87,6 @@ $(ROBOT_STAMP): Makefile
 			&& $(ROBOT_VENV)/bin/python -m pip install --quiet $(ROBOT_PKGS); }
 	touch $(ROBOT_STAMP)
 
-# make figures : the README's figures table, regenerated from the benchmarks' records in docs/figures/
+# make figures : the figures tables (README, docs/benchmarks.md) and every PNG under docs/, from the records in docs/figures/
 figures: venv
 	$(BIN)/python -m tasknet_edge.bench.figures
