@@ -173,7 +173,9 @@ def test_wheel_has_one_top_level_package(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names}
     assert top == {"tasknet_edge", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}, top
-    for sub in ("cli/main.py", "export/edgetpu_check.py", "split_bench.py", "export/runtime.py", "message.py", "recipes/mnist.py"):
+    for sub in ("cli/main.py", "export/edgetpu_check.py", "bench/split.py", "export/runtime.py", "codec/message.py",
+                "recipes/mnist.py", "data/splits.py", "models/store.py", "split/cut.py", "train/sweep.py",
+                "store/artifacts.py"):
         assert f"tasknet_edge/{sub}" in names, sub
     entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "tasknet = tasknet_edge.cli.main:main" in entry

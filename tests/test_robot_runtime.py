@@ -24,12 +24,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_VENV = ROOT / ".venv-robot"
 ROBOT_FILES = {"tasknet_edge/__init__.py": ROOT / "tasknet_edge" / "__init__.py",
-               "tasknet_edge/codec/message.py": ROOT / "tasknet_edge" / "message.py",
+               "tasknet_edge/codec/__init__.py": ROOT / "tasknet_edge" / "codec" / "__init__.py",
+               "tasknet_edge/codec/message.py": ROOT / "tasknet_edge" / "codec" / "message.py",
                "tasknet_edge/export/__init__.py": ROOT / "export" / "__init__.py",
                "tasknet_edge/export/runtime.py": ROOT / "export" / "runtime.py"}
 ROBOT_LINK_FILES = {**ROBOT_FILES,
                     "tasknet_edge/errors.py": ROOT / "tasknet_edge" / "errors.py",
-                    "tasknet_edge/store/artifacts.py": ROOT / "tasknet_edge" / "artifacts.py",
+                    "tasknet_edge/store/__init__.py": ROOT / "tasknet_edge" / "store" / "__init__.py",
+                    "tasknet_edge/store/artifacts.py": ROOT / "tasknet_edge" / "store" / "artifacts.py",
                     **{f"tasknet_edge/link/{m}.py": ROOT / "tasknet_edge" / "link" / f"{m}.py"
                        for m in ("__init__", "frame", "deploy", "transport", "emulator", "client", "robot")}}
 HEAVY = ("torch", "tensorflow", "onnx", "onnxruntime", "ai_edge_litert", "click")
