@@ -128,3 +128,23 @@ def test_rate_weight_is_validated():
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(UserError, match="rate weight"):
             TrainOptions(rate_weight=bad).validate()
+
+
+def test_a_message_kind_owns_its_bytes_on_both_sides():
+    import numpy as np
+    import pytest
+    import torch
+
+    from tasknet_edge.codec import message as msg
+
+    rng = np.random.default_rng(0)
+    for k, out in ((msg.SCALAR, rng.uniform(-1, 1, (5, 3))), (msg.CATEGORICAL, rng.normal(size=(5, 3 * msg.CODES)))):
+        assert msg.kind(k.name) is k and k.encoder_outputs(3) == out.shape[1]
+        q = k.encode(out.astype(np.float32))
+        assert q.dtype == np.int8 and q.shape == (5, 3)
+        tq = k.to_message(torch.from_numpy(out.astype(np.float32)))
+        assert np.array_equal(tq.numpy(), q)  # the robot's numpy bytes are training's torch bytes
+        assert np.array_equal(k.from_message(tq).numpy(), k.decode(q))
+    assert msg.CATEGORICAL.learned_codes and not msg.SCALAR.learned_codes and msg.SCALAR.continuous
+    with pytest.raises(ValueError, match="valid: scalar, categorical"):
+        msg.kind("vector")

@@ -32,3 +32,11 @@ def test_no_product_function_over_80_lines():
 def test_no_product_module_over_600_lines():
     long = {p.relative_to(ROOT).as_posix() for p in sources() if len(p.read_text().splitlines()) > MAX_MODULE_LINES}
     assert long <= LONG_MODULES, f"modules over {MAX_MODULE_LINES} lines: {sorted(long - LONG_MODULES)}"
+
+
+def test_message_kinds_are_named_only_by_their_module():
+    """A message kind is a class (codec/message.py); nothing else spells one's name to compare with it."""
+    outside = [p.relative_to(ROOT).as_posix() for p in sources()
+               if p != ROOT / "tasknet_edge" / "codec" / "message.py" and '"categorical"' in p.read_text()]
+    assert outside == []
+
