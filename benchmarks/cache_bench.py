@@ -33,6 +33,7 @@ from torch import nn
 
 from tasknet_edge.bench.figures import record
 from tasknet_edge.codec.codec import Codec
+from tasknet_edge.models.store import folded_copy
 from tasknet_edge.split.cut import feature_codec_kwargs, split_model
 from tasknet_edge.train.cache import cache_key, cached_features
 from tasknet_edge.train.hardware import channels_last, use_bf16
@@ -73,6 +74,51 @@ def _step_times(get_feats, get_target, codec, suffix, loss: str, steps: int, bat
     return times
 
 
+def _speedups(args, sp, x: np.ndarray, feats: np.ndarray, build_s: float, bf16: bool) -> dict[str, float]:
+    """Codec training steps at the cut, the prefix recomputed against cached features, per loss."""
+    # training steps run the frozen suffix with its batch norms folded (context.build_context)
+    train_suffix, _ = folded_copy(sp.suffix, channels_last(torch.from_numpy(np.array(feats[:16]))))
+    train_suffix.to(memory_format=torch.channels_last)
+
+    # the baseline gets the same folding for its prefix: the cache alone is what is measured
+    fast_prefix, _ = folded_copy(sp.prefix, channels_last(torch.from_numpy(x[:16])))
+    fast_prefix.to(memory_format=torch.channels_last)
+
+    def recompute(idx):
+        with torch.no_grad():
+            return fast_prefix(channels_last(torch.from_numpy(x[idx])))
+
+    def cached(idx):
+        return torch.from_numpy(np.ascontiguousarray(feats[idx]))
+
+    def target_now(idx, f):  # y = f(x): the frozen task net's own output, recomputed
+        with torch.no_grad():
+            return torch.log_softmax(train_suffix(f), dim=1)
+
+    with torch.no_grad():  # ... or computed once with the cache: it is as constant as the features
+        targets = torch.cat([torch.log_softmax(sp.suffix(torch.from_numpy(np.array(feats[i:i + 256]))), 1)
+                             for i in range(0, args.n, 256)])
+
+    def target_cached(idx, f):
+        return targets[torch.from_numpy(idx)]
+
+    speedups = {}
+    for loss in (("feature", "task") if args.loss == "both" else (args.loss,)):
+        res = {}
+        for name, fn, tg in (("recompute", recompute, target_now), ("cached", cached, target_cached)):
+            torch.manual_seed(0)
+            codec = Codec(sp.feature_shape, args.z, **feature_codec_kwargs(sp.feature_shape, args.z)).to(
+                memory_format=torch.channels_last)
+            res[name] = statistics.median(_step_times(fn, tg, codec, train_suffix, loss, args.steps,
+                                                      args.batch, args.n, bf16))
+        speedups[loss] = res["recompute"] / res["cached"]
+        breakeven = build_s / max(1e-9, res["recompute"] - res["cached"])
+        print(f"{loss:>7} loss: recompute {1e3 * res['recompute']:.1f} ms/step, cached "
+              f"{1e3 * res['cached']:.1f} ms/step -> speed-up {speedups[loss]:.1f}x "
+              f"(cache pays for itself after {breakeven:.0f} steps)")
+    return speedups
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=10)
@@ -109,48 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         reopen_s = time.perf_counter() - t
         print(f"cache: built once in {build_s:.2f} s ({args.n} images), reopened in {1e3 * reopen_s:.1f} ms")
 
-        # training steps run the frozen suffix with its batch norms folded (context.build_context)
-        from tasknet_edge.models.store import folded_copy
-
-        train_suffix, _ = folded_copy(sp.suffix, channels_last(torch.from_numpy(np.array(feats[:16]))))
-        train_suffix.to(memory_format=torch.channels_last)
-
-        # the baseline gets the same folding for its prefix: the cache alone is what is measured
-        fast_prefix, _ = folded_copy(sp.prefix, channels_last(torch.from_numpy(x[:16])))
-        fast_prefix.to(memory_format=torch.channels_last)
-
-        def recompute(idx):
-            with torch.no_grad():
-                return fast_prefix(channels_last(torch.from_numpy(x[idx])))
-
-        def cached(idx):
-            return torch.from_numpy(np.ascontiguousarray(feats[idx]))
-
-        def target_now(idx, f):  # y = f(x): the frozen task net's own output, recomputed
-            with torch.no_grad():
-                return torch.log_softmax(train_suffix(f), dim=1)
-
-        with torch.no_grad():  # ... or computed once with the cache: it is as constant as the features
-            targets = torch.cat([torch.log_softmax(sp.suffix(torch.from_numpy(np.array(feats[i:i + 256]))), 1)
-                                 for i in range(0, args.n, 256)])
-
-        def target_cached(idx, f):
-            return targets[torch.from_numpy(idx)]
-
-        speedups = {}
-        for loss in (("feature", "task") if args.loss == "both" else (args.loss,)):
-            res = {}
-            for name, fn, tg in (("recompute", recompute, target_now), ("cached", cached, target_cached)):
-                torch.manual_seed(0)
-                codec = Codec(sp.feature_shape, args.z, **feature_codec_kwargs(sp.feature_shape, args.z)).to(
-                    memory_format=torch.channels_last)
-                res[name] = statistics.median(_step_times(fn, tg, codec, train_suffix, loss, args.steps,
-                                                          args.batch, args.n, bf16))
-            speedups[loss] = res["recompute"] / res["cached"]
-            breakeven = build_s / max(1e-9, res["recompute"] - res["cached"])
-            print(f"{loss:>7} loss: recompute {1e3 * res['recompute']:.1f} ms/step, cached "
-                  f"{1e3 * res['cached']:.1f} ms/step -> speed-up {speedups[loss]:.1f}x "
-                  f"(cache pays for itself after {breakeven:.0f} steps)")
+        speedups = _speedups(args, sp, x, feats, build_s, bf16)
     for loss, x_ in speedups.items():
         print(f"[{'PASS' if x_ >= 3.0 else 'FAIL'}] {loss}-loss codec training at cut {sp.cut} >= 3x faster with the "
               f"cache: {x_:.1f}x")

@@ -112,6 +112,68 @@ def kill_at_random(args: list[str], env: dict[str, str], at: float) -> dict[str,
             "orphans": len(orphans)}
 
 
+def _sweep_trials(n: int, work: Path, tmp: Path, env: dict[str, str], rng: random.Random, t_ref: float,
+                  want: dict) -> list[dict[str, Any]]:
+    """Sweeps killed at random moments, each rerun into the same --out and compared with the reference."""
+    trials = []
+    for i in range(n):
+        out = work / f"sweep{i}"
+        k = kill_at_random(tasknet(*SWEEP, "--out", str(out)), env, rng.uniform(0.15, 0.9) * t_ref)
+        left_after_kill = leftovers(out, tmp)
+        rr = run(tasknet(*SWEEP, "--out", str(out)), env)
+        got = sweep_result(out)
+        trial = {**k, "rerun_exit": rr.returncode, "scratch_after_kill": len(left_after_kill),
+                 "scratch_after_rerun": leftovers(out, tmp), "identical": got == want,
+                 "differing_points": sorted(p for p in set(want) | set(got) if want.get(p) != got.get(p))}
+        trials.append(trial)
+        print(f"sweep kill {i + 1}: at {k['killed_after_s']:.1f} s, orphans {k['orphans']}, rerun exit "
+              f"{rr.returncode}, identical {trial['identical']}, scratch left {len(trial['scratch_after_rerun'])}")
+    return trials
+
+
+def _concurrent(work: Path, env: dict[str, str], t_ref: float, want: dict) -> dict[str, Any]:
+    """Two sweeps into one directory: the second is refused with one line while the first trains."""
+    out = work / "concurrent"
+    first = subprocess.Popen(tasknet(*SWEEP, "--out", str(out)), env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    deadline = time.time() + t_ref
+    while time.time() < deadline and not list(out.glob("*/manifest.json")):
+        time.sleep(0.3)
+    second = run(tasknet(*SWEEP, "--out", str(out)), env)
+    err = [ln for ln in second.stderr.splitlines() if ln.strip()]
+    first.wait()
+    print(f"concurrent sweep: second exit {second.returncode}: {err[-1] if err else ''}")
+    return {"second_exit": second.returncode, "second_stderr": err,
+            "refused_with_one_line": second.returncode == 2 and len(err) == 1 and "another sweep" in err[0],
+            "first_exit": first.returncode, "first_identical": sweep_result(out) == want}
+
+
+def _export_trials(n: int, run_dir: Path, work: Path, tmp: Path, env: dict[str, str], rng: random.Random,
+                   report: dict[str, Any]) -> list[dict[str, Any]]:
+    """An export uninterrupted, then killed at random moments and rerun into the same --out."""
+    t1 = time.time()
+    e_ref = work / "export_ref"
+    r = run(tasknet("export", str(run_dir), "--out", str(e_ref), "--limit", "200"), env)
+    t_exp = time.time() - t1
+    report["reference_export_seconds"] = round(t_exp, 1)
+    report["reference_export_exit"] = r.returncode
+    ref_model = (e_ref / "robot.tflite").read_bytes() if r.returncode == 0 else b""
+    exports = []
+    for i in range(n):
+        e_out = work / f"export{i}"
+        k = kill_at_random(tasknet("export", str(run_dir), "--out", str(e_out), "--limit", "200"), env,
+                           rng.uniform(0.2, 0.9) * t_exp)
+        left_after_kill = [str(p) for p in work.glob(f".{e_out.name}.*.tmp")] + leftovers(tmp)
+        rr = run(tasknet("export", str(run_dir), "--out", str(e_out), "--limit", "200"), env)
+        left = [str(p) for p in work.glob(f".{e_out.name}.*.tmp")] + leftovers(tmp)
+        same = rr.returncode == 0 and (e_out / "robot.tflite").read_bytes() == ref_model
+        exports.append({**k, "scratch_after_kill": len(left_after_kill), "rerun_exit": rr.returncode,
+                        "scratch_after_rerun": left, "robot_tflite_identical": same})
+        print(f"export kill {i + 1}: at {k['killed_after_s']:.1f} s, scratch after kill {len(left_after_kill)}, "
+              f"after rerun {len(left)}, identical robot.tflite {same}")
+    return exports
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--home", default=os.environ.get("TASKNET_HOME", "/tmp/wt16home"))
@@ -139,63 +201,11 @@ def main(argv: list[str] | None = None) -> int:
     want = sweep_result(ref)
     report["reference_sweep_seconds"] = round(t_ref, 1)
     print(f"reference sweep: {len(want)} points in {t_ref:.0f} s")
-
-    trials = []
-    for i in range(a.sweep_kills):
-        out = work / f"sweep{i}"
-        k = kill_at_random(tasknet(*SWEEP, "--out", str(out)), env, rng.uniform(0.15, 0.9) * t_ref)
-        left_after_kill = leftovers(out, tmp)
-        rr = run(tasknet(*SWEEP, "--out", str(out)), env)
-        got = sweep_result(out)
-        trial = {**k, "rerun_exit": rr.returncode, "scratch_after_kill": len(left_after_kill),
-                 "scratch_after_rerun": leftovers(out, tmp), "identical": got == want,
-                 "differing_points": sorted(p for p in set(want) | set(got) if want.get(p) != got.get(p))}
-        trials.append(trial)
-        print(f"sweep kill {i + 1}: at {k['killed_after_s']:.1f} s, orphans {k['orphans']}, rerun exit "
-              f"{rr.returncode}, identical {trial['identical']}, scratch left {len(trial['scratch_after_rerun'])}")
-    report["sweep_trials"] = trials
-
-    # Two sweeps into one directory: the second is refused with one line while the first trains.
-    out = work / "concurrent"
-    first = subprocess.Popen(tasknet(*SWEEP, "--out", str(out)), env=env, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
-    deadline = time.time() + t_ref
-    while time.time() < deadline and not list(out.glob("*/manifest.json")):
-        time.sleep(0.3)
-    second = run(tasknet(*SWEEP, "--out", str(out)), env)
-    err = [ln for ln in second.stderr.splitlines() if ln.strip()]
-    first.wait()
-    report["concurrent"] = {"second_exit": second.returncode, "second_stderr": err,
-                            "refused_with_one_line": second.returncode == 2 and len(err) == 1
-                            and "another sweep" in err[0], "first_exit": first.returncode,
-                            "first_identical": sweep_result(out) == want}
-    print(f"concurrent sweep: second exit {second.returncode}: {err[-1] if err else ''}")
-
-    # Export: uninterrupted, then killed at random moments and rerun into the same --out.
-    run_dir = ref / "tasknet_z4_lam0.01"
-    t1 = time.time()
-    e_ref = work / "export_ref"
-    r = run(tasknet("export", str(run_dir), "--out", str(e_ref), "--limit", "200"), env)
-    t_exp = time.time() - t1
-    report["reference_export_seconds"] = round(t_exp, 1)
-    report["reference_export_exit"] = r.returncode
-    ref_model = (e_ref / "robot.tflite").read_bytes() if r.returncode == 0 else b""
-    exports = []
-    for i in range(a.export_kills):
-        e_out = work / f"export{i}"
-        k = kill_at_random(tasknet("export", str(run_dir), "--out", str(e_out), "--limit", "200"), env,
-                           rng.uniform(0.2, 0.9) * t_exp)
-        left_after_kill = [str(p) for p in work.glob(f".{e_out.name}.*.tmp")] + leftovers(tmp)
-        rr = run(tasknet("export", str(run_dir), "--out", str(e_out), "--limit", "200"), env)
-        left = [str(p) for p in work.glob(f".{e_out.name}.*.tmp")] + leftovers(tmp)
-        same = rr.returncode == 0 and (e_out / "robot.tflite").read_bytes() == ref_model
-        exports.append({**k, "scratch_after_kill": len(left_after_kill), "rerun_exit": rr.returncode,
-                        "scratch_after_rerun": left, "robot_tflite_identical": same})
-        print(f"export kill {i + 1}: at {k['killed_after_s']:.1f} s, scratch after kill {len(left_after_kill)}, "
-              f"after rerun {len(left)}, identical robot.tflite {same}")
-    report["export_trials"] = exports
-
-    report["counts"] = {
+    trials = report["sweep_trials"] = _sweep_trials(a.sweep_kills, work, tmp, env, rng, t_ref, want)
+    report["concurrent"] = _concurrent(work, env, t_ref, want)
+    exports = report["export_trials"] = _export_trials(a.export_kills, ref / "tasknet_z4_lam0.01", work, tmp, env,
+                                                       rng, report)
+    report["counts"] = c = {
         "sweep_kills": len(trials), "export_kills": len(exports),
         "orphans": sum(t["orphans"] for t in trials + exports),
         "scratch_left_after_rerun": sum(len(t["scratch_after_rerun"]) for t in trials + exports),
@@ -204,11 +214,10 @@ def main(argv: list[str] | None = None) -> int:
         "concurrent_refused": int(report["concurrent"]["refused_with_one_line"]),
     }
     report["total_seconds"] = round(time.time() - t0, 1)
-    print(json.dumps(report["counts"]))
+    print(json.dumps(c))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(report, indent=1) + "\n")
     print(f"wrote {a.json}")
-    c = report["counts"]
     ok = (c["orphans"] == 0 and c["scratch_left_after_rerun"] == 0 and c["sweeps_identical"] == len(trials)
           and c["exports_identical"] == len(exports) and c["concurrent_refused"] == 1)
     return 0 if ok else 1
