@@ -91,6 +91,29 @@ def plot(points: list[dict[str, Any]], batch: int, path: Path, targeted: bool = 
     plt.close(fig)
 
 
+def plot_record(points: list[dict[str, Any]], batch: str, targeted: bool = True) -> dict[str, Any]:
+    """The record's ``plot`` (``make figures`` draws it to docs/): test accuracy against bytes per message in
+    frames of ``batch``, as sent (int8 or categorical bytes) and entropy-coded."""
+    sent, coded = [], []
+    for p in points:
+        t = p["splits"]["test"]
+        label = f"{p.get('scheme') or 'tasknet'} Z={p['z']}" + (f", rate weight {p['rate_weight']:g}"
+                                                                if p["rate_weight"] else "")
+        sent.append([t["bytes_per_message"]["int8"][batch], 100 * t["accuracy"], label])
+        coded.append([t["bytes_per_message"]["entropy"][batch], 100 * t["accuracy"], label])
+    recipe = points[0]["recipe"]
+    spec = {"file": f"docs/entropy_bench_{recipe}.png", "title": f"{recipe}: bytes per message, as sent and "
+            "entropy-coded", "xlabel": f"bytes per message on the wire (frames of {batch} messages, headers included)",
+            "ylabel": f"{recipe} test accuracy (%)",
+            "series": [{"label": "as sent (int8 or categorical bytes)", "marker": "^", "points": sent},
+                       {"label": "entropy-coded", "marker": "o", "annotate": True, "points": coded}],
+            "hlines": [{"y": round(100 * points[0]["uncompressed"]["test"], 2),
+                        "label": f"uncompressed {100 * points[0]['uncompressed']['test']:.2f}%"}]}
+    if targeted:
+        spec["vlines"] = [{"x": TARGET_BYTES, "label": f"target {TARGET_BYTES} B"}]
+    return spec
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", help="run directories or sweep directories")
@@ -156,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
                  f"{100 * unc_t:.2f}%)" + (f", target <= {TARGET_BYTES} B/message" if targeted else ""), verdict))
     bench = "entropy_bench" if targeted else f"entropy_bench_{name}"
     record(bench, "python -m tasknet_edge.benchmarks.entropy_bench " + " ".join(args.runs), rows,
-           out_dir=args.figures)
+           out_dir=args.figures, extra={"plot": plot_record(points, head, targeted)})
     print(f"wrote {out / 'entropy.json'}, {out / 'entropy.png'} ({time.time() - t0:.0f} s)")
     return 0 if met or not targeted else 1
 

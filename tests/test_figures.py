@@ -60,3 +60,18 @@ def test_a_records_plot_is_drawn_where_it_says_and_only_under_docs(tmp_path):
     for bad in ("../b.png", "/tmp/b.png", "docs/b.txt", "src/b.png"):
         with pytest.raises(ValueError, match="not a .png under docs"):
             figures.plot_path({"benchmark": "b", "plot": {"file": bad}}, tmp_path)
+
+
+def test_the_entropy_bench_records_the_plot_make_figures_draws(tmp_path):
+    from tasknet_edge.benchmarks.entropy_bench import plot_record
+
+    def point(z, acc, int8, coded, rate=0.0):
+        return {"recipe": "mnist", "scheme": "tasknet", "z": z, "rate_weight": rate,
+                "uncompressed": {"test": 0.9922},
+                "splits": {"test": {"accuracy": acc, "bytes_per_message": {"int8": {"256": int8},
+                                                                          "entropy": {"256": coded}}}}}
+
+    spec = plot_record([point(1, 0.9861, 1.024, 0.786), point(1, 0.9865, 1.024, 0.507, 1.0)], "256")
+    assert spec["file"] == "docs/entropy_bench_mnist.png" and spec["series"][1]["points"][1][:2] == [0.507, 98.65]
+    path = figures.draw(spec, figures.plot_path({"benchmark": "entropy_bench", "plot": spec}, tmp_path))
+    assert path.stat().st_size > 1000
