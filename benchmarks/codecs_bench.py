@@ -22,6 +22,7 @@ from typing import Any
 
 from tasknet_edge.cli.main import main as cli
 
+from tasknet_edge.bench.classical import classical_points
 from tasknet_edge.bench.figures import record
 from tasknet_edge.errors import UserError
 from tasknet_edge.recipes import get_recipe
@@ -91,6 +92,22 @@ def figure_rows(res: dict[str, Any], label: str) -> list[tuple[str, str]]:
     return rows
 
 
+def plot_record(res: dict[str, Any]) -> dict[str, Any]:
+    """The record's ``plot`` of one ``codecs.json`` (``make figures`` draws it to docs/): test accuracy against
+    bytes per input, a series per family of classical codes and learned points."""
+    groups: dict[str, list[list[Any]]] = {}
+    for p in [*classical_points(res), *res["learned"]]:
+        groups.setdefault(p["family"], []).append([p["test_bytes"], 100 * p["test_accuracy"], p["label"]])
+    unc = res["uncompressed"]["test"]
+    return {"file": f"docs/bench_codecs_{res['recipe']}.png",
+            "title": f"{res['recipe']}: task accuracy against bytes per input",
+            "xlabel": "bytes per input (test mean; files with headers, messages without framing)",
+            "ylabel": f"{res['recipe']} test accuracy (%)",
+            "series": [{"label": fam, "marker": "o", "line": len(pts) > 1, "points": sorted(pts)}
+                       for fam, pts in groups.items()],
+            "hlines": [{"y": round(100 * unc["accuracy"], 2), "label": f"uncompressed {100 * unc['accuracy']:.2f}%"}]}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("targets", nargs="+", help="RECIPE=SWEEP_DIR[:SCHEME]")
@@ -106,11 +123,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         targets = [parse_target(t) for t in args.targets]
         rows: list[tuple[str, str]] = []
+        plots: list[dict[str, Any]] = []
         for recipe, sweep, scheme in targets:
             out = Path(args.out) / recipe
             if args.recorded:
                 result = read_json(out / "codecs.json", "codecs result")
                 rows += figure_rows(result, f"{get_recipe(recipe).display_name} codecs ({len(result['rows'])} settings)")
+                plots.append(plot_record(result))
                 continue
             res = CliRunner().invoke(cli, ["bench", "codecs", recipe, "--codecs", sweep, "--headline-scheme", scheme,
                                            "--threads", str(args.threads), "--out", str(out)],
@@ -121,11 +140,13 @@ def main(argv: list[str] | None = None) -> int:
             shutil.copyfile(out / "codecs.txt", Path(args.docs) / f"bench_codecs_{recipe}.txt")
             result = read_json(out / "codecs.json", "codecs result")
             rows += figure_rows(result, f"{get_recipe(recipe).display_name} codecs ({len(result['rows'])} settings)")
+            plots.append(plot_record(result))
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    # one plot per record: the first recipe's (MNIST's, the README's picture)
     record("codecs_bench", "python -m tasknet_edge.benchmarks.codecs_bench " + shlex.join(args.targets), rows,
-           out_dir=args.figures)
+           out_dir=args.figures, extra={"plot": plots[0]} if plots else None)
     for w, f in rows:
         print(f"{w}: {f}")
     return 0

@@ -75,3 +75,21 @@ def test_the_entropy_bench_records_the_plot_make_figures_draws(tmp_path):
     assert spec["file"] == "docs/entropy_bench_mnist.png" and spec["series"][1]["points"][1][:2] == [0.507, 98.65]
     path = figures.draw(spec, figures.plot_path({"benchmark": "entropy_bench", "plot": spec}, tmp_path))
     assert path.stat().st_size > 1000
+
+
+def test_the_codecs_bench_records_the_plot_make_figures_draws(tmp_path):
+    from tasknet_edge.benchmarks.codecs_bench import plot_record
+
+    def row(fmt, label, b, acc):
+        return {"format": fmt, "scale": 1, "label": label, "valid": {"mean_bytes": b, "accuracy": acc},
+                "test": {"mean_bytes": b, "accuracy": acc}}
+
+    res = {"recipe": "mnist", "pixels": {"shape": [10, 28, 28]}, "uncompressed": {"test": {"accuracy": 0.9922}},
+           "rows": [row("webp", "webp q1", 114.0, 0.9852), row("webp", "webp q5", 130.0, 0.9896),
+                    row("png", "png", 274.0, 0.9922)],
+           "learned": [{"family": "tasknet categorical", "label": "Z=1", "test_bytes": 1.0, "test_accuracy": 0.9861}]}
+    spec = plot_record(res)
+    by = {s["label"]: s for s in spec["series"]}
+    assert spec["file"] == "docs/bench_codecs_mnist.png" and by["WebP"]["line"] and not by["PNG"]["line"]
+    assert by["tasknet categorical"]["points"] == [[1.0, 98.61, "Z=1"]]
+    assert figures.draw(spec, tmp_path / "c.png").stat().st_size > 1000
