@@ -109,11 +109,13 @@ def _imports(path: Path) -> tuple[set[str], set[str]]:
 
 def test_runtime_imports_only_numpy_and_a_tflite_interpreter():
     """Statically: module-level imports are stdlib + numpy; interpreters, onnxruntime and the entropy coder
-    (constriction) load lazily."""
+    (constriction) load lazily.  The message kinds' torch side (training and export) imports torch inside
+    the methods the robot never calls; the robot-venv tests below show that nothing heavy is loaded."""
     for name in ("tasknet_edge/codec/message.py", "tasknet_edge/export/runtime.py"):
         top, inner = _imports(ROBOT_FILES[name])
         assert top <= {"__future__", "os", "sys", "typing", "numpy", "tasknet_edge"}, (name, top)
-        assert inner <= {"tflite_runtime", "ai_edge_litert", "onnxruntime", "constriction", "json", "numpy"}, inner
+        lazy = {"tflite_runtime", "ai_edge_litert", "onnxruntime", "constriction", "json", "numpy"}
+        assert inner <= lazy | ({"torch"} if name.endswith("message.py") else set()), inner
 
 
 def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
@@ -125,8 +127,8 @@ def test_robot_link_modules_import_only_stdlib_numpy_and_zenoh():
         assert not top & set(HEAVY) and top - set(sys.stdlib_module_names) <= {"numpy", "tasknet_edge"}, (name, top)
         lazy = {"numpy", "zenoh", "tflite_runtime", "ai_edge_litert", "onnxruntime", "PIL", "tasknet_edge",
                 "constriction"}
-        if name == "tasknet_edge/store/artifacts.py":  # its checkpoint helpers (training only) load torch when called
-            lazy.add("torch")
+        if name in ("tasknet_edge/store/artifacts.py", "tasknet_edge/codec/message.py"):  # their training-only
+            lazy.add("torch")  # helpers (checkpoints; the message kinds' torch side) load torch when called
         assert inner - set(sys.stdlib_module_names) <= lazy, (name, inner)
 
 
