@@ -111,7 +111,7 @@ def main() -> None:
     summary = {"probes": rows, "real_compiler": exe, "elapsed_s": round(time.perf_counter() - t0, 1)}
     (args.out / "resize_probe.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"{mapped} of {len(rows)} probe resizes map in the emulation; {verdict}; wrote {args.out}")
-    from tasknet_edge.figures import record
+    from tasknet_edge.bench.figures import record
 
     record("check_resize_probe", "python -m tasknet_edge.benchmarks.check_resize_probe",
            [("emulated Edge TPU check: RESIZE probes (TF-converted, scale/size/flags varied)",

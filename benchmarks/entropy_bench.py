@@ -6,7 +6,7 @@ then framed as the link frames them (:mod:`tasknet_edge.link.frame`) in batches 
 
 - ``int8``/``categorical``: the Z bytes as they are (a batch frame of fixed-length payloads);
 - ``entropy``: one range-coded block per frame under the point's prior table (fitted on the training
-  split, :func:`tasknet_edge.message.code_block`), in a block frame.
+  split, :func:`tasknet_edge.codec.message.code_block`), in a block frame.
 
 Every frame is parsed and decoded again and must give back exactly the messages sent (else the benchmark
 fails); the accuracy is that of the server side on the decoded messages.  Bytes per message = all frame
@@ -30,14 +30,18 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.bench.figures import record
+from tasknet_edge.bench.wire_bytes import measure_point
+from tasknet_edge.codec.message import kind
+from tasknet_edge.errors import UserError
+from tasknet_edge.store.artifacts import write_json
+
 TARGET_BYTES = 0.6
 TARGET_PP = 1.0
 
 
 def _runs(paths: list[str]) -> list[Path]:
     """Trained run directories among ``paths`` and their subdirectories (sorted, each once)."""
-    from tasknet_edge.errors import UserError
-
     out: list[Path] = []
     for p in map(Path, paths):
         cands = [p] if (p / "metrics.json").is_file() else sorted(d for d in p.glob("*") if (d / "codec.pt").is_file())
@@ -59,7 +63,7 @@ def plot(points: list[dict[str, Any]], batch: int, path: Path, targeted: bool = 
     series = {"int8 (scalar bytes)": [], "categorical bytes": [], "entropy-coded": []}
     for p in points:
         t = p["splits"]["test"]
-        raw = "categorical bytes" if p["message"] == "categorical" else "int8 (scalar bytes)"
+        raw = "categorical bytes" if kind(p["message"]).learned_codes else "int8 (scalar bytes)"
         series[raw].append((t["bytes_per_message"]["int8"][str(batch)], 100 * t["accuracy"], p))
         series["entropy-coded"].append((t["bytes_per_message"]["entropy"][str(batch)], 100 * t["accuracy"], p))
     schemes = {p.get("scheme") for p in points}
@@ -87,6 +91,29 @@ def plot(points: list[dict[str, Any]], batch: int, path: Path, targeted: bool = 
     plt.close(fig)
 
 
+def plot_record(points: list[dict[str, Any]], batch: str, targeted: bool = True) -> dict[str, Any]:
+    """The record's ``plot`` (``make figures`` draws it to docs/): test accuracy against bytes per message in
+    frames of ``batch``, as sent (int8 or categorical bytes) and entropy-coded."""
+    sent, coded = [], []
+    for p in points:
+        t = p["splits"]["test"]
+        label = f"{p.get('scheme') or 'tasknet'} Z={p['z']}" + (f", rate weight {p['rate_weight']:g}"
+                                                                if p["rate_weight"] else "")
+        sent.append([t["bytes_per_message"]["int8"][batch], 100 * t["accuracy"], label])
+        coded.append([t["bytes_per_message"]["entropy"][batch], 100 * t["accuracy"], label])
+    recipe = points[0]["recipe"]
+    spec = {"file": f"docs/entropy_bench_{recipe}.png", "title": f"{recipe}: bytes per message, as sent and "
+            "entropy-coded", "xlabel": f"bytes per message on the wire (frames of {batch} messages, headers included)",
+            "ylabel": f"{recipe} test accuracy (%)",
+            "series": [{"label": "as sent (int8 or categorical bytes)", "marker": "^", "points": sent},
+                       {"label": "entropy-coded", "marker": "o", "annotate": True, "points": coded}],
+            "hlines": [{"y": round(100 * points[0]["uncompressed"]["test"], 2),
+                        "label": f"uncompressed {100 * points[0]['uncompressed']['test']:.2f}%"}]}
+    if targeted:
+        spec["vlines"] = [{"x": TARGET_BYTES, "label": f"target {TARGET_BYTES} B"}]
+    return spec
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", help="run directories or sweep directories")
@@ -97,11 +124,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from tasknet_edge.artifacts import write_json
-    from tasknet_edge.errors import UserError
-    from tasknet_edge.figures import record
-    from tasknet_edge.wire_bytes import measure_point
-
     try:
         batches = [int(b) for b in args.batch.split(",")]
     except ValueError:
@@ -157,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
                  f"{100 * unc_t:.2f}%)" + (f", target <= {TARGET_BYTES} B/message" if targeted else ""), verdict))
     bench = "entropy_bench" if targeted else f"entropy_bench_{name}"
     record(bench, "python -m tasknet_edge.benchmarks.entropy_bench " + " ".join(args.runs), rows,
-           out_dir=args.figures)
+           out_dir=args.figures, extra={"plot": plot_record(points, head, targeted)})
     print(f"wrote {out / 'entropy.json'}, {out / 'entropy.png'} ({time.time() - t0:.0f} s)")
     return 0 if met or not targeted else 1
 

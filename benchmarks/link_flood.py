@@ -25,7 +25,7 @@ def _tiny(cache: Path) -> tuple[str, str]:
     """The tiny pair's export and its test split as an .npz (made once)."""
     import numpy as np
 
-    from tasknet_edge.samples import cached_tiny_export
+    from tasknet_edge.train.samples import cached_tiny_export
 
     t = cached_tiny_export(cache)
     npz = cache / "test.npz"
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record", default="link_flood", help="the record's name: FIGURES/NAME.json (default link_flood)")
     a = ap.parse_args(argv)
     try:
-        from tasknet_edge.figures import record
+        from tasknet_edge.bench.figures import record
         from tasknet_edge.link.bench import prepare
         from tasknet_edge.link.flood import bench_flood
 

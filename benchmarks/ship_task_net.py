@@ -16,6 +16,8 @@ import os
 import shutil
 from pathlib import Path
 
+from tasknet_edge.recipes import get_recipe
+
 COMMAND = "tasknet pretrain mnist --seed 0 --threads 1"
 
 
@@ -26,9 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import model_dir, pretrain
-
+    from tasknet_edge.models.store import model_dir, pretrain
     recipe = get_recipe("mnist")
     home = Path(args.home)
     info = pretrain(recipe, home=home, seed=0, progress=False)

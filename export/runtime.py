@@ -2,7 +2,7 @@
 
 It runs what export makes, on the robot, so it imports only numpy, a TFLite interpreter
 (``tflite_runtime`` as on a Coral board, else ``ai_edge_litert``) and the torch-free message format
-(:mod:`tasknet_edge.message`): the package installed with ``--no-deps`` runs it under Python 3.11 with
+(:mod:`tasknet_edge.codec.message`): the package installed with ``--no-deps`` runs it under Python 3.11 with
 numpy 1.26 (``make robot-venv``).  The server side (:class:`ServerDecoder`) imports onnxruntime only
 when it is built.
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from tasknet_edge import message as msg
+from tasknet_edge.codec import message as msg
 
 EDGETPU_LIBRARY = {"linux": "libedgetpu.so.1", "darwin": "libedgetpu.1.dylib", "win32": "edgetpu.dll"}
 
@@ -95,7 +95,7 @@ class RobotEncoder:
         self.output_dtype = np.dtype(self._out["dtype"])
         self.output_quantization = _quant(self._out)
         self.message_size = int(np.prod(self._out["shape"]))
-        if message == "categorical":
+        if msg.kind(message).learned_codes:
             if self.message_size % msg.CODES:
                 raise ValueError(f"a categorical robot model outputs Z x {msg.CODES} code logits, this one "
                                  f"{self.message_size} values")
@@ -160,8 +160,8 @@ class RobotEncoder:
     def encode(self, frame: np.ndarray) -> bytes:
         """One frame -> ``message_size`` bytes (int8 z values, or code indices - 128) to send to the server."""
         out = self.run(frame)
-        if self.message == "categorical":  # argmax is the same on int8 logits as on their float values
-            return msg.to_bytes(msg.categorical_bytes(out.reshape(1, -1)))
+        if msg.kind(self.message).learned_codes:  # argmax is the same on int8 logits as on their float values
+            return msg.to_bytes(msg.CATEGORICAL.encode(out.reshape(1, -1)))
         if self._direct:
             return msg.to_bytes(out)
         if self.output_dtype != np.float32:  # some other quantization: back to float, onto the message grid

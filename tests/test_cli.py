@@ -106,8 +106,8 @@ class _Evil:
 
 
 def test_malicious_checkpoint_is_refused(tmp_path):
-    from tasknet_edge.artifacts import load_checkpoint
     from tasknet_edge.errors import UserError
+    from tasknet_edge.store.artifacts import load_checkpoint
 
     path = tmp_path / "evil.pt"
     torch.save({"state_dict": _Evil()}, path)
@@ -119,7 +119,7 @@ def test_malicious_checkpoint_is_refused(tmp_path):
 def test_malicious_data_pickle_is_refused(tmp_path):
     import gzip
 
-    from tasknet_edge.data import load_array_pickle
+    from tasknet_edge.data.idx import load_array_pickle
     from tasknet_edge.errors import UserError
 
     path = tmp_path / "mnist.pkl.gz"
@@ -132,7 +132,7 @@ def test_malicious_data_pickle_is_refused(tmp_path):
 
 def test_corrupt_codec_checkpoint(mnist_home, tmp_path):
     from tasknet_edge.errors import UserError
-    from tasknet_edge.runs import load_run
+    from tasknet_edge.store.runs import load_run
 
     d = tmp_path / "run"
     d.mkdir()
@@ -173,7 +173,9 @@ def test_wheel_has_one_top_level_package(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names}
     assert top == {"tasknet_edge", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}, top
-    for sub in ("cli/main.py", "check/emulator.py", "split_bench.py", "export/runtime.py", "message.py", "recipes/mnist.py"):
+    for sub in ("cli/main.py", "export/edgetpu_check.py", "bench/split.py", "export/runtime.py", "codec/message.py",
+                "recipes/mnist.py", "data/splits.py", "models/store.py", "split/cut.py", "train/sweep.py",
+                "store/artifacts.py"):
         assert f"tasknet_edge/{sub}" in names, sub
     entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "tasknet = tasknet_edge.cli.main:main" in entry

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from tasknet_edge import message as msg
+from tasknet_edge.codec import message as msg
 from tasknet_edge.link import frame
 
 
@@ -95,7 +95,7 @@ def test_block_frames_carry_many_messages_in_one_payload():
 def test_rate_term_pulls_messages_to_cheap_codes():
     """The prior's bits fall for the likely byte values, and their gradient moves an encoder's output
     towards them: for categorical bytes through the one-hot, for scalar bytes along the grid."""
-    from tasknet_edge.codec import MessagePrior
+    from tasknet_edge.codec.codec import MessagePrior
 
     prior = MessagePrior(1, momentum=1.0)
     hot = torch.zeros(8, msg.CODES)
@@ -122,9 +122,29 @@ def test_rate_term_pulls_messages_to_cheap_codes():
 
 def test_rate_weight_is_validated():
     from tasknet_edge.errors import UserError
-    from tasknet_edge.options import TrainOptions
+    from tasknet_edge.train.options import TrainOptions
 
     TrainOptions(rate_weight=0.05).validate()
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(UserError, match="rate weight"):
             TrainOptions(rate_weight=bad).validate()
+
+
+def test_a_message_kind_owns_its_bytes_on_both_sides():
+    import numpy as np
+    import pytest
+    import torch
+
+    from tasknet_edge.codec import message as msg
+
+    rng = np.random.default_rng(0)
+    for k, out in ((msg.SCALAR, rng.uniform(-1, 1, (5, 3))), (msg.CATEGORICAL, rng.normal(size=(5, 3 * msg.CODES)))):
+        assert msg.kind(k.name) is k and k.encoder_outputs(3) == out.shape[1]
+        q = k.encode(out.astype(np.float32))
+        assert q.dtype == np.int8 and q.shape == (5, 3)
+        tq = k.to_message(torch.from_numpy(out.astype(np.float32)))
+        assert np.array_equal(tq.numpy(), q)  # the robot's numpy bytes are training's torch bytes
+        assert np.array_equal(k.from_message(tq).numpy(), k.decode(q))
+    assert msg.CATEGORICAL.learned_codes and not msg.SCALAR.learned_codes and msg.SCALAR.continuous
+    with pytest.raises(ValueError, match="valid: scalar, categorical"):
+        msg.kind("vector")

@@ -192,9 +192,9 @@ def untrained_home(home: Path) -> Path:
     need a stored model, not an accurate one, and evaluating a trained one on 20,000 images costs ~20 s."""
     import torch
 
-    from tasknet_edge.artifacts import save_checkpoint, sha256_file, state_dict_sha256, write_json
+    from tasknet_edge.models.store import model_dir
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.task_models import model_dir
+    from tasknet_edge.store.artifacts import save_checkpoint, sha256_file, state_dict_sha256, write_json
 
     torch.manual_seed(0)
     recipe = get_recipe("mnist")
@@ -457,7 +457,7 @@ def test_expected_failures_are_one_line_and_bugs_keep_their_traceback(monkeypatc
 def test_resume_retrains_a_point_whose_codec_changed(world):
     """Only metrics.json used to mark a point finished; now a codec.pt that is not the one metrics.json
     hashed is trained again, and the new one is what the new metrics hash."""
-    from tasknet_edge.artifacts import sha256_file
+    from tasknet_edge.store.artifacts import sha256_file
 
     sweep = world.copy_sweep("resume-flipped")
     flip_zip_member(sweep / RUN / "codec.pt")
@@ -482,7 +482,7 @@ def test_damaged_epoch_checkpoint_restarts_the_point(world):
 
 def test_truncated_terrain_cache_is_regenerated(tmp_path):
     """Its docstring promised it; a truncated .npz (BadZipFile) used to be a traceback."""
-    from tasknet_edge.recipes.terrain import synthetic_arrays
+    from tasknet_edge.data.terrain import synthetic_arrays
 
     sizes = {"train": 2, "valid": 1, "test": 1}
     first = synthetic_arrays(size=32, sizes=sizes, cache=tmp_path)
@@ -496,7 +496,7 @@ def test_truncated_terrain_cache_is_regenerated(tmp_path):
 def test_stale_scratch_of_dead_processes_is_removed(tmp_path):
     """A killed write leaves .<name>.<pid>-XXXX.tmp; the next write of that target removes it, but never
     the scratch of a live process."""
-    from tasknet_edge.artifacts import atomic_dir, write_json
+    from tasknet_edge.store.artifacts import atomic_dir, write_json
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True, check=True).stdout.strip()
@@ -820,7 +820,7 @@ def _npz(d: Path, x: np.ndarray) -> Path:
 def _tiny_export(d: Path, edit: bool = True) -> Path:
     """A copy of the tiny export; ``edit``: its export.json claims another accuracy (its manifest hash no
     longer fits)."""
-    from tasknet_edge.samples import cached_tiny_export
+    from tasknet_edge.train.samples import cached_tiny_export
 
     src = cached_tiny_export(d.parent / "tiny-export-cache")["out_dir"]
     dst = d / "export"
@@ -883,7 +883,7 @@ FILE_PROBES = [
         d, data=f'format = "npz"\ninput_shape = [1, 12, 12]\ngenerator = "sympy.utilities.autowrap:check_output"\n'
                 f'generator_args = {{ args = ["touch", "{d / MARKER}"] }}')), ("not allowed", "[data] generator")),
     FileProbe("generator-builtin-replaces-a-folder", lambda d: pre(recipe_file(
-        d, data=f'format = "npz"\ninput_shape = [1, 12, 12]\ngenerator = "tasknet_edge.sensors:simulate"\n'
+        d, data=f'format = "npz"\ninput_shape = [1, 12, 12]\ngenerator = "tasknet_edge.data.sensors:simulate"\n'
                 f'generator_args = {{ out_dir = "{_write(d / "victim" / "keep.txt", "mine").parent}" }}')),
         ("takes no argument 'out_dir'",)),
     FileProbe("show-imports-nothing", lambda d: show(recipe_file(
@@ -1061,8 +1061,8 @@ def test_16bit_and_palette_images_are_converted_not_clipped(tmp_path):
     image goes through its palette (not its indices), in the recipe loader and in the robot's image folder."""
     from PIL import Image
 
+    from tasknet_edge.data.user import load_image_folder
     from tasknet_edge.link.robot import load_inputs
-    from tasknet_edge.user_data import load_image_folder
 
     ramp = (np.arange(144).reshape(12, 12) * 455).astype(np.uint16)  # 0 .. 65065
     colours = np.zeros((12, 12, 3), np.uint8)
@@ -1088,8 +1088,8 @@ def test_image_size_is_checked_before_decoding(tmp_path, monkeypatch):
     """A 12000 x 12000 image in a 12 x 12 recipe was decoded (1.7 GB) before its size was refused."""
     from PIL import ImageFile
 
+    from tasknet_edge.data.user import load_image_folder
     from tasknet_edge.errors import UserError
-    from tasknet_edge.user_data import load_image_folder
 
     root = image_classes(tmp_path / "imgs", n=3)
     png(root / "c1" / "big.png", 12000, 12000)
@@ -1110,8 +1110,8 @@ def test_a_nan_loss_is_a_failure_and_json_never_holds_nan(tmp_path):
     """A NaN loss used to train on (and a NaN-output net wrote bare NaN into metrics.json)."""
     import torch
 
-    from tasknet_edge.artifacts import write_json
-    from tasknet_edge.loop import NonFiniteLoss, run_epochs
+    from tasknet_edge.store.artifacts import write_json
+    from tasknet_edge.train.loop import NonFiniteLoss, run_epochs
 
     w = torch.nn.Parameter(torch.ones(3))
     opt = torch.optim.SGD([w], lr=0.1)

@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tasknet_edge.artifacts import ensure_writable_dir, write_json, write_text
 from tasknet_edge.check import facts
 from tasknet_edge.check.facts import EMULATED_COMPILER_VERSION, MAPPED, SUBGRAPH, format_size
+from tasknet_edge.store.artifacts import ensure_writable_dir, write_json, write_text
 
 RULE_SET = (f"tasknet-edgetpu-emu 2.1 (Edge TPU Compiler {EMULATED_COMPILER_VERSION}, TFLite 2.5.0 op versions, "
             "partition by data dependency, resize on the input grid)")

@@ -4,7 +4,7 @@ Exactly three kinds, nothing else:
 
 - ``file.py:function``: a function in a Python file inside the config's own folder (the path resolved,
   symlinks followed: a ``..``, an absolute path or a symlink that leads out of the folder is refused);
-- a **built-in** of this package (:data:`BUILTINS`, e.g. ``tasknet_edge.sensors:sensor_cnn``);
+- a **built-in** of this package (:data:`BUILTINS`, e.g. ``tasknet_edge.data.sensors:sensor_cnn``);
 - a **registered factory**: the name of an entry point an installed plugin declares in group
   ``tasknet_edge.models`` (``build``) or ``tasknet_edge.generators`` (``generator``), as plugins register
   recipes.
@@ -31,10 +31,10 @@ ENTRY_POINT_GROUPS: dict[str, str] = {"build": "tasknet_edge.models", "generator
 # built-in -> the keyword arguments a config may give it (simulate's out_dir, say, would let a config replace
 # any folder it names)
 BUILTINS: dict[str, dict[str, tuple[str, ...]]] = {
-    "build": {"tasknet_edge.sensors:sensor_cnn": ("channels", "num_classes", "width"),
-              "tasknet_edge.backbones:efficientnet_lite0": ("num_classes", "image_size", "batch_norm_momentum",
+    "build": {"tasknet_edge.data.sensors:sensor_cnn": ("channels", "num_classes", "width"),
+              "tasknet_edge.models.backbones:efficientnet_lite0": ("num_classes", "image_size", "batch_norm_momentum",
                                                             "dropout_rate", "drop_connect_rate", "pixel_scale")},
-    "generator": {"tasknet_edge.sensors:simulate": ("window",)},
+    "generator": {"tasknet_edge.data.sensors:simulate": ("window",)},
 }
 FUNCTION = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 

@@ -44,8 +44,9 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.data.splits import Splits
 from tasknet_edge.errors import UserError, one_line
-from tasknet_edge.recipes.base import Recipe, Splits
+from tasknet_edge.recipes.base import Recipe
 from tasknet_edge.recipes.callables import call, check_spec, import_file, load_callable
 from tasknet_edge.recipes.config_bounds import MAX_RECIPE_BYTES, check_depth, check_input_shape, check_tables
 
@@ -76,7 +77,7 @@ def _type_names(types: tuple[type, ...]) -> str:
 
 def check_config(cfg: dict[str, Any], where: str) -> None:
     """Unknown or misspelt keys, missing keys and wrong types: one line naming the key and what is valid."""
-    from tasknet_edge.options import cli_fields
+    from tasknet_edge.train.options import cli_fields
 
     train_keys = {n for n, _, _ in cli_fields()} - {"data_dir"}
     check_depth(cfg, where)
@@ -162,7 +163,7 @@ class ConfigRecipe(Recipe):
         self.program_kind: str | None = None
         self._program_checked = False
         if m.get("program"):
-            from tasknet_edge.programs import program_kind
+            from tasknet_edge.models.programs import program_kind
 
             # a program is a network trained already: its own file is its weights (measured, never pre-trained)
             self.program_file = self.weights_file = (self.base / m["program"]).resolve()
@@ -208,7 +209,7 @@ class ConfigRecipe(Recipe):
         from torch import nn
 
         if self.program_file is not None:
-            from tasknet_edge.programs import check_batch_free, load_program
+            from tasknet_edge.models.programs import check_batch_free, load_program
 
             model, _ = load_program(self.program_file, self.where)
             if not self._program_checked:  # the file is the same each time (its hash is the identity)
@@ -222,7 +223,7 @@ class ConfigRecipe(Recipe):
             raise UserError(f"{self.where}: [model] build {spec!r} returned {type(model).__name__}, not a torch "
                             f"nn.Module")
         if not self._model_checked:  # the same spec and args build the same architecture each time
-            from tasknet_edge.programs import check_task_output
+            from tasknet_edge.models.programs import check_task_output
 
             check_task_output(model, self.input_shape, f"{self.where}: [model] build {spec!r}")
             self._model_checked = True
@@ -240,7 +241,7 @@ class ConfigRecipe(Recipe):
             return list(spec)
         if spec != "auto":
             raise UserError(f"{self.where}: [model] cuts must be a list of module paths or 'auto', got {spec!r}")
-        from tasknet_edge.split import auto_cuts
+        from tasknet_edge.split.cut import auto_cuts
 
         return auto_cuts(self.build_task_model(), self.input_shape)
 
@@ -248,7 +249,7 @@ class ConfigRecipe(Recipe):
         return self._cuts
 
     def load_data(self, data_dir: str | Path | None = None) -> Splits:
-        from tasknet_edge.user_data import load_user_data
+        from tasknet_edge.data.user import load_user_data
 
         d = self.cfg["data"]
         if data_dir is not None:
