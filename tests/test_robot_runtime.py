@@ -30,7 +30,8 @@ ROBOT_FILES = {"tasknet_edge/__init__.py": ROOT / "tasknet_edge" / "__init__.py"
                "tasknet_edge/export/runtime.py": ROOT / "export" / "runtime.py"}
 ROBOT_LINK_FILES = {**ROBOT_FILES,
                     "tasknet_edge/errors.py": ROOT / "tasknet_edge" / "errors.py",
-                    "tasknet_edge/input_files.py": ROOT / "tasknet_edge" / "input_files.py",
+                    "tasknet_edge/data/__init__.py": ROOT / "tasknet_edge" / "data" / "__init__.py",
+                    "tasknet_edge/data/input_files.py": ROOT / "tasknet_edge" / "data" / "input_files.py",
                     "tasknet_edge/store/__init__.py": ROOT / "tasknet_edge" / "store" / "__init__.py",
                     "tasknet_edge/store/artifacts.py": ROOT / "tasknet_edge" / "store" / "artifacts.py",
                     **{f"tasknet_edge/link/{m}.py": ROOT / "tasknet_edge" / "link" / f"{m}.py"

@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from tasknet_edge.data.input_files import check_npz, open_regular
 from tasknet_edge.data.splits import ArraySplit, Splits
 from tasknet_edge.errors import UserError, one_line, reading
-from tasknet_edge.input_files import check_npz, open_regular
 
 SPLITS = ("train", "valid", "test")
 SPLIT_DIRS = {"train": ("train",), "valid": ("valid", "val", "validation"), "test": ("test",)}
@@ -161,7 +161,7 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
     """``root/<class>/*.png`` (or ``root/{train,valid,test}/<class>/*``): RGB or grey images of exactly the
     declared size (checked on each header before decoding), pixels scaled to [0, 1] (16-bit ones from
     0..65535, palette ones through their palette).  Dotfiles (macOS ``._x.png``) are skipped and counted."""
-    from tasknet_edge.input_files import read_image, scale_pixels
+    from tasknet_edge.data.input_files import read_image, scale_pixels
 
     if len(input_shape) != 3:
         raise UserError(f"image folder {str(root)!r}: input_shape must be [C, H, W], got {list(input_shape)}")

@@ -28,8 +28,7 @@ from typing import Any
 import numpy as np
 
 from tasknet_edge.codec.message import PAYLOADS
-from tasknet_edge.errors import UserError
-from tasknet_edge.input_files import (
+from tasknet_edge.data.input_files import (
     check_input_range,
     check_input_values,
     check_npz,
@@ -38,6 +37,7 @@ from tasknet_edge.input_files import (
     read_image,
     scale_pixels,
 )
+from tasknet_edge.errors import UserError
 from tasknet_edge.link import ArgParser, frame
 from tasknet_edge.link.emulator import EmulatedLink, parse_link
 from tasknet_edge.link.transport import (

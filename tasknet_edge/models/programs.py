@@ -8,7 +8,7 @@ program cannot be cut and runs whole on the server (the codec then codes the inp
 TorchScript is deprecated since torch 2.11 (it still loads and trains here); prefer ``torch.export``.
 
 Loading is explicit: only a file a recipe names is loaded, with ``torch.jit.load`` / ``torch.export.load``.
-A ``torch.export`` archive is checked first (:mod:`tasknet_edge.program_archive`), since ``torch.export.load``
+A ``torch.export`` archive is checked first (:mod:`tasknet_edge.models.program_archive`), since ``torch.export.load``
 would unpickle, ``eval`` or ``exec`` parts of a crafted one.  Every problem is one :class:`UserError` naming
 the file.
 """
@@ -55,7 +55,7 @@ def load_program(path: Path, where: str) -> tuple[nn.Module, ProgramKind]:
     try:
         if kind == "torchscript":
             return torch.jit.load(str(path), map_location="cpu").eval(), kind
-        from tasknet_edge.program_archive import check_export_archive
+        from tasknet_edge.models.program_archive import check_export_archive
 
         check_export_archive(path, f"{where}: [model] program {str(path)!r}")
         ep = torch.export.load(str(path))

@@ -32,7 +32,7 @@ Safety: a config is data.  Reading one imports nothing; the only code that runs 
 (``build``, a data ``generator``), when the network is built or the data generated, and that must be a file
 inside the config's folder, a built-in or a registered factory (:mod:`tasknet_edge.recipes.callables`);
 weights load with ``weights_only=True``; a ``program``'s archive is checked before ``torch.export.load``
-(:mod:`tasknet_edge.program_archive`).  Every value is bounded (:mod:`tasknet_edge.recipes.config_bounds`).
+(:mod:`tasknet_edge.models.program_archive`).  Every value is bounded (:mod:`tasknet_edge.recipes.config_bounds`).
 Every problem is one :class:`UserError` naming the file.
 """
 
@@ -134,7 +134,7 @@ class ConfigRecipe(Recipe):
         self.where = str(path)
         if cfg is None:
             # here, not at the top: input_files imports numpy, which reading a recipe does not need
-            from tasknet_edge.input_files import read_regular
+            from tasknet_edge.data.input_files import read_regular
 
             try:
                 text = read_regular(self.path, MAX_RECIPE_BYTES, f"recipe file {str(path)!r}")
