@@ -224,30 +224,10 @@ class LinkServer:
                 self.errors[refused[0]] += 1
         if refused:
             return self._drop(refused[0], key, refused[1], count=0)
-        try:
-            data = sample.payload.to_bytes()
-            with self._cond:
-                self.stats["frames_in"] += 1
-                self.stats["bytes_in"] += len(data)
-            f = frame.decode(data, codec=self.codec, tag_key=self.tag_key, key_expr=key)
-        except frame.FrameError as e:
-            return self._drop(e.kind, key, str(e))
-        except Exception as e:  # anything else about a stranger's sample is still only a dropped input
-            return self._drop("invalid", key, f"{type(e).__name__}: {str(e)[:100]}")
+        f = self._decode(sample, key)
+        if f is None:
+            return None
         n = f.count
-        if self.prior is not None:
-            try:
-                f = f._replace(payloads=[msg.to_bytes(msg.decode_block(f.payloads[0], n, self.prior))], block=0) \
-                    if len(f.payloads) == 1 else None
-            except ValueError as e:
-                return self._drop("coding", key, str(e)[:100])
-            if f is None:
-                return self._drop("length", key, "separate payloads where this codec sends entropy-coded blocks")
-        elif f.block:
-            return self._drop("length", key, "an entropy-coded block where this codec sends int8 payloads")
-        if any(len(p) != self.z for p in f.payloads) and self.prior is None:
-            return self._drop("length", key, f"payload sizes {sorted({len(p) for p in f.payloads})} B, "
-                                             f"this codec's messages are {self.z} B")
         robot = ids[0]
         evicted = 0
         with self._cond:
@@ -275,6 +255,34 @@ class LinkServer:
                        count=0)
         if refused:
             self._drop(*refused, key)
+
+    def _decode(self, sample: Any, key: str) -> Any:
+        """The frame of one admitted sample with payloads of this codec's kind and size, or None (dropped)."""
+        try:
+            data = sample.payload.to_bytes()
+            with self._cond:
+                self.stats["frames_in"] += 1
+                self.stats["bytes_in"] += len(data)
+            f = frame.decode(data, codec=self.codec, tag_key=self.tag_key, key_expr=key)
+        except frame.FrameError as e:
+            return self._drop(e.kind, key, str(e))
+        except Exception as e:  # anything else about a stranger's sample is still only a dropped input
+            return self._drop("invalid", key, f"{type(e).__name__}: {str(e)[:100]}")
+        n = f.count
+        if self.prior is not None:
+            try:
+                f = f._replace(payloads=[msg.to_bytes(msg.decode_block(f.payloads[0], n, self.prior))], block=0) \
+                    if len(f.payloads) == 1 else None
+            except ValueError as e:
+                return self._drop("coding", key, str(e)[:100])
+            if f is None:
+                return self._drop("length", key, "separate payloads where this codec sends entropy-coded blocks")
+        elif f.block:
+            return self._drop("length", key, "an entropy-coded block where this codec sends int8 payloads")
+        if any(len(p) != self.z for p in f.payloads) and self.prior is None:
+            return self._drop("length", key, f"payload sizes {sorted({len(p) for p in f.payloads})} B, "
+                                             f"this codec's messages are {self.z} B")
+        return f
 
     def _make_room(self, r: _Robot, n: int) -> tuple[bool, int]:
         """Room in the queue for ``n`` messages of ``r``: drop the newest frames of whoever has the most

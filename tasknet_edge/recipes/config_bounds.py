@@ -90,7 +90,12 @@ def check_tables(cfg: dict[str, Any], where: str) -> None:
         _num(where, "[recipe] expected_accuracy", r["expected_accuracy"], 0, 1)
     check_plain(cfg["model"].get("args", {}), where, "[model] args")
     check_plain(cfg["data"].get("generator_args", {}), where, "[data] generator_args")
-    p = cfg.get("pretrain", {})
+    _check_pretrain(cfg.get("pretrain", {}), where)
+    _check_codec(cfg.get("codec", {}), where)
+    _check_sweep(cfg.get("sweep", {}), where)
+
+
+def _check_pretrain(p: dict[str, Any], where: str) -> None:
     for key, (low, high) in {"epochs": (1, 1000), "batch_size": (1, 65536), "max_shift": (0, 64)}.items():
         if key in p:
             _int(where, f"[pretrain] {key}", p[key], low, high)
@@ -100,7 +105,9 @@ def check_tables(cfg: dict[str, Any], where: str) -> None:
         _num(where, "[pretrain] weight_decay", p["weight_decay"], 0, 1)
     if "label_smoothing" in p:
         _num(where, "[pretrain] label_smoothing", p["label_smoothing"], 0, 1, high_open=True)
-    c = cfg.get("codec", {})
+
+
+def _check_codec(c: dict[str, Any], where: str) -> None:
     if "channels" in c:
         ch = c["channels"]
         if not 1 <= len(ch) <= 6:
@@ -111,7 +118,9 @@ def check_tables(cfg: dict[str, Any], where: str) -> None:
         _int(where, "[codec] hidden", c["hidden"], 1, 65536)
     if c.get("out_activation", "none") not in ("none", "sigmoid"):
         raise UserError(f"{where}: [codec] out_activation {c['out_activation']!r}; valid: none, sigmoid")
-    s = cfg.get("sweep", {})
+
+
+def _check_sweep(s: dict[str, Any], where: str) -> None:
     if "z" in s:
         zs = s["z"]
         if not 1 <= len(zs) <= MAX_ZS:

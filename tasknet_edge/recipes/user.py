@@ -124,6 +124,23 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
     check_tables(cfg, where)
 
 
+def read_config(path: str | Path, resolved: Path) -> dict[str, Any]:
+    """The TOML table of a recipe file, read as bounded bytes from a regular file."""
+    # here, not at the top: input_files imports numpy, which reading a recipe does not need
+    from tasknet_edge.data.input_files import read_regular
+
+    try:
+        text = read_regular(resolved, MAX_RECIPE_BYTES, f"recipe file {str(path)!r}")
+        return tomllib.loads(text.decode("utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(one_line(f"recipe file {str(path)!r} is not valid TOML: {e}")) from None
+    except RecursionError:
+        raise UserError(f"recipe file {str(path)!r} nests arrays or tables too deeply to read (a recipe "
+                        f"needs a few levels)") from None
+    except UnicodeDecodeError as e:
+        raise UserError(one_line(f"recipe file {str(path)!r} cannot be read: {e}")) from None
+
+
 class ConfigRecipe(Recipe):
     """A recipe declared in a TOML file (see the module docstring for the keys)."""
 
@@ -133,19 +150,7 @@ class ConfigRecipe(Recipe):
         self.path = Path(path).resolve()
         self.where = str(path)
         if cfg is None:
-            # here, not at the top: input_files imports numpy, which reading a recipe does not need
-            from tasknet_edge.data.input_files import read_regular
-
-            try:
-                text = read_regular(self.path, MAX_RECIPE_BYTES, f"recipe file {str(path)!r}")
-                cfg = tomllib.loads(text.decode("utf-8"))
-            except tomllib.TOMLDecodeError as e:
-                raise UserError(one_line(f"recipe file {str(path)!r} is not valid TOML: {e}")) from None
-            except RecursionError:
-                raise UserError(f"recipe file {str(path)!r} nests arrays or tables too deeply to read (a recipe "
-                                f"needs a few levels)") from None
-            except UnicodeDecodeError as e:
-                raise UserError(one_line(f"recipe file {str(path)!r} cannot be read: {e}")) from None
+            cfg = read_config(path, self.path)
         check_config(cfg, self.where)
         self.cfg = cfg
         self.base = self.path.parent
