@@ -1,0 +1,113 @@
+"""The planning package: seeded environments, exact collision checks, the optimal expert, the batched
+neural planner's success metric (known cases, seconds)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasknet_edge.planning import envs
+from tasknet_edge.planning.dataset import PlanningConfig, generate, load
+from tasknet_edge.planning.expert import MARGIN, Expert
+from tasknet_edge.planning.geometry import path_collides, path_length, points_collide, segments_collide
+from tasknet_edge.planning.planner import contract, metrics, plan_batch
+
+ONE_BOX = envs.Environment("simple2d", 0, np.array([[-2.5, -2.5]]), np.array([[2.5, 2.5]]), np.zeros((1400, 2)))
+
+
+def _seg(a, b, env=ONE_BOX):
+    a, b = np.array(a, float), np.array(b, float)
+    return bool(segments_collide(a[None], b[None], env.lo[None], env.hi[None])[0])
+
+
+def test_generator_is_seeded_and_shaped():
+    a, b, c = envs.simple2d(3), envs.simple2d(3), envs.simple2d(4)
+    assert np.array_equal(a.cloud, b.cloud) and np.array_equal(a.lo, b.lo)
+    assert not np.array_equal(a.lo, c.lo)
+    assert a.cloud.shape == (1400, 2) and a.lo.shape == (7, 2)
+    assert np.allclose(a.hi - a.lo, 5.0) and np.all(np.abs(a.cloud) <= 20)
+    # every cloud point lies in a box (on or inside it), 200 per box in box order
+    for k in range(7):
+        pts = a.cloud[200 * k : 200 * (k + 1)]
+        assert np.all((pts >= a.lo[k]) & (pts <= a.hi[k]))
+    m1, m2 = envs.mars(2), envs.mars(2)
+    assert np.array_equal(m1.cloud, m2.cloud) and m1.cloud.shape == (1400, 2) and len(m1.lo) > 10
+    steep = envs.steep_cells(envs.height_field(2))
+    assert steep.sum() == len(m1.lo)
+
+
+def test_collision_checks_known_cases():
+    assert _seg((-10, 0), (10, 0))  # straight through the box
+    assert not _seg((-10, 2.5), (10, 2.5))  # along its top edge: touching is free
+    assert not _seg((-10, 3), (10, 3))  # above it
+    assert _seg((-3, -3), (3, 3))  # through the diagonal
+    assert not _seg((2.5, 2.5), (5, 5))  # from a corner outwards
+    assert _seg((0, 0), (1, 1))  # wholly inside
+    assert not _seg((-3, 0), (-3, 0.5))  # a short segment beside it
+    assert _seg((-2.4, -10), (-2.4, 10))  # vertical, just inside the left edge
+    p = np.array([[0, 0], [2.5, 0], [3, 0], [2.4, 2.4]], float)
+    assert points_collide(p, ONE_BOX.lo[None], ONE_BOX.hi[None]).tolist() == [True, False, False, True]
+
+
+def test_expert_is_optimal_and_collision_free_on_known_cases():
+    ex = Expert(ONE_BOX)
+    p = ex.plan(np.array([-10.0, 0.0]), np.array([10.0, 0.0]))
+    h = 2.5 + MARGIN
+    assert path_length(p) == pytest.approx(2 * np.hypot(10 - h, h) + 2 * h)  # around the box by two corners
+    assert not path_collides(p, ONE_BOX.lo, ONE_BOX.hi)
+    q = ex.plan(np.array([-10.0, 5.0]), np.array([10.0, 5.0]))
+    assert len(q) == 2 and path_length(q) == pytest.approx(20.0)  # it sees the goal: a straight line
+    assert ex.plan(np.array([0.0, 0.0]), np.array([10.0, 0.0])) is None  # a start inside an obstacle
+    env = envs.simple2d(7)
+    rng = np.random.default_rng(0)
+    exp = Expert(env)
+    pts = envs.sample_free(env, 40, rng)
+    for s, g in zip(pts[::2], pts[1::2], strict=True):
+        path = exp.plan(s, g)
+        assert path is not None and not path_collides(path, env.lo, env.hi)
+        assert path_length(path) >= np.linalg.norm(g - s) - 1e-9
+
+
+def _greedy(rng):
+    def step(z, cur, goal):
+        d = goal - cur
+        n = np.linalg.norm(d, axis=1, keepdims=True) + 1e-9
+        return cur + d / n * np.minimum(n, 3.0) + rng.normal(0, 1.5, cur.shape)
+    return step
+
+
+def test_planner_counts_a_colliding_path_as_failure():
+    start, goal = np.array([[-10.0, 0.0]]), np.array([[10.0, 0.0]])
+    lo, hi = ONE_BOX.lo[None], ONE_BOX.hi[None]
+
+    def straight(z, cur, goal):  # always steps onto the goal: the only path crosses the box
+        return goal.copy()
+    r = plan_batch(straight, np.zeros((1, 28)), start, goal, lo, hi, max_steps=4, replans=3)
+    assert not r.success[0] and np.isnan(r.cost[0])
+    assert metrics(r, np.array([20.0]))["success_rate"] == 0.0
+    r = plan_batch(_greedy(np.random.default_rng(1)), np.zeros((1, 28)), start, goal, lo, hi)
+    assert r.success[0] and not path_collides(r.paths[0], ONE_BOX.lo, ONE_BOX.hi)
+    assert r.cost[0] >= 2 * np.hypot(7.5, 2.5) + 5 - 1e-9  # never shorter than the true optimum
+
+
+def test_contraction_keeps_endpoints_and_removes_detours():
+    path = np.array([[-10, 5], [-5, 8], [0, 6], [5, 9], [10, 5]], float)
+    c = contract(path, ONE_BOX.lo, ONE_BOX.hi)
+    assert np.array_equal(c, path[[0, -1]])
+
+
+def test_splits_are_seeded_disjoint_and_cached(tmp_path):
+    cfg = PlanningConfig(train_envs=4, train_paths=3, seen_paths=2, unseen_envs=2, unseen_paths=2, ood_envs=1,
+                         ood_paths=2, cae_envs=3)
+    a, cae = load(cfg, tmp_path, log=lambda _m: None)
+    b, _ = load(cfg, tmp_path, log=lambda _m: None)  # from the cache
+    c, _ = generate(cfg)
+    for s in a:
+        assert np.array_equal(a[s].start, b[s].start) and np.array_equal(a[s].start, c[s].start)
+    assert len(a["train"]) == 12 and len(a["seen"]) == 8 and len(a["unseen"]) == 4 and cae.shape == (3, 1400, 2)
+    train_pairs = {(tuple(s), tuple(g)) for s, g in zip(a["train"].start, a["train"].goal, strict=True)}
+    assert not train_pairs & {(tuple(s), tuple(g)) for s, g in zip(a["seen"].start, a["seen"].goal, strict=True)}
+    assert np.array_equal(a["seen"].clouds, a["train"].clouds)  # seen: the training environments
+    assert not np.isin(a["unseen"].clouds[:, 0, 0], a["train"].clouds[:, 0, 0]).any()
+    e, cur, goal, nxt = a["train"].steps()
+    assert len(e) == 2 * sum(len(a["train"].path(i)) - 1 for i in range(12))
