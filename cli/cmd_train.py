@@ -53,6 +53,17 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
     from tasknet_edge.recipes import get_recipe
 
     r = get_recipe(recipe)
+    native = getattr(r, "pretrain_task_net", None)
+    if native is not None:  # a recipe whose task net trains on data of its own kind (mpnet2d: planning problems)
+        if weights is not None or data_dir is not None or limit is not None or min_accuracy is not None:
+            raise UserError(f"recipe {recipe!r} generates its own data and trains its task network itself; it "
+                            f"takes --epochs, --seed, --force, --threads only")
+        if epochs is not None:
+            check_int("epochs", epochs, 1, MAX_EPOCHS)
+        check_seed(seed)
+        _set_threads(threads)
+        native(epochs=epochs, seed=seed, force=force, log=_echo)
+        return
     if getattr(r, "train_point", None) is not None:
         raise UserError(f"recipe {recipe!r} has no task network to pre-train (its task is analytic)")
     if epochs is not None:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from .artifacts import atomic_path, write_json
+from .task_kinds import metric_columns, metric_of
 
 COLUMNS = ["recipe", "data", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
            "recon_loss", "payload_bytes", "payload_bytes_float32", "message", "train_seconds", "restarts",
@@ -30,10 +31,11 @@ def _fmt(v: Any) -> str:
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    cols = ["scheme", "z", "lam", "cut", "test_accuracy", "task_loss", "recon_loss", "payload_bytes", "message",
-            "train_seconds", "restarts"]
-    heads = ["scheme", "Z", "lambda", "cut", "accuracy", "task loss", "recon MSE", "bytes", "message", "seconds",
-             "restarts"]
+    metric = metric_columns(results)  # the task's own columns: no "accuracy" where there is none
+    cols = ["scheme", "z", "lam", "cut", *(k for k, _ in metric), "task_loss", "recon_loss", "payload_bytes",
+            "message", "train_seconds", "restarts"]
+    heads = ["scheme", "Z", "lambda", "cut", *(h for _, h in metric), "task loss", "recon MSE", "bytes", "message",
+             "seconds", "restarts"]
     shown = sorted(results, key=_order)
     if results and not any(r["scheme"] == "uncompressed" for r in results):
         ref = next((r for r in results if r.get("uncompressed_test_accuracy") is not None), None)
@@ -62,11 +64,16 @@ def _order(r: dict[str, Any]) -> tuple:
 
 
 def write_csv(path: Path, results: list[dict[str, Any]]) -> None:
+    keys = [k for k, _ in metric_columns(results)]
+    extra = [k for k in keys if k not in COLUMNS]
+    accuracy = "test_accuracy" in keys or not keys  # a task loss alone: the columns as they always were
+    cols = [c for c in COLUMNS if accuracy or c not in ("test_accuracy", "uncompressed_test_accuracy")]
+    cols[cols.index("task_loss"):cols.index("task_loss")] = extra
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore")
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
     w.writeheader()
     for r in sorted(results, key=_order):
-        w.writerow({k: r.get(k) for k in COLUMNS})
+        w.writerow({k: r.get(k) for k in cols})
     with atomic_path(path) as tmp:
         tmp.write_text(buf.getvalue())
 
@@ -77,7 +84,9 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    classification = any(r.get("test_accuracy") is not None for r in results)
+    metric = metric_of(results)
+    key = metric.plot_key
+    classification = metric.as_error  # a rate: plotted as failures in percent
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for r in results:
@@ -86,15 +95,15 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
     for (scheme, lam, cut), rs in sorted(groups.items(), key=lambda kv: _order(kv[1][0])):
         rs = sorted(rs, key=lambda r: r["z"])
         zs = [r["z"] for r in rs]
-        task = [100 * (1 - r["test_accuracy"]) if classification else max(r["task_loss"], 1e-16) for r in rs]
+        task = [100 * (1 - r[key]) if classification else max(r[key], 1e-16) for r in rs]
         label = scheme + (f" (lambda={lam:g})" if scheme in LAMBDA_SCHEMES else "") + \
             (f" cut {cut}" if cut else "")
         kw = {"color": COLORS.get(scheme), "marker": "o", "label": label}
         ax1.plot(zs, task, **kw)
         ax2.plot(zs, [r["recon_loss"] for r in rs], **kw)
     ref = [r for r in results if r["scheme"] == "uncompressed"]
-    ref_val = (100 * (1 - ref[0]["test_accuracy"]) if classification else ref[0]["task_loss"]) if ref else None
-    if ref_val is None and classification:
+    ref_val = (100 * (1 - ref[0][key]) if classification else ref[0][key]) if ref else None
+    if ref_val is None and key == "test_accuracy":
         accs = [r.get("uncompressed_test_accuracy") for r in results if r.get("uncompressed_test_accuracy")]
         ref_val = 100 * (1 - accs[0]) if accs else None
     if ref_val is not None and (classification or ref_val > 0):
@@ -103,7 +112,7 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
         ax.set_xscale("log", base=2)
         ax.set_xlabel("bottleneck Z (int8 values = bytes per message)")
         ax.grid(alpha=0.3)
-    ax1.set_ylabel("test error (%)" if classification else "test task loss")
+    ax1.set_ylabel(metric.plot_label)
     ax1.set_yscale("log")  # errors and losses span decades across Z
     ax2.set_ylabel("reconstruction MSE (per element)")
     ax1.set_title("task")

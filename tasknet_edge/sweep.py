@@ -143,7 +143,9 @@ def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions,
     native = getattr(recipe, "train_point", None)
     if native is not None:  # recipes solved without a task network (the linear case); they write nothing
         t0 = time.time()
-        m = native(p.scheme.name, p.z, p.lam, p.cut, run_dir, seed=opts.seed)
+        point_opts = scheme_options(opts, p.scheme, p.z, p.refines)  # the options the recipe takes, as trained
+        m = native(p.scheme.name, p.z, p.lam, p.cut, run_dir, seed=opts.seed,
+                   **{k: getattr(point_opts, k) for k in getattr(recipe, "native_options", ())})
         m.setdefault("train_seconds", time.time() - t0)
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "manifest.json", manifest(cfg))

@@ -97,7 +97,7 @@ def test_contraction_keeps_endpoints_and_removes_detours():
 
 
 def test_splits_are_seeded_disjoint_and_cached(tmp_path):
-    cfg = PlanningConfig(train_envs=4, train_paths=3, seen_paths=2, unseen_envs=2, unseen_paths=2, ood_envs=1,
+    cfg = PlanningConfig(train_envs=4, train_paths=3, seen_paths=2, valid_envs=1, valid_paths=2, unseen_envs=2, unseen_paths=2, ood_envs=1,
                          ood_paths=2, cae_envs=3)
     a, cae = load(cfg, tmp_path, log=lambda _m: None)
     b, _ = load(cfg, tmp_path, log=lambda _m: None)  # from the cache

@@ -1,6 +1,7 @@
 """MPNet's data, generated: environments, expert paths and the splits, cached by hash.
 
-MPNet's splits: **train** (expert paths in the training environments), **seen** test (new start/goal
+MPNet's splits: **train** (expert paths in the training environments), **valid** (new environments,
+which select), **seen** test (new start/goal
 pairs in those same environments) and **unseen** test (new environments); here also **ood** (the
 SYNTHETIC Mars-like steep-slope clouds of :func:`.envs.mars`) and a set of extra environment clouds that
 only pre-train the obstacle auto-encoder (it needs no paths).  Each split is a disjoint seed range.  A
@@ -21,8 +22,8 @@ from ..artifacts import atomic_path
 from . import envs
 from .expert import Expert
 
-SPLITS = ("train", "seen", "unseen", "ood")
-SEED_BASE = {"train": 0, "unseen": 1_000_000, "cae": 2_000_000, "ood": 0}
+SPLITS = ("train", "valid", "seen", "unseen", "ood")
+SEED_BASE = {"train": 0, "unseen": 1_000_000, "cae": 2_000_000, "valid": 3_000_000, "ood": 0}
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,8 @@ class PlanningConfig:
     train_envs: int = 400
     train_paths: int = 25  # per training environment
     seen_paths: int = 3  # per training environment (new pairs)
+    valid_envs: int = 20  # new environments that select epochs and codecs (the test splits only report)
+    valid_paths: int = 10
     unseen_envs: int = 50
     unseen_paths: int = 20
     ood_envs: int = 25
@@ -144,6 +147,8 @@ def generate(cfg: PlanningConfig) -> tuple[dict[str, PlanningSplit], np.ndarray]
         taken.setdefault(train_seeds[train.env[i]], set()).add((tuple(train.start[i]), tuple(train.goal[i])))
     out = {"train": train,
            "seen": build_split("simple2d", train_seeds, cfg.seen_paths, rng, skip=taken),
+           "valid": build_split("simple2d", list(range(SEED_BASE["valid"], SEED_BASE["valid"] + cfg.valid_envs)),
+                                cfg.valid_paths, rng),
            "unseen": build_split("simple2d", list(range(SEED_BASE["unseen"], SEED_BASE["unseen"] + cfg.unseen_envs)),
                                  cfg.unseen_paths, rng),
            "ood": build_split("mars", list(range(SEED_BASE["ood"], SEED_BASE["ood"] + cfg.ood_envs)),

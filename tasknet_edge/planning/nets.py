@@ -20,7 +20,7 @@ EMBEDDING = 28
 CLOUD_INPUTS = 2 * CLOUD_POINTS
 ENCODER_HIDDEN = (512, 256, 128)
 PLANNER_HIDDEN = (1280, 1024, 896, 768, 512, 384, 256, 256, 128, 64, 32)
-CAE_LAMBDA = 1e-3  # MPNet's contractive penalty weight on the encoder's weights
+CAE_LAMBDA = 1e-3  # MPNet's contractive penalty weight on the encoder's last layer
 
 
 def _mlp(sizes: Sequence[int], dropout: float = 0.0, undropped_tail: int = 0) -> nn.Sequential:
@@ -64,8 +64,9 @@ class ObstacleDecoder(nn.Module):
 
 
 def contractive_penalty(encoder: ObstacleEncoder) -> torch.Tensor:
-    """MPNet's regulariser: the sum of squared encoder weights."""
-    return sum((m.weight ** 2).sum() for m in encoder.modules() if isinstance(m, nn.Linear))
+    """MPNet's regulariser: the sum of squared weights of the encoder's embedding layer (its code
+    penalises that layer only; over all 1.6 M weights it would outweigh the reconstruction)."""
+    return (encoder.net[-1].weight ** 2).sum()
 
 
 class Planner(nn.Module):

@@ -49,6 +49,9 @@ RECIPES: dict[str, RecipeInfo] = {
                    "EfficientNet-Lite0 from ImageNet weights, fine-tuned; --data-dir for the real HiRISE v3 set",
                    "terrain"),
         RecipeInfo("terrain-b0", "the same terrain with EfficientNet-B0 trained from scratch", "terrain", "RECIPE_B0"),
+        RecipeInfo("mpnet2d", "MPNet motion planning: generated simple-2D boxes (seen/unseen) and SYNTHETIC Mars-like "
+                   "steep slopes (out of domain), cut at the 28-value obstacle embedding; metric: planning success",
+                   "mpnet2d"),
         RecipeInfo("sensors", "SYNTHETIC environmental sensor windows (simulator; Section IV-D): light, temperature, "
                    "pressure, humidity; tampering / heat spike / normal; 1-D CNN; --data-dir for real CSV logs",
                    config="sensors.toml"),

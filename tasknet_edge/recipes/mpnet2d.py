@@ -1,0 +1,208 @@
+"""The mpnet2d recipe: the paper's motion-planning experiment (Section "Robotic Motion Planning").
+
+A drone senses an obstacle cloud and sends a compressed code of MPNet's 28-value obstacle embedding;
+the server decodes it and plans with MPNet's planning network.  The task network f is MPNet (trained
+here by ``tasknet pretrain mpnet2d`` on generated environments, :mod:`tasknet_edge.planning`); the cut
+is the embedding; the planner's **side inputs** (current and goal configuration) are the server's own
+and never reach the robot's model or the codec.  The task is a regression (f's next waypoint), and a
+point is scored by planning: success rate and path cost relative to the exact expert on the seen,
+unseen and out-of-domain (SYNTHETIC Mars-like) test splits.
+
+Points train natively (:meth:`MPNetRecipe.train_point`): the codec trains on cached embeddings around
+the frozen planner, so no generic training context is built.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from tasknet_edge.errors import UserError, choices
+from tasknet_edge.recipes.base import Recipe
+
+SCHEMES = ("tasknet", "task-aware", "task-agnostic", "uncompressed")
+CUT = "embedding"
+TEST_SPLITS = ("seen", "unseen", "ood")
+
+
+class MPNetRecipe(Recipe):
+    """MPNet on simple-2D (7 boxes), compressed at its 28-value obstacle embedding."""
+
+    name = "mpnet2d"
+    summary = ("MPNet motion planning on generated simple-2D boxes (seen/unseen test) and SYNTHETIC Mars-like "
+               "steep-slope clouds (out of domain); exact visibility-graph expert; metric: planning success")
+    task = "regression"
+    input_shape = (2800,)
+    side_inputs = ("current", "goal")  # the planner's, on the server: they bypass the codec
+    schemes = SCHEMES
+    default_zs = [1, 2, 4, 8, 28]
+    default_lam = 0.01
+    # Sizes chosen so that generation and pre-training fit ~20 minutes of one core (README: measured).
+    net_kwargs: dict[str, Any] = {"width": 1.0, "dropout": 0.2}
+    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 15, "epochs": 15, "lr": 1e-3, "batch_size": 128}
+    train_defaults: dict[str, Any] = {"epochs": 10, "message": "scalar"}
+    codec_kwargs: dict[str, Any] = {"hidden": 64}
+    native_options = ("epochs",)  # the TrainOptions a native point takes (the rest do not apply)
+
+    def __init__(self, planning=None):
+        from tasknet_edge.planning.dataset import PlanningConfig
+
+        self.planning = planning or PlanningConfig()
+
+    def cuts(self, model=None) -> list[str]:
+        return [CUT]
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "side_inputs": list(self.side_inputs), "schemes": list(SCHEMES),
+                "planning": asdict(self.planning), "net": dict(self.net_kwargs)}
+
+    def load_data(self, data_dir: str | Path | None = None):
+        raise UserError("mpnet2d generates planning problems, not input arrays: use 'tasknet pretrain mpnet2d' "
+                        "and 'tasknet train mpnet2d' (see tasknet_edge.planning)")
+
+    def build_task_model(self, image_size: int | None = None):
+        from tasknet_edge.planning.nets import MPNet
+
+        return MPNet(**self.net_kwargs)
+
+    # ------------------------------------------------------------------------------------ data, f
+
+    def planning_data(self, home: Path | None = None, log=print):
+        from tasknet_edge.planning.dataset import load
+        from tasknet_edge.task_models import tasknet_home
+
+        return load(self.planning, (home or tasknet_home()) / "cache" / self.name, log=log)
+
+    def _model_dir(self, home: Path | None) -> Path:
+        """One stored MPNet per data and architecture (as every task model here); ``--force`` remakes it."""
+        from tasknet_edge.task_models import tasknet_home
+
+        ident = {"recipe": self.name, "data_sha256": self.planning.sha256(), "net": self.net_kwargs}
+        key = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+        return (home or tasknet_home()) / "models" / self.name / key
+
+    def pretrain_task_net(self, *, home: Path | None = None, epochs: int | None = None, seed: int = 0,
+                          force: bool = False, log=print) -> dict[str, Any]:
+        """``tasknet pretrain mpnet2d``: generate the data (cached), train MPNet, score it by planning on
+        every split, and store it with its record.  A stored one is reused unless ``force``."""
+        import torch
+
+        from tasknet_edge.artifacts import manifest, save_checkpoint, state_dict_sha256, write_json
+        from tasknet_edge.planning import train as T
+
+        kwargs = {**self.pretrain_kwargs, **({"epochs": epochs} if epochs is not None else {})}
+        out = self._model_dir(home)
+        info_path = out / "task_model.json"
+        if info_path.exists() and not force:
+            from tasknet_edge.artifacts import read_json
+
+            info = read_json(info_path, "task model record")
+            log(f"task model for mpnet2d already stored: valid success {info['valid']['success_rate']:.4f} ({out})")
+            return info
+        t0, c0 = time.time(), time.process_time()
+        splits, cae = self.planning_data(home, log=log)
+        gen_cpu = time.process_time() - c0
+        net, record = T.pretrain(splits, cae, **self.net_kwargs, seed=seed, log=log, **kwargs)
+        step = T.planner_step(net.planner)
+        scores = {s: T.evaluate(step, T.embed(net.encoder, splits[s].clouds).numpy(), splits[s], seed=seed)
+                  for s in ("valid", *TEST_SPLITS)}
+        out.mkdir(parents=True, exist_ok=True)
+        file_sha = save_checkpoint(out / "task_model.pt", {"state_dict": net.state_dict()})
+        info = {"recipe": self.name, "weights": "task_model.pt", "file_sha256": file_sha,
+                "state_sha256": state_dict_sha256(net), "data_sha256": self.planning.sha256(),
+                "data_source": "generated: tasknet_edge.planning (simple-2D boxes; SYNTHETIC Mars-like ood)",
+                "planning": asdict(self.planning), "net": self.net_kwargs, "pretrain": kwargs, "seed": seed,
+                **scores, "test_accuracy": None, "valid_accuracy": None, "task_metric": "planning_success",
+                "generation_cpu_seconds": gen_cpu, "cpu_seconds": time.process_time() - c0,
+                "wall_seconds": time.time() - t0, "torch_threads": torch.get_num_threads(), **record,
+                "manifest": manifest({"recipe": self.name, "seed": seed, **kwargs}, {"data": self.planning.sha256()})}
+        write_json(info_path, info)
+        log("task model for mpnet2d: " + ", ".join(f"{s} success {v['success_rate']:.4f} (cost/expert "
+                                                     f"{v['cost_ratio']:.4f})" for s, v in scores.items())
+            + f"; {info['cpu_seconds']:.0f} s of CPU -> {out / 'task_model.pt'}")
+        return info
+
+    def load_task_net(self, home: Path | None = None):
+        """The stored MPNet (frozen) and its record; a clear error when ``tasknet pretrain`` has not run."""
+        from tasknet_edge.artifacts import load_checkpoint, read_json
+
+        out = self._model_dir(home)
+        if not (out / "task_model.json").exists():
+            raise UserError(f"no task model for mpnet2d in {out.parent}; run 'tasknet pretrain mpnet2d' first")
+        info = read_json(out / "task_model.json", "task model record")
+        ckpt = load_checkpoint(out / "task_model.pt", "mpnet2d task model", sha256=info.get("file_sha256"),
+                               fix="run 'tasknet pretrain mpnet2d --force'")
+        net = self.build_task_model()
+        net.load_state_dict(ckpt["state_dict"])
+        net.eval()
+        net.requires_grad_(False)
+        return net, info
+
+    # ------------------------------------------------------------------------------------ points
+
+    def check_point(self, scheme: str, z: int | None, lam: float | None, cut: str | None = None,
+                    seed: int = 0, **opts: Any) -> None:
+        from tasknet_edge.planning.nets import EMBEDDING
+
+        if scheme not in SCHEMES:
+            raise choices("scheme", scheme, SCHEMES)
+        if cut not in (None, CUT):
+            raise UserError(f"mpnet2d has one cut, {CUT!r} (the obstacle embedding); got {cut!r}")
+        if scheme != "uncompressed" and (z is None or not 1 <= z <= EMBEDDING):
+            raise UserError(f"Z must be 1 to {EMBEDDING} (the embedding's size) for mpnet2d, got {z!r}")
+
+    def train_point(self, scheme: str, z: int | None, lam: float | None, cut: str | None = None,
+                    run_dir: Path | None = None, seed: int = 0, epochs: int = 10, home: Path | None = None,
+                    log=print, **_opts: Any) -> dict[str, Any]:
+        """Train one codec at the embedding cut (f frozen), save it in ``run_dir/codec.pt``, and score it
+        by planning on the valid and test splits; returns the point's metrics."""
+        import torch
+
+        from tasknet_edge.artifacts import save_checkpoint
+        from tasknet_edge.planning import train as T
+        from tasknet_edge.planning.nets import EMBEDDING, EmbeddingCodec
+
+        self.check_point(scheme, z, lam, cut, seed=seed)
+        net, info = self.load_task_net(home)
+        splits, _ = self.planning_data(home, log=log)
+        t0 = time.process_time()
+        extra: dict[str, Any] = {}
+        codec = None
+        if scheme != "uncompressed":
+            torch.manual_seed(seed)
+            codec = EmbeddingCodec(int(z), **self.codec_kwargs)
+            lam = 0.0 if scheme == "task-aware" else lam
+            hist = T.train_codec(net, codec, splits, objective="recon" if scheme == "task-agnostic" else "task",
+                                 lam=float(lam or 0.0), epochs=epochs, seed=seed, log=log)
+            extra["history"] = hist["history"]
+            if run_dir is not None:
+                run_dir.mkdir(parents=True, exist_ok=True)
+                extra["codec_sha256"] = save_checkpoint(run_dir / "codec.pt", {
+                    "state_dict": codec.state_dict(), "config": {"z": int(z), **self.codec_kwargs},
+                    "task_model_sha256": info["state_sha256"]})
+        train_cpu = time.process_time() - t0
+        step = T.planner_step(net.planner)
+        res: dict[str, Any] = {}
+        for s in ("valid", *TEST_SPLITS):
+            with torch.no_grad():
+                e = T.embed(net.encoder, splits[s].clouds)
+                zs = e if codec is None else codec(e)
+            m = T.evaluate(step, zs.numpy(), splits[s], seed=seed)
+            res.update({f"success_{s}": m["success_rate"], f"cost_ratio_{s}": m["cost_ratio"],
+                        f"problems_{s}": m["problems"], f"mean_replans_{s}": m["mean_replans"]})
+        losses = T.cut_losses(net, codec, splits["unseen"])
+        return {"recipe": self.name, "scheme": scheme, "z": z, "lam": lam if scheme == "tasknet" else None,
+                "cut": CUT, "seed": int(seed), "epochs": epochs if codec is not None else 0,
+                "test_accuracy": None, "uncompressed_test_accuracy": None, "task_metric": "planning_success",
+                **res, **losses, "message": "scalar" if codec is not None else "float32 embedding",
+                "payload_bytes": int(z) if codec is not None else 4 * EMBEDDING,
+                "payload_bytes_float32": 4 * (int(z) if codec is not None else EMBEDDING),
+                "side_inputs": list(self.side_inputs), "task_model": info["state_sha256"],
+                "train_cpu_seconds": train_cpu, "eval_cpu_seconds": time.process_time() - t0 - train_cpu, **extra}
+
+
+RECIPE = MPNetRecipe()

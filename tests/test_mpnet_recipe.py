@@ -1,0 +1,98 @@
+"""The mpnet2d recipe end to end on a tiny configuration (a few environments, tiny nets, seconds):
+pre-training, codec points scored by planning, the table's task-kind columns, and the side inputs'
+path (they never reach the robot's model)."""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from tasknet_edge.cli.main import main
+
+TINY = """
+from tasknet_edge.planning.dataset import PlanningConfig
+from tasknet_edge.recipes.mpnet2d import MPNetRecipe
+
+
+class Tiny(MPNetRecipe):
+    name = "mpnet-tiny"
+    net_kwargs = {"width": 0.05, "dropout": 0.1}
+    pretrain_kwargs = {"cae_epochs": 1, "epochs": 1, "batch_size": 64}
+    codec_kwargs = {"hidden": 8}
+
+
+RECIPE = Tiny(PlanningConfig(train_envs=6, train_paths=4, seen_paths=2, valid_envs=2, valid_paths=3, unseen_envs=2,
+                             unseen_paths=3, ood_envs=1, ood_paths=3, cae_envs=4))
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mpnet")
+    (d / "tiny.py").write_text(TINY)
+    home = d / "home"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TASKNET_HOME", str(home))
+    res = CliRunner().invoke(main, ["pretrain", str(d / "tiny.py")], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    yield d
+    mp.undo()
+
+
+def test_pretrain_records_planning_scores(tiny):
+    rec = next((tiny / "home" / "models" / "mpnet-tiny").glob("*/task_model.json"))
+    info = json.loads(rec.read_text())
+    for s in ("valid", "seen", "unseen", "ood"):
+        assert 0.0 <= info[s]["success_rate"] <= 1.0 and info[s]["problems"] > 0
+    assert info["task_metric"] == "planning_success" and info["test_accuracy"] is None
+    res = CliRunner().invoke(main, ["pretrain", str(tiny / "tiny.py")], catch_exceptions=False)
+    assert "already stored" in res.output  # stored by hash, not retrained
+
+
+def test_train_sweep_reports_planning_not_accuracy(tiny):
+    out = tiny / "runs"
+    res = CliRunner().invoke(main, ["train", str(tiny / "tiny.py"), "--scheme", "tasknet,task-agnostic,uncompressed",
+                                    "--z", "2", "--epochs", "1", "--out", str(out)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    head = res.output.split("results:")[0].strip().splitlines()[-5]
+    assert "success unseen" in head and "accuracy" not in head
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert "test_accuracy" not in rows[0] and "success_ood" in rows[0]
+    assert {r["scheme"] for r in rows} == {"tasknet", "task-agnostic", "uncompressed"}
+    m = json.loads((out / "tasknet_z2_lam0.01" / "metrics.json").read_text())
+    assert m["epochs"] == 1 and m["payload_bytes"] == 2 and m["side_inputs"] == ["current", "goal"]
+    assert (out / "tasknet_z2_lam0.01" / "codec.pt").is_file() and (out / "results.png").is_file()
+    again = CliRunner().invoke(main, ["train", str(tiny / "tiny.py"), "--scheme", "tasknet", "--z", "2",
+                                      "--epochs", "1", "--out", str(out)], catch_exceptions=False)
+    assert "done already" in again.output
+
+
+def test_side_inputs_never_reach_the_robot_model(tiny):
+    from tasknet_edge.planning.deploy import robot_model, server_model
+    from tasknet_edge.recipes import get_recipe
+
+    r = get_recipe(str(tiny / "tiny.py"))
+    net, _ = r.load_task_net()
+    from tasknet_edge.planning.nets import EmbeddingCodec
+
+    codec = EmbeddingCodec(3, hidden=8)
+    robot, server = robot_model(net, codec), server_model(net, codec)
+    assert list(inspect.signature(robot.forward).parameters) == ["cloud"]
+    assert list(inspect.signature(server.forward).parameters) == ["message", "current", "goal"]
+    # nothing of the planner (which reads the side inputs) is inside the robot's model
+    planner_params = {id(p) for p in net.planner.parameters()}
+    assert not planner_params & {id(p) for p in robot.parameters()}
+    cloud = torch.randn(4, 2800) * 10
+    q = robot(cloud)
+    assert q.shape == (4, 3)
+    cur, goal = torch.zeros(4, 2), torch.ones(4, 2)
+    with torch.no_grad():
+        ref = net.planner.eval()(codec.eval()(net.encoder(cloud)), cur, goal)
+        got = server.eval()(q, cur, goal)
+    assert np.allclose(got.numpy(), ref.numpy(), atol=1e-4)
