@@ -21,6 +21,7 @@ from .hardware import channels_last
 from .message import resolve_kind
 from .options import TrainOptions
 from .recipes import get_recipe
+from .regression import describe_metric
 from .schemes import Scheme, task_loss, trains_on_expected_code
 from .task_models import folded_copy, load_task_model, tasknet_home
 
@@ -111,8 +112,8 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
                           train_suffix=train_suffix)
     ctx.timings["context_seconds"] = time.time() - t0
     log(f"context: {recipe.display_name} on {data.name}: {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
-        f"cut {cut or 'none'}, codec input {codec_in_shape}, task model test accuracy "
-        f"{info['test_accuracy']:.4f}, {n_folded} batch norms folded for training "
+        f"cut {cut or 'none'}, codec input {codec_in_shape}, task model {describe_metric(info, 'test')}, "
+        f"{n_folded} batch norms folded for training "
         f"({ctx.timings['context_seconds']:.1f} s)")
     return ctx
 

@@ -31,7 +31,8 @@ MANIFEST_REQUIRED: Fields = {"config": dict}
 MANIFEST_OPTIONAL: Fields = {"inputs": dict}
 RUN_CONFIG_REQUIRED: Fields = {"recipe": str, "scheme": str, "z": OPT_INT, "cut": OPT_STR}
 RUN_CONFIG_OPTIONAL: Fields = {"lam": OPT_NUM, "data_dir": OPT_STR}
-TASK_MODEL_REQUIRED: Fields = {"test_accuracy": NUM, "file_sha256": str, "state_sha256": str}
+TASK_MODEL_REQUIRED: Fields = {"test_accuracy": OPT_NUM,  # None: a regression (its metric is a task loss)
+                                "file_sha256": str, "state_sha256": str}
 TASK_MODEL_OPTIONAL: Fields = {"weights": str}
 
 

@@ -35,6 +35,7 @@ from .artifacts import (
 )
 from .errors import UserError, one_line, reading
 from .records import read_task_model_record
+from .regression import describe_metric
 
 
 def tasknet_home() -> Path:
@@ -250,7 +251,7 @@ def _expected_note(recipe, data, valid_acc: float, log) -> None:
             f"default data (more --epochs may help)")
 
 
-def _record(recipe, data, out: Path, model: nn.Module, valid_acc: float, test_acc: float,
+def _record(recipe, data, out: Path, model: nn.Module, valid_acc: float | None, test_acc: float | None,
             extra: dict[str, Any], config: dict[str, Any], inputs: dict[str, str]) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     weights = out / "task_model.pt"
@@ -281,8 +282,8 @@ def _stored(recipe, data, out: Path, log) -> dict[str, Any] | None:
     if not info_path.exists():
         return None
     info = read_task_model_record(info_path)
-    log(f"task model for {recipe.display_name!r} on {data.name!r} already stored: valid accuracy "
-        f"{info.get('valid_accuracy', float('nan')):.4f}, test {info['test_accuracy']:.4f} ({out})")
+    log(f"task model for {recipe.display_name!r} on {data.name!r} already stored: {describe_metric(info, 'valid')}, "
+        f"{describe_metric(info, 'test')} ({out})")
     return info
 
 
@@ -313,19 +314,34 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     _check_can_store(out, model)
     init = recipe.init_pretraining(model)
     t0 = time.time()
-    hist = fit_classifier(model, data, seed=seed, progress=progress, log=log, **kwargs)
+    regression = recipe.task == "regression"
+    if regression:
+        from .regression import fit_regressor, mse
+
+        if min_accuracy is not None:
+            raise UserError(f"{recipe.display_name!r} is a regression: it has no accuracy to gate on")
+        hist = fit_regressor(model, data, seed=seed, progress=progress, log=log, **kwargs)
+    else:
+        hist = fit_classifier(model, data, seed=seed, progress=progress, log=log, **kwargs)
     seconds = time.time() - t0
     model.eval()
-    valid_acc = accuracy(predict_logits(model, data.valid.x), data.valid.y)
-    test_acc = accuracy(predict_logits(model, data.test.x), data.test.y)  # reported, never a gate
-    _gate(recipe, valid_acc, min_accuracy, "pretraining")
-    _expected_note(recipe, data, valid_acc, log)
+    losses: dict[str, Any] = {}
+    if regression:  # the task loss is the metric; there is no accuracy
+        valid_acc = test_acc = None
+        losses = {"valid_task_loss": mse(model, data.valid.x, data.valid.y),
+                  "test_task_loss": mse(model, data.test.x, data.test.y)}
+    else:
+        valid_acc = accuracy(predict_logits(model, data.valid.x), data.valid.y)
+        test_acc = accuracy(predict_logits(model, data.test.x), data.test.y)  # reported, never a gate
+        _gate(recipe, valid_acc, min_accuracy, "pretraining")
+        _expected_note(recipe, data, valid_acc, log)
     info = _record(recipe, data, out, model, valid_acc, test_acc,
-                   {"train_seconds": seconds, "limit": limit, "history": hist["history"], "init": init},
+                   {"train_seconds": seconds, "limit": limit, "history": hist["history"], "init": init,
+                    "task": recipe.task, **losses},
                    {"seed": seed, "data_dir": data_dir, "limit": limit, **kwargs},
                    {"init_weights": init["init"]["sha256"]} if isinstance(init.get("init"), dict) else {})
-    log(f"task model for {recipe.display_name!r} on {data.name!r}: valid accuracy {valid_acc:.4f}, test "
-        f"{test_acc:.4f} in {seconds:.0f} s -> {out / 'task_model.pt'}")
+    log(f"task model for {recipe.display_name!r} on {data.name!r}: {describe_metric(info, 'valid')}, "
+        f"{describe_metric(info, 'test')} in {seconds:.0f} s -> {out / 'task_model.pt'}")
     return info
 
 
@@ -381,17 +397,27 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None
     except RuntimeError as e:
         raise UserError(f"the task network of {recipe.display_name!r} does not take this data (one input "
                         f"{tuple(x.shape[1:])}): {one_line(str(e), 200)}") from None
-    test_acc = accuracy(predict_logits(model, data.test.x, batch_size=256), data.test.y)
-    valid_acc = accuracy(predict_logits(model, data.valid.x, batch_size=256), data.valid.y)
-    _gate(recipe, valid_acc, min_accuracy, f"weights {str(weights)!r}")
+    losses: dict[str, Any] = {}
+    if recipe.task == "regression":  # measured by its task loss; there is no accuracy
+        from .regression import mse
+
+        if min_accuracy is not None:
+            raise UserError(f"{recipe.display_name!r} is a regression: it has no accuracy to gate on")
+        test_acc = valid_acc = None
+        losses = {"valid_task_loss": mse(model, data.valid.x, data.valid.y),
+                  "test_task_loss": mse(model, data.test.x, data.test.y)}
+    else:
+        test_acc = accuracy(predict_logits(model, data.test.x, batch_size=256), data.test.y)
+        valid_acc = accuracy(predict_logits(model, data.valid.x, batch_size=256), data.valid.y)
+        _gate(recipe, valid_acc, min_accuracy, f"weights {str(weights)!r}")
     info = _record(recipe, data, out, model, valid_acc, test_acc,
-                   {"train_seconds": None, "limit": None,
+                   {"train_seconds": None, "limit": None, "task": recipe.task, **losses,
                     "adopted_from": {"path": str(Path(weights).resolve()), "sha256": sha256_file(weights),
                                      "epoch": state.get("epoch"), "train_seconds": state.get("train_seconds"),
                                      "history": state.get("history"), "provenance": provenance}},
                    {"data_dir": data_dir, "adopted": str(weights)}, {"weights": sha256_file(weights)})
-    log(f"task model for {recipe.display_name!r} on {data.name!r} from {weights}: valid accuracy "
-        f"{valid_acc:.4f}, test {test_acc:.4f} (measured, not trained) -> {out / 'task_model.pt'}")
+    log(f"task model for {recipe.display_name!r} on {data.name!r} from {weights}: {describe_metric(info, 'valid')}, "
+        f"{describe_metric(info, 'test')} (measured, not trained) -> {out / 'task_model.pt'}")
     return info
 
 

@@ -72,12 +72,12 @@ def _check_split_fractions(split: dict[str, Any], where: str) -> tuple[float, fl
 
 
 def _assemble(x: np.ndarray, y: np.ndarray, given: dict[str, np.ndarray] | None, split: dict[str, Any],
-              where: str) -> tuple[dict[str, ArraySplit], str]:
-    """Splits from arrays: the given index sets, or a seeded stratified split."""
+              where: str, stratify: bool = True) -> tuple[dict[str, ArraySplit], str]:
+    """Splits from arrays: the given index sets, or a seeded split (stratified by class unless not)."""
     if given is None:
         valid, test, seed = _check_split_fractions(split, where)
-        given = stratified_split(y, valid, test, seed)
-        how = f"made: stratified by class, seed {seed}, valid {valid:g}, test {test:g}"
+        given = stratified_split(y if stratify else np.zeros(len(y), np.int64), valid, test, seed)
+        how = f"made: {'stratified by class' if stratify else 'random'}, seed {seed}, valid {valid:g}, test {test:g}"
     else:
         how = "given by the files"
     out = {s: ArraySplit(np.ascontiguousarray(x[i]), y[i]) for s, i in given.items()}
@@ -199,8 +199,10 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
     return out, names, files, how
 
 
-def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[Path], str]:
-    """An ``.npz`` with ``x`` and ``y`` (split here) or ``x_train, y_train, x_valid, y_valid, x_test, y_test``."""
+def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any],
+             task: str = "classification") -> tuple[dict[str, ArraySplit], list[Path], str]:
+    """An ``.npz`` with ``x`` and ``y`` (split here) or ``x_train, y_train, x_valid, y_valid, x_test, y_test``;
+    ``y`` integer class labels (N,), or float targets (N,) / (N, M) for a regression."""
     try:
         with reading(path, "npz file"), np.load(path, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files}
@@ -225,6 +227,16 @@ def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any]) -> t
                         f"y_train, x_valid, y_valid, x_test and y_test")
     if len(x) != len(y):
         raise UserError(f"{where}: x has {len(x)} samples, y has {len(y)}")
+    if task == "regression":
+        if not np.issubdtype(x.dtype, np.number) or not np.issubdtype(y.dtype, np.number) or y.ndim not in (1, 2) \
+                or not (np.isfinite(x).all() and np.isfinite(y).all()):
+            raise UserError(f"{where}: a regression needs numeric, finite x and targets y of shape (N,) or (N, M), "
+                            f"got x {x.dtype}, y {y.dtype} {y.shape}")
+        x = x.astype(np.float32)
+        _check_shape(x, input_shape, where)
+        # no classes to stratify by: one seeded random split
+        out, how = _assemble(x, y.astype(np.float32), given, split, where, stratify=False)
+        return out, [path], how
     if not np.issubdtype(x.dtype, np.number) or not np.issubdtype(y.dtype, np.integer) or y.ndim != 1:
         raise UserError(f"{where}: x must be numeric and y integer class labels of shape (N,), got x {x.dtype}, "
                         f"y {y.dtype} {y.shape}")
@@ -326,7 +338,7 @@ def _read_csv(path: Path, columns: list[str], label_column: str, classes: list[s
 
 
 def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str,
-                   num_classes: int | None = None) -> tuple[Splits, list[str] | None]:
+                   num_classes: int | None = None, task: str = "classification") -> tuple[Splits, list[str] | None]:
     """Read a recipe's ``[data]`` table from ``path`` into Splits (inputs normalised, splits recorded);
     returns the splits and the class names when the files name them."""
     fmt = spec.get("format")
@@ -347,7 +359,7 @@ def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] 
     elif fmt == "npz":
         if input_shape is None:
             raise UserError(f"{where}: npz data needs data.input_shape")
-        parts, files, how = load_npz(path, input_shape, split)
+        parts, files, how = load_npz(path, input_shape, split, task)
         root = path.parent
     elif fmt == "idx":
         from .data import load_idx_dir
@@ -374,6 +386,8 @@ def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] 
             _check_shape(parts["train"].x, input_shape, where)
     if fmt != "idx":
         digest = files_sha256(files, root)
+    if task == "regression":
+        return _regression_splits(spec, path, parts, how, digest, where), None
     n_classes = num_classes or (len(classes) if classes else int(max(int(p.y.max()) for p in parts.values())) + 1)
     for s, p in parts.items():
         if len(p.y) and (p.y.min() < 0 or p.y.max() >= n_classes):
@@ -384,14 +398,27 @@ def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] 
         raise UserError(f"{where}: the training split holds {sum(1 for k in counts['train'] if k)} class; a "
                         f"classifier needs at least 2")
     parts, norm = normalise(parts, spec.get("normalize", "none"), where)
-    name = spec.get("name") or (path.name if path.is_dir() else path.stem)
     info = {"user_data": True, "format": fmt, "path": os.fspath(path.resolve()), "splits": how,
             "class_counts": counts, "normalisation": norm, **extra}
     if classes:
         info["classes"] = list(classes)
+    return _splits(spec, path, parts, fmt, digest, info), classes
+
+
+def _regression_splits(spec: dict[str, Any], path: Path, parts: dict[str, ArraySplit], how: str, digest: str,
+                       where: str) -> Splits:
+    parts, norm = normalise(parts, spec.get("normalize", "none"), where)
+    info = {"user_data": True, "format": "npz", "path": os.fspath(path.resolve()), "splits": how,
+            "task": "regression", "target_shape": list(parts["train"].y.shape[1:]), "normalisation": norm}
+    return _splits(spec, path, parts, "npz", digest, info)
+
+
+def _splits(spec: dict[str, Any], path: Path, parts: dict[str, ArraySplit], fmt: str, digest: str,
+            info: dict[str, Any]) -> Splits:
+    name = spec.get("name") or (path.name if path.is_dir() else path.stem)
     # the arrays depend on the files and on how they are read (window, split, normalisation), not on where
     # the files are or what the data is called
     how_read = {k: v for k, v in spec.items() if k not in ("path", "name", "generator")}
     digest = hashlib.sha256((digest + json.dumps(how_read, sort_keys=True, default=str)).encode()).hexdigest()
     return Splits(parts["train"], parts["valid"], parts["test"], source=f"{fmt} {path.resolve()}",
-                  sha256=digest, info=info, name=str(name)), classes
+                  sha256=digest, info=info, name=str(name))

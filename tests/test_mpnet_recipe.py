@@ -21,7 +21,7 @@ from tasknet_edge.recipes.mpnet2d import MPNetRecipe
 
 class Tiny(MPNetRecipe):
     name = "mpnet-tiny"
-    net_kwargs = {"width": 0.05, "dropout": 0.1}
+    net_kwargs = {"encoder_width": 0.05, "planner_width": 0.05, "dropout": 0.1}
     pretrain_kwargs = {"cae_epochs": 1, "epochs": 1, "batch_size": 64}
     codec_kwargs = {"hidden": 8}
 

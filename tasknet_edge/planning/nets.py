@@ -84,10 +84,10 @@ class MPNet(nn.Module):
     """The task network f: obstacle encoder (the robot's prefix) and planner (the server's suffix).  The
     cut is the embedding; current and goal are side inputs the server has, never inputs of the prefix."""
 
-    def __init__(self, width: float = 1.0, dropout: float = 0.5):
+    def __init__(self, encoder_width: float = 1.0, planner_width: float = 1.0, dropout: float = 0.5):
         super().__init__()
-        self.encoder = ObstacleEncoder(width)
-        self.planner = Planner(width, dropout)
+        self.encoder = ObstacleEncoder(encoder_width)
+        self.planner = Planner(planner_width, dropout)
 
     def forward(self, cloud: torch.Tensor, current: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.planner(self.encoder(cloud), current, goal)

@@ -66,17 +66,18 @@ def evaluate(step, z_env: np.ndarray, split: PlanningSplit, seed: int = 0, limit
     return {**metrics(r, sp.cost), "plan_cpu_seconds": time.process_time() - t0}
 
 
-def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, width: float, dropout: float,
+def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encoder_width: float,
+             planner_width: float, dropout: float,
              cae_epochs: int, epochs: int, lr: float = 1e-3, batch_size: int = 128, seed: int = 0,
              valid_limit: int = 200, log: Log = print) -> tuple[MPNet, dict[str, Any]]:
     """Train MPNet (auto-encoder, then planner) and return it with its record (history, timings)."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    net = MPNet(width, dropout)
+    net = MPNet(encoder_width, planner_width, dropout)
     t0 = time.process_time()
     clouds = torch.as_tensor(np.concatenate([cae_clouds, splits["train"].clouds]), dtype=torch.float32)
     clouds = clouds.reshape(len(clouds), -1)
-    dec = ObstacleDecoder(width)
+    dec = ObstacleDecoder(encoder_width)
     opt = torch.optim.Adam([*net.encoder.parameters(), *dec.parameters()], lr=lr)
     history: list[dict[str, Any]] = []
     for ep in range(cae_epochs):

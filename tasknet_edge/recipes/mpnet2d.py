@@ -41,10 +41,12 @@ class MPNetRecipe(Recipe):
     schemes = SCHEMES
     default_zs = [1, 2, 4, 8, 28]
     default_lam = 0.01
-    # Sizes chosen so that generation and pre-training fit ~20 minutes of one core (README: measured).
-    net_kwargs: dict[str, Any] = {"width": 1.0, "dropout": 0.2}
-    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 15, "epochs": 15, "lr": 1e-3, "batch_size": 128}
-    train_defaults: dict[str, Any] = {"epochs": 10, "message": "scalar"}
+    # Sizes chosen so that generation and pre-training fit ~20 minutes of one core (README: measured): MPNet's
+    # encoder, its planner's layers at half width (at full width one epoch took 4x as long).
+    net_kwargs: dict[str, Any] = {"encoder_width": 1.0, "planner_width": 0.5, "dropout": 0.2}
+    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 12, "epochs": 20, "lr": 1e-3, "batch_size": 128}
+    # reconstruction alone runs no planner: it gets more epochs for the same time
+    train_defaults: dict[str, Any] = {"epochs": 5, "baseline_epochs": 20, "message": "scalar"}
     codec_kwargs: dict[str, Any] = {"hidden": 64}
     native_options = ("epochs",)  # the TrainOptions a native point takes (the rest do not apply)
 

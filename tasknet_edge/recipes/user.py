@@ -5,6 +5,7 @@ A TOML recipe (all paths relative to the file)::
 
     [recipe]
     name = "fashion"                      # letters, digits, '-', '_'; keys the stored task model
+    task = "classification"               # or "regression": float targets (npz), MSE, no accuracy
     display_name = "Fashion-MNIST"        # tables and plots (default: name)
     summary = "..."
 
@@ -109,9 +110,12 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
         raise UserError(f"{where}: [recipe] name {cfg['recipe']['name']!r} must be letters, digits, '-' or '_' "
                         f"(starting with a letter, at most 64)")
     task = cfg["recipe"].get("task", "classification")
-    if task != "classification":
-        raise UserError(f"{where}: [recipe] task {task!r} is not supported by a config recipe; valid: "
-                        f"classification (write a Python recipe for others)")
+    from tasknet_edge.task_kinds import check_task
+
+    check_task(task, f"{where}: [recipe]")
+    if task == "regression" and cfg["data"].get("format") != "npz":
+        raise UserError(f"{where}: a regression recipe reads its float targets from npz data (format = 'npz'), "
+                        f"not {cfg['data'].get('format')!r}")
     aug = cfg.get("pretrain", {}).get("augment", "none")
     if aug not in AUGMENTS:
         raise UserError(f"{where}: [pretrain] augment {aug!r}; valid: {', '.join(AUGMENTS)}")
@@ -180,7 +184,7 @@ class ConfigRecipe(Recipe):
         self._display_name = r.get("display_name")
         self.source = source or f"file {self.path}"
         self.summary = r.get("summary", f"user recipe from {self.path.name}")
-        self.task = "classification"
+        self.task = r.get("task", "classification")
         self.expected_accuracy = r.get("expected_accuracy")
         self.weights_file = (self.base / m["weights"]).resolve() if m.get("weights") else None
         if self.weights_file is not None and not self.weights_file.is_file():
@@ -201,7 +205,7 @@ class ConfigRecipe(Recipe):
         self.input_shape = tuple(shape)
         classes = d.get("classes")
         self.num_classes = r.get("num_classes") or (len(classes) if classes else 0)
-        if not self.num_classes:
+        if not self.num_classes and self.task == "classification":
             raise UserError(f"{self.where}: give [recipe] num_classes or [data] classes")
         self.classes = list(classes) if classes else None
         self.pretrain_kwargs = {**PRETRAIN_DEFAULTS, **cfg.get("pretrain", {})}
@@ -280,7 +284,7 @@ class ConfigRecipe(Recipe):
             path = Path(gen(**d.get("generator_args", {})))
         else:
             raise UserError(f"{self.where}: [data] needs a path (or a generator), or pass --data-dir")
-        data, classes = load_user_data(d, path, self.input_shape, self.where, self.num_classes)
+        data, classes = load_user_data(d, path, self.input_shape, self.where, self.num_classes, task=self.task)
         if data_dir is None and d.get("generator"):
             data.info["user_data"] = False  # the recipe's own (generated) data
             data.info["generator"] = d["generator"]

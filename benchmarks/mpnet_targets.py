@@ -1,0 +1,157 @@
+"""The motion-planning targets (the paper's Fig. "Neural Motion Planning on Mars Terrain Data"), measured
+on the mpnet2d recipe:
+
+- uncompressed MPNet (the float 28-value embedding): success >= 95% seen, >= 90% unseen, path cost within
+  2% of the exact expert on its feasible paths;
+- tasknet at Z = 4 within 1 point of uncompressed on seen and unseen; task-agnostic at Z = 4 below it;
+- out of domain (SYNTHETIC Mars-like steep slopes): tasknet at Z = 4 and 8 at least as successful as
+  task-agnostic at the same Z, beside MPNet's own Z = 28;
+- the Z = 1, 2, 4, 8, 28 curves of both schemes on one plot (``docs/figures/mpnet_targets.png``).
+
+    python -m tasknet_edge.benchmarks.mpnet_targets --out runs/mpnet-targets
+
+It pre-trains MPNet if none is stored (``tasknet pretrain mpnet2d``), then runs one resumable sweep
+(tasknet, task-agnostic, uncompressed) with the recipe's defaults, and records the figures with the CPU
+time and the machine's load.  As a reference it also plans with a **zero** embedding (the planner with no
+obstacle information, replanning as usual): what success owes to the obstacle code at all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ZS = [1, 2, 4, 8, 28]
+SPLITS = ("seen", "unseen", "ood")
+
+
+def _pt(rows: list[dict], scheme: str, z: int | None = None) -> dict[str, Any]:
+    return next(r for r in rows if r["scheme"] == scheme and (z is None or r["z"] == z))
+
+
+def checks(rows: list[dict]) -> list[tuple[str, bool, str]]:
+    unc = _pt(rows, "uncompressed")
+    out = []
+    out.append(("uncompressed MPNet: success >= 95% seen, >= 90% unseen, cost within 2% of the expert",
+                unc["success_seen"] >= 0.95 and unc["success_unseen"] >= 0.90 and unc["cost_ratio_unseen"] <= 1.02
+                and unc["cost_ratio_seen"] <= 1.02,
+                f"seen {100 * unc['success_seen']:.1f}%, unseen {100 * unc['success_unseen']:.1f}%, cost/expert "
+                f"{unc['cost_ratio_seen']:.4f} seen, {unc['cost_ratio_unseen']:.4f} unseen"))
+    tn4, ag4 = _pt(rows, "tasknet", 4), _pt(rows, "task-agnostic", 4)
+    gaps = {s: unc[f"success_{s}"] - tn4[f"success_{s}"] for s in ("seen", "unseen")}
+    out.append(("tasknet Z=4 within 1 pt of uncompressed (seen, unseen)", all(g <= 0.01 for g in gaps.values()),
+                ", ".join(f"{s} {100 * tn4[f'success_{s}']:.1f}% ({-100 * g:+.1f} pt)" for s, g in gaps.items())))
+    out.append(("task-agnostic Z=4 below tasknet Z=4 (seen, unseen)",
+                all(ag4[f"success_{s}"] < tn4[f"success_{s}"] for s in ("seen", "unseen")),
+                ", ".join(f"{s} {100 * ag4[f'success_{s}']:.1f}% vs {100 * tn4[f'success_{s}']:.1f}%"
+                          for s in ("seen", "unseen"))))
+    z48 = [(_pt(rows, "tasknet", z), _pt(rows, "task-agnostic", z)) for z in (4, 8)]
+    out.append(("ood: tasknet >= task-agnostic at Z=4 and 8", all(t["success_ood"] >= a["success_ood"] for t, a in z48),
+                ", ".join(f"Z={t['z']}: tasknet {100 * t['success_ood']:.1f}% vs task-agnostic "
+                          f"{100 * a['success_ood']:.1f}%" for t, a in z48)
+                + f"; MPNet's own Z=28 {100 * unc['success_ood']:.1f}%"))
+    return out
+
+
+def zero_reference(home: Path | None = None) -> dict[str, float]:
+    """Success per split when the planner reads a zero embedding (no obstacle information)."""
+    import numpy as np
+
+    from tasknet_edge.planning import train as T
+    from tasknet_edge.recipes import get_recipe
+
+    r = get_recipe("mpnet2d")
+    net, _ = r.load_task_net(home)
+    splits, _ = r.planning_data(home, log=lambda _m: None)
+    step = T.planner_step(net.planner)
+    return {s: T.evaluate(step, np.zeros((len(splits[s].clouds), 28)), splits[s])["success_rate"] for s in SPLITS}
+
+
+def plot(rows: list[dict], zero: dict[str, float], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tasknet_edge.artifacts import atomic_path
+    from tasknet_edge.report import COLORS
+
+    unc = _pt(rows, "uncompressed")
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4), sharey=True)
+    for ax, s in zip(axes, SPLITS, strict=True):
+        for scheme in ("tasknet", "task-agnostic"):
+            pts = sorted((r for r in rows if r["scheme"] == scheme), key=lambda r: r["z"])
+            ax.plot([r["z"] for r in pts], [100 * r[f"success_{s}"] for r in pts], "o-", color=COLORS[scheme],
+                    label=scheme)
+        ax.axhline(100 * unc[f"success_{s}"], color=COLORS["uncompressed"], ls="--", label="MPNet (float, Z=28)")
+        ax.axhline(100 * zero[s], color="grey", ls=":", label="zero embedding")
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(ZS, [str(z) for z in ZS])
+        ax.set_xlabel("bottleneck Z (bytes per obstacle message)")
+        ax.set_title({"seen": "seen test", "unseen": "unseen test", "ood": "out of domain (SYNTHETIC Mars)"}[s])
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("planning success (%)")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("mpnet2d: feasible collision-free paths vs obstacle-code size")
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.14, top=0.86, wspace=0.08)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="runs/mpnet-targets", help="the sweep directory (resumable)")
+    ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
+    args = ap.parse_args(argv)
+    argv_used = sys.argv[1:] if argv is None else argv
+    import torch
+
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.sweep import sweep
+
+    torch.set_num_threads(1)
+    c0, t0 = time.process_time(), time.time()
+    try:
+        rec = get_recipe("mpnet2d")
+        info = rec.pretrain_task_net()
+        from tasknet_edge.options import train_options
+
+        rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,
+                     opts=train_options(rec, progress=False))
+        zero = zero_reference()
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from tasknet_edge.figures import DEFAULT_DIR, record
+
+    fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
+    plot(rows, zero, fig_dir / "mpnet_targets.png")
+    results = checks(rows)
+    for what, ok, detail in results:
+        print(f"[{'PASS' if ok else 'FAIL'}] {what}: {detail}")
+    load = os.getloadavg()
+    table = [(f"{r['scheme']} Z={r['z'] if r['z'] is not None else '28 float'}: success seen / unseen / ood",
+              f"{100 * r['success_seen']:.1f} / {100 * r['success_unseen']:.1f} / {100 * r['success_ood']:.1f}%, "
+              f"cost/expert unseen {r['cost_ratio_unseen']:.4f}") for r in rows]
+    record("mpnet_targets", "python -m tasknet_edge.benchmarks.mpnet_targets " + shlex.join(argv_used),
+           [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table
+           + [("zero embedding (no obstacle information): success seen / unseen / ood",
+               " / ".join(f"{100 * zero[s]:.1f}" for s in SPLITS) + "%")],
+           out_dir=fig_dir,
+           extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "zero_embedding": zero,
+                  "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
+                                                          "generation_cpu_seconds", "pretrain", "net", "planning")},
+                  "cpu_seconds_this_run": time.process_time() - c0, "wall_seconds_this_run": time.time() - t0,
+                  "load_average_end": list(load), "plot": "mpnet_targets.png"})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

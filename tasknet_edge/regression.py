@@ -1,0 +1,61 @@
+"""Pre-training a regression task network: what ``tasknet pretrain`` does when a recipe's task is
+"regression" (a network that predicts values, not classes).  Its metric is the mean squared error
+(per output value) on a split, recorded as ``valid_task_loss``/``test_task_loss``; there is no accuracy.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@torch.no_grad()
+def mse(model: nn.Module, x: np.ndarray, y: np.ndarray, batch_size: int = 512) -> float:
+    """Mean squared error per output value of ``model`` on (x, y)."""
+    from .task_models import predict_logits
+
+    pred = predict_logits(model, x, batch_size)
+    return float((pred - torch.as_tensor(y, dtype=pred.dtype).reshape(pred.shape)).pow(2).mean())
+
+
+def fit_regressor(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, batch_size: int = 128,
+                  weight_decay: float = 1e-4, seed: int = 0, progress: bool = True, log=print,
+                  **ignored: Any) -> dict[str, Any]:
+    """MSE pre-training (AdamW, one-cycle schedule, as classifiers pre-train); the history has the
+    validation MSE after each epoch.  Classifier-only options (augment, label smoothing) are ignored."""
+    from .loop import run_epochs
+
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.as_tensor(data.train.x)
+    y = torch.as_tensor(data.train.y, dtype=torch.float32)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=weight_decay)
+    steps = epochs * ((len(x) + batch_size - 1) // batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.2)
+    history: list[dict[str, Any]] = []
+
+    def step(idx: torch.Tensor, _global_step: int) -> torch.Tensor:
+        pred = model(x[idx])
+        return (pred - y[idx].reshape(pred.shape)).pow(2).mean()
+
+    def end_epoch(epoch: int, mean_loss: float) -> bool:
+        va = mse(model, data.valid.x, data.valid.y)
+        history.append({"epoch": epoch + 1, "train_loss": mean_loss, "valid_task_loss": va})
+        log(f"pretrain epoch {epoch + 1}/{epochs}: train MSE {mean_loss:.4g}, valid MSE {va:.4g}")
+        return False
+
+    run_epochs(step, n=len(x), batch_size=batch_size, epochs=epochs, opt=opt, sched=sched, gen=gen,
+               begin_epoch=lambda _e: model.train(), end_epoch=end_epoch, desc="pretrain epoch", progress=progress)
+    return {"history": history}
+
+
+def describe_metric(info: dict[str, Any], split: str) -> str:
+    """"valid accuracy 0.9912" or "valid MSE 0.0123": a stored task model's metric on a split, in words."""
+    acc = info.get(f"{split}_accuracy")
+    if acc is not None:
+        return f"{split} accuracy {acc:.4f}"
+    loss = info.get(f"{split}_task_loss")
+    return f"{split} MSE {loss:.4g}" if loss is not None else f"{split}: not measured"
