@@ -111,6 +111,17 @@ def export_cmd(run_dir: str, target: str, out_dir: str | None, input_type: str |
         click.echo(text.rstrip("\n"))
         click.echo("--- end of emulated report ---")
 
+    from pathlib import Path
+
+    from tasknet_edge.planning.export import is_planning_run
+
+    if is_planning_run(Path(run_dir)):  # a planner point: its server takes side inputs, its metric is planning
+        from tasknet_edge.planning.export import export_point
+
+        if target != "edgetpu" or input_type is not None or limit is not None or budget_mib is not None:
+            raise UserError("a planning run exports for --target edgetpu only, with no other options")
+        export_point(run_dir, out_dir or Path(run_dir) / "export_edgetpu", log=progress)
+        return
     from tasknet_edge.export.runs_export import export_run
 
     rep = export_run(run_dir, target=target, out_dir=out_dir, input_type=input_type or "int8", limit=limit,

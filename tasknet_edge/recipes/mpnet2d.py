@@ -103,7 +103,7 @@ class MPNetRecipe(Recipe):
             from tasknet_edge.artifacts import read_json
 
             info = read_json(info_path, "task model record")
-            log(f"task model for mpnet2d already stored: valid success {info['valid']['success_rate']:.4f} ({out})")
+            log(f"task model for {self.name} already stored: valid success {info['valid']['success_rate']:.4f} ({out})")
             return info
         t0, c0 = time.time(), time.process_time()
         splits, cae = self.planning_data(home, log=log)
@@ -123,7 +123,7 @@ class MPNetRecipe(Recipe):
                 "wall_seconds": time.time() - t0, "torch_threads": torch.get_num_threads(), **record,
                 "manifest": manifest({"recipe": self.name, "seed": seed, **kwargs}, {"data": self.planning.sha256()})}
         write_json(info_path, info)
-        log("task model for mpnet2d: " + ", ".join(f"{s} success {v['success_rate']:.4f} (cost/expert "
+        log(f"task model for {self.name}: " + ", ".join(f"{s} success {v['success_rate']:.4f} (cost/expert "
                                                      f"{v['cost_ratio']:.4f})" for s, v in scores.items())
             + f"; {info['cpu_seconds']:.0f} s of CPU -> {out / 'task_model.pt'}")
         return info
@@ -134,7 +134,7 @@ class MPNetRecipe(Recipe):
 
         out = self._model_dir(home)
         if not (out / "task_model.json").exists():
-            raise UserError(f"no task model for mpnet2d in {out.parent}; run 'tasknet pretrain mpnet2d' first")
+            raise UserError(f"no task model for {self.name} in {out.parent}; run 'tasknet pretrain {self.ref}' first")
         info = read_json(out / "task_model.json", "task model record")
         ckpt = load_checkpoint(out / "task_model.pt", "mpnet2d task model", sha256=info.get("file_sha256"),
                                fix="run 'tasknet pretrain mpnet2d --force'")
