@@ -105,7 +105,8 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
     t0 = time.time()
     out_dir.mkdir(parents=True, exist_ok=True)
     robot = robot_for_export(net, codec)
-    calib = splits["train"].clouds[:200].reshape(200, -1).astype(np.float32)
+    calib = splits["train"].clouds[:200]
+    calib = calib.reshape(len(calib), -1).astype(np.float32)
     robot_path = torch_to_int8_tflite(robot, calib, out_dir / "robot_int8.tflite")
     rep = check_model(robot_path).to_dict()
     server = _Server(net, codec)
