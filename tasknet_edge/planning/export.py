@@ -142,7 +142,7 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
         log(f"{s}: deployed success {dep['success_rate']:.4f} (robot int8 TFLite -> bytes -> server ONNX), "
             f"PyTorch {pt['success_rate']:.4f}")
     diff = np.concatenate([a.ravel() for a in agree])
-    report = {"recipe": "mpnet2d", "run": str(run_dir), "z": z, "scheme": m["scheme"], "cut": "embedding",
+    report = {"recipe": recipe.name, "run": str(run_dir), "z": z, "scheme": m["scheme"], "cut": "embedding",
               "robot_tflite": robot_path.name, "robot_tflite_sha256": sha256_file(robot_path),
               "server_onnx": server_path.name, "server_onnx_sha256": sha256_file(server_path),
               "server_inputs": ["message (int8, from the robot)", "current (server side input)",
