@@ -6,7 +6,9 @@ on the mpnet2d recipe:
 - tasknet at Z = 4 within 1 point of uncompressed on seen and unseen; task-agnostic at Z = 4 below it;
 - out of domain (SYNTHETIC Mars-like steep slopes): tasknet at Z = 4 and 8 at least as successful as
   task-agnostic at the same Z, beside MPNet's own Z = 28;
-- the Z = 1, 2, 4, 8, 28 curves of both schemes on one plot (``docs/figures/mpnet_targets.png``).
+- the Z = 1, 2, 4, 8, 28 curves of both schemes on one plot (``docs/figures/mpnet_targets.png``);
+- tasknet Z = 4 exported at the embedding cut: every robot op mapped (EMULATED Edge TPU check), the deployed
+  pair's planning success within 1 point of PyTorch's.
 
     python -m tasknet_edge.benchmarks.mpnet_targets --out runs/mpnet-targets
 
@@ -108,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/mpnet-targets", help="the sweep directory (resumable)")
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
+    ap.add_argument("--no-export", action="store_true", help="skip exporting tasknet Z=4 (robot int8 TFLite, "
+                    "server ONNX) and planning with the deployed pair")
     args = ap.parse_args(argv)
     argv_used = sys.argv[1:] if argv is None else argv
     import torch
@@ -126,6 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,
                      opts=train_options(rec, progress=False))
         zero = zero_reference()
+        from tasknet_edge.planning.export import export_point
+
+        point = Path(args.out) / "tasknet_z4_lam0.01"
+        exported = export_point(point, point / "export_edgetpu") if not args.no_export else None
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -134,6 +142,16 @@ def main(argv: list[str] | None = None) -> int:
     fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
     plot(rows, zero, fig_dir / "mpnet_targets.png")
     results = checks(rows)
+    if exported is not None:
+        pl = exported["planning"]
+        tpu = exported["edgetpu_emulated"]
+        results.append(("export tasknet Z=4: every op mapped (emulated), deployed success within 1 pt of PyTorch",
+                        tpu["ops_on_edgetpu"] == tpu["ops_total"] and all(
+                            abs(v["deployed_success"] - v["pytorch_success"]) <= 0.01 for v in pl.values()),
+                        f"{tpu['ops_on_edgetpu']}/{tpu['ops_total']} ops mapped (emulated); "
+                        + ", ".join(f"{s} {100 * v['deployed_success']:.1f}% deployed vs {100 * v['pytorch_success']:.1f}%"
+                                    for s, v in pl.items())
+                        + f"; bytes equal to PyTorch {100 * exported['message_agreement']['exact_fraction']:.2f}%"))
     for what, ok, detail in results:
         print(f"[{'PASS' if ok else 'FAIL'}] {what}: {detail}")
     load = os.getloadavg()
@@ -149,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
                                                           "generation_cpu_seconds", "pretrain", "net", "planning")},
                   "cpu_seconds_this_run": time.process_time() - c0, "wall_seconds_this_run": time.time() - t0,
-                  "load_average_end": list(load), "plot": "mpnet_targets.png"})
+                  "load_average_end": list(load), "plot": "mpnet_targets.png", "export": exported})
     return 0
 
 
