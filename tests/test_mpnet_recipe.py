@@ -96,3 +96,18 @@ def test_side_inputs_never_reach_the_robot_model(tiny):
         ref = net.planner.eval()(codec.eval()(net.encoder(cloud)), cur, goal)
         got = server.eval()(q, cur, goal)
     assert np.allclose(got.numpy(), ref.numpy(), atol=1e-4)
+
+
+def test_exported_robot_is_the_encoder_and_codec_encoder(tiny):
+    from tasknet_edge.planning.export import robot_for_export
+    from tasknet_edge.planning.nets import EmbeddingCodec
+    from tasknet_edge.recipes import get_recipe
+
+    net, _ = get_recipe(str(tiny / "tiny.py")).load_task_net()
+    codec = EmbeddingCodec(4, hidden=8).eval()
+    cloud = torch.rand(5, 2800) * 40 - 20
+    robot = robot_for_export(net, codec)
+    with torch.no_grad():
+        assert torch.allclose(robot(cloud), codec.encoder(net.encoder(cloud)), atol=1e-5)
+    # the scaling is folded into weights: only Linear, PReLU and Tanh (ops the Edge TPU maps)
+    assert {type(m).__name__ for m in robot} == {"Linear", "PReLU", "Tanh"}
