@@ -71,6 +71,9 @@ class Recipe:
     shipped_weights: Path | None = None
     any_module_path: bool = False  # a cut may be any module path of the model, not only a listed one
     task: str = "classification"  # or "regression"
+    # Inputs of the server's suffix that the server has itself (a planner's current and goal): they bypass
+    # the codec and never reach the robot's model.
+    side_inputs: tuple[str, ...] = ()
     num_classes: int = 0
     input_shape: tuple[int, ...] = ()  # (C, H, W) of one input
     codec_kwargs: dict[str, Any] = {}  # passed to tasknet_edge.codec.Codec
@@ -101,7 +104,8 @@ class Recipe:
     def describe(self) -> dict[str, Any]:
         """The resolved configuration, for ``tasknet recipes show``."""
         return {"name": self.name, "display_name": self.display_name, "source": self.source, "ref": self.ref,
-                "summary": self.summary, "task": self.task, "num_classes": self.num_classes,
+                "summary": self.summary, "task": self.task, "side_inputs": list(self.side_inputs),
+                "num_classes": self.num_classes,
                 "input_shape": list(self.input_shape), "cuts": self.cuts(), "weights": str(self.weights_file)
                 if self.weights_file else None, "pretrain": dict(self.pretrain_kwargs),
                 "train_defaults": dict(self.train_defaults), "codec": dict(self.codec_kwargs),

@@ -59,7 +59,7 @@ class MPNetRecipe(Recipe):
         return [CUT]
 
     def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "side_inputs": list(self.side_inputs), "schemes": list(SCHEMES),
+        return {**super().describe(), "schemes": list(SCHEMES),
                 "planning": asdict(self.planning), "net": dict(self.net_kwargs)}
 
     def load_data(self, data_dir: str | Path | None = None):
