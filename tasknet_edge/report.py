@@ -95,7 +95,8 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
     for (scheme, lam, cut), rs in sorted(groups.items(), key=lambda kv: _order(kv[1][0])):
         rs = sorted(rs, key=lambda r: r["z"])
         zs = [r["z"] for r in rs]
-        task = [100 * (1 - r[key]) if classification else max(r[key], 1e-16) for r in rs]
+        # a rate of 100% stays on the log axis, at its floor
+        task = [max(100 * (1 - r[key]), 1e-2) if classification else max(r[key], 1e-16) for r in rs]
         label = scheme + (f" (lambda={lam:g})" if scheme in LAMBDA_SCHEMES else "") + \
             (f" cut {cut}" if cut else "")
         kw = {"color": COLORS.get(scheme), "marker": "o", "label": label}
