@@ -15,7 +15,8 @@ on the mpnet2d recipe:
 It pre-trains MPNet if none is stored (``tasknet pretrain mpnet2d``), then runs one resumable sweep
 (tasknet, task-agnostic, uncompressed) with the recipe's defaults, and records the figures with the CPU
 time and the machine's load.  As a reference it also plans with a **zero** embedding (the planner with no
-obstacle information, replanning as usual): what success owes to the obstacle code at all.
+obstacle information, replanning as usual): what success owes to the obstacle code at all; and every point's
+unseen success with **no** replanning (the network's own first plans), which replanning otherwise hides.
 """
 
 from __future__ import annotations
@@ -74,7 +75,35 @@ def zero_reference(home: Path | None = None) -> dict[str, float]:
     return {s: T.evaluate(step, np.zeros((len(splits[s].clouds), 28)), splits[s])["success_rate"] for s in SPLITS}
 
 
-def plot(rows: list[dict], zero: dict[str, float], path: Path) -> None:
+def first_plans(out: Path, rows: list[dict], lam: float, home: Path | None = None) -> dict[str, float]:
+    """Success on the unseen test with no replanning (the network's own first plans, contracted), per point
+    and for a zero embedding: what the network itself takes from the obstacle code, which replanning hides."""
+    import numpy as np
+    import torch
+
+    from tasknet_edge.planning import train as T
+    from tasknet_edge.planning.export import load_codec
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.sweep import point_name
+
+    r = get_recipe("mpnet2d")
+    net, info = r.load_task_net(home)
+    sp = r.planning_data(home, log=lambda _m: None)[0]["unseen"]
+    step = T.planner_step(net.planner)
+    e = T.embed(net.encoder, sp.clouds)
+    res = {"zero": T.evaluate(step, np.zeros_like(e.numpy()), sp, replans=0)["success_rate"]}
+    for row in rows:
+        if row["z"] is None:
+            res["uncompressed"] = T.evaluate(step, e.numpy(), sp, replans=0)["success_rate"]
+            continue
+        point = out / point_name(row["scheme"], row["z"], lam, None)
+        with torch.no_grad():
+            z_hat = load_codec(point, info["state_sha256"])(e).numpy()
+        res[f"{row['scheme']}_z{row['z']}"] = T.evaluate(step, z_hat, sp, replans=0)["success_rate"]
+    return res
+
+
+def plot(rows: list[dict], zero: dict[str, float], first: dict[str, float], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -84,8 +113,8 @@ def plot(rows: list[dict], zero: dict[str, float], path: Path) -> None:
     from tasknet_edge.report import COLORS
 
     unc = _pt(rows, "uncompressed")
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4), sharey=True)
-    for ax, s in zip(axes, SPLITS, strict=True):
+    fig, axes = plt.subplots(1, 4, figsize=(17, 4))
+    for ax, s in zip(axes, SPLITS, strict=False):
         for scheme in ("tasknet", "task-agnostic"):
             pts = sorted((r for r in rows if r["scheme"] == scheme), key=lambda r: r["z"])
             ax.plot([r["z"] for r in pts], [100 * r[f"success_{s}"] for r in pts], "o-", color=COLORS[scheme],
@@ -97,10 +126,21 @@ def plot(rows: list[dict], zero: dict[str, float], path: Path) -> None:
         ax.set_xlabel("bottleneck Z (bytes per obstacle message)")
         ax.set_title({"seen": "seen test", "unseen": "unseen test", "ood": "out of domain (SYNTHETIC Mars)"}[s])
         ax.grid(alpha=0.3)
+    ax = axes[3]
+    for scheme in ("tasknet", "task-agnostic"):
+        pts = sorted((r for r in rows if r["scheme"] == scheme), key=lambda r: r["z"])
+        ax.plot([r["z"] for r in pts], [100 * first[f"{scheme}_z{r['z']}"] for r in pts], "o-", color=COLORS[scheme])
+    ax.axhline(100 * first["uncompressed"], color=COLORS["uncompressed"], ls="--")
+    ax.axhline(100 * first["zero"], color="grey", ls=":")
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(ZS, [str(z) for z in ZS])
+    ax.set_xlabel("bottleneck Z")
+    ax.set_title("unseen test, no replanning")
+    ax.grid(alpha=0.3)
     axes[0].set_ylabel("planning success (%)")
     axes[0].legend(fontsize=8)
     fig.suptitle("mpnet2d: feasible collision-free paths vs obstacle-code size")
-    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.14, top=0.86, wspace=0.08)
+    fig.subplots_adjust(left=0.05, right=0.99, bottom=0.14, top=0.86, wspace=0.2)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
@@ -130,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,
                      opts=train_options(rec, progress=False))
         zero = zero_reference()
+        first = first_plans(Path(args.out), rows, rec.default_lam)
         from tasknet_edge.planning.export import export_point
 
         point = Path(args.out) / "tasknet_z4_lam0.01"
@@ -140,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.figures import DEFAULT_DIR, record
 
     fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
-    plot(rows, zero, fig_dir / "mpnet_targets.png")
+    plot(rows, zero, first, fig_dir / "mpnet_targets.png")
     results = checks(rows)
     if exported is not None:
         pl = exported["planning"]
@@ -161,9 +202,12 @@ def main(argv: list[str] | None = None) -> int:
     record("mpnet_targets", "python -m tasknet_edge.benchmarks.mpnet_targets " + shlex.join(argv_used),
            [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table
            + [("zero embedding (no obstacle information): success seen / unseen / ood",
-               " / ".join(f"{100 * zero[s]:.1f}" for s in SPLITS) + "%")],
+               " / ".join(f"{100 * zero[s]:.1f}" for s in SPLITS) + "%"),
+              ("unseen success with no replanning (first plans): " + ", ".join(first),
+               ", ".join(f"{100 * v:.1f}%" for v in first.values()))],
            out_dir=fig_dir,
            extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "zero_embedding": zero,
+                  "first_plans_unseen": first,
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
                                                           "generation_cpu_seconds", "pretrain", "net", "planning")},
                   "cpu_seconds_this_run": time.process_time() - c0, "wall_seconds_this_run": time.time() - t0,

@@ -66,6 +66,19 @@ def _tflite_messages(path: Path, clouds: np.ndarray) -> np.ndarray:
     return np.stack(msgs).astype(np.int8)
 
 
+def load_codec(run_dir: Path, task_sha256: str) -> EmbeddingCodec:
+    """The codec of a trained point, checked against its recorded hash and the task model it was made for."""
+    from ..artifacts import load_checkpoint, read_json
+
+    m = read_json(run_dir / "metrics.json", "run metrics")
+    ck = load_checkpoint(run_dir / "codec.pt", "codec checkpoint", sha256=m.get("codec_sha256"))
+    if ck.get("task_model_sha256") != task_sha256:
+        raise UserError(f"{run_dir}/codec.pt was trained around another task model; retrain it")
+    codec = EmbeddingCodec(int(ck["config"]["z"]), hidden=int(ck["config"]["hidden"]))
+    codec.load_state_dict(ck["state_dict"])
+    return codec.eval()
+
+
 def is_planning_run(run_dir: Path) -> bool:
     """Whether ``run_dir`` holds a point of a planning recipe (its metrics name planning success)."""
     import json
@@ -80,7 +93,7 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
     """Export the mpnet2d point in ``run_dir`` and plan its test splits with the deployed pair."""
     import onnxruntime as ort
 
-    from ..artifacts import load_checkpoint, read_json, sha256_file, write_json
+    from ..artifacts import read_json, sha256_file, write_json
     from ..export.edgetpu_check import check_model
     from ..export.tflite_export import torch_to_int8_tflite
     from ..recipes import get_recipe
@@ -94,13 +107,7 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
     if not hasattr(recipe, "load_task_net"):
         raise UserError(f"{run_dir} was trained with recipe {recipe.name!r}, not a planning recipe")
     net, info = recipe.load_task_net(home)
-    ck = load_checkpoint(run_dir / "codec.pt", "codec checkpoint", sha256=m.get("codec_sha256"))
-    if ck.get("task_model_sha256") != info["state_sha256"]:
-        raise UserError(f"{run_dir}/codec.pt was trained around another task model; retrain it")
-    cfg = ck["config"]
-    codec = EmbeddingCodec(int(cfg["z"]), hidden=int(cfg["hidden"]))
-    codec.load_state_dict(ck["state_dict"])
-    codec.eval()
+    codec = load_codec(run_dir, info["state_sha256"])
     splits, _ = recipe.planning_data(home, log=log)
     t0 = time.time()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -111,7 +118,7 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
     rep = check_model(robot_path).to_dict()
     server = _Server(net, codec)
     server_path = out_dir / "server.onnx"
-    z = int(cfg["z"])
+    z = codec.z
     ex = (torch.zeros(2, z, dtype=torch.int8), torch.zeros(2, 2), torch.zeros(2, 2))
     server.train()  # dropout in the graph, sampled at run time (MPNet); nothing else here changes in train mode
     torch.onnx.export(server, ex, str(server_path), dynamo=False, opset_version=17,
