@@ -182,7 +182,13 @@ def main(argv: list[str] | None = None) -> int:
 
     fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
     plot(rows, zero, first, fig_dir / "mpnet_targets.png")
-    results = checks(rows)
+    # first, whether the comparison means anything: a planner that plans as well with no obstacle code is a
+    # failed task network for this experiment, whatever the curves show
+    unc = _pt(rows, "uncompressed")
+    results = [("the task net uses its obstacle code: MPNet (Z=28 float) beats a zero embedding (unseen, with and "
+                "without replanning)", unc["success_unseen"] > zero["unseen"] and first["uncompressed"] > first["zero"],
+                f"{100 * unc['success_unseen']:.1f}% vs {100 * zero['unseen']:.1f}% with replanning, "
+                f"{100 * first['uncompressed']:.1f}% vs {100 * first['zero']:.1f}% without"), *checks(rows)]
     if exported is not None:
         pl = exported["planning"]
         tpu = exported["edgetpu_emulated"]
