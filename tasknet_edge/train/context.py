@@ -19,6 +19,7 @@ from tasknet_edge.codec.codec import Codec
 from tasknet_edge.codec.message import resolve_kind
 from tasknet_edge.codec.schemes import Scheme, task_loss, trains_on_expected_code
 from tasknet_edge.errors import UserError
+from tasknet_edge.models.regression import describe_metric
 from tasknet_edge.models.store import folded_copy, load_task_model, tasknet_home
 from tasknet_edge.recipes import get_recipe
 from tasknet_edge.recipes.base import Recipe
@@ -113,8 +114,8 @@ def build_context(recipe: Recipe | str, *, cut: str | None = None, opts: TrainOp
                           train_suffix=train_suffix)
     ctx.timings["context_seconds"] = time.time() - t0
     log(f"context: {recipe.display_name} on {data.name}: {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
-        f"cut {cut or 'none'}, codec input {codec_in_shape}, task model test accuracy "
-        f"{info['test_accuracy']:.4f}, {n_folded} batch norms folded for training "
+        f"cut {cut or 'none'}, codec input {codec_in_shape}, task model {describe_metric(info, 'test')}, "
+        f"{n_folded} batch norms folded for training "
         f"({ctx.timings['context_seconds']:.1f} s)")
     return ctx
 
