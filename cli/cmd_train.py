@@ -101,13 +101,22 @@ def _train_options(cmd):
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Train this many points at once, in worker processes of one thread each (e.g. the number "
                    "of CPU cores).")
+@click.option("--cluster", default=None, metavar="local:N|tcp://HOST:PORT",
+              help="Train the points on a Dask cluster instead: local:N (N one-thread worker processes on "
+                   "127.0.0.1) or tcp://HOST:PORT (a running 'dask scheduler'); --jobs is then ignored.")
+@click.option("--shared-home", is_flag=True, help="With --cluster tcp://...: the workers read TASKNET_HOME and "
+              "the recipe file at this machine's paths (a shared file system) instead of receiving them.")
+@click.option("--dashboard", is_flag=True, help="With --cluster local:N: serve Dask's dashboard on 127.0.0.1 "
+              "(off by default).")
 @THREADS
 def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: str | None, out: str | None,
-              force: bool, no_progress: bool, jobs: int, threads: int, **options) -> None:
+              force: bool, no_progress: bool, jobs: int, cluster: str | None, shared_home: bool, dashboard: bool,
+              threads: int, **options) -> None:
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
-    Finished points are skipped, so an interrupted sweep resumes.  Writes a run directory per point
-    (manifest.json, codec.pt, metrics.json) and results.csv/.json/.png, and prints a table."""
+    Finished points are skipped, so an interrupted sweep resumes (also one started with another --jobs or
+    --cluster).  Writes a run directory per point (manifest.json, codec.pt, metrics.json) and
+    results.csv/.json/.png, and prints a table."""
     from tasknet_edge.cli.lists import parse_float_list, parse_int_list, split_names
 
     from tasknet_edge.errors import UserError
@@ -124,9 +133,16 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
         if c not in r.cuts() and not r.any_module_path:
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: {', '.join(r.cuts()) or 'none'}")
     opts = train_options(r, **options, progress=not no_progress)
+    cluster_opts = None
+    if cluster is not None:
+        from tasknet_edge.cluster import ClusterOptions, parse_cluster
+
+        cluster_opts = ClusterOptions(parse_cluster(cluster), shared_home=shared_home, dashboard=dashboard)
+    elif shared_home or dashboard:
+        raise UserError("--shared-home and --dashboard go with --cluster (local:N or tcp://HOST:PORT)")
     _set_threads(threads)
     run_sweep(r.ref, scheme_list, z_list, lam_list, out or default_out(r, opts.data_dir), cut=cuts, opts=opts,
-              force=force, jobs=jobs)
+              force=force, jobs=jobs, cluster=cluster_opts)
 
 
 def default_out(recipe, data_dir: str | None) -> str:
@@ -141,11 +157,13 @@ def default_out(recipe, data_dir: str | None) -> str:
 DEMO_ZS, DEMO_EPOCHS = (1, 3), 2
 
 
-def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
+def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1,
+              cluster=None) -> list[dict]:
     from tasknet_edge.report import table
     from tasknet_edge.sweep import sweep
 
-    results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, jobs=jobs, log=_echo)
+    results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, jobs=jobs, log=_echo,
+                    cluster=cluster)
     click.echo("")
     click.echo(table(results))
     click.echo(f"\nresults: {Path(out) / 'results.csv'}, {Path(out) / 'results.json'}, plot: "

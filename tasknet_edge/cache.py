@@ -39,6 +39,11 @@ def cache_key(model_hash: str, cut: str | None, data_hash: str, input_shape: tup
     return f"{safe_cut}-{digest}"
 
 
+def cache_file(cache_dir: str | os.PathLike, kind: str, key: str) -> Path:
+    """Where :func:`frozen_outputs` keeps the outputs of ``kind`` under ``key``."""
+    return Path(cache_dir) / f"{kind}-{key}.npy"
+
+
 def _valid(path: Path, n: int) -> np.memmap | None:
     """The cached array if the file is a complete .npy with ``n`` rows, else None."""
     try:
@@ -70,7 +75,7 @@ def frozen_outputs(net: nn.Module, x: np.ndarray, cache_dir: str | os.PathLike, 
         cache_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cache directory {str(cache_dir)!r} cannot be created: {e.strerror or e}") from None
-    final = cache_dir / f"{kind}-{key}.npy"
+    final = cache_file(cache_dir, kind, key)
     hit = _valid(final, n)
     if hit is not None:
         return hit

@@ -43,6 +43,7 @@ class TrainingContext:
     targets: dict[str, torch.Tensor]  # f(x) per split (logits or regression outputs)
     timings: dict[str, float] = field(default_factory=dict)
     train_suffix: nn.Module | None = None  # the frozen suffix with its batch norms folded (training steps only)
+    cache_files: tuple[Path, ...] = ()  # the frozen outputs on disk it was built from (what a cluster worker needs)
 
     @property
     def task_sha256(self) -> str:
@@ -56,7 +57,7 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
 
     ``max_z``: the largest Z that will be trained; more than the codec's input values is refused before
     any cache is written."""
-    from .cache import cache_key, cached_features, cached_targets
+    from .cache import cache_file, cache_key, cached_features, cached_targets
 
     opts = opts or TrainOptions()
     recipe = get_recipe(recipe_name)
@@ -107,8 +108,10 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
     example = channels_last(torch.as_tensor(np.array(inputs["valid"][:16])))
     train_suffix, n_folded = folded_copy(suffix, example)
     train_suffix.to(memory_format=torch.channels_last)
+    files = [cache_file(cache_dir, "targets", key(None, s)) for s in SPLITS]
+    files += [cache_file(cache_dir, "features", key(cut, s)) for s in SPLITS] if cut is not None else []
     ctx = TrainingContext(recipe, data, task_model, info, cut, prefix, suffix, codec_in_shape, inputs, targets,
-                          train_suffix=train_suffix)
+                          train_suffix=train_suffix, cache_files=tuple(files))
     ctx.timings["context_seconds"] = time.time() - t0
     log(f"context: {recipe.display_name} on {data.name}: {len(data.train)} train / {len(data.valid)} valid / {len(data.test)} test, "
         f"cut {cut or 'none'}, codec input {codec_in_shape}, task model test accuracy "

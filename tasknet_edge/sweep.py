@@ -16,7 +16,7 @@ chain -- except when that chain alone would keep the workers waiting (more than 
 left): then its next point starts *speculatively*, before the smaller Z is known, and is judged by the rule
 when it is (a point that fails it trains again, its first attempt counted as a restart).  Where a point runs is the executor's business (:class:`SerialExecutor` in this process,
 :class:`ProcessExecutor` in local worker processes); a distributed engine can take their place without
-touching training.
+touching training (:class:`tasknet_edge.cluster.DaskExecutor`: ``cluster``).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 
@@ -43,6 +43,9 @@ from .records import chosen_valid_accuracy
 from .restarts import restart_reason
 from .schemes import Scheme, effective_lam, get_scheme, refines_one_byte, trains_on_expected_code
 from .training import KL_WARMUP_EPOCHS, train_point
+
+if TYPE_CHECKING:
+    from .cluster import ClusterOptions
 
 LOCK_FILE = ".sweep.lock"
 
@@ -350,16 +353,21 @@ def sweep_lock(out: Path) -> Iterator[None]:
 
 def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Sequence[float], out: str | Path,
           *, cut: str | Sequence[str] | None = None, opts: TrainOptions | None = None, home: Path | None = None,
-          force: bool = False, jobs: int = 1, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+          force: bool = False, jobs: int = 1, log: Callable[[str], None] = print,
+          cluster: ClusterOptions | None = None) -> list[dict[str, Any]]:
     """Train every (cut, scheme, lambda, Z) point, skipping finished ones; write results.csv/.json/.png.
 
     ``cut`` is one cut, several (a sweep over cut blocks), or None (no split).  ``jobs`` > 1 trains
-    points in that many worker processes.  Everything that can fail on bad input fails before anything
-    is written."""
+    points in that many worker processes; ``cluster`` on a Dask cluster instead.  Everything that can fail
+    on bad input fails before anything is written."""
     from .report import write_results
 
     opts = opts or TrainOptions()
     opts.validate()
+    if cluster is not None:
+        from .cluster import parse_cluster
+
+        parse_cluster(cluster.spec)
     recipe = get_recipe(recipe_name)
     cuts: list[str | None] = [cut] if cut is None or isinstance(cut, str) else list(dict.fromkeys(cut))
     if not cuts:
@@ -409,8 +417,9 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
         contexts(p.cut for i, p in enumerate(plan) if i not in finished)
         _check_inputs(plan, finished, out, ctxs)
         t_sweep = time.time()
-        results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log)
-        summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs_used, "peak_rss_mib": peak_rss_mib(),
+        results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log, cluster)
+        summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs_used,
+                   **({"cluster": cluster.spec} if cluster is not None else {}), "peak_rss_mib": peak_rss_mib(),
                    "peak_rss_mib_worker": peak_rss_mib(children=True)}
         data_name = next((c.data.name for c in ctxs.values()), None)
         write_results(out, results, recipe, summary=summary, data_name=data_name)
@@ -483,7 +492,7 @@ def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, fo
 
 def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: TrainOptions, out: Path,
          home: Path | None, jobs: int, ctxs: dict[str | None, TrainingContext],
-         log: Callable[[str], None]) -> tuple[list[dict[str, Any]], int]:
+         log: Callable[[str], None], cluster: ClusterOptions | None = None) -> tuple[list[dict[str, Any]], int]:
     """Run the unfinished points; return the metrics of every point in plan order, and the jobs used."""
     held = {i: m for i, m in finished.items() if m.get("floor_pending")}  # speculative, judged when they can be
     done: dict[int, dict[str, Any]] = {i: m for i, m in finished.items() if i not in held}
@@ -509,14 +518,22 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
         acc = m.get("test_accuracy")
         metric = f"accuracy {acc:.4f}" if acc is not None else f"task loss {m['task_loss']:.3g}"
         restarts = f", {m['restarts']} restart(s)" if m.get("restarts") else ""
+        where = getattr(executor, "where", {}).get(plan[i].name)
         log(f"  -> [{i + 1}/{len(plan)}] {plan[i].name}: {metric}, recon {m['recon_loss']:.4g}, "
-            f"{m['train_seconds']:.0f} s{restarts}")
+            f"{m['train_seconds']:.0f} s{restarts}" + (f", on {where}" if where else ""))
 
     pending = [i for i in range(len(plan)) if i not in done]
     jobs = max(1, min(int(jobs), len(pending))) if pending else 1
     native = getattr(recipe, "train_point", None)
-    executor: Executor = (SerialExecutor(recipe, opts, ctxs, log) if native is not None or jobs == 1
-                          else ProcessExecutor(jobs, recipe.ref, opts, home))
+    executor: Executor
+    if cluster is not None and native is None and pending:
+        from .cluster import DaskExecutor
+
+        executor = DaskExecutor(cluster, recipe, opts, home, ctxs, log)
+        jobs = executor.slots
+    else:
+        executor = (SerialExecutor(recipe, opts, ctxs, log) if native is not None or jobs == 1
+                    else ProcessExecutor(jobs, recipe.ref, opts, home))
     try:
         schedule(plan, [i for i in pending if i not in held], executor, opts, floor_for, report, out, log, held)
     finally:
