@@ -206,12 +206,13 @@ def remote_point(remote: Remote, p, job, extra: dict[str, bytes], refine_name: s
 # --- the client side ---------------------------------------------------------------------------------------
 
 def _quiet_dask() -> None:
-    """Dask's own INFO lines (worker start/stop, heartbeats) stay out of the sweep's output."""
+    """Dask's own log lines (workers coming and going, reconnect attempts) stay out of the sweep's output:
+    what matters to the sweep reaches it as a future's outcome and is said there in one line."""
     import logging
 
     for name in ("distributed", "distributed.scheduler", "distributed.worker", "distributed.nanny",
                  "distributed.core", "distributed.client", "distributed.comm", "distributed.http.proxy"):
-        logging.getLogger(name).setLevel(logging.ERROR)
+        logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 class DaskExecutor:

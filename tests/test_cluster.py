@@ -1,0 +1,166 @@
+"""Sweeps on a Dask cluster (``--cluster``): the same points, bit for bit, as the local process pool, through
+``local:2`` and a simulated two-node cluster (its own scheduler and workers on 127.0.0.1, started and stopped
+here); a worker killed mid-point, the scheduler lost and Ctrl-C; every socket on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+from click.testing import CliRunner
+from tasknet_edge.artifacts import sha256_file
+from tasknet_edge.benchmarks.cluster_bench import SocketWatch, simulated_nodes
+from tasknet_edge.cli.main import main
+from tasknet_edge.cluster import ClusterOptions, parse_cluster
+from tasknet_edge.errors import UserError
+from tasknet_edge.options import TrainOptions
+from tasknet_edge.sweep import sweep
+
+SCHEMES, ZS = ["tasknet", "task-agnostic"], [2, 3]
+OPTS = TrainOptions(epochs=1, limit=1000, test_limit=300, max_restarts=0, progress=False)
+# What differs between two runs of the same point: timings, and what depends on which point finished first
+# (a larger Z started speculatively is judged by the restart rule later; with max_restarts=0 it never retrains)
+VARYING = {"train_seconds", "peak_rss_mib", "speculative_start", "restart_reasons", "recovered"}
+
+
+def points(out: Path) -> dict[str, tuple[str, dict]]:
+    """Each finished point of a sweep: codec.pt's sha256 and its metrics without the fields above."""
+    res = {}
+    for d in sorted(p for p in out.iterdir() if (p / "metrics.json").is_file()):
+        m = {k: v for k, v in json.loads((d / "metrics.json").read_text()).items() if k not in VARYING}
+        m["attempts"] = [{k: v for k, v in a.items() if k != "reason"} for a in m.get("attempts", [])]
+        res[d.name] = (sha256_file(d / "codec.pt"), m)
+    return res
+
+
+def leftovers(out: Path) -> list[Path]:
+    return [p for p in out.rglob("*") if p.name.endswith(".tmp") or p.name == "last.pt"]
+
+
+def alive(pids: list[int]) -> list[int]:
+    return [p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+
+
+@pytest.fixture(scope="module")
+def pool_points(mnist_home, tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("pool") / "sweep"
+    sweep("mnist", SCHEMES, ZS, [0.01], out, opts=OPTS, home=mnist_home, jobs=2, log=lambda *_: None)
+    return points(out)
+
+
+def test_cluster_spec_is_checked(tmp_path):
+    assert parse_cluster("local:2") == "local:2" and parse_cluster("tcp://127.0.0.1:8786")
+    for bad in ("local:0", "local:65", "local", "tcp://host", "tcp://127.0.0.1:99999", "ray://x:1", ""):
+        with pytest.raises(UserError, match="valid: local:N"):
+            parse_cluster(bad)
+    out = tmp_path / "never"
+    for args in (["--cluster", "local:0"], ["--cluster", "http://x:1"], ["--dashboard"], ["--shared-home"]):
+        res = CliRunner().invoke(main, ["train", "mnist", "--out", str(out), *args], catch_exceptions=False)
+        assert res.exit_code == 2 and "Traceback" not in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1 and "--" in res.output
+    assert not out.exists()
+
+
+def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_points, tmp_path):
+    logs: list[str] = []
+    with SocketWatch([os.getpid()]) as watch:
+        sweep("mnist", SCHEMES, ZS, [0.01], tmp_path / "local", opts=OPTS, home=mnist_home, log=logs.append,
+              cluster=ClusterOptions("local:2"))
+    assert points(tmp_path / "local") == pool_points
+    assert sum("-> [" in line and ", on tcp://127.0.0.1:" in line for line in logs) == len(pool_points)
+    with simulated_nodes(tmp_path / "nodes") as sim, SocketWatch([os.getpid(), *sim.pids]) as watch2:
+        sweep("mnist", SCHEMES, ZS, [0.01], tmp_path / "nodes-out", opts=OPTS, home=mnist_home,
+              log=lambda *_: None, cluster=ClusterOptions(sim.address))
+        pids = [p.pid for pid in sim.pids for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
+    assert points(tmp_path / "nodes-out") == pool_points
+    # each node trained from inputs it received (its own TASKNET_HOME copy), not from this one's files
+    for node in ("node0", "node1"):
+        assert list((tmp_path / "nodes" / node).rglob("tasknet/home/models/mnist/*/task_model.pt"))
+    assert watch.seen and watch2.seen and not watch.foreign and not watch2.foreign
+    assert not leftovers(tmp_path / "local") and not leftovers(tmp_path / "nodes-out")
+    assert not alive(pids), "cluster processes outlived the sweep"
+    assert not psutil.Process().children(recursive=True) or all(
+        "resource_tracker" in " ".join(c.cmdline()) for c in psutil.Process().children(recursive=True))
+
+
+def test_a_worker_killed_mid_point_reruns_elsewhere(mnist_home, pool_points, tmp_path):
+    out = tmp_path / "sweep"
+    killed: list[str] = []
+    with simulated_nodes(tmp_path / "nodes", nanny=False) as sim:
+        victim, node0 = sim.workers[0], tmp_path / "nodes" / "node0"
+
+        def kill_mid_point() -> None:
+            deadline = time.time() + 300
+            while time.time() < deadline and victim.poll() is None:
+                running = [p.name for p in node0.rglob("tasknet/point-*/*") if p.is_dir()]
+                if running:
+                    killed.extend(running)
+                    victim.send_signal(signal.SIGKILL)
+                    return
+                time.sleep(0.02)
+
+        t = threading.Thread(target=kill_mid_point, daemon=True)
+        t.start()
+        logs: list[str] = []
+        sweep("mnist", SCHEMES, ZS, [0.01], out, opts=OPTS, home=mnist_home, log=logs.append,
+              cluster=ClusterOptions(sim.address))
+        t.join()
+        survivor = [line for line in logs if killed and f"{killed[0]}:" in line and "-> [" in line]
+        pids = [p.pid for pid in sim.pids if psutil.pid_exists(pid)
+                for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
+    assert killed and victim.returncode == -signal.SIGKILL, "no point was running on node0 to kill"
+    assert survivor, logs  # the killed point finished all the same, on the other worker
+    assert points(out) == pool_points
+    assert not leftovers(out)
+    assert not alive(pids)
+
+
+def test_scheduler_lost_keeps_finished_points(mnist_home, tmp_path):
+    out = tmp_path / "sweep"
+    with simulated_nodes(tmp_path / "nodes") as sim:
+        def kill_scheduler() -> None:
+            deadline = time.time() + 300
+            while time.time() < deadline and not list(out.glob("*/metrics.json")):
+                time.sleep(0.05)
+            os.killpg(sim.scheduler.pid, signal.SIGKILL)
+
+        threading.Thread(target=kill_scheduler, daemon=True).start()
+        with pytest.raises(UserError, match="lost the Dask scheduler at tcp://127.0.0.1:.*finished points are kept"):
+            sweep("mnist", SCHEMES, ZS, [0.01], out, opts=TrainOptions(**{**OPTS.__dict__, "epochs": 3}),
+                  home=mnist_home, log=lambda *_: None, cluster=ClusterOptions(sim.address))
+    finished = points(out)
+    assert finished and len(finished) < len(SCHEMES) * len(ZS)
+    assert not leftovers(out)
+
+
+def test_ctrl_c_stops_remote_work(mnist_home, tmp_path):
+    """SIGINT to ``tasknet train --cluster tcp://...``: exit 130, and the point a worker was training stops
+    (its scratch folder goes) instead of running on to its end."""
+    out = tmp_path / "sweep"
+    env = {**os.environ, "TASKNET_HOME": str(mnist_home), "OMP_NUM_THREADS": "1"}
+    with simulated_nodes(tmp_path / "nodes") as sim:
+        cmd = [sys.executable, "-m", "tasknet_edge.cli.main", "train", "mnist", "--scheme", "tasknet", "--z", "2",
+               "--epochs", "30", "--limit", "1000", "--test-limit", "300", "--no-progress", "--out", str(out),
+               "--cluster", sim.address]
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        nodes = tmp_path / "nodes"
+        deadline = time.time() + 300
+        while time.time() < deadline and not list(nodes.rglob("tasknet/point-*")):
+            time.sleep(0.1)
+        assert list(nodes.rglob("tasknet/point-*")), proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 130, err
+        deadline = time.time() + 120  # the worker notices at the end of its current epoch
+        while time.time() < deadline and list(nodes.rglob("tasknet/point-*")):
+            time.sleep(0.2)
+        assert not list(nodes.rglob("tasknet/point-*")), "the remote point kept training"
+    assert not (out / "tasknet_z2_lam0.01" / "metrics.json").exists() and not leftovers(out)
