@@ -80,10 +80,10 @@ def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_
         sweep("mnist", SCHEMES, ZS, [0.01], tmp_path / "nodes-out", opts=OPTS, home=mnist_home,
               log=lambda *_: None, cluster=ClusterOptions(sim.address))
         pids = [p.pid for pid in sim.pids for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
+        # each node trained from inputs it received (its own TASKNET_HOME copy), not from this one's files
+        for node in ("node0", "node1"):
+            assert list((tmp_path / "nodes" / node).rglob("tasknet/home/models/mnist/*/task_model.pt"))
     assert points(tmp_path / "nodes-out") == pool_points
-    # each node trained from inputs it received (its own TASKNET_HOME copy), not from this one's files
-    for node in ("node0", "node1"):
-        assert list((tmp_path / "nodes" / node).rglob("tasknet/home/models/mnist/*/task_model.pt"))
     assert watch.seen and watch2.seen and not watch.foreign and not watch2.foreign
     assert not leftovers(tmp_path / "local") and not leftovers(tmp_path / "nodes-out")
     assert not alive(pids), "cluster processes outlived the sweep"
