@@ -154,3 +154,144 @@ class SocketWatch:
     def foreign(self) -> list[tuple]:
         return sorted(s for s in self.seen if any(a and a[0] not in ("127.0.0.1", "::ffff:127.0.0.1")
                                                   for a in s[:2]))
+
+
+def _points(out: Path) -> dict[str, dict]:
+    """codec.pt's sha256 and the evaluation metrics of each finished point (timings left out)."""
+    from tasknet_edge.artifacts import sha256_file
+
+    res = {}
+    for d in sorted(p for p in out.iterdir() if (p / "metrics.json").is_file()):
+        m = json.loads((d / "metrics.json").read_text())
+        res[d.name] = {"codec_sha256": sha256_file(d / "codec.pt"), "test_accuracy": m.get("test_accuracy"),
+                       "recon_loss": m.get("recon_loss"), "history": m.get("history"),
+                       "train_seconds": m["train_seconds"], "codec_written": (d / "codec.pt").stat().st_mtime}
+    return res
+
+
+def run_mode(mode: str, out: Path, home: Path, opts, nodes_root: Path) -> dict:
+    """One sweep of the 8 points through ``mode`` (pool, local:2, two-node), timed, its sockets watched."""
+    from tasknet_edge.cluster import ClusterOptions
+    from tasknet_edge.sweep import sweep
+
+    started: dict[str, float] = {}
+    where: dict[str, str] = {}
+
+    def log(line: str) -> None:
+        if line.startswith("[") and " started" in line:
+            started[line.split("] ", 1)[1].split()[0]] = time.time()
+        if line.startswith("  -> [") and ", on " in line:
+            where[line.split("] ", 1)[1].split(":")[0]] = line.rsplit(", on ", 1)[1]
+        print(f"  {mode}: {line.strip()}", flush=True)
+
+    shutil.rmtree(out, ignore_errors=True)
+    with contextlib.ExitStack() as stack:
+        pids = [os.getpid()]
+        t_up = time.time()
+        if mode == "two-node":
+            sim = stack.enter_context(simulated_nodes(nodes_root))
+            pids += sim.pids
+            cluster = ClusterOptions(sim.address)
+        else:
+            cluster = ClusterOptions("local:2") if mode == "local:2" else None
+        up_seconds = time.time() - t_up
+        watch = stack.enter_context(SocketWatch(pids))
+        t0 = time.time()
+        sweep("mnist", SCHEMES, ZS, [0.01], out, opts=opts, home=home, jobs=2, log=log, cluster=cluster)
+        wall = time.time() - t0
+    pts = _points(out)
+    overhead = {n: p["codec_written"] - started[n] - p["train_seconds"] for n, p in pts.items()}
+    return {"mode": mode, "wall_seconds": round(wall, 2), "nodes_start_seconds": round(up_seconds, 2)
+            if mode == "two-node" else None, "points": pts, "worker": where,
+            "overhead_seconds": {n: round(v, 3) for n, v in overhead.items()},
+            "overhead_max_seconds": round(max(overhead.values()), 3),
+            "overhead_median_seconds": round(statistics.median(overhead.values()), 3),
+            "sockets_seen": len(watch.seen), "sockets_off_loopback": [list(map(list, s[:2])) for s in watch.foreign]}
+
+
+def speedup_model(seconds: dict[str, float], overhead: float, ks=(2, 8, 32)) -> dict:
+    """A model, not a measurement: the measured per-point seconds (+ the measured median engine overhead
+    each) packed onto k worker slots longest-first, (a) chains serial (a larger Z after its smaller one),
+    (b) points independent (every larger Z started speculatively and accepted: the best case)."""
+    def makespan(jobs: list[float], k: int) -> float:
+        slots = [0.0] * k
+        for t in sorted(jobs, reverse=True):
+            slots[slots.index(min(slots))] += t
+        return max(slots)
+
+    cost = {n: t + overhead for n, t in seconds.items()}
+    chains: dict[str, float] = {}
+    for n, t in cost.items():
+        chains[n.split("_z")[0]] = chains.get(n.split("_z")[0], 0.0) + t
+    serial = sum(cost.values())
+    return {"serial_seconds": round(serial, 1), **{
+        f"k={k}": {"chains_serial": round(serial / makespan(list(chains.values()), k), 2),
+                   "points_independent": round(serial / makespan(list(cost.values()), k), 2)} for k in ks}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="runs/cluster-bench")
+    ap.add_argument("--epochs", type=int, default=1, help="epochs per point (the recipe's 5 take ~5x longer)")
+    ap.add_argument("--limit", type=int, default=20000, help="training samples (MNIST has 50,000)")
+    ap.add_argument("--modes", default="pool,local:2,two-node")
+    ap.add_argument("--record-dir", default=None, help="default: docs/figures")
+    args = ap.parse_args(argv)
+    import torch
+
+    from tasknet_edge.figures import record
+    from tasknet_edge.options import train_options
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.task_models import shipped_task_model, tasknet_home
+
+    torch.set_num_threads(1)
+    home = tasknet_home()
+    shipped_task_model(get_recipe("mnist"), home=home, log=lambda *_: None)
+    # the recipe's training settings but fewer epochs and samples; no restarts: every mode trains each point once
+    opts = train_options("mnist", epochs=args.epochs, limit=args.limit, max_restarts=0, progress=False)
+    out = Path(args.out)
+    load_before = os.getloadavg()
+    runs = [run_mode(m, out / m.replace(":", ""), home, opts, out / "nodes") for m in args.modes.split(",")]
+    load_after = os.getloadavg()
+    ref = {n: p["codec_sha256"] for n, p in runs[0]["points"].items()}
+    median_overhead = max(r["overhead_median_seconds"] for r in runs)
+    seconds = {n: p["train_seconds"] for n, p in runs[0]["points"].items()}
+    point_median = statistics.median(seconds.values())
+    budget = max(2.0, 0.05 * point_median)
+    model = speedup_model(seconds, median_overhead)
+    detail = {
+        "sweep": {"recipe": "mnist", "schemes": SCHEMES, "z": ZS, "lam": [0.01], "epochs": args.epochs,
+                  "train_samples": args.limit, "points": len(seconds),
+                  "note": "fewer epochs and training samples than the recipe's, to fit a shared 2-core machine"},
+        "load_before": [round(x, 2) for x in load_before], "load_after": [round(x, 2) for x in load_after],
+        "runs": runs,
+        "identical_codecs": all({n: p["codec_sha256"] for n, p in r["points"].items()} == ref for r in runs),
+        "overhead_budget_seconds": round(budget, 2),
+        "overhead_within_budget": all(r["overhead_max_seconds"] <= budget for r in runs),
+        "speedup_model": {"note": "a model from the measured per-point seconds of the first run (+ the largest "
+                                  "median engine overhead per point), not a measurement",
+                          "overhead_per_point_seconds": median_overhead, **model},
+    }
+    what = f"8-point MNIST sweep ({args.epochs} epoch(s), {args.limit} training samples)"
+    rows = [(f"{what}, {r['mode']}: wall time", f"{r['wall_seconds']:.0f} s; engine overhead per point median "
+             f"{r['overhead_median_seconds']:.2f} s, max {r['overhead_max_seconds']:.2f} s (budget {budget:.1f} s); "
+             f"{len(r['sockets_off_loopback'])} sockets off 127.0.0.1") for r in runs]
+    rows.append((f"{what}: codecs identical across {', '.join(r['mode'] for r in runs)}",
+                 "yes (codec.pt sha256)" if detail["identical_codecs"] else "NO"))
+    rows.append(("speed-up of k workers on that sweep (a MODEL from measured per-point times, not measured)",
+                 "; ".join(f"k={k}: {model[f'k={k}']['chains_serial']}x chains serial, "
+                           f"{model[f'k={k}']['points_independent']}x points independent" for k in (2, 8, 32))))
+    command = "python -m tasknet_edge.benchmarks.cluster_bench " + " ".join(sys.argv[1:] if argv is None else argv)
+    path = record("cluster_bench", command.strip(), rows, out_dir=args.record_dir, extra=detail)
+    for r in runs:
+        print(f"{r['mode']:>9}: wall {r['wall_seconds']:.1f} s, overhead per point median "
+              f"{r['overhead_median_seconds']:.2f} s max {r['overhead_max_seconds']:.2f} s, "
+              f"{len(r['sockets_off_loopback'])} socket(s) off 127.0.0.1")
+    print(f"identical codecs: {detail['identical_codecs']}; overhead within {budget:.1f} s: "
+          f"{detail['overhead_within_budget']}; speed-up model: {model}")
+    print(f"record: {path}")
+    return 0 if detail["identical_codecs"] and detail["overhead_within_budget"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -16,9 +16,10 @@ from pathlib import Path
 import psutil
 import pytest
 from click.testing import CliRunner
-from tasknet_edge.artifacts import sha256_file
 from tasknet_edge.benchmarks.cluster_bench import SocketWatch, simulated_nodes
 from tasknet_edge.cli.main import main
+
+from tasknet_edge.artifacts import sha256_file
 from tasknet_edge.cluster import ClusterOptions, parse_cluster
 from tasknet_edge.errors import UserError
 from tasknet_edge.options import TrainOptions
