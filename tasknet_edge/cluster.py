@@ -139,8 +139,9 @@ class Remote:
     """What every point of one sweep shares on a worker."""
 
     recipe_ref: str  # the client's ref: what manifests record
-    recipe_file: str | None  # a shipped recipe file: its path inside the shipped folder
-    recipe_digest: str | None
+    recipe_file: str | None  # a recipe file: its path inside the shipped folder, or (shared) the client's path
+    recipe_digest: str | None  # the shipped folder (None: not shipped)
+    architecture: str  # the client's recipe.architecture_id(): part of the task model store's key
     opts: TrainOptions
     home: str | None  # a shared TASKNET_HOME; None: the worker's own, filled by SweepInputs
     cancel: str  # the name of the sweep's Event: set when the sweep stops
@@ -153,12 +154,13 @@ def _remote_recipe(remote: Remote, root: Path):
     from .recipes import get_recipe
 
     if remote.recipe_file is None:
-        rec = get_recipe(remote.recipe_ref)
-        return rec, remote.recipe_ref
-    load = str(root / "recipes" / str(remote.recipe_digest) / remote.recipe_file) if remote.home is None \
-        else str(Path(remote.recipe_ref).resolve())
+        return get_recipe(remote.recipe_ref), remote.recipe_ref
+    load = remote.recipe_file if remote.recipe_digest is None \
+        else str(root / "recipes" / remote.recipe_digest / remote.recipe_file)
     rec = get_recipe(load)
     rec._ref = remote.recipe_ref  # the manifests and attempt keys name the recipe as the client does
+    if rec.architecture_id() != remote.architecture:  # a .py recipe's classes are named after its file's path
+        rec.architecture_id = lambda: remote.architecture
     return rec, load
 
 
@@ -272,8 +274,9 @@ class DaskExecutor:
                 for f in [*sorted(p for p in store.iterdir() if p.is_file() and not p.name.startswith(".")),
                           *ctx.cache_files]:
                     home_files[f.relative_to(home).as_posix()] = f.read_bytes()
-        self.remote = Remote(ref, Path(ref).name if file_recipe else None,
-                             _digest(recipe_files) if recipe_files else None, replace(opts, progress=False),
+        recipe_file = None if not file_recipe else Path(ref).name if recipe_files else str(Path(ref).resolve())
+        self.remote = Remote(ref, recipe_file, _digest(recipe_files) if recipe_files else None,
+                             recipe.architecture_id(), replace(opts, progress=False),
                              str(home.resolve()) if shared else None, f"tasknet-cancel-{uuid.uuid4().hex}")
         self.cancel = Event(self.remote.cancel, client=self.client)
         if home_files or recipe_files:

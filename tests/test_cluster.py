@@ -165,3 +165,26 @@ def test_ctrl_c_stops_remote_work(mnist_home, tmp_path):
             time.sleep(0.2)
         assert not list(nodes.rglob("tasknet/point-*")), "the remote point kept training"
     assert not (out / "tasknet_z2_lam0.01" / "metrics.json").exists() and not leftovers(out)
+
+
+def test_a_recipe_folder_travels_to_workers_that_share_nothing(tmp_path):
+    """A TOML recipe with its own network file and data, pre-trained here: the two nodes receive the folder,
+    the task model and f(x) by hash and train what the local pool trains."""
+    from test_user_recipes import make_recipe
+
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.task_models import pretrain
+
+    recipe = make_recipe(tmp_path / "recipe")
+    home = tmp_path / "home"
+    pretrain(get_recipe(str(recipe)), home=home, progress=False, log=lambda *_: None)
+    opts = TrainOptions(epochs=1, max_restarts=0, progress=False)
+    kw = dict(opts=opts, home=home, log=lambda *_: None)
+    sweep(str(recipe), ["tasknet"], [2, 3], [0.01], tmp_path / "pool", jobs=2, **kw)
+    with simulated_nodes(tmp_path / "nodes") as sim:
+        sweep(str(recipe), ["tasknet"], [2, 3], [0.01], tmp_path / "nodes-out", cluster=ClusterOptions(sim.address),
+              **kw)
+        assert list((tmp_path / "nodes" / "node0").rglob("tasknet/recipes/*/toy.npz"))
+    assert points(tmp_path / "nodes-out") == points(tmp_path / "pool")
+    man = json.loads((tmp_path / "nodes-out" / "tasknet_z2_lam0.01" / "manifest.json").read_text())
+    assert man["config"]["recipe"] == str(recipe.resolve())  # named as here, not as the worker's copy
