@@ -233,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/cluster-bench")
     ap.add_argument("--epochs", type=int, default=1, help="epochs per point (the recipe's 5 take ~5x longer)")
-    ap.add_argument("--limit", type=int, default=20000, help="training samples (MNIST has 50,000)")
+    ap.add_argument("--limit", type=int, default=4000, help="training samples (MNIST has 50,000)")
+    ap.add_argument("--test-limit", type=int, default=2000, help="test samples scored per point (MNIST has 10,000)")
     ap.add_argument("--modes", default="pool,local:2,two-node")
     ap.add_argument("--record-dir", default=None, help="default: docs/figures")
     args = ap.parse_args(argv)
@@ -248,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     home = tasknet_home()
     shipped_task_model(get_recipe("mnist"), home=home, log=lambda *_: None)
     # the recipe's training settings but fewer epochs and samples; no restarts: every mode trains each point once
-    opts = train_options("mnist", epochs=args.epochs, limit=args.limit, max_restarts=0, progress=False)
+    opts = train_options("mnist", epochs=args.epochs, limit=args.limit, test_limit=args.test_limit, max_restarts=0,
+                         progress=False)
     out = Path(args.out)
     load_before = os.getloadavg()
     runs = [run_mode(m, out / m.replace(":", ""), home, opts, out / "nodes") for m in args.modes.split(",")]
@@ -261,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     model = speedup_model(seconds, median_overhead)
     detail = {
         "sweep": {"recipe": "mnist", "schemes": SCHEMES, "z": ZS, "lam": [0.01], "epochs": args.epochs,
-                  "train_samples": args.limit, "points": len(seconds),
+                  "train_samples": args.limit, "test_samples": args.test_limit, "points": len(seconds),
                   "note": "fewer epochs and training samples than the recipe's, to fit a shared 2-core machine"},
         "load_before": [round(x, 2) for x in load_before], "load_after": [round(x, 2) for x in load_after],
         "runs": runs,
