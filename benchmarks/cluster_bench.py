@@ -63,7 +63,7 @@ def _dask_cli() -> list[str]:
 def simulated_nodes(root: Path, workers: int = 2, nanny: bool = True) -> Iterator[SimulatedNodes]:
     """``dask scheduler`` and ``workers`` x ``dask worker --nthreads 1`` on 127.0.0.1, each in a working
     directory of its own under ``root`` (two "nodes" sharing nothing but the loopback network).  Workers
-    stop by themselves 60 s after losing the scheduler, the scheduler after 10 idle minutes; all are
+    stop by themselves 60 s after losing the scheduler, the scheduler after 2 idle minutes; all are
     stopped (SIGTERM, then SIGKILL) when the block ends."""
     root.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -83,7 +83,7 @@ def simulated_nodes(root: Path, workers: int = 2, nanny: bool = True) -> Iterato
         sched = start(["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                        # its HTTP routes (health, metrics) listen on 0.0.0.0:8787 even without a dashboard
                        "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
-                       str(sched_file), "--idle-timeout", "600"], root / "scheduler")
+                       str(sched_file), "--idle-timeout", "120"], root / "scheduler")
         deadline = time.time() + START_TIMEOUT_S
         while not sched_file.is_file() and time.time() < deadline and sched.poll() is None:
             time.sleep(0.1)
@@ -238,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="pool,local:2,two-node")
     ap.add_argument("--record-dir", default=None, help="default: docs/figures")
     args = ap.parse_args(argv)
+    # a SIGTERM (timeout, a batch system) unwinds like Ctrl-C, so the simulated nodes are stopped too
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     import torch
 
     from tasknet_edge.figures import record

@@ -70,6 +70,7 @@ def test_cluster_spec_is_checked(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
 def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_points, tmp_path):
     logs: list[str] = []
     with SocketWatch([os.getpid()]) as watch:
@@ -92,6 +93,7 @@ def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_
         "resource_tracker" in " ".join(c.cmdline()) for c in psutil.Process().children(recursive=True))
 
 
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
 def test_a_worker_killed_mid_point_reruns_elsewhere(mnist_home, pool_points, tmp_path):
     out = tmp_path / "sweep"
     killed: list[str] = []
@@ -124,6 +126,7 @@ def test_a_worker_killed_mid_point_reruns_elsewhere(mnist_home, pool_points, tmp
     assert not alive(pids)
 
 
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
 def test_scheduler_lost_keeps_finished_points(mnist_home, tmp_path):
     out = tmp_path / "sweep"
     with simulated_nodes(tmp_path / "nodes") as sim:
@@ -142,6 +145,7 @@ def test_scheduler_lost_keeps_finished_points(mnist_home, tmp_path):
     assert not leftovers(out)
 
 
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
 def test_ctrl_c_stops_remote_work(mnist_home, tmp_path):
     """SIGINT to ``tasknet train --cluster tcp://...``: exit 130, and the point a worker was training stops
     (its scratch folder goes) instead of running on to its end."""
@@ -167,6 +171,7 @@ def test_ctrl_c_stops_remote_work(mnist_home, tmp_path):
     assert not (out / "tasknet_z2_lam0.01" / "metrics.json").exists() and not leftovers(out)
 
 
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
 def test_a_recipe_folder_travels_to_workers_that_share_nothing(tmp_path):
     """A TOML recipe with its own network file and data, pre-trained here: the two nodes receive the folder,
     the task model and f(x) by hash and train what the local pool trains."""
@@ -188,3 +193,13 @@ def test_a_recipe_folder_travels_to_workers_that_share_nothing(tmp_path):
     assert points(tmp_path / "nodes-out") == points(tmp_path / "pool")
     man = json.loads((tmp_path / "nodes-out" / "tasknet_z2_lam0.01" / "manifest.json").read_text())
     assert man["config"]["recipe"] == str(recipe.resolve())  # named as here, not as the worker's copy
+
+
+def test_the_speedup_model_packs_longest_first():
+    from tasknet_edge.benchmarks.cluster_bench import speedup_model
+
+    m = speedup_model({"a_z1": 4.0, "a_z3": 4.0, "b_z1": 2.0, "b_z3": 2.0}, overhead=0.0, ks=(1, 2, 4))
+    assert m["serial_seconds"] == 12.0
+    assert m["k=1"] == {"chains_serial": 1.0, "points_independent": 1.0}
+    assert m["k=2"] == {"chains_serial": 1.5, "points_independent": 2.0}  # chain a (8 s) sets the pace
+    assert m["k=4"] == {"chains_serial": 1.5, "points_independent": 3.0}
