@@ -203,3 +203,31 @@ def test_the_speedup_model_packs_longest_first():
     assert m["k=1"] == {"chains_serial": 1.0, "points_independent": 1.0}
     assert m["k=2"] == {"chains_serial": 1.5, "points_independent": 2.0}  # chain a (8 s) sets the pace
     assert m["k=4"] == {"chains_serial": 1.5, "points_independent": 3.0}
+
+
+@pytest.mark.slow  # a local cluster's start and part of one point
+def test_local_workers_die_with_a_killed_sweep(mnist_home, tmp_path):
+    """``kill -9`` of ``tasknet train --cluster local:1`` mid-point: its worker processes exit too (0 orphans),
+    --out holds no finished or half-written point, and a rerun with the process pool finishes it."""
+    out = tmp_path / "sweep"
+    env = {**os.environ, "TASKNET_HOME": str(mnist_home), "OMP_NUM_THREADS": "1"}
+    args = ["train", "mnist", "--scheme", "tasknet", "--z", "2", "--epochs", "1", "--limit", "1000",
+            "--test-limit", "300", "--max-restarts", "0", "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-m", "tasknet_edge.cli.main", *args, "--cluster", "local:1"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    for line in proc.stdout:  # the point is submitted once its start is logged
+        lines.append(line)
+        if line.startswith("[1/1] tasknet_z2_lam0.01"):
+            break
+    children = psutil.Process(proc.pid).children(recursive=True)
+    assert children, lines
+    proc.kill()
+    proc.wait()
+    gone, still = psutil.wait_procs(children, timeout=30)
+    assert not still, [" ".join(p.cmdline()) for p in still]
+    assert not (out / "tasknet_z2_lam0.01" / "metrics.json").exists() and not leftovers(out)
+    res = CliRunner().invoke(main, [*args, "--jobs", "1"], env={"TASKNET_HOME": str(mnist_home)},
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert (out / "tasknet_z2_lam0.01" / "metrics.json").is_file() and not leftovers(out)
