@@ -4,7 +4,8 @@ simulated two-node Dask cluster on this machine (``dask scheduler --host 127.0.0
 
 - wall time of each, and whether the three gave bitwise-identical codecs (codec.pt sha256) and metrics;
 - per-point engine overhead: the seconds from a point's start line to its codec.pt landing in ``--out``,
-  minus the point's own training seconds (its ``train_seconds``), per point and as max / median;
+  minus the point's own training seconds (its ``train_seconds``), per point and as max / median over the
+  points after each worker's first (whose overhead, the worker's start-up, is reported apart);
 - a *model* (not a measurement) of the speed-up k workers would give, k = 2, 8, 32: the measured per-point
   times packed onto k slots longest-first in chain order, plus the measured median overhead per point.
 - every socket the sweep's processes held, sampled while they ran, must be on 127.0.0.1.
@@ -201,11 +202,17 @@ def run_mode(mode: str, out: Path, home: Path, opts, nodes_root: Path) -> dict:
         wall = time.time() - t0
     pts = _points(out)
     overhead = {n: p["codec_written"] - started[n] - p["train_seconds"] for n, p in pts.items()}
+    # the first point of each of the two workers also pays the worker's start-up (torch's import, the data
+    # and the context): once per worker, not per point, so it is reported apart
+    first = sorted(started, key=started.get)[:2]
+    steady = [v for n, v in overhead.items() if n not in first]
     return {"mode": mode, "wall_seconds": round(wall, 2), "nodes_start_seconds": round(up_seconds, 2)
             if mode == "two-node" else None, "points": pts, "worker": where,
             "overhead_seconds": {n: round(v, 3) for n, v in overhead.items()},
-            "overhead_max_seconds": round(max(overhead.values()), 3),
-            "overhead_median_seconds": round(statistics.median(overhead.values()), 3),
+            "worker_first_points": first,
+            "worker_startup_seconds": [round(overhead[n], 2) for n in first],
+            "overhead_max_seconds": round(max(steady), 3),
+            "overhead_median_seconds": round(statistics.median(steady), 3),
             "sockets_seen": len(watch.seen), "sockets_off_loopback": [list(map(list, s[:2])) for s in watch.foreign]}
 
 
@@ -278,7 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     what = f"8-point MNIST sweep ({args.epochs} epoch(s), {args.limit} training samples)"
     rows = [(f"{what}, {r['mode']}: wall time", f"{r['wall_seconds']:.0f} s; engine overhead per point median "
-             f"{r['overhead_median_seconds']:.2f} s, max {r['overhead_max_seconds']:.2f} s (budget {budget:.1f} s); "
+             f"{r['overhead_median_seconds']:.2f} s, max {r['overhead_max_seconds']:.2f} s (budget {budget:.1f} s), "
+             f"each worker's first point also {' / '.join(f'{x:.0f}' for x in r['worker_startup_seconds'])} s of "
+             f"start-up; "
              f"{len(r['sockets_off_loopback'])} sockets off 127.0.0.1") for r in runs]
     rows.append((f"{what}: codecs identical across {', '.join(r['mode'] for r in runs)}",
                  "yes (codec.pt sha256)" if detail["identical_codecs"] else "NO"))
