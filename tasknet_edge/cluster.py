@@ -23,7 +23,6 @@ import hashlib
 import importlib.util
 import re
 import tempfile
-import time
 import uuid
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -198,11 +197,9 @@ def remote_point(remote: Remote, p, job, extra: dict[str, bytes], refine_name: s
             base.mkdir()
             (base / "codec.pt").write_bytes(extra["refine.codec.pt"])
             job = replace(job, refine_from=base)
-        t0 = time.time()
         m = run_point(_CONTEXTS[key], recipe, p, remote.opts, run_dir, job, log)
-        seconds = time.time() - t0
         files = {n: (run_dir / n).read_bytes() for n in ARTIFACTS if (run_dir / n).is_file()}
-    return {"metrics": m, "files": files, "worker": worker.address, "point_seconds": seconds}
+    return {"metrics": m, "files": files, "worker": worker.address}
 
 
 # --- the client side ---------------------------------------------------------------------------------------
@@ -219,7 +216,7 @@ def _quiet_dask() -> None:
 
 class DaskExecutor:
     """Runs points on a Dask cluster (see the module docstring); ``where`` names the worker of each
-    finished point, ``timings`` the seconds the engine added to each (client round trip minus run_point)."""
+    finished point."""
 
     def __init__(self, cluster: ClusterOptions, recipe, opts: TrainOptions, home: Path | None, ctxs: dict,
                  log: Callable[[str], None]):
@@ -231,7 +228,6 @@ class DaskExecutor:
                             "'bokeh>=3.1'); without it the sweep runs the same, with no dashboard")
         self.log, self.cluster_opts = log, cluster
         self.where: dict[str, str] = {}
-        self.timings: dict[str, float] = {}
         self.futures: dict[Any, Future] = {}
         self.closing = False
         self.lost: str | None = None
@@ -309,14 +305,13 @@ class DaskExecutor:
             extra["last.pt"] = (run_dir / "last.pt").read_bytes()
         fut: Future = Future()
         fut.set_running_or_notify_cancel()
-        t0 = time.time()
         dfut = self.client.submit(remote_point, self.remote, p, replace(job, refine_from=None), extra, refine_name,
                                   key=f"{p.name}-{uuid.uuid4().hex[:12]}", pure=False)
         self.futures[dfut] = fut
-        dfut.add_done_callback(lambda d: self._finished(d, fut, p, run_dir, t0))
+        dfut.add_done_callback(lambda d: self._finished(d, fut, p, run_dir))
         return fut
 
-    def _finished(self, dfut, fut: Future, p, run_dir: Path, t0: float) -> None:
+    def _finished(self, dfut, fut: Future, p, run_dir: Path) -> None:
         """In Dask's callback thread: write the point's artifacts into --out, then resolve its future."""
         self.futures.pop(dfut, None)
         if self.closing or fut.done():
@@ -326,7 +321,6 @@ class DaskExecutor:
                 res = dfut.result()
                 self._write(run_dir, res)
                 self.where[p.name] = res["worker"]
-                self.timings[p.name] = time.time() - t0 - res["point_seconds"]
                 fut.set_result(res["metrics"])
                 return
             if dfut.status == "cancelled":
