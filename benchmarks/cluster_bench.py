@@ -273,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     detail = {
         "sweep": {"recipe": "mnist", "schemes": SCHEMES, "z": ZS, "lam": [0.01], "epochs": args.epochs,
                   "train_samples": args.limit, "test_samples": args.test_limit, "points": len(seconds),
-                  "note": "fewer epochs and training samples than the recipe's, to fit a shared 2-core machine"},
+                  "note": "fewer epochs and samples than the recipe's, to fit a shared 2-core machine: the codecs are not "
+                          "trained to a useful accuracy at this budget (most at chance); this measures the engine, not the codecs"},
         "load_before": [round(x, 2) for x in load_before], "load_after": [round(x, 2) for x in load_after],
         "runs": runs,
         "identical_codecs": all({n: p["codec_sha256"] for n, p in r["points"].items()} == ref for r in runs),
