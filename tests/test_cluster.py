@@ -1,0 +1,233 @@
+"""Sweeps on a Dask cluster (``--cluster``): the same points, bit for bit, as the local process pool, through
+``local:2`` and a simulated two-node cluster (its own scheduler and workers on 127.0.0.1, started and stopped
+here); a worker killed mid-point, the scheduler lost and Ctrl-C; every socket on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+from click.testing import CliRunner
+from tasknet_edge.benchmarks.cluster_bench import SocketWatch, simulated_nodes
+from tasknet_edge.cli.main import main
+
+from tasknet_edge.errors import UserError
+from tasknet_edge.store.artifacts import sha256_file
+from tasknet_edge.train.cluster import ClusterOptions, parse_cluster
+from tasknet_edge.train.options import TrainOptions
+from tasknet_edge.train.sweep import sweep
+
+SCHEMES, ZS = ["tasknet", "task-agnostic"], [2, 3]
+OPTS = TrainOptions(epochs=1, limit=1000, test_limit=300, max_restarts=0, progress=False)
+# What differs between two runs of the same point: timings, and what depends on which point finished first
+# (a larger Z started speculatively is judged by the restart rule later; with max_restarts=0 it never retrains)
+VARYING = {"train_seconds", "peak_rss_mib", "speculative_start", "restart_reasons", "recovered"}
+
+
+def points(out: Path) -> dict[str, tuple[str, dict]]:
+    """Each finished point of a sweep: codec.pt's sha256 and its metrics without the fields above."""
+    res = {}
+    for d in sorted(p for p in out.iterdir() if (p / "metrics.json").is_file()):
+        m = {k: v for k, v in json.loads((d / "metrics.json").read_text()).items() if k not in VARYING}
+        m["attempts"] = [{k: v for k, v in a.items() if k != "reason"} for a in m.get("attempts", [])]
+        res[d.name] = (sha256_file(d / "codec.pt"), m)
+    return res
+
+
+def leftovers(out: Path) -> list[Path]:
+    return [p for p in out.rglob("*") if p.name.endswith(".tmp") or p.name == "last.pt"]
+
+
+def alive(pids: list[int]) -> list[int]:
+    return [p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+
+
+@pytest.fixture(scope="module")
+def pool_points(mnist_home, tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("pool") / "sweep"
+    sweep("mnist", SCHEMES, ZS, [0.01], out, opts=OPTS, home=mnist_home, jobs=2, log=lambda *_: None)
+    return points(out)
+
+
+def test_cluster_spec_is_checked(tmp_path):
+    assert parse_cluster("local:2") == "local:2" and parse_cluster("tcp://127.0.0.1:8786")
+    for bad in ("local:0", "local:65", "local", "tcp://host", "tcp://127.0.0.1:99999", "ray://x:1", ""):
+        with pytest.raises(UserError, match="valid: local:N"):
+            parse_cluster(bad)
+    out = tmp_path / "never"
+    for args in (["--cluster", "local:0"], ["--cluster", "http://x:1"], ["--dashboard"], ["--shared-home"]):
+        res = CliRunner().invoke(main, ["train", "mnist", "--out", str(out), *args], catch_exceptions=False)
+        assert res.exit_code == 2 and "Traceback" not in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1 and "--" in res.output
+    assert not out.exists()
+
+
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
+def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_points, tmp_path):
+    logs: list[str] = []
+    with SocketWatch([os.getpid()]) as watch:
+        sweep("mnist", SCHEMES, ZS, [0.01], tmp_path / "local", opts=OPTS, home=mnist_home, log=logs.append,
+              cluster=ClusterOptions("local:2"))
+    assert points(tmp_path / "local") == pool_points
+    assert sum("-> [" in line and ", on tcp://127.0.0.1:" in line for line in logs) == len(pool_points)
+    with simulated_nodes(tmp_path / "nodes") as sim, SocketWatch([os.getpid(), *sim.pids]) as watch2:
+        sweep("mnist", SCHEMES, ZS, [0.01], tmp_path / "nodes-out", opts=OPTS, home=mnist_home,
+              log=lambda *_: None, cluster=ClusterOptions(sim.address))
+        pids = [p.pid for pid in sim.pids for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
+        # each node trained from inputs it received (its own TASKNET_HOME copy), not from this one's files
+        for node in ("node0", "node1"):
+            assert list((tmp_path / "nodes" / node).rglob("tasknet/home/models/mnist/*/task_model.pt"))
+    assert points(tmp_path / "nodes-out") == pool_points
+    assert watch.seen and watch2.seen and not watch.foreign and not watch2.foreign
+    assert not leftovers(tmp_path / "local") and not leftovers(tmp_path / "nodes-out")
+    assert not alive(pids), "cluster processes outlived the sweep"
+    assert not psutil.Process().children(recursive=True) or all(
+        "resource_tracker" in " ".join(c.cmdline()) for c in psutil.Process().children(recursive=True))
+
+
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
+def test_a_worker_killed_mid_point_reruns_elsewhere(mnist_home, pool_points, tmp_path):
+    out = tmp_path / "sweep"
+    killed: list[str] = []
+    with simulated_nodes(tmp_path / "nodes", nanny=False) as sim:
+        victim, node0 = sim.workers[0], tmp_path / "nodes" / "node0"
+
+        def kill_mid_point() -> None:
+            deadline = time.time() + 300
+            while time.time() < deadline and victim.poll() is None:
+                running = [p.name for p in node0.rglob("tasknet/point-*/*") if p.is_dir()]
+                if running:
+                    killed.extend(running)
+                    victim.send_signal(signal.SIGKILL)
+                    return
+                time.sleep(0.02)
+
+        t = threading.Thread(target=kill_mid_point, daemon=True)
+        t.start()
+        logs: list[str] = []
+        sweep("mnist", SCHEMES, ZS, [0.01], out, opts=OPTS, home=mnist_home, log=logs.append,
+              cluster=ClusterOptions(sim.address))
+        t.join()
+        survivor = [line for line in logs if killed and f"{killed[0]}:" in line and "-> [" in line]
+        pids = [p.pid for pid in sim.pids if psutil.pid_exists(pid)
+                for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
+    assert killed and victim.returncode == -signal.SIGKILL, "no point was running on node0 to kill"
+    assert survivor, logs  # the killed point finished all the same, on the other worker
+    assert points(out) == pool_points
+    assert not leftovers(out)
+    assert not alive(pids)
+
+
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
+def test_scheduler_lost_keeps_finished_points(mnist_home, tmp_path):
+    out = tmp_path / "sweep"
+    with simulated_nodes(tmp_path / "nodes") as sim:
+        def kill_scheduler() -> None:
+            deadline = time.time() + 300
+            while time.time() < deadline and not list(out.glob("*/metrics.json")):
+                time.sleep(0.05)
+            os.killpg(sim.scheduler.pid, signal.SIGKILL)
+
+        threading.Thread(target=kill_scheduler, daemon=True).start()
+        with pytest.raises(UserError, match="lost the Dask scheduler at tcp://127.0.0.1:.*finished points are kept"):
+            sweep("mnist", SCHEMES, ZS, [0.01], out, opts=TrainOptions(**{**OPTS.__dict__, "epochs": 3}),
+                  home=mnist_home, log=lambda *_: None, cluster=ClusterOptions(sim.address))
+    finished = points(out)
+    assert finished and len(finished) < len(SCHEMES) * len(ZS)
+    assert not leftovers(out)
+
+
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
+def test_ctrl_c_stops_remote_work(mnist_home, tmp_path):
+    """SIGINT to ``tasknet train --cluster tcp://...``: exit 130, and the point a worker was training stops
+    (its scratch folder goes) instead of running on to its end."""
+    out = tmp_path / "sweep"
+    env = {**os.environ, "TASKNET_HOME": str(mnist_home), "OMP_NUM_THREADS": "1"}
+    with simulated_nodes(tmp_path / "nodes") as sim:
+        cmd = [sys.executable, "-m", "tasknet_edge.cli.main", "train", "mnist", "--scheme", "tasknet", "--z", "2",
+               "--epochs", "30", "--limit", "1000", "--test-limit", "300", "--no-progress", "--out", str(out),
+               "--cluster", sim.address]
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        nodes = tmp_path / "nodes"
+        deadline = time.time() + 300
+        while time.time() < deadline and not list(nodes.rglob("tasknet/point-*")):
+            time.sleep(0.1)
+        assert list(nodes.rglob("tasknet/point-*")), proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 130, err
+        deadline = time.time() + 120  # the worker notices at the end of its current epoch
+        while time.time() < deadline and list(nodes.rglob("tasknet/point-*")):
+            time.sleep(0.2)
+        assert not list(nodes.rglob("tasknet/point-*")), "the remote point kept training"
+    assert not (out / "tasknet_z2_lam0.01" / "metrics.json").exists() and not leftovers(out)
+
+
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
+def test_a_recipe_folder_travels_to_workers_that_share_nothing(tmp_path):
+    """A TOML recipe with its own network file and data, pre-trained here: the two nodes receive the folder,
+    the task model and f(x) by hash and train what the local pool trains."""
+    from test_user_recipes import make_recipe
+
+    from tasknet_edge.models.store import pretrain
+    from tasknet_edge.recipes import get_recipe
+
+    recipe = make_recipe(tmp_path / "recipe")
+    home = tmp_path / "home"
+    pretrain(get_recipe(str(recipe)), home=home, progress=False, log=lambda *_: None)
+    opts = TrainOptions(epochs=1, max_restarts=0, progress=False)
+    kw = dict(opts=opts, home=home, log=lambda *_: None)
+    sweep(str(recipe), ["tasknet"], [2, 3], [0.01], tmp_path / "pool", jobs=2, **kw)
+    with simulated_nodes(tmp_path / "nodes") as sim:
+        sweep(str(recipe), ["tasknet"], [2, 3], [0.01], tmp_path / "nodes-out", cluster=ClusterOptions(sim.address),
+              **kw)
+        assert list((tmp_path / "nodes" / "node0").rglob("tasknet/recipes/*/toy.npz"))
+    assert points(tmp_path / "nodes-out") == points(tmp_path / "pool")
+    man = json.loads((tmp_path / "nodes-out" / "tasknet_z2_lam0.01" / "manifest.json").read_text())
+    assert man["config"]["recipe"] == str(recipe.resolve())  # named as here, not as the worker's copy
+
+
+def test_the_speedup_model_packs_longest_first():
+    from tasknet_edge.benchmarks.cluster_bench import speedup_model
+
+    m = speedup_model({"a_z1": 4.0, "a_z3": 4.0, "b_z1": 2.0, "b_z3": 2.0}, overhead=0.0, ks=(1, 2, 4))
+    assert m["serial_seconds"] == 12.0
+    assert m["k=1"] == {"chains_serial": 1.0, "points_independent": 1.0}
+    assert m["k=2"] == {"chains_serial": 1.5, "points_independent": 2.0}  # chain a (8 s) sets the pace
+    assert m["k=4"] == {"chains_serial": 1.5, "points_independent": 3.0}
+
+
+@pytest.mark.slow  # a local cluster's start and part of one point
+def test_local_workers_die_with_a_killed_sweep(mnist_home, tmp_path):
+    """``kill -9`` of ``tasknet train --cluster local:1`` mid-point: its worker processes exit too (0 orphans),
+    --out holds no finished or half-written point, and a rerun with the process pool finishes it."""
+    out = tmp_path / "sweep"
+    env = {**os.environ, "TASKNET_HOME": str(mnist_home), "OMP_NUM_THREADS": "1"}
+    args = ["train", "mnist", "--scheme", "tasknet", "--z", "2", "--epochs", "1", "--limit", "1000",
+            "--test-limit", "300", "--max-restarts", "0", "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-m", "tasknet_edge.cli.main", *args, "--cluster", "local:1"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    for line in proc.stdout:  # the point is submitted once its start is logged
+        lines.append(line)
+        if line.startswith("[1/1] tasknet_z2_lam0.01"):
+            break
+    children = psutil.Process(proc.pid).children(recursive=True)
+    assert children, lines
+    proc.kill()
+    proc.wait()
+    gone, still = psutil.wait_procs(children, timeout=30)
+    assert not still, [" ".join(p.cmdline()) for p in still]
+    assert not (out / "tasknet_z2_lam0.01" / "metrics.json").exists() and not leftovers(out)
+    res = CliRunner().invoke(main, [*args, "--jobs", "1"], env={"TASKNET_HOME": str(mnist_home)},
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert (out / "tasknet_z2_lam0.01" / "metrics.json").is_file() and not leftovers(out)
