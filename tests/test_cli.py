@@ -173,7 +173,7 @@ def test_wheel_has_one_top_level_package(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names}
     assert top == {"tasknet_edge", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}, top
-    for sub in ("cli/main.py", "export/edgetpu_check.py", "bench/split.py", "export/runtime.py", "codec/message.py",
+    for sub in ("cli/main.py", "check/emulator.py", "bench/split.py", "export/runtime.py", "codec/message.py",
                 "recipes/mnist.py", "data/splits.py", "models/store.py", "split/cut.py", "train/sweep.py",
                 "store/artifacts.py"):
         assert f"tasknet_edge/{sub}" in names, sub

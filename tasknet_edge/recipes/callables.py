@@ -137,9 +137,13 @@ def import_file(path: Path):
             raise UserError(f"{str(path)!r} cannot be imported as Python")
         module = importlib.util.module_from_spec(s)
         sys.modules[name] = module
+        # no __pycache__ in the user's folder: a refused recipe leaves it as it was
+        dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True
         try:
             s.loader.exec_module(module)
         except BaseException:
             sys.modules.pop(name, None)
             raise
+        finally:
+            sys.dont_write_bytecode = dont_write
     return module
