@@ -11,12 +11,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from tasknet_edge.models.inference import predict_logits
+
 
 @torch.no_grad()
 def mse(model: nn.Module, x: np.ndarray, y: np.ndarray, batch_size: int = 512) -> float:
     """Mean squared error per output value of ``model`` on (x, y)."""
-    from tasknet_edge.models.store import predict_logits
-
     pred = predict_logits(model, x, batch_size)
     return float((pred - torch.as_tensor(y, dtype=pred.dtype).reshape(pred.shape)).pow(2).mean())
 

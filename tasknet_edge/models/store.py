@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from tasknet_edge.errors import UserError, one_line, reading
+from tasknet_edge.models.inference import predict_logits
 from tasknet_edge.models.regression import describe_metric
 from tasknet_edge.store.artifacts import (
     check_output_dir,
@@ -155,14 +156,6 @@ def flip_rot_augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     if int(torch.randint(0, 2, (1,), generator=gen)):
         x = torch.flip(x, dims=(3,))
     return x
-
-
-@torch.no_grad()
-def predict_logits(model: nn.Module, x: np.ndarray | torch.Tensor, batch_size: int = 512) -> torch.Tensor:
-    model.eval()
-    xs = torch.as_tensor(x)
-    return torch.cat([model(xs[i : i + batch_size]) for i in range(0, len(xs), batch_size)]) if len(xs) else \
-        torch.empty(0)
 
 
 def accuracy(logits: torch.Tensor, y: np.ndarray | torch.Tensor) -> float:

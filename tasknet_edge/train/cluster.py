@@ -163,12 +163,13 @@ def _remote_recipe(remote: Remote, root: Path):
     return rec, load
 
 
-def remote_point(remote: Remote, p, job, extra: dict[str, bytes], refine_name: str | None) -> dict[str, Any]:
-    """Train one point on a Dask worker in a scratch folder; return its artifacts' bytes and metrics."""
+def remote_point(run_point: Callable[..., dict[str, Any]], remote: Remote, p, job, extra: dict[str, bytes],
+                 refine_name: str | None) -> dict[str, Any]:
+    """Train one point on a Dask worker in a scratch folder with the sweep's ``run_point`` (sent by
+    reference: the worker imports it); return its artifacts' bytes and metrics."""
     import torch
 
     from tasknet_edge.train.context import build_context
-    from tasknet_edge.train.sweep import run_point
 
     worker = get_worker()
     cancel = Event(remote.cancel)
@@ -219,14 +220,14 @@ class DaskExecutor:
     finished point."""
 
     def __init__(self, cluster: ClusterOptions, recipe, opts: TrainOptions, home: Path | None, ctxs: dict,
-                 log: Callable[[str], None]):
+                 log: Callable[[str], None], run_point: Callable[..., dict[str, Any]]):
         from tasknet_edge.models.store import model_dir, tasknet_home
 
         _quiet_dask()
         if cluster.dashboard and importlib.util.find_spec("bokeh") is None:
             raise UserError("--dashboard needs the 'bokeh' package on the client and the scheduler (pip install "
                             "'bokeh>=3.1'); without it the sweep runs the same, with no dashboard")
-        self.log, self.cluster_opts = log, cluster
+        self.log, self.cluster_opts, self.run_point = log, cluster, run_point
         self.where: dict[str, str] = {}
         self.futures: dict[Any, Future] = {}
         self.closing = False
@@ -305,7 +306,8 @@ class DaskExecutor:
             extra["last.pt"] = (run_dir / "last.pt").read_bytes()
         fut: Future = Future()
         fut.set_running_or_notify_cancel()
-        dfut = self.client.submit(remote_point, self.remote, p, replace(job, refine_from=None), extra, refine_name,
+        dfut = self.client.submit(remote_point, self.run_point, self.remote, p, replace(job, refine_from=None),
+                                  extra, refine_name,
                                   key=f"{p.name}-{uuid.uuid4().hex[:12]}", pure=False)
         self.futures[dfut] = fut
         dfut.add_done_callback(lambda d: self._finished(d, fut, p, run_dir))

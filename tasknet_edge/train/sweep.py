@@ -507,7 +507,7 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
     if cluster is not None and native is None and pending:
         from tasknet_edge.train.cluster import DaskExecutor
 
-        executor = DaskExecutor(cluster, recipe, opts, home, ctxs, log)
+        executor = DaskExecutor(cluster, recipe, opts, home, ctxs, log, run_point)
         jobs = executor.slots
     else:
         executor = (SerialExecutor(recipe, opts, ctxs, log) if native is not None or jobs == 1
