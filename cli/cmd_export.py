@@ -118,6 +118,4 @@ def export_cmd(run_dir: str, target: str, out_dir: str | None, input_type: str |
     click.echo("Parity of the exported pair:")
     for line in parity_table(rep):
         click.echo(line)
-    if rep.get("edgetpu_check_missing"):
-        click.echo(f"note: {rep['edgetpu_check_missing']}")
     click.echo(f"wrote {rep['out_dir']}")

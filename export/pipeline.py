@@ -254,16 +254,15 @@ def _task_metrics(out_int8: np.ndarray, out_float: np.ndarray, y: np.ndarray) ->
             "prediction_agreement": None}
 
 
-def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any] | None, str | None, str | None]:
-    """Run the emulated Edge TPU compiler check; (dict, log, None) or (None, None, why it is missing)."""
-    try:
-        from tasknet_edge.export.edgetpu_check import check_model
-    except ImportError as e:
-        return None, None, f"emulated Edge TPU check unavailable ({e})"
+def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any], str]:
+    """Run the emulated Edge TPU compiler check: (its report as a dict, its log).  The check is part of the
+    package: an import failure is a bug and propagates, never an export without its check."""
+    from tasknet_edge.export.edgetpu_check import check_model
+
     rep = check_model(model_path, on_chip_budget_bytes=budget_bytes)
     d = dict(rep.to_dict())
     d.setdefault("exit_code", int(rep.exit_code))
-    return d, rep.to_log(), None
+    return d, rep.to_log()
 
 
 def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, test_x: np.ndarray,
@@ -352,17 +351,14 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         server_check = export_server_onnx(server, z, stage / SERVER_FILE, messages=ref_msgs[:64])
         step("server_onnx", t0)
 
-        check, check_log, check_missing = None, None, None
+        check, check_log = None, None
         if target == "edgetpu":
             t0 = time.perf_counter()
             say("robot: emulated Edge TPU compiler check")
-            check, check_log, check_missing = _edgetpu_check(robot_path, budget)
-            if check_log is not None:
-                write_text(stage / CHECK_LOG, check_log if check_log.endswith("\n") else check_log + "\n")
-                if log is not None:
-                    log(check_log)
-            elif log is not None:
-                log(f"note: {check_missing}")
+            check, check_log = _edgetpu_check(robot_path, budget)
+            write_text(stage / CHECK_LOG, check_log if check_log.endswith("\n") else check_log + "\n")
+            if log is not None:
+                log(check_log)
             step("edgetpu_check", t0)
 
         t0 = time.perf_counter()
@@ -419,7 +415,6 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             "edgetpu_verdict": chk("verdict"),
             "edgetpu_check": check,
             "edgetpu_check_log": CHECK_LOG if check_log is not None else None,
-            "edgetpu_check_missing": check_missing,
             "robot_operators": summary["operators"],
             "interpreter": interpreter_name(),
             "calib_samples": len(calib),

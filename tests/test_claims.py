@@ -100,3 +100,21 @@ def test_codec_checkpoint_describes_its_architecture(mnist_home, tmp_path, monke
     run = load_run(tmp_path / "tasknet_z4_lam0.01", load_data=False, home=mnist_home)
     assert run.codec.config == ckpt["codec_config"]
     assert json.loads((tmp_path / "tasknet_z4_lam0.01" / "metrics.json").read_text())["z"] == 4
+
+
+def test_a_sweep_gives_each_larger_z_the_floor_of_its_smaller_z(mnist_home, tmp_path, monkeypatch):
+    """The floor reaches train_point through the sweep (``sweep.floor_for``), not handed in: with a margin
+    that refuses every point below its floor + 1, Z = 3 is restarted against Z = 2's chosen validation
+    accuracy (capped by f's own), and Z = 2, with no smaller Z, is not."""
+    from tasknet_edge.sweep import sweep
+
+    monkeypatch.setattr(restarts, "FLOOR_MARGIN", -1.0)
+    monkeypatch.setattr(restarts, "chance_threshold", lambda _n: 0.0)  # never stuck: the floor alone decides
+    opts = TrainOptions(epochs=1, limit=600, test_limit=200, max_restarts=1, progress=False, message="scalar")
+    res = sweep("mnist", ["tasknet"], [2, 3], [0.01], tmp_path, opts=opts, home=mnist_home, log=lambda *_: None)
+    z2, z3 = res
+    assert (z2["z"], z3["z"]) == (2, 3) and z2["restarts"] == 0, z2["restart_reasons"]
+    own = build_context("mnist", opts=opts, home=mnist_home, log=lambda *_: None).task_info["valid_accuracy"]
+    floor = min(z2["attempts"][z2["chosen_attempt"]]["valid"]["accuracy"], own)
+    assert z3["restarts"] == 1 and len(z3["restart_reasons"]) == 2
+    assert all(f"below a smaller Z's {floor:.4f}" in r for r in z3["restart_reasons"]), (floor, z3["restart_reasons"])

@@ -41,9 +41,9 @@ def test_efficientnet_cut_exports_fully_mapped_with_pytorch_bytes(tmp_path, reci
     rep = export_pair(robot, server, calib_x=x[:64], test_x=x[64:], test_y=rng.integers(0, 8, 32), out_dir=tmp_path / "out",
                       target="edgetpu", log=None)
     assert rep["robot_full_integer"]
-    if rep["edgetpu_check"] is not None:
-        assert rep["ops_on_edgetpu"] == rep["ops_total"] > 10, rep["edgetpu_check"]
-        assert rep["off_chip_param_bytes"] == 0
+    assert rep["edgetpu_check"]["emulated"] is True  # the check ran: its verdict below is not skipped
+    assert rep["ops_on_edgetpu"] == rep["ops_total"] > 10, rep["edgetpu_check"]
+    assert rep["off_chip_param_bytes"] == 0
     ag = rep["message_agreement"]
     if recipe == "terrain-b0":
         assert ag["within_1_step_fraction"] >= 0.9 and ag["max_abs_steps"] <= 4, ag

@@ -138,11 +138,9 @@ def test_task_model_forward_and_cuts():
     cuts = RECIPE.cuts(model)
     assert cuts == list(EFFNET_B0_BLOCKS) and len(cuts) == 16 and len(model._blocks) == 16
     assert cuts[10] == "5c"
-    try:
-        from tasknet_edge.split import efficientnet_block_names
-    except ImportError:  # the split engine is another module; when present its names must agree
-        return
-    assert efficientnet_block_names(model) == cuts
+    from tasknet_edge.split import efficientnet_block_names
+
+    assert efficientnet_block_names(model) == cuts  # the split engine names the same blocks
 
 
 # ----------------------------------------------------------------------------- HiRISE loader
