@@ -232,12 +232,30 @@ def _coded_check(q: np.ndarray, table: np.ndarray) -> dict[str, Any]:
 
 
 def message_agreement(got: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
-    """How exported message bytes compare with PyTorch's: exact fraction and distance in int8 steps."""
-    d = np.abs(got.astype(np.int16) - ref.astype(np.int16))
+    """How exported message bytes compare with PyTorch's: exact fraction and distance in int8 steps, and the
+    mean signed step (a systematic shift, which a within-one-step fraction alone hides)."""
+    signed = got.astype(np.int16) - ref.astype(np.int16)
+    d = np.abs(signed)
     return {"samples": int(d.shape[0]), "values": int(d.size), "exact_fraction": float(np.mean(d == 0)),
             "samples_all_exact_fraction": float(np.mean(np.all(d == 0, axis=1))),
             "within_1_step_fraction": float(np.mean(d <= 1)), "max_abs_steps": int(d.max()),
-            "mean_abs_steps": float(d.mean())}
+            "mean_abs_steps": float(d.mean()), "mean_signed_steps": float(signed.mean())}
+
+
+def input_rounding(enc: Any, x: np.ndarray) -> dict[str, Any] | None:
+    """What the robot runtime feeds the int8/uint8 model for frames ``x``, read back with the model's own
+    input scale and zero point, against the frames, in input steps (None for a float input).  Rounding
+    keeps every value within half a step and the mean near 0; a zero point off by one moves it a whole step."""
+    if enc.input_dtype == np.float32:
+        return None
+    scale, zero = enc.input_quantization
+    info = np.iinfo(enc.input_dtype)
+    q = np.stack([enc.input_tensor(f) for f in x]).astype(np.float64)
+    ref = np.stack([enc._layout(f) for f in x]).astype(np.float64)  # the frames in the model's layout
+    inside = (ref >= (info.min - zero) * scale) & (ref <= (info.max - zero) * scale)  # clipping is no bias
+    d = ((q - zero) * scale - ref)[inside] / scale
+    return {"values": int(d.size), "mean_signed_steps": float(d.mean()), "max_abs_steps": float(np.abs(d).max()),
+            "scale": float(scale), "zero_point": int(zero)}
 
 
 def _task_metrics(out_int8: np.ndarray, out_float: np.ndarray, y: np.ndarray) -> dict[str, Any]:
@@ -367,6 +385,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             enc = RobotEncoder(robot_path, message=message)
         got_msgs = enc.encode_many(tx)
         agreement = message_agreement(got_msgs, ref_msgs)
+        rounding = input_rounding(enc, tx)
         t0 = time.perf_counter()
         prior_source = "training split" if prior is not None else "calibration inputs"
         table = msg.check_prior(prior if prior is not None else msg.prior_table(_message_histogram(robot, calib)), z)
@@ -402,6 +421,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
             "message_bytes": z,
             **metrics,
             "message_agreement": agreement,
+            "input_rounding": rounding,
             "prior": PRIOR_FILE,
             "prior_source": prior_source,
             "entropy_coded": coded,

@@ -143,9 +143,14 @@ class RobotEncoder:
         info = np.iinfo(self.input_dtype)
         return np.clip(np.rint(x / scale) + zero, info.min, info.max).astype(self.input_dtype)
 
+    def input_tensor(self, frame: np.ndarray) -> np.ndarray:
+        """What the model is fed for ``frame``: in its input layout and dtype (quantized with its scale and
+        zero point)."""
+        return self._quantize_input(self._layout(frame))
+
     def run(self, frame: np.ndarray) -> np.ndarray:
         """The raw output tensor (int8 message values, or float z for a float model)."""
-        self.interpreter.set_tensor(self._in["index"], self._quantize_input(self._layout(frame)))
+        self.interpreter.set_tensor(self._in["index"], self.input_tensor(frame))
         self.interpreter.invoke()
         return self.interpreter.get_tensor(self._out["index"]).copy()
 

@@ -31,6 +31,13 @@ def test_tasknet_at_z2_beats_chance_and_the_task_agnostic_codec(mnist_home, tmp_
     tn = train_point(ctx, "tasknet", 2, 0.01, tmp_path / "tn", opts, log=lambda *_: None)
     ag = train_point(ctx, "task-agnostic", 2, 0.01, tmp_path / "ag", opts, log=lambda *_: None)
     assert ctx.task_info["test_accuracy"] > 0.9
+    # The baseline learned its own objective, so beating it means something: no attempt collapsed, and its
+    # test reconstruction is clearly below sending nothing (the training mean; measured 0.81 of it, where the
+    # collapse rule draws the line at 0.97).
+    x_train, x_test = (np.asarray(ctx.inputs[s], dtype=np.float64) for s in ("train", "test"))
+    mean_mse = float(((x_test - x_train.mean(axis=0)) ** 2).mean())
+    assert not ag["restart_reasons"], ag["restart_reasons"]
+    assert ag["recon_loss"] < 0.9 * mean_mse, (ag["recon_loss"], mean_mse)
     assert tn["test_accuracy"] > 0.35, tn["test_accuracy"]  # chance is 0.1
     assert tn["test_accuracy"] > ag["test_accuracy"] + 0.15, (tn["test_accuracy"], ag["test_accuracy"])
     assert tn["agreement_with_f"] > ag["agreement_with_f"]

@@ -58,6 +58,13 @@ def test_message_bytes_match_pytorch(tiny_export):
     ag, bound = rep["message_agreement"], rep["tanh_input"]["grid_only_agreement"]
     assert ag["exact_fraction"] >= 0.6 and ag["within_1_step_fraction"] >= 0.95 and ag["max_abs_steps"] <= 3
     assert ag["samples"] == 256 and ag["exact_fraction"] <= bound["exact_fraction"] + 0.15
+    # No systematic shift: a within-one-step fraction alone passes bytes all moved by one step in places
+    # (measured: mean signed step -0.013 of 2,048 values).  What the runtime feeds the int8 input means the
+    # frames to within rounding: half a step at most, mean ~0 (a zero point off by one moves it to ~1).
+    assert abs(ag["mean_signed_steps"]) <= 0.1, ag
+    rounding = rep["input_rounding"]
+    assert rounding["values"] == 256 * 28 * 28 and rounding["zero_point"] == -128
+    assert abs(rounding["mean_signed_steps"]) <= 0.05 and rounding["max_abs_steps"] <= 0.5 + 1e-3, rounding
     assert bound["samples"] == 256 and bound["scale"] <= 3.15 / 128 + 1e-9 and bound["range"][1] <= 3.126
     assert rep["tanh_input"]["tanh_input_clamp"] == 3.15 and rep["tanh_input"]["clamp_keeps_float_bytes"]
 
@@ -248,7 +255,9 @@ def test_export_a_trained_mnist_run_end_to_end(mnist_home, tmp_path, monkeypatch
     assert rep["robot_input"]["scale"] == 1 / 256 and rep["robot_input"]["zero_point"] == 0
     ag = rep["message_agreement"]  # a briefly trained codec: few saturated values, so fewer exact bytes
     assert rep["test_samples"] == 200 and ag["exact_fraction"] >= 0.6 and ag["within_1_step_fraction"] >= 0.95
-    assert ag["max_abs_steps"] <= 4
+    assert ag["max_abs_steps"] <= 4 and abs(ag["mean_signed_steps"]) <= 0.1, ag
+    # pixels k/256 on a 1/256 uint8 input: what the runtime feeds the model is each pixel exactly
+    assert rep["input_rounding"]["max_abs_steps"] == 0, rep["input_rounding"]
     assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
     from tasknet_edge.export.runtime import RobotEncoder
 
@@ -271,6 +280,7 @@ def test_export_a_trained_mnist_run_end_to_end(mnist_home, tmp_path, monkeypatch
     rep = json.loads((cpu / "export.json").read_text())
     assert rep["input_type"] == "float" and rep["robot_input"]["type"] == "FLOAT32"
     assert rep["edgetpu_check"] is None and rep["ops_on_edgetpu"] is None and rep["ops_total"] > 0
+    assert rep["input_rounding"] is None  # a float input: nothing is rounded
     assert not (cpu / "robot_edgetpu_check.log").exists() and "EMULATION" not in res.output
     assert rep["message_agreement"]["exact_fraction"] >= 0.99 and rep["message_agreement"]["max_abs_steps"] <= 1
     assert (out / "export.json").is_file()  # the edgetpu export beside it is untouched

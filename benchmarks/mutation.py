@@ -1,0 +1,239 @@
+"""Mutation testing (mutmut) of the modules where a silent bug costs most, each against the tests that cover
+it: the mutation score per module, and every surviving mutant's diff, recorded in docs/figures/mutation.json.
+
+    python -m tasknet_edge.benchmarks.mutation                          # every module (make mutants)
+    python -m tasknet_edge.benchmarks.mutation --only message --label after
+    python -m tasknet_edge.benchmarks.mutation --only frame --tests-rev fd1cc0f --label before
+
+Each module is mutated in a temporary copy of the working tree laid out as installed (``cli``, ``export``
+and ``benchmarks`` inside ``tasknet_edge/``), so mutmut's copy in ``mutants/`` is the package the tests
+import.  ``--tests-rev`` takes ``tests/`` from a git revision (the score of an older test suite against
+today's code).  mutmut runs only the tests that reach the mutated function (its own coverage pass), one
+mutant at a time (``--jobs``); minutes to tens of minutes a module on two cores, so not part of make test.
+
+Score: mutants killed (a test failed, or it hung past mutmut's timeout) over all mutants made; a mutant no
+test reaches counts as surviving.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import os
+import re
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from collections import Counter
+from contextlib import contextmanager
+from dataclasses import dataclass
+from fnmatch import fnmatch
+from pathlib import Path
+from typing import Any
+
+from tasknet_edge.benchmarks.plant_bugs import ROOT, make_copy
+
+OUT = ROOT / "docs" / "figures" / "mutation.json"
+KILLED = {"killed", "timeout", "caught by type check"}
+
+
+@dataclass(frozen=True)
+class Target:
+    name: str
+    what: str
+    files: tuple[str, ...]  # as installed (tasknet_edge/...)
+    mutants: tuple[str, ...]  # fnmatch patterns of mutmut's mutant names to run
+    tests: tuple[str, ...]  # pytest arguments selecting the covering tests
+    inner: tuple[str, str] | None = None  # (function, nested function): keep mutants of that nested one only
+
+
+TARGETS: tuple[Target, ...] = (
+    Target("message", "message format and entropy coder", ("tasknet_edge/message.py",),
+           ("tasknet_edge.message.*",),
+           ("tests/test_entropy.py", "tests/test_message.py")),
+    Target("frame", "frame encode/decode", ("tasknet_edge/link/frame.py",),
+           ("tasknet_edge.link.frame.*",),
+           ("tests/test_link.py", "tests/test_entropy.py", "tests/test_frame.py", "-k",
+            "header or split_bench or frames or parse or truncation or bad_frames or tags or codec_id or block "
+            "or frame or results")),
+    Target("restarts", "restart rules", ("tasknet_edge/restarts.py",), ("tasknet_edge.restarts.*",),
+           ("tests/test_claims.py", "tests/test_core.py", "-k", "chance or floor_rule or restarted or stuck")),
+    Target("floor", "the sweep's restart floor (sweep.floor_for)", ("tasknet_edge/sweep.py",),
+           ("tasknet_edge.sweep.x_sweep__mutmut_*",), ("tests/test_claims.py", "-k", "floor"),
+           inner=("sweep", "floor_for")),
+    Target("schemes", "the schemes' losses", ("tasknet_edge/schemes.py",), ("tasknet_edge.schemes.*",),
+           ("tests/test_core.py", "tests/test_expected_code.py", "tests/test_schemes.py", "-k",
+            "scheme or loss or objective or lam or pairwise or expected or gradient")),
+    Target("export-quantization", "the export's quantization parameters (input range and grid)",
+           ("tasknet_edge/export/tflite_export.py",),
+           ("tasknet_edge.export.tflite_export.x_pixel_grid__mutmut_*",
+            "tasknet_edge.export.tflite_export.x_pin_input_range__mutmut_*"),
+           ("tests/test_export.py", "-k", "pinned or pixel_grid")),
+    Target("partitioner", "the emulated Edge TPU check's partitioner", ("tasknet_edge/export/edgetpu_check.py",),
+           ("tasknet_edge.export.edgetpu_check.x__partition__mutmut_*",
+            "tasknet_edge.export.edgetpu_check.x*_Judge*is_input_edge__mutmut_*",
+            "tasknet_edge.export.edgetpu_check.x*_Judge*is_output_edge__mutmut_*",
+            "tasknet_edge.export.edgetpu_check.x*_Judge*is_edge__mutmut_*"),
+           ("tests/test_edgetpu_check.py",)),
+)
+
+
+def _toml_list(items: tuple[str, ...] | list[str]) -> str:
+    return "[" + ", ".join(json.dumps(i) for i in items) + "]"
+
+
+def configure(repo: Path, target: Target, jobs_timeout_multiplier: float) -> None:
+    """mutmut's settings for ``target`` in the copy's pyproject.toml."""
+    existing = [t for t in target.tests if not t.startswith("tests/") or (repo / t.split("::")[0]).exists()]
+    with open(repo / "pyproject.toml", "a") as f:
+        f.write(f"""
+[tool.mutmut]
+source_paths = ["tasknet_edge"]
+only_mutate = {_toml_list(target.files)}
+pytest_add_cli_args_test_selection = {_toml_list(existing)}
+pytest_add_cli_args = ["-p", "no:xdist", "-p", "no:cacheprovider", "-p", "no:timeout"]
+# torch is not fork-safe after use: fork each mutant from a clean server process
+process_isolation = "forkserver"
+use_git_change_detection = false
+timeout_multiplier = {jobs_timeout_multiplier}
+""")
+
+
+def copy_tests(repo: Path, rev: str) -> None:
+    """Replace the copy's tests/ with the tests of git revision ``rev``."""
+    import shutil
+
+    shutil.rmtree(repo / "tests")
+    with tempfile.TemporaryFile() as tar:
+        subprocess.run(["git", "-C", str(ROOT), "archive", rev, "tests"], stdout=tar, check=True)
+        tar.seek(0)
+        with tarfile.open(fileobj=tar) as t:
+            t.extractall(repo, filter="data")
+
+
+@contextmanager
+def _cwd(path: Path):
+    old = Path.cwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(old)
+
+
+def _mutmut(repo: Path, args: list[str], log, timeout_s: float) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(repo)}
+    exe = Path(sys.executable).parent / "mutmut"
+    res = subprocess.run(["nice", "-n", "5", str(exe), *args], cwd=repo, env=env, capture_output=True, text=True,
+                         timeout=timeout_s)
+    log.write(f"$ mutmut {' '.join(args)}\n{res.stdout[-4000:]}\n{res.stderr[-4000:]}\n")
+    log.flush()
+    return res
+
+
+def statuses(repo: Path, files: tuple[str, ...]) -> dict[str, str]:
+    """Mutant name -> mutmut's status, from its per-file records."""
+    from mutmut.stats import status_by_exit_code
+
+    out = {}
+    for f in files:
+        meta = repo / "mutants" / (f + ".meta")
+        if meta.is_file():
+            for k, v in json.loads(meta.read_text())["exit_code_by_key"].items():
+                out[k] = status_by_exit_code[v]
+    return out
+
+
+def diffs(repo: Path, names: list[str], path: str) -> dict[str, str]:
+    """Each mutant's diff against the original function (mutmut's own rendering)."""
+    from mutmut.configuration import reset_config
+    from mutmut.mutation.diff_apply import get_diff_for_mutant
+
+    with _cwd(repo):
+        reset_config()
+        try:
+            return {n: get_diff_for_mutant(n, path=Path(path)) for n in names}
+        finally:
+            reset_config()
+
+
+def inner_lines(repo: Path, path: str, outer: str, inner: str) -> set[str]:
+    """The stripped source lines of function ``inner`` nested in ``outer`` of ``path``."""
+    src = (repo / path).read_text()
+    fn = next(n for n in ast.walk(ast.parse(src)) if isinstance(n, ast.FunctionDef) and n.name == outer)
+    sub = next(n for n in ast.walk(fn) if isinstance(n, ast.FunctionDef) and n.name == inner)
+    lines = src.splitlines()[sub.lineno - 1:sub.end_lineno]
+    return {ln.strip() for ln in lines if ln.strip()}
+
+
+def _changed_lines(diff: str) -> list[str]:
+    return [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("-") and not ln.startswith("---")]
+
+
+def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: float, log) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix=f"mutants-{target.name}-") as tmp:
+        repo = make_copy(Path(tmp), nested=True)
+        if tests_rev:
+            copy_tests(repo, tests_rev)
+        configure(repo, target, 15.0)
+        # first pass: mutmut makes every mutant of the files and runs those the patterns name
+        patterns = list(target.mutants)
+        if target.inner is not None:  # mutmut mutates top-level functions: pick the nested one's mutants
+            res = _mutmut(repo, ["run", "--max-children", str(jobs), "tasknet_edge.none_yet"], log, timeout_s)
+            names = [n for n in statuses(repo, target.files) if any(fnmatch(n, p) for p in patterns)]
+            keep = inner_lines(repo, target.files[0], *target.inner)
+            d = diffs(repo, names, target.files[0])
+            patterns = [n for n in names if _changed_lines(d[n]) and all(c in keep for c in _changed_lines(d[n]))]
+            if not patterns:
+                raise RuntimeError(f"{target.name}: no mutant of {target.inner[1]} found")
+        res = _mutmut(repo, ["run", "--max-children", str(jobs), *patterns], log, timeout_s)
+        status = {n: s for n, s in statuses(repo, target.files).items() if any(fnmatch(n, p) for p in patterns)}
+        if not status or all(s == "not checked" for s in status.values()):
+            raise RuntimeError(f"{target.name}: mutmut ran no mutant (exit {res.returncode}): "
+                               f"{(res.stdout + res.stderr).strip()[-300:]}")
+        counts = Counter(status.values())
+        survivors = sorted(n for n, s in status.items() if s not in KILLED)
+        survivor_diffs = diffs(repo, survivors, target.files[0]) if survivors else {}
+    killed = sum(counts[s] for s in KILLED)
+    return {"module": target.name, "what": target.what, "files": list(target.files), "tests": list(target.tests),
+            "mutants": len(status), "killed": killed, "counts": dict(sorted(counts.items())),
+            "score": round(killed / len(status), 4),
+            "survivors": [{"name": n, "status": status[n], "diff": re.sub(r"^(---|\+\+\+) .*\n", "", survivor_diffs[n],
+                                                                          flags=re.M)} for n in survivors],
+            "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", action="append", choices=[t.name for t in TARGETS], help="these modules only")
+    ap.add_argument("--label", default="after", help="record the scores under this label (before, after, ...)")
+    ap.add_argument("--tests-rev", help="take tests/ from this git revision (e.g. the suite before a change)")
+    ap.add_argument("--jobs", type=int, default=1, help="mutants tested at once (default 1: CPU is shared)")
+    ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per mutmut run")
+    ap.add_argument("--out", type=Path, default=OUT, help="the JSON record (merged by label and module)")
+    ap.add_argument("--log", type=Path, default=Path(tempfile.gettempdir()) / "tasknet-mutation.log")
+    args = ap.parse_args(argv)
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    record = json.loads(args.out.read_text()) if args.out.is_file() else {
+        "what": "mutmut mutation score per module against its covering tests (benchmarks/mutation.py)", "runs": {}}
+    with open(args.log, "a") as log:
+        for target in (t for t in TARGETS if not args.only or t.name in args.only):
+            row = run_target(target, tests_rev=args.tests_rev, jobs=args.jobs, timeout_s=args.timeout, log=log)
+            row.update({"code_commit": commit, "tests_rev": args.tests_rev or commit,
+                        "load_avg_1m": round(os.getloadavg()[0], 2),
+                        "measured": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+            record["runs"].setdefault(args.label, {})[target.name] = row
+            print(f"{args.label:8s} {target.name:20s} score {row['score']:.3f} ({row['killed']}/{row['mutants']}), "
+                  f"{len(row['survivors'])} surviving, {row['seconds']:.0f} s", flush=True)
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(record, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
