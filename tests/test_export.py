@@ -220,15 +220,25 @@ def test_cli_rejects_unknown_target_and_non_run_dirs(tmp_path):
 
 
 def test_help_is_fast_and_lists_export():
+    """``export --help`` starts faster than torch alone imports, measured side by side in this run (a fixed
+    number of seconds would measure the machine's load instead)."""
     import subprocess
     import sys
     import time
 
-    t0 = time.perf_counter()
+    def seconds(cmd: list[str], tries: int) -> tuple[float, subprocess.CompletedProcess]:
+        best, res = float("inf"), None
+        for _ in range(tries):  # the fastest: a scheduling hiccup is not the command's cost
+            t0 = time.perf_counter()
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+            best = min(best, time.perf_counter() - t0)
+        return best, res
+
     exe = Path(sys.executable).parent / "tasknet"
-    res = subprocess.run([str(exe), "export", "--help"], capture_output=True, text=True, timeout=60)
+    help_s, res = seconds([str(exe), "export", "--help"], 2)
     assert res.returncode == 0 and "--target [edgetpu|cpu]" in res.stdout
-    assert time.perf_counter() - t0 < 5  # no torch/TF at import time (about 0.3 s when the machine is idle)
+    torch_s, _ = seconds([sys.executable, "-c", "import torch"], 1)  # what a command importing torch pays
+    assert help_s < torch_s, (help_s, torch_s)  # no torch/TF at import time
     mods = subprocess.run([sys.executable, "-c", "import sys, tasknet_edge.cli.cmd_export, "
                            "tasknet_edge.export.pipeline, tasknet_edge.export.runs_export; "
                            "print(sorted(m for m in ('torch', 'tensorflow', 'onnx', 'onnxruntime') if m in sys.modules))"],
