@@ -79,9 +79,14 @@ def _robot_python() -> Path:
     if shutil.which("make") is None:
         pytest.skip(".venv-robot is missing and 'make' is not installed to build it (make robot-venv)")
     res = subprocess.run(["make", "-C", str(ROOT), "robot-venv"], capture_output=True, text=True, timeout=600)
-    if res.returncode != 0 or not py.exists():
-        tail = (res.stderr or res.stdout).strip().splitlines()[-1:] or ["no output"]
-        pytest.skip(f".venv-robot is missing and 'make robot-venv' failed (PyPI unreachable?): {tail[0][:200]}")
+    if res.returncode != 0:
+        # the cause as make and the installer gave it: the last line that names an error, else the last line
+        lines = [ln.strip() for ln in (res.stderr + "\n" + res.stdout).splitlines() if ln.strip()]
+        cause = next((ln for ln in reversed(lines) if "error" in ln.lower() or "needs" in ln), None)
+        pytest.skip(f".venv-robot is missing and 'make robot-venv' failed (exit {res.returncode}): "
+                    f"{(cause or (lines[-1] if lines else 'no output'))[:300]}")
+    if not py.exists():
+        pytest.skip(f"'make robot-venv' succeeded but left no {py}")
     return py
 
 
