@@ -11,8 +11,9 @@ import.  ``--tests-rev`` takes ``tests/`` from a git revision (the score of an o
 today's code).  mutmut runs only the tests that reach the mutated function (its own coverage pass), one
 mutant at a time (``--jobs``); minutes to tens of minutes a module on two cores, so not part of make test.
 
-Score: mutants killed (a test failed, or it hung past mutmut's timeout) over all mutants made; a mutant no
-test reaches counts as surviving.
+Score: mutants killed (a test failed, or it hung past mutmut's timeout) over the mutants tested (all those
+made, or with ``--sample N`` N of them evenly spaced in name order: the same code gives the same sample, so
+scores before and after a change of the tests compare); a mutant no test reaches counts as surviving.
 """
 
 from __future__ import annotations
@@ -85,7 +86,7 @@ def _toml_list(items: tuple[str, ...] | list[str]) -> str:
     return "[" + ", ".join(json.dumps(i) for i in items) + "]"
 
 
-def configure(repo: Path, target: Target, jobs_timeout_multiplier: float) -> None:
+def configure(repo: Path, target: Target, timeout_multiplier: float) -> None:
     """mutmut's settings for ``target`` in the copy's pyproject.toml."""
     existing = [t for t in target.tests if not t.startswith("tests/") or (repo / t.split("::")[0]).exists()]
     with open(repo / "pyproject.toml", "a") as f:
@@ -98,7 +99,7 @@ pytest_add_cli_args = ["-p", "no:xdist", "-p", "no:cacheprovider", "-p", "no:tim
 # torch is not fork-safe after use: fork each mutant from a clean server process
 process_isolation = "forkserver"
 use_git_change_detection = false
-timeout_multiplier = {jobs_timeout_multiplier}
+timeout_multiplier = {timeout_multiplier}
 """)
 
 
@@ -173,25 +174,36 @@ def _changed_lines(diff: str) -> list[str]:
     return [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("-") and not ln.startswith("---")]
 
 
-def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: float, log) -> dict[str, Any]:
+def _natural(name: str) -> tuple[str, int]:
+    """Sort key of a mutant name: its function, then its number."""
+    stem, _, num = name.rpartition("__mutmut_")
+    return stem, int(num) if num.isdigit() else -1
+
+
+def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: float, sample: int | None,
+               log) -> dict[str, Any]:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix=f"mutants-{target.name}-") as tmp:
         repo = make_copy(Path(tmp), nested=True)
         if tests_rev:
             copy_tests(repo, tests_rev)
         configure(repo, target, 15.0)
-        # first pass: mutmut makes every mutant of the files and runs those the patterns name
-        patterns = list(target.mutants)
-        if target.inner is not None:  # mutmut mutates top-level functions: pick the nested one's mutants
-            res = _mutmut(repo, ["run", "--max-children", str(jobs), "tasknet_edge.none_yet"], log, timeout_s)
-            names = [n for n in statuses(repo, target.files) if any(fnmatch(n, p) for p in patterns)]
+        # first pass: mutmut makes every mutant of the files and maps tests to functions (its coverage
+        # pass); a name that matches nothing stops it there
+        _mutmut(repo, ["run", "--max-children", str(jobs), "tasknet_edge.no_such_mutant"], log, timeout_s)
+        names = sorted((n for n in statuses(repo, target.files) if any(fnmatch(n, p) for p in target.mutants)),
+                       key=_natural)
+        if target.inner is not None:  # mutmut mutates top-level functions: keep the nested one's mutants
             keep = inner_lines(repo, target.files[0], *target.inner)
             d = diffs(repo, names, target.files[0])
-            patterns = [n for n in names if _changed_lines(d[n]) and all(c in keep for c in _changed_lines(d[n]))]
-            if not patterns:
-                raise RuntimeError(f"{target.name}: no mutant of {target.inner[1]} found")
-        res = _mutmut(repo, ["run", "--max-children", str(jobs), *patterns], log, timeout_s)
-        status = {n: s for n, s in statuses(repo, target.files).items() if any(fnmatch(n, p) for p in patterns)}
+            names = [n for n in names if _changed_lines(d[n]) and all(c in keep for c in _changed_lines(d[n]))]
+        if not names:
+            raise RuntimeError(f"{target.name}: mutmut made no mutant the patterns select")
+        made = len(names)
+        if sample and made > sample:  # evenly spaced, so the same code gives the same sample
+            names = [names[i * made // sample] for i in range(sample)]
+        res = _mutmut(repo, ["run", "--max-children", str(jobs), *names], log, timeout_s)
+        status = {n: s for n, s in statuses(repo, target.files).items() if n in set(names)}
         if not status or all(s == "not checked" for s in status.values()):
             raise RuntimeError(f"{target.name}: mutmut ran no mutant (exit {res.returncode}): "
                                f"{(res.stdout + res.stderr).strip()[-300:]}")
@@ -200,7 +212,7 @@ def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: f
         survivor_diffs = diffs(repo, survivors, target.files[0]) if survivors else {}
     killed = sum(counts[s] for s in KILLED)
     return {"module": target.name, "what": target.what, "files": list(target.files), "tests": list(target.tests),
-            "mutants": len(status), "killed": killed, "counts": dict(sorted(counts.items())),
+            "mutants_made": made, "mutants": len(status), "killed": killed, "counts": dict(sorted(counts.items())),
             "score": round(killed / len(status), 4),
             "survivors": [{"name": n, "status": status[n], "diff": re.sub(r"^(---|\+\+\+) .*\n", "", survivor_diffs[n],
                                                                           flags=re.M)} for n in survivors],
@@ -214,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tests-rev", help="take tests/ from this git revision (e.g. the suite before a change)")
     ap.add_argument("--jobs", type=int, default=1, help="mutants tested at once (default 1: CPU is shared)")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per mutmut run")
+    ap.add_argument("--sample", type=int, help="test at most this many mutants a module, evenly spaced")
     ap.add_argument("--out", type=Path, default=OUT, help="the JSON record (merged by label and module)")
     ap.add_argument("--log", type=Path, default=Path(tempfile.gettempdir()) / "tasknet-mutation.log")
     args = ap.parse_args(argv)
@@ -223,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
         "what": "mutmut mutation score per module against its covering tests (benchmarks/mutation.py)", "runs": {}}
     with open(args.log, "a") as log:
         for target in (t for t in TARGETS if not args.only or t.name in args.only):
-            row = run_target(target, tests_rev=args.tests_rev, jobs=args.jobs, timeout_s=args.timeout, log=log)
+            row = run_target(target, tests_rev=args.tests_rev, jobs=args.jobs, timeout_s=args.timeout,
+                             sample=args.sample, log=log)
             row.update({"code_commit": commit, "tests_rev": args.tests_rev or commit,
                         "load_avg_1m": round(os.getloadavg()[0], 2),
                         "measured": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})

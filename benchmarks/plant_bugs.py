@@ -69,7 +69,7 @@ PLANTS: tuple[Plant, ...] = (
           "export/runtime.py",
           "np.clip(np.rint(x / scale) + zero, info.min, info.max)",
           "np.clip(np.rint(x / scale) + zero + 1, info.min, info.max)",
-          ("tests/test_export.py",)),
+          ("tests/test_export.py::test_message_bytes_match_pytorch",)),
     Plant("results-shifted-by-one-message-batch", 6,
           "the server answers each message with the result of the next robot's (or next batch's) messages",
           "tasknet_edge/link/server.py",
@@ -81,8 +81,7 @@ PLANTS: tuple[Plant, ...] = (
           "export/edgetpu_check.py",
           "from __future__ import annotations\n",
           "from __future__ import annotations\n\nimport tasknet_edge.planted_missing_module  # noqa: F401\n",
-          ("tests/test_export.py", "tests/test_export_cuts.py", "-k",
-           "edgetpu_check or categorical or cut or prefix")),
+          ("tests/test_export.py::test_edgetpu_check_is_in_the_report",)),
 )
 
 
@@ -126,8 +125,10 @@ def run_tests(repo: Path, tests: tuple[str, ...], timeout_s: float) -> dict[str,
     except subprocess.TimeoutExpired as e:
         code, out = -1, f"timed out after {timeout_s:g} s\n{e.stdout or ''}"
     failed = sorted(set(re.findall(r"^(?:FAILED|ERROR) (\S+)", out, re.M)))
-    tail = [line for line in out.splitlines() if line.strip()][-1:] or [""]
-    return {"exit_code": code, "failed": failed, "summary": tail[0][:300], "seconds": round(time.perf_counter() - t0, 1)}
+    counts = re.findall(r"^=*\s*(\d+ (?:passed|failed|error|skipped|deselected).*?)\s*=*$", out, re.M)
+    why = re.findall(r"^E\s+(.+)$", out, re.M)  # the first assertion or error a failing test printed
+    return {"exit_code": code, "failed": failed, "summary": (counts[-1] if counts else out.strip()[-200:])[:300],
+            "first_error": why[0][:300] if why else None, "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def verdict(planted: dict[str, Any], control: dict[str, Any] | None) -> str:
