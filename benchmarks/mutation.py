@@ -61,7 +61,7 @@ TARGETS: tuple[Target, ...] = (
             "header or split_bench or frames or parse or truncation or bad_frames or tags or codec_id or block "
             "or frame or results")),
     Target("restarts", "restart rules", ("tasknet_edge/restarts.py",), ("tasknet_edge.restarts.*",),
-           ("tests/test_claims.py", "tests/test_core.py", "-k", "chance or floor_rule or restarted or stuck")),
+           ("tests/test_claims.py", "tests/test_core.py", "-k", "chance or floor_rule or boundaries or restarted or stuck")),
     Target("floor", "the sweep's restart floor (sweep.floor_for)", ("tasknet_edge/sweep.py",),
            ("tasknet_edge.sweep.x_sweep__mutmut_*",), ("tests/test_claims.py", "-k", "floor"),
            inner=("sweep", "floor_for")),

@@ -63,6 +63,28 @@ def test_floor_rule():
     assert restarts.attempt_settings(7, 4e-3, 2) == (2007, 1e-3)
 
 
+def test_restart_rules_at_their_boundaries():
+    assert restarts.chance_threshold(1) == 0.5 and restarts.chance_threshold(6) == 0.5
+    assert restarts.chance_threshold(7) == pytest.approx(3 / 7) and restarts.chance_threshold(100) == pytest.approx(0.03)
+    assert [restarts.judged_after(e) for e in (1, 2, 3, 4, 10, 11, 20)] == [1, 1, 1, 2, 3, 4, 6]
+    assert restarts.is_stuck(0.29, 10, epoch=1, epochs=1) and not restarts.is_stuck(0.3, 10, epoch=1, epochs=1)
+    assert restarts.is_stuck(0.49, 2, epoch=2, epochs=4) and not restarts.is_stuck(0.49, 2, epoch=1, epochs=4)
+    # collapsed from COLLAPSE_RATIO of the mean's error on, once judged; never without a mean to compare with
+    assert restarts.is_collapsed(0.97, 1.0, epoch=3, epochs=10) and not restarts.is_collapsed(0.969, 1.0, 3, 10)
+    assert not restarts.is_collapsed(2.0, 1.0, epoch=2, epochs=10) and not restarts.is_collapsed(1.0, 0.0, 3, 10)
+    assert restarts.rules_for(True, True) == ["stuck-near-chance", "floor"] and restarts.rules_for(True, False) == []
+    assert restarts.rules_for(False, False) == ["collapse"]
+    # the floor: exactly FLOOR_MARGIN below is accepted, a hair more is not; collapse, then stuck, take precedence
+    assert restarts.restart_reason(0.969, stuck=False, floor=0.974) is None
+    assert restarts.restart_reason(0.9689, stuck=False, floor=0.974) == (
+        "valid accuracy 0.9689 below a smaller Z's 0.9740 by more than 0.5 points")
+    assert restarts.restart_reason(None, stuck=False, floor=0.974) is None  # a regressor has no floor
+    assert restarts.restart_reason(0.1, stuck=True, floor=0.9) == "stuck near chance (valid accuracy 0.100)"
+    assert restarts.restart_reason(0.1, stuck=True, floor=0.9, collapsed=True).startswith("collapsed: ")
+    assert restarts.attempt_settings(2**32 - 1, 1e-3, 1) == (999, 5e-4)  # the seed wraps, the rate halves
+    assert restarts.attempt_settings(5, 8e-3, 3) == (3005, 1e-3)
+
+
 def test_a_point_below_its_floor_is_restarted_and_says_why(small, tmp_path, monkeypatch):
     """The floor rule in train_point: an impossible floor forces every attempt; the best one is kept."""
     monkeypatch.setattr(restarts, "chance_threshold", lambda _n: 0.0)  # never stuck: the floor alone decides
