@@ -73,7 +73,7 @@ TARGETS: tuple[Target, ...] = (
            ("tasknet_edge/export/tflite_export.py",),
            ("tasknet_edge.export.tflite_export.x_pixel_grid__mutmut_*",
             "tasknet_edge.export.tflite_export.x_pin_input_range__mutmut_*"),
-           ("tests/test_export.py", "-k", "pinned or pixel_grid")),
+           ("tests/test_export.py", "-k", "pinned or pixel_grid or grid_and_its_pin")),
     Target("partitioner", "the emulated Edge TPU check's partitioner", ("tasknet_edge/export/edgetpu_check.py",),
            ("tasknet_edge.export.edgetpu_check.x__partition__mutmut_*",
             "tasknet_edge.export.edgetpu_check.x*_Judge*is_input_edge__mutmut_*",

@@ -448,3 +448,30 @@ def test_onnx_check_tolerance_scales_with_the_outputs(tmp_path):
     assert check_onnx(near, path, x) > 1e-4
     with pytest.raises(RuntimeError, match="disagrees"):
         check_onnx(Scaled(lin, 1.001), path, x)
+
+
+def test_the_input_grid_and_its_pin_at_the_boundaries():
+    """pixel_grid tells k/255 from k/256 within 1e-3 of a step; pin_input_range adds one sample holding the
+    range's ends only when the calibration does not reach them, and leaves data outside [0, 1] alone."""
+    from tasknet_edge.export.tflite_export import pin_input_range, pixel_grid
+
+    k = np.arange(256, dtype=np.float64)
+    assert pixel_grid(k / 255) == 255 and pixel_grid(k[:255] / 256) == 256 and pixel_grid(np.array([0.0, 1.0])) == 255
+    assert pixel_grid(k / 255 + 0.9e-3 / 255) == 255 and pixel_grid(k[1:] / 255 + 1.1e-3 / 255) is None
+    assert pixel_grid(np.array([0.5])) == 256 and pixel_grid(np.array([0.3])) is None  # 255 is tried first
+    full = (k / 255).astype(np.float32).reshape(1, 1, 16, 16)
+    out, info = pin_input_range(full)
+    assert out is full and info == {"pinned": True, "pixel_grid": "1/255", "range": [0.0, 1.0]}  # already [0, 1]
+    part = full[:, :, 1:15]  # k/255 without 0 and 255
+    out, info = pin_input_range(np.concatenate([part, part]))
+    assert out.shape == (3, 1, 14, 16) and np.array_equal(out[:2], np.concatenate([part, part]))
+    assert out[2, 0, 0, 0] == 0.0 and out[2, 0, -1, -1] == 1.0 and np.array_equal(out[2, 0, 0, 1:], part[0, 0, 0, 1:])
+    mn = (k / 256).astype(np.float32).reshape(1, 256)
+    out, info = pin_input_range(mn)
+    assert out is mn and info["range"] == [0.0, 255 / 256] and info["pixel_grid"] == "1/256"
+    for lo, hi in ((-0.01, 0.5), (0.0, 1.01)):
+        feats = np.array([[lo, hi]], np.float32)
+        out, info = pin_input_range(feats)
+        assert out is feats and info == {"pinned": False, "pixel_grid": None}
+    edge = np.array([[0.0, 1.0]], np.float32)
+    assert pin_input_range(edge)[0] is edge  # exactly [0, 1]: inside, and already pinned
