@@ -7,7 +7,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= runs/demo
 
-.PHONY: venv demo test lint bench clean robot-venv figures
+.PHONY: venv demo test lint bench clean robot-venv figures mutants plant-bugs
 
 # Python's default: cache compiled bytecode in the venv.  With PYTHONDONTWRITEBYTECODE=1 in the environment
 # (as on the CI machines here) every test process would compile torch and TensorFlow from source again.
@@ -87,3 +87,15 @@ $(ROBOT_STAMP): Makefile
 # make figures : the README's figures table, regenerated from the benchmarks' records in docs/figures/
 figures: venv
 	$(BIN)/python -m tasknet_edge.figures
+
+# make mutants : mutation testing (mutmut) of the modules where a silent bug costs most, each against the tests
+# that cover it; the score per module and the surviving mutants in docs/figures/mutation.json.  Tens of minutes
+# on two cores, so not part of make test.  MUTANTS_ARGS="--only message --sample 40" narrows it.
+MUTANTS_ARGS ?=
+mutants: venv
+	nice -n 5 $(BIN)/python -m tasknet_edge.benchmarks.mutation $(MUTANTS_ARGS)
+
+# make plant-bugs : plant each known-plausible bug in a temporary copy and run the tests that claim to cover it
+# (caught / missed per bug, docs/figures/plant_bugs.json)
+plant-bugs: venv
+	nice -n 5 $(BIN)/python -m tasknet_edge.benchmarks.plant_bugs
