@@ -233,8 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
-    record = json.loads(args.out.read_text()) if args.out.is_file() else {
-        "what": "mutmut mutation score per module against its covering tests (benchmarks/mutation.py)", "runs": {}}
+    runs = json.loads(args.out.read_text()).get("runs", {}) if args.out.is_file() else {}
     with open(args.log, "a") as log:
         for target in (t for t in TARGETS if not args.only or t.name in args.only):
             row = run_target(target, tests_rev=args.tests_rev, jobs=args.jobs, timeout_s=args.timeout,
@@ -242,12 +241,27 @@ def main(argv: list[str] | None = None) -> int:
             row.update({"code_commit": commit, "tests_rev": args.tests_rev or commit,
                         "load_avg_1m": round(os.getloadavg()[0], 2),
                         "measured": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
-            record["runs"].setdefault(args.label, {})[target.name] = row
+            runs.setdefault(args.label, {})[target.name] = row
             print(f"{args.label:8s} {target.name:20s} score {row['score']:.3f} ({row['killed']}/{row['mutants']}), "
                   f"{len(row['survivors'])} surviving, {row['seconds']:.0f} s", flush=True)
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            args.out.write_text(json.dumps(record, indent=1) + "\n")
+            write_record(args.out, runs)
     return 0
+
+
+def write_record(out: Path, runs: dict[str, dict[str, Any]]) -> Path:
+    """The figures record (README table rows: each module's score under each label) with every run's details."""
+    from tasknet_edge.figures import record
+
+    rows = []
+    for target in TARGETS:
+        got = [(label, r[target.name]) for label, r in runs.items() if target.name in r]
+        if got:
+            scores = ", ".join(f"{label} {r['score']:.2f} ({r['killed']}/{r['mutants']})" for label, r in got)
+            made = got[-1][1]["mutants_made"]
+            rows.append((f"mutation score, {target.what}", f"{scores} of {made} mutants made"))
+    return record(out.stem, "python -m tasknet_edge.benchmarks.mutation --sample 40", rows, out_dir=out.parent,
+                  extra={"score": "killed (a test failed or hung) / mutants tested; no test reaching one: survived",
+                         "runs": runs})
 
 
 if __name__ == "__main__":

@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     plants = [p for p in PLANTS if not args.only or p.name in args.only]
     record = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    rows = {r["name"]: r for r in record.get("plants", [])}
+    rows = {r["name"]: r for r in record.get("plants", [])}  # earlier runs of other plants are kept
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], capture_output=True,
@@ -164,13 +164,19 @@ def main(argv: list[str] | None = None) -> int:
                "load_avg_1m": round(os.getloadavg()[0], 2), "measured": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         rows[plant.name] = row
         print(f"{plant.name:40s} {row['verdict']:15s} {planted['seconds']:7.1f} s  {planted['summary']}", flush=True)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        order = [p.name for p in PLANTS]
-        args.out.write_text(json.dumps({"what": "planted bugs against the tests that claim to cover them "
-                                                "(benchmarks/plant_bugs.py)",
-                                        "plants": sorted(rows.values(), key=lambda r: order.index(r["name"]))},
-                                       indent=1) + "\n")
+        write_record(args.out, rows)
     return 0
+
+
+def write_record(out: Path, rows: dict[str, dict[str, Any]]) -> Path:
+    """The figures record: a README table row per plant (its verdict) and every run's details."""
+    from tasknet_edge.figures import record
+
+    order = [p.name for p in PLANTS]
+    plants = sorted(rows.values(), key=lambda r: order.index(r["name"]))
+    return record(out.stem, "python -m tasknet_edge.benchmarks.plant_bugs",
+                  [(f"planted bug {r['item']}: {r['what']}", r["verdict"]) for r in plants], out_dir=out.parent,
+                  extra={"plants": plants})
 
 
 if __name__ == "__main__":
