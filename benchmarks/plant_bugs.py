@@ -70,12 +70,12 @@ PLANTS: tuple[Plant, ...] = (
           "np.clip(np.rint(x / scale) + zero, info.min, info.max)",
           "np.clip(np.rint(x / scale) + zero + 1, info.min, info.max)",
           ("tests/test_export.py::test_message_bytes_match_pytorch",)),
-    Plant("results-shifted-by-one-message-batch", 6,
-          "the server answers each message with the result of the next robot's (or next batch's) messages",
+    Plant("results-shifted-by-four-messages", 6,
+          "the server answers each message with the result of the message four places on in its batch",
           "tasknet_edge/link/server.py",
           "        payloads = self.results(self.decode(q))\n",
           "        payloads = self.results(self.decode(q))\n"
-          "        payloads = list(payloads[items[-1][3]:]) + list(payloads[:items[-1][3]])\n",
+          "        payloads = list(payloads[4:]) + list(payloads[:4])\n",
           ("tests/test_link.py",)),
     Plant("check-import-fails", 7, "the emulated Edge TPU check cannot be imported",
           "export/edgetpu_check.py",
@@ -173,7 +173,7 @@ def write_record(out: Path, rows: dict[str, dict[str, Any]]) -> Path:
     from tasknet_edge.figures import record
 
     order = [p.name for p in PLANTS]
-    plants = sorted(rows.values(), key=lambda r: order.index(r["name"]))
+    plants = sorted((r for r in rows.values() if r["name"] in order), key=lambda r: order.index(r["name"]))
     return record(out.stem, "python -m tasknet_edge.benchmarks.plant_bugs",
                   [(f"planted bug {r['item']}: {r['what']}", r["verdict"]) for r in plants], out_dir=out.parent,
                   extra={"plants": plants})
