@@ -39,6 +39,14 @@ from tasknet_edge.benchmarks.plant_bugs import ROOT, make_copy
 
 OUT = ROOT / "docs" / "figures" / "mutation.json"
 KILLED = {"killed", "timeout", "caught by type check"}
+# Surviving mutants that compute the same thing for every valid input (argued here, so a survivor is either
+# killed by a test or listed with its reason).
+EQUIVALENT = {
+    "tasknet_edge.message.x_decode_block__mutmut_39":
+        "code index + 128 instead of - 128, then cast to int8: the cast wraps mod 256, so the bytes are the same",
+    "tasknet_edge.message.x_code_block__mutmut_9":
+        "drops the int8 cast before widening: messages are int8 (every caller passes int8 arrays), unchanged by it",
+}
 
 
 @dataclass(frozen=True)
@@ -212,11 +220,14 @@ def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: f
         survivors = sorted(n for n, s in status.items() if s not in KILLED)
         survivor_diffs = diffs(repo, survivors, target.files[0]) if survivors else {}
     killed = sum(counts[s] for s in KILLED)
+    equivalent = [n for n in survivors if n in EQUIVALENT]
     return {"module": target.name, "what": target.what, "files": list(target.files), "tests": list(target.tests),
             "mutants_made": made, "mutants": len(status), "killed": killed, "counts": dict(sorted(counts.items())),
-            "score": round(killed / len(status), 4),
-            "survivors": [{"name": n, "status": status[n], "diff": re.sub(r"^(---|\+\+\+) .*\n", "", survivor_diffs[n],
-                                                                          flags=re.M)} for n in survivors],
+            "score": round(killed / len(status), 4), "equivalent": len(equivalent),
+            "score_without_equivalent": round(killed / max(1, len(status) - len(equivalent)), 4),
+            "survivors": [{"name": n, "status": status[n], "equivalent": EQUIVALENT.get(n),
+                           "diff": re.sub(r"^(---|\+\+\+) .*\n", "", survivor_diffs[n], flags=re.M)}
+                          for n in survivors],
             "seconds": round(time.perf_counter() - t0, 1)}
 
 
