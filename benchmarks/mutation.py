@@ -220,15 +220,22 @@ def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: f
         survivors = sorted(n for n, s in status.items() if s not in KILLED)
         survivor_diffs = diffs(repo, survivors, target.files[0]) if survivors else {}
     killed = sum(counts[s] for s in KILLED)
-    equivalent = [n for n in survivors if n in EQUIVALENT]
     return {"module": target.name, "what": target.what, "files": list(target.files), "tests": list(target.tests),
             "mutants_made": made, "mutants": len(status), "killed": killed, "counts": dict(sorted(counts.items())),
-            "score": round(killed / len(status), 4), "equivalent": len(equivalent),
-            "score_without_equivalent": round(killed / max(1, len(status) - len(equivalent)), 4),
-            "survivors": [{"name": n, "status": status[n], "equivalent": EQUIVALENT.get(n),
+            "score": round(killed / len(status), 4),
+            "survivors": [{"name": n, "status": status[n],
                            "diff": re.sub(r"^(---|\+\+\+) .*\n", "", survivor_diffs[n], flags=re.M)}
                           for n in survivors],
             "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def annotate(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` with each survivor's equivalence argument (``EQUIVALENT``) and the score without those."""
+    for s in row["survivors"]:
+        s["equivalent"] = EQUIVALENT.get(s["name"])
+    row["equivalent"] = sum(1 for s in row["survivors"] if s["equivalent"])
+    row["score_without_equivalent"] = round(row["killed"] / max(1, row["mutants"] - row["equivalent"]), 4)
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,7 +272,7 @@ def write_record(out: Path, runs: dict[str, dict[str, Any]]) -> Path:
 
     rows = []
     for target in TARGETS:
-        got = [(label, r[target.name]) for label, r in runs.items() if target.name in r]
+        got = [(label, annotate(r[target.name])) for label, r in runs.items() if target.name in r]
         if got:
             scores = ", ".join(f"{label} {r['score']:.2f} ({r['killed']}/{r['mutants']})" for label, r in got)
             made = got[-1][1]["mutants_made"]
