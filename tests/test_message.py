@@ -30,7 +30,8 @@ def test_scalar_bytes_round_half_to_even_and_saturate_as_training_does():
     assert got.dtype == np.int8 and got.tolist() == [want]
     assert to_message(torch.from_numpy(z)).tolist() == [want]  # the torch side sends the very same bytes
     assert msg.encode(z.reshape(1, 2, 5)).tolist() == [want]  # any [N, ...] output is flattened per sample
-    assert np.array_equal(msg.decode(np.array([want], np.int8)), np.array([want], np.float32) / 128)
+    z_sent = msg.decode(np.array([want], np.int8))
+    assert z_sent.dtype == np.float32 and np.array_equal(z_sent, np.array([want], np.float32) / 128)  # ONNX's input
 
 
 def test_categorical_bytes_are_argmax_codes_and_decode_to_one_hot():
