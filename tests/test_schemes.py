@@ -29,7 +29,8 @@ def test_the_schemes_and_their_flags():
     assert flags == {"tasknet": (True, False, False, None, True), "task-aware": (True, False, False, 0.0, True),
                      "task-agnostic": (False, False, True, None, True), "end-to-end": (True, True, False, None, True),
                      "uncompressed": (False, False, False, None, False)}
-    with pytest.raises(UserError, match="tasknet"):
+    with pytest.raises(UserError, match="unknown scheme 'tasknt'; valid: end-to-end, task-agnostic, task-aware, "
+                                        "tasknet, uncompressed"):
         get_scheme("tasknt")
 
 
