@@ -149,3 +149,34 @@ def test_codec_ids_are_pinned_and_payload_kinds_never_share_one():
     ids = [(f.codec_id(f"{i:064x}", "b" * 64), f.codec_id(f"{i:064x}", "b" * 64, "c" * 64)) for i in range(3000)]
     assert all(0 <= a < 4096 and 0 <= b < 4096 and a != b for a, b in ids)
     assert len({a for a, _ in ids}) > 2000  # 12 bits of a hash: spread, not a handful of values
+    # robot 1480's two hashes collide (3621): the entropy-coded id moves to the next value
+    assert (f.codec_id(f"{1480:064x}", "b" * 64), f.codec_id(f"{1480:064x}", "b" * 64, "c" * 64)) == (3621, 3622)
+
+
+def test_refusals_say_what_is_wrong():
+    head, batch = bytes.fromhex("4abc3412"), bytes.fromhex("6abc3412")
+    cases = [
+        (bytes([0x8A]) + head[1:] + b"\x01", "frame version 2, this end speaks 1"),
+        (head + b"x" * (f.MAX_PAYLOAD + 1), "payload of 4097 B exceeds 4096 B"),
+        (head, "frame of 4 B is shorter than a header and one byte"),
+        (batch + bytes([1, 2]) + b"a", "batch of 2 x 2 B has 1 B of payload"),
+        (batch + b"\x01", "batch frame shorter than its header"),
+        (batch + bytes([1, 0, 0]), "block frame has no payload"),
+        (batch + bytes([1, 0]) + b"\x01a\x80", "bad payload length field"),
+        (batch + bytes([1, 0]) + b"\x01a\x03bc", "payload of 3 B runs past the frame's end"),
+        (batch + bytes([1, 0]) + b"\x01a\x02bcde", "2 B after the last payload"),
+        (batch + bytes([1, 0]) + b"\x01a\x80\x00", "payload length 0 out of 1..4096"),
+    ]
+    for data, why in cases:
+        with pytest.raises(f.FrameError, match=f"^{why}$"):
+            f.decode(data)
+    with pytest.raises(f.FrameError, match="^codec id abc, this server decodes abd$"):
+        f.decode(head + b"\x01", codec=0xABD)
+    with pytest.raises(ValueError, match="^a frame carries 1..256 messages, not 0$"):
+        f.encode(1, 0, [])
+
+
+def test_a_one_message_block_is_tagged_over_its_key():
+    data = f.encode_block(0x10, 1, 1, b"\x05", tag_key=KEY, key_expr="tasknet/r1/0/in")
+    assert data == f.encode(0x10, 1, [b"\x05"], tag_key=KEY, key_expr="tasknet/r1/0/in")
+    assert f.decode(data, tag_key=KEY, key_expr="tasknet/r1/0/in").payloads == [b"\x05"]
