@@ -234,10 +234,22 @@ def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: f
             "seconds": round(time.perf_counter() - t0, 1)}
 
 
+# Survivors of a recorded run that a test written after it kills: the test, checked by applying the mutant's
+# diff to a copy of the tree and running that test file (not a new mutmut run).
+KILLED_AFTER_RUN = {
+    "tasknet_edge.message.x_decode__mutmut_27":
+        "tests/test_message.py::test_scalar_bytes_round_half_to_even_and_saturate_as_training_does (float32)",
+    "tasknet_edge.schemes.x_get_scheme__mutmut_3": "tests/test_schemes.py::test_the_schemes_and_their_flags",
+    "tasknet_edge.schemes.x_get_scheme__mutmut_9": "tests/test_schemes.py::test_the_schemes_and_their_flags",
+}
+
+
 def annotate(row: dict[str, Any]) -> dict[str, Any]:
-    """``row`` with each survivor's equivalence argument (``EQUIVALENT``) and the score without those."""
+    """``row`` with each survivor's equivalence argument (``EQUIVALENT``) or the test written since that kills
+    it (``KILLED_AFTER_RUN``), and the score without the equivalent ones."""
     for s in row["survivors"]:
         s["equivalent"] = EQUIVALENT.get(s["name"])
+        s["killed_after_run_by"] = KILLED_AFTER_RUN.get(s["name"])
     row["equivalent"] = sum(1 for s in row["survivors"] if s["equivalent"])
     row["score_without_equivalent"] = round(row["killed"] / max(1, row["mutants"] - row["equivalent"]), 4)
     return row
