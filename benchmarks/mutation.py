@@ -292,8 +292,9 @@ def write_record(out: Path, runs: dict[str, dict[str, Any]]) -> Path:
         got = [(label, annotate(r[target.name])) for label, r in runs.items() if target.name in r]
         if got:
             scores = ", ".join(f"{label} {r['score']:.2f} ({r['killed']}/{r['mutants']}"
-                               + (f", {r['equivalent']} equivalent)" if r["equivalent"] else ")") for label, r in got)
-            made = got[-1][1]["mutants_made"]
+                               + (f", {r['equivalent']} equivalent" if r["equivalent"] else "")
+                               + (f"; {r['partial']})" if r.get("partial") else ")") for label, r in got)
+            made = next((r["mutants_made"] for _, r in got if r.get("mutants_made")), "?")
             rows.append((f"mutation score, {target.what}", f"{scores} of {made} mutants made"))
     return record(out.stem, "python -m tasknet_edge.benchmarks.mutation --sample 40", rows, out_dir=out.parent,
                   extra={"score": "killed (a test failed or hung) / mutants tested; no test reaching one: survived",
