@@ -46,6 +46,9 @@ EQUIVALENT = {
         "code index + 128 instead of - 128, then cast to int8: the cast wraps mod 256, so the bytes are the same",
     "tasknet_edge.message.x_code_block__mutmut_9":
         "drops the int8 cast before widening: messages are int8 (every caller passes int8 arrays), unchanged by it",
+    "tasknet_edge.export.tflite_export.x_pixel_grid__mutmut_9":
+        "<= instead of < against 1e-3 of a step: only a distance of exactly 1e-3 tells them apart, and no "
+        "float32 pixel times 255 or 256 lands there (a pixel is within ~1e-5 of its grid or far from it)",
     "tasknet_edge.schemes.x_pairwise_task_loss__mutmut_9":
         "log_softmax over dim None: torch's implicit dim for the 2-D [C, K] logits is 1, the dim given",
     "tasknet_edge.schemes.x_refines_one_byte__mutmut_25":
