@@ -234,12 +234,30 @@ def _coded_check(q: np.ndarray, table: np.ndarray) -> dict[str, Any]:
 
 
 def message_agreement(got: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
-    """How exported message bytes compare with PyTorch's: exact fraction and distance in int8 steps."""
-    d = np.abs(got.astype(np.int16) - ref.astype(np.int16))
+    """How exported message bytes compare with PyTorch's: exact fraction and distance in int8 steps, and the
+    mean signed step (a systematic shift, which a within-one-step fraction alone hides)."""
+    signed = got.astype(np.int16) - ref.astype(np.int16)
+    d = np.abs(signed)
     return {"samples": int(d.shape[0]), "values": int(d.size), "exact_fraction": float(np.mean(d == 0)),
             "samples_all_exact_fraction": float(np.mean(np.all(d == 0, axis=1))),
             "within_1_step_fraction": float(np.mean(d <= 1)), "max_abs_steps": int(d.max()),
-            "mean_abs_steps": float(d.mean())}
+            "mean_abs_steps": float(d.mean()), "mean_signed_steps": float(signed.mean())}
+
+
+def input_rounding(enc: Any, x: np.ndarray) -> dict[str, Any] | None:
+    """What the robot runtime feeds the int8/uint8 model for frames ``x``, read back with the model's own
+    input scale and zero point, against the frames, in input steps (None for a float input).  Rounding
+    keeps every value within half a step and the mean near 0; a zero point off by one moves it a whole step."""
+    if enc.input_dtype == np.float32:
+        return None
+    scale, zero = enc.input_quantization
+    info = np.iinfo(enc.input_dtype)
+    q = np.stack([enc.input_tensor(f) for f in x]).astype(np.float64)
+    ref = np.stack([enc._layout(f) for f in x]).astype(np.float64)  # the frames in the model's layout
+    inside = (ref >= (info.min - zero) * scale) & (ref <= (info.max - zero) * scale)  # clipping is no bias
+    d = ((q - zero) * scale - ref)[inside] / scale
+    return {"values": int(d.size), "mean_signed_steps": float(d.mean()), "max_abs_steps": float(np.abs(d).max()),
+            "scale": float(scale), "zero_point": int(zero)}
 
 
 def _task_metrics(out_int8: np.ndarray, out_float: np.ndarray, y: np.ndarray) -> dict[str, Any]:
@@ -256,16 +274,15 @@ def _task_metrics(out_int8: np.ndarray, out_float: np.ndarray, y: np.ndarray) ->
             "prediction_agreement": None}
 
 
-def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any] | None, str | None, str | None]:
-    """Run the emulated Edge TPU compiler check; (dict, log, None) or (None, None, why it is missing)."""
-    try:
-        from tasknet_edge.check.emulator import check_model
-    except ImportError as e:
-        return None, None, f"emulated Edge TPU check unavailable ({e})"
+def _edgetpu_check(model_path: Path, budget_bytes: int) -> tuple[dict[str, Any], str]:
+    """Run the emulated Edge TPU compiler check: (its report as a dict, its log).  The check is part of the
+    package: an import failure is a bug and propagates, never an export without its check."""
+    from tasknet_edge.check.emulator import check_model
+
     rep = check_model(model_path, on_chip_budget_bytes=budget_bytes)
     d = dict(rep.to_dict())
     d.setdefault("exit_code", int(rep.exit_code))
-    return d, rep.to_log(), None
+    return d, rep.to_log()
 
 
 @dataclass
@@ -347,22 +364,22 @@ def _export_robot(p: _Pair, model: nn.Module, rewrite: dict[str, Any], stage: Pa
 
 
 def _check_robot(p: _Pair, robot: _Robot, stage: Path, log: Callable[[str], None] | None,
-                 say: Callable[[str], None]) -> tuple[dict[str, Any] | None, bool, str | None]:
-    """Step 3 (edgetpu): the emulated compiler check; (report, whether its log was written, why missing)."""
+                 say: Callable[[str], None]) -> tuple[dict[str, Any] | None, bool]:
+    """Step 3 (edgetpu): the emulated compiler check; (report, whether its log was written)."""
     if p.target != "edgetpu":
-        return None, False, None
+        return None, False
     say("robot: emulated Edge TPU compiler check")
-    check, check_log, missing = _edgetpu_check(robot.path, p.budget)
-    if check_log is not None:
-        write_text(stage / CHECK_LOG, check_log if check_log.endswith("\n") else check_log + "\n")
+    check, check_log = _edgetpu_check(robot.path, p.budget)
+    write_text(stage / CHECK_LOG, check_log if check_log.endswith("\n") else check_log + "\n")
     if log is not None:
-        log(check_log if check_log is not None else f"note: {missing}")
-    return check, check_log is not None, missing
+        log(check_log)
+    return check, True
 
 
 @dataclass
 class _Parity:
     agreement: dict[str, Any]  # deployed message bytes against PyTorch's
+    rounding: dict[str, Any] | None  # what the runtime feeds the int8/uint8 input, against the frames
     metrics: dict[str, Any]  # task accuracy (or MSE) of the deployed pair and of the float one
     coded: dict[str, Any]  # the deployed messages entropy-coded and decoded back
     prior_source: str
@@ -381,6 +398,7 @@ def _parity(p: _Pair, robot: _Robot, stage: Path, ref_msgs: np.ndarray, prior: n
         enc = RobotEncoder(robot.path, message=p.message)
     got_msgs = enc.encode_many(p.tx)
     agreement = message_agreement(got_msgs, ref_msgs)
+    rounding = input_rounding(enc, p.tx)
     t0 = time.perf_counter()
     table = msg.check_prior(prior if prior is not None else msg.prior_table(_message_histogram(p.robot, p.calib)),
                             p.z)
@@ -390,7 +408,7 @@ def _parity(p: _Pair, robot: _Robot, stage: Path, ref_msgs: np.ndarray, prior: n
     out_float = _torch_server(p.server, ref_msgs)
     metrics = _task_metrics(run_server_onnx(stage / SERVER_FILE, got_msgs), out_float, p.ty)
     ort_diff = float(np.max(np.abs(run_server_onnx(stage / SERVER_FILE, ref_msgs) - out_float)))
-    return _Parity(agreement, metrics, coded, "training split" if prior is not None else "calibration inputs",
+    return _Parity(agreement, rounding, metrics, coded, "training split" if prior is not None else "calibration inputs",
                    ort_diff)
 
 
@@ -403,7 +421,6 @@ class ExportReport:
     server_check: dict[str, Any]
     check: dict[str, Any] | None
     check_logged: bool
-    check_missing: str | None
     parity: _Parity
     tanh_grid_agreement: Any
     steps: dict[str, float]
@@ -433,10 +450,11 @@ class ExportReport:
             "server_onnx": SERVER_FILE, "server_onnx_bytes": (r.path.parent / SERVER_FILE).stat().st_size,
             "server_check": self.server_check, "server_ort_vs_torch_max_abs_diff": par.ort_vs_torch,
             "message": p.message, "message_bytes": p.z, **par.metrics, "message_agreement": par.agreement,
+            "input_rounding": par.rounding,
             "prior": PRIOR_FILE, "prior_source": par.prior_source, "entropy_coded": par.coded,
             **self._ops(), "edgetpu_check": self.check,
             "edgetpu_check_log": CHECK_LOG if self.check_logged else None,
-            "edgetpu_check_missing": self.check_missing, "robot_operators": r.summary["operators"],
+            "robot_operators": r.summary["operators"],
             "interpreter": interpreter_name(), "calib_samples": len(p.calib), "test_samples": len(p.tx),
             "step_seconds": self.steps, "export_seconds": self.export_seconds,
         }
@@ -493,7 +511,7 @@ def export_pair(robot: nn.Module, server: nn.Module, *, calib_x: np.ndarray, tes
         server_check = timed("server_onnx", lambda: export_server_onnx(p.server, p.z, stage / SERVER_FILE,
                                                                        messages=ref_msgs[:64]))
         check = (timed("edgetpu_check", lambda: _check_robot(p, rob, stage, log, say)) if target == "edgetpu"
-                 else (None, False, None))
+                 else (None, False))
         par = timed("parity", lambda: _parity(p, rob, stage, ref_msgs, prior, say, steps))
         grid = tanh_grid_bound(rob.model, p.tx, rob.summary.get("tanh_input"))
         rep = ExportReport(p, rob, server_check, *check, par, grid, steps)

@@ -31,6 +31,13 @@ def test_tasknet_at_z2_beats_chance_and_the_task_agnostic_codec(mnist_home, tmp_
     tn = train_point(ctx, "tasknet", 2, 0.01, tmp_path / "tn", opts, log=lambda *_: None)
     ag = train_point(ctx, "task-agnostic", 2, 0.01, tmp_path / "ag", opts, log=lambda *_: None)
     assert ctx.task_info["test_accuracy"] > 0.9
+    # The baseline learned its own objective, so beating it means something: no attempt collapsed, and its
+    # test reconstruction is clearly below sending nothing (the training mean; measured 0.81 of it, where the
+    # collapse rule draws the line at 0.97).
+    x_train, x_test = (np.asarray(ctx.inputs[s], dtype=np.float64) for s in ("train", "test"))
+    mean_mse = float(((x_test - x_train.mean(axis=0)) ** 2).mean())
+    assert not ag["restart_reasons"], ag["restart_reasons"]
+    assert ag["recon_loss"] < 0.9 * mean_mse, (ag["recon_loss"], mean_mse)
     assert tn["test_accuracy"] > 0.35, tn["test_accuracy"]  # chance is 0.1
     assert tn["test_accuracy"] > ag["test_accuracy"] + 0.15, (tn["test_accuracy"], ag["test_accuracy"])
     assert tn["agreement_with_f"] > ag["agreement_with_f"]
@@ -54,6 +61,28 @@ def test_floor_rule():
     assert "stuck" in restarts.restart_reason(0.1, stuck=True, floor=None)
     assert restarts.attempt_settings(7, 4e-3, 0) == (7, 4e-3)
     assert restarts.attempt_settings(7, 4e-3, 2) == (2007, 1e-3)
+
+
+def test_restart_rules_at_their_boundaries():
+    assert restarts.chance_threshold(1) == 0.5 and restarts.chance_threshold(6) == 0.5
+    assert restarts.chance_threshold(7) == pytest.approx(3 / 7) and restarts.chance_threshold(100) == pytest.approx(0.03)
+    assert [restarts.judged_after(e) for e in (1, 2, 3, 4, 10, 11, 20)] == [1, 1, 1, 2, 3, 4, 6]
+    assert restarts.is_stuck(0.29, 10, epoch=1, epochs=1) and not restarts.is_stuck(0.3, 10, epoch=1, epochs=1)
+    assert restarts.is_stuck(0.49, 2, epoch=2, epochs=4) and not restarts.is_stuck(0.49, 2, epoch=1, epochs=4)
+    # collapsed from COLLAPSE_RATIO of the mean's error on, once judged; never without a mean to compare with
+    assert restarts.is_collapsed(0.97, 1.0, epoch=3, epochs=10) and not restarts.is_collapsed(0.969, 1.0, 3, 10)
+    assert not restarts.is_collapsed(2.0, 1.0, epoch=2, epochs=10) and not restarts.is_collapsed(1.0, 0.0, 3, 10)
+    assert restarts.rules_for(True, True) == ["stuck-near-chance", "floor"] and restarts.rules_for(True, False) == []
+    assert restarts.rules_for(False, False) == ["collapse"]
+    # the floor: exactly FLOOR_MARGIN below is accepted, a hair more is not; collapse, then stuck, take precedence
+    assert restarts.restart_reason(0.969, stuck=False, floor=0.974) is None
+    assert restarts.restart_reason(0.9689, stuck=False, floor=0.974) == (
+        "valid accuracy 0.9689 below a smaller Z's 0.9740 by more than 0.5 points")
+    assert restarts.restart_reason(None, stuck=False, floor=0.974) is None  # a regressor has no floor
+    assert restarts.restart_reason(0.1, stuck=True, floor=0.9) == "stuck near chance (valid accuracy 0.100)"
+    assert restarts.restart_reason(0.1, stuck=True, floor=0.9, collapsed=True).startswith("collapsed: ")
+    assert restarts.attempt_settings(2**32 - 1, 1e-3, 1) == (999, 5e-4)  # the seed wraps, the rate halves
+    assert restarts.attempt_settings(5, 8e-3, 3) == (3005, 1e-3)
 
 
 def test_a_point_below_its_floor_is_restarted_and_says_why(small, tmp_path, monkeypatch):
@@ -100,3 +129,21 @@ def test_codec_checkpoint_describes_its_architecture(mnist_home, tmp_path, monke
     run = load_run(tmp_path / "tasknet_z4_lam0.01", load_data=False, home=mnist_home)
     assert run.codec.config == ckpt["codec_config"]
     assert json.loads((tmp_path / "tasknet_z4_lam0.01" / "metrics.json").read_text())["z"] == 4
+
+
+def test_a_sweep_gives_each_larger_z_the_floor_of_its_smaller_z(mnist_home, tmp_path, monkeypatch):
+    """The floor reaches train_point through the sweep (``sweep.floor_for``), not handed in: with a margin
+    that refuses every point below its floor + 1, Z = 3 is restarted against Z = 2's chosen validation
+    accuracy (capped by f's own), and Z = 2, with no smaller Z, is not."""
+    from tasknet_edge.train.sweep import sweep
+
+    monkeypatch.setattr(restarts, "FLOOR_MARGIN", -1.0)
+    monkeypatch.setattr(restarts, "chance_threshold", lambda _n: 0.0)  # never stuck: the floor alone decides
+    opts = TrainOptions(epochs=1, limit=600, test_limit=200, max_restarts=1, progress=False, message="scalar")
+    res = sweep("mnist", ["tasknet"], [2, 3], [0.01], tmp_path, opts=opts, home=mnist_home, log=lambda *_: None)
+    z2, z3 = res
+    assert (z2["z"], z3["z"]) == (2, 3) and z2["restarts"] == 0, z2["restart_reasons"]
+    own = build_context("mnist", opts=opts, home=mnist_home, log=lambda *_: None).task_info["valid_accuracy"]
+    floor = min(z2["attempts"][z2["chosen_attempt"]]["valid"]["accuracy"], own)
+    assert z3["restarts"] == 1 and len(z3["restart_reasons"]) == 2
+    assert all(f"below a smaller Z's {floor:.4f}" in r for r in z3["restart_reasons"]), (floor, z3["restart_reasons"])
