@@ -90,11 +90,12 @@ TARGETS: tuple[Target, ...] = (
            ("tasknet_edge.export.tflite_export.x_pixel_grid__mutmut_*",
             "tasknet_edge.export.tflite_export.x_pin_input_range__mutmut_*"),
            ("tests/test_export.py", "-k", "pinned or pixel_grid or grid_and_its_pin")),
-    Target("partitioner", "the emulated Edge TPU check's partitioner", ("tasknet_edge/check.py",),
-           ("tasknet_edge.check.x__partition__mutmut_*",
-            "tasknet_edge.check.x*_Judge*is_input_edge__mutmut_*",
-            "tasknet_edge.check.x*_Judge*is_output_edge__mutmut_*",
-            "tasknet_edge.check.x*_Judge*is_edge__mutmut_*"),
+    Target("partitioner", "the emulated Edge TPU check's partitioner",
+           ("tasknet_edge/check/partition.py", "tasknet_edge/check/judge.py"),
+           ("tasknet_edge.check.partition.x_partition__mutmut_*",
+            "tasknet_edge.check.judge.x*Judge*is_input_edge__mutmut_*",
+            "tasknet_edge.check.judge.x*Judge*is_output_edge__mutmut_*",
+            "tasknet_edge.check.judge.x*Judge*is_edge__mutmut_*"),
            ("tests/test_edgetpu_check.py",)),
 )
 
