@@ -224,10 +224,10 @@ class LinkServer:
                 self.errors[refused[0]] += 1
         if refused:
             return self._drop(refused[0], key, refused[1], count=0)
-        f = self._decode(sample, key)
-        if f is None:
+        decoded = self._decode(sample, key)
+        if decoded is None:
             return None
-        n = f.count
+        f, n = decoded
         robot = ids[0]
         evicted = 0
         with self._cond:
@@ -256,8 +256,9 @@ class LinkServer:
         if refused:
             self._drop(*refused, key)
 
-    def _decode(self, sample: Any, key: str) -> Any:
-        """The frame of one admitted sample with payloads of this codec's kind and size, or None (dropped)."""
+    def _decode(self, sample: Any, key: str) -> tuple[Any, int] | None:
+        """The frame of one admitted sample (an entropy-coded block decoded to its messages' bytes) and its
+        message count, or None (dropped)."""
         try:
             data = sample.payload.to_bytes()
             with self._cond:
@@ -282,7 +283,7 @@ class LinkServer:
         if any(len(p) != self.z for p in f.payloads) and self.prior is None:
             return self._drop("length", key, f"payload sizes {sorted({len(p) for p in f.payloads})} B, "
                                              f"this codec's messages are {self.z} B")
-        return f
+        return f, n
 
     def _make_room(self, r: _Robot, n: int) -> tuple[bool, int]:
         """Room in the queue for ``n`` messages of ``r``: drop the newest frames of whoever has the most
