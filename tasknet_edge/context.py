@@ -18,6 +18,7 @@ from torch import nn
 from .codec import Codec
 from .errors import UserError
 from .hardware import channels_last
+from .layouts import split_notes
 from .message import resolve_kind
 from .options import TrainOptions
 from .recipes import get_recipe
@@ -65,6 +66,8 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
         if cut not in valid and not recipe.any_module_path:
             raise UserError(f"unknown cut {cut!r} for recipe {recipe.name!r}; valid: {', '.join(valid) or 'none'}")
     data = recipe.load_data(opts.data_dir)
+    for line in split_notes(data.info):
+        log(line)
     if opts.limit:
         data = replace(data, train=data.train.head(opts.limit), valid=data.valid.head(max(opts.limit // 5, 200)))
     if opts.test_limit:

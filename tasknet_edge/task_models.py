@@ -34,6 +34,8 @@ from .artifacts import (
     write_json,
 )
 from .errors import UserError, one_line, reading
+from .layouts import split_notes
+from .probe import check_output_width
 from .records import read_task_model_record
 
 
@@ -296,6 +298,8 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     ``limit`` trains on a slice (for tests).  ``min_accuracy`` gates on the validation split.
     """
     data = recipe.load_data(data_dir)
+    for line in split_notes(data.info):
+        log(line)
     out = model_dir(recipe, data.sha256, home)
     if not force and (info := _stored(recipe, data, out, log)) is not None:
         return info
@@ -311,6 +315,8 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     torch.manual_seed(seed)  # the initial weights too, not only the training order, come from the seed
     model = recipe.build_task_model()
     _check_can_store(out, model)
+    if recipe.task == "classification":
+        check_output_width(model, recipe, recipe.display_name)
     init = recipe.init_pretraining(model)
     t0 = time.time()
     hist = fit_classifier(model, data, seed=seed, progress=progress, log=log, **kwargs)
@@ -381,6 +387,8 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None
     except RuntimeError as e:
         raise UserError(f"the task network of {recipe.display_name!r} does not take this data (one input "
                         f"{tuple(x.shape[1:])}): {one_line(str(e), 200)}") from None
+    if recipe.task == "classification":
+        check_output_width(model, recipe, f"weights {str(weights)!r}")
     test_acc = accuracy(predict_logits(model, data.test.x, batch_size=256), data.test.y)
     valid_acc = accuracy(predict_logits(model, data.valid.x, batch_size=256), data.valid.y)
     _gate(recipe, valid_acc, min_accuracy, f"weights {str(weights)!r}")

@@ -1,8 +1,9 @@
 """The data a user already has, read into train / valid / test splits: a folder of images by class, ``.npz``
 arrays, IDX files, and CSV time series cut into windows.
 
-Splits are either given by the files (``train/``, ``valid/``, ``test/`` folders or arrays) or made here,
-reproducibly: seeded and stratified by class, so every class keeps its share in every split.  How they
+Splits are given by the files (any subset of ``train/``, ``valid/``, ``test/`` folders or arrays, the missing
+ones carved from train: :mod:`tasknet_edge.layouts`) or made here, reproducibly: seeded and stratified by
+class, so every class keeps its share in every split.  How they
 were made goes into ``Splits.info["splits"]`` and from there into every manifest.  Every file is read as
 data (images through Pillow, arrays with ``allow_pickle=False``, CSV as text); a problem is one
 :class:`UserError` naming the file.
@@ -21,10 +22,9 @@ from typing import Any
 import numpy as np
 
 from .errors import UserError, one_line, reading
+from .layouts import SPLITS, check_fractions, complete_splits, find_split_dirs
 from .recipes.base import ArraySplit, Splits
 
-SPLITS = ("train", "valid", "test")
-SPLIT_DIRS = {"train": ("train",), "valid": ("valid", "val", "validation"), "test": ("test",)}
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".tif", ".tiff", ".webp")
 FORMATS = ("image-folder", "npz", "idx", "csv-windows")
 MAX_CLASSES = 10_000
@@ -59,32 +59,30 @@ def stratified_split(y: np.ndarray, valid: float, test: float, seed: int) -> dic
     return {s: np.sort(np.concatenate(v)) if v else np.zeros(0, np.int64) for s, v in out.items()}
 
 
-def _check_split_fractions(split: dict[str, Any], where: str) -> tuple[float, float, int]:
-    valid, test, seed = split.get("valid", 0.1), split.get("test", 0.1), split.get("seed", 0)
-    for name, v in (("valid", valid), ("test", test)):
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0 < v < 1:
-            raise UserError(f"{where}: split.{name} must be a fraction in (0, 1), got {v!r}")
-    if valid + test >= 0.9:
-        raise UserError(f"{where}: split.valid + split.test must leave at least 10% to train, got {valid + test:g}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
-        raise UserError(f"{where}: split.seed must be an integer in 0..{2**32 - 1}, got {seed!r}")
-    return float(valid), float(test), int(seed)
-
-
 def _assemble(x: np.ndarray, y: np.ndarray, given: dict[str, np.ndarray] | None, split: dict[str, Any],
-              where: str) -> tuple[dict[str, ArraySplit], str]:
-    """Splits from arrays: the given index sets, or a seeded stratified split."""
+              where: str) -> tuple[dict[str, ArraySplit], str, dict[str, Any]]:
+    """Splits from arrays: the given index sets (the missing ones carved from train), or a seeded
+    stratified split; how they were made, and what was carved from train."""
+    made: dict[str, Any] = {}
     if given is None:
-        valid, test, seed = _check_split_fractions(split, where)
+        valid, test, seed = check_fractions(split, where)
         given = stratified_split(y, valid, test, seed)
         how = f"made: stratified by class, seed {seed}, valid {valid:g}, test {test:g}"
     else:
-        how = "given by the files"
+        given, how, made = complete_splits(y, given, split, where)
     out = {s: ArraySplit(np.ascontiguousarray(x[i]), y[i]) for s, i in given.items()}
     for s in SPLITS:
         if len(out[s]) == 0:
             raise UserError(f"{where}: the {s} split is empty ({len(x)} samples in all)")
-    return out, how
+    return out, how, made
+
+
+def _concat(xs: dict[str, np.ndarray], ys: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The splits' arrays end to end, and each split's index set into them."""
+    order = [s for s in SPLITS if s in xs]
+    n = np.cumsum([0] + [len(ys[s]) for s in order])
+    return (np.concatenate([xs[s] for s in order]), np.concatenate([ys[s] for s in order]),
+            {s: np.arange(n[i], n[i + 1]) for i, s in enumerate(order)})
 
 
 def normalise(splits: dict[str, ArraySplit], norm: Any, where: str) -> tuple[dict[str, ArraySplit], dict[str, Any]]:
@@ -126,10 +124,17 @@ def _check_shape(x: np.ndarray, input_shape: Sequence[int], where: str) -> None:
         raise UserError(f"{where}: the inputs hold NaN or infinite values")
 
 
-def _class_names(names: list[str], where: str) -> None:
+def check_class_names(names: list[str], where: str) -> None:
+    """At least 2 classes, each named once, not absurdly many."""
     if len(names) < 2:
         raise UserError(f"{where}: a classifier needs at least 2 classes, found {len(names)} "
                         f"({', '.join(names) or 'none'})")
+    from collections import Counter
+
+    dups = [n for n, k in Counter(names).items() if k > 1]
+    if dups:
+        raise UserError(f"{where}: class {dups[0]!r} is named {Counter(names)[dups[0]]} times in classes; each "
+                        f"class needs exactly one name (one folder or label each)")
     if len(names) > MAX_CLASSES:
         raise UserError(f"{where}: {len(names)} classes is more than {MAX_CLASSES}")
 
@@ -137,15 +142,35 @@ def _class_names(names: list[str], where: str) -> None:
 # --------------------------------------------------------------------------------------------- formats
 
 
-def _split_dirs(root: Path) -> dict[str, Path] | None:
-    found = {s: next((root / n for n in names if (root / n).is_dir()), None) for s, names in SPLIT_DIRS.items()}
-    if all(v is None for v in found.values()):
-        return None
-    missing = [s for s, v in found.items() if v is None]
-    if missing:
-        raise UserError(f"{str(root)!r} has split folders but no {', '.join(missing)} folder "
-                        f"(give train/, valid/ and test/, or none and let the split be made)")
-    return found  # type: ignore[return-value]
+def folder_classes(root: Path) -> list[str]:
+    """The class names of an image folder: its class folders (under the split folders, when it has them),
+    sorted by name."""
+    dirs = find_split_dirs(root)
+    tops = dirs.values() if dirs else [root]
+    return sorted({p.name for t in tops for p in t.iterdir() if p.is_dir() and not p.name.startswith(".")})
+
+
+def infer_classes(spec: dict[str, Any], path: Path, where: str) -> tuple[int, list[str] | None]:
+    """The number of classes (and their names, when the files name them) a ``[data]`` table's files hold,
+    for a recipe that gives neither ``num_classes`` nor ``classes``: an image folder's class folders, an
+    npz's largest label + 1."""
+    fmt = spec.get("format")
+    if not path.exists():
+        raise UserError(f"{where}: data path {str(path)!r} does not exist (needed to infer the classes; or give "
+                        f"[recipe] num_classes or [data] classes)")
+    if fmt == "image-folder" and path.is_dir():
+        names = folder_classes(path)
+        check_class_names(names, f"image folder {str(path)!r}")
+        return len(names), names
+    if fmt == "npz" and path.is_file():
+        with reading(path, "npz file"), np.load(path, allow_pickle=False) as f:
+            ys = [f[k] for k in f.files if k == "y" or k.startswith("y_")]
+        if not ys or not all(np.issubdtype(y.dtype, np.integer) and y.ndim == 1 and len(y) for y in ys):
+            raise UserError(f"{where}: npz file {str(path)!r} has no integer labels y (or y_train ...) to count "
+                            f"the classes from; give [recipe] num_classes")
+        return int(max(int(y.max()) for y in ys)) + 1, None
+    raise UserError(f"{where}: the classes of {fmt} data cannot be inferred before reading it; give [recipe] "
+                    f"num_classes or [data] classes")
 
 
 def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str] | None,
@@ -157,10 +182,9 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
     c, h, w = (int(v) for v in input_shape)
     if c not in (1, 3):
         raise UserError(f"image folder {str(root)!r}: input_shape must have 1 (grey) or 3 (RGB) channels, got {c}")
-    dirs = _split_dirs(root)
-    tops = dirs.values() if dirs else [root]
-    names = classes or sorted({p.name for t in tops for p in t.iterdir() if p.is_dir() and not p.name.startswith(".")})
-    _class_names(names, f"image folder {str(root)!r}")
+    dirs = find_split_dirs(root)
+    names = classes or folder_classes(root)
+    check_class_names(names, f"image folder {str(root)!r}")
     files: list[Path] = []
 
     def read(top: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -188,15 +212,12 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
 
     if dirs:
         parts = {s: read(d) for s, d in dirs.items()}
-        x = np.concatenate([parts[s][0] for s in SPLITS])
-        y = np.concatenate([parts[s][1] for s in SPLITS])
-        offsets = np.cumsum([0] + [len(parts[s][1]) for s in SPLITS])
-        given = {s: np.arange(offsets[i], offsets[i + 1]) for i, s in enumerate(SPLITS)}
+        x, y, given = _concat({s: p[0] for s, p in parts.items()}, {s: p[1] for s, p in parts.items()})
     else:
         x, y = read(root)
         given = None
-    out, how = _assemble(x, y, given, split, f"image folder {str(root)!r}")
-    return out, names, files, how
+    out, how, made = _assemble(x, y, given, split, f"image folder {str(root)!r}")
+    return out, names, files, (how, made)
 
 
 def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[Path], str]:
@@ -212,17 +233,18 @@ def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any]) -> t
     keys = set(arrays)
     if {"x", "y"} <= keys:
         x, y, given = arrays["x"], arrays["y"], None
-    elif all(f"{a}_{s}" in keys for a in "xy" for s in SPLITS):
-        x = np.concatenate([arrays[f"x_{s}"] for s in SPLITS])
-        y = np.concatenate([arrays[f"y_{s}"] for s in SPLITS])
-        n = np.cumsum([0] + [len(arrays[f"y_{s}"]) for s in SPLITS])
-        given = {s: np.arange(n[i], n[i + 1]) for i, s in enumerate(SPLITS)}
-        for s in SPLITS:
+    elif {"x_train", "y_train"} <= keys:
+        present = [s for s in SPLITS if f"x_{s}" in keys or f"y_{s}" in keys]
+        for s in present:
+            if f"x_{s}" not in keys or f"y_{s}" not in keys:
+                raise UserError(f"{where} has {'x' if f'x_{s}' in keys else 'y'}_{s} but no "
+                                f"{'y' if f'x_{s}' in keys else 'x'}_{s}; give both or neither")
             if len(arrays[f"x_{s}"]) != len(arrays[f"y_{s}"]):
                 raise UserError(f"{where}: x_{s} has {len(arrays[f'x_{s}'])} samples, y_{s} {len(arrays[f'y_{s}'])}")
+        x, y, given = _concat({s: arrays[f"x_{s}"] for s in present}, {s: arrays[f"y_{s}"] for s in present})
     else:
-        raise UserError(f"{where} holds arrays {', '.join(sorted(keys)) or 'none'}; it needs x and y, or x_train, "
-                        f"y_train, x_valid, y_valid, x_test and y_test")
+        raise UserError(f"{where} holds arrays {', '.join(sorted(keys)) or 'none'}; it needs x and y, or x_train and "
+                        f"y_train (and optionally x_valid, y_valid, x_test, y_test)")
     if len(x) != len(y):
         raise UserError(f"{where}: x has {len(x)} samples, y has {len(y)}")
     if not np.issubdtype(x.dtype, np.number) or not np.issubdtype(y.dtype, np.integer) or y.ndim != 1:
@@ -232,8 +254,8 @@ def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any]) -> t
     if x.ndim == len(input_shape) and tuple(x.shape[1:]) == tuple(input_shape)[1:] and input_shape[0] == 1:
         x = x[:, None]  # (N, H, W) grey images
     _check_shape(x, input_shape, where)
-    out, how = _assemble(x, y.astype(np.int64), given, split, where)
-    return out, [path], how
+    out, how, made = _assemble(x, y.astype(np.int64), given, split, where)
+    return out, [path], (how, made)
 
 
 def load_csv_windows(root: Path, columns: list[str], label_column: str, classes: list[str], window: int,
@@ -247,8 +269,8 @@ def load_csv_windows(root: Path, columns: list[str], label_column: str, classes:
     stride = window if stride is None else stride
     if not isinstance(stride, int) or isinstance(stride, bool) or not 1 <= stride <= window:
         raise UserError(f"csv-windows: stride must be an integer in 1..{window}, got {stride!r}")
-    _class_names(classes, "csv-windows classes")
-    dirs = _split_dirs(root) if root.is_dir() else None
+    check_class_names(classes, "csv-windows classes")
+    dirs = find_split_dirs(root) if root.is_dir() else None
     tops: dict[str | None, Path] = dict(dirs) if dirs else {None: root}
     files: list[Path] = []
     parts: dict[str | None, tuple[list[np.ndarray], list[int]]] = {}
@@ -273,16 +295,14 @@ def load_csv_windows(root: Path, columns: list[str], label_column: str, classes:
             raise UserError(f"csv-windows: {str(top)!r} gives no window of {window} samples with one label")
         parts[s] = (xs, ys)
     if dirs:
-        x = np.concatenate([np.stack(parts[s][0]) for s in SPLITS]).astype(np.float32)
-        y = np.concatenate([np.asarray(parts[s][1], np.int64) for s in SPLITS])
-        n = np.cumsum([0] + [len(parts[s][1]) for s in SPLITS])
-        given = {s: np.arange(n[i], n[i + 1]) for i, s in enumerate(SPLITS)}
+        x, y, given = _concat({s: np.stack(p[0]).astype(np.float32) for s, p in parts.items() if s},
+                              {s: np.asarray(p[1], np.int64) for s, p in parts.items() if s})
     else:
         x = np.stack(parts[None][0]).astype(np.float32)
         y = np.asarray(parts[None][1], np.int64)
         given = None
-    out, how = _assemble(x, y, given, split, f"csv-windows {str(root)!r}")
-    return out, files, how, {"windows_dropped_across_label_changes": dropped, "window": window, "stride": stride}
+    out, how, made = _assemble(x, y, given, split, f"csv-windows {str(root)!r}")
+    return out, files, (how, made), {"windows_dropped_across_label_changes": dropped, "window": window, "stride": stride}
 
 
 def _read_csv(path: Path, columns: list[str], label_column: str, classes: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -355,7 +375,7 @@ def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] 
         shape = tuple(input_shape) if input_shape else None
         sp = load_idx_dir(path, num_classes=num_classes or 10, image_size=shape[1:] if shape else None)
         parts = {"train": sp.train, "valid": sp.valid, "test": sp.test}
-        how = sp.info["splits"]
+        how = (sp.info["splits"], {})
         files = []
         root = path
         if shape is not None:
@@ -385,7 +405,9 @@ def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] 
                         f"classifier needs at least 2")
     parts, norm = normalise(parts, spec.get("normalize", "none"), where)
     name = spec.get("name") or (path.name if path.is_dir() else path.stem)
+    how, made = how
     info = {"user_data": True, "format": fmt, "path": os.fspath(path.resolve()), "splits": how,
+            **({"splits_made": made} if made else {}),
             "class_counts": counts, "normalisation": norm, **extra}
     if classes:
         info["classes"] = list(classes)

@@ -200,10 +200,8 @@ class ConfigRecipe(Recipe):
             raise UserError(f"{self.where}: [data] needs input_shape (e.g. [1, 28, 28])")
         self.input_shape = tuple(shape)
         classes = d.get("classes")
-        self.num_classes = r.get("num_classes") or (len(classes) if classes else 0)
-        if not self.num_classes:
-            raise UserError(f"{self.where}: give [recipe] num_classes or [data] classes")
         self.classes = list(classes) if classes else None
+        self.num_classes, self.classes_from = self._classes(r.get("num_classes"), self.classes)
         self.pretrain_kwargs = {**PRETRAIN_DEFAULTS, **cfg.get("pretrain", {})}
         self.train_defaults = dict(cfg.get("train", {}))
         codec = dict(cfg.get("codec", {}))
@@ -216,6 +214,31 @@ class ConfigRecipe(Recipe):
         if "lam" in sweep:
             self.default_lam = float(sweep["lam"])
         self._builder = resolve_callable(m["build"], self.base, self.where, "[model] build") if "build" in m else None
+
+    def _classes(self, num_classes: int | None, classes: list[str] | None) -> tuple[int, str]:
+        """The class count: given, the class list's length, or inferred from the data files (the default
+        data path's class folders or labels); and where it came from."""
+        from tasknet_edge.user_data import check_class_names, infer_classes
+
+        d = self.cfg["data"]
+        if classes is not None:
+            if not all(isinstance(c, str) and c for c in classes):
+                raise UserError(f"{self.where}: [data] classes must be non-empty strings, got {one_line(classes, 80)}")
+            check_class_names(classes, f"{self.where}: [data]")
+            if num_classes is not None and num_classes != len(classes):
+                raise UserError(f"{self.where}: [recipe] num_classes = {num_classes} but [data] classes names "
+                                f"{len(classes)}; give one of them, or make them agree")
+            return len(classes), "[data] classes"
+        if num_classes is not None:
+            if not 2 <= num_classes <= 10_000:
+                raise UserError(f"{self.where}: [recipe] num_classes must be in 2..10000, got {num_classes}")
+            return num_classes, "[recipe] num_classes"
+        if not d.get("path"):
+            raise UserError(f"{self.where}: give [recipe] num_classes or [data] classes (there is no [data] path "
+                            f"to infer them from)")
+        n, names = infer_classes(d, self.base / d["path"], self.where)
+        self.classes = names
+        return n, "inferred from the data files"
 
     def architecture_id(self) -> str:
         import json
@@ -291,7 +314,8 @@ class ConfigRecipe(Recipe):
         return data
 
     def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "file": str(self.path), "config": self.cfg,
+        return {**super().describe(), "classes": self.classes, "classes_from": self.classes_from,
+                "file": str(self.path), "config": self.cfg,
                 "weights_sha256": self.weights_sha256()}
 
 

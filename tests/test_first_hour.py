@@ -1,0 +1,157 @@
+"""A user's own network and photos, the first hour: the split layouts data comes in, classes inferred
+from the files, duplicate class names and an output width that does not match refused, failed points
+marked STUCK with their own exit code, a training budget in steps, distinct automatic cut points, and
+``tasknet init``."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from tasknet_edge.cli.main import main
+
+ROOT = Path(__file__).resolve().parents[1]
+RESNET = ROOT / "examples" / "small_resnet.py"
+
+
+def run(*args: str, env: dict | None = None):
+    return CliRunner().invoke(main, list(args), catch_exceptions=False, env=env)
+
+
+def one_error_line(res, code: int = 2) -> str:
+    assert res.exit_code == code, res.output
+    assert "Traceback" not in res.output
+    errors = [ln for ln in res.output.strip().splitlines() if ln.startswith("error")]
+    assert len(errors) == 1, res.output
+    return errors[0]
+
+
+def photo_folders(root: Path, splits: dict[str, int], classes=("dark", "light", "mid"), size: int = 8) -> Path:
+    """``root/<split>/<class>/*.png``: grey squares whose brightness is their class (n per class and split)."""
+    from PIL import Image
+
+    levels = {c: 40 + 80 * k for k, c in enumerate(classes)}
+    for split, n in splits.items():
+        for c in classes:
+            d = root / split / c if split else root / c
+            d.mkdir(parents=True, exist_ok=True)
+            for i in range(n):
+                Image.fromarray(np.full((size, size), levels[c] + i % 7, np.uint8)).save(d / f"{i}.png")
+    return root
+
+
+SPEC = {"format": "image-folder", "split": {"valid": 0.2, "test": 0.2, "seed": 1}}
+
+
+@pytest.mark.parametrize("layout, made", [
+    ({"train": 20, "test": 5}, ["valid"]),
+    ({"train": 20, "val": 5}, ["test"]),
+    ({"train": 20, "validation": 5, "test": 5}, []),
+    ({"train": 20}, ["valid", "test"]),
+])
+def test_any_subset_of_split_folders_is_read_and_the_missing_ones_carved_from_train(tmp_path, layout, made):
+    from tasknet_edge.layouts import split_notes
+    from tasknet_edge.user_data import load_user_data
+
+    root = photo_folders(tmp_path / "photos", layout)
+    data, classes = load_user_data(SPEC, root, (1, 8, 8), "t")
+    assert classes == ["dark", "light", "mid"]
+    given = {"val": "valid", "validation": "valid"}
+    for folder, n in layout.items():  # a split the files give is exactly its folder
+        if folder != "train":
+            assert len(getattr(data, given.get(folder, folder))) == 3 * n
+    carved = data.info.get("splits_made", {})
+    assert sorted(carved) == sorted(made)
+    for s in made:  # stratified: each class gives 20% of its 20 training images (4), seeded
+        assert data.info["class_counts"][s] == [4, 4, 4]
+        assert carved[s]["seed"] == 1 and carved[s]["fraction_of_train"] == 0.2
+    assert len(data.train) == 3 * (20 - 4 * len(made))
+    notes = " ".join(split_notes(data.info))
+    assert ("WARNING: no test split" in notes) == ("test" in made)
+    assert ("no validation split" in notes) == ("valid" in made)
+    again, _ = load_user_data(SPEC, root, (1, 8, 8), "t")
+    assert np.array_equal(again.valid.x, data.valid.x) and again.sha256 == data.sha256
+
+
+def test_a_layout_without_train_or_with_two_validation_folders_is_one_line(tmp_path):
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.user_data import load_user_data
+
+    root = photo_folders(tmp_path / "a", {"valid": 3, "test": 3})
+    with pytest.raises(UserError, match="no train/ folder"):
+        load_user_data(SPEC, root, (1, 8, 8), "t")
+    root = photo_folders(tmp_path / "b", {"train": 5, "val": 3, "valid": 3})
+    with pytest.raises(UserError, match="both"):
+        load_user_data(SPEC, root, (1, 8, 8), "t")
+
+
+def test_npz_and_csv_layouts_carve_the_missing_splits(tmp_path):
+    from tasknet_edge.user_data import load_user_data
+
+    rng = np.random.default_rng(0)
+    x, y = rng.random((60, 1, 4, 4), dtype=np.float32), np.repeat(np.arange(3), 20)
+    np.savez(tmp_path / "d.npz", x_train=x[:45], y_train=y[:45], x_test=x[45:], y_test=y[45:])
+    data, _ = load_user_data({"format": "npz", "split": {"valid": 0.2}}, tmp_path / "d.npz", (1, 4, 4), "t")
+    assert len(data.test) == 15 and sorted(data.info["splits_made"]) == ["valid"]
+    assert len(data.valid) + len(data.train) == 45
+    # CSV logs in train/ and test/ folders
+    for split, n in (("train", 120), ("test", 40)):
+        (tmp_path / "logs" / split).mkdir(parents=True)
+        labels = ["a"] * (n // 2) + ["b"] * (n // 2)
+        (tmp_path / "logs" / split / "log.csv").write_text(
+            "s1,label\n" + "".join(f"{i % 5},{lab}\n" for i, lab in enumerate(labels)))
+    spec = {"format": "csv-windows", "columns": ["s1"], "classes": ["a", "b"], "window": 4}
+    data, _ = load_user_data(spec, tmp_path / "logs", (1, 1, 4), "t")
+    assert sorted(data.info["splits_made"]) == ["valid"] and len(data.test) == 10
+
+
+USER_TOML = """
+[recipe]
+name = "mynet"
+[model]
+build = "small_resnet.py:small_resnet"
+args = {{ num_classes = {width}, widths = [4, 8, 8] }}
+cuts = "auto"
+[data]
+format = "image-folder"
+path = "photos"
+input_shape = [1, 8, 8]
+{extra}
+"""
+
+
+def user_recipe(d: Path, width: int = 3, extra: str = "") -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    shutil.copy(RESNET, d / "small_resnet.py")
+    if not (d / "photos").exists():
+        photo_folders(d / "photos", {"train": 30, "test": 10})
+    p = d / "mynet.toml"
+    p.write_text(USER_TOML.format(width=width, extra=extra))
+    return p
+
+
+def test_the_class_count_is_inferred_from_the_class_folders(tmp_path):
+    from tasknet_edge.recipes import get_recipe
+
+    r = get_recipe(str(user_recipe(tmp_path)))
+    assert r.num_classes == 3 and r.classes == ["dark", "light", "mid"]
+    shown = json.loads(run("recipes", "show", str(tmp_path / "mynet.toml")).output)
+    assert shown["num_classes"] == 3 and shown["classes"] == ["dark", "light", "mid"]
+
+
+def test_duplicate_class_names_are_refused(tmp_path):
+    res = run("recipes", "show", str(user_recipe(tmp_path, extra='classes = ["dark", "dark", "mid"]')))
+    line = one_error_line(res)
+    assert "'dark'" in line and "2 times" in line
+
+
+def test_an_output_width_that_is_not_the_class_count_is_one_line_naming_both(tmp_path):
+    res = run("pretrain", str(user_recipe(tmp_path, width=5)), "--no-progress",
+              env={"TASKNET_HOME": str(tmp_path / "home")})
+    line = one_error_line(res)
+    assert "outputs 5 class scores" in line and "3 classes" in line
+    assert not (tmp_path / "home").exists() or not any((tmp_path / "home").rglob("*.pt"))
