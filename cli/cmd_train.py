@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -107,7 +108,10 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
     """Train codecs around RECIPE's frozen task network (Algorithm 1) for every scheme x lambda x Z.
 
     Finished points are skipped, so an interrupted sweep resumes.  Writes a run directory per point
-    (manifest.json, codec.pt, metrics.json) and results.csv/.json/.png, and prints a table."""
+    (manifest.json, codec.pt, metrics.json) and results.csv/.json/.png, and prints a table.
+
+    Exit code 3: a point is still at chance after its restarts (marked STUCK in the table, results.json
+    and the plot; one line on stderr names the points and what to try).  Exit code 2: bad input."""
     from tasknet_edge.cli.lists import parse_float_list, parse_int_list, split_names
 
     from tasknet_edge.errors import UserError
@@ -142,7 +146,8 @@ DEMO_ZS, DEMO_EPOCHS = (1, 3), 2
 
 
 def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1) -> list[dict]:
-    from tasknet_edge.report import table
+    from tasknet_edge.errors import EXIT_STUCK
+    from tasknet_edge.report import stuck_summary, table
     from tasknet_edge.sweep import sweep
 
     results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, jobs=jobs, log=_echo)
@@ -150,6 +155,10 @@ def run_sweep(recipe: str, schemes, zs, lams, out, *, cut=None, opts=None, force
     click.echo(table(results))
     click.echo(f"\nresults: {Path(out) / 'results.csv'}, {Path(out) / 'results.json'}, plot: "
                f"{Path(out) / 'results.png'}")
+    stuck = stuck_summary(results)
+    if stuck is not None:
+        click.echo(f"error: {stuck}", err=True)
+        sys.exit(EXIT_STUCK)
     return results
 
 

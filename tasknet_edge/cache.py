@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +51,7 @@ def _valid(path: Path, n: int) -> np.memmap | None:
 
 def frozen_outputs(net: nn.Module, x: np.ndarray, cache_dir: str | os.PathLike, key: str, *, kind: str = "features",
                    batch_size: int = 256, progress: bool = True, dtype: np.dtype | str = np.float32,
-                   ) -> np.memmap:
+                   log: Callable[[str], None] | None = None) -> np.memmap:
     """``net(x)`` for all of ``x`` (N, ...), as a read-only memory map at ``cache_dir/<kind>-<key>.npy``.
 
     The network is run (under ``torch.inference_mode``, in its current mode -- frozen halves are in eval
@@ -77,6 +78,11 @@ def frozen_outputs(net: nn.Module, x: np.ndarray, cache_dir: str | os.PathLike, 
 
     from tqdm.auto import tqdm
 
+    from .progress import bars_shown
+
+    if log is not None:  # minutes on a large split or an early cut: say what runs before it runs
+        log(f"computing the frozen {kind} of {n} inputs once (cached for every later point: {final.name})")
+
     try:
         param = next(net.parameters())
         device = param.device
@@ -85,7 +91,7 @@ def frozen_outputs(net: nn.Module, x: np.ndarray, cache_dir: str | os.PathLike, 
     with atomic_path(final) as tmp:  # a killed computation leaves scratch the next one removes
         out: np.memmap | None = None
         with torch.inference_mode(), tqdm(total=n, desc=f"frozen {kind} ({key})", unit="img",
-                                          disable=not progress, leave=False) as bar:
+                                          disable=not bars_shown(progress), leave=False) as bar:
             for i in range(0, n, batch_size):
                 xb = torch.as_tensor(np.ascontiguousarray(x[i:i + batch_size]), dtype=torch.float32, device=device)
                 fb = net(xb)

@@ -98,10 +98,10 @@ def build_context(recipe_name: str, *, cut: str | None = None, opts: TrainOption
         raise UserError(f"Z = {max_z} is larger than the codec's input at cut {cut or 'none'} ({n_in} values, "
                         f"shape {codec_in_shape}); valid: 1 to {n_in}")
     if cut is not None:
-        inputs = {s: cached_features(prefix, getattr(data, s).x, cache_dir, key(cut, s), progress=opts.progress)
-                  for s in SPLITS}
-    targets = {s: cached_targets(task_model, getattr(data, s).x, cache_dir, key(None, s), progress=False)
-               for s in SPLITS}
+        inputs = {s: cached_features(prefix, getattr(data, s).x, cache_dir, key(cut, s), progress=opts.progress,
+                                     log=lambda m, s=s: log(f"{s}: {m} (prefix up to cut {cut})")) for s in SPLITS}
+    targets = {s: cached_targets(task_model, getattr(data, s).x, cache_dir, key(None, s), progress=False,
+                                 log=lambda m, s=s: log(f"{s}: {m}")) for s in SPLITS}
     # Channels-last convolutions: CPU conv (and above all depthwise-conv) backward is much faster in NHWC.
     # Values are unchanged.
     suffix.to(memory_format=torch.channels_last)

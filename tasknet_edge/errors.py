@@ -13,6 +13,11 @@ import errno
 import os
 from collections.abc import Iterator
 
+# Exit codes: 2 bad input (one line, nothing written); EXIT_STUCK: the command ran, but a trained point is
+# still at chance after its restarts, so its figures are a failure, not a result (one line says what to try).
+EXIT_BAD_INPUT = 2
+EXIT_STUCK = 3
+
 
 class UserError(Exception):
     """Bad input from the user: unknown names, wrong shapes, corrupt or missing files, values out of range."""

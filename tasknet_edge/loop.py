@@ -24,6 +24,8 @@ def run_epochs(step: Callable[[torch.Tensor, int], torch.Tensor], *, n: int, bat
     """
     from tqdm import tqdm
 
+    from .progress import bars_shown
+
     steps_per_epoch = (n + batch_size - 1) // batch_size
     epoch = start_epoch
     for epoch in range(start_epoch, epochs):
@@ -31,10 +33,12 @@ def run_epochs(step: Callable[[torch.Tensor, int], torch.Tensor], *, n: int, bat
             begin_epoch(epoch)
         perm = torch.randperm(n, generator=gen)
         bar = tqdm(range(0, n, batch_size), desc=f"{desc} {epoch + 1}/{epochs}", leave=False,
-                   disable=not progress, unit="batch")
+                   disable=not bars_shown(progress), unit="batch")
         total = 0.0
         for i in bar:
             idx = perm[i : i + batch_size]
+            if len(idx) == 1 and i:  # a batch of one breaks batch norm in training; its sample is in the next epoch's
+                continue
             loss = step(idx, epoch * steps_per_epoch + i // batch_size)
             opt.zero_grad(set_to_none=True)
             loss.backward()

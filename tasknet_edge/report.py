@@ -13,7 +13,7 @@ from .artifacts import atomic_path, write_json
 
 COLUMNS = ["recipe", "data", "scheme", "z", "lam", "cut", "test_accuracy", "uncompressed_test_accuracy", "task_loss",
            "recon_loss", "payload_bytes", "payload_bytes_float32", "message", "train_seconds", "restarts",
-           "recovered"]
+           "recovered", "stuck"]
 LAMBDA_SCHEMES = ("tasknet", "end-to-end")  # the schemes whose objective takes the user's lambda
 COLORS = {"tasknet": "tab:orange", "task-aware": "tab:blue", "task-agnostic": "tab:red", "end-to-end": "black",
           "uncompressed": "tab:green"}
@@ -42,6 +42,8 @@ def table(results: list[dict[str, Any]]) -> str:
                           "test_accuracy": ref["uncompressed_test_accuracy"], "message": "raw input"})
 
     def cell(r: dict[str, Any], c: str) -> str:
+        if c == "test_accuracy" and r.get("stuck"):
+            return f"STUCK {_fmt(r.get(c))}"
         if c == "train_seconds":
             return f"{r[c]:.0f}" if r.get(c) is not None else "-"
         if c == "lam" and r.get("scheme") not in LAMBDA_SCHEMES:
@@ -54,6 +56,24 @@ def table(results: list[dict[str, Any]]) -> str:
              "  ".join("-" * w for w in widths)]
     lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
     return "\n".join(lines)
+
+
+def _label(r: dict[str, Any]) -> str:
+    return f"{r['scheme']} Z={r.get('z')}" + (f" cut {r['cut']}" if r.get("cut") else "")
+
+
+def stuck_summary(results: list[dict[str, Any]]) -> str | None:
+    """One line naming the points still at chance after their restarts and what to try (None: none is)."""
+    stuck = [r for r in sorted(results, key=_order) if r.get("stuck")]
+    if not stuck:
+        return None
+    trained = [r for r in results if r.get("z") is not None]
+    steps = min((r.get("steps") or 0) for r in stuck)
+    lr = min(((r.get("attempts") or [{}])[0].get("lr") or 0.0) for r in stuck)
+    which = "all" if len(stuck) == len(trained) else f"{len(stuck)} of {len(trained)}"
+    return (f"{which} trained points STUCK at chance after their restarts ({', '.join(map(_label, stuck))}): "
+            f"those rows are failures, not results; try more optimizer steps (--steps {max(2 * steps, 2000)}; they "
+            f"had {steps}), a lower learning rate (--lr {lr / 10:g}), or a larger --z")
 
 
 def _order(r: dict[str, Any]) -> tuple:
@@ -92,6 +112,10 @@ def plot(path: Path, results: list[dict[str, Any]], title: str) -> None:
         kw = {"color": COLORS.get(scheme), "marker": "o", "label": label}
         ax1.plot(zs, task, **kw)
         ax2.plot(zs, [r["recon_loss"] for r in rs], **kw)
+        for r, t in zip(rs, task, strict=True):
+            if r.get("stuck"):  # a failure: crossed out and labelled, never read as a point of the curve
+                ax1.plot([r["z"]], [t], marker="x", color="red", markersize=12, ls="none")
+                ax1.annotate("STUCK", (r["z"], t), textcoords="offset points", xytext=(4, 4), color="red", fontsize=8)
     ref = [r for r in results if r["scheme"] == "uncompressed"]
     ref_val = (100 * (1 - ref[0]["test_accuracy"]) if classification else ref[0]["task_loss"]) if ref else None
     if ref_val is None and classification:
@@ -129,8 +153,9 @@ def write_results(out: Path, results: list[dict[str, Any]], recipe, summary: dic
     """Write results.csv, results.json and results.png into ``out``; return the table text."""
     out = Path(out)
     write_csv(out / "results.csv", results)
+    summary = {**(summary or {}), "stuck_points": [_label(r) for r in sorted(results, key=_order) if r.get("stuck")]}
     write_json(out / "results.json", {"recipe": recipe.name, "recipe_ref": recipe.ref, "data": data_name,
-                                      "title": title(recipe, data_name), "summary": summary or {},
+                                      "title": title(recipe, data_name), "summary": summary,
                                       "points": [{k: v for k, v in r.items() if k not in ("history", "attempts")}
                                                  for r in results]})
     if results:

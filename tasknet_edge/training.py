@@ -267,6 +267,10 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
             break
     assert best is not None
     _, codec, task_net, info, chosen = best
+    # still at chance (or sending nothing) after every restart: a failure, never a result
+    stuck = bool(info["stuck"] or info["collapsed"])
+    if stuck:
+        log(f"  STUCK: {attempts[chosen]['reason']} after {len(attempts) - 1} restart(s)")
     test = evaluate(ctx, codec, task_net, "test")
     # The prior table an entropy-coded export ships: the final encoder's training-split byte histogram.
     table = prior_table(message_counts(codec.encoder, ctx.inputs["train"]))
@@ -295,6 +299,8 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         "rate_weight": opts.rate_weight,
         "train_seconds": time.time() - t0,
         "epochs": opts.epochs,
+        "steps": opts.epochs * -(-len(ctx.inputs["train"]) // opts.batch_size),  # the budget (a stuck run stops early)
+        "stuck": stuck,
         "training_precision": "bf16" if use_bf16(opts.precision) else "fp32",
         "restarts": len(attempts) - 1,
         "recovered": len(attempts) > 1 and attempts[chosen]["reason"] is None,

@@ -155,3 +155,32 @@ def test_an_output_width_that_is_not_the_class_count_is_one_line_naming_both(tmp
     line = one_error_line(res)
     assert "outputs 5 class scores" in line and "3 classes" in line
     assert not (tmp_path / "home").exists() or not any((tmp_path / "home").rglob("*.pt"))
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    """The user recipe above (its ResNet, its photo folders), pre-trained once here."""
+    d = tmp_path_factory.mktemp("user")
+    recipe = user_recipe(d / "recipe", extra="[pretrain]\nepochs = 4\nbatch_size = 16\nlr = 0.01")
+    env = {"TASKNET_HOME": str(d / "home")}
+    res = run("pretrain", str(recipe), "--no-progress", env=env)
+    assert res.exit_code == 0, res.output
+    return recipe, env
+
+
+def test_a_point_still_at_chance_after_its_restarts_is_stuck_with_its_own_exit_code(pretrained, tmp_path):
+    from tasknet_edge.errors import EXIT_STUCK
+
+    recipe, env = pretrained
+    out = tmp_path / "sweep"
+    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "2", "--lr", "10", "--epochs", "3",
+              "--max-restarts", "1", "--batch-size", "16", "--out", str(out), env=env)
+    line = one_error_line(res, EXIT_STUCK)
+    # not a terminal: no progress bars (carriage returns), one line per epoch instead
+    assert "\r" not in res.output and "epoch 1/3: objective" in res.output
+    assert EXIT_STUCK != 2
+    assert "STUCK" in line and "tasknet Z=2" in line and "--lr" in line and "--steps" in line
+    assert "STUCK" in res.output.split("error:")[0]  # the table row says so too
+    points = json.loads((out / "results.json").read_text())
+    assert points["summary"]["stuck_points"] == ["tasknet Z=2"]
+    assert points["points"][0]["stuck"] is True and points["points"][0]["restarts"] == 1
