@@ -36,7 +36,11 @@ def _cli(help: str, type: Any = None, choices: tuple[str, ...] | None = None) ->
 class TrainOptions:
     """How each point is trained.  Defaults fit a full MNIST sweep in minutes on two CPU cores."""
 
-    epochs: int = field(default=3, metadata=_cli("Epochs per point.", int))
+    epochs: int = field(default=3, metadata=_cli("Epochs per point (instead of the recipe's --steps).", int))
+    # A budget in optimizer steps fits any split size (tasknet_edge.budget); None: ``epochs`` as given.
+    steps: int | None = field(default=None, metadata=_cli(
+        "Optimizer steps per point: each point trains the epochs of its training split that give this many "
+        "(instead of --epochs).", int))
     # Reconstruction alone converges far more slowly than the task objectives (terrain 5c, 10 epochs: the
     # same feature MSE at every Z), and a benchmark must be a converged fit; None: ``epochs``.
     baseline_epochs: int | None = field(default=None, metadata=_cli(
@@ -82,6 +86,10 @@ class TrainOptions:
     def validate(self) -> None:
         """Raise a UserError naming the first value out of range (before anything is written)."""
         check_int("epochs", self.epochs, 1, MAX_EPOCHS)
+        if self.steps is not None:
+            from .budget import MAX_STEPS
+
+            check_int("steps", self.steps, 1, MAX_STEPS)
         check_int("batch size", self.batch_size, 1, MAX_BATCH)
         for name in ("baseline_epochs", "categorical_epochs"):
             if getattr(self, name) is not None:
@@ -137,10 +145,13 @@ def train_options(recipe, **overrides: Any) -> TrainOptions:
         recipe = get_recipe(recipe)
     given = {k: v for k, v in overrides.items() if v is not None}
     defaults = dict(getattr(recipe, "train_defaults", {}))
-    if "epochs" in given:
+    if "epochs" in given and "steps" in given:
+        raise UserError("give --epochs or --steps, not both (a budget is either passes or optimizer steps)")
+    if "epochs" in given or "steps" in given:
         for name in ("baseline_epochs", "categorical_epochs"):
             if name not in given:
                 defaults.pop(name, None)
+        defaults.pop("steps" if "epochs" in given else "epochs", None)
     opts = TrainOptions(**{**defaults, **given})
     opts.validate()
     return opts
@@ -156,6 +167,8 @@ def scheme_options(opts: TrainOptions, scheme, z: int | None = None, refines: bo
 
         scheme = get_scheme(scheme)
     epochs = opts.epochs
+    if opts.steps is not None:  # one budget in steps for every point; train_point derives its epochs
+        return replace(opts, baseline_epochs=None, categorical_epochs=None)
     if scheme.trains_codec and not scheme.uses_task and opts.baseline_epochs:
         epochs = opts.baseline_epochs
     elif (scheme.trains_codec and opts.categorical_epochs and z is not None and not refines

@@ -59,6 +59,7 @@ def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: 
     o.pop("progress")
     for folded in ("baseline_epochs", "categorical_epochs"):  # folded into epochs: other configs stay as they were
         o.pop(folded)
+    o.pop("epochs" if o["steps"] is not None else "steps")  # a budget in steps derives its epochs from the data
     if not o["rate_weight"]:  # no rate term: the config of points trained before the option existed
         o.pop("rate_weight")
     if o["augment"] == "none":  # likewise: no augmentation is what every earlier point was trained with
@@ -99,7 +100,8 @@ class Point:
         """Relative training cost, for scheduling: epochs x step cost (a codec step that runs f costs about 3
         of one that does not)."""
         step = 0.1 if not self.scheme.trains_codec else 3.0 if self.scheme.uses_task else 1.0
-        return step * scheme_options(opts, self.scheme, self.z, self.refines).epochs
+        o = scheme_options(opts, self.scheme, self.z, self.refines)
+        return step * (o.steps if o.steps is not None else o.epochs)
 
 
 def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[float],

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ import torch
 from torch import nn
 
 from .artifacts import load_checkpoint, save_checkpoint
+from .budget import batches_per_epoch, epochs_for_steps
 from .codec import Codec, MessagePrior, message_counts
 from .context import TrainingContext, evaluate, make_codec
 from .errors import UserError
@@ -234,6 +236,12 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
                             f"codec, not {scheme.name} at Z = {z}")
         one_byte = load_one_byte_codec(refine_from)
     opts = scheme_options(opts, scheme.name, z, refines=one_byte is not None)
+    if opts.steps is not None and scheme.trains_codec:
+        n_train = len(ctx.inputs["train"])
+        epochs = epochs_for_steps(opts.steps, n_train, opts.batch_size)
+        log(f"  budget {opts.steps} steps: {epochs} epochs of {batches_per_epoch(n_train, opts.batch_size)} batches "
+            f"({n_train} training samples)")
+        opts = replace(opts, epochs=epochs)
     recipe = ctx.recipe
     in_bytes = int(np.prod(recipe.input_shape))
     base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,

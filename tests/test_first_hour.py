@@ -184,3 +184,26 @@ def test_a_point_still_at_chance_after_its_restarts_is_stuck_with_its_own_exit_c
     points = json.loads((out / "results.json").read_text())
     assert points["summary"]["stuck_points"] == ["tasknet Z=2"]
     assert points["points"][0]["stuck"] is True and points["points"][0]["restarts"] == 1
+
+
+def test_the_default_budget_is_steps_with_epochs_from_the_split_size(pretrained, tmp_path):
+    from tasknet_edge.budget import USER_TRAIN_DEFAULTS, epochs_for_steps
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.options import train_options
+    from tasknet_edge.recipes import get_recipe
+
+    recipe, env = pretrained
+    r = get_recipe(str(recipe))
+    assert train_options(r).steps == USER_TRAIN_DEFAULTS["steps"]
+    assert train_options(r, epochs=4).steps is None and train_options(r, epochs=4).epochs == 4
+    with pytest.raises(UserError, match="not both"):
+        train_options(r, epochs=4, steps=100)
+    # the 2,700 training images: 22 batches of 128 an epoch, so MNIST's ~2,100 steps are 96 epochs
+    assert epochs_for_steps(2100, 2700, 128) == 96 and epochs_for_steps(2100, 54000, 128) == 5
+    out = tmp_path / "sweep"
+    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--steps", "40", "--batch-size", "16",
+              "--out", str(out), env=env)
+    assert res.exit_code in (0, 3), res.output
+    m = json.loads((out / "tasknet_z4_lam0.01" / "metrics.json").read_text())
+    assert m["epochs"] == 7 and m["steps"] == 42  # 81 training images: 6 batches of 16, 7 epochs
+    assert "budget 40 steps: 7 epochs of 6 batches" in res.output

@@ -46,6 +46,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.budget import user_train_defaults
 from tasknet_edge.errors import UserError, one_line
 from tasknet_edge.recipes.base import Recipe, Splits
 
@@ -203,7 +204,7 @@ class ConfigRecipe(Recipe):
         self.classes = list(classes) if classes else None
         self.num_classes, self.classes_from = self._classes(r.get("num_classes"), self.classes)
         self.pretrain_kwargs = {**PRETRAIN_DEFAULTS, **cfg.get("pretrain", {})}
-        self.train_defaults = dict(cfg.get("train", {}))
+        self.train_defaults = user_train_defaults(cfg.get("train", {}))
         codec = dict(cfg.get("codec", {}))
         if "channels" in codec:
             codec["channels"] = tuple(codec["channels"])

@@ -1,0 +1,31 @@
+"""A training budget that fits the data: optimizer steps per point, with the epochs derived from the size
+of the training split, so a few thousand images get about as many updates as MNIST's defaults give
+(5 epochs of 422 batches: 2,110 steps) instead of the same number of passes (3 epochs of a 2,700-image
+split are 66 steps, which left every point at chance).  ``--epochs`` or ``--steps`` override it."""
+
+from __future__ import annotations
+
+import math
+
+MAX_STEPS = 10_000_000
+# A recipe file's defaults when its [train] table gives neither epochs nor steps: MNIST's budget in steps,
+# and MNIST's task loss (soft targets at T = 4, no reconstruction-only warm-up), which reached f within a
+# point at Z = 3 where T = 1 with a warm-up stayed 2.3 points below.
+USER_TRAIN_DEFAULTS = {"steps": 2100, "temperature": 4.0, "warmup_steps": 0}
+
+
+def batches_per_epoch(n: int, batch_size: int) -> int:
+    return max(1, math.ceil(n / batch_size))
+
+
+def epochs_for_steps(steps: int, n: int, batch_size: int) -> int:
+    """The epochs of an ``n``-sample split that give at least ``steps`` optimizer steps (at least 1)."""
+    return max(1, math.ceil(steps / batches_per_epoch(n, batch_size)))
+
+
+def user_train_defaults(train: dict) -> dict:
+    """A recipe file's [train] table over :data:`USER_TRAIN_DEFAULTS`; epochs given there replace the steps."""
+    base = dict(USER_TRAIN_DEFAULTS)
+    if "epochs" in train:
+        base.pop("steps")
+    return {**base, **train}
