@@ -107,15 +107,23 @@ class Point:
 def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[float],
                 cuts: Sequence[str | None], message: str = "auto") -> list[Point]:
     """Every point of a sweep, in chain order and increasing Z.  A categorical point at Z >= 2 refines its
-    chain's one-byte point when the sweep has one (Z = 1 in ``zs``)."""
+    chain's one-byte point, which its chain gains when ``zs`` lacks Z = 1 (:func:`implied_one_byte`)."""
     plan = []
     for c in cuts:
         for s in schemes:
             lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
+            chain = sorted({1, *zs}) if implied_one_byte(s, zs, message) else list(zs)
             for lam in lam_set:
-                for z in ([None] if not s.trains_codec else zs):
-                    plan.append(Point(s, lam, z, c, 1 in zs and refines_one_byte(s, z, message)))
+                for z in ([None] if not s.trains_codec else chain):
+                    plan.append(Point(s, lam, z, c, 1 in chain and refines_one_byte(s, z, message)))
     return plan
+
+
+def implied_one_byte(scheme: Scheme, zs: Sequence[int], message: str = "auto") -> bool:
+    """Whether a chain trains Z = 1 although ``zs`` does not ask for it: categorical bytes at Z >= 2 refine
+    the exactly trained one-byte codec, which was more accurate than straight-through bytes from scratch
+    (MNIST Z = 3: 98.67% refined, 97.97% from scratch, f 99.22%), so Z = 3 asked alone gets that codec."""
+    return 1 not in zs and any(refines_one_byte(scheme, z, message) for z in zs)
 
 
 def one_byte_point(plan: list[Point], i: int) -> int | None:
@@ -383,9 +391,11 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     out = Path(out)
     check_output_dir(out)
     plan = plan_points(scheme_objs, zs, lams, cuts, opts.message)
-    if 1 not in zs and any(refines_one_byte(p.scheme, p.z, opts.message) for p in plan):
-        log("note: categorical points at Z >= 2 train straight-through from scratch; with Z = 1 in the sweep "
-            "(--z 1,...) they refine its exactly trained byte instead, which was more accurate (MNIST Z = 3)")
+    implied = [p for p in plan if p.z == 1 and 1 not in zs]
+    if implied:
+        log(f"note: categorical Z = {', '.join(str(z) for z in zs if z > 1)} refine the exactly trained one-byte "
+            f"codec (more accurate than from scratch), so {', '.join(p.name for p in implied)} trains first "
+            f"(reused, by its codec's hash, when it is finished in {str(out)!r})")
     check = getattr(recipe, "check_point", None)
     for p in plan if check is not None else []:  # a native recipe's own limits (Z <= n, ...)
         check(p.scheme.name, p.z, p.lam, p.cut, seed=opts.seed)
