@@ -222,10 +222,15 @@ def split_model(model: nn.Module, cut: str, input_shape: Sequence[int]) -> Split
 
 
 def auto_cuts(model: nn.Module, input_shape: Sequence[int], max_depth: int = 2) -> list[str]:
-    """The cut points a model offers by itself: its named blocks (EfficientNet, nn.Sequential), else every
+    """The cut points a model offers by itself: its named blocks (EfficientNet, nn.Sequential), else its
+    distinct block outputs (:func:`tasknet_edge.cut_points.auto_cut_points`); a saved program, every
     module path up to ``max_depth`` levels deep where one (C, H, W) feature map crosses, in forward order."""
     if is_splittable(model):
         return list_cuts(model)
+    if not has_module_stacks(model):
+        from .cut_points import auto_cut_points
+
+        return [c.path for c in auto_cut_points(model, input_shape, max_depth)]
     found: list[str] = []
     for path, _ in model.named_modules():
         if not path or path.count(".") >= max_depth:

@@ -207,3 +207,34 @@ def test_the_default_budget_is_steps_with_epochs_from_the_split_size(pretrained,
     m = json.loads((out / "tasknet_z4_lam0.01" / "metrics.json").read_text())
     assert m["epochs"] == 7 and m["steps"] == 42  # 81 training images: 6 batches of 16, 7 epochs
     assert "budget 40 steps: 7 epochs of 6 batches" in res.output
+
+
+def test_auto_cuts_of_a_resnet_like_net_are_distinct_block_outputs_in_depth_order(tmp_path):
+    """The stem's conv/BN/ReLU, a block's conv1 and a container's last block (the container's own output)
+    are not cut points of their own; every listed point has its shape and really splits."""
+    import sys
+
+    import torch
+
+    from tasknet_edge.cut_points import auto_cut_points
+    from tasknet_edge.split import split_model
+
+    sys.path.insert(0, str(ROOT / "examples"))
+    from usernet import build
+
+    net = build(num_classes=8).eval()
+    points = auto_cut_points(net, (1, 32, 32))
+    assert [p.path for p in points] == ["stem", "layer1.0", "layer1", "layer2.0", "layer2", "layer3", "pool"]
+    assert [p.shape for p in points][:4] == [(16, 32, 32), (16, 32, 32), (16, 32, 32), (32, 16, 16)]
+    x = torch.rand(2, 1, 32, 32)
+    for p in points:
+        sp = split_model(net, p.path, (1, 32, 32))
+        assert torch.allclose(sp.suffix(sp.prefix(x)), net(x), atol=1e-5)
+    # the recipe file lists them, with their shapes, in 'tasknet recipes show'
+    shutil.copy(ROOT / "examples" / "usernet.py", tmp_path / "usernet.py")
+    photo_folders(tmp_path / "photos", {"train": 4}, size=32)
+    (tmp_path / "r.toml").write_text('[recipe]\nname = "u"\n[model]\nbuild = "usernet.py:build"\nargs = '
+                                     '{ num_classes = 3 }\ncuts = "auto"\n[data]\nformat = "image-folder"\npath = '
+                                     '"photos"\ninput_shape = [1, 32, 32]\n')
+    shown = json.loads(run("recipes", "show", str(tmp_path / "r.toml")).output)
+    assert shown["cuts"][:3] == ["stem", "layer1.0", "layer1"] and shown["cut_shapes"]["layer2"] == [32, 16, 16]

@@ -108,7 +108,9 @@ def test_a_toml_recipe_trains_at_a_module_path_cut_exports_and_maps(toy, tmp_pat
     assert res.exit_code == 0, res.output
     results = json.loads((out / "results.json").read_text())
     assert results["title"] == "Toy halves on toy-halves"
-    (point,) = results["points"]
+    # Z = 2 asked alone refines the one-byte codec, which trains first
+    assert [p["z"] for p in results["points"]] == [1, 2] and "trains first" in res.output
+    point = results["points"][1]
     assert point["cut"] == "layer1" and point["test_accuracy"] > 0.8, point
     assert "uncompressed" in res.output  # the reference row
     man = json.loads((out / "tasknet_z2_lam0.01_cut" "layer1" / "manifest.json").read_text())
@@ -162,8 +164,8 @@ def test_a_torch_export_program_is_measured_cut_by_module_path_trained_and_expor
               "--no-progress", env=env)
     assert res.exit_code == 0, res.output
     assert "measured, not trained" in res.output
-    (point,) = json.loads((out / "results.json").read_text())["points"]
-    assert point["cut"] == "layer1" and point["test_accuracy"] > 0.8, point
+    point = json.loads((out / "results.json").read_text())["points"][-1]
+    assert point["z"] == 2 and point["cut"] == "layer1" and point["test_accuracy"] > 0.8, point
     assert point["uncompressed_test_accuracy"] > 0.8
     (rec,) = (tmp_path / "home" / "models" / "toy").glob("*/task_model.json")
     info = json.loads(rec.read_text())

@@ -284,9 +284,17 @@ class ConfigRecipe(Recipe):
             return list(spec)
         if spec != "auto":
             raise UserError(f"{self.where}: [model] cuts must be a list of module paths or 'auto', got {spec!r}")
+        from tasknet_edge.programs import has_module_stacks
         from tasknet_edge.split import auto_cuts
 
-        return auto_cuts(self.build_task_model(), self.input_shape)
+        model = self.build_task_model()
+        if self.program_file is None and not has_module_stacks(model):
+            from tasknet_edge.cut_points import auto_cut_points
+
+            points = auto_cut_points(model, self.input_shape)
+            self.cut_shapes = {c.path: list(c.shape) for c in points}
+            return [c.path for c in points]
+        return auto_cuts(model, self.input_shape)
 
     def cuts(self, model=None) -> list[str]:
         return self._cuts
@@ -315,7 +323,9 @@ class ConfigRecipe(Recipe):
         return data
 
     def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "classes": self.classes, "classes_from": self.classes_from,
+        described = super().describe()  # lists the cuts first (and so finds their shapes, for "auto")
+        return {**described, "cut_shapes": getattr(self, "cut_shapes", None), "classes": self.classes,
+                "classes_from": self.classes_from,
                 "file": str(self.path), "config": self.cfg,
                 "weights_sha256": self.weights_sha256()}
 
