@@ -238,3 +238,35 @@ def test_auto_cuts_of_a_resnet_like_net_are_distinct_block_outputs_in_depth_orde
                                      '"photos"\ninput_shape = [1, 32, 32]\n')
     shown = json.loads(run("recipes", "show", str(tmp_path / "r.toml")).output)
     assert shown["cuts"][:3] == ["stem", "layer1.0", "layer1"] and shown["cut_shapes"]["layer2"] == [32, 16, 16]
+
+
+def test_tasknet_init_writes_a_recipe_that_runs_or_refuses_in_one_line(tmp_path):
+    import torch
+
+    shutil.copy(ROOT / "examples" / "usernet.py", tmp_path / "usernet.py")
+    photo_folders(tmp_path / "photos", {"train": 6, "test": 3}, size=16)
+    res = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "photos"))
+    assert res.exit_code == 0, res.output
+    toml = tmp_path / "usernet.toml"
+    text = toml.read_text()
+    assert "input_shape = [1, 16, 16]" in text and 'classes = ["dark", "light", "mid"]' in text
+    assert "#   layer2       32x8x8" in text and "args = { num_classes = 3, in_channels = 1 }" in text
+    shown = json.loads(run("recipes", "show", str(toml)).output)
+    assert shown["num_classes"] == 3 and shown["input_shape"] == [1, 16, 16] and "layer1" in shown["cuts"]
+    again = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "photos"))
+    assert "exists" in one_error_line(again)
+    # weights of a network with another output width: refused, naming both numbers, nothing written
+    import sys
+
+    sys.path.insert(0, str(ROOT / "examples"))
+    from usernet import build
+
+    torch.save(build(num_classes=5).state_dict(), tmp_path / "w5.pt")
+    bad = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "photos"),
+              "--weights", str(tmp_path / "w5.pt"), "--out", str(tmp_path / "bad.toml"))
+    assert "do not fit" in one_error_line(bad) and not (tmp_path / "bad.toml").exists()
+    (tmp_path / "flat").mkdir()
+    (tmp_path / "flat" / "a.png").write_bytes((tmp_path / "photos" / "train" / "dark" / "0.png").read_bytes())
+    bad = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "flat"),
+              "--out", str(tmp_path / "flat.toml"))
+    assert "no class folders" in one_error_line(bad) and not (tmp_path / "flat.toml").exists()
