@@ -64,7 +64,9 @@ def export_run(run_dir: str | os.PathLike, *, target: str = "edgetpu", out_dir: 
              "codec_sha256": sha256_file(codec_file) if codec_file.is_file() else None,
              "codec_sha256_verified": run.codec_verified,
              "data_source": getattr(data, "source", None), "data_sha256": getattr(data, "sha256", None),
-             "calib_samples": int(len(calib)), "calib_seed": 0, "test_limit": limit}
+             "calib_samples": int(len(calib)), "calib_seed": 0, "test_limit": limit,
+             # label order, so 'tasknet robot --data FOLDER' scores class folders named by class
+             "classes": list(data.info.get("classes") or getattr(run.recipe, "classes", None) or []) or None}
     budget = int((budget_mib if budget_mib is not None else DEFAULT_ON_CHIP_BUDGET_MIB) * 2**20)
     # The entropy coder's table: the one training fitted on the whole training split, or (runs trained before
     # tables were stored) the same fit now.

@@ -270,3 +270,27 @@ def test_tasknet_init_writes_a_recipe_that_runs_or_refuses_in_one_line(tmp_path)
     bad = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "flat"),
               "--out", str(tmp_path / "flat.toml"))
     assert "no class folders" in one_error_line(bad) and not (tmp_path / "flat.toml").exists()
+
+
+def test_robot_data_in_class_name_folders_is_scored_in_the_exports_label_order(tmp_path):
+    from PIL import Image
+
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.link.robot import load_inputs
+
+    for name, value in (("rock", 10), ("sand", 200), ("rock", 30)):
+        (tmp_path / "imgs" / name).mkdir(parents=True, exist_ok=True)
+        Image.fromarray(np.full((8, 8), value, np.uint8)).save(tmp_path / "imgs" / name / f"{value}.png")
+    # no export classes recorded: folder names sorted, as an image-folder recipe numbers them
+    x, y = load_inputs(str(tmp_path / "imgs"), "test", str(tmp_path), None)
+    assert {int(a[0, 0]): int(lab) for a, lab in zip(x, y, strict=True)} == {10: 0, 30: 0, 200: 1}
+    export = tmp_path / "run" / "export_edgetpu"
+    export.mkdir(parents=True)
+    (export / "export.json").write_text("{}")
+    (export / "manifest.json").write_text(json.dumps({"config": {"classes": ["sand", "rock"]}}))
+    x, y = load_inputs(str(tmp_path / "imgs"), "test", str(tmp_path / "run"), None)
+    assert {int(a[0, 0]): int(lab) for a, lab in zip(x, y, strict=True)} == {10: 1, 30: 1, 200: 0}
+    (tmp_path / "imgs" / "mud").mkdir()
+    Image.fromarray(np.zeros((8, 8), np.uint8)).save(tmp_path / "imgs" / "mud" / "0.png")
+    with pytest.raises(UserError, match="'mud' is not a class"):
+        load_inputs(str(tmp_path / "imgs"), "test", str(tmp_path / "run"), None)

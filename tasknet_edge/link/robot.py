@@ -34,7 +34,7 @@ def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -
     """Inputs (N, ...) and labels (or None): from an .npz with ``x`` (and ``y``), an image folder, else
     the run's split."""
     if data is not None and Path(data).is_dir():
-        x, y = _image_folder(Path(data))
+        x, y = _image_folder(Path(data), _export_classes(run_dir))
     elif data is not None:
         p = Path(data)
         if not p.is_file():
@@ -59,9 +59,21 @@ def load_inputs(data: str | None, split: str, run_dir: str, limit: int | None) -
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp")
 
 
-def _image_folder(d: Path) -> tuple[np.ndarray, np.ndarray | None]:
+def _export_classes(run_dir: str) -> list[str] | None:
+    """The class names of the export, in label order (None: it records none)."""
+    from tasknet_edge.link.deploy import find_export, read_json
+
+    try:
+        classes = read_json(find_export(run_dir) / "manifest.json", "export manifest").get("config", {}).get("classes")
+    except UserError:
+        return None
+    return [str(c) for c in classes] if isinstance(classes, list) and classes else None
+
+
+def _image_folder(d: Path, classes: list[str] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Images under ``d`` as uint8 camera frames (H, W[, C]); labels when they sit in folders named by
-    class index (``d/3/img.png``).  Needs Pillow."""
+    class index (``d/3/img.png``) or by class name (``d/crater/img.png``: the export's class list, else the
+    folder names sorted, as an image-folder recipe numbers them).  Needs Pillow."""
     try:
         from PIL import Image
     except ImportError:
@@ -79,9 +91,16 @@ def _image_folder(d: Path) -> tuple[np.ndarray, np.ndarray | None]:
     if len({a.shape for a in frames}) != 1:
         raise UserError(f"images under {str(d)!r} differ in size; the robot model takes one size")
     names = [f.parent.name for f in files]
-    labels = np.array([int(n) for n in names]) if all(n.isdigit() and f.parent != d for n, f in zip(names, files,
-                                                                                                   strict=True)) else None
-    return np.stack(frames), labels
+    if not all(f.parent != d and f.parent.parent == d for f in files):
+        return np.stack(frames), None  # loose images (or nested deeper): no labels to score against
+    if all(n.isdigit() for n in names):
+        return np.stack(frames), np.array([int(n) for n in names])
+    order = classes or sorted(set(names))
+    unknown = sorted(set(names) - set(order))
+    if unknown:
+        raise UserError(f"--data {str(d)!r}: folder {unknown[0]!r} is not a class of this export; valid: "
+                        f"{', '.join(order)}")
+    return np.stack(frames), np.array([order.index(n) for n in names])
 
 
 def _run_split(run_dir: str, split: str) -> tuple[np.ndarray, np.ndarray]:
