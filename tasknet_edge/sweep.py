@@ -120,10 +120,11 @@ def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[flo
 
 
 def implied_one_byte(scheme: Scheme, zs: Sequence[int], message: str = "auto") -> bool:
-    """Whether a chain trains Z = 1 although ``zs`` does not ask for it: categorical bytes at Z >= 2 refine
-    the exactly trained one-byte codec, which was more accurate than straight-through bytes from scratch
-    (MNIST Z = 3: 98.67% refined, 97.97% from scratch, f 99.22%), so Z = 3 asked alone gets that codec."""
-    return 1 not in zs and any(refines_one_byte(scheme, z, message) for z in zs)
+    """Whether a chain trains Z = 1 although ``zs`` does not ask for it: one Z asked alone whose categorical
+    bytes refine the exactly trained one-byte codec, which was more accurate than straight-through bytes
+    from scratch (MNIST Z = 3: 98.67% refined, 97.97% from scratch, f 99.22%).  A list of Z without 1
+    (a study of from-scratch codecs) is trained as asked."""
+    return len(zs) == 1 and zs[0] != 1 and refines_one_byte(scheme, zs[0], message)
 
 
 def one_byte_point(plan: list[Point], i: int) -> int | None:
@@ -392,6 +393,10 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
     check_output_dir(out)
     plan = plan_points(scheme_objs, zs, lams, cuts, opts.message)
     implied = [p for p in plan if p.z == 1 and 1 not in zs]
+    if 1 not in zs and not implied and any(p.refines is False and refines_one_byte(p.scheme, p.z, opts.message)
+                                           for p in plan):
+        log("note: categorical points at Z >= 2 train straight-through from scratch; with Z = 1 in the sweep "
+            "(--z 1,...) they refine its exactly trained byte instead, which was more accurate (MNIST Z = 3)")
     if implied:
         log(f"note: categorical Z = {', '.join(str(z) for z in zs if z > 1)} refine the exactly trained one-byte "
             f"codec (more accurate than from scratch), so {', '.join(p.name for p in implied)} trains first "

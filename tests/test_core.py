@@ -439,6 +439,7 @@ def test_a_refining_point_waits_for_its_one_byte_point_and_is_told_where_it_is(t
     alone = plan_points([get_scheme("tasknet")], [3], [0.01], [None])
     assert [(p.z, p.refines) for p in alone] == [(1, False), (3, True)]
     assert [p.z for p in plan_points([get_scheme("tasknet")], [4, 8], [0.01], [None])] == [4, 8]  # scalar: none
+    assert not any(p.refines for p in plan_points([get_scheme("tasknet")], [2, 3], [0.01], [None]))  # as asked
     ex = TimedExecutor(2, {"tasknet": 0.6, "task-agnostic": 0.2}, lambda p, job: 0.9)
     logs: list[str] = []
     schedule(plan, list(range(len(plan))), ex, TrainOptions(epochs=3), lambda i: None, lambda i, m: None,

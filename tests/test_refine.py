@@ -92,6 +92,9 @@ def test_a_sweep_with_one_byte_refines_it_and_retrains_when_it_changes(mnist_hom
     again = sweep("mnist", ["tasknet"], [1, 2], [0.01], tmp_path, log=logs.append, **kw)
     assert not any("done already" in line for line in logs), logs
     assert again[1]["refines"]["codec_sha256"] == json.loads(m1.read_text())["codec_sha256"]
-    straight: list[str] = []
-    sweep("mnist", ["tasknet"], [2], [0.01], tmp_path / "alone", log=straight.append, **kw)
-    assert any("refine its exactly trained byte" in line for line in straight)
+    # Z = 2 asked alone: the one-byte point it refines is part of its sweep, reused here by its codec's hash
+    alone: list[str] = []
+    res = sweep("mnist", ["tasknet"], [2], [0.01], tmp_path, log=alone.append, **kw)
+    assert any("tasknet_z1_lam0.01 trains first" in line for line in alone)
+    assert sum("done already" in line for line in alone) == 2
+    assert res[1]["refines"]["codec_sha256"] == res[0]["codec_sha256"]
