@@ -173,16 +173,16 @@ def test_a_point_still_at_chance_after_its_restarts_is_stuck_with_its_own_exit_c
 
     recipe, env = pretrained
     out = tmp_path / "sweep"
-    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "2", "--lr", "10", "--epochs", "3",
+    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--lr", "10", "--epochs", "3",
               "--max-restarts", "1", "--batch-size", "16", "--out", str(out), env=env)
     line = one_error_line(res, EXIT_STUCK)
     # not a terminal: no progress bars (carriage returns), one line per epoch instead
     assert "\r" not in res.output and "epoch 1/3: objective" in res.output
     assert EXIT_STUCK != 2
-    assert "STUCK" in line and "tasknet Z=2" in line and "--lr" in line and "--steps" in line
+    assert "STUCK" in line and "tasknet Z=4" in line and "--lr" in line and "--steps" in line
     assert "STUCK" in res.output.split("error:")[0]  # the table row says so too
     points = json.loads((out / "results.json").read_text())
-    assert points["summary"]["stuck_points"] == ["tasknet Z=2"]
+    assert points["summary"]["stuck_points"] == ["tasknet Z=4"]
     assert points["points"][0]["stuck"] is True and points["points"][0]["restarts"] == 1
 
 
