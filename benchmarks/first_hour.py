@@ -64,7 +64,7 @@ def make_photos(root: Path) -> None:
             Image.fromarray(np.round(img * 255).astype(np.uint8)).save(d / f"{seed}.png")
 
 
-def train_user_net(work: Path, epochs: int = 12, seed: int = 0) -> float:
+def train_user_net(work: Path, epochs: int = 10, seed: int = 0) -> float:
     """The user's own training (plain PyTorch, seeded), on their train folder; returns its test accuracy."""
     import numpy as np
     import torch

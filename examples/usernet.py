@@ -29,7 +29,7 @@ class UserNet(nn.Module):
         super().__init__()
         self.stem = nn.Sequential(nn.Conv2d(in_channels, width, 3, 1, 1, bias=False), nn.BatchNorm2d(width),
                                   nn.ReLU(inplace=True))
-        self.layer1 = nn.Sequential(BasicBlock(width, width), BasicBlock(width, width))
+        self.layer1 = nn.Sequential(BasicBlock(width, width, 2), BasicBlock(width, width))
         self.layer2 = nn.Sequential(BasicBlock(width, 2 * width, 2), BasicBlock(2 * width, 2 * width))
         self.layer3 = nn.Sequential(BasicBlock(2 * width, 4 * width, 2))
         self.pool = nn.AdaptiveAvgPool2d(1)

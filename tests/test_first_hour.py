@@ -225,7 +225,7 @@ def test_auto_cuts_of_a_resnet_like_net_are_distinct_block_outputs_in_depth_orde
     net = build(num_classes=8).eval()
     points = auto_cut_points(net, (1, 32, 32))
     assert [p.path for p in points] == ["stem", "layer1.0", "layer1", "layer2.0", "layer2", "layer3", "pool"]
-    assert [p.shape for p in points][:4] == [(16, 32, 32), (16, 32, 32), (16, 32, 32), (32, 16, 16)]
+    assert [p.shape for p in points][:4] == [(16, 32, 32), (16, 16, 16), (16, 16, 16), (32, 8, 8)]
     x = torch.rand(2, 1, 32, 32)
     for p in points:
         sp = split_model(net, p.path, (1, 32, 32))
@@ -237,7 +237,7 @@ def test_auto_cuts_of_a_resnet_like_net_are_distinct_block_outputs_in_depth_orde
                                      '{ num_classes = 3 }\ncuts = "auto"\n[data]\nformat = "image-folder"\npath = '
                                      '"photos"\ninput_shape = [1, 32, 32]\n')
     shown = json.loads(run("recipes", "show", str(tmp_path / "r.toml")).output)
-    assert shown["cuts"][:3] == ["stem", "layer1.0", "layer1"] and shown["cut_shapes"]["layer2"] == [32, 16, 16]
+    assert shown["cuts"][:3] == ["stem", "layer1.0", "layer1"] and shown["cut_shapes"]["layer2"] == [32, 8, 8]
 
 
 def test_tasknet_init_writes_a_recipe_that_runs_or_refuses_in_one_line(tmp_path):
@@ -250,7 +250,7 @@ def test_tasknet_init_writes_a_recipe_that_runs_or_refuses_in_one_line(tmp_path)
     toml = tmp_path / "usernet.toml"
     text = toml.read_text()
     assert "input_shape = [1, 16, 16]" in text and 'classes = ["dark", "light", "mid"]' in text
-    assert "#   layer2       32x8x8" in text and "args = { num_classes = 3, in_channels = 1 }" in text
+    assert "#   layer2       32x4x4" in text and "args = { num_classes = 3, in_channels = 1 }" in text
     shown = json.loads(run("recipes", "show", str(toml)).output)
     assert shown["num_classes"] == 3 and shown["input_shape"] == [1, 16, 16] and "layer1" in shown["cuts"]
     again = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "photos"))
