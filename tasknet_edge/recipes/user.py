@@ -14,17 +14,20 @@ A TOML recipe (all paths relative to the file)::
     weights = "my_net.pt"                 # optional: a state dict of a network trained already
     # or, instead of build/args/weights, a saved program (trained already; no source needed):
     # program = "my_net.pt2"              # torch.export (cut by module path) or TorchScript (not cut)
-    cuts = ["layer1", "layer2"]           # module paths, or "auto" (default)
+    cuts = ["layer1", "layer2"]           # module paths, or "auto" (default: distinct block outputs,
+                                          # tasknet_edge.cut_points)
 
     [data]
     format = "idx"                        # image-folder | npz | idx | csv-windows
     path = "/usr/share/datasets/fashion-mnist"   # --data-dir overrides it
     input_shape = [1, 28, 28]
     normalize = "none"                    # none | standardize | {mean = [...], std = [...]}
-    split = { valid = 0.1, test = 0.1, seed = 0 }   # when the files do not give the splits
+    split = { valid = 0.1, test = 0.1, seed = 0 }   # for the splits the files do not give (carved from train)
+    # classes = [...]                     # else [recipe] num_classes, else counted from the class folders
 
     [pretrain]  epochs, lr, batch_size, weight_decay, label_smoothing, augment (none|shift|fliprot)
-    [train]     any 'tasknet train' option (epochs, temperature, ...): the recipe's defaults
+    [train]     any 'tasknet train' option (epochs, steps, temperature, ...): the recipe's defaults
+                (without epochs or steps: tasknet_edge.budget.USER_TRAIN_DEFAULTS, a budget in steps)
     [codec]     channels, hidden, out_activation (none|sigmoid), norm
     [sweep]     z = [1, 3, 8], lam = 0.01
 
