@@ -185,6 +185,10 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
     dirs = find_split_dirs(root)
     names = classes or folder_classes(root)
     check_class_names(names, f"image folder {str(root)!r}")
+    extra = sorted(set(folder_classes(root)) - set(names))
+    if extra:  # never drop a class folder silently
+        raise UserError(f"image folder {str(root)!r}: folder {extra[0]!r} is not one of [data] classes "
+                        f"({', '.join(names)}); add it to classes or move it out")
     files: list[Path] = []
 
     def read(top: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -147,6 +147,10 @@ def test_duplicate_class_names_are_refused(tmp_path):
     res = run("recipes", "show", str(user_recipe(tmp_path, extra='classes = ["dark", "dark", "mid"]')))
     line = one_error_line(res)
     assert "'dark'" in line and "2 times" in line
+    # a class folder left out of the list is refused too, never dropped silently
+    res = run("pretrain", str(user_recipe(tmp_path, extra='classes = ["dark", "mid"]', width=2)), "--no-progress",
+              env={"TASKNET_HOME": str(tmp_path / "home")})
+    assert "'light' is not one of [data] classes" in one_error_line(res)
 
 
 def test_an_output_width_that_is_not_the_class_count_is_one_line_naming_both(tmp_path):
