@@ -28,7 +28,7 @@ from .errors import UserError
 from .hardware import channels_last, peak_rss_mib, use_bf16
 from .message import CODES, PRIOR_TOTAL, prior_table
 from .options import TrainOptions, scheme_options
-from .restarts import attempt_settings, is_collapsed, is_stuck, restart_reason, rules_for
+from .restarts import attempt_settings, chance_threshold, is_collapsed, is_stuck, restart_reason, rules_for
 from .schemes import (
     Scheme,
     effective_lam,
@@ -275,8 +275,11 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
             break
     assert best is not None
     _, codec, task_net, info, chosen = best
-    # still at chance (or sending nothing) after every restart: a failure, never a result
-    stuck = bool(info["stuck"] or info["collapsed"])
+    # still at chance (or sending nothing) after every restart: a failure, never a result -- unless f itself
+    # is at chance, when no codec can do better and the task network is what to fix
+    f_valid = ctx.task_info.get("valid_accuracy")
+    f_reads = not isinstance(f_valid, (int, float)) or f_valid >= chance_threshold(recipe.num_classes)
+    stuck = bool(info["collapsed"] or (info["stuck"] and f_reads))
     if stuck:
         log(f"  STUCK: {attempts[chosen]['reason']} after {len(attempts) - 1} restart(s)")
     test = evaluate(ctx, codec, task_net, "test")
