@@ -12,7 +12,8 @@ Then, through the ``tasknet`` command, output to log files (not a terminal):
    splits, ``cuts = "auto"``), and checks that the init file loads too;
 2. ``tasknet pretrain mynet.toml``: f measured (its weights, not trained);
 3. ``tasknet recipes show mynet.toml``: the automatic cut points;
-4. ``tasknet train mynet.toml --scheme tasknet,task-agnostic --z 4`` on the input, and at ``--cut layer1``;
+4. ``tasknet train mynet.toml --scheme tasknet,task-agnostic --z 4`` on the input, and ``--scheme tasknet``
+   at ``--cut layer1`` (the point exported next);
 5. ``tasknet export`` of the layer1 point for the Edge TPU (emulated compiler check);
 6. the logs hold no carriage returns (progress bars only on a terminal);
 7. ``tasknet train mynet.toml --scheme tasknet --z 4 --lr 10``: must end STUCK, exit 3, one line.
@@ -172,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     described = json.loads(shown)
     step("train_input", ["train", "mynet.toml", "--scheme", "tasknet,task-agnostic", "--z", "4",
                          "--out", "runs/input"])
-    step("train_cut", ["train", "mynet.toml", "--scheme", "tasknet,task-agnostic", "--z", "4", "--cut", "layer1",
+    step("train_cut", ["train", "mynet.toml", "--scheme", "tasknet", "--z", "4", "--cut", "layer1",
                        "--out", "runs/layer1"])
     step("export", ["export", "runs/layer1/tasknet_z4_lam0.01_cutlayer1", "--target", "edgetpu"])
     sequence = time.time() - t1

@@ -149,7 +149,8 @@ def test_tiny_end_to_end_train(mnist_home, tmp_path):
     out = tmp_path / "sweep"
     res = run("train", "mnist", "--scheme", "tasknet,task-agnostic", "--z", "2,8", "--lam", "0.01", "--epochs", "1",
               "--limit", "1000", "--test-limit", "300", "--out", str(out), "--no-progress")
-    assert res.exit_code == 0, res.output
+    # 8 steps a point: the points that stay at chance are STUCK, exit 3 (the machinery is what is tested here)
+    assert res.exit_code == 0 or (res.exit_code == 3 and "STUCK" in res.output), res.output
     assert "accuracy" in res.output and "results.csv" in res.output
     rows = (out / "results.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 4

@@ -541,7 +541,7 @@ def test_full_disk_under_out_is_one_line_and_keeps_earlier_results(world, tmp_pa
         shutil.copytree(world.sweep, out)
         fill(mnt, 64 * 1024)
         before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
-        o = invoke(["train", "mnist", "--z", "2,4", *TRAIN, "--out", str(out)], [],
+        o = invoke(["train", "mnist", "--z", "1,2,4", *TRAIN, "--out", str(out)], [],
                    env={"TASKNET_HOME": str(world.home)})
         assert not o.problems(("No space left on device", "ENOSPC", str(out))), o
         assert all(p.read_bytes() == b for p, b in before.items())
