@@ -197,7 +197,10 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                                "task": task_net.state_dict() if scheme.trains_task else {},
                                "prior": prior.state_dict() if prior is not None else {},
                                "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "attempt": key})
-        stuck = watch_stuck and is_stuck(val.get("accuracy"), ctx.recipe.num_classes, epoch + 1, opts.epochs)
+        # judged on the best epoch so far: a point that has learned is not stuck when one noisy epoch near the
+        # peak learning rate dips below the threshold
+        seen = [h["valid_accuracy"] for h in history if h.get("valid_accuracy") is not None]
+        stuck = watch_stuck and is_stuck(max(seen) if seen else None, ctx.recipe.num_classes, epoch + 1, opts.epochs)
         collapsed = watch_collapse and is_collapsed(val["recon_loss"], mean_mse, epoch + 1, opts.epochs)
         return stuck or collapsed
 
