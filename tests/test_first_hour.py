@@ -165,7 +165,7 @@ def test_an_output_width_that_is_not_the_class_count_is_one_line_naming_both(tmp
 def pretrained(tmp_path_factory):
     """The user recipe above (its ResNet, its photo folders), pre-trained once here."""
     d = tmp_path_factory.mktemp("user")
-    recipe = user_recipe(d / "recipe", extra="[pretrain]\nepochs = 4\nbatch_size = 16\nlr = 0.01")
+    recipe = user_recipe(d / "recipe", extra="[pretrain]\nepochs = 15\nbatch_size = 16\nlr = 0.01")
     env = {"TASKNET_HOME": str(d / "home")}
     res = run("pretrain", str(recipe), "--no-progress", env=env)
     assert res.exit_code == 0, res.output
