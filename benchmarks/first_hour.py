@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     err = {s: 1 - p["test_accuracy"] for s, p in inp.items()}
     carriage = sum(p.read_text().count("\r") for p in logs.glob("*.log"))
     targets = {
-        "f measured (not trained)": "measured, not trained" in (logs / "pretrain.log").read_text(),
+        "f measured (not trained)": bool(task.get("adopted_from")) and task.get("train_seconds") is None,
         "tasknet Z=4 on the input within 5 pt of f": f_acc - inp["tasknet"]["test_accuracy"] <= 0.05,
         "tasknet error <= 1/1.5 of task-agnostic's (Z=4, input)": err["tasknet"] <= err["task-agnostic"] / 1.5,
         "export at layer1: every op mapped (emulated)": rep["ops_on_edgetpu"] == rep["ops_total"],
@@ -209,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     figures = {
         "user_net_test_accuracy_own_loop": user_acc, "f_test_accuracy": f_acc, "f_valid_accuracy": task["valid_accuracy"],
         "auto_cuts": described["cuts"], "cut_shapes": described.get("cut_shapes"),
-        "classes_from": described.get("classes_from"), "splits": task.get("data_info", {}).get("splits"),
+        "classes_from": described.get("classes_from"), "splits": task.get("data_splits"),
         "input_z4": {s: {"test_accuracy": p["test_accuracy"], "steps": p.get("steps"), "epochs": p.get("epochs"),
                          "train_seconds": round(p["train_seconds"], 1), "stuck": p.get("stuck")} for s, p in inp.items()},
         "layer1_z4": {s: {"test_accuracy": p["test_accuracy"], "train_seconds": round(p["train_seconds"], 1),
