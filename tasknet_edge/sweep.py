@@ -398,7 +398,7 @@ def sweep(recipe_name: str, schemes: Sequence[str], zs: Sequence[int], lams: Seq
         log("note: categorical points at Z >= 2 train straight-through from scratch; with Z = 1 in the sweep "
             "(--z 1,...) they refine its exactly trained byte instead, which was more accurate (MNIST Z = 3)")
     if implied:
-        log(f"note: categorical Z = {', '.join(str(z) for z in zs if z > 1)} refine the exactly trained one-byte "
+        log(f"note: categorical Z = {zs[0]} refines the exactly trained one-byte "
             f"codec (more accurate than from scratch), so {', '.join(p.name for p in implied)} trains first "
             f"(reused, by its codec's hash, when it is finished in {str(out)!r})")
     check = getattr(recipe, "check_point", None)
