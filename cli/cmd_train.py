@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -127,7 +128,10 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
 
     Finished points are skipped, so an interrupted sweep resumes (also one started with another --jobs or
     --cluster).  Writes a run directory per point (manifest.json, codec.pt, metrics.json) and
-    results.csv/.json/.png, and prints a table."""
+    results.csv/.json/.png, and prints a table.
+
+    Exit code 3: a point is still at chance after its restarts (marked STUCK in the table, results.json
+    and the plot; one line on stderr names the points and what to try).  Exit code 2: bad input."""
     from tasknet_edge.cli.lists import parse_float_list, parse_int_list, split_names
 
     from tasknet_edge.codec.schemes import get_scheme
@@ -170,8 +174,10 @@ DEMO_ZS, DEMO_EPOCHS = (1, 3), 2
 
 def run_sweep(recipe, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1,
               cluster=None) -> list[dict]:
-    """The sweep of ``recipe`` (the object, resolved once by the command), its table printed."""
-    from tasknet_edge.bench.report import table
+    """The sweep of ``recipe`` (the object, resolved once by the command), its table printed; exits 3
+    when a point is STUCK."""
+    from tasknet_edge.bench.report import stuck_summary, table
+    from tasknet_edge.errors import EXIT_STUCK
     from tasknet_edge.train.sweep import sweep
 
     results = sweep(recipe, schemes, zs, lams, out, cut=cut, opts=opts, force=force, jobs=jobs, log=_echo,
@@ -180,6 +186,10 @@ def run_sweep(recipe, schemes, zs, lams, out, *, cut=None, opts=None, force=Fals
     click.echo(table(results))
     click.echo(f"\nresults: {Path(out) / 'results.csv'}, {Path(out) / 'results.json'}, plot: "
                f"{Path(out) / 'results.png'}")
+    stuck = stuck_summary(results)
+    if stuck is not None:
+        click.echo(f"error: {stuck}", err=True)
+        sys.exit(EXIT_STUCK)
     return results
 
 

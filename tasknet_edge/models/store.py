@@ -23,8 +23,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from tasknet_edge.data.layouts import split_notes
 from tasknet_edge.errors import UserError, one_line, reading
 from tasknet_edge.models.inference import predict_logits
+from tasknet_edge.models.probe import check_output_width
 from tasknet_edge.models.regression import describe_metric
 from tasknet_edge.store.artifacts import (
     check_output_dir,
@@ -289,6 +291,8 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     ``limit`` trains on a slice (for tests).  ``min_accuracy`` gates on the validation split.
     """
     data = recipe.load_data(data_dir)
+    for line in split_notes(data.info):
+        log(line)
     out = model_dir(recipe, data.sha256, home)
     if not force and (info := _stored(recipe, data, out, log)) is not None:
         return info
@@ -304,6 +308,8 @@ def pretrain(recipe, *, data_dir: str | None = None, home: Path | None = None, e
     torch.manual_seed(seed)  # the initial weights too, not only the training order, come from the seed
     model = recipe.build_task_model()
     _check_can_store(out, model)
+    if recipe.task == "classification":
+        check_output_width(model, recipe, recipe.display_name)
     init = recipe.init_pretraining(model)
     t0 = time.time()
     regression = recipe.task == "regression"
@@ -399,6 +405,7 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None
         losses = {"valid_task_loss": mse(model, data.valid.x, data.valid.y),
                   "test_task_loss": mse(model, data.test.x, data.test.y)}
     else:
+        check_output_width(model, recipe, f"weights {str(weights)!r}")
         test_acc = accuracy(predict_logits(model, data.test.x, batch_size=256), data.test.y)
         valid_acc = accuracy(predict_logits(model, data.valid.x, batch_size=256), data.valid.y)
         _gate(recipe, valid_acc, min_accuracy, f"weights {str(weights)!r}")

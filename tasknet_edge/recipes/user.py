@@ -15,17 +15,20 @@ A TOML recipe (all paths relative to the file)::
     weights = "my_net.pt"                 # optional: a state dict of a network trained already
     # or, instead of build/args/weights, a saved program (trained already; no source needed):
     # program = "my_net.pt2"              # torch.export (cut by module path) or TorchScript (not cut)
-    cuts = ["layer1", "layer2"]           # module paths, or "auto" (default)
+    cuts = ["layer1", "layer2"]           # module paths, or "auto" (default: distinct block outputs,
+                                          # tasknet_edge.split.cut_points)
 
     [data]
     format = "idx"                        # image-folder | npz | idx | csv-windows
     path = "/usr/share/datasets/fashion-mnist"   # --data-dir overrides it
     input_shape = [1, 28, 28]
     normalize = "none"                    # none | standardize | {mean = [...], std = [...]}
-    split = { valid = 0.1, test = 0.1, seed = 0 }   # when the files do not give the splits
+    split = { valid = 0.1, test = 0.1, seed = 0 }   # for the splits the files do not give (carved from train)
+    # classes = [...]                     # else [recipe] num_classes, else counted from the class folders
 
     [pretrain]  epochs, lr, batch_size, weight_decay, label_smoothing, augment (none|shift|fliprot)
-    [train]     any 'tasknet train' option (epochs, temperature, ...): the recipe's defaults
+    [train]     any 'tasknet train' option (epochs, steps, temperature, ...): the recipe's defaults
+                (without epochs or steps: tasknet_edge.train.budget.USER_TRAIN_DEFAULTS, a budget in steps)
     [codec]     channels, hidden, out_activation (none|sigmoid), norm
     [sweep]     z = [1, 3, 8], lam = 0.01
 
@@ -50,6 +53,7 @@ from tasknet_edge.errors import UserError, one_line
 from tasknet_edge.recipes.base import Recipe
 from tasknet_edge.recipes.callables import call, check_spec, import_file, load_callable
 from tasknet_edge.recipes.config_bounds import MAX_RECIPE_BYTES, check_depth, check_input_shape, check_tables
+from tasknet_edge.train.budget import user_train_defaults
 
 NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,63}")
 SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
@@ -184,12 +188,10 @@ class ConfigRecipe(Recipe):
             raise UserError(f"{self.where}: [data] needs input_shape (e.g. [1, 28, 28])")
         self.input_shape = tuple(shape)
         classes = d.get("classes")
-        self.num_classes = r.get("num_classes") or (len(classes) if classes else 0)
-        if not self.num_classes and self.task == "classification":
-            raise UserError(f"{self.where}: give [recipe] num_classes or [data] classes")
         self.classes = list(classes) if classes else None
+        self.num_classes, self.classes_from = self._classes(r.get("num_classes"), self.classes)
         self.pretrain_kwargs = {**PRETRAIN_DEFAULTS, **cfg.get("pretrain", {})}
-        self.train_defaults = dict(cfg.get("train", {}))
+        self.train_defaults = user_train_defaults(cfg.get("train", {}))
         codec = dict(cfg.get("codec", {}))
         if "channels" in codec:
             codec["channels"] = tuple(codec["channels"])
@@ -205,6 +207,31 @@ class ConfigRecipe(Recipe):
         if d.get("generator"):
             check_spec(d["generator"], self.base, "generator", self.where)
         self._model_checked = False
+
+    def _classes(self, num_classes: int | None, classes: list[str] | None) -> tuple[int, str]:
+        """The class count: given, the class list's length, or inferred from the data files (the default
+        data path's class folders or labels); and where it came from."""
+        from tasknet_edge.data.user import check_class_names, infer_classes
+
+        d = self.cfg["data"]
+        if classes is not None:
+            if not all(isinstance(c, str) and c for c in classes):
+                raise UserError(f"{self.where}: [data] classes must be non-empty strings, got {one_line(classes, 80)}")
+            check_class_names(classes, f"{self.where}: [data]")
+            if num_classes is not None and num_classes != len(classes):
+                raise UserError(f"{self.where}: [recipe] num_classes = {num_classes} but [data] classes names "
+                                f"{len(classes)}; give one of them, or make them agree")
+            return len(classes), "[data] classes"
+        if num_classes is not None:
+            if not 2 <= num_classes <= 10_000:
+                raise UserError(f"{self.where}: [recipe] num_classes must be in 2..10000, got {num_classes}")
+            return num_classes, "[recipe] num_classes"
+        if not d.get("path"):
+            raise UserError(f"{self.where}: give [recipe] num_classes or [data] classes (there is no [data] path "
+                            f"to infer them from)")
+        n, names = infer_classes(d, self.base / d["path"], self.where)
+        self.classes = names
+        return n, "inferred from the data files"
 
     def architecture_id(self) -> str:
         import json
@@ -250,9 +277,17 @@ class ConfigRecipe(Recipe):
             return list(spec)
         if spec != "auto":
             raise UserError(f"{self.where}: [model] cuts must be a list of module paths or 'auto', got {spec!r}")
+        from tasknet_edge.models.programs import has_module_stacks
         from tasknet_edge.split.cut import auto_cuts
 
-        return auto_cuts(self.build_task_model(), self.input_shape)
+        model = self.build_task_model()
+        if self.program_file is None and not has_module_stacks(model):
+            from tasknet_edge.split.cut_points import auto_cut_points
+
+            points = auto_cut_points(model, self.input_shape)
+            self.cut_shapes = {c.path: list(c.shape) for c in points}
+            return [c.path for c in points]
+        return auto_cuts(model, self.input_shape)
 
     def cuts(self, model=None) -> list[str]:
         return self._cuts
@@ -289,7 +324,10 @@ class ConfigRecipe(Recipe):
         return self._cuts if isinstance(spec, list) else spec
 
     def describe(self, resolve: bool = False) -> dict[str, Any]:
-        return {**super().describe(resolve), "file": str(self.path), "config": self.cfg,
+        described = super().describe(resolve)  # resolved: the cuts listed first (and so their shapes, for "auto")
+        return {**described, "cut_shapes": getattr(self, "cut_shapes", None), "classes": self.classes,
+                "classes_from": self.classes_from,
+                "file": str(self.path), "config": self.cfg,
                 "weights_sha256": self.weights_sha256()}
 
 

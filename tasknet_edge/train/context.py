@@ -18,6 +18,7 @@ from torch import nn
 from tasknet_edge.codec.codec import Codec
 from tasknet_edge.codec.message import resolve_kind
 from tasknet_edge.codec.schemes import Scheme, task_loss, trains_on_expected_code
+from tasknet_edge.data.layouts import split_notes
 from tasknet_edge.errors import UserError
 from tasknet_edge.models.regression import describe_metric
 from tasknet_edge.models.store import folded_copy, load_task_model, tasknet_home
@@ -69,6 +70,8 @@ def build_context(recipe: Recipe | str, *, cut: str | None = None, opts: TrainOp
         if cut not in valid and not recipe.any_module_path:
             raise UserError(f"unknown cut {cut!r} for recipe {recipe.name!r}; valid: {', '.join(valid) or 'none'}")
     data = recipe.load_data(opts.data_dir)
+    for line in split_notes(data.info):
+        log(line)
     if opts.limit:
         data = replace(data, train=data.train.head(opts.limit), valid=data.valid.head(max(opts.limit // 5, 200)))
     if opts.test_limit:
@@ -99,10 +102,10 @@ def build_context(recipe: Recipe | str, *, cut: str | None = None, opts: TrainOp
         raise UserError(f"Z = {max_z} is larger than the codec's input at cut {cut or 'none'} ({n_in} values, "
                         f"shape {codec_in_shape}); valid: 1 to {n_in}")
     if cut is not None:
-        inputs = {s: cached_features(prefix, getattr(data, s).x, cache_dir, key(cut, s), progress=opts.progress)
-                  for s in SPLITS}
-    targets = {s: cached_targets(task_model, getattr(data, s).x, cache_dir, key(None, s), progress=False)
-               for s in SPLITS}
+        inputs = {s: cached_features(prefix, getattr(data, s).x, cache_dir, key(cut, s), progress=opts.progress,
+                                     log=lambda m, s=s: log(f"{s}: {m} (prefix up to cut {cut})")) for s in SPLITS}
+    targets = {s: cached_targets(task_model, getattr(data, s).x, cache_dir, key(None, s), progress=False,
+                                 log=lambda m, s=s: log(f"{s}: {m}")) for s in SPLITS}
     # Channels-last convolutions: CPU conv (and above all depthwise-conv) backward is much faster in NHWC.
     # Values are unchanged.
     suffix.to(memory_format=torch.channels_last)

@@ -36,7 +36,11 @@ def _cli(help: str, type: Any = None, choices: tuple[str, ...] | None = None) ->
 class TrainOptions:
     """How each point is trained.  Defaults fit a full MNIST sweep in minutes on two CPU cores."""
 
-    epochs: int = field(default=3, metadata=_cli("Epochs per point.", int))
+    epochs: int = field(default=3, metadata=_cli("Epochs per point (instead of the recipe's --steps).", int))
+    # A budget in optimizer steps fits any split size (tasknet_edge.train.budget); None: ``epochs`` as given.
+    steps: int | None = field(default=None, metadata=_cli(
+        "Optimizer steps per point: each point trains the epochs of its training split that give this many "
+        "(instead of --epochs).", int))
     # Reconstruction alone converges far more slowly than the task objectives, and a baseline must be a
     # converged fit; None: ``epochs``.
     baseline_epochs: int | None = field(default=None, metadata=_cli(
@@ -83,6 +87,10 @@ class TrainOptions:
     def validate(self) -> None:
         """Raise a UserError naming the first value out of range (before anything is written)."""
         check_int("epochs", self.epochs, 1, MAX_EPOCHS)
+        if self.steps is not None:
+            from tasknet_edge.train.budget import MAX_STEPS
+
+            check_int("steps", self.steps, 1, MAX_STEPS)
         check_int("batch size", self.batch_size, 1, MAX_BATCH)
         for name in ("baseline_epochs", "categorical_epochs"):
             if getattr(self, name) is not None:
@@ -136,6 +144,8 @@ def scheme_options(opts: TrainOptions, scheme, z: int | None = None, refines: bo
 
         scheme = get_scheme(scheme)
     epochs = opts.epochs
+    if opts.steps is not None:  # one budget in steps for every point; train_point derives its epochs
+        return replace(opts, baseline_epochs=None, categorical_epochs=None)
     if scheme.trains_codec and not scheme.uses_task and opts.baseline_epochs:
         epochs = opts.baseline_epochs
     elif (scheme.trains_codec and opts.categorical_epochs and z is not None and not refines

@@ -13,6 +13,7 @@ import copy
 import math
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,12 +37,13 @@ from tasknet_edge.codec.schemes import (
 from tasknet_edge.errors import UserError
 from tasknet_edge.store.artifacts import load_checkpoint, save_checkpoint
 
+from .budget import batches_per_epoch, epochs_for_steps
 from .context import TrainingContext, evaluate, make_codec
 from .hardware import channels_last, peak_rss_mib, use_bf16
 from .loop import NonFiniteLoss
 from .options import TrainOptions, scheme_options
 from .points import KL_WARMUP_EPOCHS, point_config
-from .restarts import attempt_settings, is_collapsed, is_stuck, restart_reason, rules_for
+from .restarts import attempt_settings, chance_threshold, is_collapsed, is_stuck, restart_reason, rules_for
 
 EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
 
@@ -194,7 +196,10 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                                "task": task_net.state_dict() if scheme.trains_task else {},
                                "prior": prior.state_dict() if prior is not None else {},
                                "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "attempt": key})
-        stuck = watch_stuck and is_stuck(val.get("accuracy"), ctx.recipe.num_classes, epoch + 1, opts.epochs)
+        # judged on the best epoch so far: a point that has learned is not stuck when one noisy epoch near the
+        # peak learning rate dips below the threshold
+        seen = [h["valid_accuracy"] for h in history if h.get("valid_accuracy") is not None]
+        stuck = watch_stuck and is_stuck(max(seen) if seen else None, ctx.recipe.num_classes, epoch + 1, opts.epochs)
         collapsed = watch_collapse and is_collapsed(val["recon_loss"], mean_mse, epoch + 1, opts.epochs)
         return stuck or collapsed
 
@@ -242,6 +247,12 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
                             f"codec, not {scheme.name} at Z = {z}")
         one_byte = load_one_byte_codec(refine_from)
     opts = scheme_options(opts, scheme.name, z, refines=one_byte is not None)
+    if opts.steps is not None and scheme.trains_codec:
+        n_train = len(ctx.inputs["train"])
+        epochs = epochs_for_steps(opts.steps, n_train, opts.batch_size)
+        log(f"  budget {opts.steps} steps: {epochs} epochs of {batches_per_epoch(n_train, opts.batch_size)} batches "
+            f"({n_train} training samples)")
+        opts = replace(opts, epochs=epochs)
     recipe = ctx.recipe
     in_bytes = int(np.prod(recipe.input_shape))
     base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
@@ -283,6 +294,13 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         raise UserError(f"{run_dir.name}: failed: every attempt diverged ({len(attempts)}, the last: "
                         f"{attempts[-1]['reason']}); no metrics written")
     _, codec, task_net, info, chosen = best
+    # still at chance (or sending nothing) after every restart: a failure, never a result -- unless f itself
+    # is at chance, when no codec can do better and the task network is what to fix
+    f_valid = ctx.task_info.get("valid_accuracy")
+    f_reads = not isinstance(f_valid, (int, float)) or f_valid >= chance_threshold(recipe.num_classes)
+    stuck = bool(info["collapsed"] or (info["stuck"] and f_reads))
+    if stuck:
+        log(f"  STUCK: {attempts[chosen]['reason']} after {len(attempts) - 1} restart(s)")
     test = finite_metrics(evaluate(ctx, codec, task_net, "test"), "the test metrics")
     # The prior table an entropy-coded export ships: the final encoder's training-split byte histogram.
     table = prior_table(message_counts(codec.encoder, ctx.inputs["train"]))
@@ -311,6 +329,8 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         "rate_weight": opts.rate_weight,
         "train_seconds": time.time() - t0,
         "epochs": opts.epochs,
+        "steps": opts.epochs * -(-len(ctx.inputs["train"]) // opts.batch_size),  # the budget (a stuck run stops early)
+        "stuck": stuck,
         "training_precision": "bf16" if use_bf16(opts.precision) else "fp32",
         "restarts": len(attempts) - 1,
         "recovered": len(attempts) > 1 and attempts[chosen]["reason"] is None,

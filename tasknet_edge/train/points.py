@@ -9,15 +9,17 @@ from typing import Any
 
 from tasknet_edge.codec.message import resolve_kind
 from tasknet_edge.codec.schemes import SCHEMES, get_scheme, trains_on_expected_code
+from tasknet_edge.errors import UserError
 from tasknet_edge.recipes import get_recipe
 from tasknet_edge.train.options import TrainOptions, scheme_options
 
 # A VAE's KL term is annealed in over its first epoch (weight 0 -> 1), the standard remedy for posterior
 # collapse (without it the VAE sits near chance for its first epochs).
 KL_WARMUP_EPOCHS = 1.0
-# Version 2: every option is recorded.  Version 1 (no "config_version") left out options at the value every
-# earlier point was trained with, and could say "auto" for the message kind and the precision.
-CONFIG_VERSION = 2
+# Version 3: the budget may be optimizer steps (epochs None then).  Version 2: every option recorded, the
+# budget in epochs.  Version 1 (no "config_version") left out options at the value every earlier point was
+# trained with, and could say "auto" for the message kind and the precision.
+CONFIG_VERSION = 3
 V1_LEFT_OUT = {"rate_weight": 0.0, "augment": "none"}
 
 
@@ -31,10 +33,13 @@ def train_options(recipe, **overrides: Any) -> TrainOptions:
         recipe = get_recipe(recipe)
     given = {k: v for k, v in overrides.items() if v is not None}
     defaults = dict(getattr(recipe, "train_defaults", {}))
-    if "epochs" in given:
+    if "epochs" in given and "steps" in given:
+        raise UserError("give --epochs or --steps, not both (a budget is either passes or optimizer steps)")
+    if "epochs" in given or "steps" in given:
         for name in ("baseline_epochs", "categorical_epochs"):
             if name not in given:
                 defaults.pop(name, None)
+        defaults.pop("steps" if "epochs" in given else "epochs", None)
     opts = TrainOptions(**{**defaults, **given})
     opts.validate()
     return opts
@@ -52,6 +57,8 @@ def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: 
     o.pop("progress")
     for folded in ("baseline_epochs", "categorical_epochs"):  # folded into epochs
         o.pop(folded)
+    if o["steps"] is not None:  # a budget in steps derives its epochs from the data
+        o["epochs"] = None
     sch = get_scheme(scheme)
     if sch.variational:
         o["kl_warmup_epochs"] = KL_WARMUP_EPOCHS
@@ -75,6 +82,8 @@ def migrate_config(old: dict[str, Any], metrics: dict[str, Any]) -> dict[str, An
             cfg["message"] = metrics.get("message", "scalar")
         if cfg.get("precision") == "auto":  # what "auto" picked on the machine that trained it
             cfg["precision"] = metrics.get("training_precision", "fp32")
+    if cfg["config_version"] == 2:
+        cfg = {**cfg, "config_version": 3, "steps": None}
     return cfg
 
 

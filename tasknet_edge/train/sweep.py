@@ -87,21 +87,31 @@ class Point:
         """Relative training cost, for scheduling: epochs x step cost (a codec step that runs f costs about 3
         of one that does not)."""
         step = 0.1 if not self.scheme.trains_codec else 3.0 if self.scheme.uses_task else 1.0
-        return step * scheme_options(opts, self.scheme, self.z, self.refines).epochs
+        o = scheme_options(opts, self.scheme, self.z, self.refines)
+        return step * (o.steps if o.steps is not None else o.epochs)
 
 
 def plan_points(schemes: Sequence[Scheme], zs: Sequence[int], lams: Sequence[float],
                 cuts: Sequence[str | None], message: str = "auto") -> list[Point]:
     """Every point of a sweep, in chain order and increasing Z.  A categorical point at Z >= 2 refines its
-    chain's one-byte point when the sweep has one (Z = 1 in ``zs``)."""
+    chain's one-byte point, which its chain gains when ``zs`` lacks Z = 1 (:func:`implied_one_byte`)."""
     plan = []
     for c in cuts:
         for s in schemes:
             lam_set = sorted({effective_lam(s, lam) for lam in lams}) if s.uses_task else [lams[0]]
+            chain = sorted({1, *zs}) if implied_one_byte(s, zs, message) else list(zs)
             for lam in lam_set:
-                for z in ([None] if not s.trains_codec else zs):
-                    plan.append(Point(s, lam, z, c, 1 in zs and refines_one_byte(s, z, message)))
+                for z in ([None] if not s.trains_codec else chain):
+                    plan.append(Point(s, lam, z, c, 1 in chain and refines_one_byte(s, z, message)))
     return plan
+
+
+def implied_one_byte(scheme: Scheme, zs: Sequence[int], message: str = "auto") -> bool:
+    """Whether a chain trains Z = 1 although ``zs`` does not ask for it: one Z asked alone whose categorical
+    bytes refine the exactly trained one-byte codec, which was more accurate than straight-through bytes
+    from scratch (MNIST Z = 3: 98.67% refined, 97.97% from scratch, f 99.22%).  A list of Z without 1
+    (a study of from-scratch codecs) is trained as asked."""
+    return len(zs) == 1 and zs[0] != 1 and refines_one_byte(scheme, zs[0], message)
 
 
 def one_byte_point(plan: list[Point], i: int) -> int | None:
@@ -338,6 +348,30 @@ def sweep_lock(out: Path) -> Iterator[None]:
         os.close(fd)
 
 
+def _check_grid(cut: str | Sequence[str] | None, schemes: Sequence[str], zs: Sequence[int],
+                lams: Sequence[float]) -> tuple[list[str | None], list[Scheme], list[int]]:
+    """The sweep's cuts, schemes and sorted Z, every value and lambda/scheme pair checked before anything
+    is written."""
+    cuts: list[str | None] = [cut] if cut is None or isinstance(cut, str) else list(dict.fromkeys(cut))
+    if not cuts:
+        raise UserError("the list of cuts is empty")
+    if not schemes:
+        raise UserError("the list of schemes is empty")
+    scheme_objs = [get_scheme(s) for s in schemes]
+    z_list = sorted(set(int(z) for z in zs))
+    if not z_list or not lams:
+        raise UserError("the list of " + ("Z" if not z_list else "lambda") + " values is empty")
+    if any(z < 1 for z in z_list):
+        raise UserError(f"Z must be >= 1, got {min(z_list)}")
+    for lam in lams:
+        if not (0 <= lam < float("inf")):
+            raise UserError(f"lambda must be >= 0 and finite, got {lam}")
+    for s in scheme_objs:
+        for lam in lams:
+            effective_lam(s, lam)
+    return cuts, scheme_objs, z_list
+
+
 def sweep(recipe: Recipe | str, schemes: Sequence[str], zs: Sequence[int], lams: Sequence[float], out: str | Path,
           *, cut: str | Sequence[str] | None = None, opts: TrainOptions | None = None, home: Path | None = None,
           force: bool = False, jobs: int = 1, log: Callable[[str], None] = print,
@@ -357,29 +391,19 @@ def sweep(recipe: Recipe | str, schemes: Sequence[str], zs: Sequence[int], lams:
 
         parse_cluster(cluster.spec)
     recipe = get_recipe(recipe) if isinstance(recipe, str) else recipe
-    cuts: list[str | None] = [cut] if cut is None or isinstance(cut, str) else list(dict.fromkeys(cut))
-    if not cuts:
-        raise UserError("the list of cuts is empty")
-    if not schemes:
-        raise UserError("the list of schemes is empty")
-    scheme_objs = [get_scheme(s) for s in schemes]
-    zs = sorted(set(int(z) for z in zs))
-    if not zs or not lams:
-        raise UserError("the list of " + ("Z" if not zs else "lambda") + " values is empty")
-    if any(z < 1 for z in zs):
-        raise UserError(f"Z must be >= 1, got {min(zs)}")
-    for lam in lams:
-        if not (0 <= lam < float("inf")):
-            raise UserError(f"lambda must be >= 0 and finite, got {lam}")
-    for s in scheme_objs:  # validate every lambda/scheme pair before anything is written
-        for lam in lams:
-            effective_lam(s, lam)
+    cuts, scheme_objs, zs = _check_grid(cut, schemes, zs, lams)
     out = Path(out)
     check_output_dir(out)
     plan = plan_points(scheme_objs, zs, lams, cuts, opts.message)
-    if 1 not in zs and any(refines_one_byte(p.scheme, p.z, opts.message) for p in plan):
+    implied = [p for p in plan if p.z == 1 and 1 not in zs]
+    if 1 not in zs and not implied and any(p.refines is False and refines_one_byte(p.scheme, p.z, opts.message)
+                                           for p in plan):
         log("note: categorical points at Z >= 2 train straight-through from scratch; with Z = 1 in the sweep "
             "(--z 1,...) they refine its exactly trained byte instead, which was more accurate (MNIST Z = 3)")
+    if implied:
+        log(f"note: categorical Z = {zs[0]} refines the exactly trained one-byte "
+            f"codec (more accurate than from scratch), so {', '.join(p.name for p in implied)} trains first "
+            f"(reused, by its codec's hash, when it is finished in {str(out)!r})")
     check = getattr(recipe, "check_point", None)
     for p in plan if check is not None else []:  # a native recipe's own limits (Z <= n, ...)
         check(p.scheme.name, p.z, p.lam, p.cut, seed=opts.seed)
