@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
                                                           "generation_cpu_seconds", "pretrain", "net", "planning")},
                   "cpu_seconds_this_run": time.process_time() - c0, "wall_seconds_this_run": time.time() - t0,
-                  "load_average_end": list(load), "plot": "mpnet_targets.png", "export": exported})
+                  "load_average_end": list(load), "png": "mpnet_targets.png", "export": exported})
     return 0
 
 
