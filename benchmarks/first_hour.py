@@ -135,8 +135,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from tasknet_edge.bench.figures import record
-
     work = Path(args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     logs = work / "logs"
@@ -167,9 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     (work / "init.toml").unlink(missing_ok=True)
     step("init", ["init", "--model", "usernet.py:build", "--weights", "usernet.pt", "--data", "photos",
                   "--out", "init.toml"])
-    step("init_show", ["recipes", "show", "init.toml"])
+    step("init_show", ["recipes", "show", "init.toml", "--resolve"])
     step("pretrain", ["pretrain", "mynet.toml"])
-    shown = step("show", ["recipes", "show", "mynet.toml"])
+    shown = step("show", ["recipes", "show", "mynet.toml", "--resolve"])
     described = json.loads(shown)
     step("train_input", ["train", "mynet.toml", "--scheme", "tasknet,task-agnostic", "--z", "4",
                          "--out", "runs/input"])
@@ -183,6 +181,15 @@ def main(argv: list[str] | None = None) -> int:
                              "--out", "runs/lr10"])
         errors = [ln for ln in out.splitlines() if ln.startswith("error")]
         stuck_line = errors[0] if len(errors) == 1 else None
+    return summarise(work, steps, described, user_acc, sequence, prep, stuck_line, args)
+
+
+def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: float, sequence: float, prep: float,
+              stuck_line: str | None, args: argparse.Namespace) -> int:
+    """The figures and targets of one walk-through, recorded; exit 0 when every target is met."""
+    from tasknet_edge.bench.figures import record
+
+    logs = work / "logs"
 
     def points(d: str) -> dict[str, dict]:
         return {p["scheme"]: p for p in json.loads((work / d / "results.json").read_text())["points"]}

@@ -152,7 +152,7 @@ def test_ctrl_c_stops_remote_work(mnist_home, tmp_path):
     out = tmp_path / "sweep"
     env = {**os.environ, "TASKNET_HOME": str(mnist_home), "OMP_NUM_THREADS": "1"}
     with simulated_nodes(tmp_path / "nodes") as sim:
-        cmd = [sys.executable, "-m", "tasknet_edge.cli.main", "train", "mnist", "--scheme", "tasknet", "--z", "2",
+        cmd = [sys.executable, "-m", "tasknet_edge.cli.main", "train", "mnist", "--scheme", "tasknet", "--z", "2", "--message", "scalar",
                "--epochs", "30", "--limit", "1000", "--test-limit", "300", "--no-progress", "--out", str(out),
                "--cluster", sim.address]
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -211,7 +211,7 @@ def test_local_workers_die_with_a_killed_sweep(mnist_home, tmp_path):
     --out holds no finished or half-written point, and a rerun with the process pool finishes it."""
     out = tmp_path / "sweep"
     env = {**os.environ, "TASKNET_HOME": str(mnist_home), "OMP_NUM_THREADS": "1"}
-    args = ["train", "mnist", "--scheme", "tasknet", "--z", "2", "--epochs", "1", "--limit", "1000",
+    args = ["train", "mnist", "--scheme", "tasknet", "--z", "2", "--message", "scalar", "--epochs", "1", "--limit", "1000",
             "--test-limit", "300", "--max-restarts", "0", "--no-progress", "--out", str(out)]
     proc = subprocess.Popen([sys.executable, "-m", "tasknet_edge.cli.main", *args, "--cluster", "local:1"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -240,7 +240,7 @@ def test_auto_cuts_of_a_resnet_like_net_are_distinct_block_outputs_in_depth_orde
     (tmp_path / "r.toml").write_text('[recipe]\nname = "u"\n[model]\nbuild = "usernet.py:build"\nargs = '
                                      '{ num_classes = 3 }\ncuts = "auto"\n[data]\nformat = "image-folder"\npath = '
                                      '"photos"\ninput_shape = [1, 32, 32]\n')
-    shown = json.loads(run("recipes", "show", str(tmp_path / "r.toml")).output)
+    shown = json.loads(run("recipes", "show", str(tmp_path / "r.toml"), "--resolve").output)
     assert shown["cuts"][:3] == ["stem", "layer1.0", "layer1"] and shown["cut_shapes"]["layer2"] == [32, 8, 8]
 
 
@@ -255,7 +255,7 @@ def test_tasknet_init_writes_a_recipe_that_runs_or_refuses_in_one_line(tmp_path)
     text = toml.read_text()
     assert "input_shape = [1, 16, 16]" in text and 'classes = ["dark", "light", "mid"]' in text
     assert "#   layer2       32x4x4" in text and "args = { num_classes = 3, in_channels = 1 }" in text
-    shown = json.loads(run("recipes", "show", str(toml)).output)
+    shown = json.loads(run("recipes", "show", str(toml), "--resolve").output)
     assert shown["num_classes"] == 3 and shown["input_shape"] == [1, 16, 16] and "layer1" in shown["cuts"]
     again = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "photos"))
     assert "exists" in one_error_line(again)

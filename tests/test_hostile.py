@@ -542,7 +542,7 @@ def fill(path: Path, leave: int) -> None:
 def test_full_disk_under_out_is_one_line_and_keeps_earlier_results(world, tmp_path):
     """A sweep into a nearly full --out: the point's checkpoint cannot be written.  One line names the file
     and ENOSPC; the earlier point and results are untouched, and no scratch file is left."""
-    with tmpfs(tmp_path / "full", "4m") as mnt:
+    with tmpfs(tmp_path / "full", "16m") as mnt:
         out = mnt / "sweep"
         shutil.copytree(world.sweep, out)
         fill(mnt, 64 * 1024)

@@ -57,8 +57,6 @@ def complete_splits(y: np.ndarray, given: dict[str, np.ndarray], split: dict[str
     """Index sets of all three splits from the ones the files give (``train`` at least): each missing one
     is carved from train, stratified by class with ``split``'s seed and fraction (of train).  Returns the
     index sets, how they were made (one line), and what was carved (for the manifest)."""
-    from tasknet_edge.data.user import stratified_split
-
     missing = [s for s in SPLITS if s not in given]
     if not missing:
         return given, "given by the files", {}
@@ -93,3 +91,21 @@ def split_notes(info: dict[str, Any]) -> list[str]:
                      f"come from your training set's distribution, not from a test set of your own (add a test/ "
                      f"folder for that)")
     return lines
+
+
+def stratified_split(y: np.ndarray, valid: float, test: float, seed: int) -> dict[str, np.ndarray]:
+    """Indices of train / valid / test: each class shuffled with ``seed`` and cut by the fractions, so a
+    class of n samples gives round(n * valid) to valid and round(n * test) to test (at least one each
+    when it has three or more)."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, list[np.ndarray]] = {s: [] for s in SPLITS}
+    for c in np.unique(y):
+        idx = np.flatnonzero(y == c)
+        rng.shuffle(idx)
+        n = len(idx)
+        n_va = max(1 if n >= 3 and valid > 0 else 0, round(n * valid))
+        n_te = max(1 if n >= 3 and test > 0 else 0, round(n * test))
+        out["valid"].append(idx[:n_va])
+        out["test"].append(idx[n_va:n_va + n_te])
+        out["train"].append(idx[n_va + n_te:])
+    return {s: np.sort(np.concatenate(v)) if v else np.zeros(0, np.int64) for s, v in out.items()}

@@ -24,7 +24,13 @@ from typing import Any
 import numpy as np
 
 from tasknet_edge.data.input_files import check_npz, open_regular
-from tasknet_edge.data.layouts import SPLITS, check_fractions, complete_splits, find_split_dirs
+from tasknet_edge.data.layouts import (
+    SPLITS,
+    check_fractions,
+    complete_splits,
+    find_split_dirs,
+    stratified_split,
+)
 from tasknet_edge.data.splits import ArraySplit, Splits
 from tasknet_edge.errors import UserError, one_line, reading
 
@@ -43,24 +49,6 @@ def files_sha256(paths: Sequence[Path], root: Path | None = None) -> str:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     return h.hexdigest()
-
-
-def stratified_split(y: np.ndarray, valid: float, test: float, seed: int) -> dict[str, np.ndarray]:
-    """Indices of train / valid / test: each class shuffled with ``seed`` and cut by the fractions, so a
-    class of n samples gives round(n * valid) to valid and round(n * test) to test (at least one each
-    when it has three or more)."""
-    rng = np.random.default_rng(seed)
-    out: dict[str, list[np.ndarray]] = {s: [] for s in SPLITS}
-    for c in np.unique(y):
-        idx = np.flatnonzero(y == c)
-        rng.shuffle(idx)
-        n = len(idx)
-        n_va = max(1 if n >= 3 and valid > 0 else 0, round(n * valid))
-        n_te = max(1 if n >= 3 and test > 0 else 0, round(n * test))
-        out["valid"].append(idx[:n_va])
-        out["test"].append(idx[n_va:n_va + n_te])
-        out["train"].append(idx[n_va + n_te:])
-    return {s: np.sort(np.concatenate(v)) if v else np.zeros(0, np.int64) for s, v in out.items()}
 
 
 def _assemble(x: np.ndarray, y: np.ndarray, given: dict[str, np.ndarray] | None, split: dict[str, Any],

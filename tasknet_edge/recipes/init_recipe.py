@@ -104,11 +104,11 @@ def inspect_model(spec: str, weights: Path | None, base: Path, data: DataFacts) 
     """Build the network (with ``num_classes`` when its build takes it and no weights fix the width), load
     its weights as data, and run one input of the data's shape through it."""
     from tasknet_edge.models.probe import output_width
-    from tasknet_edge.recipes.user import resolve_callable
+    from tasknet_edge.recipes.callables import load_callable
     from tasknet_edge.split.cut_points import auto_cut_points
     from tasknet_edge.store.artifacts import load_checkpoint
 
-    fn = resolve_callable(spec, base, "--model", "build")
+    fn = load_callable(spec, base, "build", "--model")
     params = inspect.signature(fn).parameters
     args: dict[str, Any] = {}
     if "num_classes" in params:

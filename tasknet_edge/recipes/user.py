@@ -210,9 +210,11 @@ class ConfigRecipe(Recipe):
 
     def _classes(self, num_classes: int | None, classes: list[str] | None) -> tuple[int, str]:
         """The class count: given, the class list's length, or inferred from the data files (the default
-        data path's class folders or labels); and where it came from."""
+        data path's class folders or labels); and where it came from.  A regression has none."""
         from tasknet_edge.data.user import check_class_names, infer_classes
 
+        if self.task == "regression":
+            return 0, "a regression (no classes)"
         d = self.cfg["data"]
         if classes is not None:
             if not all(isinstance(c, str) and c for c in classes):
@@ -278,7 +280,7 @@ class ConfigRecipe(Recipe):
         if spec != "auto":
             raise UserError(f"{self.where}: [model] cuts must be a list of module paths or 'auto', got {spec!r}")
         from tasknet_edge.models.programs import has_module_stacks
-        from tasknet_edge.split.cut import auto_cuts
+        from tasknet_edge.split.cut_points import auto_cuts
 
         model = self.build_task_model()
         if self.program_file is None and not has_module_stacks(model):

@@ -221,29 +221,6 @@ def split_model(model: nn.Module, cut: str, input_shape: Sequence[int]) -> Split
     return Split(prefix, suffix, cut, tuple(int(d) for d in feats.shape[1:]), input_shape, kind)
 
 
-def auto_cuts(model: nn.Module, input_shape: Sequence[int], max_depth: int = 2) -> list[str]:
-    """The cut points a model offers by itself: its named blocks (EfficientNet, nn.Sequential), else its
-    distinct block outputs (:func:`tasknet_edge.split.cut_points.auto_cut_points`); a saved program, every
-    module path up to ``max_depth`` levels deep where one (C, H, W) feature map crosses, in forward order."""
-    if is_splittable(model):
-        return list_cuts(model)
-    if not has_module_stacks(model):
-        from tasknet_edge.split.cut_points import auto_cut_points
-
-        return [c.path for c in auto_cut_points(model, input_shape, max_depth)]
-    found: list[str] = []
-    for path, _ in model.named_modules():
-        if not path or path.count(".") >= max_depth:
-            continue
-        try:
-            sp = split_model(model, path, input_shape)
-        except UserError:
-            continue
-        if len(sp.feature_shape) == 3:
-            found.append(path)
-    return found
-
-
 class _CutTracer(torch.fx.Tracer):
     """The default tracer, except that the module at the cut stays one ``call_module`` node."""
 

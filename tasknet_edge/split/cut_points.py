@@ -19,6 +19,8 @@ import torch
 from torch import nn
 
 from tasknet_edge.errors import UserError
+from tasknet_edge.models.programs import has_module_stacks
+from tasknet_edge.split.cut import is_splittable, list_cuts, split_model
 
 CONTAINERS = (nn.Sequential, nn.ModuleList, nn.ModuleDict)
 POINTWISE = (nn.ReLU, nn.ReLU6, nn.LeakyReLU, nn.PReLU, nn.ELU, nn.SELU, nn.CELU, nn.GELU, nn.SiLU, nn.Mish,
@@ -50,8 +52,6 @@ def _candidates(model: nn.Module, max_depth: int) -> list[str]:
 @torch.no_grad()
 def auto_cut_points(model: nn.Module, input_shape: Sequence[int], max_depth: int = 2) -> list[CutPoint]:
     """The distinct cut points of ``model`` (see the module docstring), in forward order."""
-    from tasknet_edge.split.cut import split_model
-
     candidates = _candidates(model, max_depth)
     modules = dict(model.named_modules())
     finished: list[tuple[str, torch.Tensor]] = []
@@ -91,3 +91,24 @@ def auto_cut_points(model: nn.Module, input_shape: Sequence[int], max_depth: int
         seen.append((p, out))
         points.append(CutPoint(p, tuple(int(d) for d in out.shape[1:])))
     return points
+
+
+def auto_cuts(model: nn.Module, input_shape: Sequence[int], max_depth: int = 2) -> list[str]:
+    """The cut points a model offers by itself: its named blocks (EfficientNet, nn.Sequential), else its
+    distinct block outputs (:func:`tasknet_edge.split.cut_points.auto_cut_points`); a saved program, every
+    module path up to ``max_depth`` levels deep where one (C, H, W) feature map crosses, in forward order."""
+    if is_splittable(model):
+        return list_cuts(model)
+    if not has_module_stacks(model):
+        return [c.path for c in auto_cut_points(model, input_shape, max_depth)]
+    found: list[str] = []
+    for path, _ in model.named_modules():
+        if not path or path.count(".") >= max_depth:
+            continue
+        try:
+            sp = split_model(model, path, input_shape)
+        except UserError:
+            continue
+        if len(sp.feature_shape) == 3:
+            found.append(path)
+    return found
