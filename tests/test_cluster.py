@@ -152,9 +152,10 @@ def test_ctrl_c_stops_remote_work(mnist_home, tmp_path):
     out = tmp_path / "sweep"
     env = {**os.environ, "TASKNET_HOME": str(mnist_home), "OMP_NUM_THREADS": "1"}
     with simulated_nodes(tmp_path / "nodes") as sim:
-        cmd = [sys.executable, "-m", "tasknet_edge.cli.main", "train", "mnist", "--scheme", "tasknet", "--z", "2", "--message", "scalar",
-               "--epochs", "30", "--limit", "1000", "--test-limit", "300", "--no-progress", "--out", str(out),
-               "--cluster", sim.address]
+        cmd = [sys.executable, "-m", "tasknet_edge.cli.main", "train", "mnist", "--scheme", "tasknet", "--z", "2",
+               "--message", "scalar",
+               "--epochs", "300", "--limit", "1000", "--test-limit", "300", "--no-progress", "--out", str(out),
+               "--cluster", sim.address]  # a point far longer than the signal takes to arrive, even on a loaded machine
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         nodes = tmp_path / "nodes"
         deadline = time.time() + 300
@@ -229,5 +230,5 @@ def test_local_workers_die_with_a_killed_sweep(mnist_home, tmp_path):
     assert not (out / "tasknet_z2_lam0.01" / "metrics.json").exists() and not leftovers(out)
     res = CliRunner().invoke(main, [*args, "--jobs", "1"], env={"TASKNET_HOME": str(mnist_home)},
                              catch_exceptions=False)
-    assert res.exit_code == 0, res.output
+    assert res.exit_code in (0, 3), res.output  # 3: finished, but one epoch on 1,000 images may stay at chance
     assert (out / "tasknet_z2_lam0.01" / "metrics.json").is_file() and not leftovers(out)
