@@ -82,6 +82,20 @@ def check_spec(spec: str, base: Path, kind: Kind, where: str) -> tuple[str, Any]
     return "file", confined_file(file, base, where, what)
 
 
+def import_error(e: BaseException, who: str) -> BaseException:
+    """The one-line error for a user's file that failed to import (``who`` names it); a UserError or a
+    KeyboardInterrupt stays as it is."""
+    if isinstance(e, (UserError, KeyboardInterrupt)):
+        return e
+    if isinstance(e, SyntaxError):
+        return UserError(one_line(f"{who} does not import: SyntaxError in {e.filename} line {e.lineno}: {e.msg}"))
+    if isinstance(e, SystemExit):
+        return UserError(f"{who} called sys.exit({one_line(repr(e.code), 40)}) while it was imported")
+    if isinstance(e, Exception):  # an import that fails for any reason is the user's to fix
+        return UserError(one_line(f"{who} does not import: {type(e).__name__}: {e}"))
+    return e
+
+
 def load_callable(spec: str, base: Path, kind: Kind, where: str):
     """The function ``spec`` names (imported now); every failure, ``sys.exit`` included, is one line."""
     what = "[model] build" if kind == "build" else "[data] generator"
@@ -94,16 +108,8 @@ def load_callable(spec: str, base: Path, kind: Kind, where: str):
             fn = getattr(importlib.import_module(mod), attr)
         else:
             fn = getattr(import_file(target), spec.rpartition(":")[2], None)
-    except UserError:
-        raise
-    except SyntaxError as e:
-        raise UserError(one_line(f"{where}: {what} {spec!r} does not import: SyntaxError in {e.filename} "
-                                 f"line {e.lineno}: {e.msg}")) from None
-    except SystemExit as e:
-        raise UserError(f"{where}: {what} {spec!r} called sys.exit({one_line(repr(e.code), 40)}) while it was "
-                        f"imported") from None
-    except Exception as e:  # an import that fails for any reason is the user's to fix
-        raise UserError(one_line(f"{where}: {what} {spec!r} does not import: {type(e).__name__}: {e}")) from None
+    except BaseException as e:
+        raise import_error(e, f"{where}: {what} {spec!r}") from None
     if fn is None or not callable(fn):
         raise UserError(f"{where}: {what} {spec!r}: no function {spec.rpartition(':')[2]!r} there")
     return fn

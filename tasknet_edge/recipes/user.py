@@ -51,7 +51,7 @@ from typing import Any
 from tasknet_edge.data.splits import Splits
 from tasknet_edge.errors import UserError, one_line
 from tasknet_edge.recipes.base import Recipe
-from tasknet_edge.recipes.callables import call, check_spec, import_file, load_callable
+from tasknet_edge.recipes.callables import call, check_spec, import_error, import_file, load_callable
 from tasknet_edge.recipes.config_bounds import MAX_RECIPE_BYTES, check_depth, check_input_shape, check_tables
 from tasknet_edge.train.budget import user_train_defaults
 
@@ -340,16 +340,8 @@ def load_python_recipe(path: str | Path) -> Recipe:
         raise UserError(f"recipe file {str(path)!r} does not exist")
     try:
         module = import_file(p)
-    except UserError:
-        raise
-    except SyntaxError as e:
-        raise UserError(one_line(f"recipe file {str(path)!r} does not import: SyntaxError line {e.lineno}: "
-                                 f"{e.msg}")) from None
-    except SystemExit as e:
-        raise UserError(f"recipe file {str(path)!r} called sys.exit({one_line(repr(e.code), 40)}) while it was "
-                        f"imported") from None
-    except Exception as e:
-        raise UserError(one_line(f"recipe file {str(path)!r} does not import: {type(e).__name__}: {e}")) from None
+    except BaseException as e:
+        raise import_error(e, f"recipe file {str(path)!r}") from None
     rec = getattr(module, "RECIPE", None)
     if isinstance(rec, type) and issubclass(rec, Recipe):
         rec = rec()
