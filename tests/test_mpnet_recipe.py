@@ -111,3 +111,22 @@ def test_exported_robot_is_the_encoder_and_codec_encoder(tiny):
         assert torch.allclose(robot(cloud), codec.encoder(net.encoder(cloud)), atol=1e-5)
     # the scaling is folded into weights: only Linear, PReLU and Tanh (ops the Edge TPU maps)
     assert {type(m).__name__ for m in robot} == {"Linear", "PReLU", "Tanh"}
+
+
+def test_exported_server_samples_dropout(tiny, tmp_path):
+    """MPNet replans with dropout on: the ONNX server must sample (an exported nn.Dropout runs as the identity
+    in ONNX Runtime, and a deterministic server replans the same failed path)."""
+    import onnxruntime as ort
+
+    from tasknet_edge.planning.export import export_server
+    from tasknet_edge.planning.nets import EmbeddingCodec
+    from tasknet_edge.recipes import get_recipe
+
+    net, _ = get_recipe(str(tiny / "tiny.py")).load_task_net()
+    path = export_server(net, EmbeddingCodec(3, hidden=8).eval(), tmp_path / "server.onnx")
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {"message": np.zeros((64, 3), np.int8), "current": np.zeros((64, 2), np.float32),
+            "goal": np.full((64, 2), 5.0, np.float32)}
+    a, b = sess.run(None, feed)[0], sess.run(None, feed)[0]
+    assert not np.allclose(a, b)  # sampled per call and per row
+    assert not np.allclose(a[0], a[1])

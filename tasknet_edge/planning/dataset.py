@@ -22,6 +22,7 @@ from tasknet_edge.store.artifacts import atomic_path
 
 from . import envs
 from .expert import Expert
+from .geometry import path_collides
 
 SPLITS = ("train", "valid", "seen", "unseen", "ood")
 SEED_BASE = {"train": 0, "unseen": 1_000_000, "cae": 2_000_000, "valid": 3_000_000, "ood": 0}
@@ -31,9 +32,9 @@ SEED_BASE = {"train": 0, "unseen": 1_000_000, "cae": 2_000_000, "valid": 3_000_0
 class PlanningConfig:
     """Sizes of a build.  The defaults are the ``mpnet2d`` recipe's (generation ~1 min on one core)."""
 
-    train_envs: int = 400
-    train_paths: int = 25  # per training environment
-    seen_paths: int = 3  # per training environment (new pairs)
+    train_envs: int = 600
+    train_paths: int = 8  # per training environment
+    seen_paths: int = 2  # per training environment (new pairs)
     valid_envs: int = 20  # new environments that select epochs and codecs (the test splits only report)
     valid_paths: int = 10
     unseen_envs: int = 50
@@ -42,10 +43,13 @@ class PlanningConfig:
     ood_paths: int = 20
     cae_envs: int = 4000  # extra clouds for the obstacle auto-encoder
     seed: int = 0
+    # only problems whose straight line start -> goal collides: the others need no planner (over half of
+    # random pairs among 7 boxes), and a success rate over them measures the line-of-sight check
+    blocked_only: bool = True
 
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():
-            if k != "seed" and (not isinstance(v, int) or v < 1):
+            if k not in ("seed", "blocked_only") and (not isinstance(v, int) or v < 1):
                 raise ValueError(f"planning config {k} must be a positive integer, got {v!r}")
 
     def sha256(self) -> str:
@@ -82,12 +86,14 @@ class PlanningSplit:
         return PlanningSplit(self.clouds, self.lo, self.hi, self.env[:n], self.start[:n], self.goal[:n],
                              self.cost[:n], self.waypoints[:w], self.path_start[: n + 1])
 
-    def steps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def steps(self, spacing: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """MPNet's training samples: (env, current, goal, next) for every step of every expert path, in
-        both directions (the bidirectional planner grows paths from the goal too)."""
+        both directions (the bidirectional planner grows paths from the goal too).  ``spacing``: each
+        edge cut into equal steps at most that long, so the next waypoint is a local move the obstacles
+        decide, not a far corner (an exact path's edges run corner to corner)."""
         env, cur, goal, nxt = [], [], [], []
         for i in range(len(self)):
-            p = self.path(i)
+            p = self.path(i) if spacing is None else densify(self.path(i), spacing)
             for q in (p, p[::-1]):
                 k = len(q) - 1
                 env.append(np.full(k, self.env[i]))
@@ -95,6 +101,15 @@ class PlanningSplit:
                 goal.append(np.broadcast_to(q[-1], (k, 2)))
                 nxt.append(q[1:])
         return np.concatenate(env), np.concatenate(cur), np.concatenate(goal), np.concatenate(nxt)
+
+
+def densify(path: np.ndarray, spacing: float) -> np.ndarray:
+    """``path`` (K, 2) with every edge cut into equal pieces at most ``spacing`` long (corners kept)."""
+    pieces = [path[:1]]
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+        pieces.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(pieces)
 
 
 def _pad(envs_: list[envs.Environment]) -> tuple[np.ndarray, np.ndarray]:
@@ -106,20 +121,23 @@ def _pad(envs_: list[envs.Environment]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_split(kind: str, seeds: list[int], paths_per_env: int, rng: np.random.Generator,
-                skip: dict[int, set[tuple]] | None = None) -> PlanningSplit:
+                skip: dict[int, set[tuple]] | None = None, blocked_only: bool = True) -> PlanningSplit:
     """``paths_per_env`` expert problems in each environment of ``seeds``: random collision-free start/goal
-    pairs (pairs the expert cannot connect are drawn again; ``skip``: pairs of another split to avoid)."""
+    pairs (pairs the expert cannot connect are drawn again, and with ``blocked_only`` pairs that see each
+    other; ``skip``: pairs of another split to avoid)."""
     env_list = [envs.make(kind, s) for s in seeds]
     env_idx, starts, goals, costs, wps, offs = [], [], [], [], [], [0]
     for e_i, env in enumerate(env_list):
         expert = Expert(env)
         taken = skip.get(env.seed, set()) if skip else set()
         got = 0
-        for _ in range(50 * paths_per_env):
+        for _ in range(200 * paths_per_env):
             if got == paths_per_env:
                 break
             s, g = envs.sample_free(env, 2, rng)
             if np.linalg.norm(s - g) < 1.0 or (tuple(s), tuple(g)) in taken:
+                continue
+            if blocked_only and not path_collides(np.stack([s, g]), env.lo, env.hi):
                 continue
             p = expert.plan(s, g)
             if p is None:
@@ -141,19 +159,20 @@ def build_split(kind: str, seeds: list[int], paths_per_env: int, rng: np.random.
 def generate(cfg: PlanningConfig) -> tuple[dict[str, PlanningSplit], np.ndarray]:
     """Every split of ``cfg`` and the auto-encoder's extra clouds (N, 1400, 2)."""
     rng = np.random.default_rng([cfg.seed, envs.GENERATOR_VERSION])
-    train_seeds = list(range(SEED_BASE["train"], SEED_BASE["train"] + cfg.train_envs))
-    train = build_split("simple2d", train_seeds, cfg.train_paths, rng)
+
+    def split(kind: str, base: str, n_envs: int, paths: int, **kw) -> PlanningSplit:
+        seeds = list(range(SEED_BASE[base], SEED_BASE[base] + n_envs))
+        return build_split(kind, seeds, paths, rng, blocked_only=cfg.blocked_only, **kw)
+
+    train = split("simple2d", "train", cfg.train_envs, cfg.train_paths)
     taken: dict[int, set[tuple]] = {}
     for i in range(len(train)):
-        taken.setdefault(train_seeds[train.env[i]], set()).add((tuple(train.start[i]), tuple(train.goal[i])))
+        taken.setdefault(SEED_BASE["train"] + int(train.env[i]), set()).add((tuple(train.start[i]), tuple(train.goal[i])))
     out = {"train": train,
-           "seen": build_split("simple2d", train_seeds, cfg.seen_paths, rng, skip=taken),
-           "valid": build_split("simple2d", list(range(SEED_BASE["valid"], SEED_BASE["valid"] + cfg.valid_envs)),
-                                cfg.valid_paths, rng),
-           "unseen": build_split("simple2d", list(range(SEED_BASE["unseen"], SEED_BASE["unseen"] + cfg.unseen_envs)),
-                                 cfg.unseen_paths, rng),
-           "ood": build_split("mars", list(range(SEED_BASE["ood"], SEED_BASE["ood"] + cfg.ood_envs)),
-                              cfg.ood_paths, rng)}
+           "seen": split("simple2d", "train", cfg.train_envs, cfg.seen_paths, skip=taken),
+           "valid": split("simple2d", "valid", cfg.valid_envs, cfg.valid_paths),
+           "unseen": split("simple2d", "unseen", cfg.unseen_envs, cfg.unseen_paths),
+           "ood": split("mars", "ood", cfg.ood_envs, cfg.ood_paths)}
     cae = np.stack([envs.simple2d(s).cloud for s in range(SEED_BASE["cae"], SEED_BASE["cae"] + cfg.cae_envs)])
     return out, cae.astype(np.float32)
 

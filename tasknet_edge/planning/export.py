@@ -4,7 +4,7 @@
   the int8 message out: TFLite's int8 TANH output is the message grid), calibrated on training clouds
   and checked by the **emulated** Edge TPU compiler (every op must map);
 * server: the codec's decoder + MPNet's planner as ONNX with three inputs (message, current, goal), the
-  side inputs given by the server; dropout stays in the graph in training mode, as MPNet plans with it.
+  side inputs given by the server; dropout is sampled in the graph at run time, as MPNet plans with it.
 
 :func:`export_point` writes both into a directory with ``export.json`` (hashes, the emulated report,
 message agreement with PyTorch) and plans every test split with the deployed pair beside PyTorch.
@@ -35,13 +35,47 @@ def robot_for_export(net: MPNet, codec: EmbeddingCodec) -> nn.Sequential:
     return nn.Sequential(*layers).eval()
 
 
+class SampledDropout(nn.Module):
+    """Dropout written as its own random mask (ONNX RandomUniformLike), so the exported planner samples
+    as MPNet's does at run time: ONNX Runtime runs an exported Dropout node as the identity even in a
+    graph exported in training mode, and a deterministic planner replans the same failed path."""
+
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = float(p)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * (torch.rand_like(x) >= self.p).to(x.dtype) / (1.0 - self.p)
+
+
+def with_sampled_dropout(module: nn.Module) -> nn.Module:
+    """A copy of ``module`` with every nn.Dropout replaced by :class:`SampledDropout` of the same rate."""
+    out = copy.deepcopy(module)
+    for m in list(out.modules()):
+        for child_name, child in list(m.named_children()):
+            if isinstance(child, nn.Dropout):
+                setattr(m, child_name, SampledDropout(child.p))
+    return out.eval()
+
+
 class _Server(nn.Module):
     def __init__(self, net: MPNet, codec: EmbeddingCodec):
         super().__init__()
-        self.decoder, self.planner = codec.decoder, net.planner
+        self.decoder, self.planner = codec.decoder, with_sampled_dropout(net.planner)
 
     def forward(self, message: torch.Tensor, current: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.planner(self.decoder(message.to(torch.float32) / MESSAGE_SCALE), current, goal)
+
+
+def export_server(net: MPNet, codec: EmbeddingCodec, path: Path) -> Path:
+    """The server half as ONNX: inputs message (int8, N x Z), current and goal (N x 2); output next (N x 2)."""
+    z = codec.z
+    ex = (torch.zeros(2, z, dtype=torch.int8), torch.zeros(2, 2), torch.zeros(2, 2))
+    torch.onnx.export(_Server(net, codec), ex, str(path), dynamo=False, opset_version=17,
+                      input_names=["message", "current", "goal"], output_names=["next"],
+                      dynamic_axes={k: {0: "batch"} for k in ("message", "current", "goal", "next")},
+                      do_constant_folding=False)
+    return path
 
 
 def _tflite_messages(path: Path, clouds: np.ndarray) -> np.ndarray:
@@ -117,16 +151,8 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
     calib = calib.reshape(len(calib), -1).astype(np.float32)
     robot_path = torch_to_int8_tflite(robot, calib, out_dir / "robot_int8.tflite")
     rep = check_model(robot_path).to_dict()
-    server = _Server(net, codec)
-    server_path = out_dir / "server.onnx"
+    server_path = export_server(net, codec, out_dir / "server.onnx")
     z = codec.z
-    ex = (torch.zeros(2, z, dtype=torch.int8), torch.zeros(2, 2), torch.zeros(2, 2))
-    server.train()  # dropout in the graph, sampled at run time (MPNet); nothing else here changes in train mode
-    torch.onnx.export(server, ex, str(server_path), dynamo=False, opset_version=17,
-                      input_names=["message", "current", "goal"], output_names=["next"],
-                      dynamic_axes={k: {0: "batch"} for k in ("message", "current", "goal", "next")},
-                      training=torch.onnx.TrainingMode.TRAINING, do_constant_folding=False)
-    server.eval()
     sess = ort.InferenceSession(str(server_path), providers=["CPUExecutionProvider"])
 
     def onnx_step(msg: np.ndarray, cur: np.ndarray, goal: np.ndarray) -> np.ndarray:

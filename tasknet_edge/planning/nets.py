@@ -71,24 +71,32 @@ def contractive_penalty(encoder: ObstacleEncoder) -> torch.Tensor:
 
 
 class Planner(nn.Module):
-    """[embedding, current, goal] -> next waypoint, all in workspace units (MPNet's planning MLP)."""
+    """[embedding, current, goal] -> next waypoint, all in workspace units (MPNet's planning MLP).
 
-    def __init__(self, width: float = 1.0, dropout: float = 0.5, embedding: int = EMBEDDING):
+    ``move_scale`` given: the MLP predicts the move from ``current`` in units of ``move_scale`` (trained on
+    steps at most that long) instead of MPNet's absolute waypoint, whose error under dropout was several
+    units, more than the obstacles' effect on it."""
+
+    def __init__(self, width: float = 1.0, dropout: float = 0.5, embedding: int = EMBEDDING,
+                 move_scale: float | None = None):
         super().__init__()
         self.net = _mlp([embedding + 4, *_scaled(PLANNER_HIDDEN, width), 2], dropout=dropout, undropped_tail=1)
+        self.move_scale = move_scale
 
     def forward(self, z: torch.Tensor, current: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([z, current / BOUND, goal / BOUND], dim=1)) * BOUND
+        out = self.net(torch.cat([z, current / BOUND, goal / BOUND], dim=1))
+        return out * BOUND if self.move_scale is None else current + out * self.move_scale
 
 
 class MPNet(nn.Module):
     """The task network f: obstacle encoder (the robot's prefix) and planner (the server's suffix).  The
     cut is the embedding; current and goal are side inputs the server has, never inputs of the prefix."""
 
-    def __init__(self, encoder_width: float = 1.0, planner_width: float = 1.0, dropout: float = 0.5):
+    def __init__(self, encoder_width: float = 1.0, planner_width: float = 1.0, dropout: float = 0.5,
+                 move_scale: float | None = None):
         super().__init__()
         self.encoder = ObstacleEncoder(encoder_width)
-        self.planner = Planner(planner_width, dropout)
+        self.planner = Planner(planner_width, dropout, move_scale=move_scale)
 
     def forward(self, cloud: torch.Tensor, current: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.planner(self.encoder(cloud), current, goal)

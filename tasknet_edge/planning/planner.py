@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -95,6 +96,14 @@ class PlanResult:
     success: np.ndarray  # (B,) bool: a path start -> goal with no colliding edge
     cost: np.ndarray  # (B,) path length (nan where no success)
     replans: np.ndarray  # (B,) replanning rounds used
+    first_success: np.ndarray  # (B,) bool: the first plan (contracted, before any replanning) succeeded
+
+
+def _succeeded(paths: list[np.ndarray | None], start: np.ndarray, goal: np.ndarray, lo: np.ndarray,
+               hi: np.ndarray) -> np.ndarray:
+    return np.array([p is not None and len(p) >= 2 and not _bad_edges(p, lo[i], hi[i]).any()
+                     and np.allclose(p[0], start[i]) and np.allclose(p[-1], goal[i])
+                     for i, p in enumerate(paths)], dtype=bool)
 
 
 def plan_batch(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -104,6 +113,7 @@ def plan_batch(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, l
     b = len(start)
     paths = bidirectional(step, z, start, goal, lo, hi, max_steps)
     paths = [None if p is None else contract(p, lo[i], hi[i]) for i, p in enumerate(paths)]
+    first = _succeeded(paths, start, goal, lo, hi)
     used = np.zeros(b, dtype=np.int64)
     for _round in range(replans):
         edges: list[tuple[int, int]] = []  # (problem, edge index) to plan again
@@ -131,18 +141,23 @@ def plan_batch(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, l
             for k in range(len(p) - 1):
                 parts.append(fixes[k][1:] if k in fixes else p[k + 1 : k + 2])
             paths[i] = contract(np.concatenate(parts), lo[i], hi[i])
-    success = np.array([p is not None and len(p) >= 2 and not _bad_edges(p, lo[i], hi[i]).any()
-                        and np.allclose(p[0], start[i]) and np.allclose(p[-1], goal[i])
-                        for i, p in enumerate(paths)], dtype=bool)
+    success = _succeeded(paths, start, goal, lo, hi)
     cost = np.array([path_length(p) if ok else np.nan for p, ok in zip(paths, success, strict=True)])
-    return PlanResult(paths, success, cost, used)
+    return PlanResult(paths, success, cost, used, first)
 
 
-def metrics(result: PlanResult, expert_cost: np.ndarray) -> dict[str, float]:
-    """Success rate, and path cost relative to the expert's over the successful problems (mean ratio)."""
+def metrics(result: PlanResult, expert_cost: np.ndarray) -> dict[str, Any]:
+    """Success rate (final and first plans), and path cost relative to the expert's over the successful
+    problems (mean ratio; None where none succeeded)."""
     ok = result.success
     ratio = result.cost[ok] / expert_cost[ok]
     return {"success_rate": float(ok.mean()) if len(ok) else 0.0,
-            "cost_ratio": float(ratio.mean()) if ok.any() else float("nan"),
-            "cost_ratio_p95": float(np.percentile(ratio, 95)) if ok.any() else float("nan"),
+            "first_plan_success": float(result.first_success.mean()) if len(ok) else 0.0,
+            "cost_ratio": float(ratio.mean()) if ok.any() else None,
+            "cost_ratio_p95": float(np.percentile(ratio, 95)) if ok.any() else None,
             "problems": int(len(ok)), "mean_replans": float(result.replans.mean()) if len(ok) else 0.0}
+
+
+def ratio_text(ratio: float | None) -> str:
+    """A cost ratio for a log line ("-" where no path succeeded)."""
+    return "-" if ratio is None else f"{ratio:.4f}"

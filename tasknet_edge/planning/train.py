@@ -25,7 +25,7 @@ from torch import nn
 from .dataset import PlanningSplit
 from .envs import BOUND
 from .nets import CAE_LAMBDA, MPNet, ObstacleDecoder, contractive_penalty, dropout_on
-from .planner import metrics, plan_batch
+from .planner import metrics, plan_batch, ratio_text
 
 Log = Callable[[str], None]
 
@@ -67,13 +67,15 @@ def evaluate(step, z_env: np.ndarray, split: PlanningSplit, seed: int = 0, limit
 
 
 def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encoder_width: float,
-             planner_width: float, dropout: float,
+             planner_width: float, dropout: float, move_scale: float | None = None,
              cae_epochs: int, epochs: int, lr: float = 1e-3, batch_size: int = 128, seed: int = 0,
-             valid_limit: int = 200, log: Log = print) -> tuple[MPNet, dict[str, Any]]:
-    """Train MPNet (auto-encoder, then planner) and return it with its record (history, timings)."""
+             spacing: float | None = None, patience: int | None = None, valid_limit: int = 200,
+             log: Log = print) -> tuple[MPNet, dict[str, Any]]:
+    """Train MPNet (auto-encoder, then planner on the expert steps at most ``spacing`` long; stopped after
+    ``patience`` epochs without a better validation success) and return it with its record."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    net = MPNet(encoder_width, planner_width, dropout)
+    net = MPNet(encoder_width, planner_width, dropout, move_scale)
     t0 = time.process_time()
     clouds = torch.as_tensor(np.concatenate([cae_clouds, splits["train"].clouds]), dtype=torch.float32)
     clouds = clouds.reshape(len(clouds), -1)
@@ -96,11 +98,12 @@ def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encode
     net.encoder.requires_grad_(False)
     z_train = embed(net.encoder, splits["train"].clouds)
     z_valid = embed(net.encoder, splits["valid"].clouds).numpy()
-    env, cur, goal, nxt = (torch.as_tensor(a) for a in splits["train"].steps())
+    env, cur, goal, nxt = (torch.as_tensor(a) for a in splits["train"].steps(spacing))
     cur, goal, nxt = cur.float(), goal.float(), nxt.float()
     opt = torch.optim.Adam(net.planner.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
     best: tuple[float, dict[str, torch.Tensor]] | None = None
+    best_epoch = 0
     t1 = time.process_time()
     for ep in range(epochs):
         net.planner.train()
@@ -115,30 +118,35 @@ def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encode
         sched.step()
         va = evaluate(planner_step(net.planner), z_valid, splits["valid"], seed=seed, limit=valid_limit)
         history.append({"stage": "planner", "epoch": ep + 1, "loss": tot / len(env),
-                        "valid_success": va["success_rate"], "valid_cost_ratio": va["cost_ratio"]})
+                        "valid_success": va["success_rate"], "valid_first_plan_success": va["first_plan_success"],
+                        "valid_cost_ratio": va["cost_ratio"]})
         log(f"pretrain planner epoch {ep + 1}/{epochs}: loss {tot / len(env):.5f}, valid success "
-            f"{va['success_rate']:.4f}, cost ratio {va['cost_ratio']:.4f}")
+            f"{va['success_rate']:.4f} (first plans {va['first_plan_success']:.4f}), cost ratio {ratio_text(va['cost_ratio'])}")
         if best is None or va["success_rate"] > best[0]:
             best = (va["success_rate"], {k: v.clone() for k, v in net.state_dict().items()})
+            best_epoch = ep
+        elif patience is not None and ep - best_epoch >= patience:
+            log(f"pretrain planner: no better validation success in {patience} epochs; stopping")
+            break
     assert best is not None
     net.load_state_dict(best[1])
     net.eval()
     return net, {"history": history, "train_samples": int(len(env)), "cae_clouds": int(len(clouds)),
                  "cae_cpu_seconds": cae_seconds, "planner_cpu_seconds": time.process_time() - t1,
-                 "selected_epoch": 1 + max(range(epochs), key=lambda i: history[cae_epochs + i]["valid_success"])}
+                 "selected_epoch": best_epoch + 1}
 
 
 def train_codec(net: MPNet, codec: nn.Module, splits: dict[str, PlanningSplit], *, objective: str, lam: float,
-                epochs: int, lr: float = 2e-3, batch_size: int = 256, seed: int = 0, log: Log = print,
-                ) -> dict[str, Any]:
+                epochs: int, lr: float = 2e-3, batch_size: int = 256, seed: int = 0, spacing: float | None = None,
+                log: Log = print) -> dict[str, Any]:
     """Train ``codec`` at the embedding cut around the frozen ``net`` (``objective``: "task" + lam x
-    reconstruction, or "recon" alone); returns the history."""
+    reconstruction, or "recon" alone) on the expert steps f was trained on; returns the history."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     net.eval()
     net.requires_grad_(False)
     e_train = embed(net.encoder, splits["train"].clouds)
-    env, cur, goal, _ = (torch.as_tensor(a) for a in splits["train"].steps())
+    env, cur, goal, _ = (torch.as_tensor(a) for a in splits["train"].steps(spacing))
     cur, goal = cur.float(), goal.float()
     with torch.no_grad():
         y = torch.cat([net.planner(e_train[env[i : i + 4096]], cur[i : i + 4096], goal[i : i + 4096])
@@ -173,7 +181,8 @@ def train_codec(net: MPNet, codec: nn.Module, splits: dict[str, PlanningSplit], 
 
 
 @torch.no_grad()
-def cut_losses(net: MPNet, codec: nn.Module | None, split: PlanningSplit) -> dict[str, float]:
+def cut_losses(net: MPNet, codec: nn.Module | None, split: PlanningSplit,
+               spacing: float | None = None) -> dict[str, float]:
     """f's next-waypoint MSE (dropout off, workspace units / 20) and the embedding's reconstruction MSE
     through ``codec`` on a split's expert steps (None: the uncompressed embedding, both 0)."""
     if codec is None:
@@ -181,7 +190,7 @@ def cut_losses(net: MPNet, codec: nn.Module | None, split: PlanningSplit) -> dic
     net.eval()
     codec.eval()
     e_env = embed(net.encoder, split.clouds)
-    env, cur, goal, _ = (torch.as_tensor(a) for a in split.steps())
+    env, cur, goal, _ = (torch.as_tensor(a) for a in split.steps(spacing))
     e = e_env[env]
     e_hat = codec(e)
     y = net.planner(e, cur.float(), goal.float())

@@ -42,11 +42,13 @@ class MPNetRecipe(Recipe):
     default_zs = [1, 2, 4, 8, 28]
     default_lam = 0.01
     # Sizes chosen so that generation and pre-training fit ~20 minutes of one core (README: measured): MPNet's
-    # encoder, its planner's layers at half width (at full width one epoch took 4x as long).
-    net_kwargs: dict[str, Any] = {"encoder_width": 1.0, "planner_width": 0.5, "dropout": 0.2}
-    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 12, "epochs": 20, "lr": 1e-3, "batch_size": 128}
+    # encoder, its planner's layers at half width (at full width one epoch took 4x as long) predicting moves of
+    # at most 4 units, trained on the expert's paths cut into such steps
+    net_kwargs: dict[str, Any] = {"encoder_width": 1.0, "planner_width": 0.5, "dropout": 0.2, "move_scale": 4.0}
+    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 12, "epochs": 15, "patience": 5, "lr": 1e-3, "batch_size": 128,
+                                       "spacing": 4.0}
     # reconstruction alone runs no planner: it gets more epochs for the same time
-    train_defaults: dict[str, Any] = {"epochs": 5, "baseline_epochs": 20, "message": "scalar"}
+    train_defaults: dict[str, Any] = {"epochs": 4, "baseline_epochs": 20, "message": "scalar"}
     codec_kwargs: dict[str, Any] = {"hidden": 64}
     native_options = ("epochs",)  # the TrainOptions a native point takes (the rest do not apply)
 
@@ -54,6 +56,11 @@ class MPNetRecipe(Recipe):
         from tasknet_edge.planning.dataset import PlanningConfig
 
         self.planning = planning or PlanningConfig()
+
+    @property
+    def spacing(self) -> float | None:
+        """The longest expert step f trains on (and codecs are trained over); None: the expert's edges."""
+        return self.pretrain_kwargs.get("spacing")
 
     def cuts(self, model=None) -> list[str]:
         return [CUT]
@@ -83,7 +90,8 @@ class MPNetRecipe(Recipe):
         """One stored MPNet per data and architecture (as every task model here); ``--force`` remakes it."""
         from tasknet_edge.models.store import tasknet_home
 
-        ident = {"recipe": self.name, "data_sha256": self.planning.sha256(), "net": self.net_kwargs}
+        ident = {"recipe": self.name, "data_sha256": self.planning.sha256(), "net": self.net_kwargs,
+                 "pretrain": self.pretrain_kwargs}
         key = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
         return (home or tasknet_home()) / "models" / self.name / key
 
@@ -94,6 +102,7 @@ class MPNetRecipe(Recipe):
         import torch
 
         from tasknet_edge.planning import train as T
+        from tasknet_edge.planning.planner import ratio_text
         from tasknet_edge.store.artifacts import manifest, save_checkpoint, state_dict_sha256, write_json
 
         kwargs = {**self.pretrain_kwargs, **({"epochs": epochs} if epochs is not None else {})}
@@ -124,7 +133,7 @@ class MPNetRecipe(Recipe):
                 "manifest": manifest({"recipe": self.name, "seed": seed, **kwargs}, {"data": self.planning.sha256()})}
         write_json(info_path, info)
         log(f"task model for {self.name}: " + ", ".join(f"{s} success {v['success_rate']:.4f} (cost/expert "
-                                                     f"{v['cost_ratio']:.4f})" for s, v in scores.items())
+                                                     f"{ratio_text(v['cost_ratio'])})" for s, v in scores.items())
             + f"; {info['cpu_seconds']:.0f} s of CPU -> {out / 'task_model.pt'}")
         return info
 
@@ -179,7 +188,7 @@ class MPNetRecipe(Recipe):
             codec = EmbeddingCodec(int(z), **self.codec_kwargs)
             lam = 0.0 if scheme == "task-aware" else lam
             hist = T.train_codec(net, codec, splits, objective="recon" if scheme == "task-agnostic" else "task",
-                                 lam=float(lam or 0.0), epochs=epochs, seed=seed, log=log)
+                                 lam=float(lam or 0.0), epochs=epochs, seed=seed, spacing=self.spacing, log=log)
             extra["history"] = hist["history"]
             if run_dir is not None:
                 run_dir.mkdir(parents=True, exist_ok=True)
@@ -194,9 +203,10 @@ class MPNetRecipe(Recipe):
                 e = T.embed(net.encoder, splits[s].clouds)
                 zs = e if codec is None else codec(e)
             m = T.evaluate(step, zs.numpy(), splits[s], seed=seed)
-            res.update({f"success_{s}": m["success_rate"], f"cost_ratio_{s}": m["cost_ratio"],
+            res.update({f"success_{s}": m["success_rate"], f"first_plan_success_{s}": m["first_plan_success"],
+                        f"cost_ratio_{s}": m["cost_ratio"],
                         f"problems_{s}": m["problems"], f"mean_replans_{s}": m["mean_replans"]})
-        losses = T.cut_losses(net, codec, splits["unseen"])
+        losses = T.cut_losses(net, codec, splits["unseen"], self.spacing)
         return {"recipe": self.name, "scheme": scheme, "z": z, "lam": lam if scheme == "tasknet" else None,
                 "cut": CUT, "seed": int(seed), "epochs": epochs if codec is not None else 0,
                 "test_accuracy": None, "uncompressed_test_accuracy": None, "task_metric": "planning_success",
