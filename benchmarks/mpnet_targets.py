@@ -14,9 +14,9 @@ on the mpnet2d recipe:
 
 It pre-trains MPNet if none is stored (``tasknet pretrain mpnet2d``), then runs one resumable sweep
 (tasknet, task-agnostic, uncompressed) with the recipe's defaults, and records the figures with the CPU
-time and the machine's load.  As a reference it also plans with a **zero** embedding (the planner with no
-obstacle information, replanning as usual): what success owes to the obstacle code at all; and every point's
-unseen success with **no** replanning (the network's own first plans), which replanning otherwise hides.
+time and the machine's load.  As references it also plans with a **zero** embedding (no obstacle
+information) and a **shuffled** one (a neighbouring environment's): what success owes to the obstacle code;
+and it reports every point's **first-plan** success (before any replanning), which replanning otherwise hides.
 """
 
 from __future__ import annotations
@@ -38,13 +38,17 @@ def _pt(rows: list[dict], scheme: str, z: int | None = None) -> dict[str, Any]:
 
 
 def checks(rows: list[dict]) -> list[tuple[str, bool, str]]:
+    from math import inf
+
+    from tasknet_edge.planning.planner import ratio_text
+
     unc = _pt(rows, "uncompressed")
     out = []
     out.append(("uncompressed MPNet: success >= 95% seen, >= 90% unseen, cost within 2% of the expert",
-                unc["success_seen"] >= 0.95 and unc["success_unseen"] >= 0.90 and unc["cost_ratio_unseen"] <= 1.02
-                and unc["cost_ratio_seen"] <= 1.02,
+                unc["success_seen"] >= 0.95 and unc["success_unseen"] >= 0.90
+                and max(unc["cost_ratio_unseen"] or inf, unc["cost_ratio_seen"] or inf) <= 1.02,
                 f"seen {100 * unc['success_seen']:.1f}%, unseen {100 * unc['success_unseen']:.1f}%, cost/expert "
-                f"{unc['cost_ratio_seen']:.4f} seen, {unc['cost_ratio_unseen']:.4f} unseen"))
+                f"{ratio_text(unc['cost_ratio_seen'])} seen, {ratio_text(unc['cost_ratio_unseen'])} unseen"))
     tn4, ag4 = _pt(rows, "tasknet", 4), _pt(rows, "task-agnostic", 4)
     gaps = {s: unc[f"success_{s}"] - tn4[f"success_{s}"] for s in ("seen", "unseen")}
     out.append(("tasknet Z=4 within 1 pt of uncompressed (seen, unseen)", all(g <= 0.01 for g in gaps.values()),
@@ -61,8 +65,9 @@ def checks(rows: list[dict]) -> list[tuple[str, bool, str]]:
     return out
 
 
-def zero_reference(home: Path | None = None) -> dict[str, float]:
-    """Success per split when the planner reads a zero embedding (no obstacle information)."""
+def references(home: Path | None = None) -> dict[str, dict[str, float]]:
+    """Final and first-plan success per split when the planner reads a **zero** embedding (no obstacle
+    information) or a **shuffled** one (another environment's): what success owes to the obstacle code."""
     import numpy as np
 
     from tasknet_edge.planning import train as T
@@ -72,38 +77,18 @@ def zero_reference(home: Path | None = None) -> dict[str, float]:
     net, _ = r.load_task_net(home)
     splits, _ = r.planning_data(home, log=lambda _m: None)
     step = T.planner_step(net.planner)
-    return {s: T.evaluate(step, np.zeros((len(splits[s].clouds), 28)), splits[s])["success_rate"] for s in SPLITS}
+    out: dict[str, dict[str, float]] = {}
+    for s in SPLITS:
+        e = T.embed(net.encoder, splits[s].clouds).numpy()
+        other = np.roll(e, 1, axis=0)  # each environment planned with its neighbour's code
+        for name, z in (("zero", np.zeros_like(e)), ("shuffled", other)):
+            m = T.evaluate(step, z, splits[s])
+            out.setdefault(name, {})[s] = m["success_rate"]
+            out.setdefault(f"{name}_first_plan", {})[s] = m["first_plan_success"]
+    return out
 
 
-def first_plans(out: Path, rows: list[dict], lam: float, home: Path | None = None) -> dict[str, float]:
-    """Success on the unseen test with no replanning (the network's own first plans, contracted), per point
-    and for a zero embedding: what the network itself takes from the obstacle code, which replanning hides."""
-    import numpy as np
-    import torch
-
-    from tasknet_edge.planning import train as T
-    from tasknet_edge.planning.export import load_codec
-    from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.train.points import point_name
-
-    r = get_recipe("mpnet2d")
-    net, info = r.load_task_net(home)
-    sp = r.planning_data(home, log=lambda _m: None)[0]["unseen"]
-    step = T.planner_step(net.planner)
-    e = T.embed(net.encoder, sp.clouds)
-    res = {"zero": T.evaluate(step, np.zeros_like(e.numpy()), sp, replans=0)["success_rate"]}
-    for row in rows:
-        if row["z"] is None:
-            res["uncompressed"] = T.evaluate(step, e.numpy(), sp, replans=0)["success_rate"]
-            continue
-        point = out / point_name(row["scheme"], row["z"], lam, None)
-        with torch.no_grad():
-            z_hat = load_codec(point, info["state_sha256"])(e).numpy()
-        res[f"{row['scheme']}_z{row['z']}"] = T.evaluate(step, z_hat, sp, replans=0)["success_rate"]
-    return res
-
-
-def plot(rows: list[dict], zero: dict[str, float], first: dict[str, float], path: Path) -> None:
+def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -120,7 +105,7 @@ def plot(rows: list[dict], zero: dict[str, float], first: dict[str, float], path
             ax.plot([r["z"] for r in pts], [100 * r[f"success_{s}"] for r in pts], "o-", color=COLORS[scheme],
                     label=scheme)
         ax.axhline(100 * unc[f"success_{s}"], color=COLORS["uncompressed"], ls="--", label="MPNet (float, Z=28)")
-        ax.axhline(100 * zero[s], color="grey", ls=":", label="zero embedding")
+        ax.axhline(100 * refs["zero"][s], color="grey", ls=":", label="zero embedding")
         ax.set_xscale("log", base=2)
         ax.set_xticks(ZS, [str(z) for z in ZS])
         ax.set_xlabel("bottleneck Z (bytes per obstacle message)")
@@ -129,13 +114,14 @@ def plot(rows: list[dict], zero: dict[str, float], first: dict[str, float], path
     ax = axes[3]
     for scheme in ("tasknet", "task-agnostic"):
         pts = sorted((r for r in rows if r["scheme"] == scheme), key=lambda r: r["z"])
-        ax.plot([r["z"] for r in pts], [100 * first[f"{scheme}_z{r['z']}"] for r in pts], "o-", color=COLORS[scheme])
-    ax.axhline(100 * first["uncompressed"], color=COLORS["uncompressed"], ls="--")
-    ax.axhline(100 * first["zero"], color="grey", ls=":")
+        ax.plot([r["z"] for r in pts], [100 * r["first_plan_success_unseen"] for r in pts], "o-",
+                color=COLORS[scheme])
+    ax.axhline(100 * unc["first_plan_success_unseen"], color=COLORS["uncompressed"], ls="--")
+    ax.axhline(100 * refs["zero_first_plan"]["unseen"], color="grey", ls=":")
     ax.set_xscale("log", base=2)
     ax.set_xticks(ZS, [str(z) for z in ZS])
     ax.set_xlabel("bottleneck Z")
-    ax.set_title("unseen test, no replanning")
+    ax.set_title("unseen test, first plans (no replanning)")
     ax.grid(alpha=0.3)
     axes[0].set_ylabel("planning success (%)")
     axes[0].legend(fontsize=8)
@@ -169,8 +155,7 @@ def main(argv: list[str] | None = None) -> int:
 
         rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,
                      opts=train_options(rec, progress=False))
-        zero = zero_reference()
-        first = first_plans(Path(args.out), rows, rec.default_lam)
+        refs = references()
         from tasknet_edge.planning.export import export_point
 
         point = Path(args.out) / "tasknet_z4_lam0.01"
@@ -179,16 +164,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     from tasknet_edge.bench.figures import DEFAULT_DIR, record
+    from tasknet_edge.planning.planner import ratio_text
 
     fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
-    plot(rows, zero, first, fig_dir / "mpnet_targets.png")
+    plot(rows, refs, fig_dir / "mpnet_targets.png")
     # first, whether the comparison means anything: a planner that plans as well with no obstacle code is a
     # failed task network for this experiment, whatever the curves show
     unc = _pt(rows, "uncompressed")
-    results = [("the task net uses its obstacle code: MPNet (Z=28 float) beats a zero embedding (unseen, with and "
-                "without replanning)", unc["success_unseen"] > zero["unseen"] and first["uncompressed"] > first["zero"],
-                f"{100 * unc['success_unseen']:.1f}% vs {100 * zero['unseen']:.1f}% with replanning, "
-                f"{100 * first['uncompressed']:.1f}% vs {100 * first['zero']:.1f}% without"), *checks(rows)]
+    results = [("the task net uses its obstacle code: MPNet (Z=28 float) beats a zero and a shuffled embedding "
+                "(unseen, final and first plans)",
+                unc["success_unseen"] > max(refs["zero"]["unseen"], refs["shuffled"]["unseen"])
+                and unc["first_plan_success_unseen"] > max(refs["zero_first_plan"]["unseen"],
+                                                           refs["shuffled_first_plan"]["unseen"]),
+                f"{100 * unc['success_unseen']:.1f}% vs zero {100 * refs['zero']['unseen']:.1f}% and shuffled "
+                f"{100 * refs['shuffled']['unseen']:.1f}%; first plans {100 * unc['first_plan_success_unseen']:.1f}% vs "
+                f"{100 * refs['zero_first_plan']['unseen']:.1f}% and {100 * refs['shuffled_first_plan']['unseen']:.1f}%"),
+               *checks(rows)]
     if exported is not None:
         pl = exported["planning"]
         tpu = exported["edgetpu_emulated"]
@@ -202,18 +193,17 @@ def main(argv: list[str] | None = None) -> int:
     for what, ok, detail in results:
         print(f"[{'PASS' if ok else 'FAIL'}] {what}: {detail}")
     load = os.getloadavg()
-    table = [(f"{r['scheme']} Z={r['z'] if r['z'] is not None else '28 float'}: success seen / unseen / ood",
-              f"{100 * r['success_seen']:.1f} / {100 * r['success_unseen']:.1f} / {100 * r['success_ood']:.1f}%, "
-              f"cost/expert unseen {r['cost_ratio_unseen']:.4f}") for r in rows]
+    table = [(f"{r['scheme']} Z={r['z'] if r['z'] is not None else '28 float'}: success seen / unseen / ood "
+              "(first plans unseen)",
+              f"{100 * r['success_seen']:.1f} / {100 * r['success_unseen']:.1f} / {100 * r['success_ood']:.1f}% "
+              f"({100 * r['first_plan_success_unseen']:.1f}%), cost/expert seen {ratio_text(r['cost_ratio_seen'])}, "
+              f"unseen {ratio_text(r['cost_ratio_unseen'])}") for r in rows]
     record("mpnet_targets", "python -m tasknet_edge.benchmarks.mpnet_targets " + shlex.join(argv_used),
            [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table
-           + [("zero embedding (no obstacle information): success seen / unseen / ood",
-               " / ".join(f"{100 * zero[s]:.1f}" for s in SPLITS) + "%"),
-              ("unseen success with no replanning (first plans): " + ", ".join(first),
-               ", ".join(f"{100 * v:.1f}%" for v in first.values()))],
+           + [(f"{name.split('_')[0]} embedding: {'first-plan' if 'first' in name else 'final'} success seen / "
+               "unseen / ood", " / ".join(f"{100 * v[s]:.1f}" for s in SPLITS) + "%") for name, v in refs.items()],
            out_dir=fig_dir,
-           extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "zero_embedding": zero,
-                  "first_plans_unseen": first,
+           extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "references": refs,
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
                                                           "generation_cpu_seconds", "pretrain", "net", "planning")},
                   "cpu_seconds_this_run": time.process_time() - c0, "wall_seconds_this_run": time.time() - t0,
