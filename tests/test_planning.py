@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tasknet_edge.planning import envs
-from tasknet_edge.planning.dataset import PlanningConfig, generate, load
+from tasknet_edge.planning.dataset import PlanningConfig, densify, generate, load
 from tasknet_edge.planning.expert import MARGIN, Expert
 from tasknet_edge.planning.geometry import path_collides, path_length, points_collide, segments_collide
 from tasknet_edge.planning.planner import contract, metrics, plan_batch
@@ -88,6 +88,38 @@ def test_planner_counts_a_colliding_path_as_failure():
     r = plan_batch(_greedy(np.random.default_rng(1)), np.zeros((1, 28)), start, goal, lo, hi)
     assert r.success[0] and not path_collides(r.paths[0], ONE_BOX.lo, ONE_BOX.hi)
     assert r.cost[0] >= 2 * np.hypot(7.5, 2.5) + 5 - 1e-9  # never shorter than the true optimum
+
+
+def test_first_plan_success_is_before_replanning():
+    start, goal = np.array([[-10.0, 0.0]] * 8), np.array([[10.0, 0.0]] * 8)
+    lo, hi = np.repeat(ONE_BOX.lo[None], 8, 0), np.repeat(ONE_BOX.hi[None], 8, 0)
+    greedy, calls = _greedy(np.random.default_rng(2)), []
+
+    def step(z, cur, tgt):  # the first plan jumps onto the goal through the box; the replans step around
+        calls.append(1)
+        return tgt.copy() if len(calls) == 1 else greedy(z, cur, tgt)
+    r = plan_batch(step, np.zeros((8, 28)), start, goal, lo, hi)
+    m = metrics(r, np.full(8, 20.0))
+    assert not r.first_success.any() and m["first_plan_success"] == 0.0 and m["success_rate"] > 0
+    none = plan_batch(greedy, np.zeros((8, 28)), start, goal, lo, hi, replans=0)
+    assert (none.success == none.first_success).all()
+
+
+def test_problems_need_a_planner_and_steps_are_short():
+    cfg = PlanningConfig(train_envs=3, train_paths=4, seen_paths=1, valid_envs=1, valid_paths=2, unseen_envs=1,
+                         unseen_paths=2, ood_envs=1, ood_paths=2, cae_envs=1)
+    splits, _ = generate(cfg)
+    for sp in splits.values():  # blocked_only: no start sees its goal, so every expert path bends
+        assert all(len(sp.path(i)) >= 3 for i in range(len(sp)))
+        assert segments_collide(sp.start, sp.goal, sp.lo[sp.env], sp.hi[sp.env]).all()
+    tr = splits["train"]
+    path = tr.path(0)
+    dense = densify(path, 2.0)
+    assert np.allclose(dense[[0, -1]], path[[0, -1]]) and np.linalg.norm(np.diff(dense, axis=0), axis=1).max() <= 2.0
+    assert path_length(dense) == pytest.approx(path_length(path))  # the same path, cut into steps
+    assert all(any(np.allclose(c, d) for d in dense) for c in path)  # corners kept
+    e, cur, goal, nxt = tr.steps(2.0)
+    assert np.linalg.norm(nxt - cur, axis=1).max() <= 2.0 + 1e-9 and len(e) > len(tr.steps()[0])
 
 
 def test_contraction_keeps_endpoints_and_removes_detours():

@@ -45,10 +45,10 @@ class MPNetRecipe(Recipe):
     # encoder, its planner's layers at half width (at full width one epoch took 4x as long) predicting moves of
     # at most 4 units, trained on the expert's paths cut into such steps
     net_kwargs: dict[str, Any] = {"encoder_width": 1.0, "planner_width": 0.5, "dropout": 0.2, "move_scale": 4.0}
-    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 12, "epochs": 15, "patience": 5, "lr": 1e-3, "batch_size": 128,
+    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 12, "epochs": 8, "patience": 3, "lr": 1e-3, "batch_size": 128,
                                        "spacing": 4.0}
     # reconstruction alone runs no planner: it gets more epochs for the same time
-    train_defaults: dict[str, Any] = {"epochs": 4, "baseline_epochs": 20, "message": "scalar"}
+    train_defaults: dict[str, Any] = {"epochs": 3, "baseline_epochs": 10, "message": "scalar"}
     codec_kwargs: dict[str, Any] = {"hidden": 64}
     native_options = ("epochs",)  # the TrainOptions a native point takes (the rest do not apply)
 
