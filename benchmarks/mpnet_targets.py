@@ -65,6 +65,27 @@ def checks(rows: list[dict]) -> list[tuple[str, bool, str]]:
     return out
 
 
+def waypoint_errors(net, split, spacing: float | None) -> dict[str, float]:
+    """RMS error (workspace units, dropout off) of the planner's next waypoint on a split's expert steps with
+    each environment's own embedding, a zero one and a neighbour's: the cheapest probe of whether f reads
+    its obstacle code."""
+    import numpy as np
+    import torch
+
+    from tasknet_edge.planning import train as T
+
+    e = T.embed(net.encoder, split.clouds)
+    env, cur, goal, nxt = (torch.as_tensor(a).float() for a in split.steps(spacing))
+    env = env.long()
+    net.planner.eval()
+    out = {}
+    with torch.no_grad():
+        for name, z in (("own", e), ("zero", torch.zeros_like(e)), ("shuffled", torch.roll(e, 1, 0))):
+            out[name] = float((net.planner(z[env], cur, goal) - nxt).pow(2).sum(1).mean().sqrt())
+    out["steps"] = float(np.sqrt(((nxt - cur) ** 2).sum(1).mean()))  # standing still, for scale
+    return out
+
+
 def references(home: Path | None = None) -> dict[str, dict[str, float]]:
     """Final and first-plan success per split when the planner reads a **zero** embedding (no obstacle
     information) or a **shuffled** one (another environment's): what success owes to the obstacle code."""
@@ -76,8 +97,8 @@ def references(home: Path | None = None) -> dict[str, dict[str, float]]:
     r = get_recipe("mpnet2d")
     net, _ = r.load_task_net(home)
     splits, _ = r.planning_data(home, log=lambda _m: None)
+    out: dict[str, dict[str, float]] = {"next_waypoint_rms": waypoint_errors(net, splits["unseen"], r.spacing)}
     step = T.planner_step(net.planner)
-    out: dict[str, dict[str, float]] = {}
     for s in SPLITS:
         e = T.embed(net.encoder, splits[s].clouds).numpy()
         other = np.roll(e, 1, axis=0)  # each environment planned with its neighbour's code
@@ -201,7 +222,11 @@ def main(argv: list[str] | None = None) -> int:
     record("mpnet_targets", "python -m tasknet_edge.benchmarks.mpnet_targets " + shlex.join(argv_used),
            [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table
            + [(f"{name.split('_')[0]} embedding: {'first-plan' if 'first' in name else 'final'} success seen / "
-               "unseen / ood", " / ".join(f"{100 * v[s]:.1f}" for s in SPLITS) + "%") for name, v in refs.items()],
+               "unseen / ood", " / ".join(f"{100 * v[s]:.1f}" for s in SPLITS) + "%")
+              for name, v in refs.items() if name != "next_waypoint_rms"]
+           + [("next-waypoint RMS error on the unseen expert steps (units): own / zero / shuffled embedding "
+               "(standing still)", " / ".join(f"{refs['next_waypoint_rms'][k]:.2f}" for k in ("own", "zero", "shuffled"))
+               + f" ({refs['next_waypoint_rms']['steps']:.2f})")],
            out_dir=fig_dir,
            extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "references": refs,
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",

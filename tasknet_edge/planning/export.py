@@ -184,7 +184,8 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
               "edgetpu_emulated": {k: rep[k] for k in ("emulated", "verdict", "ops_total", "ops_on_edgetpu",
                                                        "ops_on_cpu", "param_bytes", "on_chip_param_bytes",
                                                        "cpu_ops")},
-              "message_agreement": {"exact_fraction": float((diff == 0).mean()), "max_abs_steps": int(diff.max())},
+              "message_agreement": {"exact_fraction": float((diff == 0).mean()), "mean_abs_steps": float(diff.mean()),
+                                    "max_abs_steps": int(diff.max())},
               "planning": res, "export_seconds": export_seconds}
     write_json(out_dir / "export.json", report)
     log(f"robot {robot_path} ({rep['ops_on_edgetpu']}/{rep['ops_total']} ops mapped, emulated Edge TPU check, "
