@@ -69,7 +69,6 @@ def waypoint_errors(net, split, spacing: float | None) -> dict[str, float]:
     """RMS error (workspace units, dropout off) of the planner's next waypoint on a split's expert steps with
     each environment's own embedding, a zero one and a neighbour's: the cheapest probe of whether f reads
     its obstacle code."""
-    import numpy as np
     import torch
 
     from tasknet_edge.planning import train as T
@@ -82,7 +81,7 @@ def waypoint_errors(net, split, spacing: float | None) -> dict[str, float]:
     with torch.no_grad():
         for name, z in (("own", e), ("zero", torch.zeros_like(e)), ("shuffled", torch.roll(e, 1, 0))):
             out[name] = float((net.planner(z[env], cur, goal) - nxt).pow(2).sum(1).mean().sqrt())
-    out["steps"] = float(np.sqrt(((nxt - cur) ** 2).sum(1).mean()))  # standing still, for scale
+    out["steps"] = float((nxt - cur).pow(2).sum(1).mean().sqrt())  # standing still, for scale
     return out
 
 
