@@ -108,6 +108,34 @@ def references(home: Path | None = None) -> dict[str, dict[str, float]]:
     return out
 
 
+def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict[str, Any] | None
+             ) -> list[tuple[str, bool, str]]:
+    """Each target as (what, met, the figures)."""
+    # first, whether the comparison means anything: a planner that plans as well with no obstacle code is a
+    # failed task network for this experiment, whatever the curves show
+    unc = _pt(rows, "uncompressed")
+    results = [("the task net uses its obstacle code: MPNet (Z=28 float) beats a zero and a shuffled embedding "
+                "(unseen, final and first plans)",
+                unc["success_unseen"] > max(refs["zero"]["unseen"], refs["shuffled"]["unseen"])
+                and unc["first_plan_success_unseen"] > max(refs["zero_first_plan"]["unseen"],
+                                                           refs["shuffled_first_plan"]["unseen"]),
+                f"{100 * unc['success_unseen']:.1f}% vs zero {100 * refs['zero']['unseen']:.1f}% and shuffled "
+                f"{100 * refs['shuffled']['unseen']:.1f}%; first plans {100 * unc['first_plan_success_unseen']:.1f}% vs "
+                f"{100 * refs['zero_first_plan']['unseen']:.1f}% and {100 * refs['shuffled_first_plan']['unseen']:.1f}%"),
+               *checks(rows)]
+    if exported is not None:
+        pl = exported["planning"]
+        tpu = exported["edgetpu_emulated"]
+        results.append(("export tasknet Z=4: every op mapped (emulated), deployed success within 1 pt of PyTorch",
+                        tpu["ops_on_edgetpu"] == tpu["ops_total"] and all(
+                            abs(v["deployed_success"] - v["pytorch_success"]) <= 0.01 for v in pl.values()),
+                        f"{tpu['ops_on_edgetpu']}/{tpu['ops_total']} ops mapped (emulated); "
+                        + ", ".join(f"{s} {100 * v['deployed_success']:.1f}% deployed vs {100 * v['pytorch_success']:.1f}%"
+                                    for s, v in pl.items())
+                        + f"; bytes equal to PyTorch {100 * exported['message_agreement']['exact_fraction']:.2f}%"))
+    return results
+
+
 def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path) -> None:
     import matplotlib
 
@@ -188,28 +216,7 @@ def main(argv: list[str] | None = None) -> int:
 
     fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
     plot(rows, refs, fig_dir / "mpnet_targets.png")
-    # first, whether the comparison means anything: a planner that plans as well with no obstacle code is a
-    # failed task network for this experiment, whatever the curves show
-    unc = _pt(rows, "uncompressed")
-    results = [("the task net uses its obstacle code: MPNet (Z=28 float) beats a zero and a shuffled embedding "
-                "(unseen, final and first plans)",
-                unc["success_unseen"] > max(refs["zero"]["unseen"], refs["shuffled"]["unseen"])
-                and unc["first_plan_success_unseen"] > max(refs["zero_first_plan"]["unseen"],
-                                                           refs["shuffled_first_plan"]["unseen"]),
-                f"{100 * unc['success_unseen']:.1f}% vs zero {100 * refs['zero']['unseen']:.1f}% and shuffled "
-                f"{100 * refs['shuffled']['unseen']:.1f}%; first plans {100 * unc['first_plan_success_unseen']:.1f}% vs "
-                f"{100 * refs['zero_first_plan']['unseen']:.1f}% and {100 * refs['shuffled_first_plan']['unseen']:.1f}%"),
-               *checks(rows)]
-    if exported is not None:
-        pl = exported["planning"]
-        tpu = exported["edgetpu_emulated"]
-        results.append(("export tasknet Z=4: every op mapped (emulated), deployed success within 1 pt of PyTorch",
-                        tpu["ops_on_edgetpu"] == tpu["ops_total"] and all(
-                            abs(v["deployed_success"] - v["pytorch_success"]) <= 0.01 for v in pl.values()),
-                        f"{tpu['ops_on_edgetpu']}/{tpu['ops_total']} ops mapped (emulated); "
-                        + ", ".join(f"{s} {100 * v['deployed_success']:.1f}% deployed vs {100 * v['pytorch_success']:.1f}%"
-                                    for s, v in pl.items())
-                        + f"; bytes equal to PyTorch {100 * exported['message_agreement']['exact_fraction']:.2f}%"))
+    results = verdicts(rows, refs, exported)
     for what, ok, detail in results:
         print(f"[{'PASS' if ok else 'FAIL'}] {what}: {detail}")
     load = os.getloadavg()
