@@ -21,8 +21,8 @@ from tasknet_edge.recipes.mpnet2d import MPNetRecipe
 
 class Tiny(MPNetRecipe):
     name = "mpnet-tiny"
-    net_kwargs = {"encoder_width": 0.05, "planner_width": 0.05, "dropout": 0.1}
-    pretrain_kwargs = {"cae_epochs": 1, "epochs": 1, "batch_size": 64}
+    net_kwargs = {"encoder_width": 0.05, "planner_width": 0.05, "dropout": 0.1, "move_scale": 4.0}
+    pretrain_kwargs = {"cae_epochs": 1, "epochs": 1, "batch_size": 64, "spacing": 4.0, "patience": 1}
     codec_kwargs = {"hidden": 8}
 
 
