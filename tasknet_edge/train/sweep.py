@@ -382,8 +382,6 @@ def sweep(recipe: Recipe | str, schemes: Sequence[str], zs: Sequence[int], lams:
     worker processes find it again by its ``ref``.  ``cut`` is one cut, several (a sweep over cut blocks), or
     None (no split).  ``jobs`` > 1 trains points in that many worker processes; ``cluster`` on a Dask cluster
     instead.  Everything that can fail on bad input fails before anything is written."""
-    from tasknet_edge.bench.report import write_results
-
     opts = opts or TrainOptions()
     opts.validate()
     if cluster is not None:
@@ -404,6 +402,19 @@ def sweep(recipe: Recipe | str, schemes: Sequence[str], zs: Sequence[int], lams:
         log(f"note: categorical Z = {zs[0]} refines the exactly trained one-byte "
             f"codec (more accurate than from scratch), so {', '.join(p.name for p in implied)} trains first "
             f"(reused, by its codec's hash, when it is finished in {str(out)!r})")
+    return train_points(recipe, plan, out, opts=opts, home=home, force=force, jobs=jobs, log=log, cluster=cluster)
+
+
+def train_points(recipe: Recipe, plan: list[Point], out: Path, *, opts: TrainOptions, home: Path | None = None,
+                 force: bool = False, jobs: int = 1, log: Callable[[str], None] = print,
+                 cluster: ClusterOptions | None = None) -> list[dict[str, Any]]:
+    """Train the points of ``plan`` (all of one ``opts``) into ``out`` as a sweep does: finished points are
+    reused, the rest run on the executor ``jobs``/``cluster`` pick; results.csv/.json/.png describe them.
+    Returns their metrics in plan order."""
+    from tasknet_edge.bench.report import write_results
+
+    check_output_dir(out)
+    max_z = max((p.z for p in plan if p.z is not None), default=None)
     check = getattr(recipe, "check_point", None)
     for p in plan if check is not None else []:  # a native recipe's own limits (Z <= n, ...)
         check(p.scheme.name, p.z, p.lam, p.cut, seed=opts.seed)
@@ -412,7 +423,6 @@ def sweep(recipe: Recipe | str, schemes: Sequence[str], zs: Sequence[int], lams:
     # Data, task model and cut fail here, before anything is written; this also fills the on-disk caches
     # (f(x), prefix features) that worker processes then only read.
     ctxs: dict[str | None, TrainingContext] = {}
-    max_z = zs[-1] if any(p.scheme.trains_codec for p in plan) else None
 
     def contexts(cut_list) -> None:
         for c in dict.fromkeys(cut_list):
