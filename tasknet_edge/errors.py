@@ -14,9 +14,11 @@ import os
 from collections.abc import Iterator
 
 # Exit codes: 2 bad input (one line, nothing written); EXIT_STUCK: the command ran, but a trained point is
-# still at chance after its restarts, so its figures are a failure, not a result (one line says what to try).
+# still at chance after its restarts, so its figures are a failure, not a result (one line says what to try);
+# EXIT_UNMET: 'tasknet plan' ran, but no candidate meets the constraints (one line names the binding one).
 EXIT_BAD_INPUT = 2
 EXIT_STUCK = 3
+EXIT_UNMET = 4
 
 
 class UserError(Exception):

@@ -1,0 +1,170 @@
+"""``tasknet plan``: the cut, the message size and kind for a robot, a link and an accuracy budget.
+
+Cost every candidate with no training (:mod:`.costing`), drop the infeasible ones with their reasons,
+train the rest by successive halving, smallest messages first (:mod:`.search`, :mod:`.trainer`), compare
+with f on the validation split only, and report test figures for the chosen point only: the frontier, the
+one-line reason, the chosen point exported (``tasknet export``) with its emulated Edge TPU check, and the
+commands that reproduce it.  Constraints that cannot be met end with one line naming the binding one
+(:data:`~tasknet_edge.errors.EXIT_UNMET`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from tasknet_edge.deploy_plan.choice import accuracy_line, binding_line, frontier, reason_line, row_of
+from tasknet_edge.deploy_plan.constraints import Constraints
+from tasknet_edge.deploy_plan.costing import CheckCache, candidates, cost, feasible
+from tasknet_edge.deploy_plan.search import Search, budgets, passes, successive_halving
+from tasknet_edge.deploy_plan.trainer import SCHEME, SweepTrainer
+from tasknet_edge.store.artifacts import write_json
+from tasknet_edge.train.options import TrainOptions
+
+CHECK_SAMPLES = 200  # calibration inputs of the emulated check's int8 robot sides (as bench split --check)
+DEFAULT_MESSAGES = ("scalar", "categorical")
+
+
+@dataclass
+class Settings:
+    """What the plan searches over and how: candidate cuts (None: the codec on the input), Z values and
+    message kinds; ``rungs`` budgets growing by ``eta`` up to ``full_steps`` (None: the recipe's)."""
+
+    cuts: list[str | None]
+    zs: list[int]
+    messages: list[str] = field(default_factory=lambda: list(DEFAULT_MESSAGES))
+    rungs: int = 3
+    eta: float = 3.0
+    full_steps: int | None = None
+    check: bool = True
+    export: bool = True
+    export_limit: int | None = None
+
+
+def cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (worker processes)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def f_valid_score(ctx) -> float:
+    """f's own validation score on the split the points are judged on: accuracy, or 0 task loss (f against
+    itself) for a regression."""
+    import numpy as np
+
+    if ctx.recipe.task != "classification":
+        return 0.0
+    return float(np.mean(np.asarray(ctx.targets["valid"]).argmax(1) == np.asarray(ctx.data.valid.y)))
+
+
+def full_budget(opts: TrainOptions, n_train: int) -> int:
+    """The recipe's training budget in optimizer steps (its ``steps``, or its epochs over the split)."""
+    from tasknet_edge.train.budget import batches_per_epoch
+
+    return opts.steps if opts.steps is not None else opts.epochs * batches_per_epoch(n_train, opts.batch_size)
+
+
+def _trained_rows(search: Search, costing: dict[str, Any]) -> list[dict[str, Any]]:
+    rows = []
+    for i, rung in enumerate(search.rungs):
+        for cand, t in rung.trained.items():
+            rows.append({**row_of(cand, costing), "rung": i + 1, "steps": t.steps, "valid_score": t.score,
+                         "stuck": t.stuck, "train_seconds": t.train_seconds, "reused": t.reused,
+                         "run_dir": t.run_dir, "passes": passes(t, search.threshold)})
+    return rows
+
+
+def reproduce(recipe, row: dict[str, Any], opts: TrainOptions, lam: float, out: Path) -> str:
+    """The commands that train and export the chosen point again."""
+    point = Path(row["run_dir"]).name
+    where = out / "reproduce"
+    cut = f" --cut {row['cut']}" if row["cut"] != "none" else ""
+    extra = "".join(f" --{k.replace('_', '-')} {getattr(opts, k)}" for k in ("limit", "test_limit", "data_dir")
+                    if getattr(opts, k) is not None)
+    seed = f" --seed {opts.seed}" if opts.seed else ""
+    return (f"tasknet train {recipe.ref} --scheme {SCHEME} --z {row['z']}{cut} --message {row['message']} "
+            f"--steps {row['steps']} --lam {lam:g}{extra}{seed} --out {where} && "
+            f"tasknet export {where / point} --target edgetpu")
+
+
+def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions, *, lam: float | None = None,
+             jobs: int = 1, cluster=None, home: Path | None = None,
+             log: Callable[[str], None] = print) -> dict[str, Any]:
+    """The plan of the module docstring; writes plan.json, costing.json, frontier.csv/.png and plan.txt to
+    ``out`` (points under ``out/points``) and returns plan.json's content (``unmet``: the binding line)."""
+    from tasknet_edge.bench.split import robot_check
+    from tasknet_edge.train.context import build_context
+
+    t0, cpu0 = time.time(), cpu_seconds()
+    lam = float(lam if lam is not None else getattr(recipe, "default_lam", 0.01))
+    cands = candidates(s.cuts, s.zs, s.messages)
+    log(f"plan {recipe.display_name}: {len(cands)} candidates ({len(s.cuts)} cut(s) x {len(s.zs)} Z x "
+        f"{len(s.messages)} message kind(s))")
+    ctx = build_context(recipe, cut=None, opts=replace(opts, progress=False), home=home, log=lambda _m: None)
+    classification = recipe.task == "classification"
+    f_score = f_valid_score(ctx)
+    threshold = f_score - c.max_drop / 100 if classification else -c.max_drop
+    log("costing every candidate (no training)" + (", robot sides judged by the EMULATED Edge TPU compiler"
+                                                    if s.check else ""))
+    costing = cost(recipe, cands, c, check=robot_check if s.check else None,
+                   calib_x=ctx.data.valid.x[:CHECK_SAMPLES], cache=CheckCache(out / "check-cache.json"), log=log)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "costing.json", costing)
+    ok = feasible(costing, cands)
+    for cut in costing["cuts"]:
+        if cut["dropped_because"]:
+            log(f"  cut {cut['cut']} dropped: {'; '.join(cut['dropped_because'])}")
+    log(f"{len(ok)} of {len(cands)} candidates are feasible before training")
+    result: dict[str, Any] = {"recipe": recipe.ref, "constraints": c.to_dict(), "settings": asdict(s),
+                              "task": recipe.task, "f_valid_score": f_score, "threshold": threshold,
+                              "lam": lam, "scheme": SCHEME, "candidates": len(cands), "feasible": len(ok)}
+    if not ok:
+        constraint, line = binding_line(costing, c)
+        return {**result, "unmet": {"constraint": constraint, "line": line}, "rows": [], "frontier": []}
+    steps = budgets(full_budget(opts, len(ctx.inputs["train"])), s.rungs, s.eta)
+    trainer = SweepTrainer(recipe, out, opts, lam=lam, full_steps=steps[-1], jobs=jobs, cluster=cluster, home=home,
+                           log=log)
+    deadline = t0 + c.budget_s if c.budget_s else None
+    search = successive_halving(ok, steps, trainer, threshold, eta=s.eta, log=log, deadline=deadline)
+    rows = _trained_rows(search, costing)
+    deepest = [r for r in rows if r["rung"] == len(search.rungs)]
+    result.update(rows=rows, frontier=[r["label"] for r in frontier(deepest)], budgets=steps,
+                  stopped=search.stopped, rungs=[{"steps": r.steps, "trained": len(r.trained),
+                                                  "skipped": len(r.skipped), "promoted": len(r.promoted)}
+                                                 for r in search.rungs])
+    result["timing"] = {"points_train_seconds": trainer.seconds(), "trained_now_seconds": trainer.seconds(False),
+                        "reused_points": sum(t.reused for t in trainer.ledger.values()),
+                        "points": len(trainer.ledger), "wall_seconds": time.time() - t0,
+                        "cpu_seconds": cpu_seconds() - cpu0}
+    if search.choice is None:
+        result["unmet"] = {"constraint": "accuracy",
+                           "line": accuracy_line(deepest, c, f_score, classification, search.rungs[-1].steps)}
+        return result
+    chosen = next(r for r in deepest if r["label"] == search.choice.label)
+    m = search.rungs[-1].trained[search.choice].metrics
+    result["chosen"] = {**chosen, "reason": reason_line(chosen, c, f_score, classification),
+                        "test_score": m.get("test_accuracy") if classification else m.get("task_loss"),
+                        "f_test_score": m.get("uncompressed_test_accuracy"),
+                        "reproduce": reproduce(recipe, chosen, opts, lam, out)}
+    if s.export:
+        result["chosen"]["export"] = export_chosen(chosen, c, out, s.export_limit, log)
+    return result
+
+
+def export_chosen(row: dict[str, Any], c: Constraints, out: Path, limit: int | None,
+                  log: Callable[[str], None]) -> dict[str, Any]:
+    """``tasknet export`` of the chosen point for the Edge TPU into ``out/export``; its test figures."""
+    from tasknet_edge.check.facts import MIB
+    from tasknet_edge.export.runs_export import export_run
+
+    log(f"exporting {row['label']} for the Edge TPU (full-int8 TFLite + ONNX, emulated compiler check)")
+    rep = export_run(row["run_dir"], target="edgetpu", out_dir=out / "export", limit=limit,
+                     budget_mib=c.on_chip_bytes / MIB, log=None, progress=lambda m: log(f"  {m}"))
+    keys = ("int8_test_accuracy", "float_test_accuracy", "int8_test_mse", "float_test_mse", "ops_on_edgetpu",
+            "ops_total", "edgetpu_verdict", "robot_tflite_bytes", "test_samples", "on_chip_param_bytes",
+            "off_chip_param_bytes")
+    return {"dir": str(out / "export"), "emulated": True, **{k: rep.get(k) for k in keys}}

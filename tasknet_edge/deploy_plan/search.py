@@ -1,0 +1,154 @@
+"""Successive halving over the feasible candidates, smallest messages first, stopping as soon as the
+smallest message within the accuracy budget is established.
+
+Rungs train at growing budgets (optimizer steps; the last is the full one).  Within a rung, candidates
+train in waves in order of message bytes; once one *passes* (its validation score reaches the threshold),
+every larger message is dropped for this rung and the rest of the search: more training rarely makes a
+point worse, so a larger message can no longer be the answer.  Between rungs the passing candidates of the
+smallest passing size stay (the incumbent), and of the smaller messages that do not pass yet the best
+1/eta by validation score continue.  At the full budget the smallest passing candidate is the choice.
+
+Scores are "higher is better" (accuracy, or minus the task loss); the threshold is f's validation score
+less the allowed drop.  A STUCK point never passes (at a short rung it is still ranked by its score).  The trainer is any callable, so a test can give
+known accuracies; the plan's trains sweep points (:class:`tasknet_edge.deploy_plan.trainer.SweepTrainer`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from tasknet_edge.deploy_plan.costing import Candidate
+
+
+@dataclass(frozen=True)
+class Trained:
+    """A candidate trained at one budget: its validation score (None: none recorded), whether it is STUCK
+    (it never passes, but a short rung still ranks it by its score), and what it cost."""
+
+    score: float | None
+    train_seconds: float
+    steps: int
+    stuck: bool = False
+    run_dir: str | None = None
+    reused: bool = False  # finished already (an earlier plan or rung): no training now
+    metrics: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+
+class Trainer(Protocol):
+    slots: int
+
+    def __call__(self, cands: list[Candidate], steps: int) -> dict[Candidate, Trained]: ...
+
+
+@dataclass
+class Rung:
+    steps: int
+    trained: dict[Candidate, Trained] = field(default_factory=dict)
+    skipped: list[Candidate] = field(default_factory=list)  # larger than a passing message: never trained
+    promoted: list[Candidate] = field(default_factory=list)
+
+
+@dataclass
+class Search:
+    threshold: float
+    rungs: list[Rung]
+    choice: Candidate | None
+    stopped: str | None = None  # why the search ended before its last rung (the time budget)
+
+    def final(self) -> dict[Candidate, Trained]:
+        """What the deepest rung trained (the full budget unless the search was stopped early)."""
+        return self.rungs[-1].trained if self.rungs else {}
+
+
+def budgets(full_steps: int, rungs: int, eta: float) -> list[int]:
+    """``rungs`` budgets ending at ``full_steps``, each ``eta`` times the one before (at least 1 step)."""
+    return [max(1, round(full_steps / eta ** (rungs - 1 - i))) for i in range(rungs)]
+
+
+def passes(t: Trained | None, threshold: float) -> bool:
+    return t is not None and not t.stuck and t.score is not None and t.score >= threshold
+
+
+def _order(cands: Sequence[Candidate]) -> list[Candidate]:
+    return sorted(cands, key=lambda c: (c.message_bytes, c.message, c.cut_name))
+
+
+def _best_passing(trained: dict[Candidate, Trained], threshold: float) -> Candidate | None:
+    """The smallest passing message; among equal sizes the best score."""
+    ok = [c for c, t in trained.items() if passes(t, threshold)]
+    return min(ok, key=lambda c: (c.message_bytes, -(trained[c].score or 0.0), c.cut_name)) if ok else None
+
+
+def run_rung(active: list[Candidate], steps: int, train: Trainer, threshold: float,
+             log: Callable[[str], None], deadline: float | None = None) -> Rung:
+    """Train ``active`` at ``steps`` in waves of ``train.slots``, smallest first; stop at the first size
+    that passes (the rest of that size still trains, so ties are compared)."""
+    rung = Rung(steps)
+    todo = _order(active)
+    bound = math.inf
+    while todo:
+        if deadline is not None and time.time() > deadline:
+            rung.skipped += todo
+            break
+        size = todo[0].message_bytes
+        wave = [c for c in todo if c.message_bytes == size][: max(1, train.slots)]
+        wave += [c for c in todo if c not in wave][: max(0, train.slots - len(wave))]
+        todo = [c for c in todo if c not in wave]
+        rung.trained.update(train(wave, steps))
+        best = _best_passing(rung.trained, threshold)
+        if best is not None and best.message_bytes < bound:
+            bound = best.message_bytes
+            dropped = [c for c in todo if c.message_bytes > bound]
+            if dropped:
+                log(f"  {best.label} passes at {steps} steps: {len(dropped)} larger candidate(s) dropped")
+            rung.skipped += dropped
+            todo = [c for c in todo if c.message_bytes <= bound]
+    return rung
+
+
+def promote(rung: Rung, threshold: float, eta: float) -> list[Candidate]:
+    """Who trains at the next budget: the passing candidates of the smallest passing size, and the best
+    1/eta (by validation score) of the smaller ones that do not pass yet -- of all, when none passes."""
+    best = _best_passing(rung.trained, threshold)
+    bound = best.message_bytes if best is not None else math.inf
+    keep = [c for c, t in rung.trained.items() if passes(t, threshold) and c.message_bytes == bound]
+    rest = [c for c, t in rung.trained.items() if c not in keep and c.message_bytes < bound]
+    rest.sort(key=lambda c: (-(rung.trained[c].score if rung.trained[c].score is not None else -math.inf),
+                             c.message_bytes))
+    n = math.ceil(len(rest) / eta) if rest else 0
+    return _order(keep + rest[:n])
+
+
+def successive_halving(cands: Sequence[Candidate], steps: Sequence[int], train: Trainer, threshold: float, *,
+                       eta: float = 3.0, log: Callable[[str], None] = print,
+                       deadline: float | None = None) -> Search:
+    """The search of the module docstring over ``cands`` at the budgets ``steps`` (increasing)."""
+    active = _order(cands)
+    rungs: list[Rung] = []
+    stopped = None
+    for i, s in enumerate(steps):
+        log(f"rung {i + 1}/{len(steps)}: {len(active)} candidate(s) at {s} steps")
+        rung = run_rung(active, s, train, threshold, log, deadline)
+        rungs.append(rung)
+        if deadline is not None and time.time() > deadline and (i < len(steps) - 1 or rung.skipped):
+            stopped = f"the time budget ran out in rung {i + 1} of {len(steps)} ({s} steps)"
+            break
+        if i < len(steps) - 1:
+            rung.promoted = promote(rung, threshold, eta)
+            active = rung.promoted
+            if not active:
+                break
+    # stopped by the time budget: the best established so far, at the deepest rung reached
+    done = bool(rungs) and (len(rungs) == len(steps) or stopped is not None)
+    choice = _best_passing(rungs[-1].trained, threshold) if done else None
+    return Search(threshold, rungs, choice, stopped)
+
+
+def exhaustive(cands: Sequence[Candidate], steps: int, train: Trainer, threshold: float) -> Search:
+    """Every candidate at the full budget (the reference the search is measured against)."""
+    rung = Rung(steps, trained=train(_order(cands), steps))
+    return Search(threshold, [rung], _best_passing(rung.trained, threshold))
