@@ -11,6 +11,11 @@ from tasknet_edge.deploy_plan.constraints import Constraints, format_rate
 from tasknet_edge.deploy_plan.costing import Candidate
 
 
+def ms(x: float) -> str:
+    """Milliseconds readable at any size: 24.31, 0.0071."""
+    return f"{x:.2f}" if x >= 0.1 else f"{x:.2g}"
+
+
 def score_text(score: float, f_score: float, classification: bool) -> str:
     """'1.0 pt below f' (a classifier's accuracy) or 'validation task loss 0.012' (a regression)."""
     if not classification:
@@ -27,7 +32,7 @@ def reason_line(row: dict[str, Any], c: Constraints, f_score: float, classificat
               else ", ops not checked")
     mb = row["message_bytes"]
     return (f"{row['label']}, {mb} B framed: {score_text(row['valid_score'], f_score, classification)} on "
-            f"validation at an estimated {row['edgetpu_ms_estimate']:.2f} ms on the Edge TPU{mapped}, "
+            f"validation at an estimated {ms(row['edgetpu_ms_estimate'])} ms on the Edge TPU{mapped}, "
             f"{c.rate_hz:g} msg/s use {format_rate(c.wire_bps(mb))} of {format_rate(c.link_bps)} "
             f"({100 * c.spare(mb):.0f}% to spare)")
 
@@ -56,7 +61,7 @@ def binding_line(costing: dict[str, Any], c: Constraints) -> tuple[str, str]:
     if all_break("latency"):
         r = min(rows, key=lambda r: r["edgetpu_ms_estimate"])
         return "latency", (f"latency: no cut gives <= {c.robot_ms:g} ms: the fastest is an estimated "
-                           f"{r['edgetpu_ms_estimate']:.2f} ms at cut {r['cut']} (Z = {r['z']} {r['message']})")
+                           f"{ms(r['edgetpu_ms_estimate'])} ms at cut {r['cut']} (Z = {r['z']} {r['message']})")
     if all_break("on-chip"):
         r = min(rows, key=lambda r: r["robot_param_bytes_int8"])
         return "on-chip", (f"on-chip: no robot side fits {c.on_chip_bytes / 2**20:.2f} MiB: the smallest has "

@@ -22,7 +22,7 @@ CHECK_VERSION = 1  # bump when the robot side's export changes: cached verdicts 
 NONE_CUT = "none"  # the codec on the input itself (no split of f)
 
 
-@dataclass(frozen=True, order=True)
+@dataclass(frozen=True)
 class Candidate:
     """One deployable point before training: where f is cut, how many bytes, and what they mean."""
 
@@ -49,11 +49,15 @@ class Candidate:
     def label(self) -> str:
         return f"cut {self.cut_name}, Z = {self.z} {self.message}"
 
+    @property
+    def order(self) -> tuple[int, str, str]:
+        """Smallest message first, then by kind and cut."""
+        return self.message_bytes, self.message, self.cut_name
+
 
 def candidates(cuts: Sequence[str | None], zs: Sequence[int], messages: Sequence[str]) -> list[Candidate]:
     """Every combination, smallest message first."""
-    return sorted({Candidate(int(z), m, c) for c in cuts for z in zs for m in messages},
-                  key=lambda c: (c.message_bytes, c.message, c.cut_name))
+    return sorted({Candidate(int(z), m, c) for c in cuts for z in zs for m in messages}, key=lambda c: c.order)
 
 
 def _robot_side(recipe, model, cut: str | None, z: int, message: str):
@@ -118,7 +122,7 @@ def _reasons(row: dict[str, Any], c: Constraints) -> list[dict[str, str]]:
         out.append(_reason("link", f"{mb} B framed x {c.rate_hz:g}/s = {format_rate(c.wire_bps(mb))} > "
                                    f"{format_rate(c.link_bps)}"))
     if c.robot_ms is not None and row["edgetpu_ms_estimate"] > c.robot_ms:
-        out.append(_reason("latency", f"an estimated {row['edgetpu_ms_estimate']:.2f} ms on the Edge TPU > "
+        out.append(_reason("latency", f"an estimated {row['edgetpu_ms_estimate']:.3g} ms on the Edge TPU > "
                                       f"{c.robot_ms:g} ms"))
     if row["robot_param_bytes_int8"] > c.on_chip_bytes:
         out.append(_reason("on-chip", f"{row['robot_param_bytes_int8'] / 2**20:.2f} MiB of int8 parameters > "

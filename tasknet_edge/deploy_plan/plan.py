@@ -20,7 +20,7 @@ from typing import Any
 from tasknet_edge.deploy_plan.choice import accuracy_line, binding_line, frontier, reason_line, row_of
 from tasknet_edge.deploy_plan.constraints import Constraints
 from tasknet_edge.deploy_plan.costing import CheckCache, candidates, cost, feasible
-from tasknet_edge.deploy_plan.search import Search, budgets, passes, successive_halving
+from tasknet_edge.deploy_plan.search import Search, Trainer, budgets, passes, successive_halving
 from tasknet_edge.deploy_plan.trainer import SCHEME, SweepTrainer
 from tasknet_edge.store.artifacts import write_json
 from tasknet_edge.train.options import TrainOptions
@@ -68,6 +68,14 @@ def full_budget(opts: TrainOptions, n_train: int) -> int:
     return opts.steps if opts.steps is not None else opts.epochs * batches_per_epoch(n_train, opts.batch_size)
 
 
+def ledger_seconds(trainer: Trainer) -> dict[str, float]:
+    """Training seconds of every point a trainer trained or reused (its ``ledger``, when it keeps one)."""
+    ledger = getattr(trainer, "ledger", {})
+    return {"points_train_seconds": sum(t.train_seconds for t in ledger.values()),
+            "trained_now_seconds": sum(t.train_seconds for t in ledger.values() if not t.reused),
+            "reused_points": sum(t.reused for t in ledger.values()), "points": len(ledger)}
+
+
 def _trained_rows(search: Search, costing: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for i, rung in enumerate(search.rungs):
@@ -80,9 +88,12 @@ def _trained_rows(search: Search, costing: dict[str, Any]) -> list[dict[str, Any
 
 def reproduce(recipe, row: dict[str, Any], opts: TrainOptions, lam: float, out: Path) -> str:
     """The commands that train and export the chosen point again."""
-    point = Path(row["run_dir"]).name
+    from tasknet_edge.train.points import point_name
+
+    cut_name = None if row["cut"] == "none" else row["cut"]
+    point = point_name(SCHEME, row["z"], lam, cut_name)
     where = out / "reproduce"
-    cut = f" --cut {row['cut']}" if row["cut"] != "none" else ""
+    cut = f" --cut {cut_name}" if cut_name else ""
     extra = "".join(f" --{k.replace('_', '-')} {getattr(opts, k)}" for k in ("limit", "test_limit", "data_dir")
                     if getattr(opts, k) is not None)
     seed = f" --seed {opts.seed}" if opts.seed else ""
@@ -92,10 +103,11 @@ def reproduce(recipe, row: dict[str, Any], opts: TrainOptions, lam: float, out: 
 
 
 def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions, *, lam: float | None = None,
-             jobs: int = 1, cluster=None, home: Path | None = None,
+             jobs: int = 1, cluster=None, home: Path | None = None, trainer: Trainer | None = None,
              log: Callable[[str], None] = print) -> dict[str, Any]:
-    """The plan of the module docstring; writes plan.json, costing.json, frontier.csv/.png and plan.txt to
-    ``out`` (points under ``out/points``) and returns plan.json's content (``unmet``: the binding line)."""
+    """The plan of the module docstring: writes costing.json to ``out``, trains points under ``out/points``
+    (``trainer``: another :class:`~.search.Trainer` instead) and returns the plan (``unmet``: the binding
+    line), which :func:`tasknet_edge.deploy_plan.report.write_outputs` writes."""
     from tasknet_edge.bench.split import robot_check
     from tasknet_edge.train.context import build_context
 
@@ -126,20 +138,18 @@ def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions,
         constraint, line = binding_line(costing, c)
         return {**result, "unmet": {"constraint": constraint, "line": line}, "rows": [], "frontier": []}
     steps = budgets(full_budget(opts, len(ctx.inputs["train"])), s.rungs, s.eta)
-    trainer = SweepTrainer(recipe, out, opts, lam=lam, full_steps=steps[-1], jobs=jobs, cluster=cluster, home=home,
-                           log=log)
+    trainer = trainer or SweepTrainer(recipe, out, opts, lam=lam, full_steps=steps[-1], jobs=jobs, cluster=cluster,
+                                      home=home, log=log)
     deadline = t0 + c.budget_s if c.budget_s else None
-    search = successive_halving(ok, steps, trainer, threshold, eta=s.eta, log=log, deadline=deadline)
+    search = successive_halving(ok, steps, trainer, threshold, margin=f_score - threshold, eta=s.eta, log=log,
+                                deadline=deadline)
     rows = _trained_rows(search, costing)
     deepest = [r for r in rows if r["rung"] == len(search.rungs)]
     result.update(rows=rows, frontier=[r["label"] for r in frontier(deepest)], budgets=steps,
                   stopped=search.stopped, rungs=[{"steps": r.steps, "trained": len(r.trained),
                                                   "skipped": len(r.skipped), "promoted": len(r.promoted)}
                                                  for r in search.rungs])
-    result["timing"] = {"points_train_seconds": trainer.seconds(), "trained_now_seconds": trainer.seconds(False),
-                        "reused_points": sum(t.reused for t in trainer.ledger.values()),
-                        "points": len(trainer.ledger), "wall_seconds": time.time() - t0,
-                        "cpu_seconds": cpu_seconds() - cpu0}
+    result["timing"] = {**ledger_seconds(trainer), "wall_seconds": time.time() - t0, "cpu_seconds": cpu_seconds() - cpu0}
     if search.choice is None:
         result["unmet"] = {"constraint": "accuracy",
                            "line": accuracy_line(deepest, c, f_score, classification, search.rungs[-1].steps)}

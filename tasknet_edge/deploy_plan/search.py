@@ -5,8 +5,9 @@ Rungs train at growing budgets (optimizer steps; the last is the full one).  Wit
 train in waves in order of message bytes; once one *passes* (its validation score reaches the threshold),
 every larger message is dropped for this rung and the rest of the search: more training rarely makes a
 point worse, so a larger message can no longer be the answer.  Between rungs the passing candidates of the
-smallest passing size stay (the incumbent), and of the smaller messages that do not pass yet the best
-1/eta by validation score continue.  At the full budget the smallest passing candidate is the choice.
+smallest size that looks good stay (within the allowed drop of the rung's best score: a short budget under-trains
+every point), and the best-scoring smaller messages fill the rest of the 1/eta that continue.  At the full
+budget the smallest passing candidate is the choice.
 
 Scores are "higher is better" (accuracy, or minus the task loss); the threshold is f's validation score
 less the allowed drop.  A STUCK point never passes (at a short rung it is still ranked by its score).  The trainer is any callable, so a test can give
@@ -74,7 +75,7 @@ def passes(t: Trained | None, threshold: float) -> bool:
 
 
 def _order(cands: Sequence[Candidate]) -> list[Candidate]:
-    return sorted(cands, key=lambda c: (c.message_bytes, c.message, c.cut_name))
+    return sorted(cands, key=lambda c: c.order)
 
 
 def _best_passing(trained: dict[Candidate, Trained], threshold: float) -> Candidate | None:
@@ -110,23 +111,30 @@ def run_rung(active: list[Candidate], steps: int, train: Trainer, threshold: flo
     return rung
 
 
-def promote(rung: Rung, threshold: float, eta: float) -> list[Candidate]:
-    """Who trains at the next budget: the passing candidates of the smallest passing size, and the best
-    1/eta (by validation score) of the smaller ones that do not pass yet -- of all, when none passes."""
-    best = _best_passing(rung.trained, threshold)
-    bound = best.message_bytes if best is not None else math.inf
-    keep = [c for c, t in rung.trained.items() if passes(t, threshold) and c.message_bytes == bound]
-    rest = [c for c, t in rung.trained.items() if c not in keep and c.message_bytes < bound]
-    rest.sort(key=lambda c: (-(rung.trained[c].score if rung.trained[c].score is not None else -math.inf),
-                             c.message_bytes))
-    n = math.ceil(len(rest) / eta) if rest else 0
-    return _order(keep + rest[:n])
+def promote(rung: Rung, threshold: float, margin: float, eta: float) -> list[Candidate]:
+    """Who trains at the next budget: at most 1/eta of the rung.  Short budgets under-train every point, so
+    a candidate *looks* good when it is within ``margin`` (the allowed drop) of the rung's best score (or
+    passes outright); the smallest such size bounds the search, its candidates stay, and the rest of the
+    places go to the best-scoring smaller messages."""
+    scores = {c: t.score for c, t in rung.trained.items() if t.score is not None}
+    if not scores:
+        return []
+    good = min(threshold, max(scores.values()) - margin)
+    looks = [c for c, v in scores.items() if v >= good and not rung.trained[c].stuck]
+    bound = min((c.message_bytes for c in looks), default=math.inf)
+    keep = sorted((c for c in looks if c.message_bytes == bound), key=lambda c: -scores[c])
+    room = max(1, math.ceil(len(rung.trained) / eta))
+    keep = keep[:room]
+    rest = sorted((c for c in scores if c.message_bytes < bound), key=lambda c: (-scores[c], c.order))
+    return _order(keep + rest[: max(1 if rest else 0, room - len(keep))])
 
 
 def successive_halving(cands: Sequence[Candidate], steps: Sequence[int], train: Trainer, threshold: float, *,
-                       eta: float = 3.0, log: Callable[[str], None] = print,
+                       margin: float, eta: float = 3.0, log: Callable[[str], None] = print,
                        deadline: float | None = None) -> Search:
-    """The search of the module docstring over ``cands`` at the budgets ``steps`` (increasing)."""
+    """The search of the module docstring over ``cands`` at the budgets ``steps`` (increasing); ``margin``:
+    the allowed drop below f, in score units.  When no survivor passes at the full budget, the larger
+    messages never tried there follow in order, so a feasible answer is never missed for want of a rung."""
     active = _order(cands)
     rungs: list[Rung] = []
     stopped = None
@@ -138,14 +146,18 @@ def successive_halving(cands: Sequence[Candidate], steps: Sequence[int], train: 
             stopped = f"the time budget ran out in rung {i + 1} of {len(steps)} ({s} steps)"
             break
         if i < len(steps) - 1:
-            rung.promoted = promote(rung, threshold, eta)
+            rung.promoted = promote(rung, threshold, margin, eta)
             active = rung.promoted
-            if not active:
-                break
-    # stopped by the time budget: the best established so far, at the deepest rung reached
-    done = bool(rungs) and (len(rungs) == len(steps) or stopped is not None)
-    choice = _best_passing(rungs[-1].trained, threshold) if done else None
-    return Search(threshold, rungs, choice, stopped)
+    final = rungs[-1]
+    if stopped is None and _best_passing(final.trained, threshold) is None:
+        top = max((c.message_bytes for c in final.trained), default=0)
+        larger = [c for c in _order(cands) if c.message_bytes > top]
+        if larger:
+            log(f"no survivor passes at {steps[-1]} steps: {len(larger)} larger candidate(s) follow, smallest first")
+            extra = run_rung(larger, steps[-1], train, threshold, log, deadline)
+            final.trained.update(extra.trained)
+            final.skipped += extra.skipped
+    return Search(threshold, rungs, _best_passing(final.trained, threshold), stopped)
 
 
 def exhaustive(cands: Sequence[Candidate], steps: int, train: Trainer, threshold: float) -> Search:

@@ -43,10 +43,9 @@ class SweepTrainer:
         self.slots = int(spec.split(":")[1]) if spec.startswith("local:") else max(1, jobs)
         self.ledger: dict[str, Trained] = {}  # every point trained or reused, one-byte bases included
 
-    def seconds(self, reused: bool | None = None) -> float:
-        """Training seconds of the points in the ledger (``reused`` True/False: only those finished before
-        / trained now), as each point's metrics recorded them."""
-        return sum(t.train_seconds for t in self.ledger.values() if reused is None or t.reused == reused)
+    def seconds(self) -> float:
+        """Training seconds of every point in the ledger, as each point's metrics recorded them."""
+        return sum(t.train_seconds for t in self.ledger.values())
 
     def _quiet(self, line: str) -> None:
         """A point's result line and the sweep's notes; not every epoch of every point."""
@@ -60,14 +59,14 @@ class SweepTrainer:
         """The sweep points of ``cands`` (one kind), with the one-byte points categorical ones refine."""
         scheme = get_scheme(SCHEME)
         points: dict[str, Point] = {}
-        for c in sorted(cands):
+        for c in sorted(cands, key=lambda c: c.order):
             for p in plan_points([scheme], [c.z], [self.lam], [c.cut], message):
                 points.setdefault(p.name, p)
         return sorted(points.values(), key=lambda p: (p.cut or "", p.z or 0))
 
     def __call__(self, cands: list[Candidate], steps: int) -> dict[Candidate, Trained]:
         out: dict[Candidate, Trained] = {}
-        for message in dict.fromkeys(c.message for c in sorted(cands)):
+        for message in dict.fromkeys(c.message for c in sorted(cands, key=lambda c: c.order)):
             plan = self.plan([c for c in cands if c.message == message], message)
             where = self.point_dir(message, steps)
             before = {p.name for p in plan if (where / p.name / "metrics.json").is_file()}

@@ -1,0 +1,218 @@
+"""``tasknet plan``: constraint strings, costing without training (infeasible cuts dropped for the right
+reasons), successive halving with a fake trainer of known accuracies, the chosen point meeting every
+constraint, and the exit codes of bad input (2) and of constraints that cannot be met (4)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from click.testing import CliRunner
+from tasknet_edge.cli.main import main
+
+from tasknet_edge.deploy_plan import constraints as cons
+from tasknet_edge.deploy_plan.constraints import Constraints
+from tasknet_edge.deploy_plan.costing import Candidate, candidates, cost, feasible
+from tasknet_edge.deploy_plan.search import Trained, budgets, exhaustive, promote, successive_halving
+from tasknet_edge.errors import EXIT_UNMET, UserError
+from tasknet_edge.recipes import get_recipe
+
+
+def test_constraint_strings_are_read_once_with_their_units():
+    assert cons.parse_link("64kbit/s") == 64e3 and cons.parse_link("2Mbit/s") == 2e6
+    assert cons.parse_rate("10/s") == cons.parse_rate("10Hz") == cons.parse_rate("10") == 10.0
+    assert cons.parse_size("6MiB") == 6 * 2**20 and cons.parse_size("512KiB") == 512 * 1024
+    assert cons.parse_duration("30m") == 1800 and cons.parse_duration("1h30m") == 5400
+    assert cons.parse_duration("90s") == 90 and cons.parse_ms("20ms") == cons.parse_ms("20") == 20.0
+    for parse, bad in ((cons.parse_rate, "0/s"), (cons.parse_rate, "ten"), (cons.parse_size, "9MiB"),
+                       (cons.parse_size, "6"), (cons.parse_duration, "30"), (cons.parse_duration, "0m"),
+                       (cons.parse_ms, "-1"), (cons.parse_drop, "101"), (cons.parse_link, "64kbit")):
+        with pytest.raises(UserError, match="e.g.|valid|unit"):
+            parse(bad)
+    c = Constraints(64e3, 10.0)
+    assert c.max_message_bytes() == 800 and c.link_fits(800) and not c.link_fits(801)
+    assert math.isclose(c.spare(400), 0.5)
+
+
+@pytest.mark.parametrize("args", [["--link", "64kbit"], ["--rate", "0/s"], ["--on-chip", "9MiB"],
+                                  ["--budget", "30"], ["--robot-ms", "fast"], ["--max-drop", "-1"]])
+def test_bad_constraint_strings_exit_2_with_one_line(tmp_path, args):
+    base = {"--link": "64kbit/s", "--rate": "10/s"}
+    base.pop(args[0], None)
+    flat = [x for kv in base.items() for x in kv]
+    res = CliRunner().invoke(main, ["plan", "mnist", *flat, *args, "--out", str(tmp_path / "p")])
+    assert res.exit_code == 2, res.output
+    assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
+    assert args[0] in res.output and "e.g." in res.output
+    assert not (tmp_path / "p").exists()
+
+
+def _fake_check(robot, calib_x, budget):
+    """The emulated compiler's verdict, as if stage2's robot side held an op it cannot map."""
+    n_convs = sum(1 for m in robot.modules() if type(m).__name__ == "Conv2d")
+    bad = n_convs > 6
+    return {"emulated": True, "ops_total": n_convs + 2, "ops_on_edgetpu": n_convs + 2 - bad,
+            "ops_not_mapped": ["FAKE_OP"] if bad else []}
+
+
+def test_costing_drops_infeasible_candidates_and_cuts_for_the_right_reasons():
+    recipe = get_recipe("mnist")
+    cands = candidates([None, "stem", "stage1", "stage2"], [1, 8], ["scalar"])
+    free = cost(recipe, cands, Constraints(1e9, 1.0), check=None)
+    by = {(r["cut"], r["z"]): r for r in free["rows"]}
+    assert all(not r["reasons"] for r in free["rows"])  # nothing binds
+    # limits between the cuts' own figures: the input codec's parameters, stage1's latency, Z = 8's bytes
+    on_chip = by[("stem", 8)]["robot_param_bytes_int8"] + 1
+    robot_ms = (by[("stage1", 8)]["edgetpu_ms_estimate"] + by[("stage2", 1)]["edgetpu_ms_estimate"]) / 2
+    c = Constraints(8 * 10 * Candidate(4, "scalar", None).message_bytes, 10.0, robot_ms=robot_ms,
+                    on_chip_bytes=on_chip)
+    res = cost(recipe, cands, c, check=_fake_check)
+    why = {(r["cut"], r["z"]): {x["constraint"] for x in r["reasons"]} for r in res["rows"]}
+    assert by[("none", 1)]["robot_param_bytes_int8"] > on_chip  # the premise of the on-chip reason
+    assert "on-chip" in why[("none", 1)]  # (its parameters beyond the chip also stream: slower)
+    assert why[("stem", 1)] == set() and why[("stage1", 1)] == set()
+    assert why[("stem", 8)] == {"link"} and why[("stage1", 8)] == {"link"}
+    assert why[("stage2", 1)] == {"latency", "ops"}
+    dropped = {s["cut"]: s["dropped_because"] for s in res["cuts"]}
+    assert dropped["stem"] == [] and dropped["stage1"] == []
+    assert any("on-chip" in t for t in dropped["none"])
+    assert any("FAKE_OP" in t and "emulated" in t for t in dropped["stage2"])
+    assert any(f"> {robot_ms:g} ms" in t for t in dropped["stage2"])
+    assert feasible(res, cands) == [Candidate(1, "scalar", "stage1"), Candidate(1, "scalar", "stem")]
+
+
+class FakeTrainer:
+    """Known validation accuracies: each candidate approaches its own final accuracy as steps grow."""
+
+    slots = 2
+
+    def __init__(self, final: dict[Candidate, float], full: int):
+        self.final, self.full = final, full
+        self.calls: list[tuple[Candidate, int]] = []
+        self.ledger: dict[str, Trained] = {}
+
+    def accuracy(self, c: Candidate, steps: int) -> float:
+        return self.final[c] - 0.05 * (1 - steps / self.full)
+
+    def __call__(self, cands, steps):
+        out = {}
+        for c in cands:
+            self.calls.append((c, steps))
+            out[c] = Trained(self.accuracy(c, steps), train_seconds=float(steps), steps=steps)
+            self.ledger[f"{c.key}@{steps}"] = out[c]
+        return out
+
+
+def _grid() -> dict[Candidate, float]:
+    final = {}
+    for cut, gain in ((None, 0.0), ("stage1", 0.004)):
+        for z, acc in ((1, 0.90), (2, 0.95), (3, 0.975), (4, 0.984), (8, 0.988), (16, 0.99)):
+            for kind, bonus in (("scalar", 0.0), ("categorical", 0.003)):
+                final[Candidate(z, kind, cut)] = acc + gain + bonus
+    return final
+
+
+def test_successive_halving_keeps_the_best_and_stops_at_the_smallest_passing_message():
+    final = _grid()
+    steps = budgets(900, 3, 3.0)
+    assert steps == [100, 300, 900]
+    f, margin = 0.99, 0.0115
+    threshold = f - margin
+    fake = FakeTrainer(final, 900)
+    search = successive_halving(list(final), steps, fake, threshold, margin=margin, eta=3.0, log=lambda _m: None)
+    optimum = min((c for c in final if final[c] >= threshold), key=lambda c: (c.message_bytes, -final[c]))
+    assert search.choice == optimum == Candidate(3, "categorical", "stage1")
+    # each rung: at most 1/eta continue -- the smallest size within the drop of the rung's best, then the
+    # best-scoring smaller messages; nothing larger than that size
+    for rung in search.rungs[:-1]:
+        assert rung.promoted == promote(rung, threshold, margin, 3.0)
+        assert len(rung.promoted) <= math.ceil(len(rung.trained) / 3)
+        scores = {c: t.score for c, t in rung.trained.items()}
+        good = max(scores.values()) - margin
+        bound = min(c.message_bytes for c, v in scores.items() if v >= good)
+        assert max(c.message_bytes for c in rung.promoted) == bound
+        smaller = sorted((c for c in scores if c.message_bytes < bound), key=lambda c: -scores[c])
+        kept = [c for c in rung.promoted if c.message_bytes < bound]
+        assert kept and set(kept) == set(smaller[: len(kept)])
+    # smallest first with an early stop: no message larger than the answer trained at the full budget
+    assert all(c.message_bytes <= optimum.message_bytes for c, s in fake.calls if s == 900)
+    ex = FakeTrainer(final, 900)
+    assert exhaustive(list(final), 900, ex, threshold).choice == optimum
+    spent, full_cost = sum(s for _, s in fake.calls), sum(s for _, s in ex.calls)
+    assert spent <= full_cost / 3, (spent, full_cost)
+
+
+def test_successive_halving_treats_stuck_points_as_failures():
+    a, b = Candidate(1, "scalar", None), Candidate(2, "scalar", None)
+
+    class Stuck(FakeTrainer):
+        def __call__(self, cands, steps):
+            return {c: Trained(0.99, 1.0, steps, stuck=(c == a)) for c in cands}
+
+    search = successive_halving([a, b], [10], Stuck({a: 1, b: 1}, 10), 0.5, margin=0.1, log=lambda _m: None)
+    assert search.choice == b
+
+
+class RecordingFake(FakeTrainer):
+    """Accuracies in terms of f's own: the smaller the message, the further below f."""
+
+    def __init__(self, f: float, full: int):
+        super().__init__({}, full)
+        self.f = f
+
+    def accuracy(self, c: Candidate, steps: int) -> float:
+        return self.f - 0.02 / c.z - (0.01 if c.cut is None else 0.0) - 0.01 * (steps < self.full)
+
+
+def test_the_chosen_point_satisfies_every_constraint(mnist_home, tmp_path):
+    from tasknet_edge.deploy_plan.plan import Settings, f_valid_score, run_plan
+    from tasknet_edge.deploy_plan.report import format_table, write_outputs
+    from tasknet_edge.train.context import build_context
+    from tasknet_edge.train.points import train_options
+
+    recipe = get_recipe("mnist")
+    opts = train_options(recipe, steps=90, limit=400, test_limit=200, progress=False)
+    c = Constraints(8 * 10 * 12, 10.0, robot_ms=1.0, max_drop=1.4)
+    s = Settings([None, "stage1", "stage2"], [1, 2, 4, 8, 16], ["scalar"], rungs=2, check=False, export=False)
+    ctx = build_context(recipe, cut=None, opts=opts, home=mnist_home, log=lambda _m: None)
+    fake = RecordingFake(f=f_valid_score(ctx), full=90)
+    res = run_plan(recipe, c, s, tmp_path / "plan", opts, home=mnist_home, trainer=fake, log=lambda _m: None)
+    ch = res["chosen"]
+    assert not ch["reasons"] and ch["message_bytes"] * 8 * 10 <= c.link_bps
+    assert ch["edgetpu_ms_estimate"] <= c.robot_ms and ch["robot_param_bytes_int8"] <= c.on_chip_bytes
+    assert ch["valid_score"] >= res["f_valid_score"] - c.max_drop / 100 and ch["steps"] == 90
+    # the smallest message within the drop: Z = 2 at a cut (f - 1 pt; promoted from the short rung, where it was
+    # 2 pt below); Z = 16 (20 B) breaks the link and never trains
+    assert (ch["cut"], ch["z"]) == ("stage1", 2), ch["label"]
+    assert "pt below f" in ch["reason"] and "to spare" in ch["reason"] and ch["reproduce"].startswith("tasknet train")
+    assert "--z 2 --cut stage1 --message scalar --steps 90" in ch["reproduce"]
+    assert all(r["z"] != 16 for r in res["rows"])
+    names = write_outputs(res, tmp_path / "plan")
+    assert all((tmp_path / "plan" / n).is_file() for n in names)
+    assert "chosen: cut stage1, Z = 2 scalar" in format_table(res)
+    assert json.loads((tmp_path / "plan" / "plan.json").read_text())["chosen"]["label"] == ch["label"]
+
+
+def test_constraints_that_cannot_be_met_exit_4_naming_the_binding_one(mnist_home, tmp_path):
+    args = ["plan", "mnist", "--z", "1,2", "--cuts", "none,stage1", "--no-check", "--no-export", "--limit", "300",
+            "--out", str(tmp_path / "p")]
+    res = CliRunner().invoke(main, [*args, "--link", "200bit/s", "--rate", "10/s"], catch_exceptions=False)
+    assert res.exit_code == EXIT_UNMET == 4
+    err = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "link: no message fits 200 bit/s" in err[0] and "the smallest is 5 B framed" in err[0]
+    res = CliRunner().invoke(main, [*args, "--link", "64kbit/s", "--rate", "10/s", "--robot-ms", "0.001"],
+                             catch_exceptions=False)
+    assert res.exit_code == EXIT_UNMET
+    err = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "latency: no cut gives <= 0.001 ms: the fastest is an estimated" in err[0]
+    assert json.loads((tmp_path / "p" / "plan.json").read_text())["unmet"]["constraint"] == "latency"
+
+
+def test_only_the_command_line_and_benchmarks_import_the_planner():
+    from test_imports import imported, package_modules
+
+    mods = package_modules()
+    users = {m for m, path in mods.items() if not m.startswith("tasknet_edge.deploy_plan")
+             and any(i.startswith("tasknet_edge.deploy_plan") for i in imported(m, path, mods))}
+    assert users and all(m.startswith(("tasknet_edge.cli.", "tasknet_edge.benchmarks.")) for m in users), users
