@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.codec.message import MESSAGES
 from tasknet_edge.deploy_plan.choice import accuracy_line, binding_line, frontier, reason_line, row_of
 from tasknet_edge.deploy_plan.constraints import Constraints
 from tasknet_edge.deploy_plan.costing import CheckCache, candidates, cost, feasible
@@ -26,7 +27,7 @@ from tasknet_edge.store.artifacts import write_json
 from tasknet_edge.train.options import TrainOptions
 
 CHECK_SAMPLES = 200  # calibration inputs of the emulated check's int8 robot sides (as bench split --check)
-DEFAULT_MESSAGES = ("scalar", "categorical")
+DEFAULT_MESSAGES = MESSAGES  # every message kind
 
 
 @dataclass
