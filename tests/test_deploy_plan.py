@@ -216,3 +216,21 @@ def test_only_the_command_line_and_benchmarks_import_the_planner():
     users = {m for m, path in mods.items() if not m.startswith("tasknet_edge.deploy_plan")
              and any(i.startswith("tasknet_edge.deploy_plan") for i in imported(m, path, mods))}
     assert users and all(m.startswith(("tasknet_edge.cli.", "tasknet_edge.benchmarks.")) for m in users), users
+
+
+def test_a_spent_time_budget_stops_the_search_with_the_best_established_point():
+    import time
+
+    final = _grid()
+
+    class Slow(FakeTrainer):
+        def __call__(self, cands, steps):
+            time.sleep(0.05)
+            return super().__call__(cands, steps)
+
+    fake = Slow(final, 900)
+    search = successive_halving(list(final), [100, 300, 900], fake, 0.9, margin=0.09, eta=3.0,
+                                log=lambda _m: None, deadline=time.time() + 0.3)
+    assert search.stopped and "time budget ran out in rung" in search.stopped
+    assert len(search.rungs) < 3 or search.rungs[-1].skipped
+    assert search.choice is None or search.choice in search.rungs[-1].trained
