@@ -131,6 +131,10 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
                      f"{v} ({plan_c.label if plan_c else 'unmet'}; optimum {best.label if best else 'unmet'}) at "
                      f"{100 * ratio:.0f}% of the exhaustive training seconds ({r['timing']['points_train_seconds']:.0f}"
                      f" s vs {trainer.seconds():.0f} s)"))
+    rows.insert(0, (f"{recipe.name} plan vs an exhaustive sweep of the same {len(ok)} candidates (drops "
+                    f"{'/'.join(f'{d:g}' for d in drops)} pt)",
+                    "; ".join(f"{p['verdict']} at {100 * p['time_ratio']:.0f}%" for p in per_drop)
+                    + f" of its training seconds ({trainer.seconds():.0f} s)"))
     extra = {"settings": vars(a), "f_valid": f, "full_steps": full, "feasible": [c.label for c in ok],
              "per_drop": per_drop, "exhaustive_phase": ex_phase, "load_before": load0,
              "exhaustive_train_seconds": trainer.seconds(),

@@ -33,7 +33,7 @@ HEADLINES = (
     ("golden_agreement", "emulated Edge TPU check vs the real edgetpu_compiler"),
     ("recipe_sensors", "sensors (SYNTHETIC): tasknet / task-agnostic Z=2"),
     ("recipe_fashion", "Fashion-MNIST: tasknet / task-agnostic Z=3"),
-    ("plan_bench", "mnist plan, max drop"),
+    ("plan_bench", "mnist plan vs an exhaustive sweep"),
 )
 BEGIN, END = "<!-- figures:begin (make figures) -->", "<!-- figures:end -->"
 
