@@ -37,6 +37,8 @@ from tasknet_edge.cli.main import top
 @click.option("--test-limit", type=click.IntRange(min=1), default=None, help="Test figures on the first N samples.")
 @click.option("--check/--no-check", default=True, show_default=True, help="Judge each cut's robot side with the "
               "EMULATED Edge TPU compiler (full-int8 conversion, tens of seconds per cut and kind; cached).")
+@click.option("--cost-only", is_flag=True, help="Stop after costing every candidate (no training, no task "
+              "model needed): what is feasible, and why the rest is not.")
 @click.option("--export/--no-export", "export", default=True, show_default=True,
               help="Export the chosen point for the Edge TPU ('tasknet export').")
 @click.option("--jobs", type=click.IntRange(1, 64), default=1, show_default=True, help="Points trained at once "
@@ -48,7 +50,7 @@ from tasknet_edge.cli.main import top
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="CPU threads for torch.")
 def plan_cmd(recipe: str, link_bps: float, rate_hz: float, robot_ms: float | None, max_drop: float, on_chip,
              budget: float | None, cuts: str | None, zs: str | None, messages: str, steps: int | None, rungs: int,
-             eta: float, limit: int | None, test_limit: int | None, check: bool, export: bool, jobs: int,
+             eta: float, limit: int | None, test_limit: int | None, check: bool, cost_only: bool, export: bool, jobs: int,
              cluster: str | None, out: str | None, threads: int) -> None:
     """The cut, Z and message kind of RECIPE that meet the link (--link at --rate, framed bytes), the robot's
     latency (--robot-ms, Edge TPU ESTIMATE), the on-chip budget and every op mapped (EMULATED compiler), with at
@@ -64,6 +66,7 @@ def plan_cmd(recipe: str, link_bps: float, rate_hz: float, robot_ms: float | Non
 
     from tasknet_edge.codec.message import check_kind
     from tasknet_edge.deploy_plan.constraints import Constraints
+    from tasknet_edge.deploy_plan.plan import Settings
     from tasknet_edge.errors import EXIT_UNMET, UserError
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.train.points import train_options
@@ -84,8 +87,8 @@ def plan_cmd(recipe: str, link_bps: float, rate_hz: float, robot_ms: float | Non
 
     torch.set_num_threads(threads)
     out_dir = Path(out or f"runs/plan-{r.name}")
-    result = _run(r, cons, cut_list, z_list, kinds, steps, rungs, eta, check, export, test_limit, out_dir, opts,
-                  jobs, cluster_opts)
+    settings = Settings(cut_list, z_list, kinds, rungs, eta, steps, check, export, test_limit, cost_only)
+    result = _run(r, cons, settings, out_dir, opts, jobs, cluster_opts)
     if "unmet" in result:
         click.echo(f"error: {result['unmet']['line']}", err=True)
         sys.exit(EXIT_UNMET)
@@ -99,15 +102,13 @@ def _cluster(spec: str | None):
     return ClusterOptions(parse_cluster(spec))
 
 
-def _run(r, cons, cut_list, z_list, kinds, steps, rungs, eta, check, export, test_limit, out_dir, opts, jobs,
-         cluster_opts) -> dict:
+def _run(r, cons, settings, out_dir, opts, jobs, cluster_opts) -> dict:
     """Run the plan, print its table, write its files and manifest."""
-    from tasknet_edge.deploy_plan.plan import Settings, run_plan
+    from tasknet_edge.deploy_plan.plan import run_plan
     from tasknet_edge.deploy_plan.report import format_table, write_outputs
     from tasknet_edge.store.artifacts import check_output_dir, manifest, write_json
 
     check_output_dir(out_dir)
-    settings = Settings(cut_list, z_list, kinds, rungs, eta, steps, check, export, test_limit)
     result = run_plan(r, cons, settings, out_dir, opts, jobs=jobs, cluster=cluster_opts,
                       log=lambda m: click.echo(m, err=True))
     click.echo(format_table(result))

@@ -44,6 +44,7 @@ class Settings:
     check: bool = True
     export: bool = True
     export_limit: int | None = None
+    cost_only: bool = False  # stop after the costing: what is feasible, and why the rest is not
 
 
 def cpu_seconds() -> float:
@@ -109,7 +110,6 @@ def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions,
     """The plan of the module docstring: writes costing.json to ``out``, trains points under ``out/points``
     (``trainer``: another :class:`~.search.Trainer` instead) and returns the plan (``unmet``: the binding
     line), which :func:`tasknet_edge.deploy_plan.report.write_outputs` writes."""
-    from tasknet_edge.bench.split import robot_check
     from tasknet_edge.train.context import build_context
 
     t0, cpu0 = time.time(), cpu_seconds()
@@ -117,27 +117,21 @@ def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions,
     cands = candidates(s.cuts, s.zs, s.messages)
     log(f"plan {recipe.display_name}: {len(cands)} candidates ({len(s.cuts)} cut(s) x {len(s.zs)} Z x "
         f"{len(s.messages)} message kind(s))")
+    costing, ok = cost_step(recipe, c, s, cands, out, opts, log)
+    result: dict[str, Any] = {"recipe": recipe.ref, "constraints": c.to_dict(), "settings": asdict(s),
+                              "task": recipe.task, "f_valid_score": None, "threshold": None, "lam": lam,
+                              "scheme": SCHEME, "candidates": len(cands), "feasible": len(ok), "rows": [],
+                              "frontier": []}
+    if not ok:
+        constraint, line = binding_line(costing, c)
+        return {**result, "unmet": {"constraint": constraint, "line": line}}
+    if s.cost_only:
+        return {**result, "cost_only": True}
     ctx = build_context(recipe, cut=None, opts=replace(opts, progress=False), home=home, log=lambda _m: None)
     classification = recipe.task == "classification"
     f_score = f_valid_score(ctx)
     threshold = f_score - c.max_drop / 100 if classification else -c.max_drop
-    log("costing every candidate (no training)" + (", robot sides judged by the EMULATED Edge TPU compiler"
-                                                    if s.check else ""))
-    costing = cost(recipe, cands, c, check=robot_check if s.check else None,
-                   calib_x=ctx.data.valid.x[:CHECK_SAMPLES], cache=CheckCache(out / "check-cache.json"), log=log)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "costing.json", costing)
-    ok = feasible(costing, cands)
-    for cut in costing["cuts"]:
-        if cut["dropped_because"]:
-            log(f"  cut {cut['cut']} dropped: {'; '.join(cut['dropped_because'])}")
-    log(f"{len(ok)} of {len(cands)} candidates are feasible before training")
-    result: dict[str, Any] = {"recipe": recipe.ref, "constraints": c.to_dict(), "settings": asdict(s),
-                              "task": recipe.task, "f_valid_score": f_score, "threshold": threshold,
-                              "lam": lam, "scheme": SCHEME, "candidates": len(cands), "feasible": len(ok)}
-    if not ok:
-        constraint, line = binding_line(costing, c)
-        return {**result, "unmet": {"constraint": constraint, "line": line}, "rows": [], "frontier": []}
+    result.update(f_valid_score=f_score, threshold=threshold)
     steps = budgets(full_budget(opts, len(ctx.inputs["train"])), s.rungs, s.eta)
     trainer = trainer or SweepTrainer(recipe, out, opts, lam=lam, full_steps=steps[-1], jobs=jobs, cluster=cluster,
                                       home=home, log=log)
@@ -164,6 +158,27 @@ def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions,
     if s.export:
         result["chosen"]["export"] = export_chosen(chosen, c, out, s.export_limit, log)
     return result
+
+
+def cost_step(recipe, c: Constraints, s: Settings, cands: list, out: Path, opts: TrainOptions,
+              log: Callable[[str], None]) -> tuple[dict[str, Any], list]:
+    """Cost every candidate (no training, no task model: MACs and ops do not depend on the weights), write
+    costing.json, say which cuts are dropped and why; returns the costing and the feasible candidates."""
+    from tasknet_edge.bench.split import robot_check
+
+    log("costing every candidate (no training)" + (", robot sides judged by the EMULATED Edge TPU compiler"
+                                                    if s.check else ""))
+    calib = recipe.load_data(opts.data_dir).valid.x[:CHECK_SAMPLES] if s.check else None
+    costing = cost(recipe, cands, c, check=robot_check if s.check else None, calib_x=calib,
+                   cache=CheckCache(out / "check-cache.json"), log=log)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "costing.json", costing)
+    ok = feasible(costing, cands)
+    for cut in costing["cuts"]:
+        if cut["dropped_because"]:
+            log(f"  cut {cut['cut']} dropped: {'; '.join(cut['dropped_because'])}")
+    log(f"{len(ok)} of {len(cands)} candidates are feasible before training")
+    return costing, ok
 
 
 def export_chosen(row: dict[str, Any], c: Constraints, out: Path, limit: int | None,

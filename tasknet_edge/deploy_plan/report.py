@@ -59,14 +59,18 @@ def outcome_lines(result: dict[str, Any]) -> list[str]:
     """The chosen point (reason, test figures, export, reproduce) or the unmet constraint."""
     c = result["constraints"]
     f = result["f_valid_score"]
-    head = (f"f on validation: {100 * f:.2f}%; allowed drop {c['max_drop']:g} pt; link {format_rate(c['link_bps'])} "
-            f"at {c['rate_hz']:g} msg/s" if result["task"] == "classification" else
-            f"allowed validation task loss {c['max_drop']:g}; link {format_rate(c['link_bps'])}")
-    out = [head]
+    head = f"link {format_rate(c['link_bps'])} at {c['rate_hz']:g} msg/s: at most {int(c['link_bps'] / (8 * c['rate_hz']))} B"
+    if f is not None:
+        head += (f"; f on validation {100 * f:.2f}%, allowed drop {c['max_drop']:g} pt"
+                 if result["task"] == "classification" else f"; allowed validation task loss {c['max_drop']:g}")
+    out = [head, f"{result['feasible']} of {result['candidates']} candidates feasible before training "
+                 "(costing.json says why the rest are not)"]
     if result.get("stopped"):
         out.append(f"note: {result['stopped']}; the choice comes from the deepest rung reached")
     if "unmet" in result:
         return [*out, f"unmet: {result['unmet']['line']}"]
+    if result.get("cost_only"):
+        return [*out, "costed only (--cost-only): nothing trained"]
     ch = result["chosen"]
     out.append(f"chosen: {ch['reason']}")
     if ch.get("test_score") is not None and result["task"] == "classification":
@@ -115,7 +119,8 @@ def plot(result: dict[str, Any], path: Path) -> Path:
         for r in rows:
             ax.annotate(f"{r['cut']} {r['message'][:3]}", (r["message_bytes"], scale * r["valid_score"]),
                         fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax.axhline(scale * result["threshold"], color="tab:red", ls="--", label="accuracy budget")
+    if result["threshold"] is not None:
+        ax.axhline(scale * result["threshold"], color="tab:red", ls="--", label="accuracy budget")
     ax.axvline(result["constraints"]["link_bps"] / (8 * result["constraints"]["rate_hz"]), color="tab:gray",
                ls=":", label="link at the message rate")
     ch = result.get("chosen")
