@@ -126,7 +126,7 @@ def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions,
         constraint, line = binding_line(costing, c)
         return {**result, "unmet": {"constraint": constraint, "line": line}}
     if s.cost_only:
-        return {**result, "cost_only": True}
+        return {**result, "cost_only": True, "costing_rows": costing["rows"]}
     ctx = build_context(recipe, cut=None, opts=replace(opts, progress=False), home=home, log=lambda _m: None)
     classification = recipe.task == "classification"
     f_score = f_valid_score(ctx)

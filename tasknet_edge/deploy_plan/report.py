@@ -42,8 +42,29 @@ def _lines(result: dict[str, Any]) -> list[dict[str, str]]:
     return [_cells({**r, "_deepest": deepest}, classification, front) for r in result["rows"]]
 
 
+def _si(n: float) -> str:
+    return next((f"{n / d:.1f}{u}" for d, u in ((1e9, "G"), (1e6, "M"), (1e3, "k")) if n >= d), f"{n:.0f}")
+
+
+def format_costing(rows: list[dict[str, Any]]) -> str:
+    """The costing of every candidate (no training): what it costs the robot and the link, and why a
+    dropped one is dropped."""
+    out = []
+    for r in rows:
+        check = r.get("check")
+        cost = (f"{_si(r['robot_macs']):>7} MACs  {r['robot_param_bytes_int8'] / 2**20:5.2f} MiB  "
+                f"TPU ~{r['edgetpu_ms_estimate']:.3f} ms (est.)  CPU {r['robot_cpu_ms']:6.1f} ms"
+                + (f"  mapped {check['ops_on_edgetpu']}/{check['ops_total']} (emulated)" if check else "")
+                if "robot_macs" in r else "")
+        why = "; ".join(x["text"] for x in r["reasons"]) or "feasible"
+        out.append(f"{r['cut']:>6}  Z={r['z']:<4} {r['message']:<11} {r['message_bytes']:>4} B  {cost}  {why}")
+    return "\n".join(out)
+
+
 def format_table(result: dict[str, Any]) -> str:
-    """Fixed-width table of the trained candidates, then the outcome."""
+    """Fixed-width table of the trained candidates (or, costed only, of the costing), then the outcome."""
+    if result.get("cost_only"):
+        return "\n".join([format_costing(result["costing_rows"]), "", *outcome_lines(result)])
     lines = _lines(result)
     head = ("rung", "steps", "cut", "Z", "message", "bytes", "valid", "passes", "TPU ms(est)", "CPU ms",
             "mapped (emul.)", "train s", "reused", "front")
