@@ -146,6 +146,9 @@ def successive_halving(cands: Sequence[Candidate], steps: Sequence[int], train: 
             stopped = f"the time budget ran out in rung {i + 1} of {len(steps)} ({s} steps)"
             break
         if i < len(steps) - 1:
+            if rung.trained and all(t.stuck for t in rung.trained.values()):
+                log(f"  every point is STUCK at {s} steps: this rung ranks by noise; a longer shortest rung "
+                    f"(more --steps or fewer --rungs) would tell them apart")
             rung.promoted = promote(rung, threshold, margin, eta)
             active = rung.promoted
     final = rungs[-1]
