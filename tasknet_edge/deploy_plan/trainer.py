@@ -48,8 +48,9 @@ class SweepTrainer:
         return sum(t.train_seconds for t in self.ledger.values())
 
     def _quiet(self, line: str) -> None:
-        """A point's result line and the sweep's notes; not every epoch of every point."""
-        if line.lstrip().startswith(("->", "note", "STUCK", "restart")) or "skipped" in line:
+        """A point's result line, the sweep's notes and its long first steps (the frozen outputs computed once);
+        not every epoch of every point."""
+        if line.lstrip().startswith(("->", "note", "STUCK", "restart")) or "skipped" in line or "computing" in line:
             self.log(line)
 
     def point_dir(self, message: str, steps: int) -> Path:
