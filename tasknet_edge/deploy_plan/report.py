@@ -1,6 +1,6 @@
 """The plan as a reader sees it: a table of every trained candidate (validation only; STUCK points as
 failures), the frontier, the chosen point's line and test figures, and a plot of bytes on the wire against
-validation score, coloured by the estimated robot latency.  Written as plan.txt, frontier.csv,
+validation score of every trained candidate, coloured by the estimated robot latency.  Written as plan.txt, frontier.csv,
 frontier.png and plan.json.
 """
 
@@ -121,25 +121,28 @@ def to_csv(result: dict[str, Any]) -> str:
 
 
 def plot(result: dict[str, Any], path: Path) -> Path:
-    """frontier.png: bytes on the wire vs validation score at the deepest rung, colour = estimated latency."""
+    """frontier.png: bytes on the wire vs validation score of every trained candidate (larger, opaque
+    markers: longer budgets), colour = the estimated robot latency; the accuracy budget, the link and the
+    choice marked."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     deepest = max((r["rung"] for r in result["rows"]), default=0)
-    rows = [r for r in result["rows"] if r["rung"] == deepest and r["valid_score"] is not None
-            and not r["stuck"]]
+    rows = [r for r in result["rows"] if r["valid_score"] is not None and not r["stuck"]]
     classification = result["task"] == "classification"
     scale = 100 if classification else -1
     fig, ax = plt.subplots(figsize=(7, 4.5))
     if rows:
         sc = ax.scatter([r["message_bytes"] for r in rows], [scale * r["valid_score"] for r in rows],
-                        c=[r["edgetpu_ms_estimate"] for r in rows], cmap="viridis", s=40)
+                        c=[r["edgetpu_ms_estimate"] for r in rows], cmap="viridis",
+                        s=[20 + 30 * r["rung"] for r in rows], alpha=[0.35 + 0.65 * r["rung"] / deepest for r in rows])
         fig.colorbar(sc, ax=ax, label="robot latency, Edge TPU ESTIMATE (ms)")
-        for r in rows:
-            ax.annotate(f"{r['cut']} {r['message'][:3]}", (r["message_bytes"], scale * r["valid_score"]),
-                        fontsize=7, xytext=(3, 3), textcoords="offset points")
+        for r in (r for r in rows if r["rung"] == deepest):
+            ax.annotate(f"{r['cut']} {r['message'][:3]} {r['steps']} steps",
+                        (r["message_bytes"], scale * r["valid_score"]), fontsize=7, xytext=(3, 3),
+                        textcoords="offset points")
     if result["threshold"] is not None:
         ax.axhline(scale * result["threshold"], color="tab:red", ls="--", label="accuracy budget")
     ax.axvline(result["constraints"]["link_bps"] / (8 * result["constraints"]["rate_hz"]), color="tab:gray",
@@ -151,7 +154,7 @@ def plot(result: dict[str, Any], path: Path) -> Path:
     ax.set_xscale("log")
     ax.set_xlabel("bytes per message on the wire (framed)")
     ax.set_ylabel("validation accuracy (%)" if classification else "validation task loss")
-    ax.set_title(f"tasknet plan {result['recipe']}: the deepest rung's candidates")
+    ax.set_title(f"tasknet plan {result['recipe']}: every trained candidate (larger: longer budget)")
     ax.legend(fontsize="small", loc="lower right")
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
