@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
@@ -36,6 +35,8 @@ def check_cmd(ctx: click.Context, model: Path, budget_mib: float, out_dir: Path 
       1: some operations run on the CPU, or parameters stream from host memory
       2: the compiler would reject the model, or it is not a valid TFLite file (one line on stderr)
     """
+    import json  # here, not at the top: every start-up (tasknet --help too) would pay for it
+
     from tasknet_edge.check.emulator import check_model
     from tasknet_edge.check.explanation import explain, format_explanation
     from tasknet_edge.check.report import write_report

@@ -14,7 +14,7 @@ from tasknet_edge.train.options import TrainOptions
 from tasknet_edge.train.point import train_point
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def small(mnist_home):
     return build_context("mnist", opts=TrainOptions(limit=3000, test_limit=1000), home=mnist_home,
                          log=lambda *_: None)
@@ -147,3 +147,40 @@ def test_a_sweep_gives_each_larger_z_the_floor_of_its_smaller_z(mnist_home, tmp_
     floor = min(z2["attempts"][z2["chosen_attempt"]]["valid"]["accuracy"], own)
     assert z3["restarts"] == 1 and len(z3["restart_reasons"]) == 2
     assert all(f"below a smaller Z's {floor:.4f}" in r for r in z3["restart_reasons"]), (floor, z3["restart_reasons"])
+
+
+def test_the_floor_comes_from_the_same_chain_capped_by_f_and_only_for_task_trained_points(mnist_home, tmp_path,
+                                                                                          monkeypatch):
+    """``sweep.floor_for`` in a split sweep of three chains, each point's chosen validation accuracy fixed so
+    every floor is known: task-aware Z = 3 gets Z = 2's 0.70 capped by f's own (set to 0.60); tasknet Z = 3
+    its own chain's 0.30, not the 0.70 of the chain trained before it; task-agnostic (reconstruction only)
+    no floor at all.  A margin that refuses every point below its floor + 1 makes each floor show in the
+    restart reasons (none collapses, so none is restarted for another reason)."""
+    import tasknet_edge.train.point as point_mod
+    import tasknet_edge.train.sweep as sweep_mod
+
+    fixed = {("task-aware", 2): 0.70, ("tasknet", 2): 0.30, ("task-agnostic", 2): 0.90}
+
+    def chosen(m):  # what the floor reads of a finished point
+        return fixed.get((m["scheme"], m["z"]), 0.0)
+
+    def context(*a, **k):
+        ctx = build_context(*a, **k)
+        ctx.task_info["valid_accuracy"] = 0.60  # f's own: the cap
+        return ctx
+
+    monkeypatch.setattr(sweep_mod, "chosen_valid_accuracy", chosen)
+    monkeypatch.setattr(sweep_mod, "build_context", context)
+    monkeypatch.setattr(restarts, "FLOOR_MARGIN", -1.0)
+    monkeypatch.setattr(restarts, "chance_threshold", lambda _n: 0.0)  # never stuck: the floor alone decides
+    monkeypatch.setattr(point_mod, "is_collapsed", lambda *a: False)  # nor collapsed, which would hide a floor
+    opts = TrainOptions(epochs=1, limit=300, test_limit=100, max_restarts=1, progress=False, message="scalar")
+    res = sweep_mod.sweep("mnist", ["task-aware", "tasknet", "task-agnostic"], [2, 3], [0.01], tmp_path,
+                          cut="stage1", opts=opts, home=mnist_home, log=lambda *_: None)
+    by = {(m["scheme"], m["z"]): m for m in res}
+    assert set(by) == {(s, z) for s in ("task-aware", "tasknet", "task-agnostic") for z in (2, 3)}
+    for key, floor in ((("task-aware", 3), 0.60), (("tasknet", 3), 0.30)):
+        reasons = by[key]["restart_reasons"]
+        assert len(reasons) == 2 and all(f"below a smaller Z's {floor:.4f}" in r for r in reasons), (key, reasons)
+    for key in (("task-aware", 2), ("tasknet", 2), ("task-agnostic", 2), ("task-agnostic", 3)):
+        assert by[key]["restarts"] == 0, (key, by[key]["restart_reasons"])

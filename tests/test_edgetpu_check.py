@@ -566,6 +566,19 @@ def test_an_op_that_does_not_read_a_cpu_output_still_maps() -> None:
     assert statuses(r) == [NOT_SUPPORTED, MAPPED, SUBGRAPH] and r.cut is not None and r.cut.index == 0
     assert "operation #0" in r.ops[2].reason and r.ops[2].rule == facts.DOC_PARTITION
     assert "1 later operation(s) that do not depend on one still map" in r.to_log()
+    # a dependency verdict has its one reason and no change of its own to suggest (the cut's hint says it)
+    name = r.ops[0].output
+    assert r.ops[2].reason == (f"it reads '{name}', written by operation #0 on the CPU, and the compiler makes a "
+                               "single Edge TPU subgraph (assumption 'partition')")
+    assert r.ops[2].hint == "" and r.changes == [r.ops[0].hint]
+
+
+def test_an_op_with_no_outputs_names_no_output_tensor() -> None:
+    tensors = [T((1, 8, 8, 3)), T((1, 8, 8, 3))]
+    ops = [{"op": "RELU", "inputs": [0], "outputs": [1]}, {"op": "RELU", "inputs": [1], "outputs": []}]
+    r = check(build(tensors, ops, [0], [1]))
+    assert [(x.output, x.outputs) for x in r.ops] == [(r.ops[0].outputs[0], r.ops[0].outputs), ("", ())]
+    assert r.ops[0].output
 
 
 def _resize(op: str, src: tuple[int, ...], dst: tuple[int, ...], version: int = 1, **options: Any) -> bytes:
