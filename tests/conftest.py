@@ -1,5 +1,8 @@
 """Shared fixtures: a task-model home with a small MNIST task net, trained once per test run (one
-pre-training shared by every pytest-xdist worker, behind a file lock)."""
+pre-training shared by every pytest-xdist worker, behind a file lock).
+
+A test module's costly fixtures are session-scoped, not module-scoped: pytest-xdist's work stealing
+interleaves the modules a worker runs, and a module fixture is built again each time its module comes back."""
 
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ from tasknet_edge.models.backbones import InputNorm, efficientnet_lite0, freeze_
 MILITARY_UNIFORM = 652  # ImageNet-1k class of matplotlib's bundled grace_hopper.jpg (TensorFlow's own example)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def imagenet_lite0():
     torch.manual_seed(0)
     m = efficientnet_lite0()

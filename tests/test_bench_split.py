@@ -30,7 +30,7 @@ def _b0(image_size: int = 32):
     return m
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def result():
     return bench_split(_b0(), (3, 32, 32), cuts=["2b", "5c", "7a"], z=8, link_bps=1e6, repeats=1, warmup=0)
 

@@ -217,7 +217,7 @@ def test_weighted_objective_matches_eq_1():
     assert float(agn) == pytest.approx(float(recon_loss_sum(x, x_hat) + kl))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def ctx(mnist_home):
     return build_context("mnist", opts=TrainOptions(limit=1000, test_limit=300), home=mnist_home,
                          log=lambda *_: None)

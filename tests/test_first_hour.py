@@ -161,7 +161,7 @@ def test_an_output_width_that_is_not_the_class_count_is_one_line_naming_both(tmp
     assert not (tmp_path / "home").exists() or not any((tmp_path / "home").rglob("*.pt"))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def pretrained(tmp_path_factory):
     """The user recipe above (its ResNet, its photo folders), pre-trained once here."""
     d = tmp_path_factory.mktemp("user")

@@ -209,7 +209,7 @@ def untrained_home(home: Path) -> Path:
     return home
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def world(tmp_path_factory) -> World:
     root = tmp_path_factory.mktemp("hostile")
     return make_world(root, untrained_home(root.parent / f"{root.name}-home"))

@@ -705,7 +705,7 @@ def _certificates(d: Path) -> dict[str, object]:
             for name, ca in (("server", "ca"), ("client", "ca"), ("rogue", "ca"), ("rogue_own_ca", "rogue_ca"))}
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def certs(tmp_path_factory) -> dict[str, object]:
     if shutil.which("openssl") is None:
         pytest.skip("the openssl command is not installed (it makes this test's certificates)")
@@ -748,7 +748,7 @@ def test_mutual_tls_round_trip_and_peers_without_a_valid_certificate_are_refused
 
 
 # ---------------------------------------------------------------- the commands on the tiny export
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def tiny(tmp_path_factory, tiny_export):
     t = tiny_export
     data = tmp_path_factory.mktemp("link") / "test.npz"
@@ -883,7 +883,7 @@ def test_a_robot_whose_answers_were_tampered_with_exits_3(tiny, tmp_path):
     assert code == 3 and report["downlink"]["conflicting_results"] > 0, out
     assert "someone else is answering" in out and "may be forged" in out
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def bad_priors(tiny, tmp_path_factory) -> dict[str, Path]:
     """Copies of the tiny export, each with its prior.json wrong one way: not in the manifest (an export from
     before entropy coding), missing, changed after export, or hashed but no prior table (not JSON; Z + 1 rows)."""

@@ -16,7 +16,7 @@ B0_BLOCKS = ["1a", "2a", "2b", "3a", "3b", "4a", "4b", "4c", "5a", "5b", "5c", "
 
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def b0():
     from efficientnet_pytorch import EfficientNet
 

@@ -86,7 +86,7 @@ def make_recipe(d: Path, weights: str = "", body: str | None = None, n: int = 40
     return p
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def toy(tmp_path_factory):
     """A user recipe (TOML + the user's own ResNet file + an .npz), pre-trained once."""
     d = tmp_path_factory.mktemp("toy")
