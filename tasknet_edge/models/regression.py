@@ -24,32 +24,23 @@ def mse(model: nn.Module, x: np.ndarray, y: np.ndarray, batch_size: int = 512) -
 def fit_regressor(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, batch_size: int = 128,
                   weight_decay: float = 1e-4, seed: int = 0, progress: bool = True, log=print,
                   **ignored: Any) -> dict[str, Any]:
-    """MSE pre-training (AdamW, one-cycle schedule, as classifiers pre-train); the history has the
-    validation MSE after each epoch.  Classifier-only options (augment, label smoothing) are ignored."""
-    from tasknet_edge.train.loop import run_epochs
+    """MSE pre-training (:func:`~tasknet_edge.models.fitting.fit`, as classifiers pre-train); the history has
+    the validation MSE after each epoch.  Classifier-only options (augment, label smoothing) are ignored."""
+    from tasknet_edge.models.fitting import fit
 
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
     x = torch.as_tensor(data.train.x)
     y = torch.as_tensor(data.train.y, dtype=torch.float32)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=weight_decay)
-    steps = epochs * ((len(x) + batch_size - 1) // batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.2)
-    history: list[dict[str, Any]] = []
 
-    def step(idx: torch.Tensor, _global_step: int) -> torch.Tensor:
+    def batch_loss(idx: torch.Tensor, _gen: torch.Generator) -> torch.Tensor:
         pred = model(x[idx])
         return (pred - y[idx].reshape(pred.shape)).pow(2).mean()
 
-    def end_epoch(epoch: int, mean_loss: float) -> bool:
+    def validate(mean_loss: float) -> tuple[dict[str, float], str]:
         va = mse(model, data.valid.x, data.valid.y)
-        history.append({"epoch": epoch + 1, "train_loss": mean_loss, "valid_task_loss": va})
-        log(f"pretrain epoch {epoch + 1}/{epochs}: train MSE {mean_loss:.4g}, valid MSE {va:.4g}")
-        return False
+        return {"valid_task_loss": va}, f"train MSE {mean_loss:.4g}, valid MSE {va:.4g}"
 
-    run_epochs(step, n=len(x), batch_size=batch_size, epochs=epochs, opt=opt, sched=sched, gen=gen,
-               begin_epoch=lambda _e: model.train(), end_epoch=end_epoch, desc="pretrain epoch", progress=progress)
-    return {"history": history}
+    return fit(model, len(x), batch_loss, validate, epochs=epochs, lr=lr, batch_size=batch_size,
+               weight_decay=weight_decay, seed=seed, progress=progress, log=log)
 
 
 def describe_metric(info: dict[str, Any], split: str) -> str:

@@ -25,6 +25,7 @@ from torch import nn
 
 from tasknet_edge.data.layouts import split_notes
 from tasknet_edge.errors import UserError, one_line, reading
+from tasknet_edge.models.fitting import fit
 from tasknet_edge.models.inference import predict_logits
 from tasknet_edge.models.probe import check_output_width
 from tasknet_edge.models.regression import describe_metric
@@ -40,7 +41,6 @@ from tasknet_edge.store.artifacts import (
 )
 from tasknet_edge.store.records import read_task_model_record
 from tasknet_edge.train.hardware import channels_last
-from tasknet_edge.train.loop import run_epochs
 
 
 def tasknet_home() -> Path:
@@ -168,34 +168,24 @@ def accuracy(logits: torch.Tensor, y: np.ndarray | torch.Tensor) -> float:
 def fit_classifier(model: nn.Module, data, *, epochs: int, lr: float = 3e-3, batch_size: int = 128,
                    weight_decay: float = 1e-4, label_smoothing: float = 0.0, augment: str = "shift",
                    max_shift: int = 2, seed: int = 0, progress: bool = True, log=print) -> dict[str, Any]:
-    """Supervised pre-training of a task network (AdamW, one-cycle schedule); returns its history, with
-    the validation accuracy after each epoch (the split that selects; test is only reported)."""
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
+    """Supervised pre-training of a task network (:func:`~tasknet_edge.models.fitting.fit`); returns its
+    history, with the validation accuracy after each epoch (the split that selects; test is only reported)."""
     x = torch.as_tensor(data.train.x)
     y = torch.as_tensor(data.train.y)
-    # parameters a recipe froze for fine-tuning (requires_grad False) are left out of the optimiser
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=weight_decay)
-    steps = epochs * ((len(x) + batch_size - 1) // batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.2)
     loss_fn = nn.CrossEntropyLoss(label_smoothing=label_smoothing)
-    history: list[dict[str, Any]] = []
 
-    def step(idx: torch.Tensor, _global_step: int) -> torch.Tensor:
+    def batch_loss(idx: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         xb = x[idx]
         xb = _shift_augment(xb, max_shift, gen) if augment == "shift" else flip_rot_augment(xb, gen) \
             if augment == "fliprot" else xb
         return loss_fn(model(channels_last(xb)), y[idx])  # NHWC: the fast CPU conv kernels
 
-    def end_epoch(epoch: int, mean_loss: float) -> bool:
+    def validate(mean_loss: float) -> tuple[dict[str, float], str]:
         va = accuracy(predict_logits(model, data.valid.x), data.valid.y)
-        history.append({"epoch": epoch + 1, "train_loss": mean_loss, "valid_accuracy": va})
-        log(f"pretrain epoch {epoch + 1}/{epochs}: train loss {mean_loss:.4f}, valid accuracy {va:.4f}")
-        return False
+        return {"valid_accuracy": va}, f"train loss {mean_loss:.4f}, valid accuracy {va:.4f}"
 
-    run_epochs(step, n=len(x), batch_size=batch_size, epochs=epochs, opt=opt, sched=sched, gen=gen,
-               begin_epoch=lambda _e: model.train(), end_epoch=end_epoch, desc="pretrain epoch", progress=progress)
-    return {"history": history}
+    return fit(model, len(x), batch_loss, validate, epochs=epochs, lr=lr, batch_size=batch_size,
+               weight_decay=weight_decay, seed=seed, progress=progress, log=log)
 
 
 def _check_can_store(out: Path, model: nn.Module) -> None:
