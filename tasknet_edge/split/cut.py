@@ -236,50 +236,15 @@ def _fx_split(model: nn.Module, path: str) -> tuple[nn.Module, nn.Module]:
     """Cut the fx graph of ``model`` at the output of module ``path`` (see the module docstring)."""
     from torch import fx
 
-    if has_module_stacks(model):  # a torch.export program: flat aten graph, module paths in node metadata
-        graph = model.graph
-    else:
-        tracer = _CutTracer(path)
-        try:
-            graph = tracer.trace(model)
-        except Exception as e:  # TraceError, TypeError from data-dependent control flow, ...
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
-            raise UserError(f"cannot trace {type(model).__name__} with torch.fx to cut it at {path!r} "
-                            f"({type(e).__name__}: {first}); data-dependent Python control flow cannot be split "
-                            f"by module path -- wrap the model's blocks in an nn.Sequential instead, or save "
-                            f"it with torch.export") from None
-    placeholders = [n for n in graph.nodes if n.op == "placeholder"]
-    if len(placeholders) != 1:
-        raise UserError(f"{type(model).__name__}.forward takes {len(placeholders)} inputs; a split needs exactly one")
-    if has_module_stacks(model):
-        cut = module_stack_cut(graph, path)
-    else:
-        calls = [n for n in graph.nodes if n.op == "call_module" and n.target == path]
-        if len(calls) != 1:
-            why = "is never called in forward()" if not calls else f"is called {len(calls)} times in forward()"
-            raise UserError(f"cannot cut at {path!r}: that module {why}; give a module that runs exactly once")
-        cut = calls[0]
-
-    prefix_nodes: set[fx.Node] = set()
-    stack = [cut]
-    while stack:
-        n = stack.pop()
-        if n not in prefix_nodes:
-            prefix_nodes.add(n)
-            stack.extend(n.all_input_nodes)
+    graph = _fx_graph(model, path)
+    cut = _cut_node(model, graph, path)
+    prefix_nodes = _ancestors(cut)
     output = next(n for n in graph.nodes if n.op == "output")
     if output.args[0] is cut:
         raise UserError(f"cannot cut at {path!r}: its output is the model's output, so the server would have "
                         f"nothing to run; cut at an earlier module")
     suffix_nodes = [n for n in graph.nodes if n not in prefix_nodes and n.op not in ("placeholder", "output")]
-    for n in [*suffix_nodes, output]:
-        for a in n.all_input_nodes:
-            if a is cut or a.op == "get_attr" or (a not in prefix_nodes and a.op != "placeholder"):
-                continue
-            user = "the model output" if n is output else f"{n.op} {n.target}"
-            raise UserError(f"cannot cut at {path!r}: it is not a single-tensor boundary -- {user} after the cut "
-                            f"also uses {a.name!r} from before it (e.g. a skip connection); cut at the output of "
-                            f"the enclosing block instead")
+    _check_single_tensor_boundary(path, cut, prefix_nodes, [*suffix_nodes, output], output)
 
     g1 = fx.Graph()
     env1: dict[fx.Node, fx.Node] = {}
@@ -299,6 +264,62 @@ def _fx_split(model: nn.Module, path: str) -> tuple[nn.Module, nn.Module]:
     g1.lint()
     g2.lint()
     return fx.GraphModule(model, g1, "Prefix"), fx.GraphModule(model, g2, "Suffix")
+
+
+def _fx_graph(model: nn.Module, path: str) -> torch.fx.Graph:
+    """The graph to cut: a torch.export program's own (flat aten ops, module paths in node metadata), else
+    ``model`` traced by torch.fx with ``path`` kept as one call."""
+    if has_module_stacks(model):
+        graph = model.graph
+    else:
+        try:
+            graph = _CutTracer(path).trace(model)
+        except Exception as e:  # TraceError, TypeError from data-dependent control flow, ...
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            raise UserError(f"cannot trace {type(model).__name__} with torch.fx to cut it at {path!r} "
+                            f"({type(e).__name__}: {first}); data-dependent Python control flow cannot be split "
+                            f"by module path -- wrap the model's blocks in an nn.Sequential instead, or save "
+                            f"it with torch.export") from None
+    placeholders = [n for n in graph.nodes if n.op == "placeholder"]
+    if len(placeholders) != 1:
+        raise UserError(f"{type(model).__name__}.forward takes {len(placeholders)} inputs; a split needs exactly one")
+    return graph
+
+
+def _cut_node(model: nn.Module, graph: torch.fx.Graph, path: str) -> torch.fx.Node:
+    """The node whose output is module ``path``'s: it must run exactly once."""
+    if has_module_stacks(model):
+        return module_stack_cut(graph, path)
+    calls = [n for n in graph.nodes if n.op == "call_module" and n.target == path]
+    if len(calls) != 1:
+        why = "is never called in forward()" if not calls else f"is called {len(calls)} times in forward()"
+        raise UserError(f"cannot cut at {path!r}: that module {why}; give a module that runs exactly once")
+    return calls[0]
+
+
+def _ancestors(node: torch.fx.Node) -> set[torch.fx.Node]:
+    """``node`` and every node it depends on: the prefix."""
+    seen: set[torch.fx.Node] = set()
+    stack = [node]
+    while stack:
+        n = stack.pop()
+        if n not in seen:
+            seen.add(n)
+            stack.extend(n.all_input_nodes)
+    return seen
+
+
+def _check_single_tensor_boundary(path: str, cut: torch.fx.Node, prefix_nodes: set[torch.fx.Node],
+                                  after: list[torch.fx.Node], output: torch.fx.Node) -> None:
+    """Nothing after the cut may read a prefix value other than the cut itself (or a shared parameter)."""
+    for n in after:
+        for a in n.all_input_nodes:
+            if a is cut or a.op == "get_attr" or (a not in prefix_nodes and a.op != "placeholder"):
+                continue
+            user = "the model output" if n is output else f"{n.op} {n.target}"
+            raise UserError(f"cannot cut at {path!r}: it is not a single-tensor boundary -- {user} after the cut "
+                            f"also uses {a.name!r} from before it (e.g. a skip connection); cut at the output of "
+                            f"the enclosing block instead")
 
 
 # ---------------------------------------------------------------------------------------------- codec sizing
