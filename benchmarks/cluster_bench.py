@@ -61,11 +61,12 @@ def _dask_cli() -> list[str]:
 
 
 @contextlib.contextmanager
-def simulated_nodes(root: Path, workers: int = 2, nanny: bool = True) -> Iterator[SimulatedNodes]:
+def simulated_nodes(root: Path, workers: int = 2, nanny: bool = True,
+                    idle_timeout_s: int = 120) -> Iterator[SimulatedNodes]:
     """``dask scheduler`` and ``workers`` x ``dask worker --nthreads 1`` on 127.0.0.1, each in a working
     directory of its own under ``root`` (two "nodes" sharing nothing but the loopback network).  Workers
-    stop by themselves 60 s after losing the scheduler, the scheduler after 2 idle minutes; all are
-    stopped (SIGTERM, then SIGKILL) when the block ends."""
+    stop by themselves 60 s after losing the scheduler, the scheduler after ``idle_timeout_s`` with no task;
+    all are stopped (SIGTERM, then SIGKILL) when the block ends."""
     root.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     sched_file = root / "scheduler.json"
@@ -84,11 +85,8 @@ def simulated_nodes(root: Path, workers: int = 2, nanny: bool = True) -> Iterato
         sched = start(["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                        # its HTTP routes (health, metrics) listen on 0.0.0.0:8787 even without a dashboard
                        "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
-                       str(sched_file), "--idle-timeout", "120"], root / "scheduler")
-        deadline = time.time() + START_TIMEOUT_S
-        while not sched_file.is_file() and time.time() < deadline and sched.poll() is None:
-            time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
+                       str(sched_file), "--idle-timeout", str(idle_timeout_s)], root / "scheduler")
+        address = _scheduler_address(sched_file, sched)
         sim = SimulatedNodes(address, root, sched)
         for k in range(workers):
             d = root / f"node{k}"
@@ -112,6 +110,17 @@ def simulated_nodes(root: Path, workers: int = 2, nanny: bool = True) -> Iterato
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
+
+
+def _scheduler_address(path: Path, sched: subprocess.Popen) -> str:
+    """The address the scheduler writes to its ``--scheduler-file`` (which exists, empty, a moment before)."""
+    deadline = time.time() + START_TIMEOUT_S
+    while time.time() < deadline and sched.poll() is None:
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            return json.loads(path.read_text())["address"]
+        time.sleep(0.1)
+    raise RuntimeError(f"the Dask scheduler wrote no address to {path} (exit code {sched.poll()}); see "
+                       f"{path.parent / 'scheduler' / 'log.txt'}")
 
 
 class SocketWatch:
