@@ -16,6 +16,7 @@ quadratic loss, so one iteration costs O(n^3) whatever the number of samples.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -384,6 +385,46 @@ def _damped_inv(M: np.ndarray, damping: float) -> np.ndarray:
     return np.linalg.inv(M + (damping * max(np.linalg.norm(M, 2), 1e-300)) * np.eye(len(M)))
 
 
+def _problem(K: np.ndarray, X: np.ndarray, z: int, lam: float, seed: int
+             ) -> tuple[np.ndarray, np.ndarray, int, float, tuple[np.ndarray, np.ndarray]]:
+    """The checked (K, X, z, lam) of an optimiser and its seeded random start (A, B)."""
+    K = np.asarray(K, dtype=np.float64)
+    n = K.shape[1]
+    X = _check_x(X, n)
+    z = _check_int("z", z, 1, n)
+    return K, X, z, _check_lam(lam), _init(np.random.default_rng(seed), n, z)
+
+
+Step = Callable[[tuple[np.ndarray, ...], float], tuple[tuple[np.ndarray, ...], float] | None]
+
+
+def _descend(state: tuple[np.ndarray, ...], val: float, step: Step, *, max_iter: int, atol: float, rtol: float,
+             record_every: int) -> tuple[tuple[np.ndarray, ...], float, int, bool, list[float]]:
+    """Iterate ``step(state, objective)`` -> (next state, its objective), None at a stationary point, until
+    the objective is below ``atol``, an iteration lowers it by less than ``rtol`` relative, or ``max_iter``
+    iterations.  Returns (state, objective, iterations, converged, the objective every ``record_every``)."""
+    history = [val]
+    converged = False
+    it = 0
+    while it < max_iter:
+        if val <= atol:
+            converged = True
+            break
+        nxt = step(state, val)
+        if nxt is None:
+            converged = True
+            break
+        state, new = nxt
+        it += 1
+        decrease, val = val - new, new
+        if it % record_every == 0:
+            history.append(val)
+        if decrease <= rtol * max(val, atol):
+            converged = True
+            break
+    return state, val, it, bool(converged or val <= atol), history
+
+
 def weighted_gd(K: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int = 0, method: str = "gd",
                 max_iter: int = 20_000, atol: float = 1e-14, rtol: float = 1e-10, record_every: int = 50,
                 A0: np.ndarray | None = None, B0: np.ndarray | None = None, damping: float = 1e-3) -> GDResult:
@@ -405,54 +446,35 @@ def weighted_gd(K: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int =
     lam = 0 at Z >= rank K) or an iteration lowers it by less than ``rtol`` relative, else after
     ``max_iter`` iterations.
     """
-    K = np.asarray(K, dtype=np.float64)
-    n = K.shape[1]
-    X = _check_x(X, n)
-    z = _check_int("z", z, 1, n)
-    lam = _check_lam(lam)
+    K, X, z, lam, (A, B) = _problem(K, X, z, lam, seed)
     if method not in METHODS:
         raise UserError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
     f = _Quadratic(K, X, lam)
-    A, B = _init(np.random.default_rng(seed), n, z)
     if A0 is not None:
         A = np.array(A0, dtype=np.float64)
     if B0 is not None:
         B = np.array(B0, dtype=np.float64)
     S_inv = np.linalg.pinv(f.S)
     Q_pinv = np.linalg.pinv(f.Q)
-    val = f.value(A, B)
-    history = [val]
-    converged = False
-    it = 0
-    while it < max_iter:
-        if val <= atol:
-            converged = True
-            break
+
+    def step(state: tuple[np.ndarray, ...], _val: float) -> tuple[tuple[np.ndarray, ...], float] | None:
+        A, B = state
         if method == "als":
-            ASA = A @ f.S @ A.T
-            B = f.S @ A.T @ np.linalg.pinv(ASA)
+            B = f.S @ A.T @ np.linalg.pinv(A @ f.S @ A.T)
             BQ = B.T @ f.Q
             A = np.linalg.pinv(BQ @ B) @ BQ
-            new = f.value(A, B)
-        else:
-            gA, gB, _ = f.grads(A, B)
-            if method == "scaled-gd":
-                gA = _damped_inv(B.T @ f.Q @ B, damping) @ gA @ S_inv
-                gB = Q_pinv @ gB @ _damped_inv(A @ f.S @ A.T, damping)
-            t, new = f.exact_step(A, B, gA, gB)
-            if t <= 0:  # no descent possible along the ray: a stationary point
-                converged = True
-                break
-            A, B = A - t * gA, B - t * gB
-        it += 1
-        decrease = val - new
-        val = new
-        if it % record_every == 0:
-            history.append(val)
-        if decrease <= rtol * max(val, atol):
-            converged = True
-            break
-    converged = bool(converged or val <= atol)
+            return (A, B), f.value(A, B)
+        gA, gB, _ = f.grads(A, B)
+        if method == "scaled-gd":
+            gA = _damped_inv(B.T @ f.Q @ B, damping) @ gA @ S_inv
+            gB = Q_pinv @ gB @ _damped_inv(A @ f.S @ A.T, damping)
+        t, new = f.exact_step(A, B, gA, gB)
+        if t <= 0:  # no descent possible along the ray: a stationary point
+            return None
+        return (A - t * gA, B - t * gB), new
+
+    (A, B), _, it, converged, history = _descend((A, B), f.value(A, B), step, max_iter=max_iter, atol=atol,
+                                                 rtol=rtol, record_every=record_every)
     val = f.value(A, B)  # recompute, not the line search's polynomial value
     history.append(val)
     return GDResult(A=A, B=B, objective=val, iterations=it, converged=converged, history=history)
@@ -470,15 +492,9 @@ def end_to_end(K0: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int =
     Steepest descent on all three with an exact line search (the loss is a degree-6 polynomial
     along the ray), the same start and stopping rule as ``weighted_gd``'s "gd".
     """
-    K0 = np.asarray(K0, dtype=np.float64)
-    n = K0.shape[1]
-    X = _check_x(X, n)
-    z = _check_int("z", z, 1, n)
-    lam = _check_lam(lam)
+    K0, X, z, lam, (A, B) = _problem(K0, X, z, lam, seed)
     S = _second_moment(X)
-    eye = np.eye(n)
-    A, B = _init(np.random.default_rng(seed), n, z)
-    Ks = K0.copy()
+    eye = np.eye(K0.shape[1])
 
     def value(Ks: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
         BA = B @ A
@@ -493,14 +509,8 @@ def end_to_end(K0: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int =
         G = np.einsum("imn,jmn->ij", mats @ S, mats)
         return np.bincount(deg[len(mats)], weights=G.ravel())
 
-    val = value(Ks, A, B)
-    history = [val]
-    converged = False
-    it = 0
-    while it < max_iter:
-        if val <= atol:
-            converged = True
-            break
+    def step(state: tuple[np.ndarray, ...], val: float) -> tuple[tuple[np.ndarray, ...], float] | None:
+        Ks, A, B = state
         BA = B @ A
         E = K0 - Ks @ BA
         ES = E @ S
@@ -517,22 +527,15 @@ def end_to_end(K0: np.ndarray, X: np.ndarray, z: int, lam: float, *, seed: int =
         roots = np.roots(np.polyder(coef[::-1]))
         ts = [r.real for r in roots if abs(r.imag) <= 1e-8 * (1 + abs(r)) and r.real > 0]
         if not ts:
-            converged = True
-            break
+            return None
         t = min(ts, key=lambda r: float(np.polyval(coef[::-1], r)))
-        new = value(Ks - t * gK, A - t * gA, B - t * gB)
-        if new >= val:  # round-off floor: nothing left to gain along the gradient
-            converged = True
-            break
-        Ks, A, B = Ks - t * gK, A - t * gA, B - t * gB
-        it += 1
-        decrease, val = val - new, new
-        if it % record_every == 0:
-            history.append(val)
-        if decrease <= rtol * max(val, atol):
-            converged = True
-            break
-    converged = bool(converged or val <= atol)
+        nxt = (Ks - t * gK, A - t * gA, B - t * gB)
+        new = value(*nxt)
+        return None if new >= val else (nxt, new)  # new >= val: the round-off floor, nothing left to gain
+
+    (Ks, A, B), val, it, converged, history = _descend((K0.copy(), A, B), value(K0, A, B), step,
+                                                       max_iter=max_iter, atol=atol, rtol=rtol,
+                                                       record_every=record_every)
     history.append(val)
     return GDResult(A=A, B=B, objective=float(val), iterations=it, converged=converged, history=history,
                     K_server=Ks)
