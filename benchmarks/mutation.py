@@ -51,6 +51,10 @@ EQUIVALENT = {
         "float32 pixel times 255 or 256 lands there (a pixel is within ~1e-5 of its grid or far from it)",
     "tasknet_edge.codec.schemes.x_pairwise_task_loss__mutmut_9":
         "log_softmax over dim None: torch's implicit dim for the 2-D [C, K] logits is 1, the dim given",
+    "tasknet_edge.sweep.x__run__mutmut_28":
+        "q.z <= p.z instead of <: the only point of a chain at p's own Z is p itself, never finished when its "
+        "floor is asked (floor_for is called for unfinished points), and a sweep's Z are deduplicated "
+        "(sweep._check_grid)",
     "tasknet_edge.codec.schemes.x_refines_one_byte__mutmut_25":
         "variational None instead of the scheme's flag at Z = 1: a variational scheme already returned False "
         "(its bytes are scalar at every Z), and for the others None and False resolve alike",
@@ -238,6 +242,7 @@ def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: f
             "seconds": round(time.perf_counter() - t0, 1)}
 
 
+FLOOR_TEST = "tests/test_claims.py::test_the_floor_comes_from_the_same_chain_capped_by_f_and_only_for_task_trained_points"
 # Survivors of a recorded run that a test written after it kills: the test, checked by applying the mutant's
 # diff to a copy of the tree and running that test file (not a new mutmut run).
 KILLED_AFTER_RUN = {
@@ -245,6 +250,7 @@ KILLED_AFTER_RUN = {
         "tests/test_message.py::test_scalar_bytes_round_half_to_even_and_saturate_as_training_does (float32)",
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_3": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_9": "tests/test_schemes.py::test_the_schemes_and_their_flags",
+    **dict.fromkeys((f"tasknet_edge.sweep.x__run__mutmut_{n}" for n in (12, 23, 34, 36, 39, 42)), FLOOR_TEST),
 }
 
 
