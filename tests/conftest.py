@@ -6,6 +6,7 @@ interleaves the modules a worker runs, and a module fixture is built again each 
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -61,3 +62,25 @@ def mnist_home(shared_tmp) -> Path:
         os.environ.pop("TASKNET_HOME", None)
     else:
         os.environ["TASKNET_HOME"] = old
+
+
+@pytest.fixture(scope="session")
+def pool_sweep(mnist_home, shared_tmp) -> dict:
+    """A six-point MNIST sweep (tasknet, task-agnostic, uncompressed at Z = 2, 3; one epoch on 1,000 images)
+    trained once per run by the process pool (jobs=2), shared by every worker behind a file lock: what the
+    sequential sweep and the cluster sweeps are compared with.  ``results``: its results.json points in plan
+    order; ``logs``: the sweep's log lines."""
+    from tasknet_edge.train.options import TrainOptions
+    from tasknet_edge.train.sweep import sweep
+
+    out, opts = shared_tmp / "pool_sweep", TrainOptions(epochs=1, limit=1000, test_limit=300, max_restarts=0,
+                                                        progress=False)
+    with FileLock(str(shared_tmp / "pool_sweep.lock")):
+        if not (out / "sweep.log").is_file():
+            logs: list[str] = []
+            sweep("mnist", ["tasknet", "task-agnostic", "uncompressed"], [2, 3], [0.01], out / "sweep", jobs=2,
+                  opts=opts, home=mnist_home, log=logs.append)
+            (out / "sweep.log").write_text("\n".join(logs))  # last: it marks the sweep finished
+    results = json.loads((out / "sweep" / "results.json").read_text())
+    return {"out": out / "sweep", "opts": opts, "results": results["points"], "summary": results["summary"],
+            "logs": (out / "sweep.log").read_text().splitlines()}

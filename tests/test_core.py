@@ -348,14 +348,12 @@ def test_sweep_writes_results_and_resumes(mnist_home, tmp_path):
     assert not list(out.rglob("*.tmp")) and not list(out.rglob("last.pt"))
 
 
-def test_parallel_sweep_gives_the_sequential_results(mnist_home, tmp_path):
-    """jobs=2 trains the same points (same seeds, one thread each) as jobs=1, chain order kept."""
-    opts = TrainOptions(epochs=1, limit=1000, test_limit=300, max_restarts=0, progress=False)
-    kw = dict(opts=opts, home=mnist_home, log=lambda *_: None)
-    seq = sweep("mnist", ["tasknet", "task-agnostic", "uncompressed"], [2, 3], [0.01], tmp_path / "a", **kw)
-    logs: list[str] = []
-    par = sweep("mnist", ["tasknet", "task-agnostic", "uncompressed"], [2, 3], [0.01], tmp_path / "b", jobs=2,
-                opts=opts, home=mnist_home, log=logs.append)
+def test_parallel_sweep_gives_the_sequential_results(mnist_home, pool_sweep, tmp_path):
+    """jobs=2 (the shared pool sweep) trains the same points (same seeds, one thread each) as jobs=1, chain
+    order kept."""
+    seq = sweep("mnist", ["tasknet", "task-agnostic", "uncompressed"], [2, 3], [0.01], tmp_path / "a",
+                opts=pool_sweep["opts"], home=mnist_home, log=lambda *_: None)
+    par, logs = pool_sweep["results"], pool_sweep["logs"]
     assert [(r["scheme"], r["z"]) for r in par] == [(r["scheme"], r["z"]) for r in seq]
     for a, b in zip(seq, par, strict=True):
         assert a["test_accuracy"] == pytest.approx(b["test_accuracy"], abs=0.02)
@@ -364,7 +362,7 @@ def test_parallel_sweep_gives_the_sequential_results(mnist_home, tmp_path):
     start = next(i for i, line in enumerate(logs) if "tasknet_z3" in line and "started" in line)
     done = [i for i, line in enumerate(logs) if "tasknet_z2_lam0.01:" in line]
     assert done and (start > done[0] or "speculatively" in logs[start])
-    summary = json.loads((tmp_path / "b" / "results.json").read_text())["summary"]
+    summary = pool_sweep["summary"]
     assert summary["jobs"] == 2 and summary["peak_rss_mib_worker"] > 0
 
 
