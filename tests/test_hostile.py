@@ -817,12 +817,16 @@ def _npz(d: Path, x: np.ndarray) -> Path:
     return d / "x.npz"
 
 
+# Under pytest, the run's tiny export (the tiny_export fixture); outside it, one cache beside the probes' folders
+TINY_EXPORT: dict[str, Path] = {}
+
+
 def _tiny_export(d: Path, edit: bool = True) -> Path:
     """A copy of the tiny export; ``edit``: its export.json claims another accuracy (its manifest hash no
     longer fits)."""
     from tasknet_edge.train.samples import cached_tiny_export
 
-    src = cached_tiny_export(d.parent / "tiny-export-cache")["out_dir"]
+    src = TINY_EXPORT.get("out_dir") or cached_tiny_export(d.parent / "tiny-export-cache")["out_dir"]
     dst = d / "export"
     shutil.copytree(src, dst)
     if not edit:
@@ -1046,9 +1050,10 @@ def run_file_probe(p: FileProbe, folder: Path) -> FileOutcome:
 
 
 @pytest.mark.parametrize("probe", FILE_PROBES, ids=[p.id for p in FILE_PROBES])
-def test_files_stay_data(probe, tmp_path):
+def test_files_stay_data(probe, tmp_path, tiny_export):
     """No payload runs, nothing hangs or traces back; a refusal is exactly one stderr line, exit 2, nothing
     written."""
+    TINY_EXPORT["out_dir"] = tiny_export["out_dir"]
     o = run_file_probe(probe, tmp_path / probe.id)
     problems = o.file_problems(probe)
     assert not problems, problems
