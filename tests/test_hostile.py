@@ -851,6 +851,7 @@ class FileProbe:
     needles: tuple[str, ...] = ()
     expect: str = "refused"
     isolate: bool = False
+    export: bool = False  # its setup copies the tiny export
 
 
 def show(r: Path) -> list[str]:
@@ -897,8 +898,10 @@ FILE_PROBES = [
     FileProbe("program-guard-code", lambda d: pre(program_recipe(d, guard_code)), ("guard code",)),
     FileProbe("program-shape-expression", lambda d: pre(program_recipe(d, shape_expression)), ("shape expression",)),
     # resource bounds and tracebacks (finding 7)
+    # refused by the TOML reader's recursion limit ("nests ... too deeply"), or, where an imported library
+    # raised that limit (onnx2tf sets it to 2**31 - 1), by the depth check after reading ("nested more than")
     FileProbe("toml-100k-deep", lambda d: show(_write(d / "r.toml", "x = " + "[" * 100_000 + "]" * 100_000)),
-              ("too deeply",)),
+              ("nest",)),
     FileProbe("input-shape-43GB", bad(data='format = "npz"\npath = "toy.npz"\ninput_shape = [3, 60000, 60000]',
                                       cmd=show), ("input_shape", "64 MiB"), isolate=True),
     FileProbe("input-shape-2d-images", lambda d: pre(recipe_file(
@@ -930,7 +933,7 @@ FILE_PROBES = [
     FileProbe("robot-data-nan", lambda d: ["robot", str(d / "no-export"), "--data", str(_npz(
         d, np.full((4, 1, 28, 28), np.nan, np.float32)))], ("NaN",)),
     FileProbe("robot-data-0-255-floats", lambda d: ["robot", str(_tiny_export(d, edit=False)), "--data", str(_npz(
-        d, np.full((4, 1, 28, 28), 200.0, np.float32))), "--timeout", "2"], ("covers [0, 1]",)),
+        d, np.full((4, 1, 28, 28), 200.0, np.float32))), "--timeout", "2"], ("covers [0, 1]",), export=True),
     FileProbe("robot-data-bomb", lambda d: ["robot", str(d / "no-export"), "--data", str(
         png(_mkdir(d / "imgs") / "x.png", 20000, 20000).parent)], ("too large",)),
     FileProbe("robot-data-npz-claims-4TB", lambda d: ["robot", str(d / "no-export"), "--data", str(
@@ -941,9 +944,9 @@ FILE_PROBES = [
     FileProbe("robot-data-fifo", lambda d: ["robot", str(d / "no-export"), "--data", str(fifo(d / "x.npz"))],
               ("FIFO",), isolate=True),
     FileProbe("robot-export-json-edited", lambda d: ["robot", str(_tiny_export(d)), "--data", str(_ok_inputs(d)),
-                                                     "--timeout", "2"], ("export.json", "SHA-256")),
+                                                     "--timeout", "2"], ("export.json", "SHA-256"), export=True),
     FileProbe("serve-export-json-edited", lambda d: ["serve", str(_tiny_export(d)), "--duration", "2", "--listen",
-                                                     "tcp/127.0.0.1:7391"], ("export.json", "SHA-256")),
+                                                     "tcp/127.0.0.1:7391"], ("export.json", "SHA-256"), export=True),
 ]
 
 
@@ -1050,10 +1053,11 @@ def run_file_probe(p: FileProbe, folder: Path) -> FileOutcome:
 
 
 @pytest.mark.parametrize("probe", FILE_PROBES, ids=[p.id for p in FILE_PROBES])
-def test_files_stay_data(probe, tmp_path, tiny_export):
+def test_files_stay_data(probe, tmp_path, request):
     """No payload runs, nothing hangs or traces back; a refusal is exactly one stderr line, exit 2, nothing
     written."""
-    TINY_EXPORT["out_dir"] = tiny_export["out_dir"]
+    if probe.export:
+        TINY_EXPORT["out_dir"] = request.getfixturevalue("tiny_export")["out_dir"]
     o = run_file_probe(probe, tmp_path / probe.id)
     problems = o.file_problems(probe)
     assert not problems, problems
