@@ -11,12 +11,13 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
 import pytest
 from click.testing import CliRunner
-from tasknet_edge.benchmarks.cluster_bench import SocketWatch, simulated_nodes
+from tasknet_edge.benchmarks.cluster_bench import SimulatedNodes, SocketWatch, simulated_nodes
 from tasknet_edge.cli.main import main
 
 from tasknet_edge.errors import UserError
@@ -33,9 +34,10 @@ VARYING = {"train_seconds", "peak_rss_mib", "speculative_start", "restart_reason
 
 
 def points(out: Path) -> dict[str, tuple[str, dict]]:
-    """Each finished point of a sweep: codec.pt's sha256 and its metrics without the fields above."""
+    """Each finished point of a sweep that trained a codec: codec.pt's sha256 and its metrics without the
+    fields above."""
     res = {}
-    for d in sorted(p for p in out.iterdir() if (p / "metrics.json").is_file()):
+    for d in sorted(p for p in out.iterdir() if (p / "metrics.json").is_file() and (p / "codec.pt").is_file()):
         m = {k: v for k, v in json.loads((d / "metrics.json").read_text()).items() if k not in VARYING}
         m["attempts"] = [{k: v for k, v in a.items() if k != "reason"} for a in m.get("attempts", [])]
         res[d.name] = (sha256_file(d / "codec.pt"), m)
@@ -50,11 +52,28 @@ def alive(pids: list[int]) -> list[int]:
     return [p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
 
 
-@pytest.fixture(scope="module")
-def pool_points(mnist_home, tmp_path_factory) -> dict:
-    out = tmp_path_factory.mktemp("pool") / "sweep"
-    sweep("mnist", SCHEMES, ZS, [0.01], out, opts=OPTS, home=mnist_home, jobs=2, log=lambda *_: None)
-    return points(out)
+@pytest.fixture(scope="session")
+def pool_points(pool_sweep) -> dict:
+    """The shared process-pool sweep's points of SCHEMES x ZS (trained with these OPTS)."""
+    assert pool_sweep["opts"] == OPTS
+    return {name: p for name, p in points(pool_sweep["out"]).items() if p[1]["scheme"] in SCHEMES and p[1]["z"] in ZS}
+
+
+@pytest.fixture(scope="session")
+def nodes(tmp_path_factory) -> Iterator[SimulatedNodes]:
+    """One simulated two-node cluster for the tests that leave it whole (a test that kills a worker or the
+    scheduler starts its own); it is idle between them for longer than the default timeout allows."""
+    with simulated_nodes(tmp_path_factory.mktemp("nodes"), idle_timeout_s=3600) as sim:
+        yield sim
+        pids = [p.pid for pid in sim.pids for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
+    assert not alive(pids), "cluster processes outlived the block"
+
+
+def others(sim: SimulatedNodes) -> list[psutil.Process]:
+    """This process's children that are not ``sim``'s (nor multiprocessing's resource tracker)."""
+    mine = {p.pid for pid in sim.pids for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]}
+    return [c for c in psutil.Process().children(recursive=True)
+            if c.pid not in mine and "resource_tracker" not in " ".join(c.cmdline())]
 
 
 def test_cluster_spec_is_checked(tmp_path):
@@ -71,26 +90,23 @@ def test_cluster_spec_is_checked(tmp_path):
 
 
 @pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
-def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_points, tmp_path):
+def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_points, nodes, tmp_path):
     logs: list[str] = []
     with SocketWatch([os.getpid()]) as watch:
         sweep("mnist", SCHEMES, ZS, [0.01], tmp_path / "local", opts=OPTS, home=mnist_home, log=logs.append,
               cluster=ClusterOptions("local:2"))
     assert points(tmp_path / "local") == pool_points
     assert sum("-> [" in line and ", on tcp://127.0.0.1:" in line for line in logs) == len(pool_points)
-    with simulated_nodes(tmp_path / "nodes") as sim, SocketWatch([os.getpid(), *sim.pids]) as watch2:
+    assert not others(nodes), "the local cluster's processes outlived the sweep"
+    with SocketWatch([os.getpid(), *nodes.pids]) as watch2:
         sweep("mnist", SCHEMES, ZS, [0.01], tmp_path / "nodes-out", opts=OPTS, home=mnist_home,
-              log=lambda *_: None, cluster=ClusterOptions(sim.address))
-        pids = [p.pid for pid in sim.pids for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
-        # each node trained from inputs it received (its own TASKNET_HOME copy), not from this one's files
-        for node in ("node0", "node1"):
-            assert list((tmp_path / "nodes" / node).rglob("tasknet/home/models/mnist/*/task_model.pt"))
+              log=lambda *_: None, cluster=ClusterOptions(nodes.address))
+    # each node trained from inputs it received (its own TASKNET_HOME copy), not from this one's files
+    for node in ("node0", "node1"):
+        assert list((nodes.root / node).rglob("tasknet/home/models/mnist/*/task_model.pt"))
     assert points(tmp_path / "nodes-out") == pool_points
     assert watch.seen and watch2.seen and not watch.foreign and not watch2.foreign
     assert not leftovers(tmp_path / "local") and not leftovers(tmp_path / "nodes-out")
-    assert not alive(pids), "cluster processes outlived the sweep"
-    assert not psutil.Process().children(recursive=True) or all(
-        "resource_tracker" in " ".join(c.cmdline()) for c in psutil.Process().children(recursive=True))
 
 
 @pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
@@ -146,37 +162,36 @@ def test_scheduler_lost_keeps_finished_points(mnist_home, tmp_path):
 
 
 @pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
-@pytest.mark.skipif(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") != "1",
-                    reason="passes alone (pytest tests/test_cluster.py -k ctrl_c) but beside the parallel suite's other "
-                           "cluster tests the client did not exit within 120 s of SIGINT: an open fault, not yet found")
-def test_ctrl_c_stops_remote_work(mnist_home, tmp_path):
+def test_ctrl_c_stops_remote_work(mnist_home, nodes, tmp_path):
     """SIGINT to ``tasknet train --cluster tcp://...``: exit 130, and the point a worker was training stops
     (its scratch folder goes) instead of running on to its end."""
     out = tmp_path / "sweep"
     env = {**os.environ, "TASKNET_HOME": str(mnist_home), "OMP_NUM_THREADS": "1"}
-    with simulated_nodes(tmp_path / "nodes") as sim:
-        cmd = [sys.executable, "-m", "tasknet_edge.cli.main", "train", "mnist", "--scheme", "tasknet", "--z", "2",
-               "--message", "scalar",
-               "--epochs", "300", "--limit", "1000", "--test-limit", "300", "--no-progress", "--out", str(out),
-               "--cluster", sim.address]  # a point far longer than the signal takes to arrive, even on a loaded machine
-        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        nodes = tmp_path / "nodes"
-        deadline = time.time() + 300
-        while time.time() < deadline and not list(nodes.rglob("tasknet/point-*")):
-            time.sleep(0.1)
-        assert list(nodes.rglob("tasknet/point-*")), proc.communicate()
-        proc.send_signal(signal.SIGINT)
+    # -X faulthandler: a client that does not exit is aborted and its threads' stacks end the failure message
+    cmd = [sys.executable, "-X", "faulthandler", "-m", "tasknet_edge.cli.main", "train", "mnist", "--scheme",
+           "tasknet", "--z", "2", "--message", "scalar", "--epochs", "300", "--limit", "1000", "--test-limit", "300",
+           "--no-progress", "--out", str(out), "--cluster", nodes.address]  # far longer than the signal takes
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(nodes.root.rglob("tasknet/point-*")):
+        time.sleep(0.1)
+    assert list(nodes.root.rglob("tasknet/point-*")), proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    try:
         _, err = proc.communicate(timeout=120)
-        assert proc.returncode == 130, err
-        deadline = time.time() + 120  # the worker notices at the end of its current epoch
-        while time.time() < deadline and list(nodes.rglob("tasknet/point-*")):
-            time.sleep(0.2)
-        assert not list(nodes.rglob("tasknet/point-*")), "the remote point kept training"
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        raise AssertionError(f"no exit within 120 s of SIGINT:\n{proc.communicate(timeout=60)[1][-6000:]}") from None
+    assert proc.returncode == 130, err
+    deadline = time.time() + 120  # the worker notices at the end of its current epoch
+    while time.time() < deadline and list(nodes.root.rglob("tasknet/point-*")):
+        time.sleep(0.2)
+    assert not list(nodes.root.rglob("tasknet/point-*")), "the remote point kept training"
     assert not (out / "tasknet_z2_lam0.01" / "metrics.json").exists() and not leftovers(out)
 
 
 @pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
-def test_a_recipe_folder_travels_to_workers_that_share_nothing(tmp_path):
+def test_a_recipe_folder_travels_to_workers_that_share_nothing(nodes, tmp_path):
     """A TOML recipe with its own network file and data, pre-trained here: the two nodes receive the folder,
     the task model and f(x) by hash and train what the local pool trains."""
     from test_user_recipes import make_recipe
@@ -190,10 +205,9 @@ def test_a_recipe_folder_travels_to_workers_that_share_nothing(tmp_path):
     opts = TrainOptions(epochs=1, max_restarts=0, progress=False)
     kw = dict(opts=opts, home=home, log=lambda *_: None)
     sweep(str(recipe), ["tasknet"], [2, 3], [0.01], tmp_path / "pool", jobs=2, **kw)
-    with simulated_nodes(tmp_path / "nodes") as sim:
-        sweep(str(recipe), ["tasknet"], [2, 3], [0.01], tmp_path / "nodes-out", cluster=ClusterOptions(sim.address),
-              **kw)
-        assert list((tmp_path / "nodes" / "node0").rglob("tasknet/recipes/*/toy.npz"))
+    sweep(str(recipe), ["tasknet"], [2, 3], [0.01], tmp_path / "nodes-out", cluster=ClusterOptions(nodes.address),
+          **kw)
+    assert all(list((nodes.root / n).rglob("tasknet/recipes/*/toy.npz")) for n in ("node0", "node1"))
     assert points(tmp_path / "nodes-out") == points(tmp_path / "pool")
     man = json.loads((tmp_path / "nodes-out" / "tasknet_z2_lam0.01" / "manifest.json").read_text())
     assert man["config"]["recipe"] == str(recipe.resolve())  # named as here, not as the worker's copy
