@@ -251,15 +251,29 @@ KILLED_AFTER_RUN = {
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_3": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_9": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     **dict.fromkeys((f"tasknet_edge.sweep.x__run__mutmut_{n}" for n in (12, 23, 34, 36, 39, 42)), FLOOR_TEST),
+    "tasknet_edge.export.edgetpu_check.x__partition__mutmut_10":
+        "tests/test_edgetpu_check.py::test_an_op_with_no_outputs_names_no_output_tensor",
+    **dict.fromkeys((f"tasknet_edge.export.edgetpu_check.x__partition__mutmut_{n}" for n in (23, 25, 27)),
+                    "tests/test_edgetpu_check.py::test_an_op_that_does_not_read_a_cpu_output_still_maps"),
 }
+
+
+# Runs recorded before the sub-packages name their mutants by the flat module paths of then
+MOVED = (("tasknet_edge.message.", "tasknet_edge.codec.message."), ("tasknet_edge.schemes.", "tasknet_edge.codec.schemes."))
+
+
+def _lookup(table: dict[str, str], name: str) -> str | None:
+    """``table``'s entry for mutant ``name``, also under the module path it has moved to."""
+    moved = next((new + name[len(old):] for old, new in MOVED if name.startswith(old)), name)
+    return table.get(name) or table.get(moved)
 
 
 def annotate(row: dict[str, Any]) -> dict[str, Any]:
     """``row`` with each survivor's equivalence argument (``EQUIVALENT``) or the test written since that kills
     it (``KILLED_AFTER_RUN``), and the score without the equivalent ones."""
     for s in row["survivors"]:
-        s["equivalent"] = EQUIVALENT.get(s["name"])
-        s["killed_after_run_by"] = KILLED_AFTER_RUN.get(s["name"])
+        s["equivalent"] = _lookup(EQUIVALENT, s["name"])
+        s["killed_after_run_by"] = _lookup(KILLED_AFTER_RUN, s["name"])
     row["equivalent"] = sum(1 for s in row["survivors"] if s["equivalent"])
     row["score_without_equivalent"] = round(row["killed"] / max(1, row["mutants"] - row["equivalent"]), 4)
     return row
