@@ -51,6 +51,10 @@ EQUIVALENT = {
         "float32 pixel times 255 or 256 lands there (a pixel is within ~1e-5 of its grid or far from it)",
     "tasknet_edge.codec.schemes.x_pairwise_task_loss__mutmut_9":
         "log_softmax over dim None: torch's implicit dim for the 2-D [C, K] logits is 1, the dim given",
+    "tasknet_edge.sweep.x__run__mutmut_28":
+        "q.z <= p.z instead of <: the only point of a chain at p's own Z is p itself, never finished when its "
+        "floor is asked (floor_for is called for unfinished points), and a sweep's Z are deduplicated "
+        "(sweep._check_grid)",
     "tasknet_edge.codec.schemes.x_refines_one_byte__mutmut_25":
         "variational None instead of the scheme's flag at Z = 1: a variational scheme already returned False "
         "(its bytes are scalar at every Z), and for the others None and False resolve alike",
@@ -238,6 +242,7 @@ def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: f
             "seconds": round(time.perf_counter() - t0, 1)}
 
 
+FLOOR_TEST = "tests/test_claims.py::test_the_floor_comes_from_the_same_chain_capped_by_f_and_only_for_task_trained_points"
 # Survivors of a recorded run that a test written after it kills: the test, checked by applying the mutant's
 # diff to a copy of the tree and running that test file (not a new mutmut run).
 KILLED_AFTER_RUN = {
@@ -245,15 +250,30 @@ KILLED_AFTER_RUN = {
         "tests/test_message.py::test_scalar_bytes_round_half_to_even_and_saturate_as_training_does (float32)",
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_3": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_9": "tests/test_schemes.py::test_the_schemes_and_their_flags",
+    **dict.fromkeys((f"tasknet_edge.sweep.x__run__mutmut_{n}" for n in (12, 23, 34, 36, 39, 42)), FLOOR_TEST),
+    "tasknet_edge.export.edgetpu_check.x__partition__mutmut_10":
+        "tests/test_edgetpu_check.py::test_an_op_with_no_outputs_names_no_output_tensor",
+    **dict.fromkeys((f"tasknet_edge.export.edgetpu_check.x__partition__mutmut_{n}" for n in (23, 25, 27)),
+                    "tests/test_edgetpu_check.py::test_an_op_that_does_not_read_a_cpu_output_still_maps"),
 }
+
+
+# Runs recorded before the sub-packages name their mutants by the flat module paths of then
+MOVED = (("tasknet_edge.message.", "tasknet_edge.codec.message."), ("tasknet_edge.schemes.", "tasknet_edge.codec.schemes."))
+
+
+def _lookup(table: dict[str, str], name: str) -> str | None:
+    """``table``'s entry for mutant ``name``, also under the module path it has moved to."""
+    moved = next((new + name[len(old):] for old, new in MOVED if name.startswith(old)), name)
+    return table.get(name) or table.get(moved)
 
 
 def annotate(row: dict[str, Any]) -> dict[str, Any]:
     """``row`` with each survivor's equivalence argument (``EQUIVALENT``) or the test written since that kills
     it (``KILLED_AFTER_RUN``), and the score without the equivalent ones."""
     for s in row["survivors"]:
-        s["equivalent"] = EQUIVALENT.get(s["name"])
-        s["killed_after_run_by"] = KILLED_AFTER_RUN.get(s["name"])
+        s["equivalent"] = _lookup(EQUIVALENT, s["name"])
+        s["killed_after_run_by"] = _lookup(KILLED_AFTER_RUN, s["name"])
     row["equivalent"] = sum(1 for s in row["survivors"] if s["equivalent"])
     row["score_without_equivalent"] = round(row["killed"] / max(1, row["mutants"] - row["equivalent"]), 4)
     return row
