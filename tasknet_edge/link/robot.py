@@ -22,6 +22,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -152,6 +153,92 @@ def _percentiles(values: list[float]) -> dict[str, float | None]:
             "max": float(a.max())}
 
 
+def _check_options(*, timeout_s: float, rate_hz: float | None, window: int, batch: int,
+                   batch_wait_ms: float) -> None:
+    if not 0 < timeout_s <= 3600:
+        raise UserError(f"--timeout {timeout_s} must be in (0, 3600] seconds")
+    if rate_hz is not None and not rate_hz > 0:
+        raise UserError(f"--rate {rate_hz} must be > 0 frames per second")
+    if not 1 <= window <= 4096 or not 1 <= batch <= frame.MAX_BATCH:
+        raise UserError(f"--window must be 1..4096 and --batch 1..{frame.MAX_BATCH}")
+    if not 0 <= batch_wait_ms <= 1000:
+        raise UserError(f"--batch-wait-ms {batch_wait_ms:g} must be in 0..1000 ms")
+
+
+@dataclass
+class _Replay:
+    """What one replay saw: answers by input index and the timings of each message."""
+
+    answers: dict[int, bytes] = field(default_factory=dict)
+    latencies: list[float] = field(default_factory=list)
+    e2e: list[float] = field(default_factory=list)
+    encode_s: list[float] = field(default_factory=list)
+    sent: int = 0
+    elapsed: float = 0.0
+
+
+def _replay(rl: Any, enc: Any, x: np.ndarray, rate_hz: float | None, timeout_s: float) -> _Replay:
+    """Send every input (paced by ``rate_hz``, windowed by the link) until all are answered or time is up."""
+    r = _Replay()
+    t0 = time.perf_counter()
+    deadline, next_at, i = t0 + timeout_s, t0, 0
+    while len(r.answers) < len(x) and (now := time.perf_counter()) < deadline:
+        busy = False
+        if i < len(x) and rl.can_submit() and (rate_hz is None or now >= next_at):
+            captured = time.perf_counter()
+            try:
+                payload = enc.encode(x[i])
+            except ValueError as e:
+                raise UserError(f"input {i}: {e}") from None
+            r.encode_s.append(time.perf_counter() - captured)
+            rl.submit(payload, (i, captured))
+            i, next_at, busy = i + 1, max(next_at + 1 / rate_hz, now) if rate_hz else now, True
+            r.sent = i
+        for d in rl.poll():
+            idx, captured = d.context
+            r.answers[idx] = d.result
+            r.latencies.append(d.latency_s)
+            r.e2e.append(time.perf_counter() - captured)
+            busy = True
+        if not busy:
+            time.sleep(0.0005)
+    r.elapsed = time.perf_counter() - t0
+    return r
+
+
+def _per_message(total: int, messages: int) -> float | None:
+    return total / messages if messages else None
+
+
+def _link_report(rl: Any, links: list[EmulatedLink], delay_ms: float, loss: float) -> dict[str, Any]:
+    st = rl.stats
+    return {
+        "uplink": {"frames": st.frames_sent, "bytes": st.bytes_sent, "payload_bytes": st.payload_bytes_sent,
+                   "messages": st.messages_sent, "resent": st.resent,
+                   "payload_bytes_per_message": _per_message(st.payload_bytes_sent, st.messages_sent),
+                   "bytes_per_message": _per_message(st.bytes_sent, st.messages_sent),
+                   "overhead_bytes_per_message": _per_message(st.bytes_sent - st.payload_bytes_sent,
+                                                              st.messages_sent)},
+        "downlink": {"bytes": st.result_bytes_received, "duplicate_results": st.duplicate_results,
+                     "bad_results": st.bad_results, "wrong_key_results": st.wrong_key_results,
+                     "unsolicited_results": st.unsolicited_results, "conflicting_results": st.conflicting_results},
+        "suspect_results": rl.suspect_results,
+        "emulated_link": ({"rate_bps": links[0].rate_bps, "delay_ms": delay_ms, "loss": loss,
+                           "uplink_lost": links[0].lost, "downlink_lost": links[1].lost}
+                          if links[0].active else None),
+    }
+
+
+def _classes(answers: dict[int, bytes], n: int, y: np.ndarray | None) -> tuple[list[int | None], int | None]:
+    """Per input, the class the server answered (None: unanswered), and how many match ``y``."""
+    got = {k: frame.read_class_result(r)[0] for k, r in answers.items()}
+    classes = [got.get(k) for k in range(n)]
+    correct = None
+    if y is not None and answers:
+        correct = sum(c == int(y[k]) for k, c in enumerate(classes) if c is not None)
+    return classes, correct
+
+
 def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str = DEFAULT_ENDPOINT,
               robot_id: str | None = None, window: int = 32, batch: int = 1, batch_wait_ms: float = 2.0,
               rate_hz: float | None = None, timeout_s: float = 60.0, tag_key_file: str | None = None,
@@ -165,14 +252,7 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
     from tasknet_edge.link.deploy import ROBOT_FILE, load_deployment, read_tag_key
     from tasknet_edge.link.transport import open_session
 
-    if not 0 < timeout_s <= 3600:
-        raise UserError(f"--timeout {timeout_s} must be in (0, 3600] seconds")
-    if rate_hz is not None and not rate_hz > 0:
-        raise UserError(f"--rate {rate_hz} must be > 0 frames per second")
-    if not 1 <= window <= 4096 or not 1 <= batch <= frame.MAX_BATCH:
-        raise UserError(f"--window must be 1..4096 and --batch 1..{frame.MAX_BATCH}")
-    if not 0 <= batch_wait_ms <= 1000:
-        raise UserError(f"--batch-wait-ms {batch_wait_ms:g} must be in 0..1000 ms")
+    _check_options(timeout_s=timeout_s, rate_hz=rate_hz, window=window, batch=batch, batch_wait_ms=batch_wait_ms)
     check_endpoint(connect, tls is not None)
     try:
         links = [EmulatedLink(parse_link(link) if link else None, delay_ms / 1e3, loss, seed + k) for k in (0, 1)]
@@ -195,66 +275,25 @@ def run_robot(run_dir: str, x: np.ndarray, y: np.ndarray | None, *, connect: str
                    same_result=same_class if classify else same_values)
     say(f"robot {robot_id}: {len(x)} inputs -> {connect} (codec {dep.codec_id:03x}, Z={dep.message_bytes} B, "
         f"{'entropy-coded' if dep.prior is not None else 'int8'} payloads{', emulated link' if links[0].active else ''})")
-    answers: dict[int, bytes] = {}
-    latencies, e2e, encode_s = [], [], []
-    t0 = time.perf_counter()
-    deadline, next_at, i = t0 + timeout_s, t0, 0
     try:
-        while len(answers) < len(x) and (now := time.perf_counter()) < deadline:
-            busy = False
-            if i < len(x) and rl.can_submit() and (rate_hz is None or now >= next_at):
-                captured = time.perf_counter()
-                try:
-                    payload = enc.encode(x[i])
-                except ValueError as e:
-                    raise UserError(f"input {i}: {e}") from None
-                encode_s.append(time.perf_counter() - captured)
-                rl.submit(payload, (i, captured))
-                i, next_at, busy = i + 1, max(next_at + 1 / rate_hz, now) if rate_hz else now, True
-            for d in rl.poll():
-                idx, captured = d.context
-                answers[idx] = d.result
-                latencies.append(d.latency_s)
-                e2e.append(time.perf_counter() - captured)
-                busy = True
-            if not busy:
-                time.sleep(0.0005)
+        r = _replay(rl, enc, x, rate_hz, timeout_s)
     finally:
         rl.close()
         session.close()
-    elapsed = time.perf_counter() - t0
-    st = rl.stats
-    classes = None  # per input, the class the server answered (None: unanswered)
-    if classify:
-        got = {k: frame.read_class_result(r)[0] for k, r in answers.items()}
-        classes = [got.get(k) for k in range(len(x))]
-    correct = None
-    if classes is not None and y is not None and answers:
-        correct = sum(c == int(y[k]) for k, c in enumerate(classes) if c is not None)
-    report = {
+    classes, correct = _classes(r.answers, len(x), y) if classify else (None, None)
+    n = len(r.answers)
+    return {
         "robot_id": robot_id, "connect": connect, "codec_id": f"{dep.codec_id:03x}", "export_dir": str(dep.export_dir),
         "payload": dep.payload, "message_bytes": dep.message_bytes,
-        "interpreter": interpreter_name(), "inputs": len(x), "sent": i, "answered": len(answers),
-        "unanswered": len(x) - len(answers), "timed_out": len(answers) < len(x),
-        "accuracy": correct / len(answers) if correct is not None else None,
-        "elapsed_s": elapsed, "messages_per_s": len(answers) / elapsed if elapsed else 0.0,
-        "latency_ms": _percentiles(latencies), "end_to_end_ms": _percentiles(e2e), "encode_ms": _percentiles(encode_s),
-        "uplink": {"frames": st.frames_sent, "bytes": st.bytes_sent, "payload_bytes": st.payload_bytes_sent,
-                   "messages": st.messages_sent, "resent": st.resent,
-                   "payload_bytes_per_message": st.payload_bytes_sent / st.messages_sent if st.messages_sent else None,
-                   "bytes_per_message": st.bytes_sent / st.messages_sent if st.messages_sent else None,
-                   "overhead_bytes_per_message": ((st.bytes_sent - st.payload_bytes_sent) / st.messages_sent
-                                                  if st.messages_sent else None)},
-        "downlink": {"bytes": st.result_bytes_received, "duplicate_results": st.duplicate_results,
-                     "bad_results": st.bad_results, "wrong_key_results": st.wrong_key_results,
-                     "unsolicited_results": st.unsolicited_results, "conflicting_results": st.conflicting_results},
-        "suspect_results": rl.suspect_results,
-        "emulated_link": ({"rate_bps": links[0].rate_bps, "delay_ms": delay_ms, "loss": loss,
-                           "uplink_lost": links[0].lost, "downlink_lost": links[1].lost}
-                          if links[0].active else None),
+        "interpreter": interpreter_name(), "inputs": len(x), "sent": r.sent, "answered": n,
+        "unanswered": len(x) - n, "timed_out": n < len(x),
+        "accuracy": correct / n if correct is not None else None,
+        "elapsed_s": r.elapsed, "messages_per_s": n / r.elapsed if r.elapsed else 0.0,
+        "latency_ms": _percentiles(r.latencies), "end_to_end_ms": _percentiles(r.e2e),
+        "encode_ms": _percentiles(r.encode_s),
+        **_link_report(rl, links, delay_ms, loss),
         "tagged": tag_key is not None, "tls": tls is not None, "window": window, "batch": batch, "classes": classes,
     }
-    return report
 
 
 def same_class(a: bytes, b: bytes) -> bool:
