@@ -169,6 +169,19 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
     ``codec`` given: a frame of another codec is refused.  ``tag_key`` given: only tagged frames whose
     tag verifies over ``key_expr`` pass.
     """
+    cid, data = _checked_head(data, codec, tag_key, key_expr)
+    seq = data[2] | (data[3] << 8)
+    if not data[0] & _BATCH:
+        if len(data) - HEADER_BYTES > MAX_PAYLOAD:
+            raise FrameError("oversized", f"payload of {len(data) - HEADER_BYTES} B exceeds {MAX_PAYLOAD} B")
+        if len(data) == HEADER_BYTES:
+            raise FrameError("truncated", "frame has no payload")
+        return Frame(cid, seq, [data[HEADER_BYTES:]])
+    return _batch(cid, seq, data)
+
+
+def _checked_head(data: bytes, codec: int | None, tag_key: bytes | None, key_expr: str) -> tuple[int, bytes]:
+    """The frame's codec id and its bytes without the tag, once size, version, codec and tag are checked."""
     if len(data) > MAX_FRAME:
         raise FrameError("oversized", f"frame of {len(data)} B exceeds {MAX_FRAME} B")
     if len(data) < HEADER_BYTES + 1:
@@ -182,20 +195,18 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
     tagged = bool(b0 & _TAG)
     if tag_key is not None and not tagged:
         raise FrameError("auth", "untagged frame where a tag is required")
-    if tagged:
-        if len(data) < HEADER_BYTES + 1 + TAG_BYTES:
-            raise FrameError("truncated", "tagged frame too short for its tag")
-        body = data[:-TAG_BYTES]
-        if tag_key is not None and _tag(tag_key, key_expr, body) != data[-TAG_BYTES:]:
-            raise FrameError("auth", "tag does not verify")
-        data = body
-    seq = data[2] | (data[3] << 8)
-    if not b0 & _BATCH:
-        if len(data) - HEADER_BYTES > MAX_PAYLOAD:
-            raise FrameError("oversized", f"payload of {len(data) - HEADER_BYTES} B exceeds {MAX_PAYLOAD} B")
-        if len(data) == HEADER_BYTES:
-            raise FrameError("truncated", "frame has no payload")
-        return Frame(cid, seq, [data[HEADER_BYTES:]])
+    if not tagged:
+        return cid, data
+    if len(data) < HEADER_BYTES + 1 + TAG_BYTES:
+        raise FrameError("truncated", "tagged frame too short for its tag")
+    body = data[:-TAG_BYTES]
+    if tag_key is not None and _tag(tag_key, key_expr, body) != data[-TAG_BYTES:]:
+        raise FrameError("auth", "tag does not verify")
+    return cid, body
+
+
+def _batch(cid: int, seq: int, data: bytes) -> Frame:
+    """A batch frame: n payloads of one size, one block for all n, or n payloads each after its length."""
     if len(data) < BATCH_HEADER_BYTES + 1:
         raise FrameError("truncated", "batch frame shorter than its header")
     n, size = data[4] + 1, data[5]
@@ -213,18 +224,7 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
         return Frame(cid, seq, [rest[1:]], n)
     payloads, pos = [], 0
     for _ in range(n):
-        length, shift = 0, 0
-        while True:
-            if pos >= len(rest) or shift > 14:
-                raise FrameError("truncated" if pos >= len(rest) else "oversized", "bad payload length field")
-            b = rest[pos]
-            pos += 1
-            length |= (b & 0x7F) << shift
-            shift += 7
-            if not b & 0x80:
-                break
-        if not 1 <= length <= MAX_PAYLOAD:
-            raise FrameError("oversized" if length else "length", f"payload length {length} out of 1..{MAX_PAYLOAD}")
+        length, pos = _read_length(rest, pos)
         if pos + length > len(rest):
             raise FrameError("truncated", f"payload of {length} B runs past the frame's end")
         payloads.append(rest[pos:pos + length])
@@ -232,6 +232,23 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
     if pos != len(rest):
         raise FrameError("length", f"{len(rest) - pos} B after the last payload")
     return Frame(cid, seq, payloads)
+
+
+def _read_length(rest: bytes, pos: int) -> tuple[int, int]:
+    """The varint payload length at ``pos`` (1..MAX_PAYLOAD) and the position after it."""
+    length, shift = 0, 0
+    while True:
+        if pos >= len(rest) or shift > 14:
+            raise FrameError("truncated" if pos >= len(rest) else "oversized", "bad payload length field")
+        b = rest[pos]
+        pos += 1
+        length |= (b & 0x7F) << shift
+        shift += 7
+        if not b & 0x80:
+            break
+    if not 1 <= length <= MAX_PAYLOAD:
+        raise FrameError("oversized" if length else "length", f"payload length {length} out of 1..{MAX_PAYLOAD}")
+    return length, pos
 
 
 def overhead_bytes(n: int, payload_bytes: int, *, tag: bool = False, block: bool = False) -> int:
