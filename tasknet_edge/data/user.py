@@ -18,6 +18,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -372,6 +373,77 @@ def _read_csv(path: Path, columns: list[str], label_column: str, classes: list[s
     return values, labels
 
 
+@dataclass
+class _Read:
+    """One data set as its format's reader left it: splits, class names, how the splits came, the files' hash."""
+
+    parts: dict[str, ArraySplit]
+    classes: list[str] | None
+    how: tuple[Any, dict[str, Any]]
+    digest: str
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _read_image_folder(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str,
+                       **_: Any) -> _Read:
+    if not path.is_dir():
+        raise UserError(f"{where}: an image folder must be a directory, {str(path)!r} is not")
+    if input_shape is None:
+        raise UserError(f"{where}: an image folder needs data.input_shape = [C, H, W]")
+    parts, classes, files, how = load_image_folder(path, input_shape, spec.get("classes"), spec.get("split") or {})
+    return _Read(parts, classes, how, files_sha256(files, path))
+
+
+def _read_npz(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str, *, task: str,
+              **_: Any) -> _Read:
+    if input_shape is None:
+        raise UserError(f"{where}: npz data needs data.input_shape")
+    parts, files, how = load_npz(path, input_shape, spec.get("split") or {}, task)
+    return _Read(parts, spec.get("classes"), how, files_sha256(files, path.parent))
+
+
+def _read_idx(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str, *,
+              num_classes: int | None, **_: Any) -> _Read:
+    from tasknet_edge.data.idx import load_idx_dir
+
+    shape = tuple(input_shape) if input_shape else None
+    sp = load_idx_dir(path, num_classes=num_classes or 10, image_size=shape[1:] if shape else None)
+    if shape is not None:
+        _check_shape(sp.train.x, shape, f"IDX directory {str(path)!r}")
+    return _Read({"train": sp.train, "valid": sp.valid, "test": sp.test}, spec.get("classes"),
+                 (sp.info["splits"], {}), sp.sha256)
+
+
+def _read_csv_windows(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str,
+                      **_: Any) -> _Read:
+    columns, classes = spec.get("columns"), spec.get("classes")
+    if not isinstance(columns, list) or not columns or not all(isinstance(c, str) for c in columns):
+        raise UserError(f"{where}: csv-windows needs data.columns, a list of column names")
+    if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+        raise UserError(f"{where}: csv-windows needs data.classes, the label values in class order")
+    parts, files, how, extra = load_csv_windows(path, columns, str(spec.get("label_column", "label")), classes,
+                                                spec.get("window", 64), spec.get("stride"), spec.get("split") or {})
+    if input_shape is not None:
+        _check_shape(parts["train"].x, input_shape, where)
+    return _Read(parts, classes, how, files_sha256(files, path if path.is_dir() else path.parent), extra)
+
+
+_READERS = {"image-folder": _read_image_folder, "npz": _read_npz, "idx": _read_idx, "csv-windows": _read_csv_windows}
+
+
+def _class_counts(parts: dict[str, ArraySplit], n_classes: int, where: str) -> dict[str, list[int]]:
+    """Images per class in each split, once every label is checked to be a class index."""
+    for s, p in parts.items():
+        if len(p.y) and (p.y.min() < 0 or p.y.max() >= n_classes):
+            raise UserError(f"{where}: {s} labels range over {int(p.y.min())}..{int(p.y.max())}; class indices must "
+                            f"be in 0..{n_classes - 1}")
+    counts = {s: np.bincount(p.y, minlength=n_classes).tolist() for s, p in parts.items()}
+    if sum(1 for k in counts["train"] if k) < 2:
+        raise UserError(f"{where}: the training split holds {sum(1 for k in counts['train'] if k)} class; a "
+                        f"classifier needs at least 2")
+    return counts
+
+
 def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str,
                    num_classes: int | None = None, task: str = "classification") -> tuple[Splits, list[str] | None]:
     """Read a recipe's ``[data]`` table from ``path`` into Splits (inputs normalised, splits recorded);
@@ -381,65 +453,20 @@ def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] 
         raise UserError(f"{where}: data.format {fmt!r} is not known; valid: {', '.join(FORMATS)}")
     if not path.exists():
         raise UserError(f"{where}: data path {str(path)!r} does not exist")
-    split = spec.get("split") or {}
-    classes = spec.get("classes")
-    extra: dict[str, Any] = {}
-    if fmt == "image-folder":
-        if not path.is_dir():
-            raise UserError(f"{where}: an image folder must be a directory, {str(path)!r} is not")
-        if input_shape is None:
-            raise UserError(f"{where}: an image folder needs data.input_shape = [C, H, W]")
-        parts, classes, files, how = load_image_folder(path, input_shape, classes, split)
-        root = path
-    elif fmt == "npz":
-        if input_shape is None:
-            raise UserError(f"{where}: npz data needs data.input_shape")
-        parts, files, how = load_npz(path, input_shape, split, task)
-        root = path.parent
-    elif fmt == "idx":
-        from tasknet_edge.data.idx import load_idx_dir
-
-        shape = tuple(input_shape) if input_shape else None
-        sp = load_idx_dir(path, num_classes=num_classes or 10, image_size=shape[1:] if shape else None)
-        parts = {"train": sp.train, "valid": sp.valid, "test": sp.test}
-        how = (sp.info["splits"], {})
-        files = []
-        root = path
-        if shape is not None:
-            _check_shape(sp.train.x, shape, f"IDX directory {str(path)!r}")
-        digest = sp.sha256
-    else:
-        columns = spec.get("columns")
-        if not isinstance(columns, list) or not columns or not all(isinstance(c, str) for c in columns):
-            raise UserError(f"{where}: csv-windows needs data.columns, a list of column names")
-        if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
-            raise UserError(f"{where}: csv-windows needs data.classes, the label values in class order")
-        parts, files, how, extra = load_csv_windows(path, columns, str(spec.get("label_column", "label")),
-                                                    classes, spec.get("window", 64), spec.get("stride"), split)
-        root = path if path.is_dir() else path.parent
-        if input_shape is not None:
-            _check_shape(parts["train"].x, input_shape, where)
-    if fmt != "idx":
-        digest = files_sha256(files, root)
+    r = _READERS[fmt](spec, path, input_shape, where, num_classes=num_classes, task=task)
     if task == "regression":
-        return _regression_splits(spec, path, parts, how[0], digest, where), None
-    n_classes = num_classes or (len(classes) if classes else int(max(int(p.y.max()) for p in parts.values())) + 1)
-    for s, p in parts.items():
-        if len(p.y) and (p.y.min() < 0 or p.y.max() >= n_classes):
-            raise UserError(f"{where}: {s} labels range over {int(p.y.min())}..{int(p.y.max())}; class indices must "
-                            f"be in 0..{n_classes - 1}")
-    counts = {s: np.bincount(p.y, minlength=n_classes).tolist() for s, p in parts.items()}
-    if sum(1 for k in counts["train"] if k) < 2:
-        raise UserError(f"{where}: the training split holds {sum(1 for k in counts['train'] if k)} class; a "
-                        f"classifier needs at least 2")
-    parts, norm = normalise(parts, spec.get("normalize", "none"), where)
-    how, made = how
+        return _regression_splits(spec, path, r.parts, r.how[0], r.digest, where), None
+    classes = r.classes
+    n_classes = num_classes or (len(classes) if classes else int(max(int(p.y.max()) for p in r.parts.values())) + 1)
+    counts = _class_counts(r.parts, n_classes, where)
+    parts, norm = normalise(r.parts, spec.get("normalize", "none"), where)
+    how, made = r.how
     info = {"user_data": True, "format": fmt, "path": os.fspath(path.resolve()), "splits": how,
             **({"splits_made": made} if made else {}),
-            "class_counts": counts, "normalisation": norm, **extra}
+            "class_counts": counts, "normalisation": norm, **r.extra}
     if classes:
         info["classes"] = list(classes)
-    return _splits(spec, path, parts, fmt, digest, info), classes
+    return _splits(spec, path, parts, fmt, r.digest, info), classes
 
 
 def _regression_splits(spec: dict[str, Any], path: Path, parts: dict[str, ArraySplit], how: str, digest: str,
