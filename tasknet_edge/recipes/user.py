@@ -80,12 +80,11 @@ def _type_names(types: tuple[type, ...]) -> str:
     return " or ".join(names.get(t, t.__name__) for t in types)
 
 
-def check_config(cfg: dict[str, Any], where: str) -> None:
-    """Unknown or misspelt keys, missing keys and wrong types: one line naming the key and what is valid."""
+def _check_keys(cfg: dict[str, Any], where: str) -> None:
+    """Every table known, the required ones present, every key known and of its type."""
     from tasknet_edge.train.options import cli_fields
 
     train_keys = {n for n, _, _ in cli_fields()} - {"data_dir"}
-    check_depth(cfg, where)
     unknown = sorted(set(cfg) - set(SCHEMA))
     if unknown:
         raise UserError(f"{where}: unknown table [{unknown[0]}]; valid: {', '.join('[' + s + ']' for s in SCHEMA)}")
@@ -105,7 +104,10 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
             types = SCHEMA[table].get(k)
             if types and not (isinstance(v, types) and not (isinstance(v, bool) and bool not in types)):
                 raise UserError(f"{where}: [{table}] {k} must be {_type_names(types)}, got {one_line(repr(v), 60)}")
-    model = cfg["model"]
+
+
+def _check_model(model: dict[str, Any], where: str) -> None:
+    """A network is built by a function or read from a saved program, never both."""
     if ("build" in model) == ("program" in model):
         raise UserError(f"{where}: [model] needs exactly one of 'build' (a function: file.py:name, a built-in "
                         f"or a registered factory) or 'program' (a saved TorchScript / torch.export file)"
@@ -113,12 +115,19 @@ def check_config(cfg: dict[str, Any], where: str) -> None:
     if "program" in model and ("weights" in model or "args" in model):
         raise UserError(f"{where}: [model] program carries its own weights and architecture; drop "
                         f"{' and '.join(repr(k) for k in ('weights', 'args') if k in model)}")
+
+
+def check_config(cfg: dict[str, Any], where: str) -> None:
+    """Unknown or misspelt keys, missing keys and wrong types: one line naming the key and what is valid."""
+    from tasknet_edge.recipes.task_kinds import check_task
+
+    check_depth(cfg, where)
+    _check_keys(cfg, where)
+    _check_model(cfg["model"], where)
     if not NAME.fullmatch(cfg["recipe"]["name"]):
         raise UserError(f"{where}: [recipe] name {cfg['recipe']['name']!r} must be letters, digits, '-' or '_' "
                         f"(starting with a letter, at most 64)")
     task = cfg["recipe"].get("task", "classification")
-    from tasknet_edge.recipes.task_kinds import check_task
-
     check_task(task, f"{where}: [recipe]")
     if task == "regression" and cfg["data"].get("format") != "npz":
         raise UserError(f"{where}: a regression recipe reads its float targets from npz data (format = 'npz'), "
