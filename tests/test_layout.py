@@ -9,8 +9,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("tasknet_edge", "cli", "export", "benchmarks")
 MAX_FUNCTION_LINES, MAX_MODULE_LINES = 80, 600
-LONG_FUNCTIONS = {("tasknet_edge/train/point.py", "_train_once"), ("tasknet_edge/train/point.py", "train_point"),
-                  ("tasknet_edge/link/robot.py", "run_robot")}
+LONG_FUNCTIONS = {("tasknet_edge/link/robot.py", "run_robot")}
 LONG_MODULES = {"export/edgetpu_check.py"}
 
 

@@ -13,7 +13,7 @@ import copy
 import math
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,27 +22,18 @@ import torch
 from torch import nn
 
 from tasknet_edge.codec.codec import Codec, MessagePrior, message_counts
-from tasknet_edge.codec.message import CATEGORICAL, CODES, PRIOR_TOTAL, prior_table
-from tasknet_edge.codec.schemes import (
-    Scheme,
-    effective_lam,
-    expected_code_objective,
-    get_scheme,
-    objective,
-    pairwise_recon,
-    pairwise_task_loss,
-    refines_one_byte,
-    trains_on_expected_code,
-)
+from tasknet_edge.codec.message import PRIOR_TOTAL, prior_table
+from tasknet_edge.codec.schemes import Scheme, effective_lam, get_scheme, refines_one_byte
 from tasknet_edge.errors import UserError
 from tasknet_edge.store.artifacts import load_checkpoint, save_checkpoint
 
 from .budget import batches_per_epoch, epochs_for_steps
 from .context import TrainingContext, evaluate, make_codec
-from .hardware import channels_last, peak_rss_mib, use_bf16
+from .early_stop import EarlyStopping
+from .hardware import peak_rss_mib, use_bf16
 from .loop import NonFiniteLoss
 from .options import TrainOptions, scheme_options
-from .points import KL_WARMUP_EPOCHS, point_config
+from .points import point_config
 from .restarts import attempt_settings, chance_threshold, is_collapsed, is_stuck, restart_reason, rules_for
 
 EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
@@ -71,15 +62,43 @@ def load_one_byte_codec(run_dir: Path) -> tuple[Codec, dict[str, Any]]:
     return base, {"run": Path(run_dir).name, "codec_sha256": sha256_file(path)}
 
 
-def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
-                lr: float, run_dir: Path, log: Callable[[str], None], fresh: bool = False,
-                base: tuple[Codec, dict[str, Any]] | None = None) -> tuple[Codec, nn.Module, dict[str, Any]]:
-    """One training attempt of Algorithm 1.  Resumes from ``last.pt`` when it belongs to this attempt."""
-    from .loop import run_epochs
+@dataclass
+class Attempt:
+    """The modules and optimiser state of one training attempt (what an epoch checkpoint holds)."""
 
-    if fresh:
-        (run_dir / "last.pt").unlink(missing_ok=True)
+    codec: Codec
+    task_net: nn.Module  # what the codec trains against: f frozen (batch norms folded), or f trainable
+    eval_net: nn.Module  # what accuracy is measured through: always f itself (its trained copy end-to-end)
+    prior: MessagePrior | None  # the rate term's running estimate (no parameters); None without a rate term
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LRScheduler
+    gen: torch.Generator
+    trains_task: bool
 
+    def state_dict(self) -> dict[str, Any]:
+        return {"codec": self.codec.state_dict(), "opt": self.opt.state_dict(), "sched": self.sched.state_dict(),
+                "task": self.task_net.state_dict() if self.trains_task else {},
+                "prior": self.prior.state_dict() if self.prior is not None else {}, "gen": self.gen.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.codec.load_state_dict(state["codec"])
+        self.opt.load_state_dict(state["opt"])
+        self.sched.load_state_dict(state["sched"])
+        if self.trains_task:
+            self.task_net.load_state_dict(state["task"])
+        if self.prior is not None:
+            self.prior.load_state_dict(state["prior"])
+        self.gen.set_state(state["gen"])
+
+    def kept(self) -> dict[str, nn.Module]:
+        """The modules whose state is the result (what early stopping keeps at its best evaluation)."""
+        return {"codec": self.codec, **({"task": self.task_net} if self.trains_task else {}),
+                **({"prior": self.prior} if self.prior is not None else {})}
+
+
+def new_attempt(ctx: TrainingContext, scheme: Scheme, z: int, opts: TrainOptions, seed: int, lr: float,
+                base: tuple[Codec, dict[str, Any]] | None, total_steps: int) -> Attempt:
+    """A fresh codec (refining ``base``'s one byte when given), its optimiser and one-cycle schedule."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     codec = make_codec(ctx, scheme, z, opts.message)
@@ -91,122 +110,94 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         task_net = copy.deepcopy(ctx.suffix)
         for p in task_net.parameters():
             p.requires_grad_(True)
-    eval_net = task_net if scheme.trains_task else ctx.suffix  # accuracy is always that of f itself
-    # The rate term's prior (a running estimate, no parameters); None without a rate term.
     prior = MessagePrior(z) if opts.rate_weight > 0 else None
     params = list(codec.parameters()) + (list(task_net.parameters()) if scheme.trains_task else [])
     opt = torch.optim.Adam(params, lr=lr)
-    x_all = ctx.inputs["train"]
-    y_all = ctx.targets["train"]
-    labels_all = torch.as_tensor(ctx.data.train.y)
-    n = len(x_all)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total_steps, pct_start=0.15)
+    return Attempt(codec, task_net, task_net if scheme.trains_task else ctx.suffix, prior, opt, sched, gen,
+                   scheme.trains_task)
+
+
+def _resume(a: Attempt, stopper: EarlyStopping, last: Path, key: str, opts: TrainOptions,
+            log: Callable[[str], None]) -> tuple[int, list[dict[str, Any]]]:
+    """The epoch and history to go on from: ``last.pt`` when it is this very attempt's, else (0, [])."""
+    if not last.is_file():
+        return 0, []
+    state = load_checkpoint(last, "epoch checkpoint")
+    if state.get("attempt") != key:
+        return 0, []
+    a.load_state_dict(state)
+    stopper.load_state_dict(state["early_stopping"])
+    start_epoch = int(state["epoch"])
+    if not 0 <= start_epoch <= opts.epochs:
+        raise ValueError(f"epoch {start_epoch} of {opts.epochs}")
+    log(f"  resuming from epoch {start_epoch}")
+    return start_epoch, list(state["history"])
+
+
+def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
+                lr: float, run_dir: Path, log: Callable[[str], None], fresh: bool = False,
+                base: tuple[Codec, dict[str, Any]] | None = None) -> tuple[Codec, nn.Module, dict[str, Any]]:
+    """One training attempt of Algorithm 1.  Resumes from ``last.pt`` when it belongs to this attempt;
+    with ``opts.patience``, stops on a validation plateau and returns its best evaluation's state."""
+    from .loop import run_epochs
+    from .steps import codec_step
+
+    last = run_dir / "last.pt"
+    if fresh:
+        last.unlink(missing_ok=True)
+    n = len(ctx.inputs["train"])
     if n == 0:
         raise UserError("the training split is empty")
-    steps_per_epoch = (n + opts.batch_size - 1) // opts.batch_size
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=opts.epochs * steps_per_epoch,
-                                                pct_start=0.15)
-    warmup = min(opts.warmup_steps, opts.epochs * steps_per_epoch // 4)  # never more than a quarter of training
-    start_epoch, history = 0, []
-    last = run_dir / "last.pt"
+    steps_per_epoch = batches_per_epoch(n, opts.batch_size)
+    a = new_attempt(ctx, scheme, z, opts, seed, lr, base, opts.epochs * steps_per_epoch)
+    stopper = EarlyStopping(opts.patience, a.kept())
     key = attempt_key(ctx, scheme, z, lam, opts, seed, lr, base[1] if base else None)
-    if last.is_file():
-        try:  # scratch of an interrupted attempt: a damaged one costs its epochs, never the sweep
-            state = load_checkpoint(last, "epoch checkpoint")
-            if state.get("attempt") == key:
-                codec.load_state_dict(state["codec"])
-                opt.load_state_dict(state["opt"])
-                sched.load_state_dict(state["sched"])
-                if scheme.trains_task:
-                    task_net.load_state_dict(state["task"])
-                if prior is not None:
-                    prior.load_state_dict(state["prior"])
-                gen.set_state(state["gen"])
-                start_epoch, history = int(state["epoch"]), list(state["history"])
-                if not 0 <= start_epoch <= opts.epochs:
-                    raise ValueError(f"epoch {start_epoch} of {opts.epochs}")
-                log(f"  resuming from epoch {start_epoch}")
-        except (UserError, KeyError, RuntimeError, TypeError, ValueError) as e:
-            log(f"  epoch checkpoint {last} is unusable ({str(e).splitlines()[0][:120]}); starting afresh")
-            return _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, fresh=True, base=base)
-    stuck = False
-    bf16 = use_bf16(opts.precision)
+    try:  # scratch of an interrupted attempt: a damaged one costs its epochs, never the sweep
+        start_epoch, history = _resume(a, stopper, last, key, opts, log)
+    except (UserError, KeyError, RuntimeError, TypeError, ValueError) as e:
+        log(f"  epoch checkpoint {last} is unusable ({str(e).splitlines()[0][:120]}); starting afresh")
+        return _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, fresh=True, base=base)
     watch_stuck = scheme.uses_task and ctx.recipe.task == "classification"
-    watch_collapse = not scheme.uses_task
-    mean_mse = mean_predictor_mse(ctx) if watch_collapse else 0.0
-    collapsed = False
+    mean_mse = mean_predictor_mse(ctx) if not scheme.uses_task else 0.0
+    flags = {"stuck": False, "collapsed": False}
 
     def begin_epoch(_epoch: int) -> None:
-        codec.train()
-        task_net.train() if scheme.trains_task else task_net.eval()
-        if prior is not None:
-            prior.train()
-
-    expected = trains_on_expected_code(scheme, z, codec.message)  # one categorical byte: all 256 codes scored
-    code_book = torch.eye(CODES)
-
-    def expected_step(x: torch.Tensor, idx: torch.Tensor, warm: bool) -> torch.Tensor:
-        """Every code decoded and read by f once per batch; each input's loss against each code."""
-        logits = codec.encoder.forward_stats(x)[0].float().view(len(x), CODES)
-        probs, sent = codec.code_probs(logits), logits.argmax(1)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            x_codes = codec.decoder(code_book)
-            y_codes = None if warm else task_net(x_codes)
-        losses = pairwise_recon(x, x_codes.float())
-        if not warm:
-            labels = labels_all[idx] if opts.targets == "labels" else None
-            losses = pairwise_task_loss(ctx.recipe.task, y_all[idx], y_codes.float(), labels, opts.temperature) \
-                + lam * losses
-        loss = expected_code_objective(losses, probs, sent)
-        if prior is not None:  # a rate term
-            hard = nn.functional.one_hot(sent, CODES).to(probs.dtype)
-            loss = loss + opts.rate_weight * prior.bits(hard + probs - probs.detach(), CATEGORICAL.name).mean()
-        return loss
-
-    def step(idx: torch.Tensor, global_step: int) -> torch.Tensor:
-        bidx = idx.numpy()
-        if isinstance(x_all, np.memmap):  # sorted reads are sequential on disk
-            bidx = np.sort(bidx)
-        x, idx = channels_last(torch.as_tensor(np.asarray(x_all[bidx]))), torch.as_tensor(bidx)
-        # A schedule against the collapse of small bottlenecks: the first steps fit reconstruction only
-        # (cheap: f is not run), so the task loss starts from images f can read.
-        warm = scheme.uses_task and not scheme.trains_task and global_step < warmup
-        if expected:
-            return expected_step(x, idx, warm)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            x_hat, z_sent, kl = codec(x)
-            y_hat = task_net(x_hat) if scheme.uses_task and not warm else None
-        x_hat, y_hat = x_hat.float(), (y_hat.float() if y_hat is not None else None)
-        rate = prior.bits(z_sent, codec.message) if prior is not None else None
-        return objective(scheme, ctx.recipe.task, lam, x=x, x_hat=x_hat, y=y_all[idx], y_hat=y_hat,
-                         rate=rate, rate_weight=opts.rate_weight,
-                         kl=kl * min(1.0, (global_step + 1) / (KL_WARMUP_EPOCHS * steps_per_epoch)),
-                         labels=labels_all[idx] if opts.targets == "labels" else None,
-                         temperature=opts.temperature)
+        a.codec.train()
+        a.task_net.train() if scheme.trains_task else a.task_net.eval()
+        if a.prior is not None:
+            a.prior.train()
 
     def end_epoch(epoch: int, mean_objective: float) -> bool:
-        nonlocal stuck, collapsed
-        # Per-epoch figures only watch the run (history, stuck detection): a slice of the valid split
-        # does; train_point judges the finished attempt on all of it.
-        val = evaluate(ctx, codec, eval_net, "valid", limit=EPOCH_VALID_SAMPLES)
+        # Per-epoch figures watch the run (history, stuck detection, early stopping): a slice of the valid
+        # split does; train_point judges the finished attempt on all of it.
+        val = evaluate(ctx, a.codec, a.eval_net, "valid", limit=EPOCH_VALID_SAMPLES)
         history.append({"epoch": epoch + 1, "train_objective": mean_objective,
                         **{f"valid_{k}": v for k, v in val.items()}})
         log(f"  epoch {epoch + 1}/{opts.epochs}: objective {mean_objective:.4f}, valid "
             + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))
-        save_checkpoint(last, {"codec": codec.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                               "task": task_net.state_dict() if scheme.trains_task else {},
-                               "prior": prior.state_dict() if prior is not None else {},
-                               "gen": gen.get_state(), "epoch": epoch + 1, "history": history, "attempt": key})
+        plateau = stopper.update(epoch + 1, val)
+        save_checkpoint(last, {**a.state_dict(), "epoch": epoch + 1, "history": history, "attempt": key,
+                               "early_stopping": stopper.state_dict()})
         # judged on the best epoch so far: a point that has learned is not stuck when one noisy epoch near the
         # peak learning rate dips below the threshold
         seen = [h["valid_accuracy"] for h in history if h.get("valid_accuracy") is not None]
-        stuck = watch_stuck and is_stuck(max(seen) if seen else None, ctx.recipe.num_classes, epoch + 1, opts.epochs)
-        collapsed = watch_collapse and is_collapsed(val["recon_loss"], mean_mse, epoch + 1, opts.epochs)
-        return stuck or collapsed
+        flags["stuck"] = watch_stuck and is_stuck(max(seen) if seen else None, ctx.recipe.num_classes, epoch + 1,
+                                                  opts.epochs)
+        flags["collapsed"] = not scheme.uses_task and is_collapsed(val["recon_loss"], mean_mse, epoch + 1, opts.epochs)
+        if plateau:
+            log(f"  stopped early: no better validation score in {opts.patience} evaluations; keeping epoch "
+                f"{stopper.best_epoch}")
+        return flags["stuck"] or flags["collapsed"] or plateau
 
-    run_epochs(step, n=n, batch_size=opts.batch_size, epochs=opts.epochs, opt=opt, sched=sched, gen=gen,
+    warmup = min(opts.warmup_steps, opts.epochs * steps_per_epoch // 4)  # never more than a quarter of training
+    step = codec_step(ctx, scheme, z, lam, opts, a.codec, a.task_net, a.prior, warmup=warmup,
+                      steps_per_epoch=steps_per_epoch)
+    run_epochs(step, n=n, batch_size=opts.batch_size, epochs=opts.epochs, opt=a.opt, sched=a.sched, gen=a.gen,
                start_epoch=start_epoch, begin_epoch=begin_epoch, end_epoch=end_epoch, desc="  epoch",
                progress=opts.progress)
-    return codec, eval_net, {"history": history, "stuck": stuck, "collapsed": collapsed}
+    stopper.restore()
+    return a.codec, a.eval_net, {"history": history, **flags, **stopper.summary(len(history))}
 
 
 def finite_metrics(metrics: dict[str, Any], what: str) -> dict[str, Any]:
@@ -225,49 +216,34 @@ def mean_predictor_mse(ctx: TrainingContext, n: int = 5000) -> float:
     return float(((val - mean) ** 2).mean()) if len(val) else 0.0
 
 
-def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,
-                opts: TrainOptions, *, floor_accuracy: float | None = None,
-                prior_attempts: list[dict[str, Any]] | None = None, refine_from: Path | None = None,
-                log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Train one (scheme, Z, lambda) point and return its metrics.
-
-    Recovery: a run stuck near chance accuracy, or one that falls more than 0.5 points below a smaller
-    Z of the same sweep (``floor_accuracy``), is restarted with a new seed and a lower learning rate, up to
-    ``opts.max_restarts`` times; the best attempt by validation accuracy is kept and the metrics say so.
-    ``prior_attempts``: attempts made already (a speculative start the floor refused): counted, not rerun.
-    ``refine_from``: the run directory of a finished one-byte point of the same chain; a categorical point
-    at Z >= 2 then starts from its codec (:meth:`Codec.refine`) instead of from scratch.
-    """
-    scheme = get_scheme(scheme_name)
-    lam = effective_lam(scheme, lam)
-    one_byte = None
-    if refine_from is not None:
-        if not refines_one_byte(scheme, z, opts.message):
-            raise UserError(f"only a categorical point at Z >= 2 of a task-trained scheme refines a one-byte "
-                            f"codec, not {scheme.name} at Z = {z}")
-        one_byte = load_one_byte_codec(refine_from)
-    opts = scheme_options(opts, scheme.name, z, refines=one_byte is not None)
+def point_options(ctx: TrainingContext, scheme: Scheme, z: int | None, opts: TrainOptions, refines: bool,
+                  log: Callable[[str], None]) -> TrainOptions:
+    """The options this point trains with: its scheme's, and a budget in steps turned into epochs of the
+    training split."""
+    opts = scheme_options(opts, scheme.name, z, refines=refines)
     if opts.steps is not None and scheme.trains_codec:
         n_train = len(ctx.inputs["train"])
         epochs = epochs_for_steps(opts.steps, n_train, opts.batch_size)
         log(f"  budget {opts.steps} steps: {epochs} epochs of {batches_per_epoch(n_train, opts.batch_size)} batches "
             f"({n_train} training samples)")
         opts = replace(opts, epochs=epochs)
-    recipe = ctx.recipe
-    in_bytes = int(np.prod(recipe.input_shape))
-    base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
-            "task_metric": "accuracy" if recipe.task == "classification" else "task_loss",
-            "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
-    t0 = time.time()
-    if not scheme.trains_codec:
-        # the inputs are the prefix's features at a cut
-        res = finite_metrics(evaluate(ctx, None, ctx.suffix, "test"), "the uncompressed test metrics")
-        return {**base, "z": None, "test_accuracy": res.get("accuracy"), "task_loss": res["task_loss"],
-                "recon_loss": 0.0, "payload_bytes": in_bytes, "payload_bytes_float32": 4 * in_bytes,
-                "train_seconds": 0.0, "restarts": 0, "recovered": False, "peak_rss_mib": peak_rss_mib()}
-    if z is None or z < 1:
-        raise UserError(f"Z must be >= 1, got {z}")
-    attempts: list[dict[str, Any]] = list(prior_attempts or [])
+    return opts
+
+
+def uncompressed_metrics(ctx: TrainingContext, base: dict[str, Any]) -> dict[str, Any]:
+    """The uncompressed point: f on the codec's inputs (x, or the prefix's features at a cut), nothing trained."""
+    in_bytes = int(np.prod(ctx.recipe.input_shape))
+    res = finite_metrics(evaluate(ctx, None, ctx.suffix, "test"), "the uncompressed test metrics")
+    return {**base, "z": None, "test_accuracy": res.get("accuracy"), "task_loss": res["task_loss"],
+            "recon_loss": 0.0, "payload_bytes": in_bytes, "payload_bytes_float32": 4 * in_bytes,
+            "train_seconds": 0.0, "restarts": 0, "recovered": False, "peak_rss_mib": peak_rss_mib()}
+
+
+def _attempts(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, run_dir: Path,
+              floor_accuracy: float | None, attempts: list[dict[str, Any]], one_byte: tuple[Codec, dict] | None,
+              log: Callable[[str], None]) -> tuple[Codec, nn.Module, dict[str, Any], int]:
+    """Train attempts until one is accepted or the restarts run out (appending each to ``attempts``); the
+    best one's codec, network, info and index."""
     best = None
     for attempt in range(len(attempts), max(opts.max_restarts, len(attempts)) + 1):
         seed, lr = attempt_settings(opts.seed, opts.lr, attempt)
@@ -293,14 +269,12 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         (run_dir / "last.pt").unlink(missing_ok=True)
         raise UserError(f"{run_dir.name}: failed: every attempt diverged ({len(attempts)}, the last: "
                         f"{attempts[-1]['reason']}); no metrics written")
-    _, codec, task_net, info, chosen = best
-    # still at chance (or sending nothing) after every restart: a failure, never a result -- unless f itself
-    # is at chance, when no codec can do better and the task network is what to fix
-    f_valid = ctx.task_info.get("valid_accuracy")
-    f_reads = not isinstance(f_valid, (int, float)) or f_valid >= chance_threshold(recipe.num_classes)
-    stuck = bool(info["collapsed"] or (info["stuck"] and f_reads))
-    if stuck:
-        log(f"  STUCK: {attempts[chosen]['reason']} after {len(attempts) - 1} restart(s)")
+    return best[1], best[2], best[3], best[4]
+
+
+def _codec_metrics(ctx: TrainingContext, scheme: Scheme, z: int, codec: Codec, task_net: nn.Module,
+                   run_dir: Path) -> dict[str, Any]:
+    """Test metrics, the entropy-coded sizes, and ``codec.pt`` written (its hash recorded)."""
     test = finite_metrics(evaluate(ctx, codec, task_net, "test"), "the test metrics")
     # The prior table an entropy-coded export ships: the final encoder's training-split byte histogram.
     table = prior_table(message_counts(codec.encoder, ctx.inputs["train"]))
@@ -311,25 +285,74 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
             "variational": scheme.variational, "message": codec.message, "prior_table": table.tolist()}
     if scheme.trains_task:
         ckpt["task"] = task_net.state_dict()
-    codec_sha256 = save_checkpoint(run_dir / "codec.pt", ckpt)
-    (run_dir / "last.pt").unlink(missing_ok=True)
     return {
-        **base,
-        "codec_sha256": codec_sha256,  # load_run and a resumed sweep trust codec.pt only with this hash
+        "codec_sha256": save_checkpoint(run_dir / "codec.pt", ckpt),  # load_run trusts codec.pt only with it
         "test_accuracy": test.get("accuracy"),
         "task_loss": test["task_loss"],
         "recon_loss": test["recon_loss"],
         "agreement_with_f": test.get("agreement_with_f"),
         "message": codec.message,
-        **({"refines": one_byte[1]} if one_byte else {}),  # the one-byte point it started from (its codec's hash)
         "payload_bytes": z,  # one byte per value: exactly the message the robot sends
         "payload_bytes_float32": 4 * z,  # the paper's figure (Z float32 values)
         # ideal entropy-coded size (bits per message under the shipped prior table; frames add their overhead)
         **entropy,
+        "codec_params": sum(p.numel() for p in codec.parameters()),
+        "encoder_params": sum(p.numel() for p in codec.encoder.parameters()),
+    }
+
+
+def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,
+                opts: TrainOptions, *, floor_accuracy: float | None = None,
+                prior_attempts: list[dict[str, Any]] | None = None, refine_from: Path | None = None,
+                log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Train one (scheme, Z, lambda) point and return its metrics.
+
+    Recovery: a run stuck near chance accuracy, or one that falls more than 0.5 points below a smaller
+    Z of the same sweep (``floor_accuracy``), is restarted with a new seed and a lower learning rate, up to
+    ``opts.max_restarts`` times; the best attempt by validation accuracy is kept and the metrics say so.
+    ``prior_attempts``: attempts made already (a speculative start the floor refused): counted, not rerun.
+    ``refine_from``: the run directory of a finished one-byte point of the same chain; a categorical point
+    at Z >= 2 then starts from its codec (:meth:`Codec.refine`) instead of from scratch.
+    """
+    scheme = get_scheme(scheme_name)
+    lam = effective_lam(scheme, lam)
+    one_byte = None
+    if refine_from is not None:
+        if not refines_one_byte(scheme, z, opts.message):
+            raise UserError(f"only a categorical point at Z >= 2 of a task-trained scheme refines a one-byte "
+                            f"codec, not {scheme.name} at Z = {z}")
+        one_byte = load_one_byte_codec(refine_from)
+    opts = point_options(ctx, scheme, z, opts, one_byte is not None, log)
+    recipe = ctx.recipe
+    base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
+            "task_metric": "accuracy" if recipe.task == "classification" else "task_loss",
+            "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
+    t0 = time.time()
+    if not scheme.trains_codec:
+        return uncompressed_metrics(ctx, base)
+    if z is None or z < 1:
+        raise UserError(f"Z must be >= 1, got {z}")
+    attempts: list[dict[str, Any]] = list(prior_attempts or [])
+    codec, task_net, info, chosen = _attempts(ctx, scheme, z, lam, opts, run_dir, floor_accuracy, attempts,
+                                              one_byte, log)
+    # still at chance (or sending nothing) after every restart: a failure, never a result -- unless f itself
+    # is at chance, when no codec can do better and the task network is what to fix
+    f_valid = ctx.task_info.get("valid_accuracy")
+    f_reads = not isinstance(f_valid, (int, float)) or f_valid >= chance_threshold(recipe.num_classes)
+    stuck = bool(info["collapsed"] or (info["stuck"] and f_reads))
+    if stuck:
+        log(f"  STUCK: {attempts[chosen]['reason']} after {len(attempts) - 1} restart(s)")
+    metrics = _codec_metrics(ctx, scheme, z, codec, task_net, run_dir)
+    (run_dir / "last.pt").unlink(missing_ok=True)
+    return {
+        **base, **metrics,
+        **({"refines": one_byte[1]} if one_byte else {}),  # the one-byte point it started from (its codec's hash)
         "rate_weight": opts.rate_weight,
         "train_seconds": time.time() - t0,
         "epochs": opts.epochs,
-        "steps": opts.epochs * -(-len(ctx.inputs["train"]) // opts.batch_size),  # the budget (a stuck run stops early)
+        "steps": opts.epochs * batches_per_epoch(len(ctx.inputs["train"]), opts.batch_size),  # the budget
+        "steps_run": info["epochs_run"] * batches_per_epoch(len(ctx.inputs["train"]), opts.batch_size),
+        "patience": info["patience"], "best_epoch": info["best_epoch"],  # early stopping (None: off)
         "stuck": stuck,
         "training_precision": "bf16" if use_bf16(opts.precision) else "fp32",
         "restarts": len(attempts) - 1,
@@ -339,7 +362,5 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         "attempts": attempts,
         "chosen_attempt": chosen,
         "history": info["history"],
-        "codec_params": sum(p.numel() for p in codec.parameters()),
-        "encoder_params": sum(p.numel() for p in codec.encoder.parameters()),
         "peak_rss_mib": peak_rss_mib(),
     }

@@ -16,10 +16,10 @@ from tasknet_edge.train.options import TrainOptions, scheme_options
 # A VAE's KL term is annealed in over its first epoch (weight 0 -> 1), the standard remedy for posterior
 # collapse (without it the VAE sits near chance for its first epochs).
 KL_WARMUP_EPOCHS = 1.0
-# Version 3: the budget may be optimizer steps (epochs None then).  Version 2: every option recorded, the
+# Version 4: early stopping (patience; None before).  Version 3: the budget may be optimizer steps (epochs None then).  Version 2: every option recorded, the
 # budget in epochs.  Version 1 (no "config_version") left out options at the value every earlier point was
 # trained with, and could say "auto" for the message kind and the precision.
-CONFIG_VERSION = 3
+CONFIG_VERSION = 4
 V1_LEFT_OUT = {"rate_weight": 0.0, "augment": "none"}
 
 
@@ -84,6 +84,8 @@ def migrate_config(old: dict[str, Any], metrics: dict[str, Any]) -> dict[str, An
             cfg["precision"] = metrics.get("training_precision", "fp32")
     if cfg["config_version"] == 2:
         cfg = {**cfg, "config_version": 3, "steps": None}
+    if cfg["config_version"] == 3:
+        cfg = {**cfg, "config_version": 4, "patience": None}
     return cfg
 
 
