@@ -531,3 +531,60 @@ def test_idx_directory_round_trip(tmp_path):
     s = load_idx_dir(tmp_path)
     assert s.train.x.shape == (80, 1, 28, 28) and s.valid.x.shape == (20, 1, 28, 28) and len(s.test) == 30
     assert np.allclose(s.train.x[0, 0], xtr[0] / 255.0)
+
+
+def test_early_stopping_counts_evaluations_without_a_better_score_and_restores_the_best():
+    from tasknet_edge.train.early_stop import EarlyStopping
+
+    net = torch.nn.Linear(2, 1)
+    stopper = EarlyStopping(2, {"net": net})
+    stops = []
+    for epoch, acc in enumerate([0.5, 0.7, 0.6, 0.7, 0.65], start=1):
+        with torch.no_grad():
+            net.weight.fill_(epoch)
+        stops.append(stopper.update(epoch, {"accuracy": acc, "task_loss": 1.0}))
+    # 0.7 again at epoch 4 is no better (the same accuracy and loss): the second evaluation without gain stops
+    assert stops == [False, False, False, True, True] and stopper.best_epoch == 2
+    stopper.restore()
+    assert float(net.weight[0, 0].detach()) == 2.0
+    assert not EarlyStopping(None, {"net": net}).update(1, {"accuracy": 0.1, "task_loss": 1.0})
+
+
+def test_a_point_stops_on_a_validation_plateau_and_keeps_its_best_evaluation(ctx, tmp_path, monkeypatch):
+    """With patience 2 and validation accuracy peaking at epoch 2, the attempt ends after epoch 4 and returns
+    the codec exactly as it was evaluated at epoch 2 (not the last one)."""
+    import copy
+
+    import tasknet_edge.train.point as tr
+
+    scripted, states = [0.3, 0.6, 0.55, 0.5, 0.7, 0.8], []
+    real_eval = tr.evaluate
+
+    def plateau_eval(c, codec, net, split, **k):
+        res = real_eval(c, codec, net, split, **k)
+        if split == "valid" and k.get("limit"):  # the per-epoch evaluation
+            states.append(copy.deepcopy(codec.state_dict()))
+            res["accuracy"] = scripted[len(states) - 1]
+        return res
+
+    monkeypatch.setattr(tr, "evaluate", plateau_eval)
+    monkeypatch.setattr(tr, "is_stuck", lambda *a: False)
+    opts = TrainOptions(epochs=6, limit=300, progress=False, warmup_steps=0, patience=2)
+    codec, _, info = tr._train_once(ctx, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
+    assert [h["epoch"] for h in info["history"]] == [1, 2, 3, 4]
+    assert info["best_epoch"] == 2 and info["epochs_run"] == 4 and info["patience"] == 2
+    kept = codec.state_dict()
+    assert all(torch.equal(kept[k], states[1][k]) for k in kept)
+    assert not all(torch.equal(kept[k], states[3][k]) for k in kept)
+    states.clear()
+    m = train_point(ctx, "tasknet", 2, 0.01, tmp_path / "point", opts, log=lambda *_: None)
+    assert m["steps_run"] < m["steps"] and m["best_epoch"] is not None
+
+
+def test_patience_is_validated_and_off_by_default_for_built_in_recipes():
+    from tasknet_edge.errors import UserError
+    from tasknet_edge.train.points import train_options
+
+    assert train_options("mnist").patience is None
+    with pytest.raises(UserError, match="patience"):
+        TrainOptions(patience=0).validate()
