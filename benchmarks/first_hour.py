@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -117,13 +118,20 @@ def load1() -> float:
     return round(os.getloadavg()[0], 1)
 
 
-def tasknet(args: list[str], work: Path, log: Path, env: dict[str, str]) -> tuple[int, float, str]:
-    """Run one tasknet command in ``work`` (stdout and stderr to ``log``); its exit code, seconds, output."""
-    t0 = time.time()
+def children_cpu() -> float:
+    """CPU seconds (user + system) of the finished child processes so far: a timing the load cannot stretch."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def tasknet(args: list[str], work: Path, log: Path, env: dict[str, str]) -> tuple[int, float, float, str]:
+    """Run one tasknet command in ``work`` (stdout and stderr to ``log``); its exit code, seconds, CPU
+    seconds and output."""
+    t0, c0 = time.time(), children_cpu()
     with open(log, "w") as f:
         rc = subprocess.call([str(Path(sys.executable).parent / "tasknet"), *args], cwd=work, env=env, stdout=f,
                              stderr=subprocess.STDOUT)
-    return rc, time.time() - t0, log.read_text()
+    return rc, time.time() - t0, children_cpu() - c0, log.read_text()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,10 +152,10 @@ def main(argv: list[str] | None = None) -> int:
 
     def step(name: str, cmd: list[str]) -> str:
         load0 = load1()
-        rc, sec, out = tasknet(cmd, work, logs / f"{name}.log", env)
+        rc, sec, cpu, out = tasknet(cmd, work, logs / f"{name}.log", env)
         steps[name] = {"command": "tasknet " + " ".join(cmd), "exit_code": rc, "seconds": round(sec, 1),
-                       "load_1min_before": load0, "load_1min_after": load1()}
-        print(f"{name}: exit {rc}, {sec:.0f} s (load {load0} -> {load1()})", flush=True)
+                       "cpu_seconds": round(cpu, 1), "load_1min_before": load0, "load_1min_after": load1()}
+        print(f"{name}: exit {rc}, {sec:.0f} s, {cpu:.0f} CPU s (load {load0} -> {load1()})", flush=True)
         return out
 
     t0 = time.time()
@@ -161,7 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     prep = time.time() - t0
     print(f"user's photos and network: {prep:.0f} s, the user's own test accuracy {user_acc:.4f}", flush=True)
     (work / "mynet.toml").write_text(TOML)
-    t1 = time.time()
+    for made in ("home", "runs"):  # a first hour starts with nothing stored: f is measured, caches are made
+        shutil.rmtree(work / made, ignore_errors=True)
+    t1, c1 = time.time(), children_cpu()
     (work / "init.toml").unlink(missing_ok=True)
     step("init", ["init", "--model", "usernet.py:build", "--weights", "usernet.pt", "--data", "photos",
                   "--out", "init.toml"])
@@ -174,22 +184,23 @@ def main(argv: list[str] | None = None) -> int:
     step("train_cut", ["train", "mynet.toml", "--scheme", "tasknet", "--z", "4", "--cut", "layer1",
                        "--out", "runs/layer1"])
     step("export", ["export", "runs/layer1/tasknet_z4_lam0.01_cutlayer1", "--target", "edgetpu"])
-    sequence = time.time() - t1
+    sequence, sequence_cpu = time.time() - t1, children_cpu() - c1
     stuck_line = None
     if not args.skip_stuck:
         out = step("stuck", ["train", "mynet.toml", "--scheme", "tasknet", "--z", "4", "--lr", "10",
                              "--out", "runs/lr10"])
         errors = [ln for ln in out.splitlines() if ln.startswith("error")]
         stuck_line = errors[0] if len(errors) == 1 else None
-    return summarise(work, steps, described, user_acc, sequence, prep, stuck_line, args)
+    return summarise(work, steps, described, user_acc, (sequence, sequence_cpu), prep, stuck_line, args)
 
 
-def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: float, sequence: float, prep: float,
-              stuck_line: str | None, args: argparse.Namespace) -> int:
+def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: float, timing: tuple[float, float],
+              prep: float, stuck_line: str | None, args: argparse.Namespace) -> int:
     """The figures and targets of one walk-through, recorded; exit 0 when every target is met."""
     from tasknet_edge.bench.figures import record
 
     logs = work / "logs"
+    sequence, sequence_cpu = timing
 
     def points(d: str) -> dict[str, dict]:
         return {p["scheme"]: p for p in json.loads((work / d / "results.json").read_text())["points"]}
@@ -225,7 +236,8 @@ def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: flo
                           "int8_test_accuracy": rep["int8_test_accuracy"],
                           "float_test_accuracy": rep["float_test_accuracy"]},
         "error_ratio_task_agnostic_over_tasknet": err["task-agnostic"] / max(err["tasknet"], 1e-9),
-        "sequence_seconds": round(sequence, 1), "preparation_seconds": round(prep, 1),
+        "sequence_seconds": round(sequence, 1), "sequence_cpu_seconds": round(sequence_cpu, 1),
+        "preparation_seconds": round(prep, 1),
         "stuck_line": stuck_line, "carriage_returns_in_logs": carriage,
     }
     rows = [
@@ -236,8 +248,9 @@ def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: flo
         ("tasknet Z=4, cut layer1", f"{100 * cut['tasknet']['test_accuracy']:.2f}%"),
         ("export at layer1 (emulated check)", f"{rep['ops_on_edgetpu']}/{rep['ops_total']} ops mapped, deployed "
                                               f"{100 * rep['int8_test_accuracy']:.2f}%"),
-        ("the sequence, defaults, shared machine", f"{sequence:.0f} s (load {steps['train_input']['load_1min_before']}"
-                                                   f"-{steps['export']['load_1min_after']})"),
+        ("the sequence, defaults, shared machine", f"{sequence:.0f} s, {sequence_cpu:.0f} CPU s (load "
+                                                   f"{steps['init']['load_1min_before']}-"
+                                                   f"{steps['export']['load_1min_after']})"),
     ]
     record("first_hour", "python -m tasknet_edge.benchmarks.first_hour", rows, out_dir=args.figures,
            extra={"figures": figures, "targets": targets, "steps": steps})
