@@ -298,3 +298,14 @@ def test_robot_data_in_class_name_folders_is_scored_in_the_exports_label_order(t
     Image.fromarray(np.zeros((8, 8), np.uint8)).save(tmp_path / "imgs" / "mud" / "0.png")
     with pytest.raises(UserError, match="'mud' is not a class"):
         load_inputs(str(tmp_path / "imgs"), "test", str(tmp_path / "run"), None)
+
+
+def test_a_carved_validation_split_the_given_network_has_seen_is_noted():
+    """Given weights trained on the whole train folder read its carved validation images better than the
+    test images (first hour: 88.8% vs 81.6%): said, since validation figures then read high."""
+    from tasknet_edge.models.store import seen_valid_note
+
+    carved = {"splits_made": {"valid": {"samples": 304, "fraction_of_train": 0.1, "seed": 0}}}
+    assert "likely trained on those images" in seen_valid_note(carved, 0.888, 0.816)
+    assert seen_valid_note(carved, 0.82, 0.816) is None  # within noise: nothing to say
+    assert seen_valid_note({"splits_made": {}}, 0.888, 0.816) is None  # a valid/ folder of its own

@@ -417,7 +417,25 @@ def adopt(recipe, weights: str | Path, *, data_dir: str | None = None, data=None
                    {"data_dir": data_dir, "adopted": str(weights)}, {"weights": sha256_file(weights)})
     log(f"task model for {recipe.display_name!r} on {data.name!r} from {weights}: {describe_metric(info, 'valid')}, "
         f"{describe_metric(info, 'test')} (measured, not trained) -> {out / 'task_model.pt'}")
+    if (note := seen_valid_note(data.info, valid_acc, test_acc)) is not None:
+        log(note)
     return info
+
+
+SEEN_VALID_GAP = 0.03  # f reading its carved validation images this much better than its test images
+
+
+def seen_valid_note(info: dict[str, Any], valid_acc: float | None, test_acc: float | None) -> str | None:
+    """A note when the validation split was carved from train and given weights read it clearly better than
+    the test split: the network was most likely trained on those images, so validation scores (restarts,
+    early stopping) read high; test figures are unaffected."""
+    if "valid" not in (info.get("splits_made") or {}) or valid_acc is None or test_acc is None:
+        return None
+    if valid_acc - test_acc < SEEN_VALID_GAP:
+        return None
+    return (f"note: the network reads the validation split (carved from train) at {100 * valid_acc:.1f}% but the "
+            f"test split at {100 * test_acc:.1f}%: it was likely trained on those images, so validation "
+            f"figures read high (a valid/ folder of images it never saw avoids this)")
 
 
 @dataclass
