@@ -309,3 +309,18 @@ def test_a_carved_validation_split_the_given_network_has_seen_is_noted():
     assert "likely trained on those images" in seen_valid_note(carved, 0.888, 0.816)
     assert seen_valid_note(carved, 0.82, 0.816) is None  # within noise: nothing to say
     assert seen_valid_note({"splits_made": {}}, 0.888, 0.816) is None  # a valid/ folder of its own
+
+
+def test_augment_auto_flips_a_small_image_split_only():
+    """auto: the flipped views where a codec overfits (a few thousand images), none for a large split or
+    for 1-D windows (height 1), and an explicit value as given."""
+    from tasknet_edge.data.splits import AUTO_FLIPS_MAX_SAMPLES, ArraySplit
+
+    def split(n: int, shape: tuple[int, ...]) -> ArraySplit:
+        return ArraySplit(np.zeros((n, *shape), np.float32), np.zeros(n, np.int64))
+
+    assert split(3000, (1, 32, 32)).resolve_augment("auto") == "flips"
+    assert split(AUTO_FLIPS_MAX_SAMPLES + 1, (1, 4, 4)).resolve_augment("auto") == "none"
+    assert split(3000, (4, 1, 64)).resolve_augment("auto") == "none"
+    assert split(3000, (1, 32, 32)).resolve_augment("none") == "none"
+    assert len(split(10, (1, 8, 8)).augmented(split(10, (1, 8, 8)).resolve_augment("auto"))) == 40

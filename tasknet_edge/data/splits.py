@@ -9,6 +9,10 @@ import numpy as np
 
 from tasknet_edge.errors import UserError
 
+# augment "auto": the flipped views of a training split this small (first hour: 2,696 images at 32 x 32),
+# and never more than this much memory for the four copies
+AUTO_FLIPS_MAX_SAMPLES = 20_000
+AUTO_FLIPS_MAX_BYTES = 1 << 30
 
 @dataclass
 class ArraySplit:
@@ -22,6 +26,15 @@ class ArraySplit:
 
     def head(self, n: int | None) -> ArraySplit:
         return self if n is None or n >= len(self) else ArraySplit(self.x[:n], self.y[:n])
+
+    def resolve_augment(self, augment: str) -> str:
+        """The views "auto" stands for on this split: "flips" for a small split of 2-D images (where a codec
+        overfits its few thousand images and 4 copies are cheap), else "none"; any other value as given."""
+        if augment != "auto":
+            return augment
+        x = self.x
+        small = len(x) <= AUTO_FLIPS_MAX_SAMPLES and 4 * x.nbytes <= AUTO_FLIPS_MAX_BYTES
+        return "flips" if small and x.ndim == 4 and min(x.shape[2:]) > 1 else "none"
 
     def augmented(self, augment: str) -> ArraySplit:
         """The split with fixed extra views (``TrainOptions.augment``): "flips" appends each image flipped

@@ -77,14 +77,18 @@ def build_context(recipe: Recipe | str, *, cut: str | None = None, opts: TrainOp
     if opts.test_limit:
         data = replace(data, test=data.test.head(opts.test_limit))
     task_model, info = load_task_model(recipe, data, home, log=log)  # made for the data as it is, not its views
-    if opts.augment != "none":
-        data = replace(data, train=data.train.augmented(opts.augment))
+    augment = data.train.resolve_augment(opts.augment)
+    if opts.augment == "auto":
+        log(f"augment auto: {augment}" + (" (each training image also flipped: 4x a small split)"
+                                           if augment == "flips" else ""))
+    if augment != "none":
+        data = replace(data, train=data.train.augmented(augment))
     t0 = time.time()
     cache_dir = (home or tasknet_home()) / "cache" / recipe.name
     in_shape = tuple(recipe.input_shape)
 
     def key(c: str | None, s: str) -> str:
-        views = f"-{opts.augment}" if s == "train" and opts.augment != "none" else ""
+        views = f"-{augment}" if s == "train" and augment != "none" else ""
         return cache_key(info["state_sha256"], c, data.sha256, in_shape, f"{s}-n{len(getattr(data, s))}{views}")
 
     if cut is None:

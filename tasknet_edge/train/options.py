@@ -25,7 +25,7 @@ MAX_BATCH = 1 << 16
 PRECISIONS = ("fp32", "bf16")
 TARGETS = ("task", "labels")
 MESSAGE_CHOICES = ("auto", *MESSAGES)
-AUGMENTS = ("none", "flips")
+AUGMENTS = ("none", "flips", "auto")
 
 
 def _cli(help: str, type: Any = None, choices: tuple[str, ...] | None = None) -> dict[str, Any]:
@@ -75,8 +75,9 @@ class TrainOptions:
     # computed once: "flips" adds each training image flipped left-right, up-down and both (4x the split;
     # why terrain defaults to it: its recipe's train_defaults).
     augment: str = field(default="none", metadata=_cli(
-        "Training-split views for codec training: none, or flips (each image also flipped left-right, "
-        "up-down and both: 4x the split; for data whose labels a flip keeps, such as terrain seen from orbit).",
+        "Training-split views for codec training: none; flips (each image also flipped left-right, up-down "
+        "and both: 4x the split; the task targets are f's outputs on each view); auto (flips for a training "
+        "split of at most 20,000 images, else none).",
         str, AUGMENTS))
     # None: the whole budget.  Counted in validation evaluations (one after each epoch), so it reads the
     # same on a split of 3,000 images (22 steps an epoch) as on one of 54,000 (422).
