@@ -548,6 +548,8 @@ def test_early_stopping_counts_evaluations_without_a_better_score_and_restores_t
     stopper.restore()
     assert float(net.weight[0, 0].detach()) == 2.0
     assert not EarlyStopping(None, {"net": net}).update(1, {"accuracy": 0.1, "task_loss": 1.0})
+    off = EarlyStopping(0, {"net": net})
+    assert not any(off.update(e, {"accuracy": 0.1, "task_loss": 1.0}) for e in range(1, 5))
 
 
 def test_a_point_stops_on_a_validation_plateau_and_keeps_its_best_evaluation(ctx, tmp_path, monkeypatch):
@@ -587,4 +589,5 @@ def test_patience_is_validated_and_off_by_default_for_built_in_recipes():
 
     assert train_options("mnist").patience is None
     with pytest.raises(UserError, match="patience"):
-        TrainOptions(patience=0).validate()
+        TrainOptions(patience=-1).validate()
+    TrainOptions(patience=0).validate()  # off

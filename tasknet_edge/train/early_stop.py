@@ -22,10 +22,10 @@ def validation_score(val: dict[str, float]) -> tuple[float, float]:
 class EarlyStopping:
     """The best validation score so far, the weights it was reached with, and whether to stop.
 
-    ``patience`` None: never stops and keeps no copy (the last state is the result)."""
+    ``patience`` None or 0: never stops and keeps no copy (the last state is the result)."""
 
     def __init__(self, patience: int | None, modules: dict[str, nn.Module]):
-        self.patience = patience
+        self.patience = patience or None
         self.modules = modules
         self.best_score: tuple[float, float] | None = None
         self.best_epoch = 0

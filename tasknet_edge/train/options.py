@@ -79,11 +79,11 @@ class TrainOptions:
         "and both: 4x the split; the task targets are f's outputs on each view); auto (flips for a training "
         "split of at most 20,000 images, else none).",
         str, AUGMENTS))
-    # None: the whole budget.  Counted in validation evaluations (one after each epoch), so it reads the
+    # None or 0: the whole budget.  Counted in validation evaluations (one after each epoch), so it reads the
     # same on a split of 3,000 images (22 steps an epoch) as on one of 54,000 (422).
     patience: int | None = field(default=None, metadata=_cli(
         "Early stopping: stop a point once its validation score has not improved for this many evaluations "
-        "(one per epoch) and keep its best evaluation's weights; default: the whole budget.", int))
+        "(one per epoch) and keep its best evaluation's weights; 0: off, the whole budget.", int))
     max_restarts: int = field(default=2, metadata=_cli("Retries of a stuck or non-monotone point.", int))
     data_dir: str | None = field(default=None, metadata=_cli(
         "The recipe's data from here instead of its default (mnist: an IDX folder; terrain: HiRISE v3; a user "
@@ -120,7 +120,7 @@ class TrainOptions:
             raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
         check_int("max restarts", self.max_restarts, 0, MAX_RESTARTS)
         if self.patience is not None:
-            check_int("patience", self.patience, 1, MAX_EPOCHS)
+            check_int("patience", self.patience, 0, MAX_EPOCHS)
 
 
 def check_int(name: str, value: Any, low: int, high: int | None) -> int:
