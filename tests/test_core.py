@@ -591,3 +591,20 @@ def test_patience_is_validated_and_off_by_default_for_built_in_recipes():
     with pytest.raises(UserError, match="patience"):
         TrainOptions(patience=-1).validate()
     TrainOptions(patience=0).validate()  # off
+
+
+def test_a_plateau_at_chance_is_judged_stuck_however_early_it_stops(ctx, tmp_path, monkeypatch):
+    """Early stopping must not turn a failure into a result: a point whose validation accuracy sits at
+    chance stops on its plateau before 30% of its epochs, and is judged stuck there."""
+    import tasknet_edge.train.point as tr
+
+    real_eval = tr.evaluate
+
+    def chance(c, codec, net, split, **k):
+        res = real_eval(c, codec, net, split, **k)
+        return {**res, "accuracy": 0.1, "task_loss": 2.3} if split == "valid" and k.get("limit") else res
+
+    monkeypatch.setattr(tr, "evaluate", chance)
+    opts = TrainOptions(epochs=20, limit=300, progress=False, warmup_steps=0, patience=2)
+    _, _, info = tr._train_once(ctx, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
+    assert len(info["history"]) == 3 and info["stuck"]

@@ -79,8 +79,8 @@ class TrainOptions:
         "and both: 4x the split; the task targets are f's outputs on each view); auto (flips for a training "
         "split of at most 20,000 images, else none).",
         str, AUGMENTS))
-    # None or 0: the whole budget.  Counted in validation evaluations (one after each epoch), so it reads the
-    # same on a split of 3,000 images (22 steps an epoch) as on one of 54,000 (422).
+    # None or 0: the whole budget.  Counted in validation evaluations (one after each epoch): a small split
+    # trained for a budget in steps has many (first hour: 96), a large one a few.
     patience: int | None = field(default=None, metadata=_cli(
         "Early stopping: stop a point once its validation score has not improved for this many evaluations "
         "(one per epoch) and keep its best evaluation's weights; 0: off, the whole budget.", int))

@@ -180,11 +180,12 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         save_checkpoint(last, {**a.state_dict(), "epoch": epoch + 1, "history": history, "attempt": key,
                                "early_stopping": stopper.state_dict()})
         # judged on the best epoch so far: a point that has learned is not stuck when one noisy epoch near the
-        # peak learning rate dips below the threshold
+        # peak learning rate dips below the threshold; a plateau ends the run, so it is judged now, however early
         seen = [h["valid_accuracy"] for h in history if h.get("valid_accuracy") is not None]
-        flags["stuck"] = watch_stuck and is_stuck(max(seen) if seen else None, ctx.recipe.num_classes, epoch + 1,
+        judged = opts.epochs if plateau else epoch + 1
+        flags["stuck"] = watch_stuck and is_stuck(max(seen) if seen else None, ctx.recipe.num_classes, judged,
                                                   opts.epochs)
-        flags["collapsed"] = not scheme.uses_task and is_collapsed(val["recon_loss"], mean_mse, epoch + 1, opts.epochs)
+        flags["collapsed"] = not scheme.uses_task and is_collapsed(val["recon_loss"], mean_mse, judged, opts.epochs)
         if plateau:
             log(f"  stopped early: no better validation score in {opts.patience} evaluations; keeping epoch "
                 f"{stopper.best_epoch}")
