@@ -199,6 +199,9 @@ def test_the_default_budget_is_steps_with_epochs_from_the_split_size(pretrained,
     recipe, env = pretrained
     r = get_recipe(str(recipe))
     assert train_options(r).steps == USER_TRAIN_DEFAULTS["steps"]
+    # a few thousand images overfit: flipped views where they are small images, and early stopping
+    assert train_options(r).augment == "auto" and train_options(r).patience == USER_TRAIN_DEFAULTS["patience"] > 0
+    assert train_options(r, patience=0).patience == 0 and train_options("mnist").augment == "none"
     assert train_options(r, epochs=4).steps is None and train_options(r, epochs=4).epochs == 4
     with pytest.raises(UserError, match="not both"):
         train_options(r, epochs=4, steps=100)
@@ -206,7 +209,7 @@ def test_the_default_budget_is_steps_with_epochs_from_the_split_size(pretrained,
     assert epochs_for_steps(2100, 2700, 128) == 96 and epochs_for_steps(2100, 54000, 128) == 5
     out = tmp_path / "sweep"
     res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--steps", "40", "--batch-size", "16",
-              "--out", str(out), env=env)
+              "--augment", "none", "--out", str(out), env=env)
     assert res.exit_code in (0, 3), res.output
     m = json.loads((out / "tasknet_z4_lam0.01" / "metrics.json").read_text())
     assert m["epochs"] == 7 and m["steps"] == 42  # 81 training images: 6 batches of 16, 7 epochs

@@ -8,10 +8,11 @@ from __future__ import annotations
 import math
 
 MAX_STEPS = 10_000_000
-# A recipe file's defaults when its [train] table gives neither epochs nor steps: MNIST's budget in steps,
-# and MNIST's task loss (soft targets at T = 4, no reconstruction-only warm-up), which reached f within a
-# point at Z = 3 where T = 1 with a warm-up stayed 2.3 points below.
-USER_TRAIN_DEFAULTS = {"steps": 2100, "temperature": 4.0, "warmup_steps": 0}
+# A recipe file's defaults under its [train] table: MNIST's budget in steps (replaced by epochs given there)
+# and its task loss (T = 4, no reconstruction-only warm-up); against overfitting a split of a few thousand
+# images, its flipped views (augment auto) and early stopping on the validation split.  Measured:
+# docs/figures/first_hour.json and early_stopping.json.
+USER_TRAIN_DEFAULTS = {"steps": 2100, "temperature": 4.0, "warmup_steps": 0, "augment": "auto", "patience": 8}
 
 
 def batches_per_epoch(n: int, batch_size: int) -> int:
