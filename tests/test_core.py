@@ -548,6 +548,13 @@ def test_early_stopping_counts_evaluations_without_a_better_score_and_restores_t
     stopper.restore()
     assert float(net.weight[0, 0].detach()) == 2.0
     assert not EarlyStopping(None, {"net": net}).update(1, {"accuracy": 0.1, "task_loss": 1.0})
+    # a reconstruction-only codec is scored by its reconstruction, not by the accuracy f reads from it
+    from tasknet_edge.train.early_stop import reconstruction_score
+
+    recon = EarlyStopping(1, {"net": net}, reconstruction_score)
+    assert not recon.update(1, {"accuracy": 0.5, "task_loss": 1.0, "recon_loss": 0.03})
+    assert not recon.update(2, {"accuracy": 0.4, "task_loss": 1.1, "recon_loss": 0.02})
+    assert recon.update(3, {"accuracy": 0.6, "task_loss": 0.9, "recon_loss": 0.025}) and recon.best_epoch == 2
     off = EarlyStopping(0, {"net": net})
     assert not any(off.update(e, {"accuracy": 0.1, "task_loss": 1.0}) for e in range(1, 5))
 

@@ -29,7 +29,7 @@ from tasknet_edge.store.artifacts import load_checkpoint, save_checkpoint
 
 from .budget import batches_per_epoch, epochs_for_steps
 from .context import TrainingContext, evaluate, make_codec
-from .early_stop import EarlyStopping
+from .early_stop import EarlyStopping, reconstruction_score, validation_score
 from .hardware import peak_rss_mib, use_bf16
 from .loop import NonFiniteLoss
 from .options import TrainOptions, scheme_options
@@ -151,7 +151,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         raise UserError("the training split is empty")
     steps_per_epoch = batches_per_epoch(n, opts.batch_size)
     a = new_attempt(ctx, scheme, z, opts, seed, lr, base, opts.epochs * steps_per_epoch)
-    stopper = EarlyStopping(opts.patience, a.kept())
+    stopper = EarlyStopping(opts.patience, a.kept(), validation_score if scheme.uses_task else reconstruction_score)
     key = attempt_key(ctx, scheme, z, lam, opts, seed, lr, base[1] if base else None)
     try:  # scratch of an interrupted attempt: a damaged one costs its epochs, never the sweep
         start_epoch, history = _resume(a, stopper, last, key, opts, log)
@@ -185,7 +185,9 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         judged = opts.epochs if plateau else epoch + 1
         flags["stuck"] = watch_stuck and is_stuck(max(seen) if seen else None, ctx.recipe.num_classes, judged,
                                                   opts.epochs)
-        flags["collapsed"] = not scheme.uses_task and is_collapsed(val["recon_loss"], mean_mse, judged, opts.epochs)
+        # a plateau keeps its best state, so the collapse verdict reads the best reconstruction seen
+        recon = min(h["valid_recon_loss"] for h in history) if plateau else val["recon_loss"]
+        flags["collapsed"] = not scheme.uses_task and is_collapsed(recon, mean_mse, judged, opts.epochs)
         if plateau:
             log(f"  stopped early: no better validation score in {opts.patience} evaluations; keeping epoch "
                 f"{stopper.best_epoch}")
