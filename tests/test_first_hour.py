@@ -199,6 +199,9 @@ def test_the_default_budget_is_steps_with_epochs_from_the_split_size(pretrained,
     recipe, env = pretrained
     r = get_recipe(str(recipe))
     assert train_options(r).steps == USER_TRAIN_DEFAULTS["steps"]
+    # a few thousand images overfit: flipped views where they are small images, and early stopping
+    assert train_options(r).augment == "auto" and train_options(r).patience == USER_TRAIN_DEFAULTS["patience"] > 0
+    assert train_options(r, patience=0).patience == 0 and train_options("mnist").augment == "none"
     assert train_options(r, epochs=4).steps is None and train_options(r, epochs=4).epochs == 4
     with pytest.raises(UserError, match="not both"):
         train_options(r, epochs=4, steps=100)
@@ -206,7 +209,7 @@ def test_the_default_budget_is_steps_with_epochs_from_the_split_size(pretrained,
     assert epochs_for_steps(2100, 2700, 128) == 96 and epochs_for_steps(2100, 54000, 128) == 5
     out = tmp_path / "sweep"
     res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--steps", "40", "--batch-size", "16",
-              "--out", str(out), env=env)
+              "--augment", "none", "--out", str(out), env=env)
     assert res.exit_code in (0, 3), res.output
     m = json.loads((out / "tasknet_z4_lam0.01" / "metrics.json").read_text())
     assert m["epochs"] == 7 and m["steps"] == 42  # 81 training images: 6 batches of 16, 7 epochs
@@ -298,3 +301,29 @@ def test_robot_data_in_class_name_folders_is_scored_in_the_exports_label_order(t
     Image.fromarray(np.zeros((8, 8), np.uint8)).save(tmp_path / "imgs" / "mud" / "0.png")
     with pytest.raises(UserError, match="'mud' is not a class"):
         load_inputs(str(tmp_path / "imgs"), "test", str(tmp_path / "run"), None)
+
+
+def test_a_carved_validation_split_the_given_network_has_seen_is_noted():
+    """Given weights trained on the whole train folder read its carved validation images better than the
+    test images (first hour: 88.8% vs 81.6%): said, since validation figures then read high."""
+    from tasknet_edge.models.store import seen_valid_note
+
+    carved = {"splits_made": {"valid": {"samples": 304, "fraction_of_train": 0.1, "seed": 0}}}
+    assert "likely trained on those images" in seen_valid_note(carved, 0.888, 0.816)
+    assert seen_valid_note(carved, 0.82, 0.816) is None  # within noise: nothing to say
+    assert seen_valid_note({"splits_made": {}}, 0.888, 0.816) is None  # a valid/ folder of its own
+
+
+def test_augment_auto_flips_a_small_image_split_only():
+    """auto: the flipped views where a codec overfits (a few thousand images), none for a large split or
+    for 1-D windows (height 1), and an explicit value as given."""
+    from tasknet_edge.data.splits import AUTO_FLIPS_MAX_SAMPLES, ArraySplit
+
+    def split(n: int, shape: tuple[int, ...]) -> ArraySplit:
+        return ArraySplit(np.zeros((n, *shape), np.float32), np.zeros(n, np.int64))
+
+    assert split(3000, (1, 32, 32)).resolve_augment("auto") == "flips"
+    assert split(AUTO_FLIPS_MAX_SAMPLES + 1, (1, 4, 4)).resolve_augment("auto") == "none"
+    assert split(3000, (4, 1, 64)).resolve_augment("auto") == "none"
+    assert split(3000, (1, 32, 32)).resolve_augment("none") == "none"
+    assert len(split(10, (1, 8, 8)).augmented(split(10, (1, 8, 8)).resolve_augment("auto"))) == 40

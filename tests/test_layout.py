@@ -9,8 +9,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("tasknet_edge", "cli", "export", "benchmarks")
 MAX_FUNCTION_LINES, MAX_MODULE_LINES = 80, 600
-LONG_FUNCTIONS = {("tasknet_edge/train/point.py", "_train_once"), ("tasknet_edge/train/point.py", "train_point")}
-LONG_MODULES: set[str] = set()
 
 
 def sources() -> list[Path]:
@@ -24,12 +22,12 @@ def test_no_product_function_over_80_lines():
             if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
                 if node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES:
                     long.add((path.relative_to(ROOT).as_posix(), node.name))
-    assert long <= LONG_FUNCTIONS, f"functions over {MAX_FUNCTION_LINES} lines: {sorted(long - LONG_FUNCTIONS)}"
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines: {sorted(long)}"
 
 
 def test_no_product_module_over_600_lines():
     long = {p.relative_to(ROOT).as_posix() for p in sources() if len(p.read_text().splitlines()) > MAX_MODULE_LINES}
-    assert long <= LONG_MODULES, f"modules over {MAX_MODULE_LINES} lines: {sorted(long - LONG_MODULES)}"
+    assert not long, f"modules over {MAX_MODULE_LINES} lines: {sorted(long)}"
 
 
 def test_message_kinds_are_named_only_by_their_module():

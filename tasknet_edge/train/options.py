@@ -25,7 +25,7 @@ MAX_BATCH = 1 << 16
 PRECISIONS = ("fp32", "bf16")
 TARGETS = ("task", "labels")
 MESSAGE_CHOICES = ("auto", *MESSAGES)
-AUGMENTS = ("none", "flips")
+AUGMENTS = ("none", "flips", "auto")
 
 
 def _cli(help: str, type: Any = None, choices: tuple[str, ...] | None = None) -> dict[str, Any]:
@@ -75,9 +75,15 @@ class TrainOptions:
     # computed once: "flips" adds each training image flipped left-right, up-down and both (4x the split;
     # why terrain defaults to it: its recipe's train_defaults).
     augment: str = field(default="none", metadata=_cli(
-        "Training-split views for codec training: none, or flips (each image also flipped left-right, "
-        "up-down and both: 4x the split; for data whose labels a flip keeps, such as terrain seen from orbit).",
+        "Training-split views for codec training: none; flips (each image also flipped left-right, up-down "
+        "and both: 4x the split; the task targets are f's outputs on each view); auto (flips for a training "
+        "split of at most 20,000 images, else none).",
         str, AUGMENTS))
+    # None or 0: the whole budget.  Counted in validation evaluations (one after each epoch): a small split
+    # trained for a budget in steps has many (first hour: 96), a large one a few.
+    patience: int | None = field(default=None, metadata=_cli(
+        "Early stopping: stop a point once its validation score has not improved for this many evaluations "
+        "(one per epoch) and keep its best evaluation's weights; 0: off, the whole budget.", int))
     max_restarts: int = field(default=2, metadata=_cli("Retries of a stuck or non-monotone point.", int))
     data_dir: str | None = field(default=None, metadata=_cli(
         "The recipe's data from here instead of its default (mnist: an IDX folder; terrain: HiRISE v3; a user "
@@ -113,6 +119,8 @@ class TrainOptions:
         if self.warmup_steps < 0:
             raise UserError(f"warm-up steps must be >= 0, got {self.warmup_steps}")
         check_int("max restarts", self.max_restarts, 0, MAX_RESTARTS)
+        if self.patience is not None:
+            check_int("patience", self.patience, 0, MAX_EPOCHS)
 
 
 def check_int(name: str, value: Any, low: int, high: int | None) -> int:
