@@ -51,7 +51,7 @@ EQUIVALENT = {
         "float32 pixel times 255 or 256 lands there (a pixel is within ~1e-5 of its grid or far from it)",
     "tasknet_edge.codec.schemes.x_pairwise_task_loss__mutmut_9":
         "log_softmax over dim None: torch's implicit dim for the 2-D [C, K] logits is 1, the dim given",
-    "tasknet_edge.sweep.x__run__mutmut_28":
+    "tasknet_edge.train.sweep.x__run__mutmut_28":
         "q.z <= p.z instead of <: the only point of a chain at p's own Z is p itself, never finished when its "
         "floor is asked (floor_for is called for unfinished points), and a sweep's Z are deduplicated "
         "(sweep._check_grid)",
@@ -250,7 +250,7 @@ KILLED_AFTER_RUN = {
         "tests/test_message.py::test_scalar_bytes_round_half_to_even_and_saturate_as_training_does (float32)",
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_3": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_9": "tests/test_schemes.py::test_the_schemes_and_their_flags",
-    **dict.fromkeys((f"tasknet_edge.sweep.x__run__mutmut_{n}" for n in (12, 23, 34, 36, 39, 42)), FLOOR_TEST),
+    **dict.fromkeys((f"tasknet_edge.train.sweep.x__run__mutmut_{n}" for n in (12, 23, 34, 36, 39, 42)), FLOOR_TEST),
     "tasknet_edge.export.edgetpu_check.x__partition__mutmut_10":
         "tests/test_edgetpu_check.py::test_an_op_with_no_outputs_names_no_output_tensor",
     **dict.fromkeys((f"tasknet_edge.export.edgetpu_check.x__partition__mutmut_{n}" for n in (23, 25, 27)),
@@ -259,7 +259,8 @@ KILLED_AFTER_RUN = {
 
 
 # Runs recorded before the sub-packages name their mutants by the flat module paths of then
-MOVED = (("tasknet_edge.message.", "tasknet_edge.codec.message."), ("tasknet_edge.schemes.", "tasknet_edge.codec.schemes."))
+MOVED = (("tasknet_edge.message.", "tasknet_edge.codec.message."), ("tasknet_edge.schemes.", "tasknet_edge.codec.schemes."),
+         ("tasknet_edge.sweep.", "tasknet_edge.train.sweep."))
 
 
 def _lookup(table: dict[str, str], name: str) -> str | None:
