@@ -511,19 +511,19 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
     for i in done:
         log(f"[{i + 1}/{len(plan)}] {plan[i].name}: done already, skipped")
 
+    native = getattr(recipe, "train_point", None)  # a recipe that trains its own points takes no floor
+
     def floor_for(i: int) -> float | None:
         """Best validation accuracy of a smaller Z in the same chain (for the restart rule), at most f's own:
         a small code that happens to beat f (it regularises) sets no floor above what more bytes approach."""
         p = plan[i]
-        if not (p.scheme.uses_task and p.z is not None and recipe.task == "classification"):
+        if native is not None or not (p.scheme.uses_task and p.z is not None and recipe.task == "classification"):
             return None
         prev = [chosen_valid_accuracy(done[j]) for j, q in enumerate(plan)
                 if j in done and q.chain == p.chain and q.z is not None and q.z < p.z and done[j].get("attempts")]
         if not prev:
             return None
-        ctx = ctxs.get(p.cut)
-        own = ctx.task_info.get("valid_accuracy") if ctx is not None else None
-        return min(max(prev), own) if isinstance(own, (int, float)) else max(prev)
+        return min(max(prev), ctxs[p.cut].task_info["valid_accuracy"])  # a classifier's f always has one
 
     def report(i: int, m: dict[str, Any]) -> None:
         done[i] = m
@@ -536,7 +536,6 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
 
     pending = [i for i in range(len(plan)) if i not in done]
     jobs = max(1, min(int(jobs), len(pending))) if pending else 1
-    native = getattr(recipe, "train_point", None)
     executor: Executor
     if cluster is not None and native is None and pending:
         from tasknet_edge.train.cluster import DaskExecutor
