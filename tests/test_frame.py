@@ -27,19 +27,19 @@ def test_frames_are_pinned_byte_for_byte(codec, seq, payloads, block, hexed):
 
 
 def test_a_tagged_frame_is_pinned_and_bound_to_its_key():
-    assert KEY.hex() == "f35f3fab69439a307ffc58b34d1efc48896a88a4c0d2fae805dcfa4892a583d0"
+    assert f.mac_key(b"secret").hex() == "f35f3fab69439a307ffc58b34d1efc48896a88a4c0d2fae805dcfa4892a583d0"
     data = f.encode(0x10, 1, [b"\x05"], tag_key=KEY, key_expr="tasknet/r1/0/in")
     assert data.hex() == "5010010005a4a2fc017cfd812a" and len(data) == 5 + f.TAG_BYTES
     assert f.decode(data, tag_key=KEY, key_expr="tasknet/r1/0/in") == f.Frame(0x10, 1, [b"\x05"])
     assert f.decode(data) == f.Frame(0x10, 1, [b"\x05"])  # no key here: the tag is stripped, not checked
     for kw in ({"key_expr": "tasknet/r2/0/in"}, {"key_expr": "tasknet/r1/0/in", "tag_key": f.mac_key(b"other")}):
-        with pytest.raises(f.FrameError, match="tag does not verify"):
+        with pytest.raises(f.FrameError, match="^tag does not verify$"):
             f.decode(data, **{"tag_key": KEY, **kw})
     batch = f.encode(0x10, 1, [b"ab", b"cd"], tag_key=KEY, key_expr="k")
     assert batch[0] == 0x70 and f.decode(batch, tag_key=KEY, key_expr="k").payloads == [b"ab", b"cd"]
     coded = f.encode_block(0x10, 1, 2, b"xyz", tag_key=KEY, key_expr="k")
     assert coded[0] == 0x70 and f.decode(coded, tag_key=KEY, key_expr="k") == f.Frame(0x10, 1, [b"xyz"], 2)
-    with pytest.raises(f.FrameError, match="untagged frame where a tag is required"):
+    with pytest.raises(f.FrameError, match="^untagged frame where a tag is required$"):
         f.decode(f.encode(0x10, 1, [b"\x05"]), tag_key=KEY)
 
 

@@ -174,8 +174,6 @@ def decode(data: bytes, *, codec: int | None = None, tag_key: bytes | None = Non
     if not data[0] & _BATCH:
         if len(data) - HEADER_BYTES > MAX_PAYLOAD:
             raise FrameError("oversized", f"payload of {len(data) - HEADER_BYTES} B exceeds {MAX_PAYLOAD} B")
-        if len(data) == HEADER_BYTES:
-            raise FrameError("truncated", "frame has no payload")
         return Frame(cid, seq, [data[HEADER_BYTES:]])
     return _batch(cid, seq, data)
 
