@@ -51,10 +51,11 @@ EQUIVALENT = {
         "float32 pixel times 255 or 256 lands there (a pixel is within ~1e-5 of its grid or far from it)",
     "tasknet_edge.codec.schemes.x_pairwise_task_loss__mutmut_9":
         "log_softmax over dim None: torch's implicit dim for the 2-D [C, K] logits is 1, the dim given",
-    "tasknet_edge.train.sweep.x__run__mutmut_28":
-        "q.z <= p.z instead of <: the only point of a chain at p's own Z is p itself, never finished when its "
-        "floor is asked (floor_for is called for unfinished points), and a sweep's Z are deduplicated "
-        "(sweep._check_grid)",
+    # the same mutant of floor_for, numbered 28 in the code of a0713b8 and 38 since d651796
+    **dict.fromkeys(("tasknet_edge.train.sweep.x__run__mutmut_28", "tasknet_edge.train.sweep.x__run__mutmut_38"),
+                    "q.z <= p.z instead of <: the only point of a chain at p's own Z is p itself, never finished "
+                    "when its floor is asked (floor_for is called for unfinished points), and a sweep's Z are "
+                    "deduplicated (sweep._check_grid)"),
     "tasknet_edge.codec.schemes.x_refines_one_byte__mutmut_25":
         "variational None instead of the scheme's flag at Z = 1: a variational scheme already returned False "
         "(its bytes are scalar at every Z), and for the others None and False resolve alike",
