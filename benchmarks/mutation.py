@@ -171,7 +171,13 @@ def statuses(repo: Path, files: tuple[str, ...]) -> dict[str, str]:
     return out
 
 
-def diffs(repo: Path, names: list[str], path: str) -> dict[str, str]:
+def _file_of(name: str, files: tuple[str, ...]) -> str:
+    """The one of ``files`` that mutant ``name`` (``package.module.x_function__mutmut_N``) mutates."""
+    module = name.rpartition(".x")[0]
+    return next(f for f in files if f.removesuffix(".py").replace("/", ".") == module)
+
+
+def diffs(repo: Path, names: list[str], files: tuple[str, ...]) -> dict[str, str]:
     """Each mutant's diff against the original function (mutmut's own rendering)."""
     from mutmut.configuration import reset_config
     from mutmut.mutation.diff_apply import get_diff_for_mutant
@@ -179,7 +185,7 @@ def diffs(repo: Path, names: list[str], path: str) -> dict[str, str]:
     with _cwd(repo):
         reset_config()
         try:
-            return {n: get_diff_for_mutant(n, path=Path(path)) for n in names}
+            return {n: get_diff_for_mutant(n, path=Path(_file_of(n, files))) for n in names}
         finally:
             reset_config()
 
@@ -218,7 +224,7 @@ def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: f
                        key=_natural)
         if target.inner is not None:  # mutmut mutates top-level functions: keep the nested one's mutants
             keep = inner_lines(repo, target.files[0], *target.inner)
-            d = diffs(repo, names, target.files[0])
+            d = diffs(repo, names, target.files)
             names = [n for n in names if _changed_lines(d[n]) and all(c in keep for c in _changed_lines(d[n]))]
         if not names:
             raise RuntimeError(f"{target.name}: mutmut made no mutant the patterns select")
@@ -232,7 +238,7 @@ def run_target(target: Target, *, tests_rev: str | None, jobs: int, timeout_s: f
                                f"{(res.stdout + res.stderr).strip()[-300:]}")
         counts = Counter(status.values())
         survivors = sorted(n for n, s in status.items() if s not in KILLED)
-        survivor_diffs = diffs(repo, survivors, target.files[0]) if survivors else {}
+        survivor_diffs = diffs(repo, survivors, target.files) if survivors else {}
     killed = sum(counts[s] for s in KILLED)
     return {"module": target.name, "what": target.what, "files": list(target.files), "tests": list(target.tests),
             "mutants_made": made, "mutants": len(status), "killed": killed, "counts": dict(sorted(counts.items())),
