@@ -22,11 +22,11 @@ from tasknet_edge.recipes.mpnet2d import MPNetRecipe
 class Tiny(MPNetRecipe):
     name = "mpnet-tiny"
     net_kwargs = {"encoder_width": 0.05, "planner_width": 0.05, "dropout": 0.1, "move_scale": 4.0}
-    pretrain_kwargs = {"cae_epochs": 1, "epochs": 1, "batch_size": 64, "spacing": 4.0, "patience": 1}
+    pretrain_kwargs = {"cae_epochs": 1, "epochs": 1, "batch_size": 64, "spacing": 4.0, "turn_weight": 8.0}
     codec_kwargs = {"hidden": 8}
 
 
-RECIPE = Tiny(PlanningConfig(train_envs=6, train_paths=4, seen_paths=2, valid_envs=2, valid_paths=3, unseen_envs=2,
+RECIPE = Tiny(PlanningConfig(train_envs=6, train_paths=4, seen_envs=6, seen_paths=2, valid_envs=2, valid_paths=3, unseen_envs=2,
                              unseen_paths=3, ood_envs=1, ood_paths=3, cae_envs=4))
 """
 

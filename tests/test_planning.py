@@ -106,7 +106,7 @@ def test_first_plan_success_is_before_replanning():
 
 
 def test_problems_need_a_planner_and_steps_are_short():
-    cfg = PlanningConfig(train_envs=3, train_paths=4, seen_paths=1, valid_envs=1, valid_paths=2, unseen_envs=1,
+    cfg = PlanningConfig(train_envs=3, train_paths=4, seen_envs=3, seen_paths=1, valid_envs=1, valid_paths=2, unseen_envs=1,
                          unseen_paths=2, ood_envs=1, ood_paths=2, cae_envs=1)
     splits, _ = generate(cfg)
     for sp in splits.values():  # blocked_only: no start sees its goal, so every expert path bends
@@ -129,7 +129,7 @@ def test_contraction_keeps_endpoints_and_removes_detours():
 
 
 def test_splits_are_seeded_disjoint_and_cached(tmp_path):
-    cfg = PlanningConfig(train_envs=4, train_paths=3, seen_paths=2, valid_envs=1, valid_paths=2, unseen_envs=2, unseen_paths=2, ood_envs=1,
+    cfg = PlanningConfig(train_envs=4, train_paths=3, seen_envs=4, seen_paths=2, valid_envs=1, valid_paths=2, unseen_envs=2, unseen_paths=2, ood_envs=1,
                          ood_paths=2, cae_envs=3)
     a, cae = load(cfg, tmp_path, log=lambda _m: None)
     b, _ = load(cfg, tmp_path, log=lambda _m: None)  # from the cache

@@ -32,16 +32,19 @@ SEED_BASE = {"train": 0, "unseen": 1_000_000, "cae": 2_000_000, "valid": 3_000_0
 class PlanningConfig:
     """Sizes of a build.  The defaults are the ``mpnet2d`` recipe's (generation ~1 min on one core)."""
 
-    train_envs: int = 600
-    train_paths: int = 8  # per training environment
-    seen_paths: int = 2  # per training environment (new pairs)
-    valid_envs: int = 20  # new environments that select epochs and codecs (the test splits only report)
+    # many environments, few paths each: the planner must learn to read the code of environments it has not
+    # seen, and what generalises is the number of distinct environments, not of paths in each
+    train_envs: int = 3000
+    train_paths: int = 4  # per training environment
+    seen_envs: int = 1000  # the first training environments, with new start/goal pairs
+    seen_paths: int = 1  # per seen environment
+    valid_envs: int = 40  # new environments that select epochs and codecs (the test splits only report)
     valid_paths: int = 10
     unseen_envs: int = 50
     unseen_paths: int = 20
     ood_envs: int = 25
     ood_paths: int = 20
-    cae_envs: int = 4000  # extra clouds for the obstacle auto-encoder
+    cae_envs: int = 2000  # extra clouds for the obstacle auto-encoder
     seed: int = 0
     # only problems whose straight line start -> goal collides: the others need no planner (over half of
     # random pairs among 7 boxes), and a success rate over them measures the line-of-sight check
@@ -51,6 +54,9 @@ class PlanningConfig:
         for k, v in asdict(self).items():
             if k not in ("seed", "blocked_only") and (not isinstance(v, int) or v < 1):
                 raise ValueError(f"planning config {k} must be a positive integer, got {v!r}")
+        if self.seen_envs > self.train_envs:
+            raise ValueError(f"planning config seen_envs ({self.seen_envs}) must be at most train_envs "
+                             f"({self.train_envs}): the seen test is in training environments")
 
     def sha256(self) -> str:
         cfg = {**asdict(self), "generator_version": envs.GENERATOR_VERSION}
@@ -169,7 +175,7 @@ def generate(cfg: PlanningConfig) -> tuple[dict[str, PlanningSplit], np.ndarray]
     for i in range(len(train)):
         taken.setdefault(SEED_BASE["train"] + int(train.env[i]), set()).add((tuple(train.start[i]), tuple(train.goal[i])))
     out = {"train": train,
-           "seen": split("simple2d", "train", cfg.train_envs, cfg.seen_paths, skip=taken),
+           "seen": split("simple2d", "train", cfg.seen_envs, cfg.seen_paths, skip=taken),
            "valid": split("simple2d", "valid", cfg.valid_envs, cfg.valid_paths),
            "unseen": split("simple2d", "unseen", cfg.unseen_envs, cfg.unseen_paths),
            "ood": split("mars", "ood", cfg.ood_envs, cfg.ood_paths)}

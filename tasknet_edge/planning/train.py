@@ -25,7 +25,7 @@ from torch import nn
 from .dataset import PlanningSplit
 from .envs import BOUND
 from .nets import CAE_LAMBDA, MPNet, ObstacleDecoder, contractive_penalty, dropout_on
-from .planner import metrics, plan_batch, ratio_text
+from .planner import metrics, plan_batch
 
 Log = Callable[[str], None]
 
@@ -66,74 +66,146 @@ def evaluate(step, z_env: np.ndarray, split: PlanningSplit, seed: int = 0, limit
     return {**metrics(r, sp.cost), "plan_cpu_seconds": time.process_time() - t0}
 
 
-def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encoder_width: float,
-             planner_width: float, dropout: float, move_scale: float | None = None,
-             cae_epochs: int, epochs: int, lr: float = 1e-3, batch_size: int = 128, seed: int = 0,
-             spacing: float | None = None, patience: int | None = None, valid_limit: int = 200,
-             log: Log = print) -> tuple[MPNet, dict[str, Any]]:
-    """Train MPNet (auto-encoder, then planner on the expert steps at most ``spacing`` long; stopped after
-    ``patience`` epochs without a better validation success) and return it with its record."""
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    net = MPNet(encoder_width, planner_width, dropout, move_scale)
-    t0 = time.process_time()
-    clouds = torch.as_tensor(np.concatenate([cae_clouds, splits["train"].clouds]), dtype=torch.float32)
-    clouds = clouds.reshape(len(clouds), -1)
-    dec = ObstacleDecoder(encoder_width)
-    opt = torch.optim.Adam([*net.encoder.parameters(), *dec.parameters()], lr=lr)
+CODES = ("own", "zero", "shuffled")
+
+
+def probe_embeddings(e: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Each environment's own embedding (E, Z'), a zero one (no obstacle information) and a shuffled one
+    (each environment with its neighbour's: "there are boxes", but not these)."""
+    return {"own": e, "zero": torch.zeros_like(e), "shuffled": torch.roll(e, 1, 0)}
+
+
+@torch.no_grad()
+def next_waypoint_rms(planner: nn.Module, z_env: torch.Tensor, split: PlanningSplit,
+                      spacing: float | None) -> float:
+    """RMS distance (workspace units, dropout off) of the planner's next waypoint from the expert's over a
+    split's expert steps, each environment planned with ``z_env`` (E, Z')."""
+    planner.eval()
+    env, cur, goal, nxt = (torch.as_tensor(a) for a in split.steps(spacing))
+    pred = planner(z_env[env], cur.float(), goal.float())
+    return float((pred - nxt.float()).pow(2).sum(1).mean().sqrt())
+
+
+def code_probes(planner: nn.Module, e_env: torch.Tensor, split: PlanningSplit, spacing: float | None,
+                seed: int = 0, limit: int | None = None) -> dict[str, dict[str, float]]:
+    """Whether the planner reads its obstacle code: next-waypoint RMS error, planning success and
+    first-plan success with the own, a zero and a shuffled embedding (:func:`probe_embeddings`)."""
+    codes = probe_embeddings(e_env)
+    rms = {k: next_waypoint_rms(planner, z, split, spacing) for k, z in codes.items()}
+    step = planner_step(planner)  # dropout on again after the RMS probes
+    out = {}
+    for k, z in codes.items():
+        m = evaluate(step, z.numpy(), split, seed=seed, limit=limit)
+        out[k] = {"success": m["success_rate"], "first_plan_success": m["first_plan_success"],
+                  "cost_ratio": m["cost_ratio"], "next_waypoint_rms": rms[k]}
+    return out
+
+
+def selection_score(probe: dict[str, dict[str, float]]) -> float:
+    """What selects the planner's epoch: validation success with its own code, final and first plans
+    (first plans are what the network plans itself; replanning hides a planner that ignores the code)."""
+    return probe["own"]["success"] + probe["own"]["first_plan_success"]
+
+
+def step_weights(cur: torch.Tensor, goal: torch.Tensor, nxt: torch.Tensor, turn_weight: float) -> torch.Tensor:
+    """Per expert step, 1 + ``turn_weight`` x (1 - cos) of the angle between the expert's move and the
+    straight line to the goal, normalised to mean 1: most steps head straight for the goal, and only the
+    turns (where the obstacles decide) need the code."""
+    move, to_goal = nxt - cur, goal - cur
+    cos = (move * to_goal).sum(1) / (move.norm(dim=1) * to_goal.norm(dim=1)).clamp_min(1e-9)
+    w = 1.0 + turn_weight * (1.0 - cos.clamp(-1.0, 1.0))
+    return w / w.mean()
+
+
+def train_cae(encoder: nn.Module, clouds: torch.Tensor, *, width: float, epochs: int, lr: float,
+              batch_size: int, gen: torch.Generator, log: Log) -> list[dict[str, Any]]:
+    """MPNet's first stage alone: the contractive auto-encoder on clouds (N, 2800)."""
+    dec = ObstacleDecoder(width)
+    opt = torch.optim.Adam([*encoder.parameters(), *dec.parameters()], lr=lr)
     history: list[dict[str, Any]] = []
-    for ep in range(cae_epochs):
-        net.encoder.train()
+    for ep in range(epochs):
+        encoder.train()
         tot = 0.0
         for idx in _batches(len(clouds), batch_size, gen):
             x = clouds[idx]
-            loss = ((dec(net.encoder(x)) - x) / BOUND).pow(2).mean() + CAE_LAMBDA * contractive_penalty(net.encoder)
+            loss = ((dec(encoder(x)) - x) / BOUND).pow(2).mean() + CAE_LAMBDA * contractive_penalty(encoder)
             opt.zero_grad()
             loss.backward()
             opt.step()
             tot += float(loss.detach()) * len(idx)
         history.append({"stage": "cae", "epoch": ep + 1, "loss": tot / len(clouds)})
-        log(f"pretrain cae epoch {ep + 1}/{cae_epochs}: loss {tot / len(clouds):.5f}")
-    cae_seconds = time.process_time() - t0
-    net.encoder.requires_grad_(False)
+        log(f"pretrain cae epoch {ep + 1}/{epochs}: loss {tot / len(clouds):.5f}")
+    encoder.requires_grad_(False)
+    return history
+
+
+def _probe_text(p: dict[str, dict[str, float]]) -> str:
+    return ", ".join(f"{k} {p[k]['success']:.3f} (first {p[k]['first_plan_success']:.3f}, rms "
+                     f"{p[k]['next_waypoint_rms']:.2f})" for k in CODES)
+
+
+def train_planner(net: MPNet, splits: dict[str, PlanningSplit], *, epochs: int, lr: float, batch_size: int,
+                  spacing: float | None, turn_weight: float, gen: torch.Generator, seed: int, valid_limit: int,
+                  log: Log) -> tuple[list[dict[str, Any]], int]:
+    """MPNet's second stage on the frozen embeddings: weighted next-waypoint MSE over the expert steps, the
+    learning rate annealed (cosine) over all ``epochs``; every epoch probed on the validation split and
+    the best :func:`selection_score` kept.  Returns the history and the selected epoch."""
     z_train = embed(net.encoder, splits["train"].clouds)
-    z_valid = embed(net.encoder, splits["valid"].clouds).numpy()
+    z_valid = embed(net.encoder, splits["valid"].clouds)
     env, cur, goal, nxt = (torch.as_tensor(a) for a in splits["train"].steps(spacing))
     cur, goal, nxt = cur.float(), goal.float(), nxt.float()
+    w = step_weights(cur, goal, nxt, turn_weight)
     opt = torch.optim.Adam(net.planner.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
-    best: tuple[float, dict[str, torch.Tensor]] | None = None
-    best_epoch = 0
-    t1 = time.process_time()
+    best: tuple[float, int, dict[str, torch.Tensor]] | None = None
+    history: list[dict[str, Any]] = []
     for ep in range(epochs):
         net.planner.train()
         tot = 0.0
         for idx in _batches(len(env), batch_size, gen):
             pred = net.planner(z_train[env[idx]], cur[idx], goal[idx])
-            loss = ((pred - nxt[idx]) / BOUND).pow(2).sum(1).mean()
+            loss = (w[idx] * ((pred - nxt[idx]) / BOUND).pow(2).sum(1)).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
             tot += float(loss.detach()) * len(idx)
         sched.step()
-        va = evaluate(planner_step(net.planner), z_valid, splits["valid"], seed=seed, limit=valid_limit)
-        history.append({"stage": "planner", "epoch": ep + 1, "loss": tot / len(env),
-                        "valid_success": va["success_rate"], "valid_first_plan_success": va["first_plan_success"],
-                        "valid_cost_ratio": va["cost_ratio"]})
-        log(f"pretrain planner epoch {ep + 1}/{epochs}: loss {tot / len(env):.5f}, valid success "
-            f"{va['success_rate']:.4f} (first plans {va['first_plan_success']:.4f}), cost ratio {ratio_text(va['cost_ratio'])}")
-        if best is None or va["success_rate"] > best[0]:
-            best = (va["success_rate"], {k: v.clone() for k, v in net.state_dict().items()})
-            best_epoch = ep
-        elif patience is not None and ep - best_epoch >= patience:
-            log(f"pretrain planner: no better validation success in {patience} epochs; stopping")
-            break
+        probe = code_probes(net.planner, z_valid, splits["valid"], spacing, seed=seed, limit=valid_limit)
+        score = selection_score(probe)
+        history.append({"stage": "planner", "epoch": ep + 1, "loss": tot / len(env), "valid": probe,
+                        "selection_score": score})
+        log(f"pretrain planner epoch {ep + 1}/{epochs}: loss {tot / len(env):.5f}; valid success with own / zero / "
+            f"shuffled code: {_probe_text(probe)}")
+        if best is None or score > best[0]:
+            best = (score, ep + 1, {k: v.clone() for k, v in net.planner.state_dict().items()})
     assert best is not None
-    net.load_state_dict(best[1])
+    net.planner.load_state_dict(best[2])
+    return history, best[1]
+
+
+def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encoder_width: float,
+             planner_width: float, dropout: float, move_scale: float | None = None,
+             cae_epochs: int, epochs: int, lr: float = 1e-3, batch_size: int = 128, seed: int = 0,
+             spacing: float | None = None, turn_weight: float = 0.0, valid_limit: int | None = None,
+             log: Log = print) -> tuple[MPNet, dict[str, Any]]:
+    """Train MPNet (the auto-encoder alone, then the planner on the expert steps at most ``spacing`` long,
+    :func:`train_planner`) and return it with its record."""
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    net = MPNet(encoder_width, planner_width, dropout, move_scale)
+    t0 = time.process_time()
+    clouds = torch.as_tensor(np.concatenate([cae_clouds, splits["train"].clouds]), dtype=torch.float32)
+    history = train_cae(net.encoder, clouds.reshape(len(clouds), -1), width=encoder_width, epochs=cae_epochs,
+                        lr=lr, batch_size=batch_size, gen=gen, log=log)
+    cae_seconds = time.process_time() - t0
+    t1 = time.process_time()
+    planner_history, selected = train_planner(net, splits, epochs=epochs, lr=lr, batch_size=batch_size,
+                                              spacing=spacing, turn_weight=turn_weight, gen=gen, seed=seed,
+                                              valid_limit=valid_limit, log=log)
     net.eval()
-    return net, {"history": history, "train_samples": int(len(env)), "cae_clouds": int(len(clouds)),
-                 "cae_cpu_seconds": cae_seconds, "planner_cpu_seconds": time.process_time() - t1,
-                 "selected_epoch": best_epoch + 1}
+    return net, {"history": history + planner_history, "train_samples": int(len(splits["train"].steps(spacing)[0])),
+                 "cae_clouds": int(len(clouds)), "cae_cpu_seconds": cae_seconds,
+                 "planner_cpu_seconds": time.process_time() - t1, "selected_epoch": selected}
 
 
 def train_codec(net: MPNet, codec: nn.Module, splits: dict[str, PlanningSplit], *, objective: str, lam: float,

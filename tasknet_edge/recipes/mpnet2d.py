@@ -43,10 +43,11 @@ class MPNetRecipe(Recipe):
     default_lam = 0.01
     # Sizes chosen so that generation and pre-training fit ~20 minutes of one core (README: measured): MPNet's
     # encoder, its planner's layers at half width (at full width one epoch took 4x as long) predicting moves of
-    # at most 4 units, trained on the expert's paths cut into such steps
+    # at most 4 units, trained on the expert's paths cut into such steps, the turns weighted up; the learning
+    # rate annealed over all epochs and the best validation epoch kept
     net_kwargs: dict[str, Any] = {"encoder_width": 1.0, "planner_width": 0.5, "dropout": 0.2, "move_scale": 4.0}
-    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 12, "epochs": 8, "patience": 3, "lr": 1e-3, "batch_size": 128,
-                                       "spacing": 4.0}
+    pretrain_kwargs: dict[str, Any] = {"cae_epochs": 8, "epochs": 4, "lr": 1e-3, "batch_size": 128,
+                                       "spacing": 4.0, "turn_weight": 8.0}
     # reconstruction alone runs no planner: it gets more epochs for the same time
     train_defaults: dict[str, Any] = {"epochs": 3, "baseline_epochs": 10, "message": "scalar"}
     codec_kwargs: dict[str, Any] = {"hidden": 64}
