@@ -65,46 +65,22 @@ def checks(rows: list[dict]) -> list[tuple[str, bool, str]]:
     return out
 
 
-def waypoint_errors(net, split, spacing: float | None) -> dict[str, float]:
-    """RMS error (workspace units, dropout off) of the planner's next waypoint on a split's expert steps with
-    each environment's own embedding, a zero one and a neighbour's: the cheapest probe of whether f reads
-    its obstacle code."""
-    import torch
-
-    from tasknet_edge.planning import train as T
-
-    e = T.embed(net.encoder, split.clouds)
-    env, cur, goal, nxt = (torch.as_tensor(a).float() for a in split.steps(spacing))
-    env = env.long()
-    net.planner.eval()
-    out = {}
-    with torch.no_grad():
-        for name, z in (("own", e), ("zero", torch.zeros_like(e)), ("shuffled", torch.roll(e, 1, 0))):
-            out[name] = float((net.planner(z[env], cur, goal) - nxt).pow(2).sum(1).mean().sqrt())
-    out["steps"] = float((nxt - cur).pow(2).sum(1).mean().sqrt())  # standing still, for scale
-    return out
-
-
-def references(home: Path | None = None) -> dict[str, dict[str, float]]:
-    """Final and first-plan success per split when the planner reads a **zero** embedding (no obstacle
-    information) or a **shuffled** one (another environment's): what success owes to the obstacle code."""
-    import numpy as np
-
+def references(home: Path | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """The code probes on the validation and test splits: the planner with a **zero** embedding (no
+    obstacle information) and a **shuffled** one (each environment with its neighbour's): next-waypoint RMS
+    error on the expert steps, final and first-plan success; ``own`` the RMS with the right code (its
+    planning is the uncompressed point)."""
     from tasknet_edge.planning import train as T
     from tasknet_edge.recipes import get_recipe
 
     r = get_recipe("mpnet2d")
     net, _ = r.load_task_net(home)
     splits, _ = r.planning_data(home, log=lambda _m: None)
-    out: dict[str, dict[str, float]] = {"next_waypoint_rms": waypoint_errors(net, splits["unseen"], r.spacing)}
-    step = T.planner_step(net.planner)
-    for s in SPLITS:
-        e = T.embed(net.encoder, splits[s].clouds).numpy()
-        other = np.roll(e, 1, axis=0)  # each environment planned with its neighbour's code
-        for name, z in (("zero", np.zeros_like(e)), ("shuffled", other)):
-            m = T.evaluate(step, z, splits[s])
-            out.setdefault(name, {})[s] = m["success_rate"]
-            out.setdefault(f"{name}_first_plan", {})[s] = m["first_plan_success"]
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for s in ("valid", *SPLITS):
+        e = T.embed(net.encoder, splits[s].clouds)
+        out[s] = T.code_probes(net.planner, e, splits[s], r.spacing, names=("zero", "shuffled"))
+        out[s]["own"] = {"next_waypoint_rms": T.next_waypoint_rms(net.planner, e, splits[s], r.spacing)}
     return out
 
 
@@ -114,14 +90,17 @@ def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict
     # first, whether the comparison means anything: a planner that plans as well with no obstacle code is a
     # failed task network for this experiment, whatever the curves show
     unc = _pt(rows, "uncompressed")
+    u = refs["unseen"]
     results = [("the task net uses its obstacle code: MPNet (Z=28 float) beats a zero and a shuffled embedding "
-                "(unseen, final and first plans)",
-                unc["success_unseen"] > max(refs["zero"]["unseen"], refs["shuffled"]["unseen"])
-                and unc["first_plan_success_unseen"] > max(refs["zero_first_plan"]["unseen"],
-                                                           refs["shuffled_first_plan"]["unseen"]),
-                f"{100 * unc['success_unseen']:.1f}% vs zero {100 * refs['zero']['unseen']:.1f}% and shuffled "
-                f"{100 * refs['shuffled']['unseen']:.1f}%; first plans {100 * unc['first_plan_success_unseen']:.1f}% vs "
-                f"{100 * refs['zero_first_plan']['unseen']:.1f}% and {100 * refs['shuffled_first_plan']['unseen']:.1f}%"),
+                "by more than 3 pt (unseen, final and first plans)",
+                unc["success_unseen"] - 0.03 > max(u["zero"]["success"], u["shuffled"]["success"])
+                and unc["first_plan_success_unseen"] - 0.03 > max(u["zero"]["first_plan_success"],
+                                                                  u["shuffled"]["first_plan_success"]),
+                f"{100 * unc['success_unseen']:.1f}% vs zero {100 * u['zero']['success']:.1f}% and shuffled "
+                f"{100 * u['shuffled']['success']:.1f}%; first plans {100 * unc['first_plan_success_unseen']:.1f}% vs "
+                f"{100 * u['zero']['first_plan_success']:.1f}% and {100 * u['shuffled']['first_plan_success']:.1f}%; "
+                f"next-waypoint RMS {u['own']['next_waypoint_rms']:.2f} / {u['zero']['next_waypoint_rms']:.2f} / "
+                f"{u['shuffled']['next_waypoint_rms']:.2f} units (own / zero / shuffled)"),
                *checks(rows)]
     if exported is not None:
         pl = exported["planning"]
@@ -153,7 +132,8 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path) -> Non
             ax.plot([r["z"] for r in pts], [100 * r[f"success_{s}"] for r in pts], "o-", color=COLORS[scheme],
                     label=scheme)
         ax.axhline(100 * unc[f"success_{s}"], color=COLORS["uncompressed"], ls="--", label="MPNet (float, Z=28)")
-        ax.axhline(100 * refs["zero"][s], color="grey", ls=":", label="zero embedding")
+        ax.axhline(100 * refs[s]["zero"]["success"], color="grey", ls=":", label="zero embedding")
+        ax.axhline(100 * refs[s]["shuffled"]["success"], color="grey", ls="-.", label="shuffled embedding")
         ax.set_xscale("log", base=2)
         ax.set_xticks(ZS, [str(z) for z in ZS])
         ax.set_xlabel("bottleneck Z (bytes per obstacle message)")
@@ -165,7 +145,8 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path) -> Non
         ax.plot([r["z"] for r in pts], [100 * r["first_plan_success_unseen"] for r in pts], "o-",
                 color=COLORS[scheme])
     ax.axhline(100 * unc["first_plan_success_unseen"], color=COLORS["uncompressed"], ls="--")
-    ax.axhline(100 * refs["zero_first_plan"]["unseen"], color="grey", ls=":")
+    ax.axhline(100 * refs["unseen"]["zero"]["first_plan_success"], color="grey", ls=":")
+    ax.axhline(100 * refs["unseen"]["shuffled"]["first_plan_success"], color="grey", ls="-.")
     ax.set_xscale("log", base=2)
     ax.set_xticks(ZS, [str(z) for z in ZS])
     ax.set_xlabel("bottleneck Z")
@@ -227,12 +208,10 @@ def main(argv: list[str] | None = None) -> int:
               f"unseen {ratio_text(r['cost_ratio_unseen'])}") for r in rows]
     record("mpnet_targets", "python -m tasknet_edge.benchmarks.mpnet_targets " + shlex.join(argv_used),
            [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table
-           + [(f"{name.split('_')[0]} embedding: {'first-plan' if 'first' in name else 'final'} success seen / "
-               "unseen / ood", " / ".join(f"{100 * v[s]:.1f}" for s in SPLITS) + "%")
-              for name, v in refs.items() if name != "next_waypoint_rms"]
-           + [("next-waypoint RMS error on the unseen expert steps (units): own / zero / shuffled embedding "
-               "(standing still)", " / ".join(f"{refs['next_waypoint_rms'][k]:.2f}" for k in ("own", "zero", "shuffled"))
-               + f" ({refs['next_waypoint_rms']['steps']:.2f})")],
+           + [(f"{k} embedding ({s}): success / first-plan success / next-waypoint RMS (units)",
+               f"{100 * v[k]['success']:.1f}% / {100 * v[k]['first_plan_success']:.1f}% / "
+               f"{v[k]['next_waypoint_rms']:.2f} (own code {v['own']['next_waypoint_rms']:.2f})")
+              for s, v in refs.items() for k in ("zero", "shuffled")],
            out_dir=fig_dir,
            extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "references": refs,
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",

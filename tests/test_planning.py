@@ -143,3 +143,21 @@ def test_splits_are_seeded_disjoint_and_cached(tmp_path):
     assert not np.isin(a["unseen"].clouds[:, 0, 0], a["train"].clouds[:, 0, 0]).any()
     e, cur, goal, nxt = a["train"].steps()
     assert len(e) == 2 * sum(len(a["train"].path(i)) - 1 for i in range(12))
+
+
+def test_code_probes_replace_the_code_and_turns_weigh_more():
+    import torch
+
+    from tasknet_edge.planning.train import probe_embeddings, step_weights
+
+    e = torch.arange(12.0).reshape(4, 3)
+    codes = probe_embeddings(e)
+    assert torch.equal(codes["own"], e) and not codes["zero"].any()
+    # every environment gets another environment's code, none its own
+    assert all(not torch.equal(codes["shuffled"][i], e[i]) for i in range(4))
+    assert sorted(codes["shuffled"].tolist()) == sorted(e.tolist())
+    cur, goal = torch.zeros(2, 2), torch.tensor([[10.0, 0.0], [10.0, 0.0]])
+    nxt = torch.tensor([[4.0, 0.0], [0.0, 4.0]])  # straight for the goal; a right-angle turn
+    w = step_weights(cur, goal, nxt, turn_weight=8.0)
+    assert w.mean().item() == pytest.approx(1.0) and w[1] / w[0] == pytest.approx(9.0)
+    assert torch.allclose(step_weights(cur, goal, nxt, 0.0), torch.ones(2))

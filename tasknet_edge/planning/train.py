@@ -87,10 +87,11 @@ def next_waypoint_rms(planner: nn.Module, z_env: torch.Tensor, split: PlanningSp
 
 
 def code_probes(planner: nn.Module, e_env: torch.Tensor, split: PlanningSplit, spacing: float | None,
-                seed: int = 0, limit: int | None = None) -> dict[str, dict[str, float]]:
+                seed: int = 0, limit: int | None = None, names: tuple[str, ...] = CODES) -> dict[str, dict[str, float]]:
     """Whether the planner reads its obstacle code: next-waypoint RMS error, planning success and
-    first-plan success with the own, a zero and a shuffled embedding (:func:`probe_embeddings`)."""
-    codes = probe_embeddings(e_env)
+    first-plan success with the own, a zero and a shuffled embedding (:func:`probe_embeddings`; ``names``
+    a subset of them)."""
+    codes = {k: z for k, z in probe_embeddings(e_env).items() if k in names}
     rms = {k: next_waypoint_rms(planner, z, split, spacing) for k, z in codes.items()}
     step = planner_step(planner)  # dropout on again after the RMS probes
     out = {}
