@@ -65,11 +65,43 @@ def checks(rows: list[dict]) -> list[tuple[str, bool, str]]:
     return out
 
 
-def references(home: Path | None = None) -> dict[str, dict[str, dict[str, float]]]:
+BLIND_NOISE = (1.0, 2.0)  # workspace units; MPNet's dropout moves its waypoints by about 1
+
+
+def blind_step(noise: float, seed: int = 0):
+    """A planner with no obstacle code at all: a step of at most 4 units straight at the target plus
+    Gaussian noise, as a step function of the same planning loop.  What replanning alone achieves."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+
+    def step(_z, cur, goal):
+        d = goal - cur
+        n = np.linalg.norm(d, axis=1, keepdims=True)
+        return cur + d / np.maximum(n, 1e-9) * np.minimum(n, 4.0) + noise * rng.standard_normal(cur.shape)
+    return step
+
+
+def blind_references(splits) -> dict[str, dict[str, dict[str, float]]]:
+    """Final and first-plan success of :func:`blind_step` per noise level on the test splits."""
+    import numpy as np
+
+    from tasknet_edge.planning import train as T
+
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for nz in BLIND_NOISE:
+        for s in SPLITS:
+            m = T.evaluate(blind_step(nz), np.zeros((len(splits[s].clouds), 1)), splits[s])
+            out.setdefault(f"blind_noise_{nz:g}", {})[s] = {"success": m["success_rate"], "cost_ratio": m["cost_ratio"],
+                                                            "first_plan_success": m["first_plan_success"]}
+    return out
+
+
+def references(home: Path | None = None) -> tuple[dict[str, dict[str, dict[str, float]]], dict[str, Any]]:
     """The code probes on the validation and test splits: the planner with a **zero** embedding (no
     obstacle information) and a **shuffled** one (each environment with its neighbour's): next-waypoint RMS
     error on the expert steps, final and first-plan success; ``own`` the RMS with the right code (its
-    planning is the uncompressed point)."""
+    planning is the uncompressed point); and the blind reference planners (:func:`blind_references`)."""
     from tasknet_edge.planning import train as T
     from tasknet_edge.recipes import get_recipe
 
@@ -81,7 +113,7 @@ def references(home: Path | None = None) -> dict[str, dict[str, dict[str, float]
         e = T.embed(net.encoder, splits[s].clouds)
         out[s] = T.code_probes(net.planner, e, splits[s], r.spacing, names=("zero", "shuffled"))
         out[s]["own"] = {"next_waypoint_rms": T.next_waypoint_rms(net.planner, e, splits[s], r.spacing)}
-    return out
+    return out, blind_references(splits)
 
 
 def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict[str, Any] | None
@@ -184,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
 
         rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,
                      opts=train_options(rec, progress=False))
-        refs = references()
+        refs, blind = references()
         from tasknet_edge.planning.export import export_point
 
         point = Path(args.out) / "tasknet_z4_lam0.01"
@@ -211,9 +243,12 @@ def main(argv: list[str] | None = None) -> int:
            + [(f"{k} embedding ({s}): success / first-plan success / next-waypoint RMS (units)",
                f"{100 * v[k]['success']:.1f}% / {100 * v[k]['first_plan_success']:.1f}% / "
                f"{v[k]['next_waypoint_rms']:.2f} (own code {v['own']['next_waypoint_rms']:.2f})")
-              for s, v in refs.items() for k in ("zero", "shuffled")],
+              for s, v in refs.items() for k in ("zero", "shuffled")]
+           + [(f"blind straight-line planner, noise {name.split('_')[-1]} units: success / first-plan success "
+               "seen, unseen, ood", ", ".join(f"{100 * v[s]['success']:.1f}% / {100 * v[s]['first_plan_success']:.1f}%"
+                                                for s in SPLITS)) for name, v in blind.items()],
            out_dir=fig_dir,
-           extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "references": refs,
+           extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "references": refs, "blind": blind,
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
                                                           "generation_cpu_seconds", "pretrain", "net", "planning")},
                   "cpu_seconds_this_run": time.process_time() - c0, "wall_seconds_this_run": time.time() - t0,
