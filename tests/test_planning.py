@@ -106,7 +106,7 @@ def test_first_plan_success_is_before_replanning():
 
 
 def test_problems_need_a_planner_and_steps_are_short():
-    cfg = PlanningConfig(train_envs=3, train_paths=4, seen_paths=1, valid_envs=1, valid_paths=2, unseen_envs=1,
+    cfg = PlanningConfig(train_envs=3, train_paths=4, seen_envs=3, seen_paths=1, valid_envs=1, valid_paths=2, unseen_envs=1,
                          unseen_paths=2, ood_envs=1, ood_paths=2, cae_envs=1)
     splits, _ = generate(cfg)
     for sp in splits.values():  # blocked_only: no start sees its goal, so every expert path bends
@@ -129,7 +129,7 @@ def test_contraction_keeps_endpoints_and_removes_detours():
 
 
 def test_splits_are_seeded_disjoint_and_cached(tmp_path):
-    cfg = PlanningConfig(train_envs=4, train_paths=3, seen_paths=2, valid_envs=1, valid_paths=2, unseen_envs=2, unseen_paths=2, ood_envs=1,
+    cfg = PlanningConfig(train_envs=4, train_paths=3, seen_envs=4, seen_paths=2, valid_envs=1, valid_paths=2, unseen_envs=2, unseen_paths=2, ood_envs=1,
                          ood_paths=2, cae_envs=3)
     a, cae = load(cfg, tmp_path, log=lambda _m: None)
     b, _ = load(cfg, tmp_path, log=lambda _m: None)  # from the cache
@@ -143,3 +143,21 @@ def test_splits_are_seeded_disjoint_and_cached(tmp_path):
     assert not np.isin(a["unseen"].clouds[:, 0, 0], a["train"].clouds[:, 0, 0]).any()
     e, cur, goal, nxt = a["train"].steps()
     assert len(e) == 2 * sum(len(a["train"].path(i)) - 1 for i in range(12))
+
+
+def test_code_probes_replace_the_code_and_turns_weigh_more():
+    import torch
+
+    from tasknet_edge.planning.train import probe_embeddings, step_weights
+
+    e = torch.arange(12.0).reshape(4, 3)
+    codes = probe_embeddings(e)
+    assert torch.equal(codes["own"], e) and not codes["zero"].any()
+    # every environment gets another environment's code, none its own
+    assert all(not torch.equal(codes["shuffled"][i], e[i]) for i in range(4))
+    assert sorted(codes["shuffled"].tolist()) == sorted(e.tolist())
+    cur, goal = torch.zeros(2, 2), torch.tensor([[10.0, 0.0], [10.0, 0.0]])
+    nxt = torch.tensor([[4.0, 0.0], [0.0, 4.0]])  # straight for the goal; a right-angle turn
+    w = step_weights(cur, goal, nxt, turn_weight=8.0)
+    assert w.mean().item() == pytest.approx(1.0) and w[1] / w[0] == pytest.approx(9.0)
+    assert torch.allclose(step_weights(cur, goal, nxt, 0.0), torch.ones(2))
