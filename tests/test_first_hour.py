@@ -89,6 +89,50 @@ def test_a_layout_without_train_or_with_two_validation_folders_is_one_line(tmp_p
         load_user_data(SPEC, root, (1, 8, 8), "t")
 
 
+def test_with_given_weights_validation_is_carved_from_the_test_folder(tmp_path):
+    """A network trained elsewhere saw its train folder: its validation images come from the test folder
+    (30% of it, stratified, seeded), the rest is the test split; split.valid_from overrides; without a
+    test folder validation still comes from train, and asking for test there is one line."""
+    import numpy as np
+    from tasknet_edge.data.layouts import split_notes
+    from tasknet_edge.data.user import load_user_data
+    from tasknet_edge.errors import UserError
+
+    root = photo_folders(tmp_path / "photos", {"train": 20, "test": 10})
+    data, _ = load_user_data(SPEC, root, (1, 8, 8), "t", valid_from="test")
+    made = data.info["splits_made"]["valid"]
+    assert made["from"] == "test" and made["fraction_of_test"] == 0.3 and made["seed"] == 1
+    assert data.info["class_counts"]["valid"] == [3, 3, 3] and data.info["class_counts"]["test"] == [7, 7, 7]
+    assert len(data.train) == 60 and "valid made from test" in data.info["splits"]
+    assert "held out of the test split" in " ".join(split_notes(data.info))
+    whole, _ = load_user_data(SPEC, root, (1, 8, 8), "t")  # the same images, split the old way
+    assert np.isin(data.valid.x.reshape(9, -1)[:, 0], whole.test.x.reshape(30, -1)[:, 0]).all()
+    back, _ = load_user_data({**SPEC, "split": {**SPEC["split"], "valid_from": "train"}}, root, (1, 8, 8), "t",
+                             valid_from="test")
+    assert back.info["splits_made"]["valid"]["from"] == "train" and len(back.test) == 30
+    flat = photo_folders(tmp_path / "only-train", {"train": 20})
+    alone, _ = load_user_data(SPEC, flat, (1, 8, 8), "t", valid_from="test")
+    assert alone.info["splits_made"]["valid"]["from"] == "train"
+    with pytest.raises(UserError, match="needs a test split"):
+        load_user_data({**SPEC, "split": {"valid_from": "test"}}, flat, (1, 8, 8), "t")
+    with pytest.raises(UserError, match="valid_from must be one of train, test"):
+        load_user_data({**SPEC, "split": {"valid_from": "tset"}}, root, (1, 8, 8), "t")
+
+
+def test_a_recipe_with_weights_validates_on_test_images_and_says_so_in_the_metrics(tmp_path):
+    import torch
+    from tasknet_edge.recipes import get_recipe
+
+    d = tmp_path / "r"
+    no_weights = get_recipe(str(user_recipe(d)))
+    assert no_weights.load_data().info["splits_made"]["valid"]["from"] == "train"
+    torch.save(no_weights.build_task_model().state_dict(), d / "w.pt")
+    (d / "mynet.toml").write_text(USER_TOML.format(width=3, extra="").replace('cuts = "auto"',
+                                                                             'cuts = "auto"\nweights = "w.pt"'))
+    data = get_recipe(str(d / "mynet.toml")).load_data()
+    assert data.info["splits_made"]["valid"]["from"] == "test" and len(data.test) == 21
+
+
 def test_npz_and_csv_layouts_carve_the_missing_splits(tmp_path):
     from tasknet_edge.data.user import load_user_data
 
@@ -188,6 +232,8 @@ def test_a_point_still_at_chance_after_its_restarts_is_stuck_with_its_own_exit_c
     points = json.loads((out / "results.json").read_text())
     assert points["summary"]["stuck_points"] == ["tasknet Z=4"]
     assert points["points"][0]["stuck"] is True and points["points"][0]["restarts"] == 1
+    assert points["points"][0]["data_splits"].endswith("valid made from train: stratified by class, seed 0, "
+                                                      "valid 0.1 of it")  # what early stopping read
 
 
 def test_the_default_budget_is_steps_with_epochs_from_the_split_size(pretrained, tmp_path):

@@ -20,6 +20,10 @@ from tasknet_edge.errors import UserError
 SPLITS = ("train", "valid", "test")
 SPLIT_DIRS = {"train": ("train",), "valid": ("valid", "val", "validation"), "test": ("test",)}
 DEFAULT_FRACTIONS = {"valid": 0.1, "test": 0.1}
+VALID_SOURCES = ("train", "test")
+# the share of a test split held out to validate when validation comes from it: enough images for a steady
+# early-stopping score (first hour: 300 of 1,000), most of them left to report on
+VALID_OF_TEST = 0.3
 
 
 def find_split_dirs(root: Path) -> dict[str, Path] | None:
@@ -49,38 +53,70 @@ def check_fractions(split: dict[str, Any], where: str) -> tuple[float, float, in
         raise UserError(f"{where}: split.valid + split.test must leave at least 10% to train, got {valid + test:g}")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise UserError(f"{where}: split.seed must be an integer in 0..{2**32 - 1}, got {seed!r}")
+    if split.get("valid_from", "train") not in VALID_SOURCES:
+        raise UserError(f"{where}: split.valid_from must be one of {', '.join(VALID_SOURCES)}, got "
+                        f"{split['valid_from']!r}")
     return float(valid), float(test), int(seed)
 
 
-def complete_splits(y: np.ndarray, given: dict[str, np.ndarray], split: dict[str, Any],
-                    where: str) -> tuple[dict[str, np.ndarray], str, dict[str, Any]]:
+def valid_source(split: dict[str, Any], given: dict[str, Any], default: str, where: str) -> str:
+    """Where a missing validation split is carved from: ``split.valid_from`` when given, else ``default``
+    ("test" only where the files give a test split to carve it from)."""
+    source = split.get("valid_from")
+    if source is None:
+        return default if default != "test" or "test" in given else "train"
+    if source == "test" and "test" not in given:
+        raise UserError(f"{where}: split.valid_from = 'test' needs a test split in the files (a test/ folder or "
+                        f"x_test); there is none, so validation can only come from train")
+    return source
+
+
+def complete_splits(y: np.ndarray, given: dict[str, np.ndarray], split: dict[str, Any], where: str,
+                    valid_from: str = "train") -> tuple[dict[str, np.ndarray], str, dict[str, Any]]:
     """Index sets of all three splits from the ones the files give (``train`` at least): each missing one
-    is carved from train, stratified by class with ``split``'s seed and fraction (of train).  Returns the
-    index sets, how they were made (one line), and what was carved (for the manifest)."""
+    is carved from train, stratified by class with ``split``'s seed and fraction (of train); a missing
+    validation split from the test split instead (:data:`VALID_OF_TEST` of it) where :func:`valid_source`
+    says so.  Returns the index sets, how they were made (one line), and what was carved (for the manifest)."""
     missing = [s for s in SPLITS if s not in given]
     if not missing:
         return given, "given by the files", {}
     valid, test, seed = check_fractions(split, where)
-    frac = {"valid": valid if "valid" in missing else 0.0, "test": test if "test" in missing else 0.0}
-    train = np.asarray(given["train"])
-    parts = stratified_split(y[train], frac["valid"], frac["test"], seed)
-    out = {**given, "train": train[parts["train"]]}
-    made: dict[str, Any] = {}
-    for s in missing:
-        out[s] = train[parts[s]]
-        made[s] = {"from": "train", "fraction_of_train": frac[s], "seed": seed, "stratified": True,
-                   "samples": int(len(out[s]))}
+    out, made, hows = dict(given), {}, []
+    if "valid" in missing and valid_source(split, given, valid_from, where) == "test":
+        held = np.asarray(given["test"])
+        parts = stratified_split(y[held], VALID_OF_TEST, 0.0, seed)
+        out["valid"], out["test"] = held[parts["valid"]], held[parts["train"]]
+        made["valid"] = {"from": "test", "fraction_of_test": VALID_OF_TEST, "seed": seed, "stratified": True,
+                         "samples": int(len(out["valid"]))}
+        missing.remove("valid")
+        hows.append(f"valid made from test: stratified by class, seed {seed}, {VALID_OF_TEST:g} of it (the "
+                    f"network's weights were given: it never saw those images)")
+    if missing:
+        frac = {"valid": valid if "valid" in missing else 0.0, "test": test if "test" in missing else 0.0}
+        train = np.asarray(given["train"])
+        parts = stratified_split(y[train], frac["valid"], frac["test"], seed)
+        out["train"] = train[parts["train"]]
+        for s in missing:
+            out[s] = train[parts[s]]
+            made[s] = {"from": "train", "fraction_of_train": frac[s], "seed": seed, "stratified": True,
+                       "samples": int(len(out[s]))}
+        hows.append(f"{' and '.join(missing)} made from train: stratified by class, seed {seed}, "
+                    + ", ".join(f"{s} {frac[s]:g} of it" for s in missing))
     have = ", ".join(s for s in SPLITS if s in given)
-    how = (f"{have} given by the files; {' and '.join(missing)} made from train: stratified by class, seed {seed}, "
-           + ", ".join(f"{s} {frac[s]:g} of it" for s in missing))
-    return out, how, made
+    return out, f"{have} given by the files; " + "; ".join(hows), made
 
 
 def split_notes(info: dict[str, Any]) -> list[str]:
     """What a command says about splits made from the training split (the test split loudly)."""
     made = info.get("splits_made") or {}
     lines = []
-    if "valid" in made:
+    if made.get("valid", {}).get("from") == "test":
+        v = made["valid"]
+        lines.append(f"note: no validation split in the data, and the network's weights were given: {v['samples']} "
+                     f"samples ({100 * v['fraction_of_test']:g}% of test, stratified by class, seed {v['seed']}) are "
+                     f"held out of the test split to validate, on images it never saw; test figures come from the "
+                     f"rest (give split.valid_from = 'train' to carve validation from train instead)")
+    elif "valid" in made:
         v = made["valid"]
         lines.append(f"note: no validation split in the data: {v['samples']} samples ({100 * v['fraction_of_train']:g}% "
                      f"of train, stratified by class, seed {v['seed']}) are held out of training to validate")

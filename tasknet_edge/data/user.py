@@ -53,16 +53,17 @@ def files_sha256(paths: Sequence[Path], root: Path | None = None) -> str:
 
 
 def _assemble(x: np.ndarray, y: np.ndarray, given: dict[str, np.ndarray] | None, split: dict[str, Any],
-              where: str, stratify: bool = True) -> tuple[dict[str, ArraySplit], str, dict[str, Any]]:
-    """Splits from arrays: the given index sets (the missing ones carved from train), or a seeded split
-    (stratified by class unless not); how they were made, and what was carved from train."""
+              where: str, stratify: bool = True,
+              valid_from: str = "train") -> tuple[dict[str, ArraySplit], str, dict[str, Any]]:
+    """Splits from arrays: the given index sets (the missing ones carved: ``complete_splits``), or a seeded
+    split (stratified by class unless not); how they were made, and what was carved."""
     made: dict[str, Any] = {}
     if given is None:
         valid, test, seed = check_fractions(split, where)
         given = stratified_split(y if stratify else np.zeros(len(y), np.int64), valid, test, seed)
         how = f"made: {'stratified by class' if stratify else 'random'}, seed {seed}, valid {valid:g}, test {test:g}"
     else:
-        given, how, made = complete_splits(y, given, split, where)
+        given, how, made = complete_splits(y, given, split, where, valid_from)
     out = {s: ArraySplit(np.ascontiguousarray(x[i]), y[i]) for s, i in given.items()}
     for s in SPLITS:
         if len(out[s]) == 0:
@@ -170,8 +171,8 @@ def infer_classes(spec: dict[str, Any], path: Path, where: str) -> tuple[int, li
                     f"num_classes or [data] classes")
 
 
-def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str] | None,
-                      split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[str], list[Path], str]:
+def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str] | None, split: dict[str, Any],
+                      valid_from: str = "train") -> tuple[dict[str, ArraySplit], list[str], list[Path], str]:
     """``root/<class>/*.png`` (or ``root/{train,valid,test}/<class>/*``): RGB or grey images of exactly the
     declared size (checked on each header before decoding), pixels scaled to [0, 1] (16-bit ones from
     0..65535, palette ones through their palette).  Dotfiles (macOS ``._x.png``) are skipped and counted."""
@@ -220,7 +221,7 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
     else:
         x, y = read(root)
         given = None
-    out, how, made = _assemble(x, y, given, split, f"image folder {str(root)!r}")
+    out, how, made = _assemble(x, y, given, split, f"image folder {str(root)!r}", valid_from=valid_from)
     if hidden:
         how += f"; {len(hidden)} hidden files skipped (e.g. {hidden[0].name})"
         print(f"note: image folder {str(root)!r}: skipped {len(hidden)} hidden files (dotfiles such as "
@@ -228,8 +229,8 @@ def load_image_folder(root: Path, input_shape: Sequence[int], classes: list[str]
     return out, names, files, (how, made)
 
 
-def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any],
-             task: str = "classification") -> tuple[dict[str, ArraySplit], list[Path], str]:
+def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any], task: str = "classification",
+             valid_from: str = "train") -> tuple[dict[str, ArraySplit], list[Path], str]:
     """An ``.npz`` with ``x`` and ``y`` (split here) or ``x_train, y_train, x_valid, y_valid, x_test, y_test``;
     ``y`` integer class labels (N,), or float targets (N,) / (N, M) for a regression."""
     try:
@@ -269,7 +270,8 @@ def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any],
         x = x.astype(np.float32)
         _check_shape(x, input_shape, where)
         # no classes to stratify by: one seeded random split
-        out, how, made = _assemble(x, y.astype(np.float32), given, split, where, stratify=False)
+        out, how, made = _assemble(x, y.astype(np.float32), given, split, where, stratify=False,
+                                   valid_from=valid_from)
         return out, [path], (how, made)
     if not np.issubdtype(x.dtype, np.number) or not np.issubdtype(y.dtype, np.integer) or y.ndim != 1:
         raise UserError(f"{where}: x must be numeric and y integer class labels of shape (N,), got x {x.dtype}, "
@@ -278,12 +280,13 @@ def load_npz(path: Path, input_shape: Sequence[int], split: dict[str, Any],
     if x.ndim == len(input_shape) and tuple(x.shape[1:]) == tuple(input_shape)[1:] and input_shape[0] == 1:
         x = x[:, None]  # (N, H, W) grey images
     _check_shape(x, input_shape, where)
-    out, how, made = _assemble(x, y.astype(np.int64), given, split, where)
+    out, how, made = _assemble(x, y.astype(np.int64), given, split, where, valid_from=valid_from)
     return out, [path], (how, made)
 
 
 def load_csv_windows(root: Path, columns: list[str], label_column: str, classes: list[str], window: int,
-                     stride: int | None, split: dict[str, Any]) -> tuple[dict[str, ArraySplit], list[Path], str, dict]:
+                     stride: int | None, split: dict[str, Any],
+                     valid_from: str = "train") -> tuple[dict[str, ArraySplit], list[Path], str, dict]:
     """CSV logs (one file, or a folder of ``*.csv``, or ``train/ valid/ test/`` folders of them) with a column
     per sensor and a label per sample, cut into windows of ``window`` samples every ``stride`` samples.
     A window takes its samples' label; a window across a label change is dropped (counted).  Inputs are
@@ -325,7 +328,7 @@ def load_csv_windows(root: Path, columns: list[str], label_column: str, classes:
         x = np.stack(parts[None][0]).astype(np.float32)
         y = np.asarray(parts[None][1], np.int64)
         given = None
-    out, how, made = _assemble(x, y, given, split, f"csv-windows {str(root)!r}")
+    out, how, made = _assemble(x, y, given, split, f"csv-windows {str(root)!r}", valid_from=valid_from)
     return out, files, (how, made), {"windows_dropped_across_label_changes": dropped, "window": window, "stride": stride}
 
 
@@ -384,21 +387,22 @@ class _Read:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _read_image_folder(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str,
-                       **_: Any) -> _Read:
+def _read_image_folder(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str, *,
+                       valid_from: str, **_: Any) -> _Read:
     if not path.is_dir():
         raise UserError(f"{where}: an image folder must be a directory, {str(path)!r} is not")
     if input_shape is None:
         raise UserError(f"{where}: an image folder needs data.input_shape = [C, H, W]")
-    parts, classes, files, how = load_image_folder(path, input_shape, spec.get("classes"), spec.get("split") or {})
+    parts, classes, files, how = load_image_folder(path, input_shape, spec.get("classes"), spec.get("split") or {},
+                                                   valid_from)
     return _Read(parts, classes, how, files_sha256(files, path))
 
 
 def _read_npz(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str, *, task: str,
-              **_: Any) -> _Read:
+              valid_from: str, **_: Any) -> _Read:
     if input_shape is None:
         raise UserError(f"{where}: npz data needs data.input_shape")
-    parts, files, how = load_npz(path, input_shape, spec.get("split") or {}, task)
+    parts, files, how = load_npz(path, input_shape, spec.get("split") or {}, task, valid_from)
     return _Read(parts, spec.get("classes"), how, files_sha256(files, path.parent))
 
 
@@ -414,15 +418,16 @@ def _read_idx(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | Non
                  (sp.info["splits"], {}), sp.sha256)
 
 
-def _read_csv_windows(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str,
-                      **_: Any) -> _Read:
+def _read_csv_windows(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str, *,
+                      valid_from: str, **_: Any) -> _Read:
     columns, classes = spec.get("columns"), spec.get("classes")
     if not isinstance(columns, list) or not columns or not all(isinstance(c, str) for c in columns):
         raise UserError(f"{where}: csv-windows needs data.columns, a list of column names")
     if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
         raise UserError(f"{where}: csv-windows needs data.classes, the label values in class order")
     parts, files, how, extra = load_csv_windows(path, columns, str(spec.get("label_column", "label")), classes,
-                                                spec.get("window", 64), spec.get("stride"), spec.get("split") or {})
+                                                spec.get("window", 64), spec.get("stride"), spec.get("split") or {},
+                                                valid_from)
     if input_shape is not None:
         _check_shape(parts["train"].x, input_shape, where)
     return _Read(parts, classes, how, files_sha256(files, path if path.is_dir() else path.parent), extra)
@@ -445,15 +450,17 @@ def _class_counts(parts: dict[str, ArraySplit], n_classes: int, where: str) -> d
 
 
 def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] | None, where: str,
-                   num_classes: int | None = None, task: str = "classification") -> tuple[Splits, list[str] | None]:
+                   num_classes: int | None = None, task: str = "classification",
+                   valid_from: str = "train") -> tuple[Splits, list[str] | None]:
     """Read a recipe's ``[data]`` table from ``path`` into Splits (inputs normalised, splits recorded);
-    returns the splits and the class names when the files name them."""
+    returns the splits and the class names when the files name them.  ``valid_from``: where a missing
+    validation split is carved from unless ``split.valid_from`` says (``layouts.valid_source``)."""
     fmt = spec.get("format")
     if fmt not in FORMATS:
         raise UserError(f"{where}: data.format {fmt!r} is not known; valid: {', '.join(FORMATS)}")
     if not path.exists():
         raise UserError(f"{where}: data path {str(path)!r} does not exist")
-    r = _READERS[fmt](spec, path, input_shape, where, num_classes=num_classes, task=task)
+    r = _READERS[fmt](spec, path, input_shape, where, num_classes=num_classes, task=task, valid_from=valid_from)
     if task == "regression":
         return _regression_splits(spec, path, r.parts, r.how[0], r.digest, where), None
     classes = r.classes

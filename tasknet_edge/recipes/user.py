@@ -23,7 +23,9 @@ A TOML recipe (all paths relative to the file)::
     path = "/usr/share/datasets/fashion-mnist"   # --data-dir overrides it
     input_shape = [1, 28, 28]
     normalize = "none"                    # none | standardize | {mean = [...], std = [...]}
-    split = { valid = 0.1, test = 0.1, seed = 0 }   # for the splits the files do not give (carved from train)
+    split = { valid = 0.1, test = 0.1, seed = 0 }   # for the splits the files do not give (carved from train;
+                                          # with weights given and a test split, valid is 30% of test:
+                                          # valid_from = "train" | "test" says which)
     # classes = [...]                     # else [recipe] num_classes, else counted from the class folders
 
     [pretrain]  epochs, lr, batch_size, weight_decay, label_smoothing, augment (none|shift|fliprot)
@@ -320,7 +322,9 @@ class ConfigRecipe(Recipe):
             path = Path(out)
         else:
             raise UserError(f"{self.where}: [data] needs a path (or a generator), or pass --data-dir")
-        data, classes = load_user_data(d, path, self.input_shape, self.where, self.num_classes, task=self.task)
+        # a network trained elsewhere most likely saw the whole train folder: validate on images it never saw
+        data, classes = load_user_data(d, path, self.input_shape, self.where, self.num_classes, task=self.task,
+                                       valid_from="test" if self.weights_file is not None else "train")
         if data_dir is None and d.get("generator"):
             data.info["user_data"] = False  # the recipe's own (generated) data
             data.info["generator"] = d["generator"]

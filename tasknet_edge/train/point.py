@@ -329,7 +329,8 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     recipe = ctx.recipe
     base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
             "task_metric": "accuracy" if recipe.task == "classification" else "task_loss",
-            "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
+            "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy"),
+            "data_splits": ctx.data.info.get("splits")}  # how valid was made: what early stopping read
     t0 = time.time()
     if not scheme.trains_codec:
         return uncompressed_metrics(ctx, base)
