@@ -93,7 +93,6 @@ def test_with_given_weights_validation_is_carved_from_the_test_folder(tmp_path):
     """A network trained elsewhere saw its train folder: its validation images come from the test folder
     (30% of it, stratified, seeded), the rest is the test split; split.valid_from overrides; without a
     test folder validation still comes from train, and asking for test there is one line."""
-    import numpy as np
     from tasknet_edge.data.layouts import split_notes
     from tasknet_edge.data.user import load_user_data
     from tasknet_edge.errors import UserError
@@ -121,6 +120,7 @@ def test_with_given_weights_validation_is_carved_from_the_test_folder(tmp_path):
 
 def test_a_recipe_with_weights_validates_on_test_images_and_says_so_in_the_metrics(tmp_path):
     import torch
+
     from tasknet_edge.recipes import get_recipe
 
     d = tmp_path / "r"
