@@ -318,6 +318,11 @@ def test_tasknet_init_writes_a_recipe_that_runs_or_refuses_in_one_line(tmp_path)
     bad = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "photos"),
               "--weights", str(tmp_path / "w5.pt"), "--out", str(tmp_path / "bad.toml"))
     assert "do not fit" in one_error_line(bad) and not (tmp_path / "bad.toml").exists()
+    torch.save(build(num_classes=3).state_dict(), tmp_path / "w3.pt")  # weights given: it saw train/
+    good = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "photos"),
+               "--weights", str(tmp_path / "w3.pt"), "--out", str(tmp_path / "w3.toml"))
+    assert good.exit_code == 0, good.output
+    assert "valid made from test" in (tmp_path / "w3.toml").read_text() and "valid made from train" in text
     (tmp_path / "flat").mkdir()
     (tmp_path / "flat" / "a.png").write_bytes((tmp_path / "photos" / "train" / "dark" / "0.png").read_bytes())
     bad = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "flat"),

@@ -152,8 +152,14 @@ def recipe_text(name: str, data: DataFacts, model: ModelFacts, out_dir: Path) ->
     if data.splits:
         given = ", ".join(f"{s}/ ({n})" for s, n in data.splits.items())
         missing = [s for s in ("valid", "test") if s not in data.splits]
-        layout = f"# splits: {given} given by the files" + (
-            f"; {' and '.join(missing)} made from train (10% of it, stratified by class, seed 0)" if missing else "")
+        made = []
+        if "valid" in missing and model.weights and "test" in data.splits:  # layouts.valid_source
+            missing.remove("valid")
+            made.append("valid made from test (30% of it, stratified by class, seed 0: the network was trained on "
+                        "train/, so it validates on images it never saw)")
+        if missing:
+            made.append(f"{' and '.join(missing)} made from train (10% of it, stratified by class, seed 0)")
+        layout = f"# splits: {given} given by the files" + "".join(f"; {m}" for m in made)
     else:
         layout = "# splits: none in the files; made here: valid 10%, test 10%, stratified by class, seed 0"
     classes = ", ".join(_toml_str(c) for c in data.classes) if data.classes else None
