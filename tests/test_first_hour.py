@@ -105,6 +105,7 @@ def test_with_given_weights_validation_is_carved_from_the_test_folder(tmp_path):
     assert len(data.train) == 60 and "valid made from test" in data.info["splits"]
     assert "held out of the test split" in " ".join(split_notes(data.info))
     whole, _ = load_user_data(SPEC, root, (1, 8, 8), "t")  # the same images, split the old way
+    assert whole.sha256 != data.sha256  # other splits: no cache or stored network of the one is the other's
     assert np.isin(data.valid.x.reshape(9, -1)[:, 0], whole.test.x.reshape(30, -1)[:, 0]).all()
     back, _ = load_user_data({**SPEC, "split": {**SPEC["split"], "valid_from": "train"}}, root, (1, 8, 8), "t",
                              valid_from="test")

@@ -473,6 +473,8 @@ def load_user_data(spec: dict[str, Any], path: Path, input_shape: Sequence[int] 
             "class_counts": counts, "normalisation": norm, **r.extra}
     if classes:
         info["classes"] = list(classes)
+    if made.get("valid", {}).get("from") == "test":  # other splits of the same files: another data hash
+        spec = {**spec, "split": {**(spec.get("split") or {}), "valid_from": "test"}}
     return _splits(spec, path, parts, fmt, r.digest, info), classes
 
 
