@@ -366,6 +366,21 @@ def test_a_carved_validation_split_the_given_network_has_seen_is_noted():
     assert seen_valid_note({"splits_made": {}}, 0.888, 0.816) is None  # a valid/ folder of its own
 
 
+def test_a_recipe_file_without_a_codec_table_gets_the_image_codec_for_images_only(tmp_path):
+    """Images get the wider, batch-normed codec that reads photos (first hour: 65% -> see first_hour.json);
+    1-D windows keep the library's codec, and a [codec] table is taken as written."""
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.recipes.user import USER_IMAGE_CODEC
+
+    r = get_recipe(str(user_recipe(tmp_path / "a")))
+    assert r.codec_kwargs == USER_IMAGE_CODEC and USER_IMAGE_CODEC["norm"] is True
+    assert get_recipe(str(user_recipe(tmp_path / "b", extra="[codec]\nhidden = 64"))).codec_kwargs == {"hidden": 64}
+    windows = (tmp_path / "a" / "mynet.toml").read_text().replace("[1, 8, 8]", "[3, 1, 64]")
+    windows = windows.replace('format = "image-folder"', 'format = "npz"').replace('"mynet"', '"w"\nnum_classes = 3')
+    (tmp_path / "a" / "w.toml").write_text(windows)
+    assert get_recipe(str(tmp_path / "a" / "w.toml")).codec_kwargs == {}
+
+
 def test_augment_auto_flips_a_small_image_split_only():
     """auto: the flipped views where a codec overfits (a few thousand images), none for a large split or
     for 1-D windows (height 1), and an explicit value as given."""

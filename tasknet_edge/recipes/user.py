@@ -31,7 +31,8 @@ A TOML recipe (all paths relative to the file)::
     [pretrain]  epochs, lr, batch_size, weight_decay, label_smoothing, augment (none|shift|fliprot)
     [train]     any 'tasknet train' option (epochs, steps, temperature, ...): the recipe's defaults
                 (without epochs or steps: tasknet_edge.train.budget.USER_TRAIN_DEFAULTS, a budget in steps)
-    [codec]     channels, hidden, out_activation (none|sigmoid), norm
+    [codec]     channels, hidden, out_activation (none|sigmoid), norm (over the Codec's defaults; without
+                a [codec] table, image inputs get USER_IMAGE_CODEC, a codec that reads photos well)
     [sweep]     z = [1, 3, 8], lam = 0.01
 
 Safety: a config is data.  Reading one imports nothing; the only code that runs is what it names
@@ -74,6 +75,11 @@ SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
 REQUIRED = {"recipe": ("name",), "model": (), "data": ("format",)}
 AUGMENTS = ("none", "shift", "fliprot")
 PRETRAIN_DEFAULTS = {"epochs": 6, "lr": 3e-3, "batch_size": 128, "weight_decay": 1e-4, "augment": "none"}
+# The codec of a recipe file's image inputs (H and W > 1) without a [codec] table: at Z = 4 on the input
+# the encoder alone must read the photo as well as f does, and the library's (16, 32) one read the first
+# hour's terrain photos at 65% where f reads 82%; wider, with batch norms (folded away at export).  Measured:
+# docs/figures/first_hour.json.  1-D windows keep the library's codec.
+USER_IMAGE_CODEC = {"channels": (32, 64, 64), "hidden": 256, "norm": True}
 
 
 def _type_names(types: tuple[type, ...]) -> str:
@@ -203,7 +209,8 @@ class ConfigRecipe(Recipe):
         self.num_classes, self.classes_from = self._classes(r.get("num_classes"), self.classes)
         self.pretrain_kwargs = {**PRETRAIN_DEFAULTS, **cfg.get("pretrain", {})}
         self.train_defaults = user_train_defaults(cfg.get("train", {}))
-        codec = dict(cfg.get("codec", {}))
+        images = len(self.input_shape) == 3 and min(self.input_shape[1:]) > 1
+        codec = dict(cfg["codec"] if "codec" in cfg else USER_IMAGE_CODEC if images else {})
         if "channels" in codec:
             codec["channels"] = tuple(codec["channels"])
         self.codec_kwargs = codec
