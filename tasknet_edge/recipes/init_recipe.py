@@ -189,7 +189,7 @@ def recipe_text(name: str, data: DataFacts, model: ModelFacts, out_dir: Path) ->
         "# split = { valid = 0.1, test = 0.1, seed = 0 }",
         "",
         "# [train]: any 'tasknet train' option as a default; without epochs or steps each point trains",
-        "# 2,100 optimizer steps (the epochs follow from the training split's size)",
+        "# 1,200 optimizer steps (the epochs follow from the training split's size)",
         "",
     ]
     return "\n".join(lines)

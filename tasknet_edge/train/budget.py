@@ -1,18 +1,20 @@
 """A training budget that fits the data: optimizer steps per point, with the epochs derived from the size
-of the training split, so a few thousand images get about as many updates as MNIST's defaults give
-(5 epochs of 422 batches: 2,110 steps) instead of the same number of passes (3 epochs of a 2,700-image
-split are 66 steps, which left every point at chance).  ``--epochs`` or ``--steps`` override it."""
+of the training split, so a few thousand images get a budget of the order MNIST's defaults give (5 epochs
+of 422 batches: 2,110 steps) instead of the same number of passes (3 epochs of a 2,700-image split are 66
+steps, which left every point at chance).  ``--epochs`` or ``--steps`` override it."""
 
 from __future__ import annotations
 
 import math
 
 MAX_STEPS = 10_000_000
-# A recipe file's defaults under its [train] table: MNIST's budget in steps (replaced by epochs given there)
-# and its task loss (T = 4, no reconstruction-only warm-up); against overfitting a split of a few thousand
-# images, its flipped views (augment auto) and early stopping on the validation split.  Measured:
+# A recipe file's defaults under its [train] table: a budget in steps (replaced by epochs given there), MNIST's
+# task loss (T = 4, no reconstruction-only warm-up); against overfitting a split of a few thousand images,
+# its flipped views (augment auto) and early stopping on the validation split.  1,200 steps, not MNIST's
+# 2,100: with the batch-normed image codec (recipes.user.USER_IMAGE_CODEC) the encoder-ceiling probe of the
+# first hour read 77.6% after 1,200, and the sequence must fit 10 minutes.  Measured:
 # docs/figures/first_hour.json and early_stopping.json.
-USER_TRAIN_DEFAULTS = {"steps": 2100, "temperature": 4.0, "warmup_steps": 0, "augment": "auto", "patience": 8}
+USER_TRAIN_DEFAULTS = {"steps": 1200, "temperature": 4.0, "warmup_steps": 0, "augment": "auto", "patience": 8}
 
 
 def batches_per_epoch(n: int, batch_size: int) -> int:
