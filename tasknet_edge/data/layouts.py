@@ -89,8 +89,7 @@ def complete_splits(y: np.ndarray, given: dict[str, np.ndarray], split: dict[str
         made["valid"] = {"from": "test", "fraction_of_test": VALID_OF_TEST, "seed": seed, "stratified": True,
                          "samples": int(len(out["valid"]))}
         missing.remove("valid")
-        hows.append(f"valid made from test: stratified by class, seed {seed}, {VALID_OF_TEST:g} of it (the "
-                    f"network's weights were given: it never saw those images)")
+        hows.append(f"valid made from test: stratified by class, seed {seed}, {VALID_OF_TEST:g} of it")
     if missing:
         frac = {"valid": valid if "valid" in missing else 0.0, "test": test if "test" in missing else 0.0}
         train = np.asarray(given["train"])
@@ -112,10 +111,10 @@ def split_notes(info: dict[str, Any]) -> list[str]:
     lines = []
     if made.get("valid", {}).get("from") == "test":
         v = made["valid"]
-        lines.append(f"note: no validation split in the data, and the network's weights were given: {v['samples']} "
-                     f"samples ({100 * v['fraction_of_test']:g}% of test, stratified by class, seed {v['seed']}) are "
-                     f"held out of the test split to validate, on images it never saw; test figures come from the "
-                     f"rest (give split.valid_from = 'train' to carve validation from train instead)")
+        lines.append(f"note: no validation split in the data: {v['samples']} samples ({100 * v['fraction_of_test']:g}% "
+                     f"of test, stratified by class, seed {v['seed']}) are held out of the test split to validate, "
+                     f"images a network trained on the train folder never saw; test figures come from the rest "
+                     f"(split.valid_from = 'train' carves validation from train instead)")
     elif "valid" in made:
         v = made["valid"]
         lines.append(f"note: no validation split in the data: {v['samples']} samples ({100 * v['fraction_of_train']:g}% "
