@@ -8,7 +8,8 @@ The recipes are made here, so the run needs nothing else:
 - ``sensors-defaults``: the built-in sensors recipe's TOML without its [train] and [codec] tables (1-D
   sensor windows, SYNTHETIC simulator; its own network pre-trained here), tasknet Z = 2;
 - ``mnist-small``: the MNIST network the package ships (its weights, adopted) on 3,000 / 1,000 of MNIST's
-  *test* images (which it never saw) in an ``.npz``, no valid split (carved from train), tasknet Z = 4.
+  *test* images (which it never saw) in an ``.npz``, no valid split (carved from the test arrays, as for
+  any recipe that gives weights; the record before that change: from train), tasknet Z = 4.
 
     python -m tasknet_edge.benchmarks.early_stopping [--work DIR] [--patience 5] [--figures docs/figures]
 """
