@@ -9,7 +9,7 @@ The recipes are made here, so the run needs nothing else:
   sensor windows, SYNTHETIC simulator; its own network pre-trained here), tasknet Z = 2;
 - ``mnist-small``: the MNIST network the package ships (its weights, adopted) on 3,000 / 1,000 of MNIST's
   *test* images (which it never saw) in an ``.npz``, no valid split (carved from the test arrays, as for
-  any recipe that gives weights; the record before that change: from train), tasknet Z = 4.
+  any recipe that gives weights), tasknet Z = 4.
 
     python -m tasknet_edge.benchmarks.early_stopping [--work DIR] [--patience 5] [--figures docs/figures]
 """
