@@ -613,3 +613,27 @@ def test_a_plateau_at_chance_is_judged_stuck_however_early_it_stops(ctx, tmp_pat
     opts = TrainOptions(epochs=20, limit=300, progress=False, warmup_steps=0, patience=2)
     _, _, info = tr._train_once(ctx, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
     assert len(info["history"]) == 3 and info["stuck"]
+
+
+def test_a_partial_run_resumed_gives_the_uninterrupted_point(ctx, tmp_path, monkeypatch):
+    """Successive halving's short rungs: a point stopped part-way into its budget (until_steps) keeps its
+    epoch checkpoint, and going on from it gives the very weights of one uninterrupted run, the seconds of
+    both parts counted."""
+    import tasknet_edge.train.point as tr
+    from tasknet_edge.train.sweep import PARTIAL_FILE, Job, Point, run_point
+
+    monkeypatch.setattr(tr, "is_stuck", lambda *a: False)  # a tiny slice may sit near chance early on
+    opts = TrainOptions(epochs=3, limit=1000, max_restarts=0, progress=False)
+    p = Point(get_scheme("tasknet"), 0.01, 3, None)
+    quiet = lambda *_: None  # noqa: E731
+    straight = run_point(ctx, ctx.recipe, p, opts, tmp_path / "straight", Job(), quiet)
+    part = run_point(ctx, ctx.recipe, p, opts, tmp_path / "split", Job(until_steps=8), quiet)
+    assert part["partial"] and part["until_epoch"] == 1 and len(part["history"]) == 1
+    assert (tmp_path / "split" / PARTIAL_FILE).is_file() and (tmp_path / "split" / "last.pt").is_file()
+    assert not (tmp_path / "split" / "metrics.json").exists()  # not finished: a sweep trains it on
+    again = run_point(ctx, ctx.recipe, p, opts, tmp_path / "split", Job(until_steps=8), quiet)
+    assert again["history"] == part["history"] and again["train_seconds"] >= part["train_seconds"]
+    full = run_point(ctx, ctx.recipe, p, opts, tmp_path / "split", Job(), quiet)
+    assert full["codec_sha256"] == straight["codec_sha256"] and full["history"] == straight["history"]
+    assert full["train_seconds"] > part["train_seconds"] and full["train_cpu_seconds"] > 0
+    assert not (tmp_path / "split" / PARTIAL_FILE).exists() and not (tmp_path / "split" / "last.pt").exists()

@@ -38,6 +38,7 @@ from tasknet_edge.store.artifacts import atomic_path, sha256_bytes
 from tasknet_edge.train.options import TrainOptions
 
 ARTIFACTS = ("codec.pt", "manifest.json", "metrics.json")  # in this order: metrics.json marks a point finished
+PARTIAL_ARTIFACTS = ("last.pt", "partial.json")  # a point trained part of its budget, resumed later
 MAX_SHIPPED_BYTES = 64 << 20  # a recipe folder sent to workers; a larger one belongs on a shared path
 CONNECT_TIMEOUT_S = 10.0
 WORKER_WAIT_S = 60.0  # an existing scheduler with no worker yet: how long to wait for the first one
@@ -191,15 +192,17 @@ def remote_point(run_point: Callable[..., dict[str, Any]], remote: Remote, p, jo
     with tempfile.TemporaryDirectory(dir=root, prefix="point-") as tmp:
         run_dir = Path(tmp) / p.name
         run_dir.mkdir()
-        if "last.pt" in extra:
-            (run_dir / "last.pt").write_bytes(extra["last.pt"])
+        for name in PARTIAL_ARTIFACTS:
+            if name in extra:
+                (run_dir / name).write_bytes(extra[name])
         if refine_name is not None:
             base = Path(tmp) / refine_name  # the same folder name: metrics record the run it refines by name
             base.mkdir()
             (base / "codec.pt").write_bytes(extra["refine.codec.pt"])
             job = replace(job, refine_from=base)
         m = run_point(_CONTEXTS[key], recipe, p, remote.opts, run_dir, job, log)
-        files = {n: (run_dir / n).read_bytes() for n in ARTIFACTS if (run_dir / n).is_file()}
+        names = (*PARTIAL_ARTIFACTS, *ARTIFACTS) if m.get("partial") else ARTIFACTS
+        files = {n: (run_dir / n).read_bytes() for n in names if (run_dir / n).is_file()}
     return {"metrics": m, "files": files, "worker": worker.address}
 
 
@@ -302,8 +305,9 @@ class DaskExecutor:
         if job.refine_from is not None:
             refine_name = Path(job.refine_from).name
             extra["refine.codec.pt"] = (Path(job.refine_from) / "codec.pt").read_bytes()
-        if (run_dir / "last.pt").is_file():  # an interrupted earlier attempt of this point resumes on the worker
-            extra["last.pt"] = (run_dir / "last.pt").read_bytes()
+        for name in PARTIAL_ARTIFACTS:  # an interrupted or partial earlier attempt resumes on the worker
+            if (run_dir / name).is_file():
+                extra[name] = (run_dir / name).read_bytes()
         fut: Future = Future()
         fut.set_running_or_notify_cancel()
         dfut = self.client.submit(remote_point, self.run_point, self.remote, p, replace(job, refine_from=None),
@@ -346,11 +350,13 @@ class DaskExecutor:
         if "codec.pt" in files and m.get("codec_sha256") not in (None, sha256_bytes(files["codec.pt"])):
             raise UserError(f"{run_dir.name}: the codec.pt a worker returned does not match its metrics' hash")
         run_dir.mkdir(parents=True, exist_ok=True)
-        for name in ARTIFACTS:
+        for name in (*PARTIAL_ARTIFACTS, *ARTIFACTS):
             if name in files:
                 with atomic_path(run_dir / name) as tmp:
                     tmp.write_bytes(files[name])
-        (run_dir / "last.pt").unlink(missing_ok=True)  # the point finished: a local attempt's checkpoint is spent
+        if not m.get("partial"):  # the point finished: a local attempt's checkpoint is spent
+            for name in PARTIAL_ARTIFACTS:
+                (run_dir / name).unlink(missing_ok=True)
 
     def close(self) -> None:
         """Stop: running points stop at their next epoch, queued ones never start, a local cluster ends."""

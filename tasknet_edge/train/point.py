@@ -119,27 +119,32 @@ def new_attempt(ctx: TrainingContext, scheme: Scheme, z: int, opts: TrainOptions
 
 
 def _resume(a: Attempt, stopper: EarlyStopping, last: Path, key: str, opts: TrainOptions,
-            log: Callable[[str], None]) -> tuple[int, list[dict[str, Any]]]:
-    """The epoch and history to go on from: ``last.pt`` when it is this very attempt's, else (0, [])."""
+            log: Callable[[str], None]) -> tuple[int, list[dict[str, Any]], dict[str, bool] | None]:
+    """The epoch and history to go on from: ``last.pt`` when it is this very attempt's, else (0, []); and
+    the attempt's verdict flags when it had ended already (stuck, collapsed or a plateau, in a run stopped at
+    a partial budget), else None."""
     if not last.is_file():
-        return 0, []
+        return 0, [], None
     state = load_checkpoint(last, "epoch checkpoint")
     if state.get("attempt") != key:
-        return 0, []
+        return 0, [], None
     a.load_state_dict(state)
     stopper.load_state_dict(state["early_stopping"])
     start_epoch = int(state["epoch"])
     if not 0 <= start_epoch <= opts.epochs:
         raise ValueError(f"epoch {start_epoch} of {opts.epochs}")
     log(f"  resuming from epoch {start_epoch}")
-    return start_epoch, list(state["history"])
+    return start_epoch, list(state["history"]), state.get("ended")
 
 
 def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: TrainOptions, seed: int,
                 lr: float, run_dir: Path, log: Callable[[str], None], fresh: bool = False,
-                base: tuple[Codec, dict[str, Any]] | None = None) -> tuple[Codec, nn.Module, dict[str, Any]]:
+                base: tuple[Codec, dict[str, Any]] | None = None,
+                until: int | None = None) -> tuple[Codec, nn.Module, dict[str, Any]]:
     """One training attempt of Algorithm 1.  Resumes from ``last.pt`` when it belongs to this attempt;
-    with ``opts.patience``, stops on a validation plateau and returns its best evaluation's state."""
+    with ``opts.patience``, stops on a validation plateau and returns its best evaluation's state.
+    ``until``: stop after this epoch of the full budget's schedule (``last.pt`` is kept, so a later call
+    goes on from there to exactly the weights one uninterrupted run gives)."""
     from .loop import run_epochs
     from .steps import codec_step
 
@@ -154,13 +159,13 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
     stopper = EarlyStopping(opts.patience, a.kept(), validation_score if scheme.uses_task else reconstruction_score)
     key = attempt_key(ctx, scheme, z, lam, opts, seed, lr, base[1] if base else None)
     try:  # scratch of an interrupted attempt: a damaged one costs its epochs, never the sweep
-        start_epoch, history = _resume(a, stopper, last, key, opts, log)
+        start_epoch, history, ended = _resume(a, stopper, last, key, opts, log)
     except (UserError, KeyError, RuntimeError, TypeError, ValueError) as e:
         log(f"  epoch checkpoint {last} is unusable ({str(e).splitlines()[0][:120]}); starting afresh")
-        return _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, fresh=True, base=base)
+        return _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, fresh=True, base=base, until=until)
     watch_stuck = scheme.uses_task and ctx.recipe.task == "classification"
     mean_mse = mean_predictor_mse(ctx) if not scheme.uses_task else 0.0
-    flags = {"stuck": False, "collapsed": False}
+    flags = {"stuck": False, "collapsed": False, **(ended or {})}
 
     def begin_epoch(_epoch: int) -> None:
         a.codec.train()
@@ -177,8 +182,6 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         log(f"  epoch {epoch + 1}/{opts.epochs}: objective {mean_objective:.4f}, valid "
             + ", ".join(f"{k} {v:.4f}" for k, v in val.items()))
         plateau = stopper.update(epoch + 1, val)
-        save_checkpoint(last, {**a.state_dict(), "epoch": epoch + 1, "history": history, "attempt": key,
-                               "early_stopping": stopper.state_dict()})
         # judged on the best epoch so far: a point that has learned is not stuck when one noisy epoch near the
         # peak learning rate dips below the threshold; a plateau ends the run, so it is judged now, however early
         seen = [h["valid_accuracy"] for h in history if h.get("valid_accuracy") is not None]
@@ -191,15 +194,21 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
         if plateau:
             log(f"  stopped early: no better validation score in {opts.patience} evaluations; keeping epoch "
                 f"{stopper.best_epoch}")
-        return flags["stuck"] or flags["collapsed"] or plateau
+        stop = flags["stuck"] or flags["collapsed"] or plateau
+        save_checkpoint(last, {**a.state_dict(), "epoch": epoch + 1, "history": history, "attempt": key,
+                               "early_stopping": stopper.state_dict(), "ended": {**flags, "plateau": plateau}
+                               if stop else None})
+        return stop
 
     warmup = min(opts.warmup_steps, opts.epochs * steps_per_epoch // 4)  # never more than a quarter of training
     step = codec_step(ctx, scheme, z, lam, opts, a.codec, a.task_net, a.prior, warmup=warmup,
                       steps_per_epoch=steps_per_epoch)
-    run_epochs(step, n=n, batch_size=opts.batch_size, epochs=opts.epochs, opt=a.opt, sched=a.sched, gen=a.gen,
-               start_epoch=start_epoch, begin_epoch=begin_epoch, end_epoch=end_epoch, desc="  epoch",
-               progress=opts.progress)
+    if ended is None:  # an attempt that had ended (stuck, collapsed, a plateau) is not trained on
+        run_epochs(step, n=n, batch_size=opts.batch_size, epochs=min(opts.epochs, until or opts.epochs), opt=a.opt,
+                   sched=a.sched, gen=a.gen, start_epoch=start_epoch, begin_epoch=begin_epoch,
+                   end_epoch=end_epoch, desc="  epoch", progress=opts.progress)
     stopper.restore()
+    flags.pop("plateau", None)
     return a.codec, a.eval_net, {"history": history, **flags, **stopper.summary(len(history))}
 
 
@@ -304,10 +313,20 @@ def _codec_metrics(ctx: TrainingContext, scheme: Scheme, z: int, codec: Codec, t
     }
 
 
+def partial_metrics(base: dict[str, Any], info: dict[str, Any], opts: TrainOptions, steps_per_epoch: int,
+                    until: int, seconds: float, cpu_seconds: float) -> dict[str, Any]:
+    """What a run stopped at epoch ``until`` of its budget records (``partial.json``, never metrics.json): the
+    per-epoch validation history (a slice of the split), whether it is stuck so far, and what it cost."""
+    return {**base, "partial": True, "until_epoch": until, "epochs": opts.epochs, "steps": opts.epochs * steps_per_epoch,
+            "steps_run": len(info["history"]) * steps_per_epoch, "stuck": bool(info["stuck"] or info["collapsed"]),
+            "history": info["history"], "train_seconds": seconds, "train_cpu_seconds": cpu_seconds,
+            "peak_rss_mib": peak_rss_mib()}
+
+
 def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: float, run_dir: Path,
                 opts: TrainOptions, *, floor_accuracy: float | None = None,
                 prior_attempts: list[dict[str, Any]] | None = None, refine_from: Path | None = None,
-                log: Callable[[str], None] = print) -> dict[str, Any]:
+                until_steps: int | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Train one (scheme, Z, lambda) point and return its metrics.
 
     Recovery: a run stuck near chance accuracy, or one that falls more than 0.5 points below a smaller
@@ -316,6 +335,9 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     ``prior_attempts``: attempts made already (a speculative start the floor refused): counted, not rerun.
     ``refine_from``: the run directory of a finished one-byte point of the same chain; a categorical point
     at Z >= 2 then starts from its codec (:meth:`Codec.refine`) instead of from scratch.
+    ``until_steps``: train only the first attempt, only up to the epoch that reaches this many steps of the
+    full budget's schedule, and return its *partial* figures (:func:`partial_metrics`); ``last.pt`` stays, so
+    a later call with a larger budget (or none) goes on from there instead of from scratch.
     """
     scheme = get_scheme(scheme_name)
     lam = effective_lam(scheme, lam)
@@ -330,11 +352,17 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
     base = {"recipe": recipe.name, "data": ctx.data.name, "scheme": scheme.name, "z": z, "lam": lam, "cut": ctx.cut,
             "task_metric": "accuracy" if recipe.task == "classification" else "task_loss",
             "uncompressed_test_accuracy": ctx.task_info.get("test_accuracy")}
-    t0 = time.time()
+    t0, cpu0 = time.time(), time.process_time()
     if not scheme.trains_codec:
         return uncompressed_metrics(ctx, base)
     if z is None or z < 1:
         raise UserError(f"Z must be >= 1, got {z}")
+    spe = batches_per_epoch(len(ctx.inputs["train"]), opts.batch_size)
+    until = math.ceil(until_steps / spe) if until_steps is not None else None
+    if until is not None and until < opts.epochs and not prior_attempts:
+        seed, lr = attempt_settings(opts.seed, opts.lr, 0)
+        _, _, info = _train_once(ctx, scheme, z, lam, opts, seed, lr, run_dir, log, base=one_byte, until=until)
+        return partial_metrics(base, info, opts, spe, until, time.time() - t0, time.process_time() - cpu0)
     attempts: list[dict[str, Any]] = list(prior_attempts or [])
     codec, task_net, info, chosen = _attempts(ctx, scheme, z, lam, opts, run_dir, floor_accuracy, attempts,
                                               one_byte, log)
@@ -352,9 +380,10 @@ def train_point(ctx: TrainingContext, scheme_name: str, z: int | None, lam: floa
         **({"refines": one_byte[1]} if one_byte else {}),  # the one-byte point it started from (its codec's hash)
         "rate_weight": opts.rate_weight,
         "train_seconds": time.time() - t0,
+        "train_cpu_seconds": time.process_time() - cpu0,  # this process's: a worker trains one point at a time
         "epochs": opts.epochs,
-        "steps": opts.epochs * batches_per_epoch(len(ctx.inputs["train"]), opts.batch_size),  # the budget
-        "steps_run": info["epochs_run"] * batches_per_epoch(len(ctx.inputs["train"]), opts.batch_size),
+        "steps": opts.epochs * spe,  # the budget
+        "steps_run": info["epochs_run"] * spe,
         "patience": info["patience"], "best_epoch": info["best_epoch"],  # early stopping (None: off)
         "stuck": stuck,
         "training_precision": "bf16" if use_bf16(opts.precision) else "fp32",

@@ -61,6 +61,7 @@ if TYPE_CHECKING:
     from tasknet_edge.train.cluster import ClusterOptions
 
 LOCK_FILE = ".sweep.lock"
+PARTIAL_FILE = "partial.json"  # a point trained part of its budget (last.pt beside it resumes it)
 
 
 @dataclass(frozen=True)
@@ -130,12 +131,26 @@ class Job:
     prior_attempts: tuple[dict[str, Any], ...] = ()
     speculative: bool = False
     refine_from: Path | None = None  # the run directory of the one-byte point it refines
+    until_steps: int | None = None  # train only this far into the budget's schedule (a partial, resumable run)
+
+
+def spent_before(run_dir: Path) -> dict[str, float]:
+    """Training and CPU seconds of a point's earlier partial runs (``partial.json``), which it resumes."""
+    import json
+
+    try:
+        m = json.loads((run_dir / PARTIAL_FILE).read_text())
+    except (OSError, ValueError):
+        return {"train_seconds": 0.0, "train_cpu_seconds": 0.0}
+    return {k: float(m.get(k) or 0.0) for k in ("train_seconds", "train_cpu_seconds")}
 
 
 def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions, run_dir: Path,
               job: Job, log: Callable[[str], None]) -> dict[str, Any]:
     """Train one planned point into ``run_dir``: manifest first, metrics.json last (its presence, with the
-    sha256 of codec.pt in it, means finished; ``floor_pending`` in it: a speculative start not yet judged)."""
+    sha256 of codec.pt in it, means finished; ``floor_pending`` in it: a speculative start not yet judged).
+    A partial run (``job.until_steps``) writes partial.json instead, its seconds counting those of the
+    partial runs before it, as a finished point's do."""
     cfg = point_config(recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts, p.refines)
     clean_stale_scratch(run_dir)  # a killed earlier attempt's half-written files
     native = getattr(recipe, "train_point", None)
@@ -152,11 +167,19 @@ def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions,
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "manifest.json", manifest(cfg, {"data": ctx.data.sha256, "data_source":
                                                               ctx.data.source, "task_model": ctx.task_sha256}))
+        before = spent_before(run_dir)
         m = train_point(ctx, p.scheme.name, p.z, p.lam, run_dir, opts, floor_accuracy=job.floor,
-                        prior_attempts=list(job.prior_attempts), refine_from=job.refine_from, log=log)
+                        prior_attempts=list(job.prior_attempts), refine_from=job.refine_from,
+                        until_steps=job.until_steps, log=log)
+        for k, v in before.items():
+            m[k] = m.get(k, 0.0) + v
+        if m.get("partial"):
+            write_json(run_dir / PARTIAL_FILE, m)
+            return m
     if job.speculative:
         m["floor_pending"] = True
     write_json(run_dir / "metrics.json", m)
+    (run_dir / PARTIAL_FILE).unlink(missing_ok=True)
     return m
 
 
@@ -246,14 +269,26 @@ class ProcessExecutor:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+def point_job(plan: list[Point], i: int, out: Path, until_steps: int | None) -> Job:
+    """Point ``i``'s job before the restart rule: the one-byte run it refines, and ``until_steps`` unless other
+    points refine it (they start from its finished codec)."""
+    base = one_byte_point(plan, i)
+    partial = until_steps is not None and not any(one_byte_point(plan, k) == i for k in range(len(plan)))
+    return Job(refine_from=out / plan[base].name if base is not None else None,
+               until_steps=until_steps if partial else None)
+
+
 def schedule(plan: list[Point], pending: list[int], executor: Executor, opts: TrainOptions,
              floor_for: Callable[[int], float | None], report: Callable[[int, dict[str, Any]], None],
-             out: Path, log: Callable[[str], None], held: dict[int, dict[str, Any]] | None = None) -> None:
+             out: Path, log: Callable[[str], None], held: dict[int, dict[str, Any]] | None = None,
+             until_steps: int | None = None) -> None:
     """Run the pending points.  A point is *ready* when every smaller Z of its chain is finished; with one
     slot points run in plan order; with more, the chain with the most work left goes first, and a chain
     with more than its share of the work left (total / slots) may start its next point speculatively (a
     refining point only once the one-byte point it starts from is finished).
-    ``held``: speculative points finished but not yet judged (their smaller Zs still unfinished)."""
+    ``held``: speculative points finished but not yet judged (their smaller Zs still unfinished).
+    ``until_steps``: every point but the one-byte points others refine (they need its finished codec)
+    trains only that far into its budget."""
     todo, running = list(pending), {}
     held = dict(held or {})
     done = set(range(len(plan))) - set(pending) - set(held)
@@ -302,10 +337,9 @@ def schedule(plan: list[Point], pending: list[int], executor: Executor, opts: Tr
             order = sorted([*ready, *spec], key=lambda c: -left[c])
         for c in order[: executor.slots - len(running)]:
             i = heads[c]
-            base = one_byte_point(plan, i)
-            refine = {"refine_from": out / plan[base].name} if base is not None else {}
-            job = Job(floor=None, speculative=True, **refine) if c in spec else Job(floor_for(i), prior.pop(i, ()),
-                                                                                    **refine)
+            job = point_job(plan, i, out, until_steps)
+            job = replace(job, speculative=True) if c in spec else replace(job, floor=floor_for(i),
+                                                                           prior_attempts=prior.pop(i, ()))
             log(f"[{i + 1}/{len(plan)}] {plan[i].name}" + (" started" if executor.slots > 1 else "")
                 + (" (speculatively: a smaller Z is unfinished)" if job.speculative else ""))
             todo.remove(i)
@@ -407,10 +441,11 @@ def sweep(recipe: Recipe | str, schemes: Sequence[str], zs: Sequence[int], lams:
 
 def train_points(recipe: Recipe, plan: list[Point], out: Path, *, opts: TrainOptions, home: Path | None = None,
                  force: bool = False, jobs: int = 1, log: Callable[[str], None] = print,
-                 cluster: ClusterOptions | None = None) -> list[dict[str, Any]]:
+                 cluster: ClusterOptions | None = None, until_steps: int | None = None) -> list[dict[str, Any]]:
     """Train the points of ``plan`` (all of one ``opts``) into ``out`` as a sweep does: finished points are
-    reused, the rest run on the executor ``jobs``/``cluster`` pick; results.csv/.json/.png describe them.
-    Returns their metrics in plan order."""
+    reused, the rest run on the executor ``jobs``/``cluster`` pick; results.csv/.json/.png describe the
+    finished ones.  Returns their metrics in plan order.  ``until_steps``: the unfinished points train only
+    that far into their budget (see :func:`schedule`) and return partial figures; a later call goes on."""
     from tasknet_edge.bench.report import write_results
 
     check_output_dir(out)
@@ -439,12 +474,13 @@ def train_points(recipe: Recipe, plan: list[Point], out: Path, *, opts: TrainOpt
         contexts(p.cut for i, p in enumerate(plan) if i not in finished)
         _check_inputs(plan, finished, out, ctxs)
         t_sweep = time.time()
-        results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log, cluster)
+        results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log, cluster, until_steps)
         summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs_used,
                    **({"cluster": cluster.spec} if cluster is not None else {}), "peak_rss_mib": peak_rss_mib(),
                    "peak_rss_mib_worker": peak_rss_mib(children=True)}
         data_name = next((c.data.name for c in ctxs.values()), None)
-        write_results(out, results, recipe, summary=summary, data_name=data_name)
+        write_results(out, [m for m in results if not m.get("partial")], recipe, summary=summary,
+                      data_name=data_name)
     return results
 
 
@@ -504,7 +540,8 @@ def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, fo
 
 def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: TrainOptions, out: Path,
          home: Path | None, jobs: int, ctxs: dict[str | None, TrainingContext],
-         log: Callable[[str], None], cluster: ClusterOptions | None = None) -> tuple[list[dict[str, Any]], int]:
+         log: Callable[[str], None], cluster: ClusterOptions | None = None,
+         until_steps: int | None = None) -> tuple[list[dict[str, Any]], int]:
     """Run the unfinished points; return the metrics of every point in plan order, and the jobs used."""
     held = {i: m for i, m in finished.items() if m.get("floor_pending")}  # speculative, judged when they can be
     done: dict[int, dict[str, Any]] = {i: m for i, m in finished.items() if i not in held}
@@ -527,6 +564,12 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
 
     def report(i: int, m: dict[str, Any]) -> None:
         done[i] = m
+        if m.get("partial"):
+            last = (m.get("history") or [{}])[-1]
+            log(f"  -> [{i + 1}/{len(plan)}] {plan[i].name}: {m['steps_run']} of {m['steps']} steps, valid "
+                + ", ".join(f"{k[6:]} {v:.4f}" for k, v in last.items() if k.startswith("valid_"))
+                + f", {m['train_seconds']:.0f} s so far")
+            return
         acc = m.get("test_accuracy")
         metric = f"accuracy {acc:.4f}" if acc is not None else f"task loss {m['task_loss']:.3g}"
         restarts = f", {m['restarts']} restart(s)" if m.get("restarts") else ""
@@ -547,7 +590,8 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
         executor = (SerialExecutor(recipe, opts, ctxs, log) if native is not None or jobs == 1
                     else ProcessExecutor(jobs, recipe.ref, opts, home))
     try:
-        schedule(plan, [i for i in pending if i not in held], executor, opts, floor_for, report, out, log, held)
+        schedule(plan, [i for i in pending if i not in held], executor, opts, floor_for, report, out, log, held,
+                 until_steps)
     finally:
         executor.close()
     return [done[i] for i in range(len(plan))], jobs
