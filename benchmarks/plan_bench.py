@@ -47,6 +47,8 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default="runs/plan-bench")
     ap.add_argument("--record", default=None, help="Figures directory (default docs/figures).")
+    ap.add_argument("--phase", choices=("both", "exhaustive"), default="both",
+                    help="exhaustive: train the exhaustive sweep only (resumable; a later run reuses it).")
     return ap.parse_args(argv)
 
 
@@ -110,6 +112,9 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     trainer = SweepTrainer(recipe, out / "exhaustive", opts, lam=recipe.default_lam, full_steps=full, jobs=a.jobs,
                            log=log)
     ex, ex_phase = _phase(lambda: exhaustive(ok, full, trainer, -1.0))
+    if a.phase == "exhaustive":
+        print(f"exhaustive sweep of {len(ok)} candidates: {trainer.seconds():.0f} training seconds")
+        return {"exhaustive_phase": ex_phase}
     plans = _plans(a, recipe, opts, drops, out, log)
     rows, per_drop = [], []
     for p in plans:
@@ -141,7 +146,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
              "exhaustive": {c.label: {"valid": t.score, "stuck": t.stuck, "train_seconds": t.train_seconds}
                             for c, t in ex.rungs[0].trained.items()}}
     cmd = "python -m tasknet_edge.benchmarks.plan_bench " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if v is not None and k != "record")
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if v is not None and k not in ("record", "phase"))
     record("plan_bench", cmd, rows, out_dir=a.record, extra=extra)
     for w, fig in rows:
         print(f"{w}: {fig}")

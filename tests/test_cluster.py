@@ -30,7 +30,7 @@ SCHEMES, ZS = ["tasknet", "task-agnostic"], [2, 3]
 OPTS = TrainOptions(epochs=1, limit=1000, test_limit=300, max_restarts=0, progress=False)
 # What differs between two runs of the same point: timings, and what depends on which point finished first
 # (a larger Z started speculatively is judged by the restart rule later; with max_restarts=0 it never retrains)
-VARYING = {"train_seconds", "peak_rss_mib", "speculative_start", "restart_reasons", "recovered"}
+VARYING = {"train_seconds", "train_cpu_seconds", "peak_rss_mib", "speculative_start", "restart_reasons", "recovered"}
 
 
 def points(out: Path) -> dict[str, tuple[str, dict]]:
