@@ -97,10 +97,10 @@ class FakeTrainer:
 
     def __call__(self, cands, steps):
         out = {}
-        for c in cands:
+        for c in cands:  # as the sweep trainer: a promoted point goes on from its checkpoint, charged once
             self.calls.append((c, steps))
             out[c] = Trained(self.accuracy(c, steps), train_seconds=float(steps), steps=steps)
-            self.ledger[f"{c.key}@{steps}"] = out[c]
+            self.ledger[c.key] = out[c]
         return out
 
 
@@ -139,7 +139,7 @@ def test_successive_halving_keeps_the_best_and_stops_at_the_smallest_passing_mes
     assert all(c.message_bytes <= optimum.message_bytes for c, s in fake.calls if s == 900)
     ex = FakeTrainer(final, 900)
     assert exhaustive(list(final), 900, ex, threshold).choice == optimum
-    spent, full_cost = sum(s for _, s in fake.calls), sum(s for _, s in ex.calls)
+    spent, full_cost = sum(t.train_seconds for t in fake.ledger.values()), sum(s for _, s in ex.calls)
     assert spent <= full_cost / 3, (spent, full_cost)
 
 
@@ -234,3 +234,29 @@ def test_a_spent_time_budget_stops_the_search_with_the_best_established_point():
     assert search.stopped and "time budget ran out in rung" in search.stopped
     assert len(search.rungs) < 3 or search.rungs[-1].skipped
     assert search.choice is None or search.choice in search.rungs[-1].trained
+
+
+def test_promoted_points_go_on_from_their_short_rung_never_trained_twice(mnist_home, tmp_path, monkeypatch):
+    """The sweep trainer at two rungs: the short rung trains every candidate part-way into the full budget's
+    schedule; a promoted one goes on from its checkpoint (its history begins with the short rung's), and its
+    seconds count once, both parts together."""
+    import tasknet_edge.train.point as tr
+    from tasknet_edge.deploy_plan.trainer import SweepTrainer
+    from tasknet_edge.train.points import train_options
+
+    monkeypatch.setattr(tr, "is_stuck", lambda *a: False)  # 4 steps on 400 images may sit near chance
+    recipe = get_recipe("mnist")
+    opts = train_options(recipe, steps=12, limit=400, test_limit=200, max_restarts=0, progress=False)
+    trainer = SweepTrainer(recipe, tmp_path, opts, lam=0.01, full_steps=12, home=mnist_home, log=lambda _m: None)
+    cands = [Candidate(2, "scalar", "stage1"), Candidate(4, "scalar", "stage1")]
+    short = trainer(cands, 4)
+    assert all(t.metrics["partial"] and t.steps == 4 and len(t.metrics["history"]) == 1 for t in short.values())
+    assert all(t.score == t.metrics["history"][0]["valid_accuracy"] for t in short.values())
+    kept = cands[1]
+    full = trainer([kept], 12)[kept]
+    assert not full.metrics.get("partial") and full.steps == 12 and full.score is not None
+    assert full.metrics["history"][0] == short[kept].metrics["history"][0]  # went on, not from scratch
+    assert len(full.metrics["history"]) == 3 and full.train_seconds > short[kept].train_seconds
+    assert trainer.seconds() == full.train_seconds + short[cands[0]].train_seconds  # each point once
+    again = trainer(cands, 4)  # a second plan: every point trained that far is reused
+    assert all(t.reused for t in again.values()) and again[kept].score == short[kept].score

@@ -74,6 +74,7 @@ def ledger_seconds(trainer: Trainer) -> dict[str, float]:
     """Training seconds of every point a trainer trained or reused (its ``ledger``, when it keeps one)."""
     ledger = getattr(trainer, "ledger", {})
     return {"points_train_seconds": sum(t.train_seconds for t in ledger.values()),
+            "points_train_cpu_seconds": sum(t.cpu_seconds for t in ledger.values()),
             "trained_now_seconds": sum(t.train_seconds for t in ledger.values() if not t.reused),
             "reused_points": sum(t.reused for t in ledger.values()), "points": len(ledger)}
 

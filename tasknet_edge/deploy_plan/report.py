@@ -106,8 +106,9 @@ def outcome_lines(result: dict[str, Any]) -> list[str]:
     out.append(f"reproduce: {ch['reproduce']}")
     t = result.get("timing") or {}
     if t:
-        out.append(f"training: {t['points']} points, {t['points_train_seconds']:.0f} s of point training "
-                   f"({t['reused_points']} reused), {t['wall_seconds']:.0f} s wall, {t['cpu_seconds']:.0f} CPU s")
+        out.append(f"training: {t['points']} points, {t['points_train_seconds']:.0f} s of point training, "
+                   f"{t.get('points_train_cpu_seconds', 0.0):.0f} CPU s ({t['reused_points']} reused); the plan "
+                   f"{t['wall_seconds']:.0f} s wall, {t['cpu_seconds']:.0f} CPU s")
     return out
 
 

@@ -35,8 +35,9 @@ class Trained:
     steps: int
     stuck: bool = False
     run_dir: str | None = None
-    reused: bool = False  # finished already (an earlier plan or rung): no training now
+    reused: bool = False  # trained this far already (an earlier plan or rung): no training now
     metrics: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    cpu_seconds: float = 0.0
 
 
 class Trainer(Protocol):

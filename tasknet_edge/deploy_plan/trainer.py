@@ -1,12 +1,17 @@
-"""Candidates trained as sweep points: each (message kind, budget) is one sweep directory under
-``<out>/points/``, each candidate the very point ``tasknet train RECIPE --z Z --cut CUT --message KIND
---steps S`` trains (a categorical Z >= 2 refines its one-byte point, which trains first).  Finished points
-are reused by their config and codec hash, so a second plan -- other constraints, the same candidates --
-trains nothing again, and ``--cluster`` spreads the points as it spreads a sweep's.
+"""Candidates trained as sweep points: each message kind is one sweep directory under ``<out>/points/``,
+each candidate the very point ``tasknet train RECIPE --z Z --cut CUT --message KIND --steps S`` trains at
+the full budget S (a categorical Z >= 2 refines its one-byte point, which trains first, in full).  A short
+rung trains a point only part-way into that budget's schedule and ranks it by its validation history there;
+a promoted point goes on from its epoch checkpoint, so no point is trained twice and the chosen one is the
+very point ``tasknet train`` gives.  Finished and partial points are reused by their config and codec hash,
+so a second plan -- other constraints, the same candidates -- trains nothing again, and ``--cluster``
+spreads the points as it spreads a sweep's.
 """
 
 from __future__ import annotations
 
+import json
+import math
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -17,7 +22,7 @@ from tasknet_edge.deploy_plan.costing import Candidate
 from tasknet_edge.deploy_plan.search import Trained
 from tasknet_edge.store.records import chosen_valid_accuracy
 from tasknet_edge.train.options import TrainOptions
-from tasknet_edge.train.sweep import Point, plan_points, train_points
+from tasknet_edge.train.sweep import PARTIAL_FILE, Point, plan_points, train_points
 
 SCHEME = "tasknet"  # Algorithm 1: the codec learns what f needs, f stays frozen
 
@@ -30,6 +35,29 @@ def score(m: dict[str, Any]) -> float | None:
     attempts = m.get("attempts") or []
     valid = (attempts[int(m.get("chosen_attempt") or 0)].get("valid") or {}) if attempts else {}
     return -float(valid["task_loss"]) if "task_loss" in valid else None
+
+
+def score_at(m: dict[str, Any], steps: int) -> float | None:
+    """A point's validation score after the epoch that reaches ``steps`` of its budget (its per-epoch
+    history, a slice of the validation split; the last epoch run when it stopped before)."""
+    per_epoch = max(1, int(m["steps"]) // max(1, int(m["epochs"])))
+    epoch = math.ceil(steps / per_epoch)
+    seen = [h for h in m.get("history") or [] if h["epoch"] <= epoch]
+    if not seen:
+        return None
+    h = seen[-1]
+    return float(h["valid_accuracy"]) if h.get("valid_accuracy") is not None else -float(h["valid_task_loss"])
+
+
+def progress(run_dir: Path) -> tuple[bool, int] | None:
+    """(finished, steps run) of a point's directory; None: nothing trained there yet."""
+    for name, finished in (("metrics.json", True), (PARTIAL_FILE, False)):
+        try:
+            m = json.loads((run_dir / name).read_text())
+        except (OSError, ValueError):
+            continue
+        return finished, int(m.get("steps_run") or m.get("steps") or 0)
+    return None
 
 
 class SweepTrainer:
@@ -47,14 +75,19 @@ class SweepTrainer:
         """Training seconds of every point in the ledger, as each point's metrics recorded them."""
         return sum(t.train_seconds for t in self.ledger.values())
 
+    def cpu_seconds(self) -> float:
+        """CPU seconds of every point in the ledger (its worker process's, as its metrics recorded them)."""
+        return sum(t.cpu_seconds for t in self.ledger.values())
+
     def _quiet(self, line: str) -> None:
         """A point's result line, the sweep's notes and its long first steps (the frozen outputs computed once);
         not every epoch of every point."""
         if line.lstrip().startswith(("->", "note", "STUCK", "restart")) or "skipped" in line or "computing" in line:
             self.log(line)
 
-    def point_dir(self, message: str, steps: int) -> Path:
-        return self.out / "points" / f"{message}-{steps}steps"
+    def point_dir(self, message: str) -> Path:
+        """Every rung's points of one kind, at the full budget (a short rung stops part-way)."""
+        return self.out / "points" / f"{message}-{self.full_steps}steps"
 
     def plan(self, cands: list[Candidate], message: str) -> list[Point]:
         """The sweep points of ``cands`` (one kind), with the one-byte points categorical ones refine."""
@@ -67,18 +100,19 @@ class SweepTrainer:
 
     def __call__(self, cands: list[Candidate], steps: int) -> dict[Candidate, Trained]:
         out: dict[Candidate, Trained] = {}
+        until = steps if steps < self.full_steps else None
         for message in dict.fromkeys(c.message for c in sorted(cands, key=lambda c: c.order)):
             plan = self.plan([c for c in cands if c.message == message], message)
-            where = self.point_dir(message, steps)
-            before = {p.name for p in plan if (where / p.name / "metrics.json").is_file()}
-            # a short rung only ranks: a point stuck there is a low score, not worth restarts
-            restarts = self.opts.max_restarts if steps >= self.full_steps else 0
-            opts = replace(self.opts, steps=steps, message=message, max_restarts=restarts)
+            where = self.point_dir(message)
+            before = {p.name: progress(where / p.name) for p in plan}
+            opts = replace(self.opts, steps=self.full_steps, message=message)
             results = train_points(self.recipe, plan, where, opts=opts, home=self.home, jobs=self.jobs,
-                                   log=self._quiet, cluster=self.cluster)
+                                   log=self._quiet, cluster=self.cluster, until_steps=until)
             for p, m in zip(plan, results, strict=True):
                 cand = Candidate(int(p.z), message, p.cut)
-                out[cand] = Trained(score(m), float(m.get("train_seconds") or 0.0), int(m.get("steps") or steps),
-                                    bool(m.get("stuck")), str(where / p.name), p.name in before, m)
-                self.ledger[str(where / p.name)] = out[cand]
+                value = score(m) if until is None else score_at(m, until)
+                out[cand] = Trained(value, float(m.get("train_seconds") or 0.0), steps, bool(m.get("stuck")),
+                                    str(where / p.name), before[p.name] == progress(where / p.name), m,
+                                    float(m.get("train_cpu_seconds") or 0.0))
+                self.ledger[str(where / p.name)] = out[cand]  # a point's seconds so far, every part counted
         return {c: t for c, t in out.items() if c in cands}
