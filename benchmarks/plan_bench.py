@@ -4,9 +4,12 @@ For each allowed accuracy drop the plan runs its successive halving (smallest me
 the exhaustive sweep trains every feasible candidate at the full budget once, and its optimum for each drop
 is the smallest message whose validation accuracy is within the drop (ties: the better accuracy).  Per drop:
 whether the plan chose the optimum (or within 0.5 pt of its accuracy at the same size, or one Z step of it),
-and the training seconds each needed (the sum of the points' own ``train_seconds``, reused points counted at
-what they cost when trained -- so a later drop's plan is charged for the points it shares with an earlier
-one), beside the CPU seconds and wall seconds of each phase and the load average.
+and the training seconds each needed (the sum of the points' own ``train_seconds``, a point resumed across
+rungs counted once with all its parts, reused points counted at what they cost when trained -- so a later
+drop's plan is charged in full for the points it shares with an earlier one) and the same sum of the
+points' CPU seconds (each point's worker process: wall seconds on a shared machine measure the load as
+much as the work), beside the CPU seconds and wall seconds of each phase and the load average.  The
+exhaustive sweep and the plans train into separate folders: no point is shared between them.
 
     python -m tasknet_edge.benchmarks.plan_bench --out runs/plan-bench [--recipe mnist --limit 5000 ...]
 
@@ -111,7 +114,10 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     # shared with it, so neither is charged less than it cost)
     trainer = SweepTrainer(recipe, out / "exhaustive", opts, lam=recipe.default_lam, full_steps=full, jobs=a.jobs,
                            log=log)
-    ex, ex_phase = _phase(lambda: exhaustive(ok, full, trainer, -1.0))
+    try:
+        ex, ex_phase = _phase(lambda: exhaustive(ok, full, trainer, -1.0))
+    finally:
+        trainer.close()
     if a.phase == "exhaustive":
         print(f"exhaustive sweep of {len(ok)} candidates: {trainer.seconds():.0f} training seconds")
         return {"exhaustive_phase": ex_phase}
@@ -127,24 +133,31 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         plan_c = Candidate(chosen["z"], chosen["message"], None if chosen["cut"] == "none" else chosen["cut"]) \
             if chosen else None
         v = verdict(plan_c, best, trained, zs)
-        ratio = r["timing"]["points_train_seconds"] / max(1e-9, trainer.seconds())
+        t = r["timing"]
+        ratio = t["points_train_seconds"] / max(1e-9, trainer.seconds())
+        cpu_ratio = t["points_train_cpu_seconds"] / max(1e-9, trainer.cpu_seconds())
         per_drop.append({"drop": d, "plan_choice": plan_c.label if plan_c else None,
                          "exhaustive_optimum": best.label if best else None, "verdict": v,
-                         "plan_train_seconds": r["timing"]["points_train_seconds"],
-                         "plan_points": r["timing"]["points"], "plan_phase": p["phase"], "time_ratio": ratio})
+                         "plan_train_seconds": t["points_train_seconds"],
+                         "plan_train_cpu_seconds": t["points_train_cpu_seconds"], "plan_points": t["points"],
+                         "rungs": r.get("rungs"), "plan_phase": p["phase"], "time_ratio": ratio,
+                         "cpu_ratio": cpu_ratio})
         rows.append((f"{recipe.name} plan, max drop {d:g} pt: choice vs exhaustive optimum",
                      f"{v} ({plan_c.label if plan_c else 'unmet'}; optimum {best.label if best else 'unmet'}) at "
-                     f"{100 * ratio:.0f}% of the exhaustive training seconds ({r['timing']['points_train_seconds']:.0f}"
-                     f" s vs {trainer.seconds():.0f} s)"))
+                     f"{100 * ratio:.0f}% of the exhaustive training seconds ({t['points_train_seconds']:.0f} s vs "
+                     f"{trainer.seconds():.0f} s), {100 * cpu_ratio:.0f}% of its CPU seconds "
+                     f"({t['points_train_cpu_seconds']:.0f} vs {trainer.cpu_seconds():.0f})"))
     rows.insert(0, (f"{recipe.name} plan vs an exhaustive sweep of the same {len(ok)} candidates (drops "
                     f"{'/'.join(f'{d:g}' for d in drops)} pt)",
                     "; ".join(f"{p['verdict']} at {100 * p['time_ratio']:.0f}%" for p in per_drop)
-                    + f" of its training seconds ({trainer.seconds():.0f} s)"))
+                    + f" of its training seconds ({trainer.seconds():.0f} s; CPU "
+                    + "/".join(f"{100 * p['cpu_ratio']:.0f}%" for p in per_drop)
+                    + f" of {trainer.cpu_seconds():.0f} CPU s)"))
     extra = {"settings": vars(a), "f_valid": f, "full_steps": full, "feasible": [c.label for c in ok],
              "per_drop": per_drop, "exhaustive_phase": ex_phase, "load_before": load0,
-             "exhaustive_train_seconds": trainer.seconds(),
-             "exhaustive": {c.label: {"valid": t.score, "stuck": t.stuck, "train_seconds": t.train_seconds}
-                            for c, t in ex.rungs[0].trained.items()}}
+             "exhaustive_train_seconds": trainer.seconds(), "exhaustive_train_cpu_seconds": trainer.cpu_seconds(),
+             "exhaustive": {c.label: {"valid": t.score, "stuck": t.stuck, "train_seconds": t.train_seconds,
+                                      "train_cpu_seconds": t.cpu_seconds} for c, t in ex.rungs[0].trained.items()}}
     cmd = "python -m tasknet_edge.benchmarks.plan_bench " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if v is not None and k not in ("record", "phase"))
     record("plan_bench", cmd, rows, out_dir=a.record, extra=extra)

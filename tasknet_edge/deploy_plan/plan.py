@@ -134,11 +134,16 @@ def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions,
     threshold = f_score - c.max_drop / 100 if classification else -c.max_drop
     result.update(f_valid_score=f_score, threshold=threshold)
     steps = budgets(full_budget(opts, len(ctx.inputs["train"])), s.rungs, s.eta)
+    own = trainer is None
     trainer = trainer or SweepTrainer(recipe, out, opts, lam=lam, full_steps=steps[-1], jobs=jobs, cluster=cluster,
                                       home=home, log=log)
     deadline = t0 + c.budget_s if c.budget_s else None
-    search = successive_halving(ok, steps, trainer, threshold, margin=f_score - threshold, eta=s.eta, log=log,
-                                deadline=deadline)
+    try:
+        search = successive_halving(ok, steps, trainer, threshold, margin=f_score - threshold, eta=s.eta, log=log,
+                                    deadline=deadline)
+    finally:
+        if own:
+            trainer.close()
     rows = _trained_rows(search, costing)
     deepest = [r for r in rows if r["rung"] == len(search.rungs)]
     result.update(rows=rows, frontier=[r["label"] for r in frontier(deepest)], budgets=steps,

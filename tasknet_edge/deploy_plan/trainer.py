@@ -22,7 +22,7 @@ from tasknet_edge.deploy_plan.costing import Candidate
 from tasknet_edge.deploy_plan.search import Trained
 from tasknet_edge.store.records import chosen_valid_accuracy
 from tasknet_edge.train.options import TrainOptions
-from tasknet_edge.train.sweep import PARTIAL_FILE, Point, plan_points, train_points
+from tasknet_edge.train.sweep import PARTIAL_FILE, Point, ProcessExecutor, plan_points, train_points
 
 SCHEME = "tasknet"  # Algorithm 1: the codec learns what f needs, f stays frozen
 
@@ -70,6 +70,7 @@ class SweepTrainer:
         spec = getattr(cluster, "spec", None) or ""
         self.slots = int(spec.split(":")[1]) if spec.startswith("local:") else max(1, jobs)
         self.ledger: dict[str, Trained] = {}  # every point trained or reused, one-byte bases included
+        self.pools: dict[str, ProcessExecutor] = {}  # per message kind: its workers start once, not every wave
 
     def seconds(self) -> float:
         """Training seconds of every point in the ledger, as each point's metrics recorded them."""
@@ -98,6 +99,20 @@ class SweepTrainer:
                 points.setdefault(p.name, p)
         return sorted(points.values(), key=lambda p: (p.cut or "", p.z or 0))
 
+    def _pool(self, message: str, opts: TrainOptions) -> ProcessExecutor | None:
+        """The kind's worker processes, kept for the whole search (None: one process, or a Dask cluster)."""
+        if self.cluster is not None or self.jobs < 2:
+            return None
+        if message not in self.pools:
+            self.pools[message] = ProcessExecutor(self.jobs, self.recipe.ref, opts, self.home)
+        return self.pools[message]
+
+    def close(self) -> None:
+        """Stop the worker processes."""
+        for pool in self.pools.values():
+            pool.close()
+        self.pools.clear()
+
     def __call__(self, cands: list[Candidate], steps: int) -> dict[Candidate, Trained]:
         out: dict[Candidate, Trained] = {}
         until = steps if steps < self.full_steps else None
@@ -107,7 +122,8 @@ class SweepTrainer:
             before = {p.name: progress(where / p.name) for p in plan}
             opts = replace(self.opts, steps=self.full_steps, message=message)
             results = train_points(self.recipe, plan, where, opts=opts, home=self.home, jobs=self.jobs,
-                                   log=self._quiet, cluster=self.cluster, until_steps=until)
+                                   log=self._quiet, cluster=self.cluster, until_steps=until,
+                                   executor=self._pool(message, opts))
             for p, m in zip(plan, results, strict=True):
                 cand = Candidate(int(p.z), message, p.cut)
                 value = score(m) if until is None else score_at(m, until)

@@ -441,11 +441,14 @@ def sweep(recipe: Recipe | str, schemes: Sequence[str], zs: Sequence[int], lams:
 
 def train_points(recipe: Recipe, plan: list[Point], out: Path, *, opts: TrainOptions, home: Path | None = None,
                  force: bool = False, jobs: int = 1, log: Callable[[str], None] = print,
-                 cluster: ClusterOptions | None = None, until_steps: int | None = None) -> list[dict[str, Any]]:
+                 cluster: ClusterOptions | None = None, until_steps: int | None = None,
+                 executor: Executor | None = None) -> list[dict[str, Any]]:
     """Train the points of ``plan`` (all of one ``opts``) into ``out`` as a sweep does: finished points are
     reused, the rest run on the executor ``jobs``/``cluster`` pick; results.csv/.json/.png describe the
     finished ones.  Returns their metrics in plan order.  ``until_steps``: the unfinished points train only
-    that far into their budget (see :func:`schedule`) and return partial figures; a later call goes on."""
+    that far into their budget (see :func:`schedule`) and return partial figures; a later call goes on.
+    ``executor``: one the caller keeps across calls (its workers and their contexts started once) instead
+    of one started and closed here."""
     from tasknet_edge.bench.report import write_results
 
     check_output_dir(out)
@@ -474,7 +477,8 @@ def train_points(recipe: Recipe, plan: list[Point], out: Path, *, opts: TrainOpt
         contexts(p.cut for i, p in enumerate(plan) if i not in finished)
         _check_inputs(plan, finished, out, ctxs)
         t_sweep = time.time()
-        results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log, cluster, until_steps)
+        results, jobs_used = _run(plan, finished, recipe, opts, out, home, jobs, ctxs, log, cluster, until_steps,
+                                  executor)
         summary = {"sweep_seconds": time.time() - t_sweep, "jobs": jobs_used,
                    **({"cluster": cluster.spec} if cluster is not None else {}), "peak_rss_mib": peak_rss_mib(),
                    "peak_rss_mib_worker": peak_rss_mib(children=True)}
@@ -541,7 +545,7 @@ def finished_points(plan: list[Point], out: Path, recipe, opts: TrainOptions, fo
 def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: TrainOptions, out: Path,
          home: Path | None, jobs: int, ctxs: dict[str | None, TrainingContext],
          log: Callable[[str], None], cluster: ClusterOptions | None = None,
-         until_steps: int | None = None) -> tuple[list[dict[str, Any]], int]:
+         until_steps: int | None = None, kept: Executor | None = None) -> tuple[list[dict[str, Any]], int]:
     """Run the unfinished points; return the metrics of every point in plan order, and the jobs used."""
     held = {i: m for i, m in finished.items() if m.get("floor_pending")}  # speculative, judged when they can be
     done: dict[int, dict[str, Any]] = {i: m for i, m in finished.items() if i not in held}
@@ -581,7 +585,9 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
     jobs = max(1, min(int(jobs), len(pending))) if pending else 1
     native = getattr(recipe, "train_point", None)
     executor: Executor
-    if cluster is not None and native is None and pending:
+    if kept is not None and native is None:
+        executor, jobs = kept, kept.slots
+    elif cluster is not None and native is None and pending:
         from tasknet_edge.train.cluster import DaskExecutor
 
         executor = DaskExecutor(cluster, recipe, opts, home, ctxs, log, run_point)
@@ -593,5 +599,6 @@ def _run(plan: list[Point], finished: dict[int, dict[str, Any]], recipe, opts: T
         schedule(plan, [i for i in pending if i not in held], executor, opts, floor_for, report, out, log, held,
                  until_steps)
     finally:
-        executor.close()
+        if executor is not kept:
+            executor.close()
     return [done[i] for i in range(len(plan))], jobs
