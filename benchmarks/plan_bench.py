@@ -20,6 +20,7 @@ pretrain mnist``).  No emulated check and no export here: both are the same for 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 from dataclasses import replace
@@ -89,6 +90,22 @@ def _plans(a, recipe, opts, drops: list[float], out: Path, log) -> list[dict[str
     return res
 
 
+def _exhaustive_phase(where: Path, phase: dict[str, Any], reused: list[bool]) -> dict[str, Any]:
+    """The exhaustive phase's wall and CPU seconds: this run's when it trained its points, else those of the
+    run that did (``phase.json``; a rerun reuses its points and only charges their recorded seconds)."""
+    from tasknet_edge.store.artifacts import write_json
+
+    path = where / "phase.json"
+    if not all(reused):
+        phase = {**phase, "trained_points": len(reused) - sum(reused)}
+        write_json(path, phase)
+        return phase
+    try:
+        return {**json.loads(path.read_text()), "reused_by_this_run": True}
+    except (OSError, ValueError):
+        return {**phase, "reused_by_this_run": True, "trained_points": 0}
+
+
 def run(argv: list[str] | None = None) -> dict[str, Any]:
     from tasknet_edge.cli.lists import parse_int_list
 
@@ -118,6 +135,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         ex, ex_phase = _phase(lambda: exhaustive(ok, full, trainer, -1.0))
     finally:
         trainer.close()
+    ex_phase = _exhaustive_phase(out / "exhaustive", ex_phase, [t.reused for t in ex.rungs[0].trained.values()])
     if a.phase == "exhaustive":
         print(f"exhaustive sweep of {len(ok)} candidates: {trainer.seconds():.0f} training seconds")
         return {"exhaustive_phase": ex_phase}

@@ -1,7 +1,9 @@
 """Successive halving over the feasible candidates, smallest messages first, stopping as soon as the
 smallest message within the accuracy budget is established.
 
-Rungs train at growing budgets (optimizer steps; the last is the full one).  Within a rung, candidates
+Rungs train at growing budgets (optimizer steps; the last is the full one); the sweep trainer runs a short
+rung as the first steps of the full budget's schedule and resumes a promoted point from there, so a point is
+never trained twice.  Within a rung, candidates
 train in waves in order of message bytes; once one *passes* (its validation score reaches the threshold),
 every larger message is dropped for this rung and the rest of the search: more training rarely makes a
 point worse, so a larger message can no longer be the answer.  Between rungs the passing candidates of the
