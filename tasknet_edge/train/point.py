@@ -10,6 +10,7 @@ when it is the very same attempt.
 from __future__ import annotations
 
 import copy
+import json
 import math
 import time
 from collections.abc import Callable
@@ -36,6 +37,7 @@ from .options import TrainOptions, scheme_options
 from .points import point_config
 from .restarts import attempt_settings, chance_threshold, is_collapsed, is_stuck, restart_reason, rules_for
 
+PARTIAL_FILE = "partial.json"  # a point trained part of its budget (last.pt beside it resumes it)
 EPOCH_VALID_SAMPLES = 2000  # valid samples scored after each epoch (~1/5 of MNIST's: ~8% of a point's time)
 
 
@@ -311,6 +313,15 @@ def _codec_metrics(ctx: TrainingContext, scheme: Scheme, z: int, codec: Codec, t
         "codec_params": sum(p.numel() for p in codec.parameters()),
         "encoder_params": sum(p.numel() for p in codec.encoder.parameters()),
     }
+
+
+def spent_before(run_dir: Path) -> dict[str, float]:
+    """Training and CPU seconds of a point's earlier partial runs (``partial.json``), which it resumes."""
+    try:
+        m = json.loads((run_dir / PARTIAL_FILE).read_text())
+    except (OSError, ValueError):
+        return {"train_seconds": 0.0, "train_cpu_seconds": 0.0}
+    return {k: float(m.get(k) or 0.0) for k in ("train_seconds", "train_cpu_seconds")}
 
 
 def partial_metrics(base: dict[str, Any], info: dict[str, Any], opts: TrainOptions, steps_per_epoch: int,

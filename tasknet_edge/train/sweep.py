@@ -49,7 +49,7 @@ from tasknet_edge.store.artifacts import (
     write_json,
 )
 from tasknet_edge.store.records import chosen_valid_accuracy
-from tasknet_edge.train.point import train_point
+from tasknet_edge.train.point import PARTIAL_FILE, spent_before, train_point
 from tasknet_edge.train.points import point_config, point_name, same_config
 
 from .context import TrainingContext, build_context
@@ -61,7 +61,6 @@ if TYPE_CHECKING:
     from tasknet_edge.train.cluster import ClusterOptions
 
 LOCK_FILE = ".sweep.lock"
-PARTIAL_FILE = "partial.json"  # a point trained part of its budget (last.pt beside it resumes it)
 
 
 @dataclass(frozen=True)
@@ -132,17 +131,6 @@ class Job:
     speculative: bool = False
     refine_from: Path | None = None  # the run directory of the one-byte point it refines
     until_steps: int | None = None  # train only this far into the budget's schedule (a partial, resumable run)
-
-
-def spent_before(run_dir: Path) -> dict[str, float]:
-    """Training and CPU seconds of a point's earlier partial runs (``partial.json``), which it resumes."""
-    import json
-
-    try:
-        m = json.loads((run_dir / PARTIAL_FILE).read_text())
-    except (OSError, ValueError):
-        return {"train_seconds": 0.0, "train_cpu_seconds": 0.0}
-    return {k: float(m.get(k) or 0.0) for k in ("train_seconds", "train_cpu_seconds")}
 
 
 def run_point(ctx: TrainingContext | None, recipe, p: Point, opts: TrainOptions, run_dir: Path,
