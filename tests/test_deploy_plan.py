@@ -260,3 +260,16 @@ def test_promoted_points_go_on_from_their_short_rung_never_trained_twice(mnist_h
     assert trainer.seconds() == full.train_seconds + short[cands[0]].train_seconds  # each point once
     again = trainer(cands, 4)  # a second plan: every point trained that far is reused
     assert all(t.reused for t in again.values()) and again[kept].score == short[kept].score
+
+
+def test_when_no_survivor_passes_the_untried_candidates_of_the_same_size_follow_too():
+    """The full rung's survivors all fail: the candidates never trained there follow smallest first, those of
+    the largest size tried included (another cut of the same bytes may pass)."""
+    a, b, c = Candidate(2, "scalar", None), Candidate(2, "scalar", "stage1"), Candidate(4, "scalar", None)
+    final = {a: 0.99, b: 0.80, c: 0.99}  # at the short rung b looks best and alone continues
+    fake = FakeTrainer(final, 9)
+    fake.slots = 1  # one point at a time: a wave of two would train c beside a
+    fake.accuracy = lambda cand, steps: final[cand] if steps == 9 else {a: 0.5, b: 0.9, c: 0.5}[cand]
+    search = successive_halving([a, b, c], [3, 9], fake, 0.95, margin=0.01, eta=3.0, log=lambda _m: None)
+    assert search.rungs[0].promoted == [b] and search.choice == a
+    assert (c, 9) not in fake.calls  # a passes first: the larger message never trains in full

@@ -157,9 +157,11 @@ def successive_halving(cands: Sequence[Candidate], steps: Sequence[int], train: 
     final = rungs[-1]
     if stopped is None and _best_passing(final.trained, threshold) is None:
         top = max((c.message_bytes for c in final.trained), default=0)
-        larger = [c for c in _order(cands) if c.message_bytes > top]
+        # the same size too: a candidate of the largest size tried there (another cut or kind) may pass
+        larger = [c for c in _order(cands) if c.message_bytes >= top and c not in final.trained]
         if larger:
-            log(f"no survivor passes at {steps[-1]} steps: {len(larger)} larger candidate(s) follow, smallest first")
+            log(f"no survivor passes at {steps[-1]} steps: {len(larger)} candidate(s) as large or larger follow, "
+                f"smallest first")
             extra = run_rung(larger, steps[-1], train, threshold, log, deadline)
             final.trained.update(extra.trained)
             final.skipped += extra.skipped
