@@ -1,7 +1,9 @@
 """Successive halving over the feasible candidates, smallest messages first, stopping as soon as the
 smallest message within the accuracy budget is established.
 
-Rungs train at growing budgets (optimizer steps; the last is the full one).  Within a rung, candidates
+Rungs train at growing budgets (optimizer steps; the last is the full one); the sweep trainer runs a short
+rung as the first steps of the full budget's schedule and resumes a promoted point from there, so a point is
+never trained twice.  Within a rung, candidates
 train in waves in order of message bytes; once one *passes* (its validation score reaches the threshold),
 every larger message is dropped for this rung and the rest of the search: more training rarely makes a
 point worse, so a larger message can no longer be the answer.  Between rungs the passing candidates of the
@@ -35,8 +37,9 @@ class Trained:
     steps: int
     stuck: bool = False
     run_dir: str | None = None
-    reused: bool = False  # finished already (an earlier plan or rung): no training now
+    reused: bool = False  # trained this far already (an earlier plan or rung): no training now
     metrics: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    cpu_seconds: float = 0.0
 
 
 class Trainer(Protocol):
@@ -154,9 +157,11 @@ def successive_halving(cands: Sequence[Candidate], steps: Sequence[int], train: 
     final = rungs[-1]
     if stopped is None and _best_passing(final.trained, threshold) is None:
         top = max((c.message_bytes for c in final.trained), default=0)
-        larger = [c for c in _order(cands) if c.message_bytes > top]
+        # the same size too: a candidate of the largest size tried there (another cut or kind) may pass
+        larger = [c for c in _order(cands) if c.message_bytes >= top and c not in final.trained]
         if larger:
-            log(f"no survivor passes at {steps[-1]} steps: {len(larger)} larger candidate(s) follow, smallest first")
+            log(f"no survivor passes at {steps[-1]} steps: {len(larger)} candidate(s) as large or larger follow, "
+                f"smallest first")
             extra = run_rung(larger, steps[-1], train, threshold, log, deadline)
             final.trained.update(extra.trained)
             final.skipped += extra.skipped
