@@ -258,6 +258,7 @@ KILLED_AFTER_RUN = {
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_3": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_9": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     **dict.fromkeys((f"tasknet_edge.train.sweep.x__run__mutmut_{n}" for n in (12, 23, 34, 36, 39, 42)), FLOOR_TEST),
+    "tasknet_edge.link.frame.x__checked_head__mutmut_72": "tests/test_frame.py::test_refusals_say_what_is_wrong",
     "tasknet_edge.export.edgetpu_check.x__partition__mutmut_10":
         "tests/test_edgetpu_check.py::test_an_op_with_no_outputs_names_no_output_tensor",
     **dict.fromkeys((f"tasknet_edge.export.edgetpu_check.x__partition__mutmut_{n}" for n in (23, 25, 27)),

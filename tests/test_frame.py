@@ -159,6 +159,7 @@ def test_refusals_say_what_is_wrong():
         (bytes([0x8A]) + head[1:] + b"\x01", "frame version 2, this end speaks 1"),
         (head + b"x" * (f.MAX_PAYLOAD + 1), "payload of 4097 B exceeds 4096 B"),
         (head, "frame of 4 B is shorter than a header and one byte"),
+        (bytes.fromhex("5abc3412") + b"\x01", "tagged frame too short for its tag"),
         (batch + bytes([1, 2]) + b"a", "batch of 2 x 2 B has 1 B of payload"),
         (batch + b"\x01", "batch frame shorter than its header"),
         (batch + bytes([1, 0, 0]), "block frame has no payload"),
