@@ -1008,7 +1008,7 @@ def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path)
     sat, faults, tagged = r["phases"]
     assert sat["messages_per_s"] > 0 and sat["overhead_bytes_per_message"] <= frame.HEADER_BYTES
     assert faults["server_restarts"] == 1 and faults["robot_restarts"] == 1
-    assert faults["lost"] == faults["duplicated"] == faults["mismatched"] == 0
+    assert (faults["lost"], faults["duplicated"], faults["mismatched"]) == (0, 0, 0), faults
     assert faults["answered"] == faults["submitted"] > 0 and faults["resent"] > 0
     assert tagged["answered"] > 0 and tagged["server_auth_errors"] == 0
     assert r["server"]["errors"] == {}  # well-behaved robots never trip the server's limits

@@ -37,12 +37,15 @@ import numpy as np
 
 from tasknet_edge.errors import UserError
 from tasknet_edge.link import frame
-from tasknet_edge.link.client import RobotLink
+from tasknet_edge.link.client import MAX_RTO, RobotLink
 from tasknet_edge.link.deploy import read_json, read_tag_key
 from tasknet_edge.link.emulator import EmulatedLink
 from tasknet_edge.link.transport import open_session
 
 WARMUP_S = 0.5  # the first part of a phase is not counted (sessions settle, batches form)
+# The faults phase's drain: a message unanswered while no answer at all arrives for this long (several of the
+# link's longest resend timeouts, MAX_RTO) is lost; the drain never takes longer than DRAIN_MAX_S
+DRAIN_STALL_S, DRAIN_MAX_S = 8 * MAX_RTO, 120.0
 
 
 def free_port() -> int:
@@ -206,9 +209,9 @@ class SimRobot:
 
 
 def _drive(robots: list[SimRobot], duration_s: float, events: dict[float, Callable[[], None]] | None = None,
-           drain_s: float = 0.0) -> tuple[float, float]:
-    """Run every robot for ``duration_s`` (firing ``events`` at their offsets), then let them drain for up
-    to ``drain_s``; returns the phase's (start, end of submitting)."""
+           drain_s: float = 0.0) -> tuple[float, float, float]:
+    """Run every robot for ``duration_s`` (firing ``events`` at their offsets), then drain (:func:`_drain`)
+    with ``drain_s`` as its stall limit; returns the phase's (start, end of submitting, seconds drained)."""
     t0 = time.perf_counter()
     end = t0 + duration_s
     todo = sorted((events or {}).items())
@@ -223,11 +226,23 @@ def _drive(robots: list[SimRobot], duration_s: float, events: dict[float, Callab
         if not busy:
             time.sleep(0.0002)
     stop = time.perf_counter()
-    while drain_s and any(r.outstanding for r in robots) and time.perf_counter() - stop < drain_s:
+    return t0, stop, _drain(robots, drain_s) if drain_s else 0.0
+
+
+def _drain(robots: list[SimRobot], stall_s: float, max_s: float = DRAIN_MAX_S) -> float:
+    """Step the robots, submitting nothing new, until none has a message outstanding, or no answer at all
+    has arrived for ``stall_s`` (what is still outstanding then counts as lost), or ``max_s`` have passed.
+    Waiting on answers, not a fixed time: under load a restarted server takes seconds to serve again and
+    each resend waits out its backed-off timeout.  Returns the seconds drained."""
+    t0 = last = time.perf_counter()
+    answered = sum(len(r.delivered) for r in robots)
+    while any(r.outstanding for r in robots) and (now := time.perf_counter()) - last < stall_s and now - t0 < max_s:
         for r in robots:
-            r.step(time.perf_counter(), False)
+            r.step(now, False)
+        if (n := sum(len(r.delivered) for r in robots)) > answered:
+            answered, last = n, time.perf_counter()
         time.sleep(0.0005)
-    return t0, stop
+    return time.perf_counter() - t0
 
 
 def _summary(records: list[dict[str, Any]], seconds: float, z: int, drained: bool) -> dict[str, Any]:
@@ -255,6 +270,7 @@ def _summary(records: list[dict[str, Any]], seconds: float, z: int, drained: boo
         "duplicate_results_dropped_by_link": tot("duplicate_results"),
         "emulated_frames_lost": tot("emulated_lost"),
         "lost": sum(r["outstanding"] for r in records) if drained else None,  # only after a drain
+        "drain_seconds": max(r["drain_s"] for r in records) if drained else None,
         "duplicated": sum(r["duplicates"] for r in records),
         "mismatched": sum(r["mismatched"] for r in records),
         "robot_restarts": sum(r["restarts"] for r in records),
@@ -275,8 +291,8 @@ def _worker(conn: Any, spec: dict[str, Any]) -> None:
         if spec["robot_restart_at"] is not None:
             events[spec["robot_restart_at"]] = lambda: [r.restart() for k, r in zip(spec["ids"], robots, strict=True)
                                                         if k % 4 == 0]
-        t0, t1 = _drive(robots, spec["duration_s"], events, spec["drain_s"])
-        conn.send([r.record(t0 + WARMUP_S, t1) for r in robots])
+        t0, t1, drained = _drive(robots, spec["duration_s"], events, spec["drain_s"])
+        conn.send([{**r.record(t0 + WARMUP_S, t1), "drain_s": drained} for r in robots])
     finally:
         for r in robots:
             r.close()
@@ -318,7 +334,7 @@ def _phase(name: str, endpoint: str, codec: int, payloads: list[bytes], expected
         records = []
         for proc, conn in workers:
             try:
-                if not conn.poll(duration_s + drain_s + 120):
+                if not conn.poll(duration_s + (DRAIN_MAX_S if drain_s else 0.0) + 120):
                     raise TimeoutError("no answer")
                 records += conn.recv()
             except (EOFError, OSError, TimeoutError) as e:
@@ -545,7 +561,7 @@ def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, co
                     server.start()
 
                 results.append(_phase("faults", endpoint, codec, payloads, expected, robots, duration_s,
-                                      rate_hz=half_total / robots, loss=loss, drain_s=15.0,
+                                      rate_hz=half_total / robots, loss=loss, drain_s=DRAIN_STALL_S,
                                       server_events={duration_s / 3: restart_server},
                                       robot_restart_at=2 * duration_s / 3, **common))
                 results[-1]["server_restarts"] = server.restarts
