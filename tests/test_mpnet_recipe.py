@@ -31,17 +31,22 @@ RECIPE = Tiny(PlanningConfig(train_envs=6, train_paths=4, seen_paths=2, valid_en
 """
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+@pytest.fixture(scope="session")
+def tiny_pretrained(tmp_path_factory):
+    """The tiny recipe's folder, pre-trained once per run (a module fixture would be built again each time
+    work stealing brings the module back), its task-model home at ``home``."""
     d = tmp_path_factory.mktemp("mpnet")
     (d / "tiny.py").write_text(TINY)
-    home = d / "home"
-    mp = pytest.MonkeyPatch()
-    mp.setenv("TASKNET_HOME", str(home))
-    res = CliRunner().invoke(main, ["pretrain", str(d / "tiny.py")], catch_exceptions=False)
+    res = CliRunner().invoke(main, ["pretrain", str(d / "tiny.py")], env={"TASKNET_HOME": str(d / "home")},
+                             catch_exceptions=False)
     assert res.exit_code == 0, res.output
-    yield d
-    mp.undo()
+    return d
+
+
+@pytest.fixture
+def tiny(tiny_pretrained, monkeypatch):
+    monkeypatch.setenv("TASKNET_HOME", str(tiny_pretrained / "home"))
+    return tiny_pretrained
 
 
 def test_pretrain_records_planning_scores(tiny):
