@@ -997,6 +997,33 @@ def test_a_changed_model_is_refused(tiny, tmp_path):
         load_deployment(d, verify=(ROBOT_FILE,))
 
 
+class _AnswersAt:
+    """A stand-in for a simulated robot with one message outstanding, answered ``at`` seconds from now."""
+
+    def __init__(self, at: float):
+        self.due, self.outstanding, self.delivered = time.perf_counter() + at, {0: 0}, set()
+
+    def step(self, now: float, submitting: bool) -> bool:
+        if now >= self.due and self.outstanding:
+            self.outstanding.clear()
+            self.delivered.add(0)
+        return False
+
+
+def test_the_faults_drain_waits_for_answers_and_gives_up_only_when_they_stop():
+    """An answer resets the stall clock: answers 0.5 s and 1.2 s in drain within a 1 s stall limit (a drain of
+    a fixed 1 s would count the second as lost); an answer that never comes ends the drain after the
+    limit, counted outstanding; the drain never runs past ``max_s``."""
+    from tasknet_edge.link.bench import _drain
+
+    robots = [_AnswersAt(0.5), _AnswersAt(1.2)]
+    assert _drain(robots, stall_s=1.0) >= 1.2 and not any(r.outstanding for r in robots)
+    never = _AnswersAt(3600)
+    assert 0.3 <= _drain([never], stall_s=0.3) < 30 and never.outstanding
+    late = [_AnswersAt(0.1 * k) for k in range(1, 40)]  # an answer every 0.1 s for ~4 s
+    assert 0.5 <= _drain(late, stall_s=1.0, max_s=0.5) < 30 and any(r.outstanding for r in late)
+
+
 @pytest.mark.slow  # three server starts and three robot processes: ~20-30 s on a busy 2-core machine
 def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path):
     from tasknet_edge.link.bench import bench_link, format_table, prepare
