@@ -25,6 +25,12 @@ from filelock import FileLock  # noqa: E402
 torch.set_num_threads(1)
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The tests marked slow first, each group in file order: with work stealing, a long test that starts
+    last leaves the other worker idle until it ends."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture(scope="session")
 def shared_tmp(tmp_path_factory) -> Path:
     """This run's temporary root, the same for every pytest-xdist worker (each worker's base is below it):

@@ -20,6 +20,7 @@ def small(mnist_home):
                          log=lambda *_: None)
 
 
+@pytest.mark.slow
 def test_tasknet_at_z2_beats_chance_and_the_task_agnostic_codec(mnist_home, tmp_path):
     """Algorithm 1's claim on a slice, seeded: two task-aware bytes carry the class, two reconstruction-
     trained values do not (6,000 digits, 2 epochs each at twice the default peak rate: measured 0.51 for tasknet,

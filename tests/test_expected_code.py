@@ -82,6 +82,7 @@ def test_the_gain_is_stored_with_the_codec_and_does_not_change_what_is_sent():
         Codec((1, 8, 8), 2, channels=(8,), softmax_gain=True)
 
 
+@pytest.mark.slow
 def test_one_byte_trained_on_the_expected_code_carries_the_digit(mnist_home, tmp_path):
     """The path end to end on a slice, seeded: two epochs of 6,000 digits in batches of 64 already carry the
     class in one byte well above chance (measured 0.44 on the shipped net, 188 steps; batches of 32 gave 0.66 in

@@ -59,6 +59,7 @@ def test_pretrain_records_planning_scores(tiny):
     assert "already stored" in res.output  # stored by hash, not retrained
 
 
+@pytest.mark.slow
 def test_train_sweep_reports_planning_not_accuracy(tiny):
     out = tiny / "runs"
     res = CliRunner().invoke(main, ["train", str(tiny / "tiny.py"), "--scheme", "tasknet,task-agnostic,uncompressed",

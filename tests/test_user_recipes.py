@@ -97,6 +97,7 @@ def toy(tmp_path_factory):
     return recipe, home
 
 
+@pytest.mark.slow
 def test_a_toml_recipe_trains_at_a_module_path_cut_exports_and_maps(toy, tmp_path):
     """A model that is neither an EfficientNet nor an nn.Sequential, cut by module path (torch.fx), trained
     at that cut, exported full-int8 and checked by the emulated Edge TPU compiler: every op mapped."""
