@@ -11,7 +11,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
@@ -109,39 +109,25 @@ def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_
     assert not leftovers(tmp_path / "local") and not leftovers(tmp_path / "nodes-out")
 
 
-def _kill_when(ready: Callable[[], bool], kill: Callable[[], None], alive_check: Callable[[], bool]) -> threading.Thread:
-    """A thread that calls ``kill`` once ``ready()`` holds (polled every 20 ms, for at most 300 s, while
-    ``alive_check()`` holds)."""
-    def watch() -> None:
-        deadline = time.time() + 300
-        while time.time() < deadline and alive_check():
-            if ready():
-                kill()
-                return
-            time.sleep(0.02)
-
-    t = threading.Thread(target=watch, daemon=True)
-    t.start()
-    return t
-
-
-@pytest.mark.slow  # one simulated cluster for both faults: its start (about 5-15 s) and a few one-epoch points
-def test_a_worker_killed_mid_point_reruns_elsewhere_and_a_lost_scheduler_keeps_finished_points(mnist_home, pool_points,
-                                                                                              tmp_path):
-    """Two faults in turn on one simulated two-node cluster (no nannies, so a killed worker stays dead): node0's
-    worker SIGKILLed mid-point, and the sweep still trains the pool's points bit for bit, the killed point on
-    node1; then, in a second sweep, the scheduler SIGKILLed once a point has finished: one clear error, the
-    finished points kept and nothing half-written."""
-    out, out_lost = tmp_path / "sweep", tmp_path / "sweep-lost"
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
+def test_a_worker_killed_mid_point_reruns_elsewhere(mnist_home, pool_points, tmp_path):
+    out = tmp_path / "sweep"
     killed: list[str] = []
     with simulated_nodes(tmp_path / "nodes", nanny=False) as sim:
         victim, node0 = sim.workers[0], tmp_path / "nodes" / "node0"
 
-        def running() -> bool:
-            killed.extend(p.name for p in node0.rglob("tasknet/point-*/*") if p.is_dir())
-            return bool(killed)
+        def kill_mid_point() -> None:
+            deadline = time.time() + 300
+            while time.time() < deadline and victim.poll() is None:
+                running = [p.name for p in node0.rglob("tasknet/point-*/*") if p.is_dir()]
+                if running:
+                    killed.extend(running)
+                    victim.send_signal(signal.SIGKILL)
+                    return
+                time.sleep(0.02)
 
-        t = _kill_when(running, lambda: victim.send_signal(signal.SIGKILL), lambda: victim.poll() is None)
+        t = threading.Thread(target=kill_mid_point, daemon=True)
+        t.start()
         logs: list[str] = []
         sweep("mnist", SCHEMES, ZS, [0.01], out, opts=OPTS, home=mnist_home, log=logs.append,
               cluster=ClusterOptions(sim.address))
@@ -149,22 +135,30 @@ def test_a_worker_killed_mid_point_reruns_elsewhere_and_a_lost_scheduler_keeps_f
         survivor = [line for line in logs if killed and f"{killed[0]}:" in line and "-> [" in line]
         pids = [p.pid for pid in sim.pids if psutil.pid_exists(pid)
                 for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
-
-        def kill_scheduler() -> None:
-            os.killpg(sim.scheduler.pid, signal.SIGKILL)
-
-        _kill_when(lambda: bool(list(out_lost.glob("*/metrics.json"))), kill_scheduler, lambda: True)
-        with pytest.raises(UserError, match="lost the Dask scheduler at tcp://127.0.0.1:.*finished points are kept"):
-            sweep("mnist", SCHEMES, ZS, [0.01], out_lost, opts=TrainOptions(**{**OPTS.__dict__, "epochs": 3}),
-                  home=mnist_home, log=lambda *_: None, cluster=ClusterOptions(sim.address))
     assert killed and victim.returncode == -signal.SIGKILL, "no point was running on node0 to kill"
     assert survivor, logs  # the killed point finished all the same, on the other worker
     assert points(out) == pool_points
     assert not leftovers(out)
     assert not alive(pids)
-    finished = points(out_lost)
+
+
+@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
+def test_scheduler_lost_keeps_finished_points(mnist_home, tmp_path):
+    out = tmp_path / "sweep"
+    with simulated_nodes(tmp_path / "nodes") as sim:
+        def kill_scheduler() -> None:
+            deadline = time.time() + 300
+            while time.time() < deadline and not list(out.glob("*/metrics.json")):
+                time.sleep(0.05)
+            os.killpg(sim.scheduler.pid, signal.SIGKILL)
+
+        threading.Thread(target=kill_scheduler, daemon=True).start()
+        with pytest.raises(UserError, match="lost the Dask scheduler at tcp://127.0.0.1:.*finished points are kept"):
+            sweep("mnist", SCHEMES, ZS, [0.01], out, opts=TrainOptions(**{**OPTS.__dict__, "epochs": 3}),
+                  home=mnist_home, log=lambda *_: None, cluster=ClusterOptions(sim.address))
+    finished = points(out)
     assert finished and len(finished) < len(SCHEMES) * len(ZS)
-    assert not leftovers(out_lost)
+    assert not leftovers(out)
 
 
 @pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
