@@ -219,14 +219,22 @@ def check(data: bytes, **kw: Any) -> CheckReport:
 
 def test_repeated_offsets_are_read_once() -> None:
     """A tensor vector that points 3,000 times at one tensor with a 3,000-long shape would make a naive reader
-    build 9 M ints; each distinct table is parsed once, so it answers at once."""
+    build 9 M ints; each distinct table is parsed once, so it answers as fast as the same 3,000 tensors with a
+    one-long shape (timed side by side in this run: a limit in seconds would depend on the machine's load)."""
     import time
 
-    data = build([T((1,) * 3000), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
-                 repeat_first_tensor=3000)
-    t0 = time.perf_counter()
-    _outcome(data)
-    assert time.perf_counter() - t0 < 1.0
+    def model(dims: int) -> bytes:
+        return build([T((1,) * dims), T((1, 4))], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1],
+                     repeat_first_tensor=3000)
+
+    def seconds(data: bytes) -> float:
+        t0 = time.perf_counter()
+        _outcome(data)
+        return time.perf_counter() - t0
+
+    long, short = model(3000), model(1)
+    times = [(seconds(long), seconds(short)) for _ in range(3)]
+    assert min(t for t, _ in times) < 3 * min(t for _, t in times), times
 
 
 def test_shared_vectors_exhaust_the_element_budget() -> None:

@@ -471,22 +471,29 @@ def test_a_result_on_a_wildcard_key_reaches_no_robot():
     assert victim.stats.wrong_key_results == 64 and victim.suspect_results == 64
 
 
-def test_limits_hold_per_robot_id_whatever_epochs_it_claims():
+def test_limits_hold_per_robot_id_whatever_epochs_it_claims(monkeypatch):
     """300k frames on fresh epochs once made 8,155 "robots" that filled the queue: epochs of one robot id
-    share its limit, and new epochs of an id are let in a few a second."""
+    share its limit, and new epochs of an id are let in a few a second.  The floods arrive within one instant
+    of the server's clock, so no allowance refills while they are sent (on a loaded machine it would)."""
+    from types import SimpleNamespace
+
+    import tasknet_edge.link.server as server_mod
     from tasknet_edge.link.server import EPOCH_BURST
 
     bus = Bus()
     server = make_server(bus, per_robot_limit=64, queue_limit=512, max_batch=64)
     victim = RobotLink(bus, "victim", CODEC, window=32)
     got = _served(victim, 8, server)  # the victim is known before the flood
-    for k in range(5000):
-        bus.put(f"tasknet/flood/{k:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
-    # the first frame makes the robot id known, its allowance lets in EPOCH_BURST more epochs
-    assert server.errors["new_epoch"] == 5000 - 1 - EPOCH_BURST and server.snapshot()["queued_now"] <= 64
-    for k in range(5000):  # the epochs it was let in (the last EPOCH_BURST are kept): still one robot's share
-        bus.put(f"tasknet/flood/{k % EPOCH_BURST + 1:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
-    assert server.snapshot()["queued_now"] == 64 and server.errors["flood"] > 4000
+    with monkeypatch.context() as m:
+        instant = time.perf_counter()
+        m.setattr(server_mod, "time", SimpleNamespace(perf_counter=lambda: instant, monotonic=time.monotonic))
+        for k in range(5000):
+            bus.put(f"tasknet/flood/{k:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
+        # the first frame makes the robot id known, its allowance lets in EPOCH_BURST more epochs
+        assert server.errors["new_epoch"] == 5000 - 1 - EPOCH_BURST and server.snapshot()["queued_now"] <= 64
+        for k in range(5000):  # the epochs it was let in (the last EPOCH_BURST are kept): still one robot's share
+            bus.put(f"tasknet/flood/{k % EPOCH_BURST + 1:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
+        assert server.snapshot()["queued_now"] == 64 and server.errors["flood"] > 4000
     got.update(_served(victim, 40, server, start=8))
     assert sorted(got) == list(range(40)) and all(answered(r) == payload(i) for i, r in got.items())
 
