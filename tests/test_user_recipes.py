@@ -260,7 +260,7 @@ def test_a_trained_network_is_measured_not_pretrained(toy, tmp_path):
     np.savez(tmp_path / "flipped.npz", x=x, y=1 - y)  # data this network gets wrong
     res = run("pretrain", str(given), "--data-dir", str(tmp_path / "flipped.npz"), "--min-accuracy", "0.5", env=env)
     assert_clean_error(res, "validation accuracy", "below --min-accuracy 0.5")
-    res = run("train", str(given), "--z", "2", "--out", str(tmp_path / "o"), "--no-progress", env=env)
+    res = run("train", str(given), "--z", "2", "--epochs", "1", "--out", str(tmp_path / "o"), "--no-progress", env=env)
     assert res.exit_code == 0, res.output
     assert "measured, not trained" in res.output
     (rec,) = (tmp_path / "fresh" / "models" / "toy").glob("*/task_model.json")
