@@ -119,7 +119,7 @@ def test_codec_checkpoint_describes_its_architecture(mnist_home, tmp_path, monke
     from tasknet_edge.train.sweep import sweep
 
     sweep("mnist", ["tasknet"], [4], [0.01], tmp_path, opts=TrainOptions(epochs=1, limit=600, test_limit=100,
-          progress=False), home=mnist_home, log=lambda *_: None)
+          max_restarts=0, progress=False), home=mnist_home, log=lambda *_: None)
     ckpt = torch.load(tmp_path / "tasknet_z4_lam0.01" / "codec.pt", weights_only=True)
     assert ckpt["codec_config"]["z"] == 4 and ckpt["codec_config"]["in_shape"] == [1, 28, 28]
 

@@ -148,8 +148,9 @@ def test_corrupt_codec_checkpoint(mnist_home, tmp_path):
 def test_tiny_end_to_end_train(mnist_home, tmp_path):
     out = tmp_path / "sweep"
     res = run("train", "mnist", "--scheme", "tasknet,task-agnostic", "--z", "2,8", "--lam", "0.01", "--epochs", "1",
-              "--limit", "1000", "--test-limit", "300", "--out", str(out), "--no-progress")
-    # 8 steps a point: the points that stay at chance are STUCK, exit 3 (the machinery is what is tested here)
+              "--limit", "1000", "--test-limit", "300", "--max-restarts", "0", "--out", str(out), "--no-progress")
+    # 8 steps a point: the points that stay at chance are STUCK, exit 3 (the machinery is what is tested here;
+    # restarting them would only train them again)
     assert res.exit_code == 0 or (res.exit_code == 3 and "STUCK" in res.output), res.output
     assert "accuracy" in res.output and "results.csv" in res.output
     rows = (out / "results.csv").read_text().strip().splitlines()
@@ -157,7 +158,7 @@ def test_tiny_end_to_end_train(mnist_home, tmp_path):
     m = json.loads((out / "tasknet_z2_lam0.01" / "metrics.json").read_text())
     assert m["cut"] is None and m["payload_bytes"] == 2 and m["recipe"] == "mnist"
     again = run("train", "mnist", "--scheme", "tasknet,task-agnostic", "--z", "2,8", "--lam", "0.01", "--epochs",
-                "1", "--limit", "1000", "--test-limit", "300", "--out", str(out), "--no-progress")
+                "1", "--limit", "1000", "--test-limit", "300", "--max-restarts", "0", "--out", str(out), "--no-progress")
     assert again.output.count("skipped") == 4
 
 

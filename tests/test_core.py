@@ -270,7 +270,7 @@ def test_uncompressed_reference_is_f_on_x(ctx, tmp_path):
 def test_training_at_a_cut_uses_cached_features(mnist_home, tmp_path):
     """Split mode: the codec compresses the prefix's feature map; uncompressed at a cut equals f on x."""
     out = tmp_path / "cut"
-    opts = TrainOptions(epochs=1, limit=600, test_limit=200, progress=False)
+    opts = TrainOptions(epochs=1, limit=600, test_limit=200, max_restarts=0, progress=False)
     res = sweep("mnist", ["tasknet", "uncompressed"], [4], [0.01], out, cut="stage1", opts=opts, home=mnist_home,
                 log=lambda *_: None)
     by = {r["scheme"]: r for r in res}
@@ -325,7 +325,8 @@ def test_stuck_is_judged_only_after_the_first_30_percent_of_epochs(ctx, tmp_path
 
 def test_sweep_writes_results_and_resumes(mnist_home, tmp_path):
     out = tmp_path / "sweep"
-    opts = TrainOptions(epochs=1, limit=1200, test_limit=400, progress=False)
+    # no restarts: a point left at chance by one epoch is recorded as it is (restarts have tests of their own)
+    opts = TrainOptions(epochs=1, limit=1200, test_limit=400, max_restarts=0, progress=False)
     logs: list[str] = []
     res = sweep("mnist", ["tasknet", "uncompressed"], [2, 3], [0.01], out, opts=opts, home=mnist_home,
                 log=logs.append)
