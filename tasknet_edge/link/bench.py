@@ -41,6 +41,7 @@ from tasknet_edge.link.client import MAX_RTO, RobotLink
 from tasknet_edge.link.deploy import read_json, read_tag_key
 from tasknet_edge.link.emulator import EmulatedLink
 from tasknet_edge.link.transport import open_session
+from tasknet_edge.link.wire import wire_phase
 
 WARMUP_S = 0.5  # the first part of a phase is not counted (sessions settle, batches form)
 # The faults phase's drain: a message unanswered while no answer at all arrives for this long (several of the
@@ -390,73 +391,6 @@ def _link_phase(endpoint: str, codec: int, payloads: list[bytes], link_bps: floa
             "latency_ms_p99": float(np.percentile(1e3 * np.asarray(counted), 99)) if counted else None}
 
 
-class CountingProxy:
-    """A loopback TCP relay that counts the bytes of each direction: what Zenoh itself puts on the stream
-    (its framing around ours; TCP/IP headers are not seen from here)."""
-
-    def __init__(self, target_port: int):
-        self.counts = {"up": 0, "down": 0}
-        self.target = target_port
-        self._listen = socket.create_server(("127.0.0.1", 0))
-        self._listen.settimeout(60)
-        self.port = int(self._listen.getsockname()[1])
-        self._socks: list[socket.socket] = []
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _accept(self) -> None:
-        try:
-            near, _ = self._listen.accept()
-            far = socket.create_connection(("127.0.0.1", self.target), timeout=10)
-        except OSError:
-            return
-        self._socks += [near, far]
-        for a, b, k in ((near, far, "up"), (far, near, "down")):
-            threading.Thread(target=self._pipe, args=(a, b, k), daemon=True).start()
-
-    def _pipe(self, a: socket.socket, b: socket.socket, direction: str) -> None:
-        try:
-            while data := a.recv(65536):
-                self.counts[direction] += len(data)
-                b.sendall(data)
-        except OSError:
-            pass
-
-    def close(self) -> None:
-        for s in (self._listen, *self._socks):
-            s.close()
-
-
-def _wire_phase(endpoint: str, codec: int, payloads: list[bytes], batch: int, n: int = 2000) -> list[dict[str, Any]]:
-    """Bytes per message on the TCP stream (Zenoh's framing included) for one robot, unbatched and batched."""
-    proxy = CountingProxy(int(endpoint.rsplit(":", 1)[1]))
-    session = open_session(connect=(f"tcp/127.0.0.1:{proxy.port}",))
-    out = []
-    try:
-        for b in (1, batch):
-            rl = RobotLink(session, f"wire{b}", codec, window=32, batch=b)
-            time.sleep(0.5)  # declarations and keep-alives settle before counting
-            up0, down0 = proxy.counts["up"], proxy.counts["down"]
-            got, i, deadline = 0, 0, time.perf_counter() + 60
-            while got < n and time.perf_counter() < deadline:
-                while i < n and rl.can_submit():
-                    rl.submit(payloads[i % len(payloads)], i)
-                    i += 1
-                got += len(rl.poll())
-                time.sleep(0.0005)
-            time.sleep(0.3)
-            st = rl.stats
-            out.append({"phase": f"wire-batch{b}", "messages": got, "resent": st.resent,
-                        "frame_bytes_per_message_up": st.bytes_sent / n,
-                        "tcp_stream_bytes_per_message_up": (proxy.counts["up"] - up0) / n,
-                        "frame_bytes_per_message_down": st.result_bytes_received / n,
-                        "tcp_stream_bytes_per_message_down": (proxy.counts["down"] - down0) / n})
-            rl.close()
-    finally:
-        session.close()
-        proxy.close()
-    return out
-
-
 def tag_cost(z: int, n: int = 20000) -> dict[str, Any]:
     """Bytes and CPU time the shared-key tag adds to one single-message frame."""
     key, payload = b"k" * 32, bytes(z)
@@ -570,7 +504,7 @@ def bench_link(export_dir: Path, payloads: list[bytes], expected: np.ndarray, co
                     results.append(_link_phase(endpoint, codec, payloads, link_bps, delay_ms, b, duration_s, say))
             if "wire" in phases:
                 say(f"phase wire: 1 robot through a byte-counting loopback relay, batch 1 and {batch}")
-                wire = _wire_phase(endpoint, codec, payloads, batch)
+                wire = wire_phase(endpoint, codec, payloads, batch)
         finally:
             totals = server.stop()
         if "tagged" in phases:  # a server that requires the shared-key tag, same load as 'saturate'
