@@ -32,14 +32,20 @@ RECIPE = Tiny(PlanningConfig(train_envs=6, train_paths=4, seen_paths=2, valid_en
 
 
 @pytest.fixture(scope="session")
-def tiny_pretrained(tmp_path_factory):
-    """The tiny recipe's folder, pre-trained once per run (a module fixture would be built again each time
-    work stealing brings the module back), its task-model home at ``home``."""
-    d = tmp_path_factory.mktemp("mpnet")
-    (d / "tiny.py").write_text(TINY)
-    res = CliRunner().invoke(main, ["pretrain", str(d / "tiny.py")], env={"TASKNET_HOME": str(d / "home")},
-                             catch_exceptions=False)
-    assert res.exit_code == 0, res.output
+def tiny_pretrained(shared_tmp):
+    """The tiny recipe's folder, pre-trained once per run for every pytest-xdist worker (behind a file lock),
+    its task-model home at ``home``."""
+    from filelock import FileLock
+
+    d = shared_tmp / "mpnet"
+    with FileLock(str(shared_tmp / "mpnet.lock")):
+        if not (d / ".ready").is_file():
+            d.mkdir(exist_ok=True)
+            (d / "tiny.py").write_text(TINY)
+            res = CliRunner().invoke(main, ["pretrain", str(d / "tiny.py")], env={"TASKNET_HOME": str(d / "home")},
+                                     catch_exceptions=False)
+            assert res.exit_code == 0, res.output
+            (d / ".ready").touch()
     return d
 
 
