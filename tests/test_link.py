@@ -781,7 +781,8 @@ def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
     from tasknet_edge.link.bench import ServerProcess
 
     z = tiny["report"]["message_bytes"]
-    runs = {"int8": ("--timeout", "30"), "entropy": ("--timeout", "30", "--batch", "32", "--batch-wait-ms", "50")}
+    # a batch waits up to 1 s to fill, so the 64 messages go as two frames of 32 however loaded the machine is
+    runs = {"int8": ("--timeout", "30"), "entropy": ("--timeout", "30", "--batch", "32", "--batch-wait-ms", "1000")}
     reports, served = {}, {}
     for kind, args in runs.items():
         srv = ServerProcess(tiny["out_dir"], _free_endpoint(), tmp_path / f"server_{kind}.json", ("--payload", kind),
