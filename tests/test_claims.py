@@ -20,6 +20,7 @@ def small(mnist_home):
                          log=lambda *_: None)
 
 
+@pytest.mark.slow
 def test_tasknet_at_z2_beats_chance_and_the_task_agnostic_codec(mnist_home, tmp_path):
     """Algorithm 1's claim on a slice, seeded: two task-aware bytes carry the class, two reconstruction-
     trained values do not (6,000 digits, 2 epochs each at twice the default peak rate: measured 0.51 for tasknet,
@@ -118,7 +119,7 @@ def test_codec_checkpoint_describes_its_architecture(mnist_home, tmp_path, monke
     from tasknet_edge.train.sweep import sweep
 
     sweep("mnist", ["tasknet"], [4], [0.01], tmp_path, opts=TrainOptions(epochs=1, limit=600, test_limit=100,
-          progress=False), home=mnist_home, log=lambda *_: None)
+          max_restarts=0, progress=False), home=mnist_home, log=lambda *_: None)
     ckpt = torch.load(tmp_path / "tasknet_z4_lam0.01" / "codec.pt", weights_only=True)
     assert ckpt["codec_config"]["z"] == 4 and ckpt["codec_config"]["in_shape"] == [1, 28, 28]
 

@@ -471,22 +471,29 @@ def test_a_result_on_a_wildcard_key_reaches_no_robot():
     assert victim.stats.wrong_key_results == 64 and victim.suspect_results == 64
 
 
-def test_limits_hold_per_robot_id_whatever_epochs_it_claims():
+def test_limits_hold_per_robot_id_whatever_epochs_it_claims(monkeypatch):
     """300k frames on fresh epochs once made 8,155 "robots" that filled the queue: epochs of one robot id
-    share its limit, and new epochs of an id are let in a few a second."""
+    share its limit, and new epochs of an id are let in a few a second.  The floods arrive within one instant
+    of the server's clock, so no allowance refills while they are sent (on a loaded machine it would)."""
+    from types import SimpleNamespace
+
+    import tasknet_edge.link.server as server_mod
     from tasknet_edge.link.server import EPOCH_BURST
 
     bus = Bus()
     server = make_server(bus, per_robot_limit=64, queue_limit=512, max_batch=64)
     victim = RobotLink(bus, "victim", CODEC, window=32)
     got = _served(victim, 8, server)  # the victim is known before the flood
-    for k in range(5000):
-        bus.put(f"tasknet/flood/{k:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
-    # the first frame makes the robot id known, its allowance lets in EPOCH_BURST more epochs
-    assert server.errors["new_epoch"] == 5000 - 1 - EPOCH_BURST and server.snapshot()["queued_now"] <= 64
-    for k in range(5000):  # the epochs it was let in (the last EPOCH_BURST are kept): still one robot's share
-        bus.put(f"tasknet/flood/{k % EPOCH_BURST + 1:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
-    assert server.snapshot()["queued_now"] == 64 and server.errors["flood"] > 4000
+    with monkeypatch.context() as m:
+        instant = time.perf_counter()
+        m.setattr(server_mod, "time", SimpleNamespace(perf_counter=lambda: instant, monotonic=time.monotonic))
+        for k in range(5000):
+            bus.put(f"tasknet/flood/{k:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
+        # the first frame makes the robot id known, its allowance lets in EPOCH_BURST more epochs
+        assert server.errors["new_epoch"] == 5000 - 1 - EPOCH_BURST and server.snapshot()["queued_now"] <= 64
+        for k in range(5000):  # the epochs it was let in (the last EPOCH_BURST are kept): still one robot's share
+            bus.put(f"tasknet/flood/{k % EPOCH_BURST + 1:08x}/in", frame.encode(CODEC, k, [payload(k, 7)] * 4))
+        assert server.snapshot()["queued_now"] == 64 and server.errors["flood"] > 4000
     got.update(_served(victim, 40, server, start=8))
     assert sorted(got) == list(range(40)) and all(answered(r) == payload(i) for i, r in got.items())
 
@@ -774,7 +781,8 @@ def test_serve_and_robot_commands_end_to_end(tiny, tmp_path):
     from tasknet_edge.link.bench import ServerProcess
 
     z = tiny["report"]["message_bytes"]
-    runs = {"int8": ("--timeout", "30"), "entropy": ("--timeout", "30", "--batch", "32", "--batch-wait-ms", "50")}
+    # a batch waits up to 1 s to fill, so the 64 messages go as two frames of 32 however loaded the machine is
+    runs = {"int8": ("--timeout", "30"), "entropy": ("--timeout", "30", "--batch", "32", "--batch-wait-ms", "1000")}
     reports, served = {}, {}
     for kind, args in runs.items():
         srv = ServerProcess(tiny["out_dir"], _free_endpoint(), tmp_path / f"server_{kind}.json", ("--payload", kind),
@@ -997,6 +1005,33 @@ def test_a_changed_model_is_refused(tiny, tmp_path):
         load_deployment(d, verify=(ROBOT_FILE,))
 
 
+class _AnswersAt:
+    """A stand-in for a simulated robot with one message outstanding, answered ``at`` seconds from now."""
+
+    def __init__(self, at: float):
+        self.due, self.outstanding, self.delivered = time.perf_counter() + at, {0: 0}, set()
+
+    def step(self, now: float, submitting: bool) -> bool:
+        if now >= self.due and self.outstanding:
+            self.outstanding.clear()
+            self.delivered.add(0)
+        return False
+
+
+def test_the_faults_drain_waits_for_answers_and_gives_up_only_when_they_stop():
+    """An answer resets the stall clock: answers 0.5 s and 1.2 s in drain within a 1 s stall limit (a drain of
+    a fixed 1 s would count the second as lost); an answer that never comes ends the drain after the
+    limit, counted outstanding; the drain never runs past ``max_s``."""
+    from tasknet_edge.link.bench import _drain
+
+    robots = [_AnswersAt(0.5), _AnswersAt(1.2)]
+    assert _drain(robots, stall_s=1.0) >= 1.2 and not any(r.outstanding for r in robots)
+    never = _AnswersAt(3600)
+    assert 0.3 <= _drain([never], stall_s=0.3) < 30 and never.outstanding
+    late = [_AnswersAt(0.1 * k) for k in range(1, 40)]  # an answer every 0.1 s for ~4 s
+    assert 0.5 <= _drain(late, stall_s=1.0, max_s=0.5) < 30 and any(r.outstanding for r in late)
+
+
 @pytest.mark.slow  # three server starts and three robot processes: ~20-30 s on a busy 2-core machine
 def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path):
     from tasknet_edge.link.bench import bench_link, format_table, prepare
@@ -1008,7 +1043,7 @@ def test_bench_link_counts_nothing_lost_across_restarts_and_loss(tiny, tmp_path)
     sat, faults, tagged = r["phases"]
     assert sat["messages_per_s"] > 0 and sat["overhead_bytes_per_message"] <= frame.HEADER_BYTES
     assert faults["server_restarts"] == 1 and faults["robot_restarts"] == 1
-    assert faults["lost"] == faults["duplicated"] == faults["mismatched"] == 0
+    assert (faults["lost"], faults["duplicated"], faults["mismatched"]) == (0, 0, 0), faults
     assert faults["answered"] == faults["submitted"] > 0 and faults["resent"] > 0
     assert tagged["answered"] > 0 and tagged["server_auth_errors"] == 0
     assert r["server"]["errors"] == {}  # well-behaved robots never trip the server's limits

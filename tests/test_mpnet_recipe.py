@@ -31,17 +31,28 @@ RECIPE = Tiny(PlanningConfig(train_envs=6, train_paths=4, seen_envs=6, seen_path
 """
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    d = tmp_path_factory.mktemp("mpnet")
-    (d / "tiny.py").write_text(TINY)
-    home = d / "home"
-    mp = pytest.MonkeyPatch()
-    mp.setenv("TASKNET_HOME", str(home))
-    res = CliRunner().invoke(main, ["pretrain", str(d / "tiny.py")], catch_exceptions=False)
-    assert res.exit_code == 0, res.output
-    yield d
-    mp.undo()
+@pytest.fixture(scope="session")
+def tiny_pretrained(shared_tmp):
+    """The tiny recipe's folder, pre-trained once per run for every pytest-xdist worker (behind a file lock),
+    its task-model home at ``home``."""
+    from filelock import FileLock
+
+    d = shared_tmp / "mpnet"
+    with FileLock(str(shared_tmp / "mpnet.lock")):
+        if not (d / ".ready").is_file():
+            d.mkdir(exist_ok=True)
+            (d / "tiny.py").write_text(TINY)
+            res = CliRunner().invoke(main, ["pretrain", str(d / "tiny.py")], env={"TASKNET_HOME": str(d / "home")},
+                                     catch_exceptions=False)
+            assert res.exit_code == 0, res.output
+            (d / ".ready").touch()
+    return d
+
+
+@pytest.fixture
+def tiny(tiny_pretrained, monkeypatch):
+    monkeypatch.setenv("TASKNET_HOME", str(tiny_pretrained / "home"))
+    return tiny_pretrained
 
 
 def test_pretrain_records_planning_scores(tiny):
@@ -54,6 +65,7 @@ def test_pretrain_records_planning_scores(tiny):
     assert "already stored" in res.output  # stored by hash, not retrained
 
 
+@pytest.mark.slow
 def test_train_sweep_reports_planning_not_accuracy(tiny):
     out = tiny / "runs"
     res = CliRunner().invoke(main, ["train", str(tiny / "tiny.py"), "--scheme", "tasknet,task-agnostic,uncompressed",
