@@ -259,6 +259,11 @@ KILLED_AFTER_RUN = {
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_9": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     **dict.fromkeys((f"tasknet_edge.train.sweep.x__run__mutmut_{n}" for n in (12, 23, 34, 36, 39, 42)), FLOOR_TEST),
     "tasknet_edge.link.frame.x__checked_head__mutmut_72": "tests/test_frame.py::test_refusals_say_what_is_wrong",
+    **dict.fromkeys(("tasknet_edge.check.judge.x\u01c1Judge\u01c1is_output_edge__mutmut_9",
+                     "tasknet_edge.check.judge.x\u01c1Judge\u01c1is_output_edge__mutmut_14",
+                     "tasknet_edge.check.judge.x\u01c1Judge\u01c1is_output_edge__mutmut_17",
+                     "tasknet_edge.check.partition.x_partition__mutmut_51"),
+                    "tests/test_edgetpu_check.py::test_only_a_dequantize_into_an_unread_model_output_is_an_edge"),
     "tasknet_edge.export.edgetpu_check.x__partition__mutmut_10":
         "tests/test_edgetpu_check.py::test_an_op_with_no_outputs_names_no_output_tensor",
     **dict.fromkeys((f"tasknet_edge.export.edgetpu_check.x__partition__mutmut_{n}" for n in (23, 25, 27)),

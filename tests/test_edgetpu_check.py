@@ -1212,3 +1212,24 @@ def test_report_of_a_huge_rank_tensor_stays_small():
     rep = check(build([T(shape), T(shape)], [{"op": "RELU", "inputs": [0], "outputs": [1]}], [0], [1]))
     assert len(rep.to_log()) < 20_000 and len(json.dumps(rep.to_dict())) < 40_000
     assert "200,000 dimensions" in rep.to_log()
+
+
+def test_only_a_dequantize_into_an_unread_model_output_is_an_edge() -> None:
+    """A DEQUANTIZE is a CPU op at the edge (no cut) only when it writes a model output nothing else reads;
+    mid-graph, or feeding another op as well, it is where the Edge TPU subgraph stops."""
+    edge = build([T((1, 6, 6, 4)), T((1, 8, 8, 3)), w8(4, 3, 3, 3), b32(4), T((1, 6, 6, 4), FLOAT32)],
+                 [{"op": "CONV_2D", "version": 3, "inputs": [1, 2, 3], "outputs": [0]},
+                  {"op": "DEQUANTIZE", "version": 2, "inputs": [0], "outputs": [4]}],
+                 [1], [4])  # the DEQUANTIZE reads tensor 0: an index, not a missing input (-1)
+    r = check(edge)
+    assert r.cut is None and statuses(r) == [MAPPED, DATA_TYPE]
+    half = T((1,), FLOAT32, np.float32([0.5]).tobytes())
+    tensors = [T((1, 8, 8, 3)), w8(4, 3, 3, 3), b32(4), T((1, 6, 6, 4)), T((1, 6, 6, 4), FLOAT32), half,
+               T((1, 6, 6, 4), FLOAT32)]
+    ops = [{"op": "CONV_2D", "version": 3, "inputs": [0, 1, 2], "outputs": [3]},
+           {"op": "DEQUANTIZE", "version": 2, "inputs": [3], "outputs": [4]},
+           {"op": "MUL", "inputs": [4, 5], "outputs": [6]}]
+    for outputs in ([6], [4, 6]):  # read by MUL only, or a model output that MUL reads as well
+        r = check(build(tensors, ops, [0], outputs))
+        assert r.cut is not None and (r.cut.op, r.cut.index, r.cut.version) == ("DEQUANTIZE", 1, 2), outputs
+        assert [x.version for x in r.ops] == [3, 2, 1]
