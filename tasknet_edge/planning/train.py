@@ -147,10 +147,11 @@ def _probe_text(p: dict[str, dict[str, float]]) -> str:
 
 def train_planner(net: MPNet, splits: dict[str, PlanningSplit], *, epochs: int, lr: float, batch_size: int,
                   spacing: float | None, turn_weight: float, gen: torch.Generator, seed: int, valid_limit: int,
-                  log: Log) -> tuple[list[dict[str, Any]], int]:
+                  log: Log) -> tuple[list[dict[str, Any]], int, int]:
     """MPNet's second stage on the frozen embeddings: weighted next-waypoint MSE over the expert steps, the
     learning rate annealed (cosine) over all ``epochs``; every epoch probed on the validation split and
-    the best :func:`selection_score` kept.  Returns the history and the selected epoch."""
+    the best :func:`selection_score` kept.  Returns the history, the selected epoch and the number of
+    training steps."""
     z_train = embed(net.encoder, splits["train"].clouds)
     z_valid = embed(net.encoder, splits["valid"].clouds)
     env, cur, goal, nxt = (torch.as_tensor(a) for a in splits["train"].steps(spacing))
@@ -181,7 +182,7 @@ def train_planner(net: MPNet, splits: dict[str, PlanningSplit], *, epochs: int, 
             best = (score, ep + 1, {k: v.clone() for k, v in net.planner.state_dict().items()})
     assert best is not None
     net.planner.load_state_dict(best[2])
-    return history, best[1]
+    return history, best[1], int(len(env))
 
 
 def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encoder_width: float,
@@ -200,11 +201,11 @@ def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encode
                         lr=lr, batch_size=batch_size, gen=gen, log=log)
     cae_seconds = time.process_time() - t0
     t1 = time.process_time()
-    planner_history, selected = train_planner(net, splits, epochs=epochs, lr=lr, batch_size=batch_size,
+    planner_history, selected, samples = train_planner(net, splits, epochs=epochs, lr=lr, batch_size=batch_size,
                                               spacing=spacing, turn_weight=turn_weight, gen=gen, seed=seed,
                                               valid_limit=valid_limit, log=log)
     net.eval()
-    return net, {"history": history + planner_history, "train_samples": int(len(splits["train"].steps(spacing)[0])),
+    return net, {"history": history + planner_history, "train_samples": samples,
                  "cae_clouds": int(len(clouds)), "cae_cpu_seconds": cae_seconds,
                  "planner_cpu_seconds": time.process_time() - t1, "selected_epoch": selected}
 
