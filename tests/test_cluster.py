@@ -4,6 +4,7 @@ here); a worker killed mid-point, the scheduler lost and Ctrl-C; every socket on
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -12,17 +13,20 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import Future
 from pathlib import Path
+from types import SimpleNamespace
 
 import psutil
 import pytest
 from click.testing import CliRunner
+from distributed.comm.core import CommClosedError
 from tasknet_edge.benchmarks.cluster_bench import SimulatedNodes, SocketWatch, simulated_nodes
 from tasknet_edge.cli.main import main
 
 from tasknet_edge.errors import UserError
 from tasknet_edge.store.artifacts import sha256_file
-from tasknet_edge.train.cluster import ClusterOptions, parse_cluster
+from tasknet_edge.train.cluster import ClusterOptions, DaskExecutor, parse_cluster
 from tasknet_edge.train.options import TrainOptions
 from tasknet_edge.train.sweep import sweep
 
@@ -59,19 +63,57 @@ def pool_points(pool_sweep) -> dict:
     return {name: p for name, p in points(pool_sweep["out"]).items() if p[1]["scheme"] in SCHEMES and p[1]["z"] in ZS}
 
 
+class SharedNodes:
+    """The run's simulated two-node cluster (nannies, as ``dask worker`` runs by default), shared by every test
+    that needs one: a test that kills a worker leaves it to its nanny to restart, and a cluster whose scheduler
+    a test killed is started again for the next.  Idle between tests for longer than the default timeout."""
+
+    def __init__(self, root: Path):
+        self.root, self.stack, self.sim, self.starts = root, contextlib.ExitStack(), None, 0
+
+    def get(self) -> SimulatedNodes:
+        if self.sim is None or self.sim.scheduler.poll() is not None:
+            self.close()
+            self.starts += 1
+            self.sim = self.stack.enter_context(simulated_nodes(self.root / f"cluster{self.starts}",
+                                                                idle_timeout_s=3600))
+        return self.sim
+
+    def close(self) -> None:
+        """Stop the cluster; none of its processes (nannies' workers included) may outlive it."""
+        if self.sim is None:
+            return
+        procs = [psutil.Process(pid) for pid in tree(self.sim) if psutil.pid_exists(pid)]
+        self.stack.close()
+        self.sim = None
+        # a worker told to stop while it trains a point ends once the point's current step returns
+        assert not psutil.wait_procs(procs, timeout=60)[1], "cluster processes outlived the block"
+
+
+def tree(sim: SimulatedNodes) -> list[int]:
+    """The pids of ``sim``'s processes and all their children."""
+    pids = []
+    for pid in sim.pids:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            pids += [pid, *(c.pid for c in psutil.Process(pid).children(recursive=True))]
+    return pids
+
+
 @pytest.fixture(scope="session")
-def nodes(tmp_path_factory) -> Iterator[SimulatedNodes]:
-    """One simulated two-node cluster for the tests that leave it whole (a test that kills a worker or the
-    scheduler starts its own); it is idle between them for longer than the default timeout allows."""
-    with simulated_nodes(tmp_path_factory.mktemp("nodes"), idle_timeout_s=3600) as sim:
-        yield sim
-        pids = [p.pid for pid in sim.pids for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
-    assert not alive(pids), "cluster processes outlived the block"
+def shared_nodes(tmp_path_factory) -> Iterator[SharedNodes]:
+    shared = SharedNodes(tmp_path_factory.mktemp("nodes"))
+    yield shared
+    shared.close()
+
+
+@pytest.fixture
+def nodes(shared_nodes) -> SimulatedNodes:
+    return shared_nodes.get()
 
 
 def others(sim: SimulatedNodes) -> list[psutil.Process]:
     """This process's children that are not ``sim``'s (nor multiprocessing's resource tracker)."""
-    mine = {p.pid for pid in sim.pids for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]}
+    mine = set(tree(sim))
     return [c for c in psutil.Process().children(recursive=True)
             if c.pid not in mine and "resource_tracker" not in " ".join(c.cmdline())]
 
@@ -107,58 +149,6 @@ def test_local_and_two_nodes_train_the_pool_points_bit_for_bit(mnist_home, pool_
     assert points(tmp_path / "nodes-out") == pool_points
     assert watch.seen and watch2.seen and not watch.foreign and not watch2.foreign
     assert not leftovers(tmp_path / "local") and not leftovers(tmp_path / "nodes-out")
-
-
-@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
-def test_a_worker_killed_mid_point_reruns_elsewhere(mnist_home, pool_points, tmp_path):
-    out = tmp_path / "sweep"
-    killed: list[str] = []
-    with simulated_nodes(tmp_path / "nodes", nanny=False) as sim:
-        victim, node0 = sim.workers[0], tmp_path / "nodes" / "node0"
-
-        def kill_mid_point() -> None:
-            deadline = time.time() + 300
-            while time.time() < deadline and victim.poll() is None:
-                running = [p.name for p in node0.rglob("tasknet/point-*/*") if p.is_dir()]
-                if running:
-                    killed.extend(running)
-                    victim.send_signal(signal.SIGKILL)
-                    return
-                time.sleep(0.02)
-
-        t = threading.Thread(target=kill_mid_point, daemon=True)
-        t.start()
-        logs: list[str] = []
-        sweep("mnist", SCHEMES, ZS, [0.01], out, opts=OPTS, home=mnist_home, log=logs.append,
-              cluster=ClusterOptions(sim.address))
-        t.join()
-        survivor = [line for line in logs if killed and f"{killed[0]}:" in line and "-> [" in line]
-        pids = [p.pid for pid in sim.pids if psutil.pid_exists(pid)
-                for p in [psutil.Process(pid), *psutil.Process(pid).children(True)]]
-    assert killed and victim.returncode == -signal.SIGKILL, "no point was running on node0 to kill"
-    assert survivor, logs  # the killed point finished all the same, on the other worker
-    assert points(out) == pool_points
-    assert not leftovers(out)
-    assert not alive(pids)
-
-
-@pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
-def test_scheduler_lost_keeps_finished_points(mnist_home, tmp_path):
-    out = tmp_path / "sweep"
-    with simulated_nodes(tmp_path / "nodes") as sim:
-        def kill_scheduler() -> None:
-            deadline = time.time() + 300
-            while time.time() < deadline and not list(out.glob("*/metrics.json")):
-                time.sleep(0.05)
-            os.killpg(sim.scheduler.pid, signal.SIGKILL)
-
-        threading.Thread(target=kill_scheduler, daemon=True).start()
-        with pytest.raises(UserError, match="lost the Dask scheduler at tcp://127.0.0.1:.*finished points are kept"):
-            sweep("mnist", SCHEMES, ZS, [0.01], out, opts=TrainOptions(**{**OPTS.__dict__, "epochs": 3}),
-                  home=mnist_home, log=lambda *_: None, cluster=ClusterOptions(sim.address))
-    finished = points(out)
-    assert finished and len(finished) < len(SCHEMES) * len(ZS)
-    assert not leftovers(out)
 
 
 @pytest.mark.slow  # a cluster's start (about 5-15 s) and a few one-epoch points
@@ -213,6 +203,26 @@ def test_a_recipe_folder_travels_to_workers_that_share_nothing(nodes, tmp_path):
     assert man["config"]["recipe"] == str(recipe.resolve())  # named as here, not as the worker's copy
 
 
+def test_a_result_that_cannot_be_fetched_ends_the_sweep_with_one_line(tmp_path):
+    """A point finished on a worker whose connection drops while its result is fetched (the scheduler or the
+    worker going down): the sweep ends with the lost-cluster line, not a distributed traceback."""
+    class Finished:
+        status = "finished"
+
+        def result(self):
+            raise CommClosedError("in <TCP (closed) ConnectionPool.gather>: ConnectionResetError: reset by peer")
+
+    ex = object.__new__(DaskExecutor)
+    ex.closing, ex.futures, ex.lost = False, {}, None
+    ex.cluster_opts = ClusterOptions("tcp://127.0.0.1:8786")
+    fut: Future = Future()
+    ex._finished(Finished(), fut, SimpleNamespace(name="tasknet_z2_lam0.01"), tmp_path / "p")
+    with pytest.raises(UserError, match=r"lost the Dask cluster at tcp://127.0.0.1:8786 while fetching "
+                                        r"tasknet_z2_lam0.01's result \(in <TCP.*finished points are kept"):
+        fut.result()
+    assert ex.lost and not (tmp_path / "p").exists()
+
+
 def test_the_speedup_model_packs_longest_first():
     from tasknet_edge.benchmarks.cluster_bench import speedup_model
 
@@ -249,3 +259,59 @@ def test_local_workers_die_with_a_killed_sweep(mnist_home, tmp_path):
                              catch_exceptions=False)
     assert res.exit_code in (0, 3), res.output  # 3: finished, but one epoch on 1,000 images may stay at chance
     assert (out / "tasknet_z2_lam0.01" / "metrics.json").is_file() and not leftovers(out)
+
+
+# The two tests below come last in this file (each worker runs its tests in file order): the first leaves the
+# shared cluster with a restarted worker (and the killed one's scratch folder), the second without a scheduler.
+@pytest.mark.slow  # a few one-epoch points on the shared cluster
+def test_a_worker_killed_mid_point_reruns_elsewhere(mnist_home, pool_points, nodes, tmp_path):
+    """SIGKILL of a worker process while it trains a point: the point finishes all the same (on the other
+    worker, or on the one its nanny restarts), bit for bit as the process pool trained it."""
+    out = tmp_path / "sweep"
+    killed: list[str] = []
+    victims: list[psutil.Process] = []
+    nanny, node0 = psutil.Process(nodes.workers[0].pid), nodes.root / "node0"
+    before = set(node0.rglob("tasknet/point-*/*"))
+
+    def kill_mid_point() -> None:
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            running = [p for p in node0.rglob("tasknet/point-*/*") if p.is_dir() and p not in before]
+            if running:
+                (worker,) = [c for c in nanny.children() if "resource_tracker" not in " ".join(c.cmdline())]
+                killed.extend(p.name for p in running)
+                victims.append(worker)
+                worker.kill()
+                return
+            time.sleep(0.02)
+
+    t = threading.Thread(target=kill_mid_point, daemon=True)
+    t.start()
+    logs: list[str] = []
+    sweep("mnist", SCHEMES, ZS, [0.01], out, opts=OPTS, home=mnist_home, log=logs.append,
+          cluster=ClusterOptions(nodes.address))
+    t.join()
+    survivor = [line for line in logs if killed and f"{killed[0]}:" in line and "-> [" in line]
+    assert killed and victims and psutil.wait_procs(victims, timeout=30)[0], "no point was running on node0 to kill"
+    assert survivor, logs  # the killed point finished all the same
+    assert points(out) == pool_points
+    assert not leftovers(out)
+
+
+@pytest.mark.slow  # a few three-epoch points on the shared cluster, whose scheduler it kills
+def test_scheduler_lost_keeps_finished_points(mnist_home, nodes, tmp_path):
+    out = tmp_path / "sweep"
+
+    def kill_scheduler() -> None:
+        deadline = time.time() + 300
+        while time.time() < deadline and not list(out.glob("*/metrics.json")):
+            time.sleep(0.05)
+        os.killpg(nodes.scheduler.pid, signal.SIGKILL)
+
+    threading.Thread(target=kill_scheduler, daemon=True).start()
+    with pytest.raises(UserError, match="lost the Dask (scheduler|cluster) at tcp://127.0.0.1:.*finished points are kept"):
+        sweep("mnist", SCHEMES, ZS, [0.01], out, opts=TrainOptions(**{**OPTS.__dict__, "epochs": 3}),
+              home=mnist_home, log=lambda *_: None, cluster=ClusterOptions(nodes.address))
+    finished = points(out)
+    assert finished and len(finished) < len(SCHEMES) * len(ZS)
+    assert not leftovers(out)

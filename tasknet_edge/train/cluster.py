@@ -324,7 +324,14 @@ class DaskExecutor:
             return
         try:
             if dfut.status == "finished":
-                res = dfut.result()
+                try:
+                    res = dfut.result()
+                except OSError as e:  # the result's worker or the scheduler went away while it was fetched
+                    self.lost = (f"lost the Dask cluster at {self.cluster_opts.spec} while fetching {p.name}'s "
+                                 f"result ({one_line(e, 160)}); finished points are kept, rerun the same "
+                                 f"command to resume")
+                    fut.set_exception(UserError(self.lost))
+                    return
                 self._write(run_dir, res)
                 self.where[p.name] = res["worker"]
                 fut.set_result(res["metrics"])
