@@ -29,8 +29,8 @@ from typing import Any
 
 from tasknet_edge.deploy_plan.constraints import Constraints, parse_link, parse_rate
 from tasknet_edge.deploy_plan.costing import Candidate, candidates, cost, feasible
-from tasknet_edge.deploy_plan.plan import Settings, cpu_seconds, f_valid_score, full_budget, run_plan
-from tasknet_edge.deploy_plan.search import budgets, exhaustive, passes
+from tasknet_edge.deploy_plan.plan import Settings, cpu_seconds, f_valid_score, run_plan, rung_budgets
+from tasknet_edge.deploy_plan.search import exhaustive, passes
 from tasknet_edge.deploy_plan.trainer import SweepTrainer
 
 
@@ -126,7 +126,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     ok = feasible(cost(recipe, cands, Constraints(parse_link(a.link), parse_rate(a.rate)), log=log), cands)
     ctx = build_context(recipe, cut=None, opts=replace(opts, progress=False), log=lambda _m: None)
     f = f_valid_score(ctx)
-    full = budgets(full_budget(opts, len(ctx.inputs["train"])), a.rungs, a.eta)[-1]
+    full = rung_budgets(opts, len(ctx.inputs["train"]), a.rungs, a.eta)[-1]
     # the exhaustive sweep first: its points are reused by a rerun of this benchmark (the plan's own are not
     # shared with it, so neither is charged less than it cost)
     trainer = SweepTrainer(recipe, out / "exhaustive", opts, lam=recipe.default_lam, full_steps=full, jobs=a.jobs,

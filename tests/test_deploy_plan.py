@@ -134,7 +134,7 @@ def test_successive_halving_keeps_the_best_and_stops_at_the_smallest_passing_mes
         assert max(c.message_bytes for c in rung.promoted) == bound
         smaller = sorted((c for c in scores if c.message_bytes < bound), key=lambda c: -scores[c])
         kept = [c for c in rung.promoted if c.message_bytes < bound]
-        assert kept and set(kept) == set(smaller[: len(kept)])
+        assert set(kept) == set(smaller[: len(kept)]) and (kept or not smaller)
     # smallest first with an early stop: no message larger than the answer trained at the full budget
     assert all(c.message_bytes <= optimum.message_bytes for c, s in fake.calls if s == 900)
     ex = FakeTrainer(final, 900)
@@ -230,7 +230,7 @@ def test_a_spent_time_budget_stops_the_search_with_the_best_established_point():
 
     fake = Slow(final, 900)
     search = successive_halving(list(final), [100, 300, 900], fake, 0.9, margin=0.09, eta=3.0,
-                                log=lambda _m: None, deadline=time.time() + 0.3)
+                                log=lambda _m: None, deadline=time.time() + 0.1)
     assert search.stopped and "time budget ran out in rung" in search.stopped
     assert len(search.rungs) < 3 or search.rungs[-1].skipped
     assert search.choice is None or search.choice in search.rungs[-1].trained
@@ -263,13 +263,66 @@ def test_promoted_points_go_on_from_their_short_rung_never_trained_twice(mnist_h
 
 
 def test_when_no_survivor_passes_the_untried_candidates_of_the_same_size_follow_too():
-    """The full rung's survivors all fail: the candidates never trained there follow smallest first, those of
-    the largest size tried included (another cut of the same bytes may pass)."""
+    """The full rung's survivors all fail: the candidates never trained there that no rung ruled out go through
+    another pass, those of the largest size tried included (another cut of the same bytes may pass)."""
     a, b, c = Candidate(2, "scalar", None), Candidate(2, "scalar", "stage1"), Candidate(4, "scalar", None)
     final = {a: 0.99, b: 0.80, c: 0.99}  # at the short rung b looks best and alone continues
     fake = FakeTrainer(final, 9)
     fake.slots = 1  # one point at a time: a wave of two would train c beside a
     fake.accuracy = lambda cand, steps: final[cand] if steps == 9 else {a: 0.5, b: 0.9, c: 0.5}[cand]
     search = successive_halving([a, b, c], [3, 9], fake, 0.95, margin=0.01, eta=3.0, log=lambda _m: None)
-    assert search.rungs[0].promoted == [b] and search.choice == a
+    assert search.rungs[0].promoted == [b, a] and search.passes == 2 and search.choice == a  # b first, alone
     assert (c, 9) not in fake.calls  # a passes first: the larger message never trains in full
+
+
+def test_short_rungs_count_their_steps_after_the_slow_start():
+    """The first rung ends past the learning rate's ramp (or the reconstruction-only warm-up), where a codec
+    trained from scratch has left chance; the full budget stays the last rung."""
+    from tasknet_edge.deploy_plan.plan import rung_budgets
+    from tasknet_edge.train.budget import slow_start
+    from tasknet_edge.train.points import train_options
+
+    assert slow_start(0, 144) == 22 and slow_start(300, 900) == 225 and slow_start(200, 900) == 200 and slow_start(10, 900) == 135
+    assert budgets(144, 3, 3.0, warmup=22) == [36, 63, 144] and budgets(900, 3, 3.0) == [100, 300, 900]
+    opts = train_options(get_recipe("mnist"), steps=144, limit=2000, progress=False)
+    steps = rung_budgets(opts, 2000, 3, 3.0)
+    assert steps == [36, 63, 144] and steps[0] > slow_start(opts.warmup_steps, 144)
+
+
+def test_points_at_chance_at_a_short_rung_are_not_promoted_nor_their_family_trained():
+    """A family (cut and kind) whose largest message is at chance at a short rung trains no smaller message
+    there; a smaller message at chance is not promoted although it scores best among the smaller ones."""
+    scal = [Candidate(z, "scalar", None) for z in (1, 2, 4, 8)]
+    cat = [Candidate(z, "categorical", None) for z in (1, 2, 4, 8)]
+    short = {**{c: 0.1 for c in scal}, cat[0]: 0.2, cat[1]: 0.5, cat[2]: 0.9, cat[3]: 0.92}
+    final = {**{c: 0.1 for c in scal}, cat[0]: 0.3, cat[1]: 0.6, cat[2]: 0.95, cat[3]: 0.97}
+    fake = FakeTrainer(final, 9)
+    fake.accuracy = lambda c, steps: final[c] if steps == 9 else short[c]
+    search = successive_halving(scal + cat, [3, 9], fake, 0.93, margin=0.05, eta=2.0, floor=0.3,
+                                log=lambda _m: None)
+    first = search.rungs[0]
+    assert scal[3] in first.trained and not any(c in first.trained for c in scal[:3])  # the yardstick alone
+    assert set(scal) <= set(first.ruled_out)
+    assert first.promoted == [cat[1], cat[2]]  # cat Z = 1 scores 0.2, below the floor 0.3: not promoted
+    assert search.choice == cat[2] and (cat[3], 9) not in fake.calls
+    # without a floor the same point at chance would have taken the place
+    assert cat[0] in promote(first, 0.93, 0.05, 1.0)
+
+
+def test_the_fallback_is_another_halving_pass_not_a_sweep():
+    """The short rung is deceived (Z = 2 looks best, fails in full): the candidates left go through another
+    pass of successive halving, which trains few of them in full, and finds the exhaustive optimum."""
+    fam_a = {1: 0.5, 2: 0.9, 3: 0.92, 4: 0.97, 8: 0.98, 16: 0.99}
+    final = {Candidate(z, "scalar", None): a for z, a in fam_a.items()}
+    final |= {Candidate(z, "scalar", "stage1"): a - 0.1 for z, a in fam_a.items()}
+    a2 = Candidate(2, "scalar", None)
+    fake = FakeTrainer(final, 90)
+    fake.accuracy = lambda c, steps: final[c] if steps == 90 else (0.95 if c == a2 else final[c] - 0.05)
+    threshold = 0.95
+    search = successive_halving(list(final), [10, 30, 90], fake, threshold, margin=0.03, eta=3.0, floor=0.3,
+                                log=lambda _m: None)
+    optimum = exhaustive(list(final), 90, FakeTrainer(final, 90), threshold).choice
+    assert search.choice == optimum == Candidate(4, "scalar", None) and search.passes == 2
+    in_full = {c for c, s in fake.calls if s == 90}
+    assert a2 in in_full and len(in_full) <= 3, in_full  # the old fallback trained B2, A3, B3, A4, B4 in full
+    assert all(c.z <= 4 for c in in_full)

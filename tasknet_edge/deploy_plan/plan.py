@@ -25,6 +25,7 @@ from tasknet_edge.deploy_plan.search import Search, Trainer, budgets, passes, su
 from tasknet_edge.deploy_plan.trainer import SCHEME, SweepTrainer
 from tasknet_edge.store.artifacts import write_json
 from tasknet_edge.train.options import TrainOptions
+from tasknet_edge.train.restarts import chance_threshold
 
 CHECK_SAMPLES = 200  # calibration inputs of the emulated check's int8 robot sides (as bench split --check)
 DEFAULT_MESSAGES = MESSAGES  # every message kind
@@ -68,6 +69,15 @@ def full_budget(opts: TrainOptions, n_train: int) -> int:
     from tasknet_edge.train.budget import batches_per_epoch
 
     return opts.steps if opts.steps is not None else opts.epochs * batches_per_epoch(n_train, opts.batch_size)
+
+
+def rung_budgets(opts: TrainOptions, n_train: int, rungs: int, eta: float) -> list[int]:
+    """The rungs' budgets up to the full one; a short rung's steps count after the full budget's slow start
+    (the reconstruction-only warm-up or the learning rate's ramp), where a codec from scratch is at chance."""
+    from tasknet_edge.train.budget import slow_start
+
+    full = full_budget(opts, n_train)
+    return budgets(full, rungs, eta, slow_start(opts.warmup_steps, full))
 
 
 def ledger_seconds(trainer: Trainer) -> dict[str, float]:
@@ -133,21 +143,22 @@ def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions,
     f_score = f_valid_score(ctx)
     threshold = f_score - c.max_drop / 100 if classification else -c.max_drop
     result.update(f_valid_score=f_score, threshold=threshold)
-    steps = budgets(full_budget(opts, len(ctx.inputs["train"])), s.rungs, s.eta)
+    steps = rung_budgets(opts, len(ctx.inputs["train"]), s.rungs, s.eta)
     own = trainer is None
     trainer = trainer or SweepTrainer(recipe, out, opts, lam=lam, full_steps=steps[-1], jobs=jobs, cluster=cluster,
                                       home=home, log=log)
     deadline = t0 + c.budget_s if c.budget_s else None
     try:
         search = successive_halving(ok, steps, trainer, threshold, margin=f_score - threshold, eta=s.eta, log=log,
-                                    deadline=deadline)
+                                    deadline=deadline, floor=chance_threshold(recipe.num_classes)
+                                    if classification else None)
     finally:
         if own:
             trainer.close()
     rows = _trained_rows(search, costing)
     deepest = [r for r in rows if r["rung"] == len(search.rungs)]
     result.update(rows=rows, frontier=[r["label"] for r in frontier(deepest)], budgets=steps,
-                  stopped=search.stopped, rungs=[{"steps": r.steps, "trained": len(r.trained),
+                  stopped=search.stopped, passes=search.passes, rungs=[{"steps": r.steps, "trained": len(r.trained),
                                                   "skipped": len(r.skipped), "promoted": len(r.promoted)}
                                                  for r in search.rungs])
     result["timing"] = {**ledger_seconds(trainer), "wall_seconds": time.time() - t0, "cpu_seconds": cpu_seconds() - cpu0}

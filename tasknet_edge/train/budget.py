@@ -16,6 +16,20 @@ MAX_STEPS = 10_000_000
 USER_TRAIN_DEFAULTS = {"steps": 1200, "temperature": 4.0, "warmup_steps": 0, "augment": "auto", "patience": 8}
 
 
+LR_RAMP = 0.15  # share of a budget over which the one-cycle learning rate rises to its peak
+
+
+def recon_warmup(warmup_steps: int, budget_steps: int) -> int:
+    """The reconstruction-only warm-up of a budget: ``warmup_steps``, never more than a quarter of it."""
+    return min(warmup_steps, budget_steps // 4)
+
+
+def slow_start(warmup_steps: int, budget_steps: int) -> int:
+    """Steps of a budget before its task training runs at speed: the reconstruction-only warm-up or the
+    learning rate's ramp, whichever is longer (a codec trained from scratch is at chance until then)."""
+    return max(recon_warmup(warmup_steps, budget_steps), math.ceil(LR_RAMP * budget_steps))
+
+
 def batches_per_epoch(n: int, batch_size: int) -> int:
     return max(1, math.ceil(n / batch_size))
 

@@ -28,7 +28,7 @@ from tasknet_edge.codec.schemes import Scheme, effective_lam, get_scheme, refine
 from tasknet_edge.errors import UserError
 from tasknet_edge.store.artifacts import load_checkpoint, save_checkpoint
 
-from .budget import batches_per_epoch, epochs_for_steps
+from .budget import LR_RAMP, batches_per_epoch, epochs_for_steps, recon_warmup
 from .context import TrainingContext, evaluate, make_codec
 from .early_stop import EarlyStopping, reconstruction_score, validation_score
 from .hardware import peak_rss_mib, use_bf16
@@ -115,7 +115,7 @@ def new_attempt(ctx: TrainingContext, scheme: Scheme, z: int, opts: TrainOptions
     prior = MessagePrior(z) if opts.rate_weight > 0 else None
     params = list(codec.parameters()) + (list(task_net.parameters()) if scheme.trains_task else [])
     opt = torch.optim.Adam(params, lr=lr)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total_steps, pct_start=0.15)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total_steps, pct_start=LR_RAMP)
     return Attempt(codec, task_net, task_net if scheme.trains_task else ctx.suffix, prior, opt, sched, gen,
                    scheme.trains_task)
 
@@ -202,7 +202,7 @@ def _train_once(ctx: TrainingContext, scheme: Scheme, z: int, lam: float, opts: 
                                if stop else None})
         return stop
 
-    warmup = min(opts.warmup_steps, opts.epochs * steps_per_epoch // 4)  # never more than a quarter of training
+    warmup = recon_warmup(opts.warmup_steps, opts.epochs * steps_per_epoch)
     step = codec_step(ctx, scheme, z, lam, opts, a.codec, a.task_net, a.prior, warmup=warmup,
                       steps_per_epoch=steps_per_epoch)
     if ended is None:  # an attempt that had ended (stuck, collapsed, a plateau) is not trained on
