@@ -51,8 +51,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default="runs/plan-bench")
     ap.add_argument("--record", default=None, help="Figures directory (default docs/figures).")
-    ap.add_argument("--phase", choices=("both", "exhaustive"), default="both",
-                    help="exhaustive: train the exhaustive sweep only (resumable; a later run reuses it).")
+    ap.add_argument("--phase", choices=("both", "exhaustive", "plan"), default="both",
+                    help="exhaustive (plan): train the exhaustive sweep (the plans) only, so the two can run as "
+                         "separate processes at the same time; a later run of both reuses their points.")
     return ap.parse_args(argv)
 
 
@@ -86,24 +87,53 @@ def _plans(a, recipe, opts, drops: list[float], out: Path, log) -> list[dict[str
         c = Constraints(parse_link(a.link), parse_rate(a.rate), max_drop=d)
         s = Settings(cuts, zs, a.messages.split(","), a.rungs, a.eta, a.steps, check=False, export=False)
         r, t = _phase(lambda c=c, s=s: run_plan(recipe, c, s, out / "plan", opts, jobs=a.jobs, log=log))
-        res.append({"drop": d, "result": r, "phase": t})
+        fresh = r["timing"]["reused_points"] < r["timing"]["points"]
+        res.append({"drop": d, "result": r, "phase": _kept_phase(out / "plan" / f"phase-drop{d:g}.json", t, fresh)})
     return res
 
 
-def _exhaustive_phase(where: Path, phase: dict[str, Any], reused: list[bool]) -> dict[str, Any]:
-    """The exhaustive phase's wall and CPU seconds: this run's when it trained its points, else those of the
-    run that did (``phase.json``; a rerun reuses its points and only charges their recorded seconds)."""
+def _kept_phase(path: Path, phase: dict[str, Any], fresh: bool) -> dict[str, Any]:
+    """A phase's wall and CPU seconds: this run's when it trained points (kept in ``path``), else those of the
+    run that did (a rerun reuses its points and only charges their recorded seconds)."""
     from tasknet_edge.store.artifacts import write_json
 
-    path = where / "phase.json"
-    if not all(reused):
-        phase = {**phase, "trained_points": len(reused) - sum(reused)}
+    if fresh:
         write_json(path, phase)
         return phase
     try:
         return {**json.loads(path.read_text()), "reused_by_this_run": True}
     except (OSError, ValueError):
-        return {**phase, "reused_by_this_run": True, "trained_points": 0}
+        return {**phase, "reused_by_this_run": True}
+
+
+def _compare(plans: list[dict[str, Any]], trained: dict, trainer: SweepTrainer, f: float, zs: list[int],
+             name: str) -> tuple[list[tuple[str, str]], list[dict[str, Any]]]:
+    """Each drop's plan against the exhaustive optimum: the record's rows and the per-drop figures."""
+    rows, per_drop = [], []
+    for p in plans:
+        r, d = p["result"], p["drop"]
+        thr = f - d / 100
+        best = min((c for c, t in trained.items() if passes(t, thr)),
+                   key=lambda c: (c.message_bytes, -trained[c].score), default=None)
+        chosen = r.get("chosen")
+        plan_c = Candidate(chosen["z"], chosen["message"], None if chosen["cut"] == "none" else chosen["cut"]) \
+            if chosen else None
+        v = verdict(plan_c, best, trained, zs)
+        t = r["timing"]
+        ratio = t["points_train_seconds"] / max(1e-9, trainer.seconds())
+        cpu_ratio = t["points_train_cpu_seconds"] / max(1e-9, trainer.cpu_seconds())
+        per_drop.append({"drop": d, "plan_choice": plan_c.label if plan_c else None,
+                         "exhaustive_optimum": best.label if best else None, "verdict": v,
+                         "plan_train_seconds": t["points_train_seconds"],
+                         "plan_train_cpu_seconds": t["points_train_cpu_seconds"], "plan_points": t["points"],
+                         "rungs": r.get("rungs"), "plan_phase": p["phase"], "time_ratio": ratio,
+                         "cpu_ratio": cpu_ratio})
+        rows.append((f"{name} plan, max drop {d:g} pt: choice vs exhaustive optimum",
+                     f"{v} ({plan_c.label if plan_c else 'unmet'}; optimum {best.label if best else 'unmet'}) at "
+                     f"{100 * ratio:.0f}% of the exhaustive training seconds ({t['points_train_seconds']:.0f} s vs "
+                     f"{trainer.seconds():.0f} s), {100 * cpu_ratio:.0f}% of its CPU seconds "
+                     f"({t['points_train_cpu_seconds']:.0f} vs {trainer.cpu_seconds():.0f})"))
+    return rows, per_drop
 
 
 def run(argv: list[str] | None = None) -> dict[str, Any]:
@@ -127,6 +157,11 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     ctx = build_context(recipe, cut=None, opts=replace(opts, progress=False), log=lambda _m: None)
     f = f_valid_score(ctx)
     full = rung_budgets(opts, len(ctx.inputs["train"]), a.rungs, a.eta)[-1]
+    if a.phase == "plan":
+        plans = _plans(a, recipe, opts, drops, out, log)
+        for p in plans:
+            print(f"drop {p['drop']:g}: {(p['result'].get('chosen') or {}).get('label')}, {p['phase']}")
+        return {"plans": [{"drop": p["drop"], "phase": p["phase"]} for p in plans]}
     # the exhaustive sweep first: its points are reused by a rerun of this benchmark (the plan's own are not
     # shared with it, so neither is charged less than it cost)
     trainer = SweepTrainer(recipe, out / "exhaustive", opts, lam=recipe.default_lam, full_steps=full, jobs=a.jobs,
@@ -135,36 +170,14 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         ex, ex_phase = _phase(lambda: exhaustive(ok, full, trainer, -1.0))
     finally:
         trainer.close()
-    ex_phase = _exhaustive_phase(out / "exhaustive", ex_phase, [t.reused for t in ex.rungs[0].trained.values()])
+    reused = [t.reused for t in ex.rungs[0].trained.values()]
+    ex_phase = _kept_phase(out / "exhaustive" / "phase.json", {**ex_phase, "trained_points": len(reused) - sum(reused)},
+                           not all(reused))
     if a.phase == "exhaustive":
         print(f"exhaustive sweep of {len(ok)} candidates: {trainer.seconds():.0f} training seconds")
         return {"exhaustive_phase": ex_phase}
     plans = _plans(a, recipe, opts, drops, out, log)
-    rows, per_drop = [], []
-    for p in plans:
-        r, d = p["result"], p["drop"]
-        thr = f - d / 100
-        trained = ex.rungs[0].trained
-        best = min((c for c, t in trained.items() if passes(t, thr)),
-                   key=lambda c: (c.message_bytes, -trained[c].score), default=None)
-        chosen = r.get("chosen")
-        plan_c = Candidate(chosen["z"], chosen["message"], None if chosen["cut"] == "none" else chosen["cut"]) \
-            if chosen else None
-        v = verdict(plan_c, best, trained, zs)
-        t = r["timing"]
-        ratio = t["points_train_seconds"] / max(1e-9, trainer.seconds())
-        cpu_ratio = t["points_train_cpu_seconds"] / max(1e-9, trainer.cpu_seconds())
-        per_drop.append({"drop": d, "plan_choice": plan_c.label if plan_c else None,
-                         "exhaustive_optimum": best.label if best else None, "verdict": v,
-                         "plan_train_seconds": t["points_train_seconds"],
-                         "plan_train_cpu_seconds": t["points_train_cpu_seconds"], "plan_points": t["points"],
-                         "rungs": r.get("rungs"), "plan_phase": p["phase"], "time_ratio": ratio,
-                         "cpu_ratio": cpu_ratio})
-        rows.append((f"{recipe.name} plan, max drop {d:g} pt: choice vs exhaustive optimum",
-                     f"{v} ({plan_c.label if plan_c else 'unmet'}; optimum {best.label if best else 'unmet'}) at "
-                     f"{100 * ratio:.0f}% of the exhaustive training seconds ({t['points_train_seconds']:.0f} s vs "
-                     f"{trainer.seconds():.0f} s), {100 * cpu_ratio:.0f}% of its CPU seconds "
-                     f"({t['points_train_cpu_seconds']:.0f} vs {trainer.cpu_seconds():.0f})"))
+    rows, per_drop = _compare(plans, ex.rungs[0].trained, trainer, f, zs, recipe.name)
     rows.insert(0, (f"{recipe.name} plan vs an exhaustive sweep of the same {len(ok)} candidates (drops "
                     f"{'/'.join(f'{d:g}' for d in drops)} pt)",
                     "; ".join(f"{p['verdict']} at {100 * p['time_ratio']:.0f}%" for p in per_drop)
