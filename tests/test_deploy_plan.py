@@ -260,6 +260,8 @@ def test_promoted_points_go_on_from_their_short_rung_never_trained_twice(mnist_h
     assert trainer.seconds() == full.train_seconds + short[cands[0]].train_seconds  # each point once
     again = trainer(cands, 4)  # a second plan: every point trained that far is reused
     assert all(t.reused for t in again.values()) and again[kept].score == short[kept].score
+    # the partial one taken as it is, not resumed only to stop again (which charged it seconds each time)
+    assert again[cands[0]].train_seconds == short[cands[0]].train_seconds
 
 
 def test_when_no_survivor_passes_the_untried_candidates_of_the_same_size_follow_too():

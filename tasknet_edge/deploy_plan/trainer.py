@@ -22,7 +22,15 @@ from tasknet_edge.deploy_plan.costing import Candidate
 from tasknet_edge.deploy_plan.search import Trained
 from tasknet_edge.store.records import chosen_valid_accuracy
 from tasknet_edge.train.options import TrainOptions
-from tasknet_edge.train.sweep import PARTIAL_FILE, Point, ProcessExecutor, plan_points, train_points
+from tasknet_edge.train.points import point_config, same_config
+from tasknet_edge.train.sweep import (
+    PARTIAL_FILE,
+    Point,
+    ProcessExecutor,
+    one_byte_point,
+    plan_points,
+    train_points,
+)
 
 SCHEME = "tasknet"  # Algorithm 1: the codec learns what f needs, f stays frozen
 
@@ -58,6 +66,20 @@ def progress(run_dir: Path) -> tuple[bool, int] | None:
             continue
         return finished, int(m.get("steps_run") or m.get("steps") or 0)
     return None
+
+
+def held(run_dir: Path, cfg: dict[str, Any], until: int) -> dict[str, Any] | None:
+    """The partial figures of a point trained at least ``until`` steps with the config ``cfg`` (None: it has
+    not been): taken as they are, since resuming it only to stop again costs seconds and charges them."""
+    try:
+        m = json.loads((run_dir / PARTIAL_FILE).read_text())
+        old = json.loads((run_dir / "manifest.json").read_text()).get("config")
+    except (OSError, ValueError, AttributeError):
+        return None
+    per_epoch = max(1, int(m.get("steps") or 0) // max(1, int(m.get("epochs") or 1)))
+    if int(m.get("steps_run") or 0) < math.ceil(until / per_epoch) * per_epoch or not same_config(old, cfg, m):
+        return None
+    return m
 
 
 class SweepTrainer:
@@ -113,22 +135,39 @@ class SweepTrainer:
             pool.close()
         self.pools.clear()
 
+    def _held(self, plan: list[Point], where: Path, until: int | None, opts: TrainOptions) -> dict[str, dict]:
+        """The points of ``plan`` trained this far already (none that another point of it refines)."""
+        if until is None:
+            return {}
+        out = {}
+        for i, p in enumerate(plan):
+            if any(one_byte_point(plan, k) == i for k in range(len(plan))):
+                continue
+            cfg = point_config(self.recipe.ref, p.scheme.name, p.z, p.lam, p.cut, opts, p.refines)
+            if (m := held(where / p.name, cfg, until)) is not None:
+                out[p.name] = m
+        return out
+
     def __call__(self, cands: list[Candidate], steps: int) -> dict[Candidate, Trained]:
         out: dict[Candidate, Trained] = {}
         until = steps if steps < self.full_steps else None
         for message in dict.fromkeys(c.message for c in sorted(cands, key=lambda c: c.order)):
             plan = self.plan([c for c in cands if c.message == message], message)
             where = self.point_dir(message)
-            before = {p.name: progress(where / p.name) for p in plan}
             opts = replace(self.opts, steps=self.full_steps, message=message)
-            results = train_points(self.recipe, plan, where, opts=opts, home=self.home, jobs=self.jobs,
+            known = self._held(plan, where, until, opts)
+            todo = [p for p in plan if p.name not in known]
+            before = {p.name: progress(where / p.name) for p in todo}
+            results = train_points(self.recipe, todo, where, opts=opts, home=self.home, jobs=self.jobs,
                                    log=self._quiet, cluster=self.cluster, until_steps=until,
-                                   executor=self._pool(message, opts))
-            for p, m in zip(plan, results, strict=True):
+                                   executor=self._pool(message, opts)) if todo else []
+            got = {**known, **{p.name: m for p, m in zip(todo, results, strict=True)}}
+            for p in plan:
+                m = got[p.name]
                 cand = Candidate(int(p.z), message, p.cut)
                 value = score(m) if until is None else score_at(m, until)
+                reused = p.name in known or before[p.name] == progress(where / p.name)
                 out[cand] = Trained(value, float(m.get("train_seconds") or 0.0), steps, bool(m.get("stuck")),
-                                    str(where / p.name), before[p.name] == progress(where / p.name), m,
-                                    float(m.get("train_cpu_seconds") or 0.0))
+                                    str(where / p.name), reused, m, float(m.get("train_cpu_seconds") or 0.0))
                 self.ledger[str(where / p.name)] = out[cand]  # a point's seconds so far, every part counted
         return {c: t for c, t in out.items() if c in cands}
