@@ -82,26 +82,26 @@ def blind_step(noise: float, seed: int = 0):
     return step
 
 
-def blind_references(splits) -> dict[str, dict[str, dict[str, float]]]:
-    """Final and first-plan success of :func:`blind_step` per noise level on the test splits."""
+def blind_references(splits, loop, names: tuple[str, ...] = SPLITS) -> dict[str, dict[str, dict[str, float]]]:
+    """:func:`blind_step`'s probe figures (success, first plans, cost, checks, replans) per noise level on
+    the splits ``names``, planned by ``loop`` (the loop every planner is scored with)."""
     import numpy as np
 
     from tasknet_edge.planning import train as T
 
     out: dict[str, dict[str, dict[str, float]]] = {}
     for nz in BLIND_NOISE:
-        for s in SPLITS:
-            m = T.evaluate(blind_step(nz), np.zeros((len(splits[s].clouds), 1)), splits[s])
-            out.setdefault(f"blind_noise_{nz:g}", {})[s] = {"success": m["success_rate"], "cost_ratio": m["cost_ratio"],
-                                                            "first_plan_success": m["first_plan_success"]}
+        for s in names:
+            m = T.evaluate(blind_step(nz), np.zeros((len(splits[s].clouds), 1)), splits[s], loop=loop)
+            out.setdefault(f"blind_noise_{nz:g}", {})[s] = T.probe_row(m)
     return out
 
 
 def references(home: Path | None = None) -> tuple[dict[str, dict[str, dict[str, float]]], dict[str, Any]]:
-    """The code probes on the validation and test splits: the planner with a **zero** embedding (no
-    obstacle information) and a **shuffled** one (each environment with its neighbour's): next-waypoint RMS
-    error on the expert steps, final and first-plan success; ``own`` the RMS with the right code (its
-    planning is the uncompressed point); and the blind reference planners (:func:`blind_references`)."""
+    """The code probes on the validation and test splits, planned by the recipe's loop: the planner with its
+    **own** embedding, a **zero** one (no obstacle information) and a **shuffled** one (each environment
+    with its neighbour's): next-waypoint RMS error on the expert steps, final and first-plan success, cost,
+    collision checks, replans; and the blind reference planners (:func:`blind_references`)."""
     from tasknet_edge.planning import train as T
     from tasknet_edge.recipes import get_recipe
 
@@ -111,9 +111,8 @@ def references(home: Path | None = None) -> tuple[dict[str, dict[str, dict[str, 
     out: dict[str, dict[str, dict[str, float]]] = {}
     for s in ("valid", *SPLITS):
         e = T.embed(net.encoder, splits[s].clouds)
-        out[s] = T.code_probes(net.planner, e, splits[s], r.spacing, names=("zero", "shuffled"))
-        out[s]["own"] = {"next_waypoint_rms": T.next_waypoint_rms(net.planner, e, splits[s], r.spacing)}
-    return out, blind_references(splits)
+        out[s] = T.code_probes(net.planner, e, splits[s], r.spacing, loop=r.loop, dropout=r.plan_dropout)
+    return out, blind_references(splits, r.loop, ("valid", *SPLITS))
 
 
 def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict[str, Any] | None

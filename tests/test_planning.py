@@ -10,7 +10,7 @@ from tasknet_edge.planning import envs
 from tasknet_edge.planning.dataset import PlanningConfig, densify, generate, load
 from tasknet_edge.planning.expert import MARGIN, Expert
 from tasknet_edge.planning.geometry import path_collides, path_length, points_collide, segments_collide
-from tasknet_edge.planning.planner import contract, metrics, plan_batch
+from tasknet_edge.planning.planner import Loop, contract, metrics, plan_batch
 
 ONE_BOX = envs.Environment("simple2d", 0, np.array([[-2.5, -2.5]]), np.array([[2.5, 2.5]]), np.zeros((1400, 2)))
 
@@ -82,7 +82,7 @@ def test_planner_counts_a_colliding_path_as_failure():
 
     def straight(z, cur, goal):  # always steps onto the goal: the only path crosses the box
         return goal.copy()
-    r = plan_batch(straight, np.zeros((1, 28)), start, goal, lo, hi, max_steps=4, replans=3)
+    r = plan_batch(straight, np.zeros((1, 28)), start, goal, lo, hi, Loop(max_steps=4, replans=3))
     assert not r.success[0] and np.isnan(r.cost[0])
     assert metrics(r, np.array([20.0]))["success_rate"] == 0.0
     r = plan_batch(_greedy(np.random.default_rng(1)), np.zeros((1, 28)), start, goal, lo, hi)
@@ -101,7 +101,7 @@ def test_first_plan_success_is_before_replanning():
     r = plan_batch(step, np.zeros((8, 28)), start, goal, lo, hi)
     m = metrics(r, np.full(8, 20.0))
     assert not r.first_success.any() and m["first_plan_success"] == 0.0 and m["success_rate"] > 0
-    none = plan_batch(greedy, np.zeros((8, 28)), start, goal, lo, hi, replans=0)
+    none = plan_batch(greedy, np.zeros((8, 28)), start, goal, lo, hi, Loop(replans=0))
     assert (none.success == none.first_success).all()
 
 

@@ -22,7 +22,7 @@ from tasknet_edge.store.artifacts import atomic_path
 
 from . import envs
 from .expert import Expert
-from .geometry import path_collides
+from .geometry import densify, path_collides
 
 SPLITS = ("train", "valid", "seen", "unseen", "ood")
 SEED_BASE = {"train": 0, "unseen": 1_000_000, "cae": 2_000_000, "valid": 3_000_000, "ood": 0}
@@ -107,15 +107,6 @@ class PlanningSplit:
                 goal.append(np.broadcast_to(q[-1], (k, 2)))
                 nxt.append(q[1:])
         return np.concatenate(env), np.concatenate(cur), np.concatenate(goal), np.concatenate(nxt)
-
-
-def densify(path: np.ndarray, spacing: float) -> np.ndarray:
-    """``path`` (K, 2) with every edge cut into equal pieces at most ``spacing`` long (corners kept)."""
-    pieces = [path[:1]]
-    for a, b in zip(path[:-1], path[1:], strict=True):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
-        pieces.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
-    return np.concatenate(pieces)
 
 
 def _pad(envs_: list[envs.Environment]) -> tuple[np.ndarray, np.ndarray]:

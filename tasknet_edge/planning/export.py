@@ -143,6 +143,7 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
         raise UserError(f"{run_dir} was trained with recipe {recipe.name!r}, not a planning recipe")
     net, info = recipe.load_task_net(home)
     codec = load_codec(run_dir, info["state_sha256"])
+    T.set_dropout(net.planner, recipe.plan_dropout)  # the server samples at the rate the planner is scored with
     splits, _ = recipe.planning_data(home, log=log)
     t0 = time.time()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -159,7 +160,7 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
         return sess.run(None, {"message": msg.astype(np.int8), "current": cur.astype(np.float32),
                                "goal": goal.astype(np.float32)})[0]
     export_seconds = time.time() - t0
-    step = T.planner_step(net.planner)
+    step = recipe.plan_step(net.planner)
     res: dict[str, Any] = {}
     agree = []
     for s in ("seen", "unseen", "ood"):
@@ -167,9 +168,9 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
         with torch.no_grad():
             q_pt = codec.message(T.embed(net.encoder, splits[s].clouds)).numpy()
         agree.append(np.abs(q_dep.astype(int) - q_pt.astype(int)))
-        dep = T.evaluate(onnx_step, q_dep, splits[s])
+        dep = T.evaluate(onnx_step, q_dep, splits[s], loop=recipe.loop)
         with torch.no_grad():
-            pt = T.evaluate(step, codec.decode(torch.as_tensor(q_pt)).numpy(), splits[s])
+            pt = T.evaluate(step, codec.decode(torch.as_tensor(q_pt)).numpy(), splits[s], loop=recipe.loop)
         res[s] = {"deployed_success": dep["success_rate"], "pytorch_success": pt["success_rate"],
                   "deployed_cost_ratio": dep["cost_ratio"], "pytorch_cost_ratio": pt["cost_ratio"],
                   "problems": dep["problems"]}
@@ -186,7 +187,8 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
                                                        "cpu_ops")},
               "message_agreement": {"exact_fraction": float((diff == 0).mean()), "mean_abs_steps": float(diff.mean()),
                                     "max_abs_steps": int(diff.max())},
-              "planning": res, "export_seconds": export_seconds}
+              "planning": res, "loop": recipe.loop_kwargs, "plan_dropout": recipe.plan_dropout,
+              "export_seconds": export_seconds}
     write_json(out_dir / "export.json", report)
     log(f"robot {robot_path} ({rep['ops_on_edgetpu']}/{rep['ops_total']} ops mapped, emulated Edge TPU check, "
         f"verdict {rep['verdict']}), server {server_path}; bytes equal to PyTorch "

@@ -65,3 +65,12 @@ def path_collides(path: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
 
 def path_length(path: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
+def densify(path: np.ndarray, spacing: float) -> np.ndarray:
+    """``path`` (K, 2) with every edge cut into equal pieces at most ``spacing`` long (corners kept)."""
+    pieces = [path[:1]]
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+        pieces.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(pieces)

@@ -9,12 +9,17 @@ problems still open):
 2. **Lazy vertex contraction**: waypoints are skipped wherever an earlier one sees a later one directly.
 3. **Feasibility and replanning** (at most ``replans`` rounds): waypoints inside obstacles are dropped
    and every colliding edge is planned again by step 1 between its ends (dropout stays on, so a replan
-   samples another path), then contracted again.
+   samples another path; :attr:`Loop.explore` adds Gaussian noise to the replans' proposals), then
+   contracted again.
+4. **Shortcutting** (:attr:`Loop.shortcut`, ours, not MPNet's): a successful path's edges are cut into
+   points that far apart and the shortest chain of mutually visible points in path order is kept
+   (:func:`shortcut`): contraction at the vertices alone keeps a detour's corners.
 
-Every edge is collision-checked exactly (:mod:`.geometry`).  A problem succeeds only when its final
-path joins start to goal with no colliding edge; there is no classical-planner fallback (MPNet's RRT*
-fallback would hide the network's failures).  ``step`` is any function (z, current, goal) -> next for
-batches, so a deployed server (ONNX) plans with the same code as PyTorch.
+Every edge is collision-checked exactly (:mod:`.geometry`) and each problem's checks are counted.  A
+problem succeeds only when its final path joins start to goal with no colliding edge; there is no
+classical-planner fallback (MPNet's RRT* fallback would hide the network's failures).  ``step`` is any
+function (z, current, goal) -> next for batches, so a deployed server (ONNX) plans with the same code as
+PyTorch, and every planner (uncompressed, tasknet, task-agnostic, no code at all) with the same loop.
 """
 
 from __future__ import annotations
@@ -25,24 +30,43 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import path_length, points_collide, segments_collide
+from .geometry import densify, path_length, points_collide, segments_collide
 
 Step = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]  # (z, current, goal) -> next, batched
 
 
-def _sees(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class Loop:
+    """The planning loop's settings, the same for every planner that is compared."""
+
+    max_steps: int = 80  # bidirectional steps per (re)plan
+    replans: int = 10  # replanning rounds
+    explore: float = 0.0  # std (workspace units) of Gaussian noise on the replans' proposals
+    shortcut: float | None = None  # spacing of the points a successful path is shortcut over (None: off)
+    seed: int = 0  # the exploration noise
+
+
+MPNET_LOOP = Loop()  # MPNet's own loop: no exploration noise, no shortcut
+
+
+def _sees(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, checks: np.ndarray | None = None,
+          who: np.ndarray | int | None = None) -> np.ndarray:
+    """Whether each segment a -> b is free; counts one check per segment into ``checks[who]``."""
+    if checks is not None:
+        np.add.at(checks, np.arange(len(a)) if who is None else who, 1)
     return ~segments_collide(a, b, lo, hi)
 
 
 def bidirectional(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, lo: np.ndarray,
-                  hi: np.ndarray, max_steps: int = 80) -> list[np.ndarray | None]:
+                  hi: np.ndarray, max_steps: int = 80, checks: np.ndarray | None = None) -> list[np.ndarray | None]:
     """Step 1 for B problems: a path (K, 2) from start to goal per problem, None where the trees did not
-    meet within ``max_steps`` (the waypoints themselves are not checked here; step 3 does that)."""
+    meet within ``max_steps`` (the waypoints themselves are not checked here; step 3 does that).
+    ``checks`` (B,) counts each problem's collision checks."""
     b = len(start)
     trees = [np.zeros((b, max_steps + 2, 2)), np.zeros((b, max_steps + 2, 2))]
     trees[0][:, 0], trees[1][:, 0] = start, goal
     size = [np.ones(b, dtype=np.int64), np.ones(b, dtype=np.int64)]
-    open_ = ~_sees(start, goal, lo, hi)
+    open_ = ~_sees(start, goal, lo, hi, checks)
     rows = np.arange(b)
     for t in range(max_steps):
         idx = rows[open_]
@@ -54,7 +78,7 @@ def bidirectional(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray
         new = np.asarray(step(z[idx], cur, tgt), dtype=np.float64)
         grow[idx, n_grow[idx]] = new
         n_grow[idx] += 1
-        met = _sees(new, tgt, lo[idx], hi[idx])
+        met = _sees(new, tgt, lo[idx], hi[idx], checks, idx)
         open_[idx[met]] = False
     out: list[np.ndarray | None] = []
     for i in range(b):
@@ -65,22 +89,50 @@ def bidirectional(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray
     return out
 
 
-def contract(path: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Lazy vertex contraction: from each kept waypoint jump to the farthest later one it sees."""
+def contract(path: np.ndarray, lo: np.ndarray, hi: np.ndarray, checks: np.ndarray | None = None,
+             who: int = 0) -> np.ndarray:
+    """Lazy vertex contraction: from each kept waypoint jump to the farthest later one it sees (its
+    collision checks counted into ``checks[who]``)."""
     keep = [0]
     i = 0
     n = len(path)
     while i < n - 1:
         later = np.arange(i + 1, n)
         ok = _sees(np.broadcast_to(path[i], (len(later), 2)), path[later], np.broadcast_to(lo, (len(later), *lo.shape)),
-                   np.broadcast_to(hi, (len(later), *hi.shape)))
+                   np.broadcast_to(hi, (len(later), *hi.shape)), checks, np.full(len(later), who))
         i = int(later[ok][-1]) if ok.any() else i + 1
         keep.append(i)
     return path[keep]
 
 
-def _bad_edges(path: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def shortcut(path: np.ndarray, lo: np.ndarray, hi: np.ndarray, spacing: float, checks: np.ndarray | None = None,
+             who: int = 0) -> np.ndarray:
+    """The shortest path through ``path``'s points every ``spacing`` units, taken in order, whose edges
+    are all free: a shortest path over the visibility DAG of those points (every pair checked)."""
+    pts = densify(path, spacing)
+    n = len(pts)
+    i, j = np.triu_indices(n, 1)
+    free = _sees(pts[i], pts[j], np.broadcast_to(lo, (len(i), *lo.shape)), np.broadcast_to(hi, (len(i), *hi.shape)),
+                 checks, np.full(len(i), who))
+    w = np.full((n, n), np.inf)
+    w[i[free], j[free]] = np.linalg.norm(pts[j[free]] - pts[i[free]], axis=1)
+    dist, prev = np.full(n, np.inf), np.zeros(n, dtype=np.int64)
+    dist[0] = 0.0
+    for k in range(1, n):  # points in path order: every edge goes forwards, so one pass is exact
+        c = dist[:k] + w[:k, k]
+        prev[k] = int(np.argmin(c))
+        dist[k] = c[prev[k]]
+    keep = [n - 1]
+    while keep[-1] != 0:
+        keep.append(int(prev[keep[-1]]))
+    return pts[keep[::-1]]
+
+
+def _bad_edges(path: np.ndarray, lo: np.ndarray, hi: np.ndarray, checks: np.ndarray | None = None,
+               who: int = 0) -> np.ndarray:
     n = len(path) - 1
+    if checks is not None:
+        checks[who] += n
     return segments_collide(path[:-1], path[1:], np.broadcast_to(lo, (n, *lo.shape)), np.broadcast_to(hi, (n, *hi.shape)))
 
 
@@ -97,6 +149,7 @@ class PlanResult:
     cost: np.ndarray  # (B,) path length (nan where no success)
     replans: np.ndarray  # (B,) replanning rounds used
     first_success: np.ndarray  # (B,) bool: the first plan (contracted, before any replanning) succeeded
+    checks: np.ndarray  # (B,) collision checks (one edge against the obstacle set) the problem used
 
 
 def _succeeded(paths: list[np.ndarray | None], start: np.ndarray, goal: np.ndarray, lo: np.ndarray,
@@ -106,44 +159,70 @@ def _succeeded(paths: list[np.ndarray | None], start: np.ndarray, goal: np.ndarr
                      for i, p in enumerate(paths)], dtype=bool)
 
 
+def _explore(step: Step, sigma: float, seed: int) -> Step:
+    """``step`` with Gaussian noise of std ``sigma`` on its proposals (the replans' exploration)."""
+    if sigma <= 0:
+        return step
+    rng = np.random.default_rng(seed)
+    return lambda z, cur, goal: np.asarray(step(z, cur, goal), dtype=np.float64) + sigma * rng.standard_normal(cur.shape)
+
+
+def _replan_round(step: Step, z: np.ndarray, paths: list[np.ndarray | None], lo: np.ndarray, hi: np.ndarray,
+                  max_steps: int, checks: np.ndarray) -> list[int]:
+    """One round of step 3 over every open problem: drop waypoints inside obstacles, plan each colliding
+    edge again between its ends, splice the new pieces in and contract.  Returns the problems replanned."""
+    edges: list[tuple[int, int]] = []  # (problem, edge index) to plan again
+    for i, p in enumerate(paths):
+        if p is None:
+            continue
+        p = _drop_colliding_waypoints(p, lo[i], hi[i])
+        paths[i] = p
+        edges += [(i, int(k)) for k in np.nonzero(_bad_edges(p, lo[i], hi[i], checks, i))[0]]
+    if not edges:
+        return []
+    who = np.array([i for i, _ in edges])
+    a = np.stack([paths[i][k] for i, k in edges])
+    c = np.stack([paths[i][k + 1] for i, k in edges])
+    sub_checks = np.zeros(len(edges), dtype=np.int64)
+    sub = bidirectional(step, z[who], a, c, lo[who], hi[who], max_steps, sub_checks)
+    np.add.at(checks, who, sub_checks)
+    by_problem: dict[int, dict[int, np.ndarray]] = {}
+    for (i, k), s in zip(edges, sub, strict=True):
+        if s is not None:
+            by_problem.setdefault(i, {})[k] = s
+    replanned = sorted(set(who.tolist()))
+    for i in replanned:
+        fixes = by_problem.get(i, {})
+        p = paths[i]
+        parts = [p[:1]]
+        for k in range(len(p) - 1):
+            parts.append(fixes[k][1:] if k in fixes else p[k + 1 : k + 2])
+        paths[i] = contract(np.concatenate(parts), lo[i], hi[i], checks, i)
+    return replanned
+
+
 def plan_batch(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-               max_steps: int = 80, replans: int = 10) -> PlanResult:
-    """MPNet's planning (steps 1-3 of the module docstring) for B problems; ``z`` (B, E) the obstacle
+               loop: Loop = MPNET_LOOP) -> PlanResult:
+    """MPNet's planning (steps 1-4 of the module docstring) for B problems; ``z`` (B, E) the obstacle
     embedding each problem's planner reads, ``lo``/``hi`` (B, boxes, 2) the obstacles it is checked on."""
     b = len(start)
-    paths = bidirectional(step, z, start, goal, lo, hi, max_steps)
-    paths = [None if p is None else contract(p, lo[i], hi[i]) for i, p in enumerate(paths)]
+    checks = np.zeros(b, dtype=np.int64)
+    paths = bidirectional(step, z, start, goal, lo, hi, loop.max_steps, checks)
+    paths = [None if p is None else contract(p, lo[i], hi[i], checks, i) for i, p in enumerate(paths)]
     first = _succeeded(paths, start, goal, lo, hi)
     used = np.zeros(b, dtype=np.int64)
-    for _round in range(replans):
-        edges: list[tuple[int, int]] = []  # (problem, edge index) to plan again
-        for i, p in enumerate(paths):
-            if p is None:
-                continue
-            p = _drop_colliding_waypoints(p, lo[i], hi[i])
-            paths[i] = p
-            edges += [(i, int(k)) for k in np.nonzero(_bad_edges(p, lo[i], hi[i]))[0]]
-        if not edges:
+    replan_step = _explore(step, loop.explore, loop.seed)
+    for _round in range(loop.replans):
+        replanned = _replan_round(replan_step, z, paths, lo, hi, loop.max_steps, checks)
+        if not replanned:
             break
-        who = np.array([i for i, _ in edges])
-        a = np.stack([paths[i][k] for i, k in edges])
-        c = np.stack([paths[i][k + 1] for i, k in edges])
-        sub = bidirectional(step, z[who], a, c, lo[who], hi[who], max_steps)
-        by_problem: dict[int, dict[int, np.ndarray]] = {}
-        for (i, k), s in zip(edges, sub, strict=True):
-            if s is not None:
-                by_problem.setdefault(i, {})[k] = s
-        for i in set(who.tolist()):
-            used[i] += 1
-            fixes = by_problem.get(i, {})
-            p = paths[i]
-            parts = [p[:1]]
-            for k in range(len(p) - 1):
-                parts.append(fixes[k][1:] if k in fixes else p[k + 1 : k + 2])
-            paths[i] = contract(np.concatenate(parts), lo[i], hi[i])
+        used[replanned] += 1
     success = _succeeded(paths, start, goal, lo, hi)
+    if loop.shortcut:
+        paths = [shortcut(p, lo[i], hi[i], loop.shortcut, checks, i) if ok else p
+                 for i, (p, ok) in enumerate(zip(paths, success, strict=True))]
     cost = np.array([path_length(p) if ok else np.nan for p, ok in zip(paths, success, strict=True)])
-    return PlanResult(paths, success, cost, used, first)
+    return PlanResult(paths, success, cost, used, first, checks)
 
 
 def metrics(result: PlanResult, expert_cost: np.ndarray) -> dict[str, Any]:
@@ -155,7 +234,8 @@ def metrics(result: PlanResult, expert_cost: np.ndarray) -> dict[str, Any]:
             "first_plan_success": float(result.first_success.mean()) if len(ok) else 0.0,
             "cost_ratio": float(ratio.mean()) if ok.any() else None,
             "cost_ratio_p95": float(np.percentile(ratio, 95)) if ok.any() else None,
-            "problems": int(len(ok)), "mean_replans": float(result.replans.mean()) if len(ok) else 0.0}
+            "problems": int(len(ok)), "mean_replans": float(result.replans.mean()) if len(ok) else 0.0,
+            "mean_checks": float(result.checks.mean()) if len(ok) else 0.0}
 
 
 def ratio_text(ratio: float | None) -> str:

@@ -25,7 +25,7 @@ from torch import nn
 from .dataset import PlanningSplit
 from .envs import BOUND
 from .nets import CAE_LAMBDA, MPNet, ObstacleDecoder, contractive_penalty, dropout_on
-from .planner import metrics, plan_batch
+from .planner import MPNET_LOOP, Loop, metrics, plan_batch
 
 Log = Callable[[str], None]
 
@@ -44,25 +44,41 @@ def embed(encoder: nn.Module, clouds: np.ndarray, batch_size: int = 256) -> torc
     return torch.cat([encoder(x[i : i + batch_size]) for i in range(0, len(x), batch_size)])
 
 
-def planner_step(planner: nn.Module) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
-    """The planner as the batched step function of :func:`.planner.plan_batch`, dropout on (MPNet)."""
+def set_dropout(planner: nn.Module, rate: float | None) -> nn.Module:
+    """The planner with every dropout at ``rate`` (None: as it is)."""
+    if rate is not None:
+        for m in planner.modules():
+            if isinstance(m, nn.Dropout):
+                m.p = float(rate)
+    return planner
+
+
+def planner_step(planner: nn.Module, dropout: float | None = None) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """The planner as the batched step function of :func:`.planner.plan_batch`, dropout on (MPNet) at
+    ``dropout`` for its calls (None: the rate it was trained with; the module keeps its own rate)."""
     dropout_on(planner)
+    layers = [m for m in planner.modules() if isinstance(m, nn.Dropout)]
 
     @torch.no_grad()
     def step(z: np.ndarray, cur: np.ndarray, goal: np.ndarray) -> np.ndarray:
         t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
-        return planner(t(z), t(cur), t(goal)).numpy()
+        trained = [m.p for m in layers]
+        try:
+            set_dropout(planner, dropout)
+            return planner(t(z), t(cur), t(goal)).numpy()
+        finally:
+            for m, p in zip(layers, trained, strict=True):
+                m.p = p
     return step
 
 
 def evaluate(step, z_env: np.ndarray, split: PlanningSplit, seed: int = 0, limit: int | None = None,
-             max_steps: int = 80, replans: int = 10) -> dict[str, float]:
+             loop: Loop = MPNET_LOOP) -> dict[str, float]:
     """Plan the split's problems (the first ``limit``) with per-environment embeddings ``z_env`` (E, Z')."""
     sp = split.head(limit) if limit else split
     torch.manual_seed(seed)  # the dropout samples
     t0 = time.process_time()
-    r = plan_batch(step, np.asarray(z_env)[sp.env], sp.start, sp.goal, sp.lo[sp.env], sp.hi[sp.env],
-                   max_steps=max_steps, replans=replans)
+    r = plan_batch(step, np.asarray(z_env)[sp.env], sp.start, sp.goal, sp.lo[sp.env], sp.hi[sp.env], loop)
     return {**metrics(r, sp.cost), "plan_cpu_seconds": time.process_time() - t0}
 
 
@@ -86,20 +102,23 @@ def next_waypoint_rms(planner: nn.Module, z_env: torch.Tensor, split: PlanningSp
     return float((pred - nxt.float()).pow(2).sum(1).mean().sqrt())
 
 
+def probe_row(m: dict[str, Any]) -> dict[str, Any]:
+    """The figures a code probe reports from :func:`evaluate`'s metrics."""
+    return {"success": m["success_rate"], "first_plan_success": m["first_plan_success"], "cost_ratio": m["cost_ratio"],
+            "mean_checks": m["mean_checks"], "mean_replans": m["mean_replans"]}
+
+
 def code_probes(planner: nn.Module, e_env: torch.Tensor, split: PlanningSplit, spacing: float | None,
-                seed: int = 0, limit: int | None = None, names: tuple[str, ...] = CODES) -> dict[str, dict[str, float]]:
-    """Whether the planner reads its obstacle code: next-waypoint RMS error, planning success and
-    first-plan success with the own, a zero and a shuffled embedding (:func:`probe_embeddings`; ``names``
-    a subset of them)."""
+                seed: int = 0, limit: int | None = None, names: tuple[str, ...] = CODES, loop: Loop = MPNET_LOOP,
+                dropout: float | None = None) -> dict[str, dict[str, float]]:
+    """Whether the planner reads its obstacle code: next-waypoint RMS error, planning success, first-plan
+    success, cost, collision checks and replans with the own, a zero and a shuffled embedding
+    (:func:`probe_embeddings`; ``names`` a subset of them), planned by ``loop`` at dropout ``dropout``."""
     codes = {k: z for k, z in probe_embeddings(e_env).items() if k in names}
     rms = {k: next_waypoint_rms(planner, z, split, spacing) for k, z in codes.items()}
-    step = planner_step(planner)  # dropout on again after the RMS probes
-    out = {}
-    for k, z in codes.items():
-        m = evaluate(step, z.numpy(), split, seed=seed, limit=limit)
-        out[k] = {"success": m["success_rate"], "first_plan_success": m["first_plan_success"],
-                  "cost_ratio": m["cost_ratio"], "next_waypoint_rms": rms[k]}
-    return out
+    step = planner_step(planner, dropout)  # dropout on again after the RMS probes
+    return {k: {**probe_row(evaluate(step, z.numpy(), split, seed=seed, limit=limit, loop=loop)),
+                "next_waypoint_rms": rms[k]} for k, z in codes.items()}
 
 
 def selection_score(probe: dict[str, dict[str, float]]) -> float:
@@ -147,7 +166,8 @@ def _probe_text(p: dict[str, dict[str, float]]) -> str:
 
 def train_planner(net: MPNet, splits: dict[str, PlanningSplit], *, epochs: int, lr: float, batch_size: int,
                   spacing: float | None, turn_weight: float, gen: torch.Generator, seed: int, valid_limit: int,
-                  log: Log) -> tuple[list[dict[str, Any]], int, int]:
+                  log: Log, loop: Loop = MPNET_LOOP, plan_dropout: float | None = None
+                  ) -> tuple[list[dict[str, Any]], int, int]:
     """MPNet's second stage on the frozen embeddings: weighted next-waypoint MSE over the expert steps, the
     learning rate annealed (cosine) over all ``epochs``; every epoch probed on the validation split and
     the best :func:`selection_score` kept.  Returns the history, the selected epoch and the number of
@@ -172,7 +192,8 @@ def train_planner(net: MPNet, splits: dict[str, PlanningSplit], *, epochs: int, 
             opt.step()
             tot += float(loss.detach()) * len(idx)
         sched.step()
-        probe = code_probes(net.planner, z_valid, splits["valid"], spacing, seed=seed, limit=valid_limit)
+        probe = code_probes(net.planner, z_valid, splits["valid"], spacing, seed=seed, limit=valid_limit, loop=loop,
+                            dropout=plan_dropout)
         score = selection_score(probe)
         history.append({"stage": "planner", "epoch": ep + 1, "loss": tot / len(env), "valid": probe,
                         "selection_score": score})
@@ -189,7 +210,7 @@ def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encode
              planner_width: float, dropout: float, move_scale: float | None = None,
              cae_epochs: int, epochs: int, lr: float = 1e-3, batch_size: int = 128, seed: int = 0,
              spacing: float | None = None, turn_weight: float = 0.0, valid_limit: int | None = None,
-             log: Log = print) -> tuple[MPNet, dict[str, Any]]:
+             log: Log = print, loop: Loop = MPNET_LOOP, plan_dropout: float | None = None) -> tuple[MPNet, dict[str, Any]]:
     """Train MPNet (the auto-encoder alone, then the planner on the expert steps at most ``spacing`` long,
     :func:`train_planner`) and return it with its record."""
     torch.manual_seed(seed)
@@ -203,7 +224,8 @@ def pretrain(splits: dict[str, PlanningSplit], cae_clouds: np.ndarray, *, encode
     t1 = time.process_time()
     planner_history, selected, samples = train_planner(net, splits, epochs=epochs, lr=lr, batch_size=batch_size,
                                               spacing=spacing, turn_weight=turn_weight, gen=gen, seed=seed,
-                                              valid_limit=valid_limit, log=log)
+                                              valid_limit=valid_limit, log=log, loop=loop,
+                                              plan_dropout=plan_dropout)
     net.eval()
     return net, {"history": history + planner_history, "train_samples": samples,
                  "cae_clouds": int(len(clouds)), "cae_cpu_seconds": cae_seconds,

@@ -52,11 +52,29 @@ class MPNetRecipe(Recipe):
     train_defaults: dict[str, Any] = {"epochs": 3, "baseline_epochs": 10, "message": "scalar"}
     codec_kwargs: dict[str, Any] = {"hidden": 64}
     native_options = ("epochs",)  # the TrainOptions a native point takes (the rest do not apply)
+    # How every planner is scored, chosen on the validation split (benchmarks/mpnet_loop.py): the planner
+    # samples with MPNet's dropout rate 0.5 (it trains at 0.2), the replans explore with Gaussian noise of
+    # 2 units, and a successful path is shortcut over points 1 unit apart
+    plan_dropout = 0.5
+    loop_kwargs: dict[str, Any] = {"max_steps": 80, "replans": 10, "explore": 2.0, "shortcut": 1.0}
 
     def __init__(self, planning=None):
         from tasknet_edge.planning.dataset import PlanningConfig
 
         self.planning = planning or PlanningConfig()
+
+    @property
+    def loop(self):
+        """The planning loop's settings (:class:`tasknet_edge.planning.planner.Loop`)."""
+        from tasknet_edge.planning.planner import Loop
+
+        return Loop(**self.loop_kwargs)
+
+    def plan_step(self, planner):
+        """The planner as the loop's step function, sampling its dropout at :attr:`plan_dropout`."""
+        from tasknet_edge.planning import train as T
+
+        return T.planner_step(planner, self.plan_dropout)
 
     @property
     def spacing(self) -> float | None:
@@ -118,10 +136,11 @@ class MPNetRecipe(Recipe):
         t0, c0 = time.time(), time.process_time()
         splits, cae = self.planning_data(home, log=log)
         gen_cpu = time.process_time() - c0
-        net, record = T.pretrain(splits, cae, **self.net_kwargs, seed=seed, log=log, **kwargs)
-        step = T.planner_step(net.planner)
-        scores = {s: T.evaluate(step, T.embed(net.encoder, splits[s].clouds).numpy(), splits[s], seed=seed)
-                  for s in ("valid", *TEST_SPLITS)}
+        net, record = T.pretrain(splits, cae, **self.net_kwargs, seed=seed, log=log, loop=self.loop,
+                                 plan_dropout=self.plan_dropout, **kwargs)
+        step = self.plan_step(net.planner)
+        scores = {s: T.evaluate(step, T.embed(net.encoder, splits[s].clouds).numpy(), splits[s], seed=seed,
+                                loop=self.loop) for s in ("valid", *TEST_SPLITS)}
         out.mkdir(parents=True, exist_ok=True)
         file_sha = save_checkpoint(out / "task_model.pt", {"state_dict": net.state_dict()})
         info = {"recipe": self.name, "weights": "task_model.pt", "file_sha256": file_sha,
@@ -197,16 +216,16 @@ class MPNetRecipe(Recipe):
                     "state_dict": codec.state_dict(), "config": {"z": int(z), **self.codec_kwargs},
                     "task_model_sha256": info["state_sha256"]})
         train_cpu = time.process_time() - t0
-        step = T.planner_step(net.planner)
-        res: dict[str, Any] = {}
+        step = self.plan_step(net.planner)
+        res: dict[str, Any] = {"loop": self.loop_kwargs, "plan_dropout": self.plan_dropout}
         for s in ("valid", *TEST_SPLITS):
             with torch.no_grad():
                 e = T.embed(net.encoder, splits[s].clouds)
                 zs = e if codec is None else codec(e)
-            m = T.evaluate(step, zs.numpy(), splits[s], seed=seed)
+            m = T.evaluate(step, zs.numpy(), splits[s], seed=seed, loop=self.loop)
             res.update({f"success_{s}": m["success_rate"], f"first_plan_success_{s}": m["first_plan_success"],
-                        f"cost_ratio_{s}": m["cost_ratio"],
-                        f"problems_{s}": m["problems"], f"mean_replans_{s}": m["mean_replans"]})
+                        f"cost_ratio_{s}": m["cost_ratio"], f"problems_{s}": m["problems"],
+                        f"mean_replans_{s}": m["mean_replans"], f"mean_checks_{s}": m["mean_checks"]})
         losses = T.cut_losses(net, codec, splits["unseen"], self.spacing)
         return {"recipe": self.name, "scheme": scheme, "z": z, "lam": lam if scheme == "tasknet" else None,
                 "cut": CUT, "seed": int(seed), "epochs": epochs if codec is not None else 0,
