@@ -181,3 +181,49 @@ def test_a_one_message_block_is_tagged_over_its_key():
     data = f.encode_block(0x10, 1, 1, b"\x05", tag_key=KEY, key_expr="tasknet/r1/0/in")
     assert data == f.encode(0x10, 1, [b"\x05"], tag_key=KEY, key_expr="tasknet/r1/0/in")
     assert f.decode(data, tag_key=KEY, key_expr="tasknet/r1/0/in").payloads == [b"\x05"]
+
+
+def test_planning_payloads_are_pinned_and_round_trip():
+    assert f.plan_obstacle(b"\x01\xff").hex() == "1101ff" and f.PLAN_ACK == b"\x11"
+    cur, goal = np.array([[1.0, -2.0]]), np.array([[0.5, 20.0]])
+    data = f.plan_steps(cur, goal)
+    assert data.hex() == "12000000803f000000c00000003f0000a041"  # version 1, kind 2, n - 1, then float32 LE
+    kind, (c, g) = f.read_plan(data, z=2)
+    assert kind == f.PLAN_STEPS and np.array_equal(c, cur) and np.array_equal(g, goal)
+    assert f.read_plan(f.plan_obstacle(b"\x01\xff"), z=2) == (f.PLAN_OBSTACLE, b"\x01\xff")
+    many = np.arange(2 * f.MAX_PLAN_PAIRS, dtype=np.float64).reshape(-1, 2) / 8
+    assert np.array_equal(f.read_plan_answer(f.plan_answer(many)), many)
+    assert len(f.encode(1, 0, [f.plan_steps(many, many)])) <= f.HEADER_BYTES + f.MAX_PAYLOAD
+    for bad in (np.zeros((0, 2)), np.zeros((f.MAX_PLAN_PAIRS + 1, 2)), np.array([[np.nan, 0.0]]),
+                np.array([[2 * f.PLAN_BOUND, 0.0]])):
+        with pytest.raises(ValueError):
+            f.plan_answer(bad)
+
+
+_STEPS = f.plan_steps(np.zeros((2, 2)), np.ones((2, 2)))
+
+
+@pytest.mark.parametrize("payload, kind", [
+    (b"", "truncated"),
+    (b"\x21\x01\x02", "version"),  # planning format version 2
+    (b"\x13\x00", "kind"),  # kind 3
+    (b"\x11\x01", "length"),  # obstacle message of 1 B where the codec sends 2
+    (b"\x11\x01\x02\x03", "length"),
+    (b"\x12", "truncated"),  # no count
+    (_STEPS[:-1], "truncated"),
+    (_STEPS + b"\x00", "length"),
+    (b"\x12\xff" + bytes(16), "truncated"),  # claims 256 pairs, carries one
+    (b"\x12\x00" + np.array([np.inf, 0, 0, 0], "<f4").tobytes(), "value"),
+    (b"\x12\x00" + np.array([np.nan, 0, 0, 0], "<f4").tobytes(), "value"),
+    (b"\x12\x00" + np.array([0, 0, 0, 3e4], "<f4").tobytes(), "value"),
+])
+def test_hostile_planning_payloads_are_refused_by_kind(payload, kind):
+    with pytest.raises(f.FrameError) as e:
+        f.read_plan(payload, z=2)
+    assert e.value.kind == kind
+
+
+def test_planning_answers_are_checked():
+    for bad in (b"", f.PLAN_ACK, b"\x12\x00" + bytes(7), b"\x12\x00" + np.array([np.nan, 0], "<f4").tobytes()):
+        with pytest.raises(f.FrameError):
+            f.read_plan_answer(bad)

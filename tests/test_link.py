@@ -1157,3 +1157,96 @@ def test_flood_bench_counts_the_attack_and_checks_the_robots_answers(tiny):
     assert epochs["attack_frames"] == 3000 and set(epochs["server_drops"]) == {"new_epoch"}
     assert wild["attack_frames"] == 6000 and set(wild["server_drops"]) == {"key"}
     assert 0 < epochs["server_drops"]["new_epoch"] <= 3000 and r["server"]["messages"] >= none["robot"]["answered"]
+
+
+# ---------------------------------------------------------------- planning over the link (mpnet2d)
+def _plan_server(bus, **kw):
+    from tasknet_edge.link.plan_service import PlanServer
+
+    def step(msg, cur, goal):  # the stand-in planner: names the message it planned from
+        return cur + msg[:, :2].astype(np.float64)
+    return PlanServer(bus, CODEC, Z, step, log=lambda s: None, **kw)
+
+
+def test_plan_server_checks_every_request_and_bounds_its_memory():
+    bus = Bus()
+    server = _plan_server(bus, max_robots=2, queue_limit=4)
+    key = "tasknet/r1/e1/in"
+    answers = []
+    bus.declare_subscriber("tasknet/*/*/out", lambda s: answers.append((str(s.key_expr), s.payload.to_bytes())))
+    steps = frame.plan_steps(np.zeros((1, 2)), np.ones((1, 2)))
+    bus.put(key, frame.encode(CODEC, 0, [steps]))  # steps before any obstacle message
+    bus.put(key, frame.encode(CODEC + 1, 1, [frame.plan_obstacle(b"abc")]))  # another codec
+    bus.put(key, frame.encode(CODEC, 2, [frame.plan_obstacle(b"ab")]))  # 2 B where the codec sends 3
+    bus.put(key, frame.encode(CODEC, 3, [frame.plan_obstacle(b"abc"), frame.plan_obstacle(b"abd")]))  # a batch
+    bus.put("tasknet/*/e1/in", frame.encode(CODEC, 4, [frame.plan_obstacle(b"abc")]))  # a wildcard key
+    bus.put(key, frame.encode(CODEC, 5, [b"\x12\x00" + np.array([np.nan, 0, 0, 0], "<f4").tobytes()]))
+    while server.step(time.perf_counter()):
+        pass
+    assert dict(server.errors) == {"order": 1, "codec": 1, "length": 2, "key": 1, "value": 1} and not answers
+    bus.put(key, frame.encode(CODEC, 6, [frame.plan_obstacle(bytes([3, 4, 5]))]))
+    bus.put(key, frame.encode(CODEC, 7, [steps]))
+    while server.step(time.perf_counter()):
+        pass
+    assert [a[0] for a in answers] == ["tasknet/r1/e1/out"] * 2
+    ack, got = (frame.decode(a[1], codec=CODEC) for a in answers)
+    assert ack.payloads == [frame.PLAN_ACK] and got.seq == 7
+    assert np.array_equal(frame.read_plan_answer(got.payloads[0]), [[3.0, 4.0]])  # planned from this robot's code
+    for i in range(8):  # a queue of at most 4 requests, at most 2 robots' codes kept
+        bus.put(f"tasknet/q{i}/e/in", frame.encode(CODEC, 0, [frame.plan_obstacle(b"xyz")]))
+    assert server.errors["overload"] == 4
+    while server.step(time.perf_counter()):
+        pass
+    assert len(server._codes) == 2
+
+
+def test_planning_round_trip_over_zenoh_plans_what_the_server_plans_offline():
+    """The robot runs the planning loop, the server proposes waypoints from the robot's obstacle message:
+    the paths over loopback are the paths of the same loop calling the same server step in-process."""
+    import threading
+
+    import torch
+
+    from tasknet_edge.link.plan_service import PlanClient, PlanServer
+    from tasknet_edge.link.transport import open_session
+    from tasknet_edge.planning import envs
+    from tasknet_edge.planning.deploy import robot_model, server_step
+    from tasknet_edge.planning.nets import EmbeddingCodec, MPNet
+    from tasknet_edge.planning.planner import Loop, plan_batch
+
+    torch.manual_seed(0)
+    net, codec = MPNet(0.05, 0.05, 0.2, move_scale=4.0).eval(), EmbeddingCodec(Z, hidden=8).eval()
+    step = server_step(net, codec, dropout=0.5)
+    endpoint = _free_endpoint()
+    s_session, r_session = open_session(listen=(endpoint,)), open_session(connect=(endpoint,))
+    server = PlanServer(s_session, CODEC, Z, step, reseed=lambda: torch.manual_seed(1), log=lambda s: None)
+    stop = threading.Event()
+    th = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    th.start()
+    try:
+        client = PlanClient(r_session, "planner1", CODEC, timeout_s=5.0)
+        rng = np.random.default_rng(0)
+        for seed in (3, 4):
+            env = envs.simple2d(seed)
+            with torch.no_grad():
+                msg = np.round(robot_model(net, codec)(torch.as_tensor(env.cloud.reshape(1, -1),
+                                                                      dtype=torch.float32)).numpy() * 128)
+            msg = msg.astype(np.int8)
+            pts = envs.sample_free(env, 12, rng)
+            start, goal, lo, hi = pts[:6], pts[6:], np.repeat(env.lo[None], 6, 0), np.repeat(env.hi[None], 6, 0)
+            loop = Loop(max_steps=20, replans=3, explore=2.0, shortcut=1.0, seed=seed)
+            torch.manual_seed(1)
+            offline = plan_batch(lambda _z, c, g, m=msg: step(np.repeat(m, len(c), 0), c, g), np.zeros((6, 1)), start,
+                                 goal, lo, hi, loop)
+            client.send_obstacle(msg[0].tobytes())
+            remote = plan_batch(client.step, np.zeros((6, 1)), start, goal, lo, hi, loop)
+            assert (remote.success == offline.success).all() and (remote.checks == offline.checks).all()
+            assert all((a is None and b is None) or np.array_equal(a, b)
+                       for a, b in zip(remote.paths, offline.paths, strict=True))
+        assert client.stats["answers"] > 10 and client.stats["resends"] == 0 and not server.errors
+    finally:
+        stop.set()
+        th.join(5)
+        server.close()
+        r_session.close()
+        s_session.close()

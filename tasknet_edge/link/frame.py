@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -303,3 +303,85 @@ def read_class_result(payload: bytes) -> tuple[int, float]:
         raise FrameError("length", f"class result of {len(payload)} B, expected {RESULT_CLASS_BYTES}")
     cls, conf = _RESULT.unpack(payload)
     return cls, conf / 65535.0
+
+
+# ---------------------------------------------------------------------------------- planning payloads
+#
+# A planning robot (mpnet2d) sends its obstacle message once, then asks for proposed waypoints; each is
+# the payload of an ordinary frame (header, codec id, sequence number, tag as above).  Byte 0 of a
+# planning payload is PPPP KKKK, P: the planning format's version (= 1), K: the kind:
+#   OBSTACLE (1): then the Z bytes of the robot's int8 message; answered by b"\x11" once stored
+#   STEPS (2):    then n - 1 (1 byte, n in 1..MAX_PLAN_PAIRS) and n x (current x, y, goal x, y) float32
+#                 little-endian; answered by kind 2, n - 1, and n x (next x, y) float32
+# Coordinates are finite and within +-PLAN_BOUND; anything else is refused as a FrameError.
+
+PLAN_VERSION = 1
+PLAN_OBSTACLE, PLAN_STEPS = 1, 2
+MAX_PLAN_PAIRS = 255  # 2 + 16 x 255 bytes: one payload of at most MAX_PAYLOAD
+PLAN_BOUND = 1e4  # workspace units; a real workspace is +-20
+PLAN_ACK = bytes(((PLAN_VERSION << 4) | PLAN_OBSTACLE,))
+
+
+def plan_obstacle(message: bytes) -> bytes:
+    """The payload carrying a robot's obstacle message (its Z int8 bytes)."""
+    if not 1 <= len(message) <= MAX_PAYLOAD - 1:
+        raise ValueError(f"an obstacle message is 1..{MAX_PAYLOAD - 1} bytes, not {len(message)}")
+    return PLAN_ACK + bytes(message)
+
+
+def _plan_points(kind: int, values: np.ndarray, width: int) -> bytes:
+    x = np.asarray(values, dtype=np.float64).reshape(-1, width)
+    if not 1 <= len(x) <= MAX_PLAN_PAIRS:
+        raise ValueError(f"a planning payload carries 1..{MAX_PLAN_PAIRS} points, not {len(x)}")
+    if not np.isfinite(x).all() or np.abs(x).max() > PLAN_BOUND:
+        raise ValueError(f"planning coordinates must be finite and within +-{PLAN_BOUND:g}")
+    return bytes(((PLAN_VERSION << 4) | kind, len(x) - 1)) + x.astype("<f4").tobytes()
+
+
+def plan_steps(current: np.ndarray, goal: np.ndarray) -> bytes:
+    """The payload asking for the next waypoint from each ``current`` (n, 2) towards its ``goal`` (n, 2)."""
+    return _plan_points(PLAN_STEPS, np.concatenate([np.reshape(current, (-1, 2)), np.reshape(goal, (-1, 2))], 1), 4)
+
+
+def plan_answer(waypoints: np.ndarray) -> bytes:
+    """The server's answer to a STEPS payload: the proposed next waypoints (n, 2)."""
+    return _plan_points(PLAN_STEPS, waypoints, 2)
+
+
+def _read_points(payload: bytes, width: int) -> np.ndarray:
+    if len(payload) < 2:
+        raise FrameError("truncated", "planning payload without its count")
+    n = payload[1] + 1
+    if len(payload) != 2 + 4 * width * n:
+        raise FrameError("truncated" if len(payload) < 2 + 4 * width * n else "length",
+                         f"{n} planning points take {2 + 4 * width * n} B, the payload has {len(payload)} B")
+    x = np.frombuffer(payload, dtype="<f4", offset=2).astype(np.float64).reshape(n, width)
+    if not np.isfinite(x).all() or np.abs(x).max() > PLAN_BOUND:
+        raise FrameError("value", f"planning coordinates must be finite and within +-{PLAN_BOUND:g}")
+    return x
+
+
+def read_plan(payload: bytes, z: int) -> tuple[int, Any]:
+    """A robot's planning payload -> (PLAN_OBSTACLE, message bytes) or (PLAN_STEPS, (current, goal)), each
+    (n, 2); a message of other than ``z`` bytes, an unknown version or kind, a bad count or length, or a
+    coordinate that is not finite or beyond PLAN_BOUND raises :class:`FrameError`."""
+    if not payload:
+        raise FrameError("truncated", "empty planning payload")
+    version, kind = payload[0] >> 4, payload[0] & 0x0F
+    if version != PLAN_VERSION:
+        raise FrameError("version", f"planning format version {version}, this end speaks {PLAN_VERSION}")
+    if kind == PLAN_OBSTACLE:
+        if len(payload) - 1 != z:
+            raise FrameError("length", f"obstacle message of {len(payload) - 1} B, this codec sends {z} B")
+        return kind, payload[1:]
+    if kind == PLAN_STEPS:
+        x = _read_points(payload, 4)
+        return kind, (x[:, :2], x[:, 2:])
+    raise FrameError("kind", f"planning payload kind {kind}; valid: {PLAN_OBSTACLE} (obstacle), {PLAN_STEPS} (steps)")
+
+
+def read_plan_answer(payload: bytes) -> np.ndarray:
+    """The server's STEPS answer -> the next waypoints (n, 2); a defect raises :class:`FrameError`."""
+    if not payload or payload[0] != (PLAN_VERSION << 4) | PLAN_STEPS:
+        raise FrameError("kind", "not a planning answer of this version")
+    return _read_points(payload, 2)

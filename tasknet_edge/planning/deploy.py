@@ -41,3 +41,17 @@ def robot_model(net: MPNet, codec: EmbeddingCodec) -> RobotModel:
 
 def server_model(net: MPNet, codec: EmbeddingCodec) -> ServerModel:
     return ServerModel(net, codec).eval()
+
+
+def server_step(net: MPNet, codec: EmbeddingCodec, dropout: float | None = None):
+    """The server's half as a planning step on int8 messages: (messages (n, Z), current, goal) -> next
+    waypoints, the planner sampling its dropout at ``dropout`` (None: its trained rate), as
+    :class:`tasknet_edge.link.plan_service.PlanServer` takes it."""
+    from .train import planner_step
+
+    step = planner_step(net.planner, dropout)
+
+    @torch.no_grad()
+    def run(message, current, goal):
+        return step(codec.decode(torch.as_tensor(message)).numpy(), current, goal)
+    return run
