@@ -161,3 +161,25 @@ def test_code_probes_replace_the_code_and_turns_weigh_more():
     w = step_weights(cur, goal, nxt, turn_weight=8.0)
     assert w.mean().item() == pytest.approx(1.0) and w[1] / w[0] == pytest.approx(9.0)
     assert torch.allclose(step_weights(cur, goal, nxt, 0.0), torch.ones(2))
+
+
+def test_shortcut_keeps_a_path_free_and_never_lengthens_it():
+    from tasknet_edge.planning.planner import shortcut
+
+    detour = np.array([[-10.0, 0.0], [-10.0, 10.0], [10.0, 10.0], [10.0, 0.0]])  # around the box, far out
+    checks = np.zeros(1, dtype=np.int64)
+    short = shortcut(detour, ONE_BOX.lo, ONE_BOX.hi, 1.0, checks)
+    assert np.allclose(short[[0, -1]], detour[[0, -1]]) and not path_collides(short, ONE_BOX.lo, ONE_BOX.hi)
+    h = 2.5 + MARGIN
+    assert 2 * np.hypot(10 - h, h) + 2 * h - 1e-9 <= path_length(short) < 0.8 * path_length(detour)
+    assert checks[0] == len(densify(detour, 1.0)) * (len(densify(detour, 1.0)) - 1) // 2  # every pair checked
+
+
+def test_exploration_changes_the_replans_only_and_checks_are_counted():
+    start, goal = np.array([[-10.0, 0.0]] * 8), np.array([[10.0, 0.0]] * 8)
+    lo, hi = np.repeat(ONE_BOX.lo[None], 8, 0), np.repeat(ONE_BOX.hi[None], 8, 0)
+    runs = [plan_batch(_greedy(np.random.default_rng(3)), np.zeros((8, 28)), start, goal, lo, hi,
+                       Loop(explore=e, replans=r)) for e, r in ((0.0, 0), (3.0, 0), (3.0, 10))]
+    assert all((r.first_success == runs[0].first_success).all() for r in runs)  # the first plan is the step's own
+    assert (runs[0].checks == runs[1].checks).all() and (runs[2].checks >= runs[0].checks).all()
+    assert runs[0].checks.min() > 0 and runs[2].success.sum() >= runs[0].success.sum()
