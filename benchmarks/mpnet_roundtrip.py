@@ -107,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     server = PlanServer(s_session, cid, codec.z, server_step(net, codec, rec.plan_dropout),
                         reseed=lambda: torch.manual_seed(next(env_seed)))
     stop = threading.Event()
-    th = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+
+    def serve() -> None:
+        torch.set_num_threads(1)  # per thread: dropout's random masks depend on how many threads draw them
+        server.serve(stop)
+    th = threading.Thread(target=serve, daemon=True)
     th.start()
     try:
         client = PlanClient(r_session, "planner", cid, timeout_s=10.0)

@@ -1221,7 +1221,12 @@ def test_planning_round_trip_over_zenoh_plans_what_the_server_plans_offline():
     s_session, r_session = open_session(listen=(endpoint,)), open_session(connect=(endpoint,))
     server = PlanServer(s_session, CODEC, Z, step, reseed=lambda: torch.manual_seed(1), log=lambda s: None)
     stop = threading.Event()
-    th = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    threads = torch.get_num_threads()
+
+    def serve():
+        torch.set_num_threads(threads)  # per thread: dropout's masks depend on how many threads draw them
+        server.serve(stop)
+    th = threading.Thread(target=serve, daemon=True)
     th.start()
     try:
         client = PlanClient(r_session, "planner1", CODEC, timeout_s=5.0)
