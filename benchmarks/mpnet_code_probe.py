@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.bench.figures import DEFAULT_DIR, record
     from tasknet_edge.errors import UserError
     from tasknet_edge.planning.dataset import SEED_BASE
+    from tasknet_edge.planning.train import CODES
     from tasknet_edge.recipes import get_recipe
 
     torch.set_num_threads(1)
@@ -122,18 +123,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"occupancy probe, {n} training environments: {occ[-1]}", flush=True)
     rows: list[tuple[str, str]] = []
     for s in ("valid", *SPLITS):
-        own = info[s]
+        r = refs[s]
         rows.append((f"{s}: success with own / zero / shuffled code (first plans)",
-                     f"{100 * own['success_rate']:.1f} / {100 * refs[s]['zero']['success']:.1f} / "
-                     f"{100 * refs[s]['shuffled']['success']:.1f}% ({100 * own['first_plan_success']:.1f} / "
-                     f"{100 * refs[s]['zero']['first_plan_success']:.1f} / "
-                     f"{100 * refs[s]['shuffled']['first_plan_success']:.1f}%)"))
+                     " / ".join(f"{100 * r[k]['success']:.1f}" for k in CODES) + "% ("
+                     + " / ".join(f"{100 * r[k]['first_plan_success']:.1f}" for k in CODES) + "%)"))
+        rows.append((f"{s}: collision checks / replans per problem with own / zero / shuffled code",
+                     " / ".join(f"{r[k]['mean_checks']:.0f}" for k in CODES) + "; "
+                     + " / ".join(f"{r[k]['mean_replans']:.2f}" for k in CODES)))
         rows.append((f"{s}: next-waypoint RMS with own / zero / shuffled code (units)",
-                     " / ".join(f"{refs[s][k]['next_waypoint_rms']:.3f}" for k in ("own", "zero", "shuffled"))))
+                     " / ".join(f"{r[k]['next_waypoint_rms']:.3f}" for k in CODES)))
     for name, v in blind.items():
         rows.append((f"blind straight-line planner, noise {name.split('_')[-1]} units: success (first plans) "
-                     + ", ".join(SPLITS), ", ".join(f"{100 * v[s]['success']:.1f}% ({100 * v[s]['first_plan_success']:.1f}%)"
-                                                    for s in SPLITS)))
+                     + ", ".join(v), ", ".join(f"{100 * x['success']:.1f}% ({100 * x['first_plan_success']:.1f}%)"
+                                               for x in v.values())))
     for o in occ:
         rows.append((f"code -> occupancy (within {MARGIN:g} of a box) reader trained on {o['train_envs']} environments: "
                      "accuracy train / unseen / unseen with a neighbour's code / free everywhere",

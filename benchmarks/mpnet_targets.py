@@ -146,7 +146,27 @@ def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict
     return results
 
 
-def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path) -> None:
+def code_worth_rows(refs: dict, blind: dict) -> list[tuple[str, str]]:
+    """Per split, what the code is worth: MPNet with its own, a zero and a shuffled code and the blind
+    planners, each with success, first-plan success, cost/expert, collision checks and replans."""
+    from tasknet_edge.planning.planner import ratio_text
+
+    def cell(v: dict) -> str:
+        return (f"{100 * v['success']:.1f}% / {100 * v['first_plan_success']:.1f}% / {ratio_text(v['cost_ratio'])} / "
+                f"{v['mean_checks']:.0f} / {v['mean_replans']:.2f}")
+
+    out = []
+    for s, v in refs.items():
+        names = ["own", "zero", "shuffled"] + [n.replace("_noise_", " noise ") for n in blind]
+        cells = [cell(v[k]) for k in ("own", "zero", "shuffled")] + [cell(b[s]) for b in blind.values()]
+        out.append((f"{s}: success / first plans / cost/expert / checks / replans, " + " | ".join(names),
+                    " | ".join(cells)))
+        out.append((f"{s}: next-waypoint RMS own / zero / shuffled code (units)",
+                    " / ".join(f"{v[k]['next_waypoint_rms']:.3f}" for k in ("own", "zero", "shuffled"))))
+    return out
+
+
+def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind: dict | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -165,6 +185,9 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path) -> Non
         ax.axhline(100 * unc[f"success_{s}"], color=COLORS["uncompressed"], ls="--", label="MPNet (float, Z=28)")
         ax.axhline(100 * refs[s]["zero"]["success"], color="grey", ls=":", label="zero embedding")
         ax.axhline(100 * refs[s]["shuffled"]["success"], color="grey", ls="-.", label="shuffled embedding")
+        for name, b in (blind or {}).items():
+            ax.axhline(100 * b[s]["success"], color="black", lw=0.8, ls=(0, (1, 3 * float(name.split("_")[-1]))),
+                       label=f"no code (straight + noise {name.split('_')[-1]})")
         ax.set_xscale("log", base=2)
         ax.set_xticks(ZS, [str(z) for z in ZS])
         ax.set_xlabel("bottleneck Z (bytes per obstacle message)")
@@ -227,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.planning.planner import ratio_text
 
     fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
-    plot(rows, refs, fig_dir / "mpnet_targets.png")
+    plot(rows, refs, fig_dir / "mpnet_targets.png", blind)
     results = verdicts(rows, refs, exported)
     for what, ok, detail in results:
         print(f"[{'PASS' if ok else 'FAIL'}] {what}: {detail}")
@@ -239,13 +262,7 @@ def main(argv: list[str] | None = None) -> int:
               f"unseen {ratio_text(r['cost_ratio_unseen'])}") for r in rows]
     record("mpnet_targets", "python -m tasknet_edge.benchmarks.mpnet_targets " + shlex.join(argv_used),
            [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table
-           + [(f"{k} embedding ({s}): success / first-plan success / next-waypoint RMS (units)",
-               f"{100 * v[k]['success']:.1f}% / {100 * v[k]['first_plan_success']:.1f}% / "
-               f"{v[k]['next_waypoint_rms']:.2f} (own code {v['own']['next_waypoint_rms']:.2f})")
-              for s, v in refs.items() for k in ("zero", "shuffled")]
-           + [(f"blind straight-line planner, noise {name.split('_')[-1]} units: success / first-plan success "
-               "seen, unseen, ood", ", ".join(f"{100 * v[s]['success']:.1f}% / {100 * v[s]['first_plan_success']:.1f}%"
-                                                for s in SPLITS)) for name, v in blind.items()],
+           + code_worth_rows(refs, blind),
            out_dir=fig_dir,
            extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "references": refs, "blind": blind,
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
