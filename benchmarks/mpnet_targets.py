@@ -115,6 +115,30 @@ def references(home: Path | None = None) -> tuple[dict[str, dict[str, dict[str, 
     return out, blind_references(splits, r.loop, ("valid", *SPLITS))
 
 
+def stored_references(out: Path, reuse: bool) -> tuple[dict, dict]:
+    """:func:`references`, written to ``out/references.json``; read from there instead with ``reuse``."""
+    from tasknet_edge.store.artifacts import read_json, write_json
+
+    path = out / "references.json"
+    if reuse and path.exists():
+        r = read_json(path, "code probes")
+        return r["references"], r["blind"]
+    refs, blind = references()
+    write_json(path, {"references": refs, "blind": blind})
+    return refs, blind
+
+
+def stored_export(point: Path, reuse: bool) -> dict[str, Any]:
+    """The tasknet Z=4 point exported and planned deployed; with ``reuse``, an earlier export.json of it."""
+    from tasknet_edge.planning.export import export_point
+    from tasknet_edge.store.artifacts import read_json
+
+    path = point / "export_edgetpu" / "export.json"
+    if reuse and path.exists():
+        return read_json(path, "export report")
+    return export_point(point, point / "export_edgetpu")
+
+
 def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict[str, Any] | None
              ) -> list[tuple[str, bool, str]]:
     """Each target as (what, met, the figures)."""
@@ -221,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     ap.add_argument("--no-export", action="store_true", help="skip exporting tasknet Z=4 (robot int8 TFLite, "
                     "server ONNX) and planning with the deployed pair")
+    ap.add_argument("--reuse", action="store_true", help="take the code probes from OUT/references.json and the "
+                    "export from its export.json where an earlier run (or a side-by-side process) wrote them")
     args = ap.parse_args(argv)
     argv_used = sys.argv[1:] if argv is None else argv
     import torch
@@ -238,11 +264,9 @@ def main(argv: list[str] | None = None) -> int:
 
         rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,
                      opts=train_options(rec, progress=False))
-        refs, blind = references()
-        from tasknet_edge.planning.export import export_point
-
+        refs, blind = stored_references(Path(args.out), args.reuse)
         point = Path(args.out) / "tasknet_z4_lam0.01"
-        exported = export_point(point, point / "export_edgetpu") if not args.no_export else None
+        exported = None if args.no_export else stored_export(point, args.reuse)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
