@@ -82,26 +82,26 @@ def blind_step(noise: float, seed: int = 0):
     return step
 
 
-def blind_references(splits) -> dict[str, dict[str, dict[str, float]]]:
-    """Final and first-plan success of :func:`blind_step` per noise level on the test splits."""
+def blind_references(splits, loop, names: tuple[str, ...] = SPLITS) -> dict[str, dict[str, dict[str, float]]]:
+    """:func:`blind_step`'s probe figures (success, first plans, cost, checks, replans) per noise level on
+    the splits ``names``, planned by ``loop`` (the loop every planner is scored with)."""
     import numpy as np
 
     from tasknet_edge.planning import train as T
 
     out: dict[str, dict[str, dict[str, float]]] = {}
     for nz in BLIND_NOISE:
-        for s in SPLITS:
-            m = T.evaluate(blind_step(nz), np.zeros((len(splits[s].clouds), 1)), splits[s])
-            out.setdefault(f"blind_noise_{nz:g}", {})[s] = {"success": m["success_rate"], "cost_ratio": m["cost_ratio"],
-                                                            "first_plan_success": m["first_plan_success"]}
+        for s in names:
+            m = T.evaluate(blind_step(nz), np.zeros((len(splits[s].clouds), 1)), splits[s], loop=loop)
+            out.setdefault(f"blind_noise_{nz:g}", {})[s] = T.probe_row(m)
     return out
 
 
 def references(home: Path | None = None) -> tuple[dict[str, dict[str, dict[str, float]]], dict[str, Any]]:
-    """The code probes on the validation and test splits: the planner with a **zero** embedding (no
-    obstacle information) and a **shuffled** one (each environment with its neighbour's): next-waypoint RMS
-    error on the expert steps, final and first-plan success; ``own`` the RMS with the right code (its
-    planning is the uncompressed point); and the blind reference planners (:func:`blind_references`)."""
+    """The code probes on the validation and test splits, planned by the recipe's loop: the planner with its
+    **own** embedding, a **zero** one (no obstacle information) and a **shuffled** one (each environment
+    with its neighbour's): next-waypoint RMS error on the expert steps, final and first-plan success, cost,
+    collision checks, replans; and the blind reference planners (:func:`blind_references`)."""
     from tasknet_edge.planning import train as T
     from tasknet_edge.recipes import get_recipe
 
@@ -111,9 +111,32 @@ def references(home: Path | None = None) -> tuple[dict[str, dict[str, dict[str, 
     out: dict[str, dict[str, dict[str, float]]] = {}
     for s in ("valid", *SPLITS):
         e = T.embed(net.encoder, splits[s].clouds)
-        out[s] = T.code_probes(net.planner, e, splits[s], r.spacing, names=("zero", "shuffled"))
-        out[s]["own"] = {"next_waypoint_rms": T.next_waypoint_rms(net.planner, e, splits[s], r.spacing)}
-    return out, blind_references(splits)
+        out[s] = T.code_probes(net.planner, e, splits[s], r.spacing, loop=r.loop, dropout=r.plan_dropout)
+    return out, blind_references(splits, r.loop, ("valid", *SPLITS))
+
+
+def stored_references(out: Path, reuse: bool) -> tuple[dict, dict]:
+    """:func:`references`, written to ``out/references.json``; read from there instead with ``reuse``."""
+    from tasknet_edge.store.artifacts import read_json, write_json
+
+    path = out / "references.json"
+    if reuse and path.exists():
+        r = read_json(path, "code probes")
+        return r["references"], r["blind"]
+    refs, blind = references()
+    write_json(path, {"references": refs, "blind": blind})
+    return refs, blind
+
+
+def stored_export(point: Path, reuse: bool) -> dict[str, Any]:
+    """The tasknet Z=4 point exported and planned deployed; with ``reuse``, an earlier export.json of it."""
+    from tasknet_edge.planning.export import export_point
+    from tasknet_edge.store.artifacts import read_json
+
+    path = point / "export_edgetpu" / "export.json"
+    if reuse and path.exists():
+        return read_json(path, "export report")
+    return export_point(point, point / "export_edgetpu")
 
 
 def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict[str, Any] | None
@@ -147,7 +170,27 @@ def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict
     return results
 
 
-def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path) -> None:
+def code_worth_rows(refs: dict, blind: dict) -> list[tuple[str, str]]:
+    """Per split, what the code is worth: MPNet with its own, a zero and a shuffled code and the blind
+    planners, each with success, first-plan success, cost/expert, collision checks and replans."""
+    from tasknet_edge.planning.planner import ratio_text
+
+    def cell(v: dict) -> str:
+        return (f"{100 * v['success']:.1f}% / {100 * v['first_plan_success']:.1f}% / {ratio_text(v['cost_ratio'])} / "
+                f"{v['mean_checks']:.0f} / {v['mean_replans']:.2f}")
+
+    out = []
+    for s, v in refs.items():
+        names = ["own", "zero", "shuffled"] + [n.replace("_noise_", " noise ") for n in blind]
+        cells = [cell(v[k]) for k in ("own", "zero", "shuffled")] + [cell(b[s]) for b in blind.values()]
+        out.append((f"{s}: success / first plans / cost/expert / checks / replans, " + " | ".join(names),
+                    " | ".join(cells)))
+        out.append((f"{s}: next-waypoint RMS own / zero / shuffled code (units)",
+                    " / ".join(f"{v[k]['next_waypoint_rms']:.3f}" for k in ("own", "zero", "shuffled"))))
+    return out
+
+
+def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind: dict | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -166,6 +209,9 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path) -> Non
         ax.axhline(100 * unc[f"success_{s}"], color=COLORS["uncompressed"], ls="--", label="MPNet (float, Z=28)")
         ax.axhline(100 * refs[s]["zero"]["success"], color="grey", ls=":", label="zero embedding")
         ax.axhline(100 * refs[s]["shuffled"]["success"], color="grey", ls="-.", label="shuffled embedding")
+        for name, b in (blind or {}).items():
+            ax.axhline(100 * b[s]["success"], color="black", lw=0.8, ls=(0, (1, 3 * float(name.split("_")[-1]))),
+                       label=f"no code (straight + noise {name.split('_')[-1]})")
         ax.set_xscale("log", base=2)
         ax.set_xticks(ZS, [str(z) for z in ZS])
         ax.set_xlabel("bottleneck Z (bytes per obstacle message)")
@@ -199,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     ap.add_argument("--no-export", action="store_true", help="skip exporting tasknet Z=4 (robot int8 TFLite, "
                     "server ONNX) and planning with the deployed pair")
+    ap.add_argument("--reuse", action="store_true", help="take the code probes from OUT/references.json and the "
+                    "export from its export.json where an earlier run (or a side-by-side process) wrote them")
     args = ap.parse_args(argv)
     argv_used = sys.argv[1:] if argv is None else argv
     import torch
@@ -216,11 +264,9 @@ def main(argv: list[str] | None = None) -> int:
 
         rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,
                      opts=train_options(rec, progress=False))
-        refs, blind = references()
-        from tasknet_edge.planning.export import export_point
-
+        refs, blind = stored_references(Path(args.out), args.reuse)
         point = Path(args.out) / "tasknet_z4_lam0.01"
-        exported = export_point(point, point / "export_edgetpu") if not args.no_export else None
+        exported = None if args.no_export else stored_export(point, args.reuse)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -228,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.planning.planner import ratio_text
 
     fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
-    plot(rows, refs, fig_dir / "mpnet_targets.png")
+    plot(rows, refs, fig_dir / "mpnet_targets.png", blind)
     results = verdicts(rows, refs, exported)
     for what, ok, detail in results:
         print(f"[{'PASS' if ok else 'FAIL'}] {what}: {detail}")
@@ -240,13 +286,7 @@ def main(argv: list[str] | None = None) -> int:
               f"unseen {ratio_text(r['cost_ratio_unseen'])}") for r in rows]
     record("mpnet_targets", "python -m tasknet_edge.benchmarks.mpnet_targets " + shlex.join(argv_used),
            [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table
-           + [(f"{k} embedding ({s}): success / first-plan success / next-waypoint RMS (units)",
-               f"{100 * v[k]['success']:.1f}% / {100 * v[k]['first_plan_success']:.1f}% / "
-               f"{v[k]['next_waypoint_rms']:.2f} (own code {v['own']['next_waypoint_rms']:.2f})")
-              for s, v in refs.items() for k in ("zero", "shuffled")]
-           + [(f"blind straight-line planner, noise {name.split('_')[-1]} units: success / first-plan success "
-               "seen, unseen, ood", ", ".join(f"{100 * v[s]['success']:.1f}% / {100 * v[s]['first_plan_success']:.1f}%"
-                                                for s in SPLITS)) for name, v in blind.items()],
+           + code_worth_rows(refs, blind),
            out_dir=fig_dir,
            extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "references": refs, "blind": blind,
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
