@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 import click
-from tasknet_edge.cli.constraint_types import DROP, DURATION, LINK, MESSAGE_RATE, MILLISECONDS, SIZE
+from tasknet_edge.cli.constraint_types import BLOCK, DROP, DURATION, LINK, MESSAGE_RATE, MILLISECONDS, SIZE
 from tasknet_edge.cli.main import top
 
 
@@ -23,6 +23,9 @@ from tasknet_edge.cli.main import top
               help="On-chip parameter budget of the robot side, e.g. 6MiB.")
 @click.option("--budget", type=DURATION, default=None, help="Time the search may take, e.g. 30m: when it runs "
               "out, the best point established so far is chosen (and said so).")
+@click.option("--block", type=BLOCK, default="32", show_default=True, help="Messages per entropy-coded block "
+              "(1..256): a categorical message whose int8 frame does not fit the link is sent range-coded in "
+              "blocks of N, the block's framing shared by N (each message then waits for N - 1 others).")
 @click.option("--cuts", default=None, help="Candidate cuts, comma-separated; 'none' is the codec on the input "
               "(default: none and every cut of the recipe).")
 @click.option("--z", "zs", default=None, help="Candidate Z values (default: the recipe's sweep).")
@@ -49,10 +52,11 @@ from tasknet_edge.cli.main import top
               "runs/plan-<recipe>); its points are reused by a later plan.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="CPU threads for torch.")
 def plan_cmd(recipe: str, link_bps: float, rate_hz: float, robot_ms: float | None, max_drop: float, on_chip,
-             budget: float | None, cuts: str | None, zs: str | None, messages: str, steps: int | None, rungs: int,
+             budget: float | None, block: int, cuts: str | None, zs: str | None, messages: str, steps: int | None, rungs: int,
              eta: float, limit: int | None, test_limit: int | None, check: bool, cost_only: bool, export: bool, jobs: int,
              cluster: str | None, out: str | None, threads: int) -> None:
-    """The cut, Z and message kind of RECIPE that meet the link (--link at --rate, framed bytes), the robot's
+    """The cut, Z and message kind of RECIPE that meet the link (--link at --rate, framed bytes; entropy-coded
+    blocks of --block messages where int8 frames do not fit a categorical message), the robot's
     latency (--robot-ms, Edge TPU ESTIMATE), the on-chip budget and every op mapped (EMULATED compiler), with at
     most --max-drop points below f on the validation split -- found by costing every candidate without
     training, then successive halving, smallest messages first.  Test figures for the chosen point only.
@@ -80,7 +84,7 @@ def plan_cmd(recipe: str, link_bps: float, rate_hz: float, robot_ms: float | Non
             raise UserError(f"unknown cut {c!r} for recipe {recipe!r}; valid: none, {', '.join(r.cuts())}")
     z_list = parse_int_list(zs, "Z") if zs else list(getattr(r, "default_zs", (1, 2, 4, 8, 16)))
     kinds = [check_kind(m) for m in split_names(messages, "message kind")]
-    cons = Constraints(link_bps, rate_hz, robot_ms, max_drop, on_chip, budget)
+    cons = Constraints(link_bps, rate_hz, robot_ms, max_drop, on_chip, budget, block)
     opts = train_options(r, steps=steps, limit=limit, test_limit=test_limit, progress=False)
     cluster_opts = _cluster(cluster)
     import torch

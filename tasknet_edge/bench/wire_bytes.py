@@ -44,6 +44,18 @@ def messages_of(frames: list[bytes], *, payload: str, z: int, table, cid: int):
     return np.concatenate(parts)
 
 
+def split_messages(run, part):
+    """The int8 messages [N, Z] a loaded point's robot side sends for the inputs of a data split."""
+    import numpy as np
+    import torch
+
+    from tasknet_edge.codec.codec import to_message
+
+    with torch.no_grad():
+        return np.concatenate([to_message(run.robot(torch.from_numpy(np.asarray(part.x[i:i + 1000]))),
+                                          run.codec.message).numpy() for i in range(0, len(part.x), 1000)])
+
+
 def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
                   uncompressed: dict[str, dict[str, float]] | None = None, limit: int | None = None) -> dict[str, Any]:
     """Accuracy and frame bytes per message of one point, valid and test, for each payload and batch size
@@ -52,7 +64,7 @@ def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
     import numpy as np
     import torch
 
-    from tasknet_edge.codec.codec import message_counts, to_message
+    from tasknet_edge.codec.codec import message_counts
     from tasknet_edge.link import frame
     from tasknet_edge.store.runs import load_run
 
@@ -60,17 +72,14 @@ def measure_point(run_dir: Path, batches: list[int], home: Path | None = None,
     table = run.prior_table if run.prior_table is not None else msg.prior_table(
         message_counts(run.robot, run.data.train.x))
     cid = frame.codec_id(run.metrics.get("codec_sha256") or "", "pytorch")
-    kind = run.codec.message
     res: dict[str, Any] = {"run": str(run_dir), "recipe": run.recipe.name,
                            "scheme": run.config.get("scheme"), "cut": run.config.get("cut"), "z": run.codec.z,
-                           "message": kind,
+                           "message": run.codec.message,
                            "rate_weight": run.metrics.get("rate_weight", 0.0), "epochs": run.metrics.get("epochs"),
                            "limit": limit, "splits": {}}
     for split in ("valid", "test"):
         part = getattr(run.data, split).head(limit)
-        with torch.no_grad():
-            q = np.concatenate([to_message(run.robot(torch.from_numpy(np.asarray(part.x[i:i + 1000]))), kind).numpy()
-                                for i in range(0, len(part.x), 1000)])
+        q = split_messages(run, part)
         sizes: dict[str, dict[str, float]] = {"int8": {}, "entropy": {}}
         decoded_ok = True
         for payload in ("int8", "entropy"):

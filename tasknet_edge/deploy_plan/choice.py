@@ -9,6 +9,7 @@ from typing import Any
 
 from tasknet_edge.deploy_plan.constraints import Constraints, format_rate
 from tasknet_edge.deploy_plan.costing import Candidate
+from tasknet_edge.deploy_plan.wire import bytes_text
 
 
 def ms(x: float) -> str:
@@ -25,20 +26,21 @@ def score_text(score: float, f_score: float, classification: bool) -> str:
 
 
 def reason_line(row: dict[str, Any], c: Constraints, f_score: float, classification: bool) -> str:
-    """'cut stage1, Z = 2 categorical, 6 B framed: 0.4 pt below f at an estimated 0.01 ms, 23/23 ops mapped
+    """'cut stage1, Z = 2 categorical, 6 B int8: 0.4 pt below f at an estimated 0.01 ms, 23/23 ops mapped
     (emulated), 10 msg/s use 480 bit/s of 64 kbit/s (99% to spare)'."""
     check = row.get("check")
     mapped = (f", {check['ops_on_edgetpu']}/{check['ops_total']} ops mapped (emulated)" if check
               else ", ops not checked")
-    mb = row["message_bytes"]
-    return (f"{row['label']}, {mb} B framed: {score_text(row['valid_score'], f_score, classification)} on "
+    wb = row["wire_bytes"]
+    return (f"{row['label']}, {bytes_text(row)}: {score_text(row['valid_score'], f_score, classification)} on "
             f"validation at an estimated {ms(row['edgetpu_ms_estimate'])} ms on the Edge TPU{mapped}, "
-            f"{c.rate_hz:g} msg/s use {format_rate(c.wire_bps(mb))} of {format_rate(c.link_bps)} "
-            f"({100 * c.spare(mb):.0f}% to spare)")
+            f"{c.rate_hz:g} msg/s use {format_rate(c.wire_bps(wb))} of {format_rate(c.link_bps)} "
+            f"({100 * c.spare(wb):.0f}% to spare" + (f"; int8 frames of {row['int8_bytes']} B would not fit)"
+                                                      if row["encoding"] == "entropy" else ")"))
 
 
 def _closest(rows: list[dict[str, Any]]) -> str:
-    best = min(rows, key=lambda r: (len(r["reasons"]), r["message_bytes"]))
+    best = min(rows, key=lambda r: (len(r["reasons"]), r["wire_bytes"]))
     return (f"the closest is cut {best['cut']}, Z = {best['z']} {best['message']}, which breaks only: "
             + "; ".join(x["text"] for x in best["reasons"]))
 
@@ -54,10 +56,10 @@ def binding_line(costing: dict[str, Any], c: Constraints) -> tuple[str, str]:
         return all(any(x["constraint"] == name for x in r["reasons"]) for r in rows)
 
     if all_break("link"):
-        r = min(rows, key=lambda r: r["message_bytes"])
+        r = min(rows, key=lambda r: r["wire_bytes"])
         return "link", (f"link: no message fits {format_rate(c.link_bps)} at {c.rate_hz:g}/s (at most "
-                        f"{c.max_message_bytes()} B framed): the smallest is {r['message_bytes']} B framed "
-                        f"(Z = {r['z']}), {format_rate(c.wire_bps(r['message_bytes']))}")
+                        f"{c.max_message_bytes()} B framed): the smallest is {bytes_text(r)} "
+                        f"(Z = {r['z']} {r['message']}), {format_rate(c.wire_bps(r['wire_bytes']))}")
     if all_break("latency"):
         r = min(rows, key=lambda r: r["edgetpu_ms_estimate"])
         return "latency", (f"latency: no cut gives <= {c.robot_ms:g} ms: the fastest is an estimated "
@@ -83,7 +85,7 @@ def accuracy_line(rows: list[dict[str, Any]], c: Constraints, f_score: float, cl
         return f"accuracy: every candidate trained at {steps} steps is STUCK; none comes {allowed}"
     best = max(scored, key=lambda r: r["valid_score"])
     return (f"accuracy: no feasible candidate comes {allowed} at {steps} steps; the closest is {best['label']}, "
-            f"{best['message_bytes']} B framed: {score_text(best['valid_score'], f_score, classification)}")
+            f"{bytes_text(best)}: {score_text(best['valid_score'], f_score, classification)}")
 
 
 def frontier(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -91,8 +93,8 @@ def frontier(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     scored = [r for r in rows if r.get("valid_score") is not None and not r.get("stuck")]
 
     def beats(a: dict[str, Any], b: dict[str, Any]) -> bool:
-        ka = (a["message_bytes"], -a["valid_score"], a["edgetpu_ms_estimate"])
-        kb = (b["message_bytes"], -b["valid_score"], b["edgetpu_ms_estimate"])
+        ka = (a["wire_bytes"], -a["valid_score"], a["edgetpu_ms_estimate"])
+        kb = (b["wire_bytes"], -b["valid_score"], b["edgetpu_ms_estimate"])
         return all(x <= y for x, y in zip(ka, kb, strict=True)) and ka != kb
 
     return [r for r in scored if not any(beats(o, r) for o in scored)]

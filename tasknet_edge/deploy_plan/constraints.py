@@ -27,6 +27,8 @@ _MS = re.compile(rf"^\s*{_NUMBER}\s*(ms)?\s*$")
 MAX_RATE_HZ = 1e6  # a message every microsecond: beyond any robot's control loop
 MAX_DURATION_S = 7 * 24 * 3600.0
 MAX_DROP_POINTS = 100.0
+MAX_BLOCK = 256  # messages in one frame: tasknet_edge.link.frame.MAX_BATCH (that module imports numpy)
+DEFAULT_BLOCK = 32  # an entropy-coded block's 7 B of framing and coder tail shared by 32 messages
 
 
 def parse_rate(text: str) -> float:
@@ -81,6 +83,18 @@ def parse_drop(text: str) -> float:
     return value
 
 
+def parse_block(text: str) -> int:
+    """``'32'`` -> 32: messages per entropy-coded block, 1..MAX_BLOCK (one frame carries at most that many)."""
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        value = 0
+    if not 1 <= value <= MAX_BLOCK:
+        raise UserError(f"cannot read block size {text!r}: give a whole number of messages per entropy-coded "
+                        f"block in 1..{MAX_BLOCK}, e.g. {DEFAULT_BLOCK}")
+    return value
+
+
 def format_rate(bps: float) -> str:
     """64000 -> '64 kbit/s'."""
     for div, unit in ((1e9, "Gbit/s"), (1e6, "Mbit/s"), (1e3, "kbit/s")):
@@ -100,6 +114,7 @@ class Constraints:
     max_drop: float = 1.0
     on_chip_bytes: int = DEFAULT_ON_CHIP_BUDGET_BYTES
     budget_s: float | None = None
+    block: int = DEFAULT_BLOCK  # messages per entropy-coded block, when a categorical message is sent so
 
     @classmethod
     def parse(cls, link: str, rate: str, robot_ms: str | None = None, max_drop: str = "1",

@@ -1,7 +1,8 @@
 """Every candidate (cut x Z x message kind) costed with no training: the robot side the training would
 build (the prefix up to the cut and the codec encoder :func:`tasknet_edge.train.context.build_codec`
 makes), its exact MACs and int8 parameter bytes, the Edge TPU latency ESTIMATE of ``bench split``, its CPU
-latency measured here (PyTorch float, one thread), the framed message on the link, and the EMULATED Edge
+latency measured here (PyTorch float, one thread), the message's bytes on the link (int8 frames, or for a
+categorical message whose int8 frame does not fit, entropy-coded blocks: :mod:`.wire`), and the EMULATED Edge
 TPU compiler's verdict on the robot side converted to full-int8 TFLite (ops do not depend on the weights
 or on Z, so it is judged once per cut and kind, at the largest Z).  A candidate that breaks a constraint
 is dropped with the reason.
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from tasknet_edge.deploy_plan.constraints import Constraints, format_rate
+from tasknet_edge.deploy_plan.wire import bytes_text, int8_bytes, wire
 
 CHECK_VERSION = 1  # bump when the robot side's export changes: cached verdicts are then judged again
 NONE_CUT = "none"  # the codec on the input itself (no split of f)
@@ -32,10 +34,9 @@ class Candidate:
 
     @property
     def message_bytes(self) -> int:
-        """Bytes on the link per message: Z bytes in a single-message frame (:mod:`tasknet_edge.link.frame`)."""
-        from tasknet_edge.link.frame import HEADER_BYTES
-
-        return self.z + HEADER_BYTES
+        """Bytes on the link per message sent as int8: Z bytes in a single-message frame
+        (:mod:`tasknet_edge.link.frame`); :mod:`.wire` says when entropy-coded blocks are sent instead."""
+        return int8_bytes(self.z)
 
     @property
     def cut_name(self) -> str:
@@ -117,10 +118,8 @@ def _reason(constraint: str, text: str) -> dict[str, str]:
 def _reasons(row: dict[str, Any], c: Constraints) -> list[dict[str, str]]:
     """Why a costed candidate cannot be deployed under ``c`` (empty: it can)."""
     out = []
-    mb = row["message_bytes"]
-    if not c.link_fits(mb):
-        out.append(_reason("link", f"{mb} B framed x {c.rate_hz:g}/s = {format_rate(c.wire_bps(mb))} > "
-                                   f"{format_rate(c.link_bps)}"))
+    if (why := link_reason(row, c)) is not None:
+        out.append(why)
     if c.robot_ms is not None and row["edgetpu_ms_estimate"] > c.robot_ms:
         out.append(_reason("latency", f"an estimated {row['edgetpu_ms_estimate']:.3g} ms on the Edge TPU > "
                                       f"{c.robot_ms:g} ms"))
@@ -132,6 +131,24 @@ def _reasons(row: dict[str, Any], c: Constraints) -> list[dict[str, str]]:
         out.append(_reason("ops", f"{check['ops_on_edgetpu']}/{check['ops_total']} ops mapped (emulated; on the "
                                   f"CPU: {', '.join(check['ops_not_mapped']) or '-'})"))
     return out
+
+
+def link_reason(row: dict[str, Any], c: Constraints) -> dict[str, str] | None:
+    """Why the bytes ``row`` is sent with do not fit the link at the message rate (None: they do)."""
+    wb = row["wire_bytes"]
+    if c.link_fits(wb):
+        return None
+    coded = "" if row["encoding"] == "int8" else f" (int8: {row['int8_bytes']} B framed)"
+    return _reason("link", f"{bytes_text(row)}{coded} x {c.rate_hz:g}/s = {format_rate(c.wire_bps(wb))} > "
+                           f"{format_rate(c.link_bps)}")
+
+
+def encoding_note(row: dict[str, Any], c: Constraints) -> str | None:
+    """Why a candidate is sent entropy-coded: its int8 frames do not fit the link (None: sent as int8)."""
+    if row.get("encoding") != "entropy":
+        return None
+    return (f"int8 {row['int8_bytes']} B framed x {c.rate_hz:g}/s = {format_rate(c.wire_bps(row['int8_bytes']))} > "
+            f"{format_rate(c.link_bps)}: sent as {bytes_text(row)}")
 
 
 class CheckCache:
@@ -180,7 +197,9 @@ def cost(recipe, cands: Sequence[Candidate], c: Constraints, *, check: Check | N
     for cand in cands:
         robot, pc, ec, n_in = _robot_side(recipe, model, cand.cut, cand.z, cand.message)
         row: dict[str, Any] = {"cut": cand.cut_name, "z": cand.z, "message": cand.message,
-                               "message_bytes": cand.message_bytes, "codec_input_values": n_in, "check": None}
+                               "message_bytes": cand.message_bytes, "codec_input_values": n_in, "check": None,
+                               **wire(cand.z, cand.message, c)}
+        row["encoding_note"] = encoding_note(row, c)
         rows.append(row)
         if robot is None:
             row["reasons"] = [_reason("z", f"Z = {cand.z} is larger than the codec's input ({n_in} values)")]

@@ -20,9 +20,16 @@ from typing import Any
 from tasknet_edge.codec.message import MESSAGES
 from tasknet_edge.deploy_plan.choice import accuracy_line, binding_line, frontier, reason_line, row_of
 from tasknet_edge.deploy_plan.constraints import Constraints
-from tasknet_edge.deploy_plan.costing import CheckCache, candidates, cost, feasible
+from tasknet_edge.deploy_plan.costing import (
+    CheckCache,
+    candidates,
+    cost,
+    encoding_note,
+    feasible,
+    link_reason,
+)
 from tasknet_edge.deploy_plan.search import Search, Trainer, budgets, passes, successive_halving
-from tasknet_edge.deploy_plan.trainer import SCHEME, SweepTrainer
+from tasknet_edge.deploy_plan.trainer import SCHEME, SweepTrainer, WireMeasured
 from tasknet_edge.store.artifacts import write_json
 from tasknet_edge.train.options import TrainOptions
 from tasknet_edge.train.restarts import chance_threshold
@@ -89,13 +96,21 @@ def ledger_seconds(trainer: Trainer) -> dict[str, float]:
             "reused_points": sum(t.reused for t in ledger.values()), "points": len(ledger)}
 
 
-def _trained_rows(search: Search, costing: dict[str, Any]) -> list[dict[str, Any]]:
+def _trained_rows(search: Search, costing: dict[str, Any], c: Constraints) -> list[dict[str, Any]]:
+    """Every trained candidate's row; bytes measured after training replace the costing's estimate (and a
+    point whose measured bytes break the link says so)."""
     rows = []
     for i, rung in enumerate(search.rungs):
         for cand, t in rung.trained.items():
-            rows.append({**row_of(cand, costing), "rung": i + 1, "steps": t.steps, "valid_score": t.score,
-                         "stuck": t.stuck, "train_seconds": t.train_seconds, "reused": t.reused,
-                         "run_dir": t.run_dir, "passes": passes(t, search.threshold)})
+            row = {**row_of(cand, costing), "rung": i + 1, "steps": t.steps, "valid_score": t.score,
+                   "stuck": t.stuck, "train_seconds": t.train_seconds, "reused": t.reused,
+                   "run_dir": t.run_dir, "passes": passes(t, search.threshold)}
+            if t.wire is not None:
+                row.update({k: v for k, v in t.wire.items() if k != "fits"})
+                row["encoding_note"] = encoding_note(row, c)
+                row["reasons"] = [x for x in row["reasons"] if x["constraint"] != "link"]
+                row["reasons"] += [why] if (why := link_reason(row, c)) is not None else []
+            rows.append(row)
     return rows
 
 
@@ -147,15 +162,16 @@ def run_plan(recipe, c: Constraints, s: Settings, out: Path, opts: TrainOptions,
     own = trainer is None
     trainer = trainer or SweepTrainer(recipe, out, opts, lam=lam, full_steps=steps[-1], jobs=jobs, cluster=cluster,
                                       home=home, log=log)
+    measured = WireMeasured(trainer, c, steps[-1], home=home)
     deadline = t0 + c.budget_s if c.budget_s else None
     try:
-        search = successive_halving(ok, steps, trainer, threshold, margin=f_score - threshold, eta=s.eta, log=log,
+        search = successive_halving(ok, steps, measured, threshold, margin=f_score - threshold, eta=s.eta, log=log,
                                     deadline=deadline, floor=chance_threshold(recipe.num_classes)
                                     if classification else None)
     finally:
         if own:
             trainer.close()
-    rows = _trained_rows(search, costing)
+    rows = _trained_rows(search, costing, c)
     deepest = [r for r in rows if r["rung"] == len(search.rungs)]
     result.update(rows=rows, frontier=[r["label"] for r in frontier(deepest)], budgets=steps,
                   stopped=search.stopped, passes=search.passes, rungs=[{"steps": r.steps, "trained": len(r.trained),

@@ -14,7 +14,7 @@ from typing import Any
 from tasknet_edge.deploy_plan.constraints import format_rate
 from tasknet_edge.store.artifacts import atomic_path, write_json, write_text
 
-COLUMNS = ("rung", "steps", "cut", "z", "message", "message_bytes", "valid", "passes", "edgetpu_ms_estimate",
+COLUMNS = ("rung", "steps", "cut", "z", "message", "int8_bytes", "entropy_bytes", "sent_as", "valid", "passes", "edgetpu_ms_estimate",
            "robot_cpu_ms", "ops_mapped", "train_seconds", "reused", "frontier")
 
 
@@ -24,10 +24,19 @@ def _valid(r: dict[str, Any], classification: bool) -> str:
     return f"{100 * r['valid_score']:.2f}%" if classification else f"loss {-r['valid_score']:.4g}"
 
 
+def _bytes_cells(r: dict[str, Any]) -> dict[str, str]:
+    """Bytes per message as int8 frames and entropy-coded in blocks ('~' and 'est.': the estimate before
+    training; 'meas.': measured on validation), and the encoding the feasibility test used."""
+    e = r.get("entropy_bytes")
+    coded = "-" if e is None else (f"{e:.2f} meas." if r["entropy_source"] == "measured" else f"~{e:.2f} est.")
+    sent = "int8" if r.get("encoding", "int8") == "int8" else f"entropy/{r['block']}"
+    return {"int8_bytes": str(r["message_bytes"]), "entropy_bytes": coded, "sent_as": sent}
+
+
 def _cells(r: dict[str, Any], classification: bool, front: set[str]) -> dict[str, str]:
     check = r.get("check")
     return {"rung": str(r["rung"]), "steps": str(r["steps"]), "cut": r["cut"], "z": str(r["z"]),
-            "message": r["message"], "message_bytes": str(r["message_bytes"]), "valid": _valid(r, classification),
+            "message": r["message"], **_bytes_cells(r), "valid": _valid(r, classification),
             "passes": "yes" if r["passes"] else "no", "edgetpu_ms_estimate": f"~{r['edgetpu_ms_estimate']:.3f}",
             "robot_cpu_ms": f"{r['robot_cpu_ms']:.2f}",
             "ops_mapped": f"{check['ops_on_edgetpu']}/{check['ops_total']}" if check else "-",
@@ -56,8 +65,11 @@ def format_costing(rows: list[dict[str, Any]]) -> str:
                 f"TPU ~{r['edgetpu_ms_estimate']:.3f} ms (est.)  CPU {r['robot_cpu_ms']:6.1f} ms"
                 + (f"  mapped {check['ops_on_edgetpu']}/{check['ops_total']} (emulated)" if check else "")
                 if "robot_macs" in r else "")
-        why = "; ".join(x["text"] for x in r["reasons"]) or "feasible"
-        out.append(f"{r['cut']:>6}  Z={r['z']:<4} {r['message']:<11} {r['message_bytes']:>4} B  {cost}  {why}")
+        why = "; ".join(x["text"] for x in r["reasons"]) or "feasible" + (
+            f" ({r['encoding_note']})" if r.get("encoding_note") else "")
+        b = _bytes_cells(r)
+        out.append(f"{r['cut']:>6}  Z={r['z']:<4} {r['message']:<11} {b['int8_bytes']:>4} B int8  "
+                   f"{b['entropy_bytes']:>10} entropy  {cost}  {why}")
     return "\n".join(out)
 
 
@@ -66,7 +78,7 @@ def format_table(result: dict[str, Any]) -> str:
     if result.get("cost_only"):
         return "\n".join([format_costing(result["costing_rows"]), "", *outcome_lines(result)])
     lines = _lines(result)
-    head = ("rung", "steps", "cut", "Z", "message", "bytes", "valid", "passes", "TPU ms(est)", "CPU ms",
+    head = ("rung", "steps", "cut", "Z", "message", "int8 B", "entropy B", "sent as", "valid", "passes", "TPU ms(est)", "CPU ms",
             "mapped (emul.)", "train s", "reused", "front")
     widths = [max(len(h), *(len(ln[k]) for ln in lines)) if lines else len(h) for h, k in zip(head, COLUMNS,
                                                                                                strict=True)]
@@ -136,13 +148,14 @@ def plot(result: dict[str, Any], path: Path) -> Path:
     scale = 100 if classification else -1
     fig, ax = plt.subplots(figsize=(7, 4.5))
     if rows:
-        sc = ax.scatter([r["message_bytes"] for r in rows], [scale * r["valid_score"] for r in rows],
+        sc = ax.scatter([r["wire_bytes"] for r in rows], [scale * r["valid_score"] for r in rows],
                         c=[r["edgetpu_ms_estimate"] for r in rows], cmap="viridis",
                         s=[20 + 30 * r["rung"] for r in rows], alpha=[0.35 + 0.65 * r["rung"] / deepest for r in rows])
         fig.colorbar(sc, ax=ax, label="robot latency, Edge TPU ESTIMATE (ms)")
         for r in (r for r in rows if r["rung"] == deepest):
-            ax.annotate(f"{r['cut']} {r['message'][:3]} {r['steps']} steps",
-                        (r["message_bytes"], scale * r["valid_score"]), fontsize=7, xytext=(3, 3),
+            ax.annotate(f"{r['cut']} {r['message'][:3]} {r['steps']} steps"
+                        + (" (entropy)" if r["encoding"] == "entropy" else ""),
+                        (r["wire_bytes"], scale * r["valid_score"]), fontsize=7, xytext=(3, 3),
                         textcoords="offset points")
     if result["threshold"] is not None:
         ax.axhline(scale * result["threshold"], color="tab:red", ls="--", label="accuracy budget")
@@ -150,10 +163,10 @@ def plot(result: dict[str, Any], path: Path) -> Path:
                ls=":", label="link at the message rate")
     ch = result.get("chosen")
     if ch:
-        ax.scatter([ch["message_bytes"]], [scale * ch["valid_score"]], marker="*", s=250, color="tab:red",
+        ax.scatter([ch["wire_bytes"]], [scale * ch["valid_score"]], marker="*", s=250, color="tab:red",
                    label="chosen")
     ax.set_xscale("log")
-    ax.set_xlabel("bytes per message on the wire (framed)")
+    ax.set_xlabel("bytes per message on the wire, as sent (int8 frames or entropy-coded blocks)")
     ax.set_ylabel("validation accuracy (%)" if classification else "validation task loss")
     ax.set_title(f"tasknet plan {result['recipe']}: every trained candidate (larger: longer budget)")
     ax.legend(fontsize="small", loc="lower right")

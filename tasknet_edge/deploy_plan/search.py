@@ -49,6 +49,7 @@ class Trained:
     reused: bool = False  # trained this far already (an earlier plan or rung): no training now
     metrics: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     cpu_seconds: float = 0.0
+    wire: dict[str, Any] | None = field(default=None, compare=False)  # bytes measured after training (.wire)
 
 
 class Trainer(Protocol):
@@ -98,7 +99,9 @@ def budgets(full_steps: int, rungs: int, eta: float, warmup: int = 0) -> list[in
 
 
 def passes(t: Trained | None, threshold: float) -> bool:
-    return t is not None and not t.stuck and t.score is not None and t.score >= threshold
+    """Within the accuracy budget, and (bytes measured after training) still fitting the link."""
+    fits = t is not None and (t.wire is None or t.wire["fits"])
+    return fits and not t.stuck and t.score is not None and t.score >= threshold
 
 
 def learned(t: Trained, floor: float | None) -> bool:

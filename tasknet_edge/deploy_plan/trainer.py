@@ -18,8 +18,10 @@ from pathlib import Path
 from typing import Any
 
 from tasknet_edge.codec.schemes import get_scheme
+from tasknet_edge.deploy_plan.constraints import Constraints
 from tasknet_edge.deploy_plan.costing import Candidate
-from tasknet_edge.deploy_plan.search import Trained
+from tasknet_edge.deploy_plan.search import Trained, Trainer
+from tasknet_edge.deploy_plan.wire import ENTROPY_KIND, measure, wire
 from tasknet_edge.store.records import chosen_valid_accuracy
 from tasknet_edge.train.options import TrainOptions
 from tasknet_edge.train.points import point_config, same_config
@@ -171,3 +173,28 @@ class SweepTrainer:
                                     str(where / p.name), reused, m, float(m.get("train_cpu_seconds") or 0.0))
                 self.ledger[str(where / p.name)] = out[cand]  # a point's seconds so far, every part counted
         return {c: t for c, t in out.items() if c in cands}
+
+
+class WireMeasured:
+    """A trainer whose categorical points at the full budget get their entropy-coded bytes measured on
+    validation (:func:`tasknet_edge.deploy_plan.wire.measure`): a point sent entropy-coded whose measured
+    bytes break the link then never passes, whatever the estimate said before training."""
+
+    def __init__(self, inner: Trainer, c: Constraints, full_steps: int, home: Path | None = None,
+                 measure_bytes: Callable[..., dict[str, Any]] = measure):
+        self.inner, self.c, self.full_steps, self.home, self.measure_bytes = inner, c, full_steps, home, measure_bytes
+        self.slots = inner.slots
+        self.ledger: dict[str, Trained] = getattr(inner, "ledger", {})
+
+    def _measured(self, cand: Candidate, t: Trained) -> Trained:
+        if cand.message != ENTROPY_KIND or t.run_dir is None or t.stuck:
+            return t
+        got = self.measure_bytes(t.run_dir, self.c.block, home=self.home)
+        w = wire(cand.z, cand.message, self.c, got["entropy_bytes"], "measured")
+        return replace(t, wire={**w, "messages": got["messages"], "fits": self.c.link_fits(w["wire_bytes"])})
+
+    def __call__(self, cands: list[Candidate], steps: int) -> dict[Candidate, Trained]:
+        got = self.inner(cands, steps)
+        if steps < self.full_steps:
+            return got
+        return {cand: self._measured(cand, t) for cand, t in got.items()}
