@@ -36,7 +36,8 @@ def test_constraint_strings_are_read_once_with_their_units():
 
 
 @pytest.mark.parametrize("args", [["--link", "64kbit"], ["--rate", "0/s"], ["--on-chip", "9MiB"],
-                                  ["--budget", "30"], ["--robot-ms", "fast"], ["--max-drop", "-1"]])
+                                  ["--budget", "30"], ["--robot-ms", "fast"], ["--max-drop", "-1"],
+                                  ["--block", "0"], ["--block", "257"], ["--block", "8.5"]])
 def test_bad_constraint_strings_exit_2_with_one_line(tmp_path, args):
     base = {"--link": "64kbit/s", "--rate": "10/s"}
     base.pop(args[0], None)
@@ -197,10 +198,16 @@ def test_the_chosen_point_satisfies_every_constraint(mnist_home, tmp_path):
 def test_constraints_that_cannot_be_met_exit_4_naming_the_binding_one(mnist_home, tmp_path):
     args = ["plan", "mnist", "--z", "1,2", "--cuts", "none,stage1", "--no-check", "--no-export", "--limit", "300",
             "--out", str(tmp_path / "p")]
-    res = CliRunner().invoke(main, [*args, "--link", "200bit/s", "--rate", "10/s"], catch_exceptions=False)
+    # 100 bit/s: even Z = 1 categorical in entropy-coded blocks of 32 (~1.34 B under a uniform prior) is too large
+    res = CliRunner().invoke(main, [*args, "--link", "100bit/s", "--rate", "10/s"], catch_exceptions=False)
     assert res.exit_code == EXIT_UNMET == 4
     err = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
-    assert len(err) == 1 and "link: no message fits 200 bit/s" in err[0] and "the smallest is 5 B framed" in err[0]
+    assert len(err) == 1 and "link: no message fits 100 bit/s" in err[0]
+    assert "the smallest is ~1.34 B entropy-coded in blocks of 32, estimate, uniform prior (Z = 1 categorical)" in err[0]
+    res = CliRunner().invoke(main, [*args, "--link", "200bit/s", "--rate", "10/s", "--messages", "scalar"],
+                             catch_exceptions=False)
+    err = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert res.exit_code == EXIT_UNMET and len(err) == 1 and "the smallest is 5 B int8 (Z = 1 scalar)" in err[0]
     res = CliRunner().invoke(main, [*args, "--link", "64kbit/s", "--rate", "10/s", "--robot-ms", "0.001"],
                              catch_exceptions=False)
     assert res.exit_code == EXIT_UNMET

@@ -187,7 +187,7 @@ class WireMeasured:
         self.ledger: dict[str, Trained] = getattr(inner, "ledger", {})
 
     def _measured(self, cand: Candidate, t: Trained) -> Trained:
-        if cand.message != ENTROPY_KIND or t.run_dir is None or t.stuck:
+        if cand.message != ENTROPY_KIND or t.run_dir is None:  # a STUCK point's bytes are real bytes too
             return t
         got = self.measure_bytes(t.run_dir, self.c.block, home=self.home)
         w = wire(cand.z, cand.message, self.c, got["entropy_bytes"], "measured")
