@@ -21,7 +21,7 @@ from tasknet_edge.codec.schemes import get_scheme
 from tasknet_edge.deploy_plan.constraints import Constraints
 from tasknet_edge.deploy_plan.costing import Candidate
 from tasknet_edge.deploy_plan.search import Trained, Trainer
-from tasknet_edge.deploy_plan.wire import ENTROPY_KIND, measure, wire
+from tasknet_edge.deploy_plan.wire import entropy_coded, measure, wire
 from tasknet_edge.store.records import chosen_valid_accuracy
 from tasknet_edge.train.options import TrainOptions
 from tasknet_edge.train.points import point_config, same_config
@@ -187,7 +187,7 @@ class WireMeasured:
         self.ledger: dict[str, Trained] = getattr(inner, "ledger", {})
 
     def _measured(self, cand: Candidate, t: Trained) -> Trained:
-        if cand.message != ENTROPY_KIND or t.run_dir is None:  # a STUCK point's bytes are real bytes too
+        if not entropy_coded(cand.message) or t.run_dir is None:  # a STUCK point's bytes are real bytes too
             return t
         got = self.measure_bytes(t.run_dir, self.c.block, home=self.home)
         w = wire(cand.z, cand.message, self.c, got["entropy_bytes"], "measured")

@@ -17,10 +17,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from tasknet_edge.codec.message import kind
 from tasknet_edge.deploy_plan.constraints import Constraints
 
 CODER_TAIL_BYTES = 4  # the range coder's final 32-bit word, at most (code_block drops its zero bytes)
-ENTROPY_KIND = "categorical"  # the one message kind whose bytes are symbols of a learned prior
+
+
+def entropy_coded(message: str) -> bool:
+    """Whether a message kind's bytes may be entropy-coded: each names one of a learned code book's codes,
+    whose frequencies the prior table holds (a scalar byte is a quantized value: sent as it is)."""
+    return kind(message).learned_codes
 
 
 def int8_bytes(z: int) -> int:
@@ -35,7 +41,7 @@ def entropy_estimate(z: int, message: str, block: int) -> float | None:
     message, never entropy-coded)."""
     from tasknet_edge.link.frame import overhead_bytes
 
-    if message != ENTROPY_KIND:
+    if not entropy_coded(message):
         return None
     return (overhead_bytes(block, z, block=True) + z * block + CODER_TAIL_BYTES) / block
 
