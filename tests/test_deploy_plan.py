@@ -180,7 +180,7 @@ def test_the_chosen_point_satisfies_every_constraint(mnist_home, tmp_path):
     fake = RecordingFake(f=f_valid_score(ctx), full=90)
     res = run_plan(recipe, c, s, tmp_path / "plan", opts, home=mnist_home, trainer=fake, log=lambda _m: None)
     ch = res["chosen"]
-    assert not ch["reasons"] and ch["message_bytes"] * 8 * 10 <= c.link_bps
+    assert not ch["reasons"] and ch["wire_bytes"] * 8 * 10 <= c.link_bps and ch["encoding"] == "int8"
     assert ch["edgetpu_ms_estimate"] <= c.robot_ms and ch["robot_param_bytes_int8"] <= c.on_chip_bytes
     assert ch["valid_score"] >= res["f_valid_score"] - c.max_drop / 100 and ch["steps"] == 90
     # the smallest message within the drop: Z = 2 at a cut (f - 1 pt; promoted from the short rung, where it was

@@ -96,11 +96,11 @@ def parse_block(text: str) -> int:
 
 
 def format_rate(bps: float) -> str:
-    """64000 -> '64 kbit/s'."""
+    """64000 -> '64 kbit/s', 198.792 -> '198.8 bit/s' (entropy-coded bytes per message are fractional)."""
     for div, unit in ((1e9, "Gbit/s"), (1e6, "Mbit/s"), (1e3, "kbit/s")):
         if bps >= div:
-            return f"{bps / div:g} {unit}"
-    return f"{bps:g} bit/s"
+            return f"{bps / div:.4g} {unit}"
+    return f"{bps:.4g} bit/s"
 
 
 @dataclass(frozen=True)
