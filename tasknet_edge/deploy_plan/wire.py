@@ -68,8 +68,9 @@ def bytes_text(row: dict[str, Any]) -> str:
 
 
 def measure(run_dir: str | Path, block: int, home: Path | None = None) -> dict[str, Any]:
-    """Bytes per message of a trained categorical point's validation messages, coded in blocks of ``block``
-    under its prior table and framed as the link frames them; every frame decodes back to the messages."""
+    """Bytes per message of a trained categorical point's validation messages (the whole split), coded in
+    blocks of ``block`` under its prior table and framed as the link frames them; every frame decodes back
+    to the messages."""
     import numpy as np
 
     from tasknet_edge.bench.wire_bytes import frames_for, messages_of, split_messages
