@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from filelock import FileLock
 from tasknet_edge.cli.main import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,13 +88,18 @@ def make_recipe(d: Path, weights: str = "", body: str | None = None, n: int = 40
 
 
 @pytest.fixture(scope="session")
-def toy(tmp_path_factory):
-    """A user recipe (TOML + the user's own ResNet file + an .npz), pre-trained once."""
-    d = tmp_path_factory.mktemp("toy")
-    recipe = make_recipe(d / "recipe")
-    home = d / "home"
-    res = run("pretrain", str(recipe), "--no-progress", env={"TASKNET_HOME": str(home)})
-    assert res.exit_code == 0, res.output
+def toy(shared_tmp):
+    """A user recipe (TOML + the user's own ResNet file + an .npz), pre-trained once per run, shared by every
+    pytest-xdist worker behind a file lock."""
+    d = shared_tmp / "toy"
+    recipe, home = d / "recipe" / "toy.toml", d / "home"
+    with FileLock(str(shared_tmp / "toy.lock")):
+        if not (d / ".ready").is_file():
+            shutil.rmtree(d, ignore_errors=True)  # a run that died half-way
+            make_recipe(d / "recipe")
+            res = run("pretrain", str(recipe), "--no-progress", env={"TASKNET_HOME": str(home)})
+            assert res.exit_code == 0, res.output
+            (d / ".ready").touch()
     return recipe, home
 
 
