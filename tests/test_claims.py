@@ -16,7 +16,9 @@ from tasknet_edge.train.point import train_point
 
 @pytest.fixture(scope="session")
 def small(mnist_home):
-    return build_context("mnist", opts=TrainOptions(limit=3000, test_limit=1000), home=mnist_home,
+    """1,000 training digits: the slice the restart tests train on (train_point trains on its context's
+    slice; the ``limit`` of the options it is given does not cut it again)."""
+    return build_context("mnist", opts=TrainOptions(limit=1000, test_limit=300), home=mnist_home,
                          log=lambda *_: None)
 
 
@@ -106,7 +108,7 @@ def test_a_collapsed_task_agnostic_codec_is_restarted_and_says_why(small, tmp_pa
     assert restarts.is_collapsed(0.99, 1.0, epoch=1, epochs=1) and not restarts.is_collapsed(0.5, 1.0, 1, 1)
     assert restarts.rules_for(False, True) == ["collapse"]
     monkeypatch.setattr(training, "is_collapsed", lambda *a: True)  # as if every attempt collapsed
-    opts = TrainOptions(epochs=1, limit=500, max_restarts=1, progress=False)
+    opts = TrainOptions(epochs=1, limit=1000, max_restarts=1, progress=False)
     m = train_point(small, "task-agnostic", 2, 0.0, tmp_path, opts, log=lambda *_: None)
     assert m["restarts"] == 1 and m["restart_rules"] == ["collapse"]
     assert all(r.startswith("collapsed") for r in m["restart_reasons"]) and len(m["restart_reasons"]) == 2
