@@ -223,6 +223,14 @@ def ctx(mnist_home):
                          log=lambda *_: None)
 
 
+@pytest.fixture(scope="session")
+def ctx300(mnist_home):
+    """300 training digits, for the tests of when an attempt is judged or stopped (train_point trains on its
+    context's slice; the ``limit`` of the options it is given does not cut it again)."""
+    return build_context("mnist", opts=TrainOptions(limit=300, test_limit=300), home=mnist_home,
+                         log=lambda *_: None)
+
+
 @pytest.mark.parametrize("scheme", ["tasknet", "task-aware", "end-to-end", "task-agnostic"])
 def test_each_scheme_trains_only_its_parameters(ctx, tmp_path, scheme):
     before = state_dict_sha256(ctx.suffix)
@@ -303,7 +311,7 @@ def test_stuck_run_is_detected_and_restarted(ctx, tmp_path, monkeypatch):
     assert "stuck" in m["restart_reasons"][0]
 
 
-def test_stuck_is_judged_only_after_the_first_30_percent_of_epochs(ctx, tmp_path, monkeypatch):
+def test_stuck_is_judged_only_after_the_first_30_percent_of_epochs(ctx300, tmp_path, monkeypatch):
     """A slow starter is not cut off in its warm-up: with 4 epochs the first verdict comes after epoch 2."""
     import tasknet_edge.train.point as tr
 
@@ -319,7 +327,7 @@ def test_stuck_is_judged_only_after_the_first_30_percent_of_epochs(ctx, tmp_path
 
     monkeypatch.setattr(rs, "chance_threshold", lambda _n: 2.0)  # every accuracy is "near chance"
     opts = TrainOptions(epochs=4, limit=300, progress=False, warmup_steps=0)
-    _, _, info = tr._train_once(ctx, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
+    _, _, info = tr._train_once(ctx300, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
     assert info["stuck"] and len(info["history"]) == 2  # epochs 1 and 2 ran; the verdict came after epoch 2
 
 
@@ -558,7 +566,7 @@ def test_early_stopping_counts_evaluations_without_a_better_score_and_restores_t
     assert not any(off.update(e, {"accuracy": 0.1, "task_loss": 1.0}) for e in range(1, 5))
 
 
-def test_a_point_stops_on_a_validation_plateau_and_keeps_its_best_evaluation(ctx, tmp_path, monkeypatch):
+def test_a_point_stops_on_a_validation_plateau_and_keeps_its_best_evaluation(ctx300, tmp_path, monkeypatch):
     """With patience 2 and validation accuracy peaking at epoch 2, the attempt ends after epoch 4 and returns
     the codec exactly as it was evaluated at epoch 2 (not the last one)."""
     import copy
@@ -578,14 +586,14 @@ def test_a_point_stops_on_a_validation_plateau_and_keeps_its_best_evaluation(ctx
     monkeypatch.setattr(tr, "evaluate", plateau_eval)
     monkeypatch.setattr(tr, "is_stuck", lambda *a: False)
     opts = TrainOptions(epochs=6, limit=300, progress=False, warmup_steps=0, patience=2)
-    codec, _, info = tr._train_once(ctx, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
+    codec, _, info = tr._train_once(ctx300, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
     assert [h["epoch"] for h in info["history"]] == [1, 2, 3, 4]
     assert info["best_epoch"] == 2 and info["epochs_run"] == 4 and info["patience"] == 2
     kept = codec.state_dict()
     assert all(torch.equal(kept[k], states[1][k]) for k in kept)
     assert not all(torch.equal(kept[k], states[3][k]) for k in kept)
     states.clear()
-    m = train_point(ctx, "tasknet", 2, 0.01, tmp_path / "point", opts, log=lambda *_: None)
+    m = train_point(ctx300, "tasknet", 2, 0.01, tmp_path / "point", opts, log=lambda *_: None)
     assert m["steps_run"] < m["steps"] and m["best_epoch"] is not None
 
 
@@ -599,7 +607,7 @@ def test_patience_is_validated_and_off_by_default_for_built_in_recipes():
     TrainOptions(patience=0).validate()  # off
 
 
-def test_a_plateau_at_chance_is_judged_stuck_however_early_it_stops(ctx, tmp_path, monkeypatch):
+def test_a_plateau_at_chance_is_judged_stuck_however_early_it_stops(ctx300, tmp_path, monkeypatch):
     """Early stopping must not turn a failure into a result: a point whose validation accuracy sits at
     chance stops on its plateau before 30% of its epochs, and is judged stuck there."""
     import tasknet_edge.train.point as tr
@@ -612,7 +620,7 @@ def test_a_plateau_at_chance_is_judged_stuck_however_early_it_stops(ctx, tmp_pat
 
     monkeypatch.setattr(tr, "evaluate", chance)
     opts = TrainOptions(epochs=20, limit=300, progress=False, warmup_steps=0, patience=2)
-    _, _, info = tr._train_once(ctx, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
+    _, _, info = tr._train_once(ctx300, get_scheme("tasknet"), 2, 0.01, opts, 0, 3e-3, tmp_path, lambda *_: None)
     assert len(info["history"]) == 3 and info["stuck"]
 
 
