@@ -192,8 +192,8 @@ def test_a_torchscript_program_runs_whole_on_the_server(toy, tmp_path):
     recipe = _program_recipe(toy, tmp_path / "ts", "torchscript", "[]")
     env = {"TASKNET_HOME": str(tmp_path / "home")}
     out = tmp_path / "sweep"
-    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--epochs", "20", "--out", str(out),
-              "--no-progress", env=env)  # the input codec needs more epochs than the recipe's cut one
+    res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--epochs", "10", "--out", str(out),
+              "--no-progress", env=env)
     assert res.exit_code == 0, res.output
     (point,) = json.loads((out / "results.json").read_text())["points"]
     assert point["cut"] is None and point["test_accuracy"] > 0.8, point
