@@ -130,8 +130,10 @@ def test_a_toml_recipe_trains_at_a_module_path_cut_exports_and_maps(toy, tmp_pat
     assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
 
 
-def _program_recipe(toy, d: Path, kind: str, cuts: str) -> Path:
-    """The toy recipe with its trained network saved as a program (no source file beside it)."""
+@pytest.fixture(scope="session")
+def toy_programs(toy, tmp_path_factory) -> dict[str, Path]:
+    """The toy's trained network saved once as a torch.export program and as TorchScript (tracing a
+    torch.export program costs about a CPU second each time; six tests start from one)."""
     recipe, home = toy
     (weights,) = (home / "models" / "toy").glob("*/task_model.pt")
     sys.path.insert(0, str(RESNET.parent))
@@ -142,14 +144,19 @@ def _program_recipe(toy, d: Path, kind: str, cuts: str) -> Path:
     net = small_resnet(1, 2, [4, 8, 8])
     net.load_state_dict(torch.load(weights, weights_only=True)["state_dict"])
     net.eval()
+    d = tmp_path_factory.mktemp("toy_programs")
+    ep = torch.export.export(net, (torch.zeros(4, 1, 12, 12),), dynamic_shapes=({0: torch.export.Dim("batch")},))
+    torch.export.save(ep, d / "net.pt2")
+    torch.jit.save(torch.jit.script(net), d / "net.pt")
+    return {"export": d / "net.pt2", "torchscript": d / "net.pt"}
+
+
+def _program_recipe(toy, programs: dict[str, Path], d: Path, kind: str, cuts: str) -> Path:
+    """The toy recipe with its trained network saved as a program (no source file beside it)."""
+    recipe, _home = toy
     d.mkdir(parents=True)
-    if kind == "export":
-        ep = torch.export.export(net, (torch.zeros(4, 1, 12, 12),), dynamic_shapes=({0: torch.export.Dim("batch")},))
-        torch.export.save(ep, d / "net.pt2")
-        program = "net.pt2"
-    else:
-        torch.jit.save(torch.jit.script(net), d / "net.pt")
-        program = "net.pt"
+    program = programs[kind].name
+    shutil.copy(programs[kind], d / program)
     shutil.copy(recipe.parent / "toy.npz", d / "toy.npz")
     body = RECIPE_TOML.format(weights="").replace('build = "small_resnet.py:small_resnet"', f'program = "{program}"')
     body = body.replace("args = { in_channels = 1, num_classes = 2, widths = [4, 8, 8] }\n", "")
@@ -158,10 +165,10 @@ def _program_recipe(toy, d: Path, kind: str, cuts: str) -> Path:
     return p
 
 
-def test_a_torch_export_program_is_measured_cut_by_module_path_trained_and_exported(toy, tmp_path):
+def test_a_torch_export_program_is_measured_cut_by_module_path_trained_and_exported(toy, toy_programs, tmp_path):
     """A network given only as a torch.export program: measured (not pre-trained), cut at a module path read
     from the program's own op metadata, trained there, exported full-int8 and mapped (emulated)."""
-    recipe = _program_recipe(toy, tmp_path / "prog", "export", '"auto"')
+    recipe = _program_recipe(toy, toy_programs, tmp_path / "prog", "export", '"auto"')
     env = {"TASKNET_HOME": str(tmp_path / "home")}
     res = run("recipes", "show", str(recipe), "--resolve", env=env)
     assert res.exit_code == 0, res.output
@@ -186,10 +193,10 @@ def test_a_torch_export_program_is_measured_cut_by_module_path_trained_and_expor
     assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
 
 
-def test_a_torchscript_program_runs_whole_on_the_server(toy, tmp_path):
+def test_a_torchscript_program_runs_whole_on_the_server(toy, toy_programs, tmp_path):
     """TorchScript cannot be cut: the codec codes the input and the whole program runs on the server (and in
     the server's ONNX); asking for a cut is one line."""
-    recipe = _program_recipe(toy, tmp_path / "ts", "torchscript", "[]")
+    recipe = _program_recipe(toy, toy_programs, tmp_path / "ts", "torchscript", "[]")
     env = {"TASKNET_HOME": str(tmp_path / "home")}
     out = tmp_path / "sweep"
     res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--epochs", "10", "--out", str(out),
@@ -212,8 +219,8 @@ def test_a_torchscript_program_runs_whole_on_the_server(toy, tmp_path):
 
 
 @pytest.mark.parametrize("what", ["state-dict", "not-zip", "both", "with-weights", "fixed-batch"])
-def test_a_bad_program_is_one_line(toy, tmp_path, what):
-    recipe = _program_recipe(toy, tmp_path / "p", "export", '"auto"')
+def test_a_bad_program_is_one_line(toy, toy_programs, tmp_path, what):
+    recipe = _program_recipe(toy, toy_programs, tmp_path / "p", "export", '"auto"')
     body = recipe.read_text()
     needles = {"state-dict": ["neither a TorchScript nor a torch.export"], "not-zip": ["not a saved program"],
                "both": ["exactly one of 'build'", "not both"], "with-weights": ["drop 'weights'"],
