@@ -114,6 +114,12 @@ def train_user_net(work: Path, epochs: int = 10, seed: int = 0) -> float:
     return acc
 
 
+def cut_point(work: Path) -> Path:
+    """The run directory of the layer1 point (its name carries the recipe's default lambda)."""
+    (run,) = (work / "runs" / "layer1").glob("tasknet_z4_lam*_cutlayer1")
+    return run
+
+
 def load1() -> float:
     return round(os.getloadavg()[0], 1)
 
@@ -183,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
                          "--out", "runs/input"])
     step("train_cut", ["train", "mynet.toml", "--scheme", "tasknet", "--z", "4", "--cut", "layer1",
                        "--out", "runs/layer1"])
-    step("export", ["export", "runs/layer1/tasknet_z4_lam0.01_cutlayer1", "--target", "edgetpu"])
+    step("export", ["export", str(cut_point(work).relative_to(work)), "--target", "edgetpu"])
     sequence, sequence_cpu = time.time() - t1, children_cpu() - c1
     stuck_line = None
     if not args.skip_stuck:
@@ -208,7 +214,7 @@ def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: flo
     task = json.loads(next((work / "home" / "models" / "mynet").glob("*/task_model.json")).read_text())
     f_acc = task["test_accuracy"]
     inp, cut = points("runs/input"), points("runs/layer1")
-    rep = json.loads((work / "runs/layer1/tasknet_z4_lam0.01_cutlayer1/export_edgetpu/export.json").read_text())
+    rep = json.loads((cut_point(work) / "export_edgetpu" / "export.json").read_text())
     err = {s: 1 - p["test_accuracy"] for s, p in inp.items()}
     carriage = sum(p.read_text().count("\r") for p in logs.glob("*.log"))
     targets = {
@@ -218,6 +224,8 @@ def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: flo
         "export at layer1: every op mapped (emulated)": rep["ops_on_edgetpu"] == rep["ops_total"],
         "deployed within 1 pt of PyTorch": abs(rep["int8_test_accuracy"] - cut["tasknet"]["test_accuracy"]) <= 0.01,
         "the sequence under 10 minutes": sequence < 600,
+        # what an idle machine's wall time would be on one core: the load cannot stretch CPU seconds
+        "the sequence under 600 CPU seconds": sequence_cpu < 600,
         "no point STUCK with the defaults": not any(p.get("stuck") for p in [*inp.values(), *cut.values()]),
         "logs without carriage returns": carriage == 0,
         "every command exit 0": all(s["exit_code"] == 0 for k, s in steps.items() if k != "stuck"),
@@ -228,6 +236,7 @@ def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: flo
         "user_net_test_accuracy_own_loop": user_acc, "f_test_accuracy": f_acc, "f_valid_accuracy": task["valid_accuracy"],
         "auto_cuts": described["cuts"], "cut_shapes": described.get("cut_shapes"),
         "classes_from": described.get("classes_from"), "splits": task.get("data_splits"),
+        "default_lam": described.get("default_lam"),
         "input_z4": {s: {"test_accuracy": p["test_accuracy"], "steps": p.get("steps"), "epochs": p.get("epochs"),
                          "train_seconds": round(p["train_seconds"], 1), "stuck": p.get("stuck")} for s, p in inp.items()},
         "layer1_z4": {s: {"test_accuracy": p["test_accuracy"], "train_seconds": round(p["train_seconds"], 1),
@@ -242,7 +251,7 @@ def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: flo
     }
     rows = [
         ("f (user's ResNet, own weights, measured)", f"{100 * f_acc:.2f}% test"),
-        ("tasknet Z=4, input", f"{100 * inp['tasknet']['test_accuracy']:.2f}%"),
+        (f"tasknet Z=4, input (lambda {described.get('default_lam'):g})", f"{100 * inp['tasknet']['test_accuracy']:.2f}%"),
         ("task-agnostic Z=4, input", f"{100 * inp['task-agnostic']['test_accuracy']:.2f}% "
                                      f"(error {figures['error_ratio_task_agnostic_over_tasknet']:.2f}x tasknet's)"),
         ("tasknet Z=4, cut layer1", f"{100 * cut['tasknet']['test_accuracy']:.2f}%"),

@@ -258,7 +258,7 @@ def test_the_default_budget_is_steps_with_epochs_from_the_split_size(pretrained,
     res = run("train", str(recipe), "--scheme", "tasknet", "--z", "4", "--steps", "40", "--batch-size", "16",
               "--augment", "none", "--out", str(out), env=env)
     assert res.exit_code in (0, 3), res.output
-    m = json.loads((out / "tasknet_z4_lam0.01" / "metrics.json").read_text())
+    m = json.loads((out / "tasknet_z4_lam0.02" / "metrics.json").read_text())
     assert m["epochs"] == 7 and m["steps"] == 42  # 81 training images: 6 batches of 16, 7 epochs
     assert "budget 40 steps: 7 epochs of 6 batches" in res.output
 
@@ -379,6 +379,21 @@ def test_a_recipe_file_without_a_codec_table_gets_the_image_codec_for_images_onl
     windows = windows.replace('format = "image-folder"', 'format = "npz"').replace('"mynet"', '"w"\nnum_classes = 3')
     (tmp_path / "a" / "w.toml").write_text(windows)
     assert get_recipe(str(tmp_path / "a" / "w.toml")).codec_kwargs == {}
+
+
+def test_a_recipe_file_without_lam_weighs_reconstruction_per_input_value(tmp_path):
+    """Without [sweep] lam the reconstruction term (a sum over the input's values) is weighed 1 / n: a larger
+    input does not make it a larger share of the objective; a given lam is taken as written."""
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.recipes.user import size_scaled_lam
+
+    assert [size_scaled_lam(s) for s in ((1, 28, 28), (1, 32, 32), (4, 1, 64), (3, 224, 224))] == \
+        [0.001, 0.001, 0.004, 7e-06]
+    r = get_recipe(str(user_recipe(tmp_path / "a")))
+    assert r.default_lam == 0.02  # 1 / 64 pixels, to one significant digit
+    shown = json.loads(run("recipes", "show", str(tmp_path / "a" / "mynet.toml")).output)
+    assert shown["default_lam"] == 0.02
+    assert get_recipe(str(user_recipe(tmp_path / "b", extra="[sweep]\nlam = 0.01"))).default_lam == 0.01
 
 
 def test_augment_auto_flips_a_small_image_split_only():

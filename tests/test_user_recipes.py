@@ -114,11 +114,11 @@ def test_a_toml_recipe_trains_at_a_module_path_cut_exports_and_maps(toy, tmp_pat
     point = results["points"][1]
     assert point["cut"] == "layer1" and point["test_accuracy"] > 0.8, point
     assert "uncompressed" in res.output  # the reference row
-    man = json.loads((out / "tasknet_z2_lam0.01_cut" "layer1" / "manifest.json").read_text())
+    man = json.loads((out / "tasknet_z2_lam0.007_cut" "layer1" / "manifest.json").read_text())
     assert man["config"]["recipe"] == str(recipe.resolve())
-    res = run("export", str(out / "tasknet_z2_lam0.01_cutlayer1"), "--target", "edgetpu", env=env)
+    res = run("export", str(out / "tasknet_z2_lam0.007_cutlayer1"), "--target", "edgetpu", env=env)
     assert res.exit_code == 0, res.output
-    rep = json.loads((out / "tasknet_z2_lam0.01_cutlayer1" / "export_edgetpu" / "export.json").read_text())
+    rep = json.loads((out / "tasknet_z2_lam0.007_cutlayer1" / "export_edgetpu" / "export.json").read_text())
     assert rep["robot_full_integer"]
     assert rep["ops_on_edgetpu"] == rep["ops_total"] > 3, rep["edgetpu_check"]
     assert abs(rep["int8_test_accuracy"] - rep["float_test_accuracy"]) <= 0.05
@@ -172,7 +172,7 @@ def test_a_torch_export_program_is_measured_cut_by_module_path_trained_and_expor
     info = json.loads(rec.read_text())
     assert info["identity"]["weights_sha256"] == info["adopted_from"]["sha256"]
     assert json.loads(info["identity"]["architecture"])["program"] == "export"
-    run_dir = out / "tasknet_z2_lam0.01_cutlayer1"
+    run_dir = out / "tasknet_z2_lam0.007_cutlayer1"
     res = run("export", str(run_dir), "--target", "edgetpu", env=env)
     assert res.exit_code == 0, res.output
     rep = json.loads((run_dir / "export_edgetpu" / "export.json").read_text())
@@ -191,9 +191,9 @@ def test_a_torchscript_program_runs_whole_on_the_server(toy, tmp_path):
     assert res.exit_code == 0, res.output
     (point,) = json.loads((out / "results.json").read_text())["points"]
     assert point["cut"] is None and point["test_accuracy"] > 0.8, point
-    res = run("export", str(out / "tasknet_z4_lam0.01"), "--target", "edgetpu", env=env)
+    res = run("export", str(out / "tasknet_z4_lam0.007"), "--target", "edgetpu", env=env)
     assert res.exit_code == 0, res.output
-    rep = json.loads((out / "tasknet_z4_lam0.01" / "export_edgetpu" / "export.json").read_text())
+    rep = json.loads((out / "tasknet_z4_lam0.007" / "export_edgetpu" / "export.json").read_text())
     assert rep["ops_on_edgetpu"] == rep["ops_total"], rep["edgetpu_check"]
     assert rep["server_onnx_bytes"] > 0 and rep["server_ort_vs_torch_max_abs_diff"] < 1e-3, rep
     res = run("train", str(recipe), "--z", "4", "--cut", "layer1", "--out", str(tmp_path / "o"), env=env)

@@ -33,7 +33,7 @@ A TOML recipe (all paths relative to the file)::
                 (without epochs or steps: tasknet_edge.train.budget.USER_TRAIN_DEFAULTS, a budget in steps)
     [codec]     channels, hidden, out_activation (none|sigmoid), norm (over the Codec's defaults; without
                 a [codec] table, image inputs get USER_IMAGE_CODEC, a codec that reads photos well)
-    [sweep]     z = [1, 3, 8], lam = 0.01
+    [sweep]     z = [1, 3, 8], lam = 0.01 (without lam: size_scaled_lam of input_shape)
 
 Safety: a config is data.  Reading one imports nothing; the only code that runs is what it names
 (``build``, a data ``generator``), when the network is built or the data generated, and that must be a file
@@ -45,6 +45,7 @@ Every problem is one :class:`UserError` naming the file.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from functools import cached_property
@@ -80,6 +81,16 @@ PRETRAIN_DEFAULTS = {"epochs": 6, "lr": 3e-3, "batch_size": 128, "weight_decay":
 # wider, with batch norms (folded away at export).  docs/figures/first_hour.json.  1-D windows keep the
 # library's codec.
 USER_IMAGE_CODEC = {"channels": (32, 64, 64), "hidden": 256, "norm": True}
+
+
+def size_scaled_lam(input_shape: tuple[int, ...]) -> float:
+    """lambda of a recipe file without [sweep] lam: 1 / (values per input), to one significant digit.
+
+    The reconstruction term sums the squared error over the input's values, so a fixed lambda weighs it more
+    the larger the input (lambda 0.01 on 32 x 32 photos made it about half the objective and cost accuracy);
+    1 / n weighs it as the per-value MSE, whatever the input's size (MNIST's 784 pixels and 32 x 32: 0.001;
+    4 x 64 sensor windows: 0.004; 3 x 224 x 224: 7e-06).  docs/figures/first_hour.json."""
+    return float(f"{1 / math.prod(input_shape):.0e}")
 
 
 def _type_names(types: tuple[type, ...]) -> str:
@@ -217,8 +228,7 @@ class ConfigRecipe(Recipe):
         sweep = cfg.get("sweep", {})
         if "z" in sweep:
             self.default_zs = tuple(sweep["z"])
-        if "lam" in sweep:
-            self.default_lam = float(sweep["lam"])
+        self.default_lam = float(sweep["lam"]) if "lam" in sweep else size_scaled_lam(self.input_shape)
         # checked now, imported only when the network is built: reading a recipe runs nothing it names
         if "build" in m:
             check_spec(m["build"], self.base, "build", self.where)
