@@ -191,13 +191,14 @@ def main(argv: list[str] | None = None) -> int:
                        "--out", "runs/layer1"])
     step("export", ["export", str(cut_point(work).relative_to(work)), "--target", "edgetpu"])
     sequence, sequence_cpu = time.time() - t1, children_cpu() - c1
-    stuck_line = None
-    if not args.skip_stuck:
-        out = step("stuck", ["train", "mynet.toml", "--scheme", "tasknet", "--z", "4", "--lr", "10",
-                             "--out", "runs/lr10"])
-        errors = [ln for ln in out.splitlines() if ln.startswith("error")]
-        stuck_line = errors[0] if len(errors) == 1 else None
-    return summarise(work, steps, described, user_acc, (sequence, sequence_cpu), prep, stuck_line, args)
+    timing = (sequence, sequence_cpu)
+    if args.skip_stuck:
+        return summarise(work, steps, described, user_acc, timing, prep, None, args)
+    summarise(work, steps, described, user_acc, timing, prep, None, args)  # recorded now, completed below
+    out = step("stuck", ["train", "mynet.toml", "--scheme", "tasknet", "--z", "4", "--lr", "10",
+                         "--out", "runs/lr10"])
+    errors = [ln for ln in out.splitlines() if ln.startswith("error")]
+    return summarise(work, steps, described, user_acc, timing, prep, errors[0] if len(errors) == 1 else None, args)
 
 
 def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: float, timing: tuple[float, float],
@@ -230,7 +231,7 @@ def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: flo
         "logs without carriage returns": carriage == 0,
         "every command exit 0": all(s["exit_code"] == 0 for k, s in steps.items() if k != "stuck"),
     }
-    if not args.skip_stuck:
+    if "stuck" in steps:
         targets["--lr 10 ends STUCK, exit 3, one line"] = steps["stuck"]["exit_code"] == 3 and stuck_line is not None
     figures = {
         "user_net_test_accuracy_own_loop": user_acc, "f_test_accuracy": f_acc, "f_valid_accuracy": task["valid_accuracy"],
