@@ -170,6 +170,17 @@ def default_out(recipe, data_dir: str | None) -> str:
 
 
 DEMO_ZS, DEMO_EPOCHS = (1, 3), 2
+# The rise of the recipe's full-budget Z = 1 point (15% of 8 epochs of 391 batches): with 15% of the demo's
+# 2 epochs the one byte settled on a poor code book (86.84% vs 98.61%).  docs/figures/demo.json.
+DEMO_RISE_STEPS = 469
+
+
+def demo_options(recipe):
+    """The demo's training options: DEMO_EPOCHS epochs a point, rising to the peak learning rate over
+    DEMO_RISE_STEPS steps."""
+    from tasknet_edge.train.points import train_options
+
+    return train_options(recipe, epochs=DEMO_EPOCHS, rise_steps=DEMO_RISE_STEPS)
 
 
 def run_sweep(recipe, schemes, zs, lams, out, *, cut=None, opts=None, force=False, jobs=1,
@@ -208,7 +219,6 @@ def demo_cmd(out: str, no_export: bool, do_pretrain: bool, threads: int) -> None
     Z = 3 codec exported for the Edge TPU and checked with the emulated compiler."""
     from tasknet_edge.models.store import pretrain, shipped_task_model
     from tasknet_edge.recipes import get_recipe
-    from tasknet_edge.train.points import train_options
 
     _set_threads(threads)
     recipe = get_recipe("mnist")
@@ -219,7 +229,7 @@ def demo_cmd(out: str, no_export: bool, do_pretrain: bool, threads: int) -> None
     # DEMO_EPOCHS epochs (not the recipe's 5/8) and two Z keep the demo short; the points train two at a time
     # (tasknet's chain sets the pace, so its Z = 3 starts speculatively beside Z = 1's end: sweep.schedule).
     run_sweep(recipe, ["tasknet", "task-agnostic"], list(DEMO_ZS), [0.01], out,
-              opts=train_options(recipe, epochs=DEMO_EPOCHS), jobs=2)
+              opts=demo_options(recipe), jobs=2)
     if no_export:
         return
     from tasknet_edge.cli.cmd_export import export_cmd

@@ -119,6 +119,35 @@ def test_point_config_records_the_built_message_kind():
     assert not same_config({**cfg, "message": "auto"}, cfg, {"message": "categorical"})  # v2 names its kind
 
 
+def test_rise_steps_set_the_one_cycle_peak_and_only_a_given_rise_enters_the_config():
+    """--rise-steps moves the peak learning rate to that step (at most 90% in); left at its default (15%),
+    the resume key is the one recorded before the option existed.  The demo keeps the full-budget rise."""
+    from tasknet_edge.cli.cmd_train import DEMO_EPOCHS, DEMO_RISE_STEPS, demo_options
+
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.train.budget import rise_fraction
+    from tasknet_edge.train.points import point_config
+
+    for rise, total in ((None, 782), (469, 782), (5000, 782)):
+        opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1.0, total_steps=total,
+                                                    pct_start=rise_fraction(rise, total))
+        lrs = []
+        for _ in range(total):
+            lrs.append(opt.param_groups[0]["lr"])
+            opt.step()
+            sched.step()
+        peak = int(np.argmax(lrs))
+        assert abs(peak - {None: 0.15 * total, 469: 469, 5000: 0.9 * total}[rise]) <= 2, (rise, peak)
+    cfg = point_config("mnist", "tasknet", 1, 0.01, None, TrainOptions())
+    assert "rise_steps" not in cfg
+    assert point_config("mnist", "tasknet", 1, 0.01, None, TrainOptions(rise_steps=469))["rise_steps"] == 469
+    demo = demo_options(get_recipe("mnist"))
+    assert demo.epochs == DEMO_EPOCHS and demo.rise_steps == DEMO_RISE_STEPS == round(0.15 * 8 * 391)
+    with pytest.raises(Exception, match="rise steps"):
+        TrainOptions(rise_steps=0).validate()
+
+
 def test_task_loss_is_zero_only_when_outputs_agree():
     y = torch.randn(8, 10)
     assert float(task_loss("classification", y, y)) == pytest.approx(0.0, abs=1e-6)

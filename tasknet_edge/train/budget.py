@@ -31,3 +31,8 @@ def user_train_defaults(train: dict) -> dict:
     if "epochs" in train:
         base.pop("steps")
     return {**base, **train}
+
+
+def rise_fraction(rise_steps: int | None, total_steps: int) -> float:
+    """The one-cycle schedule's ``pct_start``: 15% of the steps, or ``rise_steps`` of them (at most 90%)."""
+    return 0.15 if rise_steps is None else min(rise_steps / max(total_steps, 1), 0.9)

@@ -79,6 +79,11 @@ class TrainOptions:
         "and both: 4x the split; the task targets are f's outputs on each view); auto (flips for a training "
         "split of at most 20,000 images, else none).",
         str, AUGMENTS))
+    # None: the rise is 15% of the point's steps.  A short schedule rises (and anneals) so fast that one
+    # categorical byte settles on a poor code book; the demo keeps its full-budget run's rise.
+    rise_steps: int | None = field(default=None, metadata=_cli(
+        "Optimizer steps of the one-cycle schedule's rise to the peak learning rate (default: 15% of the "
+        "point's steps; at most 90% of them).", int))
     # None or 0: the whole budget.  Counted in validation evaluations (one after each epoch): a small split
     # trained for a budget in steps has many (first hour: 96), a large one a few.
     patience: int | None = field(default=None, metadata=_cli(
@@ -121,6 +126,10 @@ class TrainOptions:
         check_int("max restarts", self.max_restarts, 0, MAX_RESTARTS)
         if self.patience is not None:
             check_int("patience", self.patience, 0, MAX_EPOCHS)
+        if self.rise_steps is not None:
+            from tasknet_edge.train.budget import MAX_STEPS
+
+            check_int("rise steps", self.rise_steps, 1, MAX_STEPS)
 
 
 def check_int(name: str, value: Any, low: int, high: int | None) -> int:

@@ -28,7 +28,7 @@ from tasknet_edge.codec.schemes import Scheme, effective_lam, get_scheme, refine
 from tasknet_edge.errors import UserError
 from tasknet_edge.store.artifacts import load_checkpoint, save_checkpoint
 
-from .budget import batches_per_epoch, epochs_for_steps
+from .budget import batches_per_epoch, epochs_for_steps, rise_fraction
 from .context import TrainingContext, evaluate, make_codec
 from .early_stop import EarlyStopping, reconstruction_score, validation_score
 from .hardware import peak_rss_mib, use_bf16
@@ -115,7 +115,8 @@ def new_attempt(ctx: TrainingContext, scheme: Scheme, z: int, opts: TrainOptions
     prior = MessagePrior(z) if opts.rate_weight > 0 else None
     params = list(codec.parameters()) + (list(task_net.parameters()) if scheme.trains_task else [])
     opt = torch.optim.Adam(params, lr=lr)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total_steps, pct_start=0.15)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total_steps,
+                                                pct_start=rise_fraction(opts.rise_steps, total_steps))
     return Attempt(codec, task_net, task_net if scheme.trains_task else ctx.suffix, prior, opt, sched, gen,
                    scheme.trains_task)
 

@@ -57,6 +57,8 @@ def point_config(recipe_name: str, scheme: str, z: int | None, lam: float, cut: 
     o.pop("progress")
     for folded in ("baseline_epochs", "categorical_epochs"):  # folded into epochs
         o.pop(folded)
+    if o["rise_steps"] is None:  # the default schedule: configs recorded before the option still match
+        o.pop("rise_steps")
     if o["steps"] is not None:  # a budget in steps derives its epochs from the data
         o["epochs"] = None
     sch = get_scheme(scheme)
