@@ -305,6 +305,7 @@ def test_tasknet_init_writes_a_recipe_that_runs_or_refuses_in_one_line(tmp_path)
     text = toml.read_text()
     assert "input_shape = [1, 16, 16]" in text and 'classes = ["dark", "light", "mid"]' in text
     assert "#   layer2       32x4x4" in text and "args = { num_classes = 3, in_channels = 1 }" in text
+    assert "lambda is 1 / (values per input): 0.004 here" in text  # 1 / 256 pixels
     shown = json.loads(run("recipes", "show", str(toml), "--resolve").output)
     assert shown["num_classes"] == 3 and shown["input_shape"] == [1, 16, 16] and "layer1" in shown["cuts"]
     again = run("init", "--model", str(tmp_path / "usernet.py:build"), "--data", str(tmp_path / "photos"))
