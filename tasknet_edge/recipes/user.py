@@ -87,9 +87,9 @@ def size_scaled_lam(input_shape: tuple[int, ...]) -> float:
     """lambda of a recipe file without [sweep] lam: 1 / (values per input), to one significant digit.
 
     The reconstruction term sums the squared error over the input's values, so a fixed lambda weighs it more
-    the larger the input (lambda 0.01 on 32 x 32 photos made it about half the objective and cost accuracy);
-    1 / n weighs it as the per-value MSE, whatever the input's size (MNIST's 784 pixels and 32 x 32: 0.001;
-    4 x 64 sensor windows: 0.004; 3 x 224 x 224: 7e-06).  docs/figures/first_hour.json."""
+    the larger the input (0.01 on 32 x 32 photos: about half the objective; on 3 x 224 x 224 it would be
+    nearly all of it); 1 / n weighs it as the per-value MSE, whatever the input's size (MNIST's 784 pixels and
+    32 x 32: 0.001; 4 x 64 sensor windows: 0.004; 3 x 224 x 224: 7e-06).  docs/figures/first_hour.json."""
     return float(f"{1 / math.prod(input_shape):.0e}")
 
 
