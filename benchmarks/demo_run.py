@@ -56,7 +56,7 @@ def summarise(demo: Path, wall: float, cpu: float, loads: tuple[float, float], f
     points = json.loads((demo / "results.json").read_text())["points"]
     acc = {(p["scheme"], p["z"]): p["test_accuracy"] for p in points}
     rep = json.loads((demo / "tasknet_z3_lam0.01" / "export_edgetpu" / "export.json").read_text())
-    unc = next(p["test_accuracy"] for p in points if p["scheme"] == "uncompressed")
+    unc = points[0]["uncompressed_test_accuracy"]  # f on the raw input (the table's reference row)
 
     def pct(x: float) -> str:
         return f"{100 * x:.2f}%"

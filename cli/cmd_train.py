@@ -171,7 +171,7 @@ def default_out(recipe, data_dir: str | None) -> str:
 
 DEMO_ZS, DEMO_EPOCHS = (1, 3), 2
 # The rise of the recipe's full-budget Z = 1 point (15% of 8 epochs of 391 batches): with 15% of the demo's
-# 2 epochs the one byte settled on a poor code book (86.84% vs 98.61%).  docs/figures/demo.json.
+# 2 epochs the one byte settled on a poor code book (86.84% vs 98.61%; with this rise 97.79%, demo.json).
 DEMO_RISE_STEPS = 469
 
 
