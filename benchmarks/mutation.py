@@ -259,6 +259,10 @@ KILLED_AFTER_RUN = {
     "tasknet_edge.codec.schemes.x_get_scheme__mutmut_9": "tests/test_schemes.py::test_the_schemes_and_their_flags",
     **dict.fromkeys((f"tasknet_edge.train.sweep.x__run__mutmut_{n}" for n in (12, 23, 34, 36, 39, 42)), FLOOR_TEST),
     "tasknet_edge.link.frame.x__checked_head__mutmut_72": "tests/test_frame.py::test_refusals_say_what_is_wrong",
+    **dict.fromkeys(("tasknet_edge.link.frame.x__checked_head__mutmut_1", "tasknet_edge.link.frame.x_encode__mutmut_10",
+                     "tasknet_edge.link.frame.x_read_plan__mutmut_35"),
+                    "tests/test_frame.py::test_the_bounds_themselves_are_inside_codec_zero_the_largest_frame_and_a_short_"
+                    "message_named"),
     **dict.fromkeys(("tasknet_edge.check.judge.x\u01c1Judge\u01c1is_output_edge__mutmut_9",
                      "tasknet_edge.check.judge.x\u01c1Judge\u01c1is_output_edge__mutmut_14",
                      "tasknet_edge.check.judge.x\u01c1Judge\u01c1is_output_edge__mutmut_17",

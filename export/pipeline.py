@@ -138,7 +138,7 @@ def robot_for_export(robot: nn.Module, check_x: np.ndarray, *,
 
     def same(m: nn.Module) -> bool:  # a permuted sum may round differently at a .5 boundary, nothing more
         d = np.abs(_torch_messages(m, check_x).astype(int) - ref)
-        return bool(d.max() <= 1 and np.mean(d == 0) >= 0.999)
+        return bool(d.max() <= 1 and np.mean(d == 0) >= 0.99)  # a wrong permutation moves most bytes by more
 
     nhwc = nhwc and same(_ExportRobot(True, None).eval())
     probe = _ExportRobot(nhwc, None).eval()

@@ -227,3 +227,19 @@ def test_planning_answers_are_checked():
     for bad in (b"", f.PLAN_ACK, b"\x12\x00" + bytes(7), b"\x12\x00" + np.array([np.nan, 0], "<f4").tobytes()):
         with pytest.raises(f.FrameError):
             f.read_plan_answer(bad)
+
+
+def test_the_bounds_themselves_are_inside_codec_zero_the_largest_frame_and_a_short_message_named():
+    """Each bound accepts its own edge: codec id 0, a frame of exactly MAX_FRAME bytes (256 messages of
+    MAX_PAYLOAD bytes, tagged), and a wrong-sized obstacle message is refused naming its real size."""
+    assert f.decode(f.encode(0, 5, [b"ab"])) == f.Frame(0, 5, [b"ab"])
+    key = b"k" * 32
+    payloads = [bytes([i]) * f.MAX_PAYLOAD for i in range(f.MAX_BATCH)]
+    big = f.encode(3, 0, payloads, tag_key=key, key_expr="robots/r0")
+    assert len(big) == f.MAX_FRAME
+    assert f.decode(big, tag_key=key, key_expr="robots/r0").payloads == payloads
+    with pytest.raises(f.FrameError, match=f"exceeds {f.MAX_FRAME} B") as e:
+        f.decode(big + b"\0", tag_key=key, key_expr="robots/r0")
+    assert e.value.kind == "oversized"
+    with pytest.raises(f.FrameError, match=r"^obstacle message of 3 B, this codec sends 4 B$"):
+        f.read_plan(f.plan_obstacle(b"abc"), 4)
