@@ -1,6 +1,7 @@
 """The figures of finished ``tasknet plan`` runs, recorded: for each run folder, the command it ran (from its
 manifest), the chosen point and its one-line reason, the test figure of the chosen point against f's, the
-exported pair's deployed int8 figure, and the plan's own seconds.  It reads what ``tasknet plan`` wrote into
+exported pair's deployed int8 figure, every candidate trained at each rung it reached (validation score and the
+bytes it would send: int8, and entropy-coded as estimated or measured), and the plan's own seconds.  It reads what ``tasknet plan`` wrote into
 ``--out`` (plan.json, manifest.json, export/export.json) and computes nothing itself.
 
     python -m tasknet_edge.benchmarks.plan_runs runs/plan-terrain4 runs/plan-entropy [--figures docs/figures]
@@ -38,6 +39,15 @@ def rows_of(run: Path) -> list[tuple[str, str]]:
         e = read_json(export, "export report")
         rows.append((f"{what}: exported", f"{e['ops_on_edgetpu']}/{e['ops_total']} ops mapped (emulated), deployed int8 "
                                           f"test {100 * e['int8_test_accuracy']:.2f}% on {e['test_samples']} samples"))
+    for r in plan.get("rows", []):  # every candidate trained, at each rung it reached
+        if r.get("valid_score") is None:
+            continue
+        int8 = r.get("int8_bytes", r["message_bytes"])  # runs before entropy-coded blocks: int8 frames only
+        sent = f"{int8} B int8" + (f", entropy-coded ~{r['entropy_bytes']:.2f} B ({r['entropy_source']})"
+                                              if r.get("entropy_bytes") is not None else "")
+        rows.append((f"{what}: {r['label']}, rung {r['rung']} ({r['steps']} steps)",
+                     f"valid {100 * r['valid_score']:.2f}%{' STUCK' if r.get('stuck') else ''}, {sent}, sent "
+                     f"{r.get('wire_bytes', int8):g} B, {'passes' if r.get('passes') else 'does not pass'}"))
     t = plan["timing"]
     rows.append((f"{what}: the plan's cost", f"{t['points']} points trained ({t['reused_points']} reused), "
                                              f"{t['cpu_seconds']:.0f} CPU s, {t['wall_seconds']:.0f} s wall"))
