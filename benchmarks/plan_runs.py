@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from tasknet_edge.bench.figures import record
+from tasknet_edge.deploy_plan.wire import bytes_text
 from tasknet_edge.errors import UserError
 from tasknet_edge.store.artifacts import read_json
 
@@ -42,12 +43,11 @@ def rows_of(run: Path) -> list[tuple[str, str]]:
     for r in plan.get("rows", []):  # every candidate trained, at each rung it reached
         if r.get("valid_score") is None:
             continue
-        int8 = r.get("int8_bytes", r["message_bytes"])  # runs before entropy-coded blocks: int8 frames only
-        sent = f"{int8} B int8" + (f", entropy-coded ~{r['entropy_bytes']:.2f} B ({r['entropy_source']})"
-                                              if r.get("entropy_bytes") is not None else "")
+        coded = f" (entropy-coded it would be ~{r['entropy_bytes']:.2f} B, {r['entropy_source']})" \
+            if r.get("entropy_bytes") is not None and r.get("encoding", "int8") == "int8" else ""
         rows.append((f"{what}: {r['label']}, rung {r['rung']} ({r['steps']} steps)",
-                     f"valid {100 * r['valid_score']:.2f}%{' STUCK' if r.get('stuck') else ''}, {sent}, sent "
-                     f"{r.get('wire_bytes', int8):g} B, {'passes' if r.get('passes') else 'does not pass'}"))
+                     f"valid {100 * r['valid_score']:.2f}%{' STUCK' if r.get('stuck') else ''}; sent as "
+                     f"{bytes_text(r)}{coded}; {'passes' if r.get('passes') else 'does not pass'}"))
     t = plan["timing"]
     rows.append((f"{what}: the plan's cost", f"{t['points']} points trained ({t['reused_points']} reused), "
                                              f"{t['cpu_seconds']:.0f} CPU s, {t['wall_seconds']:.0f} s wall"))
