@@ -7,6 +7,7 @@ import sys
 import click
 from tasknet_edge.cli.constraint_types import BLOCK, DROP, DURATION, LINK, MESSAGE_RATE, MILLISECONDS, SIZE
 from tasknet_edge.cli.main import top
+from tasknet_edge.cli.workers import JOBS, THREADS
 
 
 @top
@@ -44,13 +45,13 @@ from tasknet_edge.cli.main import top
               "model needed): what is feasible, and why the rest is not.")
 @click.option("--export/--no-export", "export", default=True, show_default=True,
               help="Export the chosen point for the Edge TPU ('tasknet export').")
-@click.option("--jobs", type=click.IntRange(1, 64), default=1, show_default=True, help="Points trained at once "
-              "(worker processes).")
+@click.option("--jobs", type=JOBS, default="1", show_default=True, help="Points trained at once "
+              "(worker processes; auto: one per CPU core). The plan trains in waves of this many points.")
 @click.option("--cluster", default=None, metavar="local:N|tcp://HOST:PORT", help="Train the points on a Dask "
               "cluster, as 'tasknet train --cluster'.")
 @click.option("--out", default=None, type=click.Path(file_okay=False), help="Output directory (default "
               "runs/plan-<recipe>); its points are reused by a later plan.")
-@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="CPU threads for torch.")
+@THREADS
 def plan_cmd(recipe: str, link_bps: float, rate_hz: float, robot_ms: float | None, max_drop: float, on_chip,
              budget: float | None, block: int, cuts: str | None, zs: str | None, messages: str, steps: int | None, rungs: int,
              eta: float, limit: int | None, test_limit: int | None, check: bool, cost_only: bool, export: bool, jobs: int,

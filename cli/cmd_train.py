@@ -7,21 +7,11 @@ from pathlib import Path
 
 import click
 from tasknet_edge.cli.main import top
+from tasknet_edge.cli.workers import JOBS, THREADS, set_threads
 
 
 def _echo(msg: str) -> None:
     click.echo(msg, err=False)
-
-
-THREADS = click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
-                       help="CPU threads for torch. Small models train fastest on one; on a shared machine "
-                            "OpenMP spinning makes extra threads many times slower.")
-
-
-def _set_threads(n: int) -> None:
-    import torch
-
-    torch.set_num_threads(n)
 
 
 @top
@@ -62,7 +52,7 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
         if epochs is not None:
             check_int("epochs", epochs, 1, MAX_EPOCHS)
         check_seed(seed)
-        _set_threads(threads)
+        set_threads(threads)
         native(epochs=epochs, seed=seed, force=force, log=_echo)
         return
     if getattr(r, "train_point", None) is not None:
@@ -70,7 +60,7 @@ def pretrain_cmd(recipe: str, epochs: int | None, data_dir: str | None, limit: i
     if epochs is not None:
         check_int("epochs", epochs, 1, MAX_EPOCHS)
     check_seed(seed)
-    _set_threads(threads)
+    set_threads(threads)
     if weights is not None:
         from tasknet_edge.models.store import adopt
 
@@ -110,9 +100,9 @@ def _train_options(cmd):
 @_train_options
 @click.option("--force", is_flag=True, help="Retrain finished points.")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
-@click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
-              help="Train this many points at once, in worker processes of one thread each (e.g. the number "
-                   "of CPU cores).")
+@click.option("--jobs", type=JOBS, default="auto", show_default=True,
+              help="Train this many points at once, in worker processes of one thread each; auto: one per CPU "
+                   "core (at most one per point; a single point trains in this process).")
 @click.option("--cluster", default=None, metavar="local:N|tcp://HOST:PORT",
               help="Train the points on a Dask cluster instead: local:N (N one-thread worker processes on "
                    "127.0.0.1) or tcp://HOST:PORT (a running 'dask scheduler'); --jobs is then ignored.")
@@ -155,7 +145,7 @@ def train_cmd(recipe: str, schemes: str, zs: str | None, lams: str | None, cut: 
         cluster_opts = ClusterOptions(parse_cluster(cluster), shared_home=shared_home, dashboard=dashboard)
     elif shared_home or dashboard:
         raise UserError("--shared-home and --dashboard go with --cluster (local:N or tcp://HOST:PORT)")
-    _set_threads(threads)
+    set_threads(threads)
     run_sweep(r, scheme_list, z_list, lam_list, out or default_out(r, opts.data_dir), cut=cuts, opts=opts,
               force=force, jobs=jobs, cluster=cluster_opts)
 
@@ -220,7 +210,7 @@ def demo_cmd(out: str, no_export: bool, do_pretrain: bool, threads: int) -> None
     from tasknet_edge.models.store import pretrain, shipped_task_model
     from tasknet_edge.recipes import get_recipe
 
-    _set_threads(threads)
+    set_threads(threads)
     recipe = get_recipe("mnist")
     if do_pretrain:
         pretrain(recipe, log=_echo)

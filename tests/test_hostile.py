@@ -914,6 +914,7 @@ FILE_PROBES = [
     FileProbe("pretrain-lr-zero", bad(extra="[pretrain]\nlr = 0"), ("[pretrain] lr",)),
     FileProbe("codec-channels-string", bad(extra='[codec]\nchannels = ["x"]', cmd=train), ("[codec] channels",)),
     FileProbe("codec-channels-empty", bad(extra="[codec]\nchannels = []", cmd=train), ("[codec] channels",)),
+    FileProbe("codec-depth-1e6", bad(extra="[codec]\ndepth = 1000000", cmd=train), ("[codec] depth", "4")),
     FileProbe("sweep-z-string", bad(extra='[sweep]\nz = ["a"]', cmd=train), ("[sweep] z",)),
     FileProbe("args-datetime", bad('build = "net.py:build"\nargs = { num_classes = 1979-05-27T07:32:00Z }'),
               ("[model] args", "datetime")),

@@ -69,8 +69,11 @@ class Encoder(nn.Module):
     """
 
     def __init__(self, in_shape: Sequence[int], z: int, channels: Sequence[int] = (16, 32),
-                 hidden: int = 128, variational: bool = False, norm: bool = False, message: str = "scalar"):
+                 hidden: int = 128, variational: bool = False, norm: bool = False, message: str = "scalar",
+                 depth: int = 1):
         super().__init__()
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, not {depth}")
         if variational and not kind(message).continuous:
             raise ValueError("a variational (task-agnostic VAE) codec needs scalar messages")
         self.message = message
@@ -79,6 +82,10 @@ class Encoder(nn.Module):
         layers: list[nn.Module] = []
         for ch in channels:
             layers += [nn.Conv2d(c, ch, 3, stride=2, padding=1), *_norm(norm, ch, 2), nn.ReLU()]
+            # depth > 1: stride-1 convolutions after each strided one, so a photo's texture is read before
+            # it is pooled away (a 4-value code must say what f would)
+            for _ in range(depth - 1):
+                layers += [nn.Conv2d(ch, ch, 3, stride=1, padding=1), *_norm(norm, ch, 2), nn.ReLU()]
             c, h, w = ch, math.ceil(h / 2), math.ceil(w / 2)
         self.convs = nn.Sequential(*layers)
         self.conv_shape = (c, h, w)
@@ -160,7 +167,7 @@ class Codec(nn.Module):
 
     def __init__(self, in_shape: Sequence[int], z: int, channels: Sequence[int] = (16, 32),
                  hidden: int = 128, variational: bool = False, out_activation: str = "none", norm: bool = False,
-                 message: str = "scalar", softmax_gain: bool = False):
+                 message: str = "scalar", softmax_gain: bool = False, depth: int = 1):
         super().__init__()
         # Every constructor argument, stored in checkpoints: a run is rebuilt from what it was built with,
         # never from today's defaults (a later change of a default cannot silently break an old run).
@@ -169,8 +176,10 @@ class Codec(nn.Module):
                        "norm": bool(norm), "message": str(message)}
         if softmax_gain:  # only when set, so the configs (and state dicts) of earlier codecs stay as they were
             self.config["softmax_gain"] = True
+        if depth != 1:  # likewise
+            self.config["depth"] = int(depth)
         self.in_shape = tuple(in_shape)
-        self.encoder = Encoder(in_shape, z, channels, hidden, variational, norm, message)
+        self.encoder = Encoder(in_shape, z, channels, hidden, variational, norm, message, depth)
         self.decoder = Decoder(in_shape, z, self.encoder.conv_shape, channels, hidden, out_activation, norm,
                                message)
         self.variational = variational

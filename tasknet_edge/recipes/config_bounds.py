@@ -116,6 +116,8 @@ def _check_codec(c: dict[str, Any], where: str) -> None:
             _int(where, f"[codec] channels[{i}]", v, 1, 1024)
     if "hidden" in c:
         _int(where, "[codec] hidden", c["hidden"], 1, 65536)
+    if "depth" in c:
+        _int(where, "[codec] depth", c["depth"], 1, 4)
     if c.get("out_activation", "none") not in ("none", "sigmoid"):
         raise UserError(f"{where}: [codec] out_activation {c['out_activation']!r}; valid: none, sigmoid")
 

@@ -31,7 +31,7 @@ A TOML recipe (all paths relative to the file)::
     [pretrain]  epochs, lr, batch_size, weight_decay, label_smoothing, augment (none|shift|fliprot)
     [train]     any 'tasknet train' option (epochs, steps, temperature, ...): the recipe's defaults
                 (without epochs or steps: tasknet_edge.train.budget.USER_TRAIN_DEFAULTS, a budget in steps)
-    [codec]     channels, hidden, out_activation (none|sigmoid), norm (over the Codec's defaults; without
+    [codec]     channels, hidden, out_activation (none|sigmoid), norm, depth (over the Codec's defaults; without
                 a [codec] table, image inputs get USER_IMAGE_CODEC, a codec that reads photos well)
     [sweep]     z = [1, 3, 8], lam = 0.01 (without lam: size_scaled_lam of input_shape)
 
@@ -70,7 +70,8 @@ SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
     "pretrain": {"epochs": (int,), "lr": (float, int), "batch_size": (int,), "weight_decay": (float, int),
                  "label_smoothing": (float, int), "augment": (str,), "max_shift": (int,)},
     "train": {},  # checked against the TrainOptions schema
-    "codec": {"channels": (list,), "hidden": (int,), "out_activation": (str,), "norm": (bool,)},
+    "codec": {"channels": (list,), "hidden": (int,), "out_activation": (str,), "norm": (bool,),
+              "depth": (int,)},
     "sweep": {"z": (list,), "lam": (float, int)},
 }
 REQUIRED = {"recipe": ("name",), "model": (), "data": ("format",)}
@@ -78,9 +79,9 @@ AUGMENTS = ("none", "shift", "fliprot")
 PRETRAIN_DEFAULTS = {"epochs": 6, "lr": 3e-3, "batch_size": 128, "weight_decay": 1e-4, "augment": "none"}
 # The codec of a recipe file's image inputs (H and W > 1) without a [codec] table: at Z = 4 on the input
 # the encoder alone must read the photo as well as f does, which the library's narrow (16, 32) one did not;
-# wider, with batch norms (folded away at export).  docs/figures/first_hour.json.  1-D windows keep the
-# library's codec.
-USER_IMAGE_CODEC = {"channels": (32, 64, 64), "hidden": 256, "norm": True}
+# wider, deeper (a stride-1 convolution after each strided one), with batch norms (folded away at export).
+# docs/figures/first_hour.json.  1-D windows keep the library's codec.
+USER_IMAGE_CODEC = {"channels": (32, 64, 64), "hidden": 256, "norm": True, "depth": 2}
 
 
 def size_scaled_lam(input_shape: tuple[int, ...]) -> float:
