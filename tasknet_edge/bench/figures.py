@@ -60,12 +60,13 @@ def machine() -> str:
 
 
 def record(benchmark: str, command: str, rows: list[tuple[str, str]], *, out_dir: str | os.PathLike | None = None,
-           extra: dict[str, Any] | None = None) -> Path:
-    """Write the figures of one benchmark run (replacing that benchmark's earlier record)."""
+           extra: dict[str, Any] | None = None, measured: tuple[str, str] | None = None) -> Path:
+    """Write the figures of one benchmark run (replacing that benchmark's earlier record).  ``measured``:
+    (date, machine) of a run recorded again from its files, which were measured then, not now."""
     d = Path(out_dir) if out_dir is not None else DEFAULT_DIR
     d.mkdir(parents=True, exist_ok=True)
-    rec = {"benchmark": benchmark, "command": command,
-           "measured": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d"), "machine": machine(),
+    date, where = measured or (_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d"), machine())
+    rec = {"benchmark": benchmark, "command": command, "measured": date, "machine": where,
            "versions": versions(), "rows": [{"what": w, "figure": f} for w, f in rows], **(extra or {})}
     return write_json(d / f"{benchmark}.json", rec)
 
