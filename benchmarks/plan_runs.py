@@ -1,6 +1,6 @@
 """The figures of finished ``tasknet plan`` runs, recorded: for each run folder, the command it ran (from its
 manifest), the chosen point and its one-line reason, the test figure of the chosen point against f's, the
-exported pair's deployed int8 figure, every candidate trained at each rung it reached (validation score and the
+exported pair's deployed int8 figure, f's validation score the plan compared with, every candidate trained at each rung it reached (validation score and the
 bytes it would send: int8, and entropy-coded as estimated or measured), and the plan's own seconds.  It reads what ``tasknet plan`` wrote into
 ``--out`` (plan.json, manifest.json, export/export.json) and computes nothing itself.
 
@@ -34,7 +34,8 @@ def rows_of(run: Path) -> list[tuple[str, str]]:
     cmd = "tasknet " + " ".join(shlex.quote(a) for a in argv)
     what = f"tasknet plan {plan['recipe']} ({cmd})"
     rows = [(f"{what}: chosen", chosen["reason"]),
-            (f"{what}: test, chosen point only", f"{100 * chosen['test_score']:.2f}% (f {100 * chosen['f_test_score']:.2f}%)")]
+            (f"{what}: test, chosen point only", f"{100 * chosen['test_score']:.2f}% (f {100 * chosen['f_test_score']:.2f}%; "
+                                                 f"f on validation {100 * plan['f_valid_score']:.2f}%)")]
     export = run / "export" / "export.json"
     if export.is_file():
         e = read_json(export, "export report")
@@ -49,8 +50,10 @@ def rows_of(run: Path) -> list[tuple[str, str]]:
                      f"valid {100 * r['valid_score']:.2f}%{' STUCK' if r.get('stuck') else ''}; sent as "
                      f"{bytes_text(r)}{coded}; {'passes' if r.get('passes') else 'does not pass'}"))
     t = plan["timing"]
+    point_cpu = f", {t['points_train_cpu_seconds']:.0f} CPU s" if "points_train_cpu_seconds" in t else ""  # newer plans
     rows.append((f"{what}: the plan's cost", f"{t['points']} points trained ({t['reused_points']} reused), "
-                                             f"{t['cpu_seconds']:.0f} CPU s, {t['wall_seconds']:.0f} s wall"))
+                                             f"{t['points_train_seconds']:.0f} s of point training{point_cpu}; "
+                                             f"the plan {t['cpu_seconds']:.0f} CPU s, {t['wall_seconds']:.0f} s wall"))
     return rows
 
 
