@@ -50,7 +50,7 @@ _DROP = [re.compile(p) for p in (
     r"\b1\s?/\s?\d+\b",                                     # a fraction 1/N: a scale, not a count
     r"--[a-z][\w-]*(?:[ =](?!-)[^\s,;)`]+)?",                # an option and its value
     r"==\S+|\b\d+\.\d+\.\d+\b|\b\d{4}-\d{2}-\d{2}\b",        # pins, versions, dates
-    r"\b(?:Python|compiler|edgetpu_compiler|tflite-runtime|numpy|torch|version)\s+\d+(?:\.\d+)?",
+    r"\b(?:Python|compiler|edgetpu_compiler|tflite-runtime|numpy|torch|version)\s+\(?\d+(?:\.\d+)?",
     r"[\w./-]*[A-Za-z_][\w-]*\.(?:json|md|py|png|txt|csv|toml|pt2?|tflite|onnx)\b",  # file names
     r"\b(?:Z|T|n|m|lambda|lam|seed|seeds|dropout|eta|temperature|rate weight|rate|W|N)\s?=?\s?\d[\d.,]*(?:\s?(?:/|,|and)\s?\d[\d.,]*)*",
     r"\bload(?: average of)?\s+\d[\d.]*(?:\s?[-–]\s?\d[\d.]*)?",
