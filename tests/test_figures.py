@@ -93,3 +93,40 @@ def test_the_codecs_bench_records_the_plot_make_figures_draws(tmp_path):
     assert spec["file"] == "docs/bench_codecs_mnist.png" and by["WebP"]["line"] and not by["PNG"]["line"]
     assert by["tasknet categorical"]["points"] == [[1.0, 98.61, "Z=1"]]
     assert figures.draw(spec, tmp_path / "c.png").stat().st_size > 1000
+
+
+def test_every_figure_the_readme_and_docs_quote_is_in_a_record_they_cite():
+    from pathlib import Path
+
+    from tasknet_edge.bench import figures_audit
+
+    missing, read = figures_audit.unmatched(Path(__file__).resolve().parents[1])
+    assert read > 300, "the audit read almost no figures: its extraction broke"
+    assert not missing, "figures in no record they cite (python -m tasknet_edge.bench.figures_audit):\n" + "\n".join(
+        map(str, missing))
+
+
+def test_the_audit_passes_a_recorded_figure_in_any_rounding_and_fails_an_invented_one(tmp_path, capsys):
+    from tasknet_edge.bench import figures_audit
+
+    (tmp_path / "docs" / "figures").mkdir(parents=True)
+    figures.record("b1", "python -m x", [("speed", "113.8x fewer bytes")], out_dir=tmp_path / "docs" / "figures",
+                   extra={"accuracy": 0.98123, "cost": 1.0449, "seconds": 235.2, "param_bytes": 307536})
+    ok = ("# Page\n\nThe run (`docs/figures/b1.json`) reads 98.1% and 98.12%, costs 1.045 x the expert's, "
+          "113.8x fewer bytes, 300.33KiB of parameters, 235 s.\n\n"
+          "```sh\ntasknet train --limit 2000 --lam 0.01   # options are not figures\n```\n")
+    (tmp_path / "README.md").write_text(ok)
+    (tmp_path / "docs" / "a.md").write_text("# A\n\nNothing measured here, Z = 3 at 2026-12-18, torch 2.13.0.\n")
+    assert figures_audit.unmatched(tmp_path) == ([], 6)
+    assert figures_audit.main([str(tmp_path)]) == 0
+
+    (tmp_path / "docs" / "a.md").write_text("# A\n\nPer `b1`, 97.2% and 1.046 (x), and 99.1% cited nowhere.\n\n"
+                                            "## B\n\nIt took 12 s.\n")
+    missing, _ = figures_audit.unmatched(tmp_path)
+    assert [(f.line, f.text) for f in missing] == [(3, "97.2%"), (3, "1.046"), (3, "99.1%"), (7, "12 s")]
+    assert figures_audit.main([str(tmp_path)]) == 1
+    assert "docs/a.md:7: 12 s  (not in: no record cited in its paragraph or section)" in capsys.readouterr().out
+
+    (tmp_path / "docs" / "figures" / "definitions.txt").write_text(
+        "docs/a.md | It took 12 s | a setting, not a measurement\n")
+    assert [f.text for f in figures_audit.unmatched(tmp_path)[0]] == ["97.2%", "1.046", "99.1%"]

@@ -41,8 +41,8 @@ _CITE = re.compile(r"(\w+)\.json\b|`(\w+)`")
 _UNIT_RE = "|".join(re.escape(u) for u in sorted(set(_UNITS) - {"x"}, key=len, reverse=True))
 # a figure: a number, or a list / range of them ("86.5 / 81.2 / 94.0%", "113-117 s"), then its unit if any
 _FIGURE = re.compile(rf"(?<![\w.,/^*+-])(?:[+-])?(?P<nums>(?:{_NUM})(?:\s*(?:/|-|–)\s*(?:{_NUM}))*)"
-                     rf"(?:\s?(?P<unit>{_UNIT_RE})(?![\w/])|(?P<ratio>x(?![\w/])| x (?=the |lower|fewer|faster|higher)))?"
-                     rf"(?![\w.]|/s|,\d)")
+                     rf"(?:\s?(?P<unit>{_UNIT_RE})(?![\w/])|(?P<ratio>x(?![\w/])| x (?=the |lower|fewer|faster|higher))"
+                     rf"|(?![\w]|\.\d|/s|,\d))")
 # what is taken out of a line before figures are read: options with their values, version pins and
 # versions, dates, links' targets, file names, Z/lambda/seed settings, loads, limits and targets
 _DROP = [re.compile(p) for p in (
