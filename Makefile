@@ -60,10 +60,11 @@ test: venv robot-venv
 	$(BIN)/pytest -rs -n $(JOBS) --dist worksteal
 
 # ruff (with the function-size rules) and the house's source checks: no import circles, no function over
-# 80 lines, no module over 600 (they read the source; no torch)
+# 80 lines, no module over 600, no figure in README or docs/ that no record holds (they read the source; no torch)
 lint: venv
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q -p no:xdist -p no:cacheprovider --noconftest tests/test_imports.py tests/test_layout.py
+	$(BIN)/python -m tasknet_edge.bench.figures_audit
 
 clean:
 	rm -rf build dist *.egg-info .pytest_cache .ruff_cache

@@ -69,6 +69,7 @@ def printed(demo: Path, home: Path) -> dict:
             "table": [{k: p[k] for k in keys} for p in points],
             "export": {"param_bytes": rep["param_bytes"], "on_chip_budget_bytes": rep["on_chip_budget_bytes"],
                        "bytes_equal": agree["exact_fraction"], "samples_entirely_equal": agree["samples_all_exact_fraction"],
+                       "values": agree["values"], "test_samples": rep["test_samples"],
                        "int8_test_accuracy": rep["int8_test_accuracy"], "float_test_accuracy": rep["float_test_accuracy"]}}
 
 

@@ -39,8 +39,9 @@ _BARE = (1, 100, 0.01)  # a decimal without a unit: a fraction, or a fraction as
 # a record cited by a page: docs/figures/NAME.json, NAME.json or `NAME`
 _CITE = re.compile(r"(\w+)\.json\b|`(\w+)`")
 _UNIT_RE = "|".join(re.escape(u) for u in sorted(set(_UNITS) - {"x"}, key=len, reverse=True))
-# a figure: a number, or a list / range of them ("86.5 / 81.2 / 94.0%", "113-117 s"), then its unit if any
-_FIGURE = re.compile(rf"(?<![\w.,/^*+-])(?:[+-])?(?P<nums>(?:{_NUM})(?:\s*(?:/|-|–)\s*(?:{_NUM}))*)"
+# a figure: a number, or a list / range of them ("86.5 / 81.2 / 94.0%", "113-117 s"; a dash between spaces
+# separates a table's columns), then its unit if any
+_FIGURE = re.compile(rf"(?<![\w.,/^*+-])(?:[+-])?(?P<nums>(?:{_NUM})(?:\s*/\s*(?:{_NUM})|[-–](?:{_NUM}))*)"
                      rf"(?:\s?(?P<unit>{_UNIT_RE})(?![\w/])|(?P<ratio>x(?![\w/])| x (?=the |lower|fewer|faster|higher))"
                      rf"|(?![\w]|\.\d|/s|,\d))")
 # what is taken out of a line before figures are read: options with their values, version pins and
@@ -120,9 +121,10 @@ def _code_span(span: str) -> str:
     return span
 
 
-def _figures_in(line: str) -> list[tuple[str, float, int, str]]:
+def _figures_in(line: str, every: bool = False) -> list[tuple[str, float, int, str]]:
     """(text, value, decimals, unit) of each figure on one line: a number with a unit, a list of numbers
-    ("15/15", "174 / 183 / 115"), or a decimal of two or more places."""
+    ("15/15", "174 / 183 / 115"), or a decimal of two or more places; ``every`` number on a line of a
+    program's output (its table's columns name the units)."""
     text = re.sub(r"`([^`]*)`", lambda m: f" {_code_span(m.group(1))} ", line)
     for pat in _DROP:
         text = pat.sub(" ", text)
@@ -133,21 +135,22 @@ def _figures_in(line: str) -> list[tuple[str, float, int, str]]:
         listed = len(nums) > 1 and "/" in m.group("nums")
         for n in nums:
             decimals = len(n.split(".")[1]) if "." in n else 0
-            if unit or listed or decimals >= 2:
+            if unit or listed or decimals >= 2 or every:
                 out.append((m.group(0).strip(), float(n.replace(",", "")), decimals, unit))
     return out
 
 
-def _blocks(lines: list[str]) -> list[tuple[int, int, bool]]:
-    """(section, paragraph, checked) for each line: sections start at headings, paragraphs at blank lines
-    and fences; a fenced block with a language (commands, configs) and the generated tables are not checked."""
+def _blocks(lines: list[str]) -> list[tuple[int, int, str]]:
+    """(section, paragraph, kind) for each line, kind "prose", "output" (a fenced block without a language:
+    a program's output) or "" (not checked: a fenced block with a language, commands or configs, and the
+    tables ``make figures`` generates); sections start at headings, paragraphs at blank lines and fences."""
     out, section, para, fence, generated = [], 0, 0, None, False
     for line in lines:
         s = line.strip()
         if s.startswith("```"):
             para += 1
             fence = None if fence is not None else s[3:].strip()
-            out.append((section, para, False))
+            out.append((section, para, ""))
             continue
         if fence is None and s.startswith("#"):
             section += 1
@@ -156,7 +159,7 @@ def _blocks(lines: list[str]) -> list[tuple[int, int, bool]]:
         generated = (generated or s == BEGIN) and s != END
         skip = bool(fence) or generated or s.startswith("<!--") or (
             fence == "" and s.startswith("$ "))
-        out.append((section, para, not skip))
+        out.append((section, para, "" if skip else "output" if fence == "" else "prose"))
     return out
 
 
@@ -171,11 +174,11 @@ def page_figures(path: Path, rel: str, names: set[str]) -> list[Figure]:
         for key in (("p", para), ("s", section)):
             cites.setdefault(key, set()).update(found)
     out = []
-    for number, (line, (section, para, checked)) in enumerate(zip(lines, blocks, strict=True), 1):
-        if not checked:
+    for number, (line, (section, para, kind)) in enumerate(zip(lines, blocks, strict=True), 1):
+        if not kind:
             continue
         scope = cites[("p", para)] or cites.get(("p", para - 1)) or cites[("s", section)] or set()
-        out.extend(Figure(rel, number, t, v, d, u, frozenset(scope)) for t, v, d, u in _figures_in(line))
+        out.extend(Figure(rel, number, t, v, d, u, frozenset(scope)) for t, v, d, u in _figures_in(line, kind == "output"))
     return out
 
 
