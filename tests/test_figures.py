@@ -130,3 +130,8 @@ def test_the_audit_passes_a_recorded_figure_in_any_rounding_and_fails_an_invente
     (tmp_path / "docs" / "figures" / "definitions.txt").write_text(
         "docs/a.md | It took 12 s | a setting, not a measurement\n")
     assert [f.text for f in figures_audit.unmatched(tmp_path)[0]] == ["97.2%", "1.046", "99.1%"]
+    (tmp_path / "docs" / "figures" / "definitions.txt").write_text("docs/a.md | no reason given\n")
+    assert figures_audit.main([str(tmp_path)]) == 2
+    assert figures_audit.main([str(tmp_path / "docs")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and "is not 'PAGE | PHRASE | REASON'" in err[0] and "no repository root" in err[1]

@@ -3,11 +3,12 @@
 ``python -m tasknet_edge.bench.figures_audit [ROOT]`` reads each page, takes out what is not a result
 (commands and their options, version pins, dates, file names, cut and point names, loads, targets after
 "at most" / "<=" and the like) and checks every remaining figure (percentages, points, "N x" ratios, bytes,
-seconds, bit rates, messages per second, "N/M" counts, decimals of two or more places) against every number
-the records hold, JSON values and the numbers inside their formatted strings alike, at the rounding the text
-uses (98.1% is 0.9812 or 98.12; 1.045 is 1.0449).  Figures that are definitions, not measurements, are
-listed with a reason in ``docs/figures/definitions.txt``.  Prints each unmatched figure as FILE:LINE and
-exits 1 when there is one.
+seconds, bit rates, messages per second, "N/M" counts, decimals of two or more places, every number of a
+program's output) against the numbers of the records the page cites for it (in its paragraph, the one
+before, or its section), JSON values and the numbers inside their formatted strings alike, at the rounding
+the text uses (98.1% is 0.9812 or 98.12; 1.045 is 1.0449).  Figures that are definitions, not measurements,
+are listed with a reason in ``docs/figures/definitions.txt``.  Prints each unmatched figure as FILE:LINE and
+exits 1 when there is one (2 on unreadable records or definitions).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from tasknet_edge.bench.figures import BEGIN, END
+from tasknet_edge.errors import UserError
 from tasknet_edge.store.artifacts import read_json
 
 RECORDS = Path("docs") / "figures"
@@ -190,7 +192,7 @@ def definitions(path: Path) -> list[tuple[str, str]]:
         if raw.strip() and not raw.lstrip().startswith("#"):
             parts = [p.strip() for p in raw.split("|")]
             if len(parts) != 3 or not all(parts):
-                raise ValueError(f"{path}: {raw!r} is not 'PAGE | PHRASE | REASON'")
+                raise UserError(f"{path}: {raw!r} is not 'PAGE | PHRASE | REASON'")
             out.append((parts[0], parts[1]))
     return out
 
@@ -220,12 +222,22 @@ def unmatched(root: str | Path = ".") -> tuple[list[Figure], int]:
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
-    missing, total = unmatched(args[0] if args else ".")
+    root = Path(args[0] if args else ".")
+    if not (root / "README.md").is_file() or not (root / RECORDS).is_dir():
+        print(f"error: {str(root)!r} is no repository root (README.md and {RECORDS}/ expected)", file=sys.stderr)
+        return 2
+    try:
+        missing, total = unmatched(root)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    shown = {}  # a range or list is one line of output, whichever of its numbers failed
     for f in missing:
+        shown.setdefault((f.path, f.line, f.text), f)
+    for f in shown.values():
         where = ", ".join(sorted(f.scope)) if f.scope else "no record cited in its paragraph or section"
         print(f"{f}  (not in: {where})")
-    seen = {(f.path, f.line, f.text) for f in missing}
-    print(f"{total} figures read, {len(seen)} in no record", file=sys.stderr)
+    print(f"{total} figures read, {len(shown)} in no record", file=sys.stderr)
     return 1 if missing else 0
 
 
