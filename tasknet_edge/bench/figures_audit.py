@@ -40,6 +40,7 @@ _UNITS: dict[str, tuple[float, ...]] = {
 _BARE = (1, 100, 0.01)  # a decimal without a unit: a fraction, or a fraction as a percentage
 # a record cited by a page: docs/figures/NAME.json, NAME.json or `NAME`
 _CITE = re.compile(r"(\w+)\.json\b|`(\w+)`")
+_HASH = re.compile(r"\b[0-9a-f]{12,}\b")  # a sha256 or its prefix
 _UNIT_RE = "|".join(re.escape(u) for u in sorted(set(_UNITS) - {"x"}, key=len, reverse=True))
 # a figure: a number, or a list / range of them ("86.5 / 81.2 / 94.0%", "113-117 s"; a dash between spaces
 # separates a table's columns), then its unit if any
@@ -77,7 +78,8 @@ class Figure:
 
 def record_values(records_dir: Path) -> dict[str, list[float]]:
     """Every number in each record of ``records_dir``, sorted, by record name: its JSON numbers and the
-    numbers in its strings (a record's own formatted figures)."""
+    numbers in its strings (a record's own formatted figures), but not the digits of hashes or of the
+    package versions and machine it ran on, which measure nothing."""
 
     def walk(v: Any, out: list[float]) -> None:
         if isinstance(v, bool) or v is None:
@@ -85,11 +87,12 @@ def record_values(records_dir: Path) -> dict[str, list[float]]:
         if isinstance(v, (int, float)):
             out.append(abs(float(v)))
         elif isinstance(v, str):
-            out.extend(float(n.replace(",", "")) for n in re.findall(_NUM, v))
+            out.extend(float(n.replace(",", "")) for n in re.findall(_NUM, _HASH.sub(" ", v)))
         elif isinstance(v, dict):
             for k, x in v.items():
-                walk(k, out)
-                walk(x, out)
+                if k not in ("versions", "machine"):
+                    walk(k, out)
+                    walk(x, out)
         elif isinstance(v, list):
             for x in v:
                 walk(x, out)
