@@ -135,3 +135,16 @@ def test_the_audit_passes_a_recorded_figure_in_any_rounding_and_fails_an_invente
     assert figures_audit.main([str(tmp_path / "docs")]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "is not 'PAGE | PHRASE | REASON'" in err[0] and "no repository root" in err[1]
+
+
+def test_the_audit_looks_for_a_figure_only_in_the_records_its_page_cites(tmp_path):
+    from tasknet_edge.bench import figures_audit
+
+    d = tmp_path / "docs" / "figures"
+    figures.record("b1", "python -m b1", [("speed", "3.5 s")], out_dir=d)
+    figures.record("b2", "python -m b2", [("size", "12 B")], out_dir=d)
+    (tmp_path / "README.md").write_text("# R\n\nSee `b2`: 12 B in 3.5 s.\n\nSee `b1`: 3.5 s.\n\n```\n3.5 12\n```\n")
+    (tmp_path / "docs" / "a.md").write_text("# A\n\nNone.\n")
+    missing, read = figures_audit.unmatched(tmp_path)
+    # the output block takes the records of the paragraph before it (b1): its 12 is b2's
+    assert read == 5 and [(f.line, f.text) for f in missing] == [(3, "3.5 s"), (8, "12")]

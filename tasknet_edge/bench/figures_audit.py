@@ -78,8 +78,8 @@ class Figure:
 
 def record_values(records_dir: Path) -> dict[str, list[float]]:
     """Every number in each record of ``records_dir``, sorted, by record name: its JSON numbers and the
-    numbers in its strings (a record's own formatted figures), but not the digits of hashes or of the
-    package versions and machine it ran on, which measure nothing."""
+    numbers in its strings (a record's own formatted figures), but not the digits of hashes, of its date or
+    of the package versions and machine it ran on, which measure nothing."""
 
     def walk(v: Any, out: list[float]) -> None:
         if isinstance(v, bool) or v is None:
@@ -90,7 +90,7 @@ def record_values(records_dir: Path) -> dict[str, list[float]]:
             out.extend(float(n.replace(",", "")) for n in re.findall(_NUM, _HASH.sub(" ", v)))
         elif isinstance(v, dict):
             for k, x in v.items():
-                if k not in ("versions", "machine"):
+                if k not in ("versions", "machine", "measured"):
                     walk(k, out)
                     walk(x, out)
         elif isinstance(v, list):
@@ -149,18 +149,24 @@ def _blocks(lines: list[str]) -> list[tuple[int, int, str]]:
     """(section, paragraph, kind) for each line, kind "prose", "output" (a fenced block without a language:
     a program's output) or "" (not checked: a fenced block with a language, commands or configs, and the
     tables ``make figures`` generates); sections start at headings, paragraphs at blank lines and fences."""
-    out, section, para, fence, generated = [], 0, 0, None, False
+    out, section, para, fence, generated, fresh = [], 0, 0, None, False, True
     for line in lines:
         s = line.strip()
         if s.startswith("```"):
-            para += 1
-            fence = None if fence is not None else s[3:].strip()
+            opening = fence is None
+            fence = s[3:].strip() if opening else None
+            para += opening  # a block is a paragraph of its own; what follows it starts the next
+            fresh = not opening
             out.append((section, para, ""))
             continue
+        if fence is None and not s:
+            fresh = True
+            out.append((section, para, ""))
+            continue
+        if fence is None and (fresh or s.startswith("#")):
+            para, fresh = para + 1, False
         if fence is None and s.startswith("#"):
             section += 1
-        if fence is None and not s:
-            para += 1
         generated = (generated or s == BEGIN) and s != END
         skip = bool(fence) or generated or s.startswith("<!--") or (
             fence == "" and s.startswith("$ "))
