@@ -15,6 +15,10 @@ def test_record_and_readme_table(tmp_path):
     rec = json.loads((d / "b1.json").read_text())
     assert rec["command"] == "python -m x --y" and rec["rows"][1] == {"what": "size", "figure": "12 B"}
     assert rec["machine"].startswith(f"{__import__('os').cpu_count()} cores") and "torch" in rec["versions"]
+    again = figures.record("b0", "python -m x", [], out_dir=d, measured=("2026-01-02", "2 cores, then"))
+    assert json.loads(again.read_text())["measured"] == "2026-01-02"  # recorded again from a run's files
+    assert json.loads(again.read_text())["machine"] == "2 cores, then"
+    again.unlink()
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{figures.BEGIN}\nstale | row\n{figures.END}\noutro\n")
     assert figures.update_block(readme, figures.headline_table(d, headlines=[("b1", "speed")]))
