@@ -34,7 +34,8 @@ _UNITS: dict[str, tuple[float, ...]] = {
     "%": (1, 100), "pt": (1, 100),
     "B": (1,), "bytes": (1,), "KiB": (1, 1 / 1024), "MiB": (1, 1 / 2**20), "GiB": (1, 1 / 2**30),
     "kB": (1, 1e-3), "MB": (1, 1e-6), "GB": (1, 1e-9),
-    "ms": (1, 1e3), "s": (1, 1e-3), "CPU s": (1,), "minutes": (1, 1 / 60), "min": (1, 1 / 60),
+    "ms": (1, 1e3), "s": (1, 1e-3), "CPU s": (1,), "seconds": (1,), "CPU seconds": (1,),
+    "minutes": (1, 1 / 60), "min": (1, 1 / 60),
     "bit/s": (1,), "kbit/s": (1, 1e-3), "Mbit/s": (1, 1e-6), "msg/s": (1,), "units": (1,), "x": (1,),
 }
 _BARE = (1, 100, 0.01)  # a decimal without a unit: a fraction, or a fraction as a percentage
