@@ -508,8 +508,12 @@ def test_sweep_over_several_cuts_in_parallel(mnist_home, tmp_path):
     assert res[1]["test_accuracy"] == res[3]["test_accuracy"]  # f on x, whichever side of the cut
 
 
-def test_batch_norm_codec_folds_for_the_robot():
-    c = Codec((1, 28, 28), 3, norm=True, out_activation="sigmoid")
+@pytest.mark.parametrize("depth", [1, 2])
+def test_batch_norm_codec_folds_for_the_robot(depth):
+    c = Codec((1, 28, 28), 3, norm=True, out_activation="sigmoid", depth=depth)
+    n_convs = sum(isinstance(m, torch.nn.Conv2d) for m in c.encoder.modules())
+    assert n_convs == 2 * depth and Codec.from_config(c.config).config == c.config
+    assert ("depth" in c.config) == (depth != 1)  # earlier codecs' configs (and hashes) unchanged
     c.train()
     for _ in range(3):
         c(torch.rand(32, 1, 28, 28))
