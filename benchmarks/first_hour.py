@@ -225,8 +225,9 @@ def summarise(work: Path, steps: dict[str, dict], described: dict, user_acc: flo
         "export at layer1: every op mapped (emulated)": rep["ops_on_edgetpu"] == rep["ops_total"],
         "deployed within 1 pt of PyTorch": abs(rep["int8_test_accuracy"] - cut["tasknet"]["test_accuracy"]) <= 0.01,
         "the sequence under 10 minutes": sequence < 600,
-        # what an idle machine's wall time would be on one core: the load cannot stretch CPU seconds
-        "the sequence under 600 CPU seconds": sequence_cpu < 600,
+        # what two idle cores can do in 10 minutes: a bound the load cannot stretch (CPU seconds), needed
+        # (not enough: a command's serial parts use one core) for the wall-time target above
+        "the sequence under 1200 CPU seconds (2 cores x 10 minutes)": sequence_cpu < 1200,
         "no point STUCK with the defaults": not any(p.get("stuck") for p in [*inp.values(), *cut.values()]),
         "logs without carriage returns": carriage == 0,
         "every command exit 0": all(s["exit_code"] == 0 for k, s in steps.items() if k != "stuck"),

@@ -368,13 +368,16 @@ def test_a_carved_validation_split_the_given_network_has_seen_is_noted():
 
 
 def test_a_recipe_file_without_a_codec_table_gets_the_image_codec_for_images_only(tmp_path):
-    """Images get the wider, batch-normed codec that reads photos (first hour: 65% -> see first_hour.json);
-    1-D windows keep the library's codec, and a [codec] table is taken as written."""
+    """Images get the wider, batch-normed codec that reads photos (see first_hour.json), its x_hat kept in
+    [0, 1] by a sigmoid where the pixels are (not where the recipe standardises them); 1-D windows keep the
+    library's codec, and a [codec] table is taken as written."""
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.recipes.user import USER_IMAGE_CODEC
 
     r = get_recipe(str(user_recipe(tmp_path / "a")))
-    assert r.codec_kwargs == USER_IMAGE_CODEC and USER_IMAGE_CODEC["norm"] is True
+    assert r.codec_kwargs == {**USER_IMAGE_CODEC, "out_activation": "sigmoid"} and USER_IMAGE_CODEC["norm"] is True
+    standardised = get_recipe(str(user_recipe(tmp_path / "s", extra='normalize = "standardize"')))
+    assert standardised.codec_kwargs == USER_IMAGE_CODEC  # values outside [0, 1]: no sigmoid
     assert get_recipe(str(user_recipe(tmp_path / "b", extra="[codec]\nhidden = 64"))).codec_kwargs == {"hidden": 64}
     windows = (tmp_path / "a" / "mynet.toml").read_text().replace("[1, 8, 8]", "[3, 1, 64]")
     windows = windows.replace('format = "image-folder"', 'format = "npz"').replace('"mynet"', '"w"\nnum_classes = 3')

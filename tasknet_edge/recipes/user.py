@@ -223,6 +223,9 @@ class ConfigRecipe(Recipe):
         self.train_defaults = user_train_defaults(cfg.get("train", {}))
         images = len(self.input_shape) == 3 and min(self.input_shape[1:]) > 1
         codec = dict(cfg["codec"] if "codec" in cfg else USER_IMAGE_CODEC if images else {})
+        if images and "codec" not in cfg and d.get("normalize", "none") == "none":
+            # pixels in [0, 1]: a sigmoid keeps x_hat where f was trained, so f's gradient guides the decoder
+            codec["out_activation"] = "sigmoid"
         if "channels" in codec:
             codec["channels"] = tuple(codec["channels"])
         self.codec_kwargs = codec
