@@ -148,6 +148,7 @@ def _toml_str(s: str) -> str:
 def recipe_text(name: str, data: DataFacts, model: ModelFacts, out_dir: Path) -> str:
     """The commented TOML of a recipe for this data and network."""
     from tasknet_edge.recipes.user import size_scaled_lam
+    from tasknet_edge.train.budget import USER_TRAIN_DEFAULTS
 
     build = model.build  # a file's path is relative to the recipe's folder already
     cuts = "\n".join(f"#   {c.path:<12} {'x'.join(map(str, c.shape))}" for c in model.cuts) or "#   (none found)"
@@ -191,7 +192,7 @@ def recipe_text(name: str, data: DataFacts, model: ModelFacts, out_dir: Path) ->
         "# split = { valid = 0.1, test = 0.1, seed = 0 }",
         "",
         "# [train]: any 'tasknet train' option as a default; without epochs or steps each point trains",
-        "# 1,200 optimizer steps (the epochs follow from the training split's size)",
+        f"# {USER_TRAIN_DEFAULTS['steps']:,} optimizer steps (the epochs follow from the training split's size)",
         "# [sweep]: z = [...] and lam; without lam, lambda is 1 / (values per input): "
         f"{size_scaled_lam(tuple(data.input_shape)):g} here",
         "",
