@@ -79,9 +79,10 @@ AUGMENTS = ("none", "shift", "fliprot")
 PRETRAIN_DEFAULTS = {"epochs": 6, "lr": 3e-3, "batch_size": 128, "weight_decay": 1e-4, "augment": "none"}
 # The codec of a recipe file's image inputs (H and W > 1) without a [codec] table: at Z = 4 on the input
 # the encoder alone must read the photo as well as f does, which the library's narrow (16, 32) one did not;
-# wider, deeper (a stride-1 convolution after each strided one), with batch norms (folded away at export).
-# docs/figures/first_hour.json.  1-D windows keep the library's codec.
-USER_IMAGE_CODEC = {"channels": (32, 64, 64), "hidden": 256, "norm": True, "depth": 2}
+# wider, with batch norms (folded away at export).  docs/figures/first_hour.json.  1-D windows keep the
+# library's codec.  ([codec] depth = 2 reads photos better but trains slower: in the first hour's 10 minutes
+# it could train fewer steps only, which cost more at a cut than it gained on the input.)
+USER_IMAGE_CODEC = {"channels": (32, 64, 64), "hidden": 256, "norm": True}
 
 
 def size_scaled_lam(input_shape: tuple[int, ...]) -> float:

@@ -10,10 +10,10 @@ import math
 MAX_STEPS = 10_000_000
 # A recipe file's defaults under its [train] table: a budget in steps (replaced by epochs given there), MNIST's
 # task loss (T = 4, no reconstruction-only warm-up); against overfitting a split of a few thousand images,
-# its flipped views (augment auto) and early stopping on the validation split.  800 steps, not MNIST's 2,100:
-# the deeper image codec (recipes.user.USER_IMAGE_CODEC) reads photos better in fewer steps, and the first
-# hour's sequence must fit 10 minutes on 2 cores.  Measured: docs/figures/first_hour.json.
-USER_TRAIN_DEFAULTS = {"steps": 800, "temperature": 4.0, "warmup_steps": 0, "augment": "auto", "patience": 8}
+# its flipped views (augment auto) and early stopping on the validation split.  1,200 steps, not MNIST's
+# 2,100, so the first hour's sequence fits 10 minutes on 2 cores with the wider image codec
+# (recipes.user.USER_IMAGE_CODEC).  Measured: docs/figures/first_hour.json and early_stopping.json.
+USER_TRAIN_DEFAULTS = {"steps": 1200, "temperature": 4.0, "warmup_steps": 0, "augment": "auto", "patience": 8}
 
 
 LR_RAMP = 0.15  # share of a budget over which the one-cycle learning rate rises to its peak
