@@ -183,3 +183,38 @@ def test_exploration_changes_the_replans_only_and_checks_are_counted():
     assert all((r.first_success == runs[0].first_success).all() for r in runs)  # the first plan is the step's own
     assert (runs[0].checks == runs[1].checks).all() and (runs[2].checks >= runs[0].checks).all()
     assert runs[0].checks.min() > 0 and runs[2].success.sum() >= runs[0].success.sum()
+
+
+def test_pulling_takes_a_path_onto_the_box_corners_and_never_lengthens_it():
+    from tasknet_edge.planning.planner import pull
+
+    around = np.array([[-10.0, 0.0], [-5.0, 4.0], [0.0, 6.0], [5.0, 4.0], [10.0, 0.0]])
+    checks = np.zeros(3, dtype=np.int64)
+    lengths = [path_length(around)]
+    for rounds in (1, 5, 40):
+        (p,) = pull([around], ONE_BOX.lo[None], ONE_BOX.hi[None], rounds, checks, np.array([2]))
+        assert np.array_equal(p[[0, -1]], around[[0, -1]]) and not path_collides(p, ONE_BOX.lo, ONE_BOX.hi)
+        lengths.append(path_length(p))
+    assert lengths == sorted(lengths, reverse=True) and checks[2] > 0 and not checks[:2].any()
+    optimum = 2 * np.hypot(7.5, 2.5) + 5  # over the two top corners (touching is free)
+    assert optimum - 1e-9 <= lengths[-1] <= 1.005 * optimum < lengths[1]
+
+
+def test_best_of_k_keeps_each_problems_shortest_successful_sample():
+    start, goal = np.array([[-10.0, 0.0]] * 6), np.array([[10.0, 0.0]] * 6)
+    lo, hi = np.repeat(ONE_BOX.lo[None], 6, 0), np.repeat(ONE_BOX.hi[None], 6, 0)
+    loop = Loop(replans=1, shortcut=1.0, pull=3)
+    best = plan_batch(_greedy(np.random.default_rng(4)), np.zeros((6, 28)), start, goal, lo, hi,
+                      Loop(replans=1, shortcut=1.0, pull=3, samples=4))
+    # the same draws, planned as one batch of 4 x 6 problems with K = 1: copy k of problem i at row 6k + i
+    rep = lambda a: np.concatenate([a] * 4)  # noqa: E731
+    each = plan_batch(_greedy(np.random.default_rng(4)), rep(np.zeros((6, 28))), rep(start), rep(goal), rep(lo),
+                      rep(hi), loop)
+    ok, cost = each.success.reshape(4, 6), np.where(each.success, each.cost, np.inf).reshape(4, 6)
+    assert 0 < ok.sum() < 24  # some samples fail: a problem succeeds when any of its samples does
+    assert (best.success == ok.any(0)).all() and (best.first_success == each.first_success.reshape(4, 6).any(0)).all()
+    assert np.allclose(best.cost[best.success], cost.min(0)[best.success]) and np.isnan(best.cost[~best.success]).all()
+    assert (best.checks == each.checks.reshape(4, 6).sum(0)).all()
+    for i in np.nonzero(best.success)[0]:
+        assert not path_collides(best.paths[i], ONE_BOX.lo, ONE_BOX.hi)
+        assert path_length(best.paths[i]) == pytest.approx(best.cost[i])

@@ -13,7 +13,12 @@ problems still open):
    contracted again.
 4. **Shortcutting** (:attr:`Loop.shortcut`, ours, not MPNet's): a successful path's edges are cut into
    points that far apart and the shortest chain of mutually visible points in path order is kept
-   (:func:`shortcut`): contraction at the vertices alone keeps a detour's corners.
+   (:func:`shortcut`): contraction at the vertices alone keeps a detour's corners.  Then
+   :attr:`Loop.pull` rounds of **string pulling** (:func:`pull`, ours): each inner vertex moves towards
+   the line of its neighbours as far as its two edges stay free, which takes it onto the box corner.
+5. **Best of K** (:attr:`Loop.samples`, ours, not MPNet's): steps 1-4 run K times per problem, K
+   independent dropout samples batched (one network call per step for all K x B problems), and the
+   shortest successful path is kept: which side of a box a path goes round is a sample's choice.
 
 Every edge is collision-checked exactly (:mod:`.geometry`) and each problem's checks are counted.  A
 problem succeeds only when its final path joins start to goal with no colliding edge; there is no
@@ -24,6 +29,7 @@ PyTorch, and every planner (uncompressed, tasknet, task-agnostic, no code at all
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -43,10 +49,16 @@ class Loop:
     replans: int = 10  # replanning rounds
     explore: float = 0.0  # std (workspace units) of Gaussian noise on the replans' proposals
     shortcut: float | None = None  # spacing of the points a successful path is shortcut over (None: off)
+    pull: int = 0  # string-pulling rounds after the shortcut
+    samples: int = 1  # K: plans per problem, the shortest successful one kept
     seed: int = 0  # the exploration noise
 
+    def __post_init__(self) -> None:
+        if self.samples < 1 or self.pull < 0 or self.max_steps < 1 or self.replans < 0:
+            raise ValueError(f"a planning loop needs samples >= 1, pull >= 0, max_steps >= 1, replans >= 0: {self}")
 
-MPNET_LOOP = Loop()  # MPNet's own loop: no exploration noise, no shortcut
+
+MPNET_LOOP = Loop()  # MPNet's own loop: no exploration noise, no shortcut, one plan per problem
 
 
 def _sees(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, checks: np.ndarray | None = None,
@@ -128,6 +140,45 @@ def shortcut(path: np.ndarray, lo: np.ndarray, hi: np.ndarray, spacing: float, c
     return pts[keep[::-1]]
 
 
+PULL_FRACTIONS = (1.0, 0.5, 0.25, 0.125)  # of the way to the neighbours' line a vertex tries to move
+
+
+def pull(paths: list[np.ndarray], lo: np.ndarray, hi: np.ndarray, rounds: int, checks: np.ndarray | None = None,
+         who: np.ndarray | None = None) -> list[np.ndarray]:
+    """String pulling of many paths at once (path j checked on ``lo[j]``/``hi[j]``, its checks counted
+    into ``checks[who[j]]``): ``rounds`` times, every other inner vertex (odd, then even ones: no two
+    moved together are neighbours) moves to the first free candidate of: the largest of
+    :data:`PULL_FRACTIONS` of the way to its foot on the segment between its neighbours, else of the way
+    along one of its edges towards a neighbour (which slides it round a box corner).  Every such move
+    shortens the path (the length through a vertex is convex along the move and least at the foot; a
+    slide along an edge shortens it by the triangle inequality)."""
+    if not paths:
+        return []
+    sizes = np.array([len(q) for q in paths])
+    p = np.concatenate(paths)
+    pid = np.repeat(np.arange(len(paths)), sizes)
+    pos = np.arange(len(p)) - np.repeat(np.cumsum(sizes) - sizes, sizes)  # index within its path
+    inner = (pos > 0) & (pos < sizes[pid] - 1)
+    owner = pid if who is None else np.asarray(who)[pid]
+    for _ in range(rounds):
+        for parity in (1, 0):
+            idx = np.nonzero(inner & (pos % 2 == parity))[0]
+            a, v, c = p[idx - 1], p[idx], p[idx + 1]
+            d = c - a
+            t = np.clip(np.einsum("ij,ij->i", v - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-12), 0, 1)
+            left = np.ones(len(idx), dtype=bool)  # vertices still to move
+            for target, f in itertools.product((a + t[:, None] * d, c, a), PULL_FRACTIONS):
+                k = np.nonzero(left)[0]
+                if not len(k):
+                    break
+                cand = v[k] + f * (target[k] - v[k])
+                box = (lo[pid[idx[k]]], hi[pid[idx[k]]])
+                ok = _sees(a[k], cand, *box, checks, owner[idx[k]]) & _sees(cand, c[k], *box, checks, owner[idx[k]])
+                p[idx[k[ok]]] = cand[ok]
+                left[k[ok]] = False
+    return np.split(p, np.cumsum(sizes)[:-1])
+
+
 def _bad_edges(path: np.ndarray, lo: np.ndarray, hi: np.ndarray, checks: np.ndarray | None = None,
                who: int = 0) -> np.ndarray:
     n = len(path) - 1
@@ -201,10 +252,9 @@ def _replan_round(step: Step, z: np.ndarray, paths: list[np.ndarray | None], lo:
     return replanned
 
 
-def plan_batch(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-               loop: Loop = MPNET_LOOP) -> PlanResult:
-    """MPNet's planning (steps 1-4 of the module docstring) for B problems; ``z`` (B, E) the obstacle
-    embedding each problem's planner reads, ``lo``/``hi`` (B, boxes, 2) the obstacles it is checked on."""
+def _plan_once(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               loop: Loop) -> PlanResult:
+    """Steps 1-4 of the module docstring for B problems, one plan each."""
     b = len(start)
     checks = np.zeros(b, dtype=np.int64)
     paths = bidirectional(step, z, start, goal, lo, hi, loop.max_steps, checks)
@@ -218,11 +268,36 @@ def plan_batch(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, l
             break
         used[replanned] += 1
     success = _succeeded(paths, start, goal, lo, hi)
+    done = np.nonzero(success)[0]
     if loop.shortcut:
-        paths = [shortcut(p, lo[i], hi[i], loop.shortcut, checks, i) if ok else p
-                 for i, (p, ok) in enumerate(zip(paths, success, strict=True))]
+        for i in done:
+            paths[i] = shortcut(paths[i], lo[i], hi[i], loop.shortcut, checks, i)
+    if loop.pull:
+        for i, q in zip(done, pull([paths[i] for i in done], lo[done], hi[done], loop.pull, checks, done), strict=True):
+            paths[i] = q
     cost = np.array([path_length(p) if ok else np.nan for p, ok in zip(paths, success, strict=True)])
     return PlanResult(paths, success, cost, used, first, checks)
+
+
+def plan_batch(step: Step, z: np.ndarray, start: np.ndarray, goal: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               loop: Loop = MPNET_LOOP) -> PlanResult:
+    """MPNet's planning (steps 1-5 of the module docstring) for B problems; ``z`` (B, E) the obstacle
+    embedding each problem's planner reads, ``lo``/``hi`` (B, boxes, 2) the obstacles it is checked on.
+    With K = ``loop.samples`` > 1 the K copies of the batch plan as one batch of K x B (copy k of problem i
+    at row k * B + i) and each problem keeps its shortest successful path; its first plan succeeds when any
+    of its K first plans did, its checks are the K plans' sum and its replanning rounds their most."""
+    k, b = loop.samples, len(start)
+    if k == 1:
+        return _plan_once(step, z, start, goal, lo, hi, loop)
+    rep = lambda a: np.concatenate([a] * k)  # noqa: E731
+    r = _plan_once(step, rep(z), rep(start), rep(goal), rep(lo), rep(hi), loop)
+    cost = np.where(r.success, r.cost, np.inf).reshape(k, b)
+    best = np.argmin(cost, axis=0)  # each problem's shortest successful copy (copy 0 where none succeeded)
+    rows = best * b + np.arange(b)
+    success = r.success.reshape(k, b).any(axis=0)
+    return PlanResult([r.paths[j] for j in rows], success, np.where(success, r.cost[rows], np.nan),
+                      r.replans.reshape(k, b).max(axis=0), r.first_success.reshape(k, b).any(axis=0),
+                      r.checks.reshape(k, b).sum(axis=0))
 
 
 def metrics(result: PlanResult, expert_cost: np.ndarray) -> dict[str, Any]:

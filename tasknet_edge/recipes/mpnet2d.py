@@ -54,9 +54,11 @@ class MPNetRecipe(Recipe):
     native_options = ("epochs",)  # the TrainOptions a native point takes (the rest do not apply)
     # How every planner is scored, chosen on the validation split (benchmarks/mpnet_loop.py): the planner
     # samples with MPNet's dropout rate 0.5 (it trains at 0.2), the replans explore with Gaussian noise of
-    # 2 units, and a successful path is shortcut over points 1 unit apart
+    # 2 units, a successful path is shortcut over points 1 unit apart and string-pulled, and each problem
+    # is planned 4 times, the shortest successful path kept
     plan_dropout = 0.5
-    loop_kwargs: dict[str, Any] = {"max_steps": 80, "replans": 10, "explore": 2.0, "shortcut": 1.0}
+    loop_kwargs: dict[str, Any] = {"max_steps": 80, "replans": 10, "explore": 2.0, "shortcut": 1.0, "pull": 10,
+                                   "samples": 4}
 
     def __init__(self, planning=None):
         from tasknet_edge.planning.dataset import PlanningConfig
