@@ -14,7 +14,10 @@ on the mpnet2d recipe:
 
 It pre-trains MPNet if none is stored (``tasknet pretrain mpnet2d``), then runs one resumable sweep
 (tasknet, task-agnostic, uncompressed) with the recipe's defaults, and records the figures with the CPU
-time and the machine's load.  As references it also plans with a **zero** embedding (no obstacle
+time and the machine's load.  A finished point planned in another loop than the recipe's is planned
+again (its codec as trained: planning only), and so are the references and the export's planning.
+The parts can run as side-by-side processes (``--only rescore --points A,B``, ``--only references``,
+``--only export``), then one ``--reuse`` run collects them and records.  As references it also plans with a **zero** embedding (no obstacle
 information) and a **shuffled** one (a neighbouring environment's): what success owes to the obstacle code;
 and it reports every point's **first-plan** success (before any replanning), which replanning otherwise hides.
 """
@@ -116,27 +119,46 @@ def references(home: Path | None = None) -> tuple[dict[str, dict[str, dict[str, 
 
 
 def stored_references(out: Path, reuse: bool) -> tuple[dict, dict]:
-    """:func:`references`, written to ``out/references.json``; read from there instead with ``reuse``."""
+    """:func:`references`, written to ``out/references.json``; read from there instead with ``reuse``
+    where they were planned in the recipe's loop."""
+    from tasknet_edge.recipes import get_recipe
     from tasknet_edge.store.artifacts import read_json, write_json
 
     path = out / "references.json"
-    if reuse and path.exists():
-        r = read_json(path, "code probes")
+    rec = get_recipe("mpnet2d")
+    if reuse and path.exists() and rec.scored_in_loop(r := read_json(path, "code probes")):
         return r["references"], r["blind"]
     refs, blind = references()
-    write_json(path, {"references": refs, "blind": blind})
+    write_json(path, {"references": refs, "blind": blind, "loop": rec.loop_kwargs, "plan_dropout": rec.plan_dropout})
     return refs, blind
 
 
 def stored_export(point: Path, reuse: bool) -> dict[str, Any]:
-    """The tasknet Z=4 point exported and planned deployed; with ``reuse``, an earlier export.json of it."""
+    """The tasknet Z=4 point exported and planned deployed; with ``reuse``, an earlier export.json of it
+    planned in the recipe's loop."""
     from tasknet_edge.planning.export import export_point
+    from tasknet_edge.recipes import get_recipe
     from tasknet_edge.store.artifacts import read_json
 
     path = point / "export_edgetpu" / "export.json"
-    if reuse and path.exists():
-        return read_json(path, "export report")
+    if reuse and path.exists() and get_recipe("mpnet2d").scored_in_loop(r := read_json(path, "export report")):
+        return r
     return export_point(point, point / "export_edgetpu")
+
+
+def rescore_stale(out: Path, names: list[str] | None = None, log=print) -> list[str]:
+    """Plan again, in the recipe's loop, every finished point under ``out`` (only ``names`` if given)
+    that was planned in another; returns the points re-planned."""
+    from tasknet_edge.recipes import get_recipe
+    from tasknet_edge.store.artifacts import read_json
+
+    rec = get_recipe("mpnet2d")
+    done = []
+    for d in sorted(p.parent for p in out.glob("*/metrics.json")):
+        if (names is None or d.name in names) and not rec.scored_in_loop(read_json(d / "metrics.json", "run metrics")):
+            rec.rescore_point(d, log=log)
+            done.append(d.name)
+    return done
 
 
 def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict[str, Any] | None
@@ -239,6 +261,17 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind:
     plt.close(fig)
 
 
+def _part(only: str, out: Path, points: list[str] | None) -> int:
+    """One part of the benchmark (``--only``), its results left where a ``--reuse`` run finds them."""
+    if only == "rescore":
+        print(f"re-planned: {', '.join(rescore_stale(out, points)) or 'none (all in the recipe loop)'}")
+    elif only == "references":
+        stored_references(out, reuse=False)
+    else:
+        stored_export(out / "tasknet_z4_lam0.01", reuse=False)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/mpnet-targets", help="the sweep directory (resumable)")
@@ -247,6 +280,10 @@ def main(argv: list[str] | None = None) -> int:
                     "server ONNX) and planning with the deployed pair")
     ap.add_argument("--reuse", action="store_true", help="take the code probes from OUT/references.json and the "
                     "export from its export.json where an earlier run (or a side-by-side process) wrote them")
+    ap.add_argument("--only", choices=("rescore", "references", "export"), default=None,
+                    help="run one part and stop (no sweep, no record): re-plan stale points, the code probes, or "
+                         "the export; for side-by-side processes, collected by a --reuse run")
+    ap.add_argument("--points", default=None, help="with --only rescore: these point names only (comma-separated)")
     args = ap.parse_args(argv)
     argv_used = sys.argv[1:] if argv is None else argv
     import torch
@@ -260,6 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rec = get_recipe("mpnet2d")
         info = rec.pretrain_task_net()
+        if args.only is not None:
+            return _part(args.only, Path(args.out), args.points.split(",") if args.points else None)
+        rescore_stale(Path(args.out))
         from tasknet_edge.train.points import train_options
 
         rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,

@@ -349,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
     p = ArgParser(prog="tasknet robot", description=__doc__.split("\n\n")[0],
                   epilog="exit codes: 0 all answered; 1 unanswered at --timeout; 2 bad input; 3 results rejected or "
                          "contradicting (forged answers suspected)")
-    p.add_argument("run_dir", help="a trained run with an export, or an export directory")
+    p.add_argument("run_dir", help="a trained run with an export, or an export directory (a planning run: see tasknet robot RUN --help)")
     p.add_argument("--data", default=None, help="inputs to replay: .npz with x (N, C, H, W) and optional labels y, "
                                                 "or a folder of images (in class-index subfolders for labels)")
     p.add_argument("--split", default="test", choices=("train", "valid", "test"),

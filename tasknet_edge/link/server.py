@@ -493,7 +493,7 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The server's options (shared by ``python -m`` and ``tasknet serve``'s help text)."""
-    p.add_argument("run_dir", help="a trained run with an export, or an export directory")
+    p.add_argument("run_dir", help="a trained run with an export, or an export directory (a planning run: see tasknet serve RUN --help)")
     p.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})")
     p.add_argument("--max-batch", type=int, default=256, help="messages per decoder call (default 256)")
     p.add_argument("--max-wait-ms", type=float, default=2.0, help="longest wait for a batch to fill (default 2 ms)")

@@ -78,7 +78,7 @@ def export_server(net: MPNet, codec: EmbeddingCodec, path: Path) -> Path:
     return path
 
 
-def _tflite_messages(path: Path, clouds: np.ndarray) -> np.ndarray:
+def tflite_messages(path: Path, clouds: np.ndarray) -> np.ndarray:
     from ..export.runtime import _interpreter_module
 
     mod = _interpreter_module()
@@ -164,7 +164,7 @@ def export_point(run_dir: str | Path, out_dir: str | Path, *, home: Path | None 
     res: dict[str, Any] = {}
     agree = []
     for s in ("seen", "unseen", "ood"):
-        q_dep = _tflite_messages(robot_path, splits[s].clouds)
+        q_dep = tflite_messages(robot_path, splits[s].clouds)
         with torch.no_grad():
             q_pt = codec.message(T.embed(net.encoder, splits[s].clouds)).numpy()
         agree.append(np.abs(q_dep.astype(int) - q_pt.astype(int)))

@@ -218,6 +218,24 @@ class MPNetRecipe(Recipe):
                     "state_dict": codec.state_dict(), "config": {"z": int(z), **self.codec_kwargs},
                     "task_model_sha256": info["state_sha256"]})
         train_cpu = time.process_time() - t0
+        res = self.score(net, codec, splits, seed)
+        losses = T.cut_losses(net, codec, splits["unseen"], self.spacing)
+        return {"recipe": self.name, "scheme": scheme, "z": z, "lam": lam if scheme == "tasknet" else None,
+                "cut": CUT, "seed": int(seed), "epochs": epochs if codec is not None else 0,
+                "test_accuracy": None, "uncompressed_test_accuracy": None, "task_metric": "planning_success",
+                **res, **losses, "message": "scalar" if codec is not None else "float32 embedding",
+                "payload_bytes": int(z) if codec is not None else 4 * EMBEDDING,
+                "payload_bytes_float32": 4 * (int(z) if codec is not None else EMBEDDING),
+                "side_inputs": list(self.side_inputs), "task_model": info["state_sha256"],
+                "train_cpu_seconds": train_cpu, "eval_cpu_seconds": time.process_time() - t0 - train_cpu, **extra}
+
+    def score(self, net, codec, splits, seed: int = 0) -> dict[str, Any]:
+        """A point's planning figures on the valid and test splits in this recipe's loop (``codec`` None:
+        MPNet's own float embedding)."""
+        import torch
+
+        from tasknet_edge.planning import train as T
+
         step = self.plan_step(net.planner)
         res: dict[str, Any] = {"loop": self.loop_kwargs, "plan_dropout": self.plan_dropout}
         for s in ("valid", *TEST_SPLITS):
@@ -228,15 +246,33 @@ class MPNetRecipe(Recipe):
             res.update({f"success_{s}": m["success_rate"], f"first_plan_success_{s}": m["first_plan_success"],
                         f"cost_ratio_{s}": m["cost_ratio"], f"problems_{s}": m["problems"],
                         f"mean_replans_{s}": m["mean_replans"], f"mean_checks_{s}": m["mean_checks"]})
-        losses = T.cut_losses(net, codec, splits["unseen"], self.spacing)
-        return {"recipe": self.name, "scheme": scheme, "z": z, "lam": lam if scheme == "tasknet" else None,
-                "cut": CUT, "seed": int(seed), "epochs": epochs if codec is not None else 0,
-                "test_accuracy": None, "uncompressed_test_accuracy": None, "task_metric": "planning_success",
-                **res, **losses, "message": "scalar" if codec is not None else "float32 embedding",
-                "payload_bytes": int(z) if codec is not None else 4 * EMBEDDING,
-                "payload_bytes_float32": 4 * (int(z) if codec is not None else EMBEDDING),
-                "side_inputs": list(self.side_inputs), "task_model": info["state_sha256"],
-                "train_cpu_seconds": train_cpu, "eval_cpu_seconds": time.process_time() - t0 - train_cpu, **extra}
+        return res
+
+    def scored_in_loop(self, metrics: dict[str, Any]) -> bool:
+        """Whether a point's metrics were planned in this recipe's loop (and dropout rate)."""
+        return metrics.get("loop") == self.loop_kwargs and metrics.get("plan_dropout") == self.plan_dropout
+
+    def rescore_point(self, run_dir: Path, home: Path | None = None, log=print) -> dict[str, Any]:
+        """Plan a finished point again in this recipe's loop (its codec as trained: planning only) and
+        rewrite its metrics.json, the figures it replaces kept under ``rescored``."""
+        from tasknet_edge.planning.export import load_codec
+        from tasknet_edge.store.artifacts import read_json, write_json
+
+        m = read_json(run_dir / "metrics.json", "run metrics")
+        if m.get("task_metric") != "planning_success":
+            raise UserError(f"{run_dir} is not a point of a planning recipe")
+        net, info = self.load_task_net(home)
+        codec = None if m.get("z") is None else load_codec(run_dir, info["state_sha256"])
+        splits, _ = self.planning_data(home, log=log)
+        t0 = time.process_time()
+        res = self.score(net, codec, splits, int(m.get("seed", 0)))
+        old = {k: m[k] for k in res if k in m}
+        m = {**m, **res, "eval_cpu_seconds": time.process_time() - t0,
+             "rescored": [*m.get("rescored", []), old]}
+        write_json(run_dir / "metrics.json", m)
+        log(f"{run_dir.name}: re-planned in {time.process_time() - t0:.0f} s of CPU: success "
+            + " / ".join(f"{100 * res[f'success_{s}']:.1f}%" for s in TEST_SPLITS) + " (seen / unseen / ood)")
+        return m
 
 
 RECIPE = MPNetRecipe()
