@@ -1239,7 +1239,7 @@ def test_planning_round_trip_over_zenoh_plans_what_the_server_plans_offline():
             msg = msg.astype(np.int8)
             pts = envs.sample_free(env, 12, rng)
             start, goal, lo, hi = pts[:6], pts[6:], np.repeat(env.lo[None], 6, 0), np.repeat(env.hi[None], 6, 0)
-            loop = Loop(max_steps=20, replans=3, explore=2.0, shortcut=1.0, seed=seed)
+            loop = Loop(max_steps=20, replans=3, explore=2.0, shortcut=1.0, pull=3, samples=2, seed=seed)
             torch.manual_seed(1)
             offline = plan_batch(lambda _z, c, g, m=msg: step(np.repeat(m, len(c), 0), c, g), np.zeros((6, 1)), start,
                                  goal, lo, hi, loop)

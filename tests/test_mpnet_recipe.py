@@ -142,3 +142,54 @@ def test_exported_server_samples_dropout(tiny, tmp_path):
     a, b = sess.run(None, feed)[0], sess.run(None, feed)[0]
     assert not np.allclose(a, b)  # sampled per call and per row
     assert not np.allclose(a[0], a[1])
+
+
+@pytest.mark.slow
+def test_serve_and_robot_plan_a_split_over_loopback(tiny, tmp_path):
+    """tasknet serve RUN answers a robot's obstacle message and step requests with the exported server half;
+    tasknet robot RUN plans a split's first problems over tcp/127.0.0.1 and reports success, cost, bytes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from tasknet_edge.link.bench import free_port
+
+    out = tmp_path / "runs"
+    res = CliRunner().invoke(main, ["train", str(tiny / "tiny.py"), "--scheme", "tasknet,uncompressed", "--z", "2",
+                                    "--epochs", "1", "--out", str(out)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    run = out / "tasknet_z2_lam0.01"
+    assert CliRunner().invoke(main, ["export", str(run)], catch_exceptions=False).exit_code == 0
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cli = [sys.executable, "-c", "import sys; from tasknet_edge.cli.main import main; main()"]
+    server = subprocess.Popen([*cli, "serve", str(run), "--listen", endpoint, "--duration", "120"], env=os.environ,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        robot = subprocess.run([*cli, "robot", str(run), "--split", "unseen", "--limit", "4", "--connect", endpoint,
+                                "--timeout", "20", "--json"], env=os.environ, capture_output=True, text=True,
+                               timeout=120)
+        assert robot.returncode == 0, robot.stderr
+        r = json.loads(robot.stdout)
+        assert r["problems"] == 4 and r["environments"] == 2 and r["message_bytes"] == 2 and r["resends"] == 0
+        assert 0.0 <= r["success_rate"] <= 1.0 and r["loop"]["samples"] == 4 and r["bytes_in"] > 0
+        assert r["requests"] > 2 and r["bytes_out"] > r["requests"] * 16  # side inputs of every open problem
+        table = subprocess.run([*cli, "robot", str(run), "--limit", "1", "--connect", endpoint], env=os.environ,
+                               capture_output=True, text=True, timeout=120)
+        assert table.returncode == 0 and "success" in table.stdout and "uplink" in table.stdout, table.stderr
+    finally:
+        server.send_signal(signal.SIGINT)
+        served = server.communicate(timeout=30)[0]
+    import re
+
+    second = int(re.search(r"in (\d+) requests", table.stdout).group(1))
+    assert server.returncode == 0 and f"answered {r['requests'] + second} planning requests" in served, served
+    assert "dropped: {}" in served
+    for bad, why in ((["--limit", "0"], "--limit 0"), (["--connect", "tcp/10.1.2.3:7447"], "loopback only"),
+                     (["--split", "test"], "invalid choice")):
+        res = subprocess.run([*cli, "robot", str(run), *bad], env=os.environ, capture_output=True, text=True,
+                             timeout=60)
+        assert res.returncode == 2 and res.stderr.count("\n") == 1 and why in res.stderr, res.stderr
+    res = subprocess.run([*cli, "robot", str(out / "uncompressed"), "--connect", endpoint], env=os.environ,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "no codec" in res.stderr, res.stderr
