@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", default="runs/mpnet-targets/tasknet_z4_lam0.01", help="a trained mpnet2d codec point")
     ap.add_argument("--split", default="unseen", choices=("valid", "seen", "unseen", "ood"))
+    ap.add_argument("--limit", type=int, default=None, help="the split's first N problems only")
     ap.add_argument("--figures", default=None, help="where to record the figures (default docs/figures)")
     args = ap.parse_args(argv)
     import numpy as np
@@ -95,7 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     c0, t0 = time.process_time(), time.time()
     try:
         rec, net, codec, m, info = _pair(Path(args.run))
+        if args.limit is not None and args.limit < 1:
+            raise UserError(f"--limit {args.limit} must be >= 1")
         split = rec.planning_data(log=lambda _m: None)[0][args.split]
+        split = split.head(args.limit) if args.limit else split
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -132,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     st = client.stats
     rows = [(f"{'PASS' if ok else 'FAIL'}: round-trip success equals offline success ({args.split}, {n} problems, "
              f"Z={codec.z})", f"over the link {100 * lk.mean():.1f}%, offline {100 * off.mean():.1f}% "
-             f"(the sweep's figure, one batch of the whole split: {100 * m[f'success_{args.split}']:.1f}%); "
+             f"(the sweep's figure, one batch of the whole split: {100 * m[f'success_{args.split}']:.1f}%, "
+             f"{'in the same loop' if rec.scored_in_loop(m) else 'in another loop'}); "
              f"cost/expert {cost['link']:.3f} vs {cost['offline']:.3f}; the same path for {sum(res['same_path'])}/{n}"),
             ("link per problem: requests / bytes robot->server / bytes server->robot / wall ms (loopback)",
              f"{st['frames_out'] / n:.1f} / {st['bytes_out'] / n:.0f} / {st['bytes_in'] / n:.0f} / "
