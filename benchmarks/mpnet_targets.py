@@ -15,9 +15,10 @@ on the mpnet2d recipe:
 It pre-trains MPNet if none is stored (``tasknet pretrain mpnet2d``), then runs one resumable sweep
 (tasknet, task-agnostic, uncompressed) with the recipe's defaults, and records the figures with the CPU
 time and the machine's load.  A finished point planned in another loop than the recipe's is planned
-again (its codec as trained: planning only), and so are the references and the export's planning.
-The parts can run as side-by-side processes (``--only rescore --points A,B``, ``--only references``,
-``--only export``), then one ``--reuse`` run collects them and records.  As references it also plans with a **zero** embedding (no obstacle
+again (its codec as trained: planning only).  The parts can run as side-by-side processes (``--only
+rescore --points A,B``, ``--only references``, ``--only export``), then one ``--reuse`` run collects
+them (the references and the export as they were written: the record names the loop each was planned in,
+and the plot says so where the references' loop is not the recipe's).  As references it also plans with a **zero** embedding (no obstacle
 information) and a **shuffled** one (a neighbouring environment's): what success owes to the obstacle code;
 and it reports every point's **first-plan** success (before any replanning), which replanning otherwise hides.
 """
@@ -29,6 +30,7 @@ import os
 import shlex
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -118,31 +120,35 @@ def references(home: Path | None = None) -> tuple[dict[str, dict[str, dict[str, 
     return out, blind_references(splits, r.loop, ("valid", *SPLITS))
 
 
-def stored_references(out: Path, reuse: bool) -> tuple[dict, dict]:
-    """:func:`references`, written to ``out/references.json``; read from there instead with ``reuse``
-    where they were planned in the recipe's loop."""
+def stored_references(out: Path, reuse: bool) -> tuple[dict, dict, dict | None]:
+    """:func:`references`, written to ``out/references.json`` with the loop they were planned in; with
+    ``reuse``, read from there as they are.  Returns them and that loop (None: not recorded)."""
     from tasknet_edge.recipes import get_recipe
     from tasknet_edge.store.artifacts import read_json, write_json
 
     path = out / "references.json"
+    if reuse and path.exists():
+        r = read_json(path, "code probes")
+        return r["references"], r["blind"], _loop_of(r)
     rec = get_recipe("mpnet2d")
-    if reuse and path.exists() and rec.scored_in_loop(r := read_json(path, "code probes")):
-        return r["references"], r["blind"]
     refs, blind = references()
     write_json(path, {"references": refs, "blind": blind, "loop": rec.loop_kwargs, "plan_dropout": rec.plan_dropout})
-    return refs, blind
+    return refs, blind, _loop_of({"loop": rec.loop_kwargs, "plan_dropout": rec.plan_dropout})
+
+
+def _loop_of(r: dict) -> dict | None:
+    return {"loop": r["loop"], "plan_dropout": r.get("plan_dropout")} if r.get("loop") else None
 
 
 def stored_export(point: Path, reuse: bool) -> dict[str, Any]:
     """The tasknet Z=4 point exported and planned deployed; with ``reuse``, an earlier export.json of it
-    planned in the recipe's loop."""
+    (its report names the loop it was planned in)."""
     from tasknet_edge.planning.export import export_point
-    from tasknet_edge.recipes import get_recipe
     from tasknet_edge.store.artifacts import read_json
 
     path = point / "export_edgetpu" / "export.json"
-    if reuse and path.exists() and get_recipe("mpnet2d").scored_in_loop(r := read_json(path, "export report")):
-        return r
+    if reuse and path.exists():
+        return read_json(path, "export report")
     return export_point(point, point / "export_edgetpu")
 
 
@@ -212,7 +218,10 @@ def code_worth_rows(refs: dict, blind: dict) -> list[tuple[str, str]]:
     return out
 
 
-def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind: dict | None = None) -> None:
+def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind: dict | None = None,
+         in_loop: Callable[[dict], bool] = lambda _r: True, refs_in_loop: bool = True) -> None:
+    """The curves; a point planned in another loop than the recipe's is drawn hollow, and the title says
+    where the references were."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -226,8 +235,11 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind:
     for ax, s in zip(axes, SPLITS, strict=False):
         for scheme in ("tasknet", "task-agnostic"):
             pts = sorted((r for r in rows if r["scheme"] == scheme), key=lambda r: r["z"])
-            ax.plot([r["z"] for r in pts], [100 * r[f"success_{s}"] for r in pts], "o-", color=COLORS[scheme],
+            ax.plot([r["z"] for r in pts], [100 * r[f"success_{s}"] for r in pts], "-", color=COLORS[scheme],
                     label=scheme)
+            for r in pts:
+                ax.plot(r["z"], 100 * r[f"success_{s}"], "o", color=COLORS[scheme],
+                        mfc=COLORS[scheme] if in_loop(r) else "none")
         ax.axhline(100 * unc[f"success_{s}"], color=COLORS["uncompressed"], ls="--", label="MPNet (float, Z=28)")
         ax.axhline(100 * refs[s]["zero"]["success"], color="grey", ls=":", label="zero embedding")
         ax.axhline(100 * refs[s]["shuffled"]["success"], color="grey", ls="-.", label="shuffled embedding")
@@ -254,7 +266,10 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind:
     ax.grid(alpha=0.3)
     axes[0].set_ylabel("planning success (%)")
     axes[0].legend(fontsize=8)
-    fig.suptitle("mpnet2d: feasible collision-free paths vs obstacle-code size")
+    notes = [] if all(in_loop(r) for r in rows) else ["hollow points: planned in another loop"]
+    notes += [] if refs_in_loop else ["references (MPNet Z=28 excepted) planned in another loop"]
+    fig.suptitle("mpnet2d: feasible collision-free paths vs obstacle-code size"
+                 + (f" ({'; '.join(notes)}: see the record)" if notes else ""))
     fig.subplots_adjust(left=0.05, right=0.99, bottom=0.14, top=0.86, wspace=0.2)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
@@ -279,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-export", action="store_true", help="skip exporting tasknet Z=4 (robot int8 TFLite, "
                     "server ONNX) and planning with the deployed pair")
     ap.add_argument("--reuse", action="store_true", help="take the code probes from OUT/references.json and the "
-                    "export from its export.json where an earlier run (or a side-by-side process) wrote them")
+                    "export from its export.json where an earlier run (or a side-by-side process) wrote them, "
+                    "in whatever loop (recorded)")
     ap.add_argument("--only", choices=("rescore", "references", "export"), default=None,
                     help="run one part and stop (no sweep, no record): re-plan stale points, the code probes, or "
                          "the export; for side-by-side processes, collected by a --reuse run")
@@ -299,12 +315,13 @@ def main(argv: list[str] | None = None) -> int:
         info = rec.pretrain_task_net()
         if args.only is not None:
             return _part(args.only, Path(args.out), args.points.split(",") if args.points else None)
-        rescore_stale(Path(args.out))
+        if not args.reuse:
+            rescore_stale(Path(args.out))
         from tasknet_edge.train.points import train_options
 
         rows = sweep("mpnet2d", ["tasknet", "task-agnostic", "uncompressed"], ZS, [rec.default_lam], args.out,
                      opts=train_options(rec, progress=False))
-        refs, blind = stored_references(Path(args.out), args.reuse)
+        refs, blind, refs_loop = stored_references(Path(args.out), args.reuse)
         point = Path(args.out) / "tasknet_z4_lam0.01"
         exported = None if args.no_export else stored_export(point, args.reuse)
     except UserError as e:
@@ -314,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     from tasknet_edge.planning.planner import ratio_text
 
     fig_dir = Path(args.figures) if args.figures else DEFAULT_DIR
-    plot(rows, refs, fig_dir / "mpnet_targets.png", blind)
+    refs_in_loop = refs_loop == {"loop": rec.loop_kwargs, "plan_dropout": rec.plan_dropout}
+    plot(rows, refs, fig_dir / "mpnet_targets.png", blind, rec.scored_in_loop, refs_in_loop)
     results = verdicts(rows, refs, exported)
     for what, ok, detail in results:
         print(f"[{'PASS' if ok else 'FAIL'}] {what}: {detail}")
@@ -323,16 +341,24 @@ def main(argv: list[str] | None = None) -> int:
               "(first plans unseen)",
               f"{100 * r['success_seen']:.1f} / {100 * r['success_unseen']:.1f} / {100 * r['success_ood']:.1f}% "
               f"({100 * r['first_plan_success_unseen']:.1f}%), cost/expert seen {ratio_text(r['cost_ratio_seen'])}, "
-              f"unseen {ratio_text(r['cost_ratio_unseen'])}") for r in rows]
+              f"unseen {ratio_text(r['cost_ratio_unseen'])}; "
+              + ("the recipe's loop" if rec.scored_in_loop(r) else f"another loop: {r.get('loop')}")) for r in rows]
+    loops = [("the recipe's loop (every figure marked so was planned in it)", f"{rec.loop_kwargs}, dropout "
+              f"{rec.plan_dropout}"),
+             ("the loop of the references (zero, shuffled, no code)", "the recipe's" if refs_in_loop
+              else f"another: {refs_loop or 'not recorded (the loop before best-of-K)'}"),
+             ("the loop of the export's planning", "the recipe's" if exported is None or rec.scored_in_loop(exported)
+              else f"another: {exported.get('loop')}")]
     record("mpnet_targets", "python -m tasknet_edge.benchmarks.mpnet_targets " + shlex.join(argv_used),
-           [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table
+           [(f"{'PASS' if ok else 'FAIL'}: {what}", detail) for what, ok, detail in results] + table + loops
            + code_worth_rows(refs, blind),
            out_dir=fig_dir,
            extra={"points": [{k: v for k, v in r.items() if k != "history"} for r in rows], "references": refs, "blind": blind,
                   "task_model": {k: info.get(k) for k in ("valid", "seen", "unseen", "ood", "cpu_seconds",
                                                           "generation_cpu_seconds", "pretrain", "net", "planning")},
                   "cpu_seconds_this_run": time.process_time() - c0, "wall_seconds_this_run": time.time() - t0,
-                  "load_average_end": list(load), "png": "mpnet_targets.png", "export": exported})
+                  "load_average_end": list(load), "png": "mpnet_targets.png", "export": exported,
+                  "recipe_loop": rec.loop_kwargs, "references_loop": refs_loop})
     return 0
 
 
