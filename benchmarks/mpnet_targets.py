@@ -171,18 +171,19 @@ def verdicts(rows: list[dict], refs: dict[str, dict[str, float]], exported: dict
              ) -> list[tuple[str, bool, str]]:
     """Each target as (what, met, the figures)."""
     # first, whether the comparison means anything: a planner that plans as well with no obstacle code is a
-    # failed task network for this experiment, whatever the curves show
-    unc = _pt(rows, "uncompressed")
+    # failed task network for this experiment, whatever the curves show (own, zero and shuffled code all
+    # from the references, so all three were planned in one loop)
     u = refs["unseen"]
+    own = u["own"]
     results = [("the task net uses its obstacle code: MPNet (Z=28 float) beats a zero and a shuffled embedding "
-                "by more than 3 pt (unseen, final and first plans)",
-                unc["success_unseen"] - 0.03 > max(u["zero"]["success"], u["shuffled"]["success"])
-                and unc["first_plan_success_unseen"] - 0.03 > max(u["zero"]["first_plan_success"],
-                                                                  u["shuffled"]["first_plan_success"]),
-                f"{100 * unc['success_unseen']:.1f}% vs zero {100 * u['zero']['success']:.1f}% and shuffled "
-                f"{100 * u['shuffled']['success']:.1f}%; first plans {100 * unc['first_plan_success_unseen']:.1f}% vs "
+                "by more than 3 pt (unseen, final and first plans, in the references' loop)",
+                own["success"] - 0.03 > max(u["zero"]["success"], u["shuffled"]["success"])
+                and own["first_plan_success"] - 0.03 > max(u["zero"]["first_plan_success"],
+                                                            u["shuffled"]["first_plan_success"]),
+                f"{100 * own['success']:.1f}% vs zero {100 * u['zero']['success']:.1f}% and shuffled "
+                f"{100 * u['shuffled']['success']:.1f}%; first plans {100 * own['first_plan_success']:.1f}% vs "
                 f"{100 * u['zero']['first_plan_success']:.1f}% and {100 * u['shuffled']['first_plan_success']:.1f}%; "
-                f"next-waypoint RMS {u['own']['next_waypoint_rms']:.2f} / {u['zero']['next_waypoint_rms']:.2f} / "
+                f"next-waypoint RMS {own['next_waypoint_rms']:.2f} / {u['zero']['next_waypoint_rms']:.2f} / "
                 f"{u['shuffled']['next_waypoint_rms']:.2f} units (own / zero / shuffled)"),
                *checks(rows)]
     if exported is not None:
@@ -218,6 +219,18 @@ def code_worth_rows(refs: dict, blind: dict) -> list[tuple[str, str]]:
     return out
 
 
+def _curves(ax, rows: list[dict], scheme: str, key: str, in_loop: Callable[[dict], bool], color: str,
+            label: bool = True) -> None:
+    """One scheme's points over Z: those planned in the recipe's loop filled and joined by a solid line,
+    the others hollow on a dotted one (figures of two loops are never joined)."""
+    for mine in (True, False):
+        pts = sorted((r for r in rows if r["scheme"] == scheme and in_loop(r) == mine), key=lambda r: r["z"])
+        if pts:
+            ax.plot([r["z"] for r in pts], [100 * r[key] for r in pts], "o-" if mine else "o:", color=color,
+                    mfc=color if mine else "none", label=(scheme if mine else f"{scheme} (another loop)") if label
+                    else None)
+
+
 def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind: dict | None = None,
          in_loop: Callable[[dict], bool] = lambda _r: True, refs_in_loop: bool = True) -> None:
     """The curves; a point planned in another loop than the recipe's is drawn hollow, and the title says
@@ -234,12 +247,7 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind:
     fig, axes = plt.subplots(1, 4, figsize=(17, 4))
     for ax, s in zip(axes, SPLITS, strict=False):
         for scheme in ("tasknet", "task-agnostic"):
-            pts = sorted((r for r in rows if r["scheme"] == scheme), key=lambda r: r["z"])
-            ax.plot([r["z"] for r in pts], [100 * r[f"success_{s}"] for r in pts], "-", color=COLORS[scheme],
-                    label=scheme)
-            for r in pts:
-                ax.plot(r["z"], 100 * r[f"success_{s}"], "o", color=COLORS[scheme],
-                        mfc=COLORS[scheme] if in_loop(r) else "none")
+            _curves(ax, rows, scheme, f"success_{s}", in_loop, COLORS[scheme])
         ax.axhline(100 * unc[f"success_{s}"], color=COLORS["uncompressed"], ls="--", label="MPNet (float, Z=28)")
         ax.axhline(100 * refs[s]["zero"]["success"], color="grey", ls=":", label="zero embedding")
         ax.axhline(100 * refs[s]["shuffled"]["success"], color="grey", ls="-.", label="shuffled embedding")
@@ -253,9 +261,7 @@ def plot(rows: list[dict], refs: dict[str, dict[str, float]], path: Path, blind:
         ax.grid(alpha=0.3)
     ax = axes[3]
     for scheme in ("tasknet", "task-agnostic"):
-        pts = sorted((r for r in rows if r["scheme"] == scheme), key=lambda r: r["z"])
-        ax.plot([r["z"] for r in pts], [100 * r["first_plan_success_unseen"] for r in pts], "o-",
-                color=COLORS[scheme])
+        _curves(ax, rows, scheme, "first_plan_success_unseen", in_loop, COLORS[scheme], label=False)
     ax.axhline(100 * unc["first_plan_success_unseen"], color=COLORS["uncompressed"], ls="--")
     ax.axhline(100 * refs["unseen"]["zero"]["first_plan_success"], color="grey", ls=":")
     ax.axhline(100 * refs["unseen"]["shuffled"]["first_plan_success"], color="grey", ls="-.")
