@@ -148,7 +148,8 @@ def test_corrupt_codec_checkpoint(mnist_home, tmp_path):
 def test_tiny_end_to_end_train(mnist_home, tmp_path):
     out = tmp_path / "sweep"
     res = run("train", "mnist", "--scheme", "tasknet,task-agnostic", "--z", "2,8", "--lam", "0.01", "--epochs", "1",
-              "--limit", "1000", "--test-limit", "300", "--max-restarts", "0", "--out", str(out), "--no-progress")
+              "--limit", "1000", "--test-limit", "300", "--max-restarts", "0", "--out", str(out), "--no-progress",
+              "--jobs", "1")
     # 8 steps a point: the points that stay at chance are STUCK, exit 3 (the machinery is what is tested here;
     # restarting them would only train them again)
     assert res.exit_code == 0 or (res.exit_code == 3 and "STUCK" in res.output), res.output

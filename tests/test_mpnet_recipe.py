@@ -24,6 +24,7 @@ class Tiny(MPNetRecipe):
     net_kwargs = {"encoder_width": 0.05, "planner_width": 0.05, "dropout": 0.1, "move_scale": 4.0}
     pretrain_kwargs = {"cae_epochs": 1, "epochs": 1, "batch_size": 64, "spacing": 4.0, "turn_weight": 8.0}
     codec_kwargs = {"hidden": 8}
+    loop_kwargs = {**MPNetRecipe.loop_kwargs, "samples": 2, "pull": 2}  # best of K and pulling, at a test's cost
 
 
 RECIPE = Tiny(PlanningConfig(train_envs=6, train_paths=4, seen_envs=6, seen_paths=2, valid_envs=2, valid_paths=3, unseen_envs=2,
@@ -69,7 +70,7 @@ def test_pretrain_records_planning_scores(tiny):
 def test_train_sweep_reports_planning_not_accuracy(tiny):
     out = tiny / "runs"
     res = CliRunner().invoke(main, ["train", str(tiny / "tiny.py"), "--scheme", "tasknet,task-agnostic,uncompressed",
-                                    "--z", "2", "--epochs", "1", "--out", str(out)], catch_exceptions=False)
+                                    "--z", "2", "--epochs", "1", "--jobs", "1", "--out", str(out)], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     head = res.output.split("results:")[0].strip().splitlines()[-5]
     assert "success unseen" in head and "accuracy" not in head
@@ -157,7 +158,7 @@ def test_serve_and_robot_plan_a_split_over_loopback(tiny, tmp_path):
 
     out = tmp_path / "runs"
     res = CliRunner().invoke(main, ["train", str(tiny / "tiny.py"), "--scheme", "tasknet,uncompressed", "--z", "2",
-                                    "--epochs", "1", "--out", str(out)], catch_exceptions=False)
+                                    "--epochs", "1", "--jobs", "1", "--out", str(out)], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     run = out / "tasknet_z2_lam0.01"
     assert CliRunner().invoke(main, ["export", str(run)], catch_exceptions=False).exit_code == 0
@@ -172,7 +173,7 @@ def test_serve_and_robot_plan_a_split_over_loopback(tiny, tmp_path):
         assert robot.returncode == 0, robot.stderr
         r = json.loads(robot.stdout)
         assert r["problems"] == 4 and r["environments"] == 2 and r["message_bytes"] == 2 and r["resends"] == 0
-        assert 0.0 <= r["success_rate"] <= 1.0 and r["loop"]["samples"] == 4 and r["bytes_in"] > 0
+        assert 0.0 <= r["success_rate"] <= 1.0 and r["loop"]["samples"] == 2 and r["bytes_in"] > 0
         assert r["requests"] > 2 and r["bytes_out"] > r["requests"] * 16  # side inputs of every open problem
         table = subprocess.run([*cli, "robot", str(run), "--limit", "1", "--connect", endpoint], env=os.environ,
                                capture_output=True, text=True, timeout=120)
@@ -185,11 +186,11 @@ def test_serve_and_robot_plan_a_split_over_loopback(tiny, tmp_path):
     second = int(re.search(r"in (\d+) requests", table.stdout).group(1))
     assert server.returncode == 0 and f"answered {r['requests'] + second} planning requests" in served, served
     assert "dropped: {}" in served
+    # bad input is refused before anything connects: in this process (a subprocess each cost seconds)
     for bad, why in ((["--limit", "0"], "--limit 0"), (["--connect", "tcp/10.1.2.3:7447"], "loopback only"),
-                     (["--split", "test"], "invalid choice")):
-        res = subprocess.run([*cli, "robot", str(run), *bad], env=os.environ, capture_output=True, text=True,
-                             timeout=60)
-        assert res.returncode == 2 and res.stderr.count("\n") == 1 and why in res.stderr, res.stderr
-    res = subprocess.run([*cli, "robot", str(out / "uncompressed"), "--connect", endpoint], env=os.environ,
-                         capture_output=True, text=True, timeout=60)
-    assert res.returncode == 2 and "no codec" in res.stderr, res.stderr
+                     (["--split", "test"], "invalid choice"), (["--connect", endpoint], "no codec")):
+        target = out / "uncompressed" if why == "no codec" else run
+        res = CliRunner().invoke(main, ["robot", str(target), *bad], catch_exceptions=False)
+        errors = [ln for ln in res.output.strip().splitlines() if ln.startswith("error")]
+        assert res.exit_code == 2 and len(errors) == 1 and why in errors[0] and "Traceback" not in res.output, \
+            res.output

@@ -78,7 +78,7 @@ def test_regression_toml_runs_end_to_end(recipe_dir):
     rec = json.loads(next((recipe_dir / "home" / "models" / "projectile").glob("*/task_model.json")).read_text())
     assert rec["test_accuracy"] is None and rec["task"] == "regression" and rec["test_task_loss"] > 0
     out = recipe_dir / "runs"
-    r = run("train", str(recipe_dir / "r.toml"), "--scheme", "tasknet,task-agnostic", "--out", str(out))
+    r = run("train", str(recipe_dir / "r.toml"), "--scheme", "tasknet,task-agnostic", "--jobs", "1", "--out", str(out))
     # one epoch on 480 throws: the reconstruction-only baseline may still send nothing (STUCK, exit 3); the
     # table and the files are written either way, and tasknet is never the stuck one
     assert r.exit_code in (0, 3), r.output
