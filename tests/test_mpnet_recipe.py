@@ -175,15 +175,15 @@ def test_serve_and_robot_plan_a_split_over_loopback(tiny, tmp_path):
         assert r["problems"] == 4 and r["environments"] == 2 and r["message_bytes"] == 2 and r["resends"] == 0
         assert 0.0 <= r["success_rate"] <= 1.0 and r["loop"]["samples"] == 2 and r["bytes_in"] > 0
         assert r["requests"] > 2 and r["bytes_out"] > r["requests"] * 16  # side inputs of every open problem
-        table = subprocess.run([*cli, "robot", str(run), "--limit", "1", "--connect", endpoint], env=os.environ,
-                               capture_output=True, text=True, timeout=120)
-        assert table.returncode == 0 and "success" in table.stdout and "uplink" in table.stdout, table.stderr
+        table = CliRunner().invoke(main, ["robot", str(run), "--limit", "1", "--connect", endpoint],
+                                   catch_exceptions=False)  # in this process: a second interpreter costs seconds
+        assert table.exit_code == 0 and "success" in table.output and "uplink" in table.output, table.output
     finally:
         server.send_signal(signal.SIGINT)
         served = server.communicate(timeout=30)[0]
     import re
 
-    second = int(re.search(r"in (\d+) requests", table.stdout).group(1))
+    second = int(re.search(r"in (\d+) requests", table.output).group(1))
     assert server.returncode == 0 and f"answered {r['requests'] + second} planning requests" in served, served
     assert "dropped: {}" in served
     # bad input is refused before anything connects: in this process (a subprocess each cost seconds)
