@@ -36,7 +36,7 @@ from tasknet_edge.cli.main import main
 
 RUN = "tasknet_z2_lam0.01"
 _COPIES = itertools.count()  # unique names for the copies and outputs of each probe
-TRAIN = ["--epochs", "1", "--limit", "300", "--test-limit", "50", "--no-progress"]  # the fixture sweep's options
+TRAIN = ["--epochs", "1", "--limit", "300", "--test-limit", "50", "--no-progress", "--jobs", "1"]  # the fixture sweep's options
 
 
 # --- what a probe observes ------------------------------------------------------------------------------------
