@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -95,10 +94,9 @@ def serve_plans(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, duration_s: flo
                 max_robots: int = 256, queue_limit: int = 64, tag_key_file: str | None = None, threads: int = 1,
                 say: Callable[[str], None] = lambda s: print(s, flush=True)) -> dict[str, Any]:
     """Serve a planning run's exported server half on ``listen`` until SIGINT/SIGTERM or ``duration_s``."""
-    import signal
-
     from tasknet_edge.link.deploy import read_tag_key
     from tasknet_edge.link.plan_service import PlanServer
+    from tasknet_edge.link.server import serve_until_stopped
     from tasknet_edge.link.transport import open_session
 
     if duration_s is not None and not duration_s > 0:
@@ -117,21 +115,9 @@ def serve_plans(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, duration_s: flo
     except ValueError as e:
         session.close()
         raise UserError(str(e)) from None
-    stop = threading.Event()
-    main_thread = threading.current_thread() is threading.main_thread()  # only it may set signal handlers
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
     say(f"serving planning run {run_dir} ({out / rep['server_onnx']}, codec {cid:03x}, Z={m['z']} B obstacle "
         f"messages) on {listen}{', tags required' if tag_key else ''}")
-    t0 = time.perf_counter()
-    end = t0 + duration_s if duration_s else float("inf")
-    try:
-        while not stop.is_set() and (now := time.perf_counter()) < end:
-            server.step(min(end, now + 0.1))
-    finally:
-        server.close()
-        session.close()
-        for s, h in old.items():
-            signal.signal(s, h)
+    t0 = serve_until_stopped(server, session, duration_s)
     snap = {**dict(server.stats), "errors": dict(server.errors), "uptime_s": time.perf_counter() - t0}
     say(f"answered {snap.get('answered', 0)} planning requests; dropped: {json.dumps(snap['errors'])}")
     return snap

@@ -459,11 +459,6 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
                         max_batch=max_batch, max_wait_s=max_wait_ms / 1e3, queue_limit=queue_limit,
                         per_robot_limit=per_robot_limit, max_robots=max_robots, new_robots_per_s=new_robots_per_s,
                         tag_key=tag_key, prior=dep.prior)
-    stop = threading.Event()
-    main_thread = threading.current_thread() is threading.main_thread()  # only it may set signal handlers
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
-    t0 = time.perf_counter()
-    end = t0 + duration_s if duration_s else float("inf")
     if not is_loopback(listen):
         say(f"note: {listen} is not a loopback endpoint: robots beyond this machine can reach this server"
             f"{' (--insecure: neither tags nor TLS)' if tag_key is None and tls is None else ''}")
@@ -471,24 +466,43 @@ def serve(run_dir: str, *, listen: str = DEFAULT_ENDPOINT, max_batch: int = 256,
         f"{'entropy-coded' if dep.prior is not None else 'int8'} payloads, {dep.task}) on {listen}; "
         f"batches <= {max_batch}, wait <= {max_wait_ms:g} ms{', tags required' if tag_key else ''}"
         f"{', mutual TLS' if tls else ''}")
-    next_stats = t0
-    try:
-        while not stop.is_set() and (now := time.perf_counter()) < end:
-            if stats_path is not None and now >= next_stats:
-                write_json(stats_path, {**server.snapshot(), "uptime_s": now - t0, "pid": os.getpid()})
-                next_stats = now + 0.5
-            server.step(min(end, now + 0.1))
-    finally:
-        server.close()
-        session.close()
-        for s, h in old.items():
-            signal.signal(s, h)
+    next_stats = 0.0
+
+    def write_stats(now: float, t0: float) -> None:
+        nonlocal next_stats
+        if stats_path is not None and now >= next_stats:
+            write_json(stats_path, {**server.snapshot(), "uptime_s": now - t0, "pid": os.getpid()})
+            next_stats = now + 0.5
+
+    t0 = serve_until_stopped(server, session, duration_s, write_stats)
     snap = {**server.snapshot(), "uptime_s": time.perf_counter() - t0, "pid": os.getpid()}
     if stats_path is not None:
         write_json(stats_path, snap)
     say(f"served {snap.get('messages', 0)} messages in {snap.get('batches', 0)} batches "
         f"(mean {snap['mean_batch']:.1f}); dropped: {json.dumps(snap['errors'])}")
     return snap
+
+
+def serve_until_stopped(server, session, duration_s: float | None,
+                        tick: Callable[[float, float], None] | None = None) -> float:
+    """Step ``server`` until SIGINT/SIGTERM (handled only on the main thread) or ``duration_s``, then close it
+    and ``session`` and restore the signal handlers; ``tick(now, t0)`` runs before each step.  Returns t0."""
+    stop = threading.Event()
+    main_thread = threading.current_thread() is threading.main_thread()  # only it may set signal handlers
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
+    t0 = time.perf_counter()
+    end = t0 + duration_s if duration_s else float("inf")
+    try:
+        while not stop.is_set() and (now := time.perf_counter()) < end:
+            if tick is not None:
+                tick(now, t0)
+            server.step(min(end, now + 0.1))
+    finally:
+        server.close()
+        session.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return t0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
